@@ -1,0 +1,1 @@
+"""Time-optimal planning, backstepping tracking control and closed-loop validation."""

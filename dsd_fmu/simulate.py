@@ -1,0 +1,336 @@
+"""Simulation of the drive for a voltage input (and an optional external link torque).
+
+Two integrators of the same equations (:mod:`dsd_fmu.dynamics`):
+
+``method="rk4"`` (default, fast)
+    Compiled fixed-step RK4 on the sample grid with ``substeps`` steps per sample; the input is
+    held constant over each sample (zero-order hold, as a digital controller or a PWM stage
+    applies it).  Dry friction is handled by stick/slip: a speed zero crossing inside a substep
+    is located by linear interpolation, the drive stops there and sticks while
+    ``|A| <= F``.  Cost of the approximation: global error O(h^4) in smooth motion; the kink of
+    the right-hand side at a regime change and the located zero crossing add an O(h^2) local
+    error each.  With the default 8 substeps at 1 kHz (h = 125 us, motor time constant about
+    16 ms) the position error against the reference is below 1e-7 rad on the paper's moves.
+
+``method="reference"``
+    scipy ``solve_ivp`` (DOP853, ``rtol=1e-11``) restarted at every input breakpoint and at every
+    speed zero crossing (event location), with the stick/slip decision taken exactly there.
+    Slow; used as the ground truth the FMU and the fast integrator are tested against.
+
+Examples
+--------
+>>> from dsd_fmu.params import nominal
+>>> import numpy as np
+>>> p = nominal()
+>>> t = np.arange(0, 1.183, 1e-3)
+>>> r = simulate(p, t, np.where(t < 1.165, 10.8, -10.8))
+>>> r.to_pandas().columns[:4].tolist()
+['time', 'phi', 'omega', 'alpha']
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numba
+import numpy as np
+import pandas as pd
+from scipy.integrate import solve_ivp
+
+from . import kinematics as kin
+from .dynamics import current, link_arrays, terms_nb
+
+__all__ = ["SimResult", "simulate", "simulate_zoh", "encoder_counts", "step_profile",
+           "paper_bang_bang"]
+
+
+# ---- compiled fixed-step kernel ----------------------------------------------------------
+@numba.njit(cache=True)
+def _acc(phi, om, u, m, P, s):
+    M, A, F = terms_nb(phi, om, u, m, P)
+    return (A - F * s) / M
+
+
+@numba.njit(cache=True)
+def _rk4(phi, om, u, m, P, s, h):
+    k1p, k1o = om, _acc(phi, om, u, m, P, s)
+    k2p, k2o = om + 0.5 * h * k1o, _acc(phi + 0.5 * h * k1p, om + 0.5 * h * k1o, u, m, P, s)
+    k3p, k3o = om + 0.5 * h * k2o, _acc(phi + 0.5 * h * k2p, om + 0.5 * h * k2o, u, m, P, s)
+    k4p, k4o = om + h * k3o, _acc(phi + h * k3p, om + h * k3o, u, m, P, s)
+    return (phi + h / 6.0 * (k1p + 2 * k2p + 2 * k3p + k4p),
+            om + h / 6.0 * (k1o + 2 * k2o + 2 * k3o + k4o))
+
+
+@numba.njit(cache=True)
+def _slip_sign(phi, om, u, m, P):
+    """Friction sign for the next step: sign(omega), or at rest sign(A) / 0 when stuck."""
+    if om > 0.0:
+        return 1.0
+    if om < 0.0:
+        return -1.0
+    M, A, F = terms_nb(phi, 0.0, u, m, P)
+    if abs(A) <= F:
+        return 0.0
+    return 1.0 if A > 0.0 else -1.0
+
+
+@numba.njit(cache=True)
+def substep(phi, om, u, m, P, h):
+    """Advance (phi, omega) by ``h`` with constant input, stick/slip at zero speed."""
+    s = _slip_sign(phi, om, u, m, P)
+    if s == 0.0:
+        return phi, 0.0
+    phi1, om1 = _rk4(phi, om, u, m, P, s, h)
+    if om1 * s >= 0.0:
+        return phi1, om1
+    # speed crossed zero inside the step: stop there, then decide stick or reverse
+    theta = om / (om - om1) if om != om1 else 1.0
+    theta = min(max(theta, 0.0), 1.0)
+    phic, _ = _rk4(phi, om, u, m, P, s, theta * h)
+    rest = (1.0 - theta) * h
+    s2 = _slip_sign(phic, 0.0, u, m, P)
+    if s2 == 0.0 or rest <= 0.0:
+        return phic, 0.0
+    phi2, om2 = _rk4(phic, 0.0, u, m, P, s2, rest)
+    if om2 * s2 < 0.0:          # cannot reverse twice within one substep: it sticks
+        return phic, 0.0
+    return phi2, om2
+
+
+@numba.njit(cache=True)
+def simulate_zoh(P, phi0, om0, u, m_ext, dt, nsub):
+    """Compiled ZOH simulation: states at ``k*dt`` for ``k = 0..len(u)``.
+
+    ``u[k]`` and ``m_ext[k]`` act on ``[k dt, (k+1) dt)``; ``nsub`` RK4 substeps per sample.
+    """
+    n = u.shape[0]
+    phi = np.empty(n + 1)
+    om = np.empty(n + 1)
+    phi[0] = phi0
+    om[0] = om0
+    h = dt / nsub
+    p, o = phi0, om0
+    for k in range(n):
+        for _ in range(nsub):
+            p, o = substep(p, o, u[k], m_ext[k], P, h)
+        phi[k + 1] = p
+        om[k + 1] = o
+    return phi, om
+
+
+# ---- results -----------------------------------------------------------------------------
+@dataclass
+class SimResult:
+    """Time histories of a simulation; derived signals are computed from (phi, omega)."""
+    params: object
+    t: np.ndarray
+    phi: np.ndarray
+    omega: np.ndarray
+    u: np.ndarray
+    m_ext: np.ndarray
+
+    @property
+    def alpha(self):
+        return self.phi / self.params.geometry.K_G
+
+    @property
+    def g(self):
+        return link_arrays(self.phi, self.params)[0]
+
+    @property
+    def regime(self):
+        return link_arrays(self.phi, self.params)[2]
+
+    @property
+    def beta(self):
+        p = self.params
+        if p.fixed_ratio:
+            return self.alpha / p.geometry.K_D
+        return kin.beta(self.alpha, p.geometry.lam)
+
+    @property
+    def beta_dot(self):
+        return self.g * self.omega / self.params.geometry.K_G
+
+    @property
+    def current(self):
+        return current(self.omega, self.u, self.params)
+
+    @property
+    def encoder(self):
+        return encoder_counts(self.phi, self.params.encoder.counts_per_rev)
+
+    def to_pandas(self) -> pd.DataFrame:
+        """Columns: time, phi, omega, alpha, beta, beta_dot, regime, current, voltage, M_ext."""
+        return pd.DataFrame({"time": self.t, "phi": self.phi, "omega": self.omega,
+                             "alpha": self.alpha, "beta": self.beta, "beta_dot": self.beta_dot,
+                             "regime": self.regime, "current": self.current, "voltage": self.u,
+                             "M_ext": self.m_ext})
+
+
+def encoder_counts(phi, counts_per_rev, phi_ref=0.0):
+    """Quantized encoder reading: ``floor((phi - phi_ref) * counts_per_rev / 2 pi)`` (int64)."""
+    return np.floor((np.asarray(phi, float) - phi_ref) * counts_per_rev / (2 * np.pi)).astype(np.int64)
+
+
+# ---- inputs ------------------------------------------------------------------------------
+def step_profile(steps: Sequence[tuple[float, float]]) -> Callable[[float], float]:
+    """Piecewise-constant input from ``[(t_start, value), ...]``; ``.breakpoints`` lists the
+    switch times so the reference integrator restarts there."""
+    ts = np.array([s[0] for s in steps], float)
+    vs = np.array([s[1] for s in steps], float)
+    if np.any(np.diff(ts) <= 0):
+        raise ValueError("step times must be strictly increasing")
+
+    def f(t):
+        i = np.searchsorted(ts, t, side="right") - 1
+        return np.where(i < 0, 0.0, vs[np.clip(i, 0, None)])
+    f.breakpoints = ts
+    return f
+
+
+def paper_bang_bang(regime: int):
+    """The paper's time-optimal voltages of eq. (23) as a step profile and its end time."""
+    if regime == 1:
+        return step_profile([(0.0, 10.8), (1.165, -10.8)]), 1.183
+    if regime == 2:
+        return step_profile([(0.0, -10.8), (0.500, 10.8)]), 0.518
+    raise ValueError(f"regime must be 1 or 2, got {regime}")
+
+
+def _as_fun(x):
+    if callable(x):
+        return x
+    return None
+
+
+# ---- entry point ---------------------------------------------------------------------------
+def simulate(params, t, u, m_ext=0.0, *, phi0=None, omega0=0.0, method="rk4", substeps=8,
+             rtol=1e-11, atol=1e-12) -> SimResult:
+    """Simulate the drive on the time grid ``t``.
+
+    Parameters
+    ----------
+    params : DriveParams
+    t : array of output times, increasing (uniform for ``method="rk4"``).
+    u : array like ``t`` (held from ``t[k]`` to ``t[k+1]``) or callable ``u(t)`` (V).
+        With ``method="rk4"`` a callable is sampled at ``t[k]``.
+    m_ext : scalar, array like ``t`` or callable: external torque on the link (N m).
+    phi0, omega0 : initial state; ``phi0=None`` takes ``params.phi0``.
+    method : ``"rk4"`` (compiled, fast) or ``"reference"`` (solve_ivp with event location).
+    """
+    t = np.asarray(t, dtype=float)
+    if t.ndim != 1 or t.size < 2 or np.any(np.diff(t) <= 0) or not np.all(np.isfinite(t)):
+        raise ValueError("t must be a 1-D, finite, strictly increasing array of >= 2 times")
+    phi0 = params.phi0 if phi0 is None else float(phi0)
+    ufun, mfun = _as_fun(u), _as_fun(m_ext)
+    u_s = np.asarray(ufun(t) if ufun else np.broadcast_to(u, t.shape), dtype=float)
+    m_s = np.asarray(mfun(t) if mfun else np.broadcast_to(m_ext, t.shape), dtype=float)
+    for name, a in (("u", u_s), ("m_ext", m_s)):
+        if a.shape != t.shape or not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} must be finite and have the shape of t {t.shape}")
+    if not (np.isfinite(phi0) and np.isfinite(omega0)):
+        raise ValueError("initial state must be finite")
+    P = params.vector()
+    if method == "rk4":
+        dts = np.diff(t)
+        dt = dts.mean()
+        if np.max(np.abs(dts - dt)) > 1e-9 * max(dt, 1.0):
+            raise ValueError("method='rk4' needs a uniform time grid; use method='reference'")
+        phi, om = simulate_zoh(P, phi0, float(omega0), u_s[:-1].copy(), m_s[:-1].copy(), dt,
+                               int(substeps))
+        phi = phi + 0.0 * t
+    elif method == "reference":
+        phi, om = _reference(P, t, u_s, m_s, ufun, mfun, phi0, float(omega0), rtol, atol)
+    else:
+        raise ValueError(f"method must be 'rk4' or 'reference', got {method!r}")
+    return SimResult(params, t, phi, om, u_s, m_s)
+
+
+def _reference(P, t, u_s, m_s, ufun, mfun, phi0, om0, rtol, atol):
+    # Breakpoints: every sample for sampled signals, the declared ones for callables.
+    bps = {t[0], t[-1]}
+    for fun in (ufun, mfun):
+        if fun is None:
+            bps.update(t.tolist())
+        else:
+            bps.update(b for b in getattr(fun, "breakpoints", []) if t[0] < b < t[-1])
+    bps = np.array(sorted(bps))
+
+    def held(fun, samples):
+        if fun is not None:
+            return lambda tt: float(fun(tt))
+        return lambda tt: float(samples[min(max(np.searchsorted(t, tt, side="right") - 1, 0),
+                                            len(t) - 1)])
+
+    uf, mf = held(ufun, u_s), held(mfun, m_s)
+    phi_out = np.empty_like(t)
+    om_out = np.empty_like(t)
+    y = np.array([phi0, om0])
+    for a, b in zip(bps[:-1], bps[1:]):
+        mid = 0.5 * (a + b)
+        if ufun is None and mfun is None:      # both held: the segment's input is fixed
+            uc, mc = uf(mid), mf(mid)
+            useg, mseg = (lambda tt, v=uc: v), (lambda tt, v=mc: v)
+        else:
+            useg = (lambda tt, mid=mid: uf(tt)) if ufun else (lambda tt, v=uf(mid): v)
+            mseg = (lambda tt, mid=mid: mf(tt)) if mfun else (lambda tt, v=mf(mid): v)
+        y = _segment(P, a, b, y, useg, mseg, t, phi_out, om_out, rtol, atol)
+    phi_out[-1], om_out[-1] = y
+    return phi_out, om_out
+
+
+def _segment(P, a, b, y, uf, mf, t, phi_out, om_out, rtol, atol):
+    """Integrate one input segment [a, b], splitting at speed zero crossings."""
+    tc = a
+    sel_all = (t >= a) & (t < b)
+    while tc < b:
+        phi, om = float(y[0]), float(y[1])
+        if om != 0.0:
+            s = 1.0 if om > 0 else -1.0
+        else:
+            M, A, F = terms_nb(phi, 0.0, uf(tc), mf(tc), P)
+            s = 0.0 if abs(A) <= F else (1.0 if A > 0 else -1.0)
+        if s == 0.0:
+            # stuck: wait for breakaway |A(t)| > F (only possible if the input varies)
+            def brk(tt, yy):
+                M, A, F = terms_nb(phi, 0.0, uf(tt), mf(tt), P)
+                return abs(A) - F
+            brk.terminal, brk.direction = True, 1
+            sol = solve_ivp(lambda tt, yy: [0.0], (tc, b), [0.0], events=brk, rtol=rtol,
+                            atol=atol, max_step=(b - tc) / 4)
+            te = sol.t_events[0][0] if sol.t_events[0].size else b
+            sel = sel_all & (t >= tc) & (t < te)
+            phi_out[sel], om_out[sel] = phi, 0.0
+            if te >= b:
+                return np.array([phi, 0.0])
+            tc = te + 1e-12 * max(1.0, abs(te))
+            # just after breakaway the torque exceeds friction: start slipping
+            M, A, F = terms_nb(phi, 0.0, uf(tc), mf(tc), P)
+            y = np.array([phi, 1e-300 * (1 if A > 0 else -1)])
+            continue
+
+        def rhs(tt, yy, s=s):
+            M, A, F = terms_nb(yy[0], yy[1], uf(tt), mf(tt), P)
+            return [yy[1], (A - F * s) / M]
+
+        def zero(tt, yy):
+            return yy[1]
+        zero.terminal, zero.direction = True, -s
+        sol = solve_ivp(rhs, (tc, b), y, method="DOP853", rtol=rtol, atol=atol,
+                        events=zero, dense_output=True)
+        if not sol.success:
+            raise RuntimeError(f"reference integration failed at t={tc}: {sol.message}")
+        te = sol.t[-1]
+        sel = sel_all & (t >= tc) & (t < te)
+        if sel.any():
+            yy = sol.sol(t[sel])
+            phi_out[sel], om_out[sel] = yy[0], yy[1]
+        if sol.status == 1:             # stopped: omega exactly zero, decide stick/slip there
+            y = np.array([sol.y_events[0][0][0], 0.0])
+            tc = te
+            if te >= b:
+                return y
+        else:
+            return sol.y[:, -1].copy()
+    return y

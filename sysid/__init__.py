@@ -1,0 +1,1 @@
+"""System identification of the Dual Smart Drive from CSV logs."""
