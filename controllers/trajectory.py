@@ -13,7 +13,7 @@ Examples
 >>> t = np.linspace(0, 1, 101)
 >>> tr = Trajectory(t, 0.5 * t**2, t, np.ones_like(t), np.zeros_like(t))
 >>> [round(float(v), 12) for v in tr.at(0.505)[:2]]
-[0.12751250000, 0.505]
+[0.1275125, 0.505]
 """
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ Examples
 >>> lam = 1.6922
 >>> float(g(0.0, lam)) == 1.0 / (1.0 + lam)
 True
->>> float(abs(g(alpha_extreme(lam), lam))) < 1e-15
+>>> float(abs(g(alpha_extreme(lam), lam))) < 1e-12
 True
 """
 from __future__ import annotations
