@@ -14,7 +14,7 @@ Examples
 --------
 >>> import numpy as np
 >>> lam = 1.6922
->>> float(g(0.0, lam)) == 1.0 / (1.0 + lam)
+>>> abs(float(g(0.0, lam)) - 1.0 / (1.0 + lam)) < 1e-15
 True
 >>> float(abs(g(alpha_extreme(lam), lam))) < 1e-12
 True
