@@ -6,11 +6,12 @@ Two integrators of the same equations (:mod:`dsd_fmu.dynamics`):
     Compiled fixed-step RK4 on the sample grid with ``substeps`` steps per sample; the input is
     held constant over each sample (zero-order hold, as a digital controller or a PWM stage
     applies it).  Dry friction is handled by stick/slip: a speed zero crossing inside a substep
-    is located by linear interpolation, the drive stops there and sticks while
+    is located by regula falsi on the RK4 step length, the drive stops there and sticks while
     ``|A| <= F``.  Cost of the approximation: global error O(h^4) in smooth motion; the kink of
-    the right-hand side at a regime change and the located zero crossing add an O(h^2) local
-    error each.  With the default 8 substeps at 1 kHz (h = 125 us, motor time constant about
-    16 ms) the position error against the reference is below 1e-7 rad on the paper's moves.
+    the right-hand side at a regime change adds an O(h^2) local error, the located zero crossing
+    an O(h^5) one.  With the default 8 substeps at 1 kHz (h = 125 us, motor time constant about
+    16 ms) the position error against the reference is about 1e-10 rad on the paper's moves
+    (fourth order: 4e-7 rad with 1 substep, 1.5e-9 with 4).
 
 ``method="reference"``
     scipy ``solve_ivp`` (DOP853, ``rtol=1e-11``) restarted at every input breakpoint and at every
@@ -83,9 +84,26 @@ def substep(phi, om, u, m, P, h):
     phi1, om1 = _rk4(phi, om, u, m, P, s, h)
     if om1 * s >= 0.0:
         return phi1, om1
-    # speed crossed zero inside the step: stop there, then decide stick or reverse
-    theta = om / (om - om1) if om != om1 else 1.0
-    theta = min(max(theta, 0.0), 1.0)
+    # speed crossed zero inside the step: locate the crossing (Illinois regula falsi on the
+    # RK4 sub-step length, a few iterations to ~1e-12 of h), stop there, then stick or reverse
+    lo, hi, wlo, whi = 0.0, 1.0, om, om1
+    theta = 1.0
+    side = 0
+    for _ in range(12):
+        theta = lo + (hi - lo) * wlo / (wlo - whi) if wlo != whi else 0.5 * (lo + hi)
+        _, w = _rk4(phi, om, u, m, P, s, theta * h)
+        if w * s > 0.0:
+            lo, wlo = theta, w
+            if side == -1:
+                whi *= 0.5
+            side = -1
+        else:
+            hi, whi = theta, w
+            if side == 1:
+                wlo *= 0.5
+            side = 1
+        if hi - lo < 1e-12 or abs(w) < 1e-12 * (abs(om) + 1.0):
+            break
     phic, _ = _rk4(phi, om, u, m, P, s, theta * h)
     rest = (1.0 - theta) * h
     s2 = _slip_sign(phic, 0.0, u, m, P)
@@ -273,8 +291,12 @@ def _reference(P, t, u_s, m_s, ufun, mfun, phi0, om0, rtol, atol):
             uc, mc = uf(mid), mf(mid)
             useg, mseg = (lambda tt, v=uc: v), (lambda tt, v=mc: v)
         else:
-            useg = (lambda tt, mid=mid: uf(tt)) if ufun else (lambda tt, v=uf(mid): v)
-            mseg = (lambda tt, mid=mid: mf(tt)) if mfun else (lambda tt, v=mf(mid): v)
+            # a callable is evaluated inside [a, b): its value at b belongs to the next segment
+            lo, hi = a, np.nextafter(b, a)
+            useg = ((lambda tt, lo=lo, hi=hi: uf(min(max(tt, lo), hi))) if ufun
+                    else (lambda tt, v=uf(mid): v))
+            mseg = ((lambda tt, lo=lo, hi=hi: mf(min(max(tt, lo), hi))) if mfun
+                    else (lambda tt, v=mf(mid): v))
         y = _segment(P, a, b, y, useg, mseg, t, phi_out, om_out, rtol, atol)
     phi_out[-1], om_out[-1] = y
     return phi_out, om_out
@@ -284,10 +306,13 @@ def _segment(P, a, b, y, uf, mf, t, phi_out, om_out, rtol, atol):
     """Integrate one input segment [a, b], splitting at speed zero crossings."""
     tc = a
     sel_all = (t >= a) & (t < b)
+    forced = 0.0                        # slip direction right after a breakaway
     while tc < b:
         phi, om = float(y[0]), float(y[1])
         if om != 0.0:
             s = 1.0 if om > 0 else -1.0
+        elif forced != 0.0:
+            s, forced = forced, 0.0
         else:
             M, A, F = terms_nb(phi, 0.0, uf(tc), mf(tc), P)
             s = 0.0 if abs(A) <= F else (1.0 if A > 0 else -1.0)
@@ -304,10 +329,11 @@ def _segment(P, a, b, y, uf, mf, t, phi_out, om_out, rtol, atol):
             phi_out[sel], om_out[sel] = phi, 0.0
             if te >= b:
                 return np.array([phi, 0.0])
-            tc = te + 1e-12 * max(1.0, abs(te))
-            # just after breakaway the torque exceeds friction: start slipping
-            M, A, F = terms_nb(phi, 0.0, uf(tc), mf(tc), P)
-            y = np.array([phi, 1e-300 * (1 if A > 0 else -1)])
+            tc = te
+            # at breakaway |A| = F and rising: slip in the direction of A
+            M, A, F = terms_nb(phi, 0.0, uf(tc + 1e-9 * (b - tc)), mf(tc + 1e-9 * (b - tc)), P)
+            forced = 1.0 if A > 0 else -1.0
+            y = np.array([phi, 0.0])
             continue
 
         def rhs(tt, yy, s=s):

@@ -1,0 +1,144 @@
+"""Encoder Kalman filter and RTS smoother against independent computations."""
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+
+from dsd_fmu.params import nominal
+from dsd_fmu.simulate import encoder_counts, simulate
+from sysid.kalman import (EncoderKalman, filter_log, process_noise, smooth_log, transition,
+                          tune_jerk)
+
+CPR = 8000
+Q_STEP = 2 * np.pi / CPR
+
+
+def _log(seed=0, n=4000, variable_dt=False):
+    """A drive log: nominal plant, multi-sine voltage around a bias, quantized encoder."""
+    rng = np.random.default_rng(seed)
+    p = nominal()
+    t = np.arange(n) * 1e-3
+    u = 6 + 3 * np.sin(2 * np.pi * 1.3 * t) + 2 * np.sin(2 * np.pi * 4.1 * t + 1)
+    r = simulate(p, t, u)
+    phi, om, counts = r.phi, r.omega, encoder_counts(r.phi, CPR)
+    if variable_dt:
+        keep = np.sort(rng.choice(n, n // 2, replace=False))
+        return t[keep], counts[keep], om[keep]
+    return t, counts, om
+
+
+def test_measurement_noise_is_quantization_and_F_Q_rebuilt_for_dt():
+    kf = EncoderKalman(CPR, dt=1e-3, jerk_psd=1e6)
+    assert kf.R[0, 0] == pytest.approx(Q_STEP ** 2 / 12)
+    kf.step(0)
+    kf.step(3, dt=2.5e-3)
+    np.testing.assert_allclose(kf.F, transition(2.5e-3))
+    np.testing.assert_allclose(kf.Q, process_noise(2.5e-3, 1e6))
+    # Q is the exact discretisation: integral of F(s) G G^T F(s)^T ds, by quadrature
+    dt, s = 2.5e-3, np.linspace(0, 2.5e-3, 20001)
+    Fs = np.stack([transition(x) for x in s])
+    integrand = Fs[:, :, 2][:, :, None] * Fs[:, :, 2][:, None, :]
+    np.testing.assert_allclose(np.trapz(integrand, s, axis=0) * 1e6, process_noise(dt, 1e6),
+                               rtol=1e-6)
+
+
+def test_hand_written_step_equals_filterpy():
+    t, c, _ = _log(1, n=1500, variable_dt=True)
+    a = EncoderKalman(CPR, jerk_psd=1e7)
+    b = EncoderKalman(CPR, jerk_psd=1e7, use_filterpy=True)
+    prev = None
+    for tk, ck in zip(t, c):
+        dt = None if prev is None else tk - prev
+        ra, rb = a.step(ck, dt), b.step(ck, dt)
+        prev = tk
+        np.testing.assert_allclose(ra, rb, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(a.P, b.P, rtol=1e-7, atol=1e-14)
+    # the batch filter is the same recursion
+    est = filter_log(t, c, CPR, jerk_psd=1e7)
+    np.testing.assert_allclose([est.phi[-1], est.omega[-1]], ra, rtol=1e-8, atol=1e-8)
+
+
+def _own_rts(xs, Ps, t, jerk):
+    """Textbook RTS (Rauch, Tung, Striebel 1965) written independently of filterpy."""
+    n = len(xs)
+    xsm, Psm = xs.copy(), Ps.copy()
+    for k in range(n - 2, -1, -1):
+        F = transition(t[k + 1] - t[k])
+        Pp = F @ Ps[k] @ F.T + process_noise(t[k + 1] - t[k], jerk)
+        C = Ps[k] @ F.T @ np.linalg.inv(Pp)
+        xsm[k] = xs[k] + C @ (xsm[k + 1] - F @ xs[k])
+        Psm[k] = Ps[k] + C @ (Psm[k + 1] - Pp) @ C.T
+    return xsm, Psm
+
+
+def _batch_ls(t, c, jerk, omega_var0=1e2, acc_var0=1e6):
+    """Exact MAP of all states at once: the normal equations of every prior, process and
+    measurement factor (the smoother must reproduce its mean and its marginal covariances)."""
+    n = len(t)
+    z = (np.asarray(c, float) + 0.5) * Q_STEP
+    R = Q_STEP ** 2 / 12
+    A = np.zeros((3 * n, 3 * n))
+    b = np.zeros(3 * n)
+    A[1, 1] += 1 / omega_var0
+    A[2, 2] += 1 / acc_var0
+    for k in range(n):
+        A[3 * k, 3 * k] += 1 / R
+        b[3 * k] += z[k] / R
+    for k in range(n - 1):
+        F = transition(t[k + 1] - t[k])
+        Qi = np.linalg.inv(process_noise(t[k + 1] - t[k], jerk))
+        G = np.zeros((3, 3 * n))
+        G[:, 3 * k:3 * k + 3] = -F
+        G[:, 3 * k + 3:3 * k + 6] = np.eye(3)
+        A += G.T @ Qi @ G
+    cov = np.linalg.inv(A)
+    return (cov @ b).reshape(n, 3), np.array([cov[3 * k:3 * k + 3, 3 * k:3 * k + 3]
+                                              for k in range(n)])
+
+
+@pytest.mark.parametrize("variable_dt", [False, True])
+def test_filterpy_smoother_matches_own_rts_and_batch_least_squares(variable_dt):
+    t, c, _ = _log(2, n=400, variable_dt=variable_dt)
+    t, c = t[:150], c[:150]
+    jerk = 1e7
+    f = filter_log(t, c, CPR, jerk_psd=jerk)
+    s = smooth_log(t, c, CPR, jerk_psd=jerk)
+    # own RTS from the same filtered states (covariances rebuilt from the batch variances is
+    # not possible, so rerun the hand-written filter to get full covariances)
+    kf = EncoderKalman(CPR, jerk_psd=jerk, omega_var0=1e2, acc_var0=1e6)
+    xs, Ps, prev = [], [], None
+    for tk, ck in zip(t, c):
+        kf.step(ck, None if prev is None else tk - prev)
+        prev = tk
+        xs.append(kf.x[:, 0].copy())
+        Ps.append(kf.P.copy())
+    xs, Ps = np.array(xs), np.array(Ps)
+    kf.P[0, 0]   # noqa: B018 (inspectable)
+    np.testing.assert_allclose(xs[:, 1], f.omega, rtol=1e-7, atol=1e-7)
+    xr, Pr = _own_rts(xs, Ps, t, jerk)
+    np.testing.assert_allclose(s.phi, xr[:, 0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(s.omega, xr[:, 1], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(s.var_omega, Pr[:, 1, 1], rtol=1e-5)
+    xb, Pb = _batch_ls(t, c, jerk)
+    np.testing.assert_allclose(s.phi, xb[:, 0], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(s.omega, xb[:, 1], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(s.acc, xb[:, 2], rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(s.var_omega, Pb[:, 1, 1], rtol=1e-4)
+
+
+def test_smoothed_speed_ten_times_better_than_differencing():
+    t, c, om = _log(3, n=6000)
+    s = smooth_log(t, c, CPR)
+    diff = np.diff(c) * Q_STEP / np.diff(t)          # backward difference at each sample
+    e_diff = np.sqrt(np.mean((diff - om[1:]) ** 2))
+    e_kf = np.sqrt(np.mean((s.omega[1:] - om[1:]) ** 2))
+    assert e_kf * 10 < e_diff, (e_kf, e_diff)
+    # the reported variance is honest: normalised errors have unit-order spread
+    zsc = (s.omega - om) / np.sqrt(s.var_omega)
+    assert 0.3 < np.std(zsc[100:-100]) < 3.0
+
+
+def test_tuned_jerk_maximises_likelihood():
+    t, c, _ = _log(4, n=3000)
+    j = tune_jerk(t, c, CPR)
+    ll = lambda x: filter_log(t, c, CPR, jerk_psd=x).log_likelihood
+    assert ll(j) >= ll(j * 10) and ll(j) >= ll(j / 10)
