@@ -1,0 +1,382 @@
+"""Time-optimal rest-to-rest moves of the drive (paper section III, eqs. 7-10, 23).
+
+The drive is a second-order system whose voltage enters with a positive gain
+(``K_Mb / M > 0``), so the minimum-time move from rest to rest under ``|u| <= u_max`` is
+bang-bang with one switch: full voltage toward the target, then full voltage against it until
+the speed is zero exactly at the target.  The direction of motion is known during both arcs,
+so ``sign(omega)`` (dry friction) is fixed per arc and each arc is a smooth ODE.
+
+Method
+------
+* Each arc is integrated with scipy ``solve_ivp`` (DOP853, ``rtol=1e-10``) on the plant of
+  :mod:`dsd_fmu.dynamics` (:func:`~dsd_fmu.dynamics.terms_nb`: viscous, dry friction and the
+  ``omega^2`` energy-exchange term), restarted at every extreme position crossed (the
+  right-hand side has a kink there: the link parameters change regime while ``g = 0``).
+* Arc 1 (``+d u_max``, ``d`` the direction of the move) runs until the rotor reaches the target
+  angle (event); the switch must happen before.  Arc 2 (``-d u_max``) from the switch state
+  stops at ``omega = 0`` (event location).  The switch time is the root of
+  ``phi_stop(t_s) - phi_1`` (brentq, ``xtol=1e-11`` s: far below one 1 ms sample).
+* The result is a dense :class:`~controllers.trajectory.Trajectory` (every ``dt_out``,
+  default 0.1 ms, plus the switch time twice: left and right limits, and the end time) with
+  ``domega_d`` from the model at the reference (:func:`~dsd_fmu.dynamics.omega_dot`).
+
+Examples
+--------
+>>> from dsd_fmu.params import nominal
+>>> tr = plan(nominal(), regime=1)
+>>> tr.meta["sequence"], round(tr.meta["t_switch"], 3), round(tr.meta["t_final"], 3)
+([10.8, -10.8], 1.168, 1.179)
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
+
+from dsd_fmu import kinematics as kin
+from dsd_fmu.dynamics import link_arrays, omega_dot, terms_nb
+
+from .trajectory import Trajectory
+
+__all__ = ["PlanningError", "plan", "plan_move", "default_target", "integrate_arc", "Arc",
+           "RTOL", "ATOL", "XTOL_SWITCH"]
+
+#: Relative / absolute tolerance of the arc integrations (DOP853).
+RTOL = 1e-10
+ATOL = 1e-12
+#: Absolute tolerance of the switch time (s) in the shooting.
+XTOL_SWITCH = 1e-11
+#: Longest arc the planner integrates (s) before declaring the target out of reach.
+MAX_ARC_TIME = 600.0
+
+
+class PlanningError(ValueError):
+    """The requested move cannot be planned (unreachable target, bad bound, bad input)."""
+
+
+# ---- one arc of constant voltage --------------------------------------------------------
+@dataclass
+class Arc:
+    """A solution of the plant under constant voltage ``u`` with friction sign ``s``.
+
+    ``pieces`` are ``(t_a, t_b, dense_solution)`` in integration order (restarts at the
+    extreme positions); ``reason`` says why it ended: ``"zero"`` (speed reached zero),
+    ``"phi"`` (reached the stop angle), ``"time"`` (``t_end`` reached).
+    """
+    u: float
+    s: float
+    t0: float
+    t1: float
+    y1: np.ndarray
+    reason: str
+    pieces: list = field(default_factory=list)
+
+    def __call__(self, t):
+        """State ``(phi, omega)`` at time(s) ``t`` inside the arc, shape ``(2, n)``."""
+        t = np.atleast_1d(np.asarray(t, float))
+        out = np.empty((2, t.size))
+        lo, hi = min(self.t0, self.t1), max(self.t0, self.t1)
+        if np.any((t < lo - 1e-12) | (t > hi + 1e-12)):
+            raise ValueError(f"time outside the arc [{lo}, {hi}]")
+        done = np.zeros(t.size, bool)
+        for ta, tb, sol in self.pieces:
+            a, b = min(ta, tb), max(ta, tb)
+            sel = ~done & (t >= a - 1e-12) & (t <= b + 1e-12)
+            if sel.any():
+                out[:, sel] = sol(np.clip(t[sel], a, b))
+                done |= sel
+        return out
+
+
+def _rhs_factory(P, u, s):
+    def rhs(t, y):
+        M, A, F = terms_nb(y[0], y[1], u, 0.0, P)
+        return np.array([y[1], (A - F * s) / M])
+    return rhs
+
+
+def _next_boundary(params, phi, direction):
+    """Rotor angle of the next extreme position strictly ahead of ``phi`` (or None)."""
+    if params.fixed_ratio:
+        return None
+    K_G, lam = params.geometry.K_G, params.geometry.lam
+    span = 2 * math.pi * K_G
+    xs = kin.extreme_positions(lam, K_G, phi - 1.1 * span, phi + 1.1 * span)
+    eps = 1e-9 * max(1.0, abs(phi))
+    ahead = xs[xs > phi + eps] if direction > 0 else xs[xs < phi - eps][::-1]
+    return float(ahead[0]) if ahead.size else None
+
+
+def integrate_arc(params, phi0, omega0, u, s, *, t0=0.0, t_end=None, stop_phi=None,
+                  stop_at_zero=True, backward=False, rtol=RTOL, atol=ATOL) -> Arc:
+    """Integrate the plant under constant voltage ``u`` with dry-friction sign ``s`` fixed.
+
+    Parameters
+    ----------
+    params : DriveParams
+    phi0, omega0 : start state (rad, rad/s) at time ``t0``.
+    u : voltage (V), held constant.
+    s : +1 or -1, the sign of ``omega`` assumed by the friction term during the arc.
+    t_end : stop time (default ``t0 +- MAX_ARC_TIME``).
+    stop_phi : stop when the rotor reaches this angle (terminal event).
+    stop_at_zero : stop when the speed falls to zero (forward time only).
+    backward : integrate backwards in time (used for the switching curve).
+
+    Examples
+    --------
+    >>> from dsd_fmu.params import nominal
+    >>> p = nominal()
+    >>> a = integrate_arc(p, p.phi0, 0.0, 10.8, +1, stop_phi=0.0)
+    >>> a.reason, round(float(a.y1[0]), 9)
+    ('phi', 0.0)
+    """
+    P = params.vector()
+    tdir = -1.0 if backward else 1.0
+    if t_end is None:
+        t_end = t0 + tdir * MAX_ARC_TIME
+    rhs = _rhs_factory(P, float(u), float(s))
+    pdir = s * tdir                    # direction in which phi moves
+    y = np.array([float(phi0), float(omega0)])
+    t = float(t0)
+    pieces = []
+    while True:
+        events = []
+        if stop_at_zero and not backward:
+            def ev_zero(tt, yy):
+                return yy[1]
+            ev_zero.terminal, ev_zero.direction = True, -s
+            events.append(("zero", ev_zero))
+        if stop_phi is not None:
+            def ev_phi(tt, yy, v=float(stop_phi)):
+                return yy[0] - v
+            ev_phi.terminal = True
+            events.append(("phi", ev_phi))
+        nb = _next_boundary(params, y[0], pdir)
+        if nb is not None and (stop_phi is None or (nb - stop_phi) * pdir < 0):
+            def ev_b(tt, yy, v=nb):
+                return yy[0] - v
+            ev_b.terminal = True
+            events.append(("boundary", ev_b))
+        sol = solve_ivp(rhs, (t, t_end), y, method="DOP853", rtol=rtol, atol=atol,
+                        dense_output=True, events=[e for _, e in events])
+        if not sol.success:
+            raise PlanningError(f"integration failed at t = {t:.6g} s: {sol.message}")
+        pieces.append((t, float(sol.t[-1]), sol.sol))
+        if sol.status != 1:
+            return Arc(u, s, t0, float(sol.t[-1]), sol.y[:, -1].copy(), "time", pieces)
+        # which event fired (the earliest in the direction of time)
+        hits = [(tdir * float(sol.t_events[i][0]), name, sol.y_events[i][0])
+                for i, (name, _) in enumerate(events) if sol.t_events[i].size]
+        _, name, ye = min(hits, key=lambda h: h[0])
+        t = float(sol.t[-1])
+        y = np.array(ye, float)
+        if name == "boundary":
+            y[0] = nb                  # sit exactly on the boundary, restart beyond it
+            continue
+        if name == "phi":
+            y[0] = float(stop_phi)
+        else:
+            y[1] = 0.0
+        return Arc(u, s, t0, t, y, name, pieces)
+
+
+# ---- checks ------------------------------------------------------------------------------
+def _finite(name, v):
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        raise PlanningError(f"{name} must be a number, got {v!r}") from None
+    if not math.isfinite(v):
+        raise PlanningError(f"{name} must be finite, got {v!r}")
+    return v
+
+
+def _check_u_max(params, u_max):
+    u_max = params.experiment.u_max if u_max is None else _finite("u_max", u_max)
+    if u_max <= 0:
+        raise PlanningError(f"u_max must be > 0 V, got {u_max:g}")
+    if u_max > params.experiment.u_supply:
+        raise PlanningError(f"u_max = {u_max:g} V exceeds the supply voltage "
+                            f"experiment.u_supply = {params.experiment.u_supply:g} V")
+    return u_max
+
+
+def _regimes_between(params, phi0, phi1):
+    """Regimes traversed from phi0 to phi1, in order."""
+    if params.fixed_ratio:
+        return [1]
+    lo, hi = min(phi0, phi1), max(phi0, phi1)
+    xs = kin.extreme_positions(params.geometry.lam, params.geometry.K_G, lo, hi)
+    eps = 1e-9 * max(1.0, abs(lo), abs(hi))
+    xs = xs[(xs > lo + eps) & (xs < hi - eps)]
+    knots = np.concatenate([[lo], xs, [hi]])
+    mids = 0.5 * (knots[:-1] + knots[1:])
+    regs = [int(r) for r in link_arrays(mids, params)[2]]
+    return regs if phi1 >= phi0 else regs[::-1]
+
+
+def default_target(params, regime, phi0=None):
+    """The far extreme position reached from ``phi0`` through ``regime`` (the paper's move).
+
+    Regime 1 turns the crank forward, regime 2 backwards (as in the paper's experiment);
+    from an extreme position the side where ``regime`` lies decides the direction.
+
+    >>> from dsd_fmu.params import nominal
+    >>> p = nominal()
+    >>> round(default_target(p, 1), 4), round(default_target(p, 2), 4)
+    (145.3999, -269.2968)
+    """
+    if params.fixed_ratio:
+        raise PlanningError("a fixed-ratio drive has no extreme position: give the target "
+                            "angle phi1")
+    phi0 = params.phi0 if phi0 is None else _finite("phi0", phi0)
+    K_G = params.geometry.K_G
+    eps = 1e-6 * max(1.0, abs(phi0))
+    reg = lambda x: int(link_arrays(np.array([x]), params)[2][0])   # noqa: E731
+    side = {d: reg(phi0 + d * eps) for d in (+1, -1)}
+    preferred = +1 if regime == 1 else -1
+    if side[preferred] == regime:
+        d = preferred
+    elif side[-preferred] == regime:
+        d = -preferred
+    else:
+        raise PlanningError(f"phi0 = {phi0:.6g} rad (crank angle {phi0 / K_G:.6g} rad) lies in "
+                            f"regime {side[+1]}, not next to regime {regime}")
+    nb = _next_boundary(params, phi0, d)
+    return float(nb)
+
+
+# ---- the planner -------------------------------------------------------------------------
+def plan_move(params, phi0, phi1, u_max=None, *, omega_tol=0.0, dt_out=1e-4) -> Trajectory:
+    """Time-optimal rest-to-rest move from ``phi0`` to ``phi1`` (rotor angles, rad).
+
+    The move may stay in one regime or cross extreme positions.  Raises
+    :class:`PlanningError` for a non-finite input, ``u_max`` outside ``(0, u_supply]``, a
+    zero-length move, or a target the drive cannot reach (dry friction stalls it).
+
+    Returns a :class:`~controllers.trajectory.Trajectory` whose ``meta`` holds ``regime``,
+    ``regimes``, ``u_max``, ``sequence``, ``t_switch``, ``t_final``, ``phi0``, ``phi_final``,
+    ``phi_target``, ``switch_state`` and the tolerances used.
+
+    Examples
+    --------
+    >>> from dsd_fmu.params import nominal
+    >>> tr = plan_move(nominal(), 0.0, -10.0)
+    >>> tr.meta["sequence"], abs(tr.meta["phi_final"] + 10.0) < 1e-7
+    ([-10.8, 10.8], True)
+    """
+    phi0 = _finite("phi0", phi0)
+    phi1 = _finite("phi1", phi1)
+    u_max = _check_u_max(params, u_max)
+    dt_out = _finite("dt_out", dt_out)
+    if dt_out <= 0:
+        raise PlanningError(f"dt_out must be > 0 s, got {dt_out:g}")
+    if phi1 == phi0:
+        raise PlanningError(f"phi1 = phi0 = {phi0:.9g} rad: nothing to move")
+    d = 1.0 if phi1 > phi0 else -1.0
+    P = params.vector()
+
+    # the drive must break away from rest: |K_Mb u_max| > dry friction at phi0
+    _, A0, F0 = terms_nb(phi0, 0.0, d * u_max, 0.0, P)
+    if d * A0 <= F0:
+        raise PlanningError(f"u_max = {u_max:g} V cannot break the drive away from rest at "
+                            f"phi0 = {phi0:.6g} rad (drive torque {abs(A0):.3g} N m <= dry "
+                            f"friction {F0:.3g} N m at the motor)")
+    arc1 = integrate_arc(params, phi0, 0.0, d * u_max, d, stop_phi=phi1)
+    if arc1.reason != "phi":
+        where = f"stalls at phi = {arc1.y1[0]:.6g} rad" if arc1.reason == "zero" else \
+            f"does not get there within {MAX_ARC_TIME:g} s"
+        raise PlanningError(f"target phi1 = {phi1:.6g} rad is out of reach with u_max = "
+                            f"{u_max:g} V: the drive {where}")
+    t_hit = arc1.t1
+
+    def stop_arc(ts):
+        ys = arc1(ts)[:, 0]
+        return integrate_arc(params, ys[0], ys[1], -d * u_max, d, t0=ts)
+
+    def miss(ts):
+        if ts <= 0.0:
+            return d * (phi0 - phi1)
+        return d * (stop_arc(ts).y1[0] - phi1)
+
+    t_s = brentq(miss, 0.0, t_hit, xtol=XTOL_SWITCH, rtol=4 * np.finfo(float).eps,
+                 maxiter=200)
+    arc2 = stop_arc(t_s)
+    if arc2.reason != "zero":
+        raise PlanningError("the decelerating arc did not come to rest (numerical failure)")
+    t_f = arc2.t1
+
+    # dense table: grid + the switch twice (left/right limits) + the end
+    grid = np.arange(0.0, t_f, dt_out)
+    g1 = grid[grid < t_s]
+    g2 = grid[(grid > t_s) & (grid < t_f)]
+    t = np.concatenate([g1, [t_s, t_s], g2, [t_f]])
+    y = np.concatenate([arc1(np.append(g1, t_s)), arc2(np.concatenate([[t_s], g2, [t_f]]))],
+                       axis=1)
+    phi, om = y[0], y[1]
+    om[0], om[-1] = 0.0, 0.0
+    u = np.concatenate([np.full(g1.size + 1, d * u_max), np.full(g2.size + 2, -d * u_max)])
+    # the model acceleration at the reference; at both ends omega = 0 and the motion's
+    # direction is known, so take the slipping branch (omega_dot's stick/slip rule at rest
+    # would pick sign(A), the wrong friction sign for the left limit at the stop)
+    om_dir = om.copy()
+    om_dir[0] = om_dir[-1] = d * np.finfo(float).tiny
+    dom = omega_dot(phi, om_dir, u, params)
+    regimes = _regimes_between(params, phi0, phi1)
+    g = link_arrays(phi, params)[0]
+    K_G = params.geometry.K_G
+    beta = phi / K_G / params.geometry.K_D if params.fixed_ratio else \
+        kin.beta(phi / K_G, params.geometry.lam)
+    meta = {
+        "regime": regimes[0] if len(set(regimes)) == 1 else regimes,
+        "regimes": regimes,
+        "u_max": u_max,
+        "sequence": [d * u_max, -d * u_max],
+        "t_switch": float(t_s),
+        "t_final": float(t_f),
+        "phi0": phi0,
+        "phi_target": phi1,
+        "phi_final": float(arc2.y1[0]),
+        "switch_state": [float(v) for v in arc1(t_s)[:, 0]],
+        "direction": int(d),
+        "method": "shooting: DOP853 arcs, brentq on the switch time",
+        "rtol": RTOL,
+        "xtol_switch": XTOL_SWITCH,
+        "dt_out": dt_out,
+        "params": str(params.source),
+    }
+    return Trajectory(t, phi, om, dom, u, beta, g * om / K_G, meta)
+
+
+def plan(params, regime=1, phi0=None, phi1=None, u_max=None, **kw) -> Trajectory:
+    """Time-optimal move through one regime; the defaults are the paper's experiment.
+
+    From rest at ``phi0`` (default ``params.phi0``, the extreme position) to ``phi1``
+    (default: the far extreme position through ``regime``, see :func:`default_target`) with
+    ``|u| <= u_max`` (default ``params.experiment.u_max``).  A move given explicitly must stay
+    inside ``regime`` (its ends may sit on extreme positions); use :func:`plan_move` for
+    moves across extreme positions.
+
+    Examples
+    --------
+    >>> from dsd_fmu.params import nominal
+    >>> tr = plan(nominal(), regime=2)
+    >>> tr.meta["regime"], tr.meta["sequence"], round(tr.meta["t_final"], 3)
+    (2, [-10.8, 10.8], 0.519)
+    """
+    if regime not in (1, 2):
+        raise PlanningError(f"regime must be 1 or 2, got {regime!r}")
+    if regime == 2 and params.fixed_ratio:
+        raise PlanningError("a fixed-ratio drive has only regime 1")
+    phi0 = params.phi0 if phi0 is None else _finite("phi0", phi0)
+    phi1 = default_target(params, regime, phi0) if phi1 is None else _finite("phi1", phi1)
+    if phi1 != phi0:
+        regs = _regimes_between(params, phi0, phi1)
+        if regs != [regime]:
+            raise PlanningError(f"the move {phi0:.6g} -> {phi1:.6g} rad passes through regimes "
+                                f"{regs}, not only regime {regime}; use plan_move for moves "
+                                "across extreme positions")
+    return plan_move(params, phi0, phi1, u_max, **kw)
