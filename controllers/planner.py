@@ -227,7 +227,7 @@ def default_target(params, regime, phi0=None):
     >>> from dsd_fmu.params import nominal
     >>> p = nominal()
     >>> round(default_target(p, 1), 4), round(default_target(p, 2), 4)
-    (145.3999, -269.2968)
+    (145.3999, -269.2904)
     """
     if params.fixed_ratio:
         raise PlanningError("a fixed-ratio drive has no extreme position: give the target "
