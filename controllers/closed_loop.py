@@ -1,0 +1,373 @@
+"""Closed-loop co-simulation: a sampled controller against a plant, one sample at a time.
+
+Two plant back-ends with the same small interface (``output() -> Measurement`` at the
+current time, ``step(u, m_ext, dt)`` to advance one sample with the voltage and link torque
+held):
+
+:class:`FmuPlant`
+    The plant FMU (``dsd_fmu.fmu.build_fmu``) driven through FMPy's slave API
+    (:class:`fmpy.fmi2.FMU2Slave`): inputs ``u`` and ``M_ext``, outputs ``encoder`` (the
+    quantised counts the controller sees), ``phi``, ``omega``, ``beta``, ``beta_dot``, ``i``.
+    Plant parameters are set by name, so one FMU serves every parameter variation.
+:class:`PythonPlant`
+    The same equations integrated by the compiled ZOH stepper of :mod:`dsd_fmu.simulate`
+    (stick/slip dry friction); no FMU needed, fast for tests and Monte-Carlo.
+
+:func:`run_closed_loop` reads the encoder at ``t_k``, asks the controller for the voltage of
+``[t_k, t_k+1)`` (the controllers model their own computation delay) and advances the plant.
+It returns a :class:`ClosedLoopResult` with the reference, the true and estimated states and
+the Lyapunov function ``V2`` of the backstepping design evaluated on the true state.
+
+:class:`OpenLoop` is the open-loop baseline: the planned time-optimal voltage (eq. 23).
+
+Examples
+--------
+>>> from dsd_fmu.params import nominal
+>>> from dsd_fmu.simulate import paper_bang_bang
+>>> p = nominal()
+>>> plant = PythonPlant(p)
+>>> plant.output().encoder == int(np.floor(p.phi0 * p.counts_per_rad))
+True
+"""
+from __future__ import annotations
+
+import math
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+import numba
+import numpy as np
+import pandas as pd
+
+from dsd_fmu import kinematics as kin
+from dsd_fmu.dynamics import current
+from dsd_fmu.simulate import substep
+
+__all__ = ["Measurement", "PythonPlant", "FmuPlant", "FmuImage", "OpenLoop", "ClosedLoopResult",
+           "run_closed_loop", "fmu_parameters"]
+
+
+class Measurement(NamedTuple):
+    """Plant outputs at one sample (true state and the encoder reading)."""
+    phi: float
+    omega: float
+    encoder: int
+    beta: float
+    beta_dot: float
+    current: float
+
+
+@numba.njit(cache=True)
+def _advance(phi, om, u, m, P, h, nsub):
+    for _ in range(nsub):
+        phi, om = substep(phi, om, u, m, P, h)
+    return phi, om
+
+
+class PythonPlant:
+    """The drive integrated by :func:`dsd_fmu.simulate.substep` (RK4, stick/slip), ZOH input."""
+
+    name = "python"
+
+    def __init__(self, params, phi0=None, omega0=0.0, substeps=8):
+        self.params = params
+        self.P = params.vector()
+        self.cpr = params.encoder.counts_per_rev
+        self.substeps = int(substeps)
+        self.phi = float(params.phi0 if phi0 is None else phi0)
+        self.omega = float(omega0)
+        self.u = 0.0
+
+    def output(self) -> Measurement:
+        p = self.params
+        phi, om = self.phi, self.omega
+        a = phi / p.geometry.K_G
+        if p.fixed_ratio:
+            g, beta = 1.0 / p.geometry.K_D, a / p.geometry.K_D
+        else:
+            lam = p.geometry.lam
+            c = math.cos(a)
+            g = (1.0 + lam * c) / (1.0 + lam * lam + 2.0 * lam * c)
+            beta = math.atan2(math.sin(a), lam + c)
+        enc = math.floor(phi * self.cpr / (2.0 * math.pi))
+        i = (self.u - p.motor.k_E * om) / p.motor.R_M
+        return Measurement(phi, om, int(enc), beta, g * om / p.geometry.K_G, i)
+
+    def step(self, u, m_ext, dt):
+        self.u = float(u)
+        self.phi, self.omega = _advance(self.phi, self.omega, float(u), float(m_ext), self.P,
+                                        dt / self.substeps, self.substeps)
+
+    def close(self):
+        pass
+
+
+def fmu_parameters(params) -> dict:
+    """FMU parameter values (by the FMU's variable names) for a :class:`DriveParams`."""
+    m, r1 = params.motor, params.regime1
+    r2 = params.regime2 if params.regime2 is not None else params.regime1
+    d = {"K_G": params.geometry.K_G, "J_M": m.J_M, "k_m": m.k_m, "k_E": m.k_E,
+         "R_M": m.R_M, "b_M": m.b_M, "J_1": r1.J, "b_1": r1.b, "M_FR_1": r1.M_FR,
+         "J_2": r2.J, "b_2": r2.b, "M_FR_2": r2.M_FR}
+    if params.geometry.lam is not None:
+        d["lam"] = params.geometry.lam
+    return d
+
+
+class FmuImage:
+    """An FMU extracted once and instantiated many times (one :class:`FmuPlant` per run)."""
+
+    def __init__(self, fmu_path):
+        from fmpy import extract, read_model_description
+        self.path = Path(fmu_path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"{self.path}: no such FMU")
+        self.md = read_model_description(str(self.path))
+        if self.md.coSimulation is None:
+            raise ValueError(f"{self.path}: the FMU has no co-simulation interface")
+        self._tmp = tempfile.mkdtemp(prefix="dsd_fmu_")
+        self.unzipdir = extract(str(self.path), unzipdir=self._tmp)
+        self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+        self.types = {v.name: v.type for v in self.md.modelVariables}
+        missing = [n for n in ("u", "M_ext", "phi", "omega", "encoder", "beta", "beta_dot", "i",
+                               "phi_start", "omega_start") if n not in self.vr]
+        if missing:
+            raise ValueError(f"{self.path}: FMU lacks variables {missing}")
+        self._n = 0
+
+    def close(self):
+        shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class FmuPlant:
+    """The plant FMU through FMPy's FMI 2 slave API, stepped at the control rate.
+
+    Parameters
+    ----------
+    image : FmuImage or path
+    params : DriveParams, optional
+        Plant parameter values to set by name before initialisation (default: the FMU's own).
+    phi0, omega0 : start state (``phi0=None``: ``params.phi0`` or the FMU's start value).
+    """
+
+    name = "fmu"
+
+    def __init__(self, image, params=None, phi0=None, omega0=0.0):
+        from fmpy.fmi2 import FMU2Slave
+        self._own = not isinstance(image, FmuImage)
+        self.image = image if not self._own else FmuImage(image)
+        im = self.image
+        im._n += 1
+        fmu = FMU2Slave(guid=im.md.guid, unzipDirectory=im.unzipdir,
+                        modelIdentifier=im.md.coSimulation.modelIdentifier,
+                        instanceName=f"plant{im._n}")
+        fmu.instantiate()
+        self.fmu = fmu
+        vr = im.vr
+        start = {}
+        if params is not None:
+            start.update(fmu_parameters(params))
+            if "counts_per_rev" in vr:
+                start["counts_per_rev"] = params.encoder.counts_per_rev
+            if phi0 is None:
+                phi0 = params.phi0
+        if phi0 is not None:
+            start["phi_start"] = float(phi0)
+        start["omega_start"] = float(omega0)
+        reals = {k: v for k, v in start.items() if k in vr and im.types[k] == "Real"}
+        ints = {k: v for k, v in start.items() if k in vr and im.types[k] == "Integer"}
+        fmu.setupExperiment(startTime=0.0)
+        if reals:
+            fmu.setReal([vr[k] for k in reals], [float(v) for v in reals.values()])
+        if ints:
+            fmu.setInteger([vr[k] for k in ints], [int(v) for v in ints.values()])
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+        self._vr_in = [vr["u"], vr["M_ext"]]
+        self._vr_out = [vr[n] for n in ("phi", "omega", "beta", "beta_dot", "i")]
+        self._vr_enc = [vr["encoder"]]
+        self.t = 0.0
+        self._k = 0
+        self._dt = None
+
+    def output(self) -> Measurement:
+        phi, om, beta, bd, i = self.fmu.getReal(self._vr_out)
+        enc = self.fmu.getInteger(self._vr_enc)[0]
+        return Measurement(phi, om, int(enc), beta, bd, i)
+
+    def step(self, u, m_ext, dt):
+        self.fmu.setReal(self._vr_in, [float(u), float(m_ext)])
+        # communication points from an integer count so they do not drift
+        t = self._k * dt
+        self.fmu.doStep(currentCommunicationPoint=t, communicationStepSize=dt)
+        self._k += 1
+        self.t = self._k * dt
+
+    def close(self):
+        try:
+            self.fmu.terminate()
+        finally:
+            self.fmu.freeInstance()
+            if self._own:
+                self.image.close()
+
+
+class OpenLoop:
+    """Open-loop baseline: the planned voltage ``u_d(t)`` of the trajectory (eq. 23).
+
+    The plan switches between samples; each sample applies the mean of ``u_d`` over
+    ``[t_k, t_k + dt)`` (what a PWM stage with duty-cycle resolution would do), zero after
+    the end.  The encoder is ignored.
+    """
+
+    name = "open_loop"
+
+    def __init__(self, trajectory, dt, sub=64):
+        self.trajectory = trajectory
+        self.dt = float(dt)
+        self._sub = (np.arange(sub) + 0.5) / sub * self.dt
+        self.u = 0.0
+        self.saturated = False
+
+    def step(self, t, counts):
+        tq = t + self._sub
+        u = self.trajectory.u_at(tq)
+        self.u = float(np.mean(np.where(tq <= self.trajectory.t_final, u, 0.0)))
+        return self.u
+
+
+@dataclass
+class ClosedLoopResult:
+    """One closed-loop run.  Arrays per sample ``t_k``; ``u[k]`` acts on ``[t_k, t_k+1)``."""
+    controller: str
+    plant: str
+    t: np.ndarray
+    phi: np.ndarray
+    omega: np.ndarray
+    encoder: np.ndarray
+    beta: np.ndarray
+    beta_dot: np.ndarray
+    current: np.ndarray
+    u: np.ndarray
+    m_ext: np.ndarray
+    phi_hat: np.ndarray
+    omega_hat: np.ndarray
+    V2_hat: np.ndarray
+    saturated: np.ndarray
+    phi_d: np.ndarray
+    omega_d: np.ndarray
+    domega_d: np.ndarray
+    beta_d: np.ndarray
+    beta_dot_d: np.ndarray
+    k1: float
+    kappa: float
+    u_supply: float
+    phi_target: float
+    t_final: float
+    counts_per_rev: int
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def e1(self):
+        return self.phi - self.phi_d
+
+    @property
+    def z2(self):
+        return self.omega - self.omega_d + self.k1 * self.e1
+
+    @property
+    def V2(self):
+        """``e1^2/2 + kappa z2^2/2`` on the true plant state (eq. 19)."""
+        return 0.5 * self.e1 ** 2 + 0.5 * self.kappa * self.z2 ** 2
+
+    def to_pandas(self) -> pd.DataFrame:
+        return pd.DataFrame({
+            "time": self.t, "phi": self.phi, "omega": self.omega, "encoder": self.encoder,
+            "beta": self.beta, "beta_dot": self.beta_dot, "current": self.current,
+            "voltage": self.u, "M_ext": self.m_ext, "phi_hat": self.phi_hat,
+            "omega_hat": self.omega_hat, "saturated": self.saturated.astype(int),
+            "phi_d": self.phi_d, "omega_d": self.omega_d, "domega_d": self.domega_d,
+            "beta_d": self.beta_d, "beta_dot_d": self.beta_dot_d, "e1": self.e1,
+            "z2": self.z2, "V2": self.V2, "V2_hat": self.V2_hat})
+
+
+def _as_fun(m_ext) -> Callable[[float], float]:
+    if m_ext is None:
+        return lambda t: 0.0
+    if callable(m_ext):
+        return m_ext
+    v = float(m_ext)
+    return lambda t: v
+
+
+def run_closed_loop(controller, plant, trajectory, params, *, t_end=None, settle=0.3,
+                    m_ext=None, encoder_noise=0.0, rng=None, dt=None) -> ClosedLoopResult:
+    """Co-simulate ``controller`` against ``plant`` at the control rate.
+
+    Parameters
+    ----------
+    controller : object with ``step(t, counts) -> voltage`` (and optionally ``phi_hat``,
+        ``omega_hat``, ``V2``, ``saturated`` attributes after each step).
+    plant : :class:`FmuPlant` or :class:`PythonPlant` (closed by the caller).
+    trajectory : the reference (for the logs and the metrics).
+    params : the controller's model (gains ``k1, kappa`` for ``V2``, ``u_supply``, encoder).
+    t_end : end time (default ``trajectory.t_final + settle``).
+    m_ext : external link torque, a number or a function of time (N m).
+    encoder_noise : standard deviation of noise added to the counts the controller reads
+        (counts, rounded to whole counts); needs ``rng``.
+    """
+    dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
+    t_end = trajectory.t_final + settle if t_end is None else float(t_end)
+    n = int(round(t_end / dt))
+    mf = _as_fun(m_ext)
+    if encoder_noise > 0 and rng is None:
+        raise ValueError("encoder_noise needs a numpy Generator rng")
+    noise = (np.rint(rng.normal(0.0, encoder_noise, n + 1)).astype(np.int64)
+             if encoder_noise > 0 else np.zeros(n + 1, np.int64))
+    cols = np.full((n + 1, 11), np.nan)
+    enc = np.zeros(n + 1, np.int64)
+    sat = np.zeros(n + 1, bool)
+    for k in range(n + 1):
+        t = k * dt
+        y = plant.output()
+        enc[k] = y.encoder
+        m = mf(t)
+        if k < n:
+            u = controller.step(t, y.encoder + int(noise[k]))
+            plant.step(u, m, dt)
+        else:
+            u = 0.0
+        sat[k] = bool(getattr(controller, "saturated", False))
+        cols[k, :9] = (y.phi, y.omega, y.beta, y.beta_dot, y.current, u, m,
+                       getattr(controller, "phi_hat", np.nan),
+                       getattr(controller, "omega_hat", np.nan))
+        cols[k, 9] = getattr(controller, "V2", np.nan)
+    t = dt * np.arange(n + 1)
+    phi_d, om_d, dom_d = (np.asarray(a, float) for a in trajectory.at(t))
+    if params.fixed_ratio:
+        beta_d = phi_d / params.geometry.K_G / params.geometry.K_D
+        g_d = np.full_like(phi_d, 1.0 / params.geometry.K_D)
+    else:
+        a_d = phi_d / params.geometry.K_G
+        beta_d = kin.beta(a_d, params.geometry.lam)
+        g_d = kin.g(a_d, params.geometry.lam)
+    target = float(trajectory.meta.get("phi_final", trajectory.phi[-1]))
+    return ClosedLoopResult(
+        controller=getattr(controller, "name", type(controller).__name__),
+        plant=getattr(plant, "name", type(plant).__name__), t=t,
+        phi=cols[:, 0], omega=cols[:, 1], encoder=enc, beta=cols[:, 2], beta_dot=cols[:, 3],
+        current=cols[:, 4], u=cols[:, 5], m_ext=cols[:, 6], phi_hat=cols[:, 7],
+        omega_hat=cols[:, 8], V2_hat=cols[:, 9], saturated=sat, phi_d=phi_d, omega_d=om_d,
+        domega_d=dom_d, beta_d=beta_d, beta_dot_d=g_d * om_d / params.geometry.K_G,
+        k1=params.backstepping.k1, kappa=params.backstepping.kappa,
+        u_supply=params.experiment.u_supply, phi_target=target,
+        t_final=trajectory.t_final, counts_per_rev=params.encoder.counts_per_rev)
