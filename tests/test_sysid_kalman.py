@@ -37,7 +37,7 @@ def test_measurement_noise_is_quantization_and_F_Q_rebuilt_for_dt():
     dt, s = 2.5e-3, np.linspace(0, 2.5e-3, 20001)
     Fs = np.stack([transition(x) for x in s])
     integrand = Fs[:, :, 2][:, :, None] * Fs[:, :, 2][:, None, :]
-    np.testing.assert_allclose(np.trapz(integrand, s, axis=0) * 1e6, process_noise(dt, 1e6),
+    np.testing.assert_allclose(np.trapezoid(integrand, s, axis=0) * 1e6, process_noise(dt, 1e6),
                                rtol=1e-6)
 
 
@@ -75,6 +75,8 @@ def _batch_ls(t, c, jerk, omega_var0=1e2, acc_var0=1e6):
     measurement factor (the smoother must reproduce its mean and its marginal covariances)."""
     n = len(t)
     z = (np.asarray(c, float) + 0.5) * Q_STEP
+    z0 = z[0]           # solve for the offset from the first reading: better conditioned
+    z = z - z0
     R = Q_STEP ** 2 / 12
     A = np.zeros((3 * n, 3 * n))
     b = np.zeros(3 * n)
@@ -91,7 +93,9 @@ def _batch_ls(t, c, jerk, omega_var0=1e2, acc_var0=1e6):
         G[:, 3 * k + 3:3 * k + 6] = np.eye(3)
         A += G.T @ Qi @ G
     cov = np.linalg.inv(A)
-    return (cov @ b).reshape(n, 3), np.array([cov[3 * k:3 * k + 3, 3 * k:3 * k + 3]
+    x = (cov @ b).reshape(n, 3)
+    x[:, 0] += z0
+    return x, np.array([cov[3 * k:3 * k + 3, 3 * k:3 * k + 3]
                                               for k in range(n)])
 
 
@@ -112,7 +116,6 @@ def test_filterpy_smoother_matches_own_rts_and_batch_least_squares(variable_dt):
         xs.append(kf.x[:, 0].copy())
         Ps.append(kf.P.copy())
     xs, Ps = np.array(xs), np.array(Ps)
-    kf.P[0, 0]   # noqa: B018 (inspectable)
     np.testing.assert_allclose(xs[:, 1], f.omega, rtol=1e-7, atol=1e-7)
     xr, Pr = _own_rts(xs, Ps, t, jerk)
     np.testing.assert_allclose(s.phi, xr[:, 0], rtol=0, atol=1e-9)
