@@ -378,5 +378,5 @@ def plan(params, regime=1, phi0=None, phi1=None, u_max=None, **kw) -> Trajectory
         if regs != [regime]:
             raise PlanningError(f"the move {phi0:.6g} -> {phi1:.6g} rad passes through regimes "
                                 f"{regs}, not only regime {regime}; use plan_move for moves "
-                                "across extreme positions")
+                                "across extreme positions (dsd plan --cross)")
     return plan_move(params, phi0, phi1, u_max, **kw)

@@ -17,6 +17,7 @@ from .params import ParamError
 #: Modules that contribute subcommands, in the order ``dsd --help`` lists them.
 COMMAND_MODULES = [
     "dsd_fmu.cli_plant",      # params, simulate
+    "controllers.cli_plan",   # plan
 ]
 
 

@@ -1,0 +1,102 @@
+"""Subcommand ``dsd plan``: the time-optimal reference of a rest-to-rest move.
+
+Examples
+--------
+>>> from dsd_fmu.cli import main
+>>> main(["plan", "--regime", "2", "--quiet"])   # doctest: +ELLIPSIS
+regime 2: sequence [-10.8, 10.8] V, switch 0.507994 s, end 0.518932 s, ...
+0
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+from dsd_fmu.io import UserError, atomic_path
+from dsd_fmu.params import NOMINAL_PATH, load_params
+
+__all__ = ["register"]
+
+_JSON_KEYS = ("regime", "regimes", "u_max", "sequence", "t_switch", "t_final", "phi0",
+              "phi_target", "phi_final", "switch_state", "direction")
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "plan", help="time-optimal bang-bang reference of a rest-to-rest move",
+        description="Plan the time-optimal rest-to-rest move of the drive (bang-bang with one "
+                    "switch, switch time by shooting with event location). Defaults: the "
+                    "paper's experiment, from rest at the extreme position to the far extreme "
+                    "through --regime, u_max from the parameter file.")
+    p.add_argument("--params", default=str(NOMINAL_PATH), help="parameter file (default nominal)")
+    p.add_argument("--regime", type=int, choices=(1, 2), default=1,
+                   help="regime the move goes through (default 1: forward through Gamma_1; "
+                        "2: backwards through Gamma_2)")
+    p.add_argument("--from", dest="phi0", type=float, default=None, metavar="PHI0",
+                   help="start rotor angle, rad, at rest (default experiment.phi0)")
+    p.add_argument("--to", dest="phi1", type=float, default=None, metavar="PHI1",
+                   help="target rotor angle, rad (default: the far extreme position)")
+    p.add_argument("--cross", action="store_true",
+                   help="allow the move to cross extreme positions (--regime is then ignored; "
+                        "needs --to)")
+    p.add_argument("--u-max", type=float, default=None, metavar="V",
+                   help="voltage bound, V (default experiment.u_max; at most experiment.u_supply)")
+    p.add_argument("--dt-out", type=float, default=1e-4, metavar="S",
+                   help="time step of the trajectory table, s (default 1e-4)")
+    p.add_argument("-o", "--output", metavar="CSV",
+                   help="write the trajectory (time, phi_d, omega_d, domega_d, u_d, beta_d, "
+                        "beta_dot_d) to CSV, with its description in CSV.json")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object describing the plan on standard output")
+    p.add_argument("--plot", metavar="PNG", help="save the phase-plane figure (PNG)")
+    p.add_argument("--quiet", action="store_true", help="no messages on standard error")
+    p.set_defaults(func=_plan)
+
+
+def _plan(args) -> int:
+    from .planner import PlanningError, plan, plan_move
+    params = load_params(args.params)
+    for name in ("phi0", "phi1", "u_max", "dt_out"):
+        v = getattr(args, name)
+        if v is not None and not math.isfinite(v):
+            opt = {"phi0": "--from", "phi1": "--to", "u_max": "--u-max",
+                   "dt_out": "--dt-out"}[name]
+            raise UserError(f"{opt} must be a finite number, got {v}")
+    if args.plot and not args.plot.lower().endswith(".png"):
+        raise UserError(f"--plot {args.plot}: the figure is written as PNG; use a .png name")
+    try:
+        if args.cross:
+            if args.phi1 is None:
+                raise UserError("--cross needs --to PHI1")
+            phi0 = params.phi0 if args.phi0 is None else args.phi0
+            tr = plan_move(params, phi0, args.phi1, args.u_max, dt_out=args.dt_out)
+        else:
+            tr = plan(params, regime=args.regime, phi0=args.phi0, phi1=args.phi1,
+                      u_max=args.u_max, dt_out=args.dt_out)
+    except PlanningError as e:
+        raise UserError(f"{args.params}: cannot plan this move: {e}") from None
+    fig = None
+    if args.plot:
+        from .phase_plot import phase_plane_figure
+        fig = phase_plane_figure(params, trajectory=tr)
+    # every result computed: now write the outputs (each atomically)
+    if args.output:
+        tr.save(args.output)
+        _say(args, f"wrote {args.output}: {len(tr.t)} rows, t = 0 .. {tr.t_final:.6f} s")
+    if fig is not None:
+        with atomic_path(args.plot) as tmp:
+            fig.savefig(tmp, format="png", dpi=120)
+        _say(args, f"wrote {args.plot}")
+    m = tr.meta
+    if args.json:
+        print(json.dumps({k: m[k] for k in _JSON_KEYS if k in m}))
+    else:
+        print(f"regime {m['regime']}: sequence {m['sequence']} V, switch {m['t_switch']:.6f} s, "
+              f"end {m['t_final']:.6f} s, phi {m['phi0']:.6f} -> {m['phi_final']:.6f} rad")
+    return 0
+
+
+def _say(args, msg):
+    if not args.quiet:
+        print(msg, file=sys.stderr)
