@@ -20,10 +20,14 @@ What the discrete controller adds to the law, and why:
   (:class:`sysid.kalman.EncoderKalman`, no smoother): that is all a real rig measures.
 * **One-sample computation delay**: the voltage computed from the counts read at ``t_k`` is
   applied on ``[t_{k+1}, t_{k+2})``; :meth:`Backstepping.step` returns the voltage for
-  ``[t_k, t_{k+1})``, i.e. the one computed at the previous sample.  With ``predict=True``
-  (default) the law is evaluated at the state predicted for ``t_{k+1}`` from the estimate and
-  the voltage already committed for ``[t_k, t_{k+1})`` (one model step), against the
-  reference at ``t_{k+1}``: the delay is compensated instead of ignored.
+  ``[t_k, t_{k+1})``, i.e. the one computed at the previous sample.  The loop is taken to run
+  before the move starts with the drive at rest, so the voltage of the first sample is the
+  law at the first reading (computed one sample earlier from the same counts).  With
+  ``predict=True`` (default) the law is evaluated at the state predicted for the *middle* of
+  the sample it will be held over, ``t_{k+1} + dt/2``, from the estimate and the voltage
+  already committed for ``[t_k, t_{k+1})`` (model steps), against the reference there and its
+  mean acceleration over that sample (:class:`ReferenceTable`): the delay is compensated
+  instead of ignored, and a bang-bang switch between two samples is fed forward correctly.
 * **Dry friction near zero speed**: ``sign(omega)`` is replaced by ``tanh(omega/omega_eps)``.
   The default ``omega_eps`` is the speed of two encoder counts per sample
   (``2 * 2 pi / counts_per_rev * sample_rate``, 1.57 rad/s nominal): below it the Kalman speed
@@ -45,8 +49,9 @@ Examples
 >>> ref = Trajectory(t, p.phi0 + 0 * t, 0 * t, 0 * t, 0 * t)
 >>> c = Backstepping(p, ref)
 >>> n0 = int(np.floor(p.phi0 * p.counts_per_rad))
->>> [c.step(k * 1e-3, n0) for k in range(2)][0]    # nothing computed yet at k = 0
-0.0
+>>> u = [c.step(k * 1e-3, n0) for k in range(3)]    # at rest on the reference
+>>> max(abs(v) for v in u) < 0.01                 # only the half-count offset of the cell centre
+True
 """
 from __future__ import annotations
 
@@ -58,7 +63,7 @@ import numpy as np
 from dsd_fmu.dynamics import terms_nb
 
 __all__ = ["Backstepping", "backstepping_law", "default_omega_eps", "make_estimator",
-           "ReferenceTable"]
+           "ReferenceTable", "CONTROL_JERK_PSD"]
 
 
 def default_omega_eps(params) -> float:
@@ -86,9 +91,7 @@ def backstepping_law(phi, om, phi_d, om_d, dom_d, P, k1, k2, kappa, omega_eps):
 
 
 @numba.njit(cache=True)
-def _predict(phi, om, u, P, h, eps):
-    """State one sample ahead under voltage ``u`` (one RK2 step of the model, smooth sign)."""
-    eps = eps if eps > 0.0 else 1e-9
+def _rk2(phi, om, u, P, h, eps):
     M, A, F = terms_nb(phi, om, u, 0.0, P)
     a1 = (A - F * math.tanh(om / eps)) / M
     pm, omm = phi + 0.5 * h * om, om + 0.5 * h * a1
@@ -97,38 +100,69 @@ def _predict(phi, om, u, P, h, eps):
     return phi + h * omm, om + h * a2
 
 
+@numba.njit(cache=True)
+def _predict(phi, om, u_a, h_a, u_b, h_b, P, eps):
+    """Model state after ``h_a`` under ``u_a`` then ``h_b`` under ``u_b`` (RK2, smooth sign)."""
+    eps = eps if eps > 0.0 else 1e-9
+    if h_a > 0.0:
+        phi, om = _rk2(phi, om, u_a, P, h_a, eps)
+    if h_b > 0.0:
+        phi, om = _rk2(phi, om, u_b, P, h_b, eps)
+    return phi, om
+
+
 class ReferenceTable:
-    """A trajectory sampled once on the controller's grid, so ``step()`` only indexes arrays.
+    """A trajectory sampled once on a half-sample grid, so ``step()`` only indexes arrays.
 
     ``Trajectory.at`` is vectorised numpy (tens of microseconds for one scalar); sampling it
     up front keeps the per-sample cost of the controller in the microsecond range.  Times off
-    the grid fall back to ``Trajectory.at``.
+    the half-sample grid fall back to ``Trajectory.at``.
+
+    ``at(t)`` returns ``phi_d(t)``, ``omega_d(t)`` and the *central mean* acceleration
+    ``(omega_d(t + dt/2) - omega_d(t - dt/2)) / dt``.  The controller evaluates its law at the
+    middle of the sample the voltage is held over (ZOH), so this is the reference's mean
+    acceleration over that sample: a bang-bang switch falls between samples, and the point
+    value would feed the wrong sign forward for the whole sample that contains it (13 rad/s
+    of speed error in one sample on the paper's regime-1 move).  Away from switches the
+    midpoint rule makes the feed-forward consistent to O(dt^2).
     """
 
     def __init__(self, trajectory, dt, t0=0.0, extra=2.0):
         self.trajectory = trajectory
         self.dt, self.t0 = float(dt), float(t0)
-        n = int(math.ceil((trajectory.t_final + extra - t0) / dt)) + 2
-        tk = t0 + dt * np.arange(n)
-        phi, om, dom = trajectory.at(tk)
-        self.phi, self.omega, self.domega = (np.asarray(a, float).tolist() for a in (phi, om, dom))
+        self.h = 0.5 * self.dt
+        n = int(math.ceil((trajectory.t_final + extra - t0) / self.h)) + 2
+        tj = t0 + self.h * np.arange(-1, n + 1)
+        phi, om, _ = (np.asarray(a, float) for a in trajectory.at(tj))
+        acc = (om[2:] - om[:-2]) / self.dt
+        self.phi, self.omega, self.acc = phi[1:-1].tolist(), om[1:-1].tolist(), acc.tolist()
         self.n = n
 
     def at(self, t):
-        x = (t - self.t0) / self.dt
-        k = int(round(x))
-        if abs(x - k) < 1e-6 and 0 <= k < self.n:
-            return self.phi[k], self.omega[k], self.domega[k]
-        if k >= self.n:
-            return self.phi[-1], self.omega[-1], self.domega[-1]
-        phi, om, dom = self.trajectory.at(t)
-        return float(phi), float(om), float(dom)
+        x = (t - self.t0) / self.h
+        j = int(round(x))
+        if abs(x - j) < 1e-6 and 0 <= j < self.n:
+            return self.phi[j], self.omega[j], self.acc[j]
+        if j >= self.n:
+            return self.phi[-1], self.omega[-1], self.acc[-1]
+        tr = self.trajectory
+        phi, om, _ = tr.at(t)
+        acc = (tr.at(t + self.h)[1] - tr.at(t - self.h)[1]) / self.dt
+        return float(phi), float(om), float(acc)
 
 
-def make_estimator(params, dt):
+#: White-jerk density of the controller's Kalman filter (rad^2/s^5).  Larger than the
+#: logging default of :mod:`sysid.kalman`: at a bang-bang switch the acceleration jumps by
+#: about 3e4 rad/s^2 within one sample and the speed estimate must follow within a few
+#: samples.  Chosen by a sweep 1e7..1e11 on the paper's moves (closed-loop RMS error of phi
+#: smallest at 1e9: 0.65 mrad against 2.3 mrad at 1e7, regime 1); see docs/control.md.
+CONTROL_JERK_PSD = 1.0e9
+
+
+def make_estimator(params, dt, jerk_psd=CONTROL_JERK_PSD):
     """The causal encoder Kalman filter of :mod:`sysid.kalman` for this drive and rate."""
     from sysid.kalman import EncoderKalman
-    return EncoderKalman(params.encoder.counts_per_rev, dt=dt)
+    return EncoderKalman(params.encoder.counts_per_rev, dt=dt, jerk_psd=jerk_psd)
 
 
 class Backstepping:
@@ -153,8 +187,9 @@ class Backstepping:
     gains : (k1, k2, kappa), optional
         Override the gains of ``params``.
 
-    Attributes after each step: ``u`` (voltage applied on this sample), ``u_next`` (computed
-    for the next one), ``u_unsat``, ``saturated``, ``phi_hat``, ``omega_hat``, ``e1``, ``z2``,
+    Attributes after each step: ``u`` (voltage applied on this sample), ``saturated`` (whether
+    ``u`` was clipped), ``u_next`` (computed for the next sample), ``u_unsat`` (``u_next``
+    before the clip), ``phi_hat``, ``omega_hat``, ``e1``, ``z2``,
     ``V2`` (all at the current sample).
     """
 
@@ -181,31 +216,53 @@ class Backstepping:
         self.u = 0.0            # voltage on [t_k, t_k+1): computed at k-1
         self.u_next = 0.0
         self.u_unsat = 0.0
-        self.saturated = False
+        self.saturated = self._sat_next = False
         self.phi_hat = self.omega_hat = math.nan
         self.e1 = self.z2 = self.V2 = math.nan
         self._t_last = None
 
     def step(self, t, counts):
         """Read the encoder at ``t``; return the voltage applied on ``[t, t + dt)``."""
-        dt = self.dt if self._t_last is None else t - self._t_last
+        first = self._t_last is None
+        dt = self.dt if first else t - self._t_last
         self._t_last = t
         phi, om = self.estimator.step(counts, dt)
         phi, om = float(phi), float(om)
         self.phi_hat, self.omega_hat = phi, om
-        self.u = self.u_next                       # computed last sample, applied now
+        h = 0.5 * self.dt
+        if first:
+            # The loop runs before the move starts, with the drive at rest: the voltage for
+            # [t0, t0 + dt) was computed at t0 - dt from the same reading (nothing moved).
+            # It is evaluated at the middle of its sample, which depends on the voltage
+            # itself: a few fixed-point passes.
+            u = 0.0
+            for _ in range(3 if self.predict else 1):
+                pm, om_m = _predict(phi, om, 0.0, 0.0, u, h if self.predict else 0.0,
+                                    self.P, self.omega_eps)
+                u, sat = self._law(pm, om_m, t + (h if self.predict else 0.0))
+            self.u, self.saturated = u, sat
+        else:                                      # computed last sample, applied now
+            self.u, self.saturated = self.u_next, self._sat_next
         pd_, od, dd = self.ref.at(t)
         e1 = phi - pd_
         z2 = om - od + self.k1 * e1
         self.e1, self.z2 = e1, z2
         self.V2 = 0.5 * e1 * e1 + 0.5 * self.kappa * z2 * z2
         if self.predict:
-            phi, om = _predict(phi, om, self.u, self.P, self.dt, self.omega_eps)
-            pd_, od, dd = self.ref.at(t + self.dt)
+            # state at the middle of the next sample: one sample under the voltage already
+            # committed, half a sample under the same voltage (the one being computed is not
+            # known yet; it differs by the change of the law over one sample)
+            phi, om = _predict(phi, om, self.u, self.dt, self.u, h, self.P, self.omega_eps)
+            self.u_next, self._sat_next = self._law(phi, om, t + self.dt + h)
+        else:
+            self.u_next, self._sat_next = self._law(phi, om, t)
+        return self.u
+
+    def _law(self, phi, om, t):
+        """Saturated eq. (21) at ``(phi, om)`` against the reference at ``t``; (u, clipped)."""
+        pd_, od, dd = self.ref.at(t)
         u, _, _ = backstepping_law(phi, om, pd_, od, dd, self.P, self.k1, self.k2, self.kappa,
                                    self.omega_eps)
         self.u_unsat = u
         lim = self.u_supply
-        self.saturated = u > lim or u < -lim
-        self.u_next = lim if u > lim else (-lim if u < -lim else u)
-        return self.u
+        return (lim if u > lim else (-lim if u < -lim else u)), (u > lim or u < -lim)

@@ -1,0 +1,104 @@
+"""Tracking metrics of one closed-loop run (:class:`~controllers.closed_loop.ClosedLoopResult`).
+
+All errors are measured on the *true* plant state (the FMU's ``phi`` and ``beta``), not on
+the controller's estimate.  The target is the planned end angle ``phi_final``.
+
+Examples
+--------
+>>> import numpy as np
+>>> t = np.arange(0, 1.001, 1e-3)
+>>> settle_time(t, np.exp(-10 * t), 0.0, 1e-2)      # |x| < 0.01 from t = ln(100)/10 on
+0.461
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["Metrics", "compute_metrics", "settle_time", "v2_monotone_fraction",
+           "metrics_table"]
+
+
+def settle_time(t, x, target, tol) -> float:
+    """First time after which ``|x - target| <= tol`` for the rest of the record (nan if never)."""
+    bad = np.flatnonzero(np.abs(np.asarray(x) - target) > tol)
+    if bad.size == 0:
+        return float(t[0])
+    if bad[-1] == len(t) - 1:
+        return math.nan
+    return float(t[bad[-1] + 1])
+
+
+def v2_monotone_fraction(V2, saturated, rel_tol=1e-9) -> float:
+    """Fraction of unsaturated steps where ``V2`` did not increase (1.0 = monotone).
+
+    A step ``k -> k+1`` counts when neither sample saturated; increases below ``rel_tol``
+    times the running value are rounding.
+    """
+    V2 = np.asarray(V2, float)
+    ok = ~(np.asarray(saturated[:-1], bool) | np.asarray(saturated[1:], bool))
+    ok &= np.isfinite(V2[:-1]) & np.isfinite(V2[1:])
+    if not ok.any():
+        return math.nan
+    inc = np.diff(V2) > rel_tol * np.maximum(V2[:-1], 1e-300)
+    return float(1.0 - inc[ok].mean())
+
+
+@dataclass
+class Metrics:
+    """The table of one run (SI units; angles in rad unless the name says deg/counts)."""
+    controller: str
+    rms_phi: float
+    max_phi: float
+    rms_beta_deg: float
+    max_beta_deg: float
+    final_phi: float
+    final_counts: float
+    final_beta_deg: float
+    t_within_count: float
+    u_peak: float
+    u_rms: float
+    t_saturated: float
+    V2_max: float
+    V2_final: float
+    V2_monotone: float
+
+    def to_dict(self):
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                for k, v in asdict(self).items()}
+
+
+def compute_metrics(r) -> Metrics:
+    """Metrics of a :class:`ClosedLoopResult` ``r``.
+
+    The tracking errors run over the whole record (the move and the settling time after it);
+    ``final_*`` is at the last sample; ``t_within_count`` is when ``|phi - phi_target|``
+    stays below one encoder count; ``t_saturated`` sums the samples whose unclipped voltage
+    exceeded the supply; ``V2_monotone`` is :func:`v2_monotone_fraction` on the true state.
+    """
+    dt = float(r.t[1] - r.t[0])
+    e = r.phi - r.phi_d
+    eb = np.degrees(r.beta - r.beta_d)
+    q = 2.0 * math.pi / r.counts_per_rev
+    u = r.u[:-1]
+    V2 = r.V2
+    return Metrics(
+        controller=r.controller,
+        rms_phi=float(np.sqrt(np.mean(e ** 2))), max_phi=float(np.max(np.abs(e))),
+        rms_beta_deg=float(np.sqrt(np.mean(eb ** 2))), max_beta_deg=float(np.max(np.abs(eb))),
+        final_phi=float(r.phi[-1] - r.phi_target),
+        final_counts=float((r.phi[-1] - r.phi_target) / q),
+        final_beta_deg=float(eb[-1]),
+        t_within_count=settle_time(r.t, r.phi, r.phi_target, q),
+        u_peak=float(np.max(np.abs(u))), u_rms=float(np.sqrt(np.mean(u ** 2))),
+        t_saturated=float(np.count_nonzero(r.saturated[:-1]) * dt),
+        V2_max=float(np.max(V2)), V2_final=float(V2[-1]),
+        V2_monotone=v2_monotone_fraction(V2, r.saturated))
+
+
+def metrics_table(metrics) -> pd.DataFrame:
+    """One row per :class:`Metrics` (index: controller)."""
+    return pd.DataFrame([m.to_dict() for m in metrics]).set_index("controller")
