@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
-__all__ = ["Metrics", "compute_metrics", "settle_time", "v2_monotone_fraction",
+__all__ = ["Metrics", "compute_metrics", "settle_time", "v2_floor", "v2_monotone_fraction",
            "metrics_table"]
 
 
@@ -32,18 +32,28 @@ def settle_time(t, x, target, tol) -> float:
     return float(t[bad[-1] + 1])
 
 
-def v2_monotone_fraction(V2, saturated, rel_tol=1e-9) -> float:
-    """Fraction of unsaturated steps where ``V2`` did not increase (1.0 = monotone).
+def v2_floor(counts_per_rev, dt, k1, kappa) -> float:
+    """Quantisation floor of ``V2``: one count of position error and one count per sample of
+    speed error, ``q^2/2 + kappa (k1 q + q/dt)^2 / 2`` with ``q = 2 pi / counts_per_rev``.
 
-    A step ``k -> k+1`` counts when neither sample saturated; increases below ``rel_tol``
-    times the running value are rounding.
+    Below it ``V2`` measures encoder quantisation and speed-estimate noise, not tracking, and
+    its sample-to-sample changes are noise (0.34 nominal: 8000 counts/rev, 1 kHz, k1 = 50).
+    """
+    q = 2.0 * math.pi / counts_per_rev
+    return 0.5 * q * q + 0.5 * kappa * (k1 * q + q / dt) ** 2
+
+
+def v2_monotone_fraction(V2, saturated, floor=0.0) -> float:
+    """Fraction of steps ``k -> k+1`` where ``V2`` did not increase (1.0 = monotone).
+
+    A step counts when neither sample saturated and ``V2[k] > floor``; nan if none counts.
     """
     V2 = np.asarray(V2, float)
     ok = ~(np.asarray(saturated[:-1], bool) | np.asarray(saturated[1:], bool))
-    ok &= np.isfinite(V2[:-1]) & np.isfinite(V2[1:])
+    ok &= np.isfinite(V2[:-1]) & np.isfinite(V2[1:]) & (V2[:-1] > floor)
     if not ok.any():
         return math.nan
-    inc = np.diff(V2) > rel_tol * np.maximum(V2[:-1], 1e-300)
+    inc = np.diff(V2) > 0.0
     return float(1.0 - inc[ok].mean())
 
 
@@ -65,6 +75,7 @@ class Metrics:
     V2_max: float
     V2_final: float
     V2_monotone: float
+    V2_floor: float
 
     def to_dict(self):
         return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
@@ -77,7 +88,8 @@ def compute_metrics(r) -> Metrics:
     The tracking errors run over the whole record (the move and the settling time after it);
     ``final_*`` is at the last sample; ``t_within_count`` is when ``|phi - phi_target|``
     stays below one encoder count; ``t_saturated`` sums the samples whose unclipped voltage
-    exceeded the supply; ``V2_monotone`` is :func:`v2_monotone_fraction` on the true state.
+    exceeded the supply; ``V2_monotone`` is :func:`v2_monotone_fraction` on the true state above
+    :func:`v2_floor` (eq. 22 promises 1.0 where nothing saturates).
     """
     dt = float(r.t[1] - r.t[0])
     e = r.phi - r.phi_d
@@ -85,6 +97,7 @@ def compute_metrics(r) -> Metrics:
     q = 2.0 * math.pi / r.counts_per_rev
     u = r.u[:-1]
     V2 = r.V2
+    floor = v2_floor(r.counts_per_rev, dt, r.k1, r.kappa)
     return Metrics(
         controller=r.controller,
         rms_phi=float(np.sqrt(np.mean(e ** 2))), max_phi=float(np.max(np.abs(e))),
@@ -96,7 +109,7 @@ def compute_metrics(r) -> Metrics:
         u_peak=float(np.max(np.abs(u))), u_rms=float(np.sqrt(np.mean(u ** 2))),
         t_saturated=float(np.count_nonzero(r.saturated[:-1]) * dt),
         V2_max=float(np.max(V2)), V2_final=float(V2[-1]),
-        V2_monotone=v2_monotone_fraction(V2, r.saturated))
+        V2_monotone=v2_monotone_fraction(V2, r.saturated, floor), V2_floor=floor)
 
 
 def metrics_table(metrics) -> pd.DataFrame:

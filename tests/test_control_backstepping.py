@@ -1,0 +1,166 @@
+"""Backstepping controller: tracking on the paper's moves, robustness, eq. (22), delay, limits."""
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from controllers.backstepping import Backstepping, backstepping_law, default_omega_eps
+from controllers.closed_loop import OpenLoop, PythonPlant, run_closed_loop
+from controllers.metrics import compute_metrics, v2_floor
+from controllers.planner import plan
+from dsd_fmu.dynamics import omega_dot
+from dsd_fmu.params import nominal
+
+
+@pytest.fixture(scope="module")
+def p():
+    return nominal()
+
+
+@pytest.fixture(scope="module")
+def refs(p):
+    return {r: plan(p, r) for r in (1, 2)}
+
+
+GROUPS = {"inertia": ("motor.J_M", "link.regime1.J", "link.regime2.J"),
+          "friction": ("motor.b_M", "link.regime1.b", "link.regime2.b", "link.regime1.M_FR",
+                       "link.regime2.M_FR"),
+          "motor": ("motor.k_m", "motor.k_E")}
+
+
+def scaled(p, group, k):
+    """Plant with one parameter group off by the factor k."""
+    return p.with_values({key: p.get(key) * k for key in GROUPS[group]})
+
+
+@pytest.mark.parametrize("regime", [1, 2])
+def test_nominal_tracking_within_one_count(p, refs, regime):
+    tr = refs[regime]
+    r = run_closed_loop(Backstepping(p, tr), PythonPlant(p), tr, p)
+    m = compute_metrics(r)
+    assert abs(m.final_counts) < 1.0
+    assert m.rms_beta_deg < 0.5
+    assert np.isfinite(m.t_within_count) and m.t_within_count < tr.t_final + 0.2
+    # the target is the far extreme position
+    assert abs(r.phi_target - tr.meta["phi_final"]) < 1e-12
+    assert np.all(np.abs(r.u) <= p.experiment.u_supply + 1e-12)
+
+
+# motor constant +20% is left out: k_E k_m/R_M grows by 44 %, the top speed at 12 V drops below
+# the reference's 255 rad/s and every controller saturates (shown in the validation report).
+@pytest.mark.parametrize("group,k", [("inertia", 0.8), ("inertia", 1.2), ("friction", 0.8),
+                                     ("friction", 1.2), ("motor", 0.8)])
+def test_open_loop_degrades_backstepping_holds(p, refs, group, k):
+    plant = scaled(p, group, k)
+    for regime in (1, 2):
+        tr = refs[regime]
+        bs = compute_metrics(run_closed_loop(Backstepping(p, tr), PythonPlant(plant), tr, p))
+        ol = compute_metrics(run_closed_loop(OpenLoop(tr, 1e-3), PythonPlant(plant), tr, p))
+        assert abs(bs.final_counts) < 1.0
+        # open loop ends far from the target and tracks visibly worse
+        assert abs(ol.final_counts) > 1.5
+        assert abs(ol.final_counts) > 5 * abs(bs.final_counts)
+        assert ol.rms_phi > 5 * bs.rms_phi
+        assert ol.rms_beta_deg > 5 * bs.rms_beta_deg
+
+
+@pytest.mark.parametrize("regime", [1, 2])
+def test_v2_monotone_without_saturation(p, regime):
+    """A feasible (slower, u_max = 6 V) reference and a 0.3 rad initial error: V2 never
+    increases above the quantisation floor, nothing saturates."""
+    tr = plan(p, regime, u_max=6.0)
+    start = p.phi0 + (0.3 if regime == 1 else -0.3)
+    r = run_closed_loop(Backstepping(p, tr), PythonPlant(p, phi0=start), tr, p)
+    assert not r.saturated.any()
+    floor = v2_floor(p.encoder.counts_per_rev, 1e-3, p.backstepping.k1, p.backstepping.kappa)
+    V = r.V2
+    above = V[:-1] > floor
+    assert above.sum() > 20                   # the transient is well above the floor
+    assert np.all(np.diff(V)[above] <= 0.0)
+    assert compute_metrics(r).V2_monotone == 1.0
+    # it converges: e1 ends within one count
+    assert abs(r.e1[-1]) < 2 * math.pi / p.encoder.counts_per_rev
+
+
+def test_eq22_continuous_time(p):
+    """Continuous closed loop (true state, exact sign, no saturation) integrated by solve_ivp:
+    dV2/dt from the solution equals -k1 e1^2 - kappa k2 z2^2 (eq. 22).  A 6 V reference
+    leaves the feedback room under the 12 V supply."""
+    tr = plan(p, 1, u_max=6.0)
+    P = p.vector()
+    k1, k2, kappa = p.backstepping.k1, p.backstepping.k2, p.backstepping.kappa
+    ts = tr.meta["t_switch"]
+    umax_seen = [0.0]
+
+    def ctrl(t, x):
+        pd_, od, dd = (float(v) for v in tr.at(t))
+        u, e1, z2 = backstepping_law(x[0], x[1], pd_, od, dd, P, k1, k2, kappa, 0.0)
+        umax_seen[0] = max(umax_seen[0], abs(u))
+        return u, e1, z2
+
+    def rhs(t, x):
+        u, _, _ = ctrl(t, x)
+        return [x[1], float(omega_dot(x[0], x[1], u, p))]
+
+    x = [p.phi0 - 0.2, 5.0]               # behind the reference, already moving forward
+    t1 = 0.25                             # the transient; the switch comes later (~1.8 s)
+    assert tr.meta["t_switch"] > t1
+    sol = solve_ivp(rhs, (0.0, t1), x, method="DOP853", rtol=1e-11, atol=1e-12,
+                    dense_output=True)
+    assert sol.success
+    assert umax_seen[0] < p.experiment.u_supply         # eq. 22 holds only unsaturated
+    tt = np.linspace(0.0, t1, 500)[1:-1]
+    h = 1e-6
+
+    def v2(tq):
+        xs = sol.sol(tq)
+        e1 = xs[0] - tr.at(tq)[0]
+        z2 = xs[1] - tr.at(tq)[1] + k1 * e1
+        return 0.5 * e1 ** 2 + 0.5 * kappa * z2 ** 2, e1, z2, xs
+
+    V, e1, z2, xs = v2(tt)
+    dV = (v2(tt + h)[0] - v2(tt - h)[0]) / (2 * h)
+    pred = -k1 * e1 ** 2 - kappa * k2 * z2 ** 2
+    assert np.all(xs[1] > 0)
+    live = V > 1e-6 * V[0]                # above the integration's rounding level
+    assert live.sum() > 100
+    np.testing.assert_allclose(dV[live], pred[live], rtol=1e-3)
+    assert np.all(np.diff(V)[live[:-1]] < 0)
+
+
+def test_law_finite_at_extreme_position(p):
+    """At the extreme position g = 0: K(x) = K_Mb/J_M, f = -K_Ma omega / J_M (link decoupled)."""
+    P = p.vector()
+    phi, om = p.phi0, 3.0
+    pd_, od, dd = phi + 0.01, 2.0, 100.0
+    k1, k2, kappa = 50.0, 80.0, 1.0
+    u, e1, z2 = backstepping_law(phi, om, pd_, od, dd, P, k1, k2, kappa, 1.0)
+    m = p.motor
+    K = (m.k_m / m.R_M) / m.J_M
+    f = -(m.b_M + m.k_E * m.k_m / m.R_M) * om / m.J_M
+    e1_ = phi - pd_
+    z2_ = om - od + k1 * e1_
+    expect = (-e1_ / kappa + dd - k1 * (om - od) - f - k2 * z2_) / K
+    assert math.isfinite(u)
+    assert u == pytest.approx(expect, rel=1e-9)
+    assert (e1, z2) == pytest.approx((e1_, z2_))
+
+
+def test_one_sample_delay_and_saturation(p, refs):
+    tr = refs[1]
+    c = Backstepping(p, tr)
+    n0 = int(np.floor(p.phi0 * p.counts_per_rad))
+    c.step(0.0, n0)
+    prev = c.u_next
+    # a reading far off the reference: the next computed voltage saturates, but the voltage
+    # applied now is still the one computed at the previous sample
+    u = c.step(1e-3, n0 - 5000)
+    assert u == prev
+    assert abs(c.u_next) == p.experiment.u_supply and abs(c.u_unsat) > p.experiment.u_supply
+    u2 = c.step(2e-3, n0 - 5000)
+    assert abs(u2) == p.experiment.u_supply and c.saturated
+
+
+def test_omega_eps_is_two_counts_per_sample(p):
+    assert default_omega_eps(p) == pytest.approx(2 * 2 * math.pi / 8000 * 1000.0)
