@@ -17,7 +17,9 @@ from .params import ParamError
 #: Modules that contribute subcommands, in the order ``dsd --help`` lists them.
 COMMAND_MODULES = [
     "dsd_fmu.cli_plant",      # params, simulate
+    "dsd_fmu.cli_fmu",        # fmu build, fmu info
     "controllers.cli_plan",   # plan
+    "sysid.cli",              # identify
 ]
 
 

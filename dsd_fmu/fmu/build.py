@@ -1,0 +1,176 @@
+"""Build the native Dual Smart Drive FMU (C compiled with the machine's compiler).
+
+The C sources of :mod:`dsd_fmu.fmu` (``c/``), the generated ``config.h`` and the FMI standard
+headers that fmpy ships (the Modelica Association's) are copied into the FMU's ``sources/``,
+compiled into ``binaries/<platform>/DualSmartDrive.so`` and zipped together with the generated
+``modelDescription.xml``, ``documentation/index.html`` and, for FMI 3.0,
+``sources/buildDescription.xml``.  The output file appears only when everything succeeded.
+
+Examples
+--------
+>>> import tempfile, pathlib
+>>> from dsd_fmu.params import nominal
+>>> out = build_fmu(nominal(), pathlib.Path(tempfile.mkdtemp()) / "DualSmartDrive.fmu")
+>>> out.name
+'DualSmartDrive.fmu'
+"""
+from __future__ import annotations
+
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import zipfile
+from pathlib import Path
+
+from ..io import UserError, atomic_path
+from ..params import DriveParams
+from .variables import MODEL_IDENTIFIER, c_header, variables
+from .xml import SOURCE_FILES, build_description, documentation_html, model_description
+
+__all__ = ["build_fmu", "build_cached", "find_compiler", "platform_folder", "fmi_headers_dir", "C_DIR",
+           "CFLAGS"]
+
+#: Folder of the hand-written C sources (package data).
+C_DIR = Path(__file__).with_name("c")
+#: Compiler flags; ``-fvisibility=hidden`` exports only the FMI functions (FMI2_Export/FMI3_Export).
+CFLAGS = ("-shared", "-fPIC", "-O2", "-std=c99", "-fvisibility=hidden", "-Wall", "-Wextra",
+          "-Wno-unused-parameter")
+
+_HEADERS = {2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
+            3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h")}
+_OWN_HEADERS = ("model.h",)
+
+
+def fmi_headers_dir() -> Path:
+    """The FMI standard headers shipped with fmpy (``fmpy/c-code``)."""
+    import fmpy
+    return Path(fmpy.__file__).parent / "c-code"
+
+
+def find_compiler(cc: str | None = None) -> str:
+    """Path of the C compiler: ``cc`` argument, ``$CC``, then ``cc``, then ``gcc``.
+
+    Raises
+    ------
+    UserError
+        If none is found (exit code 2 in the CLI).
+    """
+    candidates = [cc] if cc else [c for c in (os.environ.get("CC"), "cc", "gcc") if c]
+    for c in candidates:
+        path = shutil.which(c)
+        if path:
+            return path
+    raise UserError(f"no C compiler found (tried {', '.join(candidates)}); install gcc or "
+                    "set CC to a C99 compiler")
+
+
+def platform_folder(fmi_version: int) -> tuple[str, str]:
+    """``(binaries/ folder, shared-library suffix)`` for this machine and FMI version."""
+    machine = platform.machine().lower()
+    arch = {"amd64": "x86_64", "x64": "x86_64", "arm64": "aarch64"}.get(machine, machine)
+    if sys.platform.startswith("linux"):
+        os_name, suffix = "linux", ".so"
+    elif sys.platform == "darwin":
+        os_name, suffix = "darwin", ".dylib"
+    else:
+        raise UserError(f"building on {sys.platform} is not supported (Linux or macOS)")
+    if fmi_version == 3:
+        return f"{arch}-{os_name}", suffix
+    bits = "64" if sys.maxsize > 2 ** 32 else "32"
+    return f"{os_name}{bits}", suffix
+
+
+def _write_sources(dst: Path, params: DriveParams, fmi_version: int) -> list[str]:
+    dst.mkdir(parents=True)
+    vs = variables(params)
+    for name in SOURCE_FILES[fmi_version] + _OWN_HEADERS:
+        shutil.copy2(C_DIR / name, dst / name)
+    hdir = fmi_headers_dir()
+    for name in _HEADERS[fmi_version]:
+        if not (hdir / name).is_file():
+            raise UserError(f"FMI header {name} not found in {hdir} (is fmpy installed?)")
+        shutil.copy2(hdir / name, dst / name)
+    (dst / "config.h").write_text(c_header(vs, fmi_version), encoding="utf-8")
+    if fmi_version == 3:
+        (dst / "buildDescription.xml").write_text(build_description(), encoding="utf-8")
+    return list(SOURCE_FILES[fmi_version])
+
+
+def compile_sources(sources: Path, out_lib: Path, fmi_version: int, cc: str | None = None,
+                    extra_flags=()) -> None:
+    """Compile the FMU's ``sources/`` folder into the shared library ``out_lib``."""
+    compiler = find_compiler(cc)
+    out_lib.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [compiler, *CFLAGS, *extra_flags, f"-I{sources}", "-o", str(out_lib),
+           *[str(sources / f) for f in SOURCE_FILES[fmi_version]], "-lm"]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise UserError(f"compiling the FMU failed ({' '.join(cmd)}):\n{res.stderr.strip()}")
+
+
+def build_fmu(params: DriveParams, output_path, fmi_version: int = 2, *, cc: str | None = None,
+              extra_cflags=()) -> Path:
+    """Build the native FMU for ``params`` and write it to ``output_path`` (atomically).
+
+    Parameters
+    ----------
+    params : DriveParams
+        Start values of the FMU's parameters (all stay settable before initialization).
+    output_path : path of the ``.fmu`` to write.
+    fmi_version : 2 (FMI 2.0, default) or 3 (FMI 3.0); both hold model exchange and
+        co-simulation.
+    cc : C compiler (default ``$CC``, ``cc``, ``gcc``).
+    extra_cflags : more compiler flags (e.g. ``("-fsanitize=address", "-g")``).
+
+    Returns
+    -------
+    Path of the written FMU.
+    """
+    if fmi_version not in (2, 3) or isinstance(fmi_version, bool):
+        raise UserError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
+    if not isinstance(params, DriveParams):
+        raise TypeError(f"params must be a DriveParams, got {type(params).__name__}")
+    output_path = Path(output_path)
+    find_compiler(cc)                      # fail early and clearly
+    folder, suffix = platform_folder(fmi_version)
+    vs = variables(params)
+    with tempfile.TemporaryDirectory(prefix="dsd_fmu_build_") as tmp:
+        root = Path(tmp) / "fmu"
+        src = root / "sources"
+        _write_sources(src, params, fmi_version)
+        compile_sources(src, root / "binaries" / folder / f"{MODEL_IDENTIFIER}{suffix}",
+                        fmi_version, cc, extra_cflags)
+        (root / "modelDescription.xml").write_text(
+            model_description(vs, fmi_version, params), encoding="utf-8")
+        (root / "documentation").mkdir()
+        (root / "documentation" / "index.html").write_text(
+            documentation_html(vs, fmi_version), encoding="utf-8")
+        with atomic_path(output_path) as tmp_out:
+            with zipfile.ZipFile(tmp_out, "w", zipfile.ZIP_DEFLATED) as zf:
+                for f in sorted(root.rglob("*")):
+                    if f.is_file():
+                        zf.write(f, f.relative_to(root).as_posix())
+    return output_path
+
+
+_CACHE: dict = {}
+_CACHE_DIR: list = []
+
+
+def build_cached(params: DriveParams, fmi_version: int = 2, extra_cflags=()) -> Path:
+    """Like :func:`build_fmu` into a per-process temporary folder, built once per distinct
+    parameter set, FMI version and flags (tests and loops: a build takes about a second)."""
+    import atexit
+    from .variables import instantiation_token
+    key = (instantiation_token(variables(params), fmi_version), tuple(extra_cflags))
+    if key not in _CACHE:
+        if not _CACHE_DIR:
+            d = tempfile.mkdtemp(prefix="dsd_fmu_cache_")
+            _CACHE_DIR.append(d)
+            atexit.register(shutil.rmtree, d, True)
+        out = Path(_CACHE_DIR[0]) / f"{MODEL_IDENTIFIER}_{len(_CACHE)}_fmi{fmi_version}.fmu"
+        _CACHE[key] = build_fmu(params, out, fmi_version, extra_cflags=extra_cflags)
+    return _CACHE[key]

@@ -1,0 +1,388 @@
+/* Physics of the Dual Smart Drive: DC motor + gearbox + crank-slider (one file).
+ *
+ * Same equations as dsd_fmu/dynamics.py (finite form, g = 1/K_D):
+ *
+ *   (J_M + J_Gi g^2) domega/dt = K_Mb u - (K_Ma + b_Gi g^2) omega
+ *                                - J_Gi g (dg/dalpha) omega^2 / K_G
+ *                                - M_FRGi |g| sign(omega) + g M_ext / K_G
+ *
+ * J_Gi = J_i/K_G^2, b_Gi = b_i/K_G^2, M_FRGi = M_FR_i/K_G, K_Mb = k_m/R_M,
+ * K_Ma = b_M + k_E k_m/R_M, i = regime (1: 1 + lam cos(alpha) >= 0, 2 otherwise).
+ * Written as M domega/dt = A - F s with the effective inertia M, the drive torque A and the
+ * dry-friction magnitude F.  A fixed-ratio drive (K_D_fixed != 0) has g = 1/K_D_fixed, dg = 0.
+ *
+ * Modes (hybrid model): the regime (which link parameters act) and the slip direction
+ * s in {+1, -1, 0}.  s = 0 is stiction: the drive is at rest and stays there while
+ * |A| <= F (static = kinetic friction); it breaks away in the direction of A otherwise.
+ * Modes change only at events: located zero crossings inside a co-simulation step, or the
+ * event indicators z_regime = 1 + lam cos(alpha) and z_speed (s omega while slipping, F - |A|
+ * while stuck) in model exchange.
+ */
+#include <float.h>
+#include <math.h>
+#include <string.h>
+
+#include "model.h"
+
+#define R(name) (comp->d.R[vr_##name])
+#define I(name) (comp->d.I[vr_##name])
+
+#define K_D_CAP 1e12        /* |K_D| reported at the extreme positions, where it is infinite */
+#define Z_TOL 1e-10         /* band around the regime boundary decided by the motion */
+#define OMEGA_TOL 1e-8      /* rad/s: a speed this close to zero at an ME event is a stop */
+#define MAX_EVENTS_PER_SUBSTEP 16
+#define MAX_SUBSTEPS 100000000.0
+
+static const double TWO_PI = 6.283185307179586476925286766559;
+
+void setStartValues(ModelInstance *comp) {
+    for (int k = 0; k < N_VARIABLES; k++) {
+        if (VARIABLES[k].type == T_REAL) {
+            comp->d.R[k] = VARIABLES[k].start;
+            comp->d.I[k] = 0;
+        } else {
+            comp->d.R[k] = 0.0;
+            comp->d.I[k] = (int32_t)VARIABLES[k].start;
+        }
+    }
+    R(phi) = R(phi_start);
+    R(omega) = R(omega_start);
+    comp->d.regime = 1;
+    comp->d.slip = 0;
+    comp->d.initialized = 0;
+    comp->dirty = 1;
+}
+
+static int crank(const ModelInstance *comp) { return R(K_D_fixed) == 0.0; }
+
+/* g = 1/K_D, dg/dalpha and the regime indicator z = 1 + lam cos(alpha) at rotor angle phi. */
+static void kinematics(const ModelInstance *comp, double phi, double *g, double *dg, double *z) {
+    if (!crank(comp)) {
+        *g = 1.0 / R(K_D_fixed);
+        *dg = 0.0;
+        *z = 1.0;
+        return;
+    }
+    const double lam = R(lam), a = phi / R(K_G), c = cos(a);
+    const double d = 1.0 + lam * lam + 2.0 * lam * c;
+    *z = 1.0 + lam * c;
+    *g = *z / d;
+    *dg = -lam * (lam * lam - 1.0) * sin(a) / (d * d);
+}
+
+/* Effective inertia M, drive torque A, friction magnitude F for the given regime (as terms()). */
+static void terms(const ModelInstance *comp, double phi, double omega, double u, double m_ext,
+                  int regime, double *M, double *A, double *F) {
+    double g, dg, z;
+    kinematics(comp, phi, &g, &dg, &z);
+    const int two = regime == 2 && crank(comp);
+    const double J = two ? R(J_2) : R(J_1);
+    const double b = two ? R(b_2) : R(b_1);
+    const double MFR = two ? R(M_FR_2) : R(M_FR_1);
+    const double K_G = R(K_G);
+    const double JG = J / (K_G * K_G), bG = b / (K_G * K_G);
+    const double K_Mb = R(k_m) / R(R_M);
+    const double K_Ma = R(b_M) + R(k_E) * R(k_m) / R(R_M);
+    *M = R(J_M) + JG * g * g;
+    *A = K_Mb * u - (K_Ma + bG * g * g) * omega - JG * g * dg * omega * omega / K_G
+         + g * m_ext / K_G;
+    *F = (MFR / K_G) * fabs(g);
+}
+
+static double acceleration(const ModelInstance *comp, double phi, double omega, int regime,
+                           int s) {
+    double M, A, F;
+    terms(comp, phi, omega, R(u), R(M_ext), regime, &M, &A, &F);
+    return (A - F * s) / M;
+}
+
+/* Stick/slip decision at rest: 0 while |A| <= F, else the direction of A. */
+static int breakaway(const ModelInstance *comp, double phi, int regime) {
+    double M, A, F;
+    terms(comp, phi, 0.0, R(u), R(M_ext), regime, &M, &A, &F);
+    if (fabs(A) <= F) return 0;
+    return A > 0.0 ? 1 : -1;
+}
+
+/* Regime at phi; inside the band |z| <= Z_TOL the direction of motion decides (the crank is
+ * crossing the boundary), so an event located just before the boundary flips the mode too. */
+static int regimeAt(const ModelInstance *comp, double phi, double direction) {
+    double g, dg, z;
+    if (!crank(comp)) return 1;
+    kinematics(comp, phi, &g, &dg, &z);
+    if (fabs(z) <= Z_TOL && direction != 0.0) {
+        const double dz = -R(lam) * sin(phi / R(K_G)) * direction;   /* sign of dz/dt */
+        if (dz != 0.0) return dz > 0.0 ? 1 : 2;
+    }
+    return z >= 0.0 ? 1 : 2;
+}
+
+void initializeModes(ModelInstance *comp) {
+    R(phi) = R(phi_start);
+    R(omega) = R(omega_start);
+    const double dir = R(omega) > 0.0 ? 1.0 : (R(omega) < 0.0 ? -1.0 : 0.0);
+    comp->d.regime = regimeAt(comp, R(phi), dir);
+    comp->d.slip = R(omega) != 0.0 ? (int)dir : breakaway(comp, R(phi), comp->d.regime);
+    if (comp->d.slip != 0 && R(omega) == 0.0 && crank(comp))   /* breakaway at the boundary */
+        comp->d.regime = regimeAt(comp, R(phi), comp->d.slip);
+    comp->d.initialized = 1;
+    comp->dirty = 1;
+}
+
+Status checkParameters(ModelInstance *comp) {
+    if (crank(comp) && !(R(lam) > 1.0)) {
+        logMessage(comp, Error, LOG_STATUS_ERROR,
+                   "lam = %g: a crank drive (K_D_fixed = 0) needs lam > 1", R(lam));
+        return Error;
+    }
+    if (I(counts_per_rev) < 1) {
+        logMessage(comp, Error, LOG_STATUS_ERROR, "counts_per_rev = %d must be >= 1",
+                   (int)I(counts_per_rev));
+        return Error;
+    }
+    return OK;
+}
+
+/* Outputs, derivatives and event indicators from the states, inputs and modes. */
+Status calculateValues(ModelInstance *comp) {
+    double g, dg, z, M, A, F;
+    const double phi = R(phi), omega = R(omega);
+    kinematics(comp, phi, &g, &dg, &z);
+    const double alpha = phi / R(K_G);
+    R(alpha) = alpha;
+    R(g) = g;
+    R(K_D) = fabs(g) > 1.0 / K_D_CAP ? 1.0 / g : (g >= 0.0 ? K_D_CAP : -K_D_CAP);
+    R(beta) = crank(comp) ? atan2(sin(alpha), R(lam) + cos(alpha)) : alpha / R(K_D_fixed);
+    R(beta_dot) = g * omega / R(K_G);
+    R(i) = (R(u) - R(k_E) * omega) / R(R_M);
+    I(regime) = comp->d.regime;
+    terms(comp, phi, omega, R(u), R(M_ext), comp->d.regime, &M, &A, &F);
+    const int s = comp->d.slip;
+    R(der_phi) = s == 0 ? 0.0 : omega;
+    R(der_omega) = s == 0 ? 0.0 : (A - F * s) / M;
+    R(z_regime) = z;
+    R(z_speed) = s == 0 ? F - fabs(A) : s * omega;
+    const double counts = floor(phi * (double)I(counts_per_rev) / TWO_PI);
+    comp->dirty = 0;
+    for (int k = 0; k < N_VARIABLES; k++) {
+        if (VARIABLES[k].type == T_REAL && !isfinite(comp->d.R[k])) {
+            logMessage(comp, Error, LOG_STATUS_ERROR,
+                       "%s is not finite at t = %.17g (phi = %g, omega = %g)", VARIABLES[k].name,
+                       comp->d.time, phi, omega);
+            return Error;
+        }
+    }
+    if (!(counts >= -2147483648.0 && counts <= 2147483647.0)) {
+        logMessage(comp, Error, LOG_STATUS_ERROR,
+                   "encoder count %g is outside the Int32 range (phi = %g rad)", counts, phi);
+        return Error;
+    }
+    I(encoder) = (int32_t)counts;
+    return OK;
+}
+
+void getDerivatives(ModelInstance *comp, double dx[NX]) {
+    const int s = comp->d.slip;
+    dx[0] = s == 0 ? 0.0 : R(omega);
+    dx[1] = s == 0 ? 0.0 : acceleration(comp, R(phi), R(omega), comp->d.regime, s);
+}
+
+void getEventIndicators(ModelInstance *comp, double z[NZ]) {
+    double g, dg, zr, M, A, F;
+    kinematics(comp, R(phi), &g, &dg, &zr);
+    z[0] = zr;
+    if (comp->d.slip == 0) {
+        terms(comp, R(phi), 0.0, R(u), R(M_ext), comp->d.regime, &M, &A, &F);
+        z[1] = F - fabs(A);
+    } else {
+        z[1] = comp->d.slip * R(omega);
+    }
+}
+
+/* Model exchange event: speed zero crossing (stop, then stick or reverse), breakaway of a
+ * stuck drive (after an input or parameter change), regime boundary. */
+Status eventUpdate(ModelInstance *comp) {
+    const int oldRegime = comp->d.regime, oldSlip = comp->d.slip;
+    comp->valuesOfContinuousStatesChanged = 0;
+    comp->nominalsOfContinuousStatesChanged = 0;
+    if (comp->d.slip != 0 && comp->d.slip * R(omega) <= OMEGA_TOL) {
+        if (R(omega) != 0.0) comp->valuesOfContinuousStatesChanged = 1;
+        R(omega) = 0.0;
+        comp->d.slip = 0;
+    }
+    const double dir = R(omega) != 0.0 ? (R(omega) > 0 ? 1.0 : -1.0) : (double)comp->d.slip;
+    comp->d.regime = regimeAt(comp, R(phi), dir);
+    if (comp->d.slip == 0) {
+        comp->d.slip = breakaway(comp, R(phi), comp->d.regime);
+        if (comp->d.slip != 0) comp->d.regime = regimeAt(comp, R(phi), comp->d.slip);
+    }
+    if (comp->d.regime != oldRegime || comp->d.slip != oldSlip) {
+        comp->d.nEvents++;
+        logMessage(comp, OK, LOG_EVENTS,
+                   "t = %.17g: regime %d -> %d, slip %d -> %d (phi = %.17g, omega = %g)",
+                   comp->d.time, oldRegime, comp->d.regime, oldSlip, comp->d.slip, R(phi),
+                   R(omega));
+    }
+    comp->dirty = 1;
+    return OK;
+}
+
+/* ---- co-simulation: RK4 substeps with located events ---- */
+static void rk4(const ModelInstance *comp, double phi, double om, int regime, int s, double h,
+                double *phi1, double *om1) {
+    const double k1p = om, k1o = acceleration(comp, phi, om, regime, s);
+    const double k2p = om + 0.5 * h * k1o;
+    const double k2o = acceleration(comp, phi + 0.5 * h * k1p, om + 0.5 * h * k1o, regime, s);
+    const double k3p = om + 0.5 * h * k2o;
+    const double k3o = acceleration(comp, phi + 0.5 * h * k2p, om + 0.5 * h * k2o, regime, s);
+    const double k4p = om + h * k3o;
+    const double k4o = acceleration(comp, phi + h * k3p, om + h * k3o, regime, s);
+    *phi1 = phi + h / 6.0 * (k1p + 2.0 * k2p + 2.0 * k3p + k4p);
+    *om1 = om + h / 6.0 * (k1o + 2.0 * k2o + 2.0 * k3o + k4o);
+}
+
+/* Signed distance to an event after a step of theta*h: > 0 before it, <= 0 at or past it. */
+typedef enum { EV_SPEED, EV_REGIME } EventKind;
+
+static double eventValue(const ModelInstance *comp, EventKind kind, double phi, double om,
+                         int regime, int s) {
+    if (kind == EV_SPEED) return s * om;
+    double g, dg, z;
+    kinematics(comp, phi, &g, &dg, &z);
+    return regime == 1 ? z : -z;
+}
+
+/* Illinois (modified regula falsi) on theta in [0, 1]; returns the end of the final bracket,
+ * where the event has happened, located to 1e-14 s. */
+static double locate(const ModelInstance *comp, EventKind kind, double phi, double om,
+                     int regime, int s, double h, double f1) {
+    double lo = 0.0, hi = 1.0, flo = eventValue(comp, kind, phi, om, regime, s), fhi = f1;
+    if (flo <= 0.0) return 0.0;
+    int side = 0;
+    for (int it = 0; it < 100 && (hi - lo) * h > 1e-14; it++) {
+        double th = (lo * fhi - hi * flo) / (fhi - flo);
+        if (!(th > lo && th < hi)) th = 0.5 * (lo + hi);
+        double p, o;
+        rk4(comp, phi, om, regime, s, th * h, &p, &o);
+        const double f = eventValue(comp, kind, p, o, regime, s);
+        if (f <= 0.0) {
+            hi = th; fhi = f;
+            if (side == -1) flo *= 0.5;
+            side = -1;
+        } else {
+            lo = th; flo = f;
+            if (side == 1) fhi *= 0.5;
+            side = 1;
+        }
+    }
+    return hi;
+}
+
+static void advance(ModelInstance *comp, double h) {
+    double phi = R(phi), om = R(omega);
+    int regime = comp->d.regime, s = comp->d.slip;
+    double rem = h;
+    for (int events = 0; rem > 0.0; events++) {
+        if (s == 0) {
+            s = breakaway(comp, phi, regime);
+            if (s == 0) { om = 0.0; break; }          /* stuck for the rest of the substep */
+            regime = regimeAt(comp, phi, s);
+        }
+        double p1, o1;
+        rk4(comp, phi, om, regime, s, rem, &p1, &o1);
+        if (events >= MAX_EVENTS_PER_SUBSTEP) { phi = p1; om = o1; break; }
+        const double fs = eventValue(comp, EV_SPEED, p1, o1, regime, s);
+        const double fr = crank(comp) ? eventValue(comp, EV_REGIME, p1, o1, regime, s) : 1.0;
+        if (fs > 0.0 && fr > 0.0) { phi = p1; om = o1; break; }
+        const double ts = fs <= 0.0 ? locate(comp, EV_SPEED, phi, om, regime, s, rem, fs) : 2.0;
+        const double tr = fr <= 0.0 ? locate(comp, EV_REGIME, phi, om, regime, s, rem, fr) : 2.0;
+        const double th = ts < tr ? ts : tr;
+        rk4(comp, phi, om, regime, s, th * rem, &p1, &o1);
+        phi = p1; om = o1;
+        rem -= th * rem;
+        const int oldRegime = regime, oldSlip = s;
+        if (tr <= th) regime = regime == 1 ? 2 : 1;
+        if (ts <= th) { om = 0.0; s = breakaway(comp, phi, regime); }
+        comp->d.nEvents++;
+        logMessage(comp, OK, LOG_EVENTS,
+                   "t = %.17g: regime %d -> %d, slip %d -> %d (phi = %.17g)",
+                   comp->d.time + (h - rem), oldRegime, regime, oldSlip, s, phi);
+    }
+    R(phi) = phi;
+    R(omega) = om;
+    comp->d.regime = regime;
+    comp->d.slip = s;
+}
+
+/* One communication step of length h with inputs held: n equal substeps <= cs_max_step. */
+Status doStep(ModelInstance *comp, double h) {
+    const double n = ceil(h / R(cs_max_step) * (1.0 - 1e-12));
+    if (n > MAX_SUBSTEPS) {
+        logMessage(comp, Error, LOG_STATUS_ERROR,
+                   "communication step %g s needs %g substeps of cs_max_step = %g s (limit %g)",
+                   h, n, R(cs_max_step), MAX_SUBSTEPS);
+        return Error;
+    }
+    const long ns = n < 1.0 ? 1 : (long)n;
+    const double hs = h / (double)ns;
+    const double t0 = comp->d.time;
+    for (long k = 0; k < ns; k++) {
+        comp->d.time = t0 + k * hs;
+        advance(comp, hs);
+        if (!isfinite(R(phi)) || !isfinite(R(omega))) {
+            logMessage(comp, Error, LOG_STATUS_ERROR,
+                       "the state became non-finite at t = %.17g (check the parameters)",
+                       comp->d.time);
+            return Error;
+        }
+    }
+    comp->dirty = 1;
+    return OK;
+}
+
+/* ---- directional derivatives: the unknowns as functions of (phi, omega, u, M_ext) with the
+ * modes frozen (the derivative of the current smooth branch) ---- */
+int isDifferentiableKnown(unsigned int vr) {
+    return vr == vr_phi || vr == vr_omega || vr == vr_u || vr == vr_M_ext;
+}
+
+int isDifferentiableUnknown(unsigned int vr) {
+    switch (vr) {
+    case vr_phi: case vr_omega: case vr_alpha: case vr_beta: case vr_beta_dot: case vr_g:
+    case vr_K_D: case vr_i: case vr_der_phi: case vr_der_omega: case vr_z_regime:
+        return 1;
+    default:
+        return 0;
+    }
+}
+
+Status evaluateUnknowns(ModelInstance *comp, const double k[4], const unsigned int vr[],
+                        size_t n, double out[]) {
+    const double phi = k[0], omega = k[1], u = k[2], m = k[3];
+    double g, dg, z, M, A, F;
+    kinematics(comp, phi, &g, &dg, &z);
+    const int s = comp->d.slip;
+    const double alpha = phi / R(K_G);
+    for (size_t j = 0; j < n; j++) {
+        switch (vr[j]) {
+        case vr_phi: out[j] = phi; break;
+        case vr_omega: out[j] = omega; break;
+        case vr_alpha: out[j] = alpha; break;
+        case vr_beta:
+            out[j] = crank(comp) ? atan2(sin(alpha), R(lam) + cos(alpha)) : alpha / R(K_D_fixed);
+            break;
+        case vr_beta_dot: out[j] = g * omega / R(K_G); break;
+        case vr_g: out[j] = g; break;
+        case vr_K_D: out[j] = 1.0 / g; break;
+        case vr_i: out[j] = (u - R(k_E) * omega) / R(R_M); break;
+        case vr_der_phi: out[j] = s == 0 ? 0.0 : omega; break;
+        case vr_der_omega:
+            terms(comp, phi, omega, u, m, comp->d.regime, &M, &A, &F);
+            out[j] = s == 0 ? 0.0 : (A - F * s) / M;
+            break;
+        case vr_z_regime: out[j] = z; break;
+        default: return Error;
+        }
+    }
+    return OK;
+}

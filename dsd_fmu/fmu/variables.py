@@ -1,0 +1,254 @@
+"""The one table of the FMU's variables, and what is generated from it.
+
+Every variable of the Dual Smart Drive FMU is one :class:`Variable` row of :func:`variables`.
+Both ``modelDescription.xml`` (FMI 2.0 and 3.0, :mod:`dsd_fmu.fmu.xml`) and the C header
+``config.h`` (the ``ValueReference`` enum and the table of names, types, causalities, start
+values and bounds that the C code checks every ``set`` against, :func:`c_header`) are written
+from these rows, so a value reference can never be declared twice (the pitfall of the
+Reference-FMUs' issue #117).
+
+Parameter rows are derived from :data:`dsd_fmu.params.FIELDS` (unit, description, admissible
+range) where a parameter of the file corresponds; their start values are the given
+:class:`~dsd_fmu.params.DriveParams`.
+
+Examples
+--------
+>>> from dsd_fmu.params import nominal
+>>> vs = variables(nominal())
+>>> [v.name for v in vs if v.causality == "input"]
+['u', 'M_ext']
+>>> by_name(vs)["K_G"].start
+66.0
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, replace
+
+from ..params import FIELDS, DriveParams
+
+__all__ = ["Variable", "variables", "by_name", "c_header", "fmi_unit", "UNITS",
+           "MODEL_IDENTIFIER", "instantiation_token", "STATES", "DERIVATIVES",
+           "EVENT_INDICATORS"]
+
+MODEL_IDENTIFIER = "DualSmartDrive"
+
+#: Bounds the C code enforces on inputs (never a saturation: out of range is an FMI error).
+U_LIMIT = 1.0e3          # V
+M_EXT_LIMIT = 1.0e6      # N m
+BIG = 1.0e12             # bound of "positive" / "non-negative" parameters
+
+
+@dataclass(frozen=True)
+class Variable:
+    """One FMU variable (scalar).  ``type`` is ``"Real"`` (Float64) or ``"Integer"`` (Int32)."""
+    name: str
+    vr: int
+    type: str
+    causality: str           # independent, input, output, parameter, local
+    variability: str         # fixed, tunable, discrete, continuous
+    unit: str | None
+    description: str
+    start: float | int | None = None
+    min: float | int | None = None
+    max: float | int | None = None
+    initial: str | None = None       # exact, calculated (None: the standard's default)
+    derivative_of: str | None = None  # name of the state this is the derivative of
+    nominal: float | None = None
+    source: str | None = None         # dotted DriveParams key this parameter comes from
+
+    @property
+    def c_name(self) -> str:
+        """Identifier in C: ``der(phi)`` -> ``der_phi``."""
+        return self.name.replace("(", "_").replace(")", "")
+
+
+#: FMI unit names and their SI base-unit exponents (kg, m, s, A, rad).
+UNITS = {
+    "rad": {"rad": 1}, "rad/s": {"rad": 1, "s": -1}, "rad/s2": {"rad": 1, "s": -2},
+    "s": {"s": 1}, "V": {"kg": 1, "m": 2, "s": -3, "A": -1}, "A": {"A": 1},
+    "Ohm": {"kg": 1, "m": 2, "s": -3, "A": -2}, "N.m": {"kg": 1, "m": 2, "s": -2},
+    "kg.m2": {"kg": 1, "m": 2}, "N.m/A": {"kg": 1, "m": 2, "s": -2, "A": -1},
+    "V.s/rad": {"kg": 1, "m": 2, "s": -2, "A": -1, "rad": -1},
+    "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
+}
+_UNIT_OF_FIELD = {"kg m^2": "kg.m2", "N m/A": "N.m/A", "V s/rad": "V.s/rad", "ohm": "Ohm",
+                  "N m s/rad": "N.m.s/rad", "N m": "N.m", "rad": "rad", "1": None, "V": "V",
+                  "Hz": None, "1/s": None}
+
+
+def fmi_unit(field_unit: str) -> str | None:
+    """FMI unit name of a :data:`~dsd_fmu.params.FIELDS` unit (``None``: dimensionless)."""
+    return _UNIT_OF_FIELD[field_unit]
+
+
+def _bounds(rule: str) -> tuple[float, float]:
+    # XML min/max are inclusive: "> 0" and "> 1" become the smallest value the C code accepts.
+    return {"pos": (1e-12, BIG), "nonneg": (0.0, BIG), "gt1": (1.000000001, 1e6),
+            "nonzero": (-BIG, BIG)}[rule]
+
+
+# FMU parameter name -> dotted key of DriveParams (the rows derived from FIELDS).
+_PARAM_SOURCES = [
+    ("K_G", "geometry.K_G", "fixed"),
+    ("lam", "geometry.lam", "fixed"),
+    ("K_D_fixed", "geometry.K_D", "fixed"),
+    ("J_M", "motor.J_M", "tunable"), ("k_m", "motor.k_m", "tunable"),
+    ("k_E", "motor.k_E", "tunable"), ("R_M", "motor.R_M", "tunable"),
+    ("b_M", "motor.b_M", "tunable"),
+    ("J_1", "link.regime1.J", "tunable"), ("b_1", "link.regime1.b", "tunable"),
+    ("M_FR_1", "link.regime1.M_FR", "tunable"),
+    ("J_2", "link.regime2.J", "tunable"), ("b_2", "link.regime2.b", "tunable"),
+    ("M_FR_2", "link.regime2.M_FR", "tunable"),
+]
+
+STATES = ("phi", "omega")
+DERIVATIVES = ("der(phi)", "der(omega)")
+EVENT_INDICATORS = ("z_regime", "z_speed")
+
+
+def variables(params: DriveParams) -> tuple[Variable, ...]:
+    """All variables of the FMU for the parameter set ``params``, value references 0..n-1."""
+    fields = {f.path: f for f in FIELDS}
+    rows: list[Variable] = []
+
+    def add(name, type_, causality, variability, unit, description, **kw):
+        rows.append(Variable(name, len(rows), type_, causality, variability, unit, description,
+                             **kw))
+
+    add("time", "Real", "independent", "continuous", "s", "simulation time")
+    add("u", "Real", "input", "continuous", "V", "motor terminal voltage", start=0.0,
+        min=-U_LIMIT, max=U_LIMIT)
+    add("M_ext", "Real", "input", "continuous", "N.m", "external torque on the mobile link",
+        start=0.0, min=-M_EXT_LIMIT, max=M_EXT_LIMIT)
+    add("phi", "Real", "output", "continuous", "rad", "rotor angle (state)",
+        initial="calculated", nominal=100.0)
+    add("omega", "Real", "output", "continuous", "rad/s", "rotor speed (state)",
+        initial="calculated", nominal=100.0)
+    add("alpha", "Real", "output", "continuous", "rad", "crank angle phi / K_G",
+        initial="calculated")
+    add("beta", "Real", "output", "continuous", "rad", "mobile link angle",
+        initial="calculated")
+    add("beta_dot", "Real", "output", "continuous", "rad/s", "mobile link speed g omega / K_G",
+        initial="calculated")
+    add("g", "Real", "output", "continuous", None,
+        "inverse transmission ratio 1/K_D (zero at the extreme positions)", initial="calculated")
+    add("K_D", "Real", "output", "continuous", None,
+        "transmission ratio d(alpha)/d(beta); infinite at the extreme positions, where it is "
+        "reported as +-1e12", initial="calculated")
+    add("regime", "Integer", "output", "discrete", None,
+        "1: heavy-load regime (1 + lam cos(alpha) >= 0), 2: light-load regime",
+        initial="calculated")
+    add("i", "Real", "output", "continuous", "A", "motor current (u - k_E omega) / R_M",
+        initial="calculated")
+    add("encoder", "Integer", "output", "discrete", None,
+        "quantized encoder count floor(phi counts_per_rev / 2 pi)", initial="calculated")
+    add("der(phi)", "Real", "local", "continuous", "rad/s", "derivative of phi",
+        initial="calculated", derivative_of="phi")
+    add("der(omega)", "Real", "local", "continuous", "rad/s2", "derivative of omega",
+        initial="calculated", derivative_of="omega")
+    add("z_regime", "Real", "local", "continuous", None,
+        "event indicator of the regime boundary, 1 + lam cos(alpha)", initial="calculated")
+    add("z_speed", "Real", "local", "continuous", "rad/s",
+        "event indicator of dry friction: s omega while slipping in direction s, "
+        "F - |A| while stuck", initial="calculated")
+
+    r2 = params.regime2 if params.regime2 is not None else params.regime1
+    values = {"geometry.K_G": params.geometry.K_G,
+              "geometry.lam": params.geometry.lam if params.geometry.lam is not None else 2.0,
+              "geometry.K_D": params.geometry.K_D if params.geometry.K_D is not None else 0.0,
+              "link.regime2.J": r2.J, "link.regime2.b": r2.b, "link.regime2.M_FR": r2.M_FR}
+    for name, path, variability in _PARAM_SOURCES:
+        f = fields[path]
+        lo, hi = _bounds(f.rule)
+        desc = f.description
+        if path == "geometry.K_D":
+            desc += "; 0 means a crank drive (lam is used)"
+        elif path == "geometry.lam":
+            desc += "; unused when K_D_fixed != 0"
+        elif path.startswith("link.regime2"):
+            desc += " (a fixed-ratio drive uses regime 1 only)"
+        v = values.get(path, params.get(path) if path not in values else None)
+        add(name, "Real", "parameter", variability, fmi_unit(f.unit), desc, start=float(v),
+            min=lo, max=hi, initial="exact", source=path)
+    add("counts_per_rev", "Integer", "parameter", "tunable", None,
+        "encoder counts per motor revolution (pulses per revolution x decoding)",
+        start=int(params.encoder.counts_per_rev), min=1, max=100_000_000, initial="exact",
+        source="encoder.counts_per_rev")
+    add("phi_start", "Real", "parameter", "fixed", "rad", "initial rotor angle",
+        start=float(params.phi0), min=-1e9, max=1e9, initial="exact", source="experiment.phi0")
+    add("omega_start", "Real", "parameter", "fixed", "rad/s", "initial rotor speed",
+        start=0.0, min=-1e6, max=1e6, initial="exact")
+    add("cs_max_step", "Real", "parameter", "fixed", "s",
+        "largest internal RK4 substep of co-simulation (accuracy does not depend on the "
+        "communication step)", start=5e-5, min=1e-7, max=1e-2, initial="exact")
+    return tuple(rows)
+
+
+def by_name(vs) -> dict[str, Variable]:
+    """``{name: Variable}``."""
+    return {v.name: v for v in vs}
+
+
+def instantiation_token(vs, fmi_version: int) -> str:
+    """A GUID-shaped token that changes whenever the table or a start value changes."""
+    h = hashlib.sha1(repr((fmi_version, vs)).encode()).hexdigest()
+    return "{%s-%s-%s-%s-%s}" % (h[:8], h[8:12], h[12:16], h[16:20], h[20:32])
+
+
+def _c_double(x) -> str:
+    if x is None:
+        return "0.0"
+    x = float(x)
+    if not math.isfinite(x):
+        raise ValueError(f"non-finite value {x} in the variable table")
+    return repr(x)
+
+
+_C_CAUS = {"independent": "C_INDEPENDENT", "input": "C_INPUT", "output": "C_OUTPUT",
+           "parameter": "C_PARAMETER", "local": "C_LOCAL"}
+_C_VAR = {"fixed": "V_FIXED", "tunable": "V_TUNABLE", "discrete": "V_DISCRETE",
+          "continuous": "V_CONTINUOUS"}
+
+
+def c_header(vs, fmi_version: int) -> str:
+    """The generated ``config.h``: identifier, token, ``ValueReference`` enum, variable table."""
+    token = instantiation_token(vs, fmi_version)
+    by = by_name(vs)
+    lines = [
+        "/* Generated by dsd_fmu.fmu.variables from the one variable table: do not edit. */",
+        "#ifndef DSD_CONFIG_H", "#define DSD_CONFIG_H", "",
+        f"#define MODEL_IDENTIFIER {MODEL_IDENTIFIER}",
+        f'#define INSTANTIATION_TOKEN "{token}"',
+        f"#define FMI_VERSION {int(fmi_version)}",
+        f"#define N_VARIABLES {len(vs)}",
+        f"#define NX {len(STATES)}",
+        f"#define NZ {len(EVENT_INDICATORS)}", "",
+        "typedef enum {",
+        *[f"    vr_{v.c_name} = {v.vr}," for v in vs],
+        "} ValueReference;", "",
+        "static const unsigned int STATE_VRS[NX] = {"
+        + ", ".join(f"vr_{by[s].c_name}" for s in STATES) + "};",
+        "static const unsigned int DERIVATIVE_VRS[NX] = {"
+        + ", ".join(f"vr_{by[d].c_name}" for d in DERIVATIVES) + "};",
+        "static const unsigned int EVENT_INDICATOR_VRS[NZ] = {"
+        + ", ".join(f"vr_{by[z].c_name}" for z in EVENT_INDICATORS) + "};",
+        "static const double STATE_NOMINALS[NX] = {"
+        + ", ".join(_c_double(by[s].nominal or 1.0) for s in STATES) + "};", "",
+        "/* name, type, causality, variability, start, min, max, has_bounds */",
+        "static const VariableInfo VARIABLES[N_VARIABLES] = {",
+    ]
+    for v in vs:
+        has_bounds = int(v.min is not None)
+        lines.append(
+            f'    {{"{v.name}", {"T_REAL" if v.type == "Real" else "T_INTEGER"}, '
+            f"{_C_CAUS[v.causality]}, {_C_VAR[v.variability]}, {_c_double(v.start)}, "
+            f"{_c_double(v.min)}, {_c_double(v.max)}, {has_bounds}}},")
+    lines += ["};", "", "#endif", ""]
+    return "\n".join(lines)
+
+
+def with_start(vs, name: str, value) -> tuple[Variable, ...]:
+    """A copy of the table with one start value replaced (used by tests and tools)."""
+    return tuple(replace(v, start=value) if v.name == name else v for v in vs)

@@ -1,0 +1,148 @@
+"""Building the native FMU: validation, contents, the one variable table, CLI, rebuild."""
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import zipfile
+
+import numpy as np
+import pytest
+from fmpy import read_model_description
+from fmpy.validation import validate_fmu
+
+from dsd_fmu.cli import main
+from dsd_fmu.fmu import build_cached, build_fmu, variables
+from dsd_fmu.fmu.build import compile_sources, platform_folder
+from dsd_fmu.fmu.drive import run_cosim
+from dsd_fmu.fmu.variables import c_header
+from dsd_fmu.params import FIELDS
+
+FMI = [2, 3]
+
+
+@pytest.mark.parametrize("fmi", FMI)
+def test_validate_fmu_reports_no_problem(nominal, fmi):
+    assert validate_fmu(str(build_cached(nominal, fmi))) == []
+
+
+@pytest.mark.parametrize("fmi", FMI)
+def test_archive_contents(nominal, fmi):
+    folder, suffix = platform_folder(fmi)
+    names = set(zipfile.ZipFile(build_cached(nominal, fmi)).namelist())
+    assert f"binaries/{folder}/DualSmartDrive{suffix}" in names
+    assert {"modelDescription.xml", "documentation/index.html", "sources/model.c",
+            "sources/instance.c", f"sources/fmi{fmi}Functions.c", "sources/config.h",
+            f"sources/fmi{fmi}Functions.h"} <= names
+    assert ("sources/buildDescription.xml" in names) == (fmi == 3)
+    doc = zipfile.ZipFile(build_cached(nominal, fmi)).read("documentation/index.html").decode()
+    assert "J_M + J_Gi g^2" in doc and "counts_per_rev" in doc
+
+
+@pytest.mark.parametrize("fmi", FMI)
+def test_xml_and_header_come_from_one_table(nominal, fmi):
+    """Every value reference of modelDescription.xml equals the enum of config.h."""
+    fmu = build_cached(nominal, fmi)
+    md = read_model_description(str(fmu))
+    header = zipfile.ZipFile(fmu).read("sources/config.h").decode()
+    enum = {m[0]: int(m[1]) for m in re.findall(r"vr_(\w+) = (\d+),", header)}
+    xml_vrs = {v.name.replace("(", "_").replace(")", ""): v.valueReference
+               for v in md.modelVariables}
+    assert enum == xml_vrs
+    assert header == c_header(variables(nominal), fmi)
+    # the required interface names
+    names = {v.name for v in md.modelVariables}
+    assert {"u", "M_ext", "phi", "omega", "alpha", "beta", "beta_dot", "g", "K_D", "regime",
+            "i", "encoder", "K_G", "lam", "J_M", "k_m", "k_E", "R_M", "b_M", "J_1", "b_1",
+            "M_FR_1", "J_2", "b_2", "M_FR_2", "counts_per_rev", "phi_start",
+            "omega_start"} <= names
+
+
+def test_parameter_rows_follow_the_parameter_table(nominal):
+    """Units, bounds and start values of parameters are derived from params.FIELDS."""
+    fields = {f.path: f for f in FIELDS}
+    for v in variables(nominal):
+        if v.source in fields and fields[v.source].rule in ("pos", "nonneg", "gt1", "nonzero"):
+            f = fields[v.source]
+            assert f.description in v.description
+            if f.rule in ("pos", "gt1"):
+                assert v.min > (1 if f.rule == "gt1" else 0)
+            if v.name not in ("K_D_fixed",):
+                assert v.start == pytest.approx(float(nominal.get(v.source)))
+    start = {v.name: v.start for v in variables(nominal)}
+    assert start["counts_per_rev"] == 8000 and start["phi_start"] == nominal.phi0
+
+
+def test_parameters_of_the_file_are_start_values(nominal, tmp_path):
+    p = nominal.with_values({"motor.R_M": 3.0, "encoder.ppr": 500})
+    md = read_model_description(str(build_fmu(p, tmp_path / "p.fmu")))
+    start = {v.name: v.start for v in md.modelVariables}
+    assert float(start["R_M"]) == 3.0 and int(start["counts_per_rev"]) == 2000
+
+
+def test_cli_build_and_info(nominal, tmp_path, capsys):
+    out = tmp_path / "D3.fmu"
+    assert main(["fmu", "build", "--fmi", "3", "--quiet", "-o", str(out)]) == 0
+    assert validate_fmu(str(out)) == []
+    assert main(["fmu", "info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "FMI 3.0" in text and re.search(r"^encoder\s+12\s+output", text, re.M)
+
+
+def test_cli_missing_compiler_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path))      # no cc, no gcc
+    monkeypatch.delenv("CC", raising=False)
+    out = tmp_path / "x.fmu"
+    assert main(["fmu", "build", "-o", str(out)]) == 2
+    assert "no C compiler found" in capsys.readouterr().err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_cli_bad_params_file(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[geometry]\nK_G = -1\n")
+    assert main(["fmu", "build", "--params", str(bad), "-o", str(tmp_path / "y.fmu")]) == 2
+    assert "geometry" in capsys.readouterr().err
+    assert not (tmp_path / "y.fmu").exists()
+
+
+def test_cli_info_of_a_non_fmu(tmp_path, capsys):
+    f = tmp_path / "a.fmu"
+    f.write_text("not a zip")
+    assert main(["fmu", "info", str(f)]) == 2
+    assert "not an FMU" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fmi", FMI)
+def test_rebuild_from_the_shipped_sources(nominal, fmi, tmp_path):
+    """sources/ is self-contained: compiling it alone gives a binary that runs identically."""
+    fmu = build_cached(nominal, fmi)
+    root = tmp_path / "fmu"
+    zipfile.ZipFile(fmu).extractall(root)
+    folder, suffix = platform_folder(fmi)
+    lib = root / "binaries" / folder / f"DualSmartDrive{suffix}"
+    lib.unlink()
+    compile_sources(root / "sources", lib, fmi)
+    rebuilt = tmp_path / "rebuilt.fmu"
+    with zipfile.ZipFile(rebuilt, "w") as zf:
+        for f in root.rglob("*"):
+            if f.is_file():
+                zf.write(f, f.relative_to(root).as_posix())
+    t = np.arange(0, 0.05, 1e-3)
+    u = np.full(t.size, 10.8)
+    a, b = run_cosim(fmu, t, u), run_cosim(rebuilt, t, u)
+    assert np.array_equal(a.phi, b.phi) and a.phi[-1] > a.phi[0]
+
+
+def test_fixed_ratio_drive_builds(nominal, tmp_path):
+    d = nominal.to_dict()
+    del d["geometry"]["lam"]
+    d["geometry"]["K_D"] = 2.0
+    d["experiment"]["phi0"] = 0.0
+    del d["link"]["regime2"]
+    from dsd_fmu.params import DriveParams
+    p = DriveParams.from_dict(d)
+    fmu = build_fmu(p, tmp_path / "fixed.fmu")
+    assert validate_fmu(str(fmu)) == []
+    start = {v.name: v.start for v in read_model_description(str(fmu)).modelVariables}
+    assert float(start["K_D_fixed"]) == 2.0
