@@ -133,6 +133,8 @@ def switching_curve(params, phi1, u_max=None, phi_range=None, n_per_piece=4000) 
     im, ip = np.argsort(pm), np.argsort(pp)
     pm, om, accm = pm[im], om[im], accm[im]
     pp, op, accp = pp[ip], op[ip], accp[ip]
+    # the ends sit on the stop events (located to ~1e-12 s): pin them to the range exactly
+    pm[0], pp[-1] = lo, hi
     # W = omega|omega|, dW/dphi = 2 sign(omega) domega/dt (gamma-: omega > 0, gamma+: < 0)
     x = np.concatenate([pm[:-1], pp])             # pm[-1] == pp[0] == phi1
     w = np.concatenate([om[:-1] ** 2, -op ** 2])
