@@ -182,6 +182,7 @@ class KalmanEstimate:
     jerk_psd: float
     smoothed: bool
     log_likelihood: float
+    z: np.ndarray | None = None      # the measurements: encoder cell centres (rad)
 
     def to_pandas(self) -> pd.DataFrame:
         """Columns time, phi, omega, acc, var_phi, var_omega, var_acc."""
@@ -266,7 +267,7 @@ def _kf_batch(t, z, R, jerk, P0):
     return xs, Ps, Fs, Qs, ll
 
 
-def _prepare(t, counts, counts_per_rev):
+def _prepare(t, counts, counts_per_rev, phi_offset=0.0):
     t = np.asarray(t, dtype=float)
     c = np.asarray(counts, dtype=float)
     if t.ndim != 1 or t.shape != c.shape or t.size < 3:
@@ -276,7 +277,7 @@ def _prepare(t, counts, counts_per_rev):
     if np.any(np.diff(t) <= 0):
         raise ValueError("t must be strictly increasing")
     q = count_step(counts_per_rev)
-    return t, (c + 0.5) * q, q * q / 12.0
+    return t, (c + 0.5) * q + phi_offset, q * q / 12.0
 
 
 def _p0(omega_var0, acc_var0):
@@ -303,29 +304,31 @@ def tune_jerk(t, counts, counts_per_rev, grid=None, omega_var0=1e2, acc_var0=1e6
 
 
 def filter_log(t, counts, counts_per_rev, jerk_psd=None, omega_var0=1e2,
-               acc_var0=1e6) -> KalmanEstimate:
+               acc_var0=1e6, phi_offset=0.0) -> KalmanEstimate:
     """Causal (forward) Kalman estimates for a whole log; variable ``dt`` allowed.
 
-    ``jerk_psd=None`` tunes it by maximum likelihood (:func:`tune_jerk`).
+    ``jerk_psd=None`` tunes it by maximum likelihood (:func:`tune_jerk`); ``phi_offset``
+    is the rotor angle at count 0 (rad).
     """
-    est, _, _ = _forward(t, counts, counts_per_rev, jerk_psd, omega_var0, acc_var0)
+    est, _, _ = _forward(t, counts, counts_per_rev, jerk_psd, omega_var0, acc_var0,
+                         phi_offset)
     return est
 
 
-def _forward(t, counts, counts_per_rev, jerk_psd, omega_var0, acc_var0):
+def _forward(t, counts, counts_per_rev, jerk_psd, omega_var0, acc_var0, phi_offset=0.0):
     if jerk_psd is None:
         jerk_psd = tune_jerk(t, counts, counts_per_rev, omega_var0=omega_var0,
                              acc_var0=acc_var0)
-    tt, z, R = _prepare(t, counts, counts_per_rev)
+    tt, z, R = _prepare(t, counts, counts_per_rev, phi_offset)
     xs, Ps, Fs, Qs, ll = _kf_batch(tt, z, R, float(jerk_psd), _p0(omega_var0, acc_var0))
     est = KalmanEstimate(tt, xs[:, 0].copy(), xs[:, 1].copy(), xs[:, 2].copy(),
                          Ps[:, 0, 0].copy(), Ps[:, 1, 1].copy(), Ps[:, 2, 2].copy(),
-                         float(jerk_psd), False, float(ll))
+                         float(jerk_psd), False, float(ll), z)
     return est, (xs, Ps, Fs, Qs), ll
 
 
 def smooth_log(t, counts, counts_per_rev, jerk_psd=None, omega_var0=1e2,
-               acc_var0=1e6) -> KalmanEstimate:
+               acc_var0=1e6, phi_offset=0.0) -> KalmanEstimate:
     """Rauch-Tung-Striebel smoothed estimates (offline): filterpy's ``rts_smoother``.
 
     filterpy 2's ``rts_smoother(Xs, Ps, Fs, Qs)`` uses ``Fs[k]``, ``Qs[k]`` as the step from
@@ -333,8 +336,8 @@ def smooth_log(t, counts, counts_per_rev, jerk_psd=None, omega_var0=1e2,
     tests against an independent RTS and an exact batch least-squares solution).
     """
     est, (xs, Ps, Fs, Qs), ll = _forward(t, counts, counts_per_rev, jerk_psd, omega_var0,
-                                         acc_var0)
+                                         acc_var0, phi_offset)
     x, P, _, _ = rts_smoother(xs, Ps, Fs, Qs)
     return KalmanEstimate(est.t, x[:, 0].copy(), x[:, 1].copy(), x[:, 2].copy(),
                           P[:, 0, 0].copy(), P[:, 1, 1].copy(), P[:, 2, 2].copy(),
-                          est.jerk_psd, True, est.log_likelihood)
+                          est.jerk_psd, True, est.log_likelihood, est.z)

@@ -1,0 +1,106 @@
+"""Inverse-dynamics weighted least squares on smoothed states.
+
+With the smoothed angle, speed and acceleration of every log (RTS smoother of
+:mod:`sysid.kalman`) the per-volt equation of :mod:`sysid.model` is a linear regression
+``u = Phi(phi, omega, acc) theta`` over all samples of all logs, both regimes together (the
+regime of each sample follows from its crank angle).  Samples with ``|omega|`` below
+``zero_speed`` are dropped: there ``sign(omega)`` and so the dry friction is undefined
+(stick/slip).  Known (fixed) parameters move to the left-hand side.
+
+Weights: a first ordinary fit gives the equation's residual scale; each sample is then
+weighted by the inverse of ``sigma_r^2 + M_k^2 var(acc_k)``, where ``M_k = a_M + a_J g^2``
+(about ``a_M``) is its per-volt inertia, so that samples whose acceleration the smoother knows poorly (at
+voltage steps) count less.
+
+>>> from sysid.synth import synth_log, true_params
+>>> from sysid.kalman import smooth_log
+>>> from sysid.model import theta_names, theta_of
+>>> p = true_params(); df, tr = synth_log(p, seed=0, duration=8.0, u_noise=0.0)
+>>> est = smooth_log(df.time, df.encoder, 8000)
+>>> u = np.concatenate([[0.0], df.voltage.to_numpy()[:-1]])   # one-sample delay
+>>> r = inverse_ls([est], [u], p, theta_names(False, False))
+>>> abs(r.theta["a_M"] / theta_of(p)["a_M"] - 1) < 0.05
+True
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dsd_fmu.io import UserError
+
+from .identifiability import combinations, condition_number
+from .model import regressor
+
+__all__ = ["InverseResult", "inverse_ls"]
+
+
+@dataclass
+class InverseResult:
+    """Per-volt estimates of the inverse fit."""
+    theta: dict
+    std: dict
+    names: list
+    condition_number: float
+    n_used: int
+    n_total: int
+    combinations: list
+    Phi: np.ndarray
+    weights: np.ndarray
+
+
+def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
+               edge=20) -> InverseResult:
+    """Weighted LS of the per-volt parameters ``names`` (``fixed``: known per-volt values).
+
+    ``states``: KalmanEstimate per log; ``voltages``: the applied voltage per log (already
+    shifted by the input delay).  ``edge`` samples at each end of a log are dropped (the
+    smoother's start-up).
+    """
+    fixed = dict(fixed or {})
+    allnames = list(names) + [n for n in fixed if n not in names]
+    rows, ys, vars_ = [], [], []
+    n_total = 0
+    for est, u in zip(states, voltages):
+        sl = slice(edge, len(est.t) - edge)
+        Phi = regressor(est.phi[sl], est.omega[sl], est.acc[sl], template, allnames)
+        keep = np.abs(est.omega[sl]) > zero_speed
+        n_total += keep.size
+        rows.append(Phi[keep])
+        ys.append(np.asarray(u, float)[sl][keep])
+        vars_.append(est.var_acc[sl][keep])
+    Phi_all = np.vstack(rows)
+    y = np.concatenate(ys)
+    va = np.concatenate(vars_)
+    if len(y) < 10 * len(names):
+        raise UserError(f"not exciting enough: only {len(y)} samples move faster than "
+                        f"{zero_speed:g} rad/s (need at least {10 * len(names)}); the drive "
+                        "must turn to identify its inertias and friction")
+    free = [allnames.index(n) for n in names]
+    y = y - sum(Phi_all[:, allnames.index(k)] * v for k, v in fixed.items())
+    Phi = Phi_all[:, free]
+    norms = np.linalg.norm(Phi, axis=0)
+    for j, n in enumerate(names):
+        if norms[j] == 0 or np.count_nonzero(Phi[:, j]) < 50:
+            raise UserError(f"not exciting enough: parameter '{n}' is not excited by these "
+                            "logs" + (" (that regime is never reached while moving)"
+                                      if n[-1] in "12" else ""))
+    combos = combinations(Phi, names)
+    th, *_ = np.linalg.lstsq(Phi, y, rcond=None)
+    r = y - Phi @ th
+    s2 = float(np.mean(r ** 2))
+    # per-volt inertia a_M + a_Ji g^2: the a_J column is (g^2 acc + ...), so g^2 is not at
+    # hand here; a_M is the larger part and sets the scale of the acceleration error
+    M = th[names.index("a_M")]
+    w = 1.0 / (s2 + M ** 2 * va)
+    sw = np.sqrt(w)
+    th, *_ = np.linalg.lstsq(Phi * sw[:, None], y * sw, rcond=None)
+    r = (y - Phi @ th) * sw
+    dof = max(len(y) - len(names), 1)
+    cov = float(r @ r) / dof * np.linalg.pinv((Phi * sw[:, None]).T @ (Phi * sw[:, None]))
+    return InverseResult(theta={n: float(v) for n, v in zip(names, th)},
+                         std={n: float(np.sqrt(max(cov[j, j], 0))) for j, n in enumerate(names)},
+                         names=list(names), condition_number=condition_number(Phi * sw[:, None]),
+                         n_used=len(y), n_total=n_total, combinations=combos, Phi=Phi,
+                         weights=w)

@@ -1,0 +1,187 @@
+"""Output-error refinement: simulate the model with the logged voltage, fit encoder angles.
+
+The per-volt parameters (:mod:`sysid.model`) are refined by scipy ``least_squares``
+(trust-region reflective, bounds) on the difference between the simulated rotor angle and
+the encoder's cell centres, all logs at once (multi-experiment), simulating with the compiled
+:func:`dsd_fmu.simulate.simulate_zoh` kernel (ZOH input, stick/slip dry friction).
+
+Segments (multiple shooting): each log is cut into segments of ``segment`` seconds, each
+simulated from the RTS-smoothed state at its start.  Why: an error in the logged voltage
+integrates twice into a drifting angle, so one simulation over 20 s fits the drift, not the
+dynamics; restarting every second keeps the residual at the scale of the dynamics.  The
+residuals of one segment are correlated, those of different segments nearly independent, so
+the covariance is the cluster-robust sandwich over segments
+``(J'J)^-1 (sum_s J_s' r_s r_s' J_s) (J'J)^-1 * S/(S-1)`` (not ``s^2 (J'J)^-1``, which assumes
+white residuals and would give intervals far too narrow).
+
+Several starts against local minima: the inverse-LS estimate and ``starts - 1`` random
+multiplicative perturbations of it (log-normal, 30 %); the lowest cost wins and every start's
+cost is reported.
+
+>>> from sysid.synth import synth_log, true_params
+>>> from sysid.kalman import smooth_log
+>>> from sysid.model import theta_names, theta_of
+>>> p = true_params(); df, tr = synth_log(p, seed=0, duration=6.0)
+>>> est = smooth_log(df.time, df.encoder, 8000)
+>>> u = np.concatenate([[0.0], df.voltage.to_numpy()[:-1]])
+>>> th0 = {k: v * 1.1 for k, v in theta_of(p).items() if k != "u0"}
+>>> fit = fit_output_error([est], [u], [df.time.to_numpy()], p.vector(), theta_names(False, False), th0, starts=1)
+>>> abs(fit.theta["a_M"] / theta_of(p)["a_M"] - 1) < 0.03
+True
+"""
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from scipy.optimize import least_squares
+
+from dsd_fmu.simulate import substep
+
+from .model import pack_theta
+
+__all__ = ["OutputErrorFit", "fit_output_error", "simulate_segments", "simulate_log",
+           "lower_bound"]
+
+
+@numba.njit(cache=True)
+def simulate_segments(P, starts, phi0, om0, u, dt, nsub):
+    """Angles of a log simulated segment by segment (restart at ``starts[j]`` from
+    ``phi0[j], om0[j]``; ``u[k]`` acts on ``[k dt, (k+1) dt)``)."""
+    n = u.shape[0]
+    out = np.empty(n)
+    h = dt / nsub
+    m = 0.0
+    nseg = starts.shape[0]
+    for j in range(nseg):
+        a = starts[j]
+        b = starts[j + 1] if j + 1 < nseg else n
+        p, o = phi0[j], om0[j]
+        out[a] = p
+        for k in range(a, b - 1):
+            for _ in range(nsub):
+                p, o = substep(p, o, u[k], m, P, h)
+            out[k + 1] = p
+    return out
+
+
+def simulate_log(theta, P_template, est, u, dt, segment=None, nsub=1):
+    """Simulated angle of one log (whole log from its first smoothed state if no segment)."""
+    n = len(u)
+    L = n if segment is None else max(int(round(segment / dt)), 2)
+    starts = np.arange(0, n, L, dtype=np.int64)
+    P = pack_theta(theta, P_template)
+    uu = np.asarray(u, float) + theta.get("u0", 0.0)
+    return simulate_segments(P, starts, est.phi[starts].copy(), est.omega[starts].copy(),
+                             uu, dt, nsub), starts
+
+
+def lower_bound(name: str) -> float:
+    """Physical lower bounds: inertias > 0, friction and damping >= 0, offset free."""
+    if name == "u0":
+        return -np.inf
+    return 1e-12 if name.startswith("a_") else 0.0
+
+
+@dataclass
+class OutputErrorFit:
+    """Refined per-volt parameters with their covariance (order ``names``)."""
+    theta: dict
+    names: list
+    cov: np.ndarray
+    cov_white: np.ndarray
+    std: dict
+    cost: float
+    start_costs: list
+    nfev: int
+    n_segments: int
+    rms_counts: float
+    residuals: list          # per log, rad
+    effect_to_noise: dict    # RMS of a parameter's first-order effect / RMS residual
+
+    def corr(self):
+        d = np.sqrt(np.diag(self.cov))
+        return self.cov / np.outer(d, d)
+
+
+def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=None,
+                     segment=1.0, starts=3, nsub=1, seed=0, counts_per_rev=8000,
+                     progress=None) -> OutputErrorFit:
+    """Fit ``names`` (per-volt) from ``theta0`` on all logs; ``fixed`` per-volt values held.
+
+    ``progress``: a callable taking a line of text (per start and per 10 evaluations).
+    """
+    fixed = dict(fixed or {})
+    q = 2 * math.pi / counts_per_rev
+    sig = q / math.sqrt(12.0)
+    dts = [float(np.mean(np.diff(t))) for t in times]
+    scale = np.array([max(abs(theta0[n]), 1e-9) for n in names])
+    lb = np.array([lower_bound(n) for n in names]) / scale
+    ub = np.full(len(names), np.inf)
+    neval = [0]
+
+    def unpack(x):
+        th = dict(fixed)
+        th.update({n: float(v) for n, v in zip(names, x * scale)})
+        return th
+
+    seg_len = [max(int(round(segment / dt)), 2) for dt in dts]
+
+    def resid(x, per_log=False):
+        th = unpack(x)
+        out = []
+        for est, u, dt, L in zip(states, voltages, dts, seg_len):
+            sim, _ = simulate_log(th, P_template, est, u, dt, segment=dt * L, nsub=nsub)
+            out.append((sim - est.z) / sig)
+        neval[0] += 1
+        if progress and neval[0] % 25 == 0:
+            c = 0.5 * sum(float(r @ r) for r in out)
+            progress(f"  output error: {neval[0]} simulations, cost {c:.6g}")
+        return out if per_log else np.concatenate(out)
+
+    x0 = np.array([theta0[n] for n in names]) / scale
+    x0 = np.maximum(x0, lb + 1e-9)
+    rng = np.random.default_rng(seed)
+    cands = [x0] + [np.maximum(x0 * np.exp(0.3 * rng.standard_normal(len(x0))), lb + 1e-9)
+                    for _ in range(max(starts, 1) - 1)]
+    best, costs = None, []
+    for k, xs in enumerate(cands):
+        r = least_squares(resid, xs, bounds=(lb, ub), x_scale="jac", diff_step=1e-4,
+                          xtol=1e-8, ftol=1e-10, max_nfev=60 * (len(names) + 1))
+        costs.append(float(r.cost))
+        if progress:
+            progress(f"  output error: start {k + 1}/{len(cands)}: cost {r.cost:.6g} "
+                     f"({r.nfev} evaluations, {r.status})")
+        if best is None or r.cost < best.cost:
+            best = r
+    x = best.x
+    J = best.jac
+    res = resid(x, per_log=True)
+    # cluster-robust covariance over segments (see module docstring)
+    JTJi = np.linalg.pinv(J.T @ J)
+    B = np.zeros((len(x), len(x)))
+    off, nseg = 0, 0
+    for rr, L in zip(res, seg_len):
+        for a in range(0, len(rr), L):
+            b = min(a + L, len(rr))
+            s = J[off + a:off + b].T @ rr[a:b]
+            B += np.outer(s, s)
+            nseg += 1
+        off += len(rr)
+    cov_x = JTJi @ B @ JTJi * nseg / max(nseg - 1, 1)
+    rall = np.concatenate(res)
+    s2 = float(rall @ rall) / max(len(rall) - len(x), 1)
+    cov_white = s2 * JTJi
+    S = np.diag(scale)
+    cov = S @ cov_x @ S
+    th = unpack(x)
+    rr = math.sqrt(float(np.mean(rall ** 2)))
+    effect = {n: float(np.sqrt(np.mean((J[:, j] * x[j]) ** 2)) / rr) for j, n in enumerate(names)}
+    return OutputErrorFit(theta=th, names=list(names), cov=cov, cov_white=S @ cov_white @ S,
+                          std={n: float(np.sqrt(max(cov[j, j], 0))) for j, n in enumerate(names)},
+                          cost=float(best.cost), start_costs=costs, nfev=neval[0],
+                          n_segments=nseg, rms_counts=float(np.sqrt(np.mean(rall ** 2)) / math.sqrt(12)),
+                          residuals=[r * sig for r in res], effect_to_noise=effect)

@@ -1,0 +1,164 @@
+"""Synthetic logs of a rig whose true parameters differ from nominal (seeded, reproducible).
+
+``python -m sysid.synth data/logs`` writes the shipped sample data:
+
+* ``data/logs/run1_current.csv``  20 s at 1 kHz with a ``current`` column (seed 1),
+* ``data/logs/run2_nocurrent.csv`` 20 s at 1 kHz without current (seed 2),
+* ``data/logs/run3_validate.csv`` 10 s held out for ``--validate`` (seed 3),
+* ``data/rig_true.toml``  the truth (a full parameter file, :data:`TRUE_VALUES`),
+* ``data/rig.toml``       what a user of that rig would know (geometry, encoder, the copied
+  sections, ``input_delay = 1``).
+
+How a log is made (:func:`synth_log`): the voltage command is a random-phase multi-sine
+around a bias that makes the crank turn (forward, a rest, backward, a rest: both regimes,
+both directions, stick phases for dry friction); the drive sees it one sample late
+(``input_delay``) through :func:`dsd_fmu.simulate.simulate_zoh` (8 RK4 substeps, stick/slip
+friction); the logged voltage carries white measurement noise (0.02 V, about an ADC step), the encoder is
+``floor(phi * cpr / 2 pi)`` (quantization), the current ``(u - k_E omega)/R_M`` plus 0.01 A
+noise.
+
+>>> df, truth = synth_log(true_params(), seed=0, duration=1.0)
+>>> list(df.columns), len(df)
+(['time', 'voltage', 'encoder', 'current'], 1000)
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from dsd_fmu.io import atomic_path, atomic_write_text
+from dsd_fmu.params import nominal, save_params
+from dsd_fmu.simulate import encoder_counts, simulate_zoh
+
+__all__ = ["TRUE_VALUES", "true_params", "excitation", "synth_log", "write_sample_data",
+           "RIG_TOML"]
+
+#: The sample rig's truth: every motor and link value differs from nominal by 10-25 %.
+TRUE_VALUES = {
+    "motor.J_M": 1.6e-5, "motor.k_m": 0.046, "motor.k_E": 0.046, "motor.R_M": 2.3,
+    "motor.b_M": 2.0e-6,
+    "link.regime1.J": 0.12, "link.regime1.b": 0.08, "link.regime1.M_FR": 0.6,
+    "link.regime2.J": 0.025, "link.regime2.b": 0.06, "link.regime2.M_FR": 0.3,
+}
+
+RIG_TOML = """\
+# What the user of the sample rig knows (data/rig_true.toml holds the truth).
+[geometry]
+K_G = 66.0
+lam = 1.6922
+[encoder]
+ppr = 2000
+decoding = 4
+[experiment]
+phi0 = "extreme"
+u_max = 10.8
+u_supply = 12.0
+sample_rate = 1000.0
+[backstepping]
+k1 = 50.0
+k2 = 80.0
+kappa = 1.0
+[fixed]           # nothing fixed: the logs with current give R_M and k_E
+[options]
+offset = false
+input_delay = 1   # the voltage logged at sample k acts from sample k+1
+"""
+
+
+def true_params(fixed_ratio_KD: float | None = None):
+    """The sample rig's DriveParams (or a fixed-ratio variant with ``K_D``)."""
+    p = nominal().with_values(TRUE_VALUES)
+    if fixed_ratio_KD is None:
+        return p
+    d = p.to_dict()
+    d["geometry"] = {"K_G": p.geometry.K_G, "K_D": float(fixed_ratio_KD)}
+    del d["link"]["regime2"]
+    d["experiment"]["phi0"] = 0.0
+    return type(p).from_dict(d, source="<fixed-ratio truth>")
+
+
+def excitation(t, rng, bias=6.0, amp=3.0, u_supply=12.0):
+    """Command voltage: forward, rest, backward, rest; multi-sine on top while moving.
+
+    The bias makes the crank turn several times each way (both regimes, both directions);
+    the rests at a voltage below breakaway let dry friction stop and hold the drive.
+    """
+    T = t[-1] + (t[1] - t[0])
+    x = t / T
+    freqs = np.array([0.31, 0.73, 1.37, 2.9, 5.3, 8.1])
+    ph = rng.uniform(0, 2 * np.pi, freqs.size)
+    ms = sum(np.sin(2 * np.pi * f * t + p) for f, p in zip(freqs, ph)) / np.sqrt(freqs.size / 2)
+    sched = np.select([x < 0.02, x < 0.45, x < 0.52, x < 0.95], [0.0, bias, 0.0, -bias], 0.0)
+    moving = (sched != 0.0)
+    # slow ramp-in of the bias (no infinite jerk at the start of each phase)
+    u = sched + amp * ms * moving
+    u = np.where(moving, u, 0.05 * np.sign(np.sin(2 * np.pi * 3 * t)))   # below breakaway
+    return np.clip(u, -u_supply, u_supply)
+
+
+def synth_log(p, seed, duration=20.0, rate=1000.0, current=True, u_noise=0.02, i_noise=0.01,
+              delay=1, offset_torque=0.0, bias=6.0, amp=3.0, nsub=8):
+    """One log of drive ``p``: (DataFrame time/voltage/encoder[/current], truth dict).
+
+    ``truth`` has ``t, phi, omega`` at the samples and ``u_applied``.
+    """
+    rng = np.random.default_rng(seed)
+    dt = 1.0 / rate
+    n = int(round(duration * rate))
+    t = np.arange(n) * dt
+    u_cmd = excitation(t, rng, bias, amp, p.experiment.u_supply)
+    u_app = np.concatenate([np.full(delay, u_cmd[0]), u_cmd[:n - delay]]) if delay else u_cmd
+    K_Mb = p.motor.k_m / p.motor.R_M
+    u_eff = u_app + offset_torque / K_Mb        # an offset torque acts like a voltage bias
+    phi, om = simulate_zoh(p.vector(), p.phi0, 0.0, u_eff.copy(), np.zeros(n), dt, nsub)
+    phi, om = phi[:n], om[:n]
+    df = pd.DataFrame({"time": t, "voltage": u_cmd + u_noise * rng.standard_normal(n),
+                       "encoder": encoder_counts(phi, p.encoder.counts_per_rev)})
+    if current:
+        df["current"] = (u_app - p.motor.k_E * om) / p.motor.R_M + i_noise * rng.standard_normal(n)
+    return df, {"t": t, "phi": phi, "omega": om, "u_applied": u_app}
+
+
+def _write_csv(df, path):
+    with atomic_path(path) as tmp:
+        df.to_csv(tmp, index=False, float_format="%.6g")
+
+
+def write_sample_data(log_dir, rig_dir=None, quiet=False):
+    """Write the shipped sample data (see the module docstring)."""
+    log_dir = Path(log_dir)
+    rig_dir = Path(rig_dir) if rig_dir is not None else log_dir.parent
+    p = true_params()
+    runs = [("run1_current.csv", 1, 20.0, True), ("run2_nocurrent.csv", 2, 20.0, False),
+            ("run3_validate.csv", 3, 10.0, True)]
+    for name, seed, dur, cur in runs:
+        df, _ = synth_log(p, seed, duration=dur, current=cur)
+        _write_csv(df, log_dir / name)
+        if not quiet:
+            print(f"wrote {log_dir / name}: {len(df)} rows", file=sys.stderr)
+    save_params(p, rig_dir / "rig_true.toml",
+                header="True parameters of the synthetic sample rig (sysid.synth.TRUE_VALUES).\n"
+                       "Logs: input delay 1 sample, voltage noise 0.02 V, current noise 0.01 A,\n"
+                       "encoder quantization 8000 counts/rev. Made by: python -m sysid.synth data/logs")
+    atomic_write_text(rig_dir / "rig.toml", RIG_TOML)
+    if not quiet:
+        print(f"wrote {rig_dir / 'rig_true.toml'} and {rig_dir / 'rig.toml'}", file=sys.stderr)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sysid.synth", description=__doc__.split("\n")[0])
+    ap.add_argument("log_dir", help="directory for the CSV logs (e.g. data/logs)")
+    ap.add_argument("--rig-dir", help="directory for rig.toml and rig_true.toml "
+                                      "(default: the parent of LOG_DIR)")
+    ap.add_argument("--quiet", action="store_true")
+    a = ap.parse_args(argv)
+    write_sample_data(a.log_dir, a.rig_dir, a.quiet)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
