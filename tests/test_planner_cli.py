@@ -1,0 +1,83 @@
+"""dsd plan: JSON, CSV + meta, the phase-plane PNG, and its errors (exit 2, no output)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from controllers.planner import plan, plan_move
+from controllers.trajectory import CSV_COLUMNS, Trajectory
+from dsd_fmu.cli import main
+from dsd_fmu.params import NOMINAL_PATH
+
+
+@pytest.mark.parametrize("regime", [1, 2])
+def test_json_describes_the_plan(nominal, regime, capsys):
+    assert main(["plan", "--regime", str(regime), "--json"]) == 0
+    out = capsys.readouterr().out
+    d = json.loads(out)
+    ref = plan(nominal, regime=regime).meta
+    for k in ("regime", "u_max", "sequence", "t_switch", "t_final", "phi0", "phi_final"):
+        assert d[k] == pytest.approx(ref[k], rel=1e-12, abs=1e-12)
+    assert out.count("\n") == 1
+
+
+def test_csv_meta_and_plot(tmp_path, nominal, capsys):
+    csv, png = tmp_path / "out" / "traj.csv", tmp_path / "phase.png"
+    rc = main(["plan", "--regime", "1", "--u-max", "10", "-o", str(csv), "--plot", str(png),
+               "--quiet"])
+    assert rc == 0
+    cap = capsys.readouterr()
+    assert cap.err == "" and "regime 1" in cap.out
+    df = pd.read_csv(csv)
+    assert list(df.columns) == CSV_COLUMNS
+    tr = Trajectory.load(csv)
+    ref = plan(nominal, regime=1, u_max=10.0)
+    assert tr.meta["u_max"] == 10.0 and tr.meta["sequence"] == [10.0, -10.0]
+    assert tr.meta["t_final"] == pytest.approx(ref.meta["t_final"], abs=1e-12)
+    # 12 significant digits in the file
+    np.testing.assert_allclose(tr.phi, ref.phi, rtol=1e-11, atol=1e-9)
+    np.testing.assert_allclose(tr.domega, ref.domega, rtol=1e-10, atol=1e-6)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["out", "phase.png", "traj.csv",
+                                                           "traj.csv.json"]
+
+
+def test_move_across_extremes(nominal, capsys):
+    assert main(["plan", "--cross", "--from", "100", "--to", "400", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    ref = plan_move(nominal, 100.0, 400.0).meta
+    assert d["regimes"] == [1, 2, 1] and d["t_final"] == pytest.approx(ref["t_final"])
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["--u-max", "13"], "exceeds the supply voltage"),
+    (["--from", "nan"], "--from must be a finite number"),
+    (["--to", "inf"], "--to must be a finite number"),
+    (["--to", "300"], "dsd plan --cross"),
+    (["--cross"], "--cross needs --to"),
+    (["--regime", "2", "--from", "0"], "not next to regime 2"),
+    (["--plot", "fig.pdf"], "use a .png name"),
+    (["--params", "missing.toml"], "no such parameter file"),
+])
+def test_errors_exit_2_without_output(tmp_path, monkeypatch, capsys, argv, msg):
+    monkeypatch.chdir(tmp_path)
+    rc = main(["plan", *argv, "-o", "t.csv", "--plot", "p.png"] if "--plot" not in argv
+              else ["plan", *argv, "-o", "t.csv"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dsd: error: ") and msg in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_console_script_exit_code(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "dsd_fmu", "plan", "--u-max", "13"],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 2 and "u_supply" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "dsd_fmu", "plan", "--regime", "2", "--params",
+                        str(NOMINAL_PATH)], capture_output=True, text=True, check=True)
+    assert "sequence [-10.8, 10.8]" in r.stdout
