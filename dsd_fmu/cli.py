@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "dsd_fmu.cli_fmu",        # fmu build, fmu info
     "controllers.cli_plan",   # plan
     "sysid.cli",              # identify
+    "controllers.cli_validate",  # validate, pipeline
 ]
 
 
