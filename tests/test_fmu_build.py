@@ -48,6 +48,8 @@ def test_xml_and_header_come_from_one_table(nominal, fmi):
     enum = {m[0]: int(m[1]) for m in re.findall(r"vr_(\w+) = (\d+),", header)}
     xml_vrs = {v.name.replace("(", "_").replace(")", ""): v.valueReference
                for v in md.modelVariables}
+    if fmi == 2:
+        assert enum.pop("time") == 0        # FMI 2.0 lists no independent variable
     assert enum == xml_vrs
     assert header == c_header(variables(nominal), fmi)
     # the required interface names

@@ -83,6 +83,9 @@ def model_description(vs, fmi_version: int, params=None) -> str:
 
 def _md2(vs, params) -> str:
     token = instantiation_token(vs, 2)
+    # FMI 2.0 needs no independent variable, and FMI Library (libcosim's loader) rejects one
+    # without a start value, which the standard forbids it to have: leave it out in 2.0.
+    vs = [v for v in vs if v.causality != "independent"]
     idx = {v.name: i + 1 for i, v in enumerate(vs)}
     files = "".join(f'<File name="{f}"/>' for f in SOURCE_FILES[2])
     caps = ('canGetAndSetFMUstate="true" canSerializeFMUstate="true" '
