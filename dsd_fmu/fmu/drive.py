@@ -42,6 +42,7 @@ class Slave:
     fmi_version: int
     time: float = 0.0
     _owns_dir: bool = field(default=True, repr=False)
+    _logger: object = field(default=None, repr=False)
 
     def set_real(self, names, values):
         refs = [self.vr[n] for n in names]
@@ -103,10 +104,13 @@ def open_slave(fmu_path, start_values: dict | None = None, start_time: float = 0
     fmu = cls(guid=md.guid, unzipDirectory=unzip_dir,
               modelIdentifier=md.coSimulation.modelIdentifier, instanceName=instance_name)
     kw = {"loggingOn": logging_on}
+    keep = None
     if logger is not None:
-        kw["logMessage" if version == 3 else "logger"] = logger
+        keep = _wrap_logger(logger, version)
+        kw["logMessage" if version == 3 else "callbacks"] = keep
     fmu.instantiate(**kw)
     s = Slave(fmu, md, unzip_dir, vr, version, start_time, owns)
+    s._logger = keep          # the ctypes callback must outlive the instance
     if version == 2:
         fmu.setupExperiment(startTime=start_time)
     for name, value in (start_values or {}).items():
@@ -122,6 +126,23 @@ def open_slave(fmu_path, start_values: dict | None = None, start_time: float = 0
         fmu.enterInitializationMode(startTime=start_time)
     fmu.exitInitializationMode()
     return s
+
+
+def _wrap_logger(logger, version):
+    """``logger(status, category, message)`` as the FMI 2.0 callbacks / FMI 3.0 callback."""
+    def text(b):
+        return b.decode("utf-8", "replace") if b else ""
+    if version == 3:
+        return lambda env, status, category, message: logger(int(status), text(category),
+                                                             text(message))
+    from fmpy.fmi2 import defaultCallbacks, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+    cb = fmi2CallbackFunctions()
+    cb.logger = fmi2CallbackLoggerTYPE(
+        lambda env, name, status, category, message: logger(int(status), text(category),
+                                                            text(message)))
+    cb.allocateMemory = defaultCallbacks.allocateMemory
+    cb.freeMemory = defaultCallbacks.freeMemory
+    return cb
 
 
 @dataclass
