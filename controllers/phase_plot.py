@@ -45,7 +45,7 @@ def constant_voltage_trajectory(params, phi_c, u, phi_range, n=400):
 
 
 def phase_plane_figure(params, regime=1, trajectory: Trajectory | None = None, *, u_max=None,
-                       n_family=7, ax=None, title=None):
+                       n_family=7, ax=None, title=None, inset=True):
     """Phase-plane plot of a time-optimal move (matplotlib Figure).
 
     Parameters
@@ -56,11 +56,11 @@ def phase_plane_figure(params, regime=1, trajectory: Trajectory | None = None, *
     u_max : voltage bound of the families (default: the plan's).
     n_family : number of rest points of each ``+-u_max`` family across the move.
     ax : draw into this Axes instead of a new figure.
+    title : axes title (default: regime and u_max).
+    inset : add a zoom on the end of the move (switch point, gamma, target).
     """
-    import matplotlib
-    if ax is None:
-        matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    # a Figure without pyplot: no global backend state, works headless and in notebooks
+    from matplotlib.figure import Figure
 
     tr = trajectory if trajectory is not None else plan(params, regime=regime, u_max=u_max)
     m = tr.meta
@@ -70,7 +70,8 @@ def phase_plane_figure(params, regime=1, trajectory: Trajectory | None = None, *
     pad = 0.1 * (hi - lo)
     rng = (lo - pad, hi + pad)
     if ax is None:
-        fig, ax = plt.subplots(figsize=(8, 5.5), layout="constrained")
+        fig = Figure(figsize=(10, 5.5), layout="constrained")
+        ax = fig.subplots()
     else:
         fig = ax.figure
     w_peak = float(np.max(np.abs(tr.omega)))
@@ -95,6 +96,21 @@ def phase_plane_figure(params, regime=1, trajectory: Trajectory | None = None, *
     ax.set_ylabel("rotor speed omega (rad/s)")
     reg = m.get("regime")
     ax.set_title(title or f"Time-optimal move, regime {reg}, u_max = {u_max:g} V")
-    ax.legend(loc="best", fontsize=7)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
     ax.grid(alpha=0.3)
+    if inset:
+        # the end of the move, where the switch happens, is a thin sliver at full scale
+        ins = ax.inset_axes([0.36, 0.3, 0.28, 0.4])
+        half = 1.5 * abs(phi1 - ps)
+        for x, y, kw in ((*curve.minus, dict(color="k", lw=1.8)),
+                         (*curve.plus, dict(color="0.45", lw=1.8)),
+                         (tr.phi, tr.omega, dict(color="tab:green", lw=2.0))):
+            ins.plot(x, y, **kw)
+        ins.plot([ps], [ws], "o", color="tab:green", mec="k")
+        ins.plot([phi1], [0], "*", color="k", ms=10)
+        ins.set_xlim(phi1 - half, phi1 + half)
+        ins.set_ylim(-1.2 * abs(ws), 1.2 * abs(ws))
+        ins.axhline(0, color="0.7", lw=0.6)
+        ins.set_title("near the target", fontsize=7)
+        ins.tick_params(labelsize=6)
     return fig
