@@ -71,8 +71,10 @@ def fig_to_data_uri(fig) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
-def _img(fig, alt):
-    return f'<img alt="{html.escape(alt)}" src="{fig_to_data_uri(fig)}">'
+def _img(fig, caption):
+    c = html.escape(caption)
+    return (f'<figure><img alt="{c}" src="{fig_to_data_uri(fig)}">'
+            f"<figcaption>{c}</figcaption></figure>")
 
 
 def _ref_line(ax, t, y, label="reference"):
@@ -101,7 +103,7 @@ def _figures(rr: RegimeRuns) -> list[str]:
     for a in (a1, a2):
         a.axvline(tf, color="0.6", lw=0.8, ls="--")
         a.grid(alpha=0.3)
-    out.append(_img(fig, "rotor angle"))
+    out.append(_img(fig, f"Fig. 8, regime {rr.regime}: rotor angle phi against the reference, and the error"))
 
     # Fig. 9: rotor speed
     fig, ax = plt.subplots(figsize=(7, 3.2))
@@ -113,7 +115,7 @@ def _figures(rr: RegimeRuns) -> list[str]:
     ax.set_title(f"Fig. 9 (regime {rr.regime}): rotor speed")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    out.append(_img(fig, "rotor speed"))
+    out.append(_img(fig, f"Fig. 9, regime {rr.regime}: rotor speed omega against the reference"))
 
     # Fig. 10: mobile link phase plane
     fig, ax = plt.subplots(figsize=(5.5, 4))
@@ -126,7 +128,7 @@ def _figures(rr: RegimeRuns) -> list[str]:
     ax.set_title(f"Fig. 10 (regime {rr.regime}): mobile link phase plane")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    out.append(_img(fig, "link phase plane"))
+    out.append(_img(fig, f"Fig. 10, regime {rr.regime}: the mobile link in the phase plane (beta, d beta/dt)"))
 
     # Fig. 11: control voltage
     fig, ax = plt.subplots(figsize=(7, 3.2))
@@ -141,7 +143,7 @@ def _figures(rr: RegimeRuns) -> list[str]:
     ax.set_title(f"Fig. 11 (regime {rr.regime}): control voltage")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    out.append(_img(fig, "control voltage"))
+    out.append(_img(fig, f"Fig. 11, regime {rr.regime}: control voltage"))
 
     # beta(t) and its error
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 4.5), sharex=True,
@@ -157,7 +159,7 @@ def _figures(rr: RegimeRuns) -> list[str]:
     a2.set_xlabel("t (s)")
     for a in (a1, a2):
         a.grid(alpha=0.3)
-    out.append(_img(fig, "link angle"))
+    out.append(_img(fig, f"Regime {rr.regime}: link angle beta(t) and its error"))
 
     # V2 along the run (true state)
     fig, ax = plt.subplots(figsize=(7, 3.2))
@@ -174,7 +176,7 @@ def _figures(rr: RegimeRuns) -> list[str]:
     ax.set_title(f"Regime {rr.regime}: Lyapunov function V2 (x: saturated samples)")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    out.append(_img(fig, "V2"))
+    out.append(_img(fig, f"Regime {rr.regime}: Lyapunov function V2 on the true state"))
     return out
 
 
@@ -227,7 +229,7 @@ def _robustness_section(rob: pd.DataFrame) -> str:
         ax.set_ylabel("|final error| (counts)")
         ax.set_title(f"Regime {regime}: final error per case")
         ax.legend(fontsize=8)
-        parts.append(_img(fig, "robustness"))
+        parts.append(_img(fig, f"Regime {regime}: final error per robustness case"))
     return "\n".join(parts)
 
 
@@ -270,7 +272,7 @@ def _mc_section(mc: pd.DataFrame, seed) -> str:
                 ax.axhline(1.0, color="k", ls="--", lw=0.8)
             ax.set_ylabel(lab)
             ax.set_title(f"regime {regime}")
-    parts.append(_img(fig, "monte carlo"))
+    parts.append(_img(fig, "Monte-Carlo: distribution of final and RMS errors per controller"))
     return "\n".join(parts)
 
 
@@ -279,7 +281,7 @@ body{font-family:sans-serif;max-width:1100px;margin:1em auto;padding:0 1em;color
 h1{font-size:1.5em} h2{border-bottom:1px solid #ccc;margin-top:1.6em}
 table.tbl{border-collapse:collapse;font-size:0.85em;margin:0.6em 0}
 table.tbl td,table.tbl th{border:1px solid #ddd;padding:2px 6px;text-align:right}
-img{max-width:100%;margin:0.3em 0} .ok{color:#070} .bad{color:#a00}
+img{max-width:100%;margin:0.3em 0} figure{margin:0.8em 0} figcaption{font-size:0.85em;color:#555} .ok{color:#070} .bad{color:#a00}
 code{background:#f4f4f4;padding:0 3px}
 """
 
