@@ -42,7 +42,7 @@ from dsd_fmu.dynamics import link_arrays, omega_dot, terms_nb
 from .trajectory import Trajectory
 
 __all__ = ["PlanningError", "plan", "plan_move", "default_target", "integrate_arc", "Arc",
-           "RTOL", "ATOL", "XTOL_SWITCH"]
+           "RTOL", "ATOL", "XTOL_SWITCH", "SNAP", "MAX_ARC_TIME"]
 
 #: Relative / absolute tolerance of the arc integrations (DOP853).
 RTOL = 1e-10
@@ -51,6 +51,9 @@ ATOL = 1e-12
 XTOL_SWITCH = 1e-11
 #: Longest arc the planner integrates (s) before declaring the target out of reach.
 MAX_ARC_TIME = 600.0
+#: A start this close (rad, rotor) to an extreme position counts as on it for the default
+#: target and the regime check of :func:`plan` (1e-3 rad rotor = 1.5e-5 rad of crank at K_G=66).
+SNAP = 1e-3
 
 
 class PlanningError(ValueError):
@@ -204,13 +207,14 @@ def _check_u_max(params, u_max):
     return u_max
 
 
-def _regimes_between(params, phi0, phi1):
-    """Regimes traversed from phi0 to phi1, in order."""
+def _regimes_between(params, phi0, phi1, tol=None):
+    """Regimes traversed from phi0 to phi1, in order (pieces shorter than ``tol`` at the
+    ends are ignored; default: rounding only)."""
     if params.fixed_ratio:
         return [1]
     lo, hi = min(phi0, phi1), max(phi0, phi1)
     xs = kin.extreme_positions(params.geometry.lam, params.geometry.K_G, lo, hi)
-    eps = 1e-9 * max(1.0, abs(lo), abs(hi))
+    eps = 1e-9 * max(1.0, abs(lo), abs(hi)) if tol is None else tol
     xs = xs[(xs > lo + eps) & (xs < hi - eps)]
     knots = np.concatenate([[lo], xs, [hi]])
     mids = 0.5 * (knots[:-1] + knots[1:])
@@ -218,39 +222,49 @@ def _regimes_between(params, phi0, phi1):
     return regs if phi1 >= phi0 else regs[::-1]
 
 
+def _nearest_extreme(params, phi):
+    K_G = params.geometry.K_G
+    xs = kin.extreme_positions(params.geometry.lam, K_G, phi - 4 * math.pi * K_G,
+                               phi + 4 * math.pi * K_G)
+    return float(xs[np.argmin(np.abs(xs - phi))])
+
+
 def default_target(params, regime, phi0=None):
     """The far extreme position reached from ``phi0`` through ``regime`` (the paper's move).
 
     Regime 1 turns the crank forward, regime 2 backwards (as in the paper's experiment);
-    from an extreme position the side where ``regime`` lies decides the direction.
+    from an extreme position the side where ``regime`` lies decides the direction.  A
+    ``phi0`` within :data:`SNAP` rad of an extreme position counts as on it (the paper's
+    rounded -145.4 rad is 1.4e-4 rad from the extreme -145.39986 rad of the nominal set).
 
     >>> from dsd_fmu.params import nominal
     >>> p = nominal()
     >>> round(default_target(p, 1), 4), round(default_target(p, 2), 4)
     (145.3999, -269.2904)
+    >>> round(default_target(p, 1, -145.4), 4)
+    145.3999
     """
     if params.fixed_ratio:
         raise PlanningError("a fixed-ratio drive has no extreme position: give the target "
                             "angle phi1")
     phi0 = params.phi0 if phi0 is None else _finite("phi0", phi0)
     K_G = params.geometry.K_G
-    eps = 1e-6 * max(1.0, abs(phi0))
     reg = lambda x: int(link_arrays(np.array([x]), params)[2][0])   # noqa: E731
-    side = {d: reg(phi0 + d * eps) for d in (+1, -1)}
     preferred = +1 if regime == 1 else -1
-    if side[preferred] == regime:
-        d = preferred
-    elif side[-preferred] == regime:
-        d = -preferred
-    else:
+    x_e = _nearest_extreme(params, phi0)
+    if abs(x_e - phi0) <= SNAP:
+        side = {d: reg(x_e + d * SNAP) for d in (+1, -1)}
+        d = preferred if side[preferred] == regime else -preferred
+        return float(_next_boundary(params, x_e + d * SNAP, d))
+    here = reg(phi0)
+    if here != regime:
         raise PlanningError(f"phi0 = {phi0:.6g} rad (crank angle {phi0 / K_G:.6g} rad) lies in "
-                            f"regime {side[+1]}, not next to regime {regime}")
-    nb = _next_boundary(params, phi0, d)
-    return float(nb)
+                            f"regime {here}, not next to regime {regime}")
+    return float(_next_boundary(params, phi0, preferred))
 
 
 # ---- the planner -------------------------------------------------------------------------
-def plan_move(params, phi0, phi1, u_max=None, *, omega_tol=0.0, dt_out=1e-4) -> Trajectory:
+def plan_move(params, phi0, phi1, u_max=None, *, dt_out=1e-4) -> Trajectory:
     """Time-optimal rest-to-rest move from ``phi0`` to ``phi1`` (rotor angles, rad).
 
     The move may stay in one regime or cross extreme positions.  Raises
@@ -357,7 +371,8 @@ def plan(params, regime=1, phi0=None, phi1=None, u_max=None, **kw) -> Trajectory
     From rest at ``phi0`` (default ``params.phi0``, the extreme position) to ``phi1``
     (default: the far extreme position through ``regime``, see :func:`default_target`) with
     ``|u| <= u_max`` (default ``params.experiment.u_max``).  A move given explicitly must stay
-    inside ``regime`` (its ends may sit on extreme positions); use :func:`plan_move` for
+    inside ``regime`` (its ends may sit on extreme positions, or within :data:`SNAP` of
+    them); use :func:`plan_move` for
     moves across extreme positions.
 
     Examples
@@ -374,9 +389,11 @@ def plan(params, regime=1, phi0=None, phi1=None, u_max=None, **kw) -> Trajectory
     phi0 = params.phi0 if phi0 is None else _finite("phi0", phi0)
     phi1 = default_target(params, regime, phi0) if phi1 is None else _finite("phi1", phi1)
     if phi1 != phi0:
-        regs = _regimes_between(params, phi0, phi1)
+        regs = _regimes_between(params, phi0, phi1, tol=SNAP)
         if regs != [regime]:
             raise PlanningError(f"the move {phi0:.6g} -> {phi1:.6g} rad passes through regimes "
                                 f"{regs}, not only regime {regime}; use plan_move for moves "
                                 "across extreme positions (dsd plan --cross)")
-    return plan_move(params, phi0, phi1, u_max, **kw)
+    tr = plan_move(params, phi0, phi1, u_max, **kw)
+    tr.meta["regime"] = regime      # a start within SNAP of the extreme is still this regime
+    return tr

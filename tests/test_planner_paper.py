@@ -109,3 +109,17 @@ def test_evaluation_between_samples(paper_plan):
     idx = np.searchsorted(tr.t, t)
     assert np.max(np.abs(ph - tr.phi[idx])) < 1e-8
     assert np.max(np.abs(om - tr.omega[idx])) < 1e-3
+
+
+@pytest.mark.parametrize("regime", [1, 2])
+def test_paper_rounded_start_counts_as_the_extreme(nominal, regime):
+    """The paper starts at -145.4 rad, 1.4e-4 rad from the nominal extreme: same move."""
+    p = nominal.with_values({"experiment.phi0": -145.4})
+    tr = plan(p, regime=regime)
+    exact = plan(nominal, regime=regime)
+    assert tr.meta["regime"] == regime and tr.meta["phi0"] == -145.4
+    assert tr.meta["phi_final"] == pytest.approx(exact.meta["phi_final"], abs=1e-8)
+    # 1.4e-4 rad more (regime 1) or less (regime 2) to go, near zero speed: microseconds
+    assert tr.meta["t_final"] == pytest.approx(exact.meta["t_final"], abs=1e-4)
+    longer = abs(tr.meta["phi_final"] + 145.4) > abs(exact.meta["phi_final"] - nominal.phi0)
+    assert (tr.meta["t_final"] > exact.meta["t_final"]) == longer
