@@ -136,7 +136,14 @@ class ReferenceTable:
         phi, om, _ = (np.asarray(a, float) for a in trajectory.at(tj))
         acc = (om[2:] - om[:-2]) / self.dt
         self.phi, self.omega, self.acc = phi[1:-1].tolist(), om[1:-1].tolist(), acc.tolist()
+        self.arrays = (phi[1:-1].copy(), om[1:-1].copy(), acc.copy())   # for the kernel
         self.n = n
+
+    def index(self, t):
+        """Half-sample index of ``t`` if it is on the grid and inside the table, else -1."""
+        x = (t - self.t0) / self.h
+        j = int(round(x))
+        return j if abs(x - j) < 1e-6 and 0 <= j < self.n else -1
 
     def at(self, t):
         x = (t - self.t0) / self.h
@@ -149,6 +156,23 @@ class ReferenceTable:
         phi, om, _ = tr.at(t)
         acc = (tr.at(t + self.h)[1] - tr.at(t - self.h)[1]) / self.dt
         return float(phi), float(om), float(acc)
+
+
+@numba.njit(cache=True)
+def _step_kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim, predict):
+    """One sample of :meth:`Backstepping.step` on the grid: ``(u_next, clipped, u_unsat, e1,
+    z2, V2)`` from the estimate, the voltage applied now and the reference indices of now
+    (``jn``) and of the middle of the next sample (``jl``)."""
+    e1 = phi - Rp[jn]
+    z2 = om - Ro[jn] + k1 * e1
+    V2 = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2
+    j = jn
+    if predict:
+        phi, om = _predict(phi, om, u_now, dt, u_now, 0.5 * dt, P, eps)
+        j = jl
+    u, _, _ = backstepping_law(phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, kappa, eps)
+    uc = lim if u > lim else (-lim if u < -lim else u)
+    return uc, (u > lim or u < -lim), u, e1, z2, V2
 
 
 #: White-jerk density of the controller's Kalman filter (rad^2/s^5).  Larger than the
@@ -243,7 +267,15 @@ class Backstepping:
             self.u, self.saturated = u, sat
         else:                                      # computed last sample, applied now
             self.u, self.saturated = self.u_next, self._sat_next
-        pd_, od, dd = self.ref.at(t)
+        ref = self.ref
+        jn = ref.index(t)
+        if jn >= 0 and jn + 3 < ref.n:             # on the grid: one compiled call
+            (self.u_next, self._sat_next, self.u_unsat, self.e1, self.z2,
+             self.V2) = _step_kernel(phi, om, self.u, jn, jn + 3, *ref.arrays, self.P,
+                                     self.k1, self.k2, self.kappa, self.omega_eps, self.dt,
+                                     self.u_supply, self.predict)
+            return self.u
+        pd_, od, dd = ref.at(t)
         e1 = phi - pd_
         z2 = om - od + self.k1 * e1
         self.e1, self.z2 = e1, z2

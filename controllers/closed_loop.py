@@ -47,7 +47,7 @@ from dsd_fmu.dynamics import current
 from dsd_fmu.simulate import substep
 
 __all__ = ["Measurement", "PythonPlant", "FmuPlant", "FmuImage", "OpenLoop", "ClosedLoopResult",
-           "run_closed_loop", "fmu_parameters"]
+           "run_closed_loop", "fmu_parameters", "sample_means"]
 
 
 class Measurement(NamedTuple):
@@ -221,27 +221,38 @@ class FmuPlant:
                 self.image.close()
 
 
+def sample_means(trajectory, dt, t0=0.0, extra=2.0, sub=64) -> np.ndarray:
+    """Mean planned voltage over each sample ``[t0 + k dt, t0 + (k+1) dt)`` (zero after the end).
+
+    The plan switches between samples; the mean is what a PWM stage with duty-cycle
+    resolution applies over the sample (midpoint rule on ``sub`` points: exact for a
+    piecewise-constant plan up to the position of the switch, 1/sub of a sample).
+    """
+    n = int(math.ceil((trajectory.t_final + extra - t0) / dt)) + 1
+    tq = t0 + dt * (np.arange(n)[:, None] + (np.arange(sub)[None, :] + 0.5) / sub)
+    u = np.where(tq <= trajectory.t_final, trajectory.u_at(tq), 0.0)
+    return u.mean(axis=1)
+
+
 class OpenLoop:
     """Open-loop baseline: the planned voltage ``u_d(t)`` of the trajectory (eq. 23).
 
-    The plan switches between samples; each sample applies the mean of ``u_d`` over
-    ``[t_k, t_k + dt)`` (what a PWM stage with duty-cycle resolution would do), zero after
-    the end.  The encoder is ignored.
+    Each sample applies the mean of ``u_d`` over ``[t_k, t_k + dt)`` (:func:`sample_means`),
+    zero after the end.  The encoder is ignored.
     """
 
     name = "open_loop"
 
-    def __init__(self, trajectory, dt, sub=64):
+    def __init__(self, trajectory, dt, t0=0.0):
         self.trajectory = trajectory
-        self.dt = float(dt)
-        self._sub = (np.arange(sub) + 0.5) / sub * self.dt
+        self.dt, self.t0 = float(dt), float(t0)
+        self.table = sample_means(trajectory, self.dt, t0).tolist()
         self.u = 0.0
         self.saturated = False
 
     def step(self, t, counts):
-        tq = t + self._sub
-        u = self.trajectory.u_at(tq)
-        self.u = float(np.mean(np.where(tq <= self.trajectory.t_final, u, 0.0)))
+        k = int(round((t - self.t0) / self.dt))
+        self.u = self.table[k] if 0 <= k < len(self.table) else 0.0
         return self.u
 
 

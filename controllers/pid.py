@@ -41,6 +41,7 @@ import numpy as np
 from dsd_fmu import kinematics as kin
 
 from .backstepping import ReferenceTable, make_estimator
+from .closed_loop import sample_means
 
 __all__ = ["PDTuning", "linear_model", "tune_pd", "kalman_gain", "PDFeedForward"]
 
@@ -156,7 +157,8 @@ class PDFeedForward:
         self.u_supply = float(params.experiment.u_supply)
         self.trajectory = trajectory
         self.ref = ReferenceTable(trajectory, self.dt, t0)
-        self._sub = (np.arange(32) + 0.5) / 32 * self.dt
+        self._ff_table = sample_means(trajectory, self.dt, t0).tolist()
+        self.t0 = float(t0)
         self.estimator = estimator if estimator is not None else make_estimator(params, self.dt)
         self.u = self.u_next = 0.0
         self.saturated = self._sat_next = False
@@ -164,9 +166,9 @@ class PDFeedForward:
         self._t_last = None
 
     def _ff(self, t):
-        tq = t + self._sub
-        u = self.trajectory.u_at(tq)
-        return float(np.mean(np.where(tq <= self.trajectory.t_final, u, 0.0)))
+        """Mean planned voltage over the sample starting at ``t``."""
+        k = int(round((t - self.t0) / self.dt))
+        return self._ff_table[k] if 0 <= k < len(self._ff_table) else 0.0
 
     def step(self, t, counts):
         """Read the encoder at ``t``; return the voltage applied on ``[t, t + dt)``."""
