@@ -50,6 +50,9 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true",
                    help="print one JSON object describing the plan on standard output")
     p.add_argument("--plot", metavar="PNG", help="save the phase-plane figure (PNG)")
+    p.add_argument("--feedback", action="store_true",
+                   help="also run the eq. (10) state-feedback law on the switching curve, "
+                        "sampled at experiment.sample_rate, and report when it arrives")
     p.add_argument("--quiet", action="store_true", help="no messages on standard error")
     p.set_defaults(func=_plan)
 
@@ -76,6 +79,18 @@ def _plan(args) -> int:
                       u_max=args.u_max, dt_out=args.dt_out)
     except PlanningError as e:
         raise UserError(f"{args.params}: cannot plan this move: {e}") from None
+    m = tr.meta
+    fb = None
+    if args.feedback:
+        from .switching import BangBangLaw, simulate_feedback, switching_curve
+        lo, hi = sorted((m["phi0"], m["phi_target"]))
+        pad = 0.1 * (hi - lo) + 1.0
+        curve = switching_curve(params, m["phi_target"], m["u_max"],
+                                phi_range=(lo - pad, hi + pad))
+        r = simulate_feedback(params, BangBangLaw(curve), phi0=m["phi0"])
+        fb = {"sample_rate": params.experiment.sample_rate, "t_arrival": r.t_arrival,
+              "late": r.t_arrival - m["t_final"], "phi_arrival": r.phi_arrival,
+              "miss": r.miss, "n_switches": r.n_switches}
     fig = None
     if args.plot:
         from .phase_plot import phase_plane_figure
@@ -88,12 +103,18 @@ def _plan(args) -> int:
         with atomic_path(args.plot) as tmp:
             fig.savefig(tmp, format="png", dpi=120)
         _say(args, f"wrote {args.plot}")
-    m = tr.meta
     if args.json:
-        print(json.dumps({k: m[k] for k in _JSON_KEYS if k in m}))
+        out = {k: m[k] for k in _JSON_KEYS if k in m}
+        if fb is not None:
+            out["feedback"] = fb
+        print(json.dumps(out))
     else:
         print(f"regime {m['regime']}: sequence {m['sequence']} V, switch {m['t_switch']:.6f} s, "
               f"end {m['t_final']:.6f} s, phi {m['phi0']:.6f} -> {m['phi_final']:.6f} rad")
+        if fb is not None:
+            print(f"eq. (10) feedback at {fb['sample_rate']:g} Hz: arrives {fb['t_arrival']:.6f} s "
+                  f"({1e3 * fb['late']:+.3f} ms), {fb['miss']:+.4g} rad from the target, "
+                  f"{fb['n_switches']} switch(es)")
     return 0
 
 

@@ -86,7 +86,8 @@ def phase_plane_figure(params, regime=1, trajectory: Trajectory | None = None, *
     ax.plot(tr.phi, tr.omega, color="tab:green", lw=2.5, alpha=0.9,
             label=f"optimal path {m['sequence']} V, T = {m['t_final']:.4f} s")
     ps, ws = m["switch_state"]
-    ax.plot([ps], [ws], "o", color="tab:green", mec="k", label=f"switch at t = {m['t_switch']:.4f} s")
+    ax.plot([ps], [ws], "o", color="tab:green", mec="k",
+            label=f"switch at t = {m['t_switch']:.4f} s")
     ax.plot([phi0], [0], "s", color="k", label="start")
     ax.plot([phi1], [0], "*", color="k", ms=12, label="target")
     ax.set_xlim(*rng)

@@ -25,6 +25,15 @@ def test_json_describes_the_plan(nominal, regime, capsys):
     assert out.count("\n") == 1
 
 
+def test_feedback_report(capsys):
+    assert main(["plan", "--regime", "2", "--feedback", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    fb = d["feedback"]
+    assert fb["n_switches"] == 1 and 0.0 <= fb["late"] < 3e-3
+    assert fb["t_arrival"] == pytest.approx(d["t_final"] + fb["late"])
+    assert fb["phi_arrival"] - d["phi_target"] == pytest.approx(fb["miss"])
+
+
 def test_csv_meta_and_plot(tmp_path, nominal, capsys):
     csv, png = tmp_path / "out" / "traj.csv", tmp_path / "phase.png"
     rc = main(["plan", "--regime", "1", "--u-max", "10", "-o", str(csv), "--plot", str(png),

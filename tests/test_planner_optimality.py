@@ -6,8 +6,9 @@ The end state is computed by a separate integrator (fixed-step RK4 of
 :func:`dsd_fmu.simulate.substep`, steps fitted to the switch times), not by the planner's
 DOP853 arcs.  The miss of an end state is ``hypot(phi - phi1, tau * omega)`` with ``tau`` the
 motor's mechanical time constant (a speed ``omega`` coasts about ``tau * omega`` further).
-At ``T = t_final`` the search must find the plan's own solution (miss ~ 3e-8, the RK4 error at 0.5 ms steps: it can find a
-solution when one exists); one sample earlier the best miss is large.
+At ``T = t_final`` the search must find the plan's own solution (miss ~ 3e-8, the RK4 error
+at 0.5 ms steps: it can find a solution when one exists); one sample earlier the best miss
+is large.
 """
 from __future__ import annotations
 
