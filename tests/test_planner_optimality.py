@@ -75,9 +75,12 @@ def test_no_two_switch_sequence_arrives_sooner(nominal, regime):
     assert found < 1e-6
     assert u0 == m["sequence"][0] or t1 <= 0.0        # a leading empty arc is the same control
     assert m["t_switch"] in (pytest.approx(t1, abs=1e-6), pytest.approx(t2, abs=1e-6))
-    # one sample (1 ms) sooner nothing gets there: the miss is ~ peak speed * 1 ms
+    # one sample (1 ms) sooner nothing gets there: the miss is ~ peak speed * 1 ms; a tenth
+    # of a sample sooner, a tenth of that (far above the 3e-8 floor of the search)
     earlier, _ = best_miss(nominal, tr, tf - 1e-3)
     assert earlier > 0.1
+    slightly, _ = best_miss(nominal, tr, tf - 1e-4)
+    assert 0.01 < slightly < earlier
 
 
 @pytest.mark.slow
