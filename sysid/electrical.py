@@ -1,8 +1,10 @@
 """Electrical equation: ``R_M`` and ``k_E`` from a current column.
 
 With the armature inductance neglected (as the paper does) the terminal voltage is
-``u = R_M i + k_E omega``: linear in ``(R_M, k_E)`` given the logged current and the smoothed
-speed.  In SI units the torque constant equals the back-EMF constant, ``k_m = k_E`` (the same
+``u = R_M i + k_E omega``.  It is fitted as ``i = u / R_M - (k_E / R_M) omega`` (current on
+voltage and speed): the current sensor is the noisiest signal relative to its range, and a
+noisy regressor biases least squares towards zero (errors in variables), while noise in the
+regressand does not.  ``R_M`` and ``k_E`` and their covariance follow by the delta method.  In SI units the torque constant equals the back-EMF constant, ``k_m = k_E`` (the same
 energy conversion seen from both sides), so this fixes the scale of every per-volt
 combination of :mod:`sysid.model`.
 
@@ -39,46 +41,45 @@ class ElectricalFit:
 
 
 def fit_electrical(u, i, omega, R_fixed=None, kE_fixed=None) -> ElectricalFit:
-    """Fit ``u = R_M i + k_E omega``; ``R_fixed``/``kE_fixed`` hold one of them known.
+    """Fit ``i = u/R_M - (k_E/R_M) omega``; ``R_fixed``/``kE_fixed`` hold one of them known.
 
-    The current's excitation must not be proportional to the speed (it is not while the
-    drive accelerates); a rank-deficient fit raises a :class:`UserError`.
+    The voltage must not be proportional to the speed (it is not while the drive
+    accelerates); a rank-deficient fit raises a :class:`UserError`.
     """
     u, i, omega = (np.asarray(a, float) for a in (u, i, omega))
-    y = u.copy()
-    cols, names = [], []
-    if R_fixed is None:
-        cols.append(i)
-        names.append("R_M")
-    else:
-        y -= R_fixed * i
-    if kE_fixed is None:
-        cols.append(omega)
-        names.append("k_E")
-    else:
-        y -= kE_fixed * omega
-    vals = {"R_M": R_fixed, "k_E": kE_fixed}
     cov = np.zeros((2, 2))
-    rms = float(np.sqrt(np.mean(y ** 2)))
-    if cols:
-        X = np.column_stack(cols)
-        s = np.linalg.svd(X / np.linalg.norm(X, axis=0), compute_uv=False)
-        if s[-1] < 1e-6 * s[0] or np.any(np.linalg.norm(X, axis=0) == 0):
-            raise UserError("current column: current and speed are proportional (or zero); "
-                            "R_M and k_E cannot be separated from these logs")
-        th, *_ = np.linalg.lstsq(X, y, rcond=None)
-        r = y - X @ th
-        s2 = float(r @ r) / max(len(y) - len(th), 1)
-        c = s2 * np.linalg.inv(X.T @ X)
-        idx = {"R_M": 0, "k_E": 1}
-        for a, na in enumerate(names):
-            vals[na] = float(th[a])
-            for b, nb in enumerate(names):
-                cov[idx[na], idx[nb]] = c[a, b]
-        rms = float(np.sqrt(np.mean(r ** 2)))
-    for k, v in vals.items():
+    if R_fixed is not None and kE_fixed is not None:
+        r = i - (u - kE_fixed * omega) / R_fixed
+        return ElectricalFit(R_fixed, kE_fixed, cov, float(np.sqrt(np.mean(r ** 2))), len(u),
+                             ("R_M", "k_E"))
+    if R_fixed is not None:          # i - u/R = -(k_E/R) omega
+        X, y = omega[:, None], i - u / R_fixed
+    elif kE_fixed is not None:       # i = (u - k_E omega) / R
+        X, y = (u - kE_fixed * omega)[:, None], i
+    else:
+        X, y = np.column_stack([u, omega]), i
+    n = np.linalg.norm(X, axis=0)
+    if np.any(n == 0) or (X.shape[1] == 2 and np.linalg.svd(X / n, compute_uv=False)[-1] < 1e-6):
+        raise UserError("current column: voltage and speed are proportional (or zero); "
+                        "R_M and k_E cannot be separated from these logs")
+    th, *_ = np.linalg.lstsq(X, y, rcond=None)
+    r = y - X @ th
+    s2 = float(r @ r) / max(len(y) - len(th), 1)
+    C = s2 * np.linalg.inv(X.T @ X)
+    if R_fixed is not None:
+        R, kE = R_fixed, -th[0] * R_fixed
+        cov[1, 1] = C[0, 0] * R_fixed ** 2
+    elif kE_fixed is not None:
+        R, kE = 1.0 / th[0], kE_fixed
+        cov[0, 0] = C[0, 0] / th[0] ** 4
+    else:
+        a, b = th
+        R, kE = 1.0 / a, -b / a
+        G = np.array([[-1.0 / a ** 2, 0.0], [b / a ** 2, -1.0 / a]])
+        cov = G @ C @ G.T
+    for k, v in (("R_M", R), ("k_E", kE)):
         if not v > 0:
             raise UserError(f"current column: the electrical fit gives {k} = {v:.4g} <= 0; "
                             "check the sign of the current and of the encoder")
     fixed = tuple(k for k, v in (("R_M", R_fixed), ("k_E", kE_fixed)) if v is not None)
-    return ElectricalFit(vals["R_M"], vals["k_E"], cov, rms, len(y), fixed)
+    return ElectricalFit(float(R), float(kE), cov, float(np.sqrt(np.mean(r ** 2))), len(y), fixed)

@@ -295,6 +295,10 @@ def identify(log_paths, rig: Rig, offset=None, validate_paths=(), starts=3, segm
                 if lumped else ("effect below the noise of these logs" if st == "weak" else ""))
         table.append(_row("motor.b_M", est, std, st, note, eff))
         values["motor.b_M"] = max(est, 0.0)
+        if lumped:
+            combos.append({"expression": "b_M + b_1/(K_G K_D)^2" if rig.fixed_ratio else
+                           "b_M + " + " + ".join(f"b_{g[-1]} g^2/K_G^2" for g in lumped),
+                           "estimate": est, "std_error": std, "unit": "N m s/rad"})
     else:
         table.append(_row("motor.b_M", 0.0, float("nan"), "combination",
                           "only k_E + b_M R_M/k_m is identifiable without current: set to 0"))
@@ -312,7 +316,8 @@ def identify(log_paths, rig: Rig, offset=None, validate_paths=(), starts=3, segm
         offset_torque = (est, std)
         eff = oe.effect_to_noise.get("u0", float("inf"))
         table.append(_row("offset.M_0", est, std, status_of(est, std, eff),
-                          "constant torque at the motor shaft (not part of the model file)"))
+                          "constant torque at the motor shaft (not part of the model file)",
+                          eff))
     p = rig.params_with(values)
     ident = _ident_table(p, table, combos, inv, oe, logs, elec, offset, rig)
     p = type(p).from_dict({**p.to_dict(), "identification": ident}, source=p.source)

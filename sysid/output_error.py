@@ -10,9 +10,11 @@ simulated from the RTS-smoothed state at its start.  Why: an error in the logged
 integrates twice into a drifting angle, so one simulation over 20 s fits the drift, not the
 dynamics; restarting every second keeps the residual at the scale of the dynamics.  The
 residuals of one segment are correlated, those of different segments nearly independent, so
-the covariance is the cluster-robust sandwich over segments
-``(J'J)^-1 (sum_s J_s' r_s r_s' J_s) (J'J)^-1 * S/(S-1)`` (not ``s^2 (J'J)^-1``, which assumes
-white residuals and would give intervals far too narrow).
+the covariance is cluster-robust over segments: the jackknife (CR3) form
+``(S-1)/S sum_s d_s d_s'`` with the leave-one-segment-out step
+``d_s = (J'J - J_s'J_s)^-1 J_s' r_s`` (not ``s^2 (J'J)^-1``, which assumes white residuals and
+gives intervals far too narrow, nor the plain sandwich, which is too narrow for parameters
+seen in few segments, such as regime 2's).
 
 Several starts against local minima: the inverse-LS estimate and ``starts - 1`` random
 multiplicative perturbations of it (log-normal, 30 %); the lowest cost wins and every start's
@@ -109,79 +111,123 @@ class OutputErrorFit:
 
 def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=None,
                      segment=1.0, starts=3, nsub=1, seed=0, counts_per_rev=8000,
-                     progress=None) -> OutputErrorFit:
+                     progress=None, fit_initial_speed=False) -> OutputErrorFit:
     """Fit ``names`` (per-volt) from ``theta0`` on all logs; ``fixed`` per-volt values held.
 
-    ``progress``: a callable taking a line of text (per start and per 10 evaluations).
+    With ``fit_initial_speed`` every segment's initial speed is a nuisance parameter (an
+    offset to the smoothed speed), so the smoother's error at a segment start does not leak
+    into the parameters; its Jacobian columns are found all at once (a segment's start only
+    moves that segment), so they cost one simulation per Jacobian.
+    ``progress``: a callable taking a line of text.
     """
     fixed = dict(fixed or {})
     q = 2 * math.pi / counts_per_rev
     sig = q / math.sqrt(12.0)
+    W_UNIT = 0.1                       # rad/s per unit of a scaled initial-speed offset
     dts = [float(np.mean(np.diff(t))) for t in times]
+    p = len(names)
     scale = np.array([max(abs(theta0[n]), 1e-9) for n in names])
-    lb = np.array([lower_bound(n) for n in names]) / scale
-    ub = np.full(len(names), np.inf)
+    seg_len = [max(int(round(segment / dt)), 2) for dt in dts]
+    seg_starts = [np.arange(0, len(u), L, dtype=np.int64) for u, L in zip(voltages, seg_len)]
+    nseg_log = [len(a) for a in seg_starts]
+    S = int(sum(nseg_log)) if fit_initial_speed else 0
+    lb = np.concatenate([np.array([lower_bound(n) for n in names]) / scale, np.full(S, -np.inf)])
+    ub = np.full(p + S, np.inf)
+    # rows of each segment in the stacked residual, and its column
+    rows = []
+    off = 0
+    for u, a in zip(voltages, seg_starts):
+        n = len(u)
+        for j, st in enumerate(a):
+            rows.append((off + st, off + (a[j + 1] if j + 1 < len(a) else n)))
+        off += n
     neval = [0]
 
     def unpack(x):
         th = dict(fixed)
-        th.update({n: float(v) for n, v in zip(names, x * scale)})
+        th.update({n: float(v) for n, v in zip(names, x[:p] * scale)})
         return th
-
-    seg_len = [max(int(round(segment / dt)), 2) for dt in dts]
 
     def resid(x, per_log=False):
         th = unpack(x)
-        out = []
-        for est, u, dt, L in zip(states, voltages, dts, seg_len):
-            sim, _ = simulate_log(th, P_template, est, u, dt, segment=dt * L, nsub=nsub)
+        P = pack_theta(th, P_template)
+        out, k = [], p
+        for est, u, dt, a in zip(states, voltages, dts, seg_starts):
+            om0 = est.omega[a].copy()
+            if S:
+                om0 += W_UNIT * x[k:k + len(a)]
+                k += len(a)
+            uu = np.asarray(u, float) + th.get("u0", 0.0)
+            sim = simulate_segments(P, a, est.phi[a].copy(), om0, uu, dt, nsub)
             out.append((sim - est.z) / sig)
         neval[0] += 1
-        if progress and neval[0] % 25 == 0:
+        if progress and neval[0] % 50 == 0:
             c = 0.5 * sum(float(r @ r) for r in out)
             progress(f"  output error: {neval[0]} simulations, cost {c:.6g}")
         return out if per_log else np.concatenate(out)
 
-    x0 = np.array([theta0[n] for n in names]) / scale
-    x0 = np.maximum(x0, lb + 1e-9)
+    def jac(x):
+        r0 = resid(x)
+        J = np.zeros((r0.size, p + S))
+        for j in range(p):
+            h = 1e-4 * max(abs(x[j]), 1e-2)
+            xp = x.copy()
+            xp[j] += h
+            J[:, j] = (resid(xp) - r0) / h
+        if S:
+            h = 1e-2
+            xp = x.copy()
+            xp[p:] += h
+            d = (resid(xp) - r0) / h
+            for c, (a, b) in enumerate(rows):
+                J[a:b, p + c] = d[a:b]
+        return J
+
+    x0 = np.concatenate([np.array([theta0[n] for n in names]) / scale, np.zeros(S)])
+    x0[:p] = np.maximum(x0[:p], lb[:p] + 1e-9)
     rng = np.random.default_rng(seed)
-    cands = [x0] + [np.maximum(x0 * np.exp(0.3 * rng.standard_normal(len(x0))), lb + 1e-9)
-                    for _ in range(max(starts, 1) - 1)]
+    cands = [x0]
+    for _ in range(max(starts, 1) - 1):
+        xc = x0.copy()
+        xc[:p] = np.maximum(x0[:p] * np.exp(0.3 * rng.standard_normal(p)), lb[:p] + 1e-9)
+        cands.append(xc)
     best, costs = None, []
     for k, xs in enumerate(cands):
-        r = least_squares(resid, xs, bounds=(lb, ub), x_scale="jac", diff_step=1e-4,
-                          xtol=1e-8, ftol=1e-10, max_nfev=60 * (len(names) + 1))
+        r = least_squares(resid, xs, jac=jac, bounds=(lb, ub), x_scale="jac",
+                          xtol=1e-8, ftol=1e-10, max_nfev=40)
         costs.append(float(r.cost))
         if progress:
             progress(f"  output error: start {k + 1}/{len(cands)}: cost {r.cost:.6g} "
-                     f"({r.nfev} evaluations, {r.status})")
+                     f"({r.nfev} iterations, status {r.status})")
         if best is None or r.cost < best.cost:
             best = r
     x = best.x
-    J = best.jac
+    J = jac(x)
     res = resid(x, per_log=True)
-    # cluster-robust covariance over segments (see module docstring)
-    JTJi = np.linalg.pinv(J.T @ J)
-    B = np.zeros((len(x), len(x)))
-    off, nseg = 0, 0
-    for rr, L in zip(res, seg_len):
-        for a in range(0, len(rr), L):
-            b = min(a + L, len(rr))
-            s = J[off + a:off + b].T @ rr[a:b]
-            B += np.outer(s, s)
-            nseg += 1
-        off += len(rr)
-    cov_x = JTJi @ B @ JTJi * nseg / max(nseg - 1, 1)
     rall = np.concatenate(res)
-    s2 = float(rall @ rall) / max(len(rall) - len(x), 1)
-    cov_white = s2 * JTJi
-    S = np.diag(scale)
-    cov = S @ cov_x @ S
+    # cluster-robust covariance over segments, jackknife form (CR3, see module docstring)
+    H = J.T @ J
+    JTJi = np.linalg.pinv(H)
+    B = np.zeros((p + S, p + S))
+    for a, b in rows:
+        Jg = J[a:b]
+        g = Jg.T @ rall[a:b]
+        try:
+            d = np.linalg.solve(H - Jg.T @ Jg, g)      # leave-one-segment-out step
+        except np.linalg.LinAlgError:
+            d = JTJi @ g
+        B += np.outer(d, d)
+    nseg = len(rows)
+    cov_x = (B * (nseg - 1) / nseg)[:p, :p]
+    s2 = float(rall @ rall) / max(len(rall) - p - S, 1)
+    cov_white = s2 * JTJi[:p, :p]
+    Sc = np.diag(scale)
+    cov = Sc @ cov_x @ Sc
     th = unpack(x)
     rr = math.sqrt(float(np.mean(rall ** 2)))
     effect = {n: float(np.sqrt(np.mean((J[:, j] * x[j]) ** 2)) / rr) for j, n in enumerate(names)}
-    return OutputErrorFit(theta=th, names=list(names), cov=cov, cov_white=S @ cov_white @ S,
+    return OutputErrorFit(theta=th, names=list(names), cov=cov, cov_white=Sc @ cov_white @ Sc,
                           std={n: float(np.sqrt(max(cov[j, j], 0))) for j, n in enumerate(names)},
                           cost=float(best.cost), start_costs=costs, nfev=neval[0],
-                          n_segments=nseg, rms_counts=float(np.sqrt(np.mean(rall ** 2)) / math.sqrt(12)),
+                          n_segments=nseg, rms_counts=rr / math.sqrt(12),
                           residuals=[r * sig for r in res], effect_to_noise=effect)
