@@ -192,23 +192,33 @@ class FmuPlant:
             fmu.setInteger([vr[k] for k in ints], [int(v) for v in ints.values()])
         fmu.enterInitializationMode()
         fmu.exitInitializationMode()
-        self._vr_in = [vr["u"], vr["M_ext"]]
-        self._vr_out = [vr[n] for n in ("phi", "omega", "beta", "beta_dot", "i")]
-        self._vr_enc = [vr["encoder"]]
+        # ctypes arrays allocated once: FMPy's getReal/setReal build them on every call
+        from fmpy.fmi2 import fmi2Integer, fmi2Real, fmi2ValueReference
+        self._c = fmu.component
+        self._vr_in = (fmi2ValueReference * 2)(vr["u"], vr["M_ext"])
+        self._in = (fmi2Real * 2)()
+        self._vr_out = (fmi2ValueReference * 5)(*[vr[n] for n in ("phi", "omega", "beta",
+                                                                   "beta_dot", "i")])
+        self._out = (fmi2Real * 5)()
+        self._vr_enc = (fmi2ValueReference * 1)(vr["encoder"])
+        self._enc = (fmi2Integer * 1)()
         self.t = 0.0
         self._k = 0
         self._dt = None
 
     def output(self) -> Measurement:
-        phi, om, beta, bd, i = self.fmu.getReal(self._vr_out)
-        enc = self.fmu.getInteger(self._vr_enc)[0]
-        return Measurement(phi, om, int(enc), beta, bd, i)
+        f = self.fmu
+        f.fmi2GetReal(self._c, self._vr_out, 5, self._out)
+        f.fmi2GetInteger(self._c, self._vr_enc, 1, self._enc)
+        o = self._out
+        return Measurement(o[0], o[1], int(self._enc[0]), o[2], o[3], o[4])
 
     def step(self, u, m_ext, dt):
-        self.fmu.setReal(self._vr_in, [float(u), float(m_ext)])
+        f = self.fmu
+        self._in[0], self._in[1] = float(u), float(m_ext)
+        f.fmi2SetReal(self._c, self._vr_in, 2, self._in)
         # communication points from an integer count so they do not drift
-        t = self._k * dt
-        self.fmu.doStep(currentCommunicationPoint=t, communicationStepSize=dt)
+        f.fmi2DoStep(self._c, self._k * dt, dt, 1)
         self._k += 1
         self.t = self._k * dt
 
@@ -344,24 +354,30 @@ def run_closed_loop(controller, plant, trajectory, params, *, t_end=None, settle
         raise ValueError("encoder_noise needs a numpy Generator rng")
     noise = (np.rint(rng.normal(0.0, encoder_noise, n + 1)).astype(np.int64)
              if encoder_noise > 0 else np.zeros(n + 1, np.int64))
-    cols = np.full((n + 1, 11), np.nan)
+    rows = [None] * (n + 1)
     enc = np.zeros(n + 1, np.int64)
     sat = np.zeros(n + 1, bool)
+    noise_l = noise.tolist()
+    has_est = hasattr(controller, "phi_hat")
+    has_v2 = hasattr(controller, "V2")
+    has_sat = hasattr(controller, "saturated")
+    nan = math.nan
     for k in range(n + 1):
         t = k * dt
         y = plant.output()
         enc[k] = y.encoder
         m = mf(t)
         if k < n:
-            u = controller.step(t, y.encoder + int(noise[k]))
+            u = controller.step(t, y.encoder + noise_l[k])
             plant.step(u, m, dt)
         else:
             u = 0.0
-        sat[k] = bool(getattr(controller, "saturated", False))
-        cols[k, :9] = (y.phi, y.omega, y.beta, y.beta_dot, y.current, u, m,
-                       getattr(controller, "phi_hat", np.nan),
-                       getattr(controller, "omega_hat", np.nan))
-        cols[k, 9] = getattr(controller, "V2", np.nan)
+        sat[k] = controller.saturated if has_sat else False
+        rows[k] = (y.phi, y.omega, y.beta, y.beta_dot, y.current, u, m,
+                   controller.phi_hat if has_est else nan,
+                   controller.omega_hat if has_est else nan,
+                   controller.V2 if has_v2 else nan)
+    cols = np.array(rows, dtype=float)
     t = dt * np.arange(n + 1)
     phi_d, om_d, dom_d = (np.asarray(a, float) for a in trajectory.at(t))
     if params.fixed_ratio:
