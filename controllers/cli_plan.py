@@ -46,7 +46,8 @@ def register(sub) -> None:
                    help="time step of the trajectory table, s (default 1e-4)")
     p.add_argument("-o", "--output", metavar="CSV",
                    help="write the trajectory (time, phi_d, omega_d, domega_d, u_d, beta_d, "
-                        "beta_dot_d) to CSV, with its description in CSV.json")
+                        "beta_dot_d) to CSV, with its description in CSV.json; '-' writes the "
+                        "CSV to standard output")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object describing the plan on standard output")
     p.add_argument("--plot", metavar="PNG", help="save the phase-plane figure (PNG)")
@@ -66,6 +67,8 @@ def _plan(args) -> int:
             opt = {"phi0": "--from", "phi1": "--to", "u_max": "--u-max",
                    "dt_out": "--dt-out"}[name]
             raise UserError(f"{opt} must be a finite number, got {v}")
+    if args.output == "-" and args.json:
+        raise UserError("-o - and --json both write to standard output: choose one")
     if args.plot and not args.plot.lower().endswith(".png"):
         raise UserError(f"--plot {args.plot}: the figure is written as PNG; use a .png name")
     try:
@@ -96,7 +99,10 @@ def _plan(args) -> int:
         from .phase_plot import phase_plane_figure
         fig = phase_plane_figure(params, trajectory=tr)
     # every result computed: now write the outputs (each atomically)
-    if args.output:
+    to_stdout = args.output == "-"
+    if to_stdout:
+        tr.to_pandas().to_csv(sys.stdout, index=False, float_format="%.12g")
+    elif args.output:
         tr.save(args.output)
         _say(args, f"wrote {args.output}: {len(tr.t)} rows, t = 0 .. {tr.t_final:.6f} s")
     if fig is not None:
@@ -109,12 +115,14 @@ def _plan(args) -> int:
             out["feedback"] = fb
         print(json.dumps(out))
     else:
-        print(f"regime {m['regime']}: sequence {m['sequence']} V, switch {m['t_switch']:.6f} s, "
-              f"end {m['t_final']:.6f} s, phi {m['phi0']:.6f} -> {m['phi_final']:.6f} rad")
+        # the CSV owns standard output with -o -: the summary goes to standard error then
+        say = (lambda msg: _say(args, msg)) if to_stdout else print
+        say(f"regime {m['regime']}: sequence {m['sequence']} V, switch {m['t_switch']:.6f} s, "
+            f"end {m['t_final']:.6f} s, phi {m['phi0']:.6f} -> {m['phi_final']:.6f} rad")
         if fb is not None:
-            print(f"eq. (10) feedback at {fb['sample_rate']:g} Hz: arrives {fb['t_arrival']:.6f} s "
-                  f"({1e3 * fb['late']:+.3f} ms), {fb['miss']:+.4g} rad from the target, "
-                  f"{fb['n_switches']} switch(es)")
+            say(f"eq. (10) feedback at {fb['sample_rate']:g} Hz: arrives {fb['t_arrival']:.6f} s "
+                f"({1e3 * fb['late']:+.3f} ms), {fb['miss']:+.4g} rad from the target, "
+                f"{fb['n_switches']} switch(es)")
     return 0
 
 

@@ -1,6 +1,7 @@
 """dsd plan: JSON, CSV + meta, the phase-plane PNG, and its errors (exit 2, no output)."""
 from __future__ import annotations
 
+import io
 import json
 import subprocess
 import sys
@@ -55,6 +56,15 @@ def test_csv_meta_and_plot(tmp_path, nominal, capsys):
                                                            "traj.csv.json"]
 
 
+def test_csv_to_standard_output(nominal, capsys):
+    assert main(["plan", "--regime", "2", "-o", "-"]) == 0
+    cap = capsys.readouterr()
+    df = pd.read_csv(io.StringIO(cap.out))
+    assert list(df.columns) == CSV_COLUMNS
+    assert df["time"].iloc[-1] == pytest.approx(plan(nominal, regime=2).meta["t_final"])
+    assert "regime 2" in cap.err
+
+
 def test_move_across_extremes(nominal, capsys):
     assert main(["plan", "--cross", "--from", "100", "--to", "400", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
@@ -70,15 +80,19 @@ def test_move_across_extremes(nominal, capsys):
     (["--cross"], "--cross needs --to"),
     (["--regime", "2", "--from", "0"], "not next to regime 2"),
     (["--plot", "fig.pdf"], "use a .png name"),
+    (["--json", "-o", "-"], "choose one"),
+    (["--json", "-o", "-", "--plot", "p.png"], "choose one"),
     (["--params", "missing.toml"], "no such parameter file"),
 ])
 def test_errors_exit_2_without_output(tmp_path, monkeypatch, capsys, argv, msg):
     monkeypatch.chdir(tmp_path)
-    rc = main(["plan", *argv, "-o", "t.csv", "--plot", "p.png"] if "--plot" not in argv
-              else ["plan", *argv, "-o", "t.csv"])
+    extra = ([] if "-o" in argv else ["-o", "t.csv"]) + ([] if "--plot" in argv
+                                                         else ["--plot", "p.png"])
+    rc = main(["plan", *argv, *extra])
     assert rc == 2
-    err = capsys.readouterr().err
-    assert err.startswith("dsd: error: ") and msg in err
+    cap = capsys.readouterr()
+    assert cap.err.startswith("dsd: error: ") and msg in cap.err
+    assert cap.out == ""
     assert list(tmp_path.iterdir()) == []
 
 
