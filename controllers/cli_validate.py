@@ -158,6 +158,8 @@ def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu"
     """
     from .planner import PlanningError, plan
     say = progress or (lambda msg: None)
+    plant_given = plant is not None
+    fmu_given = fmu is not None
     image = None
     tmp = None
     try:
@@ -226,8 +228,7 @@ def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu"
         v = Validation(
             title="Dual Smart Drive: closed-loop validation",
             model=model_label or str(model.source),
-            plant=plant_label or (str(fmu) if fmu is not None and backend == "fmu"
-                                  else str(plant.source)),
+            plant=plant_label or _plant_label(backend, fmu, fmu_given, plant, plant_given),
             backend=("FMU via FMPy FMI 2 slave API" if backend == "fmu"
                      else "Python ZOH stepper"),
             regimes=out_regimes,
@@ -240,6 +241,16 @@ def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu"
             image.close()
         if tmp is not None:
             tmp.cleanup()
+
+
+def _plant_label(backend, fmu, fmu_given, plant, plant_given):
+    if backend != "fmu":
+        return str(plant.source)
+    if fmu_given and plant_given:
+        return f"{fmu} with the parameters of {plant.source} (set by name)"
+    if fmu_given:
+        return f"{fmu} (its own parameter values)"
+    return f"FMU built from {plant.source}"
 
 
 def _jsonable(x):

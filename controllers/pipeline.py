@@ -139,10 +139,10 @@ def _write_index(out: Path, ident: Path, true: Path, times: dict, data: Path) ->
         if a is None or b is None:
             continue
         rel = (a - b) / b if b else math.nan
-        status = ""
-        info = pi.identification.get(f.path) if isinstance(pi.identification, dict) else None
-        if isinstance(info, dict):
-            status = str(info.get("status", ""))
+        info = pi.identification           # nested tables: identification.motor.R_M
+        for part in f.path.split("."):
+            info = info.get(part) if isinstance(info, dict) else None
+        status = str(info.get("status", "")) if isinstance(info, dict) else ""
         rows.append(f"<tr><td>{f.path}</td><td>{a:.5g}</td><td>{b:.5g}</td>"
                     f"<td>{100 * rel:+.2f} %</td><td>{html.escape(status)}</td>"
                     f"<td>{f.unit}</td></tr>")

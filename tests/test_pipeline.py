@@ -1,0 +1,65 @@
+"""dsd pipeline: bad input (fast) and the whole chain on the shipped logs (slow)."""
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from dsd_fmu.cli import main
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+def test_pipeline_missing_data_dir(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["pipeline", str(tmp_path / "nope"), "-o", str(out), "--quiet"]) == 2
+    assert "no such data directory" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_pipeline_missing_truth_file(tmp_path, capsys):
+    d = tmp_path / "data"
+    (d / "logs").mkdir(parents=True)
+    shutil.copy(DATA / "rig.toml", d / "rig.toml")
+    (d / "logs" / "run.csv").write_text("time,voltage,encoder\n0,0,0\n")
+    out = tmp_path / "out"
+    assert main(["pipeline", str(d), "-o", str(out), "--quiet"]) == 2
+    assert "rig_true.toml: missing" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_pipeline_failing_stage_leaves_nothing(tmp_path, capsys):
+    """A log the identification rejects: exit 2, the stage named, no OUT."""
+    d = tmp_path / "data"
+    (d / "logs").mkdir(parents=True)
+    for f in ("rig.toml", "rig_true.toml"):
+        shutil.copy(DATA / f, d / f)
+    (d / "logs" / "run.csv").write_text("time,voltage,encoder\n0,0,0\n0.001,x,1\n")
+    out = tmp_path / "out"
+    assert main(["pipeline", str(d), "-o", str(out), "--quiet"]) == 2
+    assert not out.exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["data"]
+
+
+@pytest.mark.slow
+def test_pipeline_end_to_end(tmp_path):
+    """Identified model from the shipped logs, FMU with the true rig's parameters: the
+    backstepping loop meets the nominal final error (within one count) in both regimes."""
+    out = tmp_path / "out"
+    assert main(["pipeline", str(DATA), "-o", str(out), "--monte-carlo", "2", "--quiet"]) == 0
+    index = (out / "index.html").read_text()
+    for href in re.findall(r'href="([^"#]+)"', index):
+        assert (out / href).exists(), href
+    assert "identification/index.html" in index and "validation/report.html" in index
+    met = json.loads((out / "validation" / "metrics.json").read_text())
+    assert "rig_true.toml" in met["plant"]
+    assert "identified.toml" in met["model"]
+    for r in ("1", "2"):
+        c = met["regimes"][r]["controllers"]
+        assert abs(c["backstepping"]["final_counts"]) < 1.0
+        assert c["backstepping"]["rms_beta_deg"] < 0.5
+        # the identified model is a few percent off: the open loop misses by many counts
+        assert abs(c["open_loop"]["final_counts"]) > 5.0
+    for stage in ("plans/regime1.csv", "plans/regime2.csv", "identified.fmu", "identified.toml"):
+        assert (out / stage).is_file()
