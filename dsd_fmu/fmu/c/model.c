@@ -53,84 +53,114 @@ void setStartValues(ModelInstance *comp) {
     comp->dirty = 1;
 }
 
-static int crank(const ModelInstance *comp) { return R(K_D_fixed) == 0.0; }
+/* Coefficients of the equations, computed once per call from the parameters and inputs
+ * (parameters and inputs are constant during a step), so the right-hand side evaluated
+ * inside the integrator costs one cos/sin pair and two divisions. */
+typedef struct {
+    int crank;                  /* 1: crank drive (lam), 0: fixed ratio (K_D_fixed) */
+    double K_G, invKG, lam, lam2, c_dg, g_fixed;
+    double J_M, K_Mb, K_Ma;
+    double JG[3], bG[3], FG[3]; /* per regime (index 1, 2) */
+    double u, m_ext;
+} Coeffs;
+
+static Coeffs coeffs(const ModelInstance *comp) {
+    Coeffs k;
+    k.crank = R(K_D_fixed) == 0.0;
+    k.K_G = R(K_G);
+    k.invKG = 1.0 / k.K_G;
+    k.lam = R(lam);
+    k.lam2 = k.lam * k.lam;
+    k.c_dg = -k.lam * (k.lam2 - 1.0);
+    k.g_fixed = k.crank ? 0.0 : 1.0 / R(K_D_fixed);
+    k.J_M = R(J_M);
+    k.K_Mb = R(k_m) / R(R_M);
+    k.K_Ma = R(b_M) + R(k_E) * R(k_m) / R(R_M);
+    const double kg2 = k.K_G * k.K_G;
+    const double J[3] = {0.0, R(J_1), R(J_2)}, b[3] = {0.0, R(b_1), R(b_2)},
+                 MFR[3] = {0.0, R(M_FR_1), R(M_FR_2)};
+    for (int i = 1; i <= 2; i++) {
+        const int r = k.crank ? i : 1;       /* a fixed-ratio drive has regime 1 only */
+        k.JG[i] = J[r] / kg2;
+        k.bG[i] = b[r] / kg2;
+        k.FG[i] = MFR[r] / k.K_G;
+    }
+    k.JG[0] = k.bG[0] = k.FG[0] = 0.0;
+    k.u = R(u);
+    k.m_ext = R(M_ext);
+    return k;
+}
 
 /* g = 1/K_D, dg/dalpha and the regime indicator z = 1 + lam cos(alpha) at rotor angle phi. */
-static void kinematics(const ModelInstance *comp, double phi, double *g, double *dg, double *z) {
-    if (!crank(comp)) {
-        *g = 1.0 / R(K_D_fixed);
+static void kinematics(const Coeffs *k, double phi, double *g, double *dg, double *z) {
+    if (!k->crank) {
+        *g = k->g_fixed;
         *dg = 0.0;
         *z = 1.0;
         return;
     }
-    const double lam = R(lam), a = phi / R(K_G), c = cos(a);
-    const double d = 1.0 + lam * lam + 2.0 * lam * c;
-    *z = 1.0 + lam * c;
-    *g = *z / d;
-    *dg = -lam * (lam * lam - 1.0) * sin(a) / (d * d);
+    const double a = phi * k->invKG, c = cos(a), s = sin(a);
+    const double invd = 1.0 / (1.0 + k->lam2 + 2.0 * k->lam * c);
+    *z = 1.0 + k->lam * c;
+    *g = *z * invd;
+    *dg = k->c_dg * s * invd * invd;
 }
 
-/* Effective inertia M, drive torque A, friction magnitude F for the given regime (as terms()). */
-static void terms(const ModelInstance *comp, double phi, double omega, double u, double m_ext,
+/* Effective inertia M, drive torque A, friction magnitude F in the given regime: the
+ * equation of dynamics.terms(), with J_Gi, b_Gi, M_FRGi, K_Mb, K_Ma precomputed. */
+static void terms(const Coeffs *k, double phi, double omega, double u, double m_ext,
                   int regime, double *M, double *A, double *F) {
     double g, dg, z;
-    kinematics(comp, phi, &g, &dg, &z);
-    const int two = regime == 2 && crank(comp);
-    const double J = two ? R(J_2) : R(J_1);
-    const double b = two ? R(b_2) : R(b_1);
-    const double MFR = two ? R(M_FR_2) : R(M_FR_1);
-    const double K_G = R(K_G);
-    const double JG = J / (K_G * K_G), bG = b / (K_G * K_G);
-    const double K_Mb = R(k_m) / R(R_M);
-    const double K_Ma = R(b_M) + R(k_E) * R(k_m) / R(R_M);
-    *M = R(J_M) + JG * g * g;
-    *A = K_Mb * u - (K_Ma + bG * g * g) * omega - JG * g * dg * omega * omega / K_G
-         + g * m_ext / K_G;
-    *F = (MFR / K_G) * fabs(g);
+    kinematics(k, phi, &g, &dg, &z);
+    const int r = regime == 2 ? 2 : 1;
+    *M = k->J_M + k->JG[r] * g * g;
+    *A = k->K_Mb * u - (k->K_Ma + k->bG[r] * g * g) * omega
+         - k->JG[r] * g * dg * omega * omega * k->invKG + g * m_ext * k->invKG;
+    *F = k->FG[r] * fabs(g);
 }
 
-static double acceleration(const ModelInstance *comp, double phi, double omega, int regime,
-                           int s) {
+static double acceleration(const Coeffs *k, double phi, double omega, int regime, int s) {
     double M, A, F;
-    terms(comp, phi, omega, R(u), R(M_ext), regime, &M, &A, &F);
+    terms(k, phi, omega, k->u, k->m_ext, regime, &M, &A, &F);
     return (A - F * s) / M;
 }
 
 /* Stick/slip decision at rest: 0 while |A| <= F, else the direction of A. */
-static int breakaway(const ModelInstance *comp, double phi, int regime) {
+static int breakaway(const Coeffs *k, double phi, int regime) {
     double M, A, F;
-    terms(comp, phi, 0.0, R(u), R(M_ext), regime, &M, &A, &F);
+    terms(k, phi, 0.0, k->u, k->m_ext, regime, &M, &A, &F);
     if (fabs(A) <= F) return 0;
     return A > 0.0 ? 1 : -1;
 }
 
 /* Regime at phi; inside the band |z| <= Z_TOL the direction of motion decides (the crank is
  * crossing the boundary), so an event located just before the boundary flips the mode too. */
-static int regimeAt(const ModelInstance *comp, double phi, double direction) {
+static int regimeAt(const Coeffs *k, double phi, double direction) {
     double g, dg, z;
-    if (!crank(comp)) return 1;
-    kinematics(comp, phi, &g, &dg, &z);
+    if (!k->crank) return 1;
+    kinematics(k, phi, &g, &dg, &z);
     if (fabs(z) <= Z_TOL && direction != 0.0) {
-        const double dz = -R(lam) * sin(phi / R(K_G)) * direction;   /* sign of dz/dt */
+        const double dz = -k->lam * sin(phi * k->invKG) * direction;   /* sign of dz/dt */
         if (dz != 0.0) return dz > 0.0 ? 1 : 2;
     }
     return z >= 0.0 ? 1 : 2;
 }
 
 void initializeModes(ModelInstance *comp) {
+    const Coeffs k = coeffs(comp);
     R(phi) = R(phi_start);
     R(omega) = R(omega_start);
     const double dir = R(omega) > 0.0 ? 1.0 : (R(omega) < 0.0 ? -1.0 : 0.0);
-    comp->d.regime = regimeAt(comp, R(phi), dir);
-    comp->d.slip = R(omega) != 0.0 ? (int)dir : breakaway(comp, R(phi), comp->d.regime);
-    if (comp->d.slip != 0 && R(omega) == 0.0 && crank(comp))   /* breakaway at the boundary */
-        comp->d.regime = regimeAt(comp, R(phi), comp->d.slip);
+    comp->d.regime = regimeAt(&k, R(phi), dir);
+    comp->d.slip = R(omega) != 0.0 ? (int)dir : breakaway(&k, R(phi), comp->d.regime);
+    if (comp->d.slip != 0 && R(omega) == 0.0)      /* breakaway at the boundary */
+        comp->d.regime = regimeAt(&k, R(phi), comp->d.slip);
     comp->d.initialized = 1;
     comp->dirty = 1;
 }
 
 Status checkParameters(ModelInstance *comp) {
-    if (crank(comp) && !(R(lam) > 1.0)) {
+    if (R(K_D_fixed) == 0.0 && !(R(lam) > 1.0)) {
         logMessage(comp, Error, LOG_STATUS_ERROR,
                    "lam = %g: a crank drive (K_D_fixed = 0) needs lam > 1", R(lam));
         return Error;
@@ -146,17 +176,18 @@ Status checkParameters(ModelInstance *comp) {
 /* Outputs, derivatives and event indicators from the states, inputs and modes. */
 Status calculateValues(ModelInstance *comp) {
     double g, dg, z, M, A, F;
+    const Coeffs k = coeffs(comp);
     const double phi = R(phi), omega = R(omega);
-    kinematics(comp, phi, &g, &dg, &z);
+    kinematics(&k, phi, &g, &dg, &z);
     const double alpha = phi / R(K_G);
     R(alpha) = alpha;
     R(g) = g;
     R(K_D) = fabs(g) > 1.0 / K_D_CAP ? 1.0 / g : (g >= 0.0 ? K_D_CAP : -K_D_CAP);
-    R(beta) = crank(comp) ? atan2(sin(alpha), R(lam) + cos(alpha)) : alpha / R(K_D_fixed);
+    R(beta) = k.crank ? atan2(sin(alpha), R(lam) + cos(alpha)) : alpha / R(K_D_fixed);
     R(beta_dot) = g * omega / R(K_G);
     R(i) = (R(u) - R(k_E) * omega) / R(R_M);
     I(regime) = comp->d.regime;
-    terms(comp, phi, omega, R(u), R(M_ext), comp->d.regime, &M, &A, &F);
+    terms(&k, phi, omega, R(u), R(M_ext), comp->d.regime, &M, &A, &F);
     const int s = comp->d.slip;
     R(der_phi) = s == 0 ? 0.0 : omega;
     R(der_omega) = s == 0 ? 0.0 : (A - F * s) / M;
@@ -184,15 +215,17 @@ Status calculateValues(ModelInstance *comp) {
 void getDerivatives(ModelInstance *comp, double dx[NX]) {
     const int s = comp->d.slip;
     dx[0] = s == 0 ? 0.0 : R(omega);
-    dx[1] = s == 0 ? 0.0 : acceleration(comp, R(phi), R(omega), comp->d.regime, s);
+    const Coeffs k = coeffs(comp);
+    dx[1] = s == 0 ? 0.0 : acceleration(&k, R(phi), R(omega), comp->d.regime, s);
 }
 
 void getEventIndicators(ModelInstance *comp, double z[NZ]) {
     double g, dg, zr, M, A, F;
-    kinematics(comp, R(phi), &g, &dg, &zr);
+    const Coeffs k = coeffs(comp);
+    kinematics(&k, R(phi), &g, &dg, &zr);
     z[0] = zr;
     if (comp->d.slip == 0) {
-        terms(comp, R(phi), 0.0, R(u), R(M_ext), comp->d.regime, &M, &A, &F);
+        terms(&k, R(phi), 0.0, R(u), R(M_ext), comp->d.regime, &M, &A, &F);
         z[1] = F - fabs(A);
     } else {
         z[1] = comp->d.slip * R(omega);
@@ -203,6 +236,7 @@ void getEventIndicators(ModelInstance *comp, double z[NZ]) {
  * stuck drive (after an input or parameter change), regime boundary. */
 Status eventUpdate(ModelInstance *comp) {
     const int oldRegime = comp->d.regime, oldSlip = comp->d.slip;
+    const Coeffs k = coeffs(comp);
     comp->valuesOfContinuousStatesChanged = 0;
     comp->nominalsOfContinuousStatesChanged = 0;
     if (comp->d.slip != 0 && comp->d.slip * R(omega) <= OMEGA_TOL) {
@@ -211,10 +245,10 @@ Status eventUpdate(ModelInstance *comp) {
         comp->d.slip = 0;
     }
     const double dir = R(omega) != 0.0 ? (R(omega) > 0 ? 1.0 : -1.0) : (double)comp->d.slip;
-    comp->d.regime = regimeAt(comp, R(phi), dir);
+    comp->d.regime = regimeAt(&k, R(phi), dir);
     if (comp->d.slip == 0) {
-        comp->d.slip = breakaway(comp, R(phi), comp->d.regime);
-        if (comp->d.slip != 0) comp->d.regime = regimeAt(comp, R(phi), comp->d.slip);
+        comp->d.slip = breakaway(&k, R(phi), comp->d.regime);
+        if (comp->d.slip != 0) comp->d.regime = regimeAt(&k, R(phi), comp->d.slip);
     }
     if (comp->d.regime != oldRegime || comp->d.slip != oldSlip) {
         comp->d.nEvents++;
@@ -228,15 +262,15 @@ Status eventUpdate(ModelInstance *comp) {
 }
 
 /* ---- co-simulation: RK4 substeps with located events ---- */
-static void rk4(const ModelInstance *comp, double phi, double om, int regime, int s, double h,
+static void rk4(const Coeffs *k, double phi, double om, int regime, int s, double h,
                 double *phi1, double *om1) {
-    const double k1p = om, k1o = acceleration(comp, phi, om, regime, s);
+    const double k1p = om, k1o = acceleration(k, phi, om, regime, s);
     const double k2p = om + 0.5 * h * k1o;
-    const double k2o = acceleration(comp, phi + 0.5 * h * k1p, om + 0.5 * h * k1o, regime, s);
+    const double k2o = acceleration(k, phi + 0.5 * h * k1p, om + 0.5 * h * k1o, regime, s);
     const double k3p = om + 0.5 * h * k2o;
-    const double k3o = acceleration(comp, phi + 0.5 * h * k2p, om + 0.5 * h * k2o, regime, s);
+    const double k3o = acceleration(k, phi + 0.5 * h * k2p, om + 0.5 * h * k2o, regime, s);
     const double k4p = om + h * k3o;
-    const double k4o = acceleration(comp, phi + h * k3p, om + h * k3o, regime, s);
+    const double k4o = acceleration(k, phi + h * k3p, om + h * k3o, regime, s);
     *phi1 = phi + h / 6.0 * (k1p + 2.0 * k2p + 2.0 * k3p + k4p);
     *om1 = om + h / 6.0 * (k1o + 2.0 * k2o + 2.0 * k3o + k4o);
 }
@@ -244,27 +278,27 @@ static void rk4(const ModelInstance *comp, double phi, double om, int regime, in
 /* Signed distance to an event after a step of theta*h: > 0 before it, <= 0 at or past it. */
 typedef enum { EV_SPEED, EV_REGIME } EventKind;
 
-static double eventValue(const ModelInstance *comp, EventKind kind, double phi, double om,
+static double eventValue(const Coeffs *k, EventKind kind, double phi, double om,
                          int regime, int s) {
     if (kind == EV_SPEED) return s * om;
     double g, dg, z;
-    kinematics(comp, phi, &g, &dg, &z);
+    kinematics(k, phi, &g, &dg, &z);
     return regime == 1 ? z : -z;
 }
 
 /* Illinois (modified regula falsi) on theta in [0, 1]; returns the end of the final bracket,
  * where the event has happened, located to 1e-14 s. */
-static double locate(const ModelInstance *comp, EventKind kind, double phi, double om,
+static double locate(const Coeffs *k, EventKind kind, double phi, double om,
                      int regime, int s, double h, double f1) {
-    double lo = 0.0, hi = 1.0, flo = eventValue(comp, kind, phi, om, regime, s), fhi = f1;
+    double lo = 0.0, hi = 1.0, flo = eventValue(k, kind, phi, om, regime, s), fhi = f1;
     if (flo <= 0.0) return 0.0;
     int side = 0;
     for (int it = 0; it < 100 && (hi - lo) * h > 1e-14; it++) {
         double th = (lo * fhi - hi * flo) / (fhi - flo);
         if (!(th > lo && th < hi)) th = 0.5 * (lo + hi);
         double p, o;
-        rk4(comp, phi, om, regime, s, th * h, &p, &o);
-        const double f = eventValue(comp, kind, p, o, regime, s);
+        rk4(k, phi, om, regime, s, th * h, &p, &o);
+        const double f = eventValue(k, kind, p, o, regime, s);
         if (f <= 0.0) {
             hi = th; fhi = f;
             if (side == -1) flo *= 0.5;
@@ -278,31 +312,31 @@ static double locate(const ModelInstance *comp, EventKind kind, double phi, doub
     return hi;
 }
 
-static void advance(ModelInstance *comp, double h) {
+static void advance(ModelInstance *comp, const Coeffs *k, double h) {
     double phi = R(phi), om = R(omega);
     int regime = comp->d.regime, s = comp->d.slip;
     double rem = h;
     for (int events = 0; rem > 0.0; events++) {
         if (s == 0) {
-            s = breakaway(comp, phi, regime);
+            s = breakaway(k, phi, regime);
             if (s == 0) { om = 0.0; break; }          /* stuck for the rest of the substep */
-            regime = regimeAt(comp, phi, s);
+            regime = regimeAt(k, phi, s);
         }
         double p1, o1;
-        rk4(comp, phi, om, regime, s, rem, &p1, &o1);
+        rk4(k, phi, om, regime, s, rem, &p1, &o1);
         if (events >= MAX_EVENTS_PER_SUBSTEP) { phi = p1; om = o1; break; }
-        const double fs = eventValue(comp, EV_SPEED, p1, o1, regime, s);
-        const double fr = crank(comp) ? eventValue(comp, EV_REGIME, p1, o1, regime, s) : 1.0;
+        const double fs = eventValue(k, EV_SPEED, p1, o1, regime, s);
+        const double fr = k->crank ? eventValue(k, EV_REGIME, p1, o1, regime, s) : 1.0;
         if (fs > 0.0 && fr > 0.0) { phi = p1; om = o1; break; }
-        const double ts = fs <= 0.0 ? locate(comp, EV_SPEED, phi, om, regime, s, rem, fs) : 2.0;
-        const double tr = fr <= 0.0 ? locate(comp, EV_REGIME, phi, om, regime, s, rem, fr) : 2.0;
+        const double ts = fs <= 0.0 ? locate(k, EV_SPEED, phi, om, regime, s, rem, fs) : 2.0;
+        const double tr = fr <= 0.0 ? locate(k, EV_REGIME, phi, om, regime, s, rem, fr) : 2.0;
         const double th = ts < tr ? ts : tr;
-        rk4(comp, phi, om, regime, s, th * rem, &p1, &o1);
+        rk4(k, phi, om, regime, s, th * rem, &p1, &o1);
         phi = p1; om = o1;
         rem -= th * rem;
         const int oldRegime = regime, oldSlip = s;
         if (tr <= th) regime = regime == 1 ? 2 : 1;
-        if (ts <= th) { om = 0.0; s = breakaway(comp, phi, regime); }
+        if (ts <= th) { om = 0.0; s = breakaway(k, phi, regime); }
         comp->d.nEvents++;
         logMessage(comp, OK, LOG_EVENTS,
                    "t = %.17g: regime %d -> %d, slip %d -> %d (phi = %.17g)",
@@ -326,9 +360,10 @@ Status doStep(ModelInstance *comp, double h) {
     const long ns = n < 1.0 ? 1 : (long)n;
     const double hs = h / (double)ns;
     const double t0 = comp->d.time;
-    for (long k = 0; k < ns; k++) {
-        comp->d.time = t0 + k * hs;
-        advance(comp, hs);
+    const Coeffs co = coeffs(comp);
+    for (long j = 0; j < ns; j++) {
+        comp->d.time = t0 + j * hs;
+        advance(comp, &co, hs);
         if (!isfinite(R(phi)) || !isfinite(R(omega))) {
             logMessage(comp, Error, LOG_STATUS_ERROR,
                        "the state became non-finite at t = %.17g (check the parameters)",
@@ -360,7 +395,8 @@ Status evaluateUnknowns(ModelInstance *comp, const double k[4], const unsigned i
                         size_t n, double out[]) {
     const double phi = k[0], omega = k[1], u = k[2], m = k[3];
     double g, dg, z, M, A, F;
-    kinematics(comp, phi, &g, &dg, &z);
+    const Coeffs co = coeffs(comp);
+    kinematics(&co, phi, &g, &dg, &z);
     const int s = comp->d.slip;
     const double alpha = phi / R(K_G);
     for (size_t j = 0; j < n; j++) {
@@ -369,7 +405,7 @@ Status evaluateUnknowns(ModelInstance *comp, const double k[4], const unsigned i
         case vr_omega: out[j] = omega; break;
         case vr_alpha: out[j] = alpha; break;
         case vr_beta:
-            out[j] = crank(comp) ? atan2(sin(alpha), R(lam) + cos(alpha)) : alpha / R(K_D_fixed);
+            out[j] = co.crank ? atan2(sin(alpha), R(lam) + cos(alpha)) : alpha / R(K_D_fixed);
             break;
         case vr_beta_dot: out[j] = g * omega / R(K_G); break;
         case vr_g: out[j] = g; break;
@@ -377,7 +413,7 @@ Status evaluateUnknowns(ModelInstance *comp, const double k[4], const unsigned i
         case vr_i: out[j] = (u - R(k_E) * omega) / R(R_M); break;
         case vr_der_phi: out[j] = s == 0 ? 0.0 : omega; break;
         case vr_der_omega:
-            terms(comp, phi, omega, u, m, comp->d.regime, &M, &A, &F);
+            terms(&co, phi, omega, u, m, comp->d.regime, &M, &A, &F);
             out[j] = s == 0 ? 0.0 : (A - F * s) / M;
             break;
         case vr_z_regime: out[j] = z; break;
