@@ -135,3 +135,12 @@ def test_with_values_rejects_unknown_and_invalid(nominal):
         nominal.with_values({"motor.L": 1.0})
     with pytest.raises(ParamError, match="geometry.lam"):
         nominal.with_values({"geometry.lam": 0.9})
+
+
+def test_saved_file_has_the_usual_permissions(tmp_path, nominal):
+    import os
+    f = tmp_path / "p.toml"
+    save_params(nominal, f)
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (f.stat().st_mode & 0o777) == (0o666 & ~mask)
