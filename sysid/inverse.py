@@ -31,7 +31,7 @@ import numpy as np
 from dsd_fmu.io import UserError
 
 from .identifiability import combinations, condition_number
-from .model import regressor
+from .model import physical_name, regressor
 
 __all__ = ["InverseResult", "inverse_ls"]
 
@@ -83,7 +83,7 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
     norms = np.linalg.norm(Phi, axis=0)
     for j, n in enumerate(names):
         if norms[j] == 0 or np.count_nonzero(Phi[:, j]) < 50:
-            raise UserError(f"not exciting enough: parameter '{n}' is not excited by these "
+            raise UserError(f"not exciting enough: {physical_name(n)} ({n}) is not excited by these "
                             "logs" + (" (that regime is never reached while moving)"
                                       if n[-1] in "12" else ""))
     combos = combinations(Phi, names)

@@ -97,7 +97,10 @@ def render_html(res) -> str:
         ax[3].plot(lg.t, est.omega, lw=0.7)
         ax[3].set_ylabel("smoothed omega (rad/s)")
         ax[3].set_xlabel("time (s)")
-        parts.append(f"<h2>Log {html.escape(lg.name)}</h2>" + _png(fig))
+        parts.append(f"<h2>Log {html.escape(lg.name)}</h2><p>Top to bottom: measured and "
+                     "simulated angle, residual (counts), residual autocorrelation (dotted: "
+                     "the 95% band of white noise), smoothed speed. RMS residual "
+                     f"{np.sqrt(np.mean(r ** 2)):.3g} counts.</p>" + _png(fig))
     for v in res.validation:
         fig, ax = plt.subplots(2, 1, figsize=(10, 6))
         ax[0].plot(v.t, v.measured, label="measured")

@@ -35,7 +35,7 @@ from dsd_fmu.params import nominal, save_params
 from dsd_fmu.simulate import encoder_counts, simulate_zoh
 
 __all__ = ["TRUE_VALUES", "true_params", "excitation", "synth_log", "write_sample_data",
-           "RIG_TOML"]
+           "write_logs", "RIG_TOML"]
 
 #: The sample rig's truth: every motor and link value differs from nominal by 10-25 %.
 TRUE_VALUES = {
@@ -101,16 +101,19 @@ def excitation(t, rng, bias=6.0, amp=3.0, u_supply=12.0):
 
 
 def synth_log(p, seed, duration=20.0, rate=1000.0, current=True, u_noise=0.02, i_noise=0.01,
-              delay=1, offset_torque=0.0, bias=6.0, amp=3.0, nsub=8):
+              delay=1, offset_torque=0.0, bias=6.0, amp=3.0, nsub=8, u_cmd=None):
     """One log of drive ``p``: (DataFrame time/voltage/encoder[/current], truth dict).
 
+    ``u_cmd``: a command voltage per sample instead of :func:`excitation`.
     ``truth`` has ``t, phi, omega`` at the samples and ``u_applied``.
     """
     rng = np.random.default_rng(seed)
     dt = 1.0 / rate
     n = int(round(duration * rate))
     t = np.arange(n) * dt
-    u_cmd = excitation(t, rng, bias, amp, p.experiment.u_supply)
+    if u_cmd is None:
+        u_cmd = excitation(t, rng, bias, amp, p.experiment.u_supply)
+    u_cmd = np.asarray(u_cmd, float)
     u_app = np.concatenate([np.full(delay, u_cmd[0]), u_cmd[:n - delay]]) if delay else u_cmd
     K_Mb = p.motor.k_m / p.motor.R_M
     u_eff = u_app + offset_torque / K_Mb        # an offset torque acts like a voltage bias
@@ -126,6 +129,21 @@ def synth_log(p, seed, duration=20.0, rate=1000.0, current=True, u_noise=0.02, i
 def _write_csv(df, path):
     with atomic_path(path) as tmp:
         df.to_csv(tmp, index=False, float_format="%.6g")
+
+
+def write_logs(directory, p, seeds, duration=10.0, currents=(True, False), **kw):
+    """Write one log per (seed, current flag) to ``directory``; return their paths.
+
+    Used by the tests and benchmarks: a multi-experiment set with known truth ``p``.
+    """
+    directory = Path(directory)
+    paths = []
+    for seed, cur in zip(seeds, currents):
+        df, _ = synth_log(p, seed, duration=duration, current=cur, **kw)
+        path = directory / f"synth_{seed}{'_i' if cur else ''}.csv"
+        _write_csv(df, path)
+        paths.append(path)
+    return paths
 
 
 def write_sample_data(log_dir, rig_dir=None, quiet=False):
