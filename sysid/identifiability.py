@@ -45,21 +45,33 @@ def condition_number(Phi) -> float:
     return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
 
 
-def combinations(Phi, names, tol=1e-6, member_tol=0.05) -> list[list[str]]:
-    """Groups of parameters whose columns are linearly dependent (seen only together)."""
+def combinations(Phi, names, tol=1e-6, member_tol=1e-3) -> list[list[str]]:
+    """Groups of parameters whose columns are linearly dependent (seen only together).
+
+    The null space's basis from the SVD is arbitrary when it has several dimensions, its
+    projector ``N N'`` is not: two parameters belong to one group when their entry in the
+    projector is non-zero (connected components).
+    """
     X, _ = _normalised(np.asarray(Phi, float))
     _, s, Vt = np.linalg.svd(X, full_matrices=False)
-    groups = []
-    for k in np.flatnonzero(s < tol * s[0]):
-        v = Vt[k]
-        members = [names[j] for j in np.flatnonzero(np.abs(v) > member_tol * np.abs(v).max())]
-        merged = False
-        for g in groups:
-            if set(g) & set(members):
-                g.extend(m for m in members if m not in g)
-                merged = True
-        if not merged:
-            groups.append(members)
+    N = Vt[s < tol * s[0]].T
+    if N.size == 0:
+        return []
+    Pn = N @ N.T
+    p = len(names)
+    seen, groups = set(), []
+    for j in range(p):
+        if j in seen or Pn[j, j] < member_tol:
+            continue
+        stack, comp = [j], []
+        while stack:
+            a = stack.pop()
+            if a in seen:
+                continue
+            seen.add(a)
+            comp.append(a)
+            stack.extend(b for b in range(p) if b not in seen and abs(Pn[a, b]) > member_tol)
+        groups.append([names[k] for k in sorted(comp)])
     return groups
 
 
