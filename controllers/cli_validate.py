@@ -142,9 +142,54 @@ def _one_run(plants, name, model, plant_params, traj, tuning, rng=None, encoder_
     return r
 
 
+_W = {}      # per worker process: plant factory, model, trajectories, tunings
+
+
+def _worker_init(backend, fmu, model, trajs, tunings, tmpdir):
+    # extracted under the parent's temporary directory: the parent removes it, whatever
+    # way the worker ends
+    image = FmuImage(fmu, tmpdir=tmpdir) if backend == "fmu" else None
+    _W.update(plants=_Plants(backend, image), model=model, trajs=trajs, tunings=tunings)
+
+
+def _task(task):
+    (kind, regime, key), name, pv, kw, seedseq = task
+    w = _W
+    r = _one_run(w["plants"], name, w["model"], pv, w["trajs"][regime], w["tunings"][regime],
+                 rng=np.random.default_rng(seedseq), **kw)
+    return compute_metrics(r).to_dict()
+
+
+def _run_tasks(tasks, jobs, backend, fmu, model, trajs, tunings, plants, say, tmpdir):
+    """``[(task key, metrics dict)]`` in task order, serially or on ``jobs`` processes."""
+    def label(t):
+        (kind, regime, key), name = t[0], t[1]
+        what = f"robustness {key}" if kind == "rob" else f"Monte-Carlo {key + 1}"
+        return f"regime {regime}: {what}: {name}"
+    if jobs <= 1 or len(tasks) < 2:
+        _W.update(plants=plants, model=model, trajs=trajs, tunings=tunings)
+        out = []
+        for t in tasks:
+            say(label(t))
+            out.append((t[0], _task(t)))
+        return out
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
+                             initargs=(backend, str(fmu) if fmu else None, model, trajs,
+                                       tunings, tmpdir)) as ex:
+        futs = [ex.submit(_task, t) for t in tasks]
+        out = []
+        for t, f in zip(tasks, futs):
+            out.append((t[0], f.result()))
+            say(label(t))
+    return out
+
+
 def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu",
                    monte_carlo=0, seed=0, robustness=True, progress=None, model_label=None,
-                   plant_label=None, workdir=None) -> Validation:
+                   plant_label=None, workdir=None, jobs=1) -> Validation:
     """Plan, co-simulate every controller, compute metrics; return a :class:`Validation`.
 
     Parameters
@@ -155,18 +200,18 @@ def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu"
     fmu : path of a plant FMU; default: built from ``plant`` with ``dsd_fmu.fmu.build_fmu``.
     backend : ``"fmu"`` (FMPy slave API) or ``"python"`` (compiled ZOH stepper, no FMU).
     progress : callable ``progress(message)`` per run, or None.
+    jobs : worker processes for the robustness and Monte-Carlo runs (1: in this process).
     """
     from .planner import PlanningError, plan
     say = progress or (lambda msg: None)
     plant_given = plant is not None
     fmu_given = fmu is not None
     image = None
-    tmp = None
+    tmp = tempfile.TemporaryDirectory(prefix="dsd_validate_", dir=workdir)
     try:
         if backend == "fmu":
             if fmu is None:
                 from dsd_fmu.fmu import build_fmu
-                tmp = tempfile.TemporaryDirectory(prefix="dsd_validate_", dir=workdir)
                 base = plant if plant is not None else model
                 say("building the plant FMU")
                 try:
@@ -174,7 +219,7 @@ def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu"
                 except Exception as e:      # no compiler, failed build: say what and where
                     raise UserError(f"cannot build the plant FMU: {e}") from None
             try:
-                image = FmuImage(fmu)
+                image = FmuImage(fmu, tmpdir=tmp.name)
             except (FileNotFoundError, ValueError) as e:
                 raise UserError(str(e)) from None
             except Exception as e:
@@ -203,28 +248,29 @@ def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu"
                 results[name] = r
                 metrics[name] = compute_metrics(r)
             out_regimes.append(RegimeRuns(regime, traj, results, metrics, tuning))
+        # robustness and Monte-Carlo runs: independent tasks (seeds fixed per task, so the
+        # result does not depend on the order or the number of worker processes)
+        tasks = []
         if robustness:
             for regime in regimes:
-                traj, tuning = trajs[regime], tunings[regime]
                 for ci, (case, pv, kw) in enumerate(robustness_cases(plant)):
                     for name in CONTROLLERS:
-                        say(f"regime {regime}: robustness {case}: {name}")
-                        rng = np.random.default_rng([seed, regime, ci])
-                        r = _one_run(plants, name, model, pv, traj, tuning, rng=rng, **kw)
-                        m = compute_metrics(r)
-                        rob_rows.append({"regime": regime, "case": case, **m.to_dict()})
+                        tasks.append((("rob", regime, case), name, pv, kw,
+                                      [seed, regime, ci]))
         if monte_carlo:
             for regime in regimes:
-                traj, tuning = trajs[regime], tunings[regime]
                 rng = np.random.default_rng([seed, 1000 + regime])
                 for i, pv in enumerate(monte_carlo_plants(plant, monte_carlo, rng)):
-                    for ci, name in enumerate(CONTROLLERS):
-                        say(f"regime {regime}: Monte-Carlo {i + 1}/{monte_carlo}: {name}")
-                        nrng = np.random.default_rng([seed, 2000 + regime, i])
-                        r = _one_run(plants, name, model, pv, traj, tuning, rng=nrng,
-                                     encoder_noise=MC_NOISE_COUNTS)
-                        m = compute_metrics(r)
-                        mc_rows.append({"regime": regime, "sample": i, **m.to_dict()})
+                    for name in CONTROLLERS:
+                        tasks.append((("mc", regime, i), name, pv,
+                                      {"encoder_noise": MC_NOISE_COUNTS},
+                                      [seed, 2000 + regime, i]))
+        for (kind, regime, key), m in _run_tasks(tasks, jobs, backend, fmu, model, trajs,
+                                                 tunings, plants, say, tmp.name):
+            if kind == "rob":
+                rob_rows.append({"regime": regime, "case": key, **m})
+            else:
+                mc_rows.append({"regime": regime, "sample": key, **m})
         v = Validation(
             title="Dual Smart Drive: closed-loop validation",
             model=model_label or str(model.source),
@@ -239,8 +285,7 @@ def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu"
     finally:
         if image is not None:
             image.close()
-        if tmp is not None:
-            tmp.cleanup()
+        tmp.cleanup()
 
 
 def _plant_label(backend, fmu, fmu_given, plant, plant_given):
@@ -340,6 +385,9 @@ def register(sub) -> None:
     p.add_argument("--backend", choices=("fmu", "python"), default="fmu",
                    help="plant back-end: the FMU (default) or the Python stepper")
     p.add_argument("--no-robustness", action="store_true", help="skip the robustness runs")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="worker processes for the robustness and Monte-Carlo runs (default: "
+                        "the number of CPUs, at most 2)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("-o", "--output", metavar="DIR", required=True, help="output directory")
     p.set_defaults(func=_validate)
@@ -368,6 +416,15 @@ def n_runs(n_regimes, robustness, monte_carlo):
     return n + 1
 
 
+def _jobs(n):
+    import os
+    if n is None:
+        return max(1, min(2, os.cpu_count() or 1))
+    if n < 1:
+        raise UserError(f"--jobs must be >= 1, got {n}")
+    return n
+
+
 def _validate(args) -> int:
     if args.monte_carlo < 0:
         raise UserError(f"--monte-carlo must be >= 0, got {args.monte_carlo}")
@@ -387,7 +444,8 @@ def _validate(args) -> int:
     try:
         v = run_validation(model, plant, fmu=args.fmu, regimes=regimes, backend=args.backend,
                            monte_carlo=args.monte_carlo, seed=args.seed,
-                           robustness=not args.no_robustness, progress=say)
+                           robustness=not args.no_robustness, progress=say,
+                           jobs=_jobs(args.jobs))
         write_validation(v, args.output)
     finally:
         if bar is not None:

@@ -118,9 +118,13 @@ def fmu_parameters(params) -> dict:
 
 
 class FmuImage:
-    """An FMU extracted once and instantiated many times (one :class:`FmuPlant` per run)."""
+    """An FMU extracted once and instantiated many times (one :class:`FmuPlant` per run).
 
-    def __init__(self, fmu_path):
+    Extracted into a new directory under ``tmpdir`` (default: the system's), removed by
+    :meth:`close` (or the ``with`` block).
+    """
+
+    def __init__(self, fmu_path, tmpdir=None):
         from fmpy import extract, read_model_description
         self.path = Path(fmu_path)
         if not self.path.is_file():
@@ -128,7 +132,7 @@ class FmuImage:
         self.md = read_model_description(str(self.path))
         if self.md.coSimulation is None:
             raise ValueError(f"{self.path}: the FMU has no co-simulation interface")
-        self._tmp = tempfile.mkdtemp(prefix="dsd_fmu_")
+        self._tmp = tempfile.mkdtemp(prefix="dsd_cosim_", dir=tmpdir)
         self.unzipdir = extract(str(self.path), unzipdir=self._tmp)
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.types = {v.name: v.type for v in self.md.modelVariables}
