@@ -182,7 +182,7 @@ def variables(params: DriveParams) -> tuple[Variable, ...]:
         start=0.0, min=-1e6, max=1e6, initial="exact")
     add("cs_max_step", "Real", "parameter", "fixed", "s",
         "largest internal RK4 substep of co-simulation (accuracy does not depend on the "
-        "communication step)", start=1e-4, min=1e-7, max=1e-2, initial="exact")
+        "communication step)", start=2.5e-4, min=1e-7, max=1e-2, initial="exact")
     return tuple(rows)
 
 

@@ -208,7 +208,8 @@ encoder = floor(phi counts_per_rev / (2 pi)),  K_D = 1/g (reported as +-1e12 whe
 
 _NUMERICS = """\
 Co-simulation: each communication step of length H is split into n = ceil(H / cs_max_step)
-equal RK4 substeps (cs_max_step = 100 us by default), so the accuracy does not depend on H.
+equal RK4 substeps (cs_max_step = 250 us by default: 1.5e-9 rad on the paper's moves, the
+error scales as cs_max_step^4), so the accuracy does not depend on H.
 A speed zero crossing or a regime change inside a substep is located (Illinois root finding on
 the step fraction, to 1e-14 s), the integration stops there, the mode changes and continues.
 Inputs are held constant over a step.  The FMU's time is the host's communication point plus H.
