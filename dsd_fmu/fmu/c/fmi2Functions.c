@@ -44,7 +44,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     }
     ModelInstance *comp = createInstance(
         name, fmuType == fmi2ModelExchange ? ModelExchange : CoSimulation,
-        functions->componentEnvironment, (void *)logger, bridge, loggingOn,
+        functions->componentEnvironment, (AnyFunction)logger, bridge, loggingOn,
         functions->allocateMemory, functions->freeMemory);
     if (!comp && logger)
         logger(functions->componentEnvironment, name, fmi2Error, "logStatusError",

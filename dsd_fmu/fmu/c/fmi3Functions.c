@@ -31,7 +31,7 @@ static fmi3Instance instantiate(fmi3String instanceName, fmi3String token, fmi3B
                "FMU's modelDescription.xml");
         return NULL;
     }
-    ModelInstance *comp = createInstance(instanceName, type, env, (void *)logger, bridge,
+    ModelInstance *comp = createInstance(instanceName, type, env, (AnyFunction)logger, bridge,
                                          loggingOn, NULL, NULL);
     if (!comp) logRaw(logger, env, "fmi3Instantiate: out of memory");
     return comp;

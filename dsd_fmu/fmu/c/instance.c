@@ -17,7 +17,8 @@ const char *const LOG_CATEGORY_NAMES[N_LOG_CATEGORIES] = {
 
 static void *defaultAllocate(size_t n, size_t size) { return calloc(n, size); }
 
-ModelInstance *createInstance(const char *name, InterfaceType type, void *env, void *hostLogger,
+ModelInstance *createInstance(const char *name, InterfaceType type, void *env,
+                              AnyFunction hostLogger,
                               LogBridge bridge, int loggingOn,
                               void *(*allocate)(size_t, size_t), void (*deallocate)(void *)) {
     if (!allocate || !deallocate) { allocate = defaultAllocate; deallocate = free; }

@@ -61,6 +61,10 @@ typedef struct {
     uint64_t nEvents;           /* events handled (ME eventUpdate, CS located crossings) */
 } ModelData;
 
+/* The host's logger, stored as a generic function pointer (ISO C allows casts between
+ * function pointer types, not to void *). */
+typedef void (*AnyFunction)(void);
+
 typedef void (*LogBridge)(void *instance, Status status, const char *category,
                           const char *message);
 
@@ -70,7 +74,7 @@ typedef struct {
     InterfaceType type;
     char *name;
     void *env;                  /* component / instance environment of the host */
-    void *hostLogger;           /* the host's callback, called through logBridge */
+    AnyFunction hostLogger;     /* the host's callback, called through logBridge */
     LogBridge logBridge;
     unsigned logMask;           /* bit per LogCategory */
     void *(*allocate)(size_t, size_t);
@@ -82,7 +86,8 @@ typedef struct {
 } ModelInstance;
 
 /* ---- instance.c: plumbing shared by FMI 2.0 and 3.0 ---- */
-ModelInstance *createInstance(const char *name, InterfaceType type, void *env, void *hostLogger,
+ModelInstance *createInstance(const char *name, InterfaceType type, void *env,
+                              AnyFunction hostLogger,
                               LogBridge bridge, int loggingOn,
                               void *(*allocate)(size_t, size_t), void (*deallocate)(void *));
 void freeInstance(ModelInstance *comp);
