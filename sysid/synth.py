@@ -88,15 +88,22 @@ def excitation(t, rng, bias=6.0, amp=3.0, u_supply=12.0):
     the rests at a voltage below breakaway let dry friction stop and hold the drive.
     """
     T = t[-1] + (t[1] - t[0])
-    x = t / T
     freqs = np.array([0.31, 0.73, 1.37, 2.9, 5.3, 8.1])
     ph = rng.uniform(0, 2 * np.pi, freqs.size)
     ms = sum(np.sin(2 * np.pi * f * t + p) for f, p in zip(freqs, ph)) / np.sqrt(freqs.size / 2)
-    sched = np.select([x < 0.02, x < 0.45, x < 0.52, x < 0.95], [0.0, bias, 0.0, -bias], 0.0)
-    moving = (sched != 0.0)
-    # slow ramp-in of the bias (no infinite jerk at the start of each phase)
-    u = sched + amp * ms * moving
-    u = np.where(moving, u, 0.05 * np.sign(np.sin(2 * np.pi * 3 * t)))   # below breakaway
+    # phases (start, end, level) as fractions of the log; the level ramps in and out over
+    # RAMP seconds (smoothstep): a voltage step would be a jump in acceleration that no
+    # smooth motion model follows, and a real rig's commands are not steps either
+    RAMP = 0.25
+    env = np.zeros_like(t)
+    for a, b, level in ((0.02, 0.45, 1.0), (0.52, 0.95, -1.0)):
+        ta, tb = a * T, b * T
+        x_in = np.clip((t - ta) / RAMP, 0, 1)
+        x_out = np.clip((tb - t) / RAMP, 0, 1)
+        env += level * (x_in * x_in * (3 - 2 * x_in)) * (x_out * x_out * (3 - 2 * x_out))
+    u = env * bias + np.abs(env) * amp * ms
+    rest = np.abs(env) == 0.0
+    u = np.where(rest, 0.05 * np.sin(2 * np.pi * 3 * t), u)     # below breakaway
     return np.clip(u, -u_supply, u_supply)
 
 
