@@ -124,16 +124,32 @@ def _stiction_case(p):
 
 
 @pytest.mark.parametrize("fmi", FMI)
-def test_cosim_stick_slip_with_external_torque(nominal, fmi):
+@pytest.mark.parametrize("H", [1e-3, 1e-2])
+def test_cosim_stick_slip_with_external_torque(nominal, fmi, H):
+    """Stuck, breakaway, reversal and a stop inside communication steps of 1 and 10 ms."""
     p = nominal.with_values({"experiment.phi0": 0.0})
     t, u, prof = _stiction_case(p)
-    m = np.full(t.size, -0.2)
     ref = simulate(p, t, prof, -0.2, method="reference")
-    r = run_cosim(build_cached(p, fmi), t, u, m)
+    every = round(H / 1e-3)
+    tc = t[::every]
+    r = run_cosim(build_cached(p, fmi), tc, prof(tc), np.full(tc.size, -0.2))
+    assert np.max(np.abs(r.phi - ref.phi[::every])) < TOL
+    n_stuck = 50 // every
+    assert np.all(r.phi[:n_stuck] == 0.0) and np.all(r.omega[:n_stuck] == 0.0)  # stuck exactly
+    assert r.phi[150 // every] > 0.5 and np.min(r.omega) < -1.0       # moved and reversed
+    assert np.all(r.omega[-n_stuck:] == 0.0) and np.ptp(r.phi[-n_stuck:]) == 0.0  # stuck again
+
+
+@pytest.mark.parametrize("fmi", FMI)
+def test_cosim_regime_changes_inside_long_steps(nominal, fmi):
+    """Constant voltage for 3 s: the crank turns on through both regimes several times; the
+    boundary crossings fall inside 10 ms communication steps and are located there."""
+    t = np.arange(301) * 1e-2
+    ref = simulate(nominal, t, np.full(t.size, 10.8), method="reference")
+    r = run_cosim(build_cached(nominal, fmi), t, np.full(t.size, 10.8))
     assert np.max(np.abs(r.phi - ref.phi)) < TOL
-    assert np.all(r.phi[:50] == 0.0) and np.all(r.omega[:50] == 0.0)    # stuck exactly
-    assert r.phi[150] > 0.5 and np.min(r.omega) < -1.0                  # moved and reversed
-    assert np.all(r.omega[-50:] == 0.0) and np.ptp(r.phi[-50:]) == 0.0  # stuck again
+    assert np.count_nonzero(np.diff(r.regime)) >= 3
+    assert np.array_equal(r.regime, ref.regime)
 
 
 @pytest.mark.parametrize("kind", ["ModelExchange", "CoSimulation"])
