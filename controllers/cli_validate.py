@@ -280,7 +280,19 @@ def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu"
             regimes=out_regimes,
             robustness=pd.DataFrame(rob_rows) if rob_rows else None,
             monte_carlo=pd.DataFrame(mc_rows) if mc_rows else None,
-            mc_seed=seed)
+            mc_seed=seed,
+            notes=[
+                "Controllers: backstepping (eq. 21 on the finite form, Kalman speed estimate, "
+                "one-sample delay compensated by a model prediction, friction sign smoothed as "
+                "tanh(omega/omega_eps)), PD + feed-forward (planned voltage plus PD on the same "
+                "estimate), and the open-loop time-optimal voltage. All read the FMU's encoder "
+                "counts at 1 kHz; the voltage is clipped to the supply.",
+                "Saturation: the plan uses u_max, the feedback has the headroom up to the supply; "
+                "the law is clipped (no integrator to wind up) and eq. 22 (V2 decreasing) is "
+                "only claimed where nothing saturates. V2 is evaluated on the true state; below "
+                "the quantisation floor (one count of position, one count per sample of speed) "
+                "its sample-to-sample changes are encoder noise, so the non-increasing fraction "
+                "counts only the steps above it."])
         return v
     finally:
         if image is not None:

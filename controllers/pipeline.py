@@ -63,9 +63,15 @@ def _inputs(data: Path):
     return rig, true, fit, held
 
 
-def _call(argv, stage):
+def _call(argv, stage, quiet=False):
+    """Run ``dsd ARGV`` in-process; its standard output goes to stderr (discarded if quiet):
+    the pipeline's own standard output stays empty."""
+    import contextlib
+    import io
     from dsd_fmu.cli import main
-    rc = main([str(a) for a in argv])
+    sink = io.StringIO() if quiet else sys.stderr
+    with contextlib.redirect_stdout(sink):
+        rc = main([str(a) for a in argv])
     if rc != 0:
         raise UserError(f"pipeline stage '{stage}' failed (dsd {' '.join(map(str, argv[:1]))} "
                         f"exit code {rc}); nothing written")
@@ -93,13 +99,13 @@ def run_pipeline(data_dir, out, *, monte_carlo=10, seed=0, quiet=False) -> dict:
         argv = ["identify", *fit, "--rig", rig, "-o", ident, "--report", tmp / "identification"]
         for h in held:
             argv += ["--validate", h]
-        _call(argv + q, "identify")
+        _call(argv + q, "identify", quiet)
         times["identify"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         say("[2/5] build the FMU from the identified model")
         fmu = tmp / "identified.fmu"
-        _call(["fmu", "build", "--params", ident, "-o", fmu] + q, "fmu")
+        _call(["fmu", "build", "--params", ident, "-o", fmu] + q, "fmu", quiet)
         times["fmu"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -107,14 +113,14 @@ def run_pipeline(data_dir, out, *, monte_carlo=10, seed=0, quiet=False) -> dict:
         (tmp / "plans").mkdir()
         for regime in (1, 2):
             _call(["plan", "--params", ident, "--regime", regime, "-o",
-                   tmp / "plans" / f"regime{regime}.csv", "--quiet"], "plan")
+                   tmp / "plans" / f"regime{regime}.csv", "--quiet"], "plan", quiet)
         times["plan"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         say(f"[4/5] validate against the true rig ({true.name}) through the FMU")
         _call(["validate", "--params", ident, "--plant", true, "--fmu", fmu,
                "--monte-carlo", monte_carlo, "--seed", seed, "-o", tmp / "validation"] + q,
-              "validate")
+              "validate", quiet)
         times["validate"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()

@@ -9,8 +9,11 @@ final and RMS errors per controller.
 
 Examples
 --------
->>> fig_to_data_uri.__name__
-'fig_to_data_uri'
+>>> fig, ax = plt.subplots()
+>>> _ = ax.plot([0, 1], [0, 1])
+>>> uri = fig_to_data_uri(fig)
+>>> uri.startswith("data:image/png;base64,") and base64.b64decode(uri[22:])[1:4] == b"PNG"
+True
 """
 from __future__ import annotations
 
