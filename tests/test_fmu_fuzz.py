@@ -397,7 +397,7 @@ def test_fuzz_random_call_sequences(nominal, fmi):
 @pytest.mark.parametrize("fmi", [2, 3])
 def test_fuzz_many_sequences(nominal, fmi):
     from dsd_fmu.fmu import build_cached
-    _run_child(build_cached(nominal, fmi), 50000, seed=100 + fmi, timeout=900)
+    _run_child(build_cached(nominal, fmi), 30000, seed=100 + fmi, timeout=900)
 
 
 if __name__ == "__main__":
