@@ -2,12 +2,12 @@
 
 Goal: under 20 s on a 2-core machine.  Run: ``.venv/bin/python benchmarks/bench_sysid_identify.py``
 (uses the shipped sample logs ``data/logs/run1_current.csv`` and ``run2_nocurrent.csv``; the
-first run also compiles the numba kernels, so the script runs the command twice and reports
-the second run).
+first run also compiles the numba kernels, so the script runs the command once to warm the
+caches and reports the second run, a fresh ``dsd`` process; the stage split comes from a library
+call of the same pipeline).
 """
 import argparse
-import contextlib
-import io
+import subprocess
 import sys
 import tempfile
 import time
@@ -16,19 +16,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dsd_fmu.cli import main  # noqa: E402
 from sysid.identify import identify  # noqa: E402
 from sysid.rig import load_rig  # noqa: E402
 
 
 def run_once(out, starts):
     logs = [str(ROOT / "data" / "logs" / f) for f in ("run1_current.csv", "run2_nocurrent.csv")]
+    dsd = Path(sys.executable).with_name("dsd")
     t0 = time.perf_counter()
-    with contextlib.redirect_stderr(io.StringIO()):
-        rc = main(["identify", *logs, "--rig", str(ROOT / "data" / "rig.toml"), "-o", str(out),
-                   "--quiet", "--starts", str(starts)])
+    # the real command in a fresh process: interpreter start, imports, numba cache loads
+    subprocess.run([str(dsd), "identify", *logs, "--rig", str(ROOT / "data" / "rig.toml"),
+                    "-o", str(out), "--quiet", "--starts", str(starts)], check=True)
     wall = time.perf_counter() - t0
-    assert rc == 0
     # the stage split, from the library call (same code path as the command)
     res = identify(logs, load_rig(ROOT / "data" / "rig.toml"), starts=starts)
     return wall, res.timing
@@ -43,8 +42,9 @@ def main_():
         wall, timing = run_once(Path(d) / "id.toml", a.starts)
     total = sum(timing.values())
     print(f"dsd identify, 2 logs x 20 s at 1 kHz, {a.starts} output-error starts")
-    print(f"wall time (whole command): {wall:.2f} s   goal < 20 s   "
+    print(f"wall time of the dsd process: {wall:.2f} s   goal < 20 s   "
           f"{'OK' if wall < 20 else 'OVER'}")
+    print(f"stages (library call, {total:.2f} s in all):")
     for k, v in timing.items():
         print(f"  {k:14s} {v:7.2f} s  {100 * v / total:5.1f} %")
 

@@ -184,7 +184,7 @@ class EncoderKalman:
         m12 = a10 * f20 + a11 * f21 + a12 * f22 + 0.5 * (q12 + q21)
         m22 = a20 * f20 + a21 * f21 + a22 * f22 + q22
         if counts is not None:
-            S = m00 + kf.R[0, 0]
+            S = m00 + float(kf.R[0, 0])
             k0, k1, k2 = m00 / S, m01 / S, m02 / S
             r = self.measurement(counts) - y0
             y0, y1, y2 = y0 + k0 * r, y1 + k1 * r, y2 + k2 * r
