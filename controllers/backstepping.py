@@ -249,6 +249,8 @@ class Backstepping:
         """Read the encoder at ``t``; return the voltage applied on ``[t, t + dt)``."""
         first = self._t_last is None
         dt = self.dt if first else t - self._t_last
+        if abs(dt - self.dt) <= 1e-9 * self.dt:
+            dt = self.dt        # rounding of t: keep the filter's F and Q (rebuilt on a change)
         self._t_last = t
         phi, om = self.estimator.step(counts, dt)
         phi, om = float(phi), float(om)
