@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import re
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -148,3 +149,27 @@ def test_fixed_ratio_drive_builds(nominal, tmp_path):
     assert validate_fmu(str(fmu)) == []
     start = {v.name: v.start for v in read_model_description(str(fmu)).modelVariables}
     assert float(start["K_D_fixed"]) == 2.0
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake not installed")
+@pytest.mark.parametrize("fmi", FMI)
+def test_fmpy_rebuilds_the_binary_from_the_description(nominal, fmi, tmp_path):
+    """An independent tool (FMPy's CMake build, which reads SourceFiles in 2.0 and
+    buildDescription.xml in 3.0) rebuilds a working binary from the FMU alone."""
+    from fmpy.build import build_platform_binary
+    fmu = build_cached(nominal, fmi)
+    root = tmp_path / "fmu"
+    zipfile.ZipFile(fmu).extractall(root)
+    shutil.rmtree(root / "binaries")
+    (tmp_path / "build").mkdir()
+    build_platform_binary(root, build_dir=tmp_path / "build")
+    rebuilt = tmp_path / "rebuilt.fmu"
+    with zipfile.ZipFile(rebuilt, "w") as zf:
+        for f in root.rglob("*"):
+            if f.is_file():
+                zf.write(f, f.relative_to(root).as_posix())
+    t = np.arange(0, 0.2, 1e-3)
+    u = np.where(t < 0.1, 10.8, -10.8)
+    a, b = run_cosim(fmu, t, u), run_cosim(rebuilt, t, u)
+    assert np.max(np.abs(a.phi - b.phi)) < 1e-9 and a.phi[-1] - a.phi[0] > 1.0
