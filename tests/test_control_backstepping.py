@@ -164,3 +164,20 @@ def test_one_sample_delay_and_saturation(p, refs):
 
 def test_omega_eps_is_two_counts_per_sample(p):
     assert default_omega_eps(p) == pytest.approx(2 * 2 * math.pi / 8000 * 1000.0)
+
+
+def test_compiled_step_equals_python_path(p, refs):
+    """The one-call compiled sample and the Python path of step() give the same voltages."""
+    tr = refs[2]
+    r = run_closed_loop(Backstepping(p, tr), PythonPlant(p), tr, p)
+    a, b = Backstepping(p, tr), Backstepping(p, tr)
+    b.ref.index = lambda t: -1            # force the Python path (reference via ref.at)
+    ua, ub, va, vb = [], [], [], []
+    for k, c in enumerate(r.encoder[:-1]):
+        ua.append(a.step(k * 1e-3, int(c)))
+        ub.append(b.step(k * 1e-3, int(c)))
+        va.append(a.V2)
+        vb.append(b.V2)
+    np.testing.assert_allclose(ua, ub, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(va, vb, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(ua, r.u[:-1], rtol=0, atol=0)
