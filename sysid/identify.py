@@ -97,12 +97,14 @@ class Identification:
         """The parameter table: name, estimate, std_error, ci95_low, ci95_high, status, note."""
         return pd.DataFrame(self.table)
 
+    P_template: np.ndarray | None = None  # the rig's kernel vector (geometry for simulation)
+    oe_segment: float = 0.5               # output-error segment length (s)
+
     def simulated(self, i, segment=None):
-        """Simulated angle of log ``i`` (segment-wise as fitted, or whole with None)."""
-        seg = self.oe_segment if segment == "fit" else segment
-        dt = self.logs[i].dt
+        """Simulated angle of log ``i``: segment-wise with ``segment`` seconds (as fitted with
+        ``self.oe_segment``), or over the whole log from its first smoothed state (None)."""
         return simulate_log(self.oe.theta, self.P_template, self.states[i], self.voltages[i],
-                            dt, segment=seg)[0]
+                            self.logs[i].dt, segment=segment)[0]
 
 
 def _row(name, est, std, status, note="", effect=float("nan")):
@@ -323,9 +325,8 @@ def identify(log_paths, rig: Rig, offset=None, validate_paths=(), starts=3, segm
     p = type(p).from_dict({**p.to_dict(), "identification": ident}, source=p.source)
     res = Identification(params=p, table=table, combos=combos, rig=rig, logs=logs,
                          states=states, voltages=us, electrical=elec, inverse=inv, oe=oe,
-                         timing=timing, notes=notes, offset_torque=offset_torque)
-    res.P_template = P_template
-    res.oe_segment = segment
+                         timing=timing, notes=notes, offset_torque=offset_torque,
+                         P_template=P_template, oe_segment=segment)
     t0 = time.perf_counter()
     for vp in validate_paths:
         res.validation.append(validate(res, vp))

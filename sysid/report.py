@@ -34,6 +34,7 @@ def autocorrelation(r, max_lag):
 
 
 def _png(fig) -> str:
+    fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
     plt.close(fig)
@@ -78,7 +79,7 @@ def render_html(res) -> str:
     parts.append(_table(res.combos, ["expression", "estimate", "std_error", "unit"]))
     for i, lg in enumerate(res.logs):
         est = res.states[i]
-        sim = res.simulated(i, "fit")
+        sim = res.simulated(i, res.oe_segment)
         r = (sim - est.z) / q
         fig, ax = plt.subplots(4, 1, figsize=(10, 10), sharex=False)
         ax[0].plot(lg.t, est.z, label="measured (encoder)")
