@@ -46,13 +46,20 @@ def test_hand_written_step_equals_filterpy():
     a = EncoderKalman(CPR, jerk_psd=1e7)
     b = EncoderKalman(CPR, jerk_psd=1e7, use_filterpy=True)
     prev = None
-    for tk, ck in zip(t, c):
+    for k, (tk, ck) in enumerate(zip(t, c)):
         dt = None if prev is None else tk - prev
+        ck = None if k % 97 == 50 else ck            # a missed reading: predict only
         ra, rb = a.step(ck, dt), b.step(ck, dt)
         prev = tk
         np.testing.assert_allclose(ra, rb, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(a.P, b.P, rtol=1e-7, atol=1e-14)
-    # the batch filter is the same recursion
+    assert isinstance(ra[1], float)
+    # the batch filter is the same recursion (on the same readings, none missed)
+    a = EncoderKalman(CPR, jerk_psd=1e7)
+    prev = None
+    for tk, ck in zip(t, c):
+        ra = a.step(ck, None if prev is None else tk - prev)
+        prev = tk
     est = filter_log(t, c, CPR, jerk_psd=1e7)
     np.testing.assert_allclose([est.phi[-1], est.omega[-1]], ra, rtol=1e-8, atol=1e-8)
 
