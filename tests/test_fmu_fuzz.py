@@ -386,9 +386,9 @@ def _run_child(fmu, n, seed, timeout=120):
 @pytest.mark.parametrize("fmi", [2, 3])
 def test_fuzz_random_call_sequences(nominal, fmi):
     from dsd_fmu.fmu import build_cached
-    out = _run_child(build_cached(nominal, fmi), 5000, seed=fmi)
+    out = _run_child(build_cached(nominal, fmi), 3000, seed=fmi)
     calls = int(out.split(" calls")[0].split()[-1])
-    assert calls > 10000, out
+    assert calls > 100000, out
     ok, err = (int(x) for x in out.split("= [")[1].split(",")[0:4:3])
     assert ok > 1000 and err > 1000, out     # both paths really exercised
 

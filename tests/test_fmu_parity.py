@@ -50,9 +50,12 @@ def on_ms_grid(t):
     return sel, k[sel].astype(int)
 
 
-@pytest.mark.parametrize("fmi", FMI)
-@pytest.mark.parametrize("regime", [1, 2])
-@pytest.mark.parametrize("H", STEPS)
+# FMI 3.0 shares model.c with 2.0: its smallest and largest step suffice (keeps tests fast)
+CASES = [(2, r, H) for r in (1, 2) for H in STEPS] + [(3, r, H) for r in (1, 2)
+                                                        for H in (STEPS[0], STEPS[-1])]
+
+
+@pytest.mark.parametrize("fmi,regime,H", CASES)
 def test_cosim_parity_paper_bang_bang(nominal, fmi, regime, H):
     t, u, ts, te = grid(regime, H)
     r = run_cosim(build_cached(nominal, fmi), t, u)
