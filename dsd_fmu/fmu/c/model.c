@@ -18,9 +18,7 @@
  * event indicators z_regime = 1 + lam cos(alpha) and z_speed (s omega while slipping, F - |A|
  * while stuck) in model exchange.
  */
-#include <float.h>
 #include <math.h>
-#include <string.h>
 
 #include "model.h"
 
@@ -377,10 +375,6 @@ Status doStep(ModelInstance *comp, double h) {
 
 /* ---- directional derivatives: the unknowns as functions of (phi, omega, u, M_ext) with the
  * modes frozen (the derivative of the current smooth branch) ---- */
-int isDifferentiableKnown(unsigned int vr) {
-    return vr == vr_phi || vr == vr_omega || vr == vr_u || vr == vr_M_ext;
-}
-
 int isDifferentiableUnknown(unsigned int vr) {
     switch (vr) {
     case vr_phi: case vr_omega: case vr_alpha: case vr_beta: case vr_beta_dot: case vr_g:

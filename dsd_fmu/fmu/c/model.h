@@ -136,7 +136,6 @@ void getEventIndicators(ModelInstance *comp, double z[NZ]);
 Status eventUpdate(ModelInstance *comp);
 Status doStep(ModelInstance *comp, double h);
 int isDifferentiableUnknown(unsigned int vr);
-int isDifferentiableKnown(unsigned int vr);
 Status evaluateUnknowns(ModelInstance *comp, const double known[4], const unsigned int vr[],
                         size_t n, double out[]);
 
