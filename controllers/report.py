@@ -39,6 +39,7 @@ __all__ = ["Validation", "RegimeRuns", "write_report", "render_html", "fig_to_da
 _COLORS = {"backstepping": "tab:blue", "pd_ff": "tab:green", "open_loop": "tab:orange"}
 _LABELS = {"backstepping": "backstepping", "pd_ff": "PD + feed-forward",
            "open_loop": "open loop (eq. 23)"}
+_SHORT = {"backstepping": "backstepping", "pd_ff": "PD + FF", "open_loop": "open loop"}
 
 
 @dataclass
@@ -268,13 +269,14 @@ def _mc_section(mc: pd.DataFrame, seed) -> str:
             for patch, c in zip(bp["boxes"], ctrls):
                 patch.set_facecolor(_COLORS.get(c, "0.7"))
             ax.set_xticks(range(1, len(ctrls) + 1))
-            ax.set_xticklabels([_LABELS.get(c, c) for c in ctrls], fontsize=8)
+            ax.set_xticklabels([_SHORT.get(c, c) for c in ctrls], fontsize=8)
             if lg:
                 ax.set_yscale("log")
             if col == "final_counts":
                 ax.axhline(1.0, color="k", ls="--", lw=0.8)
             ax.set_ylabel(lab)
             ax.set_title(f"regime {regime}")
+    fig.tight_layout()
     parts.append(_img(fig, "Monte-Carlo: distribution of final and RMS errors per controller"))
     return "\n".join(parts)
 
