@@ -502,8 +502,7 @@ Status doStepChecked(ModelInstance *comp, double t, double h) {
     ModelData saved;      /* a failed step leaves the last valid state, never a NaN */
     memcpy(&saved, &comp->d, sizeof saved);
     comp->d.time = t;
-    Status s = doStep(comp, h);
-    if (s == OK) s = calculateValues(comp);
+    Status s = doStep(comp, h);     /* outputs are computed when they are read */
     if (s >= Error) {
         memcpy(&comp->d, &saved, sizeof saved);
         return fail(comp, s);

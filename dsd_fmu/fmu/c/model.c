@@ -369,6 +369,13 @@ Status doStep(ModelInstance *comp, double h) {
             return Error;
         }
     }
+    /* the one output that can fail for a finite state: the Int32 encoder count */
+    const double counts = floor(R(phi) * (double)I(counts_per_rev) / TWO_PI);
+    if (!(counts >= -2147483648.0 && counts <= 2147483647.0)) {
+        logMessage(comp, Error, LOG_STATUS_ERROR,
+                   "encoder count %g is outside the Int32 range (phi = %g rad)", counts, R(phi));
+        return Error;
+    }
     comp->dirty = 1;
     return OK;
 }
