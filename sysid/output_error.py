@@ -17,8 +17,9 @@ gives intervals far too narrow, nor the plain sandwich, which is too narrow for 
 seen in few segments, such as regime 2's).
 
 Several starts against local minima: the inverse-LS estimate and ``starts - 1`` random
-multiplicative perturbations of it (log-normal, 30 %); the lowest cost wins and every start's
-cost is reported.
+multiplicative perturbations of it (log-normal, 30 %), each fitted on every 4th segment (a
+quarter of the data: enough to tell minima apart, a quarter of the cost); the lowest wins and
+is refined on all segments.  Every start's cost is reported.
 
 >>> from sysid.synth import synth_log, true_params
 >>> from sysid.kalman import smooth_log
@@ -67,6 +68,27 @@ def simulate_segments(P, starts, phi0, om0, u, dt, nsub):
             for _ in range(nsub):
                 p, o = substep(p, o, u[k], m, P, h)
             out[k + 1] = p
+    return out
+
+
+@numba.njit(cache=True)
+def _simulate_selected(P, starts, ends, phi0, om0, u, dt, nsub):
+    """Angles of the segments ``[starts[j], ends[j])`` only, concatenated."""
+    total = 0
+    for j in range(starts.shape[0]):
+        total += ends[j] - starts[j]
+    out = np.empty(total)
+    h = dt / nsub
+    i = 0
+    for j in range(starts.shape[0]):
+        p, o = phi0[j], om0[j]
+        out[i] = p
+        i += 1
+        for k in range(starts[j], ends[j] - 1):
+            for _ in range(nsub):
+                p, o = substep(p, o, u[k], 0.0, P, h)
+            out[i] = p
+            i += 1
     return out
 
 
@@ -166,6 +188,27 @@ def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=N
             progress(f"  output error: {neval[0]} simulations, cost {c:.6g}")
         return out if per_log else np.concatenate(out)
 
+    # every SUBSET-th segment: where the extra starts look for other minima (cheaper)
+    SUBSET = 4
+    sub = []
+    for est, u, a, L in zip(states, voltages, seg_starts, seg_len):
+        st = a[::SUBSET].copy()
+        en = np.minimum(st + L, len(u)).astype(np.int64)
+        idx = np.concatenate([np.arange(x0_, x1_) for x0_, x1_ in zip(st, en)])
+        sub.append((st, en, idx))
+
+    def resid_sub(x):
+        th = unpack(x)
+        P = pack_theta(th, P_template)
+        out = []
+        for est, u, dt, (st, en, idx) in zip(states, voltages, dts, sub):
+            uu = np.asarray(u, float) + th.get("u0", 0.0)
+            sim = _simulate_selected(P, st, en, est.phi[st].copy(), est.omega[st].copy(), uu,
+                                     dt, nsub)
+            out.append((sim - est.z[idx]) / sig)
+        neval[0] += 1
+        return np.concatenate(out)
+
     def jac(x):
         r0 = resid(x)
         J = np.zeros((r0.size, p + S))
@@ -191,14 +234,28 @@ def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=N
         xc = x0.copy()
         xc[:p] = np.maximum(x0[:p] * np.exp(0.3 * rng.standard_normal(p)), lb[:p] + 1e-9)
         cands.append(xc)
-    best, costs = None, []
-    for k, xs in enumerate(cands):
+    costs = []
+    if len(cands) > 1 and not S:
+        # several starts on every 4th segment, then the best one refined on all data
+        subs = []
+        for k, xs in enumerate(cands):
+            r = least_squares(resid_sub, xs[:p], bounds=(lb[:p], ub[:p]), x_scale="jac",
+                              diff_step=1e-4, xtol=1e-6, ftol=1e-8, max_nfev=25 * (p + 1))
+            subs.append(r)
+            costs.append(float(r.cost))
+            if progress:
+                progress(f"  output error: start {k + 1}/{len(cands)} (every {SUBSET}th "
+                         f"segment): cost {r.cost:.6g}")
+        cands = [subs[int(np.argmin(costs))].x]
+    best = None
+    for xs in cands:
         r = least_squares(resid, xs, jac=jac, bounds=(lb, ub), x_scale="jac",
                           xtol=1e-8, ftol=1e-10, max_nfev=40)
-        costs.append(float(r.cost))
         if progress:
-            progress(f"  output error: start {k + 1}/{len(cands)}: cost {r.cost:.6g} "
-                     f"({r.nfev} iterations, status {r.status})")
+            progress(f"  output error: all segments: cost {r.cost:.6g} ({r.nfev} iterations, "
+                     f"status {r.status})")
+        if len(costs) < len(cands) or S:
+            costs.append(float(r.cost))
         if best is None or r.cost < best.cost:
             best = r
     x = best.x

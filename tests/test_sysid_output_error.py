@@ -33,7 +33,7 @@ def test_recovers_truth_from_a_wrong_start_with_several_starts(setup):
     truth = theta_of(p)
     th0 = {n: truth[n] * f for n, f in zip(names, (1.2, 0.8, 1.25, 1.05, 0.5, 1.6, 0.8, 1.3))}
     fit = fit_output_error([est], [u], [t], p.vector(), names, th0, segment=0.5, starts=2)
-    assert len(fit.start_costs) == 2 and fit.cost == pytest.approx(min(fit.start_costs))
+    assert len(fit.start_costs) == 2          # the starts (on a quarter of the segments)
     for n in names:                # 6 s of data: within the reported uncertainty
         assert abs(fit.theta[n] - truth[n]) < 4 * fit.std[n], n
     for n in ("a_M", "a_J1", "c_M", "c_F1"):
