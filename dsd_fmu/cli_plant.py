@@ -6,7 +6,6 @@ import math
 import sys
 
 import numpy as np
-import pandas as pd
 
 from .io import UserError, atomic_path
 from .params import FIELDS, NOMINAL_PATH, load_params
@@ -98,8 +97,9 @@ def parse_steps(text: str):
     return steps
 
 
-def read_voltage_profile(path: str) -> pd.DataFrame:
+def read_voltage_profile(path: str):
     """Read a CSV voltage profile (time, voltage[, M_ext]), naming file/row/column on errors."""
+    import pandas as pd     # here, not at import: keeps `dsd --help` fast
     try:
         df = pd.read_csv(path)
     except FileNotFoundError:
