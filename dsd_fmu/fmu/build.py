@@ -23,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..io import UserError, atomic_path
@@ -31,7 +32,7 @@ from .variables import MODEL_IDENTIFIER, c_header, variables
 from .xml import SOURCE_FILES, build_description, documentation_html, model_description
 
 __all__ = ["build_fmu", "build_cached", "find_compiler", "platform_folder", "fmi_headers_dir", "C_DIR",
-           "CFLAGS"]
+           "CFLAGS", "ModelSources", "package_fmu", "compile_sources"]
 
 #: Folder of the hand-written C sources (package data).
 C_DIR = Path(__file__).with_name("c")
@@ -83,17 +84,36 @@ def platform_folder(fmi_version: int) -> tuple[str, str]:
     return f"{os_name}{bits}", suffix
 
 
-def _write_sources(dst: Path, params: DriveParams, fmi_version: int) -> list[str]:
+@dataclass(frozen=True)
+class ModelSources:
+    """Everything that differs between the models of this package (Reference-FMUs style).
+
+    The FMI plumbing (``instance.c``, ``fmi2Functions.c``, ``fmi3Functions.c``, ``model.h``)
+    is shared; a model brings its ``model.c``, its generated ``config.h``, its
+    ``modelDescription.xml`` and documentation, and optionally more generated headers
+    (e.g. the controller's reference table).
+    """
+    identifier: str
+    model_c: Path
+    config_h: str
+    model_description: str
+    documentation: str
+    extra_headers: tuple = ()        # ((file name, text), ...) written into sources/
+
+
+def _write_sources(dst: Path, ms: ModelSources, fmi_version: int) -> list[str]:
     dst.mkdir(parents=True)
-    vs = variables(params)
     for name in SOURCE_FILES[fmi_version] + _OWN_HEADERS:
-        shutil.copy2(C_DIR / name, dst / name)
+        src = ms.model_c if name == "model.c" else C_DIR / name
+        shutil.copy2(src, dst / name)
     hdir = fmi_headers_dir()
     for name in _HEADERS[fmi_version]:
         if not (hdir / name).is_file():
             raise UserError(f"FMI header {name} not found in {hdir} (is fmpy installed?)")
         shutil.copy2(hdir / name, dst / name)
-    (dst / "config.h").write_text(c_header(vs, fmi_version), encoding="utf-8")
+    (dst / "config.h").write_text(ms.config_h, encoding="utf-8")
+    for name, text in ms.extra_headers:
+        (dst / name).write_text(text, encoding="utf-8")
     if fmi_version == 3:
         (dst / "buildDescription.xml").write_text(build_description(), encoding="utf-8")
     return list(SOURCE_FILES[fmi_version])
@@ -109,6 +129,30 @@ def compile_sources(sources: Path, out_lib: Path, fmi_version: int, cc: str | No
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         raise UserError(f"compiling the FMU failed ({' '.join(cmd)}):\n{res.stderr.strip()}")
+
+
+def package_fmu(ms: ModelSources, output_path, fmi_version: int = 2, *, cc: str | None = None,
+                extra_cflags=()) -> Path:
+    """Write ``sources/``, compile, and zip the FMU of model ``ms`` to ``output_path``
+    (atomically: the file appears only when everything succeeded)."""
+    output_path = Path(output_path)
+    find_compiler(cc)                      # fail early and clearly
+    folder, suffix = platform_folder(fmi_version)
+    with tempfile.TemporaryDirectory(prefix="dsd_fmu_build_") as tmp:
+        root = Path(tmp) / "fmu"
+        src = root / "sources"
+        _write_sources(src, ms, fmi_version)
+        compile_sources(src, root / "binaries" / folder / f"{ms.identifier}{suffix}",
+                        fmi_version, cc, extra_cflags)
+        (root / "modelDescription.xml").write_text(ms.model_description, encoding="utf-8")
+        (root / "documentation").mkdir()
+        (root / "documentation" / "index.html").write_text(ms.documentation, encoding="utf-8")
+        with atomic_path(output_path) as tmp_out:
+            with zipfile.ZipFile(tmp_out, "w", zipfile.ZIP_DEFLATED) as zf:
+                for f in sorted(root.rglob("*")):
+                    if f.is_file():
+                        zf.write(f, f.relative_to(root).as_posix())
+    return output_path
 
 
 def build_fmu(params: DriveParams, output_path, fmi_version: int = 2, *, cc: str | None = None,
@@ -133,27 +177,11 @@ def build_fmu(params: DriveParams, output_path, fmi_version: int = 2, *, cc: str
         raise UserError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
     if not isinstance(params, DriveParams):
         raise TypeError(f"params must be a DriveParams, got {type(params).__name__}")
-    output_path = Path(output_path)
-    find_compiler(cc)                      # fail early and clearly
-    folder, suffix = platform_folder(fmi_version)
     vs = variables(params)
-    with tempfile.TemporaryDirectory(prefix="dsd_fmu_build_") as tmp:
-        root = Path(tmp) / "fmu"
-        src = root / "sources"
-        _write_sources(src, params, fmi_version)
-        compile_sources(src, root / "binaries" / folder / f"{MODEL_IDENTIFIER}{suffix}",
-                        fmi_version, cc, extra_cflags)
-        (root / "modelDescription.xml").write_text(
-            model_description(vs, fmi_version, params), encoding="utf-8")
-        (root / "documentation").mkdir()
-        (root / "documentation" / "index.html").write_text(
-            documentation_html(vs, fmi_version), encoding="utf-8")
-        with atomic_path(output_path) as tmp_out:
-            with zipfile.ZipFile(tmp_out, "w", zipfile.ZIP_DEFLATED) as zf:
-                for f in sorted(root.rglob("*")):
-                    if f.is_file():
-                        zf.write(f, f.relative_to(root).as_posix())
-    return output_path
+    ms = ModelSources(MODEL_IDENTIFIER, C_DIR / "model.c", c_header(vs, fmi_version),
+                      model_description(vs, fmi_version, params),
+                      documentation_html(vs, fmi_version))
+    return package_fmu(ms, output_path, fmi_version, cc=cc, extra_cflags=extra_cflags)
 
 
 _CACHE: dict = {}

@@ -1,4 +1,4 @@
-/* FMI 2.0 API (model exchange and co-simulation) on top of instance.c; no physics here. */
+/* FMI 2.0 API (model exchange and co-simulation) on top of instance.c; no model here. */
 #include <math.h>
 #include <string.h>
 
@@ -37,9 +37,11 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
                            "modelDescription.xml");
         return NULL;
     }
-    if (fmuType != fmi2ModelExchange && fmuType != fmi2CoSimulation) {
+    if ((fmuType == fmi2ModelExchange && !HAS_MODEL_EXCHANGE) ||
+        (fmuType != fmi2ModelExchange && fmuType != fmi2CoSimulation)) {
         if (logger) logger(functions->componentEnvironment, name, fmi2Error, "logStatusError",
-                           "fmi2Instantiate: unknown fmuType");
+                           "fmi2Instantiate: unknown fmuType or an interface this FMU does "
+                           "not have");
         return NULL;
     }
     ModelInstance *comp = createInstance(

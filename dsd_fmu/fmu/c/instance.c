@@ -1,5 +1,6 @@
-/* FMI plumbing shared by FMI 2.0 and 3.0: instances, state machine, logging, checked access
- * to variables by value reference, FMU state, directional derivatives.  No physics here. */
+/* FMI plumbing shared by FMI 2.0 and 3.0 and by every model of the package: instances, state
+ * machine, logging, checked access to variables by value reference, FMU state, directional
+ * derivatives.  No model here (see model.h). */
 #include <math.h>
 #include <stdarg.h>
 #include <stdio.h>
@@ -154,8 +155,7 @@ static Status refresh(ModelInstance *comp) {
     memcpy(&saved, &comp->d, sizeof saved);
     if (comp->state == InitializationMode || comp->state == Instantiated) {
         /* before the modes are decided, the states follow their start parameters */
-        comp->d.R[vr_phi] = comp->d.R[vr_phi_start];
-        comp->d.R[vr_omega] = comp->d.R[vr_omega_start];
+        applyStartStates(comp);
     }
     Status s = calculateValues(comp);
     if (s >= Error) memcpy(&comp->d, &saved, sizeof saved);
@@ -310,8 +310,9 @@ Status getFMUState(ModelInstance *comp, void **state) {
 /* A state from outside (deserialized) must be one this model can be in. */
 static int validData(const ModelData *d) {
     if (!isfinite(d->time)) return 0;
-    if (d->regime != 1 && d->regime != 2) return 0;
-    if (d->slip < -1 || d->slip > 1) return 0;
+    if (!validModes(d)) return 0;
+    for (int k = 0; k < N_INTERNAL; k++)
+        if (!isfinite(d->X[k])) return 0;
     for (int k = 0; k < N_VARIABLES; k++) {
         const VariableInfo *info = &VARIABLES[k];
         const double v = info->type == T_REAL ? d->R[k] : (double)d->I[k];
@@ -514,7 +515,9 @@ Status doStepChecked(ModelInstance *comp, double t, double h) {
 
 /* ---- directional derivatives: 4th-order central differences, modes frozen ---- */
 static int knownIndex(unsigned int vr) {
-    return vr == vr_phi ? 0 : vr == vr_omega ? 1 : vr == vr_u ? 2 : vr == vr_M_ext ? 3 : -1;
+    for (int k = 0; k < N_KNOWNS; k++)
+        if (KNOWN_VRS[k] == vr) return k;
+    return -1;
 }
 
 Status directionalDerivative(ModelInstance *comp, const unsigned int unknowns[], size_t nU,
@@ -527,9 +530,9 @@ Status directionalDerivative(ModelInstance *comp, const unsigned int unknowns[],
         || (nK > 0 && (nullPointer(comp, "getDirectionalDerivative", "knowns", knowns) ||
                        nullPointer(comp, "getDirectionalDerivative", "seed", seed))))
         return Error;
-    if (nU > N_VARIABLES || nK > 4) {
+    if (nU > N_VARIABLES || nK > N_KNOWNS) {
         logMessage(comp, Error, LOG_STATUS_ERROR, "getDirectionalDerivative: %zu unknowns and "
-                   "%zu knowns given (at most %d and 4)", nU, nK, N_VARIABLES);
+                   "%zu knowns given (at most %d and %d)", nU, nK, N_VARIABLES, N_KNOWNS);
         return fail(comp, Error);
     }
     for (size_t j = 0; j < nU; j++) {
@@ -552,15 +555,15 @@ Status directionalDerivative(ModelInstance *comp, const unsigned int unknowns[],
             return fail(comp, Error);
         }
     }
-    const double base[4] = {comp->d.R[vr_phi], comp->d.R[vr_omega], comp->d.R[vr_u],
-                            comp->d.R[vr_M_ext]};
+    double base[N_KNOWNS_ALLOC];
+    for (int k = 0; k < N_KNOWNS; k++) base[k] = comp->d.R[KNOWN_VRS[k]];
     double fm2[N_VARIABLES], fm1[N_VARIABLES], fp1[N_VARIABLES], fp2[N_VARIABLES];
     for (size_t j = 0; j < nU; j++) sensitivity[j] = 0.0;
     for (size_t k = 0; k < nK; k++) {
         if (seed[k] == 0.0) continue;
         const int ik = knownIndex(knowns[k]);
         const double h = 1e-4 * (fabs(base[ik]) > 1.0 ? fabs(base[ik]) : 1.0);
-        double x[4];
+        double x[N_KNOWNS_ALLOC];
         memcpy(x, base, sizeof x);
         x[ik] = base[ik] - 2 * h; evaluateUnknowns(comp, x, unknowns, nU, fm2);
         x[ik] = base[ik] - h;     evaluateUnknowns(comp, x, unknowns, nU, fm1);

@@ -22,6 +22,9 @@
 
 #include "model.h"
 
+/* the two modes of ModelData.mode: link regime (1, 2) and slip direction (+1, -1, 0 stuck) */
+enum { M_REGIME = 0, M_SLIP = 1 };
+
 #define R(name) (comp->d.R[vr_##name])
 #define I(name) (comp->d.I[vr_##name])
 
@@ -45,10 +48,20 @@ void setStartValues(ModelInstance *comp) {
     }
     R(phi) = R(phi_start);
     R(omega) = R(omega_start);
-    comp->d.regime = 1;
-    comp->d.slip = 0;
+    comp->d.mode[M_REGIME] = 1;
+    comp->d.mode[M_SLIP] = 0;
     comp->d.initialized = 0;
     comp->dirty = 1;
+}
+
+void applyStartStates(ModelInstance *comp) {
+    R(phi) = R(phi_start);
+    R(omega) = R(omega_start);
+}
+
+int validModes(const ModelData *d) {
+    return (d->mode[M_REGIME] == 1 || d->mode[M_REGIME] == 2) &&
+           d->mode[M_SLIP] >= -1 && d->mode[M_SLIP] <= 1;
 }
 
 /* Coefficients of the equations, computed once per call from the parameters and inputs
@@ -149,10 +162,10 @@ void initializeModes(ModelInstance *comp) {
     R(phi) = R(phi_start);
     R(omega) = R(omega_start);
     const double dir = R(omega) > 0.0 ? 1.0 : (R(omega) < 0.0 ? -1.0 : 0.0);
-    comp->d.regime = regimeAt(&k, R(phi), dir);
-    comp->d.slip = R(omega) != 0.0 ? (int)dir : breakaway(&k, R(phi), comp->d.regime);
-    if (comp->d.slip != 0 && R(omega) == 0.0)      /* breakaway at the boundary */
-        comp->d.regime = regimeAt(&k, R(phi), comp->d.slip);
+    comp->d.mode[M_REGIME] = regimeAt(&k, R(phi), dir);
+    comp->d.mode[M_SLIP] = R(omega) != 0.0 ? (int)dir : breakaway(&k, R(phi), comp->d.mode[M_REGIME]);
+    if (comp->d.mode[M_SLIP] != 0 && R(omega) == 0.0)      /* breakaway at the boundary */
+        comp->d.mode[M_REGIME] = regimeAt(&k, R(phi), comp->d.mode[M_SLIP]);
     comp->d.initialized = 1;
     comp->dirty = 1;
 }
@@ -184,9 +197,9 @@ Status calculateValues(ModelInstance *comp) {
     R(beta) = k.crank ? atan2(sin(alpha), R(lam) + cos(alpha)) : alpha / R(K_D_fixed);
     R(beta_dot) = g * omega / R(K_G);
     R(i) = (R(u) - R(k_E) * omega) / R(R_M);
-    I(regime) = comp->d.regime;
-    terms(&k, phi, omega, R(u), R(M_ext), comp->d.regime, &M, &A, &F);
-    const int s = comp->d.slip;
+    I(regime) = comp->d.mode[M_REGIME];
+    terms(&k, phi, omega, R(u), R(M_ext), comp->d.mode[M_REGIME], &M, &A, &F);
+    const int s = comp->d.mode[M_SLIP];
     R(der_phi) = s == 0 ? 0.0 : omega;
     R(der_omega) = s == 0 ? 0.0 : (A - F * s) / M;
     R(z_regime) = z;
@@ -210,49 +223,49 @@ Status calculateValues(ModelInstance *comp) {
     return OK;
 }
 
-void getDerivatives(ModelInstance *comp, double dx[NX]) {
-    const int s = comp->d.slip;
+void getDerivatives(ModelInstance *comp, double dx[]) {
+    const int s = comp->d.mode[M_SLIP];
     dx[0] = s == 0 ? 0.0 : R(omega);
     const Coeffs k = coeffs(comp);
-    dx[1] = s == 0 ? 0.0 : acceleration(&k, R(phi), R(omega), comp->d.regime, s);
+    dx[1] = s == 0 ? 0.0 : acceleration(&k, R(phi), R(omega), comp->d.mode[M_REGIME], s);
 }
 
-void getEventIndicators(ModelInstance *comp, double z[NZ]) {
+void getEventIndicators(ModelInstance *comp, double z[]) {
     double g, dg, zr, M, A, F;
     const Coeffs k = coeffs(comp);
     kinematics(&k, R(phi), &g, &dg, &zr);
     z[0] = zr;
-    if (comp->d.slip == 0) {
-        terms(&k, R(phi), 0.0, R(u), R(M_ext), comp->d.regime, &M, &A, &F);
+    if (comp->d.mode[M_SLIP] == 0) {
+        terms(&k, R(phi), 0.0, R(u), R(M_ext), comp->d.mode[M_REGIME], &M, &A, &F);
         z[1] = F - fabs(A);
     } else {
-        z[1] = comp->d.slip * R(omega);
+        z[1] = comp->d.mode[M_SLIP] * R(omega);
     }
 }
 
 /* Model exchange event: speed zero crossing (stop, then stick or reverse), breakaway of a
  * stuck drive (after an input or parameter change), regime boundary. */
 Status eventUpdate(ModelInstance *comp) {
-    const int oldRegime = comp->d.regime, oldSlip = comp->d.slip;
+    const int oldRegime = comp->d.mode[M_REGIME], oldSlip = comp->d.mode[M_SLIP];
     const Coeffs k = coeffs(comp);
     comp->valuesOfContinuousStatesChanged = 0;
     comp->nominalsOfContinuousStatesChanged = 0;
-    if (comp->d.slip != 0 && comp->d.slip * R(omega) <= OMEGA_TOL) {
+    if (comp->d.mode[M_SLIP] != 0 && comp->d.mode[M_SLIP] * R(omega) <= OMEGA_TOL) {
         if (R(omega) != 0.0) comp->valuesOfContinuousStatesChanged = 1;
         R(omega) = 0.0;
-        comp->d.slip = 0;
+        comp->d.mode[M_SLIP] = 0;
     }
-    const double dir = R(omega) != 0.0 ? (R(omega) > 0 ? 1.0 : -1.0) : (double)comp->d.slip;
-    comp->d.regime = regimeAt(&k, R(phi), dir);
-    if (comp->d.slip == 0) {
-        comp->d.slip = breakaway(&k, R(phi), comp->d.regime);
-        if (comp->d.slip != 0) comp->d.regime = regimeAt(&k, R(phi), comp->d.slip);
+    const double dir = R(omega) != 0.0 ? (R(omega) > 0 ? 1.0 : -1.0) : (double)comp->d.mode[M_SLIP];
+    comp->d.mode[M_REGIME] = regimeAt(&k, R(phi), dir);
+    if (comp->d.mode[M_SLIP] == 0) {
+        comp->d.mode[M_SLIP] = breakaway(&k, R(phi), comp->d.mode[M_REGIME]);
+        if (comp->d.mode[M_SLIP] != 0) comp->d.mode[M_REGIME] = regimeAt(&k, R(phi), comp->d.mode[M_SLIP]);
     }
-    if (comp->d.regime != oldRegime || comp->d.slip != oldSlip) {
+    if (comp->d.mode[M_REGIME] != oldRegime || comp->d.mode[M_SLIP] != oldSlip) {
         comp->d.nEvents++;
         logMessage(comp, OK, LOG_EVENTS,
                    "t = %.17g: regime %d -> %d, slip %d -> %d (phi = %.17g, omega = %g)",
-                   comp->d.time, oldRegime, comp->d.regime, oldSlip, comp->d.slip, R(phi),
+                   comp->d.time, oldRegime, comp->d.mode[M_REGIME], oldSlip, comp->d.mode[M_SLIP], R(phi),
                    R(omega));
     }
     comp->dirty = 1;
@@ -312,7 +325,7 @@ static double locate(const Coeffs *k, EventKind kind, double phi, double om,
 
 static void advance(ModelInstance *comp, const Coeffs *k, double h) {
     double phi = R(phi), om = R(omega);
-    int regime = comp->d.regime, s = comp->d.slip;
+    int regime = comp->d.mode[M_REGIME], s = comp->d.mode[M_SLIP];
     double rem = h;
     for (int events = 0; rem > 0.0; events++) {
         if (s == 0) {
@@ -342,8 +355,8 @@ static void advance(ModelInstance *comp, const Coeffs *k, double h) {
     }
     R(phi) = phi;
     R(omega) = om;
-    comp->d.regime = regime;
-    comp->d.slip = s;
+    comp->d.mode[M_REGIME] = regime;
+    comp->d.mode[M_SLIP] = s;
 }
 
 /* One communication step of length h with inputs held: n equal substeps <= cs_max_step. */
@@ -392,13 +405,13 @@ int isDifferentiableUnknown(unsigned int vr) {
     }
 }
 
-Status evaluateUnknowns(ModelInstance *comp, const double k[4], const unsigned int vr[],
+Status evaluateUnknowns(ModelInstance *comp, const double k[], const unsigned int vr[],
                         size_t n, double out[]) {
     const double phi = k[0], omega = k[1], u = k[2], m = k[3];
     double g, dg, z, M, A, F;
     const Coeffs co = coeffs(comp);
     kinematics(&co, phi, &g, &dg, &z);
-    const int s = comp->d.slip;
+    const int s = comp->d.mode[M_SLIP];
     const double alpha = phi / R(K_G);
     for (size_t j = 0; j < n; j++) {
         switch (vr[j]) {
@@ -414,7 +427,7 @@ Status evaluateUnknowns(ModelInstance *comp, const double k[4], const unsigned i
         case vr_i: out[j] = (u - R(k_E) * omega) / R(R_M); break;
         case vr_der_phi: out[j] = s == 0 ? 0.0 : omega; break;
         case vr_der_omega:
-            terms(&co, phi, omega, u, m, comp->d.regime, &M, &A, &F);
+            terms(&co, phi, omega, u, m, comp->d.mode[M_REGIME], &M, &A, &F);
             out[j] = s == 0 ? 0.0 : (A - F * s) / M;
             break;
         case vr_z_regime: out[j] = z; break;

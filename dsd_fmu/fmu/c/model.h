@@ -1,8 +1,10 @@
-/* Shared declarations of the Dual Smart Drive FMU: the instance, the state machine, logging.
+/* Shared declarations of the FMUs of this package: the instance, the state machine, logging.
  *
- * The physics is in model.c only; fmi2Functions.c and fmi3Functions.c translate the FMI API
- * onto the functions declared here and never mention the physics.  config.h (generated from
- * the Python variable table) provides the value references and the table of variables.
+ * Reference-FMUs style: each model (the plant, the controller) is its own model.c and
+ * generated config.h; instance.c, fmi2Functions.c and fmi3Functions.c are shared, translate
+ * the FMI API onto the functions declared here and never mention a model.  config.h
+ * (generated from the model's Python variable table) provides the value references, the
+ * table of variables, the numbers of states, event indicators, modes and internal values.
  */
 #ifndef DSD_MODEL_H
 #define DSD_MODEL_H
@@ -54,8 +56,8 @@ typedef struct {
     double time;
     double R[N_VARIABLES];      /* Real values, indexed by value reference */
     int32_t I[N_VARIABLES];     /* Integer values, indexed by value reference */
-    int regime;                 /* 1 or 2: mode of the link parameters */
-    int slip;                   /* +1 / -1 slipping in that direction, 0 stuck */
+    int32_t mode[N_MODES_ALLOC];  /* discrete modes of the model (meaning: its model.c) */
+    double X[N_INTERNAL_ALLOC];   /* internal (hidden) values of the model */
     int initialized;            /* modes decided (exitInitializationMode done) */
     uint64_t nSteps;            /* number of doStep calls */
     uint64_t nEvents;           /* events handled (ME eventUpdate, CS located crossings) */
@@ -126,17 +128,19 @@ Status directionalDerivative(ModelInstance *comp, const unsigned int unknowns[],
                              const unsigned int knowns[], size_t nK, const double seed[],
                              double sensitivity[]);
 
-/* ---- model.c: the physics ---- */
+/* ---- model.c: the model (one per FMU) ---- */
 void setStartValues(ModelInstance *comp);
 Status checkParameters(ModelInstance *comp);
 Status calculateValues(ModelInstance *comp);
 void initializeModes(ModelInstance *comp);
-void getDerivatives(ModelInstance *comp, double dx[NX]);
-void getEventIndicators(ModelInstance *comp, double z[NZ]);
+void getDerivatives(ModelInstance *comp, double dx[]);
+void getEventIndicators(ModelInstance *comp, double z[]);
 Status eventUpdate(ModelInstance *comp);
 Status doStep(ModelInstance *comp, double h);
 int isDifferentiableUnknown(unsigned int vr);
-Status evaluateUnknowns(ModelInstance *comp, const double known[4], const unsigned int vr[],
+Status evaluateUnknowns(ModelInstance *comp, const double known[], const unsigned int vr[],
                         size_t n, double out[]);
+void applyStartStates(ModelInstance *comp);   /* before initialization: states = start values */
+int validModes(const ModelData *d);            /* a deserialized state's modes are possible */
 
 #endif
