@@ -1,0 +1,145 @@
+"""The backstepping controller as a second native FMU (FMI 2.0, co-simulation only).
+
+``build_controller(params, output_path, regime=1)`` plans the reference with
+:func:`controllers.planner.plan` (or takes a given :class:`~controllers.trajectory.Trajectory`),
+samples it like :class:`controllers.backstepping.ReferenceTable` into a generated C header
+(``reference.h``) and compiles ``model.c`` of this folder with the package's shared FMI
+plumbing (:mod:`dsd_fmu.fmu.build`).  Input: ``encoder`` (Integer counts); output: ``u`` (V)
+and diagnostics (``phi_hat``, ``omega_hat``, ``phi_d``, ``omega_d``, ``e1``, ``z2``, ``V2``,
+``u_unsat``, ``saturated``).  See ``docs/fmu.md`` for the timing.
+
+Examples
+--------
+>>> import tempfile, pathlib
+>>> from dsd_fmu.params import nominal
+>>> out = build_controller(nominal(), pathlib.Path(tempfile.mkdtemp()) / "Controller.fmu")
+>>> out.name
+'Controller.fmu'
+"""
+from __future__ import annotations
+
+import html
+from pathlib import Path
+
+from ...io import UserError
+from ...params import DriveParams
+from ..build import ModelSources, package_fmu
+from ..variables import instantiation_token
+from ..xml import _attrs, _log_categories, _num, _units
+from .variables import (CONTROLLER_IDENTIFIER, DEFAULT_T_START_SAMPLES, controller_header,
+                        controller_variables, reference_header)
+
+__all__ = ["build_controller", "controller_variables", "CONTROLLER_IDENTIFIER",
+           "controller_description", "DEFAULT_T_START_SAMPLES", "SETTLE"]
+
+MODEL_C = Path(__file__).with_name("model.c")
+#: Time simulated after the end of the planned move by default (as ``dsd validate``).
+SETTLE = 0.3
+
+_DESCRIPTION = ("Backstepping tracking controller of the Dual Smart Drive (finite form, "
+                "Kalman speed estimate from the encoder, one-sample delay compensation, "
+                "planned time-optimal reference built in)")
+
+
+def controller_description(vs, trajectory, dt, t_start) -> str:
+    """``modelDescription.xml`` (FMI 2.0, co-simulation) of the controller."""
+    from ... import __version__
+    token = instantiation_token(vs, 2)
+    vs = [v for v in vs if v.causality != "independent"]
+    idx = {v.name: i + 1 for i, v in enumerate(vs)}
+    stop = t_start + trajectory.t_final + SETTLE
+    out = ['<?xml version="1.0" encoding="UTF-8"?>',
+           f'<fmiModelDescription fmiVersion="2.0" modelName="{CONTROLLER_IDENTIFIER}" '
+           f'guid="{token}"{_attrs(description=_DESCRIPTION)} '
+           f'generationTool="dsd_fmu {__version__}" variableNamingConvention="structured" '
+           f'numberOfEventIndicators="0">',
+           f'  <CoSimulation modelIdentifier="{CONTROLLER_IDENTIFIER}" '
+           'canHandleVariableCommunicationStepSize="false" canInterpolateInputs="false" '
+           'maxOutputDerivativeOrder="0" canGetAndSetFMUstate="true" '
+           'canSerializeFMUstate="true">',
+           '    <SourceFiles><File name="model.c"/><File name="instance.c"/>'
+           '<File name="fmi2Functions.c"/></SourceFiles>',
+           "  </CoSimulation>", *_units(), *_log_categories(),
+           f'  <DefaultExperiment startTime="0.0" stopTime="{_num(round(stop / dt) * dt)}" '
+           f'stepSize="{_num(dt)}"/>', "  <ModelVariables>"]
+    for v in vs:
+        head = _attrs(name=v.name, valueReference=v.vr, description=v.description,
+                      causality=v.causality, variability=v.variability, initial=v.initial)
+        t = {"unit": v.unit}
+        if v.min is not None:
+            t["min"], t["max"] = _num(v.min), _num(v.max)
+        if v.start is not None and v.initial != "calculated":
+            t["start"] = _num(v.start)
+        out.append(f"    <ScalarVariable{head}><{v.type}{_attrs(**t)}/></ScalarVariable>")
+    out.append("  </ModelVariables>")
+    outputs = [v for v in vs if v.causality == "output"]
+    # no direct feedthrough: an output is computed in doStep from the input of that step
+    out += ["  <ModelStructure>", "    <Outputs>",
+            *[f'      <Unknown index="{idx[v.name]}" dependencies=""/>' for v in outputs],
+            "    </Outputs>", "    <InitialUnknowns>",
+            *[f'      <Unknown index="{idx[v.name]}" dependencies=""/>' for v in outputs],
+            "    </InitialUnknowns>", "  </ModelStructure>", "</fmiModelDescription>", ""]
+    return "\n".join(out)
+
+
+def _documentation(vs, trajectory, t_start) -> str:
+    rows = "\n".join(
+        "<tr>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in (
+            v.name, v.vr, v.causality, v.variability, v.type, v.unit or "",
+            "" if v.start is None or v.initial == "calculated" else v.start, v.description))
+        + "</tr>" for v in vs)
+    m = trajectory.meta
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>{CONTROLLER_IDENTIFIER} FMU</title></head>
+<body><h1>{CONTROLLER_IDENTIFIER} (FMI 2.0, co-simulation)</h1>
+<p>{html.escape(_DESCRIPTION)}. Built by <code>dsd fmu build-controller</code>; the same
+equations as <code>controllers.backstepping.Backstepping</code>.</p>
+<h2>Reference</h2><p>Regime {m.get('regime')}, from {m.get('phi0')} rad to
+{m.get('phi_final')} rad, switch at {m.get('t_switch')} s, end at {trajectory.t_final} s
+(reference time; reference time 0 is simulation time t_start = {t_start} s).</p>
+<h2>Timing</h2><p>The communication step must be the sample period.  doStep(t, h) reads the
+input <code>encoder</code> at t; at its end <code>u</code> is the voltage for [t + h, t + 2h)
+(one-sample computation delay).  The reading at t_start - h is the first one (the drive at
+rest); u = 0 V before t_start.</p>
+<h2>Variables</h2><table border="1"><tr><th>name</th><th>vr</th><th>causality</th>
+<th>variability</th><th>type</th><th>unit</th><th>start</th><th>description</th></tr>
+{rows}</table></body></html>
+"""
+
+
+def build_controller(params: DriveParams, output_path, regime: int = 1, *, trajectory=None,
+                     t_start: float | None = None, cc: str | None = None,
+                     extra_cflags=()) -> Path:
+    """Build the controller FMU for the model ``params`` (atomically).
+
+    Parameters
+    ----------
+    params : the controller's model, gains, saturation, encoder and sample rate.
+    output_path : the ``.fmu`` to write.
+    regime : 1 or 2, the paper's move planned by :func:`controllers.planner.plan` (ignored
+        when ``trajectory`` is given).
+    trajectory : a :class:`~controllers.trajectory.Trajectory` to track instead.
+    t_start : simulation time of reference time 0 (default two samples).
+    """
+    from controllers.backstepping import ReferenceTable
+    if not isinstance(params, DriveParams):
+        raise TypeError(f"params must be a DriveParams, got {type(params).__name__}")
+    if trajectory is None:
+        if regime not in (1, 2) or isinstance(regime, bool):
+            raise UserError(f"regime must be 1 or 2, got {regime!r}")
+        if regime == 2 and params.fixed_ratio:
+            raise UserError(f"{params.source}: a fixed-ratio drive has only regime 1")
+        from controllers.planner import PlanningError, plan
+        try:
+            trajectory = plan(params, regime)
+        except PlanningError as e:
+            raise UserError(f"planning regime {regime} on {params.source}: {e}") from None
+    dt = 1.0 / params.experiment.sample_rate
+    vs = controller_variables(params, t_start=t_start)
+    t0 = next(v for v in vs if v.name == "t_start").start
+    table = ReferenceTable(trajectory, dt)
+    ms = ModelSources(CONTROLLER_IDENTIFIER, MODEL_C, controller_header(vs, 2),
+                      controller_description(vs, trajectory, dt, t0),
+                      _documentation(vs, trajectory, t0),
+                      (("reference.h", reference_header(table, dt)),))
+    return package_fmu(ms, output_path, 2, cc=cc, extra_cflags=extra_cflags)

@@ -1,0 +1,338 @@
+/* The backstepping tracking controller of the Dual Smart Drive as a co-simulation model.
+ *
+ * The same equations and the same floating-point operations, in the same order, as the Python
+ * controller (controllers/backstepping.py: Backstepping.step, _step_kernel, backstepping_law,
+ * _predict, _rk2; sysid/kalman.py: EncoderKalman.step; dsd_fmu/dynamics.py: terms_nb), so
+ * that fed the same readings it gives the same voltages to rounding:
+ *
+ *   reading c at t_k -> Kalman filter (state phi, omega, acc; white jerk; cell-centre
+ *   measurement) -> (phi_hat, omega_hat);  e1 = phi_hat - phi_d,  z2 = omega_hat - omega_d
+ *   + k1 e1,  V2 = e1^2/2 + kappa z2^2/2;  state predicted 1.5 samples ahead (RK2, model
+ *   under the voltage already committed);  u = (-e1/kappa + domega_d - k1 (omega - omega_d)
+ *   - f(x) - k2 z2) / K(x) there (finite form: f = (A(u=0) - F tanh(omega/omega_eps)) / M,
+ *   K = K_Mb / M), clipped to +-u_supply.
+ *
+ * Timing (one-sample computation delay, as the rig and `dsd validate`): doStep(t_k, h) reads
+ * the encoder input at t_k and, at its end, outputs the voltage the plant holds on
+ * [t_k+1, t_k+2).  Reference time tau = t - t_start.  The sample at tau = -dt is the first
+ * reading (drive at rest): it gives the voltage of [0, dt) (law at the first reading,
+ * fixed-point passes) and of [dt, 2 dt); before it the output is 0 V.
+ */
+#include <math.h>
+
+#include "model.h"
+#include "reference.h"
+
+#define R(name) (comp->d.R[vr_##name])
+#define I(name) (comp->d.I[vr_##name])
+#define X(name) (comp->d.X[X_##name])
+
+/* the order of dsd_fmu.fmu.controller.variables.INTERNAL */
+enum { X_x0, X_x1, X_x2, X_p00, X_p01, X_p02, X_p11, X_p12, X_p22, X_u_now, X_u_next,
+       X_sat_now, X_sat_next, X_started };
+
+#define GRID_TOL 1e-6        /* a communication point off the sample grid by more: error */
+#define OMEGA_VAR0 1e2       /* initial variances of the Kalman filter (EncoderKalman) */
+#define ACC_VAR0 1e6
+
+static const double PI = 3.141592653589793;
+
+void setStartValues(ModelInstance *comp) {
+    for (int k = 0; k < N_VARIABLES; k++) {
+        if (VARIABLES[k].type == T_REAL) {
+            comp->d.R[k] = VARIABLES[k].start;
+            comp->d.I[k] = 0;
+        } else {
+            comp->d.R[k] = 0.0;
+            comp->d.I[k] = (int32_t)VARIABLES[k].start;
+        }
+    }
+    for (int k = 0; k < N_INTERNAL; k++) comp->d.X[k] = 0.0;
+    comp->d.mode[0] = 0;
+    comp->d.initialized = 0;
+    R(phi_d) = REF_PHI[0];
+    comp->dirty = 1;
+}
+
+void applyStartStates(ModelInstance *comp) { (void)comp; }
+
+int validModes(const ModelData *d) {
+    return d->mode[0] == 0 && (d->X[X_started] == 0.0 || d->X[X_started] == 1.0);
+}
+
+Status checkParameters(ModelInstance *comp) {
+    if (R(K_D_fixed) == 0.0 && !(R(lam) > 1.0)) {
+        logMessage(comp, Error, LOG_STATUS_ERROR,
+                   "lam = %g: a crank drive (K_D_fixed = 0) needs lam > 1", R(lam));
+        return Error;
+    }
+    return OK;
+}
+
+void initializeModes(ModelInstance *comp) {
+    for (int k = 0; k < N_INTERNAL; k++) comp->d.X[k] = 0.0;
+    R(u) = R(u_unsat) = 0.0;
+    I(saturated) = 0;
+    R(phi_hat) = R(omega_hat) = R(e1) = R(z2) = R(V2) = 0.0;
+    R(phi_d) = REF_PHI[0];
+    R(omega_d) = REF_OMEGA[0];
+    comp->d.initialized = 1;
+}
+
+/* The outputs are computed by doStep (a sampled controller): nothing to do when read. */
+Status calculateValues(ModelInstance *comp) {
+    comp->dirty = 0;
+    return OK;
+}
+
+/* ---- the drive model of the controller (dsd_fmu.dynamics.terms_nb) ---- */
+typedef struct {
+    int crank;
+    double K_G, lam, g_fixed, J_M, k_m, k_E, R_M, b_M;
+    double J[3], b[3], MFR[3];
+} Model;
+
+static Model model(const ModelInstance *comp) {
+    Model m;
+    m.crank = R(K_D_fixed) == 0.0;
+    m.K_G = R(K_G);
+    m.lam = R(lam);
+    m.g_fixed = m.crank ? 0.0 : 1.0 / R(K_D_fixed);
+    m.J_M = R(J_M); m.k_m = R(k_m); m.k_E = R(k_E); m.R_M = R(R_M); m.b_M = R(b_M);
+    m.J[0] = m.b[0] = m.MFR[0] = 0.0;
+    m.J[1] = R(J_1); m.b[1] = R(b_1); m.MFR[1] = R(M_FR_1);
+    /* a fixed-ratio drive has regime 1 only */
+    m.J[2] = m.crank ? R(J_2) : R(J_1);
+    m.b[2] = m.crank ? R(b_2) : R(b_1);
+    m.MFR[2] = m.crank ? R(M_FR_2) : R(M_FR_1);
+    return m;
+}
+
+static void terms(const Model *m, double phi, double omega, double u, double *M, double *A,
+                  double *F) {
+    double g, dg;
+    int reg;
+    if (!m->crank) {
+        g = m->g_fixed; dg = 0.0; reg = 1;
+    } else {
+        const double a = phi / m->K_G, lam = m->lam;
+        reg = 1.0 + lam * cos(a) >= 0.0 ? 1 : 2;
+        const double c = cos(a);
+        g = (1.0 + lam * c) / (1.0 + lam * lam + 2.0 * lam * c);
+        const double d = 1.0 + lam * lam + 2.0 * lam * cos(a);
+        dg = -lam * (lam * lam - 1.0) * sin(a) / (d * d);
+    }
+    const double K_G = m->K_G, J = m->J[reg], b = m->b[reg], M_FR = m->MFR[reg];
+    const double JG = J / (K_G * K_G);
+    const double bG = b / (K_G * K_G);
+    const double K_Mb = m->k_m / m->R_M;
+    const double K_Ma = m->b_M + m->k_E * m->k_m / m->R_M;
+    *M = m->J_M + JG * g * g;
+    *A = (K_Mb * u - (K_Ma + bG * g * g) * omega - JG * g * dg * omega * omega / K_G
+          + g * 0.0 / K_G);             /* m_ext = 0 in the controller's model, as in Python */
+    *F = (M_FR / K_G) * fabs(g);
+}
+
+/* Unsaturated eq. (21) in the finite form (controllers.backstepping.backstepping_law). */
+static double law(const Model *m, const ModelInstance *comp, double phi, double om,
+                  double phi_d, double om_d, double dom_d) {
+    double M, A0, F, s;
+    terms(m, phi, om, 0.0, &M, &A0, &F);
+    const double eps = R(omega_eps), k1 = R(k1), k2 = R(k2), kappa = R(kappa);
+    if (eps > 0.0) s = tanh(om / eps);
+    else s = om > 0.0 ? 1.0 : (om < 0.0 ? -1.0 : 0.0);
+    const double f = (A0 - F * s) / M;
+    const double K = (m->k_m / m->R_M) / M;
+    const double e1 = phi - phi_d;
+    const double z2 = om - om_d + k1 * e1;
+    return (-e1 / kappa + dom_d - k1 * (om - om_d) - f - k2 * z2) / K;
+}
+
+static void rk2(const Model *m, double *phi, double *om, double u, double h, double eps) {
+    double M, A, F;
+    terms(m, *phi, *om, u, &M, &A, &F);
+    const double a1 = (A - F * tanh(*om / eps)) / M;
+    const double pm = *phi + 0.5 * h * *om, omm = *om + 0.5 * h * a1;
+    terms(m, pm, omm, u, &M, &A, &F);
+    const double a2 = (A - F * tanh(omm / eps)) / M;
+    *phi = *phi + h * omm;
+    *om = *om + h * a2;
+}
+
+/* Model state after h_a under u_a, then h_b under u_b (controllers.backstepping._predict). */
+static void predict(const Model *m, double *phi, double *om, double u_a, double h_a,
+                    double u_b, double h_b, double eps) {
+    eps = eps > 0.0 ? eps : 1e-9;
+    if (h_a > 0.0) rk2(m, phi, om, u_a, h_a, eps);
+    if (h_b > 0.0) rk2(m, phi, om, u_b, h_b, eps);
+}
+
+static int refIndex(long j) { return j < 0 ? 0 : (j >= REF_N ? REF_N - 1 : (int)j); }
+
+static double clip(double u, double lim, int *sat) {
+    *sat = u > lim || u < -lim;
+    return u > lim ? lim : (u < -lim ? -lim : u);
+}
+
+/* ---- the causal encoder Kalman filter (sysid.kalman.EncoderKalman.step) ---- */
+static void kalman(ModelInstance *comp, int32_t counts, double dt, double *phi, double *om) {
+    const double q = 2.0 * PI / (double)I(counts_per_rev);
+    const double Rm = pow(q, 2.0) / 12.0;
+    const double z = ((double)counts + 0.5) * q;
+    if (X(started) == 0.0) {
+        X(x0) = z; X(x1) = 0.0; X(x2) = 0.0;
+        X(p00) = pow(q, 2.0) / 12.0; X(p01) = 0.0; X(p02) = 0.0;
+        X(p11) = OMEGA_VAR0; X(p12) = 0.0; X(p22) = ACC_VAR0;
+        X(started) = 1.0;
+        *phi = X(x0); *om = X(x1);
+        return;
+    }
+    const double jerk = R(jerk_psd), d2 = dt * dt, d3 = pow(dt, 3.0);
+    const double f00 = 1.0, f01 = dt, f02 = 0.5 * dt * dt, f10 = 0.0, f11 = 1.0, f12 = dt,
+                 f20 = 0.0, f21 = 0.0, f22 = 1.0;
+    const double q00 = jerk * (d3 * d2 / 20.0), q01 = jerk * (d2 * d2 / 8.0),
+                 q02 = jerk * (d3 / 6.0), q11 = jerk * (d3 / 3.0), q12 = jerk * (d2 / 2.0),
+                 q22 = jerk * dt;
+    const double q10 = q01, q20 = q02, q21 = q12;
+    const double p00 = X(p00), p01 = X(p01), p02 = X(p02), p11 = X(p11), p12 = X(p12),
+                 p22 = X(p22);
+    const double p10 = p01, p20 = p02, p21 = p12;
+    const double x0 = X(x0), x1 = X(x1), x2 = X(x2);
+    double y0 = f00 * x0 + f01 * x1 + f02 * x2;
+    double y1 = f10 * x0 + f11 * x1 + f12 * x2;
+    double y2 = f20 * x0 + f21 * x1 + f22 * x2;
+    const double a00 = f00 * p00 + f01 * p10 + f02 * p20;
+    const double a01 = f00 * p01 + f01 * p11 + f02 * p21;
+    const double a02 = f00 * p02 + f01 * p12 + f02 * p22;
+    const double a10 = f10 * p00 + f11 * p10 + f12 * p20;
+    const double a11 = f10 * p01 + f11 * p11 + f12 * p21;
+    const double a12 = f10 * p02 + f11 * p12 + f12 * p22;
+    const double a20 = f20 * p00 + f21 * p10 + f22 * p20;
+    const double a21 = f20 * p01 + f21 * p11 + f22 * p21;
+    const double a22 = f20 * p02 + f21 * p12 + f22 * p22;
+    double m00 = a00 * f00 + a01 * f01 + a02 * f02 + q00;
+    double m01 = a00 * f10 + a01 * f11 + a02 * f12 + 0.5 * (q01 + q10);
+    double m02 = a00 * f20 + a01 * f21 + a02 * f22 + 0.5 * (q02 + q20);
+    double m11 = a10 * f10 + a11 * f11 + a12 * f12 + q11;
+    double m12 = a10 * f20 + a11 * f21 + a12 * f22 + 0.5 * (q12 + q21);
+    double m22 = a20 * f20 + a21 * f21 + a22 * f22 + q22;
+    const double S = m00 + Rm;
+    const double k0 = m00 / S, k1 = m01 / S, k2 = m02 / S;
+    const double r = z - y0;
+    y0 = y0 + k0 * r; y1 = y1 + k1 * r; y2 = y2 + k2 * r;
+    const double n00 = m00 - k0 * m00, n01 = m01 - k0 * m01, n02 = m02 - k0 * m02,
+                 n11 = m11 - k1 * m01, n12 = m12 - k1 * m02, n22 = m22 - k2 * m02;
+    X(x0) = y0; X(x1) = y1; X(x2) = y2;
+    X(p00) = n00; X(p01) = n01; X(p02) = n02; X(p11) = n11; X(p12) = n12; X(p22) = n22;
+    *phi = y0; *om = y1;
+}
+
+/* One sample of Backstepping.step at reference time tau = j * dt (j >= 0) with reading c:
+ * returns through the outputs the voltage computed for the next sample. */
+static void sample(ModelInstance *comp, long j, int32_t c) {
+    const Model m = model(comp);
+    const double dt = SAMPLE_PERIOD, h = 0.5 * dt;
+    const double eps = R(omega_eps), k1 = R(k1), kappa = R(kappa), lim = R(u_supply);
+    const int pred = I(predict) != 0;
+    const int first = X(started) == 0.0;
+    double phi, om;
+    kalman(comp, c, dt, &phi, &om);
+    R(phi_hat) = phi;
+    R(omega_hat) = om;
+    const long jn = 2 * j;
+    int sat;
+    if (first) {
+        /* the voltage of [0, dt) was computed one sample earlier from the same reading; it
+         * is evaluated at the middle of its sample, which depends on itself: fixed point */
+        double u = 0.0, uu = 0.0;
+        for (int it = 0; it < (pred ? 3 : 1); it++) {
+            double pm = phi, omm = om;
+            predict(&m, &pm, &omm, 0.0, 0.0, u, pred ? h : 0.0, eps);
+            const int jj = refIndex(jn + (pred ? 1 : 0));
+            uu = law(&m, comp, pm, omm, REF_PHI[jj], REF_OMEGA[jj], REF_ACC[jj]);
+            u = clip(uu, lim, &sat);
+        }
+        X(u_now) = u;
+        X(sat_now) = sat;
+    } else {
+        X(u_now) = X(u_next);
+        X(sat_now) = X(sat_next);
+    }
+    const int jc = refIndex(jn);
+    const double e1 = phi - REF_PHI[jc];
+    const double z2 = om - REF_OMEGA[jc] + k1 * e1;
+    R(phi_d) = REF_PHI[jc];
+    R(omega_d) = REF_OMEGA[jc];
+    R(e1) = e1;
+    R(z2) = z2;
+    R(V2) = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2;
+    int jl = jc;
+    if (pred) {
+        predict(&m, &phi, &om, X(u_now), dt, X(u_now), 0.5 * dt, eps);
+        jl = refIndex(jn + 3);
+    }
+    const double uu = law(&m, comp, phi, om, REF_PHI[jl], REF_OMEGA[jl], REF_ACC[jl]);
+    R(u_unsat) = uu;
+    X(u_next) = clip(uu, lim, &sat);
+    X(sat_next) = sat;
+}
+
+Status doStep(ModelInstance *comp, double h) {
+    const double dt = SAMPLE_PERIOD;
+    if (fabs(h - dt) > 1e-9 * dt) {
+        logMessage(comp, Error, LOG_STATUS_ERROR, "communication step %.17g s: the controller "
+                   "samples every %.17g s and needs exactly that step", h, dt);
+        return Error;
+    }
+    const double x = (comp->d.time - R(t_start)) / dt;
+    const double k = floor(x + 0.5);
+    if (fabs(x - k) > GRID_TOL) {
+        logMessage(comp, Error, LOG_STATUS_ERROR, "communication point %.17g s is not on the "
+                   "controller's sample grid t_start + k * %.17g s (t_start = %.17g s)",
+                   comp->d.time, dt, R(t_start));
+        return Error;
+    }
+    if (k < -1.0) {                     /* before the first reading: 0 V */
+        R(u) = R(u_unsat) = 0.0;
+        I(saturated) = 0;
+        return OK;
+    }
+    if (k == -1.0) {                    /* first reading: voltages of [0, dt) and [dt, 2 dt) */
+        sample(comp, 0, I(encoder));
+        R(u) = X(u_now);
+        I(saturated) = X(sat_now) != 0.0;
+    } else if (k == 0.0) {              /* the voltage of [dt, 2 dt), computed last step */
+        R(u) = X(u_next);
+        I(saturated) = X(sat_next) != 0.0;
+        return OK;
+    } else {                            /* reading at tau = k dt: voltage of [(k+1) dt, ...) */
+        if (X(started) == 0.0) {
+            logMessage(comp, Error, LOG_STATUS_ERROR, "t = %.17g s: the controller missed its "
+                       "first reading at t_start - %g s (start the simulation before it)",
+                       comp->d.time, dt);
+            return Error;
+        }
+        sample(comp, (long)k, I(encoder));
+        R(u) = X(u_next);
+        I(saturated) = X(sat_next) != 0.0;
+    }
+    for (int i = 0; i < N_VARIABLES; i++) {
+        if (VARIABLES[i].type == T_REAL && !isfinite(comp->d.R[i])) {
+            logMessage(comp, Error, LOG_STATUS_ERROR, "%s is not finite at t = %.17g (reading "
+                       "%d)", VARIABLES[i].name, comp->d.time, (int)I(encoder));
+            return Error;
+        }
+    }
+    return OK;
+}
+
+/* ---- unused by a co-simulation-only model without states (the shared plumbing links them) */
+void getDerivatives(ModelInstance *comp, double dx[]) { (void)comp; (void)dx; }
+void getEventIndicators(ModelInstance *comp, double z[]) { (void)comp; (void)z; }
+Status eventUpdate(ModelInstance *comp) { (void)comp; return OK; }
+int isDifferentiableUnknown(unsigned int vr) { (void)vr; return 0; }
+Status evaluateUnknowns(ModelInstance *comp, const double known[], const unsigned int vr[],
+                        size_t n, double out[]) {
+    (void)comp; (void)known; (void)vr; (void)n; (void)out;
+    return Error;
+}

@@ -1,0 +1,153 @@
+"""The variable table of the controller FMU (one :class:`~dsd_fmu.fmu.variables.Variable` row
+per variable), and the generated C headers: ``config.h`` through the shared
+:func:`dsd_fmu.fmu.variables.c_header`, and ``reference.h``, the planned reference sampled on
+the controller's half-sample grid (the arrays of :class:`controllers.backstepping.ReferenceTable`,
+written with every bit: ``repr`` of each double).
+
+Examples
+--------
+>>> from dsd_fmu.params import nominal
+>>> vs = controller_variables(nominal())
+>>> [v.name for v in vs if v.causality == "input"]
+['encoder']
+>>> by_name(vs)["k1"].start
+50.0
+"""
+from __future__ import annotations
+
+import math
+
+from ...params import DriveParams
+from ..variables import BIG, Variable, _PARAM_SOURCES, _bounds, by_name, c_header, fmi_unit
+
+__all__ = ["CONTROLLER_IDENTIFIER", "controller_variables", "controller_header",
+           "reference_header", "N_INTERNAL", "by_name", "DEFAULT_T_START_SAMPLES"]
+
+CONTROLLER_IDENTIFIER = "DualSmartDriveController"
+#: Internal values kept in ModelData.X (Kalman state and covariance, the voltages of the
+#: one-sample delay, flags); the order is the enum of controller/model.c.
+INTERNAL = ("x0", "x1", "x2", "p00", "p01", "p02", "p11", "p12", "p22", "u_now", "u_next",
+            "sat_now", "sat_next", "started")
+N_INTERNAL = len(INTERNAL)
+#: Default start of the move in samples after the start of the simulation.  The sample before
+#: the start is the controller's first reading (the drive at rest); one more sample in front
+#: lets masters that start every connection at 0 (FMPy's SSP runner) deliver a real reading.
+DEFAULT_T_START_SAMPLES = 2
+
+
+def controller_variables(params: DriveParams, *, jerk_psd: float | None = None,
+                         omega_eps: float | None = None, t_start: float | None = None
+                         ) -> tuple[Variable, ...]:
+    """All variables of the controller FMU for the model ``params`` (value references 0..n-1)."""
+    from controllers.backstepping import CONTROL_JERK_PSD, default_omega_eps
+    from ...params import FIELDS
+    fields = {f.path: f for f in FIELDS}
+    dt = 1.0 / params.experiment.sample_rate
+    rows: list[Variable] = []
+
+    def add(name, type_, causality, variability, unit, description, **kw):
+        rows.append(Variable(name, len(rows), type_, causality, variability, unit, description,
+                             **kw))
+
+    add("time", "Real", "independent", "continuous", "s", "simulation time")
+    add("encoder", "Integer", "input", "discrete", None,
+        "encoder reading (counts, floor(phi counts_per_rev / 2 pi)) at the communication point",
+        start=0, min=-2147483647, max=2147483647)
+    add("u", "Real", "output", "discrete", "V",
+        "motor voltage for the coming sample [t, t + sample period) (saturated to u_supply)",
+        initial="calculated")
+    add("u_unsat", "Real", "output", "discrete", "V", "u before the saturation",
+        initial="calculated")
+    add("saturated", "Integer", "output", "discrete", None, "1 where the saturation clipped u",
+        initial="calculated")
+    for name, desc in (("phi_hat", "Kalman estimate of phi at the last reading"),
+                       ("omega_hat", "Kalman estimate of omega at the last reading"),
+                       ("phi_d", "reference angle at the last reading"),
+                       ("omega_d", "reference speed at the last reading"),
+                       ("e1", "phi_hat - phi_d at the last reading"),
+                       ("z2", "omega_hat - omega_d + k1 e1 at the last reading"),
+                       ("V2", "e1^2/2 + kappa z2^2/2 at the last reading")):
+        unit = {"phi_hat": "rad", "phi_d": "rad", "e1": "rad", "omega_hat": "rad/s",
+                "omega_d": "rad/s", "z2": "rad/s"}.get(name)
+        add(name, "Real", "output", "discrete", unit, desc, initial="calculated")
+    g = params.backstepping
+    for name, val, desc in (("k1", g.k1, "backstepping gain k1 (1/s)"),
+                            ("k2", g.k2, "backstepping gain k2 (1/s)"),
+                            ("kappa", g.kappa, "backstepping weight kappa")):
+        add(name, "Real", "parameter", "tunable", None, desc, start=float(val), min=1e-12,
+            max=BIG, initial="exact")
+    add("u_supply", "Real", "parameter", "tunable", "V", "saturation of the voltage",
+        start=float(params.experiment.u_supply), min=1e-12, max=BIG, initial="exact")
+    add("omega_eps", "Real", "parameter", "tunable", "rad/s",
+        "width of the friction-sign smoothing tanh(omega/omega_eps); 0: exact sign",
+        start=float(default_omega_eps(params) if omega_eps is None else omega_eps), min=0.0,
+        max=BIG, initial="exact")
+    add("jerk_psd", "Real", "parameter", "fixed", None,
+        "white-jerk density of the Kalman speed estimator (rad^2/s^5)",
+        start=float(CONTROL_JERK_PSD if jerk_psd is None else jerk_psd), min=1e-12, max=BIG,
+        initial="exact")
+    add("predict", "Integer", "parameter", "fixed", None,
+        "1: compensate the one-sample delay by a model prediction, 0: no prediction",
+        start=1, min=0, max=1, initial="exact")
+    add("t_start", "Real", "parameter", "fixed", "s",
+        "time of the start of the move (reference time 0); the reading one sample before it "
+        "is the first (drive at rest); u = 0 before", start=float(
+            DEFAULT_T_START_SAMPLES * dt if t_start is None else t_start),
+        min=dt, max=1e6, initial="exact")
+    # the controller's model of the drive (fixed: the reference was planned on it)
+    r2 = params.regime2 if params.regime2 is not None else params.regime1
+    values = {"geometry.K_G": params.geometry.K_G,
+              "geometry.lam": params.geometry.lam if params.geometry.lam is not None else 2.0,
+              "geometry.K_D": params.geometry.K_D if params.geometry.K_D is not None else 0.0,
+              "link.regime2.J": r2.J, "link.regime2.b": r2.b, "link.regime2.M_FR": r2.M_FR}
+    for name, path, _ in _PARAM_SOURCES:
+        f = fields[path]
+        lo, hi = _bounds(f.rule)
+        v = values[path] if path in values else params.get(path)
+        desc = "controller model: " + f.description
+        if path == "geometry.K_D":
+            desc += "; 0 means a crank drive (lam is used)"
+        add(name, "Real", "parameter", "fixed", fmi_unit(f.unit), desc, start=float(v),
+            min=lo, max=hi, initial="exact", source=path)
+    add("counts_per_rev", "Integer", "parameter", "fixed", None,
+        "encoder counts per motor revolution", start=int(params.encoder.counts_per_rev), min=1,
+        max=100_000_000, initial="exact", source="encoder.counts_per_rev")
+    return tuple(rows)
+
+
+def controller_header(vs, fmi_version: int = 2) -> str:
+    """``config.h`` of the controller (no states, no event indicators, co-simulation only)."""
+    return c_header(vs, fmi_version, model_identifier=CONTROLLER_IDENTIFIER, states=(),
+                    derivatives=(), event_indicators=(), knowns=(), n_modes=1,
+                    n_internal=N_INTERNAL, model_exchange=False)
+
+
+def _c_list(xs) -> str:
+    out, line = [], []
+    for x in xs:
+        x = float(x)
+        if not math.isfinite(x):
+            raise ValueError(f"non-finite value {x} in the reference table")
+        line.append(repr(x))
+        if len(line) == 4:
+            out.append("    " + ", ".join(line) + ",")
+            line = []
+    if line:
+        out.append("    " + ", ".join(line) + ",")
+    return "\n".join(out)
+
+
+def reference_header(table, sample_period: float) -> str:
+    """``reference.h``: the arrays of a :class:`controllers.backstepping.ReferenceTable`
+    (phi_d, omega_d and the central mean acceleration on the grid ``j * sample_period / 2``)."""
+    phi, om, acc = table.arrays
+    n = len(phi)
+    return "\n".join([
+        "/* Generated by dsd_fmu.fmu.controller from the planned trajectory: do not edit.",
+        " * Samples j = 0..REF_N-1 at reference time j * REF_H (half the sample period). */",
+        "#ifndef DSD_REFERENCE_H", "#define DSD_REFERENCE_H", "",
+        f"#define REF_N {n}", f"#define SAMPLE_PERIOD {float(sample_period)!r}",
+        f"#define REF_H {0.5 * float(sample_period)!r}", "",
+        "static const double REF_PHI[REF_N] = {", _c_list(phi), "};",
+        "static const double REF_OMEGA[REF_N] = {", _c_list(om), "};",
+        "static const double REF_ACC[REF_N] = {", _c_list(acc), "};", "", "#endif", ""])

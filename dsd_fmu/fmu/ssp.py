@@ -1,0 +1,387 @@
+"""The closed loop as a System Structure and Parameterization package (SSP 1.0).
+
+:func:`build_system` writes ``DualSmartDrive.ssp``: a zip with ``SystemStructure.ssd`` and
+``resources/DualSmartDrive.fmu`` (the plant, :func:`dsd_fmu.fmu.build_fmu`) and
+``resources/Controller.fmu`` (:func:`dsd_fmu.fmu.controller.build_controller`), connected
+``plant.encoder -> controller.encoder`` and ``controller.u -> plant.u``, with the default
+experiment (1 kHz, from 0 to ``t_start + t_final + 0.3 s``).  The parameter values are the
+FMUs' start values (the plant built from the plant file, the controller from the model file),
+and repeated as ``ssd:ParameterBindings`` (inline ``ssv:ParameterSet``) for the values that
+define the experiment (the plant's start angle, the controller's start time).
+
+Two runners read it as it is: :func:`run_fmpy` (``fmpy.ssp.simulate_ssp``) and
+:func:`run_libcosim` (``libcosimpy.CosimExecution.from_ssp_file``); both return an
+:class:`SspRun`, whose :meth:`SspRun.closed_loop` is a
+:class:`controllers.closed_loop.ClosedLoopResult` on the reference time of ``dsd validate``
+(sample ``k`` at ``t_start + k dt``), so :func:`controllers.metrics.compute_metrics` applies.
+
+Examples
+--------
+>>> import tempfile, pathlib
+>>> from dsd_fmu.params import nominal
+>>> ssp = build_system(nominal(), pathlib.Path(tempfile.mkdtemp()) / "DualSmartDrive.ssp")
+>>> run = run_fmpy(ssp)
+>>> abs(run.closed_loop().phi[-1] - run.trajectory.meta["phi_final"]) < 0.01
+True
+"""
+from __future__ import annotations
+
+import math
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+import pandas as pd
+
+from ..io import UserError, atomic_path
+from ..params import DriveParams
+from .variables import UNITS
+
+__all__ = ["build_system", "system_structure", "read_system", "run_fmpy", "run_libcosim",
+           "SspRun", "PLANT", "CONTROLLER", "PLANT_OUTPUTS", "CONTROLLER_OUTPUTS"]
+
+PLANT, CONTROLLER = "plant", "controller"
+#: Connectors of the plant (name, kind, type, unit) and of the controller.
+# M_ext is left out (it keeps its start value, 0 N m): FMPy 0.3.32's SSP runner connects an
+# unconnected input connector to the source of the connection found before it (get_connections
+# keeps the previous start path), which would feed the voltage into M_ext.
+PLANT_CONNECTORS = (("u", "input", "Real", "V"),
+                    ("phi", "output", "Real", "rad"), ("omega", "output", "Real", "rad/s"),
+                    ("beta", "output", "Real", "rad"), ("beta_dot", "output", "Real", "rad/s"),
+                    ("i", "output", "Real", "A"), ("regime", "output", "Integer", None),
+                    ("encoder", "output", "Integer", None))
+CONTROLLER_CONNECTORS = (("encoder", "input", "Integer", None), ("u", "output", "Real", "V"),
+                         ("u_unsat", "output", "Real", "V"),
+                         ("saturated", "output", "Integer", None),
+                         ("phi_hat", "output", "Real", "rad"),
+                         ("omega_hat", "output", "Real", "rad/s"),
+                         ("phi_d", "output", "Real", "rad"),
+                         ("omega_d", "output", "Real", "rad/s"),
+                         ("e1", "output", "Real", "rad"), ("z2", "output", "Real", "rad/s"),
+                         ("V2", "output", "Real", None))
+PLANT_OUTPUTS = tuple(c[0] for c in PLANT_CONNECTORS if c[1] == "output")
+CONTROLLER_OUTPUTS = tuple(c[0] for c in CONTROLLER_CONNECTORS if c[1] == "output")
+CONNECTIONS = ((PLANT, "encoder", CONTROLLER, "encoder"), (CONTROLLER, "u", PLANT, "u"))
+
+_NS = ('xmlns:ssc="http://ssp-standard.org/SSP1/SystemStructureCommon" '
+       'xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescription" '
+       'xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues" '
+       'xmlns:osp="http://opensimulationplatform.com/SSP/OSPAnnotations"')
+
+
+def _num(x) -> str:
+    return repr(float(x))
+
+
+def _connectors(conns, indent) -> list[str]:
+    out = [f"{indent}<ssd:Connectors>"]
+    for name, kind, type_, unit in conns:
+        u = f" unit={quoteattr(unit)}" if unit else ""
+        out.append(f'{indent}  <ssd:Connector name="{name}" kind="{kind}">'
+                   f"<ssc:{type_}{u}/></ssd:Connector>")
+    out.append(f"{indent}</ssd:Connectors>")
+    return out
+
+
+def _bindings(values, indent) -> list[str]:
+    """Inline ``ssv:ParameterSet`` of ``{name: (type, value, unit)}``."""
+    out = [f"{indent}<ssd:ParameterBindings>", f"{indent}  <ssd:ParameterBinding>",
+           f"{indent}    <ssd:ParameterValues>",
+           f'{indent}      <ssv:ParameterSet version="1.0" name="experiment">',
+           f"{indent}        <ssv:Parameters>"]
+    for name, (type_, value, unit) in values.items():
+        v = str(int(value)) if type_ == "Integer" else _num(value)
+        u = f" unit={quoteattr(unit)}" if unit else ""
+        out.append(f'{indent}          <ssv:Parameter name="{name}"><ssv:{type_} value="{v}"'
+                   f"{u}/></ssv:Parameter>")
+    out += [f"{indent}        </ssv:Parameters>", f"{indent}      </ssv:ParameterSet>",
+            f"{indent}    </ssd:ParameterValues>", f"{indent}  </ssd:ParameterBinding>",
+            f"{indent}</ssd:ParameterBindings>"]
+    return out
+
+
+def system_structure(*, plant_source, controller_source, phi_start, t_start, stop_time,
+                     step_size, name="DualSmartDrive") -> str:
+    """The ``SystemStructure.ssd`` text (SSP 1.0)."""
+    used = {c[3] for c in PLANT_CONNECTORS + CONTROLLER_CONNECTORS if c[3]} | {"s"}
+    out = ['<?xml version="1.0" encoding="UTF-8"?>',
+           f'<ssd:SystemStructureDescription {_NS} version="1.0" name="{name}" '
+           'description="Dual Smart Drive: plant FMU and backstepping controller FMU in '
+           'closed loop (encoder counts to the controller, voltage to the plant)">',
+           f'  <ssd:System name="{name}">', "    <ssd:Elements>"]
+    for comp, src, conns, params in (
+            (PLANT, plant_source, PLANT_CONNECTORS,
+             {"phi_start": ("Real", phi_start, "rad")}),
+            (CONTROLLER, controller_source, CONTROLLER_CONNECTORS,
+             {"t_start": ("Real", t_start, "s")})):
+        out.append(f'      <ssd:Component name="{comp}" '
+                   f'type="application/x-fmu-sharedlibrary" source="{src}">')
+        out += _connectors(conns, "        ")
+        out += _bindings(params, "        ")
+        out.append("      </ssd:Component>")
+    out += ["    </ssd:Elements>", "    <ssd:Connections>"]
+    for a, ca, b, cb in CONNECTIONS:
+        out.append(f'      <ssd:Connection startElement="{a}" startConnector="{ca}" '
+                   f'endElement="{b}" endConnector="{cb}"/>')
+    out += ["    </ssd:Connections>", "  </ssd:System>", "  <ssd:Units>"]
+    for unit in sorted(used):
+        exps = "".join(f' {k}="{v}"' for k, v in UNITS[unit].items())
+        out.append(f'    <ssc:Unit name="{unit}"><ssc:BaseUnit{exps}/></ssc:Unit>')
+    out += ["  </ssd:Units>",
+            f'  <ssd:DefaultExperiment startTime="0.0" stopTime="{_num(stop_time)}">',
+            "    <ssd:Annotations>",
+            '      <ssc:Annotation type="com.opensimulationplatform">',
+            # libcosim reads the annotation with boost's property tree: no attribute (not
+            # even a namespace declaration) on osp:Algorithm, whose children name the algorithm
+            "        <osp:Algorithm>",
+            f'          <osp:FixedStepAlgorithm baseStepSize="{_num(step_size)}"/>',
+            "        </osp:Algorithm>", "      </ssc:Annotation>", "    </ssd:Annotations>",
+            "  </ssd:DefaultExperiment>",
+            "</ssd:SystemStructureDescription>", ""]
+    return "\n".join(out)
+
+
+def build_system(model: DriveParams, output_path, *, plant: DriveParams | None = None,
+                 regime: int = 1, progress=None) -> Path:
+    """Build both FMUs and write the SSP package (atomically).
+
+    Parameters
+    ----------
+    model : the controller's model (and the planner's).
+    output_path : the ``.ssp`` to write.
+    plant : the plant's parameters (default ``model``); its start angle is the model's
+        ``phi0`` (the planned move starts there).
+    regime : 1 or 2, the paper's move.
+    progress : ``progress(message)`` or None.
+    """
+    from .build import build_fmu
+    from .controller import build_controller
+    from .controller.variables import DEFAULT_T_START_SAMPLES
+    say = progress or (lambda msg: None)
+    plant = model if plant is None else plant
+    if plant.phi0 != model.phi0:
+        plant = plant.with_values({"experiment.phi0": model.phi0})
+    output_path = Path(output_path)
+    dt = 1.0 / model.experiment.sample_rate
+    t_start = DEFAULT_T_START_SAMPLES * dt
+    with tempfile.TemporaryDirectory(prefix="dsd_ssp_") as tmp:
+        res = Path(tmp) / "resources"
+        res.mkdir()
+        say(f"building the controller FMU (regime {regime})")
+        build_controller(model, res / "Controller.fmu", regime, t_start=t_start)
+        say("building the plant FMU")
+        build_fmu(plant, res / "DualSmartDrive.fmu", 2)
+        from fmpy import read_model_description
+        md = read_model_description(str(res / "Controller.fmu"))
+        stop = float(md.defaultExperiment.stopTime)
+        ssd = system_structure(plant_source="resources/DualSmartDrive.fmu",
+                               controller_source="resources/Controller.fmu",
+                               phi_start=plant.phi0, t_start=t_start, stop_time=stop,
+                               step_size=dt)
+        with atomic_path(output_path) as tmp_out:
+            with zipfile.ZipFile(tmp_out, "w", zipfile.ZIP_DEFLATED) as zf:
+                zf.writestr("SystemStructure.ssd", ssd)
+                for f in sorted(res.iterdir()):
+                    zf.write(f, f"resources/{f.name}")
+    return output_path
+
+
+@dataclass
+class SystemInfo:
+    """What a runner needs from the package: the experiment and the controller's setup."""
+    stop_time: float
+    step_size: float
+    t_start: float
+    model: DriveParams
+    regime: int
+
+
+def read_system(ssp_path) -> SystemInfo:
+    """The default experiment of an SSP written by :func:`build_system`, and the controller
+    model (read back from the controller FMU's start values) to plan the reference for the
+    metrics."""
+    import xml.etree.ElementTree as ET
+    from fmpy import read_model_description
+    ssp_path = Path(ssp_path)
+    if not ssp_path.is_file() or not zipfile.is_zipfile(ssp_path):
+        raise UserError(f"{ssp_path}: not an SSP package (no such zip file)")
+    with zipfile.ZipFile(ssp_path) as zf:
+        if "SystemStructure.ssd" not in zf.namelist():
+            raise UserError(f"{ssp_path}: no SystemStructure.ssd in the package")
+        root = ET.fromstring(zf.read("SystemStructure.ssd"))
+        with tempfile.TemporaryDirectory(prefix="dsd_ssp_read_") as tmp:
+            zf.extract("resources/Controller.fmu", tmp)
+            md = read_model_description(str(Path(tmp) / "resources" / "Controller.fmu"))
+    ns = {"ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription"}
+    de = root.find("ssd:DefaultExperiment", ns)
+    step = float(md.defaultExperiment.stepSize)
+    starts = {v.name: v.start for v in md.modelVariables}
+    t_start = float(starts["t_start"])
+    for p in root.iter("{http://ssp-standard.org/SSP1/SystemStructureParameterValues}"
+                       "Parameter"):
+        if p.get("name") == "t_start":
+            t_start = float(next(iter(p)).get("value"))
+    regime = 1 if "Regime 1," in _doc_of(ssp_path) else 2
+    return SystemInfo(float(de.get("stopTime")), step, t_start, _model_from(starts), regime)
+
+
+def _doc_of(ssp_path) -> str:
+    with zipfile.ZipFile(ssp_path) as zf, zipfile.ZipFile(
+            zf.open("resources/Controller.fmu")) as fz:
+        return fz.read("documentation/index.html").decode("utf-8")
+
+
+def _model_from(starts) -> DriveParams:
+    """The controller's model as a :class:`DriveParams` (nominal with the FMU's values)."""
+    from ..params import nominal
+    from .variables import _PARAM_SOURCES
+    vals = {}
+    for name, path, _ in _PARAM_SOURCES:
+        v = float(starts[name])
+        if path == "geometry.K_D" and v == 0.0:
+            continue
+        vals[path] = v
+    vals.update({"backstepping.k1": float(starts["k1"]), "backstepping.k2": float(starts["k2"]),
+                 "backstepping.kappa": float(starts["kappa"]),
+                 "experiment.u_supply": float(starts["u_supply"])})
+    return nominal().with_values(vals)
+
+
+@dataclass
+class SspRun:
+    """Outputs of one run of the package, sampled at the communication points.
+
+    ``times[i]`` is a communication point, ``values[name][i]`` the connector value there
+    (names ``plant.phi``, ``controller.u``, ...).
+    """
+    tool: str
+    times: np.ndarray
+    values: dict
+    t_start: float
+    step_size: float
+    trajectory: object = None
+    model: DriveParams | None = None
+
+    def to_pandas(self) -> pd.DataFrame:
+        return pd.DataFrame({"time": self.times, **self.values})
+
+    def at_reference_samples(self, name):
+        """``values[name]`` at ``t_start + k dt`` for ``k = 0, 1, ...`` (reference time)."""
+        i0 = int(round((self.t_start - self.times[0]) / self.step_size))
+        return np.asarray(self.values[name])[i0:]
+
+    def closed_loop(self, model: DriveParams | None = None, trajectory=None):
+        """This run as a :class:`controllers.closed_loop.ClosedLoopResult` on reference time:
+        sample ``k`` at ``t_start + k dt``, ``u[k]`` the voltage held on ``[t_k, t_k+1)``."""
+        from controllers.closed_loop import ClosedLoopResult
+        from .. import kinematics as kin
+        p = model or self.model
+        traj = trajectory or self.trajectory
+        phi = self.at_reference_samples("plant.phi")
+        n = phi.size
+        t = self.step_size * np.arange(n)
+        phi_d, om_d, dom_d = (np.asarray(a, float) for a in traj.at(t))
+        a_d = phi_d / p.geometry.K_G
+        if p.fixed_ratio:
+            beta_d = a_d / p.geometry.K_D
+            g_d = np.full_like(phi_d, 1.0 / p.geometry.K_D)
+        else:
+            beta_d, g_d = kin.beta(a_d, p.geometry.lam), kin.g(a_d, p.geometry.lam)
+        # the voltage held on [t_k, t_k+1): the controller output at t_k (libcosim observes
+        # the plant input before the transfer of that communication point)
+        u = self.at_reference_samples("controller.u")
+        sat = self.at_reference_samples("controller.saturated").astype(bool)
+        # the controller's diagnostics of sample k are output one sample later
+        est = {k: np.append(self.at_reference_samples(f"controller.{k}")[1:], math.nan)
+               for k in ("phi_hat", "omega_hat", "V2")}
+        return ClosedLoopResult(
+            controller=f"backstepping ({self.tool} SSP)", plant="fmu", t=t, phi=phi,
+            omega=self.at_reference_samples("plant.omega"),
+            encoder=self.at_reference_samples("plant.encoder").astype(np.int64),
+            beta=self.at_reference_samples("plant.beta"),
+            beta_dot=self.at_reference_samples("plant.beta_dot"),
+            current=self.at_reference_samples("plant.i"), u=u, m_ext=np.zeros(n),
+            phi_hat=est["phi_hat"], omega_hat=est["omega_hat"], V2_hat=est["V2"],
+            saturated=sat, phi_d=phi_d, omega_d=om_d, domega_d=dom_d, beta_d=beta_d,
+            beta_dot_d=g_d * om_d / p.geometry.K_G, k1=p.backstepping.k1,
+            kappa=p.backstepping.kappa, u_supply=p.experiment.u_supply,
+            phi_target=float(traj.meta.get("phi_final", traj.phi[-1])),
+            t_final=traj.t_final, counts_per_rev=p.encoder.counts_per_rev)
+
+
+def _attach_reference(run: SspRun, info: SystemInfo) -> SspRun:
+    from controllers.planner import plan
+    run.model = info.model
+    run.trajectory = plan(info.model, info.regime)
+    return run
+
+
+def run_fmpy(ssp_path, stop_time=None) -> SspRun:
+    """Run the package with FMPy's SSP runner (``fmpy.ssp.simulate_ssp``) as it is.
+
+    FMPy steps every component from ``time`` to ``time + h`` and then moves the values along
+    the connections (Jacobi); a row of its result holds the values after the step, i.e. at
+    ``time + h``.
+    """
+    from fmpy.ssp.simulation import simulate_ssp
+    info = read_system(ssp_path)
+    stop = info.stop_time if stop_time is None else float(stop_time)
+    h = info.step_size
+    # FMPy advances its time by repeated addition; stop half a step early so that rounding
+    # cannot add one more step
+    res = simulate_ssp(str(ssp_path), start_time=0.0, stop_time=stop - 0.5 * h, step_size=h)
+    names = [n for n in res.dtype.names if n != "time"]
+    times = np.asarray(res["time"]) + h
+    values = {n: np.asarray(res[n]) for n in names}
+    return _attach_reference(SspRun("FMPy", times, values, info.t_start, h), info)
+
+
+def run_libcosim(ssp_path, stop_time=None) -> SspRun:
+    """Run the package with libcosim (``CosimExecution.from_ssp_file``) as it is.
+
+    libcosim reads the package file, uses the fixed-step algorithm of the OSP annotation and
+    applies the parameter bindings; the values are read with a last-value observer after
+    every step (libcosim's fixed-step algorithm is Jacobi as well: it steps every component,
+    then moves the values along the connections).
+    """
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimObserver import CosimObserver
+    info = read_system(ssp_path)
+    stop = info.stop_time if stop_time is None else float(stop_time)
+    h = info.step_size
+    log_output_level(CosimLogLevel.ERROR)
+    # the package itself: libcosim unpacks it, takes the step size from the OSP annotation
+    # of the default experiment and applies the parameter bindings
+    ex = CosimExecution.from_ssp_file(str(ssp_path))
+    obs = CosimObserver.create_last_value()
+    ex.add_observer(obs)
+    idx = {}
+    for comp in (PLANT, CONTROLLER):
+        idx[comp] = ex.slave_index_from_instance_name(comp)
+        if idx[comp] is None or idx[comp] < 0:
+            raise UserError(f"{ssp_path}: libcosim has no component '{comp}'")
+    refs = {c: {v.name.decode(): (v.reference, v.type) for v in ex.slave_variables(i)}
+            for c, i in idx.items()}
+    outs = ([(PLANT, n) for n in PLANT_OUTPUTS + ("u",)]
+            + [(CONTROLLER, n) for n in CONTROLLER_OUTPUTS])
+    n_steps = int(round(stop / h))
+    values = {f"{c}.{n}": np.empty(n_steps) for c, n in outs}
+    for k in range(n_steps):
+        if not ex.step():
+            raise UserError(f"{ssp_path}: libcosim failed at step {k} (t = {k * h:g} s)")
+        for c, n in outs:
+            ref, typ = refs[c][n]
+            get = obs.last_integer_values if _is_int(typ) else obs.last_real_values
+            values[f"{c}.{n}"][k] = get(idx[c], [ref])[0]
+    del ex
+    times = h * (np.arange(n_steps) + 1)
+    return _attach_reference(SspRun("libcosim", times, values, info.t_start, h), info)
+
+
+def _is_int(typ) -> bool:
+    from libcosimpy.CosimEnums import CosimVariableType
+    return typ == CosimVariableType.INTEGER.value or typ == CosimVariableType.INTEGER
