@@ -6,6 +6,11 @@ FMPy's slave API at the control rate, and writes ``DIR/report.html``, ``DIR/metr
 the logs as CSV (``DIR/logs/``), all into a directory that appears complete or not at all.
 
 :func:`run_validation` is the same as a function (used by the tests and the pipeline).
+
+The robustness and Monte-Carlo runs are independent: they run on a
+:class:`controllers.campaign.Campaign` (a local Dask cluster of 2 worker processes by
+default, ``--scheduler ADDRESS`` for a distributed one, ``--serial`` in-process), each with
+its own seed, so every option gives the same numbers.
 """
 from __future__ import annotations
 
@@ -23,13 +28,15 @@ from dsd_fmu.io import UserError, atomic_dir
 from dsd_fmu.params import NOMINAL_PATH, ParamError, load_params
 
 from .backstepping import Backstepping
+from .campaign import Campaign, add_arguments, from_args, spawn_seeds, worker_cached, worker_file
 from .closed_loop import FmuImage, FmuPlant, OpenLoop, PythonPlant, run_closed_loop
 from .metrics import compute_metrics
 from .pid import PDFeedForward, tune_pd
 from .report import RegimeRuns, Validation, write_report
 
 __all__ = ["register", "run_validation", "CONTROLLERS", "PARAM_GROUPS", "robustness_cases",
-           "monte_carlo_plants", "params_from_fmu"]
+           "monte_carlo_plants", "params_from_fmu", "campaign_tasks", "campaign_context",
+           "campaign_run"]
 
 CONTROLLERS = ("backstepping", "pd_ff", "open_loop")
 
@@ -125,6 +132,10 @@ class _Plants:
             return FmuPlant(self.image, params)
         return PythonPlant(params)
 
+    def close(self):
+        if self.image is not None:
+            self.image.close()
+
 
 def _one_run(plants, name, model, plant_params, traj, tuning, rng=None, encoder_noise=0.0,
              load_step=0.0):
@@ -142,54 +153,70 @@ def _one_run(plants, name, model, plant_params, traj, tuning, rng=None, encoder_
     return r
 
 
-_W = {}      # per worker process: plant factory, model, trajectories, tunings
+def campaign_context(backend, fmu, model, trajs, tunings) -> dict:
+    """What every campaign run shares, sent to each Dask worker once: the FMU travels as
+    bytes (53 kB), so workers need not see the client's file system."""
+    ctx = {"backend": backend, "model": model, "trajs": trajs, "tunings": tunings}
+    if backend == "fmu":
+        ctx.update(fmu_name=Path(fmu).name, fmu_bytes=Path(fmu).read_bytes())
+    return ctx
 
 
-def _worker_init(backend, fmu, model, trajs, tunings, tmpdir):
-    # extracted under the parent's temporary directory: the parent removes it, whatever
-    # way the worker ends
-    image = FmuImage(fmu, tmpdir=tmpdir) if backend == "fmu" else None
-    _W.update(plants=_Plants(backend, image), model=model, trajs=trajs, tunings=tunings)
+def _context_plants(ctx) -> "_Plants":
+    """The plant factory of a campaign context in this process (an FMU extracted once per
+    worker process and FMU content, released by ``Campaign.close``)."""
+    if ctx["backend"] != "fmu":
+        return _Plants("python")
+    path = worker_file(ctx["fmu_name"], ctx["fmu_bytes"])
+    return worker_cached(("plants", str(path)),
+                         lambda: _Plants("fmu", FmuImage(path, tmpdir=path.parent)))
 
 
-def _task(task):
+def campaign_run(ctx, task):
+    """One robustness or Monte-Carlo run on a worker: its metrics as a dict."""
     (kind, regime, key), name, pv, kw, seedseq = task
-    w = _W
-    r = _one_run(w["plants"], name, w["model"], pv, w["trajs"][regime], w["tunings"][regime],
-                 rng=np.random.default_rng(seedseq), **kw)
+    r = _one_run(_context_plants(ctx), name, ctx["model"], pv, ctx["trajs"][regime],
+                 ctx["tunings"][regime], rng=np.random.default_rng(seedseq), **kw)
     return compute_metrics(r).to_dict()
 
 
-def _run_tasks(tasks, jobs, backend, fmu, model, trajs, tunings, plants, say, tmpdir):
-    """``[(task key, metrics dict)]`` in task order, serially or on ``jobs`` processes."""
-    def label(t):
-        (kind, regime, key), name = t[0], t[1]
-        what = f"robustness {key}" if kind == "rob" else f"Monte-Carlo {key + 1}"
-        return f"regime {regime}: {what}: {name}"
-    if jobs <= 1 or len(tasks) < 2:
-        _W.update(plants=plants, model=model, trajs=trajs, tunings=tunings)
-        out = []
-        for t in tasks:
-            say(label(t))
-            out.append((t[0], _task(t)))
-        return out
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
-                             initargs=(backend, str(fmu) if fmu else None, model, trajs,
-                                       tunings, tmpdir)) as ex:
-        futs = [ex.submit(_task, t) for t in tasks]
-        out = []
-        for t, f in zip(tasks, futs):
-            out.append((t[0], f.result()))
-            say(label(t))
-    return out
+def _label(task):
+    (kind, regime, key), name = task[0], task[1]
+    what = f"robustness {key}" if kind == "rob" else f"Monte-Carlo {key + 1}"
+    return f"regime {regime}: {what}: {name}"
+
+
+def campaign_tasks(plant, regimes, *, robustness=True, monte_carlo=0, seed=0) -> list:
+    """The robustness and Monte-Carlo runs of :func:`run_validation`, in report order.
+
+    Each task is ``((kind, regime, key), controller, plant params, run kwargs, SeedSequence)``.
+    The three controllers of one case or sample share its plant and its seed (the same
+    encoder noise: a fair comparison); seeds are ``SeedSequence([seed, regime]).spawn(8)``
+    per robustness case and ``SeedSequence([seed, 2000 + regime]).spawn(N)`` per Monte-Carlo
+    plant, so a sample's numbers do not depend on the other options or on the scheduling.
+    """
+    tasks = []
+    if robustness:
+        for regime in regimes:
+            cases = robustness_cases(plant)
+            for (case, pv, kw), ss in zip(cases, spawn_seeds([seed, regime], len(cases))):
+                for name in CONTROLLERS:
+                    tasks.append((("rob", regime, case), name, pv, kw, ss))
+    if monte_carlo:
+        for regime in regimes:
+            rng = np.random.default_rng([seed, 1000 + regime])
+            plants = monte_carlo_plants(plant, monte_carlo, rng)
+            for i, (pv, ss) in enumerate(zip(plants, spawn_seeds([seed, 2000 + regime],
+                                                                 monte_carlo))):
+                for name in CONTROLLERS:
+                    tasks.append((("mc", regime, i), name, pv,
+                                  {"encoder_noise": MC_NOISE_COUNTS}, ss))
+    return tasks
 
 
 def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu",
                    monte_carlo=0, seed=0, robustness=True, progress=None, model_label=None,
-                   plant_label=None, workdir=None, jobs=1) -> Validation:
+                   plant_label=None, workdir=None, campaign=None) -> Validation:
     """Plan, co-simulate every controller, compute metrics; return a :class:`Validation`.
 
     Parameters
@@ -200,13 +227,17 @@ def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu"
     fmu : path of a plant FMU; default: built from ``plant`` with ``dsd_fmu.fmu.build_fmu``.
     backend : ``"fmu"`` (FMPy slave API) or ``"python"`` (compiled ZOH stepper, no FMU).
     progress : callable ``progress(message)`` per run, or None.
-    jobs : worker processes for the robustness and Monte-Carlo runs (1: in this process).
+    campaign : :class:`controllers.campaign.Campaign` running the robustness and
+        Monte-Carlo runs (a local Dask cluster, a scheduler, or serial); default: serial in
+        this process.  The caller closes it.
     """
     from .planner import PlanningError, plan
     say = progress or (lambda msg: None)
     plant_given = plant is not None
     fmu_given = fmu is not None
     image = None
+    own_campaign = campaign is None
+    campaign = Campaign(serial=True) if own_campaign else campaign
     tmp = tempfile.TemporaryDirectory(prefix="dsd_validate_", dir=workdir)
     try:
         if backend == "fmu":
@@ -248,29 +279,20 @@ def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu"
                 results[name] = r
                 metrics[name] = compute_metrics(r)
             out_regimes.append(RegimeRuns(regime, traj, results, metrics, tuning))
-        # robustness and Monte-Carlo runs: independent tasks (seeds fixed per task, so the
-        # result does not depend on the order or the number of worker processes)
-        tasks = []
-        if robustness:
-            for regime in regimes:
-                for ci, (case, pv, kw) in enumerate(robustness_cases(plant)):
-                    for name in CONTROLLERS:
-                        tasks.append((("rob", regime, case), name, pv, kw,
-                                      [seed, regime, ci]))
-        if monte_carlo:
-            for regime in regimes:
-                rng = np.random.default_rng([seed, 1000 + regime])
-                for i, pv in enumerate(monte_carlo_plants(plant, monte_carlo, rng)):
-                    for name in CONTROLLERS:
-                        tasks.append((("mc", regime, i), name, pv,
-                                      {"encoder_noise": MC_NOISE_COUNTS},
-                                      [seed, 2000 + regime, i]))
-        for (kind, regime, key), m in _run_tasks(tasks, jobs, backend, fmu, model, trajs,
-                                                 tunings, plants, say, tmp.name):
-            if kind == "rob":
-                rob_rows.append({"regime": regime, "case": key, **m})
-            else:
-                mc_rows.append({"regime": regime, "sample": key, **m})
+        # robustness and Monte-Carlo runs: independent tasks on the campaign (seeds fixed per
+        # task, so the result does not depend on the order or the number of workers)
+        tasks = campaign_tasks(plant, regimes, robustness=robustness, monte_carlo=monte_carlo,
+                               seed=seed)
+        if tasks:
+            ctx = campaign_context(backend, fmu, model, trajs, tunings)
+            results = campaign.map(campaign_run, tasks, context=ctx, progress=say,
+                                   labels=[_label(t) for t in tasks])
+            for t, m in zip(tasks, results):
+                kind, regime, key = t[0]
+                if kind == "rob":
+                    rob_rows.append({"regime": regime, "case": key, **m})
+                else:
+                    mc_rows.append({"regime": regime, "sample": key, **m})
         v = Validation(
             title="Dual Smart Drive: closed-loop validation",
             model=model_label or str(model.source),
@@ -292,9 +314,12 @@ def run_validation(model, plant=None, *, fmu=None, regimes=(1, 2), backend="fmu"
                 "only claimed where nothing saturates. V2 is evaluated on the true state; below "
                 "the quantisation floor (one count of position, one count per sample of speed) "
                 "its sample-to-sample changes are encoder noise, so the non-increasing fraction "
-                "counts only the steps above it."])
+                "counts only the steps above it."]
+            + ([f"Robustness and Monte-Carlo runs: {campaign.where}."] if tasks else []))
         return v
     finally:
+        if own_campaign:
+            campaign.close()
         if image is not None:
             image.close()
         tmp.cleanup()
@@ -397,10 +422,8 @@ def register(sub) -> None:
     p.add_argument("--backend", choices=("fmu", "python"), default="fmu",
                    help="plant back-end: the FMU (default) or the Python stepper")
     p.add_argument("--no-robustness", action="store_true", help="skip the robustness runs")
-    p.add_argument("--jobs", type=int, default=None,
-                   help="worker processes for the robustness and Monte-Carlo runs (default: "
-                        "the number of CPUs, at most 2)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    add_arguments(p)
     p.add_argument("-o", "--output", metavar="DIR", required=True, help="output directory")
     p.set_defaults(func=_validate)
 
@@ -428,15 +451,6 @@ def n_runs(n_regimes, robustness, monte_carlo):
     return n + 1
 
 
-def _jobs(n):
-    import os
-    if n is None:
-        return max(1, min(2, os.cpu_count() or 1))
-    if n < 1:
-        raise UserError(f"--jobs must be >= 1, got {n}")
-    return n
-
-
 def _validate(args) -> int:
     if args.monte_carlo < 0:
         raise UserError(f"--monte-carlo must be >= 0, got {args.monte_carlo}")
@@ -453,11 +467,14 @@ def _validate(args) -> int:
         regimes = (1,)
     say, bar = _progress(args.quiet, n_runs(len(regimes), not args.no_robustness,
                                             args.monte_carlo))
+    status = None if bar is None else (lambda line: bar.write(line, file=sys.stderr))
     try:
-        v = run_validation(model, plant, fmu=args.fmu, regimes=regimes, backend=args.backend,
-                           monte_carlo=args.monte_carlo, seed=args.seed,
-                           robustness=not args.no_robustness, progress=say,
-                           jobs=_jobs(args.jobs))
+        # one campaign (a local cluster starts on its first runs) for the whole command
+        with from_args(args, say=status) as campaign:
+            v = run_validation(model, plant, fmu=args.fmu, regimes=regimes,
+                               backend=args.backend, monte_carlo=args.monte_carlo,
+                               seed=args.seed, robustness=not args.no_robustness,
+                               progress=say, campaign=campaign)
         write_validation(v, args.output)
     finally:
         if bar is not None:

@@ -10,7 +10,8 @@ The toolkit's main job, composed from the other commands run in-process through
 3. ``dsd plan --params OUT/identified.toml --regime 1|2 -o OUT/plans/regimeN.csv``;
 4. ``dsd validate --params OUT/identified.toml --plant DATA_DIR/rig_true.toml --fmu
    OUT/identified.fmu -o OUT/validation``: the controllers run on the identified model, the
-   FMU gets the true rig's parameters by name (the "real" plant);
+   FMU gets the true rig's parameters by name (the "real" plant); its robustness and
+   Monte-Carlo runs on a local Dask cluster (``--scheduler``/``--serial`` passed on);
 5. ``OUT/index.html`` linking both reports, with the identified-vs-true table and the checks.
 
 Everything is written into a temporary directory renamed to ``OUT`` at the end: a failure at
@@ -27,6 +28,8 @@ from pathlib import Path
 
 from dsd_fmu.io import UserError, atomic_dir, atomic_write_text
 from dsd_fmu.params import FIELDS, load_params
+
+from .campaign import add_arguments, from_args
 
 __all__ = ["register", "run_pipeline", "find_data_dir", "STAGES"]
 
@@ -77,8 +80,14 @@ def _call(argv, stage, quiet=False):
                         f"exit code {rc}); nothing written")
 
 
-def run_pipeline(data_dir, out, *, monte_carlo=10, seed=0, quiet=False) -> dict:
-    """Run the whole chain into ``out`` (atomically); return the stage times (s)."""
+def run_pipeline(data_dir, out, *, monte_carlo=10, seed=0, quiet=False,
+                 campaign_argv=()) -> dict:
+    """Run the whole chain into ``out`` (atomically); return the stage times (s).
+
+    ``campaign_argv``: where the validation's robustness and Monte-Carlo runs execute, as
+    ``dsd validate`` options (``["--scheduler", ADDRESS]``, ``["--serial"]``; default: a
+    local Dask cluster started for that stage).
+    """
     data = find_data_dir(data_dir)
     rig, true, fit, held = _inputs(data)
     load_params(true)                       # fail early on a bad truth file
@@ -119,8 +128,8 @@ def run_pipeline(data_dir, out, *, monte_carlo=10, seed=0, quiet=False) -> dict:
         t0 = time.perf_counter()
         say(f"[4/5] validate against the true rig ({true.name}) through the FMU")
         _call(["validate", "--params", ident, "--plant", true, "--fmu", fmu,
-               "--monte-carlo", monte_carlo, "--seed", seed, "-o", tmp / "validation"] + q,
-              "validate", quiet)
+               "--monte-carlo", monte_carlo, "--seed", seed, "-o", tmp / "validation",
+               *campaign_argv] + q, "validate", quiet)
         times["validate"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -206,12 +215,19 @@ def register(sub) -> None:
                         "the whole pipeline under a minute on 2 cores)")
     p.add_argument("--seed", type=int, default=0, help="Monte-Carlo / noise seed")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    add_arguments(p)
     p.set_defaults(func=_pipeline)
 
 
 def _pipeline(args) -> int:
     if args.monte_carlo < 0:
         raise UserError(f"--monte-carlo must be >= 0, got {args.monte_carlo}")
+    from_args(args)                         # reject contradicting options before any work
+    camp = ["--workers", args.workers]
+    if args.serial:
+        camp.append("--serial")
+    if args.scheduler:
+        camp += ["--scheduler", args.scheduler]
     run_pipeline(args.data, args.output, monte_carlo=args.monte_carlo, seed=args.seed,
-                 quiet=args.quiet)
+                 quiet=args.quiet, campaign_argv=camp)
     return 0

@@ -89,17 +89,3 @@ def test_validate_bad_fmu_file(tmp_path, capsys):
     assert main(["validate", "--fmu", str(bad), "--quiet", "-o", str(out)]) == 2
     assert "bad.fmu" in capsys.readouterr().err
     assert not out.exists()
-
-
-def test_worker_processes_give_the_same_numbers():
-    """Seeds are fixed per task: 1 or 2 worker processes, identical Monte-Carlo rows."""
-    from controllers.cli_validate import run_validation
-    p = nominal()
-    kw = dict(regimes=(2,), backend="python", monte_carlo=2, robustness=False, seed=7)
-    a = run_validation(p, jobs=1, **kw).monte_carlo
-    b = run_validation(p, jobs=2, **kw).monte_carlo
-    pd.testing.assert_frame_equal(a, b)
-    assert len(a) == 2 * 3 and a["final_counts"].notna().all()
-    # different plants per sample: the open loop misses by different amounts
-    ol = a[a.controller == "open_loop"]["final_counts"].to_numpy()
-    assert ol[0] != ol[1]

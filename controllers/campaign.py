@@ -1,0 +1,334 @@
+"""Campaigns of independent runs on Dask: a local cluster, a distributed scheduler, or serial.
+
+A :class:`Campaign` is where the many independent runs of one command execute (the
+robustness and Monte-Carlo runs of ``dsd validate``, the per-log identifications of ``dsd
+sweep identify``):
+
+* default: a :class:`distributed.LocalCluster` with 2 single-threaded worker processes,
+  started once for the command (lazily, on the first :meth:`Campaign.map`) and closed at its
+  end, its scratch space in a temporary directory removed with it;
+* ``scheduler="tcp://host:8786"``: a running distributed scheduler (only the client is
+  closed at the end; the cluster belongs to whoever started it);
+* ``scheduler="none"`` (or ``serial=True``): in this process, no Dask; the reference the
+  parallel runs are checked against.
+
+:meth:`Campaign.map` sends one shared ``context`` (the model, the reference trajectories,
+the FMU's bytes...) to every worker once (``scatter(broadcast=True)``), maps
+``fn(context, item)`` over the items, shows a progress callback per finished run
+(``distributed.as_completed``) and returns the results **in item order**. Randomness must
+come from the items (:func:`spawn_seeds`: one ``SeedSequence`` child per run), never from
+the worker or the order of completion: then the parallel result equals the serial one bit
+for bit.
+
+Files reach the workers as bytes (:func:`worker_file`): that works on a local cluster and
+on machines that do not share the client's file system alike. Per-worker objects (an
+extracted FMU) are cached by :func:`worker_cached` and released by :meth:`Campaign.close`.
+
+Examples
+--------
+>>> def square(ctx, x):
+...     return ctx["k"] * x * x
+>>> with Campaign(serial=True) as c:
+...     c.map(square, [1, 2, 3], context={"k": 2})
+[2, 8, 18]
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from dsd_fmu.io import UserError
+
+__all__ = ["Campaign", "spawn_seeds", "worker_file", "worker_cached", "release_worker",
+           "add_arguments", "from_args", "progress_bar"]
+
+#: Workers of the default local cluster (the machine has 2 cores).
+LOCAL_WORKERS = 2
+
+_SERIAL_NAMES = ("none", "serial")
+
+
+def spawn_seeds(entropy, n):
+    """``n`` independent seeds for ``n`` runs: ``numpy.random.SeedSequence(entropy).spawn(n)``.
+
+    Run ``i`` draws from ``numpy.random.default_rng(seeds[i])`` whichever worker runs it
+    and whenever: the campaign's random numbers depend on the seed only.
+
+    >>> a = np.random.default_rng(spawn_seeds(7, 3)[2]).normal()
+    >>> b = np.random.default_rng(spawn_seeds(7, 3)[2]).normal()
+    >>> a == b
+    True
+    """
+    return np.random.SeedSequence(entropy).spawn(int(n))
+
+
+class Campaign:
+    """Where the runs of one command execute; see the module docstring.
+
+    Parameters
+    ----------
+    scheduler : None (a local cluster), ``"none"`` / ``"serial"`` (in-process), or the
+        address of a distributed scheduler (``tcp://host:8786``).
+    serial : run in this process (same as ``scheduler="none"``).
+    n_workers : workers of the local cluster (default 2).
+    say : callable ``say(line)`` for status lines (cluster start), or None.
+    """
+
+    def __init__(self, scheduler=None, *, serial=False, n_workers=LOCAL_WORKERS, say=None):
+        if scheduler is not None and str(scheduler).strip().lower() in _SERIAL_NAMES:
+            serial, scheduler = True, None
+        if n_workers < 1:
+            raise UserError(f"--workers must be >= 1, got {n_workers}")
+        self.serial = bool(serial)
+        self.scheduler = scheduler
+        self.n_workers = int(n_workers)
+        self._say = say or (lambda line: None)
+        self._client = None
+        self._cluster = None
+        self._scratch = None
+        self._used = False
+
+    # ---- life cycle ---------------------------------------------------------------------
+    @property
+    def where(self) -> str:
+        """Human-readable place of the runs (for reports)."""
+        if self.serial:
+            return "serial (in-process, no Dask)"
+        if self.scheduler:
+            return f"Dask scheduler {self.scheduler}"
+        return f"local Dask cluster ({self.n_workers} worker processes)"
+
+    @property
+    def client(self):
+        """The Dask client (started on first use); None when serial."""
+        if self.serial:
+            return None
+        if self._client is None:
+            self._start()
+        return self._client
+
+    def _start(self):
+        import dask
+        from distributed import Client, LocalCluster
+        if self.scheduler:
+            try:
+                self._client = Client(self.scheduler, timeout="5s",
+                                      set_as_default=False)
+            except (OSError, TimeoutError, ValueError) as e:
+                raise UserError(f"--scheduler {self.scheduler}: cannot connect: {e}") from None
+            return
+        self._say(f"starting a local Dask cluster ({self.n_workers} worker processes)")
+        # scratch space of the workers (spill files, the FMUs they extract) in a directory
+        # of ours: removed at close whatever the workers left
+        self._scratch = tempfile.mkdtemp(prefix="dsd_dask_")
+        try:
+            with dask.config.set({"distributed.worker.multiprocessing-method":
+                                  _start_method()}):
+                self._cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,
+                                             processes=True, dashboard_address=None,
+                                             local_directory=self._scratch,
+                                             silence_logs=logging.ERROR)
+            self._client = Client(self._cluster, set_as_default=False)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self):
+        """Release the workers' cached objects, close the client and a local cluster."""
+        try:
+            if self._client is not None:
+                try:
+                    self._client.run(release_worker)
+                except Exception:       # a worker gone already: its files went with it
+                    pass
+                self._client.close()
+            if self._cluster is not None:
+                self._cluster.close()
+        finally:
+            self._client = self._cluster = None
+            if self._used and self.serial:
+                release_worker()
+            if self._scratch is not None:
+                shutil.rmtree(self._scratch, ignore_errors=True)
+                self._scratch = None
+
+    def __enter__(self):
+        if self.scheduler:
+            self.client         # a wrong address fails now, before any work
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ---- mapping ------------------------------------------------------------------------
+    def map(self, fn, items, *, context=None, progress=None, labels=None, batch=None) -> list:
+        """``[fn(context, item) for item in items]``, on the workers, in item order.
+
+        Parameters
+        ----------
+        fn : picklable top-level function ``fn(context, item)``.
+        items : the runs (each picklable, small: shared data belongs in ``context``).
+        context : shared data, sent to each worker once.
+        progress : callable ``progress(label)`` called as each run finishes, or None.
+        labels : one label per item for ``progress`` (default ``"run i"``).
+        batch : runs per Dask task (default: 8 tasks per worker).
+
+        The first run that raises cancels the others and its exception is raised here.
+        """
+        items = list(items)
+        if labels is None:
+            labels = [f"run {i + 1}" for i in range(len(items))]
+        tick = progress or (lambda label: None)
+        self._used = True
+        if not items:
+            return []
+        if self.serial:
+            out = []
+            for it, lab in zip(items, labels):
+                out.append(fn(context, it))
+                tick(lab)
+            return out
+        from distributed import as_completed
+        client = self.client
+        if batch is None:
+            # runs of tens of ms: one Dask task each would spend a few ms of the client's
+            # and scheduler's CPU per run on 2 shared cores; 8 batches per worker keep the
+            # load balanced and the progress moving
+            workers = max(1, sum(client.nthreads().values()))
+            batch = max(1, -(-len(items) // (8 * workers)))
+        chunks = [list(range(i, min(i + batch, len(items))))
+                  for i in range(0, len(items), batch)]
+        ctx = client.scatter(context, broadcast=True, hash=False)
+        futs = client.map(_apply_batch, [[items[i] for i in c] for c in chunks], fn=fn,
+                          context=ctx, pure=False)
+        index = {f.key: k for k, f in enumerate(futs)}
+        out = [None] * len(items)
+        try:
+            for f in as_completed(futs, loop=client.loop):
+                k = index[f.key]
+                for i, r in zip(chunks[k], f.result()):   # re-raises a run's exception
+                    out[i] = r
+                    tick(labels[i])
+        except BaseException:
+            client.cancel(futs)
+            raise
+        finally:
+            client.cancel(ctx)
+        return out
+
+
+def _start_method() -> str:
+    """How the local workers start: ``fork`` where there is one, unless the Dask config
+    asks for another method than its default ``spawn``.
+
+    Forked workers inherit the modules this process has imported. Spawned ones import them
+    again: 3.4 s of CPU each for ``dsd validate``'s (python-control, matplotlib, numba
+    caches), measured 12.8 s against 1.3 s of wall time for a 9-run campaign on the shared
+    2 cores. The fork happens before any run, from Dask's event-loop thread.
+    """
+    import multiprocessing
+
+    import dask
+    method = dask.config.get("distributed.worker.multiprocessing-method", "spawn")
+    if method == "spawn" and "fork" in multiprocessing.get_all_start_methods():
+        return "fork"
+    return method
+
+
+# ---- worker side ------------------------------------------------------------------------
+def _apply_batch(items, fn, context):
+    return [fn(context, it) for it in items]
+
+
+_CACHE = {}      # per process (a Dask worker or the serial client): key -> object
+_FILES_DIR = []  # this process's directory of worker files (created on first use)
+
+
+def _files_dir() -> Path:
+    if not _FILES_DIR:
+        base = None
+        try:        # on a Dask worker: its own local directory (removed with the worker)
+            from distributed import get_worker
+            base = get_worker().local_directory
+        except (ImportError, ValueError):
+            pass
+        _FILES_DIR.append(Path(tempfile.mkdtemp(prefix="dsd_files_", dir=base)))
+    return _FILES_DIR[0]
+
+
+def worker_file(name: str, data: bytes) -> Path:
+    """A local file holding ``data`` on this worker (written once per content), named
+    ``name`` inside a directory of its own: how an FMU or a log reaches a worker that does not
+    share the client's file system."""
+    digest = hashlib.sha256(data).hexdigest()[:16]
+    key = ("file", digest, name)
+    if key not in _CACHE:
+        d = _files_dir() / digest
+        d.mkdir(exist_ok=True)
+        p = d / Path(name).name
+        p.write_bytes(data)
+        _CACHE[key] = p
+    return _CACHE[key]
+
+
+def worker_cached(key, make):
+    """``make()`` once per worker process and ``key`` (closed by :func:`release_worker`)."""
+    if key not in _CACHE:
+        _CACHE[key] = make()
+    return _CACHE[key]
+
+
+def release_worker() -> int:
+    """Close the cached objects and remove the worker files of this process; their number."""
+    n = len(_CACHE)
+    for obj in list(_CACHE.values()):
+        close = getattr(obj, "close", None)
+        if callable(close):
+            try:
+                close()
+            except Exception:
+                pass
+    _CACHE.clear()
+    while _FILES_DIR:
+        shutil.rmtree(_FILES_DIR.pop(), ignore_errors=True)
+    return n
+
+
+# ---- command line -----------------------------------------------------------------------
+def add_arguments(p) -> None:
+    """``--scheduler ADDRESS``, ``--serial`` and ``--workers N`` of a campaign command."""
+    g = p.add_argument_group("where the runs execute (Dask)")
+    g.add_argument("--scheduler", metavar="ADDRESS",
+                   help="address of a Dask distributed scheduler (tcp://host:8786); default: "
+                        "a local cluster started for this command; 'none' = --serial")
+    g.add_argument("--serial", action="store_true",
+                   help="run everything in this process without Dask (debugging, reference)")
+    g.add_argument("--workers", metavar="N", type=int, default=LOCAL_WORKERS,
+                   help=f"worker processes of the local cluster (default {LOCAL_WORKERS})")
+
+
+def from_args(args, say=None) -> Campaign:
+    """The :class:`Campaign` of parsed :func:`add_arguments` options."""
+    if args.serial and args.scheduler and args.scheduler.lower() not in _SERIAL_NAMES:
+        raise UserError("--serial and --scheduler exclude each other")
+    return Campaign(args.scheduler, serial=args.serial, n_workers=args.workers, say=say)
+
+
+def progress_bar(total, desc, quiet):
+    """``(tick, close)``: a tqdm bar on stderr ticked with a label per run (no-ops if quiet)."""
+    if quiet:
+        return None, (lambda: None)
+    from tqdm import tqdm
+    bar = tqdm(total=total, file=sys.stderr, desc=desc, unit="run", leave=False,
+               mininterval=0.5)
+
+    def tick(label):
+        bar.set_postfix_str(str(label)[:60], refresh=False)
+        bar.update(1)
+    return tick, bar.close

@@ -1,0 +1,148 @@
+"""Campaigns on Dask: a real LocalCluster (2 worker processes) and a scheduler address give
+the same numbers as the serial run, files travel as bytes, errors come back, nothing is left
+behind."""
+import json
+import os
+
+import numpy as np
+import pandas as pd
+import psutil
+import pytest
+
+from controllers.campaign import Campaign, release_worker, spawn_seeds, worker_file
+from controllers.cli_validate import run_validation
+from dsd_fmu.cli import main
+from dsd_fmu.io import UserError
+from dsd_fmu.params import nominal
+
+
+@pytest.fixture(scope="module")
+def scheduler():
+    """A cluster this test module starts itself, reached by its address only."""
+    from distributed import LocalCluster
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        yield cluster.scheduler_address
+
+
+def _children():
+    return [p for p in psutil.Process().children(recursive=True)
+            if "resource_tracker" not in " ".join(p.cmdline())]
+
+
+def test_seeds_do_not_depend_on_the_order():
+    a = [np.random.default_rng(s).normal(size=3) for s in spawn_seeds([5, 2002], 4)]
+    b = [np.random.default_rng(s).normal(size=3) for s in reversed(spawn_seeds([5, 2002], 4))]
+    assert all(np.array_equal(x, y) for x, y in zip(a, reversed(b)))
+    assert not np.array_equal(a[0], a[1])
+
+
+def test_local_cluster_equals_serial_and_leaves_nothing(tmp_path):
+    """Monte-Carlo rows bit-identical serial vs a LocalCluster of 2 processes; after the
+    command no worker process and no scratch directory remain."""
+    p = nominal()
+    kw = dict(regimes=(2,), backend="python", monte_carlo=3, robustness=False, seed=11)
+    ref = run_validation(p, campaign=Campaign(serial=True), **kw).monte_carlo
+    before = set(_children())
+    with Campaign() as c:
+        assert len(c.client.nthreads()) == 2
+        scratch = c._scratch
+        pids = {w["pid"] if "pid" in w else None for w in
+                c.client.scheduler_info()["workers"].values()}
+        got = run_validation(p, campaign=c, **kw).monte_carlo
+    pd.testing.assert_frame_equal(ref, got, check_exact=True)
+    assert len(ref) == 9 and ref["final_counts"].notna().all()
+    # different plants per sample: the open loop misses by different amounts
+    ol = ref[ref.controller == "open_loop"]["final_counts"].to_numpy()
+    assert len(set(ol)) == 3
+    assert not os.path.exists(scratch)
+    assert set(_children()) <= before and not [q for q in pids if q and psutil.pid_exists(q)]
+
+
+def test_cli_scheduler_address_equals_serial_through_the_fmu(tmp_path, scheduler):
+    """``dsd validate --scheduler ADDRESS`` (the FMU sent to the workers as bytes) against
+    ``--serial``: identical Monte-Carlo and robustness tables and metrics.json numbers."""
+    outs = {}
+    for how, extra in (("serial", ["--serial"]), ("dask", ["--scheduler", scheduler])):
+        out = tmp_path / how
+        assert main(["validate", "--regime", "2", "--monte-carlo", "2", "--seed", "4",
+                     "--quiet", "-o", str(out), *extra]) == 0
+        outs[how] = out
+    a, b = (json.loads((outs[k] / "metrics.json").read_text()) for k in ("serial", "dask"))
+    assert a == b and "FMU" in a["backend"]
+    for f in ("monte_carlo.csv", "robustness.csv"):
+        x = pd.read_csv(outs["serial"] / "logs" / f)
+        y = pd.read_csv(outs["dask"] / "logs" / f)
+        pd.testing.assert_frame_equal(x, y, check_exact=True)
+    assert len(pd.read_csv(outs["dask"] / "logs" / "robustness.csv")) == 8 * 3
+    assert "Dask scheduler tcp://" in (outs["dask"] / "report.html").read_text()
+
+
+def test_files_reach_the_workers_as_bytes(scheduler):
+    data = os.urandom(4096)
+    with Campaign(scheduler) as c:
+        got = c.map(_read_back, [1, 2, 3, 4], context={"data": data})
+        local = c.client.run(lambda dask_worker: dask_worker.local_directory)
+    assert all(g[0] == data for g in got)
+    # written under the worker's own directory, once per worker and content
+    assert all(any(path.startswith(d) for d in local.values()) for _, path in got)
+    assert len({path for _, path in got}) <= 2
+
+
+def _read_back(ctx, i):
+    p = worker_file("blob.bin", ctx["data"])
+    return p.read_bytes(), str(p)
+
+
+def test_progress_ticks_each_run_once(scheduler):
+    seen = []
+    with Campaign(scheduler) as c:
+        got = c.map(_fail_at_3, [0, 1, 2, 4, 5], progress=seen.append, batch=2,
+                    labels=list("abcde"))
+    assert got == [0, 2, 4, 8, 10] and sorted(seen) == list("abcde")
+
+
+def test_a_failing_run_raises_its_error(scheduler):
+    with Campaign(scheduler) as c:
+        with pytest.raises(UserError, match="run 3 is bad"):
+            c.map(_fail_at_3, range(6), batch=1)
+        assert c.map(_fail_at_3, [0, 1]) == [0, 2]     # the client still works
+
+
+def _fail_at_3(ctx, i):
+    if i == 3:
+        raise UserError("run 3 is bad")
+    return 2 * i
+
+
+def test_serial_map_and_release(tmp_path):
+    with Campaign(scheduler="none") as c:
+        assert c.serial
+        got = c.map(_read_back, [1, 2], context={"data": b"abc"})
+    assert [g[0] for g in got] == [b"abc", b"abc"]
+    assert not os.path.exists(got[0][1])        # removed at close
+    assert release_worker() == 0
+
+
+def test_progress_bar_on_stderr_and_quiet(tmp_path, capsys, scheduler):
+    argv = ["validate", "--regime", "2", "--monte-carlo", "1", "--no-robustness",
+            "--backend", "python", "--scheduler", scheduler]
+    assert main(argv + ["-o", str(tmp_path / "a")]) == 0
+    cap = capsys.readouterr()
+    # a tqdm bar of the 7 runs (and the FMU tick) on stderr, nothing on stdout
+    assert "validate:" in cap.err and "/7 [" in cap.err and cap.out == ""
+    assert main(argv + ["--quiet", "-o", str(tmp_path / "b")]) == 0
+    cap = capsys.readouterr()
+    assert cap.err == "" and cap.out == ""
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["--scheduler", "tcp://127.0.0.1:9"], "--scheduler tcp://127.0.0.1:9: cannot connect"),
+    (["--serial", "--scheduler", "tcp://127.0.0.1:9"], "exclude each other"),
+    (["--workers", "0"], "--workers must be >= 1"),
+])
+def test_bad_campaign_options(tmp_path, capsys, argv, msg):
+    out = tmp_path / "val"
+    assert main(["validate", "--backend", "python", "--quiet", *argv, "-o", str(out)]) == 2
+    assert msg in capsys.readouterr().err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
