@@ -1,4 +1,5 @@
-"""Subcommands of the native FMU: ``dsd fmu build`` and ``dsd fmu info``."""
+"""Subcommands of the native FMUs: ``dsd fmu build``, ``build-controller``, ``build-system``,
+``run-system`` and ``info``."""
 from __future__ import annotations
 
 import sys
@@ -29,6 +30,48 @@ def register(sub) -> None:
                    help="output file (default DualSmartDrive.fmu)")
     b.add_argument("--quiet", action="store_true", help="no progress message on stderr")
     b.set_defaults(func=_build)
+    c = fsub.add_parser("build-controller", help="compile the backstepping controller FMU",
+                        description="Compile the backstepping controller (Kalman speed "
+                                    "estimate, delay compensation, the planned time-optimal "
+                                    "reference of the paper's move built in) as a native FMI "
+                                    "2.0 co-simulation FMU: input 'encoder' (counts), output "
+                                    "'u' (V) and diagnostics.")
+    c.add_argument("--params", metavar="FILE", default=str(NOMINAL_PATH),
+                   help="controller model, gains and experiment (default: the nominal set)")
+    c.add_argument("--regime", type=int, choices=(1, 2), default=1,
+                   help="the paper's move in regime 1 (default) or 2")
+    c.add_argument("--cc", default=None, help="C compiler (default: $CC, cc, gcc)")
+    c.add_argument("-o", "--output", default="Controller.fmu",
+                   help="output file (default Controller.fmu)")
+    c.add_argument("--quiet", action="store_true", help="no progress message on stderr")
+    c.set_defaults(func=_build_controller)
+    s = fsub.add_parser("build-system", help="write the closed loop as an SSP 1.0 package",
+                        description="Build the plant and controller FMUs and write a System "
+                                    "Structure and Parameterization package (SSP 1.0) that "
+                                    "connects them (plant.encoder -> controller.encoder, "
+                                    "controller.u -> plant.u), for FMPy, libcosim and other "
+                                    "SSP tools.")
+    s.add_argument("--params", metavar="MODEL", default=str(NOMINAL_PATH),
+                   help="controller/planner model (default: the nominal set)")
+    s.add_argument("--plant", metavar="PLANT",
+                   help="plant parameters (default: MODEL); the move starts at MODEL's phi0")
+    s.add_argument("--regime", type=int, choices=(1, 2), default=1,
+                   help="the paper's move in regime 1 (default) or 2")
+    s.add_argument("-o", "--output", default="DualSmartDrive.ssp",
+                   help="output file (default DualSmartDrive.ssp)")
+    s.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
+    s.set_defaults(func=_build_system)
+    r = fsub.add_parser("run-system", help="run an SSP package with FMPy or libcosim",
+                        description="Run a package written by 'dsd fmu build-system' as it "
+                                    "is, with FMPy's SSP runner or libcosim, print the "
+                                    "tracking metrics of 'dsd validate' and optionally write "
+                                    "the samples as CSV.")
+    r.add_argument("file", help="an .ssp file")
+    r.add_argument("--tool", choices=("fmpy", "libcosim"), default="fmpy",
+                   help="co-simulation tool (default fmpy)")
+    r.add_argument("-o", "--output", metavar="CSV", help="write the closed-loop samples here")
+    r.add_argument("--quiet", action="store_true", help="print nothing on stderr")
+    r.set_defaults(func=_run_system)
     i = fsub.add_parser("info", help="list the variables of an FMU",
                         description="Print the FMI version, capabilities and variables "
                                     "(value reference, causality, variability, type, unit, "
@@ -47,6 +90,56 @@ def _build(args) -> int:
     out = build_fmu(params, args.output, fmi_version=args.fmi, cc=args.cc)
     if not args.quiet:
         print(f"wrote {out} ({Path(out).stat().st_size} bytes)", file=sys.stderr)
+    return 0
+
+
+def _build_controller(args) -> int:
+    from .fmu.controller import build_controller
+    params = load_params(args.params)
+    if not args.output.endswith(".fmu"):
+        raise UserError(f"-o {args.output}: the output file must end in .fmu")
+    if not args.quiet:
+        print(f"planning regime {args.regime} and building the controller FMU from "
+              f"{args.params} ...", file=sys.stderr)
+    out = build_controller(params, args.output, args.regime, cc=args.cc)
+    if not args.quiet:
+        print(f"wrote {out} ({Path(out).stat().st_size} bytes)", file=sys.stderr)
+    return 0
+
+
+def _build_system(args) -> int:
+    from .fmu.ssp import build_system
+    model = load_params(args.params)
+    plant = load_params(args.plant) if args.plant else None
+    if not args.output.endswith(".ssp"):
+        raise UserError(f"-o {args.output}: the output file must end in .ssp")
+    if args.regime == 2 and model.fixed_ratio:
+        raise UserError(f"{args.params}: a fixed-ratio drive has only regime 1")
+    say = None if args.quiet else (lambda m: print(m + " ...", file=sys.stderr))
+    out = build_system(model, args.output, plant=plant, regime=args.regime, progress=say)
+    if not args.quiet:
+        print(f"wrote {out} ({Path(out).stat().st_size} bytes)", file=sys.stderr)
+    return 0
+
+
+def _run_system(args) -> int:
+    from controllers.metrics import compute_metrics
+    from .fmu.ssp import run_fmpy, run_libcosim
+    from .io import atomic_path
+    if args.output and not args.output.endswith(".csv"):
+        raise UserError(f"-o {args.output}: the output file must end in .csv")
+    run = (run_fmpy if args.tool == "fmpy" else run_libcosim)(args.file)
+    r = run.closed_loop()
+    m = compute_metrics(r)
+    if args.output:
+        with atomic_path(args.output) as tmp:
+            r.to_pandas().to_csv(tmp, index=False)
+    if not args.quiet:
+        print(f"{args.file} ({run.tool}): final error {m.final_counts:+.3f} counts, RMS phi "
+              f"error {m.rms_phi:.4g} rad, RMS beta error {m.rms_beta_deg:.3g} deg, peak "
+              f"voltage {m.u_peak:.3g} V", file=sys.stderr)
+        if args.output:
+            print(f"wrote {args.output}", file=sys.stderr)
     return 0
 
 

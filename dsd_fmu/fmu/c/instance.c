@@ -423,14 +423,14 @@ Status setContinuousStates(ModelInstance *comp, const double x[], size_t nx) {
     if (invalidState(comp, "setContinuousStates", ContinuousTimeMode)) return Error;
     if (nullPointer(comp, "setContinuousStates", "x", x) ||
         checkNx(comp, "setContinuousStates", nx, NX)) return Error;
-    for (size_t k = 0; k < NX; k++) {
+    for (int k = 0; k < NX; k++) {
         if (!isfinite(x[k])) {
             logMessage(comp, Error, LOG_STATUS_ERROR, "setContinuousStates: %s = %g must be "
                        "finite", VARIABLES[STATE_VRS[k]].name, x[k]);
             return fail(comp, Error);
         }
     }
-    for (size_t k = 0; k < NX; k++) comp->d.R[STATE_VRS[k]] = x[k];
+    for (int k = 0; k < NX; k++) comp->d.R[STATE_VRS[k]] = x[k];
     comp->dirty = 1;
     return OK;
 }
@@ -440,7 +440,7 @@ Status getContinuousStates(ModelInstance *comp, double x[], size_t nx) {
                      ContinuousTimeMode | Terminated | ErrorState)) return Error;
     if (nullPointer(comp, "getContinuousStates", "x", x) ||
         checkNx(comp, "getContinuousStates", nx, NX)) return Error;
-    for (size_t k = 0; k < NX; k++) x[k] = comp->d.R[STATE_VRS[k]];
+    for (int k = 0; k < NX; k++) x[k] = comp->d.R[STATE_VRS[k]];
     return OK;
 }
 
@@ -450,9 +450,9 @@ Status getDerivativesChecked(ModelInstance *comp, double dx[], size_t nx) {
     if (nullPointer(comp, "getDerivatives", "derivatives", dx) ||
         checkNx(comp, "getDerivatives", nx, NX)) return Error;
     getDerivatives(comp, dx);
-    for (size_t k = 0; k < NX; k++) {
+    for (int k = 0; k < NX; k++) {
         if (!isfinite(dx[k])) {
-            logMessage(comp, Error, LOG_STATUS_ERROR, "getDerivatives: derivative %zu is not "
+            logMessage(comp, Error, LOG_STATUS_ERROR, "getDerivatives: derivative %d is not "
                        "finite at t = %.17g", k, comp->d.time);
             return fail(comp, Error);
         }
@@ -466,9 +466,9 @@ Status getEventIndicatorsChecked(ModelInstance *comp, double z[], size_t nz) {
     if (nullPointer(comp, "getEventIndicators", "eventIndicators", z) ||
         checkNx(comp, "getEventIndicators", nz, NZ)) return Error;
     getEventIndicators(comp, z);
-    for (size_t k = 0; k < NZ; k++) {
+    for (int k = 0; k < NZ; k++) {
         if (!isfinite(z[k])) {
-            logMessage(comp, Error, LOG_STATUS_ERROR, "getEventIndicators: indicator %zu is "
+            logMessage(comp, Error, LOG_STATUS_ERROR, "getEventIndicators: indicator %d is "
                        "not finite", k);
             return fail(comp, Error);
         }
@@ -481,7 +481,7 @@ Status getNominals(ModelInstance *comp, double x[], size_t nx) {
                      | EventMode | ContinuousTimeMode | Terminated | ErrorState)) return Error;
     if (nullPointer(comp, "getNominalsOfContinuousStates", "x_nominal", x) ||
         checkNx(comp, "getNominalsOfContinuousStates", nx, NX)) return Error;
-    for (size_t k = 0; k < NX; k++) x[k] = STATE_NOMINALS[k];
+    for (int k = 0; k < NX; k++) x[k] = STATE_NOMINALS[k];
     return OK;
 }
 

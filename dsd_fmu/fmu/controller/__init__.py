@@ -24,10 +24,9 @@ from pathlib import Path
 from ...io import UserError
 from ...params import DriveParams
 from ..build import ModelSources, package_fmu
-from ..variables import instantiation_token
 from ..xml import _attrs, _log_categories, _num, _units
 from .variables import (CONTROLLER_IDENTIFIER, DEFAULT_T_START_SAMPLES, controller_header,
-                        controller_variables, reference_header)
+                        controller_token, controller_variables, reference_header)
 
 __all__ = ["build_controller", "controller_variables", "CONTROLLER_IDENTIFIER",
            "controller_description", "DEFAULT_T_START_SAMPLES", "SETTLE"]
@@ -41,10 +40,9 @@ _DESCRIPTION = ("Backstepping tracking controller of the Dual Smart Drive (finit
                 "planned time-optimal reference built in)")
 
 
-def controller_description(vs, trajectory, dt, t_start) -> str:
+def controller_description(vs, trajectory, dt, t_start, token) -> str:
     """``modelDescription.xml`` (FMI 2.0, co-simulation) of the controller."""
     from ... import __version__
-    token = instantiation_token(vs, 2)
     vs = [v for v in vs if v.causality != "independent"]
     idx = {v.name: i + 1 for i, v in enumerate(vs)}
     stop = t_start + trajectory.t_final + SETTLE
@@ -137,9 +135,9 @@ def build_controller(params: DriveParams, output_path, regime: int = 1, *, traje
     dt = 1.0 / params.experiment.sample_rate
     vs = controller_variables(params, t_start=t_start)
     t0 = next(v for v in vs if v.name == "t_start").start
-    table = ReferenceTable(trajectory, dt)
-    ms = ModelSources(CONTROLLER_IDENTIFIER, MODEL_C, controller_header(vs, 2),
-                      controller_description(vs, trajectory, dt, t0),
-                      _documentation(vs, trajectory, t0),
-                      (("reference.h", reference_header(table, dt)),))
+    ref_h = reference_header(ReferenceTable(trajectory, dt), dt)
+    ms = ModelSources(CONTROLLER_IDENTIFIER, MODEL_C, controller_header(vs, ref_h, 2),
+                      controller_description(vs, trajectory, dt, t0,
+                                             controller_token(vs, ref_h)),
+                      _documentation(vs, trajectory, t0), (("reference.h", ref_h),))
     return package_fmu(ms, output_path, 2, cc=cc, extra_cflags=extra_cflags)

@@ -18,9 +18,10 @@ from __future__ import annotations
 import math
 
 from ...params import DriveParams
-from ..variables import BIG, Variable, _PARAM_SOURCES, _bounds, by_name, c_header, fmi_unit
+from ..variables import (BIG, Variable, _PARAM_SOURCES, _bounds, by_name, c_header, fmi_unit,
+                         instantiation_token)
 
-__all__ = ["CONTROLLER_IDENTIFIER", "controller_variables", "controller_header",
+__all__ = ["CONTROLLER_IDENTIFIER", "controller_variables", "controller_header", "controller_token",
            "reference_header", "N_INTERNAL", "by_name", "DEFAULT_T_START_SAMPLES"]
 
 CONTROLLER_IDENTIFIER = "DualSmartDriveController"
@@ -115,11 +116,18 @@ def controller_variables(params: DriveParams, *, jerk_psd: float | None = None,
     return tuple(rows)
 
 
-def controller_header(vs, fmi_version: int = 2) -> str:
+def controller_token(vs, reference_h: str) -> str:
+    """Instantiation token of the table *and* the reference (two moves, two tokens)."""
+    import hashlib
+    return instantiation_token((vs, hashlib.sha1(reference_h.encode()).hexdigest()), 2)
+
+
+def controller_header(vs, reference_h: str, fmi_version: int = 2) -> str:
     """``config.h`` of the controller (no states, no event indicators, co-simulation only)."""
     return c_header(vs, fmi_version, model_identifier=CONTROLLER_IDENTIFIER, states=(),
                     derivatives=(), event_indicators=(), knowns=(), n_modes=1,
-                    n_internal=N_INTERNAL, model_exchange=False)
+                    n_internal=N_INTERNAL, model_exchange=False,
+                    token=controller_token(vs, reference_h))
 
 
 def _c_list(xs) -> str:
