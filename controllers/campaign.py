@@ -124,8 +124,9 @@ class Campaign:
                 raise UserError(f"--scheduler {self.scheduler}: cannot connect: {e}") from None
             return
         self._say(f"starting a local Dask cluster ({self.n_workers} worker processes)")
-        # scratch space of the workers (spill files, the FMUs they extract) in a directory
-        # of ours: removed at close whatever the workers left
+        # the workers' logs silenced: a failing run's error comes back to the caller (and
+        # is printed once, as ``dsd: error: ...``); their scratch space (spill files, the
+        # FMUs they extract) in a directory of ours: removed at close whatever they left
         self._scratch = tempfile.mkdtemp(prefix="dsd_dask_")
         try:
             with dask.config.set({"distributed.worker.multiprocessing-method":
@@ -133,7 +134,7 @@ class Campaign:
                 self._cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,
                                              processes=True, dashboard_address=None,
                                              local_directory=self._scratch,
-                                             silence_logs=logging.ERROR)
+                                             silence_logs=logging.CRITICAL)
             self._client = Client(self._cluster, set_as_default=False)
         except BaseException:
             self.close()
@@ -227,7 +228,8 @@ def _start_method() -> str:
     """How the local workers start: ``fork`` where there is one, unless the Dask config
     asks for another method than its default ``spawn``.
 
-    Forked workers inherit the modules this process has imported. Spawned ones import them
+    Forked workers inherit the modules this process has imported (so a command imports its
+    runs' modules before the first map). Spawned ones import them
     again: 3.4 s of CPU each for ``dsd validate``'s (python-control, matplotlib, numba
     caches), measured 12.8 s against 1.3 s of wall time for a 9-run campaign on the shared
     2 cores. The fork happens before any run, from Dask's event-loop thread.

@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "controllers.cli_plan",   # plan
     "sysid.cli",              # identify
     "controllers.cli_validate",  # validate, pipeline
+    "controllers.sweeps",     # sweep identify
 ]
 
 
