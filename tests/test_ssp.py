@@ -77,7 +77,7 @@ def test_package_layout_and_schema(packages):
     with zipfile.ZipFile(packages[1]) as zf:
         names = set(zf.namelist())
     assert names == {"SystemStructure.ssd", "resources/DualSmartDrive.fmu",
-                     "resources/Controller.fmu"}
+                     "resources/Controller.fmu", "resources/model.toml"}
     ssd = read_ssd(str(packages[1]), validate=True)     # the SSP 1.0 XML schema
     comps = {c.name: c.source for c in ssd.system.elements}
     assert comps == {"plant": "resources/DualSmartDrive.fmu",
@@ -137,3 +137,33 @@ def test_cli_bad_input(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("CC", "false")
     assert main(["fmu", "build-system", "--quiet", "-o", "y.ssp"]) == 2
     assert not (tmp_path / "x.ssp").exists() and not (tmp_path / "y.ssp").exists()
+
+
+def test_fmpy_as_it_is_without_the_bindings(packages):
+    """``simulate_ssp`` with nothing but the package, stop time and step: the same run (the
+    bindings written by build_system repeat the FMUs' start values)."""
+    from fmpy.ssp.simulation import simulate_ssp
+    run = run_fmpy(packages[2])
+    res = simulate_ssp(str(packages[2]), stop_time=run.times[-1], step_size=1e-3)
+    n = run.times.size
+    assert res.size >= n
+    assert np.array_equal(res["plant.phi"][:n], run.values["plant.phi"])
+    assert np.array_equal(res["controller.u"][:n], run.values["controller.u"])
+
+
+def test_parameter_bindings_are_applied_by_both_tools(packages, tmp_path):
+    """Edit a binding of the package (the plant's start angle): both tools start there."""
+    with zipfile.ZipFile(packages[1]) as zf:
+        files = {n: zf.read(n) for n in zf.namelist()}
+    ssd = files["SystemStructure.ssd"].decode()
+    i = ssd.index('<ssv:Parameter name="phi_start"><ssv:Real value="') + 49
+    j = ssd.index('"', i)
+    phi0 = float(ssd[i:j])
+    files["SystemStructure.ssd"] = (ssd[:i] + repr(phi0 + 5.0) + ssd[j:]).encode()
+    edited = tmp_path / "edited.ssp"
+    with zipfile.ZipFile(edited, "w") as zf:
+        for n, b in files.items():
+            zf.writestr(n, b)
+    for runner in (run_fmpy, run_libcosim):
+        run = runner(edited, stop_time=0.004)
+        assert run.values["plant.phi"][0] == pytest.approx(phi0 + 5.0, abs=1e-12)

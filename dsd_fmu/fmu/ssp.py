@@ -21,7 +21,7 @@ Examples
 >>> from dsd_fmu.params import nominal
 >>> ssp = build_system(nominal(), pathlib.Path(tempfile.mkdtemp()) / "DualSmartDrive.ssp")
 >>> run = run_fmpy(ssp)
->>> abs(run.closed_loop().phi[-1] - run.trajectory.meta["phi_final"]) < 0.01
+>>> bool(abs(run.closed_loop().phi[-1] - run.trajectory.meta["phi_final"]) < 0.01)
 True
 """
 from __future__ import annotations
@@ -174,6 +174,12 @@ def build_system(model: DriveParams, output_path, *, plant: DriveParams | None =
         build_controller(model, res / "Controller.fmu", regime, t_start=t_start)
         say("building the plant FMU")
         build_fmu(plant, res / "DualSmartDrive.fmu", 2)
+        # the controller's model file, for tools that plan the reference or compute metrics
+        # (an SSP may carry any resource; simulators ignore it)
+        from ..params import params_to_toml
+        (res / "model.toml").write_text(params_to_toml(
+            model, f"controller model of this package (regime {regime} move)"),
+            encoding="utf-8")
         from fmpy import read_model_description
         md = read_model_description(str(res / "Controller.fmu"))
         stop = float(md.defaultExperiment.stopTime)
@@ -200,54 +206,45 @@ class SystemInfo:
 
 
 def read_system(ssp_path) -> SystemInfo:
-    """The default experiment of an SSP written by :func:`build_system`, and the controller
-    model (read back from the controller FMU's start values) to plan the reference for the
-    metrics."""
+    """The default experiment of an SSP written by :func:`build_system`, the controller's
+    start time, and the controller's model (``resources/model.toml``) and move, to plan the
+    reference for the metrics."""
+    import re
     import xml.etree.ElementTree as ET
     from fmpy import read_model_description
+    from ..params import ParamError, load_params
     ssp_path = Path(ssp_path)
     if not ssp_path.is_file() or not zipfile.is_zipfile(ssp_path):
         raise UserError(f"{ssp_path}: not an SSP package (no such zip file)")
-    with zipfile.ZipFile(ssp_path) as zf:
-        if "SystemStructure.ssd" not in zf.namelist():
-            raise UserError(f"{ssp_path}: no SystemStructure.ssd in the package")
-        root = ET.fromstring(zf.read("SystemStructure.ssd"))
-        with tempfile.TemporaryDirectory(prefix="dsd_ssp_read_") as tmp:
+    with tempfile.TemporaryDirectory(prefix="dsd_ssp_read_") as tmp:
+        with zipfile.ZipFile(ssp_path) as zf:
+            missing = [n for n in ("SystemStructure.ssd", "resources/Controller.fmu",
+                                   "resources/model.toml") if n not in zf.namelist()]
+            if missing:
+                raise UserError(f"{ssp_path}: {', '.join(missing)} missing (not a package of "
+                                "'dsd fmu build-system')")
+            root = ET.fromstring(zf.read("SystemStructure.ssd"))
             zf.extract("resources/Controller.fmu", tmp)
-            md = read_model_description(str(Path(tmp) / "resources" / "Controller.fmu"))
-    ns = {"ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription"}
+            zf.extract("resources/model.toml", tmp)
+        md = read_model_description(str(Path(tmp) / "resources" / "Controller.fmu"))
+        try:
+            model = load_params(Path(tmp) / "resources" / "model.toml")
+        except ParamError as e:
+            raise UserError(f"{ssp_path}: resources/model.toml: {e}") from None
+        head = (Path(tmp) / "resources" / "model.toml").read_text(encoding="utf-8")
+    ns = {"ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
+          "ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues"}
     de = root.find("ssd:DefaultExperiment", ns)
-    step = float(md.defaultExperiment.stepSize)
-    starts = {v.name: v.start for v in md.modelVariables}
-    t_start = float(starts["t_start"])
-    for p in root.iter("{http://ssp-standard.org/SSP1/SystemStructureParameterValues}"
-                       "Parameter"):
-        if p.get("name") == "t_start":
-            t_start = float(next(iter(p)).get("value"))
-    regime = 1 if "Regime 1," in _doc_of(ssp_path) else 2
-    return SystemInfo(float(de.get("stopTime")), step, t_start, _model_from(starts), regime)
-
-
-def _doc_of(ssp_path) -> str:
-    with zipfile.ZipFile(ssp_path) as zf, zipfile.ZipFile(
-            zf.open("resources/Controller.fmu")) as fz:
-        return fz.read("documentation/index.html").decode("utf-8")
-
-
-def _model_from(starts) -> DriveParams:
-    """The controller's model as a :class:`DriveParams` (nominal with the FMU's values)."""
-    from ..params import nominal
-    from .variables import _PARAM_SOURCES
-    vals = {}
-    for name, path, _ in _PARAM_SOURCES:
-        v = float(starts[name])
-        if path == "geometry.K_D" and v == 0.0:
+    t_start = float(next(v.start for v in md.modelVariables if v.name == "t_start"))
+    for comp in root.iter(f"{{{ns['ssd']}}}Component"):
+        if comp.get("name") != CONTROLLER:
             continue
-        vals[path] = v
-    vals.update({"backstepping.k1": float(starts["k1"]), "backstepping.k2": float(starts["k2"]),
-                 "backstepping.kappa": float(starts["kappa"]),
-                 "experiment.u_supply": float(starts["u_supply"])})
-    return nominal().with_values(vals)
+        for par in comp.iter(f"{{{ns['ssv']}}}Parameter"):
+            if par.get("name") == "t_start":      # the binding wins over the start value
+                t_start = float(next(iter(par)).get("value"))
+    m = re.search(r"regime ([12]) move", head)
+    return SystemInfo(float(de.get("stopTime")), float(md.defaultExperiment.stepSize), t_start,
+                      model, int(m.group(1)) if m else 1)
 
 
 @dataclass
@@ -324,7 +321,9 @@ def run_fmpy(ssp_path, stop_time=None) -> SspRun:
 
     FMPy steps every component from ``time`` to ``time + h`` and then moves the values along
     the connections (Jacobi); a row of its result holds the values after the step, i.e. at
-    ``time + h``.
+    ``time + h``.  FMPy 0.3.32 does not apply the package's ``ssd:ParameterBindings`` by
+    itself; they are handed to it as its ``parameter_set`` (with the values written by
+    :func:`build_system` this changes nothing: they equal the FMUs' start values).
     """
     from fmpy.ssp.simulation import simulate_ssp
     info = read_system(ssp_path)
@@ -332,11 +331,31 @@ def run_fmpy(ssp_path, stop_time=None) -> SspRun:
     h = info.step_size
     # FMPy advances its time by repeated addition; stop half a step early so that rounding
     # cannot add one more step
-    res = simulate_ssp(str(ssp_path), start_time=0.0, stop_time=stop - 0.5 * h, step_size=h)
+    res = simulate_ssp(str(ssp_path), start_time=0.0, stop_time=stop - 0.5 * h, step_size=h,
+                       parameter_set=_bindings_of(ssp_path))
     names = [n for n in res.dtype.names if n != "time"]
     times = np.asarray(res["time"]) + h
     values = {n: np.asarray(res[n]) for n in names}
     return _attach_reference(SspRun("FMPy", times, values, info.t_start, h), info)
+
+
+def _bindings_of(ssp_path):
+    """The inline parameter bindings of the package as FMPy's ``parameter_set``
+    (``.parameters``, each with ``name = "component.variable"`` and ``value``)."""
+    import xml.etree.ElementTree as ET
+    from types import SimpleNamespace
+    ssd_ns = "{http://ssp-standard.org/SSP1/SystemStructureDescription}"
+    ssv_ns = "{http://ssp-standard.org/SSP1/SystemStructureParameterValues}"
+    with zipfile.ZipFile(ssp_path) as zf:
+        root = ET.fromstring(zf.read("SystemStructure.ssd"))
+    pars = []
+    for comp in root.iter(f"{ssd_ns}Component"):
+        for par in comp.iter(f"{ssv_ns}Parameter"):
+            v = next(iter(par))
+            value = int(v.get("value")) if v.tag == f"{ssv_ns}Integer" else float(v.get("value"))
+            pars.append(SimpleNamespace(name=f"{comp.get('name')}.{par.get('name')}",
+                                        value=value))
+    return SimpleNamespace(parameters=pars)
 
 
 def run_libcosim(ssp_path, stop_time=None) -> SspRun:
