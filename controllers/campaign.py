@@ -130,7 +130,9 @@ class Campaign:
         self._scratch = tempfile.mkdtemp(prefix="dsd_dask_")
         try:
             with dask.config.set({"distributed.worker.multiprocessing-method":
-                                  _start_method()}):
+                                  _start_method(),
+                                  # the scheduler's and nannies' lock files too
+                                  "temporary-directory": self._scratch}):
                 self._cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,
                                              processes=True, dashboard_address=None,
                                              local_directory=self._scratch,

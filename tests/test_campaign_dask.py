@@ -3,6 +3,7 @@ the same numbers as the serial run, files travel as bytes, errors come back, not
 behind."""
 import json
 import os
+import tempfile
 
 import numpy as np
 import pandas as pd
@@ -17,11 +18,14 @@ from dsd_fmu.params import nominal
 
 
 @pytest.fixture(scope="module")
-def scheduler():
+def scheduler(tmp_path_factory):
     """A cluster this test module starts itself, reached by its address only."""
+    import dask
     from distributed import LocalCluster
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster:
+    d = tmp_path_factory.mktemp("dask")
+    with dask.config.set({"temporary-directory": str(d)}), \
+            LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                         dashboard_address=None, local_directory=str(d)) as cluster:
         yield cluster.scheduler_address
 
 
@@ -37,9 +41,12 @@ def test_seeds_do_not_depend_on_the_order():
     assert not np.array_equal(a[0], a[1])
 
 
-def test_local_cluster_equals_serial_and_leaves_nothing(tmp_path):
+def test_local_cluster_equals_serial_and_leaves_nothing(tmp_path, monkeypatch):
     """Monte-Carlo rows bit-identical serial vs a LocalCluster of 2 processes; after the
-    command no worker process and no scratch directory remain."""
+    command no worker process and no file in the temporary directory remain."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
     p = nominal()
     kw = dict(regimes=(2,), backend="python", monte_carlo=3, robustness=False, seed=11)
     ref = run_validation(p, campaign=Campaign(serial=True), **kw).monte_carlo
@@ -55,7 +62,8 @@ def test_local_cluster_equals_serial_and_leaves_nothing(tmp_path):
     # different plants per sample: the open loop misses by different amounts
     ol = ref[ref.controller == "open_loop"]["final_counts"].to_numpy()
     assert len(set(ol)) == 3
-    assert not os.path.exists(scratch)
+    assert not os.path.exists(scratch) and scratch.startswith(str(tmp))
+    assert list(tmp.iterdir()) == []
     assert set(_children()) <= before and not [q for q in pids if q and psutil.pid_exists(q)]
 
 
