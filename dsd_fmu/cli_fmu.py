@@ -54,7 +54,7 @@ def register(sub) -> None:
     s.add_argument("--params", metavar="MODEL", default=str(NOMINAL_PATH),
                    help="controller/planner model (default: the nominal set)")
     s.add_argument("--plant", metavar="PLANT",
-                   help="plant parameters (default: MODEL); the move starts at MODEL's phi0")
+                   help="plant parameters (default: MODEL), as 'dsd validate --plant'")
     s.add_argument("--regime", type=int, choices=(1, 2), default=1,
                    help="the paper's move in regime 1 (default) or 2")
     s.add_argument("-o", "--output", default="DualSmartDrive.ssp",

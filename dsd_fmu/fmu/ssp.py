@@ -152,8 +152,8 @@ def build_system(model: DriveParams, output_path, *, plant: DriveParams | None =
     ----------
     model : the controller's model (and the planner's).
     output_path : the ``.ssp`` to write.
-    plant : the plant's parameters (default ``model``); its start angle is the model's
-        ``phi0`` (the planned move starts there).
+    plant : the plant's parameters (default ``model``); the plant starts at its own
+        ``phi0``, as in ``dsd validate --plant``.
     regime : 1 or 2, the paper's move.
     progress : ``progress(message)`` or None.
     """
@@ -162,8 +162,6 @@ def build_system(model: DriveParams, output_path, *, plant: DriveParams | None =
     from .controller.variables import DEFAULT_T_START_SAMPLES
     say = progress or (lambda msg: None)
     plant = model if plant is None else plant
-    if plant.phi0 != model.phi0:
-        plant = plant.with_values({"experiment.phi0": model.phi0})
     output_path = Path(output_path)
     dt = 1.0 / model.experiment.sample_rate
     t_start = DEFAULT_T_START_SAMPLES * dt
