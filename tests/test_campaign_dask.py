@@ -19,11 +19,13 @@ from dsd_fmu.params import nominal
 
 @pytest.fixture(scope="module")
 def scheduler(tmp_path_factory):
-    """A cluster this test module starts itself, reached by its address only."""
+    """A cluster this test module starts itself, reached by its address only (workers
+    forked like the command's own: spawned ones would spend 8 s importing on 2 busy cores)."""
     import dask
     from distributed import LocalCluster
     d = tmp_path_factory.mktemp("dask")
-    with dask.config.set({"temporary-directory": str(d)}), \
+    with dask.config.set({"temporary-directory": str(d),
+                          "distributed.worker.multiprocessing-method": "fork"}), \
             LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                          dashboard_address=None, local_directory=str(d)) as cluster:
         yield cluster.scheduler_address
@@ -154,3 +156,20 @@ def test_bad_campaign_options(tmp_path, capsys, argv, msg):
     assert main(["validate", "--backend", "python", "--quiet", *argv, "-o", str(out)]) == 2
     assert msg in capsys.readouterr().err
     assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_larger_campaign_both_regimes_through_the_fmu(tmp_path):
+    """dsd validate's default campaign (robustness and 20 Monte-Carlo plants, both regimes,
+    the FMU): the local cluster's tables equal the serial ones bit for bit."""
+    outs = {}
+    for how, extra in (("serial", ["--serial"]), ("dask", [])):
+        out = tmp_path / how
+        assert main(["validate", "--seed", "9", "--quiet", "-o", str(out), *extra]) == 0
+        outs[how] = out
+    for f in ("monte_carlo.csv", "robustness.csv"):
+        x, y = (pd.read_csv(outs[k] / "logs" / f) for k in ("serial", "dask"))
+        pd.testing.assert_frame_equal(x, y, check_exact=True)
+    assert len(pd.read_csv(outs["dask"] / "logs" / "monte_carlo.csv")) == 2 * 20 * 3
+    a, b = (json.loads((outs[k] / "metrics.json").read_text()) for k in ("serial", "dask"))
+    assert a == b
