@@ -39,7 +39,7 @@ def trajs(nominal):
     return {r: plan(nominal, r) for r in (1, 2)}
 
 
-def drive_fmu(fmu, encoder, start=None):
+def drive_fmu(fmu, encoder, start=None, phi=None):
     """Step the controller FMU at 1 kHz with reading ``encoder[k]`` at reference sample k.
 
     Returns the outputs after each step, aligned with the Python loop: row k is the voltage
@@ -55,6 +55,8 @@ def drive_fmu(fmu, encoder, start=None):
         for j in range(len(encoder) + k0 - 1):
             k = j - k0                                  # reference sample of this step
             s.fmu.setInteger([vr_enc], [int(encoder[max(k, 0)])])
+            if phi is not None:
+                s.set_real(["phi"], [float(phi[max(k, 0)])])
             s.fmu.doStep(currentCommunicationPoint=j * DT, communicationStepSize=DT)
             for n, v in zip(names, s.get_real(names)):
                 out[n].append(v)
@@ -110,6 +112,16 @@ def test_without_prediction_and_with_the_exact_sign(fmus, trajs, nominal):
     """The other branches of the law: predict = 0 (no delay compensation), omega_eps = 0."""
     r = python_loop(nominal, nominal, trajs[1], predict=False, omega_eps=0.0)
     out = drive_fmu(fmus[1], r.encoder, {"predict": 0, "omega_eps": 0.0})
+    n = len(r.u) - 1
+    assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
+
+
+def test_phi_input_quantised_inside(fmus, trajs, nominal):
+    """input_phi = 1: the FMU reads the angle and applies the plant's encoder model itself;
+    the encoder input is ignored (fed garbage here)."""
+    r = python_loop(nominal, nominal, trajs[1])
+    junk = np.full(r.encoder.size, 7)
+    out = drive_fmu(fmus[1], junk, {"input_phi": 1}, phi=r.phi)
     n = len(r.u) - 1
     assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
 

@@ -292,13 +292,23 @@ Status doStep(ModelInstance *comp, double h) {
                    comp->d.time, dt, R(t_start));
         return Error;
     }
+    int32_t c = I(encoder);
+    if (I(input_phi)) {                 /* the encoder model of the plant, on the input phi */
+        const double counts = floor(R(phi) * (double)I(counts_per_rev) / (2.0 * PI));
+        if (!(counts >= -2147483648.0 && counts <= 2147483647.0)) {
+            logMessage(comp, Error, LOG_STATUS_ERROR, "phi = %g rad gives a count outside "
+                       "the Int32 range", R(phi));
+            return Error;
+        }
+        c = (int32_t)counts;
+    }
     if (k < -1.0) {                     /* before the first reading: 0 V */
         R(u) = R(u_unsat) = 0.0;
         I(saturated) = 0;
         return OK;
     }
     if (k == -1.0) {                    /* first reading: voltages of [0, dt) and [dt, 2 dt) */
-        sample(comp, 0, I(encoder));
+        sample(comp, 0, c);
         R(u) = X(u_now);
         I(saturated) = X(sat_now) != 0.0;
     } else if (k == 0.0) {              /* the voltage of [dt, 2 dt), computed last step */
@@ -312,7 +322,7 @@ Status doStep(ModelInstance *comp, double h) {
                        comp->d.time, dt);
             return Error;
         }
-        sample(comp, (long)k, I(encoder));
+        sample(comp, (long)k, c);
         R(u) = X(u_next);
         I(saturated) = X(sat_next) != 0.0;
     }

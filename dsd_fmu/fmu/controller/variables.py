@@ -9,7 +9,7 @@ Examples
 >>> from dsd_fmu.params import nominal
 >>> vs = controller_variables(nominal())
 >>> [v.name for v in vs if v.causality == "input"]
-['encoder']
+['encoder', 'phi']
 >>> by_name(vs)["k1"].start
 50.0
 """
@@ -54,6 +54,9 @@ def controller_variables(params: DriveParams, *, jerk_psd: float | None = None,
     add("encoder", "Integer", "input", "discrete", None,
         "encoder reading (counts, floor(phi counts_per_rev / 2 pi)) at the communication point",
         start=0, min=-2147483647, max=2147483647)
+    add("phi", "Real", "input", "discrete", "rad",
+        "rotor angle, read instead of the encoder when input_phi = 1 (quantised inside the "
+        "controller as floor(phi counts_per_rev / 2 pi))", start=0.0, min=-1e9, max=1e9)
     add("u", "Real", "output", "discrete", "V",
         "motor voltage for the coming sample [t, t + sample period) (saturated to u_supply)",
         initial="calculated")
@@ -90,6 +93,9 @@ def controller_variables(params: DriveParams, *, jerk_psd: float | None = None,
     add("predict", "Integer", "parameter", "fixed", None,
         "1: compensate the one-sample delay by a model prediction, 0: no prediction",
         start=1, min=0, max=1, initial="exact")
+    add("input_phi", "Integer", "parameter", "fixed", None,
+        "0: read the input encoder (counts), 1: read the input phi and quantise it",
+        start=0, min=0, max=1, initial="exact")
     add("t_start", "Real", "parameter", "fixed", "s",
         "time of the start of the move (reference time 0); the reading one sample before it "
         "is the first (drive at rest); u = 0 before", start=float(
