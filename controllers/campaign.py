@@ -39,6 +39,9 @@ import logging
 import shutil
 import sys
 import tempfile
+import threading
+import uuid
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +96,7 @@ class Campaign:
         self._cluster = None
         self._scratch = None
         self._used = False
+        self._token = uuid.uuid4().hex
 
     # ---- life cycle ---------------------------------------------------------------------
     @property
@@ -132,7 +136,11 @@ class Campaign:
             with dask.config.set({"distributed.worker.multiprocessing-method":
                                   _start_method(),
                                   # the scheduler's and nannies' lock files too
-                                  "temporary-directory": self._scratch}):
+                                  "temporary-directory": self._scratch}), \
+                    warnings.catch_warnings():
+                # without a dashboard the scheduler still serves its HTTP routes, on 8787 or
+                # on a free port with a warning when another cluster holds 8787
+                warnings.filterwarnings("ignore", message="Port .* is already in use")
                 self._cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,
                                              processes=True, dashboard_address=None,
                                              local_directory=self._scratch,
@@ -147,7 +155,7 @@ class Campaign:
         try:
             if self._client is not None:
                 try:
-                    self._client.run(release_worker)
+                    self._client.run(release_worker, self._token)
                 except Exception:       # a worker gone already: its files went with it
                     pass
                 self._client.close()
@@ -156,7 +164,7 @@ class Campaign:
         finally:
             self._client = self._cluster = None
             if self._used and self.serial:
-                release_worker()
+                release_worker(self._token)
             if self._scratch is not None:
                 shutil.rmtree(self._scratch, ignore_errors=True)
                 self._scratch = None
@@ -193,9 +201,13 @@ class Campaign:
             return []
         if self.serial:
             out = []
-            for it, lab in zip(items, labels):
-                out.append(fn(context, it))
-                tick(lab)
+            prev, _RUNNING.token = _token(), self._token
+            try:
+                for it, lab in zip(items, labels):
+                    out.append(fn(context, it))
+                    tick(lab)
+            finally:
+                _RUNNING.token = prev
             return out
         from distributed import as_completed
         client = self.client
@@ -209,7 +221,7 @@ class Campaign:
                   for i in range(0, len(items), batch)]
         ctx = client.scatter(context, broadcast=True, hash=False)
         futs = client.map(_apply_batch, [[items[i] for i in c] for c in chunks], fn=fn,
-                          context=ctx, pure=False)
+                          context=ctx, token=self._token, pure=False)
         index = {f.key: k for k, f in enumerate(futs)}
         out = [None] * len(items)
         try:
@@ -246,24 +258,37 @@ def _start_method() -> str:
 
 
 # ---- worker side ------------------------------------------------------------------------
-def _apply_batch(items, fn, context):
-    return [fn(context, it) for it in items]
+# Per process (a Dask worker, or this one when serial), per campaign: a shared cluster may
+# serve several commands at once, each releases only what its own runs cached.
+_LOCK = threading.RLock()
+_CACHE = {}          # (campaign token, key) -> object
+_FILES_DIRS = {}     # campaign token -> directory of its worker files
+_RUNNING = threading.local()     # the campaign token of the batch this thread runs
 
 
-_CACHE = {}      # per process (a Dask worker or the serial client): key -> object
-_FILES_DIR = []  # this process's directory of worker files (created on first use)
+def _apply_batch(items, fn, context, token):
+    _RUNNING.token = token
+    try:
+        return [fn(context, it) for it in items]
+    finally:
+        _RUNNING.token = None
 
 
-def _files_dir() -> Path:
-    if not _FILES_DIR:
-        base = None
-        try:        # on a Dask worker: its own local directory (removed with the worker)
-            from distributed import get_worker
-            base = get_worker().local_directory
-        except (ImportError, ValueError):
-            pass
-        _FILES_DIR.append(Path(tempfile.mkdtemp(prefix="dsd_files_", dir=base)))
-    return _FILES_DIR[0]
+def _token():
+    return getattr(_RUNNING, "token", None)
+
+
+def _files_dir(token) -> Path:
+    with _LOCK:
+        if token not in _FILES_DIRS:
+            base = None
+            try:    # on a Dask worker: its own local directory (removed with the worker)
+                from distributed import get_worker
+                base = get_worker().local_directory
+            except (ImportError, ValueError):
+                pass
+            _FILES_DIRS[token] = Path(tempfile.mkdtemp(prefix="dsd_files_", dir=base))
+        return _FILES_DIRS[token]
 
 
 def worker_file(name: str, data: bytes) -> Path:
@@ -271,37 +296,44 @@ def worker_file(name: str, data: bytes) -> Path:
     ``name`` inside a directory of its own: how an FMU or a log reaches a worker that does not
     share the client's file system."""
     digest = hashlib.sha256(data).hexdigest()[:16]
-    key = ("file", digest, name)
-    if key not in _CACHE:
-        d = _files_dir() / digest
+    token = _token()
+
+    def make():
+        d = _files_dir(token) / digest
         d.mkdir(exist_ok=True)
         p = d / Path(name).name
         p.write_bytes(data)
-        _CACHE[key] = p
-    return _CACHE[key]
+        return p
+    return worker_cached(("file", digest, name), make)
 
 
 def worker_cached(key, make):
-    """``make()`` once per worker process and ``key`` (closed by :func:`release_worker`)."""
-    if key not in _CACHE:
-        _CACHE[key] = make()
-    return _CACHE[key]
+    """``make()`` once per worker process, campaign and ``key`` (closed by
+    :func:`release_worker` at the campaign's end)."""
+    k = (_token(), key)
+    with _LOCK:
+        if k not in _CACHE:
+            _CACHE[k] = make()
+        return _CACHE[k]
 
 
-def release_worker() -> int:
-    """Close the cached objects and remove the worker files of this process; their number."""
-    n = len(_CACHE)
-    for obj in list(_CACHE.values()):
+def release_worker(token=None) -> int:
+    """Close the objects cached for campaign ``token`` and remove its worker files in this
+    process; their number."""
+    with _LOCK:
+        keys = [k for k in _CACHE if k[0] == token]
+        objs = [_CACHE.pop(k) for k in keys]
+        d = _FILES_DIRS.pop(token, None)
+    for obj in objs:
         close = getattr(obj, "close", None)
         if callable(close):
             try:
                 close()
             except Exception:
                 pass
-    _CACHE.clear()
-    while _FILES_DIR:
-        shutil.rmtree(_FILES_DIR.pop(), ignore_errors=True)
-    return n
+    if d is not None:
+        shutil.rmtree(d, ignore_errors=True)
+    return len(keys)
 
 
 # ---- command line -----------------------------------------------------------------------

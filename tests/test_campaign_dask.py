@@ -99,6 +99,17 @@ def test_files_reach_the_workers_as_bytes(scheduler):
     assert len({path for _, path in got}) <= 2
 
 
+def test_campaigns_sharing_a_cluster_release_only_their_own(scheduler):
+    with Campaign(scheduler) as a:
+        pa = a.map(_read_back, [1, 2], context={"data": b"A"})
+        with Campaign(scheduler) as b:
+            pb = b.map(_read_back, [1, 2], context={"data": b"A"})
+        assert not any(os.path.exists(p) for _, p in pb)      # b's files gone with b
+        assert all(os.path.exists(p) for _, p in pa)          # a's still there
+        assert a.map(_read_back, [3], context={"data": b"A"})[0][0] == b"A"
+    assert not any(os.path.exists(p) for _, p in pa)
+
+
 def _read_back(ctx, i):
     p = worker_file("blob.bin", ctx["data"])
     return p.read_bytes(), str(p)
