@@ -161,6 +161,7 @@ class Campaign:
                 self._client.close()
             if self._cluster is not None:
                 self._cluster.close()
+                _stop_fork_server()
         finally:
             self._client = self._cluster = None
             if self._used and self.serial:
@@ -239,22 +240,51 @@ class Campaign:
 
 
 def _start_method() -> str:
-    """How the local workers start: ``fork`` where there is one, unless the Dask config
-    asks for another method than its default ``spawn``.
+    """How the local workers start: from a fork server where there is one, unless the Dask
+    config asks for another method than its default ``spawn``.
 
-    Forked workers inherit the modules this process has imported (so a command imports its
-    runs' modules before the first map). Spawned ones import them
-    again: 3.4 s of CPU each for ``dsd validate``'s (python-control, matplotlib, numba
-    caches), measured 12.8 s against 1.3 s of wall time for a 9-run campaign on the shared
-    2 cores. The fork happens before any run, from Dask's event-loop thread.
+    Spawned workers import the runs' modules again: 3.4 s of CPU each for ``dsd validate``'s
+    (python-control, matplotlib, numba caches), measured 12.8 s against 1.3 s of wall time for
+    a 9-run campaign on the shared 2 cores.  Forking this process directly is fast but unsafe:
+    it is multi-threaded (Dask's event loop, numba, tqdm), and a child forked while another
+    thread holds a lock hangs for ever (seen once in the test suite).  A fork server is a fresh
+    single-threaded process that imports those modules once (:data:`PRELOAD`); workers forked
+    from it start in milliseconds with them imported.
     """
     import multiprocessing
 
     import dask
     method = dask.config.get("distributed.worker.multiprocessing-method", "spawn")
-    if method == "spawn" and "fork" in multiprocessing.get_all_start_methods():
-        return "fork"
+    if method == "spawn" and "forkserver" in multiprocessing.get_all_start_methods():
+        _preload_fork_server()
+        return "forkserver"
     return method
+
+
+#: Modules the fork server imports before it forks workers (what the runs need).
+PRELOAD = ["distributed", "numpy", "pandas", "scipy", "numba", "fmpy", "fmpy.fmi2", "control",
+           "controllers.cli_validate",
+           "controllers.sweeps", "sysid.identify", "controllers._warm"]
+
+
+def _stop_fork_server() -> None:
+    """Stop the fork server with the cluster: no process of ours outlives the command."""
+    import multiprocessing.forkserver as fs
+    stop = getattr(fs._forkserver, "_stop", None)    # private, present in CPython 3.8-3.13
+    if stop is not None:
+        stop()
+
+
+def _preload_fork_server() -> None:
+    import multiprocessing
+
+    import dask
+    import distributed.utils as du
+    # distributed sets its own preload list the first time it makes a forkserver context:
+    # let it, then replace the list with ours (which includes it), before the server starts
+    with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
+        du.get_mp_context()
+    multiprocessing.get_context("forkserver").set_forkserver_preload(PRELOAD)
 
 
 # ---- worker side ------------------------------------------------------------------------

@@ -65,7 +65,8 @@ def test_local_cluster_equals_serial_and_leaves_nothing(tmp_path, monkeypatch):
     ol = ref[ref.controller == "open_loop"]["final_counts"].to_numpy()
     assert len(set(ol)) == 3
     assert not os.path.exists(scratch) and scratch.startswith(str(tmp))
-    assert list(tmp.iterdir()) == []
+    # multiprocessing's own per-process directory (the fork server's socket) goes at exit
+    assert [q for q in tmp.iterdir() if not q.name.startswith("pymp-")] == []
     assert set(_children()) <= before and not [q for q in pids if q and psutil.pid_exists(q)]
 
 
