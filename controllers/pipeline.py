@@ -136,9 +136,21 @@ def run_pipeline(data_dir, out, *, monte_carlo=10, seed=0, quiet=False,
         say("[5/5] index")
         times["total"] = time.perf_counter() - t_all
         _write_index(tmp, ident, true, times, data)
+        _relocate(tmp, Path(out))
         times["index"] = time.perf_counter() - t0
     say(f"done in {time.perf_counter() - t_all:.1f} s: {out}/index.html")
     return times
+
+
+def _relocate(tmp: Path, out: Path) -> None:
+    """Point the paths the sub-commands recorded (inside the temporary directory that is about
+    to be renamed to OUT) at OUT, in the reports and tables (not the bulky CSV logs)."""
+    old, new = str(tmp), str(out)
+    for f in tmp.rglob("*"):
+        if f.is_file() and f.suffix in (".html", ".json", ".toml", ".txt"):
+            text = f.read_text(encoding="utf-8")
+            if old in text:
+                f.write_text(text.replace(old, new), encoding="utf-8")
 
 
 def _write_index(out: Path, ident: Path, true: Path, times: dict, data: Path) -> None:

@@ -55,6 +55,9 @@ def test_pipeline_end_to_end(tmp_path):
     met = json.loads((out / "validation" / "metrics.json").read_text())
     assert "rig_true.toml" in met["plant"]
     assert "identified.toml" in met["model"]
+    # recorded paths point into OUT (the temporary directory it was written in is gone)
+    assert Path(met["model"]) == out / "identified.toml" and Path(met["model"]).is_file()
+    assert f".{out.name}." not in (out / "validation" / "report.html").read_text()
     for r in ("1", "2"):
         c = met["regimes"][r]["controllers"]
         assert abs(c["backstepping"]["final_counts"]) < 1.0
