@@ -35,7 +35,6 @@ import math
 import warnings
 from dataclasses import asdict, dataclass
 
-import control
 import numpy as np
 
 from dsd_fmu import kinematics as kin
@@ -52,6 +51,7 @@ def _mid_alpha(params, regime):
 
 def linear_model(params, regime=1) -> control.TransferFunction:
     """``phi(s)/u(s) = K_Mb / (s (M s + c))`` at the middle of ``regime``."""
+    import control  # lazily: python-control loads matplotlib (~2 s at start-up)
     m = params.motor
     K_G = params.geometry.K_G
     link = params.link(regime)
@@ -82,6 +82,7 @@ def kalman_gain(params, dt, n=4000) -> tuple[np.ndarray, np.ndarray]:
 
 def _estimator_ss(params, dt):
     """Kalman filter as a linear system: measured phi -> (phi_hat, omega_hat), posterior."""
+    import control  # lazily: python-control loads matplotlib (~2 s at start-up)
     F, K = kalman_gain(params, dt)
     H = np.array([[1.0, 0.0, 0.0]])
     A = (np.eye(3) - K @ H) @ F
@@ -111,6 +112,7 @@ class PDTuning:
 
 def loop_transfer(params, regime, Kp, Kd, dt) -> control.StateSpace:
     """Sampled open loop ``L(z) = [Kp Kd] E(z) z^-1 P_zoh(z)`` (break at the plant input)."""
+    import control  # lazily: python-control loads matplotlib (~2 s at start-up)
     Pd = control.c2d(control.ss(linear_model(params, regime)), dt, "zoh")
     delay = control.tf([1.0], [1.0, 0.0], dt)
     E = _estimator_ss(params, dt)
@@ -120,6 +122,7 @@ def loop_transfer(params, regime, Kp, Kd, dt) -> control.StateSpace:
 
 def tune_pd(params, regime=1, dt=None, pm_min=45.0) -> PDTuning:
     """PD gains for ``regime`` (pole placement at ``-k1, -k2``) and their sampled margins."""
+    import control  # lazily: python-control loads matplotlib (~2 s at start-up)
     dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
     G = linear_model(params, regime)
     b = float(G.num[0][0][-1])

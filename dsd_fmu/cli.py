@@ -14,18 +14,24 @@ from . import __version__
 from .io import UserError
 from .params import ParamError
 
-#: Modules that contribute subcommands, in the order ``dsd --help`` lists them.
-COMMAND_MODULES = [
-    "dsd_fmu.cli_plant",      # params, simulate
-    "dsd_fmu.cli_fmu",        # fmu build, fmu info
-    "controllers.cli_plan",   # plan
-    "sysid.cli",              # identify
-    "controllers.cli_validate",  # validate, pipeline
-    "controllers.sweeps",     # sweep identify
-]
+#: Subcommand -> module that registers it, in the order ``dsd --help`` lists them.  A command
+#: imports only its own module (a plain ``dsd params check`` need not load Dask or matplotlib);
+#: ``dsd --help`` imports them all to list their own help lines.
+COMMANDS = {
+    "params": "dsd_fmu.cli_plant",
+    "simulate": "dsd_fmu.cli_plant",
+    "fmu": "dsd_fmu.cli_fmu",               # fmu build, build-controller, build-system, ...
+    "plan": "controllers.cli_plan",
+    "identify": "sysid.cli",
+    "validate": "controllers.cli_validate",
+    "pipeline": "controllers.cli_validate",
+    "sweep": "controllers.sweeps",          # sweep identify
+}
+COMMAND_MODULES = list(dict.fromkeys(COMMANDS.values()))
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``dsd`` parser; with ``command`` only that command's module is imported."""
     parser = argparse.ArgumentParser(
         prog="dsd",
         description="Dual Smart Drive toolkit: plant model and FMU, system identification, "
@@ -33,13 +39,22 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run 'dsd COMMAND --help' for the options of a command.")
     parser.add_argument("--version", action="version", version=f"dsd {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMAND_MODULES:
+    modules = [COMMANDS[command]] if command in COMMANDS else COMMAND_MODULES
+    for name in modules:
         importlib.import_module(name).register(sub)
     return parser
 
 
+def _command_of(argv) -> str | None:
+    for a in argv:
+        if not a.startswith("-"):
+            return a
+    return None
+
+
 def main(argv=None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -70,3 +70,25 @@ def test_simulate_bad_input_leaves_nothing(tmp_path, capsys, content, words):
     for w in words:
         assert w in err
     assert not out.exists() and list(tmp_path.iterdir()) == [prof]
+
+
+def test_every_command_is_registered_by_its_module():
+    """The lazy command table and the modules agree: each module registers its commands."""
+    import argparse
+
+    from dsd_fmu.cli import COMMANDS, build_parser
+    full = build_parser()
+    sub = next(a for a in full._actions if isinstance(a, argparse._SubParsersAction))
+    assert list(sub.choices) == list(COMMANDS)
+    for cmd in COMMANDS:
+        one = build_parser(cmd)
+        sub1 = next(a for a in one._actions if isinstance(a, argparse._SubParsersAction))
+        assert cmd in sub1.choices
+
+
+def test_a_command_imports_only_its_module():
+    code = ("import sys; from dsd_fmu.cli import main; main(['params', 'check', sys.argv[1]]);"
+            "print('controllers.cli_validate' in sys.modules, 'distributed' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code, str(NOMINAL_PATH)], capture_output=True,
+                         text=True, check=True).stdout
+    assert out.strip().endswith("False False")
