@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,6 +44,11 @@ class Slave:
     time: float = 0.0
     _owns_dir: bool = field(default=True, repr=False)
     _logger: object = field(default=None, repr=False)
+
+    def __post_init__(self):
+        # an instance nobody closed still removes its extraction when collected or at exit
+        if self._owns_dir:
+            weakref.finalize(self, shutil.rmtree, self.unzip_dir, True)
 
     def set_real(self, names, values):
         refs = [self.vr[n] for n in names]
@@ -97,35 +103,48 @@ def open_slave(fmu_path, start_values: dict | None = None, start_time: float = 0
     owns = unzip_dir is None
     if owns:
         unzip_dir = extract(str(fmu_path), unzipdir=tempfile.mkdtemp(prefix="dsd_fmu_"))
-    vr = {v.name: v.valueReference for v in md.modelVariables}
-    types = {v.name: v.type for v in md.modelVariables}
-    version = 2 if md.fmiVersion == "2.0" else 3
-    cls = FMU2Slave if version == 2 else FMU3Slave
-    fmu = cls(guid=md.guid, unzipDirectory=unzip_dir,
-              modelIdentifier=md.coSimulation.modelIdentifier, instanceName=instance_name)
-    kw = {"loggingOn": logging_on}
-    keep = None
-    if logger is not None:
-        keep = _wrap_logger(logger, version)
-        kw["logMessage" if version == 3 else "callbacks"] = keep
-    fmu.instantiate(**kw)
-    s = Slave(fmu, md, unzip_dir, vr, version, start_time, owns)
-    s._logger = keep          # the ctypes callback must outlive the instance
-    if version == 2:
-        fmu.setupExperiment(startTime=start_time)
-    for name, value in (start_values or {}).items():
-        if name not in vr:
-            raise KeyError(f"the FMU has no variable '{name}'")
-        if types[name] in ("Integer", "Int32"):
-            (fmu.setInteger if version == 2 else fmu.setInt32)([vr[name]], [int(value)])
+    instantiated = None
+    try:
+        vr = {v.name: v.valueReference for v in md.modelVariables}
+        types = {v.name: v.type for v in md.modelVariables}
+        version = 2 if md.fmiVersion == "2.0" else 3
+        cls = FMU2Slave if version == 2 else FMU3Slave
+        fmu = cls(guid=md.guid, unzipDirectory=unzip_dir,
+                  modelIdentifier=md.coSimulation.modelIdentifier, instanceName=instance_name)
+        kw = {"loggingOn": logging_on}
+        keep = None
+        if logger is not None:
+            keep = _wrap_logger(logger, version)
+            kw["logMessage" if version == 3 else "callbacks"] = keep
+        fmu.instantiate(**kw)
+        instantiated = fmu
+        s = Slave(fmu, md, unzip_dir, vr, version, start_time, owns)
+        s._logger = keep          # the ctypes callback must outlive the instance
+        if version == 2:
+            fmu.setupExperiment(startTime=start_time)
+        for name, value in (start_values or {}).items():
+            if name not in vr:
+                raise KeyError(f"the FMU has no variable '{name}'")
+            if types[name] in ("Integer", "Int32"):
+                (fmu.setInteger if version == 2 else fmu.setInt32)([vr[name]], [int(value)])
+            else:
+                s.set_real([name], [float(value)])
+        if version == 2:
+            fmu.enterInitializationMode()
         else:
-            s.set_real([name], [float(value)])
-    if version == 2:
-        fmu.enterInitializationMode()
-    else:
-        fmu.enterInitializationMode(startTime=start_time)
-    fmu.exitInitializationMode()
-    return s
+            fmu.enterInitializationMode(startTime=start_time)
+        fmu.exitInitializationMode()
+        return s
+    except BaseException:
+        # a failed instantiation/initialisation must not leave the extraction behind
+        if instantiated is not None:
+            try:
+                instantiated.freeInstance()
+            except Exception:
+                pass
+        if owns:
+            shutil.rmtree(unzip_dir, ignore_errors=True)
+        raise
 
 
 def _wrap_logger(logger, version):
