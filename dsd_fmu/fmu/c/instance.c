@@ -9,6 +9,20 @@
 
 #include "model.h"
 
+/* Every variable's start value from the generated table (config.h); the model's
+ * setStartValues() then sets what depends on it. */
+static void tableStartValues(ModelInstance *comp) {
+    for (int k = 0; k < N_VARIABLES; k++) {
+        if (VARIABLES[k].type == T_REAL) {
+            comp->d.R[k] = VARIABLES[k].start;
+            comp->d.I[k] = 0;
+        } else {
+            comp->d.R[k] = 0.0;
+            comp->d.I[k] = (int32_t)VARIABLES[k].start;
+        }
+    }
+}
+
 const char *const LOG_CATEGORY_NAMES[N_LOG_CATEGORIES] = {
     "logEvents", "logStatusWarning", "logStatusDiscard", "logStatusError", "logStatusFatal",
     "logAll"};
@@ -38,6 +52,7 @@ ModelInstance *createInstance(const char *name, InterfaceType type, void *env,
     comp->deallocate = deallocate;
     /* Errors are always reported; the other categories when debug logging is on. */
     comp->logMask = loggingOn ? ALL_CATEGORIES : ERROR_CATEGORIES;
+    tableStartValues(comp);
     setStartValues(comp);
     comp->state = Instantiated;
     return comp;
@@ -118,6 +133,7 @@ Status resetInstance(ModelInstance *comp) {
     comp->d.time = 0.0;
     comp->d.nSteps = 0;
     comp->d.nEvents = 0;
+    tableStartValues(comp);
     setStartValues(comp);
     comp->state = Instantiated;
     return OK;

@@ -37,15 +37,7 @@ enum { M_REGIME = 0, M_SLIP = 1 };
 static const double TWO_PI = 6.283185307179586476925286766559;
 
 void setStartValues(ModelInstance *comp) {
-    for (int k = 0; k < N_VARIABLES; k++) {
-        if (VARIABLES[k].type == T_REAL) {
-            comp->d.R[k] = VARIABLES[k].start;
-            comp->d.I[k] = 0;
-        } else {
-            comp->d.R[k] = 0.0;
-            comp->d.I[k] = (int32_t)VARIABLES[k].start;
-        }
-    }
+    /* the variable table's start values are already in place (instance.c) */
     R(phi) = R(phi_start);
     R(omega) = R(omega_start);
     comp->d.mode[M_REGIME] = 1;

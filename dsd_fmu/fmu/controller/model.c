@@ -38,15 +38,7 @@ enum { X_x0, X_x1, X_x2, X_p00, X_p01, X_p02, X_p11, X_p12, X_p22, X_u_now, X_u_
 static const double PI = 3.141592653589793;
 
 void setStartValues(ModelInstance *comp) {
-    for (int k = 0; k < N_VARIABLES; k++) {
-        if (VARIABLES[k].type == T_REAL) {
-            comp->d.R[k] = VARIABLES[k].start;
-            comp->d.I[k] = 0;
-        } else {
-            comp->d.R[k] = 0.0;
-            comp->d.I[k] = (int32_t)VARIABLES[k].start;
-        }
-    }
+    /* the variable table's start values are already in place (instance.c) */
     for (int k = 0; k < N_INTERNAL; k++) comp->d.X[k] = 0.0;
     comp->d.mode[0] = 0;
     comp->d.initialized = 0;
