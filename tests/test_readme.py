@@ -27,6 +27,7 @@ def test_ci_runs_the_readme_test_command():
 
 
 def test_no_machine_paths_in_tracked_text():
-    bad = re.compile(r"(/work/|/root/|/home/\w+/)")
+    # written in pieces so that this file does not match itself
+    bad = re.compile("(" + "|".join(["/" + "work/", "/" + "root/", "/" + r"home/\w+/"]) + ")")
     for f in list(ROOT.glob("*.md")) + list(ROOT.glob("*.toml")) + list(ROOT.glob("data/*.toml")):
         assert not bad.search(f.read_text()), f
