@@ -13,9 +13,11 @@ __all__ = ["register"]
 
 
 def register(sub) -> None:
-    p = sub.add_parser("fmu", help="build or inspect the native plant FMU (FMI 2.0 / 3.0)",
-                       description="Build the plant as a native C FMU (model exchange and "
-                                   "co-simulation) or list the variables of an FMU.")
+    p = sub.add_parser("fmu", help="build the plant and controller FMUs and the SSP package, run or inspect them",
+                       description="Build the plant as a native C FMU (FMI 2.0 / 3.0, model "
+                                   "exchange and co-simulation), the backstepping controller "
+                                   "FMU and the SSP package of the closed loop; run a package; "
+                                   "list the variables of an FMU.")
     fsub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
     b = fsub.add_parser("build", help="compile the FMU with the machine's C compiler",
                         description="Compile the Dual Smart Drive FMU (C, no Python needed "
