@@ -44,7 +44,7 @@ def main():
     args = ap.parse_args()
 
     from controllers.campaign import Campaign
-    from controllers.cli_validate import campaign_context, campaign_run, campaign_tasks
+    from controllers.validation import campaign_context, campaign_run, campaign_tasks
     from controllers.pid import tune_pd
     from controllers.planner import plan
     from dsd_fmu.params import nominal

@@ -32,7 +32,7 @@ def main():
     for i in range(args.repeat):
         with tempfile.TemporaryDirectory() as d:
             out = Path(d) / "out"
-            cmd = [sys.executable, "-m", "dsd_fmu", "pipeline", str(DATA), "-o", str(out),
+            cmd = [sys.executable, "-m", "dsd_cli", "pipeline", str(DATA), "-o", str(out),
                    "--quiet"]
             if args.monte_carlo is not None:
                 cmd += ["--monte-carlo", str(args.monte_carlo)]

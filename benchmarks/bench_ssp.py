@@ -29,9 +29,9 @@ def main() -> None:
     from controllers.closed_loop import FmuPlant, PythonPlant, run_closed_loop
     from controllers.planner import plan
     from dsd_fmu.fmu import build_fmu
-    from dsd_fmu.fmu.controller import build_controller
+    from controllers.fmu import build_controller
     from dsd_fmu.fmu.drive import open_slave
-    from dsd_fmu.fmu.ssp import build_system, run_fmpy, run_libcosim
+    from controllers.ssp import build_system, run_fmpy, run_libcosim
     from dsd_fmu.params import nominal
     p = nominal()
     tmp = Path(tempfile.mkdtemp(prefix="bench_ssp_"))

@@ -16,7 +16,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sysid.identify import identify  # noqa: E402
+from sysid.identification import identify  # noqa: E402
 from sysid.rig import load_rig  # noqa: E402
 
 

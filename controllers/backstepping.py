@@ -60,7 +60,9 @@ import math
 import numba
 import numpy as np
 
-from dsd_fmu.dynamics import terms_nb
+from dsd_fmu.dynamics import IDX, terms_nb
+
+_K_M, _R_M = IDX["motor.k_m"], IDX["motor.R_M"]   # kernel slots (compiled in)
 
 __all__ = ["Backstepping", "backstepping_law", "default_omega_eps", "make_estimator",
            "ReferenceTable", "CONTROL_JERK_PSD"]
@@ -83,7 +85,7 @@ def backstepping_law(phi, om, phi_d, om_d, dom_d, P, k1, k2, kappa, omega_eps):
     else:
         s = 1.0 if om > 0.0 else (-1.0 if om < 0.0 else 0.0)
     f = (A0 - F * s) / M
-    K = (P[4] / P[6]) / M                      # K_Mb / M(x)
+    K = (P[_K_M] / P[_R_M]) / M                # K_Mb / M(x)
     e1 = phi - phi_d
     z2 = om - om_d + k1 * e1
     u = (-e1 / kappa + dom_d - k1 * (om - om_d) - f - k2 * z2) / K

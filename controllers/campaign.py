@@ -49,12 +49,12 @@ import numpy as np
 from dsd_fmu.io import UserError
 
 __all__ = ["Campaign", "spawn_seeds", "worker_file", "worker_cached", "release_worker",
-           "add_arguments", "from_args", "progress_bar"]
+           "LOCAL_WORKERS", "SERIAL_NAMES"]
 
 #: Workers of the default local cluster (the machine has 2 cores).
 LOCAL_WORKERS = 2
 
-_SERIAL_NAMES = ("none", "serial")
+SERIAL_NAMES = ("none", "serial")
 
 
 def spawn_seeds(entropy, n):
@@ -81,10 +81,13 @@ class Campaign:
     serial : run in this process (same as ``scheduler="none"``).
     n_workers : workers of the local cluster (default 2).
     say : callable ``say(line)`` for status lines (cluster start), or None.
+    preload : names of the modules the runs need, imported once by the local cluster's fork
+        server before it forks the workers (they then start warm; see :func:`_start_method`).
     """
 
-    def __init__(self, scheduler=None, *, serial=False, n_workers=LOCAL_WORKERS, say=None):
-        if scheduler is not None and str(scheduler).strip().lower() in _SERIAL_NAMES:
+    def __init__(self, scheduler=None, *, serial=False, n_workers=LOCAL_WORKERS, say=None,
+                 preload=()):
+        if scheduler is not None and str(scheduler).strip().lower() in SERIAL_NAMES:
             serial, scheduler = True, None
         if n_workers < 1:
             raise UserError(f"--workers must be >= 1, got {n_workers}")
@@ -97,6 +100,7 @@ class Campaign:
         self._scratch = None
         self._used = False
         self._token = uuid.uuid4().hex
+        self.preload = tuple(preload)
 
     # ---- life cycle ---------------------------------------------------------------------
     @property
@@ -134,7 +138,7 @@ class Campaign:
         self._scratch = tempfile.mkdtemp(prefix="dsd_dask_")
         try:
             with dask.config.set({"distributed.worker.multiprocessing-method":
-                                  _start_method(),
+                                  _start_method(self.preload),
                                   # the scheduler's and nannies' lock files too
                                   "temporary-directory": self._scratch}), \
                     warnings.catch_warnings():
@@ -239,7 +243,7 @@ class Campaign:
         return out
 
 
-def _start_method() -> str:
+def _start_method(preload=()) -> str:
     """How the local workers start: from a fork server where there is one, unless the Dask
     config asks for another method than its default ``spawn``.
 
@@ -248,23 +252,23 @@ def _start_method() -> str:
     a 9-run campaign on the shared 2 cores.  Forking this process directly is fast but unsafe:
     it is multi-threaded (Dask's event loop, numba, tqdm), and a child forked while another
     thread holds a lock hangs for ever (seen once in the test suite).  A fork server is a fresh
-    single-threaded process that imports those modules once (:data:`PRELOAD`); workers forked
-    from it start in milliseconds with them imported.
+    single-threaded process that imports those modules once (:data:`PRELOAD` and the
+    campaign's own ``preload``); workers forked from it start in milliseconds with them
+    imported.
     """
     import multiprocessing
 
     import dask
     method = dask.config.get("distributed.worker.multiprocessing-method", "spawn")
     if method == "spawn" and "forkserver" in multiprocessing.get_all_start_methods():
-        _preload_fork_server()
+        _preload_fork_server([*PRELOAD, *preload])
         return "forkserver"
     return method
 
 
-#: Modules the fork server imports before it forks workers (what the runs need).
-PRELOAD = ["distributed", "numpy", "pandas", "scipy", "numba", "fmpy", "fmpy.fmi2", "control",
-           "controllers.cli_validate",
-           "controllers.sweeps", "sysid.identify", "controllers._warm"]
+#: Modules the fork server imports before it forks workers, whatever the runs are (a campaign
+#: adds its own with ``preload``).
+PRELOAD = ["distributed", "numpy", "pandas", "scipy", "numba", "fmpy", "fmpy.fmi2"]
 
 
 def _stop_fork_server() -> None:
@@ -275,7 +279,7 @@ def _stop_fork_server() -> None:
         stop()
 
 
-def _preload_fork_server() -> None:
+def _preload_fork_server(modules) -> None:
     import multiprocessing
 
     import dask
@@ -284,7 +288,7 @@ def _preload_fork_server() -> None:
     # let it, then replace the list with ours (which includes it), before the server starts
     with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
         du.get_mp_context()
-    multiprocessing.get_context("forkserver").set_forkserver_preload(PRELOAD)
+    multiprocessing.get_context("forkserver").set_forkserver_preload(list(modules))
 
 
 # ---- worker side ------------------------------------------------------------------------
@@ -367,34 +371,3 @@ def release_worker(token=None) -> int:
 
 
 # ---- command line -----------------------------------------------------------------------
-def add_arguments(p) -> None:
-    """``--scheduler ADDRESS``, ``--serial`` and ``--workers N`` of a campaign command."""
-    g = p.add_argument_group("where the runs execute (Dask)")
-    g.add_argument("--scheduler", metavar="ADDRESS",
-                   help="address of a Dask distributed scheduler (tcp://host:8786); default: "
-                        "a local cluster started for this command; 'none' = --serial")
-    g.add_argument("--serial", action="store_true",
-                   help="run everything in this process without Dask (debugging, reference)")
-    g.add_argument("--workers", metavar="N", type=int, default=LOCAL_WORKERS,
-                   help=f"worker processes of the local cluster (default {LOCAL_WORKERS})")
-
-
-def from_args(args, say=None) -> Campaign:
-    """The :class:`Campaign` of parsed :func:`add_arguments` options."""
-    if args.serial and args.scheduler and args.scheduler.lower() not in _SERIAL_NAMES:
-        raise UserError("--serial and --scheduler exclude each other")
-    return Campaign(args.scheduler, serial=args.serial, n_workers=args.workers, say=say)
-
-
-def progress_bar(total, desc, quiet):
-    """``(tick, close)``: a tqdm bar on stderr ticked with a label per run (no-ops if quiet)."""
-    if quiet:
-        return None, (lambda: None)
-    from tqdm import tqdm
-    bar = tqdm(total=total, file=sys.stderr, desc=desc, unit="run", leave=False,
-               mininterval=0.5)
-
-    def tick(label):
-        bar.set_postfix_str(str(label)[:60], refresh=False)
-        bar.update(1)
-    return tick, bar.close

@@ -44,6 +44,7 @@ import pandas as pd
 
 from dsd_fmu import kinematics as kin
 from dsd_fmu.dynamics import current
+from dsd_fmu.fmu.variables import parameter_values
 from dsd_fmu.simulate import substep
 
 __all__ = ["Measurement", "PythonPlant", "FmuPlant", "FmuImage", "OpenLoop", "ClosedLoopResult",
@@ -106,15 +107,9 @@ class PythonPlant:
 
 
 def fmu_parameters(params) -> dict:
-    """FMU parameter values (by the FMU's variable names) for a :class:`DriveParams`."""
-    m, r1 = params.motor, params.regime1
-    r2 = params.regime2 if params.regime2 is not None else params.regime1
-    d = {"K_G": params.geometry.K_G, "J_M": m.J_M, "k_m": m.k_m, "k_E": m.k_E,
-         "R_M": m.R_M, "b_M": m.b_M, "J_1": r1.J, "b_1": r1.b, "M_FR_1": r1.M_FR,
-         "J_2": r2.J, "b_2": r2.b, "M_FR_2": r2.M_FR}
-    if params.geometry.lam is not None:
-        d["lam"] = params.geometry.lam
-    return d
+    """FMU parameter values (by the FMU's variable names) for a :class:`DriveParams`: the
+    plant FMU's own table (:func:`dsd_fmu.fmu.variables.parameter_values`)."""
+    return parameter_values(params)
 
 
 class FmuImage:

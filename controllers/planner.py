@@ -38,6 +38,7 @@ from scipy.optimize import brentq
 
 from dsd_fmu import kinematics as kin
 from dsd_fmu.dynamics import link_arrays, omega_dot, terms_nb
+from dsd_fmu.errors import DsdError
 
 from .trajectory import Trajectory
 
@@ -56,7 +57,7 @@ MAX_ARC_TIME = 600.0
 SNAP = 1e-3
 
 
-class PlanningError(ValueError):
+class PlanningError(DsdError, ValueError):
     """The requested move cannot be planned (unreachable target, bad bound, bad input)."""
 
 

@@ -1,6 +1,7 @@
 """Self-contained HTML validation report (plots embedded as base64 PNG, no external files).
 
-:func:`write_report` renders a :class:`Validation` (what ``dsd validate`` computes): for each
+:func:`write_report` renders a :class:`~controllers.results.ValidationResult` (what
+:func:`controllers.validate` computes): for each
 regime the paper's figures 8-11 (rotor angle and speed against the reference, the mobile
 link's phase plane, the control voltage), the link angle ``beta(t)``, ``V2`` along the run,
 the metrics table per controller and the PD tuning with its margins; then the robustness
@@ -21,7 +22,6 @@ import base64
 import html
 import io
 import math
-from dataclasses import dataclass, field
 
 import matplotlib
 
@@ -33,38 +33,14 @@ import pandas as pd  # noqa: E402
 from dsd_fmu.io import atomic_write_text  # noqa: E402
 
 from .metrics import metrics_table  # noqa: E402
+from .results import RegimeRuns, ValidationResult  # noqa: E402
 
-__all__ = ["Validation", "RegimeRuns", "write_report", "render_html", "fig_to_data_uri"]
+__all__ = ["write_report", "render_html", "fig_to_data_uri"]
 
 _COLORS = {"backstepping": "tab:blue", "pd_ff": "tab:green", "open_loop": "tab:orange"}
 _LABELS = {"backstepping": "backstepping", "pd_ff": "PD + feed-forward",
            "open_loop": "open loop (eq. 23)"}
 _SHORT = {"backstepping": "backstepping", "pd_ff": "PD + FF", "open_loop": "open loop"}
-
-
-@dataclass
-class RegimeRuns:
-    """The nominal runs of one regime: results and metrics per controller, the PD tuning."""
-    regime: int
-    trajectory: object
-    results: dict            # controller name -> ClosedLoopResult
-    metrics: dict            # controller name -> Metrics
-    pd_tuning: object = None
-
-
-@dataclass
-class Validation:
-    """Everything ``dsd validate`` computed, ready to render or serialise."""
-    title: str
-    model: str
-    plant: str
-    backend: str
-    regimes: list                               # of RegimeRuns
-    robustness: pd.DataFrame | None = None      # one row per (regime, case, controller)
-    monte_carlo: pd.DataFrame | None = None     # one row per (regime, sample, controller)
-    mc_seed: int | None = None
-    notes: list = field(default_factory=list)
-    links: dict = field(default_factory=dict)   # label -> relative href
 
 
 def fig_to_data_uri(fig) -> str:
@@ -291,7 +267,7 @@ code{background:#f4f4f4;padding:0 3px}
 """
 
 
-def render_html(v: Validation) -> str:
+def render_html(v: ValidationResult) -> str:
     """The report as one HTML string."""
     h = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(v.title)}"
          f"</title><style>{_CSS}</style></head><body>",
@@ -345,6 +321,6 @@ def render_html(v: Validation) -> str:
     return "\n".join(h)
 
 
-def write_report(path, v: Validation) -> None:
+def write_report(path, v: ValidationResult) -> None:
     """Write ``report.html`` atomically."""
     atomic_write_text(path, render_html(v))

@@ -26,30 +26,31 @@ import numba
 import numpy as np
 
 from . import kinematics as kin
+from .params import KERNEL_FIELDS
 
 __all__ = ["terms", "omega_dot", "current", "mechanical_energy", "motor_power", "pack",
            "IDX", "NPAR", "link_arrays"]
 
-# Layout of the packed parameter vector used by the compiled kernels (one place).
-IDX = {name: i for i, name in enumerate(
-    ["K_G", "lam", "K_D", "J_M", "k_m", "k_E", "R_M", "b_M",
-     "J1", "b1", "MFR1", "J2", "b2", "MFR2"])}
+# Layout of the packed parameter vector used by the compiled kernels: one slot per plant
+# parameter of FIELDS (those with an FMU name), in that order, keyed by dotted path.
+IDX = {f.path: i for i, f in enumerate(KERNEL_FIELDS)}
 NPAR = len(IDX)
+# slots the numba kernels read (module constants: compiled in)
+_K_G, _LAM, _K_D = IDX["geometry.K_G"], IDX["geometry.lam"], IDX["geometry.K_D"]
+_J_M, _K_M, _K_E = IDX["motor.J_M"], IDX["motor.k_m"], IDX["motor.k_E"]
+_R_M, _B_M = IDX["motor.R_M"], IDX["motor.b_M"]
+_LINK1, _LINK2 = IDX["link.regime1.J"], IDX["link.regime2.J"]   # then b, M_FR
 
 
 def pack(p) -> np.ndarray:
-    """Pack :class:`~dsd_fmu.params.DriveParams` into the kernels' float64 vector.
+    """The kernels' float64 vector of :class:`~dsd_fmu.params.DriveParams` (``p.vector()``).
 
-    A crank drive has ``K_D = nan``; a fixed-ratio drive has ``lam = nan`` and regime 2
-    equal to regime 1 (never used).
+    >>> from dsd_fmu.params import nominal
+    >>> P = pack(nominal())
+    >>> P[IDX["link.regime2.J"]], len(P) == NPAR
+    (0.02, True)
     """
-    r2 = p.regime2 if p.regime2 is not None else p.regime1
-    m = p.motor
-    lam = p.geometry.lam if p.geometry.lam is not None else np.nan
-    kd = p.geometry.K_D if p.geometry.K_D is not None else np.nan
-    return np.array([p.geometry.K_G, lam, kd, m.J_M, m.k_m, m.k_E, m.R_M, m.b_M,
-                     p.regime1.J, p.regime1.b, p.regime1.M_FR, r2.J, r2.b, r2.M_FR],
-                    dtype=np.float64)
+    return p.vector()
 
 
 def terms(g, dg, omega, u, m_ext, K_G, J_M, k_m, k_E, R_M, b_M, J, b, M_FR):
@@ -78,10 +79,10 @@ _terms_nb = numba.njit(cache=True)(terms)
 @numba.njit(cache=True)
 def kin_nb(phi, P):
     """(g, dg/dalpha, regime) at rotor angle ``phi`` for packed parameters ``P``."""
-    if np.isnan(P[1]):                      # fixed-ratio drive
-        return 1.0 / P[2], 0.0, 1
-    a = phi / P[0]
-    lam = P[1]
+    if np.isnan(P[_LAM]):                   # fixed-ratio drive
+        return 1.0 / P[_K_D], 0.0, 1
+    a = phi / P[_K_G]
+    lam = P[_LAM]
     reg = 1 if 1.0 + lam * np.cos(a) >= 0.0 else 2
     return _g_nb(a, lam), _dg_nb(a, lam), reg
 
@@ -90,9 +91,9 @@ def kin_nb(phi, P):
 def terms_nb(phi, omega, u, m_ext, P):
     """Scalar (M, A, F) at a state for packed parameters (see :func:`terms`)."""
     g, dg, reg = kin_nb(phi, P)
-    o = 8 if reg == 1 else 11
-    return _terms_nb(g, dg, omega, u, m_ext, P[0], P[3], P[4], P[5], P[6], P[7],
-                     P[o], P[o + 1], P[o + 2])
+    o = _LINK1 if reg == 1 else _LINK2
+    return _terms_nb(g, dg, omega, u, m_ext, P[_K_G], P[_J_M], P[_K_M], P[_K_E], P[_R_M],
+                     P[_B_M], P[o], P[o + 1], P[o + 2])
 
 
 # ---- numpy (vectorised) API --------------------------------------------------------------

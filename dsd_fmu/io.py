@@ -11,15 +11,11 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from .errors import UserError
+
 __all__ = ["UserError", "atomic_path", "atomic_dir", "atomic_write_text"]
 
 
-class UserError(Exception):
-    """An error in the user's input: printed without a traceback, exit code ``code`` (2)."""
-
-    def __init__(self, message: str, code: int = 2):
-        super().__init__(message)
-        self.code = code
 
 
 @contextlib.contextmanager

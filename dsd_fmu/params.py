@@ -9,8 +9,9 @@ required; unknown keys, non-finite numbers and out-of-range values are rejected 
 A conventional (fixed-ratio) drive is described by ``geometry.K_D`` instead of
 ``geometry.lam``; it has one regime, so ``link.regime2`` must then be absent.
 
-``FIELDS`` is the single table of parameters (section, key, unit, rule, description): the
-loader, the saver, the FMU's variable table and the docs all read it.
+``FIELDS`` is the single table of parameters (section, key, unit, rule, description, FMU
+name): the loader, the saver, the FMU's variable table, the compiled kernels' parameter vector
+(:data:`KERNEL_FIELDS`), sysid's per-volt scalings and the docs all read it.
 
 Examples
 --------
@@ -32,20 +33,17 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .errors import ParamError
 from .io import atomic_write_text
 
 __all__ = [
     "ParamError", "Field", "FIELDS", "Geometry", "Motor", "Link", "Experiment", "Encoder",
     "Gains", "DriveParams", "load_params", "save_params", "NOMINAL_PATH", "nominal",
-    "params_to_toml",
+    "params_to_toml", "KERNEL_FIELDS", "FMU_NAME_TO_PATH", "PATH_TO_FMU_NAME", "field_of",
 ]
 
 #: The nominal parameter file shipped with the package (a copy of ``data/nominal.toml``).
 NOMINAL_PATH = Path(__file__).with_name("nominal.toml")
-
-
-class ParamError(ValueError):
-    """A parameter file or value is invalid; the message names the file and the key."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +55,7 @@ class Field:
     rule: str           # "pos" (> 0), "nonneg" (>= 0), "gt1" (> 1), "nonzero", "int_pos", "decoding", "phi0"
     description: str
     optional: bool = False   # present in some drive kinds only (lam vs K_D)
+    fmu: str | None = None   # name of the plant FMU's parameter (and the kernel slot), if any
 
     @property
     def path(self) -> str:
@@ -70,16 +69,18 @@ _LINK_FIELDS = [
 ]
 
 FIELDS: tuple[Field, ...] = (
-    Field("geometry", "K_G", "1", "pos", "gear ratio, phi = K_G * alpha"),
-    Field("geometry", "lam", "1", "gt1", "l_ML / l_C of the crank linkage (> 1)", optional=True),
+    Field("geometry", "K_G", "1", "pos", "gear ratio, phi = K_G * alpha", fmu="K_G"),
+    Field("geometry", "lam", "1", "gt1", "l_ML / l_C of the crank linkage (> 1)", optional=True,
+          fmu="lam"),
     Field("geometry", "K_D", "1", "nonzero", "constant transmission ratio of a fixed-ratio drive",
-          optional=True),
-    Field("motor", "J_M", "kg m^2", "pos", "rotor (+ gear) inertia"),
-    Field("motor", "k_m", "N m/A", "pos", "torque constant"),
-    Field("motor", "k_E", "V s/rad", "pos", "back-EMF constant"),
-    Field("motor", "R_M", "ohm", "pos", "terminal resistance"),
-    Field("motor", "b_M", "N m s/rad", "nonneg", "viscous friction on the motor shaft"),
-    *[Field(f"link.regime{i}", k, u, r, f"{d}, regime {i}", optional=(i == 2))
+          optional=True, fmu="K_D_fixed"),
+    Field("motor", "J_M", "kg m^2", "pos", "rotor (+ gear) inertia", fmu="J_M"),
+    Field("motor", "k_m", "N m/A", "pos", "torque constant", fmu="k_m"),
+    Field("motor", "k_E", "V s/rad", "pos", "back-EMF constant", fmu="k_E"),
+    Field("motor", "R_M", "ohm", "pos", "terminal resistance", fmu="R_M"),
+    Field("motor", "b_M", "N m s/rad", "nonneg", "viscous friction on the motor shaft",
+          fmu="b_M"),
+    *[Field(f"link.regime{i}", k, u, r, f"{d}, regime {i}", optional=(i == 2), fmu=f"{k}_{i}")
       for i in (1, 2) for (k, u, r, d) in _LINK_FIELDS],
     Field("experiment", "phi0", "rad", "phi0", 'start rotor angle, or "extreme"'),
     Field("experiment", "u_max", "V", "pos", "voltage bound of the time-optimal planner"),
@@ -92,6 +93,25 @@ FIELDS: tuple[Field, ...] = (
     Field("backstepping", "kappa", "1", "pos", "backstepping weight kappa"),
 )
 _FIELD_BY_PATH = {f.path: f for f in FIELDS}
+#: The physical parameters of the plant (those with an FMU name), in FIELDS order: the plant
+#: FMU's parameters and the slots of the compiled kernels' parameter vector.
+KERNEL_FIELDS: tuple[Field, ...] = tuple(f for f in FIELDS if f.fmu)
+#: FMU parameter name -> dotted key, and back.
+FMU_NAME_TO_PATH = {f.fmu: f.path for f in KERNEL_FIELDS}
+PATH_TO_FMU_NAME = {f.path: f.fmu for f in KERNEL_FIELDS}
+
+
+def field_of(path: str) -> Field:
+    """The :class:`Field` of a dotted key (``"link.regime1.J"``).
+
+    >>> field_of("motor.R_M").unit
+    'ohm'
+    """
+    try:
+        return _FIELD_BY_PATH[path]
+    except KeyError:
+        raise ParamError(f"unknown parameter '{path}' (known: "
+                         f"{', '.join(_FIELD_BY_PATH)})") from None
 _SECTIONS = ("geometry", "motor", "link.regime1", "link.regime2", "experiment", "encoder",
              "backstepping")
 _FREEFORM = ("identification",)   # tables kept as they are (written by sysid)
@@ -258,9 +278,13 @@ class DriveParams:
         save_params(self, path)
 
     def vector(self) -> np.ndarray:
-        """Parameters packed for the compiled kernels (layout in :mod:`dsd_fmu.dynamics`)."""
-        from .dynamics import pack
-        return pack(self)
+        """Parameters packed for the compiled kernels: one slot per :data:`KERNEL_FIELDS`
+        row, in that order (``dsd_fmu.dynamics.IDX``).  A crank drive has ``K_D = nan``; a
+        fixed-ratio drive has ``lam = nan`` and regime 2 equal to regime 1 (never used)."""
+        values = dict(self.items())
+        return np.array([values.get(f.path.replace("regime2", "regime1")
+                                    if self.regime2 is None else f.path, np.nan)
+                         for f in KERNEL_FIELDS], dtype=np.float64)
 
 
 # ---------------------------------------------------------------------------------------

@@ -1,1 +1,30 @@
-"""System identification of the Dual Smart Drive from CSV logs."""
+"""System identification of the Dual Smart Drive from CSV logs.
+
+The public API (the rest is in the topic modules)::
+
+    rig = sysid.load_rig("data/rig.toml")             # what is known about the rig
+    res = sysid.identify(["run1.csv"], rig)           # -> Identification; res.params
+    res.to_pandas()                                   # the parameter table
+
+Names are imported on first use, so ``import sysid`` stays cheap.
+"""
+from __future__ import annotations
+
+import importlib
+
+__all__ = ["load_rig", "Rig", "identify", "Identification", "IdentificationError",
+           "read_log", "Log", "sweep_identify"]
+
+_HOME = {"load_rig": "rig", "Rig": "rig", "identify": "identification",
+         "Identification": "identification", "IdentificationError": "errors", "read_log": "logs",
+         "Log": "logs", "sweep_identify": "sweep"}
+
+
+def __getattr__(name):
+    if name in _HOME:
+        return getattr(importlib.import_module(f".{_HOME[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted([*globals(), *__all__])

@@ -76,17 +76,17 @@ def theta_of(p, offset_torque: float = 0.0) -> dict:
 def pack_theta(theta: dict, P_template: np.ndarray) -> np.ndarray:
     """Kernel parameter vector with ``k_m = R_M = 1``: the per-volt values used directly."""
     P = P_template.copy()
-    K_G = P[IDX["K_G"]]
-    P[IDX["k_m"]] = 1.0
-    P[IDX["R_M"]] = 1.0
-    P[IDX["b_M"]] = 0.0
-    P[IDX["J_M"]] = theta["a_M"]
-    P[IDX["k_E"]] = theta["c_M"]
+    K_G = P[IDX["geometry.K_G"]]
+    P[IDX["motor.k_m"]] = 1.0
+    P[IDX["motor.R_M"]] = 1.0
+    P[IDX["motor.b_M"]] = 0.0
+    P[IDX["motor.J_M"]] = theta["a_M"]
+    P[IDX["motor.k_E"]] = theta["c_M"]
     for i in (1, 2):
         j = i if f"a_J{i}" in theta else 1          # fixed-ratio: regime 2 mirrors regime 1
-        P[IDX[f"J{i}"]] = theta[f"a_J{j}"] * K_G ** 2
-        P[IDX[f"b{i}"]] = theta[f"c_b{j}"] * K_G ** 2
-        P[IDX[f"MFR{i}"]] = theta[f"c_F{j}"] * K_G
+        P[IDX[f"link.regime{i}.J"]] = theta[f"a_J{j}"] * K_G ** 2
+        P[IDX[f"link.regime{i}.b"]] = theta[f"c_b{j}"] * K_G ** 2
+        P[IDX[f"link.regime{i}.M_FR"]] = theta[f"c_F{j}"] * K_G
     return P
 
 

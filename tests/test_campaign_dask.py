@@ -11,8 +11,8 @@ import psutil
 import pytest
 
 from controllers.campaign import Campaign, release_worker, spawn_seeds, worker_file
-from controllers.cli_validate import run_validation
-from dsd_fmu.cli import main
+from controllers.validation import validate
+from dsd_cli.main import main
 from dsd_fmu.io import UserError
 from dsd_fmu.params import nominal
 
@@ -51,14 +51,14 @@ def test_local_cluster_equals_serial_and_leaves_nothing(tmp_path, monkeypatch):
     monkeypatch.setattr(tempfile, "tempdir", str(tmp))
     p = nominal()
     kw = dict(regimes=(2,), backend="python", monte_carlo=3, robustness=False, seed=11)
-    ref = run_validation(p, campaign=Campaign(serial=True), **kw).monte_carlo
+    ref = validate(p, campaign=Campaign(serial=True), **kw).monte_carlo
     before = set(_children())
     with Campaign() as c:
         assert len(c.client.nthreads()) == 2
         scratch = c._scratch
         pids = {w["pid"] if "pid" in w else None for w in
                 c.client.scheduler_info()["workers"].values()}
-        got = run_validation(p, campaign=c, **kw).monte_carlo
+        got = validate(p, campaign=c, **kw).monte_carlo
     pd.testing.assert_frame_equal(ref, got, check_exact=True)
     assert len(ref) == 9 and ref["final_counts"].notna().all()
     # different plants per sample: the open loop misses by different amounts

@@ -3,7 +3,7 @@ as serially and as ``dsd identify`` on each log alone, near the synthetic rig's 
 import pandas as pd
 import pytest
 
-from dsd_fmu.cli import main
+from dsd_cli.main import main
 from dsd_fmu.params import load_params
 from sysid.synth import RIG_TOML, TRUE_VALUES, synth_log, true_params
 

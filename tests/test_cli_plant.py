@@ -8,12 +8,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dsd_fmu.cli import main
+from dsd_cli.main import main
 from dsd_fmu.params import NOMINAL_PATH
 
 
 def test_console_script_lists_subcommands():
-    out = subprocess.run([sys.executable, "-m", "dsd_fmu", "--help"], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "dsd_cli", "--help"], capture_output=True,
                          text=True, check=True).stdout
     for cmd in ("params", "simulate"):
         assert cmd in out
@@ -76,7 +76,7 @@ def test_every_command_is_registered_by_its_module():
     """The lazy command table and the modules agree: each module registers its commands."""
     import argparse
 
-    from dsd_fmu.cli import COMMANDS, build_parser
+    from dsd_cli.main import COMMANDS, build_parser
     full = build_parser()
     sub = next(a for a in full._actions if isinstance(a, argparse._SubParsersAction))
     assert list(sub.choices) == list(COMMANDS)
@@ -87,8 +87,8 @@ def test_every_command_is_registered_by_its_module():
 
 
 def test_a_command_imports_only_its_module():
-    code = ("import sys; from dsd_fmu.cli import main; main(['params', 'check', sys.argv[1]]);"
-            "print('controllers.cli_validate' in sys.modules, 'distributed' in sys.modules)")
+    code = ("import sys; from dsd_cli.main import main; main(['params', 'check', sys.argv[1]]);"
+            "print('controllers.validation' in sys.modules, 'distributed' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code, str(NOMINAL_PATH)], capture_output=True,
                          text=True, check=True).stdout
     assert out.strip().endswith("False False")

@@ -17,8 +17,8 @@ from fmpy.fmi1 import FMICallException
 from controllers.backstepping import Backstepping
 from controllers.closed_loop import PythonPlant, run_closed_loop
 from controllers.planner import plan
-from dsd_fmu.cli import main
-from dsd_fmu.fmu.controller import build_controller
+from dsd_cli.main import main
+from controllers.fmu import build_controller
 from dsd_fmu.fmu.drive import open_slave
 
 DT = 1e-3

@@ -12,7 +12,7 @@ import pytest
 from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 
-from dsd_fmu.cli import main
+from dsd_cli.main import main
 from dsd_fmu.fmu import build_cached, build_fmu, variables
 from dsd_fmu.fmu.build import compile_sources, platform_folder
 from dsd_fmu.fmu.drive import run_cosim

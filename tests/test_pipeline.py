@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from dsd_fmu.cli import main
+from dsd_cli.main import main
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 

@@ -12,7 +12,7 @@ import pytest
 
 from controllers.planner import plan, plan_move
 from controllers.trajectory import CSV_COLUMNS, Trajectory
-from dsd_fmu.cli import main
+from dsd_cli.main import main
 
 
 @pytest.mark.parametrize("regime", [1, 2])
@@ -97,6 +97,6 @@ def test_errors_exit_2_without_output(tmp_path, monkeypatch, capsys, argv, msg):
 
 
 def test_console_script_exit_code(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "dsd_fmu", "plan", "--u-max", "13"],
+    r = subprocess.run([sys.executable, "-m", "dsd_cli", "plan", "--u-max", "13"],
                        capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 2 and "u_supply" in r.stderr and r.stdout == ""

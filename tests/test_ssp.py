@@ -1,5 +1,5 @@
 """The closed loop as an SSP 1.0 package, run as it is by two tools (FMPy and libcosim),
-against ``dsd validate`` (:func:`controllers.cli_validate.run_validation`, the FMU plant
+against ``dsd validate`` (:func:`controllers.validate`, the FMU plant
 driven by the Python controller).
 
 Must be shown (issue 7): final error and RMS error within 5% in both tools.  Measured: FMPy
@@ -13,10 +13,10 @@ import zipfile
 import numpy as np
 import pytest
 
-from controllers.cli_validate import run_validation
+from controllers.validation import validate
 from controllers.metrics import compute_metrics
-from dsd_fmu.cli import main
-from dsd_fmu.fmu.ssp import build_system, read_system, run_fmpy, run_libcosim
+from dsd_cli.main import main
+from controllers.ssp import build_system, read_system, run_fmpy, run_libcosim
 
 pytest.importorskip("libcosimpy")
 
@@ -32,7 +32,7 @@ def packages(tmp_path_factory, nominal):
 @pytest.fixture(scope="module")
 def validation(nominal):
     """What ``dsd validate --regime both --monte-carlo 0 --no-robustness`` computes."""
-    v = run_validation(nominal, regimes=(1, 2), robustness=False, monte_carlo=0)
+    v = validate(nominal, regimes=(1, 2), robustness=False, monte_carlo=0)
     return {rr.regime: rr for rr in v.regimes}
 
 
@@ -104,7 +104,7 @@ def test_mismatched_plant_matches_validate_with_plant(tmp_path, nominal):
     plant = nominal.with_values({"motor.J_M": nominal.motor.J_M * 1.1,
                                  "link.regime1.M_FR": nominal.regime1.M_FR * 1.5})
     ssp = build_system(nominal, tmp_path / "m.ssp", plant=plant, regime=1)
-    v = run_validation(nominal, plant, regimes=(1,), robustness=False, monte_carlo=0)
+    v = validate(nominal, plant, regimes=(1,), robustness=False, monte_carlo=0)
     ref = v.regimes[0].results["backstepping"]
     for runner in (run_fmpy, run_libcosim):
         cl = runner(ssp).closed_loop()

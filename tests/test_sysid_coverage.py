@@ -3,7 +3,7 @@ in about 95 % of cases (slow: 12 identifications)."""
 import numpy as np
 import pytest
 
-from sysid.identify import identify
+from sysid.identification import identify
 from sysid.rig import load_rig
 from sysid.synth import RIG_TOML, TRUE_VALUES, true_params, write_logs
 

@@ -6,9 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dsd_fmu.cli import main
+from dsd_cli.main import main
 from dsd_fmu.params import load_params
-from sysid.identify import identify
+from sysid.identification import identify
 from sysid.rig import load_rig
 from sysid.synth import RIG_TOML, TRUE_VALUES, true_params, write_logs
 

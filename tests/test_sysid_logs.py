@@ -3,7 +3,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dsd_fmu.cli import main
+from dsd_cli.main import main
 from sysid.logs import read_log, unwrap_counter
 from sysid.synth import RIG_TOML, synth_log, true_params
 

@@ -5,7 +5,7 @@ import re
 import pandas as pd
 import pytest
 
-from dsd_fmu.cli import main
+from dsd_cli.main import main
 from dsd_fmu.params import nominal
 
 

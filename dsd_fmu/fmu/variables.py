@@ -24,13 +24,13 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
-from ..params import FIELDS, DriveParams
+from ..params import FIELDS, FMU_NAME_TO_PATH, KERNEL_FIELDS, DriveParams
 
 __all__ = ["Variable", "variables", "by_name", "c_header", "fmi_unit", "UNITS",
            "MODEL_IDENTIFIER", "instantiation_token", "STATES", "DERIVATIVES",
-           "EVENT_INDICATORS", "KNOWNS"]
+           "EVENT_INDICATORS", "KNOWNS", "parameter_values", "params_from_values"]
 
 MODEL_IDENTIFIER = "DualSmartDrive"
 
@@ -89,19 +89,42 @@ def _bounds(rule: str) -> tuple[float, float]:
             "nonzero": (-BIG, BIG)}[rule]
 
 
-# FMU parameter name -> dotted key of DriveParams (the rows derived from FIELDS).
-_PARAM_SOURCES = [
-    ("K_G", "geometry.K_G", "fixed"),
-    ("lam", "geometry.lam", "fixed"),
-    ("K_D_fixed", "geometry.K_D", "fixed"),
-    ("J_M", "motor.J_M", "tunable"), ("k_m", "motor.k_m", "tunable"),
-    ("k_E", "motor.k_E", "tunable"), ("R_M", "motor.R_M", "tunable"),
-    ("b_M", "motor.b_M", "tunable"),
-    ("J_1", "link.regime1.J", "tunable"), ("b_1", "link.regime1.b", "tunable"),
-    ("M_FR_1", "link.regime1.M_FR", "tunable"),
-    ("J_2", "link.regime2.J", "tunable"), ("b_2", "link.regime2.b", "tunable"),
-    ("M_FR_2", "link.regime2.M_FR", "tunable"),
-]
+def _variability(f) -> str:
+    # the geometry shapes the kinematics (and the regime layout): fixed; the rest tunable
+    return "fixed" if f.section == "geometry" else "tunable"
+
+
+def parameter_values(params: DriveParams) -> dict[str, float]:
+    """The plant FMU's physical parameters (``{FMU name: value}``) for ``params``.
+
+    Every row of :data:`~dsd_fmu.params.KERNEL_FIELDS` has a value: a crank drive has
+    ``K_D_fixed = 0``, a fixed-ratio drive ``lam = 2`` (unused) and regime 2 equal to regime 1.
+
+    >>> from dsd_fmu.params import nominal
+    >>> v = parameter_values(nominal())
+    >>> v["K_D_fixed"], v["M_FR_2"]
+    (0.0, 0.25)
+    """
+    values = dict(params.items())
+    out = {}
+    for f in KERNEL_FIELDS:
+        path = f.path
+        if path.startswith("link.regime2") and params.regime2 is None:
+            path = path.replace("regime2", "regime1")
+        default = {"geometry.lam": 2.0, "geometry.K_D": 0.0}.get(path)
+        out[f.fmu] = float(values.get(path, default))
+    return out
+
+
+def params_from_values(values, template: DriveParams) -> DriveParams:
+    """``template`` with the plant parameters of ``values`` (``{FMU name: value}``, e.g. an
+    FMU's start values); the inverse of :func:`parameter_values` for the template's kind of
+    drive (its geometry's ``lam`` or ``K_D`` and its regimes decide which rows apply)."""
+    defined = dict(template.items())
+    new = {FMU_NAME_TO_PATH[n]: float(v) for n, v in values.items()
+           if n in FMU_NAME_TO_PATH and FMU_NAME_TO_PATH[n] in defined}
+    return template.with_values(new)
+
 
 STATES = ("phi", "omega")
 DERIVATIVES = ("der(phi)", "der(omega)")
@@ -112,7 +135,6 @@ KNOWNS = ("phi", "omega", "u", "M_ext")
 
 def variables(params: DriveParams) -> tuple[Variable, ...]:
     """All variables of the FMU for the parameter set ``params``, value references 0..n-1."""
-    fields = {f.path: f for f in FIELDS}
     rows: list[Variable] = []
 
     def add(name, type_, causality, variability, unit, description, **kw):
@@ -156,24 +178,18 @@ def variables(params: DriveParams) -> tuple[Variable, ...]:
         "event indicator of dry friction: s omega while slipping in direction s, "
         "F - |A| while stuck", initial="calculated")
 
-    r2 = params.regime2 if params.regime2 is not None else params.regime1
-    values = {"geometry.K_G": params.geometry.K_G,
-              "geometry.lam": params.geometry.lam if params.geometry.lam is not None else 2.0,
-              "geometry.K_D": params.geometry.K_D if params.geometry.K_D is not None else 0.0,
-              "link.regime2.J": r2.J, "link.regime2.b": r2.b, "link.regime2.M_FR": r2.M_FR}
-    for name, path, variability in _PARAM_SOURCES:
-        f = fields[path]
+    values = parameter_values(params)
+    for f in KERNEL_FIELDS:
         lo, hi = _bounds(f.rule)
         desc = f.description
-        if path == "geometry.K_D":
+        if f.path == "geometry.K_D":
             desc += "; 0 means a crank drive (lam is used)"
-        elif path == "geometry.lam":
+        elif f.path == "geometry.lam":
             desc += "; unused when K_D_fixed != 0"
-        elif path.startswith("link.regime2"):
+        elif f.path.startswith("link.regime2"):
             desc += " (a fixed-ratio drive uses regime 1 only)"
-        v = values.get(path, params.get(path) if path not in values else None)
-        add(name, "Real", "parameter", variability, fmi_unit(f.unit), desc, start=float(v),
-            min=lo, max=hi, initial="exact", source=path)
+        add(f.fmu, "Real", "parameter", _variability(f), fmi_unit(f.unit), desc,
+            start=values[f.fmu], min=lo, max=hi, initial="exact", source=f.path)
     add("counts_per_rev", "Integer", "parameter", "tunable", None,
         "encoder counts per motor revolution (pulses per revolution x decoding)",
         start=int(params.encoder.counts_per_rev), min=1, max=100_000_000, initial="exact",
@@ -273,8 +289,3 @@ def c_header(vs, fmi_version: int, *, model_identifier: str = MODEL_IDENTIFIER,
             f"{_c_double(v.min)}, {_c_double(v.max)}, {has_bounds}}},")
     lines += ["};", "", "#endif", ""]
     return "\n".join(lines)
-
-
-def with_start(vs, name: str, value) -> tuple[Variable, ...]:
-    """A copy of the table with one start value replaced (used by tests and tools)."""
-    return tuple(replace(v, start=value) if v.name == name else v for v in vs)

@@ -45,8 +45,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from .identify import identify
-    from .rig import load_rig
+    from sysid.identification import identify
+    from sysid.rig import load_rig
 
     def say(line):
         if not args.quiet:
@@ -61,7 +61,7 @@ def run(args) -> int:
     res = identify(args.logs, rig, offset=True if args.offset else None,
                    validate_paths=args.validate, starts=args.starts, progress=say)
     if args.report:
-        from .report import write_report
+        from sysid.report import write_report
         write_report(res, args.report)
         say(f"wrote report {args.report}/index.html")
     save_params(res.params, out, header=f"Identified by dsd identify from "

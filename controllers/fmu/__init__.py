@@ -21,10 +21,13 @@ from __future__ import annotations
 import html
 from pathlib import Path
 
-from ...io import UserError
-from ...params import DriveParams
-from ..build import ModelSources, package_fmu
-from ..xml import _attrs, _log_categories, _num, _units
+from dsd_fmu.fmu.build import ModelSources, package_fmu
+from dsd_fmu.fmu.xml import _attrs, _log_categories, _num, _units
+from dsd_fmu.io import UserError
+from dsd_fmu.params import DriveParams
+
+from ..backstepping import ReferenceTable
+from ..planner import PlanningError, plan
 from .variables import (CONTROLLER_IDENTIFIER, DEFAULT_T_START_SAMPLES, controller_header,
                         controller_token, controller_variables, reference_header)
 
@@ -42,7 +45,7 @@ _DESCRIPTION = ("Backstepping tracking controller of the Dual Smart Drive (finit
 
 def controller_description(vs, trajectory, dt, t_start, token) -> str:
     """``modelDescription.xml`` (FMI 2.0, co-simulation) of the controller."""
-    from ... import __version__
+    from dsd_fmu import __version__
     vs = [v for v in vs if v.causality != "independent"]
     idx = {v.name: i + 1 for i, v in enumerate(vs)}
     stop = t_start + trajectory.t_final + SETTLE
@@ -119,7 +122,6 @@ def build_controller(params: DriveParams, output_path, regime: int = 1, *, traje
     trajectory : a :class:`~controllers.trajectory.Trajectory` to track instead.
     t_start : simulation time of reference time 0 (default two samples).
     """
-    from controllers.backstepping import ReferenceTable
     if not isinstance(params, DriveParams):
         raise TypeError(f"params must be a DriveParams, got {type(params).__name__}")
     if trajectory is None:
@@ -127,7 +129,6 @@ def build_controller(params: DriveParams, output_path, regime: int = 1, *, traje
             raise UserError(f"regime must be 1 or 2, got {regime!r}")
         if regime == 2 and params.fixed_ratio:
             raise UserError(f"{params.source}: a fixed-ratio drive has only regime 1")
-        from controllers.planner import PlanningError, plan
         try:
             trajectory = plan(params, regime)
         except PlanningError as e:

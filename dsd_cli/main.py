@@ -1,8 +1,11 @@
 """The ``dsd`` command: one console script, one subcommand module per package.
 
 Each module in ``COMMAND_MODULES`` has ``register(subparsers)`` that adds its subcommands and
-sets ``func`` to a callable ``func(args) -> int``.  A :class:`~dsd_fmu.io.UserError` or a
-:class:`~dsd_fmu.params.ParamError` is printed as one line ``dsd: error: ...`` with exit code 2.
+sets ``func`` to a callable ``func(args) -> int``.  Every command is a thin shell over the
+library (``dsd_fmu``, ``sysid``, ``controllers``): it parses arguments, calls one library
+function and prints or writes its result.  Any :class:`~dsd_fmu.errors.DsdError` the library
+raises is printed as one line ``dsd: error: ...`` with its exit code (2).  Nothing imports this
+package: it is the top layer.
 """
 from __future__ import annotations
 
@@ -10,22 +13,21 @@ import argparse
 import importlib
 import sys
 
-from . import __version__
-from .io import UserError
-from .params import ParamError
+from dsd_fmu import __version__
+from dsd_fmu.errors import DsdError
 
 #: Subcommand -> module that registers it, in the order ``dsd --help`` lists them.  A command
 #: imports only its own module (a plain ``dsd params check`` need not load Dask or matplotlib);
 #: ``dsd --help`` imports them all to list their own help lines.
 COMMANDS = {
-    "params": "dsd_fmu.cli_plant",
-    "simulate": "dsd_fmu.cli_plant",
-    "fmu": "dsd_fmu.cli_fmu",               # fmu build, build-controller, build-system, ...
-    "plan": "controllers.cli_plan",
-    "identify": "sysid.cli",
-    "validate": "controllers.cli_validate",
-    "pipeline": "controllers.cli_validate",
-    "sweep": "controllers.sweeps",          # sweep identify
+    "params": "dsd_cli.plant",
+    "simulate": "dsd_cli.plant",
+    "fmu": "dsd_cli.fmu",                   # fmu build, build-controller, build-system, ...
+    "plan": "dsd_cli.plan",
+    "identify": "dsd_cli.identify",
+    "validate": "dsd_cli.validate",
+    "pipeline": "dsd_cli.pipeline",
+    "sweep": "dsd_cli.sweep",               # sweep identify
 }
 COMMAND_MODULES = list(dict.fromkeys(COMMANDS.values()))
 
@@ -58,7 +60,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (UserError, ParamError) as e:
+    except DsdError as e:
         print(f"dsd: error: {e}", file=sys.stderr)
         return getattr(e, "code", 2)
     except BrokenPipeError:       # output piped into head & co.

@@ -27,7 +27,7 @@
 #define I(name) (comp->d.I[vr_##name])
 #define X(name) (comp->d.X[X_##name])
 
-/* the order of dsd_fmu.fmu.controller.variables.INTERNAL */
+/* the order of controllers.fmu.variables.INTERNAL */
 enum { X_x0, X_x1, X_x2, X_p00, X_p01, X_p02, X_p11, X_p12, X_p22, X_u_now, X_u_next,
        X_sat_now, X_sat_next, X_started };
 

@@ -2,7 +2,7 @@
 
 :func:`build_system` writes ``DualSmartDrive.ssp``: a zip with ``SystemStructure.ssd`` and
 ``resources/DualSmartDrive.fmu`` (the plant, :func:`dsd_fmu.fmu.build_fmu`) and
-``resources/Controller.fmu`` (:func:`dsd_fmu.fmu.controller.build_controller`), connected
+``resources/Controller.fmu`` (:func:`controllers.fmu.build_controller`), connected
 ``plant.encoder -> controller.encoder`` and ``controller.u -> plant.u``, with the default
 experiment (1 kHz, from 0 to ``t_start + t_final + 0.3 s``).  The parameter values are the
 FMUs' start values (the plant built from the plant file, the controller from the model file),
@@ -36,9 +36,9 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 import pandas as pd
 
-from ..io import UserError, atomic_path
-from ..params import DriveParams
-from .variables import UNITS
+from dsd_fmu.fmu.variables import UNITS
+from dsd_fmu.io import UserError, atomic_path
+from dsd_fmu.params import DriveParams
 
 __all__ = ["build_system", "system_structure", "read_system", "run_fmpy", "run_libcosim",
            "SspRun", "PLANT", "CONTROLLER", "PLANT_OUTPUTS", "CONTROLLER_OUTPUTS"]
@@ -157,9 +157,10 @@ def build_system(model: DriveParams, output_path, *, plant: DriveParams | None =
     regime : 1 or 2, the paper's move.
     progress : ``progress(message)`` or None.
     """
-    from .build import build_fmu
-    from .controller import build_controller
-    from .controller.variables import DEFAULT_T_START_SAMPLES
+    from dsd_fmu.fmu import build_fmu
+
+    from .fmu import build_controller
+    from .fmu.variables import DEFAULT_T_START_SAMPLES
     say = progress or (lambda msg: None)
     plant = model if plant is None else plant
     output_path = Path(output_path)
@@ -174,7 +175,7 @@ def build_system(model: DriveParams, output_path, *, plant: DriveParams | None =
         build_fmu(plant, res / "DualSmartDrive.fmu", 2)
         # the controller's model file, for tools that plan the reference or compute metrics
         # (an SSP may carry any resource; simulators ignore it)
-        from ..params import params_to_toml
+        from dsd_fmu.params import params_to_toml
         (res / "model.toml").write_text(params_to_toml(
             model, f"controller model of this package (regime {regime} move)"),
             encoding="utf-8")
@@ -210,7 +211,7 @@ def read_system(ssp_path) -> SystemInfo:
     import re
     import xml.etree.ElementTree as ET
     from fmpy import read_model_description
-    from ..params import ParamError, load_params
+    from dsd_fmu.params import ParamError, load_params
     ssp_path = Path(ssp_path)
     if not ssp_path.is_file() or not zipfile.is_zipfile(ssp_path):
         raise UserError(f"{ssp_path}: not an SSP package (no such zip file)")
@@ -271,8 +272,8 @@ class SspRun:
     def closed_loop(self, model: DriveParams | None = None, trajectory=None):
         """This run as a :class:`controllers.closed_loop.ClosedLoopResult` on reference time:
         sample ``k`` at ``t_start + k dt``, ``u[k]`` the voltage held on ``[t_k, t_k+1)``."""
-        from controllers.closed_loop import ClosedLoopResult
-        from .. import kinematics as kin
+        from .closed_loop import ClosedLoopResult
+        from dsd_fmu import kinematics as kin
         p = model or self.model
         traj = trajectory or self.trajectory
         phi = self.at_reference_samples("plant.phi")
@@ -308,7 +309,7 @@ class SspRun:
 
 
 def _attach_reference(run: SspRun, info: SystemInfo) -> SspRun:
-    from controllers.planner import plan
+    from .planner import plan
     run.model = info.model
     run.trajectory = plan(info.model, info.regime)
     return run

@@ -7,8 +7,8 @@ import sys
 
 import numpy as np
 
-from .io import UserError, atomic_path
-from .params import FIELDS, NOMINAL_PATH, load_params
+from dsd_fmu.io import UserError, atomic_path
+from dsd_fmu.params import FIELDS, NOMINAL_PATH, load_params
 
 __all__ = ["register", "read_voltage_profile", "parse_steps"]
 
@@ -129,7 +129,7 @@ def read_voltage_profile(path: str):
 
 
 def _simulate(args) -> int:
-    from .simulate import paper_bang_bang, simulate, step_profile
+    from dsd_fmu.simulate import paper_bang_bang, simulate, step_profile
     p = load_params(args.params)
     dt = args.dt if args.dt is not None else 1.0 / p.experiment.sample_rate
     if not (math.isfinite(dt) and dt > 0):

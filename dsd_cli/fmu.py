@@ -6,8 +6,8 @@ import sys
 import zipfile
 from pathlib import Path
 
-from .io import UserError
-from .params import NOMINAL_PATH, load_params
+from dsd_fmu.io import UserError
+from dsd_fmu.params import NOMINAL_PATH, load_params
 
 __all__ = ["register"]
 
@@ -83,7 +83,7 @@ def register(sub) -> None:
 
 
 def _build(args) -> int:
-    from .fmu import build_fmu
+    from dsd_fmu.fmu import build_fmu
     params = load_params(args.params)
     if not args.output.endswith(".fmu"):
         raise UserError(f"-o {args.output}: the output file must end in .fmu")
@@ -96,7 +96,7 @@ def _build(args) -> int:
 
 
 def _build_controller(args) -> int:
-    from .fmu.controller import build_controller
+    from controllers.fmu import build_controller
     params = load_params(args.params)
     if not args.output.endswith(".fmu"):
         raise UserError(f"-o {args.output}: the output file must end in .fmu")
@@ -110,7 +110,7 @@ def _build_controller(args) -> int:
 
 
 def _build_system(args) -> int:
-    from .fmu.ssp import build_system
+    from controllers.ssp import build_system
     model = load_params(args.params)
     plant = load_params(args.plant) if args.plant else None
     if not args.output.endswith(".ssp"):
@@ -126,8 +126,8 @@ def _build_system(args) -> int:
 
 def _run_system(args) -> int:
     from controllers.metrics import compute_metrics
-    from .fmu.ssp import run_fmpy, run_libcosim
-    from .io import atomic_path
+    from controllers.ssp import run_fmpy, run_libcosim
+    from dsd_fmu.io import atomic_path
     if args.output and not args.output.endswith(".csv"):
         raise UserError(f"-o {args.output}: the output file must end in .csv")
     run = (run_fmpy if args.tool == "fmpy" else run_libcosim)(args.file)

@@ -2,7 +2,7 @@
 
 Examples
 --------
->>> from dsd_fmu.cli import main
+>>> from dsd_cli.main import main
 >>> main(["plan", "--regime", "2", "--quiet"])   # doctest: +ELLIPSIS
 regime 2: sequence [-10.8, 10.8] V, switch 0.507994 s, end 0.518932 s, ...
 0
@@ -59,7 +59,7 @@ def register(sub) -> None:
 
 
 def _plan(args) -> int:
-    from .planner import PlanningError, plan, plan_move
+    from controllers.planner import PlanningError, plan, plan_move
     params = load_params(args.params)
     for name in ("phi0", "phi1", "u_max", "dt_out"):
         v = getattr(args, name)
@@ -85,7 +85,7 @@ def _plan(args) -> int:
     m = tr.meta
     fb = None
     if args.feedback:
-        from .switching import BangBangLaw, simulate_feedback, switching_curve
+        from controllers.switching import BangBangLaw, simulate_feedback, switching_curve
         lo, hi = sorted((m["phi0"], m["phi_target"]))
         pad = 0.1 * (hi - lo) + 1.0
         curve = switching_curve(params, m["phi_target"], m["u_max"],
@@ -96,7 +96,7 @@ def _plan(args) -> int:
               "miss": r.miss, "n_switches": r.n_switches}
     fig = None
     if args.plot:
-        from .phase_plot import phase_plane_figure
+        from controllers.phase_plot import phase_plane_figure
         fig = phase_plane_figure(params, trajectory=tr)
     # every result computed: now write the outputs (each atomically)
     to_stdout = args.output == "-"

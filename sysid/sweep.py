@@ -1,12 +1,12 @@
-"""``dsd sweep identify``: identify each of many logs separately, on Dask, one table.
+"""Identify each of many logs separately, one table: the spread of every estimate.
 
-    dsd sweep identify LOG.csv [LOG2.csv ...] --rig RIG.toml -o DIR
-                       [--starts N] [--offset] [--scheduler ADDRESS | --serial] [--quiet]
-
-Each log is identified on its own (the same :func:`sysid.identify.identify` as ``dsd
-identify LOG --rig RIG``), one run per log on a :class:`controllers.campaign.Campaign` (a
-local Dask cluster by default). The logs travel to the workers as bytes, so a distributed
-scheduler's workers need not share the file system. ``DIR`` (written atomically) holds
+Each log is identified on its own (the same :func:`sysid.identification.identify` as ``dsd
+identify LOG --rig RIG``), one run per log.  The runs are independent: :func:`sweep_identify`
+runs them in this process, or on any *campaign* given to it, an object with
+``map(fn, items, context=, progress=, labels=) -> list`` and ``where`` (``dsd sweep identify``
+passes a :class:`controllers.campaign.Campaign`, a Dask cluster).  The logs travel as bytes,
+so a distributed scheduler's workers need not share the file system.  :func:`write_sweep`
+writes ``DIR`` (atomically):
 
 * ``estimates.csv``: one row per log and parameter (estimate, std_error, ci95, status),
 * ``estimates_wide.csv``: one row per log, one column per parameter estimate,
@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import html
 import math
-import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,9 +37,10 @@ import pandas as pd
 
 from dsd_fmu.io import UserError, atomic_dir
 
-from .campaign import Campaign, add_arguments, from_args, progress_bar, worker_file
+from .identification import identify
+from .rig import load_rig
 
-__all__ = ["register", "sweep_identify", "sweep_items", "identify_one", "SweepResult",
+__all__ = ["sweep_identify", "sweep_items", "identify_one", "SweepResult",
            "write_sweep"]
 
 
@@ -62,20 +62,18 @@ def sweep_items(paths) -> list:
 
 def identify_one(ctx, item) -> dict:
     """One log identified on a worker: its parameter table, parameter file text, timing."""
-    from dsd_fmu.params import save_params
-    from sysid.identify import identify
+    from dsd_fmu.params import params_to_toml
     name, data, shown = item
-    path = worker_file(name, data)
-    try:
-        res = identify([path], ctx["rig"], offset=ctx["offset"], starts=ctx["starts"])
-    except UserError as e:      # name the log as the user gave it, not the worker's copy
-        msg = str(e).replace(str(path), shown)
-        raise UserError(msg if shown in msg else f"{shown}: {msg}",
-                        getattr(e, "code", 2)) from None
-    with tempfile.TemporaryDirectory(prefix="dsd_sweep_", dir=path.parent) as d:
-        f = Path(d) / "identified.toml"
-        save_params(res.params, f, header=f"Identified by dsd sweep identify from {name}")
-        text = f.read_text()
+    with tempfile.TemporaryDirectory(prefix="dsd_sweep_") as d:
+        path = Path(d) / name           # the log as a file where this run executes
+        path.write_bytes(data)
+        try:
+            res = identify([path], ctx["rig"], offset=ctx["offset"], starts=ctx["starts"])
+        except UserError as e:      # name the log as the user gave it, not this copy
+            msg = str(e).replace(str(path), shown)
+            raise UserError(msg if shown in msg else f"{shown}: {msg}",
+                            getattr(e, "code", 2)) from None
+    text = params_to_toml(res.params, header=f"Identified by dsd sweep identify from {name}")
     return {"log": shown, "table": res.to_pandas().to_dict(orient="records"),
             "params_toml": text, "timing": dict(res.timing)}
 
@@ -111,22 +109,25 @@ class SweepResult:
 
 def sweep_identify(paths, rig_path, *, campaign=None, starts=3, offset=None,
                    progress=None) -> SweepResult:
-    """Identify every log of ``paths`` separately with the rig file ``rig_path``."""
-    from sysid.identify import identify  # noqa: F401  (imported here: forked workers inherit it)
-    from sysid.rig import load_rig
+    """Identify every log of ``paths`` separately with the rig file ``rig_path``.
+
+    ``campaign``: where the runs execute (see the module docstring); default: one after the
+    other in this process.  ``progress(label)`` is called per finished log.
+    """
     rig = load_rig(rig_path)                # a bad rig file fails here, before any run
     items = sweep_items(paths)
     ctx = {"rig": rig, "offset": (rig.offset if offset is None else bool(offset)),
            "starts": int(starts)}
-    own = campaign is None
-    campaign = Campaign(serial=True) if own else campaign
-    try:
-        runs = campaign.map(identify_one, items, context=ctx, progress=progress,
-                            labels=[it[0] for it in items])
-        return SweepResult(runs, campaign.where)
-    finally:
-        if own:
-            campaign.close()
+    if campaign is None:
+        runs = []
+        for it in items:
+            runs.append(identify_one(ctx, it))
+            if progress is not None:
+                progress(it[0])
+        return SweepResult(runs, "serial (in-process)")
+    runs = campaign.map(identify_one, items, context=ctx, progress=progress,
+                        labels=[it[0] for it in items])
+    return SweepResult(runs, campaign.where)
 
 
 def _stems(runs):
@@ -169,46 +170,3 @@ and status), <a href="estimates_wide.csv">estimates_wide.csv</a>.</p>
 <h2>Identified parameter files</h2><ul>{''.join(links)}</ul>
 </body></html>"""
         (tmp / "index.html").write_text(page)
-
-
-# ---- command line ---------------------------------------------------------------------------
-def register(sub) -> None:
-    p = sub.add_parser("sweep", help="campaigns over many inputs on Dask (identify many logs)",
-                       description="Campaigns of independent runs on Dask (a local cluster by "
-                                   "default, --scheduler ADDRESS, or --serial).")
-    ss = p.add_subparsers(dest="sweep", metavar="SWEEP", required=True)
-    q = ss.add_parser("identify", help="identify each log separately, one table of estimates",
-                      description="Identify each LOG separately with RIG.toml (as dsd identify "
-                                  "LOG --rig RIG would), one Dask run per log, and write "
-                                  "DIR/estimates.csv, DIR/estimates_wide.csv, DIR/index.html "
-                                  "and DIR/params/STEM.toml.")
-    q.add_argument("logs", nargs="+", metavar="LOG.csv", help="the logs (one run each)")
-    q.add_argument("--rig", required=True, metavar="RIG.toml", help="rig file (docs/sysid.md)")
-    q.add_argument("-o", "--output", required=True, metavar="DIR", help="output directory")
-    q.add_argument("--starts", type=int, default=3,
-                   help="output-error starts per log (default 3)")
-    q.add_argument("--offset", action="store_true",
-                   help="also estimate a constant offset torque (default: the rig's option)")
-    q.add_argument("--quiet", action="store_true", help="no progress on stderr")
-    add_arguments(q)
-    q.set_defaults(func=_sweep_identify)
-
-
-def _sweep_identify(args) -> int:
-    if args.starts < 1:
-        raise UserError(f"--starts must be >= 1, got {args.starts}")
-    tick, close = progress_bar(len(args.logs), "identify", args.quiet)
-    say = None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
-    try:
-        with from_args(args, say=say) as campaign:
-            res = sweep_identify(args.logs, args.rig, campaign=campaign, starts=args.starts,
-                                 offset=True if args.offset else None, progress=tick)
-        write_sweep(res, args.output, args.rig)
-    finally:
-        close()
-    if not args.quiet:
-        print(res.spread().to_string(index=False, float_format=lambda v: f"{v:.4g}"),
-              file=sys.stderr)
-        print(f"wrote {args.output}/index.html, estimates.csv, estimates_wide.csv, params/",
-              file=sys.stderr)
-    return 0

@@ -1,0 +1,378 @@
+"""Closed-loop validation: the controllers against the plant FMU, in three parts.
+
+* **tasks**: :func:`plan_regimes` (the plans, given or planned once), :func:`robustness_cases`,
+  :func:`monte_carlo_plants` and :func:`campaign_tasks` (one task per run, each with its seed);
+* **run**: :func:`validate` co-simulates each controller (backstepping, PD + feed-forward,
+  open loop) against the plant FMU through FMPy's slave API at the control rate, nominal runs
+  here and the robustness and Monte-Carlo runs on a :class:`controllers.campaign.Campaign` (a
+  local Dask cluster, a distributed one, or serial: every option gives the same numbers);
+* **write**: :func:`write_validation` writes ``DIR/report.html``, ``DIR/metrics.json`` and the
+  logs as CSV (``DIR/logs/``), a directory that appears complete or not at all.
+"""
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from dsd_fmu.errors import BuildError, ParamError, UserError
+from dsd_fmu.fmu import build_fmu
+from dsd_fmu.fmu.variables import params_from_values
+from dsd_fmu.io import atomic_dir
+from dsd_fmu.params import DriveParams
+
+from .backstepping import Backstepping
+from .campaign import Campaign, spawn_seeds, worker_cached, worker_file
+from .closed_loop import FmuImage, FmuPlant, OpenLoop, PythonPlant, run_closed_loop
+from .metrics import compute_metrics
+from .pid import PDFeedForward, tune_pd
+from .planner import PlanningError, plan
+from .report import write_report
+from .results import RegimeRuns, ValidationResult
+
+__all__ = ["validate", "ValidationResult", "write_validation", "CONTROLLERS", "PARAM_GROUPS",
+           "robustness_cases", "monte_carlo_plants", "params_from_fmu", "plan_regimes",
+           "nominal_runs", "campaign_tasks", "campaign_context", "campaign_run",
+           "campaign_rows", "n_runs"]
+
+CONTROLLERS = ("backstepping", "pd_ff", "open_loop")
+
+#: Parameter groups of the robustness runs (dotted keys of DriveParams).
+PARAM_GROUPS = {
+    "inertia": ("motor.J_M", "link.regime1.J", "link.regime2.J"),
+    "friction": ("motor.b_M", "link.regime1.b", "link.regime2.b", "link.regime1.M_FR",
+                 "link.regime2.M_FR"),
+    "motor constant": ("motor.k_m", "motor.k_E"),
+}
+#: Encoder noise of the robustness case (counts, standard deviation) and of the Monte-Carlo.
+NOISE_COUNTS = 2.0
+MC_NOISE_COUNTS = 1.0
+#: Load torque step on the link (N m), opposing the link's motion, from half the move on:
+#: twice the regime-1 dry friction, about 1 V at the motor in mid regime 2 (within the 1.2 V
+#: headroom between u_max and the supply).
+LOAD_STEP = 1.0
+
+
+def params_from_fmu(image: FmuImage, template):
+    """The plant parameters an FMU carries (its start values), on top of ``template``."""
+    return params_from_values({v.name: float(v.start) for v in image.md.modelVariables
+                               if v.start is not None and v.causality == "parameter"},
+                              template)
+
+
+def robustness_cases(plant):
+    """``[(case name, plant params, kwargs of run_closed_loop)]`` of the robustness section."""
+    cases = []
+    for group, keys in PARAM_GROUPS.items():
+        for k in (0.8, 1.2):
+            pv = plant.with_values({key: plant.get(key) * k for key in keys
+                                    if _defined(plant, key)})
+            cases.append((f"{group} {'+' if k > 1 else '-'}20%", pv, {}))
+    cases.append((f"encoder noise {NOISE_COUNTS:g} counts", plant,
+                  {"encoder_noise": NOISE_COUNTS}))
+    cases.append((f"load step {LOAD_STEP:g} N m", plant, {"load_step": LOAD_STEP}))
+    return cases
+
+
+def _defined(p, key):
+    try:
+        return p.get(key) is not None
+    except ParamError:
+        return False
+
+
+def monte_carlo_plants(plant, n, rng):
+    """``n`` plants with every parameter of :data:`PARAM_GROUPS` scaled by U(0.8, 1.2)
+    independently (``k_m`` and ``k_E`` by one factor: the same constant in SI units)."""
+    out = []
+    for _ in range(n):
+        vals = {}
+        for group, keys in PARAM_GROUPS.items():
+            if group == "motor constant":
+                f = rng.uniform(0.8, 1.2)
+                vals.update({k: plant.get(k) * f for k in keys})
+            else:
+                vals.update({k: plant.get(k) * rng.uniform(0.8, 1.2) for k in keys
+                             if _defined(plant, k)})
+        out.append(plant.with_values(vals))
+    return out
+
+
+def _make_controller(name, model, traj, tuning):
+    if name == "backstepping":
+        return Backstepping(model, traj)
+    if name == "pd_ff":
+        return PDFeedForward(model, traj, tuning=tuning)
+    if name == "open_loop":
+        return OpenLoop(traj, 1.0 / model.experiment.sample_rate)
+    raise ValueError(f"unknown controller {name!r}")
+
+
+class _Plants:
+    """Plant factory for one back-end: ``make(params)`` -> a fresh plant at the start."""
+
+    def __init__(self, backend, image=None):
+        self.backend = backend
+        self.image = image
+
+    def make(self, params):
+        if self.backend == "fmu":
+            return FmuPlant(self.image, params)
+        return PythonPlant(params)
+
+    def close(self):
+        if self.image is not None:
+            self.image.close()
+
+
+def _one_run(plants, name, model, plant_params, traj, tuning, rng=None, encoder_noise=0.0,
+             load_step=0.0):
+    c = _make_controller(name, model, traj, tuning)
+    pl = plants.make(plant_params)
+    m_ext = None
+    if load_step:
+        t_on = 0.5 * traj.t_final
+        m_ext = (lambda t, L=load_step: -L if t >= t_on else 0.0)
+    try:
+        r = run_closed_loop(c, pl, traj, model, m_ext=m_ext, encoder_noise=encoder_noise,
+                            rng=rng)
+    finally:
+        pl.close()
+    return r
+
+
+def campaign_context(backend, fmu, model, trajs, tunings) -> dict:
+    """What every campaign run shares, sent to each Dask worker once: the FMU travels as
+    bytes (53 kB), so workers need not see the client's file system."""
+    ctx = {"backend": backend, "model": model, "trajs": trajs, "tunings": tunings}
+    if backend == "fmu":
+        ctx.update(fmu_name=Path(fmu).name, fmu_bytes=Path(fmu).read_bytes())
+    return ctx
+
+
+def _context_plants(ctx) -> "_Plants":
+    """The plant factory of a campaign context in this process (an FMU extracted once per
+    worker process and FMU content, released by ``Campaign.close``)."""
+    if ctx["backend"] != "fmu":
+        return _Plants("python")
+    path = worker_file(ctx["fmu_name"], ctx["fmu_bytes"])
+    return worker_cached(("plants", str(path)),
+                         lambda: _Plants("fmu", FmuImage(path, tmpdir=path.parent)))
+
+
+def campaign_run(ctx, task):
+    """One robustness or Monte-Carlo run on a worker: its metrics as a dict."""
+    (kind, regime, key), name, pv, kw, seedseq = task
+    r = _one_run(_context_plants(ctx), name, ctx["model"], pv, ctx["trajs"][regime],
+                 ctx["tunings"][regime], rng=np.random.default_rng(seedseq), **kw)
+    return compute_metrics(r).to_dict()
+
+
+def _label(task):
+    (kind, regime, key), name = task[0], task[1]
+    what = f"robustness {key}" if kind == "rob" else f"Monte-Carlo {key + 1}"
+    return f"regime {regime}: {what}: {name}"
+
+
+def campaign_tasks(plant, regimes, *, robustness=True, monte_carlo=0, seed=0) -> list:
+    """The robustness and Monte-Carlo runs of :func:`validate`, in report order.
+
+    Each task is ``((kind, regime, key), controller, plant params, run kwargs, SeedSequence)``.
+    The three controllers of one case or sample share its plant and its seed (the same
+    encoder noise: a fair comparison); seeds are ``SeedSequence([seed, regime]).spawn(8)``
+    per robustness case and ``SeedSequence([seed, 2000 + regime]).spawn(N)`` per Monte-Carlo
+    plant, so a sample's numbers do not depend on the other options or on the scheduling.
+    """
+    tasks = []
+    if robustness:
+        for regime in regimes:
+            cases = robustness_cases(plant)
+            for (case, pv, kw), ss in zip(cases, spawn_seeds([seed, regime], len(cases))):
+                for name in CONTROLLERS:
+                    tasks.append((("rob", regime, case), name, pv, kw, ss))
+    if monte_carlo:
+        for regime in regimes:
+            rng = np.random.default_rng([seed, 1000 + regime])
+            plants = monte_carlo_plants(plant, monte_carlo, rng)
+            for i, (pv, ss) in enumerate(zip(plants, spawn_seeds([seed, 2000 + regime],
+                                                                 monte_carlo))):
+                for name in CONTROLLERS:
+                    tasks.append((("mc", regime, i), name, pv,
+                                  {"encoder_noise": MC_NOISE_COUNTS}, ss))
+    return tasks
+
+
+def _open_fmu(fmu, base, tmpdir, say) -> tuple[Path, FmuImage]:
+    """The plant FMU (built from ``base`` when ``fmu`` is None) extracted into ``tmpdir``."""
+    if fmu is None:
+        say("building the plant FMU")
+        try:
+            fmu = build_fmu(base, Path(tmpdir) / "plant.fmu", fmi_version=2)
+        except Exception as e:      # no compiler, failed build: say what and where
+            raise BuildError(f"cannot build the plant FMU: {e}") from None
+    try:
+        return Path(fmu), FmuImage(fmu, tmpdir=tmpdir)
+    except (FileNotFoundError, ValueError) as e:
+        raise UserError(str(e)) from None
+    except Exception as e:
+        raise UserError(f"{fmu}: not a readable FMU: {e}") from None
+
+
+def plan_regimes(model, regimes, trajectories=None) -> tuple[dict, dict]:
+    """``(trajectories, PD tunings)`` per regime: the given plans, or planned on ``model``."""
+    trajs, tunings = {}, {}
+    for regime in regimes:
+        if trajectories is not None and regime in trajectories:
+            trajs[regime] = trajectories[regime]
+        else:
+            try:
+                trajs[regime] = plan(model, regime)
+            except PlanningError as e:
+                raise PlanningError(f"planning regime {regime} on {model.source}: {e}") from None
+        tunings[regime] = tune_pd(model, regime)
+    return trajs, tunings
+
+
+def nominal_runs(plants, model, plant, trajs, tunings, say) -> list[RegimeRuns]:
+    """Every controller once per regime on the nominal plant."""
+    out = []
+    for regime, traj in trajs.items():
+        results, metrics = {}, {}
+        for name in CONTROLLERS:
+            say(f"regime {regime}: {name}")
+            results[name] = _one_run(plants, name, model, plant, traj, tunings[regime])
+            metrics[name] = compute_metrics(results[name])
+        out.append(RegimeRuns(regime, traj, results, metrics, tunings[regime]))
+    return out
+
+
+def campaign_rows(tasks, results) -> tuple[pd.DataFrame | None, pd.DataFrame | None]:
+    """The robustness and Monte-Carlo tables of the campaign's results (in task order)."""
+    rob, mc = [], []
+    for t, m in zip(tasks, results):
+        kind, regime, key = t[0]
+        if kind == "rob":
+            rob.append({"regime": regime, "case": key, **m})
+        else:
+            mc.append({"regime": regime, "sample": key, **m})
+    return (pd.DataFrame(rob) if rob else None), (pd.DataFrame(mc) if mc else None)
+
+
+_NOTES = [
+    "Controllers: backstepping (eq. 21 on the finite form, Kalman speed estimate, "
+    "one-sample delay compensated by a model prediction, friction sign smoothed as "
+    "tanh(omega/omega_eps)), PD + feed-forward (planned voltage plus PD on the same "
+    "estimate), and the open-loop time-optimal voltage. All read the FMU's encoder "
+    "counts at 1 kHz; the voltage is clipped to the supply.",
+    "Saturation: the plan uses u_max, the feedback has the headroom up to the supply; "
+    "the law is clipped (no integrator to wind up) and eq. 22 (V2 decreasing) is "
+    "only claimed where nothing saturates. V2 is evaluated on the true state; below "
+    "the quantisation floor (one count of position, one count per sample of speed) "
+    "its sample-to-sample changes are encoder noise, so the non-increasing fraction "
+    "counts only the steps above it."]
+
+
+def validate(model: DriveParams, plant: DriveParams | None = None, *, fmu=None,
+             trajectories: dict | None = None, regimes=None, monte_carlo: int = 10,
+             robustness: bool = True, seed: int = 0, backend: str = "fmu", campaign=None,
+             progress=None, model_label: str | None = None, plant_label: str | None = None,
+             workdir=None) -> ValidationResult:
+    """Co-simulate every controller against the plant, compute the metrics.
+
+    Parameters
+    ----------
+    model : DriveParams of the controllers (and the planner).
+    plant : DriveParams of the true rig (default: ``model``; with ``fmu`` and no ``plant``,
+        the FMU's own parameter values).
+    fmu : path of a plant FMU; default: built from ``plant`` with :func:`dsd_fmu.build_fmu`.
+    trajectories : ``{regime: Trajectory}`` to track (default: planned on ``model``).
+    regimes : the regimes to run (default: those of ``trajectories``, else 1 and 2, or 1 for
+        a fixed-ratio drive).
+    monte_carlo : random plants per regime (0: none); robustness: the +-20 % cases.
+    backend : ``"fmu"`` (FMPy slave API) or ``"python"`` (compiled ZOH stepper, no FMU).
+    campaign : :class:`controllers.campaign.Campaign` running the robustness and
+        Monte-Carlo runs (a local Dask cluster, a scheduler, or serial); default: serial in
+        this process.  The caller closes it.
+    progress : callable ``progress(message)`` per run, or None.
+
+    Returns
+    -------
+    ValidationResult
+    """
+    if backend not in ("fmu", "python"):
+        raise UserError(f"backend must be 'fmu' or 'python', got {backend!r}")
+    if monte_carlo < 0:
+        raise UserError(f"monte_carlo must be >= 0, got {monte_carlo}")
+    if regimes is None:
+        regimes = (tuple(sorted(trajectories)) if trajectories
+                   else (1,) if model.fixed_ratio else (1, 2))
+    say = progress or (lambda msg: None)
+    plant_given, fmu_given = plant is not None, fmu is not None
+    image = None
+    campaign = campaign if campaign is not None else Campaign(serial=True)
+    with tempfile.TemporaryDirectory(prefix="dsd_validate_", dir=workdir) as tmp:
+        try:
+            if backend == "fmu":
+                fmu, image = _open_fmu(fmu, plant if plant_given else model, tmp, say)
+                if plant is None:
+                    plant = params_from_fmu(image, model)
+            plant = plant if plant is not None else model
+            trajs, tunings = plan_regimes(model, regimes, trajectories)
+            runs = nominal_runs(_Plants(backend, image), model, plant, trajs, tunings, say)
+            # robustness and Monte-Carlo runs: independent tasks on the campaign (seeds fixed
+            # per task: the result does not depend on the order or the number of workers)
+            tasks = campaign_tasks(plant, regimes, robustness=robustness,
+                                   monte_carlo=monte_carlo, seed=seed)
+            results = campaign.map(campaign_run, tasks,
+                                   context=campaign_context(backend, fmu, model, trajs, tunings),
+                                   progress=say, labels=[_label(t) for t in tasks]) if tasks else []
+        finally:
+            if image is not None:
+                image.close()
+    rob, mc = campaign_rows(tasks, results)
+    return ValidationResult(
+        title="Dual Smart Drive: closed-loop validation",
+        model=model_label or str(model.source),
+        plant=plant_label or _plant_label(backend, fmu, fmu_given, plant, plant_given),
+        backend=("FMU via FMPy FMI 2 slave API" if backend == "fmu" else "Python ZOH stepper"),
+        regimes=runs, robustness=rob, monte_carlo=mc, mc_seed=seed,
+        notes=_NOTES + ([f"Robustness and Monte-Carlo runs: {campaign.where}."] if tasks else []))
+
+
+def _plant_label(backend, fmu, fmu_given, plant, plant_given):
+    if backend != "fmu":
+        return str(plant.source)
+    if fmu_given and plant_given:
+        return f"{fmu} with the parameters of {plant.source} (set by name)"
+    if fmu_given:
+        return f"{fmu} (its own parameter values)"
+    return f"FMU built from {plant.source}"
+
+
+def write_validation(v: ValidationResult, out_dir) -> None:
+    """``report.html``, ``metrics.json`` and ``logs/*.csv`` into a new directory, atomically."""
+    with atomic_dir(out_dir) as tmp:
+        tmp = Path(tmp)
+        logs = tmp / "logs"
+        logs.mkdir()
+        for rr in v.regimes:
+            rr.trajectory.save(logs / f"regime{rr.regime}_reference.csv")
+            for name, r in rr.results.items():
+                r.to_pandas().to_csv(logs / f"regime{rr.regime}_{name}.csv", index=False,
+                                     float_format="%.10g")
+        if v.robustness is not None:
+            v.robustness.to_csv(logs / "robustness.csv", index=False, float_format="%.8g")
+        if v.monte_carlo is not None:
+            v.monte_carlo.to_csv(logs / "monte_carlo.csv", index=False, float_format="%.8g")
+        (tmp / "metrics.json").write_text(json.dumps(v.to_json(), indent=2))
+        write_report(tmp / "report.html", v)
+
+
+def n_runs(n_regimes, robustness, monte_carlo):
+    """Number of progress ticks of :func:`validate` (runs plus the FMU build)."""
+    per = len(CONTROLLERS)
+    n = n_regimes * per * (1 + (8 if robustness else 0) + monte_carlo)
+    return n + 1
