@@ -37,7 +37,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import shutil
-import sys
 import tempfile
 import threading
 import uuid
@@ -176,7 +175,7 @@ class Campaign:
 
     def __enter__(self):
         if self.scheduler:
-            self.client         # a wrong address fails now, before any work
+            _ = self.client     # a wrong address fails now, before any work
         return self
 
     def __exit__(self, *exc):

@@ -1,7 +1,6 @@
 """Subcommands of the plant: ``dsd params show|check`` and ``dsd simulate``."""
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 

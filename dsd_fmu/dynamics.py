@@ -47,7 +47,7 @@ def pack(p) -> np.ndarray:
 
     >>> from dsd_fmu.params import nominal
     >>> P = pack(nominal())
-    >>> P[IDX["link.regime2.J"]], len(P) == NPAR
+    >>> float(P[IDX["link.regime2.J"]]), len(P) == NPAR
     (0.02, True)
     """
     return p.vector()

@@ -90,7 +90,6 @@ def test_eq22_continuous_time(p):
     tr = plan(p, 1, u_max=6.0)
     P = p.vector()
     k1, k2, kappa = p.backstepping.k1, p.backstepping.k2, p.backstepping.kappa
-    ts = tr.meta["t_switch"]
     umax_seen = [0.0]
 
     def ctrl(t, x):

@@ -127,7 +127,7 @@ def test_fixed_ratio_drive_has_one_regime(tmp_path):
     p = load_params(write(tmp_path, text[:start] + text[end:], "fixed.toml"))
     assert p.fixed_ratio and p.regime2 is None
     with pytest.raises(ParamError, match="no extreme position"):
-        p.phi0  # "extreme" means nothing without a crank
+        _ = p.phi0  # "extreme" means nothing without a crank
 
 
 def test_with_values_rejects_unknown_and_invalid(nominal):

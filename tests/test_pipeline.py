@@ -55,9 +55,12 @@ def test_pipeline_end_to_end(tmp_path):
     met = json.loads((out / "validation" / "metrics.json").read_text())
     assert "rig_true.toml" in met["plant"]
     assert "identified.toml" in met["model"]
-    # recorded paths point into OUT (the temporary directory it was written in is gone)
-    assert Path(met["model"]) == out / "identified.toml" and Path(met["model"]).is_file()
-    assert f".{out.name}." not in (out / "validation" / "report.html").read_text()
+    # recorded paths are relative to OUT: nothing names the temporary directory it was
+    # written in (and nothing had to be rewritten after the rename)
+    assert met["model"] == "identified.toml" and (out / met["model"]).is_file()
+    for f in out.rglob("*"):
+        if f.suffix in (".html", ".json", ".toml", ".txt"):
+            assert f".{out.name}." not in f.read_text(), f
     for r in ("1", "2"):
         c = met["regimes"][r]["controllers"]
         assert abs(c["backstepping"]["final_counts"]) < 1.0

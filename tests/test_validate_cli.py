@@ -31,7 +31,7 @@ def test_validate_regime1_fmu(tmp_path, capsys):
     met = json.loads((out / "metrics.json").read_text())
     assert "FMU" in met["backend"]
     r1 = met["regimes"]["1"]
-    bs, ol = r1["controllers"]["backstepping"], r1["controllers"]["open_loop"]
+    bs = r1["controllers"]["backstepping"]
     assert abs(bs["final_counts"]) < 1.0 and bs["rms_beta_deg"] < 0.5
     assert r1["checks"] == {"final_within_one_count": True, "beta_rms_below_0.5_deg": True}
     assert r1["pd_tuning"]["phase_margin_deg"] > 45

@@ -22,7 +22,6 @@ import shutil
 import tempfile
 import weakref
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pandas as pd

@@ -26,7 +26,7 @@ import hashlib
 import math
 from dataclasses import dataclass
 
-from ..params import FIELDS, FMU_NAME_TO_PATH, KERNEL_FIELDS, DriveParams
+from ..params import FMU_NAME_TO_PATH, KERNEL_FIELDS, DriveParams
 
 __all__ = ["Variable", "variables", "by_name", "c_header", "fmi_unit", "UNITS",
            "MODEL_IDENTIFIER", "instantiation_token", "STATES", "DERIVATIVES",
