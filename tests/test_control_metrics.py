@@ -38,8 +38,8 @@ def test_metrics_by_hand():
     e = r.phi - r.phi_d
     assert m.rms_phi == pytest.approx(math.sqrt(np.mean(e ** 2)))
     assert m.max_phi == pytest.approx(np.abs(e).max())
-    assert m.final_counts == pytest.approx((r.phi[-1] - tr.meta["phi_final"]) * 8000 / (2 * math.pi))
-    assert m.u_peak == pytest.approx(10.8)
+    assert m.final_counts == pytest.approx((r.phi[-1] - tr.meta["phi_final"]) * p.counts_per_rad)
+    assert m.u_peak == pytest.approx(p.experiment.u_max)
     assert m.t_saturated == 0.0
     # the open loop applies the planned voltage: its mean over the move is the plan's
     n = int(tr.t_final / 1e-3)

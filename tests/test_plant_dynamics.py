@@ -52,12 +52,19 @@ def test_finite_at_extreme_positions(nominal):
     assert np.isfinite(a) and a == pytest.approx(expected, rel=1e-9)
 
 
+def _terms_regime1(p, alpha, omega):
+    """``dyn.terms`` at crank angle ``alpha`` in regime 1, with the values of ``p``."""
+    lam, m, r1 = p.geometry.lam, p.motor, p.regime1
+    return dyn.terms(kin.g(alpha, lam), kin.dg_dalpha(alpha, lam), omega, 0.0, 0.0,
+                     p.geometry.K_G, m.J_M, m.k_m, m.k_E, m.R_M, m.b_M, r1.J, r1.b, r1.M_FR)
+
+
 def test_external_torque_enters_through_g(nominal):
-    phi = 0.3 * nominal.geometry.K_G
-    M, A0, F = dyn.terms(kin.g(0.3, 1.6922), 0.0, 10.0, 0.0, 0.0, 66.0, 1.42e-5, 0.0424, 0.0424,
-                         2.0, 1e-6, 0.1, 0.1, 0.5)
+    K_G, lam = nominal.geometry.K_G, nominal.geometry.lam
+    phi = 0.3 * K_G
+    M, _, _ = _terms_regime1(nominal, 0.3, 10.0)
     d = dyn.omega_dot(phi, 10.0, 0.0, nominal, m_ext=1.0) - dyn.omega_dot(phi, 10.0, 0.0, nominal)
-    assert d == pytest.approx(kin.g(0.3, 1.6922) / 66.0 / M, rel=1e-12)
+    assert d == pytest.approx(kin.g(0.3, lam) / K_G / M, rel=1e-12)
 
 
 def test_energy_balance_without_losses(frictionless):
@@ -85,9 +92,8 @@ def test_energy_balance_without_losses(frictionless):
 
 def test_stick_slip_rule_at_zero_speed(nominal):
     phi = 0.2 * nominal.geometry.K_G             # regime 1, g > 0: friction acts
-    M, A, F = dyn.terms(kin.g(0.2, 1.6922), kin.dg_dalpha(0.2, 1.6922), 0.0, 0.0, 0.0, 66.0,
-                        1.42e-5, 0.0424, 0.0424, 2.0, 1e-6, 0.1, 0.1, 0.5)
-    u_break = F / (0.0424 / 2.0)                 # K_Mb u = F
+    _, _, F = _terms_regime1(nominal, 0.2, 0.0)
+    u_break = F / (nominal.motor.k_m / nominal.motor.R_M)      # K_Mb u = F
     assert dyn.omega_dot(phi, 0.0, 0.99 * u_break, nominal) == 0.0
     assert dyn.omega_dot(phi, 0.0, -0.99 * u_break, nominal) == 0.0
     assert dyn.omega_dot(phi, 0.0, 1.01 * u_break, nominal) > 0.0
