@@ -69,3 +69,44 @@ def test_extreme_positions_listed():
     ph = kin.extreme_positions(LAM, K_G, -300, 300)
     assert np.all(np.abs(np.cos(ph / K_G) + 1 / LAM) < 1e-12)
     assert ph.size == 4 and np.all(np.diff(ph) > 0)
+
+
+def _fixed_ratio(nominal, K_D=4.0):
+    from dsd_fmu.params import DriveParams
+    d = nominal.to_dict()
+    d["geometry"] = {"K_G": 66.0, "K_D": K_D}
+    del d["link"]["regime2"]
+    return DriveParams.from_dict(d)
+
+
+def test_link_state_of_a_crank_drive(nominal):
+    K_G, lam = nominal.geometry.K_G, nominal.geometry.lam
+    phi = ALPHA * K_G
+    omega = np.linspace(-300.0, 300.0, phi.size)
+    alpha, beta, beta_dot = kin.link_state(phi, omega, nominal)
+    np.testing.assert_array_equal(alpha, phi / K_G)
+    np.testing.assert_array_equal(beta, kin.beta(phi / K_G, lam))
+    np.testing.assert_array_equal(beta_dot, kin.g(phi / K_G, lam) * omega / K_G)
+
+
+def test_link_state_of_a_fixed_ratio_drive(nominal):
+    p = _fixed_ratio(nominal)
+    phi = np.linspace(-50.0, 50.0, 11)
+    s = kin.link_state(phi, 132.0, p)           # omega broadcast against phi
+    np.testing.assert_array_equal(s.beta, phi / 66.0 / 4.0)
+    assert s.beta_dot.shape == phi.shape and np.all(s.beta_dot == 0.5)
+
+
+@pytest.mark.parametrize("drive", ["crank", "fixed"])
+def test_link_state_of_one_sample_equals_the_array_one(nominal, drive):
+    """Two floats go through the compiled kernel; the same numbers as the numpy path."""
+    p = nominal if drive == "crank" else _fixed_ratio(nominal)
+    rng = np.random.default_rng(3)
+    phi = np.concatenate([rng.uniform(-2000.0, 2000.0, 500),
+                          kin.extreme_positions(LAM, 66.0, -300.0, 300.0)])
+    omega = rng.normal(0.0, 300.0, phi.size)
+    arrays = kin.link_state(phi, omega, p)
+    for i in range(phi.size):
+        one = kin.link_state(float(phi[i]), float(omega[i]), p)
+        assert all(type(v) is float for v in one)
+        assert one == tuple(a[i] for a in arrays)
