@@ -43,7 +43,6 @@ import numpy as np
 import pandas as pd
 
 from dsd_fmu import kinematics as kin
-from dsd_fmu.dynamics import current
 from dsd_fmu.fmu.variables import parameter_values
 from dsd_fmu.simulate import substep
 
@@ -85,17 +84,10 @@ class PythonPlant:
     def output(self) -> Measurement:
         p = self.params
         phi, om = self.phi, self.omega
-        a = phi / p.geometry.K_G
-        if p.fixed_ratio:
-            g, beta = 1.0 / p.geometry.K_D, a / p.geometry.K_D
-        else:
-            lam = p.geometry.lam
-            c = math.cos(a)
-            g = (1.0 + lam * c) / (1.0 + lam * lam + 2.0 * lam * c)
-            beta = math.atan2(math.sin(a), lam + c)
+        _, beta, beta_dot = kin.link_state(phi, om, p)
         enc = math.floor(phi * self.cpr / (2.0 * math.pi))
         i = (self.u - p.motor.k_E * om) / p.motor.R_M
-        return Measurement(phi, om, int(enc), beta, g * om / p.geometry.K_G, i)
+        return Measurement(phi, om, int(enc), beta, beta_dot, i)
 
     def step(self, u, m_ext, dt):
         self.u = float(u)
@@ -379,13 +371,7 @@ def run_closed_loop(controller, plant, trajectory, params, *, t_end=None, settle
     cols = np.array(rows, dtype=float)
     t = dt * np.arange(n + 1)
     phi_d, om_d, dom_d = (np.asarray(a, float) for a in trajectory.at(t))
-    if params.fixed_ratio:
-        beta_d = phi_d / params.geometry.K_G / params.geometry.K_D
-        g_d = np.full_like(phi_d, 1.0 / params.geometry.K_D)
-    else:
-        a_d = phi_d / params.geometry.K_G
-        beta_d = kin.beta(a_d, params.geometry.lam)
-        g_d = kin.g(a_d, params.geometry.lam)
+    _, beta_d, beta_dot_d = kin.link_state(phi_d, om_d, params)
     target = float(trajectory.meta.get("phi_final", trajectory.phi[-1]))
     return ClosedLoopResult(
         controller=getattr(controller, "name", type(controller).__name__),
@@ -393,7 +379,7 @@ def run_closed_loop(controller, plant, trajectory, params, *, t_end=None, settle
         phi=cols[:, 0], omega=cols[:, 1], encoder=enc, beta=cols[:, 2], beta_dot=cols[:, 3],
         current=cols[:, 4], u=cols[:, 5], m_ext=cols[:, 6], phi_hat=cols[:, 7],
         omega_hat=cols[:, 8], V2_hat=cols[:, 9], saturated=sat, phi_d=phi_d, omega_d=om_d,
-        domega_d=dom_d, beta_d=beta_d, beta_dot_d=g_d * om_d / params.geometry.K_G,
+        domega_d=dom_d, beta_d=beta_d, beta_dot_d=beta_dot_d,
         k1=params.backstepping.k1, kappa=params.backstepping.kappa,
         u_supply=params.experiment.u_supply, phi_target=target,
         t_final=trajectory.t_final, counts_per_rev=params.encoder.counts_per_rev)

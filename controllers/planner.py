@@ -341,10 +341,7 @@ def plan_move(params, phi0, phi1, u_max=None, *, dt_out=1e-4) -> Trajectory:
     om_dir[0] = om_dir[-1] = d * np.finfo(float).tiny
     dom = omega_dot(phi, om_dir, u, params)
     regimes = _regimes_between(params, phi0, phi1)
-    g = link_arrays(phi, params)[0]
-    K_G = params.geometry.K_G
-    beta = phi / K_G / params.geometry.K_D if params.fixed_ratio else \
-        kin.beta(phi / K_G, params.geometry.lam)
+    _, beta, beta_dot = kin.link_state(phi, om, params)
     meta = {
         "regime": regimes[0] if len(set(regimes)) == 1 else regimes,
         "regimes": regimes,
@@ -363,7 +360,7 @@ def plan_move(params, phi0, phi1, u_max=None, *, dt_out=1e-4) -> Trajectory:
         "dt_out": dt_out,
         "params": str(params.source),
     }
-    return Trajectory(t, phi, om, dom, u, beta, g * om / K_G, meta)
+    return Trajectory(t, phi, om, dom, u, beta, beta_dot, meta)
 
 
 def plan(params, regime=1, phi0=None, phi1=None, u_max=None, **kw) -> Trajectory:

@@ -273,19 +273,14 @@ class SspRun:
         """This run as a :class:`controllers.closed_loop.ClosedLoopResult` on reference time:
         sample ``k`` at ``t_start + k dt``, ``u[k]`` the voltage held on ``[t_k, t_k+1)``."""
         from .closed_loop import ClosedLoopResult
-        from dsd_fmu import kinematics as kin
+        from dsd_fmu.kinematics import link_state
         p = model or self.model
         traj = trajectory or self.trajectory
         phi = self.at_reference_samples("plant.phi")
         n = phi.size
         t = self.step_size * np.arange(n)
         phi_d, om_d, dom_d = (np.asarray(a, float) for a in traj.at(t))
-        a_d = phi_d / p.geometry.K_G
-        if p.fixed_ratio:
-            beta_d = a_d / p.geometry.K_D
-            g_d = np.full_like(phi_d, 1.0 / p.geometry.K_D)
-        else:
-            beta_d, g_d = kin.beta(a_d, p.geometry.lam), kin.g(a_d, p.geometry.lam)
+        _, beta_d, beta_dot_d = link_state(phi_d, om_d, p)
         # the voltage held on [t_k, t_k+1): the controller output at t_k (libcosim observes
         # the plant input before the transfer of that communication point)
         u = self.at_reference_samples("controller.u")
@@ -302,7 +297,7 @@ class SspRun:
             current=self.at_reference_samples("plant.i"), u=u, m_ext=np.zeros(n),
             phi_hat=est["phi_hat"], omega_hat=est["omega_hat"], V2_hat=est["V2"],
             saturated=sat, phi_d=phi_d, omega_d=om_d, domega_d=dom_d, beta_d=beta_d,
-            beta_dot_d=g_d * om_d / p.geometry.K_G, k1=p.backstepping.k1,
+            beta_dot_d=beta_dot_d, k1=p.backstepping.k1,
             kappa=p.backstepping.kappa, u_supply=p.experiment.u_supply,
             phi_target=float(traj.meta.get("phi_final", traj.phi[-1])),
             t_final=traj.t_final, counts_per_rev=p.encoder.counts_per_rev)

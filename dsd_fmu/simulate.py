@@ -148,40 +148,43 @@ class SimResult:
     m_ext: np.ndarray
 
     @property
-    def alpha(self):
-        return self.phi / self.params.geometry.K_G
+    def link(self) -> kin.LinkState:
+        """``(alpha, beta, beta_dot)`` of the link (:func:`dsd_fmu.kinematics.link_state`)."""
+        return kin.link_state(self.phi, self.omega, self.params)
 
     @property
-    def g(self):
+    def alpha(self) -> np.ndarray:
+        return self.link.alpha
+
+    @property
+    def g(self) -> np.ndarray:
         return link_arrays(self.phi, self.params)[0]
 
     @property
-    def regime(self):
+    def regime(self) -> np.ndarray:
         return link_arrays(self.phi, self.params)[2]
 
     @property
-    def beta(self):
-        p = self.params
-        if p.fixed_ratio:
-            return self.alpha / p.geometry.K_D
-        return kin.beta(self.alpha, p.geometry.lam)
+    def beta(self) -> np.ndarray:
+        return self.link.beta
 
     @property
-    def beta_dot(self):
-        return self.g * self.omega / self.params.geometry.K_G
+    def beta_dot(self) -> np.ndarray:
+        return self.link.beta_dot
 
     @property
-    def current(self):
+    def current(self) -> np.ndarray:
         return current(self.omega, self.u, self.params)
 
     @property
-    def encoder(self):
+    def encoder(self) -> np.ndarray:
         return encoder_counts(self.phi, self.params.encoder.counts_per_rev)
 
     def to_pandas(self) -> pd.DataFrame:
         """Columns: time, phi, omega, alpha, beta, beta_dot, regime, current, voltage, M_ext."""
+        alpha, beta, beta_dot = self.link
         return pd.DataFrame({"time": self.t, "phi": self.phi, "omega": self.omega,
-                             "alpha": self.alpha, "beta": self.beta, "beta_dot": self.beta_dot,
+                             "alpha": alpha, "beta": beta, "beta_dot": beta_dot,
                              "regime": self.regime, "current": self.current, "voltage": self.u,
                              "M_ext": self.m_ext})
 
