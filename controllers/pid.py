@@ -65,19 +65,13 @@ def linear_model(params, regime=1) -> control.TransferFunction:
 
 
 def kalman_gain(params, dt, n=4000) -> tuple[np.ndarray, np.ndarray]:
-    """Steady-state ``(F, K)`` of the controller's Kalman filter (run to convergence)."""
+    """Steady-state ``(F, K)`` of the controller's Kalman filter: the transition and the gain
+    :func:`sysid.kalman.predict_update` applies after ``n`` steps (converged)."""
     est = make_estimator(params, dt)
     est.step(0, dt)
-    for _ in range(n):
+    for _ in range(n + 1):
         est.step(0, dt)
-    F = np.asarray(est.F, float)
-    P = np.asarray(est.P, float)
-    H = np.asarray(est.H, float)
-    R = np.asarray(est.R, float)
-    Q = np.asarray(est.Q, float)
-    Pp = F @ P @ F.T + Q                      # steady-state prior covariance
-    K = Pp @ H.T / (H @ Pp @ H.T + R)
-    return F, K
+    return np.array(est.F, float), np.array(est.K, float)
 
 
 def _estimator_ss(params, dt):

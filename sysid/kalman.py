@@ -28,6 +28,16 @@ An encoder reading ``c = floor(phi / q)`` with count step ``q = 2 pi / counts_pe
 filter's innovations over a logarithmic grid (:func:`tune_jerk`), so a log fixes its own
 smoothing bandwidth.
 
+One step
+--------
+The predict/update is written once, :func:`predict_update` (numba, in place on filterpy-style
+arrays ``x, P, F, Q, R``), and ``F``, ``Q`` once (:func:`transition`, :func:`process_noise`).
+The causal :class:`EncoderKalman` (the controllers' speed estimate), the batch filter under
+:func:`filter_log` and :func:`smooth_log` and the controllers' steady-state gain run it; the
+C controller (``controllers/fmu/model.c``) repeats its operations in the same order and is
+tested equal.  filterpy's ``KalmanFilter`` (``use_filterpy=True``) and its ``rts_smoother``
+are the independent checks and the smoother.
+
 Examples
 --------
 >>> import numpy as np
@@ -50,10 +60,10 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 import pandas as pd
-from filterpy.kalman import KalmanFilter, rts_smoother
+from filterpy.kalman import rts_smoother
 
-__all__ = ["EncoderKalman", "KalmanEstimate", "transition", "process_noise", "filter_log",
-           "smooth_log", "tune_jerk", "count_step", "DEFAULT_JERK_PSD"]
+__all__ = ["EncoderKalman", "KalmanEstimate", "predict_update", "transition", "process_noise",
+           "filter_log", "smooth_log", "tune_jerk", "count_step", "DEFAULT_JERK_PSD"]
 
 #: Default white-jerk density for causal use (rad^2/s^5): a motor acceleration of the order
 #: of 1e3 rad/s^2 changing within ~10 ms.  Batch functions tune it from the log instead.
@@ -61,41 +71,157 @@ DEFAULT_JERK_PSD = 1.0e7
 
 
 def count_step(counts_per_rev: float) -> float:
-    """Angle of one encoder count, ``q = 2 pi / counts_per_rev`` (rad)."""
+    """Angle of one encoder count, ``q = 2 pi / counts_per_rev`` (rad).
+
+    >>> round(count_step(8000), 8)
+    0.0007854
+    """
     return 2.0 * math.pi / float(counts_per_rev)
 
 
+@numba.njit(cache=True)
+def _fill_model(F, Q, dt, jerk_psd):
+    """Write ``F(dt)`` and ``Q(dt)`` of the constant-acceleration model into ``F``, ``Q``."""
+    d2, d3 = dt * dt, dt ** 3.0
+    F[0, 0], F[0, 1], F[0, 2] = 1.0, dt, 0.5 * dt * dt
+    F[1, 0], F[1, 1], F[1, 2] = 0.0, 1.0, dt
+    F[2, 0], F[2, 1], F[2, 2] = 0.0, 0.0, 1.0
+    Q[0, 0] = jerk_psd * (d3 * d2 / 20.0)
+    Q[0, 1] = Q[1, 0] = jerk_psd * (d2 * d2 / 8.0)
+    Q[0, 2] = Q[2, 0] = jerk_psd * (d3 / 6.0)
+    Q[1, 1] = jerk_psd * (d3 / 3.0)
+    Q[1, 2] = Q[2, 1] = jerk_psd * (d2 / 2.0)
+    Q[2, 2] = jerk_psd * dt
+
+
 def transition(dt: float) -> np.ndarray:
-    """State transition ``F(dt)`` of the constant-acceleration model."""
-    return np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    """State transition ``F(dt)`` of the constant-acceleration model.
+
+    >>> transition(0.5)
+    array([[1.   , 0.5  , 0.125],
+           [0.   , 1.   , 0.5  ],
+           [0.   , 0.   , 1.   ]])
+    """
+    F, Q = np.empty((3, 3)), np.empty((3, 3))
+    _fill_model(F, Q, float(dt), 1.0)
+    return F
 
 
 def process_noise(dt: float, jerk_psd: float) -> np.ndarray:
-    """Process noise ``Q(dt)`` of white jerk with density ``jerk_psd`` (exact discretisation)."""
-    d2, d3 = dt * dt, dt ** 3
-    return jerk_psd * np.array([[d3 * d2 / 20.0, d2 * d2 / 8.0, d3 / 6.0],
-                                [d2 * d2 / 8.0, d3 / 3.0, d2 / 2.0],
-                                [d3 / 6.0, d2 / 2.0, dt]])
+    """Process noise ``Q(dt)`` of white jerk with density ``jerk_psd`` (exact discretisation).
+
+    >>> process_noise(1.0, 120.0)[0]          # 120 * [1/20, 1/8, 1/6]
+    array([ 6., 15., 20.])
+    """
+    F, Q = np.empty((3, 3)), np.empty((3, 3))
+    _fill_model(F, Q, float(dt), float(jerk_psd))
+    return Q
+
+
+@numba.njit(cache=True)
+def predict_update(x, P, F, Q, R, z, K):
+    """One Kalman predict/update of the encoder filter, in place on ``x`` and ``P``.
+
+    The 3-state, 1-measurement case written out (``H = [1, 0, 0]``): ``x <- F x``,
+    ``P <- F P F' + Q``, then with the measurement ``z`` (rad; ``nan``: none this sample,
+    predict only) the gain ``K = P H' / S``, ``S = H P H' + R``, ``x <- x + K (z - H x)``,
+    ``P <- P - K H P``.  ``x`` is a (3, 1) column and ``P``, ``F``, ``Q`` are (3, 3), ``R``
+    (1, 1), as in filterpy; ``K`` (3, 1) receives the gain.  Returns the innovation
+    ``z - H x_prior`` and its variance ``S`` (both ``nan`` without a measurement).
+
+    This is the one implementation: the causal :class:`EncoderKalman` (the controllers'
+    speed estimate), the batch filter under the smoother and the controllers' steady-state
+    gain all run it; ``controllers/fmu/model.c`` repeats its operations in the same order
+    (tested equal).  Only the upper triangle of ``P F'`` is formed (``P`` stays symmetric).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x, P, K = np.zeros((3, 1)), np.eye(3), np.zeros((3, 1))
+    >>> y, S = predict_update(x, P, transition(1e-3), process_noise(1e-3, 1e6),
+    ...                       np.array([[1e-6]]), 0.01, K)
+    >>> round(S, 6), round(float(x[0, 0]), 6)     # S = P_prior[0, 0] + R
+    (1.000002, 0.01)
+    """
+    f00, f01, f02 = F[0, 0], F[0, 1], F[0, 2]
+    f10, f11, f12 = F[1, 0], F[1, 1], F[1, 2]
+    f20, f21, f22 = F[2, 0], F[2, 1], F[2, 2]
+    p00, p01, p02 = P[0, 0], P[0, 1], P[0, 2]
+    p10, p11, p12 = P[1, 0], P[1, 1], P[1, 2]
+    p20, p21, p22 = P[2, 0], P[2, 1], P[2, 2]
+    x0, x1, x2 = x[0, 0], x[1, 0], x[2, 0]
+    # x = F x
+    y0 = f00 * x0 + f01 * x1 + f02 * x2
+    y1 = f10 * x0 + f11 * x1 + f12 * x2
+    y2 = f20 * x0 + f21 * x1 + f22 * x2
+    # A = F P
+    a00 = f00 * p00 + f01 * p10 + f02 * p20
+    a01 = f00 * p01 + f01 * p11 + f02 * p21
+    a02 = f00 * p02 + f01 * p12 + f02 * p22
+    a10 = f10 * p00 + f11 * p10 + f12 * p20
+    a11 = f10 * p01 + f11 * p11 + f12 * p21
+    a12 = f10 * p02 + f11 * p12 + f12 * p22
+    a20 = f20 * p00 + f21 * p10 + f22 * p20
+    a21 = f20 * p01 + f21 * p11 + f22 * p21
+    a22 = f20 * p02 + f21 * p12 + f22 * p22
+    # P = A F' + Q (symmetric: upper triangle)
+    m00 = a00 * f00 + a01 * f01 + a02 * f02 + Q[0, 0]
+    m01 = a00 * f10 + a01 * f11 + a02 * f12 + 0.5 * (Q[0, 1] + Q[1, 0])
+    m02 = a00 * f20 + a01 * f21 + a02 * f22 + 0.5 * (Q[0, 2] + Q[2, 0])
+    m11 = a10 * f10 + a11 * f11 + a12 * f12 + Q[1, 1]
+    m12 = a10 * f20 + a11 * f21 + a12 * f22 + 0.5 * (Q[1, 2] + Q[2, 1])
+    m22 = a20 * f20 + a21 * f21 + a22 * f22 + Q[2, 2]
+    r, S = np.nan, np.nan
+    if not np.isnan(z):
+        S = m00 + R[0, 0]
+        k0, k1, k2 = m00 / S, m01 / S, m02 / S
+        r = z - y0
+        y0, y1, y2 = y0 + k0 * r, y1 + k1 * r, y2 + k2 * r
+        # P = P - K (H P) with H P = first row of P
+        m00, m01, m02, m11, m12, m22 = (m00 - k0 * m00, m01 - k0 * m01, m02 - k0 * m02,
+                                        m11 - k1 * m01, m12 - k1 * m02, m22 - k2 * m02)
+        K[0, 0], K[1, 0], K[2, 0] = k0, k1, k2
+    x[0, 0], x[1, 0], x[2, 0] = y0, y1, y2
+    P[0, 0], P[0, 1], P[0, 2] = m00, m01, m02
+    P[1, 0], P[1, 1], P[1, 2] = m01, m11, m12
+    P[2, 0], P[2, 1], P[2, 2] = m02, m12, m22
+    return r, S
 
 
 class EncoderKalman:
     """Causal encoder filter: one :meth:`step` per sample gives ``(phi_hat, omega_hat)``.
 
-    Built on :class:`filterpy.kalman.KalmanFilter`; ``x, P, F, Q, H, R`` are the filterpy
-    object's own arrays (``x`` is a (3, 1) column), so they can be inspected or changed
-    between steps.  The per-step predict/update is written out by hand for the 3-state,
-    1-measurement case on Python floats (about 10 us instead of filterpy's ~50 us);
-    ``use_filterpy=True`` runs filterpy's ``predict``/``update`` instead and gives the same
-    numbers (tested).
+    The state is kept as filterpy keeps it, in plain arrays to inspect or change between
+    steps: ``x`` (3, 1), ``P``, ``F``, ``Q`` (3, 3), ``H`` (1, 3), ``R`` (1, 1), and after a
+    step with a reading the gain ``K``, innovation ``y`` and its variance ``S``.  A step runs
+    the compiled :func:`predict_update` on them in place (about 1 us);
+    ``use_filterpy=True`` runs :class:`filterpy.kalman.KalmanFilter`'s ``predict``/``update``
+    on the same arrays instead (slower, the same numbers: tested), as a cross-check.
 
     Parameters
     ----------
-    counts_per_rev : encoder counts per motor revolution (e.g. 8000).
-    dt : nominal sample interval (s); ``step(c, dt=...)`` overrides it per sample.
-    jerk_psd : white-jerk spectral density (rad^2/s^5).
-    phi0 : initial angle, or ``None`` to take it from the first reading.
-    omega_var0, acc_var0 : initial variances of speed and acceleration (large = unknown).
-    use_filterpy : run filterpy's generic predict/update (slower, same result).
+    counts_per_rev : float
+        Encoder counts per motor revolution (e.g. 8000).
+    dt : float
+        Nominal sample interval (s); ``step(c, dt=...)`` overrides it per sample.
+    jerk_psd : float
+        White-jerk spectral density (rad^2/s^5).
+    phi0 : float, optional
+        Initial angle, or ``None`` to take it from the first reading.
+    omega_var0, acc_var0 : float
+        Initial variances of speed and acceleration (large = unknown).
+    use_filterpy : bool
+        Run filterpy's generic predict/update (slower, same result).
+
+    Examples
+    --------
+    >>> kf = EncoderKalman(8000, dt=1e-3)
+    >>> phi, omega = kf.step(100)          # the first reading sets the angle
+    >>> round(phi, 6), omega
+    (0.078933, 0.0)
+    >>> phi, omega = kf.step(103)
+    >>> kf.x.shape, kf.P.shape, round(float(kf.K[0, 0]), 3)
+    ((3, 1), (3, 3), 0.999)
     """
 
     def __init__(self, counts_per_rev: float, dt: float = 1e-3,
@@ -106,32 +232,26 @@ class EncoderKalman:
         self.q = count_step(counts_per_rev)
         self.jerk_psd = float(jerk_psd)
         self.use_filterpy = bool(use_filterpy)
-        kf = KalmanFilter(dim_x=3, dim_z=1)
-        kf.H = np.array([[1.0, 0.0, 0.0]])
-        kf.R = np.array([[self.q ** 2 / 12.0]])
-        kf.P = np.diag([self.q ** 2 / 12.0, omega_var0, acc_var0])
-        self.kf = kf
+        self.x = np.zeros((3, 1))
+        self.P = np.diag([self.q ** 2 / 12.0, float(omega_var0), float(acc_var0)])
+        self.H = np.array([[1.0, 0.0, 0.0]])
+        self.R = np.array([[self.q ** 2 / 12.0]])
+        self.K = np.zeros((3, 1))
+        self.y = self.S = math.nan
+        self.F = self.Q = None
         self._dt = None
+        self._filterpy = None
         self._set_dt(float(dt))
         self._started = phi0 is not None
         if phi0 is not None:
-            kf.x = np.array([[float(phi0)], [0.0], [0.0]])
-
-    # filterpy's arrays, exposed as they are
-    x = property(lambda self: self.kf.x)
-    P = property(lambda self: self.kf.P)
-    F = property(lambda self: self.kf.F)
-    Q = property(lambda self: self.kf.Q)
-    H = property(lambda self: self.kf.H)
-    R = property(lambda self: self.kf.R)
+            self.x[0, 0] = float(phi0)
 
     def _set_dt(self, dt: float) -> None:
         if dt != self._dt:
             if not dt > 0:
                 raise ValueError(f"dt must be > 0, got {dt}")
             self._dt = dt
-            self.kf.F = transition(dt)
-            self.kf.Q = process_noise(dt, self.jerk_psd)
+            self.F, self.Q = transition(dt), process_noise(dt, self.jerk_psd)
 
     def measurement(self, counts) -> float:
         """Cell centre ``(c + 1/2) q`` of a reading (rad)."""
@@ -143,58 +263,32 @@ class EncoderKalman:
         The first call (without ``phi0``) only initialises the angle from the reading.
         ``counts=None`` predicts without a measurement (a missed sample).
         """
-        kf = self.kf
         if not self._started:
             if counts is None:
                 raise ValueError("the first step needs a reading")
-            kf.x = np.array([[self.measurement(counts)], [0.0], [0.0]])
+            self.x[:, 0] = (self.measurement(counts), 0.0, 0.0)
             self._started = True
-            return float(kf.x[0, 0]), float(kf.x[1, 0])
+            return float(self.x[0, 0]), float(self.x[1, 0])
         if dt is not None:
             self._set_dt(float(dt))
+        z = math.nan if counts is None else self.measurement(counts)
         if self.use_filterpy:
-            kf.predict()
-            kf.update(None if counts is None else self.measurement(counts))
-            return float(kf.x[0, 0]), float(kf.x[1, 0])
-        # hand-written 3-state / 1-measurement step on Python floats (no numpy temporaries);
-        # reads and writes filterpy's arrays, so x, P, F, Q, R stay the ones to inspect
-        (f00, f01, f02), (f10, f11, f12), (f20, f21, f22) = kf.F.tolist()
-        (q00, q01, q02), (q10, q11, q12), (q20, q21, q22) = kf.Q.tolist()
-        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = kf.P.tolist()
-        x0, x1, x2 = kf.x[:, 0].tolist()
-        # x = F x
-        y0 = f00 * x0 + f01 * x1 + f02 * x2
-        y1 = f10 * x0 + f11 * x1 + f12 * x2
-        y2 = f20 * x0 + f21 * x1 + f22 * x2
-        # A = F P
-        a00 = f00 * p00 + f01 * p10 + f02 * p20
-        a01 = f00 * p01 + f01 * p11 + f02 * p21
-        a02 = f00 * p02 + f01 * p12 + f02 * p22
-        a10 = f10 * p00 + f11 * p10 + f12 * p20
-        a11 = f10 * p01 + f11 * p11 + f12 * p21
-        a12 = f10 * p02 + f11 * p12 + f12 * p22
-        a20 = f20 * p00 + f21 * p10 + f22 * p20
-        a21 = f20 * p01 + f21 * p11 + f22 * p21
-        a22 = f20 * p02 + f21 * p12 + f22 * p22
-        # P = A F' + Q (symmetric: upper triangle)
-        m00 = a00 * f00 + a01 * f01 + a02 * f02 + q00
-        m01 = a00 * f10 + a01 * f11 + a02 * f12 + 0.5 * (q01 + q10)
-        m02 = a00 * f20 + a01 * f21 + a02 * f22 + 0.5 * (q02 + q20)
-        m11 = a10 * f10 + a11 * f11 + a12 * f12 + q11
-        m12 = a10 * f20 + a11 * f21 + a12 * f22 + 0.5 * (q12 + q21)
-        m22 = a20 * f20 + a21 * f21 + a22 * f22 + q22
-        if counts is not None:
-            S = m00 + float(kf.R[0, 0])
-            k0, k1, k2 = m00 / S, m01 / S, m02 / S
-            r = self.measurement(counts) - y0
-            y0, y1, y2 = y0 + k0 * r, y1 + k1 * r, y2 + k2 * r
-            # P = P - K (H P) with H P = first row of P
-            m00, m01, m02, m11, m12, m22 = (m00 - k0 * m00, m01 - k0 * m01, m02 - k0 * m02,
-                                            m11 - k1 * m01, m12 - k1 * m02, m22 - k2 * m02)
-        kf.x = np.array([[y0], [y1], [y2]])
-        kf.P = np.array([[m00, m01, m02], [m01, m11, m12], [m02, m12, m22]])
-        return y0, y1
-        return float(x[0, 0]), float(x[1, 0])
+            self._filterpy_step(z)
+        else:
+            self.y, self.S = predict_update(self.x, self.P, self.F, self.Q, self.R, z, self.K)
+        return float(self.x[0, 0]), float(self.x[1, 0])
+
+    def _filterpy_step(self, z: float) -> None:
+        if self._filterpy is None:
+            from filterpy.kalman import KalmanFilter
+            self._filterpy = KalmanFilter(dim_x=3, dim_z=1)
+        kf = self._filterpy
+        kf.x, kf.P, kf.F, kf.Q, kf.H, kf.R = self.x, self.P, self.F, self.Q, self.H, self.R
+        kf.predict()
+        kf.update(None if math.isnan(z) else z)
+        self.x, self.P = kf.x, kf.P
+        if not math.isnan(z):
+            self.K, self.y, self.S = kf.K, float(kf.y[0, 0]), float(kf.S[0, 0])
 
 
 @dataclass
@@ -221,75 +315,27 @@ class KalmanEstimate:
 
 @numba.njit(cache=True)
 def _kf_batch(t, z, R, jerk, P0):
-    """Filtered means/covariances, transitions F[k] (k -> k+1), Q[k] and log-likelihood.
-
-    Written with preallocated 3x3 work arrays and explicit loops (no allocation per step).
-    """
+    """Filtered means/covariances, transitions F[k] (k -> k+1), Q[k] and log-likelihood:
+    :func:`predict_update` per sample on one (3, 1) state and (3, 3) covariance."""
     n = t.shape[0]
     xs = np.zeros((n, 3))
     Ps = np.zeros((n, 3, 3))
     Fs = np.zeros((n, 3, 3))
     Qs = np.zeros((n, 3, 3))
-    x = np.zeros(3)
-    x[0] = z[0]
+    Rm = np.full((1, 1), R)
+    x = np.zeros((3, 1))
+    x[0, 0] = z[0]
     P = P0.copy()
     P[0, 0] = R
-    xs[0] = x
+    K = np.zeros((3, 1))
+    xs[0] = x[:, 0]
     Ps[0] = P
-    FP = np.zeros((3, 3))
-    Pp = np.zeros((3, 3))
-    xp = np.zeros(3)
-    K = np.zeros(3)
     ll = 0.0
     for k in range(1, n):
-        dt = t[k] - t[k - 1]
-        d2 = dt * dt
-        d3 = d2 * dt
-        F = Fs[k - 1]
-        F[0, 0] = 1.0
-        F[0, 1] = dt
-        F[0, 2] = 0.5 * d2
-        F[1, 1] = 1.0
-        F[1, 2] = dt
-        F[2, 2] = 1.0
-        Q = Qs[k - 1]
-        Q[0, 0] = jerk * d3 * d2 / 20.0
-        Q[0, 1] = Q[1, 0] = jerk * d2 * d2 / 8.0
-        Q[0, 2] = Q[2, 0] = jerk * d3 / 6.0
-        Q[1, 1] = jerk * d3 / 3.0
-        Q[1, 2] = Q[2, 1] = jerk * d2 / 2.0
-        Q[2, 2] = jerk * dt
-        for i in range(3):
-            s = 0.0
-            for j in range(3):
-                s += F[i, j] * x[j]
-            xp[i] = s
-            for j in range(3):
-                s = 0.0
-                for m in range(3):
-                    s += F[i, m] * P[m, j]
-                FP[i, j] = s
-        for i in range(3):
-            for j in range(3):
-                s = Q[i, j]
-                for m in range(3):
-                    s += FP[i, m] * F[j, m]
-                Pp[i, j] = s
-        S = Pp[0, 0] + R
-        y = z[k] - xp[0]
+        _fill_model(Fs[k - 1], Qs[k - 1], t[k] - t[k - 1], jerk)
+        y, S = predict_update(x, P, Fs[k - 1], Qs[k - 1], Rm, z[k], K)
         ll += -0.5 * (math.log(2.0 * math.pi * S) + y * y / S)
-        for i in range(3):
-            K[i] = Pp[i, 0] / S
-            x[i] = xp[i] + K[i] * y
-        for i in range(3):
-            for j in range(3):
-                P[i, j] = Pp[i, j] - K[i] * Pp[0, j]
-        for i in range(3):
-            for j in range(i + 1, 3):
-                a = 0.5 * (P[i, j] + P[j, i])
-                P[i, j] = a
-                P[j, i] = a
-        xs[k] = x
+        xs[k] = x[:, 0]
         Ps[k] = P
     Fs[n - 1] = np.eye(3)
     return xs, Ps, Fs, Qs, ll

@@ -19,7 +19,7 @@ def _log(seed=0, n=4000, variable_dt=False):
     t = np.arange(n) * 1e-3
     u = 6 + 3 * np.sin(2 * np.pi * 1.3 * t) + 2 * np.sin(2 * np.pi * 4.1 * t + 1)
     r = simulate(p, t, u)
-    phi, om, counts = r.phi, r.omega, encoder_counts(r.phi, CPR)
+    om, counts = r.omega, encoder_counts(r.phi, CPR)
     if variable_dt:
         keep = np.sort(rng.choice(n, n // 2, replace=False))
         return t[keep], counts[keep], om[keep]
@@ -41,27 +41,50 @@ def test_measurement_noise_is_quantization_and_F_Q_rebuilt_for_dt():
                                rtol=1e-6)
 
 
-def test_hand_written_step_equals_filterpy():
+def test_compiled_step_equals_filterpy():
+    """predict_update against filterpy's generic KalmanFilter on the same model (variable dt,
+    missed readings): states, covariance and gain."""
     t, c, _ = _log(1, n=1500, variable_dt=True)
     a = EncoderKalman(CPR, jerk_psd=1e7)
     b = EncoderKalman(CPR, jerk_psd=1e7, use_filterpy=True)
+    ref = KalmanFilter(dim_x=3, dim_z=1)           # filterpy alone, set up here
+    ref.H, ref.R = np.array([[1.0, 0.0, 0.0]]), np.array([[Q_STEP ** 2 / 12]])
+    ref.P = np.diag([Q_STEP ** 2 / 12, 1e2, 1e6])
     prev = None
     for k, (tk, ck) in enumerate(zip(t, c)):
         dt = None if prev is None else tk - prev
         ck = None if k % 97 == 50 else ck            # a missed reading: predict only
         ra, rb = a.step(ck, dt), b.step(ck, dt)
+        if prev is None:
+            ref.x = np.array([[(ck + 0.5) * Q_STEP], [0.0], [0.0]])
+        else:
+            ref.F, ref.Q = transition(dt), process_noise(dt, 1e7)
+            ref.predict()
+            ref.update(None if ck is None else (ck + 0.5) * Q_STEP)
         prev = tk
         np.testing.assert_allclose(ra, rb, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(ra, ref.x[:2, 0], rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(a.P, b.P, rtol=1e-7, atol=1e-14)
+    np.testing.assert_allclose(a.P, ref.P, rtol=1e-7, atol=1e-14)
+    np.testing.assert_allclose(a.K, ref.K, rtol=1e-7)
+    assert a.S == pytest.approx(float(ref.S[0, 0]), rel=1e-9)
     assert isinstance(ra[1], float)
-    # the batch filter is the same recursion (on the same readings, none missed)
+
+
+def test_batch_filter_is_the_causal_step():
+    """filter_log runs the same predict_update: equal on every sample, and its likelihood is
+    that of the causal filter's innovations."""
+    t, c, _ = _log(1, n=1500, variable_dt=True)
     a = EncoderKalman(CPR, jerk_psd=1e7)
-    prev = None
+    out, ll, prev = [], 0.0, None
     for tk, ck in zip(t, c):
-        ra = a.step(ck, None if prev is None else tk - prev)
+        out.append(a.step(ck, None if prev is None else tk - prev))
+        if prev is not None:
+            ll += -0.5 * (np.log(2 * np.pi * a.S) + a.y ** 2 / a.S)
         prev = tk
     est = filter_log(t, c, CPR, jerk_psd=1e7)
-    np.testing.assert_allclose([est.phi[-1], est.omega[-1]], ra, rtol=1e-8, atol=1e-8)
+    np.testing.assert_array_equal(np.column_stack([est.phi, est.omega]), np.array(out))
+    assert est.log_likelihood == pytest.approx(ll, rel=1e-12)
 
 
 def _own_rts(xs, Ps, t, jerk):
@@ -114,7 +137,7 @@ def test_filterpy_smoother_matches_own_rts_and_batch_least_squares(variable_dt):
     f = filter_log(t, c, CPR, jerk_psd=jerk)
     s = smooth_log(t, c, CPR, jerk_psd=jerk)
     # own RTS from the same filtered states (covariances rebuilt from the batch variances is
-    # not possible, so rerun the hand-written filter to get full covariances)
+    # not possible, so rerun the causal filter to get full covariances)
     kf = EncoderKalman(CPR, jerk_psd=jerk, omega_var0=1e2, acc_var0=1e6)
     xs, Ps, prev = [], [], None
     for tk, ck in zip(t, c):
