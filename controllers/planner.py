@@ -33,12 +33,14 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
 from dsd_fmu import kinematics as kin
 from dsd_fmu.dynamics import link_arrays, omega_dot, terms_nb
 from dsd_fmu.errors import DsdError
+from dsd_fmu.params import DriveParams
 
 from .trajectory import Trajectory
 
@@ -78,13 +80,15 @@ class Arc:
     reason: str
     pieces: list = field(default_factory=list)
 
-    def __call__(self, t):
+    def __call__(self, t: ArrayLike) -> np.ndarray:
         """State ``(phi, omega)`` at time(s) ``t`` inside the arc, shape ``(2, n)``."""
         t = np.atleast_1d(np.asarray(t, float))
         out = np.empty((2, t.size))
         lo, hi = min(self.t0, self.t1), max(self.t0, self.t1)
         if np.any((t < lo - 1e-12) | (t > hi + 1e-12)):
-            raise ValueError(f"time outside the arc [{lo}, {hi}]")
+            bad = t[(t < lo - 1e-12) | (t > hi + 1e-12)]
+            raise PlanningError(f"t = {bad[0]:.9g} s is outside the arc: expected a time in "
+                                f"[{lo:.9g}, {hi:.9g}] s")
         done = np.zeros(t.size, bool)
         for ta, tb, sol in self.pieces:
             a, b = min(ta, tb), max(ta, tb)
@@ -114,8 +118,10 @@ def _next_boundary(params, phi, direction):
     return float(ahead[0]) if ahead.size else None
 
 
-def integrate_arc(params, phi0, omega0, u, s, *, t0=0.0, t_end=None, stop_phi=None,
-                  stop_at_zero=True, backward=False, rtol=RTOL, atol=ATOL) -> Arc:
+def integrate_arc(params: DriveParams, phi0: float, omega0: float, u: float, s: float, *,
+                  t0: float = 0.0, t_end: float | None = None, stop_phi: float | None = None,
+                  stop_at_zero: bool = True, backward: bool = False, rtol: float = RTOL,
+                  atol: float = ATOL) -> Arc:
     """Integrate the plant under constant voltage ``u`` with dry-friction sign ``s`` fixed.
 
     Parameters
@@ -137,33 +143,20 @@ def integrate_arc(params, phi0, omega0, u, s, *, t0=0.0, t_end=None, stop_phi=No
     >>> a.reason, round(float(a.y1[0]), 9)
     ('phi', 0.0)
     """
-    P = params.vector()
     tdir = -1.0 if backward else 1.0
     if t_end is None:
         t_end = t0 + tdir * MAX_ARC_TIME
-    rhs = _rhs_factory(P, float(u), float(s))
+    rhs = _rhs_factory(params.vector(), float(u), float(s))
     pdir = s * tdir                    # direction in which phi moves
     y = np.array([float(phi0), float(omega0)])
     t = float(t0)
     pieces = []
     while True:
-        events = []
-        if stop_at_zero and not backward:
-            def ev_zero(tt, yy):
-                return yy[1]
-            ev_zero.terminal, ev_zero.direction = True, -s
-            events.append(("zero", ev_zero))
-        if stop_phi is not None:
-            def ev_phi(tt, yy, v=float(stop_phi)):
-                return yy[0] - v
-            ev_phi.terminal = True
-            events.append(("phi", ev_phi))
+        # restart at the next extreme position ahead (the right-hand side has a kink there)
         nb = _next_boundary(params, y[0], pdir)
-        if nb is not None and (stop_phi is None or (nb - stop_phi) * pdir < 0):
-            def ev_b(tt, yy, v=nb):
-                return yy[0] - v
-            ev_b.terminal = True
-            events.append(("boundary", ev_b))
+        if nb is not None and stop_phi is not None and (nb - stop_phi) * pdir >= 0:
+            nb = None                  # the stop angle comes first
+        events = _arc_events(s, stop_at_zero and not backward, stop_phi, nb)
         sol = solve_ivp(rhs, (t, t_end), y, method="DOP853", rtol=rtol, atol=atol,
                         dense_output=True, events=[e for _, e in events])
         if not sol.success:
@@ -171,10 +164,7 @@ def integrate_arc(params, phi0, omega0, u, s, *, t0=0.0, t_end=None, stop_phi=No
         pieces.append((t, float(sol.t[-1]), sol.sol))
         if sol.status != 1:
             return Arc(u, s, t0, float(sol.t[-1]), sol.y[:, -1].copy(), "time", pieces)
-        # which event fired (the earliest in the direction of time)
-        hits = [(tdir * float(sol.t_events[i][0]), name, sol.y_events[i][0])
-                for i, (name, _) in enumerate(events) if sol.t_events[i].size]
-        _, name, ye = min(hits, key=lambda h: h[0])
+        name, ye = _first_event(sol, events, tdir)
         t = float(sol.t[-1])
         y = np.array(ye, float)
         if name == "boundary":
@@ -187,8 +177,37 @@ def integrate_arc(params, phi0, omega0, u, s, *, t0=0.0, t_end=None, stop_phi=No
         return Arc(u, s, t0, t, y, name, pieces)
 
 
+def _arc_events(s, zero, stop_phi, boundary) -> list:
+    """Terminal events ``[(name, function), ...]`` of one piece of an arc, in this order:
+    ``"zero"`` (speed falls to zero while moving in direction ``s``, if ``zero``), ``"phi"``
+    (the rotor at ``stop_phi``), ``"boundary"`` (the rotor at the extreme position
+    ``boundary``); ``None`` leaves an event out."""
+    events = []
+    if zero:
+        def ev_zero(tt, yy):
+            return yy[1]
+        ev_zero.terminal, ev_zero.direction = True, -s
+        events.append(("zero", ev_zero))
+    for name, at in (("phi", stop_phi), ("boundary", boundary)):
+        if at is not None:
+            def ev(tt, yy, v=float(at)):
+                return yy[0] - v
+            ev.terminal = True
+            events.append((name, ev))
+    return events
+
+
+def _first_event(sol, events, tdir) -> tuple:
+    """``(name, state)`` of the event that ended ``sol``: the earliest in the direction of
+    time (the first listed of simultaneous ones)."""
+    hits = [(tdir * float(sol.t_events[i][0]), name, sol.y_events[i][0])
+            for i, (name, _) in enumerate(events) if sol.t_events[i].size]
+    _, name, ye = min(hits, key=lambda h: h[0])
+    return name, ye
+
+
 # ---- checks ------------------------------------------------------------------------------
-def _finite(name, v):
+def _finite(name: str, v) -> float:
     try:
         v = float(v)
     except (TypeError, ValueError):
@@ -198,7 +217,7 @@ def _finite(name, v):
     return v
 
 
-def _check_u_max(params, u_max):
+def _check_u_max(params, u_max) -> float:
     u_max = params.experiment.u_max if u_max is None else _finite("u_max", u_max)
     if u_max <= 0:
         raise PlanningError(f"u_max must be > 0 V, got {u_max:g}")
@@ -230,7 +249,7 @@ def _nearest_extreme(params, phi):
     return float(xs[np.argmin(np.abs(xs - phi))])
 
 
-def default_target(params, regime, phi0=None):
+def default_target(params: DriveParams, regime: int, phi0: float | None = None) -> float:
     """The far extreme position reached from ``phi0`` through ``regime`` (the paper's move).
 
     Regime 1 turns the crank forward, regime 2 backwards (as in the paper's experiment);
@@ -245,6 +264,8 @@ def default_target(params, regime, phi0=None):
     >>> round(default_target(p, 1, -145.4), 4)
     145.3999
     """
+    if regime not in (1, 2):
+        raise PlanningError(f"regime must be 1 or 2, got {regime!r}")
     if params.fixed_ratio:
         raise PlanningError("a fixed-ratio drive has no extreme position: give the target "
                             "angle phi1")
@@ -265,7 +286,8 @@ def default_target(params, regime, phi0=None):
 
 
 # ---- the planner -------------------------------------------------------------------------
-def plan_move(params, phi0, phi1, u_max=None, *, dt_out=1e-4) -> Trajectory:
+def plan_move(params: DriveParams, phi0: float, phi1: float, u_max: float | None = None, *,
+              dt_out: float = 1e-4) -> Trajectory:
     """Time-optimal rest-to-rest move from ``phi0`` to ``phi1`` (rotor angles, rad).
 
     The move may stay in one regime or cross extreme positions.  Raises
@@ -283,6 +305,19 @@ def plan_move(params, phi0, phi1, u_max=None, *, dt_out=1e-4) -> Trajectory:
     >>> tr.meta["sequence"], abs(tr.meta["phi_final"] + 10.0) < 1e-7
     ([-10.8, 10.8], True)
     """
+    phi0, phi1, u_max, dt_out = _check_move(params, phi0, phi1, u_max, dt_out)
+    d = 1.0 if phi1 > phi0 else -1.0        # the sequence: d u_max towards phi1, then -d u_max
+    _check_breakaway(params, phi0, d, u_max)
+    arc1 = _arc_to_target(params, phi0, phi1, d, u_max)
+    arc2 = _shoot_switch(params, arc1, phi0, phi1)
+    t, phi, om, dom, u = _reference_table(params, arc1, arc2, dt_out)
+    _, beta, beta_dot = kin.link_state(phi, om, params)
+    meta = _move_meta(params, arc1, arc2, phi0, phi1, u_max, dt_out)
+    return Trajectory(t, phi, om, dom, u, beta, beta_dot, meta)
+
+
+def _check_move(params, phi0, phi1, u_max, dt_out) -> tuple[float, float, float, float]:
+    """The inputs of :func:`plan_move` as floats; a :class:`PlanningError` names a bad one."""
     phi0 = _finite("phi0", phi0)
     phi1 = _finite("phi1", phi1)
     u_max = _check_u_max(params, u_max)
@@ -291,40 +326,57 @@ def plan_move(params, phi0, phi1, u_max=None, *, dt_out=1e-4) -> Trajectory:
         raise PlanningError(f"dt_out must be > 0 s, got {dt_out:g}")
     if phi1 == phi0:
         raise PlanningError(f"phi1 = phi0 = {phi0:.9g} rad: nothing to move")
-    d = 1.0 if phi1 > phi0 else -1.0
-    P = params.vector()
+    return phi0, phi1, u_max, dt_out
 
-    # the drive must break away from rest: |K_Mb u_max| > dry friction at phi0
-    _, A0, F0 = terms_nb(phi0, 0.0, d * u_max, 0.0, P)
+
+def _check_breakaway(params, phi0, d, u_max) -> None:
+    """The drive must break away from rest under ``d u_max``: drive torque > dry friction."""
+    _, A0, F0 = terms_nb(phi0, 0.0, d * u_max, 0.0, params.vector())
     if d * A0 <= F0:
         raise PlanningError(f"u_max = {u_max:g} V cannot break the drive away from rest at "
                             f"phi0 = {phi0:.6g} rad (drive torque {abs(A0):.3g} N m <= dry "
                             f"friction {F0:.3g} N m at the motor)")
+
+
+def _arc_to_target(params, phi0, phi1, d, u_max) -> Arc:
+    """Arc 1: from rest at ``phi0`` under ``d u_max`` until the rotor reaches ``phi1`` (the
+    switch lies before); a :class:`PlanningError` if the drive stalls or takes too long."""
     arc1 = integrate_arc(params, phi0, 0.0, d * u_max, d, stop_phi=phi1)
     if arc1.reason != "phi":
         where = f"stalls at phi = {arc1.y1[0]:.6g} rad" if arc1.reason == "zero" else \
             f"does not get there within {MAX_ARC_TIME:g} s"
         raise PlanningError(f"target phi1 = {phi1:.6g} rad is out of reach with u_max = "
                             f"{u_max:g} V: the drive {where}")
-    t_hit = arc1.t1
+    return arc1
+
+
+def _shoot_switch(params, arc1, phi0, phi1) -> Arc:
+    """Arc 2: from the state of arc 1 at the switch time, under the opposite voltage, to rest
+    exactly at ``phi1``.  The switch time (``arc2.t0``) is the root of ``phi_stop(t_s) - phi1``
+    in ``[0, arc1.t1]`` (brentq, ``xtol =`` :data:`XTOL_SWITCH`)."""
+    d = arc1.s
 
     def stop_arc(ts):
         ys = arc1(ts)[:, 0]
-        return integrate_arc(params, ys[0], ys[1], -d * u_max, d, t0=ts)
+        return integrate_arc(params, ys[0], ys[1], -arc1.u, d, t0=ts)
 
     def miss(ts):
         if ts <= 0.0:
             return d * (phi0 - phi1)
         return d * (stop_arc(ts).y1[0] - phi1)
 
-    t_s = brentq(miss, 0.0, t_hit, xtol=XTOL_SWITCH, rtol=4 * np.finfo(float).eps,
+    t_s = brentq(miss, 0.0, arc1.t1, xtol=XTOL_SWITCH, rtol=4 * np.finfo(float).eps,
                  maxiter=200)
     arc2 = stop_arc(t_s)
     if arc2.reason != "zero":
         raise PlanningError("the decelerating arc did not come to rest (numerical failure)")
-    t_f = arc2.t1
+    return arc2
 
-    # dense table: grid + the switch twice (left/right limits) + the end
+
+def _reference_table(params, arc1, arc2, dt_out) -> tuple[np.ndarray, ...]:
+    """``(t, phi, omega, domega, u)`` every ``dt_out`` s along arc 1 then arc 2, plus the
+    switch time twice (left and right limits) and the end time."""
+    t_s, t_f = arc2.t0, arc2.t1
     grid = np.arange(0.0, t_f, dt_out)
     g1 = grid[grid < t_s]
     g2 = grid[(grid > t_s) & (grid < t_f)]
@@ -333,37 +385,41 @@ def plan_move(params, phi0, phi1, u_max=None, *, dt_out=1e-4) -> Trajectory:
                        axis=1)
     phi, om = y[0], y[1]
     om[0], om[-1] = 0.0, 0.0
-    u = np.concatenate([np.full(g1.size + 1, d * u_max), np.full(g2.size + 2, -d * u_max)])
+    u = np.concatenate([np.full(g1.size + 1, arc1.u), np.full(g2.size + 2, arc2.u)])
     # the model acceleration at the reference; at both ends omega = 0 and the motion's
     # direction is known, so take the slipping branch (omega_dot's stick/slip rule at rest
     # would pick sign(A), the wrong friction sign for the left limit at the stop)
     om_dir = om.copy()
-    om_dir[0] = om_dir[-1] = d * np.finfo(float).tiny
-    dom = omega_dot(phi, om_dir, u, params)
+    om_dir[0] = om_dir[-1] = arc1.s * np.finfo(float).tiny
+    return t, phi, om, omega_dot(phi, om_dir, u, params), u
+
+
+def _move_meta(params, arc1, arc2, phi0, phi1, u_max, dt_out) -> dict:
+    """The ``meta`` of a planned move (see :func:`plan_move`)."""
     regimes = _regimes_between(params, phi0, phi1)
-    _, beta, beta_dot = kin.link_state(phi, om, params)
-    meta = {
+    t_s = arc2.t0
+    return {
         "regime": regimes[0] if len(set(regimes)) == 1 else regimes,
         "regimes": regimes,
         "u_max": u_max,
-        "sequence": [d * u_max, -d * u_max],
+        "sequence": [arc1.u, arc2.u],
         "t_switch": float(t_s),
-        "t_final": float(t_f),
+        "t_final": float(arc2.t1),
         "phi0": phi0,
         "phi_target": phi1,
         "phi_final": float(arc2.y1[0]),
         "switch_state": [float(v) for v in arc1(t_s)[:, 0]],
-        "direction": int(d),
+        "direction": int(arc1.s),
         "method": "shooting: DOP853 arcs, brentq on the switch time",
         "rtol": RTOL,
         "xtol_switch": XTOL_SWITCH,
         "dt_out": dt_out,
         "params": str(params.source),
     }
-    return Trajectory(t, phi, om, dom, u, beta, beta_dot, meta)
 
 
-def plan(params, regime=1, phi0=None, phi1=None, u_max=None, **kw) -> Trajectory:
+def plan(params: DriveParams, regime: int = 1, phi0: float | None = None,
+         phi1: float | None = None, u_max: float | None = None, **kw) -> Trajectory:
     """Time-optimal move through one regime; the defaults are the paper's experiment.
 
     From rest at ``phi0`` (default ``params.phi0``, the extreme position) to ``phi1``

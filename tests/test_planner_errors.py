@@ -82,3 +82,21 @@ def test_fixed_ratio_drive(nominal):
         plan(p, regime=1)
     with pytest.raises(PlanningError, match="only regime 1"):
         plan(p, regime=2, phi1=1.0)
+
+
+def test_planning_error_is_a_toolkit_error():
+    from dsd_fmu.errors import DsdError
+    assert issubclass(PlanningError, DsdError)
+
+
+def test_default_target_needs_a_regime_1_or_2(nominal):
+    with pytest.raises(PlanningError, match="regime must be 1 or 2, got 3"):
+        default_target(nominal, 3)
+
+
+def test_an_arc_is_evaluated_inside_its_times_only(nominal):
+    from controllers.planner import integrate_arc
+    arc = integrate_arc(nominal, nominal.phi0, 0.0, 10.8, +1, stop_phi=0.0)
+    with pytest.raises(PlanningError, match=r"t = -0\.5 s is outside the arc: expected a time in "
+                                            r"\[0, "):
+        arc([0.1, -0.5])
