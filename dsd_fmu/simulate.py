@@ -30,16 +30,20 @@ Examples
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numba
 import numpy as np
 import pandas as pd
+from numpy.typing import ArrayLike
 from scipy.integrate import solve_ivp
 
 from . import kinematics as kin
 from .dynamics import current, link_arrays, terms_nb
+from .errors import UserError
+from .params import DriveParams
 
 __all__ = ["SimResult", "simulate", "simulate_zoh", "encoder_counts", "step_profile",
            "paper_bang_bang"]
@@ -140,7 +144,7 @@ def simulate_zoh(P, phi0, om0, u, m_ext, dt, nsub):
 @dataclass
 class SimResult:
     """Time histories of a simulation; derived signals are computed from (phi, omega)."""
-    params: object
+    params: DriveParams
     t: np.ndarray
     phi: np.ndarray
     omega: np.ndarray
@@ -189,19 +193,33 @@ class SimResult:
                              "M_ext": self.m_ext})
 
 
-def encoder_counts(phi, counts_per_rev, phi_ref=0.0):
+def encoder_counts(phi: ArrayLike, counts_per_rev: int, phi_ref: float = 0.0) -> np.ndarray:
     """Quantized encoder reading: ``floor((phi - phi_ref) * counts_per_rev / 2 pi)`` (int64)."""
-    return np.floor((np.asarray(phi, float) - phi_ref) * counts_per_rev / (2 * np.pi)).astype(np.int64)
+    counts = np.floor((np.asarray(phi, float) - phi_ref) * counts_per_rev / (2 * np.pi))
+    return counts.astype(np.int64)
 
 
 # ---- inputs ------------------------------------------------------------------------------
-def step_profile(steps: Sequence[tuple[float, float]]) -> Callable[[float], float]:
+def step_profile(steps: Sequence[tuple[float, float]]) -> Callable[[ArrayLike], np.ndarray]:
     """Piecewise-constant input from ``[(t_start, value), ...]``; ``.breakpoints`` lists the
-    switch times so the reference integrator restarts there."""
+    switch times so the reference integrator restarts there.  Zero before the first step.
+
+    >>> f = step_profile([(0.0, 10.8), (1.165, -10.8)])
+    >>> f([-1.0, 0.0, 1.2]).tolist(), f.breakpoints.tolist()
+    ([0.0, 10.8, -10.8], [0.0, 1.165])
+    """
     ts = np.array([s[0] for s in steps], float)
     vs = np.array([s[1] for s in steps], float)
+    if ts.size == 0:
+        raise UserError("a step profile needs at least one step (t_start, value), got none")
+    if not (np.all(np.isfinite(ts)) and np.all(np.isfinite(vs))):
+        i = int(np.flatnonzero(~(np.isfinite(ts) & np.isfinite(vs)))[0])
+        raise UserError(f"step {i + 1} ({ts[i]:g} s, {vs[i]:g}): times and values must be "
+                        "finite")
     if np.any(np.diff(ts) <= 0):
-        raise ValueError("step times must be strictly increasing")
+        i = int(np.flatnonzero(np.diff(ts) <= 0)[0]) + 1
+        raise UserError(f"step {i + 1} starts at {ts[i]:g} s, not after step {i} at "
+                        f"{ts[i - 1]:g} s: step times must be strictly increasing")
 
     def f(t):
         i = np.searchsorted(ts, t, side="right") - 1
@@ -210,13 +228,13 @@ def step_profile(steps: Sequence[tuple[float, float]]) -> Callable[[float], floa
     return f
 
 
-def paper_bang_bang(regime: int):
+def paper_bang_bang(regime: int) -> tuple[Callable[[ArrayLike], np.ndarray], float]:
     """The paper's time-optimal voltages of eq. (23) as a step profile and its end time."""
     if regime == 1:
         return step_profile([(0.0, 10.8), (1.165, -10.8)]), 1.183
     if regime == 2:
         return step_profile([(0.0, -10.8), (0.500, 10.8)]), 0.518
-    raise ValueError(f"regime must be 1 or 2, got {regime}")
+    raise UserError(f"regime must be 1 or 2, got {regime!r}")
 
 
 def _as_fun(x):
@@ -225,9 +243,64 @@ def _as_fun(x):
     return None
 
 
+def _check_times(t) -> np.ndarray:
+    t = np.asarray(t, dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise UserError(f"t must be a 1-D array of >= 2 times (s), got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        i = int(np.flatnonzero(~np.isfinite(t))[0])
+        raise UserError(f"t must be finite, got t[{i}] = {t[i]}")
+    if np.any(np.diff(t) <= 0):
+        i = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
+        raise UserError(f"t must be strictly increasing, got t[{i}] = {t[i]:.9g} s after "
+                        f"t[{i - 1}] = {t[i - 1]:.9g} s")
+    return t
+
+
+def _sampled(name, x, fun, t) -> np.ndarray:
+    """Input ``x`` at the times ``t``: ``fun(t)`` for a function, else ``x`` broadcast to the
+    shape of ``t`` (a number or an array like ``t``)."""
+    what = (f"{name} must be a number, a function of time or an array of the shape of t "
+            f"{t.shape}")
+    try:
+        a = np.asarray(fun(t) if fun is not None else x, dtype=float)
+        if fun is None:
+            a = np.broadcast_to(a, t.shape).copy()
+    except (TypeError, ValueError):
+        raise UserError(f"{what}, got {type(x).__name__} {np.shape(x)}") from None
+    if a.shape != t.shape:
+        raise UserError(f"{what}, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        i = int(np.flatnonzero(~np.isfinite(a))[0])
+        raise UserError(f"{name} must be finite, got {name}[{i}] = {a[i]} at t = {t[i]:g} s")
+    return a
+
+
+def _initial_value(name, v) -> float:
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        raise UserError(f"{name} must be a number, got {v!r}") from None
+    if not math.isfinite(v):
+        raise UserError(f"the initial state must be finite, got {name} = {v!r}")
+    return v
+
+
+def _uniform_step(t) -> float:
+    """The step of the uniform grid ``t`` (method ``"rk4"`` needs one)."""
+    dts = np.diff(t)
+    dt = dts.mean()
+    if np.max(np.abs(dts - dt)) > 1e-9 * max(dt, 1.0):
+        raise UserError(f"method='rk4' needs a uniform time grid, got steps from "
+                        f"{dts.min():.9g} to {dts.max():.9g} s; use method='reference'")
+    return dt
+
+
 # ---- entry point ---------------------------------------------------------------------------
-def simulate(params, t, u, m_ext=0.0, *, phi0=None, omega0=0.0, method="rk4", substeps=8,
-             rtol=1e-11, atol=1e-12) -> SimResult:
+def simulate(params: DriveParams, t: ArrayLike, u: ArrayLike | Callable, m_ext: ArrayLike |
+             Callable = 0.0, *, phi0: float | None = None, omega0: float = 0.0,
+             method: str = "rk4", substeps: int = 8, rtol: float = 1e-11,
+             atol: float = 1e-12) -> SimResult:
     """Simulate the drive on the time grid ``t``.
 
     Parameters
@@ -239,32 +312,27 @@ def simulate(params, t, u, m_ext=0.0, *, phi0=None, omega0=0.0, method="rk4", su
     m_ext : scalar, array like ``t`` or callable: external torque on the link (N m).
     phi0, omega0 : initial state; ``phi0=None`` takes ``params.phi0``.
     method : ``"rk4"`` (compiled, fast) or ``"reference"`` (solve_ivp with event location).
+    substeps : RK4 steps per sample of ``t`` (``method="rk4"``).
+
+    A bad input raises :class:`~dsd_fmu.errors.UserError` naming it.
     """
-    t = np.asarray(t, dtype=float)
-    if t.ndim != 1 or t.size < 2 or np.any(np.diff(t) <= 0) or not np.all(np.isfinite(t)):
-        raise ValueError("t must be a 1-D, finite, strictly increasing array of >= 2 times")
-    phi0 = params.phi0 if phi0 is None else float(phi0)
+    t = _check_times(t)
+    phi0 = _initial_value("phi0", params.phi0 if phi0 is None else phi0)
+    omega0 = _initial_value("omega0", omega0)
     ufun, mfun = _as_fun(u), _as_fun(m_ext)
-    u_s = np.asarray(ufun(t) if ufun else np.broadcast_to(u, t.shape), dtype=float)
-    m_s = np.asarray(mfun(t) if mfun else np.broadcast_to(m_ext, t.shape), dtype=float)
-    for name, a in (("u", u_s), ("m_ext", m_s)):
-        if a.shape != t.shape or not np.all(np.isfinite(a)):
-            raise ValueError(f"{name} must be finite and have the shape of t {t.shape}")
-    if not (np.isfinite(phi0) and np.isfinite(omega0)):
-        raise ValueError("initial state must be finite")
+    u_s, m_s = _sampled("u", u, ufun, t), _sampled("m_ext", m_ext, mfun, t)
     P = params.vector()
     if method == "rk4":
-        dts = np.diff(t)
-        dt = dts.mean()
-        if np.max(np.abs(dts - dt)) > 1e-9 * max(dt, 1.0):
-            raise ValueError("method='rk4' needs a uniform time grid; use method='reference'")
-        phi, om = simulate_zoh(P, phi0, float(omega0), u_s[:-1].copy(), m_s[:-1].copy(), dt,
-                               int(substeps))
-        phi = phi + 0.0 * t
+        if not (isinstance(substeps, (int, np.integer)) and not isinstance(substeps, bool)
+                and substeps >= 1):
+            raise UserError(f"substeps must be a whole number >= 1, got {substeps!r}")
+        # simulate_zoh returns the states at t[0], ..., t[-1]: len(u_s) - 1 samples
+        phi, om = simulate_zoh(P, phi0, omega0, u_s[:-1].copy(), m_s[:-1].copy(),
+                               _uniform_step(t), int(substeps))
     elif method == "reference":
-        phi, om = _reference(P, t, u_s, m_s, ufun, mfun, phi0, float(omega0), rtol, atol)
+        phi, om = _reference(P, t, u_s, m_s, ufun, mfun, phi0, omega0, rtol, atol)
     else:
-        raise ValueError(f"method must be 'rk4' or 'reference', got {method!r}")
+        raise UserError(f"method must be 'rk4' or 'reference', got {method!r}")
     return SimResult(params, t, phi, om, u_s, m_s)
 
 
@@ -289,20 +357,22 @@ def _reference(P, t, u_s, m_s, ufun, mfun, phi0, om0, rtol, atol):
     om_out = np.empty_like(t)
     y = np.array([phi0, om0])
     for a, b in zip(bps[:-1], bps[1:]):
-        mid = 0.5 * (a + b)
-        if ufun is None and mfun is None:      # both held: the segment's input is fixed
-            uc, mc = uf(mid), mf(mid)
-            useg, mseg = (lambda tt, v=uc: v), (lambda tt, v=mc: v)
-        else:
-            # a callable is evaluated inside [a, b): its value at b belongs to the next segment
-            lo, hi = a, np.nextafter(b, a)
-            useg = ((lambda tt, lo=lo, hi=hi: uf(min(max(tt, lo), hi))) if ufun
-                    else (lambda tt, v=uf(mid): v))
-            mseg = ((lambda tt, lo=lo, hi=hi: mf(min(max(tt, lo), hi))) if mfun
-                    else (lambda tt, v=mf(mid): v))
+        # a held sample is fixed over the segment; a callable is evaluated inside [a, b) (its
+        # value at b belongs to the next segment)
+        lo, hi, mid = a, np.nextafter(b, a), 0.5 * (a + b)
+        useg = _clamped(uf, lo, hi) if ufun else _const(uf(mid))
+        mseg = _clamped(mf, lo, hi) if mfun else _const(mf(mid))
         y = _segment(P, a, b, y, useg, mseg, t, phi_out, om_out, rtol, atol)
     phi_out[-1], om_out[-1] = y
     return phi_out, om_out
+
+
+def _const(v):
+    return lambda tt: v
+
+
+def _clamped(f, lo, hi):
+    return lambda tt: f(min(max(tt, lo), hi))
 
 
 def _segment(P, a, b, y, uf, mf, t, phi_out, om_out, rtol, atol):
@@ -312,54 +382,63 @@ def _segment(P, a, b, y, uf, mf, t, phi_out, om_out, rtol, atol):
     forced = 0.0                        # slip direction right after a breakaway
     while tc < b:
         phi, om = float(y[0]), float(y[1])
-        if om != 0.0:
-            s = 1.0 if om > 0 else -1.0
-        elif forced != 0.0:
+        if om == 0.0 and forced != 0.0:
             s, forced = forced, 0.0
-        else:
-            M, A, F = terms_nb(phi, 0.0, uf(tc), mf(tc), P)
-            s = 0.0 if abs(A) <= F else (1.0 if A > 0 else -1.0)
+        else:                           # sign(omega); at rest sign(A), or 0 while stuck
+            s = _slip_sign(phi, om, uf(tc), mf(tc), P)
         if s == 0.0:
-            # stuck: wait for breakaway |A(t)| > F (only possible if the input varies)
-            def brk(tt, yy):
-                M, A, F = terms_nb(phi, 0.0, uf(tt), mf(tt), P)
-                return abs(A) - F
-            brk.terminal, brk.direction = True, 1
-            sol = solve_ivp(lambda tt, yy: [0.0], (tc, b), [0.0], events=brk, rtol=rtol,
-                            atol=atol, max_step=(b - tc) / 4)
-            te = sol.t_events[0][0] if sol.t_events[0].size else b
+            te = _breakaway_time(P, phi, tc, b, uf, mf, rtol, atol)
             sel = sel_all & (t >= tc) & (t < te)
             phi_out[sel], om_out[sel] = phi, 0.0
             if te >= b:
                 return np.array([phi, 0.0])
             tc = te
             # at breakaway |A| = F and rising: slip in the direction of A
-            M, A, F = terms_nb(phi, 0.0, uf(tc + 1e-9 * (b - tc)), mf(tc + 1e-9 * (b - tc)), P)
+            tb = tc + 1e-9 * (b - tc)
+            M, A, F = terms_nb(phi, 0.0, uf(tb), mf(tb), P)
             forced = 1.0 if A > 0 else -1.0
             y = np.array([phi, 0.0])
             continue
-
-        def rhs(tt, yy, s=s):
-            M, A, F = terms_nb(yy[0], yy[1], uf(tt), mf(tt), P)
-            return [yy[1], (A - F * s) / M]
-
-        def zero(tt, yy):
-            return yy[1]
-        zero.terminal, zero.direction = True, -s
-        sol = solve_ivp(rhs, (tc, b), y, method="DOP853", rtol=rtol, atol=atol,
-                        events=zero, dense_output=True)
-        if not sol.success:
-            raise RuntimeError(f"reference integration failed at t={tc}: {sol.message}")
+        sol = _slip(P, tc, b, y, s, uf, mf, rtol, atol)
         te = sol.t[-1]
         sel = sel_all & (t >= tc) & (t < te)
         if sel.any():
             yy = sol.sol(t[sel])
             phi_out[sel], om_out[sel] = yy[0], yy[1]
-        if sol.status == 1:             # stopped: omega exactly zero, decide stick/slip there
-            y = np.array([sol.y_events[0][0][0], 0.0])
-            tc = te
-            if te >= b:
-                return y
-        else:
+        if sol.status != 1:
             return sol.y[:, -1].copy()
+        # stopped: omega exactly zero, decide stick/slip there
+        y = np.array([sol.y_events[0][0][0], 0.0])
+        tc = te
+        if te >= b:
+            return y
     return y
+
+
+def _breakaway_time(P, phi, tc, b, uf, mf, rtol, atol) -> float:
+    """First time in ``[tc, b]`` at which the drive stuck at ``phi`` breaks away,
+    ``|A(t)| > F`` (only possible if the input varies); ``b`` if it stays stuck."""
+    def brk(tt, yy):
+        M, A, F = terms_nb(phi, 0.0, uf(tt), mf(tt), P)
+        return abs(A) - F
+    brk.terminal, brk.direction = True, 1
+    sol = solve_ivp(lambda tt, yy: [0.0], (tc, b), [0.0], events=brk, rtol=rtol,
+                    atol=atol, max_step=(b - tc) / 4)
+    return sol.t_events[0][0] if sol.t_events[0].size else b
+
+
+def _slip(P, tc, b, y, s, uf, mf, rtol, atol):
+    """DOP853 from ``(tc, y)`` to ``b`` with friction sign ``s``, ending where the speed
+    falls to zero (``status == 1``)."""
+    def rhs(tt, yy):
+        M, A, F = terms_nb(yy[0], yy[1], uf(tt), mf(tt), P)
+        return [yy[1], (A - F * s) / M]
+
+    def zero(tt, yy):
+        return yy[1]
+    zero.terminal, zero.direction = True, -s
+    sol = solve_ivp(rhs, (tc, b), y, method="DOP853", rtol=rtol, atol=atol,
+                    events=zero, dense_output=True)
+    if not sol.success:
+        raise RuntimeError(f"reference integration failed at t={tc}: {sol.message}")
+    return sol

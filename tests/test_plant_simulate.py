@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from dsd_fmu.params import DriveParams
-from dsd_fmu.simulate import encoder_counts, simulate, step_profile
+from dsd_fmu.errors import UserError
+from dsd_fmu.simulate import encoder_counts, paper_bang_bang, simulate, step_profile
 
 
 def fixed_ratio(nominal, **over) -> DriveParams:
@@ -97,14 +98,42 @@ def test_outputs_and_encoder(nominal):
 
 def test_bad_inputs_are_rejected(nominal):
     t = np.arange(0, 0.1, 1e-3)
-    with pytest.raises(ValueError, match="strictly increasing"):
+    with pytest.raises(UserError, match=r"t must be strictly increasing, got t\[1\] = 0\.098"):
         simulate(nominal, t[::-1], 1.0)
-    with pytest.raises(ValueError, match="u must be finite"):
+    with pytest.raises(UserError, match=r"t must be a 1-D array of >= 2 times \(s\), got shape"):
+        simulate(nominal, t[:1], 1.0)
+    with pytest.raises(UserError, match=r"u must be finite, got u\[0\] = nan at t = 0 s"):
         simulate(nominal, t, np.full(t.shape, np.nan))
-    with pytest.raises(ValueError, match="uniform"):
+    with pytest.raises(UserError, match=r"m_ext must be a number, a function of time or an "
+                                        r"array of the shape of t \(100,\), got"):
+        simulate(nominal, t, 1.0, np.zeros(7))
+    with pytest.raises(UserError, match="the initial state must be finite, got omega0 = inf"):
+        simulate(nominal, t, 1.0, omega0=np.inf)
+    with pytest.raises(UserError, match="phi0 must be a number, got 'left'"):
+        simulate(nominal, t, 1.0, phi0="left")
+    with pytest.raises(UserError, match="uniform time grid, got steps from 0.001 to 0.101 s"):
         simulate(nominal, np.r_[t, 0.2], 1.0)
-    with pytest.raises(ValueError, match="method"):
+    with pytest.raises(UserError, match="substeps must be a whole number >= 1, got 0"):
+        simulate(nominal, t, 1.0, substeps=0)
+    with pytest.raises(UserError, match="method must be 'rk4' or 'reference', got 'euler'"):
         simulate(nominal, t, 1.0, method="euler")
+
+
+def test_bad_step_profiles_are_rejected():
+    with pytest.raises(UserError, match="step 3 starts at 0.5 s, not after step 2 at 1 s"):
+        step_profile([(0.0, 1.0), (1.0, 2.0), (0.5, 3.0)])
+    with pytest.raises(UserError, match="at least one step"):
+        step_profile([])
+    with pytest.raises(UserError, match=r"step 2 \(1 s, nan\): times and values must be finite"):
+        step_profile([(0.0, 1.0), (1.0, np.nan)])
+    with pytest.raises(UserError, match="regime must be 1 or 2, got 3"):
+        paper_bang_bang(3)
+
+
+def test_a_constant_input_is_a_full_array(nominal):
+    t = np.arange(0, 0.01, 1e-3)
+    r = simulate(nominal, t, 10.8, np.zeros(1))     # broadcast to the shape of t
+    assert r.u.shape == r.m_ext.shape == r.phi.shape == t.shape and r.u.flags.writeable
 
 
 def test_rk4_converges_at_fourth_order(nominal):
