@@ -36,15 +36,21 @@ import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import TYPE_CHECKING, Callable, NamedTuple
 
 import numba
 import numpy as np
 import pandas as pd
 
 from dsd_fmu import kinematics as kin
+from dsd_fmu.errors import UserError
 from dsd_fmu.fmu.variables import parameter_values
 from dsd_fmu.simulate import substep
+
+if TYPE_CHECKING:
+    from dsd_fmu.params import DriveParams
+
+    from .trajectory import Trajectory
 
 __all__ = ["Measurement", "PythonPlant", "FmuPlant", "FmuImage", "OpenLoop", "ClosedLoopResult",
            "run_closed_loop", "fmu_parameters", "sample_means"]
@@ -72,7 +78,8 @@ class PythonPlant:
 
     name = "python"
 
-    def __init__(self, params, phi0=None, omega0=0.0, substeps=8):
+    def __init__(self, params: DriveParams, phi0: float | None = None, omega0: float = 0.0,
+                 substeps: int = 8):
         self.params = params
         self.P = params.vector()
         self.cpr = params.encoder.counts_per_rev
@@ -89,16 +96,16 @@ class PythonPlant:
         i = (self.u - p.motor.k_E * om) / p.motor.R_M
         return Measurement(phi, om, int(enc), beta, beta_dot, i)
 
-    def step(self, u, m_ext, dt):
+    def step(self, u: float, m_ext: float, dt: float) -> None:
         self.u = float(u)
         self.phi, self.omega = _advance(self.phi, self.omega, float(u), float(m_ext), self.P,
                                         dt / self.substeps, self.substeps)
 
-    def close(self):
+    def close(self) -> None:
         pass
 
 
-def fmu_parameters(params) -> dict:
+def fmu_parameters(params: DriveParams) -> dict:
     """FMU parameter values (by the FMU's variable names) for a :class:`DriveParams`: the
     plant FMU's own table (:func:`dsd_fmu.fmu.variables.parameter_values`)."""
     return parameter_values(params)
@@ -111,7 +118,7 @@ class FmuImage:
     :meth:`close` (or the ``with`` block).
     """
 
-    def __init__(self, fmu_path, tmpdir=None):
+    def __init__(self, fmu_path: str | Path, tmpdir: str | Path | None = None):
         from fmpy import extract, read_model_description
         self.path = Path(fmu_path)
         if not self.path.is_file():
@@ -129,7 +136,7 @@ class FmuImage:
             raise ValueError(f"{self.path}: FMU lacks variables {missing}")
         self._n = 0
 
-    def close(self):
+    def close(self) -> None:
         shutil.rmtree(self._tmp, ignore_errors=True)
 
     def __enter__(self):
@@ -152,7 +159,8 @@ class FmuPlant:
 
     name = "fmu"
 
-    def __init__(self, image, params=None, phi0=None, omega0=0.0):
+    def __init__(self, image: FmuImage | str | Path, params: DriveParams | None = None,
+                 phi0: float | None = None, omega0: float = 0.0):
         from fmpy.fmi2 import FMU2Slave
         self._own = not isinstance(image, FmuImage)
         self.image = image if not self._own else FmuImage(image)
@@ -204,7 +212,7 @@ class FmuPlant:
         o = self._out
         return Measurement(o[0], o[1], int(self._enc[0]), o[2], o[3], o[4])
 
-    def step(self, u, m_ext, dt):
+    def step(self, u: float, m_ext: float, dt: float) -> None:
         f = self.fmu
         self._in[0], self._in[1] = float(u), float(m_ext)
         f.fmi2SetReal(self._c, self._vr_in, 2, self._in)
@@ -213,7 +221,7 @@ class FmuPlant:
         self._k += 1
         self.t = self._k * dt
 
-    def close(self):
+    def close(self) -> None:
         try:
             self.fmu.terminate()
         finally:
@@ -222,7 +230,8 @@ class FmuPlant:
                 self.image.close()
 
 
-def sample_means(trajectory, dt, t0=0.0, extra=2.0, sub=64) -> np.ndarray:
+def sample_means(trajectory: Trajectory, dt: float, t0: float = 0.0, extra: float = 2.0,
+                 sub: int = 64) -> np.ndarray:
     """Mean planned voltage over each sample ``[t0 + k dt, t0 + (k+1) dt)`` (zero after the end).
 
     The plan switches between samples; the mean is what a PWM stage with duty-cycle
@@ -244,14 +253,14 @@ class OpenLoop:
 
     name = "open_loop"
 
-    def __init__(self, trajectory, dt, t0=0.0):
+    def __init__(self, trajectory: Trajectory, dt: float, t0: float = 0.0):
         self.trajectory = trajectory
         self.dt, self.t0 = float(dt), float(t0)
         self.table = sample_means(trajectory, self.dt, t0).tolist()
         self.u = 0.0
         self.saturated = False
 
-    def step(self, t, counts):
+    def step(self, t: float, counts: int) -> float:
         k = int(round((t - self.t0) / self.dt))
         self.u = self.table[k] if 0 <= k < len(self.table) else 0.0
         return self.u
@@ -289,15 +298,15 @@ class ClosedLoopResult:
     meta: dict = field(default_factory=dict)
 
     @property
-    def e1(self):
+    def e1(self) -> np.ndarray:
         return self.phi - self.phi_d
 
     @property
-    def z2(self):
+    def z2(self) -> np.ndarray:
         return self.omega - self.omega_d + self.k1 * self.e1
 
     @property
-    def V2(self):
+    def V2(self) -> np.ndarray:
         """``e1^2/2 + kappa z2^2/2`` on the true plant state (eq. 19)."""
         return 0.5 * self.e1 ** 2 + 0.5 * self.kappa * self.z2 ** 2
 
@@ -321,8 +330,11 @@ def _as_fun(m_ext) -> Callable[[float], float]:
     return lambda t: v
 
 
-def run_closed_loop(controller, plant, trajectory, params, *, t_end=None, settle=0.3,
-                    m_ext=None, encoder_noise=0.0, rng=None, dt=None) -> ClosedLoopResult:
+def run_closed_loop(controller, plant: FmuPlant | PythonPlant, trajectory: Trajectory,
+                    params: DriveParams, *, t_end: float | None = None, settle: float = 0.3,
+                    m_ext: float | Callable[[float], float] | None = None,
+                    encoder_noise: float = 0.0, rng: np.random.Generator | None = None,
+                    dt: float | None = None) -> ClosedLoopResult:
     """Co-simulate ``controller`` against ``plant`` at the control rate.
 
     Parameters
@@ -340,11 +352,39 @@ def run_closed_loop(controller, plant, trajectory, params, *, t_end=None, settle
     dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
     t_end = trajectory.t_final + settle if t_end is None else float(t_end)
     n = int(round(t_end / dt))
-    mf = _as_fun(m_ext)
-    if encoder_noise > 0 and rng is None:
-        raise ValueError("encoder_noise needs a numpy Generator rng")
-    noise = (np.rint(rng.normal(0.0, encoder_noise, n + 1)).astype(np.int64)
-             if encoder_noise > 0 else np.zeros(n + 1, np.int64))
+    noise = _count_noise(encoder_noise, rng, n + 1)
+    cols, enc, sat = _co_simulate(controller, plant, _as_fun(m_ext), noise, dt, n)
+    t = dt * np.arange(n + 1)
+    phi_d, om_d, dom_d = (np.asarray(a, float) for a in trajectory.at(t))
+    _, beta_d, beta_dot_d = kin.link_state(phi_d, om_d, params)
+    target = float(trajectory.meta.get("phi_final", trajectory.phi[-1]))
+    return ClosedLoopResult(
+        controller=getattr(controller, "name", type(controller).__name__),
+        plant=getattr(plant, "name", type(plant).__name__), t=t,
+        phi=cols[:, 0], omega=cols[:, 1], encoder=enc, beta=cols[:, 2], beta_dot=cols[:, 3],
+        current=cols[:, 4], u=cols[:, 5], m_ext=cols[:, 6], phi_hat=cols[:, 7],
+        omega_hat=cols[:, 8], V2_hat=cols[:, 9], saturated=sat, phi_d=phi_d, omega_d=om_d,
+        domega_d=dom_d, beta_d=beta_d, beta_dot_d=beta_dot_d,
+        k1=params.backstepping.k1, kappa=params.backstepping.kappa,
+        u_supply=params.experiment.u_supply, phi_target=target,
+        t_final=trajectory.t_final, counts_per_rev=params.encoder.counts_per_rev)
+
+
+def _count_noise(encoder_noise, rng, n) -> np.ndarray:
+    """``n`` whole counts of encoder noise (standard deviation ``encoder_noise``), or zeros."""
+    if not encoder_noise > 0:
+        return np.zeros(n, np.int64)
+    if rng is None:
+        raise UserError(f"encoder_noise = {encoder_noise:g} counts needs rng, a numpy "
+                        "Generator (np.random.default_rng(seed))")
+    return np.rint(rng.normal(0.0, encoder_noise, n)).astype(np.int64)
+
+
+def _co_simulate(controller, plant, mf, noise, dt, n) -> tuple[np.ndarray, np.ndarray,
+                                                               np.ndarray]:
+    """The loop of :func:`run_closed_loop` over samples ``k = 0..n``: ``(columns, encoder,
+    saturated)``, the columns ``phi, omega, beta, beta_dot, current, u, m_ext, phi_hat,
+    omega_hat, V2_hat`` (nan where the controller has no estimate)."""
     rows = [None] * (n + 1)
     enc = np.zeros(n + 1, np.int64)
     sat = np.zeros(n + 1, bool)
@@ -368,18 +408,4 @@ def run_closed_loop(controller, plant, trajectory, params, *, t_end=None, settle
                    controller.phi_hat if has_est else nan,
                    controller.omega_hat if has_est else nan,
                    controller.V2 if has_v2 else nan)
-    cols = np.array(rows, dtype=float)
-    t = dt * np.arange(n + 1)
-    phi_d, om_d, dom_d = (np.asarray(a, float) for a in trajectory.at(t))
-    _, beta_d, beta_dot_d = kin.link_state(phi_d, om_d, params)
-    target = float(trajectory.meta.get("phi_final", trajectory.phi[-1]))
-    return ClosedLoopResult(
-        controller=getattr(controller, "name", type(controller).__name__),
-        plant=getattr(plant, "name", type(plant).__name__), t=t,
-        phi=cols[:, 0], omega=cols[:, 1], encoder=enc, beta=cols[:, 2], beta_dot=cols[:, 3],
-        current=cols[:, 4], u=cols[:, 5], m_ext=cols[:, 6], phi_hat=cols[:, 7],
-        omega_hat=cols[:, 8], V2_hat=cols[:, 9], saturated=sat, phi_d=phi_d, omega_d=om_d,
-        domega_d=dom_d, beta_d=beta_d, beta_dot_d=beta_dot_d,
-        k1=params.backstepping.k1, kappa=params.backstepping.kappa,
-        u_supply=params.experiment.u_supply, phi_target=target,
-        t_final=trajectory.t_final, counts_per_rev=params.encoder.counts_per_rev)
+    return np.array(rows, dtype=float), enc, sat
