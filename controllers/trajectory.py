@@ -23,7 +23,9 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from numpy.typing import ArrayLike
 
+from dsd_fmu.errors import UserError
 from dsd_fmu.io import atomic_path
 
 __all__ = ["Trajectory", "CSV_COLUMNS"]
@@ -50,13 +52,19 @@ class Trajectory:
 
     def __post_init__(self):
         self.t = np.asarray(self.t, float)
+        if self.t.ndim != 1 or self.t.size < 2:
+            raise UserError(f"a trajectory needs a 1-D time column of >= 2 rows, got shape "
+                            f"{self.t.shape}")
         for name in ("phi", "omega", "domega", "u"):
             a = np.asarray(getattr(self, name), float)
             if a.shape != self.t.shape:
-                raise ValueError(f"trajectory column {name} has shape {a.shape}, time {self.t.shape}")
+                raise UserError(f"trajectory column {name} has shape {a.shape}, expected the "
+                                f"shape of the time column {self.t.shape}")
             setattr(self, name, a)
         if np.any(np.diff(self.t) < 0):
-            raise ValueError("trajectory times must be non-decreasing")
+            i = int(np.flatnonzero(np.diff(self.t) < 0)[0]) + 1
+            raise UserError(f"trajectory times must be non-decreasing, got t[{i}] = "
+                            f"{self.t[i]:.9g} s after t[{i - 1}] = {self.t[i - 1]:.9g} s")
 
     @property
     def t_final(self) -> float:
@@ -66,7 +74,7 @@ class Trajectory:
     def t_start(self) -> float:
         return float(self.t[0])
 
-    def at(self, tq):
+    def at(self, tq: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(phi_d, omega_d, domega_d)`` at time(s) ``tq``."""
         tq = np.asarray(tq, float)
         t = self.t
@@ -84,7 +92,7 @@ class Trajectory:
         dom = np.where(outside, 0.0, dom)
         return phi, om, dom
 
-    def u_at(self, tq):
+    def u_at(self, tq: ArrayLike) -> np.ndarray:
         """Feed-forward voltage (held: the value of the segment ``tq`` falls in)."""
         tq = np.asarray(tq, float)
         i = np.clip(np.searchsorted(self.t, tq, side="right") - 1, 0, len(self.t) - 1)
@@ -103,7 +111,7 @@ class Trajectory:
             cols["beta_dot_d"] = self.beta_dot
         return pd.DataFrame(cols)
 
-    def save(self, path) -> None:
+    def save(self, path: str | Path) -> None:
         """CSV of :data:`CSV_COLUMNS`, with ``path + '.json'`` holding ``meta``."""
         path = Path(path)
         with atomic_path(path) as tmp:
@@ -113,18 +121,36 @@ class Trajectory:
                 tmp.write_text(json.dumps(self.meta, indent=2, default=float))
 
     @classmethod
-    def load(cls, path) -> "Trajectory":
+    def load(cls, path: str | Path) -> Trajectory:
+        """Read a CSV written by :meth:`save` (and its ``.json`` meta, if present); a bad file
+        raises :class:`~dsd_fmu.errors.UserError` naming the file, row and column."""
         path = Path(path)
-        df = pd.read_csv(path)
+        try:
+            df = pd.read_csv(path)
+        except FileNotFoundError:
+            raise UserError(f"{path}: no such file") from None
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
+            raise UserError(f"{path}: not a readable CSV: {e}") from None
         missing = [c for c in CSV_COLUMNS[:5] if c not in df.columns]
         if missing:
-            raise ValueError(f"{path}: missing trajectory columns {missing}")
+            raise UserError(f"{path}: missing trajectory columns {missing}")
+        col = {c: pd.to_numeric(df[c], errors="coerce").to_numpy(float)
+               for c in CSV_COLUMNS if c in df.columns}
+        for c, v in col.items():
+            if not np.all(np.isfinite(v)):
+                r = int(np.flatnonzero(~np.isfinite(v))[0])
+                raise UserError(f"{path}: row {r + 2}, column '{c}': not a finite number "
+                                f"({df[c].iloc[r]!r})")
         meta_path = path.with_suffix(path.suffix + ".json")
-        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-        return cls(df["time"].to_numpy(), df["phi_d"].to_numpy(), df["omega_d"].to_numpy(),
-                   df["domega_d"].to_numpy(), df["u_d"].to_numpy(),
-                   df["beta_d"].to_numpy() if "beta_d" in df else None,
-                   df["beta_dot_d"].to_numpy() if "beta_dot_d" in df else None, meta)
+        try:
+            meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+        except json.JSONDecodeError as e:
+            raise UserError(f"{meta_path}: not valid JSON: {e}") from None
+        try:
+            return cls(col["time"], col["phi_d"], col["omega_d"], col["domega_d"], col["u_d"],
+                       col.get("beta_d"), col.get("beta_dot_d"), meta)
+        except UserError as e:
+            raise UserError(f"{path}: {e}") from None
 
 
 def _hermite(s, h, y0, y1, d0, d1):

@@ -100,3 +100,26 @@ def test_console_script_exit_code(tmp_path):
     r = subprocess.run([sys.executable, "-m", "dsd_cli", "plan", "--u-max", "13"],
                        capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 2 and "u_supply" in r.stderr and r.stdout == ""
+
+
+def test_a_bad_trajectory_file_names_the_file_row_and_column(tmp_path, nominal):
+    from dsd_fmu.errors import UserError
+    csv = tmp_path / "traj.csv"
+    plan(nominal, regime=2).save(csv)
+    with pytest.raises(UserError, match="nope.csv: no such file"):
+        Trajectory.load(tmp_path / "nope.csv")
+    lines = csv.read_text().splitlines()
+    row = lines[4].split(",")
+    row[CSV_COLUMNS.index("omega_d")] = "fast"
+    lines[4] = ",".join(row)
+    csv.write_text("\n".join(lines) + "\n")
+    with pytest.raises(UserError, match=r"traj.csv: row 5, column 'omega_d': not a finite number "
+                                        r"\('fast'\)"):
+        Trajectory.load(csv)
+    df = pd.read_csv(csv).drop(columns="u_d")
+    df.to_csv(csv, index=False)
+    with pytest.raises(UserError, match=r"traj.csv: missing trajectory columns \['u_d'\]"):
+        Trajectory.load(csv)
+    t = np.array([0.0, 0.2, 0.1])
+    with pytest.raises(UserError, match=r"non-decreasing, got t\[2\] = 0.1 s after t\[1\] = 0.2"):
+        Trajectory(t, t, t, t, t)
