@@ -35,9 +35,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
+from numpy.typing import ArrayLike
 from scipy.interpolate import CubicHermiteSpline
 
 from dsd_fmu.dynamics import terms_nb
+from dsd_fmu.params import DriveParams
 from dsd_fmu.simulate import substep
 
 from .planner import PlanningError, _check_u_max, _finite, integrate_arc
@@ -75,12 +77,12 @@ class SwitchingCurve:
     plus: tuple
     W: CubicHermiteSpline = field(repr=False)
 
-    def omega(self, phi):
+    def omega(self, phi: ArrayLike) -> np.ndarray:
         """Speed on the curve at rotor angle(s) ``phi`` (gamma- left, gamma+ right)."""
         w = self.W(self._check(phi))
         return np.sign(w) * np.sqrt(np.abs(w))
 
-    def sigma(self, phi, omega):
+    def sigma(self, phi: ArrayLike, omega: ArrayLike) -> np.ndarray:
         """Switching function ``omega |omega| - W(phi)``: < 0 left of the curve (R+)."""
         omega = np.asarray(omega, float)
         return omega * np.abs(omega) - self.W(self._check(phi))
@@ -88,9 +90,11 @@ class SwitchingCurve:
     def _check(self, phi):
         phi = np.asarray(phi, float)
         lo, hi = self.phi_range
-        if np.any((phi < lo) | (phi > hi)) or not np.all(np.isfinite(phi)):
-            raise ValueError(f"rotor angle outside the switching curve's range [{lo:.6g}, "
-                             f"{hi:.6g}] rad: rebuild it with a wider phi_range")
+        bad = ~((phi >= lo) & (phi <= hi))          # nan is outside too
+        if np.any(bad):
+            raise PlanningError(f"rotor angle {np.asarray(phi)[bad].flat[0]:.6g} rad outside the "
+                                f"switching curve's range [{lo:.6g}, {hi:.6g}] rad: rebuild "
+                                "it with a wider phi_range")
         return phi
 
     def to_pandas(self) -> pd.DataFrame:
@@ -100,7 +104,9 @@ class SwitchingCurve:
                          ignore_index=True)
 
 
-def switching_curve(params, phi1, u_max=None, phi_range=None, n_per_piece=4000) -> SwitchingCurve:
+def switching_curve(params: DriveParams, phi1: float, u_max: float | None = None,
+                    phi_range: tuple[float, float] | None = None,
+                    n_per_piece: int = 4000) -> SwitchingCurve:
     """Build gamma+/gamma- through ``(phi1, 0)`` by backward integration with ``-/+ u_max``.
 
     Parameters
@@ -152,13 +158,13 @@ class BangBangLaw:
     ``|omega| <= tol_omega``).
     """
 
-    def __init__(self, curve: SwitchingCurve, tol_phi=0.0, tol_omega=0.0):
+    def __init__(self, curve: SwitchingCurve, tol_phi: float = 0.0, tol_omega: float = 0.0):
         self.curve = curve
         self.u_max = curve.u_max
         self.tol_phi = float(tol_phi)
         self.tol_omega = float(tol_omega)
 
-    def __call__(self, phi, omega):
+    def __call__(self, phi: ArrayLike, omega: ArrayLike) -> np.ndarray:
         phi = np.asarray(phi, float)
         omega = np.asarray(omega, float)
         sg = self.curve.sigma(phi, omega)
@@ -193,8 +199,9 @@ class FeedbackResult:
                              "voltage": self.u})
 
 
-def simulate_feedback(params, law: BangBangLaw, phi0=None, omega0=0.0, *, dt=None,
-                      nsub=20, t_max=60.0) -> FeedbackResult:
+def simulate_feedback(params: DriveParams, law: BangBangLaw, phi0: float | None = None,
+                      omega0: float = 0.0, *, dt: float | None = None, nsub: int = 20,
+                      t_max: float = 60.0) -> FeedbackResult:
     """Run ``law`` as a sampled controller on the plant from ``(phi0, omega0)``.
 
     The voltage is computed from the state at each sample ``k dt`` (``dt`` default
@@ -214,8 +221,11 @@ def simulate_feedback(params, law: BangBangLaw, phi0=None, omega0=0.0, *, dt=Non
     phi = params.phi0 if phi0 is None else _finite("phi0", phi0)
     om = _finite("omega0", omega0)
     dt = 1.0 / params.experiment.sample_rate if dt is None else _finite("dt", dt)
-    if dt <= 0 or nsub < 1:
-        raise ValueError("dt must be > 0 and nsub >= 1")
+    if dt <= 0:
+        raise PlanningError(f"dt must be > 0 s, got {dt:g}")
+    if isinstance(nsub, bool) or not isinstance(nsub, (int, np.integer)) or nsub < 1:
+        raise PlanningError(f"nsub must be a whole number >= 1, got {nsub!r}")
+    t_max = _finite("t_max", t_max)
     P = params.vector()
     h = dt / nsub
     ts, ps, os_, us = [0.0], [phi], [om], []

@@ -1,11 +1,13 @@
 """The switching curve and the eq. (10) state feedback built on it."""
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from controllers.planner import integrate_arc, plan
+from controllers.planner import PlanningError, integrate_arc, plan
 from controllers.switching import BangBangLaw, simulate_feedback, switching_curve
 from dsd_fmu.simulate import simulate
 
@@ -54,8 +56,11 @@ def test_curve_shape(setup):
     tt = np.linspace(am.t1, 0.0, 20001)[1:-1]
     y = am(tt)
     assert np.max(np.abs(curve.omega(y[0]) - y[1])) < 1e-5
-    with pytest.raises(ValueError, match="outside the switching curve"):
-        curve.omega(curve.phi_range[1] + 1.0)
+    lo, hi = curve.phi_range
+    with pytest.raises(PlanningError, match=re.escape(f"rotor angle {hi + 1.0:.6g} rad outside "
+                                                      f"the switching curve's range [{lo:.6g}, "
+                                                      f"{hi:.6g}] rad")):
+        curve.omega(hi + 1.0)
 
 
 def test_curve_crosses_the_plan_at_the_shooting_switch_time(setup):
