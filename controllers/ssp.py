@@ -31,14 +31,20 @@ import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Callable
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
 import pandas as pd
 
+from dsd_fmu.errors import UserError
 from dsd_fmu.fmu.variables import UNITS
-from dsd_fmu.io import UserError, atomic_path
+from dsd_fmu.io import atomic_path
 from dsd_fmu.params import DriveParams
+
+if TYPE_CHECKING:
+    from .closed_loop import ClosedLoopResult
+    from .trajectory import Trajectory
 
 __all__ = ["build_system", "system_structure", "read_system", "run_fmpy", "run_libcosim",
            "SspRun", "PLANT", "CONTROLLER", "PLANT_OUTPUTS", "CONTROLLER_OUTPUTS"]
@@ -103,8 +109,9 @@ def _bindings(values, indent) -> list[str]:
     return out
 
 
-def system_structure(*, plant_source, controller_source, phi_start, t_start, stop_time,
-                     step_size, name="DualSmartDrive") -> str:
+def system_structure(*, plant_source: str, controller_source: str, phi_start: float,
+                     t_start: float, stop_time: float, step_size: float,
+                     name: str = "DualSmartDrive") -> str:
     """The ``SystemStructure.ssd`` text (SSP 1.0)."""
     used = {c[3] for c in PLANT_CONNECTORS + CONTROLLER_CONNECTORS if c[3]} | {"s"}
     out = ['<?xml version="1.0" encoding="UTF-8"?>',
@@ -144,8 +151,9 @@ def system_structure(*, plant_source, controller_source, phi_start, t_start, sto
     return "\n".join(out)
 
 
-def build_system(model: DriveParams, output_path, *, plant: DriveParams | None = None,
-                 regime: int = 1, progress=None) -> Path:
+def build_system(model: DriveParams, output_path: str | Path, *,
+                 plant: DriveParams | None = None, regime: int = 1,
+                 progress: Callable[[str], None] | None = None) -> Path:
     """Build both FMUs and write the SSP package (atomically).
 
     Parameters
@@ -204,7 +212,7 @@ class SystemInfo:
     regime: int
 
 
-def read_system(ssp_path) -> SystemInfo:
+def read_system(ssp_path: str | Path) -> SystemInfo:
     """The default experiment of an SSP written by :func:`build_system`, the controller's
     start time, and the controller's model (``resources/model.toml``) and move, to plan the
     reference for the metrics."""
@@ -258,18 +266,19 @@ class SspRun:
     values: dict
     t_start: float
     step_size: float
-    trajectory: object = None
+    trajectory: Trajectory | None = None
     model: DriveParams | None = None
 
     def to_pandas(self) -> pd.DataFrame:
         return pd.DataFrame({"time": self.times, **self.values})
 
-    def at_reference_samples(self, name):
+    def at_reference_samples(self, name: str) -> np.ndarray:
         """``values[name]`` at ``t_start + k dt`` for ``k = 0, 1, ...`` (reference time)."""
         i0 = int(round((self.t_start - self.times[0]) / self.step_size))
         return np.asarray(self.values[name])[i0:]
 
-    def closed_loop(self, model: DriveParams | None = None, trajectory=None):
+    def closed_loop(self, model: DriveParams | None = None,
+                    trajectory: Trajectory | None = None) -> ClosedLoopResult:
         """This run as a :class:`controllers.closed_loop.ClosedLoopResult` on reference time:
         sample ``k`` at ``t_start + k dt``, ``u[k]`` the voltage held on ``[t_k, t_k+1)``."""
         from .closed_loop import ClosedLoopResult
@@ -303,6 +312,20 @@ class SspRun:
             t_final=traj.t_final, counts_per_rev=p.encoder.counts_per_rev)
 
 
+def _stop_time(info: SystemInfo, stop_time) -> float:
+    """The run's end: the package's default experiment, or ``stop_time`` (> one step)."""
+    if stop_time is None:
+        return info.stop_time
+    try:
+        stop = float(stop_time)
+    except (TypeError, ValueError):
+        stop = math.nan
+    if not (math.isfinite(stop) and stop >= info.step_size):
+        raise UserError(f"stop_time must be a number of seconds >= one step "
+                        f"({info.step_size:g} s), got {stop_time!r}")
+    return stop
+
+
 def _attach_reference(run: SspRun, info: SystemInfo) -> SspRun:
     from .planner import plan
     run.model = info.model
@@ -310,7 +333,7 @@ def _attach_reference(run: SspRun, info: SystemInfo) -> SspRun:
     return run
 
 
-def run_fmpy(ssp_path, stop_time=None) -> SspRun:
+def run_fmpy(ssp_path: str | Path, stop_time: float | None = None) -> SspRun:
     """Run the package with FMPy's SSP runner (``fmpy.ssp.simulate_ssp``) as it is.
 
     FMPy steps every component from ``time`` to ``time + h`` and then moves the values along
@@ -321,7 +344,7 @@ def run_fmpy(ssp_path, stop_time=None) -> SspRun:
     """
     from fmpy.ssp.simulation import simulate_ssp
     info = read_system(ssp_path)
-    stop = info.stop_time if stop_time is None else float(stop_time)
+    stop = _stop_time(info, stop_time)
     h = info.step_size
     # FMPy advances its time by repeated addition; stop half a step early so that rounding
     # cannot add one more step
@@ -352,7 +375,7 @@ def _bindings_of(ssp_path):
     return SimpleNamespace(parameters=pars)
 
 
-def run_libcosim(ssp_path, stop_time=None) -> SspRun:
+def run_libcosim(ssp_path: str | Path, stop_time: float | None = None) -> SspRun:
     """Run the package with libcosim (``CosimExecution.from_ssp_file``) as it is.
 
     libcosim reads the package file, uses the fixed-step algorithm of the OSP annotation and
@@ -364,7 +387,7 @@ def run_libcosim(ssp_path, stop_time=None) -> SspRun:
     from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
     from libcosimpy.CosimObserver import CosimObserver
     info = read_system(ssp_path)
-    stop = info.stop_time if stop_time is None else float(stop_time)
+    stop = _stop_time(info, stop_time)
     h = info.step_size
     log_output_level(CosimLogLevel.ERROR)
     # the package itself: libcosim unpacks it, takes the step size from the OSP annotation
