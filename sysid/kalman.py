@@ -34,8 +34,8 @@ The predict/update is written once, :func:`predict_update` (numba, in place on f
 arrays ``x, P, F, Q, R``), and ``F``, ``Q`` once (:func:`transition`, :func:`process_noise`).
 The causal :class:`EncoderKalman` (the controllers' speed estimate), the batch filter under
 :func:`filter_log` and :func:`smooth_log` and the controllers' steady-state gain run it; the
-C controller (``controllers/fmu/model.c``) repeats its operations in the same order and is
-tested equal.  filterpy's ``KalmanFilter`` (``use_filterpy=True``) and its ``rts_smoother``
+C controller (``controllers/fmu/model.c``) repeats the recursion and is tested equal to
+1e-9 V.  filterpy's ``KalmanFilter`` (``use_filterpy=True``) and its ``rts_smoother``
 are the independent checks and the smoother.
 
 Examples
@@ -82,15 +82,16 @@ def count_step(counts_per_rev: float) -> float:
 @numba.njit(cache=True)
 def _fill_model(F, Q, dt, jerk_psd):
     """Write ``F(dt)`` and ``Q(dt)`` of the constant-acceleration model into ``F``, ``Q``."""
-    d2, d3 = dt * dt, dt ** 3.0
-    F[0, 0], F[0, 1], F[0, 2] = 1.0, dt, 0.5 * dt * dt
+    d2 = dt * dt
+    d3 = d2 * dt
+    F[0, 0], F[0, 1], F[0, 2] = 1.0, dt, 0.5 * d2
     F[1, 0], F[1, 1], F[1, 2] = 0.0, 1.0, dt
     F[2, 0], F[2, 1], F[2, 2] = 0.0, 0.0, 1.0
-    Q[0, 0] = jerk_psd * (d3 * d2 / 20.0)
-    Q[0, 1] = Q[1, 0] = jerk_psd * (d2 * d2 / 8.0)
-    Q[0, 2] = Q[2, 0] = jerk_psd * (d3 / 6.0)
-    Q[1, 1] = jerk_psd * (d3 / 3.0)
-    Q[1, 2] = Q[2, 1] = jerk_psd * (d2 / 2.0)
+    Q[0, 0] = jerk_psd * d3 * d2 / 20.0
+    Q[0, 1] = Q[1, 0] = jerk_psd * d2 * d2 / 8.0
+    Q[0, 2] = Q[2, 0] = jerk_psd * d3 / 6.0
+    Q[1, 1] = jerk_psd * d3 / 3.0
+    Q[1, 2] = Q[2, 1] = jerk_psd * d2 / 2.0
     Q[2, 2] = jerk_psd * dt
 
 
@@ -131,8 +132,8 @@ def predict_update(x, P, F, Q, R, z, K):
 
     This is the one implementation: the causal :class:`EncoderKalman` (the controllers'
     speed estimate), the batch filter under the smoother and the controllers' steady-state
-    gain all run it; ``controllers/fmu/model.c`` repeats its operations in the same order
-    (tested equal).  Only the upper triangle of ``P F'`` is formed (``P`` stays symmetric).
+    gain all run it; ``controllers/fmu/model.c`` repeats the recursion (tested equal to
+    1e-9 V in the controller's voltage).  ``P`` is symmetrised after each step.
 
     Examples
     --------
@@ -143,48 +144,45 @@ def predict_update(x, P, F, Q, R, z, K):
     >>> round(S, 6), round(float(x[0, 0]), 6)     # S = P_prior[0, 0] + R
     (1.000002, 0.01)
     """
-    f00, f01, f02 = F[0, 0], F[0, 1], F[0, 2]
-    f10, f11, f12 = F[1, 0], F[1, 1], F[1, 2]
-    f20, f21, f22 = F[2, 0], F[2, 1], F[2, 2]
-    p00, p01, p02 = P[0, 0], P[0, 1], P[0, 2]
-    p10, p11, p12 = P[1, 0], P[1, 1], P[1, 2]
-    p20, p21, p22 = P[2, 0], P[2, 1], P[2, 2]
-    x0, x1, x2 = x[0, 0], x[1, 0], x[2, 0]
-    # x = F x
-    y0 = f00 * x0 + f01 * x1 + f02 * x2
-    y1 = f10 * x0 + f11 * x1 + f12 * x2
-    y2 = f20 * x0 + f21 * x1 + f22 * x2
-    # A = F P
-    a00 = f00 * p00 + f01 * p10 + f02 * p20
-    a01 = f00 * p01 + f01 * p11 + f02 * p21
-    a02 = f00 * p02 + f01 * p12 + f02 * p22
-    a10 = f10 * p00 + f11 * p10 + f12 * p20
-    a11 = f10 * p01 + f11 * p11 + f12 * p21
-    a12 = f10 * p02 + f11 * p12 + f12 * p22
-    a20 = f20 * p00 + f21 * p10 + f22 * p20
-    a21 = f20 * p01 + f21 * p11 + f22 * p21
-    a22 = f20 * p02 + f21 * p12 + f22 * p22
-    # P = A F' + Q (symmetric: upper triangle)
-    m00 = a00 * f00 + a01 * f01 + a02 * f02 + Q[0, 0]
-    m01 = a00 * f10 + a01 * f11 + a02 * f12 + 0.5 * (Q[0, 1] + Q[1, 0])
-    m02 = a00 * f20 + a01 * f21 + a02 * f22 + 0.5 * (Q[0, 2] + Q[2, 0])
-    m11 = a10 * f10 + a11 * f11 + a12 * f12 + Q[1, 1]
-    m12 = a10 * f20 + a11 * f21 + a12 * f22 + 0.5 * (Q[1, 2] + Q[2, 1])
-    m22 = a20 * f20 + a21 * f21 + a22 * f22 + Q[2, 2]
+    xp = np.empty(3)
+    FP = np.empty((3, 3))
+    Pp = np.empty((3, 3))
+    for i in range(3):                  # x = F x, F P
+        s = 0.0
+        for j in range(3):
+            s += F[i, j] * x[j, 0]
+        xp[i] = s
+        for j in range(3):
+            s = 0.0
+            for m in range(3):
+                s += F[i, m] * P[m, j]
+            FP[i, j] = s
+    for i in range(3):                  # P = F P F' + Q
+        for j in range(3):
+            s = Q[i, j]
+            for m in range(3):
+                s += FP[i, m] * F[j, m]
+            Pp[i, j] = s
     r, S = np.nan, np.nan
-    if not np.isnan(z):
-        S = m00 + R[0, 0]
-        k0, k1, k2 = m00 / S, m01 / S, m02 / S
-        r = z - y0
-        y0, y1, y2 = y0 + k0 * r, y1 + k1 * r, y2 + k2 * r
-        # P = P - K (H P) with H P = first row of P
-        m00, m01, m02, m11, m12, m22 = (m00 - k0 * m00, m01 - k0 * m01, m02 - k0 * m02,
-                                        m11 - k1 * m01, m12 - k1 * m02, m22 - k2 * m02)
-        K[0, 0], K[1, 0], K[2, 0] = k0, k1, k2
-    x[0, 0], x[1, 0], x[2, 0] = y0, y1, y2
-    P[0, 0], P[0, 1], P[0, 2] = m00, m01, m02
-    P[1, 0], P[1, 1], P[1, 2] = m01, m11, m12
-    P[2, 0], P[2, 1], P[2, 2] = m02, m12, m22
+    if np.isnan(z):                     # no reading: the prediction
+        for i in range(3):
+            x[i, 0] = xp[i]
+            for j in range(3):
+                P[i, j] = Pp[i, j]
+    else:
+        S = Pp[0, 0] + R[0, 0]
+        r = z - xp[0]
+        for i in range(3):              # K = P H' / S, x += K r, P -= K H P
+            K[i, 0] = Pp[i, 0] / S
+            x[i, 0] = xp[i] + K[i, 0] * r
+        for i in range(3):
+            for j in range(3):
+                P[i, j] = Pp[i, j] - K[i, 0] * Pp[0, j]
+    for i in range(3):                  # symmetric to rounding
+        for j in range(i + 1, 3):
+            a = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = a
+            P[j, i] = a
     return r, S
 
 
@@ -194,7 +192,7 @@ class EncoderKalman:
     The state is kept as filterpy keeps it, in plain arrays to inspect or change between
     steps: ``x`` (3, 1), ``P``, ``F``, ``Q`` (3, 3), ``H`` (1, 3), ``R`` (1, 1), and after a
     step with a reading the gain ``K``, innovation ``y`` and its variance ``S``.  A step runs
-    the compiled :func:`predict_update` on them in place (about 1 us);
+    the compiled :func:`predict_update` on them in place (about 2 us);
     ``use_filterpy=True`` runs :class:`filterpy.kalman.KalmanFilter`'s ``predict``/``update``
     on the same arrays instead (slower, the same numbers: tested), as a cross-check.
 
