@@ -218,14 +218,7 @@ def simulate_feedback(params: DriveParams, law: BangBangLaw, phi0: float | None 
     >>> abs(r.miss) < 0.1, round(r.t_arrival, 3), r.n_switches
     (True, 0.065, 1)
     """
-    phi = params.phi0 if phi0 is None else _finite("phi0", phi0)
-    om = _finite("omega0", omega0)
-    dt = 1.0 / params.experiment.sample_rate if dt is None else _finite("dt", dt)
-    if dt <= 0:
-        raise PlanningError(f"dt must be > 0 s, got {dt:g}")
-    if isinstance(nsub, bool) or not isinstance(nsub, (int, np.integer)) or nsub < 1:
-        raise PlanningError(f"nsub must be a whole number >= 1, got {nsub!r}")
-    t_max = _finite("t_max", t_max)
+    phi, om, dt, t_max = _check_feedback(params, phi0, omega0, dt, nsub, t_max)
     P = params.vector()
     h = dt / nsub
     ts, ps, os_, us = [0.0], [phi], [om], []
@@ -261,3 +254,16 @@ def simulate_feedback(params: DriveParams, law: BangBangLaw, phi0: float | None 
     us.append(0.0)
     return FeedbackResult(np.array(ts), np.array(ps), np.array(os_), np.array(us), t_arr,
                           phi_arr, law.curve.phi1, n_sw)
+
+
+def _check_feedback(params, phi0, omega0, dt, nsub, t_max) -> tuple[float, float, float, float]:
+    """``(phi0, omega0, dt, t_max)`` of :func:`simulate_feedback` with the defaults filled in;
+    a :class:`~controllers.planner.PlanningError` names a bad one."""
+    phi0 = params.phi0 if phi0 is None else _finite("phi0", phi0)
+    omega0 = _finite("omega0", omega0)
+    dt = 1.0 / params.experiment.sample_rate if dt is None else _finite("dt", dt)
+    if dt <= 0:
+        raise PlanningError(f"dt must be > 0 s, got {dt:g}")
+    if isinstance(nsub, bool) or not isinstance(nsub, (int, np.integer)) or nsub < 1:
+        raise PlanningError(f"nsub must be a whole number >= 1, got {nsub!r}")
+    return phi0, omega0, dt, _finite("t_max", t_max)

@@ -119,3 +119,15 @@ def test_sampled_feedback_cost_is_the_late_switch(setup, dt):
     om_s = m["switch_state"][1]
     assert r.t_arrival - m["t_final"] == pytest.approx(delta, abs=0.01 * delta + 1e-6)
     assert r.miss == pytest.approx(om_s * delta, abs=0.02 * abs(om_s) * delta + 1e-4)
+
+
+def test_bad_feedback_settings_are_planning_errors(setup):
+    p, tr, curve = setup
+    law = BangBangLaw(curve)
+    for kw, match in (({"dt": 0.0}, "dt must be > 0 s, got 0"),
+                      ({"nsub": 0}, "nsub must be a whole number >= 1, got 0"),
+                      ({"nsub": 2.5}, "nsub must be a whole number >= 1, got 2.5"),
+                      ({"t_max": float("nan")}, "t_max must be finite"),
+                      ({"omega0": "fast"}, "omega0 must be a number, got 'fast'")):
+        with pytest.raises(PlanningError, match=match):
+            simulate_feedback(p, law, **kw)
