@@ -56,16 +56,18 @@ class Field:
     description: str
     optional: bool = False   # present in some drive kinds only (lam vs K_D)
     fmu: str | None = None   # name of the plant FMU's parameter (and the kernel slot), if any
+    per_volt: str | None = None  # sysid's per-volt name: value R_M / (k_m K_G^gear_power)
+    gear_power: int = 0      # power of K_G reflecting it to the motor shaft (J_G = J / K_G^2)
 
     @property
     def path(self) -> str:
         return f"{self.section}.{self.key}"
 
 
-_LINK_FIELDS = [
-    ("J", "kg m^2", "pos", "equivalent link inertia"),
-    ("b", "N m s/rad", "nonneg", "link viscous friction"),
-    ("M_FR", "N m", "nonneg", "link dry (Coulomb) friction"),
+_LINK_FIELDS = [  # key, unit, rule, description, per-volt prefix, gear power
+    ("J", "kg m^2", "pos", "equivalent link inertia", "a_J", 2),
+    ("b", "N m s/rad", "nonneg", "link viscous friction", "c_b", 2),
+    ("M_FR", "N m", "nonneg", "link dry (Coulomb) friction", "c_F", 1),
 ]
 
 FIELDS: tuple[Field, ...] = (
@@ -74,14 +76,15 @@ FIELDS: tuple[Field, ...] = (
           fmu="lam"),
     Field("geometry", "K_D", "1", "nonzero", "constant transmission ratio of a fixed-ratio drive",
           optional=True, fmu="K_D_fixed"),
-    Field("motor", "J_M", "kg m^2", "pos", "rotor (+ gear) inertia", fmu="J_M"),
+    Field("motor", "J_M", "kg m^2", "pos", "rotor (+ gear) inertia", fmu="J_M", per_volt="a_M"),
     Field("motor", "k_m", "N m/A", "pos", "torque constant", fmu="k_m"),
     Field("motor", "k_E", "V s/rad", "pos", "back-EMF constant", fmu="k_E"),
     Field("motor", "R_M", "ohm", "pos", "terminal resistance", fmu="R_M"),
     Field("motor", "b_M", "N m s/rad", "nonneg", "viscous friction on the motor shaft",
           fmu="b_M"),
-    *[Field(f"link.regime{i}", k, u, r, f"{d}, regime {i}", optional=(i == 2), fmu=f"{k}_{i}")
-      for i in (1, 2) for (k, u, r, d) in _LINK_FIELDS],
+    *[Field(f"link.regime{i}", k, u, r, f"{d}, regime {i}", optional=(i == 2), fmu=f"{k}_{i}",
+            per_volt=f"{pv}{i}", gear_power=gp)
+      for i in (1, 2) for (k, u, r, d, pv, gp) in _LINK_FIELDS],
     Field("experiment", "phi0", "rad", "phi0", 'start rotor angle, or "extreme"'),
     Field("experiment", "u_max", "V", "pos", "voltage bound of the time-optimal planner"),
     Field("experiment", "u_supply", "V", "pos", "voltage the PWM stage can deliver"),
