@@ -21,30 +21,46 @@ identified output so it is a complete parameter file) plus what the user fixes::
     encoder_zero = 0.0  # rotor angle (rad) at encoder count 0
     zero_speed = 3.0    # |omega| (rad/s) below which inverse LS drops a sample
 
+The known sections and ``[fixed]`` are each a :class:`PartialParams`: dotted keys of
+:data:`dsd_fmu.params.FIELDS`, every value checked by that table's rule (unit, admissible
+range), so a bad key or value is an :class:`~sysid.errors.IdentificationError` naming the rig
+file and the key.
+
 Examples
 --------
 >>> import tempfile, pathlib
 >>> d = pathlib.Path(tempfile.mkdtemp())
 >>> _ = (d / "rig.toml").write_text(RIG_EXAMPLE)
 >>> rig = load_rig(d / "rig.toml")
->>> rig.counts_per_rev, rig.fixed_ratio, rig.fixed
+>>> rig.counts_per_rev, rig.fixed_ratio, dict(rig.fixed)
 (8000, False, {'motor.R_M': 2.3})
+>>> _ = (d / "bad.toml").write_text(RIG_EXAMPLE.replace("R_M = 2.3", "R_M = -1"))
+>>> load_rig(d / "bad.toml")                # doctest: +ELLIPSIS
+Traceback (most recent call last):
+...
+sysid.errors.IdentificationError: .../bad.toml: 'motor.R_M' must be > 0 [ohm], got -1.0
 """
 from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dsd_fmu.io import UserError
+from dsd_fmu.params import _check as _check_value  # the table's one rule check
 from dsd_fmu.params import FIELDS, DriveParams, ParamError
 
-__all__ = ["Rig", "load_rig", "FIXABLE", "RIG_EXAMPLE"]
+from .errors import IdentificationError
 
+__all__ = ["Rig", "load_rig", "PartialParams", "FIXABLE", "KNOWN_SECTIONS", "RIG_EXAMPLE"]
+
+_FIELD = {f.path: f for f in FIELDS}
 #: Parameters the identification estimates, hence that ``[fixed]`` may fix.
 FIXABLE = tuple(f.path for f in FIELDS if f.section.startswith(("motor", "link.")))
+#: Sections copied from the rig file into the identified parameter file.
+KNOWN_SECTIONS = ("geometry", "encoder", "experiment", "backstepping")
 
 _OPTIONS = {"offset": (bool, False), "input_delay": (int, 0), "encoder_zero": (float, 0.0),
             "zero_speed": (float, 3.0)}
@@ -73,16 +89,99 @@ input_delay = 1
 """
 
 # placeholder values: only used to validate the known sections with the parameter loader
-_PLACEHOLDER = {"motor": {"J_M": 1.0, "k_m": 1.0, "k_E": 1.0, "R_M": 1.0, "b_M": 0.0},
-                "link": {"regime1": {"J": 1.0, "b": 0.0, "M_FR": 0.0},
-                         "regime2": {"J": 1.0, "b": 0.0, "M_FR": 0.0}}}
+_PLACEHOLDER = {"motor.J_M": 1.0, "motor.k_m": 1.0, "motor.k_E": 1.0, "motor.R_M": 1.0,
+                "motor.b_M": 0.0, **{f"link.regime{i}.{k}": v for i in (1, 2)
+                                     for k, v in (("J", 1.0), ("b", 0.0), ("M_FR", 0.0))}}
+
+
+def _nest(values: Mapping[str, Any]) -> dict:
+    """Dotted keys -> nested tables (``{"link.regime1.J": 1}`` -> ``{"link": {"regime1":
+    {"J": 1}}}``)."""
+    d: dict = {}
+    for path, v in values.items():
+        *head, key = path.split(".")
+        node = d
+        for h in head:
+            node = node.setdefault(h, {})
+        node[key] = v
+    return d
+
+
+def _flatten(d, prefix=""):
+    for k, v in d.items():
+        p = f"{prefix}.{k}" if prefix else k
+        if isinstance(v, dict):
+            yield from _flatten(v, p)
+        else:
+            yield p, v
+
+
+@dataclass(frozen=True)
+class PartialParams(Mapping):
+    """Some parameters of a drive: dotted :class:`~dsd_fmu.params.DriveParams` keys to values.
+
+    Every key must be a row of :data:`dsd_fmu.params.FIELDS` (and one of ``allowed`` if
+    given) and every value pass that row's rule; integers become floats where the rule says
+    so.  Otherwise :class:`IdentificationError` naming ``source`` and the key.  A read-only
+    mapping (``in``, ``get``, ``items``).
+
+    Examples
+    --------
+    >>> fx = PartialParams({"motor.R_M": 2, "link.regime1.J": 0.12}, source="rig.toml")
+    >>> fx["motor.R_M"], "motor.k_E" in fx, fx.nested()["link"]
+    (2.0, False, {'regime1': {'J': 0.12}})
+    >>> PartialParams({"motor.R": 2}, source="rig.toml")      # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    sysid.errors.IdentificationError: rig.toml: key 'motor.R' is not a parameter (expected ...
+    """
+    values: Mapping[str, Any] = field(default_factory=dict)
+    source: str = "<memory>"
+    allowed: tuple[str, ...] | None = field(default=None, compare=False, repr=False)
+    label: str = field(default="key", compare=False, repr=False)
+    kind: str = field(default="a parameter", compare=False, repr=False)
+
+    def __post_init__(self):
+        checked = {}
+        for path, v in dict(self.values).items():
+            if path not in _FIELD or (self.allowed is not None and path not in self.allowed):
+                known = self.allowed if self.allowed is not None else tuple(_FIELD)
+                raise IdentificationError(f"{self.source}: {self.label} '{path}' is not "
+                                          f"{self.kind} (expected one of {', '.join(known)})")
+            try:
+                checked[path] = _check_value(_FIELD[path], v, self.source)
+            except ParamError as e:
+                raise IdentificationError(str(e)) from None
+        object.__setattr__(self, "values", checked)
+
+    @classmethod
+    def from_tables(cls, tables: Mapping, source: str, **kw) -> "PartialParams":
+        """From nested TOML tables (``{"motor": {"R_M": 2.3}}`` or dotted keys)."""
+        return cls(dict(_flatten(dict(tables))), source=source, **kw)
+
+    def __getitem__(self, path: str) -> Any:
+        return self.values[path]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.values)
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+    def nested(self) -> dict:
+        """The values as nested tables, the shape of a parameter file."""
+        return _nest(self.values)
 
 
 @dataclass(frozen=True)
 class Rig:
-    """What is known about a rig (see the module docstring for the file format)."""
-    known: dict                      # geometry, encoder, experiment, backstepping tables
-    fixed: dict = field(default_factory=dict)    # dotted key -> value
+    """What is known about a rig (see the module docstring for the file format).
+
+    ``known``: the geometry, encoder, experiment and backstepping values (copied into the
+    identified file); ``fixed``: the motor and link values the identification holds.
+    """
+    known: PartialParams
+    fixed: PartialParams = field(default_factory=PartialParams)
     offset: bool = False
     input_delay: int = 0
     encoder_zero: float = 0.0
@@ -91,20 +190,20 @@ class Rig:
 
     @property
     def fixed_ratio(self) -> bool:
-        return "K_D" in self.known["geometry"]
+        return "geometry.K_D" in self.known
 
     @property
     def K_G(self) -> float:
-        return float(self.known["geometry"]["K_G"])
+        return float(self.known["geometry.K_G"])
 
     @property
     def counts_per_rev(self) -> int:
-        e = self.known["encoder"]
-        return int(e["ppr"]) * int(e["decoding"])
+        return int(self.known["encoder.ppr"]) * int(self.known["encoder.decoding"])
 
-    def params_with(self, values: dict) -> DriveParams:
+    def params_with(self, values: Mapping[str, Any]) -> DriveParams:
         """A complete DriveParams: the rig's known sections plus ``values`` (dotted keys)."""
-        d = {k: dict(v) for k, v in self.known.items()}
+        d = {sec: {} for sec in KNOWN_SECTIONS}
+        d.update(self.known.nested())
         d["motor"] = {}
         d["link"] = {"regime1": {}} if self.fixed_ratio else {"regime1": {}, "regime2": {}}
         for path, v in values.items():
@@ -117,68 +216,78 @@ class Rig:
 
     def template(self) -> DriveParams:
         """The rig's known sections with placeholder motor/link values (for kinematics)."""
-        vals = {f"motor.{k}": v for k, v in _PLACEHOLDER["motor"].items()}
-        for r in ("regime1",) if self.fixed_ratio else ("regime1", "regime2"):
-            vals.update({f"link.{r}.{k}": v for k, v in _PLACEHOLDER["link"][r].items()})
+        vals = {k: v for k, v in _PLACEHOLDER.items()
+                if not (self.fixed_ratio and "regime2" in k)}
         vals.update(self.fixed)
         return self.params_with(vals)
 
 
-def _flatten(d, prefix=""):
-    for k, v in d.items():
-        p = f"{prefix}.{k}" if prefix else k
-        if isinstance(v, dict):
-            yield from _flatten(v, p)
-        else:
-            yield p, v
-
-
-def load_rig(path) -> Rig:
-    """Read and validate a rig file; errors name the file and the key (UserError)."""
-    path = Path(path)
-    src = str(path)
+def _read_toml(path: Path) -> dict:
     try:
         with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+            return tomllib.load(fh)
     except FileNotFoundError:
-        raise UserError(f"{src}: no such rig file") from None
+        raise IdentificationError(f"{path}: no such rig file") from None
     except tomllib.TOMLDecodeError as e:
-        raise UserError(f"{src}: not valid TOML: {e}") from None
-    allowed = {"geometry", "encoder", "experiment", "backstepping", "fixed", "options"}
+        raise IdentificationError(f"{path}: not valid TOML: {e}") from None
+
+
+def _sections(data: dict, src: str) -> None:
+    allowed = {*KNOWN_SECTIONS, "fixed", "options"}
     for k in data:
         if k not in allowed:
-            raise UserError(f"{src}: unknown section [{k}] (a rig file has "
-                            f"{', '.join(sorted(allowed))}; motor and link values go in [fixed])")
-    for sec in ("geometry", "encoder", "experiment", "backstepping"):
+            raise IdentificationError(
+                f"{src}: unknown section [{k}] (a rig file has {', '.join(sorted(allowed))}; "
+                "motor and link values go in [fixed])")
+    for sec in KNOWN_SECTIONS:
         if sec not in data:
-            raise UserError(f"{src}: missing section [{sec}] (copied into the identified file)")
-    known = {k: dict(data[k]) for k in ("geometry", "encoder", "experiment", "backstepping")}
-    fixed = {}
-    for p, v in _flatten(data.get("fixed", {})):
-        if p not in FIXABLE:
-            raise UserError(f"{src}: [fixed] key '{p}' is not an identified parameter "
-                            f"(expected one of {', '.join(FIXABLE)})")
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-            raise UserError(f"{src}: [fixed] '{p}' must be a finite number >= 0, got {v!r}")
-        fixed[p] = float(v)
+            raise IdentificationError(f"{src}: missing section [{sec}] (copied into the "
+                                      "identified file)")
+        if not isinstance(data[sec], dict):
+            raise IdentificationError(f"{src}: '{sec}' must be a table")
+
+
+def _options(table: Mapping, src: str) -> dict:
     opts = {}
-    for k, v in data.get("options", {}).items():
+    for k, v in table.items():
         if k not in _OPTIONS:
-            raise UserError(f"{src}: unknown key 'options.{k}' (known: {', '.join(_OPTIONS)})")
+            raise IdentificationError(f"{src}: unknown key 'options.{k}' (known: "
+                                      f"{', '.join(_OPTIONS)})")
         typ = _OPTIONS[k][0]
         ok = isinstance(v, bool) if typ is bool else (
             isinstance(v, int) and not isinstance(v, bool) and v >= 0 if typ is int else
             isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
         if not ok:
             need = {bool: "true or false", int: "an integer >= 0", float: "a finite number"}[typ]
-            raise UserError(f"{src}: 'options.{k}' must be {need}, got {v!r}")
+            raise IdentificationError(f"{src}: 'options.{k}' must be {need}, got {v!r}")
         opts[k] = typ(v)
-    rig = Rig(known=known, fixed=fixed, source=src,
-              **{k: opts.get(k, d) for k, (_, d) in _OPTIONS.items()})
+    return {k: opts.get(k, d) for k, (_, d) in _OPTIONS.items()}
+
+
+def load_rig(path) -> Rig:
+    """Read and validate a rig file.
+
+    Raises
+    ------
+    IdentificationError
+        The file is missing or not TOML, or a section, key or value is unknown, missing or
+        out of its range; the message names the file and the key.
+    """
+    path = Path(path)
+    src = str(path)
+    data = _read_toml(path)
+    _sections(data, src)
+    known_keys = tuple(f.path for f in FIELDS if f.section in KNOWN_SECTIONS)
+    known = PartialParams.from_tables({s: data[s] for s in KNOWN_SECTIONS}, src,
+                                      allowed=known_keys, kind="a key of a copied section")
+    fixed = PartialParams.from_tables(data.get("fixed", {}), src, allowed=FIXABLE,
+                                      label="[fixed] key", kind="an identified parameter")
+    rig = Rig(known=known, fixed=fixed, source=src, **_options(data.get("options", {}), src))
     if rig.fixed_ratio and any(p.startswith("link.regime2") for p in fixed):
-        raise UserError(f"{src}: a fixed-ratio drive (geometry.K_D) has no link.regime2")
+        raise IdentificationError(f"{src}: a fixed-ratio drive (geometry.K_D) has no "
+                                  "link.regime2")
     try:
         rig.template()
     except ParamError as e:
-        raise UserError(str(e)) from None
+        raise IdentificationError(str(e)) from None
     return rig
