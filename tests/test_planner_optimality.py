@@ -57,7 +57,7 @@ def best_miss(p, tr, T, n_grid=15, n_starts=2, hmax=5e-4):
     for u0 in (m["u_max"], -m["u_max"]):
         vals = sorted((miss(u0, a, b), a, b) for i, a in enumerate(g) for b in g[i:])
         for _, a, b in vals[:n_starts]:
-            r = minimize(lambda x: miss(u0, x[0], x[1]), [a, b], method="Nelder-Mead",
+            r = minimize(lambda x, u0=u0: miss(u0, x[0], x[1]), [a, b], method="Nelder-Mead",
                          options=dict(xatol=1e-8, fatol=1e-10, maxiter=400,
                                       initial_simplex=[[a, b], [a + T / 40, b], [a, b - T / 40]]))
             if r.fun < best[0]:
