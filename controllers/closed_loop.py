@@ -36,7 +36,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, NamedTuple
+from typing import TYPE_CHECKING, Callable, NamedTuple, Protocol
 
 import numba
 import numpy as np
@@ -52,8 +52,16 @@ if TYPE_CHECKING:
 
     from .trajectory import Trajectory
 
-__all__ = ["Measurement", "PythonPlant", "FmuPlant", "FmuImage", "OpenLoop", "ClosedLoopResult",
-           "run_closed_loop", "fmu_parameters", "sample_means"]
+__all__ = ["Controller", "Measurement", "PythonPlant", "FmuPlant", "FmuImage", "OpenLoop",
+           "ClosedLoopResult", "run_closed_loop", "fmu_parameters", "sample_means"]
+
+
+class Controller(Protocol):
+    """What :func:`run_closed_loop` needs of a controller: the voltage for ``[t, t + dt)``
+    from the encoder counts read at ``t``.  Attributes ``phi_hat``, ``omega_hat``, ``V2`` and
+    ``saturated`` are logged after each step when the controller has them."""
+
+    def step(self, t: float, counts: int) -> float: ...
 
 
 class Measurement(NamedTuple):
@@ -330,7 +338,7 @@ def _as_fun(m_ext) -> Callable[[float], float]:
     return lambda t: v
 
 
-def run_closed_loop(controller, plant: FmuPlant | PythonPlant, trajectory: Trajectory,
+def run_closed_loop(controller: Controller, plant: FmuPlant | PythonPlant, trajectory: Trajectory,
                     params: DriveParams, *, t_end: float | None = None, settle: float = 0.3,
                     m_ext: float | Callable[[float], float] | None = None,
                     encoder_noise: float = 0.0, rng: np.random.Generator | None = None,
