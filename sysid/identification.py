@@ -1,53 +1,85 @@
 """The identification pipeline behind ``dsd identify``: logs + rig -> parameter file.
 
-Stages (each timed in :attr:`Identification.timing`):
+:func:`identify` composes stage functions, each returning a small typed result (each timed
+in :attr:`Identification.timing` under the stage's name):
 
-1. ``read``: read and validate the logs (:mod:`sysid.logs`), unwrap counter rollovers.
-2. ``smooth``: RTS-smoothed angle, speed, acceleration per log (:mod:`sysid.kalman`).
-3. ``electrical``: with a ``current`` column, ``R_M`` and ``k_E`` (and ``k_m = k_E``) from
-   ``u = R_M i + k_E omega`` (:mod:`sysid.electrical`); otherwise the rig file must fix
-   ``motor.R_M`` (the scale cannot be seen in voltage and position alone).
-4. ``inverse``: weighted inverse-dynamics LS of the per-volt parameters (:mod:`sysid.inverse`),
-   detection of parameters seen only in combination (:mod:`sysid.identifiability`).
-5. ``output_error``: refinement by simulation (:mod:`sysid.output_error`), covariance.
-6. ``validate`` (optional): the identified model on a held-out log, fit percent.
+1. ``read`` (:func:`read_logs` -> :class:`LogSet`): read and validate the logs
+   (:mod:`sysid.logs`), unwrap counter rollovers.
+2. ``smooth`` (:func:`smooth_logs` -> :class:`SmoothedLogs`): RTS-smoothed angle, speed,
+   acceleration per log (:mod:`sysid.kalman`), the voltage acting on each sample.
+3. ``electrical`` (:func:`electrical_scale` -> :class:`Scale`): with a ``current`` column,
+   ``R_M`` and ``k_E`` (and ``k_m = k_E``) from ``u = R_M i + k_E omega``
+   (:mod:`sysid.electrical`); otherwise the rig file must fix ``motor.R_M`` (the scale cannot
+   be seen in voltage and position alone).
+4. ``inverse`` (:func:`inverse_stage` -> :class:`InverseStage`): the rig's fixed values per
+   volt, weighted inverse-dynamics LS of the others (:mod:`sysid.inverse`), detection of
+   parameters seen only in combination (:mod:`sysid.identifiability`).
+5. ``output_error`` (:func:`output_error_stage` -> :class:`~sysid.output_error.OutputErrorFit`):
+   refinement by simulation (:mod:`sysid.output_error`), covariance.
+6. to physical values (:func:`to_physical` -> :class:`Physical`): the parameter table and the
+   combinations; then the parameter file with its ``[identification]`` table
+   (:func:`parameter_file`).
+7. ``validate`` (optional, :func:`validate`): the identified model on a held-out log, fit
+   percent.
 
-The per-volt estimates are scaled to physical values with ``K_Mb = k_m / R_M``; standard
-errors combine both by the delta method (the electrical and mechanical fits use different
-equations, their errors are treated as independent).
+The per-volt estimates are scaled to physical values with ``K_Mb = k_m / R_M`` and the power
+of ``K_G`` of :mod:`sysid.model`; standard errors combine both by the delta method (the
+electrical and mechanical fits use different equations, their errors are treated as
+independent).
+
+Examples
+--------
+A rig whose scale is neither measured (no current) nor fixed is refused, naming the rig file:
+
+>>> import tempfile, pathlib
+>>> from sysid.rig import RIG_EXAMPLE, load_rig
+>>> d = pathlib.Path(tempfile.mkdtemp())
+>>> _ = (d / "rig.toml").write_text(RIG_EXAMPLE.replace("motor.R_M = 2.3", ""))
+>>> rig = load_rig(d / "rig.toml")
+>>> electrical_scale(LogSet([], []), SmoothedLogs([], []), rig)   # doctest: +ELLIPSIS
+Traceback (most recent call last):
+...
+sysid.errors.IdentificationError: .../rig.toml: the scale of the drive cannot be identified ...
 """
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
 
-from dsd_fmu.io import UserError
+from dsd_fmu.params import field_of
 
 from .electrical import ElectricalFit, fit_electrical
+from .errors import IdentificationError
 from .identifiability import status_of
 from .inverse import InverseResult, inverse_ls
-from .kalman import smooth_log
+from .kalman import KalmanEstimate, smooth_log
 from .logs import Log, read_log
-from .model import DESCRIPTION, theta_names
+from .model import DESCRIPTION, gear_factor, per_volt_of, physical_name, theta_names
 from .output_error import OutputErrorFit, fit_output_error, simulate_log
 from .rig import Rig
 
 __all__ = ["Identification", "identify", "validate", "fit_percent", "applied_voltage",
-           "Validation"]
+           "Validation", "LogSet", "SmoothedLogs", "Scale", "InverseStage", "Physical",
+           "read_logs", "smooth_logs", "electrical_scale", "fixed_per_volt", "inverse_stage",
+           "output_error_stage", "to_physical", "parameter_file"]
 
-_MULT = {"a_M": 0, "a_J": 2, "c_b": 2, "c_F": 1, "u0": 0}     # power of K_G in the scaling
-
-
-def _mult(name, K_G):
-    return K_G ** _MULT[name[:3] if name != "u0" else "u0"]
+_NO_SAY = (lambda line: None)
 
 
 def applied_voltage(log: Log, delay: int) -> np.ndarray:
-    """The voltage acting on each sample: the log's voltage ``delay`` samples earlier."""
+    """The voltage acting on each sample: the log's voltage ``delay`` samples earlier.
+
+    >>> lg = Log("a.csv", np.arange(4.0), np.array([1.0, 2.0, 3.0, 4.0]), np.zeros(4))
+    >>> applied_voltage(lg, 1)
+    array([1., 1., 2., 3.])
+    """
     u = log.voltage
     if delay == 0:
         return u.copy()
@@ -55,10 +87,103 @@ def applied_voltage(log: Log, delay: int) -> np.ndarray:
 
 
 def fit_percent(y, yhat) -> float:
-    """Fit percent, ``100 (1 - |y - yhat| / |y - mean(y)|)`` (NRMSE; 100 = perfect)."""
+    """Fit percent, ``100 (1 - |y - yhat| / |y - mean(y)|)`` (NRMSE; 100 = perfect).
+
+    >>> fit_percent([0.0, 1.0, 2.0], [0.0, 1.0, 2.5])
+    64.64466094067262
+    """
     y, yhat = np.asarray(y, float), np.asarray(yhat, float)
     den = np.linalg.norm(y - y.mean())
     return float(100.0 * (1.0 - np.linalg.norm(y - yhat) / den)) if den > 0 else float("nan")
+
+
+# ---- stage results ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LogSet:
+    """Stage ``read``: the validated logs and their notes (counter rollovers)."""
+    logs: list[Log]
+    notes: list[str]
+
+
+@dataclass(frozen=True)
+class SmoothedLogs:
+    """Stage ``smooth``: per log the smoothed states and the voltage acting on each sample."""
+    states: list[KalmanEstimate]
+    voltages: list[np.ndarray]
+
+
+@dataclass(frozen=True)
+class Scale:
+    """Stage ``electrical``: the motor constants that scale per-volt values to physical ones.
+
+    ``k_E`` and ``k_m`` are None until the damping gives them (no current and neither fixed:
+    :meth:`completed`).  ``cov`` is the covariance of ``(R_M, k_E)``; ``fixed`` the rig's
+    ``[fixed]`` values.
+    """
+    R_M: float
+    k_E: float | None
+    k_m: float | None
+    cov: np.ndarray
+    electrical: ElectricalFit | None
+    fixed: Mapping
+
+    @property
+    def K_Mb(self) -> float | None:
+        """``k_m / R_M``, the torque per volt (None while ``k_m`` is unknown)."""
+        return None if self.k_m is None else self.k_m / self.R_M
+
+    def completed(self, oe: OutputErrorFit, source: str) -> "Scale":
+        """With ``k_E`` (and ``k_m = k_E``) from the damping ``c_M = k_E + b_M R_M/k_m`` of
+        the output-error fit if it was not known; ``self`` otherwise."""
+        if self.k_E is not None:
+            return self
+        cM = oe.theta["c_M"]
+        bM = self.fixed.get("motor.b_M")
+        if bM is not None:
+            disc = cM * cM - 4 * bM * self.R_M
+            if disc <= 0:
+                raise IdentificationError(
+                    f"{source}: motor.b_M = {bM} is too large for the identified damping "
+                    f"k_E + b_M R_M/k_m = {cM:.4g}")
+            kE = 0.5 * (cM + math.sqrt(disc))
+        else:
+            kE = cM
+        km = kE if self.fixed.get("motor.k_m") is None else self.fixed["motor.k_m"]
+        cov = np.array([[0.0, 0.0], [0.0, oe.std["c_M"] ** 2]])
+        return dataclasses.replace(self, k_E=kE, k_m=km, cov=cov)
+
+    def var_K_Mb(self) -> float:
+        """Variance of ``K_Mb = k_m / R_M`` (delta method; fixed constants have none)."""
+        km, R = self.k_m, self.R_M
+        gK = np.array([-km / R ** 2, 0.0 if "motor.k_m" in self.fixed else 1.0 / R])
+        if "motor.R_M" in self.fixed:
+            gK[0] = 0.0
+        return float(gK @ self.cov @ gK)
+
+
+@dataclass(frozen=True)
+class InverseStage:
+    """Stage ``inverse``: which per-volt parameters are fitted, which held, and the fit.
+
+    ``fixed`` holds the rig's fixed values per volt and 0 for the ``lumped`` ones (a
+    parameter only seen together with its representative ``lumped[name]``).
+    """
+    names: list[str]
+    free: list[str]
+    fixed: dict[str, float]
+    lumped: dict[str, str]
+    result: InverseResult
+
+
+@dataclass(frozen=True)
+class Physical:
+    """The physical parameter table: rows (name, estimate, std_error, ci95_low, ci95_high,
+    status, effect_to_noise, note), the combinations, the values for the parameter file."""
+    scale: Scale
+    table: list[dict]
+    combos: list[dict]
+    values: dict[str, float]
+    offset_torque: tuple | None = None     # (estimate, std) N m at the motor shaft
 
 
 @dataclass
@@ -79,8 +204,8 @@ class Validation:
 class Identification:
     """Everything ``dsd identify`` found; :attr:`params` is the identified parameter set."""
     params: object
-    table: list                  # rows: dict(name, estimate, std_error, ci95_low, ci95_high, status, note)
-    combos: list                 # rows: dict(expression, estimate, std_error)
+    table: list                  # rows: dict(name, estimate, std_error, ci95_low, ci95_high, ...)
+    combos: list                 # rows: dict(expression, estimate, std_error, unit)
     rig: Rig
     logs: list
     states: list
@@ -92,13 +217,12 @@ class Identification:
     notes: list = field(default_factory=list)
     validation: list = field(default_factory=list)
     offset_torque: tuple | None = None     # (estimate, std) N m at the motor shaft
+    P_template: np.ndarray | None = None  # the rig's kernel vector (geometry for simulation)
+    oe_segment: float = 0.5               # output-error segment length (s)
 
     def to_pandas(self) -> pd.DataFrame:
         """The parameter table: name, estimate, std_error, ci95_low, ci95_high, status, note."""
         return pd.DataFrame(self.table)
-
-    P_template: np.ndarray | None = None  # the rig's kernel vector (geometry for simulation)
-    oe_segment: float = 0.5               # output-error segment length (s)
 
     def simulated(self, i, segment=None):
         """Simulated angle of log ``i``: segment-wise with ``segment`` seconds (as fitted with
@@ -107,6 +231,143 @@ class Identification:
                             self.logs[i].dt, segment=segment)[0]
 
 
+# ---- stages --------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _about(logs):
+    """Name the logs in an identification error raised by the numerics."""
+    try:
+        yield
+    except IdentificationError as e:
+        names = ", ".join(lg.name for lg in logs)
+        raise IdentificationError(f"{names}: {e}", e.code) from None
+
+
+def read_logs(paths, say=_NO_SAY) -> LogSet:
+    """Stage ``read``: every log read and validated (:func:`sysid.logs.read_log`)."""
+    logs = [read_log(p) for p in paths]
+    notes = [n for lg in logs for n in lg.notes]
+    for n in notes:
+        say(n)
+    return LogSet(logs, notes)
+
+
+def smooth_logs(logset: LogSet, rig: Rig, say=_NO_SAY) -> SmoothedLogs:
+    """Stage ``smooth``: RTS-smoothed states per log and the voltage acting on each sample
+    (the logged one ``rig.input_delay`` samples later)."""
+    states = []
+    for lg in logset.logs:
+        states.append(smooth_log(lg.t, lg.counts, rig.counts_per_rev,
+                                 phi_offset=rig.encoder_zero))
+        say(f"smoothed {lg.name}: {len(lg)} samples, jerk density {states[-1].jerk_psd:.3g}")
+    return SmoothedLogs(states, [applied_voltage(lg, rig.input_delay) for lg in logset.logs])
+
+
+def electrical_scale(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, say=_NO_SAY) -> Scale:
+    """Stage ``electrical``: ``R_M``, ``k_E``, ``k_m`` from the logs with current, or fixed."""
+    fx = rig.fixed
+    R_fix = fx.get("motor.R_M")
+    kE_fix = fx.get("motor.k_E", fx.get("motor.k_m"))
+    km_fix = fx.get("motor.k_m", fx.get("motor.k_E"))
+    logs, states, us = logset.logs, smoothed.states, smoothed.voltages
+    with_i = [k for k, lg in enumerate(logs) if lg.current is not None]
+    if with_i and not (R_fix is not None and kE_fix is not None):
+        sel = [np.arange(20, len(logs[k]) - 20) for k in with_i]
+        with _about([logs[k] for k in with_i]):
+            elec = fit_electrical(
+                np.concatenate([us[k][s] for k, s in zip(with_i, sel)]),
+                np.concatenate([logs[k].current[s] for k, s in zip(with_i, sel)]),
+                np.concatenate([states[k].omega[s] for k, s in zip(with_i, sel)]),
+                R_fix, kE_fix)
+        say(f"electrical: R_M = {elec.R_M:.5g} ohm, k_E = {elec.k_E:.5g} V s/rad from "
+            f"{len(with_i)} log(s) with current")
+        R, kE, cov = elec.R_M, elec.k_E, elec.cov
+    else:
+        if R_fix is None:
+            raise IdentificationError(
+                f"{rig.source}: the scale of the drive cannot be identified from voltage and "
+                "position alone: add a 'current' column to a log or fix motor.R_M in [fixed] "
+                "of the rig file")
+        R, kE, cov, elec = R_fix, kE_fix, np.zeros((2, 2)), None
+    return Scale(R, kE, km_fix if km_fix is not None else kE, cov, elec, fx)
+
+
+def fixed_per_volt(rig: Rig, scale: Scale) -> dict[str, float]:
+    """The rig's ``[fixed]`` motor and link values per volt (:mod:`sysid.model`).
+
+    >>> from sysid.rig import PartialParams, Rig
+    >>> rig = Rig(PartialParams({"geometry.K_G": 66.0}),
+    ...           PartialParams({"link.regime1.M_FR": 0.66, "motor.R_M": 2.0}))
+    >>> s = Scale(2.0, 0.05, 0.05, np.zeros((2, 2)), None, rig.fixed)
+    >>> {k: round(v, 12) for k, v in fixed_per_volt(rig, s).items()}   # M_FR R_M/(k_m K_G)
+    {'c_F1': 0.4}
+    """
+    fx, K_Mb, K_G = rig.fixed, scale.K_Mb, rig.K_G
+    theta = {}
+    for path, v in fx.items():
+        key = per_volt_of(path)
+        if key is None:
+            continue
+        if K_Mb is None:
+            raise IdentificationError(f"{rig.source}: fixing '{path}' needs the scale k_m/R_M: "
+                                      "fix motor.k_E too or add a current column")
+        theta[key] = v / (gear_factor(key, K_G) * K_Mb)
+    if "motor.b_M" in fx and scale.k_E is not None:
+        theta["c_M"] = scale.k_E + fx["motor.b_M"] * scale.R_M / scale.k_m
+    return theta
+
+
+def _lumped(groups) -> dict[str, str]:
+    """Viscous terms seen only together (fixed-ratio drive) -> their representative; any
+    other combination cannot be resolved here and is an error."""
+    lumped = {}
+    for group in groups:
+        if set(group) <= {"c_M", "c_b1", "c_b2"}:
+            rep = "c_M" if "c_M" in group else group[0]
+            lumped.update({g: rep for g in group if g != rep})
+            continue
+        phys = ", ".join(physical_name(g) for g in group)
+        hint = (" (offset and dry friction look alike unless the drive turns both ways)"
+                if "u0" in group else "; fix all but one of them in [fixed] of the rig file")
+        raise IdentificationError(f"not exciting enough: {phys} are only identifiable "
+                                  f"together on these logs{hint}")
+    return lumped
+
+
+def inverse_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, scale: Scale,
+                  offset: bool, say=_NO_SAY) -> InverseStage:
+    """Stage ``inverse``: the per-volt parameters by inverse LS; viscous terms seen only
+    together are set to 0 and the fit repeated without them."""
+    names = theta_names(rig.fixed_ratio, offset)
+    fixed = fixed_per_volt(rig, scale)
+    free = [n for n in names if n not in fixed]
+    template = rig.template()
+    states, us = smoothed.states, smoothed.voltages
+    with _about(logset.logs):
+        inv = inverse_ls(states, us, template, free, fixed, zero_speed=rig.zero_speed)
+        lumped = _lumped(inv.combinations)
+        if lumped:
+            fixed.update({g: 0.0 for g in lumped})
+            free = [n for n in free if n not in lumped]
+            combos = inv.combinations
+            inv = inverse_ls(states, us, template, free, fixed, zero_speed=rig.zero_speed)
+            inv.combinations = combos
+    say(f"inverse LS: {inv.n_used} of {inv.n_total} samples (|omega| > {rig.zero_speed:g} "
+        f"rad/s), condition number {inv.condition_number:.3g}")
+    return InverseStage(names, free, fixed, lumped, inv)
+
+
+def output_error_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, inv: InverseStage,
+                       *, segment=0.5, starts=3, progress=None, say=_NO_SAY) -> OutputErrorFit:
+    """Stage ``output_error``: the free per-volt parameters refined by simulation."""
+    oe = fit_output_error(smoothed.states, smoothed.voltages, [lg.t for lg in logset.logs],
+                          rig.template().vector(), inv.free, inv.result.theta, inv.fixed,
+                          segment=segment, starts=starts, counts_per_rev=rig.counts_per_rev,
+                          progress=progress)
+    say(f"output error: rms residual {oe.rms_counts:.3g} counts over {oe.n_segments} segments")
+    return oe
+
+
+# ---- to physical values ------------------------------------------------------------------------
 def _row(name, est, std, status, note="", effect=float("nan")):
     lo, hi = (est - 1.96 * std, est + 1.96 * std) if np.isfinite(std) else (est, est)
     return {"name": name, "estimate": float(est), "std_error": float(std),
@@ -114,205 +375,107 @@ def _row(name, est, std, status, note="", effect=float("nan")):
             "effect_to_noise": float(effect), "note": note}
 
 
-def identify(log_paths, rig: Rig, offset=None, validate_paths=(), starts=3, segment=0.5,
-             progress=None) -> Identification:
-    """Identify the drive from logs; see the module docstring.  ``progress(line)`` or None."""
-    say = progress or (lambda s: None)
-    timing = {}
-    t0 = time.perf_counter()
-    offset = rig.offset if offset is None else bool(offset)
-    cpr = rig.counts_per_rev
-    logs = [read_log(p) for p in log_paths]
-    notes = [n for lg in logs for n in lg.notes]
-    for n in notes:
-        say(n)
-    timing["read"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    states = []
-    for lg in logs:
-        states.append(smooth_log(lg.t, lg.counts, cpr, phi_offset=rig.encoder_zero))
-        say(f"smoothed {lg.name}: {len(lg)} samples, jerk density {states[-1].jerk_psd:.3g}")
-    us = [applied_voltage(lg, rig.input_delay) for lg in logs]
-    timing["smooth"] = time.perf_counter() - t0
-
-    # ---- scale: R_M, k_E, k_m -------------------------------------------------------------
-    t0 = time.perf_counter()
-    fx = rig.fixed
-    R_fix = fx.get("motor.R_M")
-    kE_fix = fx.get("motor.k_E", fx.get("motor.k_m"))
-    km_fix = fx.get("motor.k_m", fx.get("motor.k_E"))
-    with_i = [k for k, lg in enumerate(logs) if lg.current is not None]
-    elec = None
-    cov_RkE = np.zeros((2, 2))
-    if with_i and not (R_fix is not None and kE_fix is not None):
-        sel = [np.arange(20, len(logs[k]) - 20) for k in with_i]
-        elec = fit_electrical(np.concatenate([us[k][s] for k, s in zip(with_i, sel)]),
-                              np.concatenate([logs[k].current[s] for k, s in zip(with_i, sel)]),
-                              np.concatenate([states[k].omega[s] for k, s in zip(with_i, sel)]),
-                              R_fix, kE_fix)
-        R, kE, cov_RkE = elec.R_M, elec.k_E, elec.cov
-        say(f"electrical: R_M = {R:.5g} ohm, k_E = {kE:.5g} V s/rad from "
-            f"{len(with_i)} log(s) with current")
-    else:
-        if R_fix is None:
-            raise UserError(f"{rig.source}: the scale of the drive cannot be identified from "
-                            "voltage and position alone: add a 'current' column to a log or fix "
-                            "motor.R_M in [fixed] of the rig file")
-        R, kE = R_fix, kE_fix
-    km = km_fix if km_fix is not None else kE
-    timing["electrical"] = time.perf_counter() - t0
-
-    # ---- fixed per-volt values --------------------------------------------------------------
-    K_G = rig.K_G
-    template = rig.template()
-    names = theta_names(rig.fixed_ratio, offset)
-    fixed_theta = {}
-    K_Mb = km / R if km is not None else None
-    for path, v in fx.items():
-        key = {"motor.J_M": "a_M"}.get(path)
-        if path.startswith("link."):
-            reg = path.split(".")[1][-1]
-            key = {"J": "a_J", "b": "c_b", "M_FR": "c_F"}[path.split(".")[2]] + reg
-        if key is None:
+def _motor_rows(scale: Scale) -> list[dict]:
+    """R_M, k_E, k_m: fixed, identified from current, or derived from the damping."""
+    fx, elec = scale.fixed, scale.electrical
+    rows = []
+    for path, val, var in (("motor.R_M", scale.R_M, scale.cov[0, 0]),
+                           ("motor.k_E", scale.k_E, scale.cov[1, 1]),
+                           ("motor.k_m", scale.k_m, scale.cov[1, 1])):
+        if fx.get(path) is not None:
+            rows.append(_row(path, val, 0.0, "fixed"))
             continue
-        if K_Mb is None:
-            raise UserError(f"{rig.source}: fixing '{path}' needs the scale k_m/R_M: fix "
-                            "motor.k_E too or add a current column")
-        fixed_theta[key] = v / (_mult(key, K_G) * K_Mb)
-    if "motor.b_M" in fx and kE is not None:
-        fixed_theta["c_M"] = kE + fx["motor.b_M"] * R / km
-    free = [n for n in names if n not in fixed_theta]
-
-    # ---- inverse LS, combinations ------------------------------------------------------------
-    t0 = time.perf_counter()
-    inv = inverse_ls(states, us, template, free, fixed_theta, zero_speed=rig.zero_speed)
-    lumped = {}
-    for group in inv.combinations:
-        if set(group) <= {"c_M", "c_b1", "c_b2"}:
-            rep = "c_M" if "c_M" in group else group[0]
-            for g in group:
-                if g != rep:
-                    lumped[g] = rep
-        else:
-            phys = ", ".join(_physname(g) for g in group)
-            hint = (" (offset and dry friction look alike unless the drive turns both ways)"
-                    if "u0" in group else "; fix all but one of them in [fixed] of the rig file")
-            raise UserError(f"not exciting enough: {phys} are only identifiable together on "
-                            f"these logs{hint}")
-    if lumped:
-        for g in lumped:
-            fixed_theta[g] = 0.0
-        free = [n for n in free if n not in lumped]
-        inv2 = inverse_ls(states, us, template, free, fixed_theta, zero_speed=rig.zero_speed)
-        inv2.combinations = inv.combinations
-        inv = inv2
-    say(f"inverse LS: {inv.n_used} of {inv.n_total} samples (|omega| > {rig.zero_speed:g} "
-        f"rad/s), condition number {inv.condition_number:.3g}")
-    timing["inverse"] = time.perf_counter() - t0
-
-    # ---- output error -------------------------------------------------------------------------
-    t0 = time.perf_counter()
-    P_template = template.vector()
-    oe = fit_output_error(states, us, [lg.t for lg in logs], P_template, free, inv.theta,
-                          fixed_theta, segment=segment, starts=starts, counts_per_rev=cpr,
-                          progress=progress)
-    say(f"output error: rms residual {oe.rms_counts:.3g} counts over {oe.n_segments} segments")
-    timing["output_error"] = time.perf_counter() - t0
-
-    # ---- physical values ------------------------------------------------------------------------
-    th, sd = oe.theta, oe.std
-    if kE is None:       # no current, k_E not fixed: from c_M = k_E + b_M R/k_m, k_m = k_E
-        cM = th["c_M"]
-        bM = fx.get("motor.b_M")
-        if bM is not None:
-            disc = cM * cM - 4 * bM * R
-            if disc <= 0:
-                raise UserError(f"{rig.source}: motor.b_M = {bM} is too large for the identified "
-                                f"damping k_E + b_M R_M/k_m = {cM:.4g}")
-            kE = 0.5 * (cM + math.sqrt(disc))
-        else:
-            kE = cM
-        km = kE if km_fix is None else km_fix
-        var_kE = sd["c_M"] ** 2
-        cov_RkE = np.array([[0.0, 0.0], [0.0, var_kE]])
-    K_Mb = km / R
-    if km_fix is not None and "motor.k_m" in fx:
-        gK = np.array([-km / R ** 2, 0.0])
-    else:
-        gK = np.array([-km / R ** 2, 1.0 / R])
-    if R_fix is not None:
-        gK[0] = 0.0
-    var_K = float(gK @ cov_RkE @ gK)
-    table, combos, values = [], [], {}
-    elec_status = "identified" if elec is not None else "derived"
-    for path, val, var, src in (("motor.R_M", R, cov_RkE[0, 0], R_fix),
-                                ("motor.k_E", kE, cov_RkE[1, 1], fx.get("motor.k_E")),
-                                ("motor.k_m", km, cov_RkE[1, 1], fx.get("motor.k_m"))):
-        st = "fixed" if src is not None else elec_status
-        note = "" if src is not None else (
-            "from u = R_M i + k_E omega" if elec is not None else
-            "from k_E + b_M R_M/k_m (k_m = k_E)")
-        if path == "motor.k_m" and src is None:
+        note = ("from u = R_M i + k_E omega" if elec is not None else
+                "from k_E + b_M R_M/k_m (k_m = k_E)")
+        if path == "motor.k_m":
             note = "k_m = k_E (SI)"
             var = var if fx.get("motor.k_E") is None else 0.0
-        if src is not None:
-            var = 0.0
-        table.append(_row(path, val, math.sqrt(max(var, 0.0)), st, note))
-        values[path] = float(val)
-    for n in names:
+        rows.append(_row(path, val, math.sqrt(max(var, 0.0)), "identified" if elec is not None
+                         else "derived", note))
+    return rows
+
+
+def _scaled_rows(inv: InverseStage, oe: OutputErrorFit, scale: Scale, K_G: float,
+                 var_K: float) -> list[dict]:
+    """J_M and the link parameters from their per-volt estimates (or fixed, or lumped)."""
+    th, sd, K_Mb = oe.theta, oe.std, scale.K_Mb
+    rows = []
+    for n in inv.names:
         if n in ("c_M", "u0"):
             continue
-        path = _physname(n)
-        m = _mult(n, K_G)
-        if n in fixed_theta and n not in lumped:
-            table.append(_row(path, fx[path], 0.0, "fixed"))
-            values[path] = fx[path]
-            continue
-        if n in lumped:
-            table.append(_row(path, 0.0, float("nan"), "combination",
-                              f"only in {DESCRIPTION[lumped[n]]} + ...: set to 0, see "
-                              "the combination table"))
-            values[path] = 0.0
-            continue
-        est = th[n] * m * K_Mb
-        std = m * math.sqrt((K_Mb * sd[n]) ** 2 + th[n] ** 2 * var_K)
-        eff = oe.effect_to_noise.get(n, float("inf"))
-        st = status_of(est, std, eff)
-        note = ("effect below the noise of these logs" if st == "weak" else "")
-        table.append(_row(path, est, std, st, note, eff))
-        values[path] = max(est, 1e-30) if path.endswith(".J") or path.endswith("J_M") else max(est, 0.0)
-    # b_M from c_M
-    KMa_guess = th["c_M"] * K_Mb
+        path = physical_name(n)
+        m = gear_factor(n, K_G)
+        if n in inv.lumped:
+            rows.append(_row(path, 0.0, float("nan"), "combination",
+                             f"only in {DESCRIPTION[inv.lumped[n]]} + ...: set to 0, see the "
+                             "combination table"))
+        elif n in inv.fixed:
+            rows.append(_row(path, scale.fixed[path], 0.0, "fixed"))
+        else:
+            est = th[n] * m * K_Mb
+            std = m * math.sqrt((K_Mb * sd[n]) ** 2 + th[n] ** 2 * var_K)
+            eff = oe.effect_to_noise.get(n, float("inf"))
+            st = status_of(est, std, eff)
+            rows.append(_row(path, est, std, st,
+                             "effect below the noise of these logs" if st == "weak" else "",
+                             eff))
+    return rows
+
+
+def _viscous_rows(inv: InverseStage, oe: OutputErrorFit, scale: Scale, fixed_ratio: bool,
+                  var_K: float) -> tuple[list[dict], list[dict]]:
+    """``motor.b_M`` from the damping ``c_M``, and the combination table (``K_Ma`` always,
+    the viscous sum when the link's is lumped into it)."""
+    th, sd, fx, lumped = oe.theta, oe.std, scale.fixed, inv.lumped
+    kE, km, R, K_Mb = scale.k_E, scale.k_m, scale.R_M, scale.K_Mb
+    KMa = th["c_M"] * K_Mb
+    rows, combos = [], []
     if "motor.b_M" in fx:
-        table.append(_row("motor.b_M", fx["motor.b_M"], 0.0, "fixed"))
-        values["motor.b_M"] = fx["motor.b_M"]
-    elif elec is not None or fx.get("motor.k_E") is not None:
+        rows.append(_row("motor.b_M", fx["motor.b_M"], 0.0, "fixed"))
+    elif scale.electrical is not None or fx.get("motor.k_E") is not None:
         est = (th["c_M"] - kE) * km / R
-        std = km / R * math.sqrt(sd["c_M"] ** 2 + cov_RkE[1, 1])
+        std = km / R * math.sqrt(sd["c_M"] ** 2 + scale.cov[1, 1])
         # its share of the damping term's effect on the angle
-        eff = oe.effect_to_noise.get("c_M", float("inf")) * abs(est) / max(KMa_guess, 1e-300)
+        eff = oe.effect_to_noise.get("c_M", float("inf")) * abs(est) / max(KMa, 1e-300)
         st = "combination" if lumped else status_of(est, std, eff)
         note = ("contains the link viscous friction: only their sum is identifiable"
                 if lumped else ("effect below the noise of these logs" if st == "weak" else ""))
-        table.append(_row("motor.b_M", est, std, st, note, eff))
-        values["motor.b_M"] = max(est, 0.0)
+        rows.append(_row("motor.b_M", est, std, st, note, eff))
         if lumped:
-            combos.append({"expression": "b_M + b_1/(K_G K_D)^2" if rig.fixed_ratio else
+            combos.append({"expression": "b_M + b_1/(K_G K_D)^2" if fixed_ratio else
                            "b_M + " + " + ".join(f"b_{g[-1]} g^2/K_G^2" for g in lumped),
                            "estimate": est, "std_error": std, "unit": "N m s/rad"})
     else:
-        table.append(_row("motor.b_M", 0.0, float("nan"), "combination",
-                          "only k_E + b_M R_M/k_m is identifiable without current: set to 0"))
-        values["motor.b_M"] = 0.0
-    # combination table: c_M always (the damping per volt), and lumped groups
-    KMa = th["c_M"] * K_Mb
+        rows.append(_row("motor.b_M", 0.0, float("nan"), "combination",
+                         "only k_E + b_M R_M/k_m is identifiable without current: set to 0"))
     combos.append({"expression": "K_Ma = b_M + k_E k_m/R_M" + (
-        " + b_1/(K_G K_D)^2" if lumped and rig.fixed_ratio else ""),
+        " + b_1/(K_G K_D)^2" if lumped and fixed_ratio else ""),
         "estimate": KMa, "std_error": math.sqrt((K_Mb * sd["c_M"]) ** 2 + th["c_M"] ** 2 * var_K),
         "unit": "N m s/rad"})
+    return rows, combos
+
+
+def _file_value(row) -> float:
+    """The value a table row puts into the parameter file: the estimate, clipped into its
+    admissible range (inertias > 0, frictions >= 0); the motor constants as they are."""
+    path, est = row["name"], row["estimate"]
+    if path in ("motor.R_M", "motor.k_E", "motor.k_m"):
+        return est
+    return max(est, 1e-30) if field_of(path).rule == "pos" else max(est, 0.0)
+
+
+def to_physical(oe: OutputErrorFit, scale: Scale, inv: InverseStage, rig: Rig,
+                offset: bool) -> Physical:
+    """Per-volt estimates to physical values with standard errors and status."""
+    scale = scale.completed(oe, rig.source)
+    var_K = scale.var_K_Mb()
+    table = _motor_rows(scale) + _scaled_rows(inv, oe, scale, rig.K_G, var_K)
+    rows, combos = _viscous_rows(inv, oe, scale, rig.fixed_ratio, var_K)
+    table += rows
+    values = {r["name"]: _file_value(r) for r in table}
     offset_torque = None
     if offset:
+        th, sd, K_Mb = oe.theta, oe.std, scale.K_Mb
         est = th["u0"] * K_Mb
         std = math.sqrt((K_Mb * sd["u0"]) ** 2 + th["u0"] ** 2 * var_K)
         offset_torque = (est, std)
@@ -320,36 +483,13 @@ def identify(log_paths, rig: Rig, offset=None, validate_paths=(), starts=3, segm
         table.append(_row("offset.M_0", est, std, status_of(est, std, eff),
                           "constant torque at the motor shaft (not part of the model file)",
                           eff))
-    p = rig.params_with(values)
-    ident = _ident_table(p, table, combos, inv, oe, logs, elec, offset, rig)
-    p = type(p).from_dict({**p.to_dict(), "identification": ident}, source=p.source)
-    res = Identification(params=p, table=table, combos=combos, rig=rig, logs=logs,
-                         states=states, voltages=us, electrical=elec, inverse=inv, oe=oe,
-                         timing=timing, notes=notes, offset_torque=offset_torque,
-                         P_template=P_template, oe_segment=segment)
-    t0 = time.perf_counter()
-    for vp in validate_paths:
-        res.validation.append(validate(res, vp))
-        v = res.validation[-1]
-        say(f"validation on {v.name}: fit {v.fit_percent_position:.3f} % (position), "
-            f"{v.fit_percent_speed:.2f} % (speed)")
-    if validate_paths:
-        timing["validate"] = time.perf_counter() - t0
-        ident["validation"] = {v.name.replace(".", "_"): {
-            "fit_percent_position": v.fit_percent_position,
-            "fit_percent_speed": v.fit_percent_speed, "rms_counts": v.rms_counts}
-            for v in res.validation}
-        res.params = type(p).from_dict({**p.to_dict(), "identification": ident},
-                                       source=p.source)
-    return res
+    return Physical(scale, table, combos, values, offset_torque)
 
 
-def _physname(n):
-    from .model import physical_name
-    return physical_name(n)
-
-
-def _ident_table(p, table, combos, inv, oe, logs, elec, offset, rig):
+# ---- the parameter file ------------------------------------------------------------------------
+def _identification_table(phys: Physical, inv: InverseResult, oe: OutputErrorFit, logs,
+                          offset: bool, rig: Rig) -> dict:
+    """The ``[identification]`` table of the parameter file."""
     d = {"method": "RTS-smoothed encoder, inverse-dynamics weighted LS, segment-wise "
                    "output-error least squares (cluster-robust covariance)",
          "logs": [lg.name for lg in logs], "offset": bool(offset),
@@ -359,7 +499,7 @@ def _ident_table(p, table, combos, inv, oe, logs, elec, offset, rig):
          "output_error_rms_counts": float(oe.rms_counts),
          "output_error_start_costs": [float(c) for c in oe.start_costs]}
     params = {}
-    for r in table:
+    for r in phys.table:
         node = params
         *head, key = r["name"].split(".")
         for h in head:
@@ -373,8 +513,100 @@ def _ident_table(p, table, combos, inv, oe, logs, elec, offset, rig):
     d.update(params)
     d["combination"] = {f"c{i + 1}": {"expression": c["expression"], "estimate": c["estimate"],
                                        "std_error": c["std_error"], "unit": c["unit"]}
-                        for i, c in enumerate(combos)}
+                        for i, c in enumerate(phys.combos)}
     return d
+
+
+def _with_identification(p, ident: dict):
+    return type(p).from_dict({**p.to_dict(), "identification": ident}, source=p.source)
+
+
+def parameter_file(rig: Rig, phys: Physical, inv: InverseResult, oe: OutputErrorFit, logs,
+                   offset: bool):
+    """The identified DriveParams: the rig's known sections, the values, the
+    ``[identification]`` table."""
+    p = rig.params_with(phys.values)
+    return _with_identification(p, _identification_table(phys, inv, oe, logs, offset, rig))
+
+
+# ---- composition -------------------------------------------------------------------------------
+class _Timer:
+    """``with timer("stage"):`` adds the stage's wall time to ``timer.timing``."""
+
+    def __init__(self):
+        self.timing = {}
+
+    @contextlib.contextmanager
+    def __call__(self, stage):
+        t0 = time.perf_counter()
+        yield
+        self.timing[stage] = time.perf_counter() - t0
+
+
+def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, segment=0.5,
+             progress=None) -> Identification:
+    """Identify the drive from logs; see the module docstring.
+
+    Parameters
+    ----------
+    log_paths : list of path
+        The logs (experiments), fitted together.
+    rig : Rig
+        What is known (:func:`sysid.rig.load_rig`).
+    offset : bool, optional
+        Estimate a constant offset torque (default: the rig's ``options.offset``).
+    validate_paths : list of path
+        Held-out logs to simulate the identified model on (:func:`validate`).
+    starts : int
+        Output-error starts against local minima.
+    segment : float
+        Output-error segment length (s).
+    progress : callable, optional
+        Called with a line of text per step.
+
+    Raises
+    ------
+    IdentificationError
+        A bad log (naming file, row, column), a scale that cannot be found, parameters the
+        logs do not excite or only excite together (naming the parameters).
+    """
+    say = progress or _NO_SAY
+    offset = rig.offset if offset is None else bool(offset)
+    timer = _Timer()
+    with timer("read"):
+        logset = read_logs(log_paths, say)
+    with timer("smooth"):
+        smoothed = smooth_logs(logset, rig, say)
+    with timer("electrical"):
+        scale = electrical_scale(logset, smoothed, rig, say)
+    with timer("inverse"):
+        inv = inverse_stage(logset, smoothed, rig, scale, offset, say)
+    with timer("output_error"):
+        oe = output_error_stage(logset, smoothed, rig, inv, segment=segment, starts=starts,
+                                progress=progress, say=say)
+    phys = to_physical(oe, scale, inv, rig, offset)
+    res = Identification(
+        params=parameter_file(rig, phys, inv.result, oe, logset.logs, offset), table=phys.table,
+        combos=phys.combos, rig=rig, logs=logset.logs, states=smoothed.states,
+        voltages=smoothed.voltages, electrical=scale.electrical, inverse=inv.result, oe=oe,
+        timing=timer.timing, notes=logset.notes, offset_torque=phys.offset_torque,
+        P_template=rig.template().vector(), oe_segment=segment)
+    if validate_paths:
+        with timer("validate"):
+            res.validation = [_validated(res, vp, say) for vp in validate_paths]
+        res.params = _with_identification(res.params, {
+            **res.params.identification, "validation": {v.name.replace(".", "_"): {
+                "fit_percent_position": v.fit_percent_position,
+                "fit_percent_speed": v.fit_percent_speed, "rms_counts": v.rms_counts}
+                for v in res.validation}})
+    return res
+
+
+def _validated(res, path, say) -> Validation:
+    v = validate(res, path)
+    say(f"validation on {v.name}: fit {v.fit_percent_position:.3f} % (position), "
+        f"{v.fit_percent_speed:.2f} % (speed)")
+    return v
 
 
 def validate(res: Identification, path) -> Validation:
@@ -382,6 +614,7 @@ def validate(res: Identification, path) -> Validation:
     state: fit percent of the angle (against the encoder) and of the speed (against the
     RTS-smoothed speed)."""
     from dsd_fmu.simulate import simulate_zoh
+
     from .model import pack_theta
     lg = read_log(path)
     est = smooth_log(lg.t, lg.counts, res.rig.counts_per_rev, phi_offset=res.rig.encoder_zero)
