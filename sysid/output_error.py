@@ -21,6 +21,10 @@ multiplicative perturbations of it (log-normal, 30 %), each fitted on every 4th 
 quarter of the data: enough to tell minima apart, a quarter of the cost); the lowest wins and
 is refined on all segments.  Every start's cost is reported.
 
+The residual is an object, :class:`SegmentResidual` (the logs, their segments, the packing
+of the parameters, ``r(x)``, its Jacobian and the covariance); :func:`fit_output_error`
+screens the starts, refines the best and summarises.
+
 >>> from sysid.synth import synth_log, true_params
 >>> from sysid.kalman import smooth_log
 >>> from sysid.model import theta_names, theta_of
@@ -28,14 +32,14 @@ is refined on all segments.  Every start's cost is reported.
 >>> est = smooth_log(df.time, df.encoder, 8000)
 >>> u = np.concatenate([[0.0], df.voltage.to_numpy()[:-1]])
 >>> th0 = {k: v * 1.1 for k, v in theta_of(p).items() if k != "u0"}
->>> fit = fit_output_error([est], [u], [df.time.to_numpy()], p.vector(), theta_names(False, False), th0, starts=1)
+>>> fit = fit_output_error([est], [u], [df.time.to_numpy()], p.vector(),
+...                        theta_names(False, False), th0, starts=1)
 >>> abs(fit.theta["a_M"] / theta_of(p)["a_M"] - 1) < 0.03
 True
 """
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass
 
 import numba
@@ -46,8 +50,8 @@ from dsd_fmu.simulate import substep
 
 from .model import pack_theta
 
-__all__ = ["OutputErrorFit", "fit_output_error", "simulate_segments", "simulate_log",
-           "lower_bound"]
+__all__ = ["OutputErrorFit", "SegmentResidual", "fit_output_error", "simulate_segments",
+           "simulate_log", "lower_bound", "SUBSET", "W_UNIT"]
 
 
 @numba.njit(cache=True)
@@ -131,6 +135,213 @@ class OutputErrorFit:
         return self.cov / np.outer(d, d)
 
 
+#: Every SUBSET-th segment is where the extra starts look for other minima (a quarter of the
+#: data: enough to tell minima apart, a quarter of the cost).
+SUBSET = 4
+#: rad/s per unit of a scaled initial-speed offset (``fit_initial_speed``).
+W_UNIT = 0.1
+
+
+class SegmentResidual:
+    """The output-error residual of all logs, segment by segment, as a function of ``x``.
+
+    Holds the logs (smoothed states, applied voltages, sample intervals), their segments and
+    the parameter packing: ``x`` is the free per-volt values divided by their start
+    magnitudes (``scale``), then with ``fit_initial_speed`` one initial-speed offset per
+    segment (in :data:`W_UNIT`).  ``r(x)`` is ``(simulated - encoder cell centre) / sigma``
+    stacked over all logs, ``sigma = q / sqrt(12)``; :meth:`subset` the same on every
+    :data:`SUBSET`-th segment; :meth:`jacobian` by forward differences.
+
+    Examples
+    --------
+    >>> from sysid.synth import synth_log, true_params
+    >>> from sysid.kalman import smooth_log
+    >>> from sysid.model import theta_names, theta_of
+    >>> p = true_params(); df, _ = synth_log(p, seed=0, duration=2.0)
+    >>> est = smooth_log(df.time, df.encoder, 8000)
+    >>> u = np.concatenate([[0.0], df.voltage.to_numpy()[:-1]])
+    >>> names = theta_names(False, False)
+    >>> r = SegmentResidual([est], [u], [df.time.to_numpy()], p.vector(), names, theta_of(p))
+    >>> x = r.x0(theta_of(p))
+    >>> r(x).shape, len(r.rows), r.unpack(x)["a_M"] == theta_of(p)["a_M"]
+    ((2000,), 2, True)
+    """
+
+    def __init__(self, states, voltages, times, P_template, names, theta0, fixed=None,
+                 segment=1.0, nsub=1, counts_per_rev=8000, fit_initial_speed=False,
+                 progress=None):
+        self.states, self.voltages, self.P_template = states, voltages, P_template
+        self.names, self.fixed = list(names), dict(fixed or {})
+        self.nsub, self.progress = nsub, progress
+        self.sig = 2 * math.pi / counts_per_rev / math.sqrt(12.0)
+        self.dts = [float(np.mean(np.diff(t))) for t in times]
+        self.p = len(self.names)
+        self.scale = np.array([max(abs(theta0[n]), 1e-9) for n in self.names])
+        self.seg_len = [max(int(round(segment / dt)), 2) for dt in self.dts]
+        self.seg_starts = [np.arange(0, len(u), L, dtype=np.int64)
+                           for u, L in zip(voltages, self.seg_len)]
+        self.S = int(sum(len(a) for a in self.seg_starts)) if fit_initial_speed else 0
+        self.lb = np.concatenate([np.array([lower_bound(n) for n in self.names]) / self.scale,
+                                  np.full(self.S, -np.inf)])
+        self.ub = np.full(self.p + self.S, np.inf)
+        self.rows = self._rows()
+        self.sub = self._subset_segments()
+        self.nfev = 0
+
+    def _rows(self):
+        """``(first, end)`` rows of each segment in the stacked residual."""
+        rows, off = [], 0
+        for u, a in zip(self.voltages, self.seg_starts):
+            n = len(u)
+            for j, st in enumerate(a):
+                rows.append((off + st, off + (a[j + 1] if j + 1 < len(a) else n)))
+            off += n
+        return rows
+
+    def _subset_segments(self):
+        sub = []
+        for u, a, L in zip(self.voltages, self.seg_starts, self.seg_len):
+            st = a[::SUBSET].copy()
+            en = np.minimum(st + L, len(u)).astype(np.int64)
+            idx = np.concatenate([np.arange(x0_, x1_) for x0_, x1_ in zip(st, en)])
+            sub.append((st, en, idx))
+        return sub
+
+    def x0(self, theta0) -> np.ndarray:
+        """The packed start of ``theta0`` (projected inside the bounds)."""
+        x0 = np.concatenate([np.array([theta0[n] for n in self.names]) / self.scale,
+                             np.zeros(self.S)])
+        x0[:self.p] = np.maximum(x0[:self.p], self.lb[:self.p] + 1e-9)
+        return x0
+
+    def unpack(self, x) -> dict:
+        """Per-volt values of ``x``, the fixed ones included."""
+        th = dict(self.fixed)
+        th.update({n: float(v) for n, v in zip(self.names, x[:self.p] * self.scale)})
+        return th
+
+    def __call__(self, x) -> np.ndarray:
+        return np.concatenate(self.per_log(x))
+
+    def per_log(self, x) -> list:
+        """The residual of each log (scaled by ``1/sigma``)."""
+        th = self.unpack(x)
+        P = pack_theta(th, self.P_template)
+        out, k = [], self.p
+        for est, u, dt, a in zip(self.states, self.voltages, self.dts, self.seg_starts):
+            om0 = est.omega[a].copy()
+            if self.S:
+                om0 += W_UNIT * x[k:k + len(a)]
+                k += len(a)
+            uu = np.asarray(u, float) + th.get("u0", 0.0)
+            sim = simulate_segments(P, a, est.phi[a].copy(), om0, uu, dt, self.nsub)
+            out.append((sim - est.z) / self.sig)
+        self.nfev += 1
+        if self.progress and self.nfev % 50 == 0:
+            c = 0.5 * sum(float(r @ r) for r in out)
+            self.progress(f"  output error: {self.nfev} simulations, cost {c:.6g}")
+        return out
+
+    def subset(self, x) -> np.ndarray:
+        """The residual on every :data:`SUBSET`-th segment only (``x`` without speeds)."""
+        th = self.unpack(x)
+        P = pack_theta(th, self.P_template)
+        out = []
+        for est, u, dt, (st, en, idx) in zip(self.states, self.voltages, self.dts, self.sub):
+            uu = np.asarray(u, float) + th.get("u0", 0.0)
+            sim = _simulate_selected(P, st, en, est.phi[st].copy(), est.omega[st].copy(), uu,
+                                     dt, self.nsub)
+            out.append((sim - est.z[idx]) / self.sig)
+        self.nfev += 1
+        return np.concatenate(out)
+
+    def jacobian(self, x) -> np.ndarray:
+        """Forward differences; all initial-speed columns from one simulation (a segment's
+        start only moves that segment)."""
+        p, S = self.p, self.S
+        r0 = self(x)
+        J = np.zeros((r0.size, p + S))
+        for j in range(p):
+            h = 1e-4 * max(abs(x[j]), 1e-2)
+            xp = x.copy()
+            xp[j] += h
+            J[:, j] = (self(xp) - r0) / h
+        if S:
+            h = 1e-2
+            xp = x.copy()
+            xp[p:] += h
+            d = (self(xp) - r0) / h
+            for c, (a, b) in enumerate(self.rows):
+                J[a:b, p + c] = d[a:b]
+        return J
+
+    def covariance(self, x, J, r) -> tuple[np.ndarray, np.ndarray]:
+        """Cluster-robust (jackknife CR3 over segments) and white-residual covariances of
+        the per-volt values at ``x`` (see the module docstring)."""
+        p, S = self.p, self.S
+        H = J.T @ J
+        JTJi = np.linalg.pinv(H)
+        B = np.zeros((p + S, p + S))
+        for a, b in self.rows:
+            Jg = J[a:b]
+            g = Jg.T @ r[a:b]
+            try:
+                d = np.linalg.solve(H - Jg.T @ Jg, g)      # leave-one-segment-out step
+            except np.linalg.LinAlgError:
+                d = JTJi @ g
+            B += np.outer(d, d)
+        nseg = len(self.rows)
+        cov_x = (B * (nseg - 1) / nseg)[:p, :p]
+        s2 = float(r @ r) / max(len(r) - p - S, 1)
+        cov_white = s2 * JTJi[:p, :p]
+        Sc = np.diag(self.scale)
+        return Sc @ cov_x @ Sc, Sc @ cov_white @ Sc
+
+
+def _candidates(res: SegmentResidual, x0, starts, seed) -> list:
+    """The start and ``starts - 1`` log-normal (30 %) perturbations of it."""
+    p, lb = res.p, res.lb
+    rng = np.random.default_rng(seed)
+    cands = [x0]
+    for _ in range(max(starts, 1) - 1):
+        xc = x0.copy()
+        xc[:p] = np.maximum(x0[:p] * np.exp(0.3 * rng.standard_normal(p)), lb[:p] + 1e-9)
+        cands.append(xc)
+    return cands
+
+
+def _screen(res: SegmentResidual, cands, progress) -> tuple[list, list]:
+    """Fit every start on every :data:`SUBSET`-th segment; the best one and all costs."""
+    p = res.p
+    fits, costs = [], []
+    for k, xs in enumerate(cands):
+        r = least_squares(res.subset, xs[:p], bounds=(res.lb[:p], res.ub[:p]), x_scale="jac",
+                          diff_step=1e-4, xtol=1e-6, ftol=1e-8, max_nfev=25 * (p + 1))
+        fits.append(r)
+        costs.append(float(r.cost))
+        if progress:
+            progress(f"  output error: start {k + 1}/{len(cands)} (every {SUBSET}th "
+                     f"segment): cost {r.cost:.6g}")
+    return [fits[int(np.argmin(costs))].x], costs
+
+
+def _refine(res: SegmentResidual, cands, costs, progress):
+    """Each candidate on all segments; the lowest cost wins (``costs`` extended if the
+    candidates were not screened)."""
+    best = None
+    for xs in cands:
+        r = least_squares(res, xs, jac=res.jacobian, bounds=(res.lb, res.ub), x_scale="jac",
+                          xtol=1e-8, ftol=1e-10, max_nfev=40)
+        if progress:
+            progress(f"  output error: all segments: cost {r.cost:.6g} ({r.nfev} iterations, "
+                     f"status {r.status})")
+        if len(costs) < len(cands) or res.S:
+            costs.append(float(r.cost))
+        if best is None or r.cost < best.cost:
+            best = r
+    return best
+
+
 def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=None,
                      segment=1.0, starts=3, nsub=1, seed=0, counts_per_rev=8000,
                      progress=None, fit_initial_speed=False) -> OutputErrorFit:
@@ -139,152 +350,29 @@ def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=N
     With ``fit_initial_speed`` every segment's initial speed is a nuisance parameter (an
     offset to the smoothed speed), so the smoother's error at a segment start does not leak
     into the parameters; its Jacobian columns are found all at once (a segment's start only
-    moves that segment), so they cost one simulation per Jacobian.
+    moves that segment), so they cost one simulation per Jacobian.  Several starts are
+    screened on a quarter of the segments first (not with ``fit_initial_speed``).
     ``progress``: a callable taking a line of text.
     """
-    fixed = dict(fixed or {})
-    q = 2 * math.pi / counts_per_rev
-    sig = q / math.sqrt(12.0)
-    W_UNIT = 0.1                       # rad/s per unit of a scaled initial-speed offset
-    dts = [float(np.mean(np.diff(t))) for t in times]
-    p = len(names)
-    scale = np.array([max(abs(theta0[n]), 1e-9) for n in names])
-    seg_len = [max(int(round(segment / dt)), 2) for dt in dts]
-    seg_starts = [np.arange(0, len(u), L, dtype=np.int64) for u, L in zip(voltages, seg_len)]
-    nseg_log = [len(a) for a in seg_starts]
-    S = int(sum(nseg_log)) if fit_initial_speed else 0
-    lb = np.concatenate([np.array([lower_bound(n) for n in names]) / scale, np.full(S, -np.inf)])
-    ub = np.full(p + S, np.inf)
-    # rows of each segment in the stacked residual, and its column
-    rows = []
-    off = 0
-    for u, a in zip(voltages, seg_starts):
-        n = len(u)
-        for j, st in enumerate(a):
-            rows.append((off + st, off + (a[j + 1] if j + 1 < len(a) else n)))
-        off += n
-    neval = [0]
-
-    def unpack(x):
-        th = dict(fixed)
-        th.update({n: float(v) for n, v in zip(names, x[:p] * scale)})
-        return th
-
-    def resid(x, per_log=False):
-        th = unpack(x)
-        P = pack_theta(th, P_template)
-        out, k = [], p
-        for est, u, dt, a in zip(states, voltages, dts, seg_starts):
-            om0 = est.omega[a].copy()
-            if S:
-                om0 += W_UNIT * x[k:k + len(a)]
-                k += len(a)
-            uu = np.asarray(u, float) + th.get("u0", 0.0)
-            sim = simulate_segments(P, a, est.phi[a].copy(), om0, uu, dt, nsub)
-            out.append((sim - est.z) / sig)
-        neval[0] += 1
-        if progress and neval[0] % 50 == 0:
-            c = 0.5 * sum(float(r @ r) for r in out)
-            progress(f"  output error: {neval[0]} simulations, cost {c:.6g}")
-        return out if per_log else np.concatenate(out)
-
-    # every SUBSET-th segment: where the extra starts look for other minima (cheaper)
-    SUBSET = 4
-    sub = []
-    for est, u, a, L in zip(states, voltages, seg_starts, seg_len):
-        st = a[::SUBSET].copy()
-        en = np.minimum(st + L, len(u)).astype(np.int64)
-        idx = np.concatenate([np.arange(x0_, x1_) for x0_, x1_ in zip(st, en)])
-        sub.append((st, en, idx))
-
-    def resid_sub(x):
-        th = unpack(x)
-        P = pack_theta(th, P_template)
-        out = []
-        for est, u, dt, (st, en, idx) in zip(states, voltages, dts, sub):
-            uu = np.asarray(u, float) + th.get("u0", 0.0)
-            sim = _simulate_selected(P, st, en, est.phi[st].copy(), est.omega[st].copy(), uu,
-                                     dt, nsub)
-            out.append((sim - est.z[idx]) / sig)
-        neval[0] += 1
-        return np.concatenate(out)
-
-    def jac(x):
-        r0 = resid(x)
-        J = np.zeros((r0.size, p + S))
-        for j in range(p):
-            h = 1e-4 * max(abs(x[j]), 1e-2)
-            xp = x.copy()
-            xp[j] += h
-            J[:, j] = (resid(xp) - r0) / h
-        if S:
-            h = 1e-2
-            xp = x.copy()
-            xp[p:] += h
-            d = (resid(xp) - r0) / h
-            for c, (a, b) in enumerate(rows):
-                J[a:b, p + c] = d[a:b]
-        return J
-
-    x0 = np.concatenate([np.array([theta0[n] for n in names]) / scale, np.zeros(S)])
-    x0[:p] = np.maximum(x0[:p], lb[:p] + 1e-9)
-    rng = np.random.default_rng(seed)
-    cands = [x0]
-    for _ in range(max(starts, 1) - 1):
-        xc = x0.copy()
-        xc[:p] = np.maximum(x0[:p] * np.exp(0.3 * rng.standard_normal(p)), lb[:p] + 1e-9)
-        cands.append(xc)
+    res = SegmentResidual(states, voltages, times, P_template, names, theta0, fixed,
+                          segment=segment, nsub=nsub, counts_per_rev=counts_per_rev,
+                          fit_initial_speed=fit_initial_speed, progress=progress)
+    cands = _candidates(res, res.x0(theta0), starts, seed)
     costs = []
-    if len(cands) > 1 and not S:
-        # several starts on every 4th segment, then the best one refined on all data
-        subs = []
-        for k, xs in enumerate(cands):
-            r = least_squares(resid_sub, xs[:p], bounds=(lb[:p], ub[:p]), x_scale="jac",
-                              diff_step=1e-4, xtol=1e-6, ftol=1e-8, max_nfev=25 * (p + 1))
-            subs.append(r)
-            costs.append(float(r.cost))
-            if progress:
-                progress(f"  output error: start {k + 1}/{len(cands)} (every {SUBSET}th "
-                         f"segment): cost {r.cost:.6g}")
-        cands = [subs[int(np.argmin(costs))].x]
-    best = None
-    for xs in cands:
-        r = least_squares(resid, xs, jac=jac, bounds=(lb, ub), x_scale="jac",
-                          xtol=1e-8, ftol=1e-10, max_nfev=40)
-        if progress:
-            progress(f"  output error: all segments: cost {r.cost:.6g} ({r.nfev} iterations, "
-                     f"status {r.status})")
-        if len(costs) < len(cands) or S:
-            costs.append(float(r.cost))
-        if best is None or r.cost < best.cost:
-            best = r
+    if len(cands) > 1 and not res.S:
+        cands, costs = _screen(res, cands, progress)
+    best = _refine(res, cands, costs, progress)
     x = best.x
-    J = jac(x)
-    res = resid(x, per_log=True)
-    rall = np.concatenate(res)
-    # cluster-robust covariance over segments, jackknife form (CR3, see module docstring)
-    H = J.T @ J
-    JTJi = np.linalg.pinv(H)
-    B = np.zeros((p + S, p + S))
-    for a, b in rows:
-        Jg = J[a:b]
-        g = Jg.T @ rall[a:b]
-        try:
-            d = np.linalg.solve(H - Jg.T @ Jg, g)      # leave-one-segment-out step
-        except np.linalg.LinAlgError:
-            d = JTJi @ g
-        B += np.outer(d, d)
-    nseg = len(rows)
-    cov_x = (B * (nseg - 1) / nseg)[:p, :p]
-    s2 = float(rall @ rall) / max(len(rall) - p - S, 1)
-    cov_white = s2 * JTJi[:p, :p]
-    Sc = np.diag(scale)
-    cov = Sc @ cov_x @ Sc
-    th = unpack(x)
+    J = res.jacobian(x)
+    per_log = res.per_log(x)
+    rall = np.concatenate(per_log)
+    cov, cov_white = res.covariance(x, J, rall)
     rr = math.sqrt(float(np.mean(rall ** 2)))
-    effect = {n: float(np.sqrt(np.mean((J[:, j] * x[j]) ** 2)) / rr) for j, n in enumerate(names)}
-    return OutputErrorFit(theta=th, names=list(names), cov=cov, cov_white=Sc @ cov_white @ Sc,
-                          std={n: float(np.sqrt(max(cov[j, j], 0))) for j, n in enumerate(names)},
-                          cost=float(best.cost), start_costs=costs, nfev=neval[0],
-                          n_segments=nseg, rms_counts=rr / math.sqrt(12),
-                          residuals=[r * sig for r in res], effect_to_noise=effect)
+    effect = {n: float(np.sqrt(np.mean((J[:, j] * x[j]) ** 2)) / rr)
+              for j, n in enumerate(res.names)}
+    return OutputErrorFit(theta=res.unpack(x), names=list(names), cov=cov, cov_white=cov_white,
+                          std={n: float(np.sqrt(max(cov[j, j], 0)))
+                               for j, n in enumerate(res.names)},
+                          cost=float(best.cost), start_costs=costs, nfev=res.nfev,
+                          n_segments=len(res.rows), rms_counts=rr / math.sqrt(12),
+                          residuals=[r * res.sig for r in per_log], effect_to_noise=effect)
