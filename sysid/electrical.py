@@ -4,9 +4,10 @@ With the armature inductance neglected (as the paper does) the terminal voltage 
 ``u = R_M i + k_E omega``.  It is fitted as ``i = u / R_M - (k_E / R_M) omega`` (current on
 voltage and speed): the current sensor is the noisiest signal relative to its range, and a
 noisy regressor biases least squares towards zero (errors in variables), while noise in the
-regressand does not.  ``R_M`` and ``k_E`` and their covariance follow by the delta method.  In SI units the torque constant equals the back-EMF constant, ``k_m = k_E`` (the same
-energy conversion seen from both sides), so this fixes the scale of every per-volt
-combination of :mod:`sysid.model`.
+regressand does not.  ``R_M`` and ``k_E`` and their covariance follow by the delta method.
+In SI units the torque constant equals the back-EMF constant, ``k_m = k_E`` (the same energy
+conversion seen from both sides), so this fixes the scale of every per-volt combination of
+:mod:`sysid.model`.
 
 >>> import numpy as np
 >>> w = np.linspace(-100, 100, 400); i = np.sin(w / 7.0)
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dsd_fmu.io import UserError
+from .errors import IdentificationError
 
 __all__ = ["ElectricalFit", "fit_electrical"]
 
@@ -44,7 +45,7 @@ def fit_electrical(u, i, omega, R_fixed=None, kE_fixed=None) -> ElectricalFit:
     """Fit ``i = u/R_M - (k_E/R_M) omega``; ``R_fixed``/``kE_fixed`` hold one of them known.
 
     The voltage must not be proportional to the speed (it is not while the drive
-    accelerates); a rank-deficient fit raises a :class:`UserError`.
+    accelerates); a rank-deficient fit raises an :class:`~sysid.errors.IdentificationError`.
     """
     u, i, omega = (np.asarray(a, float) for a in (u, i, omega))
     cov = np.zeros((2, 2))
@@ -60,8 +61,8 @@ def fit_electrical(u, i, omega, R_fixed=None, kE_fixed=None) -> ElectricalFit:
         X, y = np.column_stack([u, omega]), i
     n = np.linalg.norm(X, axis=0)
     if np.any(n == 0) or (X.shape[1] == 2 and np.linalg.svd(X / n, compute_uv=False)[-1] < 1e-6):
-        raise UserError("current column: voltage and speed are proportional (or zero); "
-                        "R_M and k_E cannot be separated from these logs")
+        raise IdentificationError("current column: voltage and speed are proportional (or "
+                                  "zero); R_M and k_E cannot be separated from these logs")
     th, *_ = np.linalg.lstsq(X, y, rcond=None)
     r = y - X @ th
     s2 = float(r @ r) / max(len(y) - len(th), 1)
@@ -79,7 +80,7 @@ def fit_electrical(u, i, omega, R_fixed=None, kE_fixed=None) -> ElectricalFit:
         cov = G @ C @ G.T
     for k, v in (("R_M", R), ("k_E", kE)):
         if not v > 0:
-            raise UserError(f"current column: the electrical fit gives {k} = {v:.4g} <= 0; "
-                            "check the sign of the current and of the encoder")
+            raise IdentificationError(f"current column: the electrical fit gives {k} = {v:.4g} "
+                                      "<= 0; check the sign of the current and of the encoder")
     fixed = tuple(k for k, v in (("R_M", R_fixed), ("k_E", kE_fixed)) if v is not None)
     return ElectricalFit(float(R), float(kE), cov, float(np.sqrt(np.mean(r ** 2))), len(y), fixed)

@@ -53,7 +53,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from dsd_fmu.params import field_of
+from dsd_fmu.params import ParamError, field_of
 
 from .electrical import ElectricalFit, fit_electrical
 from .errors import IdentificationError
@@ -525,7 +525,11 @@ def parameter_file(rig: Rig, phys: Physical, inv: InverseResult, oe: OutputError
                    offset: bool):
     """The identified DriveParams: the rig's known sections, the values, the
     ``[identification]`` table."""
-    p = rig.params_with(phys.values)
+    try:
+        p = rig.params_with(phys.values)
+    except ParamError as e:
+        raise IdentificationError(f"{', '.join(lg.name for lg in logs)}: the identified values "
+                                  f"are not a valid parameter set: {e}") from None
     return _with_identification(p, _identification_table(phys, inv, oe, logs, offset, rig))
 
 

@@ -37,6 +37,7 @@ import pandas as pd
 
 from dsd_fmu.io import UserError, atomic_dir
 
+from .errors import IdentificationError
 from .identification import identify
 from .rig import load_rig
 
@@ -52,11 +53,11 @@ def sweep_items(paths) -> list:
         try:
             items.append((p.name, p.read_bytes(), str(p)))
         except FileNotFoundError:
-            raise UserError(f"{p}: no such log file") from None
+            raise IdentificationError(f"{p}: no such log file") from None
         except IsADirectoryError:
-            raise UserError(f"{p}: is a directory, not a log file") from None
+            raise IdentificationError(f"{p}: is a directory, not a log file") from None
     if not items:
-        raise UserError("no log given")
+        raise IdentificationError("no log given")
     return items
 
 
@@ -71,8 +72,10 @@ def identify_one(ctx, item) -> dict:
             res = identify([path], ctx["rig"], offset=ctx["offset"], starts=ctx["starts"])
         except UserError as e:      # name the log as the user gave it, not this copy
             msg = str(e).replace(str(path), shown)
-            raise UserError(msg if shown in msg else f"{shown}: {msg}",
-                            getattr(e, "code", 2)) from None
+            if msg.startswith(f"{name}: "):        # named by its file name alone
+                msg = f"{shown}: {msg[len(name) + 2:]}"
+            raise IdentificationError(msg if shown in msg else f"{shown}: {msg}",
+                                      getattr(e, "code", 2)) from None
     text = params_to_toml(res.params, header=f"Identified by dsd sweep identify from {name}")
     return {"log": shown, "table": res.to_pandas().to_dict(orient="records"),
             "params_toml": text, "timing": dict(res.timing)}

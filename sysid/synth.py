@@ -13,9 +13,9 @@ How a log is made (:func:`synth_log`): the voltage command is a random-phase mul
 around a bias that makes the crank turn (forward, a rest, backward, a rest: both regimes,
 both directions, stick phases for dry friction); the drive sees it one sample late
 (``input_delay``) through :func:`dsd_fmu.simulate.simulate_zoh` (8 RK4 substeps, stick/slip
-friction); the logged voltage carries white measurement noise (0.02 V, about an ADC step), the encoder is
-``floor(phi * cpr / 2 pi)`` (quantization), the current ``(u - k_E omega)/R_M`` plus 0.01 A
-noise.
+friction); the logged voltage carries white measurement noise (0.02 V, about an ADC step),
+the encoder is ``floor(phi * cpr / 2 pi)`` (quantization), the current ``(u - k_E omega)/R_M``
+plus 0.01 A noise.
 
 >>> df, truth = synth_log(true_params(), seed=0, duration=1.0)
 >>> list(df.columns), len(df)
@@ -168,7 +168,8 @@ def write_sample_data(log_dir, rig_dir=None, quiet=False):
     save_params(p, rig_dir / "rig_true.toml",
                 header="True parameters of the synthetic sample rig (sysid.synth.TRUE_VALUES).\n"
                        "Logs: input delay 1 sample, voltage noise 0.02 V, current noise 0.01 A,\n"
-                       "encoder quantization 8000 counts/rev. Made by: python -m sysid.synth data/logs")
+                       "encoder quantization 8000 counts/rev. Made by: "
+                       "python -m sysid.synth data/logs")
     atomic_write_text(rig_dir / "rig.toml", RIG_TOML)
     if not quiet:
         print(f"wrote {rig_dir / 'rig_true.toml'} and {rig_dir / 'rig.toml'}", file=sys.stderr)

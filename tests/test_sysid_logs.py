@@ -1,10 +1,14 @@
 """Bad input to ``dsd identify``: exit code 2, a message naming file/row/column, no output."""
+import pickle
+
 import numpy as np
 import pandas as pd
 import pytest
 
 from dsd_cli.main import main
+from sysid.errors import IdentificationError
 from sysid.logs import read_log, unwrap_counter
+from sysid.rig import PartialParams, load_rig
 from sysid.synth import RIG_TOML, synth_log, true_params
 
 
@@ -96,6 +100,50 @@ def test_bad_rig_file(good, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "badrig.toml" in err and "options.speed" in err
     assert not (d / "o.toml").exists()
+
+
+FIXED_LINE = "[fixed]           # nothing fixed: the logs with current give R_M and k_E"
+
+
+@pytest.mark.parametrize("fixed, expect", [
+    ("motor.R = 2.3", "[fixed] key 'motor.R' is not an identified parameter"),
+    ("geometry.K_G = 3.0", "[fixed] key 'geometry.K_G' is not an identified parameter"),
+    ("link.regime1.J = 0.0", "'link.regime1.J' must be > 0 [kg m^2], got 0.0"),
+    ("link.regime2.b = -1", "'link.regime2.b' must be >= 0 [N m s/rad], got -1.0"),
+    ("motor.R_M = true", "'motor.R_M' must be a number, got True"),
+    ('motor.k_E = "0.05"', "'motor.k_E' must be a number"),
+])
+def test_bad_fixed_key_or_value_names_file_and_key(good, capsys, fixed, expect):
+    """[fixed] is checked against the parameter table (key, unit, admissible range)."""
+    d, df = good
+    (d / "badfix.toml").write_text(RIG_TOML.replace(FIXED_LINE, f"[fixed]\n{fixed}"))
+    df.to_csv(d / "ok.csv", index=False)
+    rc = main(["identify", str(d / "ok.csv"), "--rig", str(d / "badfix.toml"), "-o",
+               str(d / "o.toml"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"{d / 'badfix.toml'}: " in err and expect in err, err
+    assert not (d / "o.toml").exists()
+
+
+def test_bad_known_value_names_file_and_key(tmp_path):
+    (tmp_path / "rig.toml").write_text(RIG_TOML.replace("ppr = 2000", "ppr = 0")
+                                       .replace("[geometry]", "[geometry]\nlength = 1"))
+    with pytest.raises(IdentificationError, match=r"rig.toml: key 'geometry.length' is not"):
+        load_rig(tmp_path / "rig.toml")
+    (tmp_path / "rig.toml").write_text(RIG_TOML.replace("ppr = 2000", "ppr = 0"))
+    with pytest.raises(IdentificationError, match=r"rig.toml: 'encoder.ppr' must be a positive"):
+        load_rig(tmp_path / "rig.toml")
+
+
+def test_rig_values_are_typed_and_picklable(tmp_path):
+    """The rig travels to Dask workers (pickle) and keeps its checked values."""
+    (tmp_path / "rig.toml").write_text(RIG_TOML.replace(FIXED_LINE, "[fixed]\nmotor.R_M = 2"))
+    rig = load_rig(tmp_path / "rig.toml")
+    assert isinstance(rig.known, PartialParams) and isinstance(rig.fixed, PartialParams)
+    assert dict(rig.fixed) == {"motor.R_M": 2.0} and isinstance(rig.fixed["motor.R_M"], float)
+    assert rig.known["encoder.ppr"] == 2000 and rig.counts_per_rev == 8000
+    again = pickle.loads(pickle.dumps(rig))
+    assert again == rig and again.template() == rig.template()
 
 
 @pytest.mark.parametrize("bits, signed", [(16, False), (16, True), (32, False)])
