@@ -9,8 +9,8 @@ regime of each sample follows from its crank angle).  Samples with ``|omega|`` b
 
 Weights: a first ordinary fit gives the equation's residual scale; each sample is then
 weighted by the inverse of ``sigma_r^2 + M_k^2 var(acc_k)``, where ``M_k = a_M + a_J g^2``
-(about ``a_M``) is its per-volt inertia, so that samples whose acceleration the smoother knows poorly (at
-voltage steps) count less.
+(about ``a_M``) is its per-volt inertia, so that samples whose acceleration the smoother knows
+poorly (at voltage steps) count less.
 
 >>> from sysid.synth import synth_log, true_params
 >>> from sysid.kalman import smooth_log
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dsd_fmu.io import UserError
+from .errors import IdentificationError
 
 from .identifiability import combinations, condition_number
 from .model import physical_name, regressor
@@ -74,25 +74,27 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
     y = np.concatenate(ys)
     va = np.concatenate(vars_)
     if len(y) < 10 * len(names):
-        raise UserError(f"not exciting enough: only {len(y)} samples move faster than "
-                        f"{zero_speed:g} rad/s (need at least {10 * len(names)}); the drive "
-                        "must turn to identify its inertias and friction")
+        raise IdentificationError(
+            f"not exciting enough: only {len(y)} samples move faster than {zero_speed:g} rad/s "
+            f"(need at least {10 * len(names)}); the drive must turn to identify its inertias "
+            "and friction")
     free = [allnames.index(n) for n in names]
     y = y - sum(Phi_all[:, allnames.index(k)] * v for k, v in fixed.items())
     Phi = Phi_all[:, free]
     norms = np.linalg.norm(Phi, axis=0)
     for j, n in enumerate(names):
         if norms[j] == 0 or np.count_nonzero(Phi[:, j]) < 50:
-            raise UserError(f"not exciting enough: {physical_name(n)} ({n}) is not excited by these "
-                            "logs" + (" (that regime is never reached while moving)"
-                                      if n[-1] in "12" else ""))
+            raise IdentificationError(
+                f"not exciting enough: {physical_name(n)} ({n}) is not excited by these logs"
+                + (" (that regime is never reached while moving)"
+                   if "regime" in physical_name(n) else ""))
     combos = combinations(Phi, names)
     th, *_ = np.linalg.lstsq(Phi, y, rcond=None)
     r = y - Phi @ th
     s2 = float(np.mean(r ** 2))
     # per-volt inertia a_M + a_Ji g^2: the a_J column is (g^2 acc + ...), so g^2 is not at
     # hand here; a_M is the larger part and sets the scale of the acceleration error
-    M = th[names.index("a_M")]
+    M = th[names.index("a_M")] if "a_M" in names else fixed["a_M"]
     w = 1.0 / (s2 + M ** 2 * va)
     sw = np.sqrt(w)
     th, *_ = np.linalg.lstsq(Phi * sw[:, None], y * sw, rcond=None)

@@ -1,6 +1,5 @@
 """Several seeds with known truth: accuracy bounds hold for each, 95 % intervals cover the truth
 in about 95 % of cases (slow: 12 identifications)."""
-import numpy as np
 import pytest
 
 from sysid.identification import identify

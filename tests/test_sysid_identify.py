@@ -1,6 +1,5 @@
 """``dsd identify`` on logs with known truth: accuracy, output file, report, validation."""
 import math
-import tomllib
 
 import numpy as np
 import pandas as pd
@@ -122,3 +121,33 @@ def test_scale_needs_current_or_fixed_R(tmp_path, capsys):
     assert t.loc["motor.R_M", "status"] == "fixed"
     assert res.params.motor.k_E == pytest.approx(TRUE_VALUES["motor.k_E"], rel=0.01)
     assert res.params.motor.J_M == pytest.approx(TRUE_VALUES["motor.J_M"], rel=0.03)
+
+
+def test_fixed_rotor_inertia_is_held(tmp_path):
+    """motor.J_M fixed in the rig (a datasheet value): held as given, the rest identified."""
+    p = true_params()
+    rig = _rig(tmp_path, RIG_TOML.replace(
+        "[fixed]           # nothing fixed: the logs with current give R_M and k_E",
+        f"[fixed]\nmotor.J_M = {TRUE_VALUES['motor.J_M']!r}"))
+    res = identify(write_logs(tmp_path, p, seeds=(41,), duration=8.0, currents=(True,)), rig,
+                   starts=1)
+    t = res.to_pandas().set_index("name")
+    assert t.loc["motor.J_M", "status"] == "fixed" and "a_M" not in res.oe.names
+    assert res.params.motor.J_M == TRUE_VALUES["motor.J_M"]
+    for k in ("link.regime1.J", "link.regime2.J", "motor.R_M", "motor.k_E"):
+        assert res.params.get(k) == pytest.approx(TRUE_VALUES[k], rel=0.03), k
+
+
+def test_stage_errors_are_identification_errors(tmp_path):
+    """A log that never reaches regime 2 while moving: the inverse stage names the parameter
+    and the log; the error is the identification's (a UserError: exit code 2)."""
+    from dsd_fmu.errors import UserError
+    from sysid.errors import IdentificationError
+    from sysid.synth import synth_log
+    t = np.arange(3000) * 1e-3
+    df, _ = synth_log(true_params(), seed=1, duration=3.0, u_cmd=2.0 + 0.5 * np.sin(9 * t))
+    df.to_csv(tmp_path / "slow.csv", index=False)
+    with pytest.raises(IdentificationError, match=r"^slow.csv: not exciting enough: "
+                                                  r"link.regime2") as e:
+        identify([tmp_path / "slow.csv"], _rig(tmp_path, RIG_TOML), starts=1)
+    assert isinstance(e.value, UserError) and e.value.code == 2

@@ -73,3 +73,25 @@ def test_electrical_fit_recovers_R_and_kE_without_bias():
     assert abs(fit.k_E - 0.046) < 4 * fit.std[1] + 1e-6
     fixed = fit_electrical(u, i_true, w, R_fixed=2.3)
     assert fixed.k_E == pytest.approx(0.046, rel=1e-9) and fixed.fixed == ("R_M",)
+
+
+def test_per_volt_scalings_follow_the_parameter_table_and_the_dynamics():
+    """Every FIELDS row with a per-volt name is in sysid.model, and its power of K_G is the
+    reflection dsd_fmu.dynamics.terms applies (J/K_G^2, b/K_G^2, M_FR/K_G)."""
+    from dsd_fmu.dynamics import terms
+    from dsd_fmu.params import FIELDS
+    from sysid.model import PER_VOLT, gear_factor, per_volt_of
+    rows = [f for f in FIELDS if f.per_volt]
+    assert {f.per_volt for f in rows} | {"c_M", "u0"} == set(PER_VOLT)
+    assert set(theta_names(False, True)) == set(PER_VOLT)
+    K_G = 7.0
+    base = dict(g=1.0, dg=0.0, omega=1.0, u=0.0, m_ext=0.0, K_G=K_G, J_M=0.0, k_m=1.0,
+                k_E=0.0, R_M=1.0, b_M=0.0, J=0.0, b=0.0, M_FR=0.0)
+    for f in rows:
+        assert per_volt_of(f.path) == f.per_volt
+        if f.section == "motor":
+            assert f.gear_power == 0
+            continue
+        M, A, F = terms(**{**base, f.key: 1.0})
+        reflected = {"J": M, "b": -A, "M_FR": F}[f.key]       # the unit value at the motor
+        assert reflected == pytest.approx(1.0 / gear_factor(f.per_volt, K_G), rel=1e-12)
