@@ -2,7 +2,7 @@
 
 The public API (the rest is in the topic modules)::
 
-    rig = sysid.load_rig("data/rig.toml")             # what is known about the rig
+    rig = sysid.load_rig("data/rig.toml")             # what is known: rig.known, rig.fixed
     res = sysid.identify(["run1.csv"], rig)           # -> Identification; res.params
     res.to_pandas()                                   # the parameter table
 
@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import importlib
 
-__all__ = ["load_rig", "Rig", "identify", "Identification", "IdentificationError",
-           "read_log", "Log", "sweep_identify"]
+__all__ = ["load_rig", "Rig", "PartialParams", "identify", "Identification",
+           "IdentificationError", "read_log", "Log", "sweep_identify"]
 
-_HOME = {"load_rig": "rig", "Rig": "rig", "identify": "identification",
+_HOME = {"load_rig": "rig", "Rig": "rig", "PartialParams": "rig", "identify": "identification",
          "Identification": "identification", "IdentificationError": "errors", "read_log": "logs",
          "Log": "logs", "sweep_identify": "sweep"}
 

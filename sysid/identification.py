@@ -521,16 +521,18 @@ def _with_identification(p, ident: dict):
     return type(p).from_dict({**p.to_dict(), "identification": ident}, source=p.source)
 
 
-def parameter_file(rig: Rig, phys: Physical, inv: InverseResult, oe: OutputErrorFit, logs,
-                   offset: bool):
+def parameter_file(logset: LogSet, rig: Rig, inv: InverseStage, oe: OutputErrorFit,
+                   phys: Physical, offset: bool):
     """The identified DriveParams: the rig's known sections, the values, the
-    ``[identification]`` table."""
+    ``[identification]`` table (method, logs, fit statistics, every row, combinations)."""
+    logs = logset.logs
     try:
         p = rig.params_with(phys.values)
     except ParamError as e:
         raise IdentificationError(f"{', '.join(lg.name for lg in logs)}: the identified values "
                                   f"are not a valid parameter set: {e}") from None
-    return _with_identification(p, _identification_table(phys, inv, oe, logs, offset, rig))
+    ident = _identification_table(phys, inv.result, oe, logs, offset, rig)
+    return _with_identification(p, ident)
 
 
 # ---- composition -------------------------------------------------------------------------------
@@ -590,7 +592,7 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
                                 progress=progress, say=say)
     phys = to_physical(oe, scale, inv, rig, offset)
     res = Identification(
-        params=parameter_file(rig, phys, inv.result, oe, logset.logs, offset), table=phys.table,
+        params=parameter_file(logset, rig, inv, oe, phys, offset), table=phys.table,
         combos=phys.combos, rig=rig, logs=logset.logs, states=smoothed.states,
         voltages=smoothed.voltages, electrical=scale.electrical, inverse=inv.result, oe=oe,
         timing=timer.timing, notes=logset.notes, offset_torque=phys.offset_torque,

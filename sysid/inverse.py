@@ -52,11 +52,27 @@ class InverseResult:
 
 def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
                edge=20) -> InverseResult:
-    """Weighted LS of the per-volt parameters ``names`` (``fixed``: known per-volt values).
+    """Weighted LS of the per-volt parameters ``names``.
 
-    ``states``: KalmanEstimate per log; ``voltages``: the applied voltage per log (already
-    shifted by the input delay).  ``edge`` samples at each end of a log are dropped (the
-    smoother's start-up).
+    Parameters
+    ----------
+    states : list of KalmanEstimate
+        Smoothed states per log.
+    voltages : list of ndarray
+        The applied voltage per log (already shifted by the input delay).
+    template : DriveParams
+        The rig's geometry (kinematics of the regressor).
+    names : list of str
+        Per-volt parameters to fit; ``fixed`` the known ones (moved to the left-hand side).
+    zero_speed : float
+        Samples with ``|omega|`` at or below it (rad/s) are dropped.
+    edge : int
+        Samples dropped at each end of a log (the smoother's start-up).
+
+    Raises
+    ------
+    IdentificationError
+        Too few moving samples, or a parameter the logs do not excite (named).
     """
     fixed = dict(fixed or {})
     allnames = list(names) + [n for n in fixed if n not in names]

@@ -345,14 +345,38 @@ def _refine(res: SegmentResidual, cands, costs, progress):
 def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=None,
                      segment=1.0, starts=3, nsub=1, seed=0, counts_per_rev=8000,
                      progress=None, fit_initial_speed=False) -> OutputErrorFit:
-    """Fit ``names`` (per-volt) from ``theta0`` on all logs; ``fixed`` per-volt values held.
+    """Fit the per-volt parameters ``names`` from ``theta0`` on all logs at once.
 
-    With ``fit_initial_speed`` every segment's initial speed is a nuisance parameter (an
-    offset to the smoothed speed), so the smoother's error at a segment start does not leak
-    into the parameters; its Jacobian columns are found all at once (a segment's start only
-    moves that segment), so they cost one simulation per Jacobian.  Several starts are
-    screened on a quarter of the segments first (not with ``fit_initial_speed``).
-    ``progress``: a callable taking a line of text.
+    Parameters
+    ----------
+    states : list of KalmanEstimate
+        Smoothed states per log (segment starts and the encoder cell centres ``z``).
+    voltages : list of ndarray
+        The voltage acting on each sample, per log (input delay applied).
+    times : list of ndarray
+        Sample times per log (their mean interval is the simulation step).
+    P_template : ndarray
+        The rig's kernel vector (geometry); :func:`sysid.model.pack_theta` fills the rest.
+    names : list of str
+        The per-volt parameters to fit; ``theta0`` holds their start values.
+    fixed : dict, optional
+        Per-volt values held.
+    segment : float
+        Segment length (s).
+    starts : int
+        Starts against local minima; more than one are screened on a quarter of the
+        segments first (not with ``fit_initial_speed``).
+    fit_initial_speed : bool
+        Every segment's initial speed is a nuisance parameter (an offset to the smoothed
+        speed), so the smoother's error at a segment start does not leak into the
+        parameters; its Jacobian columns cost one simulation per Jacobian.
+    progress : callable, optional
+        Takes a line of text.
+
+    Returns
+    -------
+    OutputErrorFit
+        Values, cluster-robust covariance, costs of every start, residuals.
     """
     res = SegmentResidual(states, voltages, times, P_template, names, theta0, fixed,
                           segment=segment, nsub=nsub, counts_per_rev=counts_per_rev,

@@ -25,7 +25,11 @@ __all__ = ["write_report", "autocorrelation", "render_html"]
 
 
 def autocorrelation(r, max_lag):
-    """Normalised autocorrelation of ``r`` for lags ``0..max_lag`` (FFT)."""
+    """Normalised autocorrelation of ``r`` for lags ``0..max_lag`` (FFT).
+
+    >>> autocorrelation([1.0, -1.0, 1.0, -1.0], 2).round(3)
+    array([ 1.  , -0.75,  0.5 ])
+    """
     r = np.asarray(r, float) - np.mean(r)
     n = len(r)
     f = np.fft.rfft(r, 2 * n)

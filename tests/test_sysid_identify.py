@@ -151,3 +151,24 @@ def test_stage_errors_are_identification_errors(tmp_path):
                                                   r"link.regime2") as e:
         identify([tmp_path / "slow.csv"], _rig(tmp_path, RIG_TOML), starts=1)
     assert isinstance(e.value, UserError) and e.value.code == 2
+
+
+def test_stages_compose_to_identify(tmp_path):
+    """The stage functions run one by one give what identify gives (a script can stop at any
+    stage and inspect its typed result)."""
+    from sysid import identification as ident
+    rig = _rig(tmp_path, RIG_TOML)
+    paths = write_logs(tmp_path, true_params(), seeds=(51,), duration=6.0, currents=(True,))
+    logset = ident.read_logs(paths)
+    smoothed = ident.smooth_logs(logset, rig)
+    scale = ident.electrical_scale(logset, smoothed, rig)
+    inv = ident.inverse_stage(logset, smoothed, rig, scale, offset=False)
+    oe = ident.output_error_stage(logset, smoothed, rig, inv, starts=1)
+    phys = ident.to_physical(oe, scale, inv, rig, offset=False)
+    p = ident.parameter_file(logset, rig, inv, oe, phys, offset=False)
+    assert isinstance(scale, ident.Scale) and scale.electrical is not None
+    assert inv.free == inv.names and inv.lumped == {}
+    res = identify(paths, rig, starts=1)
+    assert p == res.params and p.identification == res.params.identification
+    pd.testing.assert_frame_equal(pd.DataFrame(phys.table), res.to_pandas())
+    assert list(res.timing) == ["read", "smooth", "electrical", "inverse", "output_error"]
