@@ -58,9 +58,8 @@ def _table(rows, cols):
     return f"<table><tr>{h}</tr>{body}</table>"
 
 
-def render_html(res) -> str:
-    """The report's HTML text."""
-    q = 2 * math.pi / res.rig.counts_per_rev
+def _summary(res) -> list[str]:
+    """Head, the fit statistics, the notes, the parameter and combination tables."""
     parts = ["<html><head><meta charset='utf-8'><title>dsd identify report</title><style>"
              "body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:"
              "collapse}td,th{border:1px solid #999;padding:2px 6px;text-align:right}</style>"
@@ -81,44 +80,60 @@ def render_html(res) -> str:
                  "the estimate; <i>combination</i>: only identifiable together with others "
                  "(see below).</p><h2>Identifiable combinations</h2>")
     parts.append(_table(res.combos, ["expression", "estimate", "std_error", "unit"]))
-    for i, lg in enumerate(res.logs):
-        est = res.states[i]
-        sim = res.simulated(i, res.oe_segment)
-        r = (sim - est.z) / q
-        fig, ax = plt.subplots(4, 1, figsize=(10, 10), sharex=False)
-        ax[0].plot(lg.t, est.z, label="measured (encoder)")
-        ax[0].plot(lg.t, sim, "--", label="simulated (segment-wise)")
-        ax[0].set_ylabel("phi (rad)")
-        ax[0].legend()
-        ax[1].plot(lg.t, r, lw=0.5)
-        ax[1].set_ylabel("residual (counts)")
-        lag = min(len(r) - 1, int(0.5 / lg.dt))
-        ac = autocorrelation(r, lag)
-        ax[2].plot(np.arange(lag + 1) * lg.dt * 1e3, ac)
-        ax[2].axhline(1.96 / math.sqrt(len(r)), ls=":", c="k")
-        ax[2].axhline(-1.96 / math.sqrt(len(r)), ls=":", c="k")
-        ax[2].set_xlabel("lag (ms)")
-        ax[2].set_ylabel("residual autocorrelation")
-        ax[3].plot(lg.t, est.omega, lw=0.7)
-        ax[3].set_ylabel("smoothed omega (rad/s)")
-        ax[3].set_xlabel("time (s)")
-        parts.append(f"<h2>Log {html.escape(lg.name)}</h2><p>Top to bottom: measured and "
-                     "simulated angle, residual (counts), residual autocorrelation (dotted: "
-                     "the 95% band of white noise), smoothed speed. RMS residual "
-                     f"{np.sqrt(np.mean(r ** 2)):.3g} counts.</p>" + _png(fig))
-    for v in res.validation:
-        fig, ax = plt.subplots(2, 1, figsize=(10, 6))
-        ax[0].plot(v.t, v.measured, label="measured")
-        ax[0].plot(v.t, v.simulated, "--", label="simulated (whole log)")
-        ax[0].set_ylabel("phi (rad)")
-        ax[0].legend()
-        ax[1].plot(v.t, v.speed_smoothed, label="smoothed")
-        ax[1].plot(v.t, v.speed_simulated, "--", label="simulated")
-        ax[1].set_ylabel("omega (rad/s)")
-        ax[1].legend()
-        parts.append(f"<h2>Validation on {html.escape(v.name)}</h2><p>fit percent (NRMSE) "
-                     f"position {v.fit_percent_position:.4f} %, speed "
-                     f"{v.fit_percent_speed:.3f} %, RMS {v.rms_counts:.4g} counts</p>" + _png(fig))
+    return parts
+
+
+def _log_section(res, i) -> str:
+    """One fitted log: angle, residual, its autocorrelation, smoothed speed."""
+    lg, est = res.logs[i], res.states[i]
+    q = 2 * math.pi / res.rig.counts_per_rev
+    sim = res.simulated(i, res.oe_segment)
+    r = (sim - est.z) / q
+    fig, ax = plt.subplots(4, 1, figsize=(10, 10), sharex=False)
+    ax[0].plot(lg.t, est.z, label="measured (encoder)")
+    ax[0].plot(lg.t, sim, "--", label="simulated (segment-wise)")
+    ax[0].set_ylabel("phi (rad)")
+    ax[0].legend()
+    ax[1].plot(lg.t, r, lw=0.5)
+    ax[1].set_ylabel("residual (counts)")
+    lag = min(len(r) - 1, int(0.5 / lg.dt))
+    ac = autocorrelation(r, lag)
+    ax[2].plot(np.arange(lag + 1) * lg.dt * 1e3, ac)
+    ax[2].axhline(1.96 / math.sqrt(len(r)), ls=":", c="k")
+    ax[2].axhline(-1.96 / math.sqrt(len(r)), ls=":", c="k")
+    ax[2].set_xlabel("lag (ms)")
+    ax[2].set_ylabel("residual autocorrelation")
+    ax[3].plot(lg.t, est.omega, lw=0.7)
+    ax[3].set_ylabel("smoothed omega (rad/s)")
+    ax[3].set_xlabel("time (s)")
+    return (f"<h2>Log {html.escape(lg.name)}</h2><p>Top to bottom: measured and "
+            "simulated angle, residual (counts), residual autocorrelation (dotted: "
+            "the 95% band of white noise), smoothed speed. RMS residual "
+            f"{np.sqrt(np.mean(r ** 2)):.3g} counts.</p>" + _png(fig))
+
+
+def _validation_section(v) -> str:
+    """One held-out log: whole-log simulation against the measurement."""
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6))
+    ax[0].plot(v.t, v.measured, label="measured")
+    ax[0].plot(v.t, v.simulated, "--", label="simulated (whole log)")
+    ax[0].set_ylabel("phi (rad)")
+    ax[0].legend()
+    ax[1].plot(v.t, v.speed_smoothed, label="smoothed")
+    ax[1].plot(v.t, v.speed_simulated, "--", label="simulated")
+    ax[1].set_ylabel("omega (rad/s)")
+    ax[1].legend()
+    return (f"<h2>Validation on {html.escape(v.name)}</h2><p>fit percent (NRMSE) "
+            f"position {v.fit_percent_position:.4f} %, speed "
+            f"{v.fit_percent_speed:.3f} %, RMS {v.rms_counts:.4g} counts</p>" + _png(fig))
+
+
+def render_html(res) -> str:
+    """The report's HTML text: summary and tables, one section per log and per validation
+    log, the stage times."""
+    parts = _summary(res)
+    parts += [_log_section(res, i) for i in range(len(res.logs))]
+    parts += [_validation_section(v) for v in res.validation]
     parts.append("<h2>Stage times</h2>" + _table(
         [{"stage": k, "seconds": v} for k, v in res.timing.items()], ["stage", "seconds"]))
     parts.append("</body></html>")
