@@ -6,7 +6,8 @@
 #include "model.h"
 
 #define COMP ((ModelInstance *)c)
-#define ENSURE(c, f) do { if (!(c)) return fmi2Error; } while (0)
+/* NULL instead of an instance: an error, and nothing to log it with (the logger is in it) */
+#define ENSURE() do { if (!c) return fmi2Error; } while (0)
 
 static void bridge(void *instance, Status status, const char *category, const char *message) {
     ModelInstance *comp = (ModelInstance *)instance;
@@ -58,7 +59,7 @@ void fmi2FreeInstance(fmi2Component c) { freeInstance(COMP); }
 
 fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
                                const fmi2String categories[]) {
-    ENSURE(c, "fmi2SetDebugLogging");
+    ENSURE();
     if (invalidState(COMP, "fmi2SetDebugLogging", ~0)) return fmi2Error;
     return (fmi2Status)setDebugLogging(COMP, loggingOn, nCategories, categories);
 }
@@ -67,7 +68,7 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined,
                                fmi2Real tolerance, fmi2Real startTime,
                                fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
     (void)toleranceDefined; (void)tolerance; (void)stopTimeDefined; (void)stopTime;
-    ENSURE(c, "fmi2SetupExperiment");
+    ENSURE();
     if (invalidState(COMP, "fmi2SetupExperiment", Instantiated)) return fmi2Error;
     if (!isfinite(startTime)) {
         logMessage(COMP, Error, LOG_STATUS_ERROR, "fmi2SetupExperiment: startTime = %g must be "
@@ -79,19 +80,19 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined,
 }
 
 fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
-    ENSURE(c, "fmi2EnterInitializationMode");
+    ENSURE();
     if (invalidState(COMP, "fmi2EnterInitializationMode", Instantiated)) return fmi2Error;
     return (fmi2Status)enterInitializationMode(COMP, COMP->d.time);
 }
 
 fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
-    ENSURE(c, "fmi2ExitInitializationMode");
+    ENSURE();
     if (invalidState(COMP, "fmi2ExitInitializationMode", InitializationMode)) return fmi2Error;
     return (fmi2Status)exitInitializationMode(COMP);
 }
 
 fmi2Status fmi2Terminate(fmi2Component c) {
-    ENSURE(c, "fmi2Terminate");
+    ENSURE();
     if (invalidState(COMP, "fmi2Terminate", EventMode | ContinuousTimeMode | StepMode))
         return fmi2Error;
     COMP->state = Terminated;
@@ -99,79 +100,79 @@ fmi2Status fmi2Terminate(fmi2Component c) {
 }
 
 fmi2Status fmi2Reset(fmi2Component c) {
-    ENSURE(c, "fmi2Reset");
+    ENSURE();
     return (fmi2Status)resetInstance(COMP);
 }
 
 fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                        fmi2Real value[]) {
-    ENSURE(c, "fmi2GetReal");
+    ENSURE();
     return (fmi2Status)getReal(COMP, vr, nvr, value);
 }
 
 fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                           fmi2Integer value[]) {
-    ENSURE(c, "fmi2GetInteger");
+    ENSURE();
     return (fmi2Status)getInteger(COMP, vr, nvr, (int32_t *)value);
 }
 
 fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                           fmi2Boolean value[]) {
     (void)vr; (void)value;
-    ENSURE(c, "fmi2GetBoolean");
+    ENSURE();
     return (fmi2Status)noVariablesOfType(COMP, "fmi2GetBoolean", nvr);
 }
 
 fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                          fmi2String value[]) {
     (void)vr; (void)value;
-    ENSURE(c, "fmi2GetString");
+    ENSURE();
     return (fmi2Status)noVariablesOfType(COMP, "fmi2GetString", nvr);
 }
 
 fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                        const fmi2Real value[]) {
-    ENSURE(c, "fmi2SetReal");
+    ENSURE();
     return (fmi2Status)setReal(COMP, vr, nvr, value);
 }
 
 fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                           const fmi2Integer value[]) {
-    ENSURE(c, "fmi2SetInteger");
+    ENSURE();
     return (fmi2Status)setInteger(COMP, vr, nvr, (const int32_t *)value);
 }
 
 fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                           const fmi2Boolean value[]) {
     (void)vr; (void)value;
-    ENSURE(c, "fmi2SetBoolean");
+    ENSURE();
     return (fmi2Status)noVariablesOfType(COMP, "fmi2SetBoolean", nvr);
 }
 
 fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                          const fmi2String value[]) {
     (void)vr; (void)value;
-    ENSURE(c, "fmi2SetString");
+    ENSURE();
     return (fmi2Status)noVariablesOfType(COMP, "fmi2SetString", nvr);
 }
 
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
-    ENSURE(c, "fmi2GetFMUstate");
+    ENSURE();
     return (fmi2Status)getFMUState(COMP, FMUstate);
 }
 
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
-    ENSURE(c, "fmi2SetFMUstate");
+    ENSURE();
     return (fmi2Status)setFMUState(COMP, FMUstate);
 }
 
 fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
-    ENSURE(c, "fmi2FreeFMUstate");
+    ENSURE();
     return (fmi2Status)freeFMUState(COMP, FMUstate);
 }
 
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
-    ENSURE(c, "fmi2SerializedFMUstateSize");
+    ENSURE();
     if (nullPointer(COMP, "fmi2SerializedFMUstateSize", "FMUstate", FMUstate) ||
         nullPointer(COMP, "fmi2SerializedFMUstateSize", "size", size)) return fmi2Error;
     *size = serializedSize();
@@ -180,13 +181,13 @@ fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, si
 
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate,
                                  fmi2Byte serializedState[], size_t size) {
-    ENSURE(c, "fmi2SerializeFMUstate");
+    ENSURE();
     return (fmi2Status)serializeFMUState(COMP, FMUstate, (unsigned char *)serializedState, size);
 }
 
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[],
                                    size_t size, fmi2FMUstate *FMUstate) {
-    ENSURE(c, "fmi2DeSerializeFMUstate");
+    ENSURE();
     return (fmi2Status)deserializeFMUState(COMP, (const unsigned char *)serializedState, size,
                                            FMUstate);
 }
@@ -195,14 +196,14 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReferenc
                                         size_t nUnknown, const fmi2ValueReference vKnown_ref[],
                                         size_t nKnown, const fmi2Real dvKnown[],
                                         fmi2Real dvUnknown[]) {
-    ENSURE(c, "fmi2GetDirectionalDerivative");
+    ENSURE();
     return (fmi2Status)directionalDerivative(COMP, vUnknown_ref, nUnknown, vKnown_ref, nKnown,
                                              dvKnown, dvUnknown);
 }
 
 /* ---- model exchange ---- */
 fmi2Status fmi2EnterEventMode(fmi2Component c) {
-    ENSURE(c, "fmi2EnterEventMode");
+    ENSURE();
     if (invalidState(COMP, "fmi2EnterEventMode", EventMode | ContinuousTimeMode))
         return fmi2Error;
     COMP->state = EventMode;
@@ -210,7 +211,7 @@ fmi2Status fmi2EnterEventMode(fmi2Component c) {
 }
 
 fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *eventInfo) {
-    ENSURE(c, "fmi2NewDiscreteStates");
+    ENSURE();
     if (invalidState(COMP, "fmi2NewDiscreteStates", EventMode)) return fmi2Error;
     if (nullPointer(COMP, "fmi2NewDiscreteStates", "fmi2eventInfo", eventInfo)) return fmi2Error;
     Status s = eventUpdate(COMP);
@@ -225,7 +226,7 @@ fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *eventInfo) {
 }
 
 fmi2Status fmi2EnterContinuousTimeMode(fmi2Component c) {
-    ENSURE(c, "fmi2EnterContinuousTimeMode");
+    ENSURE();
     if (invalidState(COMP, "fmi2EnterContinuousTimeMode", EventMode)) return fmi2Error;
     COMP->state = ContinuousTimeMode;
     return fmi2OK;
@@ -236,7 +237,7 @@ fmi2Status fmi2CompletedIntegratorStep(fmi2Component c,
                                        fmi2Boolean *enterEventMode,
                                        fmi2Boolean *terminateSimulation) {
     (void)noSetFMUStatePriorToCurrentPoint;
-    ENSURE(c, "fmi2CompletedIntegratorStep");
+    ENSURE();
     if (invalidState(COMP, "fmi2CompletedIntegratorStep", ContinuousTimeMode)) return fmi2Error;
     if (nullPointer(COMP, "fmi2CompletedIntegratorStep", "enterEventMode", enterEventMode) ||
         nullPointer(COMP, "fmi2CompletedIntegratorStep", "terminateSimulation",
@@ -247,32 +248,32 @@ fmi2Status fmi2CompletedIntegratorStep(fmi2Component c,
 }
 
 fmi2Status fmi2SetTime(fmi2Component c, fmi2Real time) {
-    ENSURE(c, "fmi2SetTime");
+    ENSURE();
     return (fmi2Status)setTime(COMP, time);
 }
 
 fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t nx) {
-    ENSURE(c, "fmi2SetContinuousStates");
+    ENSURE();
     return (fmi2Status)setContinuousStates(COMP, x, nx);
 }
 
 fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real derivatives[], size_t nx) {
-    ENSURE(c, "fmi2GetDerivatives");
+    ENSURE();
     return (fmi2Status)getDerivativesChecked(COMP, derivatives, nx);
 }
 
 fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real eventIndicators[], size_t ni) {
-    ENSURE(c, "fmi2GetEventIndicators");
+    ENSURE();
     return (fmi2Status)getEventIndicatorsChecked(COMP, eventIndicators, ni);
 }
 
 fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx) {
-    ENSURE(c, "fmi2GetContinuousStates");
+    ENSURE();
     return (fmi2Status)getContinuousStates(COMP, x, nx);
 }
 
 fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x_nominal[], size_t nx) {
-    ENSURE(c, "fmi2GetNominalsOfContinuousStates");
+    ENSURE();
     return (fmi2Status)getNominals(COMP, x_nominal, nx);
 }
 
@@ -281,7 +282,7 @@ fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference
                                        size_t nvr, const fmi2Integer order[],
                                        const fmi2Real value[]) {
     (void)vr; (void)order; (void)value;
-    ENSURE(c, "fmi2SetRealInputDerivatives");
+    ENSURE();
     if (nvr == 0) return fmi2OK;
     logMessage(COMP, Error, LOG_STATUS_ERROR, "fmi2SetRealInputDerivatives: inputs are held "
                "constant over a step (canInterpolateInputs = false)");
@@ -292,7 +293,7 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
                                         size_t nvr, const fmi2Integer order[],
                                         fmi2Real value[]) {
     (void)vr; (void)order; (void)value;
-    ENSURE(c, "fmi2GetRealOutputDerivatives");
+    ENSURE();
     if (nvr == 0) return fmi2OK;
     logMessage(COMP, Error, LOG_STATUS_ERROR, "fmi2GetRealOutputDerivatives: not provided "
                "(maxOutputDerivativeOrder = 0)");
@@ -303,12 +304,12 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint,
                       fmi2Real communicationStepSize,
                       fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
     (void)noSetFMUStatePriorToCurrentPoint;
-    ENSURE(c, "fmi2DoStep");
+    ENSURE();
     return (fmi2Status)doStepChecked(COMP, currentCommunicationPoint, communicationStepSize);
 }
 
 fmi2Status fmi2CancelStep(fmi2Component c) {
-    ENSURE(c, "fmi2CancelStep");
+    ENSURE();
     logMessage(COMP, Error, LOG_STATUS_ERROR, "fmi2CancelStep: doStep never returns "
                "fmi2Pending, there is nothing to cancel");
     return (fmi2Status)fail(COMP, Error);
@@ -322,31 +323,31 @@ static fmi2Status noStatus(fmi2Component c, const char *f, const void *value) {
 }
 
 fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
-    ENSURE(c, "fmi2GetStatus");
+    ENSURE();
     if (s == fmi2DoStepStatus && value) { *value = fmi2OK; return fmi2OK; }
     return noStatus(c, "fmi2GetStatus", value);
 }
 
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
-    ENSURE(c, "fmi2GetRealStatus");
+    ENSURE();
     if (s == fmi2LastSuccessfulTime && value) { *value = COMP->d.time; return fmi2OK; }
     return noStatus(c, "fmi2GetRealStatus", value);
 }
 
 fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
     (void)s;
-    ENSURE(c, "fmi2GetIntegerStatus");
+    ENSURE();
     return noStatus(c, "fmi2GetIntegerStatus", value);
 }
 
 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
-    ENSURE(c, "fmi2GetBooleanStatus");
+    ENSURE();
     if (s == fmi2Terminated && value) { *value = fmi2False; return fmi2OK; }
     return noStatus(c, "fmi2GetBooleanStatus", value);
 }
 
 fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
     (void)s;
-    ENSURE(c, "fmi2GetStringStatus");
+    ENSURE();
     return noStatus(c, "fmi2GetStringStatus", value);
 }
