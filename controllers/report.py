@@ -1,324 +1,598 @@
-"""Self-contained HTML validation report (plots embedded as base64 PNG, no external files).
+"""Self-contained HTML validation report (figures embedded as PNG at 2x, no external files).
 
 :func:`write_report` renders a :class:`~controllers.results.ValidationResult` (what
-:func:`controllers.validate` computes): for each
-regime the paper's figures 8-11 (rotor angle and speed against the reference, the mobile
-link's phase plane, the control voltage), the link angle ``beta(t)``, ``V2`` along the run,
-the metrics table per controller and the PD tuning with its margins; then the robustness
-runs (parameters off by +-20 %, encoder noise, load step) and the Monte-Carlo distribution of
-final and RMS errors per controller.
+:func:`controllers.validate` computes).  The page opens with its answer, :func:`checks`: each
+nominal run against its :func:`bands` (final error within one count and RMS link angle error
+below 0.5 deg, the paper's claims; RMS rotor angle error below 1 % of the move), then every
+robustness case and Monte-Carlo plant outside them, in words and in colour.  For each regime
+follow the paper's figures 8-11 (rotor angle, with each controller's error on its own scale;
+speed; the mobile link's phase plane; the control voltage), the link angle ``beta(t)``, ``V2``
+along the run, the metrics table and the PD tuning with its margins; then the robustness runs
+(parameters off by +-20 %, encoder noise, load step) and the Monte-Carlo distribution of final
+and RMS errors.  Figures, tables and numbers take their style from :mod:`dsd_fmu.plotstyle`.
 
 Examples
 --------
->>> fig, ax = plt.subplots()
+>>> fig, ax = new_figure()
 >>> _ = ax.plot([0, 1], [0, 1])
 >>> uri = fig_to_data_uri(fig)
->>> uri.startswith("data:image/png;base64,") and base64.b64decode(uri[22:])[1:4] == b"PNG"
+>>> from dsd_fmu.plotstyle import png_size
+>>> uri.startswith("data:image/png;base64,") and png_size(base64.b64decode(uri[22:]))[0] >= 1000
 True
+>>> label("pd_ff"), metric_header("rms_phi"), metric_header("V2_max")
+('PD + feed-forward', 'RMS φ error (rad)', 'max V2')
 """
 from __future__ import annotations
 
 import base64
 import html
-import io
 import math
 
-import matplotlib
+import numpy as np
+import pandas as pd
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
+from dsd_fmu.io import atomic_write_text
+from dsd_fmu.plotstyle import (
+    COLORS,
+    HALF,
+    Html,
+    Marked,
+    eng,
+    figure_html,
+    figure_png,
+    html_table,
+    new_figure,
+    page,
+    unit_html,
+    verdict_html,
+)
 
-from dsd_fmu.io import atomic_write_text  # noqa: E402
+from .metrics import metrics_table
+from .results import RegimeRuns, ValidationResult
 
-from .metrics import metrics_table  # noqa: E402
-from .results import RegimeRuns, ValidationResult  # noqa: E402
+__all__ = ["write_report", "render_html", "fig_to_data_uri", "bands", "checks", "label",
+           "metric_header", "figure_tracking", "figure_monte_carlo", "METRICS"]
 
-__all__ = ["write_report", "render_html", "fig_to_data_uri"]
-
-_COLORS = {"backstepping": "tab:blue", "pd_ff": "tab:green", "open_loop": "tab:orange"}
+_COLORS = {"backstepping": COLORS[0], "pd_ff": COLORS[1], "open_loop": COLORS[2]}
 _LABELS = {"backstepping": "backstepping", "pd_ff": "PD + feed-forward",
            "open_loop": "open loop (eq. 23)"}
 _SHORT = {"backstepping": "backstepping", "pd_ff": "PD + FF", "open_loop": "open loop"}
+_REF = COLORS[5]            # the paper draws the desired values red and dotted
+_FEEDBACK = ("backstepping", "pd_ff")
+
+#: Every metric a table shows: key -> (header, unit).
+METRICS = {
+    "final_counts": ("final error", "counts"),
+    "rms_phi": ("RMS φ error", "rad"),
+    "max_phi": ("max φ error", "rad"),
+    "rms_beta_deg": ("RMS β error", "deg"),
+    "max_beta_deg": ("max β error", "deg"),
+    "final_beta_deg": ("final β error", "deg"),
+    "t_within_count": ("within one count from", "s"),
+    "u_peak": ("peak |u|", "V"),
+    "u_rms": ("RMS u", "V"),
+    "t_saturated": ("time saturated", "s"),
+    "V2_max": ("max V2", ""),
+    "V2_final": ("final V2", ""),
+    "V2_monotone": ("V2 non-increasing (unsaturated steps above the floor)", "%"),
+}
+
+
+def label(name: str) -> str:
+    """The readable name of a controller (``pd_ff`` -> ``PD + feed-forward``)."""
+    return _LABELS.get(name, name)
+
+
+def metric_header(key: str) -> str:
+    """``header (unit)`` of a metric key (``rms_phi`` -> ``RMS φ error (rad)``)."""
+    h, u = METRICS.get(key, (key, ""))
+    return f"{h} ({u})" if u else h
 
 
 def fig_to_data_uri(fig) -> str:
-    """PNG of a matplotlib figure as a ``data:`` URI (the figure is closed)."""
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=80, bbox_inches="tight")
-    plt.close(fig)
-    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+    """PNG of a matplotlib figure (at :data:`dsd_fmu.plotstyle.DPI`) as a ``data:`` URI; the
+    figure is closed."""
+    return "data:image/png;base64," + base64.b64encode(figure_png(fig)).decode("ascii")
 
 
 def _img(fig, caption):
-    c = html.escape(caption)
-    return (f'<figure><img alt="{c}" src="{fig_to_data_uri(fig)}">'
-            f"<figcaption>{c}</figcaption></figure>")
+    return figure_html(fig, caption)
 
 
 def _ref_line(ax, t, y, label="reference"):
-    ax.plot(t, y, "r:", lw=2.0, label=label)     # the paper: red dotted desired values
+    ax.plot(t, y, ":", color=_REF, lw=2.2, label=label)
+
+
+# ---- bands: what a run must meet ------------------------------------------------------------
+def bands(rr: RegimeRuns) -> dict:
+    """The limits every run of regime ``rr`` is checked against (key -> largest allowed
+    absolute value): final error 1 count and RMS link angle error 0.5 deg (the paper's
+    claims), RMS rotor angle error 1 % of the planned move."""
+    meta = rr.trajectory.meta
+    move = abs(float(meta.get("phi_final", math.nan)) - float(meta.get("phi0", math.nan)))
+    return {"final_counts": 1.0, "rms_beta_deg": 0.5,
+            "rms_phi": 0.01 * move if math.isfinite(move) and move > 0 else math.inf}
+
+
+def _outside(row, band) -> list[str]:
+    """The metric keys of ``row`` (a mapping) outside ``band``."""
+    out = []
+    for k, lim in band.items():
+        v = row.get(k)
+        if v is None or not math.isfinite(float(v)) or abs(float(v)) >= lim:
+            out.append(k)
+    return out
+
+
+def _band_text(k, band) -> str:
+    h, u = METRICS[k]
+    h = "|final error|" if k == "final_counts" else h
+    extra = " (1 % of the move)" if k == "rms_phi" else ""
+    return f"{h} &lt; {eng(band[k], 3)} {u}{extra}"
+
+
+def _describe(row, band, keys=None) -> str:
+    """``final error -1.64 counts (band 1 counts), ...; saturated 1.29 s``."""
+    keys = list(band) if keys is None else keys
+    parts = []
+    for k in keys:
+        h, u = METRICS[k]
+        parts.append(f"{h} {eng(row.get(k), 3)} {u} (band {eng(band[k], 3)} {u})")
+    ts = row.get("t_saturated")
+    if ts is not None and math.isfinite(ts) and ts >= 0.05:
+        parts.append(f"saturated for {eng(ts, 3)} s")
+    return ", ".join(parts)
+
+
+def _counts(r) -> float:
+    return r.counts_per_rev / (2.0 * math.pi)
+
+
+def _time_axes(axes, tf=None):
+    for a in axes:
+        a.tick_params(labelbottom=True)
+        a.set_xlabel("t (s)")
+        if tf is not None:
+            a.axvline(tf, color="0.55", lw=0.8, ls="--")
+
+
+def _error_panels(axes, t, res, err, ylabel, band=None):
+    """One panel per controller, each on its own scale (the open loop's error would hide the
+    others' on a shared one)."""
+    for ax, (name, r) in zip(axes, res.items()):
+        e = err(r)
+        ax.plot(t, e, color=_COLORS.get(name), lw=1.1)
+        if band is not None:
+            ax.axhspan(-band, band, color="0.88", lw=0, zorder=0)
+        ax.set_ylabel(ylabel)
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 4), useMathText=True)
+        ax.text(0.005, 0.96, label(name), transform=ax.transAxes, va="top", ha="left",
+                fontsize=9.5, color=_COLORS.get(name), fontweight="bold",
+                bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.5})
+
+
+def figure_tracking(rr: RegimeRuns, caption: str | None = None) -> str:
+    """Fig. 8 of one regime as HTML: the rotor angle against the reference, then each
+    controller's error in encoder counts on its own scale (grey: one count)."""
+    res = rr.results
+    any_r = next(iter(res.values()))
+    t = any_r.t
+    n = len(res)
+    fig, axes = new_figure(1 + n, 1, size=(9.5, 2.9 + 1.75 * n), sharex=True,
+                           gridspec_kw={"height_ratios": [1.9] + [1] * n})
+    a0 = axes[0]
+    _ref_line(a0, t, any_r.phi_d)
+    for name, r in res.items():
+        a0.plot(t, r.phi, color=_COLORS.get(name), lw=1.1, label=label(name))
+    a0.set_ylabel("φ (rad)")
+    a0.legend(loc="best")
+    a0.set_title(f"Fig. 8 (regime {rr.regime}): rotor angle and tracking error per controller")
+    _error_panels(axes[1:], t, res, lambda r: (r.phi - r.phi_d) * _counts(r),
+                  "φ − φ_d (counts)", band=1.0)
+    _time_axes(axes, any_r.t_final)
+    cap = caption or (f"Fig. 8, regime {rr.regime}: rotor angle φ against the time-optimal "
+                      "reference (dotted), then each controller's error φ − φ_d in encoder "
+                      "counts on its own scale (grey band: one count; dashed: end of the move)")
+    return figure_html(fig, cap)
 
 
 def _figures(rr: RegimeRuns) -> list[str]:
-    out = []
+    out = [figure_tracking(rr)]
     res = rr.results
     any_r = next(iter(res.values()))
     t = any_r.t
     tf = any_r.t_final
 
-    # Fig. 8: rotor angle (and its error, which is what differs between controllers)
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True,
-                                 gridspec_kw={"height_ratios": [2, 1]})
-    _ref_line(a1, t, any_r.phi_d)
-    for name, r in res.items():
-        a1.plot(t, r.phi, color=_COLORS.get(name), lw=1, label=_LABELS.get(name, name))
-        a2.plot(t, r.phi - r.phi_d, color=_COLORS.get(name), lw=1)
-    a1.set_ylabel("phi (rad)")
-    a1.legend(fontsize=8)
-    a1.set_title(f"Fig. 8 (regime {rr.regime}): rotor angle")
-    a2.set_ylabel("phi - phi_d (rad)")
-    a2.set_xlabel("t (s)")
-    for a in (a1, a2):
-        a.axvline(tf, color="0.6", lw=0.8, ls="--")
-        a.grid(alpha=0.3)
-    out.append(_img(fig, f"Fig. 8, regime {rr.regime}: rotor angle phi against the reference, and the error"))
-
     # Fig. 9: rotor speed
-    fig, ax = plt.subplots(figsize=(7, 3.2))
+    fig, ax = new_figure()
     _ref_line(ax, t, any_r.omega_d)
     for name, r in res.items():
-        ax.plot(t, r.omega, color=_COLORS.get(name), lw=1, label=_LABELS.get(name, name))
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("omega (rad/s)")
+        ax.plot(t, r.omega, color=_COLORS.get(name), lw=1.1, label=label(name))
+    ax.set_ylabel("ω (rad/s)")
     ax.set_title(f"Fig. 9 (regime {rr.regime}): rotor speed")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    out.append(_img(fig, f"Fig. 9, regime {rr.regime}: rotor speed omega against the reference"))
+    ax.legend(loc="best")
+    _time_axes([ax], tf)
+    out.append(_img(fig, f"Fig. 9, regime {rr.regime}: rotor speed ω against the reference "
+                         "(dotted)"))
 
     # Fig. 10: mobile link phase plane
-    fig, ax = plt.subplots(figsize=(5.5, 4))
-    ax.plot(any_r.beta_d, any_r.beta_dot_d, "r:", lw=2, label="reference")
+    fig, ax = new_figure(size=HALF)
+    ax.plot(any_r.beta_d, any_r.beta_dot_d, ":", color=_REF, lw=2.2, label="reference")
     for name, r in res.items():
-        ax.plot(r.beta, r.beta_dot, color=_COLORS.get(name), lw=1,
-                label=_LABELS.get(name, name))
-    ax.set_xlabel("beta (rad)")
-    ax.set_ylabel("d beta/dt (rad/s)")
+        ax.plot(r.beta, r.beta_dot, color=_COLORS.get(name), lw=1.1, label=label(name))
+    ax.set_xlabel("β (rad)")
+    ax.set_ylabel("dβ/dt (rad/s)")
     ax.set_title(f"Fig. 10 (regime {rr.regime}): mobile link phase plane")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    out.append(_img(fig, f"Fig. 10, regime {rr.regime}: the mobile link in the phase plane (beta, d beta/dt)"))
+    ax.legend(loc="best")
+    out.append(_img(fig, f"Fig. 10, regime {rr.regime}: the mobile link in the phase plane "
+                         "(β, dβ/dt)"))
 
     # Fig. 11: control voltage
-    fig, ax = plt.subplots(figsize=(7, 3.2))
+    fig, ax = new_figure()
     for name, r in res.items():
-        ax.step(t, r.u, where="post", color=_COLORS.get(name), lw=1,
-                label=_LABELS.get(name, name))
+        ax.step(t, r.u, where="post", color=_COLORS.get(name), lw=1.1, label=label(name))
     us = any_r.u_supply
-    ax.axhline(us, color="k", lw=0.6, ls="--")
-    ax.axhline(-us, color="k", lw=0.6, ls="--", label=f"supply +-{us:g} V")
-    ax.set_xlabel("t (s)")
+    ax.axhline(us, color="k", lw=0.8, ls="--")
+    ax.axhline(-us, color="k", lw=0.8, ls="--", label=f"supply ±{us:g} V")
     ax.set_ylabel("u (V)")
     ax.set_title(f"Fig. 11 (regime {rr.regime}): control voltage")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    out.append(_img(fig, f"Fig. 11, regime {rr.regime}: control voltage"))
+    ax.legend(loc="best")
+    _time_axes([ax])
+    out.append(_img(fig, f"Fig. 11, regime {rr.regime}: control voltage u (dashed: the supply)"))
 
-    # beta(t) and its error
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 4.5), sharex=True,
-                                 gridspec_kw={"height_ratios": [2, 1]})
-    _ref_line(a1, t, any_r.beta_d)
+    # beta(t) and each controller's error on its own scale
+    n = len(res)
+    fig, axes = new_figure(1 + n, 1, size=(9.5, 2.9 + 1.75 * n), sharex=True,
+                           gridspec_kw={"height_ratios": [1.9] + [1] * n})
+    _ref_line(axes[0], t, any_r.beta_d)
     for name, r in res.items():
-        a1.plot(t, r.beta, color=_COLORS.get(name), lw=1, label=_LABELS.get(name, name))
-        a2.plot(t, np.degrees(r.beta - r.beta_d), color=_COLORS.get(name), lw=1)
-    a1.set_ylabel("beta (rad)")
-    a1.set_title(f"Regime {rr.regime}: link angle beta")
-    a1.legend(fontsize=8)
-    a2.set_ylabel("beta - beta_d (deg)")
-    a2.set_xlabel("t (s)")
-    for a in (a1, a2):
-        a.grid(alpha=0.3)
-    out.append(_img(fig, f"Regime {rr.regime}: link angle beta(t) and its error"))
+        axes[0].plot(t, r.beta, color=_COLORS.get(name), lw=1.1, label=label(name))
+    axes[0].set_ylabel("β (rad)")
+    axes[0].set_title(f"Regime {rr.regime}: link angle β and its error per controller")
+    axes[0].legend(loc="best")
+    _error_panels(axes[1:], t, res, lambda r: np.degrees(r.beta - r.beta_d), "β − β_d (deg)")
+    _time_axes(axes, tf)
+    out.append(_img(fig, f"Regime {rr.regime}: link angle β(t) against the reference, then each "
+                         "controller's error β − β_d in degrees on its own scale"))
 
-    # V2 along the run (true state)
-    fig, ax = plt.subplots(figsize=(7, 3.2))
-    for name, r in res.items():
-        ax.semilogy(t, np.maximum(r.V2, 1e-12), color=_COLORS.get(name), lw=1,
-                    label=_LABELS.get(name, name))
-        if r.saturated.any():
-            ax.semilogy(t[r.saturated], np.maximum(r.V2[r.saturated], 1e-12), "x",
-                        color=_COLORS.get(name), ms=4)
+    # V2 along the run (true state), on the range where it measures tracking
     m = next(iter(rr.metrics.values()))
-    ax.axhline(m.V2_floor, color="0.4", ls="--", lw=0.8, label="quantisation floor")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("V2")
-    ax.set_title(f"Regime {rr.regime}: Lyapunov function V2 (x: saturated samples)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    out.append(_img(fig, f"Regime {rr.regime}: Lyapunov function V2 on the true state"))
+    floor = m.V2_floor
+    fig, ax = new_figure()
+    top = max(float(np.nanmax(r.V2)) for r in res.values())
+    lo = floor * 1e-3
+    for name, r in res.items():
+        ax.semilogy(t, np.clip(r.V2, lo, None), color=_COLORS.get(name), lw=1.0,
+                    label=label(name))
+        if r.saturated.any():
+            ax.semilogy(t[r.saturated], np.clip(r.V2[r.saturated], lo, None), "x",
+                        color=_COLORS.get(name), ms=4)
+    ax.axhspan(lo, floor, color="0.9", lw=0, zorder=0)
+    ax.axhline(floor, color="0.35", ls="--", lw=0.9, label=f"quantisation floor {eng(floor, 3)}")
+    ax.set_ylim(lo, max(top, floor) * 3)
+    ax.set_ylabel("V2 (log scale)")
+    ax.set_title(f"Regime {rr.regime}: Lyapunov function V2 on the true state (x: saturated)")
+    ax.legend(loc="upper right", ncols=2)
+    _time_axes([ax], tf)
+    out.append(_img(fig, f"Regime {rr.regime}: V2 = e1²/2 + κ z2²/2 on the true state. Below "
+                         "the dashed quantisation floor (grey) V2 measures one count of angle "
+                         "and one count per sample of speed, not tracking: its ripple there, "
+                         "after the move too, is encoder noise. Values below 1/1000 of the "
+                         "floor are drawn at the bottom edge."))
     return out
 
 
-def _fmt_table(df: pd.DataFrame) -> str:
-    def f(v):
-        if isinstance(v, (float, np.floating)):
-            if not math.isfinite(v):
-                return "-"
-            return f"{v:.4g}"
-        return html.escape(str(v)) if v is not None else "-"
-    return df.to_html(formatters={c: f for c in df.columns}, escape=False, border=0,
-                      classes="tbl", na_rep="-")
+def _mark(name, keys_out, key) -> str | None:
+    """The cell class of metric ``key``: outside its band -> ``bad`` (feedback controllers) or
+    ``weak`` (the open loop, which has no feedback to hold a band)."""
+    if key not in keys_out:
+        return None
+    return "bad" if name in _FEEDBACK else "weak"
 
 
-_METRIC_COLS = {
-    "rms_phi": "RMS phi err (rad)", "max_phi": "max phi err (rad)",
-    "rms_beta_deg": "RMS beta err (deg)", "max_beta_deg": "max beta err (deg)",
-    "final_counts": "final err (counts)", "final_beta_deg": "final beta err (deg)",
-    "t_within_count": "t within 1 count (s)", "u_peak": "peak |u| (V)",
-    "u_rms": "RMS u (V)", "t_saturated": "time saturated (s)", "V2_max": "max V2",
-    "V2_final": "final V2", "V2_monotone": "V2 non-increasing (unsat., above floor)",
-}
+def _metrics_table(rr: RegimeRuns) -> str:
+    """The nominal metrics of one regime: a row per metric (with its unit), a column per
+    controller; values outside their band marked."""
+    band = bands(rr)
+    tab = metrics_table(rr.metrics.values())
+    ctrls = list(tab.index)
+    out = {c: _outside(tab.loc[c].to_dict(), band) for c in ctrls}
+    rows = []
+    for key, (head, unit) in METRICS.items():
+        if key not in tab.columns:
+            continue
+        row = {"metric": head, "unit": Html(unit_html(unit) or "-")}
+        for c in ctrls:
+            v = tab.loc[c, key]
+            if key == "V2_monotone" and v is not None and math.isfinite(v):
+                v = 100.0 * v
+            row[c] = Marked(v, _mark(c, out[c], key))
+        if key in band:
+            row["metric"] = Html(f"{html.escape(head)} <span class='small'>(band "
+                                 f"&plusmn;{eng(band[key], 3)})</span>")
+        rows.append(row)
+    cols = [("metric", "metric", ""), ("unit", "unit", "")] + [(c, label(c), "") for c in ctrls]
+    return html_table(rows, cols)
 
 
-def _robustness_section(rob: pd.DataFrame) -> str:
-    parts = ["<h2>Robustness</h2>",
+_ROB_METRICS = ("final_counts", "rms_phi", "rms_beta_deg", "t_saturated")
+
+
+def _grouped_table(d: pd.DataFrame, index: str, ctrls, metrics, band) -> str:
+    """Rows ``index`` (case or sample), a column group per metric (header with unit) and in it
+    a column per controller; cells outside the band marked."""
+    head1 = f'<th rowspan="2">{html.escape(index)}</th>' + "".join(
+        f'<th colspan="{len(ctrls)}">{html.escape(METRICS[k][0])} ({unit_html(METRICS[k][1])})'
+        "</th>" for k in metrics)
+    head2 = "".join(f"<th>{html.escape(_SHORT.get(c, c))}</th>" for _ in metrics for c in ctrls)
+    body = []
+    for key, g in d.groupby(index, sort=False):
+        by = {r["controller"]: r for r in g.to_dict(orient="records")}
+        cells = [f"<td>{html.escape(str(key))}</td>"]
+        for k in metrics:
+            for c in ctrls:
+                r = by.get(c)
+                if r is None:
+                    cells.append("<td>-</td>")
+                    continue
+                cls = _mark(c, _outside(r, band), k) if k in band else None
+                cells.append((f'<td class="{cls}">' if cls else "<td>") + eng(r[k], 3) + "</td>")
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    return (f'<table class="tbl"><thead><tr>{head1}</tr><tr>{head2}</tr></thead>'
+            f"<tbody>{''.join(body)}</tbody></table>")
+
+
+def _regime_band(v: ValidationResult | None, regime) -> dict:
+    """:func:`bands` of a regime of ``v``; without it, no band on the rotor angle."""
+    try:
+        return bands(v.regime(int(regime)))
+    except (AttributeError, KeyError):
+        return {"final_counts": 1.0, "rms_beta_deg": 0.5, "rms_phi": math.inf}
+
+
+def _robustness_section(rob: pd.DataFrame, v: ValidationResult | None = None) -> str:
+    parts = ["<h2 id='robustness'>Robustness</h2>",
              "<p>The same moves with the plant changed and the controllers' model unchanged: "
              "parameter groups off by &plusmn;20 % (inertias J_M, J_1, J_2; friction b_M, b_i, "
              "M_FR_i; motor constant k_m = k_E), noise on the encoder counts the controller "
-             "reads, and a load torque step on the link.</p>"]
+             "reads, and a load torque step on the link. Red: a feedback controller outside "
+             "its band; amber: the open loop outside it (it has no feedback to hold one).</p>"]
     for regime, d in rob.groupby("regime"):
-        tab = d.pivot_table(index="case", columns="controller",
-                            values=["final_counts", "rms_phi", "rms_beta_deg", "t_saturated"],
-                            sort=False)
-        parts.append(f"<h3>Regime {regime}</h3>")
-        parts.append(_fmt_table(tab))
-        fig, ax = plt.subplots(figsize=(8, 3.2))
-        cases = list(dict.fromkeys(d["case"]))
+        band = _regime_band(v, regime)
         ctrls = list(dict.fromkeys(d["controller"]))
+        parts.append(f"<h3>Regime {regime}</h3>")
+        parts.append(f"<p class='small'>Bands: {', '.join(_band_text(k, band) for k in band)}."
+                     "</p>")
+        parts.append(_grouped_table(d, "case", ctrls, _ROB_METRICS, band))
+        fig, ax = new_figure(size=(9.5, 4.2))
+        cases = list(dict.fromkeys(d["case"]))
         w = 0.8 / max(len(ctrls), 1)
         for j, c in enumerate(ctrls):
-            v = [float(np.abs(d[(d.case == cs) & (d.controller == c)]["final_counts"]).max())
-                 for cs in cases]
-            ax.bar(np.arange(len(cases)) + j * w, np.maximum(v, 1e-3), w,
-                   color=_COLORS.get(c), label=_LABELS.get(c, c))
+            vals = [float(np.abs(d[(d.case == cs) & (d.controller == c)]["final_counts"]).max())
+                    for cs in cases]
+            ax.bar(np.arange(len(cases)) + j * w, np.maximum(vals, 1e-3), w,
+                   color=_COLORS.get(c), label=label(c))
         ax.set_yscale("log")
-        ax.axhline(1.0, color="k", lw=0.8, ls="--", label="one count")
+        ax.axhline(1.0, color="k", lw=0.9, ls="--", label="band: one count")
         ax.set_xticks(np.arange(len(cases)) + 0.4 - w / 2)
-        ax.set_xticklabels(cases, rotation=30, ha="right", fontsize=8)
+        ax.set_xticklabels(cases, rotation=20, ha="right")
+        ax.set_xlabel("robustness case")
         ax.set_ylabel("|final error| (counts)")
-        ax.set_title(f"Regime {regime}: final error per case")
-        ax.legend(fontsize=8)
-        parts.append(_img(fig, f"Regime {regime}: final error per robustness case"))
+        ax.set_title(f"Regime {regime}: final error per robustness case")
+        ax.legend(loc="upper left", ncols=2)
+        parts.append(_img(fig, f"Regime {regime}: |final error| per robustness case and "
+                               "controller, log scale (dashed: the one-count band)"))
     return "\n".join(parts)
 
 
-def _mc_section(mc: pd.DataFrame, seed) -> str:
-    n = int(mc["sample"].nunique())
-    parts = [f"<h2>Monte-Carlo ({n} plants, seed {seed})</h2>",
-             "<p>Each sample multiplies every plant parameter (J_M, J_1, J_2, b_M, b_i, M_FR_i, "
-             "and k_m = k_E together) by an independent factor uniform in [0.8, 1.2] and adds "
-             "encoder noise (1 count standard deviation); the controllers keep their model.</p>"]
-    rows = []
+
+_MC_METRICS = (("final_counts", True), ("rms_phi", False), ("rms_beta_deg", False))
+
+
+def _mc_rows(mc: pd.DataFrame, v: ValidationResult | None):
+    """Per (regime, controller): the summary row, the band and the plants outside it."""
+    out = []
     for (regime, c), d in mc.groupby(["regime", "controller"], sort=False):
+        band = _regime_band(v, regime)
+        recs = d.to_dict(orient="records")
+        bad = [r for r in recs if _outside(r, band)]
         fe = np.abs(d["final_counts"].to_numpy())
-        rp = d["rms_phi"].to_numpy()
-        rb = d["rms_beta_deg"].to_numpy()
-        rows.append({"regime": regime, "controller": c,
-                     "|final| median (counts)": np.median(fe),
-                     "|final| p95 (counts)": np.percentile(fe, 95),
-                     "|final| max (counts)": fe.max(),
-                     "within 1 count": float(np.mean(fe < 1.0)),
-                     "RMS phi median (rad)": np.median(rp), "RMS phi p95 (rad)": np.percentile(rp, 95),
-                     "RMS beta median (deg)": np.median(rb)})
-    parts.append(_fmt_table(pd.DataFrame(rows).set_index(["regime", "controller"])))
+        row = {"regime": int(regime), "controller": _SHORT.get(c, c), "n": len(d),
+               "fe_med": np.median(fe), "fe_p95": np.percentile(fe, 95), "fe_max": fe.max(),
+               "within": 100.0 * float(np.mean(fe < 1.0)), "outside": f"{len(bad)} of {len(d)}"}
+        for k in ("rms_phi", "rms_beta_deg"):
+            x = d[k].to_numpy()
+            row[k + "_med"], row[k + "_p95"] = np.median(x), np.percentile(x, 95)
+        cls = "bad" if c in _FEEDBACK else "weak"
+        for key, lim in (("fe_p95", band["final_counts"]), ("fe_max", band["final_counts"]),
+                         ("rms_phi_p95", band["rms_phi"]),
+                         ("rms_beta_deg_p95", band["rms_beta_deg"])):
+            row[key] = Marked(row[key], cls if not row[key] < lim else None)
+        row["outside"] = Marked(row["outside"], cls if bad else None)
+        out.append((regime, c, row, band, bad))
+    return out
+
+
+def figure_monte_carlo(mc: pd.DataFrame, v: ValidationResult | None = None,
+                       caption: str | None = None) -> str:
+    """The Monte-Carlo distribution as HTML: per regime the |final error|, the RMS rotor and
+    link angle errors of every plant per controller (box and points, log scale), with the
+    bands dashed."""
     regimes = sorted(mc["regime"].unique())
-    fig, axes = plt.subplots(len(regimes), 2, figsize=(9, 3.2 * len(regimes)), squeeze=False)
+    fig, axes = new_figure(len(regimes), 3, size=(9.5, 3.5 * len(regimes)), squeeze=False)
+    rng = np.random.default_rng(0)             # jitter of the points only
     for i, regime in enumerate(regimes):
         d = mc[mc.regime == regime]
+        band = _regime_band(v, regime)
         ctrls = list(dict.fromkeys(d["controller"]))
-        for j, (col, lab, lg) in enumerate((("final_counts", "|final error| (counts)", True),
-                                            ("rms_phi", "RMS phi error (rad)", True))):
+        for j, (col, _) in enumerate(_MC_METRICS):
             ax = axes[i, j]
-            data = [np.maximum(np.abs(d[d.controller == c][col].to_numpy()), 1e-4) for c in ctrls]
-            bp = ax.boxplot(data, patch_artist=True)
+            data = [np.maximum(np.abs(d[d.controller == c][col].to_numpy()), 1e-5) for c in ctrls]
+            bp = ax.boxplot(data, patch_artist=True, widths=0.55, showfliers=False)
             for patch, c in zip(bp["boxes"], ctrls):
                 patch.set_facecolor(_COLORS.get(c, "0.7"))
+                patch.set_alpha(0.45)
+            for k, (x, c) in enumerate(zip(data, ctrls)):
+                ax.plot(k + 1 + rng.uniform(-0.12, 0.12, len(x)), x, "o", ms=3.5,
+                        color=_COLORS.get(c), alpha=0.9)
             ax.set_xticks(range(1, len(ctrls) + 1))
-            ax.set_xticklabels([_SHORT.get(c, c) for c in ctrls], fontsize=8)
-            if lg:
-                ax.set_yscale("log")
-            if col == "final_counts":
-                ax.axhline(1.0, color="k", ls="--", lw=0.8)
-            ax.set_ylabel(lab)
+            ax.set_xticklabels([_SHORT.get(c, c) for c in ctrls])
+            ax.set_yscale("log")
+            if math.isfinite(band[col]):
+                ax.axhline(band[col], color="k", ls="--", lw=0.9)
+            h, u = METRICS[col]
+            ax.set_ylabel(f"{'|' + h + '|' if col == 'final_counts' else h} ({u})")
+            ax.set_xlabel("controller")
             ax.set_title(f"regime {regime}")
-    fig.tight_layout()
-    parts.append(_img(fig, "Monte-Carlo: distribution of final and RMS errors per controller"))
+    n = int(mc["sample"].nunique())
+    cap = caption or (f"Monte-Carlo, {n} plants per regime: every plant's |final error|, RMS "
+                      "rotor angle error and RMS link angle error per controller (points; box: "
+                      "quartiles), log scale; dashed: the band")
+    return figure_html(fig, cap)
+
+
+def _mc_section(mc: pd.DataFrame, seed, v: ValidationResult | None = None) -> str:
+    n = int(mc["sample"].nunique())
+    parts = [f"<h2 id='monte-carlo'>Monte-Carlo ({n} plants, seed {seed})</h2>",
+             "<p>Each sample multiplies every plant parameter (J_M, J_1, J_2, b_M, b_i, M_FR_i, "
+             "and k_m = k_E together) by an independent factor uniform in [0.8, 1.2] and adds "
+             "encoder noise (1 count standard deviation); the controllers keep their model. "
+             "Red: a feedback controller outside its band; amber: the open loop.</p>"]
+    cols = [("regime", "regime", ""), ("controller", "controller", ""),
+            ("fe_med", "|final| median", "counts"), ("fe_p95", "|final| p95", "counts"),
+            ("fe_max", "|final| max", "counts"), ("within", "within one count", "%"),
+            ("rms_phi_med", "RMS φ median", "rad"), ("rms_phi_p95", "RMS φ p95", "rad"),
+            ("rms_beta_deg_med", "RMS β median", "deg"),
+            ("rms_beta_deg_p95", "RMS β p95", "deg"), ("outside", "plants outside", "")]
+    parts.append(html_table([row for _, _, row, _, _ in _mc_rows(mc, v)], cols))
+    parts.append(figure_monte_carlo(mc, v))
     return "\n".join(parts)
 
 
-_CSS = """
-body{font-family:sans-serif;max-width:1100px;margin:1em auto;padding:0 1em;color:#222}
-h1{font-size:1.5em} h2{border-bottom:1px solid #ccc;margin-top:1.6em}
-table.tbl{border-collapse:collapse;font-size:0.85em;margin:0.6em 0}
-table.tbl td,table.tbl th{border:1px solid #ddd;padding:2px 6px;text-align:right}
-img{max-width:100%;margin:0.3em 0} figure{margin:0.8em 0} figcaption{font-size:0.85em;color:#555} .ok{color:#070} .bad{color:#a00}
-code{background:#f4f4f4;padding:0 3px}
-"""
+# ---- the verdict ----------------------------------------------------------------------------
+def checks(v: ValidationResult) -> list[tuple[str, str]]:
+    """The page's answer as ``[(kind, html)]`` (kind ``ok``, ``bad`` or ``weak``): each nominal
+    run against its bands, then every robustness case and Monte-Carlo plant outside them."""
+    items = []
+    for rr in v.regimes:
+        band = bands(rr)
+        for name, m in rr.metrics.items():
+            row = m.to_dict()
+            out = _outside(row, band)
+            kind = "ok" if not out else ("bad" if name in _FEEDBACK else "weak")
+            txt = (f"Regime {rr.regime}, {html.escape(label(name))}: final error "
+                   f"{eng(m.final_counts, 3)} counts, RMS β error {eng(m.rms_beta_deg, 3)} deg, "
+                   f"RMS φ error {eng(m.rms_phi, 3)} rad")
+            if out:
+                txt += f" &mdash; <b>outside</b>: {_describe(row, band, out)}"
+                if name not in _FEEDBACK:
+                    txt += " (no feedback: expected)"
+            else:
+                txt += " &mdash; within the bands"
+            if name == "backstepping" and m.V2_monotone is not None:
+                txt += (f"; V2 non-increasing on {100 * m.V2_monotone:.1f} % of the unsaturated "
+                        f"steps above the quantisation floor ({eng(m.V2_floor, 3)})")
+            items.append((kind, txt))
+    if v.robustness is not None and len(v.robustness):
+        items += _flag_runs(v, v.robustness, "case", "Robustness")
+    if v.monte_carlo is not None and len(v.monte_carlo):
+        items += _flag_runs(v, v.monte_carlo, "sample", "Monte-Carlo")
+    return items
+
+
+def _flag_runs(v: ValidationResult, d: pd.DataFrame, key: str, what: str):
+    """Verdict lines of robustness cases or Monte-Carlo plants: one ``bad`` line per feedback
+    run outside its band (Monte-Carlo: per regime and controller), a summary otherwise; the open
+    loop in one ``weak`` line."""
+    items, fb_total, fb_bad, ol_total, ol_bad = [], 0, 0, 0, 0
+    href = "#robustness" if key == "case" else "#monte-carlo"
+    for (regime, c), g in d.groupby(["regime", "controller"], sort=False):
+        band = _regime_band(v, regime)
+        recs = g.to_dict(orient="records")
+        bad = [(r, _outside(r, band)) for r in recs]
+        bad = [(r, o) for r, o in bad if o]
+        if c not in _FEEDBACK:
+            ol_total += len(recs)
+            ol_bad += len(bad)
+            continue
+        fb_total += len(recs)
+        fb_bad += len(bad)
+        if key == "case":
+            for r, o in bad:
+                items.append(("bad", f"{what}, regime {regime}, {html.escape(r['case'])}: "
+                                     f"{html.escape(label(c))} <b>outside</b>: "
+                                     f"{_describe(r, band, o)}"))
+        elif bad:
+            worst = {k: max(abs(float(r[k])) for r, _ in bad) for k in band}
+            keys = [k for k in band if any(k in o for _, o in bad)]
+            items.append(("bad", f"{what}, regime {regime}, {html.escape(label(c))}: "
+                                 f"<b>{len(bad)} of {len(recs)} plants outside</b>; worst "
+                                 + ", ".join(f"{METRICS[k][0]} {eng(worst[k], 3)} "
+                                             f"{METRICS[k][1]} (band {eng(band[k], 3)} "
+                                             f"{METRICS[k][1]})"
+                                             for k in keys)))
+    runs = "cases" if key == "case" else "plants"
+    kind = "ok" if fb_bad == 0 else "bad"
+    items.insert(0, (kind, f'<a href="{href}">{what}</a>: backstepping and PD + feed-forward '
+                           f"within the bands in {fb_total - fb_bad} of {fb_total} {runs} "
+                           "(all regimes)"))
+    if ol_total:
+        items.append(("weak", f"{what}: the open loop (no feedback, for comparison) is outside "
+                              f"the bands in {ol_bad} of {ol_total} {runs}"))
+    return items
+
+
+def _data_links(v: ValidationResult) -> str:
+    """Links to the files :func:`controllers.validation.write_validation` writes beside the
+    report."""
+    links = ['<a href="metrics.json">metrics.json</a> (every number of this page)']
+    for rr in v.regimes:
+        names = ["reference"] + list(rr.results)
+        links.append(f"regime {rr.regime}: " + ", ".join(
+            f'<a href="logs/regime{rr.regime}_{n}.csv">{html.escape(_SHORT.get(n, n))}</a>'
+            for n in names))
+    if v.robustness is not None:
+        links.append('<a href="logs/robustness.csv">robustness.csv</a>')
+    if v.monte_carlo is not None:
+        links.append('<a href="logs/monte_carlo.csv">monte_carlo.csv</a>')
+    return ("<h2 id='files'>Files</h2><p>Every run sample by sample in <a href='logs/'>logs/</a>"
+            " (time, angles, voltage, estimates; SI units):</p><ul>"
+            + "".join(f"<li>{x}</li>" for x in links) + "</ul>")
 
 
 def render_html(v: ValidationResult) -> str:
-    """The report as one HTML string."""
-    h = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(v.title)}"
-         f"</title><style>{_CSS}</style></head><body>",
-         f"<h1>{html.escape(v.title)}</h1>",
+    """The report as one HTML string (its links point at ``metrics.json`` and ``logs/`` beside
+    it, as :func:`controllers.validation.write_validation` writes them)."""
+    nav = [("metrics.json", "metrics.json"), ("logs/", "logs/")] + list(v.links.items())
+    h = [f"<h1>{html.escape(v.title)}</h1>",
+         verdict_html("Checks", checks(v)),
          "<p>Controller model: <code>" + html.escape(v.model) + "</code><br>Plant: <code>"
          + html.escape(v.plant) + f"</code> (back-end: {html.escape(v.backend)})</p>"]
-    if v.links:
-        h.append("<p>" + " | ".join(f'<a href="{html.escape(href)}">{html.escape(lab)}</a>'
-                                    for lab, href in v.links.items()) + "</p>")
     for note in v.notes:
         h.append(f"<p>{note}</p>")
-    h.append("<h2>Checks</h2><ul>")
-    for rr in v.regimes:
-        m = rr.metrics.get("backstepping")
-        if m is None:
-            continue
-        ok1 = abs(m.final_counts) < 1.0
-        ok2 = m.rms_beta_deg < 0.5
-        h.append(f"<li>regime {rr.regime}: backstepping final error {m.final_counts:.3f} counts "
-                 f"<span class='{'ok' if ok1 else 'bad'}'>({'within' if ok1 else 'NOT within'} "
-                 f"one count)</span>; beta RMS error {m.rms_beta_deg:.3g} deg "
-                 f"<span class='{'ok' if ok2 else 'bad'}'>({'below' if ok2 else 'NOT below'} "
-                 f"0.5 deg)</span>; V2 non-increasing on {100 * (m.V2_monotone or 0):.1f} % "
-                 f"of the unsaturated steps above the quantisation floor "
-                 f"({m.V2_floor:.3g})</li>")
-    h.append("</ul>")
     for rr in v.regimes:
         meta = rr.trajectory.meta
-        h.append(f"<h2>Regime {rr.regime}</h2>")
+        h.append(f"<h2 id='regime{rr.regime}'>Regime {rr.regime}</h2>")
+        nan = float("nan")
         h.append(f"<p>Time-optimal reference: sequence {meta.get('sequence')} V, switch at "
-                 f"{meta.get('t_switch', float('nan')):.4f} s, end at "
-                 f"{meta.get('t_final', float('nan')):.4f} s, from {meta.get('phi0', float('nan')):.5g} "
-                 f"to {meta.get('phi_final', float('nan')):.5g} rad.</p>")
-        tab = metrics_table(rr.metrics.values())
-        tab = tab[[c for c in _METRIC_COLS if c in tab.columns]].rename(columns=_METRIC_COLS)
-        h.append(_fmt_table(tab.T))
+                 f"{meta.get('t_switch', nan):.4f} s, end at {meta.get('t_final', nan):.4f} s, "
+                 f"from {meta.get('phi0', nan):.5g} to {meta.get('phi_final', nan):.5g} rad.</p>")
+        h.append(_metrics_table(rr))
         if rr.pd_tuning is not None:
             t = rr.pd_tuning
             h.append(f"<p>PD + feed-forward, tuned with python-control on the model linearised "
-                     f"at the middle of regime {rr.regime} (M = {t.M:.4g} kg m^2, c = {t.c:.4g} "
-                     f"N m s/rad): Kp = {t.Kp:.4g} V/rad, Kd = {t.Kd:.4g} V s/rad; sampled loop "
-                     f"(ZOH, one-sample delay, Kalman filter): gain margin {t.gain_margin_db:.3g} dB"
-                     f" at {t.w_phase_crossover:.4g} rad/s, phase margin {t.phase_margin_deg:.3g} "
-                     f"deg at {t.w_gain_crossover:.4g} rad/s.</p>")
+                     f"at the middle of regime {rr.regime} (M = {t.M:.4g} kg m&sup2;, "
+                     f"c = {t.c:.4g} N m s/rad): Kp = {t.Kp:.4g} V/rad, Kd = {t.Kd:.4g} V s/rad; "
+                     f"sampled loop (ZOH, one-sample delay, Kalman filter): gain margin "
+                     f"{t.gain_margin_db:.3g} dB at {t.w_phase_crossover:.4g} rad/s, phase "
+                     f"margin {t.phase_margin_deg:.3g} deg at {t.w_gain_crossover:.4g} rad/s.</p>")
         h.extend(_figures(rr))
     if v.robustness is not None and len(v.robustness):
-        h.append(_robustness_section(v.robustness))
+        h.append(_robustness_section(v.robustness, v))
     if v.monte_carlo is not None and len(v.monte_carlo):
-        h.append(_mc_section(v.monte_carlo, v.mc_seed))
-    h.append("</body></html>")
-    return "\n".join(h)
+        h.append(_mc_section(v.monte_carlo, v.mc_seed, v))
+    h.append(_data_links(v))
+    return page(v.title, h, nav=nav)
 
 
 def write_report(path, v: ValidationResult) -> None:

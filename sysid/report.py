@@ -1,27 +1,48 @@
-"""HTML report of an identification: plots (matplotlib, embedded as base64 PNG) and tables.
+"""HTML report of an identification: the answer first, then figures and tables.
 
-One self-contained ``index.html`` (no external files): for every log the measured and
-simulated angle (segment-wise simulation as fitted), the residual in counts and its
-autocorrelation, the smoothed speed; the validation logs' whole-log simulation; the
-parameter table with standard errors, 95 % intervals and status; the combinations; the
-timing of each stage.
+One self-contained ``index.html`` (figures embedded as PNG at 2x, styled by
+:mod:`dsd_fmu.plotstyle`).  It opens with its answer (:func:`verdict`): the fit on the held-out
+logs, which parameters are weak or only identifiable in combination, and whether the residual
+is white, in words.  Then the held-out logs' whole-log simulation against the measurement, the
+parameter table (estimate, unit, standard error, 95 % interval, status; weak and combined rows
+marked), the combinations, and for every fitted log the measured and simulated angle
+(segment-wise simulation as fitted), the residual in counts, the smoothed speed and the
+residual's autocorrelation; the timing of each stage.
+
+Beside it :func:`write_report` writes ``parameters.csv``, ``summary.json`` (the verdict's
+numbers) and ``heldout_STEM.png`` per held-out log (for a page that links this report, such as
+the pipeline's index).
 """
 from __future__ import annotations
 
-import base64
 import html
-import io
+import json
 import math
+from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from dsd_fmu.io import atomic_dir
+from dsd_fmu.params import field_of
+from dsd_fmu.plotstyle import (
+    HALF,
+    Html,
+    Marked,
+    eng,
+    figure_html,
+    figure_png,
+    html_table,
+    new_figure,
+    page,
+    unit_html,
+    verdict_html,
+)
 
-from dsd_fmu.io import atomic_dir  # noqa: E402
+__all__ = ["write_report", "autocorrelation", "render_html", "whiteness", "summary", "verdict",
+           "heldout_figure"]
 
-__all__ = ["write_report", "autocorrelation", "render_html"]
+_MEASURED, _SIMULATED = "#000000", "#D55E00"
+_SPLIT = ("weak", "combination")            # statuses a reader must not take as identified
 
 
 def autocorrelation(r, max_lag):
@@ -37,112 +58,307 @@ def autocorrelation(r, max_lag):
     return ac / ac[0] if ac[0] > 0 else ac
 
 
-def _png(fig) -> str:
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    plt.close(fig)
-    return f'<img src="data:image/png;base64,{base64.b64encode(buf.getvalue()).decode()}"/>'
+def whiteness(r, dt, max_lag_s=0.5) -> dict:
+    """How far the residual ``r`` (sampled every ``dt`` s) is from white noise.
+
+    ``band``: the 95 % band of white noise's autocorrelation, ``1.96/sqrt(n)``;
+    ``t_inside_ms``: the first lag whose autocorrelation is inside it (None if none up to
+    ``max_lag_s``); ``t_1e_ms``: the first lag below 1/e; ``outside``: the fraction of the lags
+    up to ``max_lag_s`` outside the band (about 5 % for white noise); ``after``: the largest
+    absolute autocorrelation after ``t_inside_ms``; ``white``: at most 10 % outside.
+
+    >>> w = whiteness(np.random.default_rng(0).standard_normal(5000), 1e-3)
+    >>> w["white"], w["t_inside_ms"] <= 3
+    (True, True)
+    >>> whiteness(np.sin(np.arange(5000) * 1e-3), 1e-3)["white"]
+    False
+    """
+    r = np.asarray(r, float)
+    lag = max(1, min(len(r) - 1, int(round(max_lag_s / dt))))
+    ac = autocorrelation(r, lag)
+    band = 1.96 / math.sqrt(len(r))
+    inside = np.flatnonzero(np.abs(ac[1:]) < band)
+    below = np.flatnonzero(ac[1:] < 1 / math.e)
+    t_in = float((inside[0] + 1) * dt * 1e3) if inside.size else None
+    t_e = float((below[0] + 1) * dt * 1e3) if below.size else None
+    outside = float(np.mean(np.abs(ac[1:]) >= band))
+    after = float(np.max(np.abs(ac[inside[0] + 1:]))) if inside.size else float("nan")
+    return {"band": band, "t_inside_ms": t_in, "t_1e_ms": t_e, "max_lag_ms": lag * dt * 1e3,
+            "outside": outside, "after": after, "white": outside <= 0.1,
+            "lags_ms": np.arange(lag + 1) * dt * 1e3, "acf": ac}
 
 
-def _fmt(v):
-    if isinstance(v, float):
-        return "" if math.isnan(v) else f"{v:.5g}"
-    return html.escape(str(v))
+def _unit(name: str) -> str:
+    try:
+        return field_of(name).unit
+    except Exception:       # not a parameter file key (an offset torque, a combination)
+        return ""
 
 
-def _table(rows, cols):
-    h = "".join(f"<th>{html.escape(c)}</th>" for c in cols)
-    body = "".join("<tr>" + "".join(f"<td>{_fmt(r.get(c, ''))}</td>" for c in cols) + "</tr>"
-                   for r in rows)
-    return f"<table><tr>{h}</tr>{body}</table>"
-
-
-def _summary(res) -> list[str]:
-    """Head, the fit statistics, the notes, the parameter and combination tables."""
-    parts = ["<html><head><meta charset='utf-8'><title>dsd identify report</title><style>"
-             "body{font-family:sans-serif;max-width:1100px;margin:auto}table{border-collapse:"
-             "collapse}td,th{border:1px solid #999;padding:2px 6px;text-align:right}</style>"
-             "</head><body><h1>Identification report</h1>"]
-    parts.append(f"<p>Logs: {', '.join(html.escape(lg.name) for lg in res.logs)}. "
-                 f"Rig: {html.escape(res.rig.source)}. Regressor condition number (column-"
-                 f"normalised): {res.inverse.condition_number:.3g}; inverse LS used "
-                 f"{res.inverse.n_used} of {res.inverse.n_total} samples. Output-error RMS "
-                 f"residual {res.oe.rms_counts:.3g} counts over {res.oe.n_segments} segments; "
-                 f"start costs {', '.join(f'{c:.6g}' for c in res.oe.start_costs)}.</p>")
-    for n in res.notes:
-        parts.append(f"<p><b>Note:</b> {html.escape(n)}</p>")
-    parts.append("<h2>Parameters</h2>")
-    parts.append(_table(res.table, ["name", "estimate", "std_error", "ci95_low", "ci95_high",
-                                    "status", "effect_to_noise", "note"]))
-    parts.append("<p>status: <i>identified</i>; <i>fixed</i> by the rig file; <i>weak</i>: "
-                 "effect on the angle below the residual noise or 95% interval wider than half "
-                 "the estimate; <i>combination</i>: only identifiable together with others "
-                 "(see below).</p><h2>Identifiable combinations</h2>")
-    parts.append(_table(res.combos, ["expression", "estimate", "std_error", "unit"]))
-    return parts
-
-
-def _log_section(res, i) -> str:
-    """One fitted log: angle, residual, its autocorrelation, smoothed speed."""
-    lg, est = res.logs[i], res.states[i]
+def _residual(res, i):
     q = 2 * math.pi / res.rig.counts_per_rev
     sim = res.simulated(i, res.oe_segment)
-    r = (sim - est.z) / q
-    fig, ax = plt.subplots(4, 1, figsize=(10, 10), sharex=False)
-    ax[0].plot(lg.t, est.z, label="measured (encoder)")
-    ax[0].plot(lg.t, sim, "--", label="simulated (segment-wise)")
-    ax[0].set_ylabel("phi (rad)")
-    ax[0].legend()
-    ax[1].plot(lg.t, r, lw=0.5)
+    return sim, (sim - res.states[i].z) / q
+
+
+def summary(res, residuals=None) -> dict:
+    """The numbers of the verdict (JSON types): held-out fits, parameters by status, residual
+    whiteness per fitted log."""
+    if residuals is None:
+        residuals = [_residual(res, i)[1] for i in range(len(res.logs))]
+    by = {}
+    for row in res.table:
+        by.setdefault(str(row.get("status", "")), []).append(row["name"])
+    white = []
+    for lg, r in zip(res.logs, residuals):
+        w = whiteness(r, lg.dt)
+        white.append({"log": lg.name, "rms_counts": float(np.sqrt(np.mean(r ** 2))),
+                      **{k: w[k] for k in ("band", "t_inside_ms", "t_1e_ms", "white",
+                                           "max_lag_ms", "outside", "after")}})
+    return {"logs": [lg.name for lg in res.logs],
+            "held_out": [{"name": v.name, "fit_percent_position": float(v.fit_percent_position),
+                          "fit_percent_speed": float(v.fit_percent_speed),
+                          "rms_counts": float(v.rms_counts),
+                          "figure": f"heldout_{Path(v.name).stem}.png"}
+                         for v in res.validation],
+            "status": by,
+            "combinations": [{k: (float(x) if isinstance(x, (float, np.floating)) else x)
+                              for k, x in c.items()} for c in res.combos],
+            "residual": white, "segment_s": float(res.oe_segment),
+            "quantisation_rms_counts": 1 / math.sqrt(12)}
+
+
+def verdict(s: dict) -> list[tuple[str, str]]:
+    """The page's answer as ``[(kind, html)]`` from a :func:`summary`."""
+    items = []
+    if s["held_out"]:
+        for v in s["held_out"]:
+            ok = v["fit_percent_position"] >= 99.0
+            items.append(("ok" if ok else "bad",
+                          f"Held-out log <b>{html.escape(v['name'])}</b> (not used in the fit), "
+                          "simulated whole from its first state: fit "
+                          f"{v['fit_percent_position']:.3f} % of the angle and "
+                          f"{v['fit_percent_speed']:.2f} % of the speed "
+                          f"(NRMSE), RMS error {eng(v['rms_counts'], 3)} counts"))
+    else:
+        items.append(("weak", "No held-out log: the fit is not checked on data it was not "
+                              "fitted to (give <code>--validate LOG</code>)."))
+    st = s["status"]
+    n_id = len(st.get("identified", []))
+    line = f"{n_id} parameters identified"
+    if st.get("fixed"):
+        line += f", fixed by the rig file: {', '.join(map(html.escape, st['fixed']))}"
+    weak = [k for k in _SPLIT if st.get(k)]
+    if not weak:
+        items.append(("ok", line + "; none weak, none only identifiable in combination."))
+    else:
+        items.append(("ok" if n_id else "weak", line + "."))
+        if st.get("weak"):
+            items.append(("weak", f"<b>Weak</b> (effect on the angle below the noise, or 95 % "
+                                  f"interval wider than half the estimate): "
+                                  f"{', '.join(map(html.escape, st['weak']))}. Their values are "
+                                  "not to be trusted."))
+        if st.get("combination"):
+            combos = "; ".join(html.escape(f"{c['expression']} = {eng(c['estimate'], 4)} "
+                                           f"{c.get('unit', '')}") for c in s["combinations"])
+            items.append(("weak", f"<b>Only in combination</b>: "
+                                  f"{', '.join(map(html.escape, st['combination']))} &mdash; "
+                                  f"the logs determine {combos}, not each value alone."))
+    for w in s["residual"]:
+        q = s["quantisation_rms_counts"]
+        if w["white"]:
+            items.append(("ok", f"Residual of {html.escape(w['log'])}: white (autocorrelation "
+                                f"outside the white-noise band at {100 * w['outside']:.0f} % "
+                                f"of the lags up to {w['max_lag_ms']:.0f} ms), RMS "
+                                f"{eng(w['rms_counts'], 3)} counts."))
+            continue
+        items.append(("weak", f"Residual of {html.escape(w['log'])} is <b>not white</b>: "
+                              f"{_correlated(w)}. RMS "
+                              f"{eng(w['rms_counts'], 3)} counts against {q:.2f} of encoder "
+                              "quantisation alone: what remains is slow error of the simulated "
+                              "angle (noise on the logged voltage, model error, the segments' "
+                              "initial states), not encoder noise. The standard errors are "
+                              f"cluster-robust per {s['segment_s']:g} s segment: they allow for "
+                              "correlation within a segment, not between segments."))
+    return items
+
+
+def _correlated(w) -> str:
+    """``correlated over about 326 ms (...)`` of a :func:`whiteness` result."""
+    if w["t_inside_ms"] is None:
+        return (f"correlated beyond {w['max_lag_ms']:.0f} ms (autocorrelation outside the "
+                f"white-noise band &plusmn;{w['band']:.3f} at every lag)")
+    txt = f"correlated over about {w['t_inside_ms']:.0f} ms (autocorrelation "
+    if w["t_1e_ms"] is not None and w["t_1e_ms"] < w["t_inside_ms"]:
+        txt += f"1/e at {w['t_1e_ms']:.0f} ms, "
+    txt += f"first inside the white-noise band &plusmn;{w['band']:.3f} at {w['t_inside_ms']:.0f} ms"
+    if w["after"] >= w["band"]:
+        txt += f", then up to {w['after']:.2f} again"
+    return txt + f"; outside it at {100 * w['outside']:.0f} % of the lags up to " \
+                 f"{w['max_lag_ms']:.0f} ms)"
+
+
+def _time_panels(axes):
+    for a in axes:
+        a.tick_params(labelbottom=True)
+        a.set_xlabel("t (s)")
+
+
+def heldout_figure(v, counts_per_rev: int):
+    """The held-out log's whole-log simulation against the measurement (a matplotlib
+    figure): angle, the error in encoder counts on its own scale, speed."""
+    fig, ax = new_figure(3, 1, size=(9.5, 7.6), sharex=True,
+                         gridspec_kw={"height_ratios": [1.4, 1, 1.2]})
+    ax[0].plot(v.t, v.measured, color=_MEASURED, lw=1.6, label="measured (encoder)")
+    ax[0].plot(v.t, v.simulated, "--", color=_SIMULATED, lw=1.3,
+               label="simulated (whole log, identified model)")
+    ax[0].set_ylabel("φ (rad)")
+    ax[0].legend(loc="best")
+    ax[0].set_title(f"Held-out log {v.name}: measured against simulated")
+    per_rad = counts_per_rev / (2 * math.pi)
+    ax[1].plot(v.t, (v.simulated - v.measured) * per_rad, color=_SIMULATED, lw=0.9)
+    ax[1].set_ylabel("simulated − measured\n(counts)")
+    ax[2].plot(v.t, v.speed_smoothed, color=_MEASURED, lw=1.4, label="smoothed from the encoder")
+    ax[2].plot(v.t, v.speed_simulated, "--", color=_SIMULATED, lw=1.1, label="simulated")
+    ax[2].set_ylabel("ω (rad/s)")
+    ax[2].legend(loc="best")
+    _time_panels(ax)
+    return fig
+
+
+def _heldout_section(v, counts_per_rev: int) -> str:
+    fig = heldout_figure(v, counts_per_rev)
+    return (f"<h2 id='held-out'>Held-out log {html.escape(v.name)}</h2><p>Simulated over the "
+            "whole log from its first smoothed state with the identified parameters (nothing of "
+            f"this log was fitted): fit {v.fit_percent_position:.4f} % of the angle, "
+            f"{v.fit_percent_speed:.3f} % of the speed (NRMSE), RMS error "
+            f"{eng(v.rms_counts, 4)} counts.</p>"
+            + figure_html(fig, f"Held-out log {v.name}: rotor angle measured and simulated, "
+                               "their difference in encoder counts, speed"))
+
+
+_COLS = [("name", "parameter", ""), ("unit", "unit", ""), ("estimate", "estimate", ""),
+         ("std_error", "standard error", ""), ("ci95", "95 % interval", ""),
+         ("rel", "rel. std. error", "%"), ("status", "status", ""),
+         ("effect_to_noise", "effect / noise", ""), ("note", "note", "")]
+
+
+def _param_table(res) -> str:
+    rows, marks = [], []
+    for r in res.table:
+        st = str(r.get("status", ""))
+        est, se = r.get("estimate"), r.get("std_error")
+        rel = 100 * abs(se / est) if est and se is not None and math.isfinite(se) else None
+        lo, hi = r.get("ci95_low"), r.get("ci95_high")
+        ci = "-" if lo is None or not math.isfinite(lo) else f"{eng(lo, 5)} .. {eng(hi, 5)}"
+        rows.append({"name": Html(f"<code>{html.escape(r['name'])}</code>"),
+                     "unit": Html(unit_html(_unit(r["name"])) or "-"),
+                     "estimate": Html(eng(est, 5)),
+                     "std_error": se, "ci95": ci, "rel": rel,
+                     "status": Marked(st, "weak" if st in _SPLIT else None),
+                     "effect_to_noise": r.get("effect_to_noise"), "note": r.get("note") or ""})
+        marks.append("weak" if st in _SPLIT else None)
+    return html_table(rows, _COLS, marks=marks)
+
+
+def _combo_table(res) -> str:
+    rows = [{"expression": c["expression"], "unit": Html(unit_html(c.get("unit", "")) or "-"),
+             "estimate": c["estimate"], "std_error": c["std_error"]} for c in res.combos]
+    return html_table(rows, [("expression", "combination", ""), ("unit", "unit", ""),
+                             ("estimate", "estimate", ""), ("std_error", "standard error", "")])
+
+
+def _log_section(res, i, sim, r) -> str:
+    """One fitted log: angle, residual and smoothed speed against time; the residual's
+    autocorrelation."""
+    lg, est = res.logs[i], res.states[i]
+    fig, ax = new_figure(3, 1, size=(9.5, 7.6), sharex=True,
+                         gridspec_kw={"height_ratios": [1.3, 1, 1]})
+    ax[0].plot(lg.t, est.z, color=_MEASURED, lw=1.6, label="measured (encoder)")
+    ax[0].plot(lg.t, sim, "--", color=_SIMULATED, lw=1.2,
+               label=f"simulated ({res.oe_segment:g} s segments, as fitted)")
+    ax[0].set_ylabel("φ (rad)")
+    ax[0].legend(loc="best")
+    ax[0].set_title(f"Log {lg.name}: fit")
+    ax[1].plot(lg.t, r, color=_SIMULATED, lw=0.6)
     ax[1].set_ylabel("residual (counts)")
-    lag = min(len(r) - 1, int(0.5 / lg.dt))
-    ac = autocorrelation(r, lag)
-    ax[2].plot(np.arange(lag + 1) * lg.dt * 1e3, ac)
-    ax[2].axhline(1.96 / math.sqrt(len(r)), ls=":", c="k")
-    ax[2].axhline(-1.96 / math.sqrt(len(r)), ls=":", c="k")
-    ax[2].set_xlabel("lag (ms)")
-    ax[2].set_ylabel("residual autocorrelation")
-    ax[3].plot(lg.t, est.omega, lw=0.7)
-    ax[3].set_ylabel("smoothed omega (rad/s)")
-    ax[3].set_xlabel("time (s)")
-    return (f"<h2>Log {html.escape(lg.name)}</h2><p>Top to bottom: measured and "
-            "simulated angle, residual (counts), residual autocorrelation (dotted: "
-            "the 95% band of white noise), smoothed speed. RMS residual "
-            f"{np.sqrt(np.mean(r ** 2)):.3g} counts.</p>" + _png(fig))
+    ax[2].plot(lg.t, est.omega, color=_MEASURED, lw=0.8)
+    ax[2].set_ylabel("smoothed ω (rad/s)")
+    _time_panels(ax)
+    w = whiteness(r, lg.dt)
+    fig2, a = new_figure(size=HALF)
+    a.plot(w["lags_ms"], w["acf"], color=_SIMULATED, lw=1.4, label="residual")
+    a.axhspan(-w["band"], w["band"], color="0.8", lw=0, zorder=0, label="white noise (95 %)")
+    if w["t_inside_ms"] is not None:
+        a.axvline(w["t_inside_ms"], color="0.3", ls="--", lw=0.9,
+                  label=f"first inside the band: {w['t_inside_ms']:.0f} ms")
+    a.set_xlabel("lag (ms)")
+    a.set_ylabel("autocorrelation")
+    a.set_title(f"Log {lg.name}: residual autocorrelation")
+    a.legend(loc="upper right")
+    words = "white" if w["white"] else "not white: " + _correlated(w)
+    return (f"<h2 id='log{i + 1}'>Fitted log {html.escape(lg.name)}</h2><p>RMS residual "
+            f"{eng(float(np.sqrt(np.mean(r ** 2))), 3)} counts; the residual is {words}.</p>"
+            + figure_html(fig, f"Log {lg.name}: measured and simulated angle (segment-wise, as "
+                               "fitted), the residual in encoder counts, the smoothed speed")
+            + figure_html(fig2, f"Log {lg.name}: autocorrelation of the residual (grey: the "
+                                "95 % band of white noise)"))
 
 
-def _validation_section(v) -> str:
-    """One held-out log: whole-log simulation against the measurement."""
-    fig, ax = plt.subplots(2, 1, figsize=(10, 6))
-    ax[0].plot(v.t, v.measured, label="measured")
-    ax[0].plot(v.t, v.simulated, "--", label="simulated (whole log)")
-    ax[0].set_ylabel("phi (rad)")
-    ax[0].legend()
-    ax[1].plot(v.t, v.speed_smoothed, label="smoothed")
-    ax[1].plot(v.t, v.speed_simulated, "--", label="simulated")
-    ax[1].set_ylabel("omega (rad/s)")
-    ax[1].legend()
-    return (f"<h2>Validation on {html.escape(v.name)}</h2><p>fit percent (NRMSE) "
-            f"position {v.fit_percent_position:.4f} %, speed "
-            f"{v.fit_percent_speed:.3f} %, RMS {v.rms_counts:.4g} counts</p>" + _png(fig))
+def _details(res) -> str:
+    inv, oe = res.inverse, res.oe
+    return (f"<h2 id='method'>Fit</h2><p>Logs fitted together: "
+            f"{', '.join(html.escape(lg.name) for lg in res.logs)}. Rig file: "
+            f"<code>{html.escape(str(res.rig.source))}</code>. Inverse-dynamics least squares: "
+            f"regressor condition number (column-normalised) {inv.condition_number:.3g}, "
+            f"{inv.n_used} of {inv.n_total} samples used. Output error: RMS residual "
+            f"{eng(oe.rms_counts, 3)} counts over {oe.n_segments} segments of "
+            f"{res.oe_segment:g} s; costs of the starts "
+            f"{', '.join(eng(c, 7) for c in oe.start_costs)}.</p>")
+
+
+def _render(res, residuals, s) -> str:
+    parts = ["<h1>Identification report</h1>", verdict_html("Answer", verdict(s))]
+    for n in res.notes:
+        parts.append(f"<p><b>Note:</b> {html.escape(n)}</p>")
+    parts += [_heldout_section(v, res.rig.counts_per_rev) for v in res.validation]
+    parts.append("<h2 id='parameters'>Parameters</h2>")
+    parts.append(_param_table(res))
+    parts.append("<p class='small'>status: <i>identified</i>; <i>fixed</i> by the rig file; "
+                 "<i>weak</i> (amber): effect on the angle below the residual noise or 95 % "
+                 "interval wider than half the estimate; <i>combination</i> (amber): only "
+                 "identifiable together with others (below). Effect / noise: the RMS of the "
+                 "parameter's first-order effect on the fitted angle (Jacobian column times "
+                 "value) over the RMS residual.</p>")
+    if res.combos:
+        parts.append("<h2 id='combinations'>Identifiable combinations</h2>" + _combo_table(res))
+    parts.append(_details(res))
+    parts += [_log_section(res, i, *residuals[i]) for i in range(len(res.logs))]
+    parts.append("<h2 id='times'>Stage times</h2>" + html_table(
+        [{"stage": k, "seconds": v} for k, v in res.timing.items()],
+        [("stage", "stage", ""), ("seconds", "time", "s")]))
+    nav = [("parameters.csv", "parameters.csv"), ("summary.json", "summary.json")]
+    return page("Identification report", parts, nav=nav)
 
 
 def render_html(res) -> str:
-    """The report's HTML text: summary and tables, one section per log and per validation
-    log, the stage times."""
-    parts = _summary(res)
-    parts += [_log_section(res, i) for i in range(len(res.logs))]
-    parts += [_validation_section(v) for v in res.validation]
-    parts.append("<h2>Stage times</h2>" + _table(
-        [{"stage": k, "seconds": v} for k, v in res.timing.items()], ["stage", "seconds"]))
-    parts.append("</body></html>")
-    return "\n".join(parts)
+    """The report's HTML text: the answer, the held-out logs, the tables, one section per
+    fitted log, the stage times."""
+    residuals = [_residual(res, i) for i in range(len(res.logs))]
+    return _render(res, residuals, summary(res, [r for _, r in residuals]))
 
 
 def write_report(res, directory) -> None:
-    """Write ``DIRECTORY/index.html`` and ``parameters.csv`` atomically (all or nothing)."""
-    text = render_html(res)
+    """Write ``DIRECTORY/index.html``, ``parameters.csv``, ``summary.json`` and
+    ``heldout_STEM.png`` per held-out log atomically (all or nothing)."""
+    residuals = [_residual(res, i) for i in range(len(res.logs))]
+    s = summary(res, [r for _, r in residuals])
+    text = _render(res, residuals, s)
     with atomic_dir(directory) as tmp:
+        tmp = Path(tmp)
         (tmp / "index.html").write_text(text, encoding="utf-8")
         res.to_pandas().to_csv(tmp / "parameters.csv", index=False)
+        for v, item in zip(res.validation, s["held_out"]):
+            fig = heldout_figure(v, res.rig.counts_per_rev)
+            (tmp / item["figure"]).write_bytes(figure_png(fig))
+        (tmp / "summary.json").write_text(json.dumps(s, indent=2), encoding="utf-8")
