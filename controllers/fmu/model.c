@@ -10,7 +10,7 @@
  *   + k1 e1,  V2 = e1^2/2 + kappa z2^2/2;  state predicted 1.5 samples ahead (RK2, model
  *   under the voltage already committed);  u = (-e1/kappa + domega_d - k1 (omega - omega_d)
  *   - f(x) - k2 z2) / K(x) there (finite form: f = (A(u=0) - F tanh(omega/omega_eps)) / M,
- *   K = K_Mb / M), clipped to +-u_supply.
+ *   K = K_Mb / M, with M, A, F of the shared drive.h), clipped to +-u_supply.
  *
  * Timing (one-sample computation delay, as the rig and `dsd validate`): doStep(t_k, h) reads
  * the encoder input at t_k and, at its end, outputs the voltage the plant holds on
@@ -21,6 +21,7 @@
 #include <math.h>
 
 #include "model.h"
+#include "drive.h"
 #include "reference.h"
 
 #define R(name) (comp->d.R[vr_##name])
@@ -77,56 +78,17 @@ Status calculateValues(ModelInstance *comp) {
     return OK;
 }
 
-/* ---- the drive model of the controller (dsd_fmu.dynamics.terms_nb) ---- */
-typedef struct {
-    int crank;
-    double K_G, lam, g_fixed, J_M, k_m, k_E, R_M, b_M;
-    double J[3], b[3], MFR[3];
-} Model;
-
-static Model model(const ModelInstance *comp) {
-    Model m;
-    m.crank = R(K_D_fixed) == 0.0;
-    m.K_G = R(K_G);
-    m.lam = R(lam);
-    m.g_fixed = m.crank ? 0.0 : 1.0 / R(K_D_fixed);
-    m.J_M = R(J_M); m.k_m = R(k_m); m.k_E = R(k_E); m.R_M = R(R_M); m.b_M = R(b_M);
-    m.J[0] = m.b[0] = m.MFR[0] = 0.0;
-    m.J[1] = R(J_1); m.b[1] = R(b_1); m.MFR[1] = R(M_FR_1);
-    /* a fixed-ratio drive has regime 1 only */
-    m.J[2] = m.crank ? R(J_2) : R(J_1);
-    m.b[2] = m.crank ? R(b_2) : R(b_1);
-    m.MFR[2] = m.crank ? R(M_FR_2) : R(M_FR_1);
-    return m;
-}
-
-static void terms(const Model *m, double phi, double omega, double u, double *M, double *A,
+/* The controller's model of the drive (dsd_fmu.dynamics.terms_nb): the regime follows from
+ * the crank angle, no external torque. */
+static void terms(const Drive *m, double phi, double omega, double u, double *M, double *A,
                   double *F) {
-    double g, dg;
-    int reg;
-    if (!m->crank) {
-        g = m->g_fixed; dg = 0.0; reg = 1;
-    } else {
-        const double a = phi / m->K_G, lam = m->lam;
-        reg = 1.0 + lam * cos(a) >= 0.0 ? 1 : 2;
-        const double c = cos(a);
-        g = (1.0 + lam * c) / (1.0 + lam * lam + 2.0 * lam * c);
-        const double d = 1.0 + lam * lam + 2.0 * lam * cos(a);
-        dg = -lam * (lam * lam - 1.0) * sin(a) / (d * d);
-    }
-    const double K_G = m->K_G, J = m->J[reg], b = m->b[reg], M_FR = m->MFR[reg];
-    const double JG = J / (K_G * K_G);
-    const double bG = b / (K_G * K_G);
-    const double K_Mb = m->k_m / m->R_M;
-    const double K_Ma = m->b_M + m->k_E * m->k_m / m->R_M;
-    *M = m->J_M + JG * g * g;
-    *A = (K_Mb * u - (K_Ma + bG * g * g) * omega - JG * g * dg * omega * omega / K_G
-          + g * 0.0 / K_G);             /* m_ext = 0 in the controller's model, as in Python */
-    *F = (M_FR / K_G) * fabs(g);
+    double g, dg, z;
+    driveKinematics(m, phi, &g, &dg, &z);
+    driveTerms(m, g, dg, omega, u, 0.0, driveRegime(z), M, A, F);
 }
 
 /* Unsaturated eq. (21) in the finite form (controllers.backstepping.backstepping_law). */
-static double law(const Model *m, const ModelInstance *comp, double phi, double om,
+static double law(const Drive *m, const ModelInstance *comp, double phi, double om,
                   double phi_d, double om_d, double dom_d) {
     double M, A0, F, s;
     terms(m, phi, om, 0.0, &M, &A0, &F);
@@ -134,13 +96,13 @@ static double law(const Model *m, const ModelInstance *comp, double phi, double 
     if (eps > 0.0) s = tanh(om / eps);
     else s = om > 0.0 ? 1.0 : (om < 0.0 ? -1.0 : 0.0);
     const double f = (A0 - F * s) / M;
-    const double K = (m->k_m / m->R_M) / M;
+    const double K = m->K_Mb / M;
     const double e1 = phi - phi_d;
     const double z2 = om - om_d + k1 * e1;
     return (-e1 / kappa + dom_d - k1 * (om - om_d) - f - k2 * z2) / K;
 }
 
-static void rk2(const Model *m, double *phi, double *om, double u, double h, double eps) {
+static void rk2(const Drive *m, double *phi, double *om, double u, double h, double eps) {
     double M, A, F;
     terms(m, *phi, *om, u, &M, &A, &F);
     const double a1 = (A - F * tanh(*om / eps)) / M;
@@ -152,7 +114,7 @@ static void rk2(const Model *m, double *phi, double *om, double u, double h, dou
 }
 
 /* Model state after h_a under u_a, then h_b under u_b (controllers.backstepping._predict). */
-static void predict(const Model *m, double *phi, double *om, double u_a, double h_a,
+static void predict(const Drive *m, double *phi, double *om, double u_a, double h_a,
                     double u_b, double h_b, double eps) {
     eps = eps > 0.0 ? eps : 1e-9;
     if (h_a > 0.0) rk2(m, phi, om, u_a, h_a, eps);
@@ -222,7 +184,7 @@ static void kalman(ModelInstance *comp, int32_t counts, double dt, double *phi, 
 /* One sample of Backstepping.step at reference time tau = j * dt (j >= 0) with reading c:
  * returns through the outputs the voltage computed for the next sample. */
 static void sample(ModelInstance *comp, long j, int32_t c) {
-    const Model m = model(comp);
+    const Drive *m = &driveCache(comp)->d;
     const double dt = SAMPLE_PERIOD, h = 0.5 * dt;
     const double eps = R(omega_eps), k1 = R(k1), kappa = R(kappa), lim = R(u_supply);
     const int pred = I(predict) != 0;
@@ -239,9 +201,9 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
         double u = 0.0, uu = 0.0;
         for (int it = 0; it < (pred ? 3 : 1); it++) {
             double pm = phi, omm = om;
-            predict(&m, &pm, &omm, 0.0, 0.0, u, pred ? h : 0.0, eps);
+            predict(m, &pm, &omm, 0.0, 0.0, u, pred ? h : 0.0, eps);
             const int jj = refIndex(jn + (pred ? 1 : 0));
-            uu = law(&m, comp, pm, omm, REF_PHI[jj], REF_OMEGA[jj], REF_ACC[jj]);
+            uu = law(m, comp, pm, omm, REF_PHI[jj], REF_OMEGA[jj], REF_ACC[jj]);
             u = clip(uu, lim, &sat);
         }
         X(u_now) = u;
@@ -260,10 +222,10 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     R(V2) = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2;
     int jl = jc;
     if (pred) {
-        predict(&m, &phi, &om, X(u_now), dt, X(u_now), 0.5 * dt, eps);
+        predict(m, &phi, &om, X(u_now), dt, X(u_now), 0.5 * dt, eps);
         jl = refIndex(jn + 3);
     }
-    const double uu = law(&m, comp, phi, om, REF_PHI[jl], REF_OMEGA[jl], REF_ACC[jl]);
+    const double uu = law(m, comp, phi, om, REF_PHI[jl], REF_OMEGA[jl], REF_ACC[jl]);
     R(u_unsat) = uu;
     X(u_next) = clip(uu, lim, &sat);
     X(sat_next) = sat;

@@ -42,7 +42,7 @@ CFLAGS = ("-shared", "-fPIC", "-O2", "-std=c99", "-fvisibility=hidden", "-Wall",
 
 _HEADERS = {2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
             3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h")}
-_OWN_HEADERS = ("model.h",)
+_OWN_HEADERS = ("model.h", "drive.h")   # the shared plumbing's and the drive's terms
 
 
 def fmi_headers_dir() -> Path:
@@ -89,7 +89,8 @@ class ModelSources:
     """Everything that differs between the models of this package (Reference-FMUs style).
 
     The FMI plumbing (``instance.c``, ``fmi2Functions.c``, ``fmi3Functions.c``, ``model.h``)
-    is shared; a model brings its ``model.c``, its generated ``config.h``, its
+    and the drive's terms (``drive.h``) are shared and shipped with every model; a model
+    brings its ``model.c``, its generated ``config.h``, its
     ``modelDescription.xml`` and documentation, and optionally more generated headers
     (e.g. the controller's reference table).
     """

@@ -133,6 +133,7 @@ Status resetInstance(ModelInstance *comp) {
     comp->d.time = 0.0;
     comp->d.nSteps = 0;
     comp->d.nEvents = 0;
+    comp->derivedValid = 0;
     tableStartValues(comp);
     setStartValues(comp);
     comp->state = Instantiated;
@@ -273,7 +274,7 @@ Status setReal(ModelInstance *comp, const unsigned int vr[], size_t nvr, const d
             return fail(comp, Error);
     }
     for (size_t k = 0; k < nvr; k++) comp->d.R[vr[k]] = v[k];
-    if (nvr > 0) comp->dirty = 1;
+    if (nvr > 0) comp->dirty = 1, comp->derivedValid = 0;
     return OK;
 }
 
@@ -288,7 +289,7 @@ Status setInteger(ModelInstance *comp, const unsigned int vr[], size_t nvr, cons
             return fail(comp, Error);
     }
     for (size_t k = 0; k < nvr; k++) comp->d.I[vr[k]] = v[k];
-    if (nvr > 0) comp->dirty = 1;
+    if (nvr > 0) comp->dirty = 1, comp->derivedValid = 0;
     return OK;
 }
 
@@ -343,6 +344,7 @@ Status setFMUState(ModelInstance *comp, void *state) {
     if (nullPointer(comp, "setFMUState", "FMUState", state)) return Error;
     memcpy(&comp->d, state, sizeof(ModelData));
     comp->dirty = 1;
+    comp->derivedValid = 0;
     return OK;
 }
 

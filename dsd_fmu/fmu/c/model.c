@@ -1,15 +1,8 @@
 /* Physics of the Dual Smart Drive: DC motor + gearbox + crank-slider (one file).
  *
- * Same equations as dsd_fmu/dynamics.py (finite form, g = 1/K_D):
- *
- *   (J_M + J_Gi g^2) domega/dt = K_Mb u - (K_Ma + b_Gi g^2) omega
- *                                - J_Gi g (dg/dalpha) omega^2 / K_G
- *                                - M_FRGi |g| sign(omega) + g M_ext / K_G
- *
- * J_Gi = J_i/K_G^2, b_Gi = b_i/K_G^2, M_FRGi = M_FR_i/K_G, K_Mb = k_m/R_M,
- * K_Ma = b_M + k_E k_m/R_M, i = regime (1: 1 + lam cos(alpha) >= 0, 2 otherwise).
- * Written as M domega/dt = A - F s with the effective inertia M, the drive torque A and the
- * dry-friction magnitude F.  A fixed-ratio drive (K_D_fixed != 0) has g = 1/K_D_fixed, dg = 0.
+ * The drive's terms M (effective inertia), A (drive torque) and F (dry-friction magnitude)
+ * at the motor shaft are those of drive.h (finite form, g = 1/K_D, the arithmetic of
+ * dsd_fmu.dynamics.terms):  M domega/dt = A - F s,  dphi/dt = omega.
  *
  * Modes (hybrid model): the regime (which link parameters act) and the slip direction
  * s in {+1, -1, 0}.  s = 0 is stiction: the drive is at rest and stays there while
@@ -21,6 +14,7 @@
 #include <math.h>
 
 #include "model.h"
+#include "drive.h"
 
 /* the two modes of ModelData.mode: link regime (1, 2) and slip direction (+1, -1, 0 stuck) */
 enum { M_REGIME = 0, M_SLIP = 1 };
@@ -56,112 +50,6 @@ int validModes(const ModelData *d) {
            d->mode[M_SLIP] >= -1 && d->mode[M_SLIP] <= 1;
 }
 
-/* Coefficients of the equations, computed once per call from the parameters and inputs
- * (parameters and inputs are constant during a step), so the right-hand side evaluated
- * inside the integrator costs one cos/sin pair and two divisions. */
-typedef struct {
-    int crank;                  /* 1: crank drive (lam), 0: fixed ratio (K_D_fixed) */
-    double K_G, invKG, lam, lam2, c_dg, g_fixed;
-    double J_M, K_Mb, K_Ma;
-    double JG[3], bG[3], FG[3]; /* per regime (index 1, 2) */
-    double u, m_ext;
-} Coeffs;
-
-static Coeffs coeffs(const ModelInstance *comp) {
-    Coeffs k;
-    k.crank = R(K_D_fixed) == 0.0;
-    k.K_G = R(K_G);
-    k.invKG = 1.0 / k.K_G;
-    k.lam = R(lam);
-    k.lam2 = k.lam * k.lam;
-    k.c_dg = -k.lam * (k.lam2 - 1.0);
-    k.g_fixed = k.crank ? 0.0 : 1.0 / R(K_D_fixed);
-    k.J_M = R(J_M);
-    k.K_Mb = R(k_m) / R(R_M);
-    k.K_Ma = R(b_M) + R(k_E) * R(k_m) / R(R_M);
-    const double kg2 = k.K_G * k.K_G;
-    const double J[3] = {0.0, R(J_1), R(J_2)}, b[3] = {0.0, R(b_1), R(b_2)},
-                 MFR[3] = {0.0, R(M_FR_1), R(M_FR_2)};
-    for (int i = 1; i <= 2; i++) {
-        const int r = k.crank ? i : 1;       /* a fixed-ratio drive has regime 1 only */
-        k.JG[i] = J[r] / kg2;
-        k.bG[i] = b[r] / kg2;
-        k.FG[i] = MFR[r] / k.K_G;
-    }
-    k.JG[0] = k.bG[0] = k.FG[0] = 0.0;
-    k.u = R(u);
-    k.m_ext = R(M_ext);
-    return k;
-}
-
-/* g = 1/K_D, dg/dalpha and the regime indicator z = 1 + lam cos(alpha) at rotor angle phi. */
-static void kinematics(const Coeffs *k, double phi, double *g, double *dg, double *z) {
-    if (!k->crank) {
-        *g = k->g_fixed;
-        *dg = 0.0;
-        *z = 1.0;
-        return;
-    }
-    const double a = phi * k->invKG, c = cos(a), s = sin(a);
-    const double invd = 1.0 / (1.0 + k->lam2 + 2.0 * k->lam * c);
-    *z = 1.0 + k->lam * c;
-    *g = *z * invd;
-    *dg = k->c_dg * s * invd * invd;
-}
-
-/* Effective inertia M, drive torque A, friction magnitude F in the given regime: the
- * equation of dynamics.terms(), with J_Gi, b_Gi, M_FRGi, K_Mb, K_Ma precomputed. */
-static void terms(const Coeffs *k, double phi, double omega, double u, double m_ext,
-                  int regime, double *M, double *A, double *F) {
-    double g, dg, z;
-    kinematics(k, phi, &g, &dg, &z);
-    const int r = regime == 2 ? 2 : 1;
-    *M = k->J_M + k->JG[r] * g * g;
-    *A = k->K_Mb * u - (k->K_Ma + k->bG[r] * g * g) * omega
-         - k->JG[r] * g * dg * omega * omega * k->invKG + g * m_ext * k->invKG;
-    *F = k->FG[r] * fabs(g);
-}
-
-static double acceleration(const Coeffs *k, double phi, double omega, int regime, int s) {
-    double M, A, F;
-    terms(k, phi, omega, k->u, k->m_ext, regime, &M, &A, &F);
-    return (A - F * s) / M;
-}
-
-/* Stick/slip decision at rest: 0 while |A| <= F, else the direction of A. */
-static int breakaway(const Coeffs *k, double phi, int regime) {
-    double M, A, F;
-    terms(k, phi, 0.0, k->u, k->m_ext, regime, &M, &A, &F);
-    if (fabs(A) <= F) return 0;
-    return A > 0.0 ? 1 : -1;
-}
-
-/* Regime at phi; inside the band |z| <= Z_TOL the direction of motion decides (the crank is
- * crossing the boundary), so an event located just before the boundary flips the mode too. */
-static int regimeAt(const Coeffs *k, double phi, double direction) {
-    double g, dg, z;
-    if (!k->crank) return 1;
-    kinematics(k, phi, &g, &dg, &z);
-    if (fabs(z) <= Z_TOL && direction != 0.0) {
-        const double dz = -k->lam * sin(phi * k->invKG) * direction;   /* sign of dz/dt */
-        if (dz != 0.0) return dz > 0.0 ? 1 : 2;
-    }
-    return z >= 0.0 ? 1 : 2;
-}
-
-void initializeModes(ModelInstance *comp) {
-    const Coeffs k = coeffs(comp);
-    R(phi) = R(phi_start);
-    R(omega) = R(omega_start);
-    const double dir = R(omega) > 0.0 ? 1.0 : (R(omega) < 0.0 ? -1.0 : 0.0);
-    comp->d.mode[M_REGIME] = regimeAt(&k, R(phi), dir);
-    comp->d.mode[M_SLIP] = R(omega) != 0.0 ? (int)dir : breakaway(&k, R(phi), comp->d.mode[M_REGIME]);
-    if (comp->d.mode[M_SLIP] != 0 && R(omega) == 0.0)      /* breakaway at the boundary */
-        comp->d.mode[M_REGIME] = regimeAt(&k, R(phi), comp->d.mode[M_SLIP]);
-    comp->d.initialized = 1;
-    comp->dirty = 1;
-}
-
 Status checkParameters(ModelInstance *comp) {
     if (R(K_D_fixed) == 0.0 && !(R(lam) > 1.0)) {
         logMessage(comp, Error, LOG_STATUS_ERROR,
@@ -176,27 +64,81 @@ Status checkParameters(ModelInstance *comp) {
     return OK;
 }
 
+/* Drive torque A and friction F of the drive at rest at phi, in the given regime. */
+static void atRest(ModelInstance *comp, DriveCache *c, double phi, int regime, double *A,
+                   double *F) {
+    double g, dg, z, M;
+    driveKinematicsCached(c, phi, &g, &dg, &z);
+    driveTerms(&c->d, g, dg, 0.0, R(u), R(M_ext), regime, &M, A, F);
+}
+
+/* Stick/slip decision at rest: 0 while |A| <= F, else the direction of A. */
+static int breakaway(ModelInstance *comp, DriveCache *c, double phi, int regime) {
+    double A, F;
+    atRest(comp, c, phi, regime, &A, &F);
+    if (fabs(A) <= F) return 0;
+    return A > 0.0 ? 1 : -1;
+}
+
+/* Regime at phi; inside the band |z| <= Z_TOL the direction of motion decides (the crank is
+ * crossing the boundary), so an event located just before the boundary flips the mode too. */
+static int regimeAt(DriveCache *c, double phi, double direction) {
+    double g, dg, z;
+    if (!driveIsCrank(&c->d)) return 1;
+    driveKinematicsCached(c, phi, &g, &dg, &z);
+    if (fabs(z) <= Z_TOL && direction != 0.0) {
+        const double dz = driveDzDalpha(&c->d, phi) * direction;   /* sign of dz/dt */
+        if (dz != 0.0) return dz > 0.0 ? 1 : 2;
+    }
+    return driveRegime(z);
+}
+
+void initializeModes(ModelInstance *comp) {
+    DriveCache *c = driveCache(comp);
+    R(phi) = R(phi_start);
+    R(omega) = R(omega_start);
+    const double dir = R(omega) > 0.0 ? 1.0 : (R(omega) < 0.0 ? -1.0 : 0.0);
+    comp->d.mode[M_REGIME] = regimeAt(c, R(phi), dir);
+    comp->d.mode[M_SLIP] = R(omega) != 0.0 ? (int)dir
+                                           : breakaway(comp, c, R(phi), comp->d.mode[M_REGIME]);
+    if (comp->d.mode[M_SLIP] != 0 && R(omega) == 0.0)      /* breakaway at the boundary */
+        comp->d.mode[M_REGIME] = regimeAt(c, R(phi), comp->d.mode[M_SLIP]);
+    comp->d.initialized = 1;
+    comp->dirty = 1;
+}
+
+/* The encoder count floor(phi counts_per_rev / 2 pi), or an error if it is no Int32. */
+static Status encoderCount(ModelInstance *comp, int32_t *count) {
+    const double counts = floor(R(phi) * (double)I(counts_per_rev) / TWO_PI);
+    if (!(counts >= -2147483648.0 && counts <= 2147483647.0)) {
+        logMessage(comp, Error, LOG_STATUS_ERROR,
+                   "encoder count %g is outside the Int32 range (phi = %g rad)", counts, R(phi));
+        return Error;
+    }
+    *count = (int32_t)counts;
+    return OK;
+}
+
 /* Outputs, derivatives and event indicators from the states, inputs and modes. */
 Status calculateValues(ModelInstance *comp) {
     double g, dg, z, M, A, F;
-    const Coeffs k = coeffs(comp);
+    DriveCache *c = driveCache(comp);
+    const Drive *d = &c->d;
     const double phi = R(phi), omega = R(omega);
-    kinematics(&k, phi, &g, &dg, &z);
-    const double alpha = phi / R(K_G);
-    R(alpha) = alpha;
+    driveKinematicsCached(c, phi, &g, &dg, &z);
+    R(alpha) = driveAlpha(d, phi);
     R(g) = g;
     R(K_D) = fabs(g) > 1.0 / K_D_CAP ? 1.0 / g : (g >= 0.0 ? K_D_CAP : -K_D_CAP);
-    R(beta) = k.crank ? atan2(sin(alpha), R(lam) + cos(alpha)) : alpha / R(K_D_fixed);
+    R(beta) = driveBeta(d, phi);
     R(beta_dot) = g * omega / R(K_G);
     R(i) = (R(u) - R(k_E) * omega) / R(R_M);
     I(regime) = comp->d.mode[M_REGIME];
-    terms(&k, phi, omega, R(u), R(M_ext), comp->d.mode[M_REGIME], &M, &A, &F);
+    driveTerms(d, g, dg, omega, R(u), R(M_ext), comp->d.mode[M_REGIME], &M, &A, &F);
     const int s = comp->d.mode[M_SLIP];
     R(der_phi) = s == 0 ? 0.0 : omega;
     R(der_omega) = s == 0 ? 0.0 : (A - F * s) / M;
     R(z_regime) = z;
     R(z_speed) = s == 0 ? F - fabs(A) : s * omega;
-    const double counts = floor(phi * (double)I(counts_per_rev) / TWO_PI);
     comp->dirty = 0;
     for (int k = 0; k < N_VARIABLES; k++) {
         if (VARIABLES[k].type == T_REAL && !isfinite(comp->d.R[k])) {
@@ -206,29 +148,30 @@ Status calculateValues(ModelInstance *comp) {
             return Error;
         }
     }
-    if (!(counts >= -2147483648.0 && counts <= 2147483647.0)) {
-        logMessage(comp, Error, LOG_STATUS_ERROR,
-                   "encoder count %g is outside the Int32 range (phi = %g rad)", counts, phi);
-        return Error;
-    }
-    I(encoder) = (int32_t)counts;
-    return OK;
+    return encoderCount(comp, &I(encoder));
 }
 
 void getDerivatives(ModelInstance *comp, double dx[]) {
     const int s = comp->d.mode[M_SLIP];
-    dx[0] = s == 0 ? 0.0 : R(omega);
-    const Coeffs k = coeffs(comp);
-    dx[1] = s == 0 ? 0.0 : acceleration(&k, R(phi), R(omega), comp->d.mode[M_REGIME], s);
+    if (s == 0) {               /* stuck: at rest, and it stays at rest */
+        dx[0] = dx[1] = 0.0;
+        return;
+    }
+    double g, dg, z, M, A, F;
+    DriveCache *c = driveCache(comp);
+    driveKinematicsCached(c, R(phi), &g, &dg, &z);
+    driveTerms(&c->d, g, dg, R(omega), R(u), R(M_ext), comp->d.mode[M_REGIME], &M, &A, &F);
+    dx[0] = R(omega);
+    dx[1] = (A - F * s) / M;
 }
 
 void getEventIndicators(ModelInstance *comp, double z[]) {
-    double g, dg, zr, M, A, F;
-    const Coeffs k = coeffs(comp);
-    kinematics(&k, R(phi), &g, &dg, &zr);
-    z[0] = zr;
+    DriveCache *c = driveCache(comp);
+    double g, dg;
+    driveKinematicsCached(c, R(phi), &g, &dg, &z[0]);   /* the next RK4 stage starts here */
     if (comp->d.mode[M_SLIP] == 0) {
-        terms(&k, R(phi), 0.0, R(u), R(M_ext), comp->d.mode[M_REGIME], &M, &A, &F);
+        double A, F;
+        atRest(comp, c, R(phi), comp->d.mode[M_REGIME], &A, &F);
         z[1] = F - fabs(A);
     } else {
         z[1] = comp->d.mode[M_SLIP] * R(omega);
@@ -239,7 +182,7 @@ void getEventIndicators(ModelInstance *comp, double z[]) {
  * stuck drive (after an input or parameter change), regime boundary. */
 Status eventUpdate(ModelInstance *comp) {
     const int oldRegime = comp->d.mode[M_REGIME], oldSlip = comp->d.mode[M_SLIP];
-    const Coeffs k = coeffs(comp);
+    DriveCache *c = driveCache(comp);
     comp->valuesOfContinuousStatesChanged = 0;
     comp->nominalsOfContinuousStatesChanged = 0;
     if (comp->d.mode[M_SLIP] != 0 && comp->d.mode[M_SLIP] * R(omega) <= OMEGA_TOL) {
@@ -248,32 +191,41 @@ Status eventUpdate(ModelInstance *comp) {
         comp->d.mode[M_SLIP] = 0;
     }
     const double dir = R(omega) != 0.0 ? (R(omega) > 0 ? 1.0 : -1.0) : (double)comp->d.mode[M_SLIP];
-    comp->d.mode[M_REGIME] = regimeAt(&k, R(phi), dir);
+    comp->d.mode[M_REGIME] = regimeAt(c, R(phi), dir);
     if (comp->d.mode[M_SLIP] == 0) {
-        comp->d.mode[M_SLIP] = breakaway(&k, R(phi), comp->d.mode[M_REGIME]);
-        if (comp->d.mode[M_SLIP] != 0) comp->d.mode[M_REGIME] = regimeAt(&k, R(phi), comp->d.mode[M_SLIP]);
+        comp->d.mode[M_SLIP] = breakaway(comp, c, R(phi), comp->d.mode[M_REGIME]);
+        if (comp->d.mode[M_SLIP] != 0)
+            comp->d.mode[M_REGIME] = regimeAt(c, R(phi), comp->d.mode[M_SLIP]);
     }
     if (comp->d.mode[M_REGIME] != oldRegime || comp->d.mode[M_SLIP] != oldSlip) {
         comp->d.nEvents++;
         logMessage(comp, OK, LOG_EVENTS,
                    "t = %.17g: regime %d -> %d, slip %d -> %d (phi = %.17g, omega = %g)",
-                   comp->d.time, oldRegime, comp->d.mode[M_REGIME], oldSlip, comp->d.mode[M_SLIP], R(phi),
-                   R(omega));
+                   comp->d.time, oldRegime, comp->d.mode[M_REGIME], oldSlip,
+                   comp->d.mode[M_SLIP], R(phi), R(omega));
     }
     comp->dirty = 1;
     return OK;
 }
 
 /* ---- co-simulation: RK4 substeps with located events ---- */
-static void rk4(const Coeffs *k, double phi, double om, int regime, int s, double h,
-                double *phi1, double *om1) {
-    const double k1p = om, k1o = acceleration(k, phi, om, regime, s);
+static double acceleration(ModelInstance *comp, DriveCache *c, double phi, double om,
+                           int regime, int s) {
+    double g, dg, z, M, A, F;
+    driveKinematicsCached(c, phi, &g, &dg, &z);
+    driveTerms(&c->d, g, dg, om, R(u), R(M_ext), regime, &M, &A, &F);
+    return (A - F * s) / M;
+}
+
+static void rk4(ModelInstance *comp, DriveCache *c, double phi, double om, int regime, int s,
+                double h, double *phi1, double *om1) {
+    const double k1p = om, k1o = acceleration(comp, c, phi, om, regime, s);
     const double k2p = om + 0.5 * h * k1o;
-    const double k2o = acceleration(k, phi + 0.5 * h * k1p, om + 0.5 * h * k1o, regime, s);
+    const double k2o = acceleration(comp, c, phi + 0.5 * h * k1p, om + 0.5 * h * k1o, regime, s);
     const double k3p = om + 0.5 * h * k2o;
-    const double k3o = acceleration(k, phi + 0.5 * h * k2p, om + 0.5 * h * k2o, regime, s);
+    const double k3o = acceleration(comp, c, phi + 0.5 * h * k2p, om + 0.5 * h * k2o, regime, s);
     const double k4p = om + h * k3o;
-    const double k4o = acceleration(k, phi + h * k3p, om + h * k3o, regime, s);
+    const double k4o = acceleration(comp, c, phi + h * k3p, om + h * k3o, regime, s);
     *phi1 = phi + h / 6.0 * (k1p + 2.0 * k2p + 2.0 * k3p + k4p);
     *om1 = om + h / 6.0 * (k1o + 2.0 * k2o + 2.0 * k3o + k4o);
 }
@@ -281,27 +233,27 @@ static void rk4(const Coeffs *k, double phi, double om, int regime, int s, doubl
 /* Signed distance to an event after a step of theta*h: > 0 before it, <= 0 at or past it. */
 typedef enum { EV_SPEED, EV_REGIME } EventKind;
 
-static double eventValue(const Coeffs *k, EventKind kind, double phi, double om,
-                         int regime, int s) {
+static double eventValue(DriveCache *c, EventKind kind, double phi, double om, int regime,
+                         int s) {
     if (kind == EV_SPEED) return s * om;
     double g, dg, z;
-    kinematics(k, phi, &g, &dg, &z);
+    driveKinematicsCached(c, phi, &g, &dg, &z);
     return regime == 1 ? z : -z;
 }
 
 /* Illinois (modified regula falsi) on theta in [0, 1]; returns the end of the final bracket,
  * where the event has happened, located to 1e-14 s. */
-static double locate(const Coeffs *k, EventKind kind, double phi, double om,
+static double locate(ModelInstance *comp, DriveCache *c, EventKind kind, double phi, double om,
                      int regime, int s, double h, double f1) {
-    double lo = 0.0, hi = 1.0, flo = eventValue(k, kind, phi, om, regime, s), fhi = f1;
+    double lo = 0.0, hi = 1.0, flo = eventValue(c, kind, phi, om, regime, s), fhi = f1;
     if (flo <= 0.0) return 0.0;
     int side = 0;
     for (int it = 0; it < 100 && (hi - lo) * h > 1e-14; it++) {
         double th = (lo * fhi - hi * flo) / (fhi - flo);
         if (!(th > lo && th < hi)) th = 0.5 * (lo + hi);
         double p, o;
-        rk4(k, phi, om, regime, s, th * h, &p, &o);
-        const double f = eventValue(k, kind, p, o, regime, s);
+        rk4(comp, c, phi, om, regime, s, th * h, &p, &o);
+        const double f = eventValue(c, kind, p, o, regime, s);
         if (f <= 0.0) {
             hi = th; fhi = f;
             if (side == -1) flo *= 0.5;
@@ -315,31 +267,31 @@ static double locate(const Coeffs *k, EventKind kind, double phi, double om,
     return hi;
 }
 
-static void advance(ModelInstance *comp, const Coeffs *k, double h) {
+static void advance(ModelInstance *comp, DriveCache *c, double h) {
     double phi = R(phi), om = R(omega);
     int regime = comp->d.mode[M_REGIME], s = comp->d.mode[M_SLIP];
     double rem = h;
     for (int events = 0; rem > 0.0; events++) {
         if (s == 0) {
-            s = breakaway(k, phi, regime);
+            s = breakaway(comp, c, phi, regime);
             if (s == 0) { om = 0.0; break; }          /* stuck for the rest of the substep */
-            regime = regimeAt(k, phi, s);
+            regime = regimeAt(c, phi, s);
         }
         double p1, o1;
-        rk4(k, phi, om, regime, s, rem, &p1, &o1);
+        rk4(comp, c, phi, om, regime, s, rem, &p1, &o1);
         if (events >= MAX_EVENTS_PER_SUBSTEP) { phi = p1; om = o1; break; }
-        const double fs = eventValue(k, EV_SPEED, p1, o1, regime, s);
-        const double fr = k->crank ? eventValue(k, EV_REGIME, p1, o1, regime, s) : 1.0;
+        const double fs = eventValue(c, EV_SPEED, p1, o1, regime, s);
+        const double fr = driveIsCrank(&c->d) ? eventValue(c, EV_REGIME, p1, o1, regime, s) : 1.0;
         if (fs > 0.0 && fr > 0.0) { phi = p1; om = o1; break; }
-        const double ts = fs <= 0.0 ? locate(k, EV_SPEED, phi, om, regime, s, rem, fs) : 2.0;
-        const double tr = fr <= 0.0 ? locate(k, EV_REGIME, phi, om, regime, s, rem, fr) : 2.0;
+        const double ts = fs <= 0.0 ? locate(comp, c, EV_SPEED, phi, om, regime, s, rem, fs) : 2.0;
+        const double tr = fr <= 0.0 ? locate(comp, c, EV_REGIME, phi, om, regime, s, rem, fr) : 2.0;
         const double th = ts < tr ? ts : tr;
-        rk4(k, phi, om, regime, s, th * rem, &p1, &o1);
+        rk4(comp, c, phi, om, regime, s, th * rem, &p1, &o1);
         phi = p1; om = o1;
         rem -= th * rem;
         const int oldRegime = regime, oldSlip = s;
         if (tr <= th) regime = regime == 1 ? 2 : 1;
-        if (ts <= th) { om = 0.0; s = breakaway(k, phi, regime); }
+        if (ts <= th) { om = 0.0; s = breakaway(comp, c, phi, regime); }
         comp->d.nEvents++;
         logMessage(comp, OK, LOG_EVENTS,
                    "t = %.17g: regime %d -> %d, slip %d -> %d (phi = %.17g)",
@@ -363,10 +315,10 @@ Status doStep(ModelInstance *comp, double h) {
     const long ns = n < 1.0 ? 1 : (long)n;
     const double hs = h / (double)ns;
     const double t0 = comp->d.time;
-    const Coeffs co = coeffs(comp);
+    DriveCache *c = driveCache(comp);
     for (long j = 0; j < ns; j++) {
         comp->d.time = t0 + j * hs;
-        advance(comp, &co, hs);
+        advance(comp, c, hs);
         if (!isfinite(R(phi)) || !isfinite(R(omega))) {
             logMessage(comp, Error, LOG_STATUS_ERROR,
                        "the state became non-finite at t = %.17g (check the parameters)",
@@ -375,14 +327,10 @@ Status doStep(ModelInstance *comp, double h) {
         }
     }
     /* the one output that can fail for a finite state: the Int32 encoder count */
-    const double counts = floor(R(phi) * (double)I(counts_per_rev) / TWO_PI);
-    if (!(counts >= -2147483648.0 && counts <= 2147483647.0)) {
-        logMessage(comp, Error, LOG_STATUS_ERROR,
-                   "encoder count %g is outside the Int32 range (phi = %g rad)", counts, R(phi));
-        return Error;
-    }
+    int32_t count;
+    const Status s = encoderCount(comp, &count);
     comp->dirty = 1;
-    return OK;
+    return s;
 }
 
 /* ---- directional derivatives: the unknowns as functions of (phi, omega, u, M_ext) with the
@@ -401,25 +349,22 @@ Status evaluateUnknowns(ModelInstance *comp, const double k[], const unsigned in
                         size_t n, double out[]) {
     const double phi = k[0], omega = k[1], u = k[2], m = k[3];
     double g, dg, z, M, A, F;
-    const Coeffs co = coeffs(comp);
-    kinematics(&co, phi, &g, &dg, &z);
+    const Drive *d = &driveCache(comp)->d;
+    driveKinematics(d, phi, &g, &dg, &z);
     const int s = comp->d.mode[M_SLIP];
-    const double alpha = phi / R(K_G);
     for (size_t j = 0; j < n; j++) {
         switch (vr[j]) {
         case vr_phi: out[j] = phi; break;
         case vr_omega: out[j] = omega; break;
-        case vr_alpha: out[j] = alpha; break;
-        case vr_beta:
-            out[j] = co.crank ? atan2(sin(alpha), R(lam) + cos(alpha)) : alpha / R(K_D_fixed);
-            break;
+        case vr_alpha: out[j] = driveAlpha(d, phi); break;
+        case vr_beta: out[j] = driveBeta(d, phi); break;
         case vr_beta_dot: out[j] = g * omega / R(K_G); break;
         case vr_g: out[j] = g; break;
         case vr_K_D: out[j] = 1.0 / g; break;
         case vr_i: out[j] = (u - R(k_E) * omega) / R(R_M); break;
         case vr_der_phi: out[j] = s == 0 ? 0.0 : omega; break;
         case vr_der_omega:
-            terms(&co, phi, omega, u, m, comp->d.mode[M_REGIME], &M, &A, &F);
+            driveTerms(d, g, dg, omega, u, m, comp->d.mode[M_REGIME], &M, &A, &F);
             out[j] = s == 0 ? 0.0 : (A - F * s) / M;
             break;
         case vr_z_regime: out[j] = z; break;

@@ -27,6 +27,8 @@ typedef struct {
 
 #include "config.h"
 
+#define N_DERIVED 32           /* room of ModelInstance.derived (doubles) */
+
 /* Same numbering as fmi2Status and fmi3Status. */
 typedef enum { OK = 0, Warning = 1, Discard = 2, Error = 3, Fatal = 4 } Status;
 
@@ -85,6 +87,12 @@ typedef struct {
     int valuesOfContinuousStatesChanged;
     int nominalsOfContinuousStatesChanged;
     int dirty;                  /* outputs need recomputing */
+    /* What the model derives from its parameters alone (its own layout, e.g. drive.h's
+     * Drive), kept so that it is not recomputed at every derivative evaluation; the plumbing
+     * clears derivedValid whenever a parameter may have changed (a set, an FMU state, a
+     * reset).  Not part of the FMU state. */
+    int derivedValid;
+    double derived[N_DERIVED];
 } ModelInstance;
 
 /* ---- instance.c: plumbing shared by FMI 2.0 and 3.0 ---- */
