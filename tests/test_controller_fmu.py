@@ -179,8 +179,8 @@ def test_validate_fmu_reports_no_problem(fmus):
     assert validate_fmu(str(fmus[1])) == []
     with zipfile.ZipFile(fmus[1]) as zf:
         names = set(zf.namelist())
-    assert {"sources/model.c", "sources/reference.h", "sources/config.h",
-            "binaries/linux64/DualSmartDriveController.so"} <= names
+    assert {"sources/model.c", "sources/reference.h", "sources/config.h", "sources/drive.h",
+            "sources/cosimulation.c", "binaries/linux64/DualSmartDriveController.so"} <= names
 
 
 def test_bad_steps_are_errors(fmus):

@@ -14,7 +14,7 @@ from fmpy.validation import validate_fmu
 
 from dsd_cli.main import main
 from dsd_fmu.fmu import build_cached, build_fmu, variables
-from dsd_fmu.fmu.build import compile_sources, platform_folder
+from dsd_fmu.fmu.build import C_DIR, compile_sources, platform_folder
 from dsd_fmu.fmu.drive import run_cosim
 from dsd_fmu.fmu.variables import c_header
 from dsd_fmu.params import FIELDS
@@ -33,7 +33,8 @@ def test_archive_contents(nominal, fmi):
     names = set(zipfile.ZipFile(build_cached(nominal, fmi)).namelist())
     assert f"binaries/{folder}/DualSmartDrive{suffix}" in names
     assert {"modelDescription.xml", "documentation/index.html", "sources/model.c",
-            "sources/instance.c", f"sources/fmi{fmi}Functions.c", "sources/config.h",
+            "sources/instance.c", "sources/cosimulation.c", f"sources/fmi{fmi}Functions.c",
+            "sources/config.h", "sources/model.h", "sources/drive.h",
             f"sources/fmi{fmi}Functions.h"} <= names
     assert ("sources/buildDescription.xml" in names) == (fmi == 3)
     doc = zipfile.ZipFile(build_cached(nominal, fmi)).read("documentation/index.html").decode()
@@ -59,6 +60,39 @@ def test_xml_and_header_come_from_one_table(nominal, fmi):
             "i", "encoder", "K_G", "lam", "J_M", "k_m", "k_E", "R_M", "b_M", "J_1", "b_1",
             "M_FR_1", "J_2", "b_2", "M_FR_2", "counts_per_rev", "phi_start",
             "omega_start"} <= names
+
+
+def _code(text):
+    """C source without its comments."""
+    return re.sub(r"/\*.*?\*/", " ", text, flags=re.S)
+
+
+PLUMBING = ("instance.c", "cosimulation.c", "fmi2Functions.c", "fmi3Functions.c", "model.h")
+
+
+def test_the_plumbing_never_mentions_the_physics():
+    """Shared C files name no variable of a model and evaluate no kinematics."""
+    for name in PLUMBING:
+        code = _code((C_DIR / name).read_text())
+        assert not re.search(r"\bvr_(?!time\b)\w+", code), name     # time: every model's
+        assert not re.search(r"\b(sin|cos|atan2|tanh)\(", code), name
+
+
+def test_the_drive_terms_and_the_stepping_are_written_once():
+    """drive.h holds the drive's terms for both models; cosimulation.c the integrator."""
+    from controllers.fmu import MODEL_C
+    models = {"plant": _code((C_DIR / "model.c").read_text()),
+              "controller": _code(MODEL_C.read_text())}
+    drive = _code((C_DIR / "drive.h").read_text())
+    for name, code in models.items():
+        assert '#include "drive.h"' in code, name
+        # no kinematics or drive coefficients of their own
+        assert not re.search(r"\b(sin|cos|atan2)\(|K_G\s*\*\s*\w*K_G|lam\s*\*\s*\w*lam",
+                             code), name
+        # no integrator and no step of their own (cosimulation.c steps every model)
+        assert not re.search(r"\b(rk4|doStep|locate)\b", code), name
+    assert re.search(r"J\[r\] / \(d->K_G \* d->K_G\)", drive)
+    assert "rk4(" in _code((C_DIR / "cosimulation.c").read_text())
 
 
 def test_parameter_rows_follow_the_parameter_table(nominal):

@@ -22,7 +22,7 @@ import html
 from pathlib import Path
 
 from dsd_fmu.fmu.build import ModelSources, package_fmu
-from dsd_fmu.fmu.xml import _attrs, _log_categories, _num, _units
+from dsd_fmu.fmu.xml import SOURCE_FILES, _attrs, _log_categories, _num, _units
 from dsd_fmu.io import UserError
 from dsd_fmu.params import DriveParams
 
@@ -58,8 +58,8 @@ def controller_description(vs, trajectory, dt, t_start, token) -> str:
            'canHandleVariableCommunicationStepSize="false" canInterpolateInputs="false" '
            'maxOutputDerivativeOrder="0" canGetAndSetFMUstate="true" '
            'canSerializeFMUstate="true">',
-           '    <SourceFiles><File name="model.c"/><File name="instance.c"/>'
-           '<File name="fmi2Functions.c"/></SourceFiles>',
+           '    <SourceFiles>' + "".join(f'<File name="{f}"/>' for f in SOURCE_FILES[2])
+           + '</SourceFiles>',
            "  </CoSimulation>", *_units(), *_log_categories(),
            f'  <DefaultExperiment startTime="0.0" stopTime="{_num(round(stop / dt) * dt)}" '
            f'stepSize="{_num(dt)}"/>', "  <ModelVariables>"]

@@ -12,11 +12,13 @@
  *   - f(x) - k2 z2) / K(x) there (finite form: f = (A(u=0) - F tanh(omega/omega_eps)) / M,
  *   K = K_Mb / M, with M, A, F of the shared drive.h), clipped to +-u_supply.
  *
- * Timing (one-sample computation delay, as the rig and `dsd validate`): doStep(t_k, h) reads
- * the encoder input at t_k and, at its end, outputs the voltage the plant holds on
- * [t_k+1, t_k+2).  Reference time tau = t - t_start.  The sample at tau = -dt is the first
- * reading (drive at rest): it gives the voltage of [0, dt) (law at the first reading,
- * fixed-point passes) and of [dt, 2 dt); before it the output is 0 V.
+ * Timing (one-sample computation delay, as the rig and `dsd validate`): the controller samples
+ * at every communication point t_k, the event at the start of doStep(t_k, h) (eventUpdate):
+ * it reads the encoder input at t_k and outputs the voltage the plant holds on [t_k+1, t_k+2).
+ * Reference time tau = t - t_start.  The sample at tau = -dt is the first reading (drive at
+ * rest): it gives the voltage of [0, dt) (law at the first reading, fixed-point passes) and
+ * of [dt, 2 dt); before it the output is 0 V.  A sampled model without continuous states:
+ * no derivatives, event indicators or directional derivatives (config.h: NX = NZ = 0).
  */
 #include <math.h>
 
@@ -46,8 +48,6 @@ void setStartValues(ModelInstance *comp) {
     R(phi_d) = REF_PHI[0];
     comp->dirty = 1;
 }
-
-void applyStartStates(ModelInstance *comp) { (void)comp; }
 
 int validModes(const ModelData *d) {
     return d->mode[0] == 0 && (d->X[X_started] == 0.0 || d->X[X_started] == 1.0);
@@ -231,8 +231,9 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     X(sat_next) = sat;
 }
 
-Status doStep(ModelInstance *comp, double h) {
-    const double dt = SAMPLE_PERIOD;
+/* The sample at the communication point comp->d.time (the start of a doStep). */
+Status eventUpdate(ModelInstance *comp) {
+    const double dt = SAMPLE_PERIOD, h = comp->communicationStepSize;
     if (fabs(h - dt) > 1e-9 * dt) {
         logMessage(comp, Error, LOG_STATUS_ERROR, "communication step %.17g s: the controller "
                    "samples every %.17g s and needs exactly that step", h, dt);
@@ -288,15 +289,4 @@ Status doStep(ModelInstance *comp, double h) {
         }
     }
     return OK;
-}
-
-/* ---- unused by a co-simulation-only model without states (the shared plumbing links them) */
-void getDerivatives(ModelInstance *comp, double dx[]) { (void)comp; (void)dx; }
-void getEventIndicators(ModelInstance *comp, double z[]) { (void)comp; (void)z; }
-Status eventUpdate(ModelInstance *comp) { (void)comp; return OK; }
-int isDifferentiableUnknown(unsigned int vr) { (void)vr; return 0; }
-Status evaluateUnknowns(ModelInstance *comp, const double known[], const unsigned int vr[],
-                        size_t n, double out[]) {
-    (void)comp; (void)known; (void)vr; (void)n; (void)out;
-    return Error;
 }

@@ -88,9 +88,9 @@ def platform_folder(fmi_version: int) -> tuple[str, str]:
 class ModelSources:
     """Everything that differs between the models of this package (Reference-FMUs style).
 
-    The FMI plumbing (``instance.c``, ``fmi2Functions.c``, ``fmi3Functions.c``, ``model.h``)
-    and the drive's terms (``drive.h``) are shared and shipped with every model; a model
-    brings its ``model.c``, its generated ``config.h``, its
+    The FMI plumbing (``instance.c``, ``cosimulation.c``, ``fmi2Functions.c``,
+    ``fmi3Functions.c``, ``model.h``) and the drive's terms (``drive.h``) are shared and
+    shipped with every model; a model brings its ``model.c``, its generated ``config.h``, its
     ``modelDescription.xml`` and documentation, and optionally more generated headers
     (e.g. the controller's reference table).
     """

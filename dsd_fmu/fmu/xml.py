@@ -22,8 +22,8 @@ __all__ = ["model_description", "build_description", "documentation_html", "SOUR
            "LOG_CATEGORIES"]
 
 #: C sources compiled into the binary, per FMI version (the headers come along).
-SOURCE_FILES = {2: ("model.c", "instance.c", "fmi2Functions.c"),
-                3: ("model.c", "instance.c", "fmi3Functions.c")}
+SOURCE_FILES = {2: ("model.c", "instance.c", "cosimulation.c", "fmi2Functions.c"),
+                3: ("model.c", "instance.c", "cosimulation.c", "fmi3Functions.c")}
 
 #: Log categories in the order of the C enum ``LogCategory``.
 LOG_CATEGORIES = (
@@ -210,12 +210,15 @@ _NUMERICS = """\
 Co-simulation: each communication step of length H is split into n = ceil(H / cs_max_step)
 equal RK4 substeps (cs_max_step = 250 us by default: 1.5e-9 rad on the paper's moves, the
 error scales as cs_max_step^4), so the accuracy does not depend on H.
-A speed zero crossing or a regime change inside a substep is located (Illinois root finding on
-the step fraction, to 1e-14 s), the integration stops there, the mode changes and continues.
-Inputs are held constant over a step.  The FMU's time is the host's communication point plus H.
+A zero crossing of an event indicator inside a substep (a stop, a regime change) is located
+(Illinois root finding on the step fraction, to 1e-14 s), the integration stops there, the
+event update changes the modes and it continues.  Inputs are held constant over a step; the
+start of a step is an event too (stick or breakaway under the new inputs).  The FMU's time is
+the host's communication point plus H.
 
 Model exchange: states (phi, omega); event indicators z_regime = 1 + lam cos(alpha) and
-z_speed (s omega while slipping, F - |A| while stuck); the modes change in the event update.
+z_speed (s omega while slipping, F - |A| while stuck); the modes change in the event update,
+the same function that co-simulation calls.
 
 Directional derivatives: 4th-order central differences inside the FMU with the modes frozen,
 knowns phi, omega, u, M_ext.

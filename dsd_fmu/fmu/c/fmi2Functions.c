@@ -244,7 +244,7 @@ fmi2Status fmi2CompletedIntegratorStep(fmi2Component c,
                     terminateSimulation)) return fmi2Error;
     *enterEventMode = fmi2False;
     *terminateSimulation = fmi2False;
-    return fmi2OK;
+    return (fmi2Status)integratorStepCompleted(COMP);
 }
 
 fmi2Status fmi2SetTime(fmi2Component c, fmi2Real time) {

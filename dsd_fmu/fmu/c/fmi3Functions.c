@@ -52,6 +52,11 @@ fmi3Instance fmi3InstantiateModelExchange(fmi3String instanceName,
                                           fmi3InstanceEnvironment instanceEnvironment,
                                           fmi3LogMessageCallback logMessage) {
     (void)resourcePath; (void)visible;
+    if (!HAS_MODEL_EXCHANGE) {
+        logRaw(logMessage, instanceEnvironment, "fmi3InstantiateModelExchange: this FMU has "
+               "no model-exchange interface");
+        return NULL;
+    }
     return instantiate(instanceName, instantiationToken, loggingOn, instanceEnvironment,
                        logMessage, ModelExchange);
 }
@@ -426,7 +431,7 @@ fmi3Status fmi3CompletedIntegratorStep(fmi3Instance instance,
                     terminateSimulation)) return fmi3Error;
     *enterEventMode = fmi3False;
     *terminateSimulation = fmi3False;
-    return fmi3OK;
+    return (fmi3Status)integratorStepCompleted(COMP);
 }
 
 fmi3Status fmi3SetTime(fmi3Instance instance, fmi3Float64 time) {

@@ -1,6 +1,6 @@
 /* FMI plumbing shared by FMI 2.0 and 3.0 and by every model of the package: instances, state
- * machine, logging, checked access to variables by value reference, FMU state, directional
- * derivatives.  No model here (see model.h). */
+ * machine, logging, checked access to variables by value reference, FMU state, model exchange,
+ * directional derivatives (co-simulation: cosimulation.c).  No model here (see model.h). */
 #include <math.h>
 #include <stdarg.h>
 #include <stdio.h>
@@ -170,10 +170,12 @@ static Status refresh(ModelInstance *comp) {
     if (!comp->dirty || comp->state == ErrorState) return OK;
     ModelData saved;
     memcpy(&saved, &comp->d, sizeof saved);
+#if NX > 0
     if (comp->state == InitializationMode || comp->state == Instantiated) {
         /* before the modes are decided, the states follow their start parameters */
         applyStartStates(comp);
     }
+#endif
     Status s = calculateValues(comp);
     if (s >= Error) memcpy(&comp->d, &saved, sizeof saved);
     return s;
@@ -467,7 +469,9 @@ Status getDerivativesChecked(ModelInstance *comp, double dx[], size_t nx) {
                      ContinuousTimeMode | Terminated | ErrorState)) return Error;
     if (nullPointer(comp, "getDerivatives", "derivatives", dx) ||
         checkNx(comp, "getDerivatives", nx, NX)) return Error;
+#if NX > 0
     getDerivatives(comp, dx);
+#endif
     for (int k = 0; k < NX; k++) {
         if (!isfinite(dx[k])) {
             logMessage(comp, Error, LOG_STATUS_ERROR, "getDerivatives: derivative %d is not "
@@ -483,7 +487,9 @@ Status getEventIndicatorsChecked(ModelInstance *comp, double z[], size_t nz) {
                      ContinuousTimeMode | Terminated | ErrorState)) return Error;
     if (nullPointer(comp, "getEventIndicators", "eventIndicators", z) ||
         checkNx(comp, "getEventIndicators", nz, NZ)) return Error;
+#if NZ > 0
     getEventIndicators(comp, z);
+#endif
     for (int k = 0; k < NZ; k++) {
         if (!isfinite(z[k])) {
             logMessage(comp, Error, LOG_STATUS_ERROR, "getEventIndicators: indicator %d is "
@@ -503,35 +509,20 @@ Status getNominals(ModelInstance *comp, double x[], size_t nx) {
     return OK;
 }
 
-/* ---- co-simulation ---- */
-Status doStepChecked(ModelInstance *comp, double t, double h) {
-    if (invalidState(comp, "doStep", StepMode)) return Error;
-    if (!isfinite(t) || !isfinite(h) || !(h > 0.0)) {
-        logMessage(comp, Error, LOG_STATUS_ERROR, "doStep: currentCommunicationPoint = %g and "
-                   "communicationStepSize = %g must be finite, the step > 0", t, h);
-        return fail(comp, Error);
-    }
-    const double tol = 1e-9 * (1.0 + fabs(comp->d.time));
-    if (fabs(t - comp->d.time) > tol) {
-        logMessage(comp, Error, LOG_STATUS_ERROR, "doStep: currentCommunicationPoint = %.17g "
-                   "differs from the FMU's time %.17g", t, comp->d.time);
-        return fail(comp, Error);
-    }
-    /* the FMU's time follows the host's communication points, so it cannot drift */
-    ModelData saved;      /* a failed step leaves the last valid state, never a NaN */
-    memcpy(&saved, &comp->d, sizeof saved);
-    comp->d.time = t;
-    Status s = doStep(comp, h);     /* outputs are computed when they are read */
-    if (s >= Error) {
-        memcpy(&comp->d, &saved, sizeof saved);
-        return fail(comp, s);
-    }
-    comp->d.time = t + h;
-    comp->d.nSteps++;
+/* The model's check after an integrator step (the caller checked the state). */
+Status integratorStepCompleted(ModelInstance *comp) {
+#if NX > 0
+    const Status s = completedIntegratorStep(comp);
+    if (s >= Error) return fail(comp, s);
+    return s;
+#else
+    (void)comp;
     return OK;
+#endif
 }
 
 /* ---- directional derivatives: 4th-order central differences, modes frozen ---- */
+#if N_KNOWNS > 0
 static int knownIndex(unsigned int vr) {
     for (int k = 0; k < N_KNOWNS; k++)
         if (KNOWN_VRS[k] == vr) return k;
@@ -601,3 +592,13 @@ Status directionalDerivative(ModelInstance *comp, const unsigned int unknowns[],
     }
     return OK;
 }
+#else
+Status directionalDerivative(ModelInstance *comp, const unsigned int unknowns[], size_t nU,
+                             const unsigned int knowns[], size_t nK, const double seed[],
+                             double sensitivity[]) {
+    (void)unknowns; (void)nU; (void)knowns; (void)nK; (void)seed; (void)sensitivity;
+    logMessage(comp, Error, LOG_STATUS_ERROR, "getDirectionalDerivative: not provided by "
+               "this model");
+    return fail(comp, Error);
+}
+#endif

@@ -7,9 +7,10 @@
  * Modes (hybrid model): the regime (which link parameters act) and the slip direction
  * s in {+1, -1, 0}.  s = 0 is stiction: the drive is at rest and stays there while
  * |A| <= F (static = kinetic friction); it breaks away in the direction of A otherwise.
- * Modes change only at events: located zero crossings inside a co-simulation step, or the
- * event indicators z_regime = 1 + lam cos(alpha) and z_speed (s omega while slipping, F - |A|
- * while stuck) in model exchange.
+ * Modes change only in eventUpdate, at the zero crossings of the event indicators
+ * z_regime = 1 + lam cos(alpha) and z_speed (s omega while slipping, F - |A| while stuck),
+ * which the host locates in model exchange and the shared stepping (cosimulation.c) in
+ * co-simulation, and at every communication point, where the inputs may have jumped.
  */
 #include <math.h>
 
@@ -24,9 +25,7 @@ enum { M_REGIME = 0, M_SLIP = 1 };
 
 #define K_D_CAP 1e12        /* |K_D| reported at the extreme positions, where it is infinite */
 #define Z_TOL 1e-10         /* band around the regime boundary decided by the motion */
-#define OMEGA_TOL 1e-8      /* rad/s: a speed this close to zero at an ME event is a stop */
-#define MAX_EVENTS_PER_SUBSTEP 16
-#define MAX_SUBSTEPS 100000000.0
+#define OMEGA_TOL 1e-8      /* rad/s: a speed this close to zero at an event is a stop */
 
 static const double TWO_PI = 6.283185307179586476925286766559;
 
@@ -178,8 +177,8 @@ void getEventIndicators(ModelInstance *comp, double z[]) {
     }
 }
 
-/* Model exchange event: speed zero crossing (stop, then stick or reverse), breakaway of a
- * stuck drive (after an input or parameter change), regime boundary. */
+/* An event: speed zero crossing (stop, then stick or reverse), breakaway of a stuck drive
+ * (after an input or parameter change), regime boundary. */
 Status eventUpdate(ModelInstance *comp) {
     const int oldRegime = comp->d.mode[M_REGIME], oldSlip = comp->d.mode[M_SLIP];
     DriveCache *c = driveCache(comp);
@@ -208,129 +207,11 @@ Status eventUpdate(ModelInstance *comp) {
     return OK;
 }
 
-/* ---- co-simulation: RK4 substeps with located events ---- */
-static double acceleration(ModelInstance *comp, DriveCache *c, double phi, double om,
-                           int regime, int s) {
-    double g, dg, z, M, A, F;
-    driveKinematicsCached(c, phi, &g, &dg, &z);
-    driveTerms(&c->d, g, dg, om, R(u), R(M_ext), regime, &M, &A, &F);
-    return (A - F * s) / M;
-}
-
-static void rk4(ModelInstance *comp, DriveCache *c, double phi, double om, int regime, int s,
-                double h, double *phi1, double *om1) {
-    const double k1p = om, k1o = acceleration(comp, c, phi, om, regime, s);
-    const double k2p = om + 0.5 * h * k1o;
-    const double k2o = acceleration(comp, c, phi + 0.5 * h * k1p, om + 0.5 * h * k1o, regime, s);
-    const double k3p = om + 0.5 * h * k2o;
-    const double k3o = acceleration(comp, c, phi + 0.5 * h * k2p, om + 0.5 * h * k2o, regime, s);
-    const double k4p = om + h * k3o;
-    const double k4o = acceleration(comp, c, phi + h * k3p, om + h * k3o, regime, s);
-    *phi1 = phi + h / 6.0 * (k1p + 2.0 * k2p + 2.0 * k3p + k4p);
-    *om1 = om + h / 6.0 * (k1o + 2.0 * k2o + 2.0 * k3o + k4o);
-}
-
-/* Signed distance to an event after a step of theta*h: > 0 before it, <= 0 at or past it. */
-typedef enum { EV_SPEED, EV_REGIME } EventKind;
-
-static double eventValue(DriveCache *c, EventKind kind, double phi, double om, int regime,
-                         int s) {
-    if (kind == EV_SPEED) return s * om;
-    double g, dg, z;
-    driveKinematicsCached(c, phi, &g, &dg, &z);
-    return regime == 1 ? z : -z;
-}
-
-/* Illinois (modified regula falsi) on theta in [0, 1]; returns the end of the final bracket,
- * where the event has happened, located to 1e-14 s. */
-static double locate(ModelInstance *comp, DriveCache *c, EventKind kind, double phi, double om,
-                     int regime, int s, double h, double f1) {
-    double lo = 0.0, hi = 1.0, flo = eventValue(c, kind, phi, om, regime, s), fhi = f1;
-    if (flo <= 0.0) return 0.0;
-    int side = 0;
-    for (int it = 0; it < 100 && (hi - lo) * h > 1e-14; it++) {
-        double th = (lo * fhi - hi * flo) / (fhi - flo);
-        if (!(th > lo && th < hi)) th = 0.5 * (lo + hi);
-        double p, o;
-        rk4(comp, c, phi, om, regime, s, th * h, &p, &o);
-        const double f = eventValue(c, kind, p, o, regime, s);
-        if (f <= 0.0) {
-            hi = th; fhi = f;
-            if (side == -1) flo *= 0.5;
-            side = -1;
-        } else {
-            lo = th; flo = f;
-            if (side == 1) fhi *= 0.5;
-            side = 1;
-        }
-    }
-    return hi;
-}
-
-static void advance(ModelInstance *comp, DriveCache *c, double h) {
-    double phi = R(phi), om = R(omega);
-    int regime = comp->d.mode[M_REGIME], s = comp->d.mode[M_SLIP];
-    double rem = h;
-    for (int events = 0; rem > 0.0; events++) {
-        if (s == 0) {
-            s = breakaway(comp, c, phi, regime);
-            if (s == 0) { om = 0.0; break; }          /* stuck for the rest of the substep */
-            regime = regimeAt(c, phi, s);
-        }
-        double p1, o1;
-        rk4(comp, c, phi, om, regime, s, rem, &p1, &o1);
-        if (events >= MAX_EVENTS_PER_SUBSTEP) { phi = p1; om = o1; break; }
-        const double fs = eventValue(c, EV_SPEED, p1, o1, regime, s);
-        const double fr = driveIsCrank(&c->d) ? eventValue(c, EV_REGIME, p1, o1, regime, s) : 1.0;
-        if (fs > 0.0 && fr > 0.0) { phi = p1; om = o1; break; }
-        const double ts = fs <= 0.0 ? locate(comp, c, EV_SPEED, phi, om, regime, s, rem, fs) : 2.0;
-        const double tr = fr <= 0.0 ? locate(comp, c, EV_REGIME, phi, om, regime, s, rem, fr) : 2.0;
-        const double th = ts < tr ? ts : tr;
-        rk4(comp, c, phi, om, regime, s, th * rem, &p1, &o1);
-        phi = p1; om = o1;
-        rem -= th * rem;
-        const int oldRegime = regime, oldSlip = s;
-        if (tr <= th) regime = regime == 1 ? 2 : 1;
-        if (ts <= th) { om = 0.0; s = breakaway(comp, c, phi, regime); }
-        comp->d.nEvents++;
-        logMessage(comp, OK, LOG_EVENTS,
-                   "t = %.17g: regime %d -> %d, slip %d -> %d (phi = %.17g)",
-                   comp->d.time + (h - rem), oldRegime, regime, oldSlip, s, phi);
-    }
-    R(phi) = phi;
-    R(omega) = om;
-    comp->d.mode[M_REGIME] = regime;
-    comp->d.mode[M_SLIP] = s;
-}
-
-/* One communication step of length h with inputs held: n equal substeps <= cs_max_step. */
-Status doStep(ModelInstance *comp, double h) {
-    const double n = ceil(h / R(cs_max_step) * (1.0 - 1e-12));
-    if (n > MAX_SUBSTEPS) {
-        logMessage(comp, Error, LOG_STATUS_ERROR,
-                   "communication step %g s needs %g substeps of cs_max_step = %g s (limit %g)",
-                   h, n, R(cs_max_step), MAX_SUBSTEPS);
-        return Error;
-    }
-    const long ns = n < 1.0 ? 1 : (long)n;
-    const double hs = h / (double)ns;
-    const double t0 = comp->d.time;
-    DriveCache *c = driveCache(comp);
-    for (long j = 0; j < ns; j++) {
-        comp->d.time = t0 + j * hs;
-        advance(comp, c, hs);
-        if (!isfinite(R(phi)) || !isfinite(R(omega))) {
-            logMessage(comp, Error, LOG_STATUS_ERROR,
-                       "the state became non-finite at t = %.17g (check the parameters)",
-                       comp->d.time);
-            return Error;
-        }
-    }
-    /* the one output that can fail for a finite state: the Int32 encoder count */
+/* After an integrator step: the one output that can fail for a finite state is the Int32
+ * encoder count (a step that would make it overflow fails). */
+Status completedIntegratorStep(ModelInstance *comp) {
     int32_t count;
-    const Status s = encoderCount(comp, &count);
-    comp->dirty = 1;
-    return s;
+    return encoderCount(comp, &count);
 }
 
 /* ---- directional derivatives: the unknowns as functions of (phi, omega, u, M_ext) with the

@@ -1,13 +1,23 @@
 /* Shared declarations of the FMUs of this package: the instance, the state machine, logging.
  *
  * Reference-FMUs style: each model (the plant, the controller) is its own model.c and
- * generated config.h; instance.c, fmi2Functions.c and fmi3Functions.c are shared, translate
- * the FMI API onto the functions declared here and never mention a model.  config.h
- * (generated from the model's Python variable table) provides the value references, the
- * table of variables, the numbers of states, event indicators, modes and internal values.
+ * generated config.h; instance.c, cosimulation.c, fmi2Functions.c and fmi3Functions.c are
+ * shared, translate the FMI API onto the functions declared here and never mention a model.
+ * config.h (generated from the model's Python variable table) provides the value references,
+ * the table of variables, the numbers of states (NX), event indicators (NZ), knowns of
+ * directional derivatives (N_KNOWNS), modes and internal values, and HAS_MODEL_EXCHANGE; a
+ * model provides only the functions these say it has (see the end of this file).
  */
 #ifndef DSD_MODEL_H
 #define DSD_MODEL_H
+
+/* No SLP vectorization (GCC >= 12 does it at -O2): it packs the two states of an RK4 stage
+ * into one register, so the next stage's angle, known early, waits for this stage's
+ * acceleration and the next kinematics (sin, cos) can no longer overlap with this stage's
+ * dynamics: doStep takes 1.4x as long.  The results are the same either way. */
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC optimize("no-tree-slp-vectorize")
+#endif
 
 #include <stddef.h>
 #include <stdint.h>
@@ -87,6 +97,7 @@ typedef struct {
     int valuesOfContinuousStatesChanged;
     int nominalsOfContinuousStatesChanged;
     int dirty;                  /* outputs need recomputing */
+    double communicationStepSize;   /* of the current doStep, for the event at its start */
     /* What the model derives from its parameters alone (its own layout, e.g. drive.h's
      * Drive), kept so that it is not recomputed at every derivative evaluation; the plumbing
      * clears derivedValid whenever a parameter may have changed (a set, an FMU state, a
@@ -131,24 +142,38 @@ Status getContinuousStates(ModelInstance *comp, double x[], size_t nx);
 Status getDerivativesChecked(ModelInstance *comp, double dx[], size_t nx);
 Status getEventIndicatorsChecked(ModelInstance *comp, double z[], size_t nz);
 Status getNominals(ModelInstance *comp, double x[], size_t nx);
-Status doStepChecked(ModelInstance *comp, double t, double h);
+Status integratorStepCompleted(ModelInstance *comp);  /* the model's check, ME and CS */
 Status directionalDerivative(ModelInstance *comp, const unsigned int unknowns[], size_t nU,
                              const unsigned int knowns[], size_t nK, const double seed[],
                              double sensitivity[]);
 
+/* ---- cosimulation.c: doStep, the stepping shared by every model ---- */
+Status doStepChecked(ModelInstance *comp, double t, double h);
+
 /* ---- model.c: the model (one per FMU) ---- */
 void setStartValues(ModelInstance *comp);
 Status checkParameters(ModelInstance *comp);
-Status calculateValues(ModelInstance *comp);
-void initializeModes(ModelInstance *comp);
-void getDerivatives(ModelInstance *comp, double dx[]);
-void getEventIndicators(ModelInstance *comp, double z[]);
+void initializeModes(ModelInstance *comp);     /* exitInitializationMode: decide the modes */
+Status calculateValues(ModelInstance *comp);   /* outputs (and locals) from the states */
+int validModes(const ModelData *d);            /* a deserialized state's modes are possible */
+/* The discrete update at an event: in model exchange when the host asks, in co-simulation
+ * at every communication point (the inputs may have jumped there) and at every located
+ * zero crossing of an event indicator. */
 Status eventUpdate(ModelInstance *comp);
-Status doStep(ModelInstance *comp, double h);
+#if NX > 0
+void applyStartStates(ModelInstance *comp);   /* before initialization: states = start values */
+void getDerivatives(ModelInstance *comp, double dx[]);
+/* After an integrator step (ME: fmi*CompletedIntegratorStep; CS: the end of a doStep): an error if
+ * the states left the model's domain though finite. */
+Status completedIntegratorStep(ModelInstance *comp);
+#endif
+#if NZ > 0
+void getEventIndicators(ModelInstance *comp, double z[]);
+#endif
+#if N_KNOWNS > 0
 int isDifferentiableUnknown(unsigned int vr);
 Status evaluateUnknowns(ModelInstance *comp, const double known[], const unsigned int vr[],
                         size_t n, double out[]);
-void applyStartStates(ModelInstance *comp);   /* before initialization: states = start values */
-int validModes(const ModelData *d);            /* a deserialized state's modes are possible */
+#endif
 
 #endif
