@@ -183,6 +183,18 @@ def test_validate_fmu_reports_no_problem(fmus):
             "sources/cosimulation.c", "binaries/linux64/DualSmartDriveController.so"} <= names
 
 
+def test_every_config_macro_is_used(fmus):
+    """The controller's config.h (no states, no event indicators) has no dead macro either."""
+    import re
+    from test_fmu_build import config_macros_unused
+    with zipfile.ZipFile(fmus[1]) as zf:
+        sources = {n[len("sources/"):]: zf.read(n).decode() for n in zf.namelist()
+                   if n.startswith("sources/") and n.endswith((".c", ".h"))
+                   and not re.match(r"sources/fmi\d\w*\.h$", n)}
+    assert "#define NX 0" in sources["config.h"]
+    assert config_macros_unused(sources) == []
+
+
 def test_bad_steps_are_errors(fmus):
     msgs = []
     s = open_slave(fmus[1], logger=lambda st, cat, m: msgs.append(m))

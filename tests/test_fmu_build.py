@@ -67,6 +67,24 @@ def _code(text):
     return re.sub(r"/\*.*?\*/", " ", text, flags=re.S)
 
 
+def config_macros_unused(sources: dict) -> list:
+    """Macros and tables of ``sources['config.h']`` that no other shipped source mentions."""
+    config = sources["config.h"]
+    names = set(re.findall(r"^#define (\w+)", config, re.M)) - {"DSD_CONFIG_H"}
+    names |= set(re.findall(r"^static const [\w ]+? (\w+)\[", config, re.M))
+    users = [_code(t) for n, t in sources.items() if n != "config.h"]
+    return sorted(n for n in names if not any(re.search(rf"\b{n}\b", t) for t in users))
+
+
+@pytest.mark.parametrize("fmi", FMI)
+def test_every_config_macro_is_used(nominal, fmi):
+    with zipfile.ZipFile(build_cached(nominal, fmi)) as zf:
+        sources = {n[len("sources/"):]: zf.read(n).decode() for n in zf.namelist()
+                   if n.startswith("sources/") and n.endswith((".c", ".h"))
+                   and not re.match(r"sources/fmi\d\w*\.h$", n)}   # not the standard's
+    assert config_macros_unused(sources) == []
+
+
 PLUMBING = ("instance.c", "cosimulation.c", "fmi2Functions.c", "fmi3Functions.c", "model.h")
 
 

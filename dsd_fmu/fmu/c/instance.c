@@ -555,7 +555,7 @@ Status directionalDerivative(ModelInstance *comp, const unsigned int unknowns[],
     for (size_t k = 0; k < nK; k++) {
         if (knownIndex(knowns[k]) < 0) {
             logMessage(comp, Error, LOG_STATUS_ERROR, "getDirectionalDerivative: value "
-                       "reference %u is not a known (phi, omega, u, M_ext)", knowns[k]);
+                       "reference %u is not a known (" KNOWN_NAMES ")", knowns[k]);
             return fail(comp, Error);
         }
         if (!isfinite(seed[k])) {
