@@ -9,7 +9,7 @@ import zipfile
 
 import numpy as np
 import pytest
-from fmpy import read_model_description
+from fmpy import read_model_description, simulate_fmu
 from fmpy.validation import validate_fmu
 
 from dsd_cli.main import main
@@ -111,6 +111,20 @@ def test_the_drive_terms_and_the_stepping_are_written_once():
         assert not re.search(r"\b(rk4|doStep|locate)\b", code), name
     assert re.search(r"J\[r\] / \(d->K_G \* d->K_G\)", drive)
     assert "rk4(" in _code((C_DIR / "cosimulation.c").read_text())
+
+
+@pytest.mark.parametrize("fmi", FMI)
+def test_default_experiment_has_no_stop_time(nominal, fmi):
+    """The plant has no end of its own, so no stopTime (the paper's 1.183 s belonged to one
+    move); a host uses its default: FMPy simulates 1 s, both interfaces."""
+    fmu = build_cached(nominal, fmi)
+    de = read_model_description(str(fmu)).defaultExperiment
+    assert de.stopTime is None and float(de.startTime) == 0.0
+    assert float(de.stepSize) == 1.0 / nominal.experiment.sample_rate
+    for kind in ("CoSimulation", "ModelExchange"):
+        res = simulate_fmu(str(fmu), fmi_type=kind, output=["phi", "omega"])
+        assert res["time"][-1] == pytest.approx(1.0)
+        assert np.all(res["omega"] == 0.0)     # no voltage: the drive stays at rest
 
 
 def test_parameter_rows_follow_the_parameter_table(nominal):

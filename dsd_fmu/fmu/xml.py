@@ -65,7 +65,10 @@ def _log_categories() -> list[str]:
 
 
 def _experiment(params) -> str:
-    return (f'  <DefaultExperiment startTime="0.0" stopTime="1.183" '
+    # No stopTime: the plant has no end of its own (a move's end belongs to the experiment that
+    # drives it, e.g. the controller FMU's default experiment); hosts use their default (FMPy:
+    # startTime + 1 s).  The step is the controller's sample period of the parameters.
+    return (f'  <DefaultExperiment startTime="0.0" '
             f'stepSize="{_num(1.0 / params.experiment.sample_rate)}"/>')
 
 
