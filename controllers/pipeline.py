@@ -18,6 +18,7 @@ or name the data files as given, so nothing has to be rewritten after the rename
 from __future__ import annotations
 
 import html
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -193,59 +194,172 @@ def _status(p: DriveParams, path: str) -> str:
     return str(info.get("status", "")) if isinstance(info, dict) else ""
 
 
-def _param_rows(pi: DriveParams, pt: DriveParams) -> str:
-    rows = []
+def _param_table(pi: DriveParams, pt: DriveParams) -> str:
+    """Identified against true values, per parameter with its unit; weak or combined rows
+    marked."""
+    from dsd_fmu.plotstyle import Html, Marked, eng, html_table, unit_html
+    rows, marks = [], []
+    vi, vt = dict(pi.items()), dict(pt.items())
     for f in FIELDS:
         if f.section not in ("motor", "link.regime1", "link.regime2"):
             continue
-        a, b = dict(pi.items()).get(f.path), dict(pt.items()).get(f.path)
+        a, b = vi.get(f.path), vt.get(f.path)
         if a is None or b is None:
             continue
         rel = (a - b) / b if b else math.nan
-        rows.append(f"<tr><td>{f.path}</td><td>{a:.5g}</td><td>{b:.5g}</td>"
-                    f"<td>{100 * rel:+.2f} %</td><td>{html.escape(_status(pi, f.path))}</td>"
-                    f"<td>{f.unit}</td></tr>")
-    return "".join(rows)
+        st = _status(pi, f.path)
+        split = st in ("weak", "combination")
+        rows.append({"name": Html(f"<code>{html.escape(f.path)}</code>"),
+                     "unit": Marked(Html(unit_html(f.unit) or "-"), "u"),
+                     "identified": Html(eng(a, 5)),
+                     "true": Html(eng(b, 5)),
+                     "error": Html(f"{100 * rel:+.2f}" if math.isfinite(rel) else "-"),
+                     "status": Marked(st, "weak" if split else None)})
+        marks.append("weak" if split else None)
+    cols = [("name", "parameter", ""), ("unit", "unit", ""), ("identified", "identified", ""),
+            ("true", "true", ""), ("error", "error", "%"), ("status", "status", "")]
+    return html_table(rows, cols, marks=marks)
 
 
-def _check_rows(val: ValidationResult) -> str:
+def _closed_loop_table(val: ValidationResult) -> str:
+    from dsd_fmu.plotstyle import Marked, html_table
+
+    from .report import bands, label
     rows = []
     for rr in val.regimes:
+        band = bands(rr)
         for name, m in rr.metrics.items():
-            fc = m.final_counts
-            ok = fc is not None and abs(fc) < 1.0
-            rows.append(f"<tr><td>{rr.regime}</td><td>{name}</td><td>{fc:+.3f}</td>"
-                        f"<td class='{'ok' if ok else 'bad'}'>{'yes' if ok else 'no'}</td>"
-                        f"<td>{m.rms_phi:.4g}</td><td>{m.rms_beta_deg:.4g}</td>"
-                        f"<td>{m.t_saturated:.3g}</td></tr>")
-    return "".join(rows)
+            fb = name != "open_loop"
+            cls = "bad" if fb else "weak"
+            rows.append({"regime": rr.regime, "controller": label(name),
+                         "final": Marked(m.final_counts, cls if not abs(m.final_counts) <
+                                         band["final_counts"] else None),
+                         "rms_phi": Marked(m.rms_phi, cls if not m.rms_phi < band["rms_phi"]
+                                           else None),
+                         "rms_beta": Marked(m.rms_beta_deg, cls if not m.rms_beta_deg <
+                                            band["rms_beta_deg"] else None),
+                         "sat": m.t_saturated})
+    cols = [("regime", "regime", ""), ("controller", "controller", ""),
+            ("final", "final error", "counts"), ("rms_phi", "RMS φ error", "rad"),
+            ("rms_beta", "RMS β error", "deg"), ("sat", "time saturated", "s")]
+    return html_table(rows, cols)
+
+
+def _identification_summary(path: Path) -> dict | None:
+    """``identification/summary.json`` beside the index (written by the identification
+    report), or None."""
+    f = Path(path).parent / "identification" / "summary.json"
+    try:
+        return json.loads(f.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def _answer(s: dict | None, val: ValidationResult) -> list[tuple[str, str]]:
+    """Both answers in a few lines: the identification's (held-out fit, weak or combined
+    parameters, residual) and the validation's (nominal runs of the feedback controllers, the
+    robustness and Monte-Carlo summaries with every flagged run)."""
+    from sysid.report import verdict
+
+    from .report import checks
+    items = []
+    if s is not None:
+        for kind, text in verdict(s):
+            if text.startswith("Residual of"):      # one short line for all the logs
+                continue
+            items.append((kind, "Identification: " + text))
+        bad = [w for w in s["residual"] if not w["white"]]
+        if bad:
+            ms = ", ".join(f"{w['t_inside_ms']:.0f} ms" if w["t_inside_ms"] else
+                           f"&gt; {w['max_lag_ms']:.0f} ms" for w in bad)
+            items.append(("weak", f"Identification: the residual is not white in {len(bad)} of "
+                                  f"{len(s['residual'])} logs (correlated over about {ms}; see "
+                                  '<a href="identification/index.html">the report</a>)'))
+        elif s["residual"]:
+            items.append(("ok", "Identification: the residual is white in every log"))
+    else:
+        items.append(("weak", "Identification: no summary.json beside the index"))
+    ol = []
+    for kind, text in checks(val):
+        if kind == "weak":          # the open loop, outside its bands as expected
+            ol.append(text)
+            continue
+        items.append((kind, "Validation: " + text.replace('href="#', 'href="validation/'
+                                                                       'report.html#')))
+    if ol:
+        items.append(("weak", "Validation: the open loop (no feedback, for comparison) is "
+                              'outside the bands nominally and in robustness and Monte-Carlo '
+                              'runs, as expected (<a href="validation/report.html">report</a>)'))
+    return items
+
+
+def _heldout_figures(s: dict | None, out: Path) -> list[str]:
+    from dsd_fmu.plotstyle import png_size
+    figs = []
+    for v in (s or {}).get("held_out", []):
+        src = Path("identification") / v["figure"]
+        try:
+            w, h = png_size((out / src).read_bytes())
+        except (OSError, ValueError):
+            continue
+        cap = html.escape(f"Held-out log {v['name']}: measured against simulated with the "
+                          f"identified model (fit {v['fit_percent_position']:.3f} % of the "
+                          "angle), their difference in encoder counts, speed")
+        figs.append(f'<figure><img alt="{cap}" src="{src.as_posix()}" width="{w // 2}" '
+                    f'height="{h // 2}"><figcaption>{cap}</figcaption></figure>')
+    return figs
 
 
 def write_index(path, model: DriveParams, truth: DriveParams, val: ValidationResult,
                 times: dict, inputs: PipelineInputs) -> None:
-    """``index.html`` of a pipeline output directory (links relative to it)."""
+    """``index.html`` of a pipeline output directory (links relative to it).
+
+    It opens with both answers (the identification's summary, read from
+    ``identification/summary.json`` beside it, and the validation's checks), then the key
+    figures: the held-out log measured against simulated, the tracking in every regime, the
+    Monte-Carlo distribution; the tables, the stage times and links to everything written.
+    It also puts the link back to it into the two reports.
+    """
+    from dsd_fmu.plotstyle import link_index, page, verdict_html
+
+    from .report import figure_monte_carlo, figure_tracking
+    path = Path(path)
+    out = path.parent
+    s = _identification_summary(path)
     plans = ", ".join(f'<a href="plans/regime{rr.regime}.csv">regime {rr.regime}</a>'
                       for rr in val.regimes)
     t = "".join(f"<li>{k}: {v:.2f} s</li>" for k, v in times.items())
-    page = f"""<!DOCTYPE html><html><head><meta charset="utf-8">
-<title>Dual Smart Drive pipeline</title><style>
-body{{font-family:sans-serif;max-width:1000px;margin:1em auto;padding:0 1em}}
-table{{border-collapse:collapse;font-size:0.9em}} td,th{{border:1px solid #ddd;padding:2px 8px}}
-.ok{{color:#070}} .bad{{color:#a00}}</style></head><body>
-<h1>Dual Smart Drive: identification and closed-loop validation</h1>
-<p>Data: <code>{html.escape(str(inputs.data))}</code>. Identified model:
-<a href="identified.toml">identified.toml</a>, its FMU: <a href="identified.fmu">identified.fmu</a>,
-plans: {plans}.</p>
-<ul><li><a href="identification/index.html">Identification report</a></li>
-<li><a href="validation/report.html">Validation report</a> (controllers on the identified model,
-the FMU with the true rig's parameters, <a href="validation/metrics.json">metrics.json</a>)</li></ul>
-<h2>Identified against true parameters</h2>
-<table><tr><th>parameter</th><th>identified</th><th>true</th><th>error</th><th>status</th>
-<th>unit</th></tr>{_param_rows(model, truth)}</table>
-<h2>Closed loop on the identified model against the true rig</h2>
-<table><tr><th>regime</th><th>controller</th><th>final error (counts)</th><th>within one count</th>
-<th>RMS phi err (rad)</th><th>RMS beta err (deg)</th><th>time saturated (s)</th></tr>
-{_check_rows(val)}</table>
-<h2>Stage times</h2><ul>{t}</ul>
-</body></html>"""
-    atomic_write_text(path, page)
+    nav = [("identification report", "identification/index.html"),
+           ("validation report", "validation/report.html"),
+           ("metrics.json", "validation/metrics.json"), ("logs/", "validation/logs/"),
+           ("identified.toml", "identified.toml"), ("identified.fmu", "identified.fmu")]
+    body = ["<h1>Dual Smart Drive: identification and closed-loop validation</h1>",
+            verdict_html("Answer", _answer(s, val)),
+            f"<p>Data: <code>{html.escape(str(inputs.data))}</code>. The drive identified from "
+            f"{', '.join(html.escape(x.name) for x in inputs.fit)}"
+            + (f" (held out: {', '.join(html.escape(x.name) for x in inputs.held_out)})"
+               if inputs.held_out else "")
+            + ': <a href="identified.toml">identified.toml</a>, its FMU <a href="identified.fmu">'
+            f"identified.fmu</a>, the time-optimal plans on it: {plans}. The controllers use the "
+            "identified model; the plant is the FMU with the true rig's parameters "
+            f"(<code>{html.escape(inputs.truth.name)}</code>).</p>",
+            "<ul><li><a href='identification/index.html'>Identification report</a> "
+            "(<a href='identification/parameters.csv'>parameters.csv</a>, "
+            "<a href='identification/summary.json'>summary.json</a>)</li>"
+            "<li><a href='validation/report.html'>Validation report</a> "
+            "(<a href='validation/metrics.json'>metrics.json</a>, every run in "
+            "<a href='validation/logs/'>logs/</a>)</li></ul>",
+            "<h2 id='figures'>Key figures</h2>"]
+    body += _heldout_figures(s, out)
+    body += [figure_tracking(rr) for rr in val.regimes]
+    if val.monte_carlo is not None and len(val.monte_carlo):
+        body.append(figure_monte_carlo(val.monte_carlo, val))
+    body += ["<h2 id='parameters'>Identified against true parameters</h2>",
+             _param_table(model, truth),
+             "<h2 id='closed-loop'>Closed loop on the identified model against the true rig</h2>",
+             _closed_loop_table(val),
+             f"<h2 id='times'>Stage times</h2><ul>{t}</ul>"]
+    atomic_write_text(path, page("Dual Smart Drive pipeline", body, nav=nav, index_slot=False))
+    for report in (out / "identification" / "index.html", out / "validation" / "report.html"):
+        if report.is_file():
+            link_index(report, "../index.html")

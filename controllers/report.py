@@ -301,7 +301,7 @@ def _metrics_table(rr: RegimeRuns) -> str:
     for key, (head, unit) in METRICS.items():
         if key not in tab.columns:
             continue
-        row = {"metric": head, "unit": Html(unit_html(unit) or "-")}
+        row = {"metric": head, "unit": Marked(Html(unit_html(unit) or "-"), "u")}
         for c in ctrls:
             v = tab.loc[c, key]
             if key == "V2_monotone" and v is not None and math.isfinite(v):

@@ -68,6 +68,23 @@ def run(args) -> int:
                                         f"{', '.join(Path(x).name for x in args.logs)}")
     say(f"wrote {out}")
     if not args.quiet:
-        say(res.to_pandas()[["name", "estimate", "std_error", "status"]].to_string(index=False))
+        say(_table(res.to_pandas()))
         say("stage times: " + ", ".join(f"{k} {v:.2f} s" for k, v in res.timing.items()))
     return 0
+
+
+def _table(df) -> str:
+    """The parameter table for the terminal: estimates in engineering notation with units."""
+    from dsd_fmu.params import field_of
+    from dsd_fmu.plotstyle import eng
+
+    def unit(name):
+        try:
+            return field_of(name).unit
+        except Exception:
+            return ""
+    t = df[["name", "estimate", "std_error", "status"]].copy()
+    t.insert(2, "unit", [unit(n) for n in t["name"]])
+    t["estimate"] = [eng(v, 5) for v in t["estimate"]]
+    t["std_error"] = [eng(v, 3) for v in t["std_error"]]
+    return t.to_string(index=False)

@@ -8,6 +8,7 @@ import numpy as np
 
 from dsd_fmu.io import UserError, atomic_path
 from dsd_fmu.params import FIELDS, NOMINAL_PATH, load_params
+from dsd_fmu.plotstyle import eng
 
 __all__ = ["register", "read_voltage_profile", "parse_steps"]
 
@@ -61,23 +62,59 @@ def _show(args) -> int:
             continue
         if v is None:
             continue
-        print(f"{f.path:24s} {v!s:>12}  {f.unit:10s} {f.description}")
+        txt = eng(v, 6) if isinstance(v, float) else str(v)
+        print(f"{f.path:24s} {txt:>12}  {f.unit:10s} {f.description}")
     print("# derived")
     print(f"{'phi0':24s} {p.phi0:12.6g}  {'rad':10s} start rotor angle")
     if not p.fixed_ratio:
         lam = p.geometry.lam
-        print(f"{'alpha*':24s} {p.alpha_extreme:12.6g}  {'rad':10s} extreme crank angle acos(-1/lam)")
+        print(f"{'alpha*':24s} {p.alpha_extreme:12.6g}  {'rad':10s} extreme crank angle "
+              "acos(-1/lam)")
         print(f"{'beta_0':24s} {math.asin(1 / lam):12.6g}  {'rad':10s} largest link angle")
         print(f"{'K_D min regime 1':24s} {1 + lam:12.6g}  {'1':10s} 1 + lam")
         print(f"{'|K_D| min regime 2':24s} {lam - 1:12.6g}  {'1':10s} lam - 1")
-    print(f"{'counts/rev':24s} {p.encoder.counts_per_rev:12d}  {'1':10s} encoder counts per motor revolution")
+    print(f"{'counts/rev':24s} {p.encoder.counts_per_rev:12d}  {'1':10s} encoder counts per "
+          "motor revolution")
     return 0
+
+
+def _rig_sections(path) -> list[str]:
+    """The sections of ``path`` that only a rig file has (``[fixed]``, ``[options]``), or a
+    file without ``[motor]``; [] when it reads as a parameter file or not as TOML at all."""
+    import tomllib
+    try:
+        with open(path, "rb") as f:
+            d = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError):
+        return []            # load_params says what is wrong with it
+    rig = [f"[{k}]" for k in ("fixed", "options") if k in d]
+    if not rig and "motor" not in d and "geometry" in d:
+        rig = ["no [motor]"]
+    return rig
 
 
 def _check(args) -> int:
+    rig = _rig_sections(args.file)
+    if rig:
+        from sysid.rig import load_rig
+        load_rig(args.file)
+        print(f"{args.file}: ok, a rig file ({', '.join(rig)}): what is known about a rig, "
+              "for dsd identify --rig and dsd sweep identify --rig (dsd identify writes the "
+              "parameter file)")
+        return 0
     load_params(args.file)
     print(f"{args.file}: ok")
     return 0
+
+
+def _warn_supply(p, t, u, where: str) -> None:
+    """Say so on stderr when the profile asks for more than the drive's supply."""
+    peak = float(np.max(np.abs(u(t)))) if len(t) else 0.0
+    us = p.experiment.u_supply
+    if peak > us:
+        print(f"dsd: warning: {where} asks for up to {peak:g} V, above the drive's supply "
+              f"experiment.u_supply = {us:g} V; simulating it as given (a real drive would "
+              "saturate)", file=sys.stderr)
 
 
 def parse_steps(text: str):
@@ -154,6 +191,8 @@ def _simulate(args) -> int:
                         "give --t-end for a single step")
     n = int(round((t_end - t0) / dt))
     t = t0 + dt * np.arange(n + 1)
+    _warn_supply(p, t, u, "--input" if args.input else "--steps" if args.steps else
+                 "the paper's profile")
     r = simulate(p, t, u, m_ext, phi0=args.phi0, omega0=args.omega0, method=args.method)
     df = r.to_pandas()
     df["encoder"] = r.encoder

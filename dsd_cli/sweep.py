@@ -11,7 +11,7 @@ from __future__ import annotations
 import sys
 
 from dsd_fmu.io import UserError
-from sysid.sweep import sweep_identify, write_sweep
+from sysid.sweep import spread_table, sweep_identify, write_sweep
 
 from ._common import add_arguments, from_args, progress_bar
 
@@ -53,8 +53,21 @@ def _sweep_identify(args) -> int:
     finally:
         close()
     if not args.quiet:
-        print(res.spread().to_string(index=False, float_format=lambda v: f"{v:.4g}"),
-              file=sys.stderr)
+        print(_spread_text(res), file=sys.stderr)
         print(f"wrote {args.output}/index.html, estimates.csv, estimates_wide.csv, params/",
               file=sys.stderr)
     return 0
+
+
+def _spread_text(res) -> str:
+    """The spread over the logs for the terminal (weak, combined and fixed values left out),
+    numbers in engineering notation."""
+    from dsd_fmu.plotstyle import eng
+    sp = spread_table(res)
+    t = sp[["name", "n", "mean", "std", "rel_std", "min", "max", "excluded"]].copy()
+    for c in ("mean", "std", "min", "max"):
+        t[c] = [eng(v, 4) for v in t[c]]
+    t["rel_std"] = [eng(100 * v, 2) + " %" if v == v else "-" for v in t["rel_std"]]
+    t["excluded"] = [e or "-" for e in t["excluded"]]
+    return t.rename(columns={"n": "logs", "rel_std": "rel. std", "excluded": "left out"}
+                    ).to_string(index=False)

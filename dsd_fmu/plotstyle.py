@@ -17,8 +17,8 @@ Examples
 --------
 >>> eng(1.5992997e-05), eng(0.046001), eng(2.300126), eng(-185129.0), eng(0.0)
 ('15.99e-6', '0.046', '2.3', '-185.1e3', '0')
->>> eng(float("nan")), eng(None), eng(0.9999999, 3), eng(12.0, unit="V")
-('-', '-', '1', '12 V')
+>>> eng(float("nan")), eng(None), eng(0.9999999, 3), eng(12.0, unit="V"), eng(1.0066e-7, 2)
+('-', '-', '1', '12 V', '101e-9')
 >>> unit_html("kg m^2")
 'kg m&sup2;'
 >>> t = html_table([{"a": 1.0, "b": "x"}], [("a", "value", "V"), ("b", "name", "")])
@@ -153,16 +153,26 @@ def eng(v, digits: int = 4, unit: str = "") -> str:
     if v == 0:
         return "0" + suffix
     if 0.01 <= abs(v) < 1e4:  # plain where that reads as well: 0.046, 2.3, 1230
-        return f"{v:.{digits}g}" + suffix
+        return _sig(v, digits) + suffix
     e3 = int(math.floor(math.log10(abs(v)) / 3) * 3)
     m = v / 10.0**e3
-    if abs(float(f"{m:.{digits}g}")) >= 1000:  # 999.99 rounds up to the next exponent
+    if abs(float(_sig(m, digits))) >= 1000:  # 999.99 rounds up to the next exponent
         e3 += 3
         m = v / 10.0**e3
-    txt = f"{m:.{digits}g}"
+    txt = _sig(m, digits)
     if e3 == 0:
         return txt + suffix
     return f"{txt}e{e3}{suffix}"
+
+
+def _sig(x: float, digits: int) -> str:
+    """``x`` rounded to ``digits`` significant digits in fixed notation (all integer digits
+    kept: 100.7 -> ``101`` at 2), trailing zeros dropped."""
+    if x == 0:
+        return "0"
+    dec = max(digits - 1 - int(math.floor(math.log10(abs(x)))), 0)
+    txt = f"{round(x, dec):.{dec}f}"
+    return txt.rstrip("0").rstrip(".") if "." in txt else txt
 
 
 def unit_html(unit: str) -> str:
@@ -197,7 +207,8 @@ def _td(v) -> str:
     if isinstance(v, Marked):
         cls = f' class="{v.cls}"' if v.cls else ""
         return f"<td{cls}>{_cell(v.value)}</td>"
-    return f"<td>{_cell(v)}</td>" if _numeric(v) else f'<td class="t">{_cell(v)}</td>'
+    right = _numeric(v) or isinstance(v, Html)  # markup: numbers as the caller wrote them
+    return f"<td>{_cell(v)}</td>" if right else f'<td class="t">{_cell(v)}</td>'
 
 
 def _numeric(v) -> bool:
@@ -268,6 +279,8 @@ table.tbl{border-collapse:collapse;font-size:0.88em;margin:0.6em 0;max-width:100
 table.tbl td,table.tbl th{border:1px solid #d6d6d6;padding:3px 7px;text-align:right;
  vertical-align:top} table.tbl th{background:#f3f3f3;font-weight:600;text-align:center}
 table.tbl td:first-child,table.tbl th:first-child,table.tbl td.t{text-align:left}
+table.tbl td{white-space:nowrap} table.tbl td.t{white-space:normal}
+table.tbl td.u{text-align:left}
 table.tbl tr.weak td{background:#fff4d6} table.tbl tr.bad td{background:#fde2e2}
 table.tbl td.weak{background:#fff4d6} table.tbl td.bad{background:#fde2e2;color:#900}
 .wrap{overflow-x:auto;max-width:100%}

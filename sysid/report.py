@@ -252,7 +252,7 @@ def _param_table(res) -> str:
         lo, hi = r.get("ci95_low"), r.get("ci95_high")
         ci = "-" if lo is None or not math.isfinite(lo) else f"{eng(lo, 5)} .. {eng(hi, 5)}"
         rows.append({"name": Html(f"<code>{html.escape(r['name'])}</code>"),
-                     "unit": Html(unit_html(_unit(r["name"])) or "-"),
+                     "unit": Marked(Html(unit_html(_unit(r["name"])) or "-"), "u"),
                      "estimate": Html(eng(est, 5)),
                      "std_error": se, "ci95": ci, "rel": rel,
                      "status": Marked(st, "weak" if st in _SPLIT else None),
@@ -262,7 +262,8 @@ def _param_table(res) -> str:
 
 
 def _combo_table(res) -> str:
-    rows = [{"expression": c["expression"], "unit": Html(unit_html(c.get("unit", "")) or "-"),
+    rows = [{"expression": c["expression"],
+             "unit": Marked(Html(unit_html(c.get("unit", "")) or "-"), "u"),
              "estimate": c["estimate"], "std_error": c["std_error"]} for c in res.combos]
     return html_table(rows, [("expression", "combination", ""), ("unit", "unit", ""),
                              ("estimate", "estimate", ""), ("std_error", "standard error", "")])
