@@ -14,10 +14,10 @@
  * regime 1 only.
  *
  * Every expression is the one of dsd_fmu.dynamics.terms / kin_nb and dsd_fmu.kinematics,
- * operation for operation (built -std=c99: no reassociation, no contraction into FMAs), so C
- * and Python give the same bits.  What depends on the parameters only is evaluated once in
- * driveSet(): the same operations on the same operands as Python's per-call ones, hence the
- * same values.
+ * operation for operation (no reassociation, no contraction into FMAs: GCC in -std=c99, clang
+ * by the pragma below), so C and Python give the same bits.  What depends on the parameters
+ * only is evaluated once in driveSet(): the same operations on the same operands as Python's
+ * per-call ones, hence the same values.
  *
  * Include after model.h: the parameters are read by their value references, which have the
  * same names (dsd_fmu.params.KERNEL_FIELDS) in every model's variable table.
@@ -27,6 +27,10 @@
 
 #include <math.h>
 #include <string.h>
+
+#if defined(__clang__)
+#pragma STDC FP_CONTRACT OFF    /* clang contracts a * b + c by default (GCC -std=c99 does not) */
+#endif
 
 /* The drive of a parameter set: doubles only, so that it can live in ModelInstance.derived. */
 typedef struct {
