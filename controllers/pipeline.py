@@ -328,7 +328,8 @@ def write_index(path, model: DriveParams, truth: DriveParams, val: ValidationRes
     s = _identification_summary(path)
     plans = ", ".join(f'<a href="plans/regime{rr.regime}.csv">regime {rr.regime}</a>'
                       for rr in val.regimes)
-    t = "".join(f"<li>{k}: {v:.2f} s</li>" for k, v in times.items())
+    # a stage still running while this page is written (the index itself) has no time yet
+    t = "".join(f"<li>{k}: {v:.2f} s</li>" for k, v in times.items() if v >= 0)
     nav = [("identification report", "identification/index.html"),
            ("validation report", "validation/report.html"),
            ("metrics.json", "validation/metrics.json"), ("logs/", "validation/logs/"),
