@@ -32,8 +32,12 @@ WEAK_REL_HALFWIDTH = 0.5
 
 
 def _normalised(Phi):
+    """The column-normalised regressor's triangular factor ``R`` (``X = Q R``: the same
+    singular values and right singular vectors as ``X``, a fraction of the SVD's cost on a
+    tall regressor) and the column norms."""
     n = np.linalg.norm(Phi, axis=0)
-    return Phi / np.where(n > 0, n, 1.0), n
+    X = Phi / np.where(n > 0, n, 1.0)
+    return (np.linalg.qr(X, mode="r") if X.shape[0] > X.shape[1] else X), n
 
 
 def condition_number(Phi) -> float:

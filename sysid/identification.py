@@ -57,12 +57,12 @@ from dsd_fmu.params import ParamError, field_of
 
 from .electrical import ElectricalFit, fit_electrical
 from .errors import IdentificationError
-from .identifiability import status_of
 from .inverse import InverseResult, inverse_ls
 from .kalman import KalmanEstimate, smooth_log
 from .logs import Log, read_log
-from .model import DESCRIPTION, gear_factor, per_volt_of, physical_name, theta_names
+from .model import physical_name
 from .output_error import OutputErrorFit, fit_output_error, simulate_log
+from .physical import SCALE, Plan, make_plan, physical_table, scale_mode
 from .rig import Rig
 
 __all__ = ["Identification", "identify", "validate", "fit_percent", "applied_voltage",
@@ -114,13 +114,14 @@ class SmoothedLogs:
 
 @dataclass(frozen=True)
 class Scale:
-    """Stage ``electrical``: the motor constants that scale per-volt values to physical ones.
+    """Stage ``electrical``: the motor constants known before the mechanical fit.
 
-    ``k_E`` and ``k_m`` are None until the damping gives them (no current and neither fixed:
-    :meth:`completed`).  ``cov`` is the covariance of ``(R_M, k_E)``; ``fixed`` the rig's
-    ``[fixed]`` values.
+    ``R_M``, ``k_E``, ``k_m`` are fixed or measured (a current column; ``k_m = k_E`` in SI
+    units when only one is known) or None; the mechanical fit gives the rest
+    (:mod:`sysid.physical`).  ``cov`` is the covariance of ``(R_M, k_E)`` of the electrical
+    fit; ``fixed`` the rig's ``[fixed]`` values.
     """
-    R_M: float
+    R_M: float | None
     k_E: float | None
     k_m: float | None
     cov: np.ndarray
@@ -129,36 +130,8 @@ class Scale:
 
     @property
     def K_Mb(self) -> float | None:
-        """``k_m / R_M``, the torque per volt (None while ``k_m`` is unknown)."""
-        return None if self.k_m is None else self.k_m / self.R_M
-
-    def completed(self, oe: OutputErrorFit, source: str) -> "Scale":
-        """With ``k_E`` (and ``k_m = k_E``) from the damping ``c_M = k_E + b_M R_M/k_m`` of
-        the output-error fit if it was not known; ``self`` otherwise."""
-        if self.k_E is not None:
-            return self
-        cM = oe.theta["c_M"]
-        bM = self.fixed.get("motor.b_M")
-        if bM is not None:
-            disc = cM * cM - 4 * bM * self.R_M
-            if disc <= 0:
-                raise IdentificationError(
-                    f"{source}: motor.b_M = {bM} is too large for the identified damping "
-                    f"k_E + b_M R_M/k_m = {cM:.4g}")
-            kE = 0.5 * (cM + math.sqrt(disc))
-        else:
-            kE = cM
-        km = kE if self.fixed.get("motor.k_m") is None else self.fixed["motor.k_m"]
-        cov = np.array([[0.0, 0.0], [0.0, oe.std["c_M"] ** 2]])
-        return dataclasses.replace(self, k_E=kE, k_m=km, cov=cov)
-
-    def var_K_Mb(self) -> float:
-        """Variance of ``K_Mb = k_m / R_M`` (delta method; fixed constants have none)."""
-        km, R = self.k_m, self.R_M
-        gK = np.array([-km / R ** 2, 0.0 if "motor.k_m" in self.fixed else 1.0 / R])
-        if "motor.R_M" in self.fixed:
-            gK[0] = 0.0
-        return float(gK @ self.cov @ gK)
+        """``k_m / R_M``, the torque per volt (None while unknown)."""
+        return None if self.k_m is None or self.R_M is None else self.k_m / self.R_M
 
 
 @dataclass(frozen=True)
@@ -166,13 +139,15 @@ class InverseStage:
     """Stage ``inverse``: which per-volt parameters are fitted, which held, and the fit.
 
     ``fixed`` holds the rig's fixed values per volt and 0 for the ``lumped`` ones (a
-    parameter only seen together with its representative ``lumped[name]``).
+    parameter only seen together with its representative ``lumped[name]``); ``plan`` the
+    whole :class:`~sysid.physical.Plan` (values tied to a fitted scale too).
     """
     names: list[str]
     free: list[str]
     fixed: dict[str, float]
     lumped: dict[str, str]
     result: InverseResult
+    plan: Plan | None = None
 
 
 @dataclass(frozen=True)
@@ -233,6 +208,17 @@ class Identification:
 
 # ---- stages --------------------------------------------------------------------------------
 @contextlib.contextmanager
+def _about_rig(rig):
+    """Name the rig file in an error of the physical values that does not name it."""
+    try:
+        yield
+    except IdentificationError as e:
+        if rig.source in str(e):
+            raise
+        raise IdentificationError(f"{rig.source}: {e}", e.code) from None
+
+
+@contextlib.contextmanager
 def _about(logs):
     """Name the logs in an identification error raised by the numerics."""
     try:
@@ -263,7 +249,9 @@ def smooth_logs(logset: LogSet, rig: Rig, say=_NO_SAY) -> SmoothedLogs:
 
 
 def electrical_scale(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, say=_NO_SAY) -> Scale:
-    """Stage ``electrical``: ``R_M``, ``k_E``, ``k_m`` from the logs with current, or fixed."""
+    """Stage ``electrical``: ``R_M``, ``k_E``, ``k_m`` from the logs with current, or fixed;
+    an :class:`IdentificationError` naming the rig file if the scale cannot be found
+    (:func:`sysid.physical.scale_mode`)."""
     fx = rig.fixed
     R_fix = fx.get("motor.R_M")
     kE_fix = fx.get("motor.k_E", fx.get("motor.k_m"))
@@ -282,50 +270,43 @@ def electrical_scale(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, say=_NO_S
             f"{len(with_i)} log(s) with current")
         R, kE, cov = elec.R_M, elec.k_E, elec.cov
     else:
-        if R_fix is None:
-            raise IdentificationError(
-                f"{rig.source}: the scale of the drive cannot be identified from voltage and "
-                "position alone: add a 'current' column to a log or fix motor.R_M in [fixed] "
-                "of the rig file")
         R, kE, cov, elec = R_fix, kE_fix, np.zeros((2, 2)), None
+    scale_mode(rig, R if elec is not None else None, kE if elec is not None else None)
     return Scale(R, kE, km_fix if km_fix is not None else kE, cov, elec, fx)
 
 
+def _plan(rig: Rig, scale: Scale, offset: bool) -> Plan:
+    elec = scale.electrical
+    return make_plan(rig, elec.R_M if elec is not None else None,
+                     elec.k_E if elec is not None else None, offset)
+
+
 def fixed_per_volt(rig: Rig, scale: Scale) -> dict[str, float]:
-    """The rig's ``[fixed]`` motor and link values per volt (:mod:`sysid.model`).
+    """The rig's ``[fixed]`` motor and link values per volt, where the scale is known
+    (:func:`sysid.physical.make_plan`; a structurally lumped value is not listed).
 
     >>> from sysid.rig import PartialParams, Rig
     >>> rig = Rig(PartialParams({"geometry.K_G": 66.0}),
-    ...           PartialParams({"link.regime1.M_FR": 0.66, "motor.R_M": 2.0}))
+    ...           PartialParams({"link.regime1.M_FR": 0.66, "motor.R_M": 2.0,
+    ...                          "motor.k_E": 0.05}))
     >>> s = Scale(2.0, 0.05, 0.05, np.zeros((2, 2)), None, rig.fixed)
     >>> {k: round(v, 12) for k, v in fixed_per_volt(rig, s).items()}   # M_FR R_M/(k_m K_G)
     {'c_F1': 0.4}
     """
-    fx, K_Mb, K_G = rig.fixed, scale.K_Mb, rig.K_G
-    theta = {}
-    for path, v in fx.items():
-        key = per_volt_of(path)
-        if key is None:
-            continue
-        if K_Mb is None:
-            raise IdentificationError(f"{rig.source}: fixing '{path}' needs the scale k_m/R_M: "
-                                      "fix motor.k_E too or add a current column")
-        theta[key] = v / (gear_factor(key, K_G) * K_Mb)
-    if "motor.b_M" in fx and scale.k_E is not None:
-        theta["c_M"] = scale.k_E + fx["motor.b_M"] * scale.R_M / scale.k_m
-    return theta
+    plan = _plan(rig, scale, offset=False)
+    return {n: v for n, v in plan.const.items() if n not in plan.lumped}
 
 
-def _lumped(groups) -> dict[str, str]:
-    """Viscous terms seen only together (fixed-ratio drive) -> their representative; any
-    other combination cannot be resolved here and is an error."""
+def _data_lumped(groups, plan: Plan) -> dict[str, str]:
+    """Viscous terms the logs show only together with the motor's -> ``c_M``; any other
+    combination cannot be resolved here and is an error."""
     lumped = {}
     for group in groups:
-        if set(group) <= {"c_M", "c_b1", "c_b2"}:
-            rep = "c_M" if "c_M" in group else group[0]
-            lumped.update({g: rep for g in group if g != rep})
+        if "c_M" in group and set(group) <= {"c_M", "c_b1", "c_b2"}:
+            lumped.update({g: "c_M" for g in group if g != "c_M"})
             continue
-        phys = ", ".join(physical_name(g) for g in group)
+        phys = ", ".join("the scale k_m/R_M given by the fixed values" if g == SCALE
+                         else physical_name(g) for g in group)
         hint = (" (offset and dry friction look alike unless the drive turns both ways)"
                 if "u0" in group else "; fix all but one of them in [fixed] of the rig file")
         raise IdentificationError(f"not exciting enough: {phys} are only identifiable "
@@ -335,25 +316,28 @@ def _lumped(groups) -> dict[str, str]:
 
 def inverse_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, scale: Scale,
                   offset: bool, say=_NO_SAY) -> InverseStage:
-    """Stage ``inverse``: the per-volt parameters by inverse LS; viscous terms seen only
-    together are set to 0 and the fit repeated without them."""
-    names = theta_names(rig.fixed_ratio, offset)
-    fixed = fixed_per_volt(rig, scale)
-    free = [n for n in names if n not in fixed]
+    """Stage ``inverse``: the per-volt parameters the rig's ``[fixed]`` set leaves free
+    (:func:`sysid.physical.make_plan`) by inverse LS; viscous terms seen only together are
+    set to 0 and the fit repeated without them."""
+    plan = _plan(rig, scale, offset)
     template = rig.template()
     states, us = smoothed.states, smoothed.voltages
+
+    def fit(pl):
+        return inverse_ls(states, us, template, pl.free, pl.const, zero_speed=rig.zero_speed,
+                          tied=pl.tied)
+
     with _about(logset.logs):
-        inv = inverse_ls(states, us, template, free, fixed, zero_speed=rig.zero_speed)
-        lumped = _lumped(inv.combinations)
-        if lumped:
-            fixed.update({g: 0.0 for g in lumped})
-            free = [n for n in free if n not in lumped]
+        inv = fit(plan)
+        extra = _data_lumped(inv.combinations, plan)
+        if extra:
             combos = inv.combinations
-            inv = inverse_ls(states, us, template, free, fixed, zero_speed=rig.zero_speed)
+            plan = plan.with_lumped(extra)
+            inv = fit(plan)
             inv.combinations = combos
     say(f"inverse LS: {inv.n_used} of {inv.n_total} samples (|omega| > {rig.zero_speed:g} "
         f"rad/s), condition number {inv.condition_number:.3g}")
-    return InverseStage(names, free, fixed, lumped, inv)
+    return InverseStage(plan.names, plan.free, plan.const, plan.lumped, inv, plan)
 
 
 def output_error_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, inv: InverseStage,
@@ -362,99 +346,12 @@ def output_error_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, inv: In
     oe = fit_output_error(smoothed.states, smoothed.voltages, [lg.t for lg in logset.logs],
                           rig.template().vector(), inv.free, inv.result.theta, inv.fixed,
                           segment=segment, starts=starts, counts_per_rev=rig.counts_per_rev,
-                          progress=progress)
+                          progress=progress, tied=inv.plan.tied if inv.plan else None)
     say(f"output error: rms residual {oe.rms_counts:.3g} counts over {oe.n_segments} segments")
     return oe
 
 
 # ---- to physical values ------------------------------------------------------------------------
-def _row(name, est, std, status, note="", effect=float("nan")):
-    lo, hi = (est - 1.96 * std, est + 1.96 * std) if np.isfinite(std) else (est, est)
-    return {"name": name, "estimate": float(est), "std_error": float(std),
-            "ci95_low": float(lo), "ci95_high": float(hi), "status": status,
-            "effect_to_noise": float(effect), "note": note}
-
-
-def _motor_rows(scale: Scale) -> list[dict]:
-    """R_M, k_E, k_m: fixed, identified from current, or derived from the damping."""
-    fx, elec = scale.fixed, scale.electrical
-    rows = []
-    for path, val, var in (("motor.R_M", scale.R_M, scale.cov[0, 0]),
-                           ("motor.k_E", scale.k_E, scale.cov[1, 1]),
-                           ("motor.k_m", scale.k_m, scale.cov[1, 1])):
-        if fx.get(path) is not None:
-            rows.append(_row(path, val, 0.0, "fixed"))
-            continue
-        note = ("from u = R_M i + k_E omega" if elec is not None else
-                "from k_E + b_M R_M/k_m (k_m = k_E)")
-        if path == "motor.k_m":
-            note = "k_m = k_E (SI)"
-            var = var if fx.get("motor.k_E") is None else 0.0
-        rows.append(_row(path, val, math.sqrt(max(var, 0.0)), "identified" if elec is not None
-                         else "derived", note))
-    return rows
-
-
-def _scaled_rows(inv: InverseStage, oe: OutputErrorFit, scale: Scale, K_G: float,
-                 var_K: float) -> list[dict]:
-    """J_M and the link parameters from their per-volt estimates (or fixed, or lumped)."""
-    th, sd, K_Mb = oe.theta, oe.std, scale.K_Mb
-    rows = []
-    for n in inv.names:
-        if n in ("c_M", "u0"):
-            continue
-        path = physical_name(n)
-        m = gear_factor(n, K_G)
-        if n in inv.lumped:
-            rows.append(_row(path, 0.0, float("nan"), "combination",
-                             f"only in {DESCRIPTION[inv.lumped[n]]} + ...: set to 0, see the "
-                             "combination table"))
-        elif n in inv.fixed:
-            rows.append(_row(path, scale.fixed[path], 0.0, "fixed"))
-        else:
-            est = th[n] * m * K_Mb
-            std = m * math.sqrt((K_Mb * sd[n]) ** 2 + th[n] ** 2 * var_K)
-            eff = oe.effect_to_noise.get(n, float("inf"))
-            st = status_of(est, std, eff)
-            rows.append(_row(path, est, std, st,
-                             "effect below the noise of these logs" if st == "weak" else "",
-                             eff))
-    return rows
-
-
-def _viscous_rows(inv: InverseStage, oe: OutputErrorFit, scale: Scale, fixed_ratio: bool,
-                  var_K: float) -> tuple[list[dict], list[dict]]:
-    """``motor.b_M`` from the damping ``c_M``, and the combination table (``K_Ma`` always,
-    the viscous sum when the link's is lumped into it)."""
-    th, sd, fx, lumped = oe.theta, oe.std, scale.fixed, inv.lumped
-    kE, km, R, K_Mb = scale.k_E, scale.k_m, scale.R_M, scale.K_Mb
-    KMa = th["c_M"] * K_Mb
-    rows, combos = [], []
-    if "motor.b_M" in fx:
-        rows.append(_row("motor.b_M", fx["motor.b_M"], 0.0, "fixed"))
-    elif scale.electrical is not None or fx.get("motor.k_E") is not None:
-        est = (th["c_M"] - kE) * km / R
-        std = km / R * math.sqrt(sd["c_M"] ** 2 + scale.cov[1, 1])
-        # its share of the damping term's effect on the angle
-        eff = oe.effect_to_noise.get("c_M", float("inf")) * abs(est) / max(KMa, 1e-300)
-        st = "combination" if lumped else status_of(est, std, eff)
-        note = ("contains the link viscous friction: only their sum is identifiable"
-                if lumped else ("effect below the noise of these logs" if st == "weak" else ""))
-        rows.append(_row("motor.b_M", est, std, st, note, eff))
-        if lumped:
-            combos.append({"expression": "b_M + b_1/(K_G K_D)^2" if fixed_ratio else
-                           "b_M + " + " + ".join(f"b_{g[-1]} g^2/K_G^2" for g in lumped),
-                           "estimate": est, "std_error": std, "unit": "N m s/rad"})
-    else:
-        rows.append(_row("motor.b_M", 0.0, float("nan"), "combination",
-                         "only k_E + b_M R_M/k_m is identifiable without current: set to 0"))
-    combos.append({"expression": "K_Ma = b_M + k_E k_m/R_M" + (
-        " + b_1/(K_G K_D)^2" if lumped and fixed_ratio else ""),
-        "estimate": KMa, "std_error": math.sqrt((K_Mb * sd["c_M"]) ** 2 + th["c_M"] ** 2 * var_K),
-        "unit": "N m s/rad"})
-    return rows, combos
-
-
 def _file_value(row) -> float:
     """The value a table row puts into the parameter file: the estimate, clipped into its
     admissible range (inertias > 0, frictions >= 0); the motor constants as they are."""
@@ -464,26 +361,23 @@ def _file_value(row) -> float:
     return max(est, 1e-30) if field_of(path).rule == "pos" else max(est, 0.0)
 
 
-def to_physical(oe: OutputErrorFit, scale: Scale, inv: InverseStage, rig: Rig,
-                offset: bool) -> Physical:
-    """Per-volt estimates to physical values with standard errors and status."""
-    scale = scale.completed(oe, rig.source)
-    var_K = scale.var_K_Mb()
-    table = _motor_rows(scale) + _scaled_rows(inv, oe, scale, rig.K_G, var_K)
-    rows, combos = _viscous_rows(inv, oe, scale, rig.fixed_ratio, var_K)
-    table += rows
-    values = {r["name"]: _file_value(r) for r in table}
+def to_physical(oe, scale: Scale, inv: InverseStage, rig: Rig, offset: bool) -> Physical:
+    """Per-volt estimates to physical values with standard errors and status
+    (:func:`sysid.physical.physical_table`).  ``oe``: the output-error fit, or any fit
+    with ``theta``, ``cov`` (of ``inv.free``) and ``effect_to_noise`` (the inverse
+    stage's :class:`~sysid.inverse.InverseResult` too)."""
+    plan = inv.plan if inv.plan is not None else _plan(rig, scale, offset)
+    with _about_rig(rig):
+        pt = physical_table(plan, rig, oe.theta, oe.cov, oe.effect_to_noise or {},
+                            scale.electrical)
+    table = pt.rows
+    values = {r["name"]: _file_value(r) for r in table if r["name"] != "offset.M_0"}
     offset_torque = None
     if offset:
-        th, sd, K_Mb = oe.theta, oe.std, scale.K_Mb
-        est = th["u0"] * K_Mb
-        std = math.sqrt((K_Mb * sd["u0"]) ** 2 + th["u0"] ** 2 * var_K)
-        offset_torque = (est, std)
-        eff = oe.effect_to_noise.get("u0", float("inf"))
-        table.append(_row("offset.M_0", est, std, status_of(est, std, eff),
-                          "constant torque at the motor shaft (not part of the model file)",
-                          eff))
-    return Physical(scale, table, combos, values, offset_torque)
+        row = next(r for r in table if r["name"] == "offset.M_0")
+        offset_torque = (row["estimate"], row["std_error"])
+    resolved = dataclasses.replace(scale, R_M=pt.R_M, k_E=pt.k_E, k_m=pt.k_m)
+    return Physical(resolved, table, pt.combos, values, offset_torque)
 
 
 # ---- the parameter file ------------------------------------------------------------------------

@@ -48,10 +48,12 @@ class InverseResult:
     combinations: list
     Phi: np.ndarray
     weights: np.ndarray
+    cov: np.ndarray | None = None        # of the free values, order ``names``
+    effect_to_noise: dict | None = None  # RMS of a term's share of the voltage / RMS residual
 
 
 def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
-               edge=20) -> InverseResult:
+               edge=20, tied=None) -> InverseResult:
     """Weighted LS of the per-volt parameters ``names``.
 
     Parameters
@@ -64,6 +66,8 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
         The rig's geometry (kinematics of the regressor).
     names : list of str
         Per-volt parameters to fit; ``fixed`` the known ones (moved to the left-hand side).
+    tied : dict, optional
+        ``name -> (c0, c1)``: values ``c0 + c1 s_K`` of the fitted scale ``s_K`` (in ``names``).
     zero_speed : float
         Samples with ``|omega|`` at or below it (rad/s) are dropped.
     edge : int
@@ -75,12 +79,22 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
         Too few moving samples, or a parameter the logs do not excite (named).
     """
     fixed = dict(fixed or {})
-    allnames = list(names) + [n for n in fixed if n not in names]
+    tied = dict(tied or {})
+    held = [n for n in (*fixed, *tied) if n not in names]
+    cols = [n for n in names if n != "s_K"] + held
     rows, ys, vars_ = [], [], []
     n_total = 0
     for est, u in zip(states, voltages):
         sl = slice(edge, len(est.t) - edge)
-        Phi = regressor(est.phi[sl], est.omega[sl], est.acc[sl], template, allnames)
+        R = regressor(est.phi[sl], est.omega[sl], est.acc[sl], template, cols)
+        col = {n: R[:, j] for j, n in enumerate(cols)}
+        base = sum((col[n] * v for n, v in fixed.items() if n not in names),
+                   np.zeros(R.shape[0]))
+        base = base + sum((col[n] * c0 for n, (c0, _) in tied.items()), np.zeros(R.shape[0]))
+        if "s_K" in names:
+            col["s_K"] = sum((col[n] * c1 for n, (_, c1) in tied.items()),
+                             np.zeros(R.shape[0]))
+        Phi = np.column_stack([col[n] for n in names] + [base])
         keep = np.abs(est.omega[sl]) > zero_speed
         n_total += keep.size
         rows.append(Phi[keep])
@@ -94,9 +108,11 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
             f"not exciting enough: only {len(y)} samples move faster than {zero_speed:g} rad/s "
             f"(need at least {10 * len(names)}); the drive must turn to identify its inertias "
             "and friction")
-    free = [allnames.index(n) for n in names]
-    y = y - sum(Phi_all[:, allnames.index(k)] * v for k, v in fixed.items())
-    Phi = Phi_all[:, free]
+    y = y - Phi_all[:, -1]
+    Phi = Phi_all[:, :-1]
+    if not names:
+        return InverseResult({}, {}, [], float("nan"), len(y), n_total, [], Phi,
+                             np.ones(len(y)), np.zeros((0, 0)), {})
     norms = np.linalg.norm(Phi, axis=0)
     for j, n in enumerate(names):
         if norms[j] == 0 or np.count_nonzero(Phi[:, j]) < 50:
@@ -110,15 +126,21 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
     s2 = float(np.mean(r ** 2))
     # per-volt inertia a_M + a_Ji g^2: the a_J column is (g^2 acc + ...), so g^2 is not at
     # hand here; a_M is the larger part and sets the scale of the acceleration error
-    M = th[names.index("a_M")] if "a_M" in names else fixed["a_M"]
+    full = {**fixed, **dict(zip(names, th))}
+    for n, (c0, c1) in tied.items():
+        full[n] = c0 + c1 * full["s_K"]
+    M = full["a_M"]
     w = 1.0 / (s2 + M ** 2 * va)
     sw = np.sqrt(w)
     th, *_ = np.linalg.lstsq(Phi * sw[:, None], y * sw, rcond=None)
     r = (y - Phi @ th) * sw
     dof = max(len(y) - len(names), 1)
     cov = float(r @ r) / dof * np.linalg.pinv((Phi * sw[:, None]).T @ (Phi * sw[:, None]))
+    rr = float(np.sqrt(np.mean(r ** 2)))
+    effect = {n: float(np.sqrt(np.mean((Phi[:, j] * sw * th[j]) ** 2))) / max(rr, 1e-300)
+              for j, n in enumerate(names)}
     return InverseResult(theta={n: float(v) for n, v in zip(names, th)},
                          std={n: float(np.sqrt(max(cov[j, j], 0))) for j, n in enumerate(names)},
                          names=list(names), condition_number=condition_number(Phi * sw[:, None]),
                          n_used=len(y), n_total=n_total, combinations=combos, Phi=Phi,
-                         weights=w)
+                         weights=w, cov=cov, effect_to_noise=effect)

@@ -81,8 +81,9 @@ _OF_PATH = {pv.path: pv.name for pv in _SCALED}
 
 
 def physical_name(name: str) -> str:
-    """The physical parameter a per-volt value scales to (``a_J1`` -> ``link.regime1.J``)."""
-    return PER_VOLT[name].path
+    """The physical parameter a per-volt value scales to (``a_J1`` -> ``link.regime1.J``;
+    the fitted scale ``s_K`` of :mod:`sysid.physical` is ``R_M/k_m``)."""
+    return "the scale R_M/k_m" if name == "s_K" else PER_VOLT[name].path
 
 
 def per_volt_of(path: str) -> str | None:

@@ -108,10 +108,11 @@ def simulate_log(theta, P_template, est, u, dt, segment=None, nsub=1):
 
 
 def lower_bound(name: str) -> float:
-    """Physical lower bounds: inertias > 0, friction and damping >= 0, offset free."""
+    """Physical lower bounds: inertias and the scale > 0, friction and damping >= 0, offset
+    free."""
     if name == "u0":
         return -np.inf
-    return 1e-12 if name.startswith("a_") else 0.0
+    return 1e-12 if name.startswith(("a_", "s_")) else 0.0
 
 
 @dataclass
@@ -169,9 +170,10 @@ class SegmentResidual:
 
     def __init__(self, states, voltages, times, P_template, names, theta0, fixed=None,
                  segment=1.0, nsub=1, counts_per_rev=8000, fit_initial_speed=False,
-                 progress=None):
+                 progress=None, tied=None):
         self.states, self.voltages, self.P_template = states, voltages, P_template
         self.names, self.fixed = list(names), dict(fixed or {})
+        self.tied = dict(tied or {})
         self.nsub, self.progress = nsub, progress
         self.sig = 2 * math.pi / counts_per_rev / math.sqrt(12.0)
         self.dts = [float(np.mean(np.diff(t))) for t in times]
@@ -215,9 +217,12 @@ class SegmentResidual:
         return x0
 
     def unpack(self, x) -> dict:
-        """Per-volt values of ``x``, the fixed ones included."""
+        """Per-volt values of ``x``, the fixed and the tied ones included (a tied value is
+        ``c0 + c1 s_K``, :mod:`sysid.physical`)."""
         th = dict(self.fixed)
         th.update({n: float(v) for n, v in zip(self.names, x[:self.p] * self.scale)})
+        for n, (c0, c1) in self.tied.items():
+            th[n] = c0 + c1 * th["s_K"]
         return th
 
     def __call__(self, x) -> np.ndarray:
@@ -342,9 +347,22 @@ def _refine(res: SegmentResidual, cands, costs, progress):
     return best
 
 
+def _held(res: SegmentResidual) -> OutputErrorFit:
+    """Nothing to fit (every value held): the residual of the held values."""
+    x = np.zeros(0)
+    per_log = res.per_log(x)
+    rall = np.concatenate(per_log)
+    rr = math.sqrt(float(np.mean(rall ** 2)))
+    return OutputErrorFit(theta=res.unpack(x), names=[], cov=np.zeros((0, 0)),
+                          cov_white=np.zeros((0, 0)), std={}, cost=0.5 * float(rall @ rall),
+                          start_costs=[], nfev=res.nfev, n_segments=len(res.rows),
+                          rms_counts=rr / math.sqrt(12), residuals=[r * res.sig for r in per_log],
+                          effect_to_noise={})
+
+
 def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=None,
                      segment=1.0, starts=3, nsub=1, seed=0, counts_per_rev=8000,
-                     progress=None, fit_initial_speed=False) -> OutputErrorFit:
+                     progress=None, fit_initial_speed=False, tied=None) -> OutputErrorFit:
     """Fit the per-volt parameters ``names`` from ``theta0`` on all logs at once.
 
     Parameters
@@ -361,6 +379,9 @@ def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=N
         The per-volt parameters to fit; ``theta0`` holds their start values.
     fixed : dict, optional
         Per-volt values held.
+    tied : dict, optional
+        ``name -> (c0, c1)``: per-volt values ``c0 + c1 s_K`` of the fitted scale ``s_K``
+        (held physical values when the scale is unknown, :mod:`sysid.physical`).
     segment : float
         Segment length (s).
     starts : int
@@ -380,7 +401,9 @@ def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=N
     """
     res = SegmentResidual(states, voltages, times, P_template, names, theta0, fixed,
                           segment=segment, nsub=nsub, counts_per_rev=counts_per_rev,
-                          fit_initial_speed=fit_initial_speed, progress=progress)
+                          fit_initial_speed=fit_initial_speed, progress=progress, tied=tied)
+    if not res.p and not res.S:
+        return _held(res)
     cands = _candidates(res, res.x0(theta0), starts, seed)
     costs = []
     if len(cands) > 1 and not res.S:
