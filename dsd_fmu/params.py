@@ -63,6 +63,18 @@ class Field:
     def path(self) -> str:
         return f"{self.section}.{self.key}"
 
+    def check(self, value: Any, source: str = "<memory>") -> Any:
+        """``value`` checked against this row's rule (and converted: int or float).
+
+        >>> field_of("motor.R_M").check(2)
+        2.0
+        >>> field_of("motor.R_M").check(-1.0, "rig.toml")
+        Traceback (most recent call last):
+        ...
+        dsd_fmu.errors.ParamError: rig.toml: 'motor.R_M' must be > 0 [ohm], got -1.0
+        """
+        return _check(self, value, source)
+
 
 _LINK_FIELDS = [  # key, unit, rule, description, per-volt prefix, gear power
     ("J", "kg m^2", "pos", "equivalent link inertia", "a_J", 2),
