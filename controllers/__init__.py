@@ -11,7 +11,7 @@ Names are imported on first use, so ``import controllers`` stays cheap.
 """
 from __future__ import annotations
 
-import importlib
+from dsd_fmu.lazy import lazy_exports
 
 __all__ = ["plan", "plan_move", "Trajectory", "PlanningError", "Backstepping", "PDFeedForward",
            "validate", "ValidationResult", "write_validation", "run_pipeline",
@@ -25,11 +25,4 @@ _HOME = {"plan": "planner", "plan_move": "planner", "PlanningError": "planner",
          "build_system": "ssp"}
 
 
-def __getattr__(name):
-    if name in _HOME:
-        return getattr(importlib.import_module(f".{_HOME[name]}", __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted([*globals(), *__all__])
+__getattr__, __dir__ = lazy_exports(__name__, _HOME, __all__)

@@ -10,7 +10,7 @@ Names are imported on first use, so ``import sysid`` stays cheap.
 """
 from __future__ import annotations
 
-import importlib
+from dsd_fmu.lazy import lazy_exports
 
 __all__ = ["load_rig", "Rig", "PartialParams", "identify", "Identification",
            "IdentificationError", "read_log", "Log", "sweep_identify"]
@@ -20,11 +20,4 @@ _HOME = {"load_rig": "rig", "Rig": "rig", "PartialParams": "rig", "identify": "i
          "Log": "logs", "sweep_identify": "sweep"}
 
 
-def __getattr__(name):
-    if name in _HOME:
-        return getattr(importlib.import_module(f".{_HOME[name]}", __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted([*globals(), *__all__])
+__getattr__, __dir__ = lazy_exports(__name__, _HOME, __all__)
