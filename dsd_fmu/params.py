@@ -340,10 +340,10 @@ def _table(d: Mapping, dotted: str) -> Any:
     return node
 
 
-def _parse(d: Mapping[str, Any], source: str) -> DriveParams:
+def _check_layout(d: Mapping[str, Any], source: str) -> None:
+    """No unknown section or key anywhere."""
     if not isinstance(d, Mapping):
         raise ParamError(f"{source}: expected a table of sections, got {type(d).__name__}")
-    # unknown sections / keys
     allowed_top = {"geometry", "motor", "link", "experiment", "encoder", "backstepping",
                    *_FREEFORM}
     for k in d:
@@ -366,6 +366,9 @@ def _parse(d: Mapping[str, Any], source: str) -> DriveParams:
                 known = ", ".join(f.key for f in FIELDS if f.section == sec)
                 raise ParamError(f"{source}: unknown key '{sec}.{k}' (known: {known})")
 
+
+def _drive_kind(d: Mapping[str, Any], source: str) -> tuple[bool, bool, bool]:
+    """``(has lam, has K_D, has regime 2)``, consistent: a crank drive or a fixed-ratio one."""
     geo = _table(d, "geometry") or {}
     has_lam, has_kd = "lam" in geo, "K_D" in geo
     if has_lam and has_kd:
@@ -380,7 +383,12 @@ def _parse(d: Mapping[str, Any], source: str) -> DriveParams:
                          "[link.regime2]")
     if has_lam and not has_r2:
         raise ParamError(f"{source}: missing section [link.regime2] (a crank drive has two regimes)")
+    return has_lam, has_kd, has_r2
 
+
+def _values(d: Mapping[str, Any], source: str) -> dict[str, Any]:
+    """Every FIELDS value the drive's kind needs, checked against its rule."""
+    has_lam, has_kd, has_r2 = _drive_kind(d, source)
     vals: dict[str, Any] = {}
     for f in FIELDS:
         if f.path == "geometry.lam" and not has_lam or f.path == "geometry.K_D" and not has_kd:
@@ -391,6 +399,12 @@ def _parse(d: Mapping[str, Any], source: str) -> DriveParams:
         if t is None or f.key not in t:
             raise ParamError(f"{source}: missing key '{f.path}' ({f.description}, {f.unit})")
         vals[f.path] = _check(f, t[f.key], source)
+    return vals
+
+
+def _parse(d: Mapping[str, Any], source: str) -> DriveParams:
+    _check_layout(d, source)
+    vals = _values(d, source)
 
     def link(i):
         s = f"link.regime{i}"
