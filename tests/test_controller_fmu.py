@@ -1,13 +1,18 @@
 """The backstepping controller as a native FMU: the C controller against the Python one.
 
 Fed the encoder counts of a Python closed loop, the FMU must give the voltages of
-:class:`controllers.backstepping.Backstepping` (same equations, same floating-point
-operations: the tolerance is 1e-9 V, the measured difference is 0).  The readings come from
-closed loops against other plants (saturation, encoder noise) too, so the FMU is not only
-checked on its own trajectory.
+:class:`controllers.backstepping.Backstepping`: the C Kalman step is
+:func:`sysid.kalman.predict_update` in its arithmetic order and the law, prediction and clip
+those of ``controllers/backstepping.py``, so the measured difference is 0.0 V (bit for bit,
+both regimes, with and without prediction, smoothed and exact friction sign); the tolerance is
+1e-9 V.  The readings come from closed loops against other plants (saturation, encoder noise)
+too, so the FMU is not only checked on its own trajectory.  The Python side runs without the
+reference governor (``governor=False`` where ``Backstepping`` has one): the C controller has
+none yet (issue 13).
 """
 from __future__ import annotations
 
+import inspect
 import zipfile
 
 import numpy as np
@@ -67,9 +72,14 @@ def drive_fmu(fmu, encoder, start=None, phi=None):
     return {n: np.asarray(v[k0 - 1:]) for n, v in out.items()}
 
 
+#: The C controller has no reference governor yet (issue 13): compare with the plain clip.
+_NO_GOVERNOR = ({"governor": False}
+                if "governor" in inspect.signature(Backstepping).parameters else {})
+
+
 def python_loop(params, plant_params, traj, **kw):
-    c = Backstepping(params, traj, **{k: v for k, v in kw.items()
-                                      if k in ("predict", "omega_eps")})
+    c = Backstepping(params, traj, **_NO_GOVERNOR, **{k: v for k, v in kw.items()
+                                                      if k in ("predict", "omega_eps")})
     r = run_closed_loop(c, PythonPlant(plant_params), traj, params,
                         encoder_noise=kw.get("noise", 0.0),
                         rng=np.random.default_rng(kw.get("seed", 0)))
@@ -108,12 +118,17 @@ def test_voltages_equal_python_against_another_plant_with_noise(fmus, trajs, nom
     assert np.array_equal(out["saturated"][:n].astype(bool), r.saturated[:n])
 
 
-def test_without_prediction_and_with_the_exact_sign(fmus, trajs, nominal):
-    """The other branches of the law: predict = 0 (no delay compensation), omega_eps = 0."""
-    r = python_loop(nominal, nominal, trajs[1], predict=False, omega_eps=0.0)
-    out = drive_fmu(fmus[1], r.encoder, {"predict": 0, "omega_eps": 0.0})
+@pytest.mark.parametrize("regime", [1, 2])
+def test_without_prediction_and_with_the_exact_sign(fmus, trajs, nominal, regime):
+    """The other branches of the law: predict = 0 (no delay compensation), omega_eps = 0.
+    At rest at the end of the regime-2 move the speed estimate is ~1e-12 rad/s and the exact
+    sign takes its sign: a Kalman step in another arithmetic order flipped it there (the
+    friction term, 2.19e-6 V at that position)."""
+    r = python_loop(nominal, nominal, trajs[regime], predict=False, omega_eps=0.0)
+    out = drive_fmu(fmus[regime], r.encoder, {"predict": 0, "omega_eps": 0.0})
     n = len(r.u) - 1
     assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
+    assert np.max(np.abs(out["omega_hat"][1:n + 1] - r.omega_hat[:n])) <= 1e-9
 
 
 def test_phi_input_quantised_inside(fmus, trajs, nominal):

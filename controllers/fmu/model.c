@@ -1,9 +1,11 @@
 /* The backstepping tracking controller of the Dual Smart Drive as a co-simulation model.
  *
- * The same equations and the same floating-point operations, in the same order, as the Python
- * controller (controllers/backstepping.py: Backstepping.step, _step_kernel, backstepping_law,
- * _predict, _rk2; sysid/kalman.py: EncoderKalman.step; dsd_fmu/dynamics.py: terms_nb), so
- * that fed the same readings it gives the same voltages to rounding:
+ * The same equations as the Python controller, each written in the arithmetic order of its
+ * Python home (controllers/backstepping.py: Backstepping.step, _step_kernel, backstepping_law,
+ * _predict, _rk2; sysid/kalman.py: EncoderKalman.step, predict_update, _fill_model;
+ * dsd_fmu/dynamics.py: terms_nb, through drive.h), so that fed the same readings it gives the
+ * same voltages bit for bit (tests/test_controller_fmu.py: measured 0.0 V, tolerance 1e-9 V;
+ * against Backstepping without the reference governor, which is not in C yet):
  *
  *   reading c at t_k -> Kalman filter (state phi, omega, acc; white jerk; cell-centre
  *   measurement) -> (phi_hat, omega_hat);  e1 = phi_hat - phi_d,  z2 = omega_hat - omega_d
@@ -128,7 +130,11 @@ static double clip(double u, double lim, int *sat) {
     return u > lim ? lim : (u < -lim ? -lim : u);
 }
 
-/* ---- the causal encoder Kalman filter (sysid.kalman.EncoderKalman.step) ---- */
+/* ---- the causal encoder Kalman filter (sysid.kalman.EncoderKalman.step) ----
+ * The recursion of sysid.kalman.predict_update on the model of sysid.kalman._fill_model, in
+ * their arithmetic order, so the bits are the same: sums left to right, F P F' + Q starting
+ * from Q, the gain from the column Pp[:, 0] of the full prediction, P -= K Pp[0, :], then
+ * P symmetrised by averaging (kept as its upper triangle). */
 static void kalman(ModelInstance *comp, int32_t counts, double dt, double *phi, double *om) {
     const double q = 2.0 * PI / (double)I(counts_per_rev);
     const double Rm = pow(q, 2.0) / 12.0;
@@ -141,44 +147,57 @@ static void kalman(ModelInstance *comp, int32_t counts, double dt, double *phi, 
         *phi = X(x0); *om = X(x1);
         return;
     }
-    const double jerk = R(jerk_psd), d2 = dt * dt, d3 = pow(dt, 3.0);
-    const double f00 = 1.0, f01 = dt, f02 = 0.5 * dt * dt, f10 = 0.0, f11 = 1.0, f12 = dt,
-                 f20 = 0.0, f21 = 0.0, f22 = 1.0;
-    const double q00 = jerk * (d3 * d2 / 20.0), q01 = jerk * (d2 * d2 / 8.0),
-                 q02 = jerk * (d3 / 6.0), q11 = jerk * (d3 / 3.0), q12 = jerk * (d2 / 2.0),
-                 q22 = jerk * dt;
-    const double q10 = q01, q20 = q02, q21 = q12;
-    const double p00 = X(p00), p01 = X(p01), p02 = X(p02), p11 = X(p11), p12 = X(p12),
-                 p22 = X(p22);
-    const double p10 = p01, p20 = p02, p21 = p12;
-    const double x0 = X(x0), x1 = X(x1), x2 = X(x2);
-    double y0 = f00 * x0 + f01 * x1 + f02 * x2;
-    double y1 = f10 * x0 + f11 * x1 + f12 * x2;
-    double y2 = f20 * x0 + f21 * x1 + f22 * x2;
-    const double a00 = f00 * p00 + f01 * p10 + f02 * p20;
-    const double a01 = f00 * p01 + f01 * p11 + f02 * p21;
-    const double a02 = f00 * p02 + f01 * p12 + f02 * p22;
-    const double a10 = f10 * p00 + f11 * p10 + f12 * p20;
-    const double a11 = f10 * p01 + f11 * p11 + f12 * p21;
-    const double a12 = f10 * p02 + f11 * p12 + f12 * p22;
-    const double a20 = f20 * p00 + f21 * p10 + f22 * p20;
-    const double a21 = f20 * p01 + f21 * p11 + f22 * p21;
-    const double a22 = f20 * p02 + f21 * p12 + f22 * p22;
-    double m00 = a00 * f00 + a01 * f01 + a02 * f02 + q00;
-    double m01 = a00 * f10 + a01 * f11 + a02 * f12 + 0.5 * (q01 + q10);
-    double m02 = a00 * f20 + a01 * f21 + a02 * f22 + 0.5 * (q02 + q20);
-    double m11 = a10 * f10 + a11 * f11 + a12 * f12 + q11;
-    double m12 = a10 * f20 + a11 * f21 + a12 * f22 + 0.5 * (q12 + q21);
-    double m22 = a20 * f20 + a21 * f21 + a22 * f22 + q22;
-    const double S = m00 + Rm;
-    const double k0 = m00 / S, k1 = m01 / S, k2 = m02 / S;
-    const double r = z - y0;
-    y0 = y0 + k0 * r; y1 = y1 + k1 * r; y2 = y2 + k2 * r;
-    const double n00 = m00 - k0 * m00, n01 = m01 - k0 * m01, n02 = m02 - k0 * m02,
-                 n11 = m11 - k1 * m01, n12 = m12 - k1 * m02, n22 = m22 - k2 * m02;
-    X(x0) = y0; X(x1) = y1; X(x2) = y2;
-    X(p00) = n00; X(p01) = n01; X(p02) = n02; X(p11) = n11; X(p12) = n12; X(p22) = n22;
-    *phi = y0; *om = y1;
+    /* F(dt), Q(dt) as sysid.kalman._fill_model writes them */
+    const double jerk = R(jerk_psd), d2 = dt * dt, d3 = d2 * dt;
+    const double F[3][3] = {{1.0, dt, 0.5 * d2}, {0.0, 1.0, dt}, {0.0, 0.0, 1.0}};
+    double Q[3][3];
+    Q[0][0] = jerk * d3 * d2 / 20.0;
+    Q[0][1] = Q[1][0] = jerk * d2 * d2 / 8.0;
+    Q[0][2] = Q[2][0] = jerk * d3 / 6.0;
+    Q[1][1] = jerk * d3 / 3.0;
+    Q[1][2] = Q[2][1] = jerk * d2 / 2.0;
+    Q[2][2] = jerk * dt;
+    const double P[3][3] = {{X(p00), X(p01), X(p02)}, {X(p01), X(p11), X(p12)},
+                            {X(p02), X(p12), X(p22)}};
+    const double x[3] = {X(x0), X(x1), X(x2)};
+    double xp[3], FP[3][3], Pp[3][3], K[3], xn[3], Pn[3][3];
+    /* sysid.kalman.predict_update, loop for loop */
+    for (int i = 0; i < 3; i++) {                   /* x = F x, F P */
+        double s = 0.0;
+        for (int j = 0; j < 3; j++) s += F[i][j] * x[j];
+        xp[i] = s;
+        for (int j = 0; j < 3; j++) {
+            s = 0.0;
+            for (int m = 0; m < 3; m++) s += F[i][m] * P[m][j];
+            FP[i][j] = s;
+        }
+    }
+    for (int i = 0; i < 3; i++) {                   /* P = F P F' + Q, from Q */
+        for (int j = 0; j < 3; j++) {
+            double s = Q[i][j];
+            for (int m = 0; m < 3; m++) s += FP[i][m] * F[j][m];
+            Pp[i][j] = s;
+        }
+    }
+    const double S = Pp[0][0] + Rm;
+    const double r = z - xp[0];
+    for (int i = 0; i < 3; i++) {                   /* K = P H' / S (column 0), x += K r */
+        K[i] = Pp[i][0] / S;
+        xn[i] = xp[i] + K[i] * r;
+    }
+    for (int i = 0; i < 3; i++)                     /* P -= K H P */
+        for (int j = 0; j < 3; j++) Pn[i][j] = Pp[i][j] - K[i] * Pp[0][j];
+    for (int i = 0; i < 3; i++) {                   /* symmetric to rounding: the average */
+        for (int j = i + 1; j < 3; j++) {
+            const double a = 0.5 * (Pn[i][j] + Pn[j][i]);
+            Pn[i][j] = a;
+            Pn[j][i] = a;
+        }
+    }
+    X(x0) = xn[0]; X(x1) = xn[1]; X(x2) = xn[2];
+    X(p00) = Pn[0][0]; X(p01) = Pn[0][1]; X(p02) = Pn[0][2];
+    X(p11) = Pn[1][1]; X(p12) = Pn[1][2]; X(p22) = Pn[2][2];
+    *phi = xn[0]; *om = xn[1];
 }
 
 /* One sample of Backstepping.step at reference time tau = j * dt (j >= 0) with reading c:
