@@ -113,7 +113,12 @@ class _Stages:
     def done(self, name):
         self.times[name] += time.perf_counter()
 
-    def total(self):
+    def finished(self) -> dict[str, float]:
+        """The stages done so far and the total until now (s)."""
+        done = {k: v for k, v in self.times.items() if v >= 0}
+        return {**done, "total": time.perf_counter() - self._t0}
+
+    def total(self) -> dict[str, float]:
         self.times["total"] = time.perf_counter() - self._t0
         return self.times
 
@@ -180,9 +185,10 @@ def run_pipeline(data_dir, out, *, monte_carlo: int = 10, seed: int = 0, campaig
         stage.done("validate")
 
         stage("index", "index")
-        times = stage.total()
-        write_index(tmp / "index.html", model, truth, val, times, inp)
+        # the page shows the stages before it and the total so far (its own time is tiny)
+        write_index(tmp / "index.html", model, truth, val, stage.finished(), inp)
         stage.done("index")
+        times = stage.total()
     say(f"done in {times['total']:.1f} s: {out}/index.html")
     return PipelineResult(ident, out / "identified.fmu", plans, val, times, out, inp)
 
