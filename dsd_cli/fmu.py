@@ -13,7 +13,8 @@ __all__ = ["register"]
 
 
 def register(sub) -> None:
-    p = sub.add_parser("fmu", help="build the plant and controller FMUs and the SSP package, run or inspect them",
+    p = sub.add_parser("fmu", help="build the plant and controller FMUs and the SSP package, "
+                                   "run or inspect them",
                        description="Build the plant as a native C FMU (FMI 2.0 / 3.0, model "
                                    "exchange and co-simulation), the backstepping controller "
                                    "FMU and the SSP package of the closed loop; run a package; "

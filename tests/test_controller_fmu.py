@@ -242,7 +242,7 @@ def test_no_model_exchange_interface(fmus):
     d = extract(str(fmus[1]))
     m = FMU2Model(guid=md.guid, unzipDirectory=d,
                   modelIdentifier=md.coSimulation.modelIdentifier, instanceName="me")
-    with pytest.raises(Exception):
+    with pytest.raises(Exception, match="Failed to instantiate"):
         m.instantiate()
 
 

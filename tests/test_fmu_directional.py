@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fmpy.fmi1 import FMICallException
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Model
 from fmpy.fmi3 import FMU3Model
@@ -91,7 +92,7 @@ def test_directional_derivatives_match_finite_differences(nominal, fmi, phi, ome
 def test_directional_derivative_rejects_non_differentiable_variables(nominal, fmi):
     model, vr = _model_exchange(build_cached(nominal, fmi), fmi, {"omega_start": 10.0})
     try:
-        with pytest.raises(Exception):
+        with pytest.raises(FMICallException):
             model.getDirectionalDerivative([vr["encoder"]], [vr["u"]], [1.0])
     finally:
         model.freeInstance()

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from fmpy.fmi1 import FMICallException
 
 from dsd_fmu.fmu import build_cached
 from dsd_fmu.fmu.drive import open_slave
@@ -39,12 +40,12 @@ def test_bad_input_value_is_an_error_with_a_message(nominal, fmi, value):
     try:
         s.do_step(1e-3)
         before = s.get_real(("phi", "omega"))
-        with pytest.raises(Exception):
+        with pytest.raises(FMICallException):
             _setr(s, "u", value)
         assert any(st == ERROR and cat == "logStatusError" and "'u'" in m for st, cat, m in log)
         assert ("finite" in log.text()) or ("out of range" in log.text())
         # the instance is in the error state: stepping is refused, the values stay valid
-        with pytest.raises(Exception):
+        with pytest.raises(FMICallException):
             s.do_step(1e-3)
         after = s.get_real(("phi", "omega"))
         assert after == before and all(map(math.isfinite, after))
@@ -57,7 +58,7 @@ def test_bad_input_value_is_an_error_with_a_message(nominal, fmi, value):
                                         ("K_G", math.nan), ("cs_max_step", 1.0)])
 def test_out_of_range_parameter_is_rejected(nominal, fmi, name, value):
     log = Log()
-    with pytest.raises(Exception):
+    with pytest.raises(FMICallException):
         open_slave(build_cached(nominal, fmi), {name: value}, logger=log)
     assert f"'{name}'" in log.text()
 
@@ -66,7 +67,7 @@ def test_out_of_range_parameter_is_rejected(nominal, fmi, name, value):
 def test_fixed_parameter_after_initialization_is_an_error(nominal, fmi):
     s, log = _open(nominal, fmi)
     try:
-        with pytest.raises(Exception):
+        with pytest.raises(FMICallException):
             _setr(s, "K_G", 50.0)
         assert "fixed parameter" in log.text()
     finally:
@@ -98,7 +99,7 @@ def test_tunable_parameter_between_steps(nominal, fmi):
 def test_outputs_and_locals_are_not_settable(nominal, fmi):
     s, log = _open(nominal, fmi)
     try:
-        with pytest.raises(Exception):
+        with pytest.raises(FMICallException):
             _setr(s, "phi", 1.0)
         assert "not settable" in log.text()
     finally:
@@ -110,7 +111,7 @@ def test_outputs_and_locals_are_not_settable(nominal, fmi):
 def test_bad_do_step_arguments(nominal, fmi, t, h):
     s, log = _open(nominal, fmi)
     try:
-        with pytest.raises(Exception):
+        with pytest.raises(FMICallException):
             s.fmu.doStep(currentCommunicationPoint=t, communicationStepSize=h)
         assert "doStep" in log.text()
     finally:
@@ -128,10 +129,10 @@ def test_wrong_state_calls(nominal, fmi, tmp_path):
     f = cls(guid=md.guid, unzipDirectory=extract(str(fmu), unzipdir=tmp_path),
             modelIdentifier="DualSmartDrive", instanceName="w")
     f.instantiate()
-    with pytest.raises(Exception):           # doStep before initialization
+    with pytest.raises(FMICallException):           # doStep before initialization
         f.doStep(0.0, 1e-3)
     f.reset()                                 # reset leaves the error state
-    with pytest.raises(Exception):           # exit without enter
+    with pytest.raises(FMICallException):           # exit without enter
         f.exitInitializationMode()
     f.freeInstance()
 
@@ -185,7 +186,7 @@ def test_non_finite_state_is_an_error_not_a_nan(nominal, fmi):
         assert "not finite" in log.text()
         return
     try:
-        with pytest.raises(Exception):
+        with pytest.raises(FMICallException):
             for _ in range(1000):
                 s.do_step(1e-3)
         # whichever check trips first (a non-finite value, or an encoder count that no longer
@@ -199,7 +200,7 @@ def test_non_finite_state_is_an_error_not_a_nan(nominal, fmi):
 @pytest.mark.parametrize("fmi", FMI)
 def test_encoder_overflow_is_reported(nominal, fmi):
     log = Log()
-    with pytest.raises(Exception):
+    with pytest.raises(FMICallException):
         open_slave(build_cached(nominal, fmi), {"phi_start": 1e8}, logger=log)
     assert "Int32" in log.text()
 
@@ -216,7 +217,7 @@ def test_log_categories(nominal, fmi):
             s.do_step(0.01)
         ev = [m for _, cat, m in log if cat == "logEvents"]
         assert ev and "regime" in ev[0]
-        with pytest.raises(Exception):
+        with pytest.raises(FMICallException):
             s.fmu.setDebugLogging(True, ["logNoSuchThing"])
         assert "unknown log category" in log.text()
     finally:
@@ -232,5 +233,5 @@ def test_wrong_token_fails_to_instantiate(nominal, fmi, tmp_path):
     f = cls(guid="{not-the-token}", unzipDirectory=extract(str(build_cached(nominal, fmi)),
                                                            unzipdir=tmp_path),
             modelIdentifier="DualSmartDrive", instanceName="x")
-    with pytest.raises(Exception):
+    with pytest.raises(Exception, match="Failed to instantiate"):
         f.instantiate()

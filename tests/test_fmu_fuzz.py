@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import ctypes as C
 import math
-import os
 import random
 import subprocess
 import sys

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fmpy.fmi1 import FMICallException
 
 from dsd_fmu.fmu import build_cached
 from dsd_fmu.fmu.drive import REAL_OUTPUTS, open_slave
@@ -74,7 +75,7 @@ def test_corrupt_serialized_state_is_rejected(nominal, fmi):
         blob = bytearray(ser(get()))
         des = s.fmu.deserializeFMUState if fmi == 3 else s.fmu.deSerializeFMUstate
         blob[0] ^= 0xFF
-        with pytest.raises(Exception):
+        with pytest.raises(FMICallException):
             des(bytes(blob))
     finally:
         s.close()
@@ -85,13 +86,13 @@ def test_several_instances_at_once(nominal, fmi):
     fmu = build_cached(nominal, fmi)
     slaves = [open_slave(fmu, {"R_M": 2.0 + j}, instance_name=f"i{j}") for j in range(3)]
     try:
-        for k in range(200):
+        for _ in range(200):
             for s in slaves:           # interleaved
                 s.set_real(("u",), (10.8,))
                 s.do_step(1e-3)
         phis = [s.get_real(("phi",))[0] for s in slaves]
         alone = open_slave(fmu, {"R_M": 3.0}, instance_name="alone")
-        for k in range(200):
+        for _ in range(200):
             alone.set_real(("u",), (10.8,))
             alone.do_step(1e-3)
         assert alone.get_real(("phi",))[0] == phis[1]

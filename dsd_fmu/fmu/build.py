@@ -31,8 +31,8 @@ from ..params import DriveParams
 from .variables import MODEL_IDENTIFIER, c_header, variables
 from .xml import SOURCE_FILES, build_description, documentation_html, model_description
 
-__all__ = ["build_fmu", "build_cached", "find_compiler", "platform_folder", "fmi_headers_dir", "C_DIR",
-           "CFLAGS", "ModelSources", "package_fmu", "compile_sources"]
+__all__ = ["build_fmu", "build_cached", "find_compiler", "platform_folder", "fmi_headers_dir",
+           "C_DIR", "CFLAGS", "ModelSources", "package_fmu", "compile_sources"]
 
 #: Folder of the hand-written C sources (package data).
 C_DIR = Path(__file__).with_name("c")

@@ -261,6 +261,7 @@ from the project's Python variable table; the same equations as <code>dsd_fmu.dy
 </table>
 <h2>Rebuilding</h2>
 <p>The <code>sources/</code> folder holds every file needed, including the FMI headers:
-<code>cc -shared -fPIC -O2 -std=c99 -o {MODEL_IDENTIFIER}.so {' '.join(SOURCE_FILES[fmi_version])} -lm</code>.</p>
+<code>cc -shared -fPIC -O2 -std=c99 -o {MODEL_IDENTIFIER}.so \
+{' '.join(SOURCE_FILES[fmi_version])} -lm</code>.</p>
 </body></html>
 """
