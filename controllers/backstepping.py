@@ -62,10 +62,12 @@ import numpy as np
 
 from dsd_fmu.dynamics import IDX, terms_nb
 
+from .governor import DEFAULT_RECOVERY, max_feasible_rate, table_at
+
 _K_M, _R_M = IDX["motor.k_m"], IDX["motor.R_M"]   # kernel slots (compiled in)
 
-__all__ = ["Backstepping", "backstepping_law", "default_omega_eps", "make_estimator",
-           "ReferenceTable", "CONTROL_JERK_PSD"]
+__all__ = ["Backstepping", "backstepping_law", "governed_law", "default_omega_eps",
+           "make_estimator", "ReferenceTable", "CONTROL_JERK_PSD"]
 
 
 def default_omega_eps(params) -> float:
@@ -161,20 +163,65 @@ class ReferenceTable:
 
 
 @numba.njit(cache=True)
-def _step_kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim, predict):
+def governed_law(phi, om, x, lag, r_prev, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim,
+                 recovery):
+    """Eq. (21) at ``(phi, om)`` against the governed reference (:mod:`controllers.governor`).
+
+    ``x`` is the half-sample index of the evaluation time on the planned time axis, ``lag``
+    the time the governor gave up so far (the path time is ``x h - lag``), ``r_prev`` the
+    path speed of the previous sample.  Returns ``(u, feasible, r, lag_next)``: the demand
+    at the largest feasible path speed ``r`` (at most ``r_prev + recovery dt``) and the lag
+    at the next sample.  The demand is the quadratic ``a2 r^2 + a1 r + a0`` of the module doc
+    of :mod:`controllers.governor`, whose ``a0`` is the law at ``r = 0``.
+    """
+    h = 0.5 * dt
+    pd_, od, ad = table_at(Rp, Ro, Ra, x - lag / h, h)
+    M, _, _ = terms_nb(phi, om, 0.0, 0.0, P)
+    K = (P[_K_M] / P[_R_M]) / M
+    a0, _, _ = backstepping_law(phi, om, pd_, 0.0, -r_prev * od / dt, P, k1, k2, kappa, eps)
+    a2 = ad / K
+    a1 = od * (1.0 / dt + k1 + k2) / K
+    r_cap = min(1.0, r_prev + recovery * dt)
+    r, ok = max_feasible_rate(a2, a1, a0, lim, r_cap)
+    u, _, _ = backstepping_law(phi, om, pd_, r * od, r * r * ad + (r - r_prev) * od / dt, P, k1,
+                               k2, kappa, eps)
+    return u, ok, r, lag + (1.0 - r) * dt
+
+
+@numba.njit(cache=True)
+def _reference_now(Rp, Ro, Ra, jn, lag, r, dt):
+    """``(phi_r, omega_r)`` of the (governed) reference at half-sample index ``jn``."""
+    if lag == 0.0 and r == 1.0:
+        return Rp[jn], Ro[jn]
+    pd_, od, _ = table_at(Rp, Ro, Ra, jn - lag / (0.5 * dt), 0.5 * dt)
+    return pd_, r * od
+
+
+@numba.njit(cache=True)
+def _step_kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim, predict,
+                 govern, lag, r, recovery):
     """One sample of :meth:`Backstepping.step` on the grid: ``(u_next, clipped, u_unsat, e1,
-    z2, V2)`` from the estimate, the voltage applied now and the reference indices of now
-    (``jn``) and of the middle of the next sample (``jl``)."""
-    e1 = phi - Rp[jn]
-    z2 = om - Ro[jn] + k1 * e1
+    z2, V2, lag, r)`` from the estimate, the voltage applied now, the reference indices of now
+    (``jn``) and of the middle of the next sample (``jl``) and the governor's state (``lag``,
+    path speed ``r``; ``lag == 0, r == 1``: idle, the ungoverned law on the table)."""
+    idle = lag == 0.0 and r == 1.0
+    pd_, od = _reference_now(Rp, Ro, Ra, jn, lag, r, dt)
+    e1 = phi - pd_
+    z2 = om - od + k1 * e1
     V2 = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2
     j = jn
     if predict:
         phi, om = _predict(phi, om, u_now, dt, u_now, 0.5 * dt, P, eps)
         j = jl
-    u, _, _ = backstepping_law(phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, kappa, eps)
+    if idle:
+        u, _, _ = backstepping_law(phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, kappa, eps)
+        if not govern or (-lim <= u <= lim):
+            uc = lim if u > lim else (-lim if u < -lim else u)
+            return uc, (u > lim or u < -lim), u, e1, z2, V2, lag, r
+    u, ok, r, lag = governed_law(phi, om, float(j), lag, r, Rp, Ro, Ra, P, k1, k2, kappa, eps,
+                                 dt, lim, recovery)
     uc = lim if u > lim else (-lim if u < -lim else u)
-    return uc, (u > lim or u < -lim), u, e1, z2, V2
+    return uc, not ok, u, e1, z2, V2, lag, r
 
 
 #: White-jerk density of the controller's Kalman filter (rad^2/s^5).  Larger than the
@@ -212,17 +259,26 @@ class Backstepping:
         Compensate the one-sample delay by a one-step model prediction (default True).
     gains : (k1, k2, kappa), optional
         Override the gains of ``params``.
+    governor : bool
+        Slow the reference along its path when the demand would exceed the supply
+        (:mod:`controllers.governor`; default True).  Idle, and the voltages bit-identical to
+        ``governor=False``, as long as no demand exceeds ``u_supply``.
+    recovery : float
+        Fastest return of the governor's path speed to 1 (1/s, default
+        :data:`controllers.governor.DEFAULT_RECOVERY`).
 
     Attributes after each step: ``u`` (voltage applied on this sample), ``saturated`` (whether
     ``u`` was clipped), ``u_next`` (computed for the next sample), ``u_unsat`` (``u_next``
     before the clip), ``phi_hat``, ``omega_hat``, ``e1``, ``z2``,
-    ``V2`` (all at the current sample).
+    ``V2`` (all at the current sample, against the governed reference); the governor's
+    ``lag`` (s of the plan given up so far: the move ends that much later) and path speed
+    ``r`` after the computation of ``u_next``.
     """
 
     name = "backstepping"
 
     def __init__(self, params, trajectory, *, dt=None, omega_eps=None, estimator=None,
-                 predict=True, gains=None, t0=0.0):
+                 predict=True, gains=None, t0=0.0, governor=True, recovery=DEFAULT_RECOVERY):
         self.params = params
         self.dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
         g = params.backstepping
@@ -236,6 +292,13 @@ class Backstepping:
         self.ref = ReferenceTable(trajectory, self.dt, t0)
         self.estimator = estimator if estimator is not None else make_estimator(params, self.dt)
         self.predict = bool(predict)
+        self.governor = bool(governor)
+        self.recovery = float(recovery)
+        if not self.recovery > 0:
+            raise ValueError(f"recovery must be > 0 1/s, got {recovery!r}")
+        if not self.governor:
+            self.name = "backstepping_clip"
+
         self.reset()
 
     def reset(self):
@@ -245,7 +308,14 @@ class Backstepping:
         self.saturated = self._sat_next = False
         self.phi_hat = self.omega_hat = math.nan
         self.e1 = self.z2 = self.V2 = math.nan
+        self.lag, self.r = 0.0, 1.0
         self._t_last = None
+
+    @property
+    def governed(self) -> bool:
+        """Whether the governor has slowed the reference (it never returns to the plan's
+        time axis: the lag is lost time)."""
+        return not (self.lag == 0.0 and self.r == 1.0)
 
     def step(self, t, counts):
         """Read the encoder at ``t``; return the voltage applied on ``[t, t + dt)``."""
@@ -274,25 +344,47 @@ class Backstepping:
         ref = self.ref
         jn = ref.index(t)
         if jn >= 0 and jn + 3 < ref.n:             # on the grid: one compiled call
-            (self.u_next, self._sat_next, self.u_unsat, self.e1, self.z2,
-             self.V2) = _step_kernel(phi, om, self.u, jn, jn + 3, *ref.arrays, self.P,
-                                     self.k1, self.k2, self.kappa, self.omega_eps, self.dt,
-                                     self.u_supply, self.predict)
+            (self.u_next, self._sat_next, self.u_unsat, self.e1, self.z2, self.V2, self.lag,
+             self.r) = _step_kernel(phi, om, self.u, jn, jn + 3, *ref.arrays, self.P,
+                                    self.k1, self.k2, self.kappa, self.omega_eps, self.dt,
+                                    self.u_supply, self.predict, self.governor, self.lag,
+                                    self.r, self.recovery)
             return self.u
-        pd_, od, dd = ref.at(t)
+        # off the grid or past the table: the reference through ReferenceTable.at while the
+        # governor is idle, the table at a fractional index once it is not
+        if self.governed:
+            pd_, od = self._governed_now(t)
+        else:
+            pd_, od, _ = ref.at(t)
         e1 = phi - pd_
         z2 = om - od + self.k1 * e1
         self.e1, self.z2 = e1, z2
         self.V2 = 0.5 * e1 * e1 + 0.5 * self.kappa * z2 * z2
+        t_eval = t
         if self.predict:
             # state at the middle of the next sample: one sample under the voltage already
             # committed, half a sample under the same voltage (the one being computed is not
             # known yet; it differs by the change of the law over one sample)
             phi, om = _predict(phi, om, self.u, self.dt, self.u, h, self.P, self.omega_eps)
-            self.u_next, self._sat_next = self._law(phi, om, t + self.dt + h)
-        else:
-            self.u_next, self._sat_next = self._law(phi, om, t)
+            t_eval = t + self.dt + h
+        if not self.governed:
+            self.u_next, self._sat_next = self._law(phi, om, t_eval)
+            if not (self.governor and self._sat_next):
+                return self.u
+        u, ok, self.r, self.lag = governed_law(
+            phi, om, (t_eval - ref.t0) / h, self.lag, self.r, *ref.arrays, self.P, self.k1,
+            self.k2, self.kappa, self.omega_eps, self.dt, self.u_supply, self.recovery)
+        lim = self.u_supply
+        self.u_unsat = u
+        self.u_next, self._sat_next = (lim if u > lim else (-lim if u < -lim else u)), not ok
         return self.u
+
+    def _governed_now(self, t):
+        """``(phi_r, omega_r)`` of the governed reference at ``t`` (off the grid)."""
+        ref = self.ref
+        h = 0.5 * self.dt
+        pd_, od, _ = table_at(*ref.arrays, (t - ref.t0) / h - self.lag / h, h)
+        return pd_, self.r * od
 
     def _law(self, phi, om, t):
         """Saturated eq. (21) at ``(phi, om)`` against the reference at ``t``; (u, clipped)."""

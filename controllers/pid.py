@@ -34,13 +34,20 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dsd_fmu import kinematics as kin
 
+from dsd_fmu.dynamics import terms_nb
+
 from .backstepping import ReferenceTable, make_estimator
 from .closed_loop import sample_means
+from .governor import DEFAULT_RECOVERY, max_feasible_rate, table_at
+
+if TYPE_CHECKING:
+    import control
 
 __all__ = ["PDTuning", "linear_model", "tune_pd", "kalman_gain", "PDFeedForward"]
 
@@ -138,12 +145,19 @@ def tune_pd(params, regime=1, dt=None, pm_min=45.0) -> PDTuning:
 
 
 class PDFeedForward:
-    """PD on the Kalman estimate plus the planned voltage as feed-forward (see module doc)."""
+    """PD on the Kalman estimate plus the planned voltage as feed-forward (see module doc).
+
+    With ``governor=True`` (name ``pd_ff_gov``) the reference governor of
+    :mod:`controllers.governor` slows the reference along its path when the demand would
+    exceed the supply; governed, the feed-forward is the controller's model inverted along the
+    governed reference (the planned voltage is only valid at the plan's speed).  Idle (and the
+    voltages those of ``governor=False``) until a demand exceeds the supply.
+    """
 
     name = "pd_ff"
 
     def __init__(self, params, trajectory, *, regime=None, dt=None, estimator=None,
-                 tuning=None, t0=0.0):
+                 tuning=None, t0=0.0, governor=False, recovery=DEFAULT_RECOVERY):
         self.params = params
         self.dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
         regime = regime if regime is not None else trajectory.meta.get("regime", 1)
@@ -157,10 +171,23 @@ class PDFeedForward:
         self._ff_table = sample_means(trajectory, self.dt, t0).tolist()
         self.t0 = float(t0)
         self.estimator = estimator if estimator is not None else make_estimator(params, self.dt)
+        self.governor = bool(governor)
+        self.recovery = float(recovery)
+        if self.governor:
+            self.name = "pd_ff_gov"
+        self.P = params.vector()
+        self._K_Mb = params.motor.k_m / params.motor.R_M
+        from .backstepping import default_omega_eps
+        self._eps = default_omega_eps(params)
         self.u = self.u_next = 0.0
         self.saturated = self._sat_next = False
         self.phi_hat = self.omega_hat = math.nan
+        self.lag, self.r = 0.0, 1.0
         self._t_last = None
+
+    @property
+    def governed(self) -> bool:
+        return not (self.lag == 0.0 and self.r == 1.0)
 
     def _ff(self, t):
         """Mean planned voltage over the sample starting at ``t``."""
@@ -180,7 +207,11 @@ class PDFeedForward:
             self.u, self.saturated = self._law(phi, om, t, t)
         else:
             self.u, self.saturated = self.u_next, self._sat_next
-        self.u_next, self._sat_next = self._law(phi, om, t, t + self.dt)
+        if not self.governed:
+            self.u_next, self._sat_next = self._law(phi, om, t, t + self.dt)
+            if not (self.governor and self._sat_next):
+                return self.u
+        self.u_next, self._sat_next = self._governed_law(phi, om, t)
         return self.u
 
     def _law(self, phi, om, t_meas, t_apply):
@@ -188,3 +219,25 @@ class PDFeedForward:
         u = self._ff(t_apply) + self.Kp * (pd_ - phi) + self.Kd * (od - om)
         lim = self.u_supply
         return (lim if u > lim else (-lim if u < -lim else u)), (u > lim or u < -lim)
+
+    def _governed_law(self, phi, om, t):
+        """PD on the governed reference at ``t``, the model's inverse along it at the middle
+        of the sample the voltage is held over; the path speed from the quadratic demand."""
+        ref, dt, h = self.ref, self.dt, 0.5 * self.dt
+        x = (t - ref.t0) / h - self.lag / h
+        pd_, od, _ = table_at(*ref.arrays, x, h)
+        fb = self.Kp * (pd_ - phi) + self.Kd * (self.r * od - om)
+        pa, oa, aa = table_at(*ref.arrays, x + 3.0, h)      # t + 1.5 dt on the path
+        M, A1, F = terms_nb(pa, oa, 0.0, 0.0, self.P)
+        _, Am, _ = terms_nb(pa, -oa, 0.0, 0.0, self.P)
+        lin, quad = 0.5 * (A1 - Am), 0.5 * (A1 + Am)        # A0(r oa) = r lin + r^2 quad
+        s = math.tanh(oa / self._eps)
+        Kb = self._K_Mb
+        a2 = (M * aa - quad) / Kb
+        a1 = (M * oa / dt - lin) / Kb
+        a0 = (-M * self.r * oa / dt + F * s) / Kb + fb
+        lim = self.u_supply
+        r, ok = max_feasible_rate(a2, a1, a0, lim, min(1.0, self.r + self.recovery * dt))
+        u = (a2 * r + a1) * r + a0
+        self.r, self.lag = r, self.lag + (1.0 - r) * dt
+        return (lim if u > lim else (-lim if u < -lim else u)), not ok
