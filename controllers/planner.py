@@ -45,7 +45,7 @@ from dsd_fmu.params import DriveParams
 from .trajectory import Trajectory
 
 __all__ = ["PlanningError", "plan", "plan_move", "default_target", "integrate_arc", "Arc",
-           "RTOL", "ATOL", "XTOL_SWITCH", "SNAP", "MAX_ARC_TIME"]
+           "u_max_of_headroom", "RTOL", "ATOL", "XTOL_SWITCH", "SNAP", "MAX_ARC_TIME"]
 
 #: Relative / absolute tolerance of the arc integrations (DOP853).
 RTOL = 1e-10
@@ -227,6 +227,21 @@ def _check_u_max(params, u_max) -> float:
     return u_max
 
 
+def u_max_of_headroom(params: DriveParams, headroom: float) -> float:
+    """The planner's bound for a planned *headroom*: the fraction of ``experiment.u_supply``
+    left to the feedback, ``u_max = (1 - headroom) u_supply`` (the paper's 10.8 V of 12 V is
+    a headroom of 0.1).
+
+    >>> from dsd_fmu.params import nominal
+    >>> round(u_max_of_headroom(nominal(), 0.1), 12), u_max_of_headroom(nominal(), 0.0)
+    (10.8, 12.0)
+    """
+    h = _finite("headroom", headroom)
+    if not 0.0 <= h < 1.0:
+        raise PlanningError(f"headroom must be a fraction of the supply in [0, 1), got {h:g}")
+    return (1.0 - h) * params.experiment.u_supply
+
+
 def _regimes_between(params, phi0, phi1, tol=None):
     """Regimes traversed from phi0 to phi1, in order (pieces shorter than ``tol`` at the
     ends are ignored; default: rounding only)."""
@@ -287,16 +302,18 @@ def default_target(params: DriveParams, regime: int, phi0: float | None = None) 
 
 # ---- the planner -------------------------------------------------------------------------
 def plan_move(params: DriveParams, phi0: float, phi1: float, u_max: float | None = None, *,
-              dt_out: float = 1e-4) -> Trajectory:
+              dt_out: float = 1e-4, headroom: float | None = None) -> Trajectory:
     """Time-optimal rest-to-rest move from ``phi0`` to ``phi1`` (rotor angles, rad).
 
     The move may stay in one regime or cross extreme positions.  Raises
     :class:`PlanningError` for a non-finite input, ``u_max`` outside ``(0, u_supply]``, a
     zero-length move, or a target the drive cannot reach (dry friction stalls it).
+    ``headroom`` (a fraction of the supply, :func:`u_max_of_headroom`) sets ``u_max`` instead.
 
     Returns a :class:`~controllers.trajectory.Trajectory` whose ``meta`` holds ``regime``,
-    ``regimes``, ``u_max``, ``sequence``, ``t_switch``, ``t_final``, ``phi0``, ``phi_final``,
-    ``phi_target``, ``switch_state`` and the tolerances used.
+    ``regimes``, ``u_max``, ``u_supply``, ``headroom`` (``1 - u_max / u_supply``),
+    ``sequence``, ``t_switch``, ``t_final``, ``phi0``, ``phi_final``, ``phi_target``,
+    ``switch_state`` and the tolerances used.
 
     Examples
     --------
@@ -305,6 +322,10 @@ def plan_move(params: DriveParams, phi0: float, phi1: float, u_max: float | None
     >>> tr.meta["sequence"], abs(tr.meta["phi_final"] + 10.0) < 1e-7
     ([-10.8, 10.8], True)
     """
+    if headroom is not None:
+        if u_max is not None:
+            raise PlanningError(f"give u_max ({u_max!r}) or headroom ({headroom!r}), not both")
+        u_max = u_max_of_headroom(params, headroom)
     phi0, phi1, u_max, dt_out = _check_move(params, phi0, phi1, u_max, dt_out)
     d = 1.0 if phi1 > phi0 else -1.0        # the sequence: d u_max towards phi1, then -d u_max
     _check_breakaway(params, phi0, d, u_max)
@@ -402,6 +423,8 @@ def _move_meta(params, arc1, arc2, phi0, phi1, u_max, dt_out) -> dict:
         "regime": regimes[0] if len(set(regimes)) == 1 else regimes,
         "regimes": regimes,
         "u_max": u_max,
+        "u_supply": float(params.experiment.u_supply),
+        "headroom": 1.0 - u_max / params.experiment.u_supply,
         "sequence": [arc1.u, arc2.u],
         "t_switch": float(t_s),
         "t_final": float(arc2.t1),
@@ -424,7 +447,8 @@ def plan(params: DriveParams, regime: int = 1, phi0: float | None = None,
 
     From rest at ``phi0`` (default ``params.phi0``, the extreme position) to ``phi1``
     (default: the far extreme position through ``regime``, see :func:`default_target`) with
-    ``|u| <= u_max`` (default ``params.experiment.u_max``).  A move given explicitly must stay
+    ``|u| <= u_max`` (default ``params.experiment.u_max``; or ``headroom=``, see
+    :func:`plan_move`).  A move given explicitly must stay
     inside ``regime`` (its ends may sit on extreme positions, or within :data:`SNAP` of
     them); use :func:`plan_move` for
     moves across extreme positions.

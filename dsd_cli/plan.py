@@ -18,8 +18,8 @@ from dsd_fmu.params import NOMINAL_PATH, load_params
 
 __all__ = ["register"]
 
-_JSON_KEYS = ("regime", "regimes", "u_max", "sequence", "t_switch", "t_final", "phi0",
-              "phi_target", "phi_final", "switch_state", "direction")
+_JSON_KEYS = ("regime", "regimes", "u_max", "u_supply", "headroom", "sequence", "t_switch",
+              "t_final", "phi0", "phi_target", "phi_final", "switch_state", "direction")
 
 
 def register(sub) -> None:
@@ -42,6 +42,11 @@ def register(sub) -> None:
                         "needs --to)")
     p.add_argument("--u-max", type=float, default=None, metavar="V",
                    help="voltage bound, V (default experiment.u_max; at most experiment.u_supply)")
+    p.add_argument("--headroom", type=float, default=None, metavar="PCT",
+                   help="planned headroom instead of --u-max: the percentage of "
+                        "experiment.u_supply left to the feedback (u_max = (1 - PCT/100) "
+                        "u_supply; the paper's 10.8 V of 12 V is 10). The move time it costs "
+                        "against u_max = u_supply is printed")
     p.add_argument("--dt-out", type=float, default=1e-4, metavar="S",
                    help="time step of the trajectory table, s (default 1e-4)")
     p.add_argument("-o", "--output", metavar="CSV",
@@ -61,12 +66,17 @@ def register(sub) -> None:
 def _plan(args) -> int:
     from controllers.planner import PlanningError, plan, plan_move
     params = load_params(args.params)
-    for name in ("phi0", "phi1", "u_max", "dt_out"):
+    for name in ("phi0", "phi1", "u_max", "dt_out", "headroom"):
         v = getattr(args, name)
         if v is not None and not math.isfinite(v):
             opt = {"phi0": "--from", "phi1": "--to", "u_max": "--u-max",
-                   "dt_out": "--dt-out"}[name]
+                   "dt_out": "--dt-out", "headroom": "--headroom"}[name]
             raise UserError(f"{opt} must be a finite number, got {v}")
+    if args.headroom is not None and args.u_max is not None:
+        raise UserError("--u-max and --headroom both set the voltage bound: choose one")
+    if args.headroom is not None and not 0.0 <= args.headroom < 100.0:
+        raise UserError(f"--headroom must be a percentage in [0, 100), got {args.headroom:g}")
+    headroom = None if args.headroom is None else args.headroom / 100.0
     if args.output == "-" and args.json:
         raise UserError("-o - and --json both write to standard output: choose one")
     if args.plot and not args.plot.lower().endswith(".png"):
@@ -76,13 +86,15 @@ def _plan(args) -> int:
             if args.phi1 is None:
                 raise UserError("--cross needs --to PHI1")
             phi0 = params.phi0 if args.phi0 is None else args.phi0
-            tr = plan_move(params, phi0, args.phi1, args.u_max, dt_out=args.dt_out)
+            tr = plan_move(params, phi0, args.phi1, args.u_max, dt_out=args.dt_out,
+                           headroom=headroom)
         else:
             tr = plan(params, regime=args.regime, phi0=args.phi0, phi1=args.phi1,
-                      u_max=args.u_max, dt_out=args.dt_out)
+                      u_max=args.u_max, dt_out=args.dt_out, headroom=headroom)
     except PlanningError as e:
         raise UserError(f"{args.params}: cannot plan this move: {e}") from None
     m = tr.meta
+    cost = _cost_of_headroom(params, m, args.dt_out)
     fb = None
     if args.feedback:
         from controllers.switching import BangBangLaw, simulate_feedback, switching_curve
@@ -111,6 +123,9 @@ def _plan(args) -> int:
         _say(args, f"wrote {args.plot}")
     if args.json:
         out = {k: m[k] for k in _JSON_KEYS if k in m}
+        if cost is not None:
+            out["t_final_no_headroom"] = cost
+            out["headroom_cost"] = m["t_final"] - cost
         if fb is not None:
             out["feedback"] = fb
         print(json.dumps(out))
@@ -119,11 +134,28 @@ def _plan(args) -> int:
         say = (lambda msg: _say(args, msg)) if to_stdout else print
         say(f"regime {m['regime']}: sequence {m['sequence']} V, switch {m['t_switch']:.6f} s, "
             f"end {m['t_final']:.6f} s, phi {m['phi0']:.6f} -> {m['phi_final']:.6f} rad")
+        if cost is not None:
+            say(f"headroom {100 * m['headroom']:.1f} % (u_max {m['u_max']:g} V of the "
+                f"{m['u_supply']:g} V supply): costs {1e3 * (m['t_final'] - cost):.3f} ms "
+                f"({100 * (m['t_final'] / cost - 1):+.2f} %) against u_max = u_supply "
+                f"(end {cost:.6f} s)")
         if fb is not None:
             say(f"eq. (10) feedback at {fb['sample_rate']:g} Hz: arrives {fb['t_arrival']:.6f} s "
                 f"({1e3 * fb['late']:+.3f} ms), {fb['miss']:+.4g} rad from the target, "
                 f"{fb['n_switches']} switch(es)")
     return 0
+
+
+def _cost_of_headroom(params, m, dt_out):
+    """End time of the same move planned at ``u_max = u_supply`` (None if it cannot be)."""
+    from controllers.planner import PlanningError, plan_move
+    if m["headroom"] == 0.0:
+        return m["t_final"]
+    try:
+        return plan_move(params, m["phi0"], m["phi_target"], params.experiment.u_supply,
+                         dt_out=dt_out).t_final
+    except PlanningError:
+        return None
 
 
 def _say(args, msg):
