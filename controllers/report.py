@@ -560,6 +560,85 @@ def _data_links(v: ValidationResult) -> str:
             + "".join(f"<li>{x}</li>" for x in links) + "</ul>")
 
 
+def _comparison_section(v: ValidationResult) -> str:
+    """Issue 13's comparison (:meth:`ValidationResult.comparison`, ``advantages``): per regime
+    one table, a row per case (nominal, each robustness case, the Monte-Carlo), a column per
+    controller (with and without the reference governor) with |final error|, overshoot and the
+    time lost against the plan, and per case where backstepping stands and what the governor
+    did; then the planned headroom and its cost in move time."""
+    from .results import FINAL_BAND, MC_CASE, OVERSHOOT_BAND
+    comp = v.comparison()
+    if comp.empty:
+        return ""
+    adv = v.advantages()
+    names = {"backstepping": "backstepping (governor)", "backstepping_clip":
+             "backstepping, clip only", "pd_ff": "PD + FF", "pd_ff_gov": "PD + FF (governor)",
+             "open_loop": "open loop"}
+    ctrls = [c for c in names if c in set(comp["controller"])]
+    parts = ["<h2 id='comparison'>Comparison: with and without the reference governor</h2>",
+             f"<p>Each cell: |final error| / overshoot past the target (counts) / time lost "
+             f"against the plan (ms: within one count that long after the planned end; "
+             f"&infin;: never). Bands of the governed tracking: |final| &le; {FINAL_BAND:g} "
+             f"count, overshoot &le; {OVERSHOOT_BAND:g} count, |u| &le; the supply; red: a "
+             f"feedback controller outside them in a run, amber: the open loop. The "
+             f"{html.escape(MC_CASE)} row is the worst over its plants (today's Monte-Carlo; "
+             "the one over the identified uncertainty will take its place). Governor: idle = "
+             "the demand never exceeded the supply (the same voltages as without it).</p>"]
+    for regime, d in comp.groupby("regime", sort=False):
+        a = adv[adv.regime == regime].set_index("case") if len(adv) else None
+        rows = []
+        for case, g in d.groupby("case", sort=False):
+            by = {r["controller"]: r for r in g.to_dict(orient="records")}
+            row = {"case": case if case != MC_CASE else f"{case} ({int(g['n'].max())} plants)"}
+            for c in ctrls:
+                r = by.get(c)
+                if r is None:
+                    row[c] = None
+                    continue
+                late = ("&infin;" if not math.isfinite(r["t_late"])
+                        else eng(1e3 * r["t_late"], 3))
+                txt = (f"{eng(r['final_abs'], 2)} / {eng(r['overshoot_counts'], 2)} / {late}")
+                if r["n"] > 1 and r["within_bands"] < 1.0:
+                    txt += f" <span class='small'>({100 * r['within_bands']:.0f} % in)</span>"
+                bad = r["within_bands"] < 1.0
+                row[c] = Marked(Html(txt), None if not bad else
+                                ("weak" if c == "open_loop" else "bad"))
+            if a is not None and case in a.index:
+                row["adv"] = Html(f"<b>{html.escape(a.loc[case, 'advantage'])}</b> "
+                                  f"<span class='small'>{html.escape(a.loc[case, 'reason'])}"
+                                  "</span>")
+                lag = by["backstepping"]["governor_lag"] if "backstepping" in by else 0.0
+                row["gov"] = Html(f"<b>{html.escape(a.loc[case, 'governor'])}</b>" + (
+                    f" <span class='small'>({eng(1e3 * lag, 3)} ms given up)</span>"
+                    if lag > 0 else ""))
+            rows.append(row)
+        cols = ([("case", "case", "")] + [(c, names[c], "") for c in ctrls]
+                + [("adv", "advantage of backstepping", ""), ("gov", "governor", "")])
+        parts.append(f"<h3>Regime {regime}</h3>")
+        parts.append(html_table(rows, cols))
+        if a is not None and len(a):
+            none = [c for c in a.index if a.loc[c, "advantage"] != "backstepping"]
+            if none:
+                parts.append("<p>Backstepping has <b>no advantage</b> over PD + feed-forward in "
+                             f"{len(none)} of {len(a)} cases of regime {regime}: "
+                             + html.escape(", ".join(none)) + ".</p>")
+            else:
+                parts.append(f"<p>Backstepping has an advantage in every case of regime "
+                             f"{regime}.</p>")
+    for rr in v.regimes:
+        m = rr.trajectory.meta
+        us, umax, tf = m.get("u_supply"), m.get("u_max"), m.get("t_final")
+        t0 = m.get("t_final_no_headroom")
+        if us and umax and tf and t0:
+            parts.append(f"<p>Planned headroom, regime {rr.regime}: u_max = {eng(umax, 4)} V of "
+                         f"the {eng(us, 4)} V supply ({100 * (1 - umax / us):.1f} %); the move "
+                         f"takes {eng(tf, 5)} s against {eng(t0, 5)} s at u_max = u_supply: "
+                         f"the headroom costs {eng(1e3 * (tf - t0), 3)} ms "
+                         f"({100 * (tf / t0 - 1):.1f} %) and leaves the feedback "
+                         f"{eng(us - umax, 3)} V.</p>")
+    return "\n".join(parts)
+
+
 def render_html(v: ValidationResult) -> str:
     """The report as one HTML string (its links point at ``metrics.json`` and ``logs/`` beside
     it, as :func:`controllers.validation.write_validation` writes them)."""
@@ -591,6 +670,7 @@ def render_html(v: ValidationResult) -> str:
         h.append(_robustness_section(v.robustness, v))
     if v.monte_carlo is not None and len(v.monte_carlo):
         h.append(_mc_section(v.monte_carlo, v.mc_seed, v))
+    h.append(_comparison_section(v))
     h.append(_data_links(v))
     return page(v.title, h, nav=nav)
 

@@ -33,12 +33,22 @@ from .planner import PlanningError, plan
 from .report import write_report
 from .results import RegimeRuns, ValidationResult
 
-__all__ = ["validate", "ValidationResult", "write_validation", "CONTROLLERS", "PARAM_GROUPS",
+__all__ = ["validate", "ValidationResult", "write_validation", "CONTROLLERS", "VARIANTS",
+           "PARAM_GROUPS",
            "robustness_cases", "monte_carlo_plants", "params_from_fmu", "plan_regimes",
            "nominal_runs", "campaign_tasks", "campaign_context", "campaign_run",
            "campaign_rows", "n_runs"]
 
+#: The report's controllers: backstepping with the reference governor
+#: (:mod:`controllers.governor`), PD + feed-forward and the open-loop time-optimal voltage.
 CONTROLLERS = ("backstepping", "pd_ff", "open_loop")
+#: Run beside them for the comparison (:meth:`ValidationResult.comparison`): the backstepping
+#: law only clipped at the supply (no governor: the controller before issue 13) and PD +
+#: feed-forward with the governor.
+VARIANTS = ("backstepping_clip", "pd_ff_gov")
+#: Time simulated after the end of the reference (s): the plan's end, plus the time a governor
+#: gave up (see :func:`_one_run`).
+SETTLE = 0.3
 
 #: Parameter groups of the robustness runs (dotted keys of DriveParams).
 PARAM_GROUPS = {
@@ -104,8 +114,12 @@ def monte_carlo_plants(plant, n, rng):
 def _make_controller(name, model, traj, tuning):
     if name == "backstepping":
         return Backstepping(model, traj)
+    if name == "backstepping_clip":
+        return Backstepping(model, traj, governor=False)
     if name == "pd_ff":
         return PDFeedForward(model, traj, tuning=tuning)
+    if name == "pd_ff_gov":
+        return PDFeedForward(model, traj, tuning=tuning, governor=True)
     if name == "open_loop":
         return OpenLoop(traj, 1.0 / model.experiment.sample_rate)
     raise ValueError(f"unknown controller {name!r}")
@@ -128,20 +142,63 @@ class _Plants:
             self.image.close()
 
 
+class _LagLog:
+    """A governed controller, forwarded, with its governor's lag logged after every step."""
+
+    def __init__(self, controller):
+        self.controller = controller
+        self.lags = []
+
+    def step(self, t, counts):
+        u = self.controller.step(t, counts)
+        self.lags.append(self.controller.lag)
+        return u
+
+    def __getattr__(self, name):
+        return getattr(self.controller, name)
+
+
 def _one_run(plants, name, model, plant_params, traj, tuning, rng=None, encoder_noise=0.0,
              load_step=0.0):
-    c = _make_controller(name, model, traj, tuning)
+    """One closed loop of controller ``name``, ``SETTLE`` s past the end of the reference.
+
+    A governed controller that gave up time (``lag`` > 0 at the end) tracked a reference that
+    ended ``lag`` later than the plan: the run is repeated (same plant, same noise: ``rng``
+    is re-seeded from a copy of its state) over ``t_final + lag + SETTLE``, so every
+    controller gets the same settle time after the end of the reference it tracked.  The
+    result's ``meta`` carries ``governor_lag`` and ``phi_tracked`` (the governed reference).
+    """
+    state = None if rng is None else rng.bit_generator.state
+    lag = 0.0
+    for _ in range(2):
+        c = _make_controller(name, model, traj, tuning)
+        governed = getattr(c, "governor", False)
+        ctl = _LagLog(c) if governed else c
+        if state is not None:
+            rng.bit_generator.state = state
+        r = _run(plants, ctl, model, plant_params, traj, rng, encoder_noise, load_step,
+                 t_end=traj.t_final + SETTLE + lag)
+        if not governed or c.lag == 0.0 or lag > 0.0:
+            break
+        lag = c.lag
+    if governed:
+        lags = np.asarray(ctl.lags + ctl.lags[-1:], float)
+        r.meta["governor_lag"] = float(c.lag)
+        r.meta["phi_tracked"] = np.asarray(traj.at(r.t - lags)[0], float)
+    return r
+
+
+def _run(plants, c, model, plant_params, traj, rng, encoder_noise, load_step, t_end):
     pl = plants.make(plant_params)
     m_ext = None
     if load_step:
         t_on = 0.5 * traj.t_final
         m_ext = (lambda t, L=load_step: -L if t >= t_on else 0.0)
     try:
-        r = run_closed_loop(c, pl, traj, model, m_ext=m_ext, encoder_noise=encoder_noise,
-                            rng=rng)
+        return run_closed_loop(c, pl, traj, model, m_ext=m_ext, encoder_noise=encoder_noise,
+                               rng=rng, t_end=t_end)
     finally:
         pl.close()
-    return r
 
 
 def campaign_context(backend, fmu, model, trajs, tunings) -> dict:
@@ -181,17 +238,18 @@ def campaign_tasks(plant, regimes, *, robustness=True, monte_carlo=0, seed=0) ->
     """The robustness and Monte-Carlo runs of :func:`validate`, in report order.
 
     Each task is ``((kind, regime, key), controller, plant params, run kwargs, SeedSequence)``.
-    The three controllers of one case or sample share its plant and its seed (the same
-    encoder noise: a fair comparison); seeds are ``SeedSequence([seed, regime]).spawn(8)``
-    per robustness case and ``SeedSequence([seed, 2000 + regime]).spawn(N)`` per Monte-Carlo
-    plant, so a sample's numbers do not depend on the other options or on the scheduling.
+    The controllers (:data:`CONTROLLERS` and :data:`VARIANTS`) of one case or sample share its
+    plant and its seed (the same encoder noise: a fair comparison); seeds are
+    ``SeedSequence([seed, regime]).spawn(8)`` per robustness case and
+    ``SeedSequence([seed, 2000 + regime]).spawn(N)`` per Monte-Carlo plant, so a sample's
+    numbers do not depend on the other options or on the scheduling.
     """
     tasks = []
     if robustness:
         for regime in regimes:
             cases = robustness_cases(plant)
             for (case, pv, kw), ss in zip(cases, spawn_seeds([seed, regime], len(cases))):
-                for name in CONTROLLERS:
+                for name in CONTROLLERS + VARIANTS:
                     tasks.append((("rob", regime, case), name, pv, kw, ss))
     if monte_carlo:
         for regime in regimes:
@@ -199,7 +257,7 @@ def campaign_tasks(plant, regimes, *, robustness=True, monte_carlo=0, seed=0) ->
             plants = monte_carlo_plants(plant, monte_carlo, rng)
             for i, (pv, ss) in enumerate(zip(plants, spawn_seeds([seed, 2000 + regime],
                                                                  monte_carlo))):
-                for name in CONTROLLERS:
+                for name in CONTROLLERS + VARIANTS:
                     tasks.append((("mc", regime, i), name, pv,
                                   {"encoder_noise": MC_NOISE_COUNTS}, ss))
     return tasks
@@ -221,39 +279,64 @@ def _open_fmu(fmu, base, tmpdir, say) -> tuple[Path, FmuImage]:
         raise UserError(f"{fmu}: not a readable FMU: {e}") from None
 
 
-def plan_regimes(model, regimes, trajectories=None) -> tuple[dict, dict]:
-    """``(trajectories, PD tunings)`` per regime: the given plans, or planned on ``model``."""
+def plan_regimes(model, regimes, trajectories=None, headroom=None) -> tuple[dict, dict]:
+    """``(trajectories, PD tunings)`` per regime: the given plans, or planned on ``model``
+    (with ``headroom``, a fraction of the supply, instead of ``experiment.u_max``: see
+    :func:`controllers.planner.plan_move`).  Each plan's ``meta`` gains
+    ``t_final_no_headroom``, the end of the same move planned at ``u_max = u_supply``: what
+    the headroom costs in move time."""
     trajs, tunings = {}, {}
     for regime in regimes:
         if trajectories is not None and regime in trajectories:
             trajs[regime] = trajectories[regime]
         else:
             try:
-                trajs[regime] = plan(model, regime)
+                trajs[regime] = plan(model, regime, headroom=headroom)
             except PlanningError as e:
                 raise PlanningError(f"planning regime {regime} on {model.source}: {e}") from None
+        _cost_of_headroom(model, regime, trajs[regime])
         tunings[regime] = tune_pd(model, regime)
     return trajs, tunings
 
 
+def _cost_of_headroom(model, regime, traj) -> None:
+    """``meta["t_final_no_headroom"]``: the move of ``traj`` planned at the supply voltage."""
+    m = traj.meta
+    if "t_final_no_headroom" in m or "phi0" not in m or "phi_target" not in m:
+        return
+    try:
+        full = plan(model, regime, phi0=m["phi0"], phi1=m["phi_target"],
+                    u_max=model.experiment.u_supply)
+    except PlanningError:
+        return
+    m["t_final_no_headroom"] = full.t_final
+    m.setdefault("u_supply", float(model.experiment.u_supply))
+
+
 def nominal_runs(plants, model, plant, trajs, tunings, say) -> list[RegimeRuns]:
-    """Every controller once per regime on the nominal plant."""
+    """Every controller (and variant) once per regime on the nominal plant."""
     out = []
     for regime, traj in trajs.items():
-        results, metrics = {}, {}
-        for name in CONTROLLERS:
+        rr = RegimeRuns(regime, traj, {}, {}, tunings[regime])
+        for name in CONTROLLERS + VARIANTS:
             say(f"regime {regime}: {name}")
-            results[name] = _one_run(plants, name, model, plant, traj, tunings[regime])
-            metrics[name] = compute_metrics(results[name])
-        out.append(RegimeRuns(regime, traj, results, metrics, tunings[regime]))
+            r = _one_run(plants, name, model, plant, traj, tunings[regime])
+            results, metrics = ((rr.results, rr.metrics) if name in CONTROLLERS
+                                else (rr.variant_results, rr.variant_metrics))
+            results[name], metrics[name] = r, compute_metrics(r)
+        out.append(rr)
     return out
 
 
-def campaign_rows(tasks, results) -> tuple[pd.DataFrame | None, pd.DataFrame | None]:
-    """The robustness and Monte-Carlo tables of the campaign's results (in task order)."""
+def campaign_rows(tasks, results, names=None) -> tuple[pd.DataFrame | None,
+                                                       pd.DataFrame | None]:
+    """The robustness and Monte-Carlo tables of the campaign's results (in task order), of
+    the controllers ``names`` (default: all)."""
     rob, mc = [], []
     for t, m in zip(tasks, results):
         kind, regime, key = t[0]
+        if names is not None and t[1] not in names:
+            continue
         if kind == "rob":
             rob.append({"regime": regime, "case": key, **m})
         else:
@@ -264,22 +347,28 @@ def campaign_rows(tasks, results) -> tuple[pd.DataFrame | None, pd.DataFrame | N
 _NOTES = [
     "Controllers: backstepping (eq. 21 on the finite form, Kalman speed estimate, "
     "one-sample delay compensated by a model prediction, friction sign smoothed as "
-    "tanh(omega/omega_eps)), PD + feed-forward (planned voltage plus PD on the same "
-    "estimate), and the open-loop time-optimal voltage. All read the FMU's encoder "
-    "counts at 1 kHz; the voltage is clipped to the supply.",
-    "Saturation: the plan uses u_max, the feedback has the headroom up to the supply; "
-    "the law is clipped (no integrator to wind up) and eq. 22 (V2 decreasing) is "
-    "only claimed where nothing saturates. V2 is evaluated on the true state; below "
-    "the quantisation floor (one count of position, one count per sample of speed) "
-    "its sample-to-sample changes are encoder noise, so the non-increasing fraction "
-    "counts only the steps above it."]
+    "tanh(omega/omega_eps), and a reference governor), PD + feed-forward (planned voltage "
+    "plus PD on the same estimate), and the open-loop time-optimal voltage. All read the "
+    "FMU's encoder counts at 1 kHz; the voltage is clipped to the supply.",
+    "Saturation: the plan uses u_max, the feedback has the headroom up to the supply. When "
+    "backstepping's demand would exceed the supply, its reference governor slows the "
+    "reference along the planned path (time scaling: the path speed is the largest whose "
+    "demand, with the controller's model, fits the supply) instead of clipping: the time it "
+    "gives up is lost, the move ends later, and every run is simulated 0.3 s past the end "
+    "of the reference its controller tracked (the plan's end plus that lag). Idle, the "
+    "governor leaves the voltages bit-identical. The comparison below runs the law without "
+    "the governor (only clipped, no integrator to wind up) and PD + feed-forward with it. "
+    "Eq. 22 (V2 decreasing) is only claimed where nothing saturates. V2 is evaluated on the "
+    "true state; below the quantisation floor (one count of position, one count per sample "
+    "of speed) its sample-to-sample changes are encoder noise, so the non-increasing "
+    "fraction counts only the steps above it."]
 
 
 def validate(model: DriveParams, plant: DriveParams | None = None, *, fmu=None,
              trajectories: dict | None = None, regimes=None, monte_carlo: int = 10,
              robustness: bool = True, seed: int = 0, backend: str = "fmu", campaign=None,
              progress=None, model_label: str | None = None, plant_label: str | None = None,
-             workdir=None) -> ValidationResult:
+             workdir=None, headroom: float | None = None) -> ValidationResult:
     """Co-simulate every controller against the plant, compute the metrics.
 
     Parameters
@@ -297,6 +386,8 @@ def validate(model: DriveParams, plant: DriveParams | None = None, *, fmu=None,
         Monte-Carlo runs (a local Dask cluster, a scheduler, or serial); default: serial in
         this process.  The caller closes it.
     progress : callable ``progress(message)`` per run, or None.
+    headroom : planned headroom, the fraction of the supply left to the feedback (default:
+        ``experiment.u_max`` of ``model``; ignored for given ``trajectories``).
 
     Returns
     -------
@@ -320,7 +411,7 @@ def validate(model: DriveParams, plant: DriveParams | None = None, *, fmu=None,
                 if plant is None:
                     plant = params_from_fmu(image, model)
             plant = plant if plant is not None else model
-            trajs, tunings = plan_regimes(model, regimes, trajectories)
+            trajs, tunings = plan_regimes(model, regimes, trajectories, headroom)
             runs = nominal_runs(_Plants(backend, image), model, plant, trajs, tunings, say)
             # robustness and Monte-Carlo runs: independent tasks on the campaign (seeds fixed
             # per task: the result does not depend on the order or the number of workers)
@@ -332,13 +423,15 @@ def validate(model: DriveParams, plant: DriveParams | None = None, *, fmu=None,
         finally:
             if image is not None:
                 image.close()
-    rob, mc = campaign_rows(tasks, results)
+    rob, mc = campaign_rows(tasks, results, CONTROLLERS)
+    rob_v, mc_v = campaign_rows(tasks, results, VARIANTS)
     return ValidationResult(
         title="Dual Smart Drive: closed-loop validation",
         model=model_label or str(model.source),
         plant=plant_label or _plant_label(backend, fmu, fmu_given, plant, plant_given),
         backend=("FMU via FMPy FMI 2 slave API" if backend == "fmu" else "Python ZOH stepper"),
         regimes=runs, robustness=rob, monte_carlo=mc, mc_seed=seed,
+        robustness_variants=rob_v, monte_carlo_variants=mc_v,
         notes=_NOTES + ([f"Robustness and Monte-Carlo runs: {campaign.where}."] if tasks else []))
 
 
@@ -360,19 +453,20 @@ def write_validation(v: ValidationResult, out_dir) -> None:
         logs.mkdir()
         for rr in v.regimes:
             rr.trajectory.save(logs / f"regime{rr.regime}_reference.csv")
-            for name, r in rr.results.items():
+            for name, r in {**rr.results, **rr.variant_results}.items():
                 r.to_pandas().to_csv(logs / f"regime{rr.regime}_{name}.csv", index=False,
                                      float_format="%.10g")
-        if v.robustness is not None:
-            v.robustness.to_csv(logs / "robustness.csv", index=False, float_format="%.8g")
-        if v.monte_carlo is not None:
-            v.monte_carlo.to_csv(logs / "monte_carlo.csv", index=False, float_format="%.8g")
+        rob, mc = v.all_robustness(), v.all_monte_carlo()
+        if rob is not None:
+            rob.to_csv(logs / "robustness.csv", index=False, float_format="%.8g")
+        if mc is not None:
+            mc.to_csv(logs / "monte_carlo.csv", index=False, float_format="%.8g")
         (tmp / "metrics.json").write_text(json.dumps(v.to_json(), indent=2))
         write_report(tmp / "report.html", v)
 
 
 def n_runs(n_regimes, robustness, monte_carlo):
     """Number of progress ticks of :func:`validate` (runs plus the FMU build)."""
-    per = len(CONTROLLERS)
+    per = len(CONTROLLERS) + len(VARIANTS)
     n = n_regimes * per * (1 + (8 if robustness else 0) + monte_carlo)
     return n + 1

@@ -37,6 +37,10 @@ def register(sub) -> None:
     p.add_argument("--backend", choices=("fmu", "python"), default="fmu",
                    help="plant back-end: the FMU (default) or the Python stepper")
     p.add_argument("--no-robustness", action="store_true", help="skip the robustness runs")
+    p.add_argument("--headroom", metavar="PCT", type=float, default=None,
+                   help="planned headroom: plan with u_max = (1 - PCT/100) u_supply instead of "
+                        "MODEL's experiment.u_max (the paper's 10.8 V of 12 V is 10); the "
+                        "report gives its cost in move time")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     add_arguments(p)
     p.add_argument("-o", "--output", metavar="DIR", required=True, help="output directory")
@@ -65,6 +69,9 @@ def _validate(args) -> int:
         raise UserError(f"--fmu {args.fmu}: no such file")
     if args.fmu and args.backend == "python":
         raise UserError("--fmu needs --backend fmu")
+    if args.headroom is not None and not 0.0 <= args.headroom < 100.0:
+        raise UserError(f"--headroom must be a percentage in [0, 100), got {args.headroom:g}")
+    headroom = None if args.headroom is None else args.headroom / 100.0
     regimes = (1, 2) if args.regime == "both" else (int(args.regime),)
     if model.fixed_ratio and 2 in regimes:
         if args.regime == "2":
@@ -79,7 +86,8 @@ def _validate(args) -> int:
                        preload=("controllers.validation",)) as campaign:
             v = validate(model, plant, fmu=args.fmu, regimes=regimes, backend=args.backend,
                          monte_carlo=args.monte_carlo, seed=args.seed,
-                         robustness=not args.no_robustness, progress=say, campaign=campaign)
+                         robustness=not args.no_robustness, progress=say, campaign=campaign,
+                         headroom=headroom)
         write_validation(v, args.output)
     finally:
         if bar is not None:
@@ -90,5 +98,31 @@ def _validate(args) -> int:
             print(f"regime {rr.regime}: backstepping final error {m.final_counts:+.3f} counts, "
                   f"beta RMS {m.rms_beta_deg:.3g} deg; open loop final error "
                   f"{rr.metrics['open_loop'].final_counts:+.3f} counts", file=sys.stderr)
+        for line in _robustness_lines(v):
+            print(line, file=sys.stderr)
         print(f"wrote {args.output}/report.html, metrics.json, logs/", file=sys.stderr)
     return 0
+
+
+def _robustness_lines(v) -> list[str]:
+    """Per regime: the governed backstepping runs outside the bands, and the time the
+    governor gave up per case where it acted."""
+    from controllers.results import FINAL_BAND, OVERSHOOT_BAND
+    c = v.comparison()
+    if c.empty:
+        return []
+    bs = c[(c.controller == "backstepping") & (c.source == "robustness")]
+    out = []
+    for regime, g in bs.groupby("regime"):
+        bad = g[g.within_bands < 1.0]
+        out.append(f"regime {regime}: governed backstepping within |final| <= {FINAL_BAND:g}, "
+                   f"overshoot <= {OVERSHOOT_BAND:g} count, |u| <= supply in "
+                   f"{len(g) - len(bad)} of {len(g)} robustness cases"
+                   + ("" if bad.empty else "; outside: " + ", ".join(
+                       f"{r.case} ({r.final_counts:+.2f} / {r.overshoot_counts:.3g} counts)"
+                       for r in bad.itertuples())))
+        lag = g[g.governor_lag > 0]
+        if not lag.empty:
+            out.append(f"regime {regime}: the governor gave up " + ", ".join(
+                f"{1e3 * r.governor_lag:.1f} ms ({r.case})" for r in lag.itertuples()))
+    return out
