@@ -203,7 +203,7 @@ class Identification:
         """Simulated angle of log ``i``: segment-wise with ``segment`` seconds (as fitted with
         ``self.oe_segment``), or over the whole log from its first smoothed state (None)."""
         return simulate_log(self.oe.theta, self.P_template, self.states[i], self.voltages[i],
-                            self.logs[i].dt, segment=segment)[0]
+                            segment=segment)[0]
 
 
 # ---- stages --------------------------------------------------------------------------------
@@ -228,22 +228,88 @@ def _about(logs):
         raise IdentificationError(f"{names}: {e}", e.code) from None
 
 
-def read_logs(paths, say=_NO_SAY) -> LogSet:
-    """Stage ``read``: every log read and validated (:func:`sysid.logs.read_log`)."""
-    logs = [read_log(p) for p in paths]
+def read_rig_log(path, rig: Rig | None = None) -> Log:
+    """One log read as the rig writes it (:func:`sysid.logs.read_log` with the rig's
+    ``[columns]``, ``voltage_scale``, ``sample_rate`` and the log's ``[logs."NAME"]`` part).
+    """
+    if rig is None:
+        return read_log(path)
+    from pathlib import Path
+    opt = rig.options_of(Path(path).name)
+    rate = rig.known.get("experiment.sample_rate")
+    return read_log(path, columns=rig.columns, voltage_scale=rig.voltage_scale,
+                    start=opt.start, stop=opt.stop, sample_rate=rate, rig=rig.source)
+
+
+def read_logs(paths, say=_NO_SAY, rig: Rig | None = None) -> LogSet:
+    """Stage ``read``: every log read and validated (:func:`read_rig_log`); a
+    ``[logs."NAME"]`` table of the rig that names none of them is a note."""
+    from pathlib import Path
+    logs = [read_rig_log(p, rig) for p in paths]
     notes = [n for lg in logs for n in lg.notes]
+    if rig is not None:
+        given = {Path(p).name for p in paths}
+        notes += [f"{rig.source}: [logs.\"{n}\"] names none of the logs given" for n in
+                  rig.log_options if n not in given]
     for n in notes:
         say(n)
     return LogSet(logs, notes)
 
 
+#: Relative jitter of the stamps below which a log is taken as uniformly sampled, and above
+#: which the time base is said on stderr (a few % of the period).
+JITTER_IGNORED, JITTER_NOTE = 1e-4, 0.02
+
+
+def time_base(lg: Log, counts_per_rev: int, zero: float) -> tuple[KalmanEstimate, str | None]:
+    """The smoothed states of a log on its time stamps, or, when they jitter and the encoder
+    agrees better with uniform sampling (the Kalman filter's likelihood, both maximised over
+    the jerk density), on the uniform grid fitted to them; a note above
+    :data:`JITTER_NOTE` of the period.
+
+    A jittered stamp either is when the sample was taken (integrate on it) or is a noisy
+    record of a uniformly clocked sample (use the grid); the encoder tells which.
+    """
+    est = smooth_log(lg.t, lg.counts, counts_per_rev, phi_offset=zero)
+    jit = lg.jitter
+    if jit <= JITTER_IGNORED:
+        return est, None
+    k = np.arange(len(lg), dtype=float)
+    T, t0 = np.polyfit(k, lg.t, 1)
+    grid = smooth_log(t0 + T * k, lg.counts, counts_per_rev, phi_offset=zero)
+    uniform = grid.log_likelihood > est.log_likelihood
+    note = None
+    if jit > JITTER_NOTE:
+        dev = float(np.max(np.abs(lg.t - (t0 + T * k))))
+        how = (f"uniform sampling: identified on the grid {t0:g} s + k {T * 1e3:.6g} ms "
+               f"(stamps up to {dev * 1e3:.3g} ms from it)" if uniform else
+               "the logged stamps: the model is integrated on them")
+        note = (f"{lg.name}: sample intervals jitter by up to {100 * jit:.0f} % of the "
+                f"{T * 1e3:.4g} ms period; the encoder agrees better with {how} (Kalman "
+                f"log-likelihood {max(grid.log_likelihood, est.log_likelihood):.6g} against "
+                f"{min(grid.log_likelihood, est.log_likelihood):.6g})")
+    return (grid if uniform else est), note
+
+
+def _zero(rig: Rig, lg: Log) -> float:
+    z = rig.zero_of(lg.name)
+    if isinstance(z, str):
+        raise IdentificationError(f"{rig.source}: encoder_zero = \"estimate\" ({lg.name}) is "
+                                  "not available in this version")
+    return z
+
+
 def smooth_logs(logset: LogSet, rig: Rig, say=_NO_SAY) -> SmoothedLogs:
-    """Stage ``smooth``: RTS-smoothed states per log and the voltage acting on each sample
-    (the logged one ``rig.input_delay`` samples later)."""
+    """Stage ``smooth``: RTS-smoothed states per log (:func:`time_base`: on the stamps or a
+    uniform grid) and the voltage acting on each sample (the logged one
+    ``rig.input_delay`` samples later)."""
     states = []
     for lg in logset.logs:
-        states.append(smooth_log(lg.t, lg.counts, rig.counts_per_rev,
-                                 phi_offset=rig.encoder_zero))
+        est, note = time_base(lg, rig.counts_per_rev, _zero(rig, lg))
+        if note:
+            logset.notes.append(note)
+            say(note)
+        states.append(est)
         say(f"smoothed {lg.name}: {len(lg)} samples, jerk density {states[-1].jerk_psd:.3g}")
     return SmoothedLogs(states, [applied_voltage(lg, rig.input_delay) for lg in logset.logs])
 
@@ -343,10 +409,12 @@ def inverse_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, scale: Scale
 def output_error_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, inv: InverseStage,
                        *, segment=0.5, starts=3, progress=None, say=_NO_SAY) -> OutputErrorFit:
     """Stage ``output_error``: the free per-volt parameters refined by simulation."""
-    oe = fit_output_error(smoothed.states, smoothed.voltages, [lg.t for lg in logset.logs],
-                          rig.template().vector(), inv.free, inv.result.theta, inv.fixed,
-                          segment=segment, starts=starts, counts_per_rev=rig.counts_per_rev,
-                          progress=progress, tied=inv.plan.tied if inv.plan else None)
+    with _about(logset.logs):
+        oe = fit_output_error(smoothed.states, smoothed.voltages,
+                              [st.t for st in smoothed.states], rig.template().vector(),
+                              inv.free, inv.result.theta, inv.fixed, segment=segment,
+                              starts=starts, counts_per_rev=rig.counts_per_rev,
+                              progress=progress, tied=inv.plan.tied if inv.plan else None)
     say(f"output error: rms residual {oe.rms_counts:.3g} counts over {oe.n_segments} segments")
     return oe
 
@@ -474,7 +542,7 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
     offset = rig.offset if offset is None else bool(offset)
     timer = _Timer()
     with timer("read"):
-        logset = read_logs(log_paths, say)
+        logset = read_logs(log_paths, say, rig)
     with timer("smooth"):
         smoothed = smooth_logs(logset, rig, say)
     with timer("electrical"):
@@ -516,12 +584,17 @@ def validate(res: Identification, path) -> Validation:
     from dsd_fmu.simulate import simulate_zoh
 
     from .model import pack_theta
-    lg = read_log(path)
-    est = smooth_log(lg.t, lg.counts, res.rig.counts_per_rev, phi_offset=res.rig.encoder_zero)
+    from .output_error import sample_steps, simulate_states_var
+    lg = read_rig_log(path, res.rig)
+    est, _ = time_base(lg, res.rig.counts_per_rev, _zero(res.rig, lg))
     u = applied_voltage(lg, res.rig.input_delay) + res.oe.theta.get("u0", 0.0)
     P = pack_theta(res.oe.theta, res.P_template)
-    phi, om = simulate_zoh(P, est.phi[0], est.omega[0], u[:-1].copy(), np.zeros(len(u) - 1),
-                           lg.dt, 2)
+    steps = sample_steps(est.t)
+    if steps is None:
+        phi, om = simulate_zoh(P, est.phi[0], est.omega[0], u[:-1].copy(),
+                               np.zeros(len(u) - 1), lg.dt, 2)
+    else:
+        phi, om = simulate_states_var(P, est.phi[0], est.omega[0], u[:-1].copy(), steps, 2)
     q = 2 * math.pi / res.rig.counts_per_rev
     return Validation(lg.name, fit_percent(est.z, phi), fit_percent(est.omega, om),
                       float(np.sqrt(np.mean((phi - est.z) ** 2)) / q), lg.t, est.z, phi,

@@ -48,10 +48,12 @@ from scipy.optimize import least_squares
 
 from dsd_fmu.simulate import substep
 
+from .errors import IdentificationError
 from .model import pack_theta
 
 __all__ = ["OutputErrorFit", "SegmentResidual", "fit_output_error", "simulate_segments",
-           "simulate_log", "lower_bound", "SUBSET", "W_UNIT"]
+           "simulate_segments_var", "simulate_states_var", "sample_steps", "simulate_log",
+           "lower_bound", "SUBSET", "W_UNIT"]
 
 
 @numba.njit(cache=True)
@@ -76,6 +78,75 @@ def simulate_segments(P, starts, phi0, om0, u, dt, nsub):
 
 
 @numba.njit(cache=True)
+def simulate_segments_var(P, starts, phi0, om0, u, steps, nsub):
+    """:func:`simulate_segments` on the logged time stamps: ``u[k]`` acts on
+    ``[t_k, t_k+1)`` of length ``steps[k]``."""
+    n = u.shape[0]
+    out = np.empty(n)
+    m = 0.0
+    nseg = starts.shape[0]
+    for j in range(nseg):
+        a = starts[j]
+        b = starts[j + 1] if j + 1 < nseg else n
+        p, o = phi0[j], om0[j]
+        out[a] = p
+        for k in range(a, b - 1):
+            h = steps[k] / nsub
+            for _ in range(nsub):
+                p, o = substep(p, o, u[k], m, P, h)
+            out[k + 1] = p
+    return out
+
+
+@numba.njit(cache=True)
+def _simulate_selected_var(P, starts, ends, phi0, om0, u, steps, nsub):
+    """:func:`_simulate_selected` on the logged time stamps (``steps[k] = t_k+1 - t_k``)."""
+    total = 0
+    for j in range(starts.shape[0]):
+        total += ends[j] - starts[j]
+    out = np.empty(total)
+    i = 0
+    for j in range(starts.shape[0]):
+        p, o = phi0[j], om0[j]
+        out[i] = p
+        i += 1
+        for k in range(starts[j], ends[j] - 1):
+            h = steps[k] / nsub
+            for _ in range(nsub):
+                p, o = substep(p, o, u[k], 0.0, P, h)
+            out[i] = p
+            i += 1
+    return out
+
+
+@numba.njit(cache=True)
+def simulate_states_var(P, phi0, om0, u, steps, nsub):
+    """States at the logged stamps from ``(phi0, om0)``: ``u[k]`` acts on a step of
+    ``steps[k]`` (the variable-step form of :func:`dsd_fmu.simulate.simulate_zoh`)."""
+    n = u.shape[0]
+    phi = np.empty(n + 1)
+    om = np.empty(n + 1)
+    phi[0], om[0] = phi0, om0
+    p, o = phi0, om0
+    for k in range(n):
+        h = steps[k] / nsub
+        for _ in range(nsub):
+            p, o = substep(p, o, u[k], 0.0, P, h)
+        phi[k + 1], om[k + 1] = p, o
+    return phi, om
+
+
+def sample_steps(t) -> np.ndarray | None:
+    """The sample intervals of ``t`` if they are not uniform (to 1e-9 relative), else None.
+
+    >>> sample_steps(np.arange(5) * 0.01) is None, sample_steps(np.array([0.0, 1.0, 2.5]))
+    (True, array([1. , 1.5]))
+    """
+    d = np.diff(np.asarray(t, float))
+    return None if np.max(np.abs(d - d.mean())) <= 1e-9 * d.mean() else d
+
+
+@numba.njit(cache=True)
 def _simulate_selected(P, starts, ends, phi0, om0, u, dt, nsub):
     """Angles of the segments ``[starts[j], ends[j])`` only, concatenated."""
     total = 0
@@ -96,15 +167,20 @@ def _simulate_selected(P, starts, ends, phi0, om0, u, dt, nsub):
     return out
 
 
-def simulate_log(theta, P_template, est, u, dt, segment=None, nsub=1):
-    """Simulated angle of one log (whole log from its first smoothed state if no segment)."""
+def simulate_log(theta, P_template, est, u, dt=None, segment=None, nsub=1):
+    """Simulated angle of one log (whole log from its first smoothed state if no segment),
+    on the time base of ``est.t`` (``dt``: its mean interval, taken from it if None)."""
     n = len(u)
+    steps = sample_steps(est.t)
+    dt = float(np.mean(np.diff(est.t))) if dt is None else dt
     L = n if segment is None else max(int(round(segment / dt)), 2)
     starts = np.arange(0, n, L, dtype=np.int64)
     P = pack_theta(theta, P_template)
     uu = np.asarray(u, float) + theta.get("u0", 0.0)
-    return simulate_segments(P, starts, est.phi[starts].copy(), est.omega[starts].copy(),
-                             uu, dt, nsub), starts
+    phi0, om0 = est.phi[starts].copy(), est.omega[starts].copy()
+    if steps is not None:
+        return simulate_segments_var(P, starts, phi0, om0, uu, steps, nsub), starts
+    return simulate_segments(P, starts, phi0, om0, uu, dt, nsub), starts
 
 
 def lower_bound(name: str) -> float:
@@ -177,6 +253,7 @@ class SegmentResidual:
         self.nsub, self.progress = nsub, progress
         self.sig = 2 * math.pi / counts_per_rev / math.sqrt(12.0)
         self.dts = [float(np.mean(np.diff(t))) for t in times]
+        self.steps = [sample_steps(t) for t in times]      # None: uniform
         self.p = len(self.names)
         self.scale = np.array([max(abs(theta0[n]), 1e-9) for n in self.names])
         self.seg_len = [max(int(round(segment / dt)), 2) for dt in self.dts]
@@ -233,13 +310,17 @@ class SegmentResidual:
         th = self.unpack(x)
         P = pack_theta(th, self.P_template)
         out, k = [], self.p
-        for est, u, dt, a in zip(self.states, self.voltages, self.dts, self.seg_starts):
+        for est, u, dt, a, st in zip(self.states, self.voltages, self.dts, self.seg_starts,
+                                     self.steps):
             om0 = est.omega[a].copy()
             if self.S:
                 om0 += W_UNIT * x[k:k + len(a)]
                 k += len(a)
             uu = np.asarray(u, float) + th.get("u0", 0.0)
-            sim = simulate_segments(P, a, est.phi[a].copy(), om0, uu, dt, self.nsub)
+            if st is None:
+                sim = simulate_segments(P, a, est.phi[a].copy(), om0, uu, dt, self.nsub)
+            else:
+                sim = simulate_segments_var(P, a, est.phi[a].copy(), om0, uu, st, self.nsub)
             out.append((sim - est.z) / self.sig)
         self.nfev += 1
         if self.progress and self.nfev % 50 == 0:
@@ -252,10 +333,15 @@ class SegmentResidual:
         th = self.unpack(x)
         P = pack_theta(th, self.P_template)
         out = []
-        for est, u, dt, (st, en, idx) in zip(self.states, self.voltages, self.dts, self.sub):
+        for est, u, dt, (st, en, idx), steps in zip(self.states, self.voltages, self.dts,
+                                                    self.sub, self.steps):
             uu = np.asarray(u, float) + th.get("u0", 0.0)
-            sim = _simulate_selected(P, st, en, est.phi[st].copy(), est.omega[st].copy(), uu,
-                                     dt, self.nsub)
+            if steps is None:
+                sim = _simulate_selected(P, st, en, est.phi[st].copy(), est.omega[st].copy(),
+                                         uu, dt, self.nsub)
+            else:
+                sim = _simulate_selected_var(P, st, en, est.phi[st].copy(),
+                                             est.omega[st].copy(), uu, steps, self.nsub)
             out.append((sim - est.z[idx]) / self.sig)
         self.nfev += 1
         return np.concatenate(out)
@@ -315,10 +401,25 @@ def _candidates(res: SegmentResidual, x0, starts, seed) -> list:
     return cands
 
 
+def _finite_starts(res: SegmentResidual, cands, f) -> list:
+    """The candidates whose residual ``f(x)`` is finite; none is an
+    :class:`IdentificationError` (the model from the start values diverges)."""
+    ok = [xs for xs in cands if np.all(np.isfinite(f(xs)))]
+    if not ok:
+        th = res.unpack(cands[0])
+        vals = ", ".join(f"{n} = {th[n]:.3g}" for n in res.names)
+        raise IdentificationError(
+            "output error: the model simulated from the inverse-LS estimate diverges "
+            f"({vals}): these logs do not determine the dynamics (check the time column's "
+            "unit and jitter, the encoder's sign and counts per revolution, the voltage scale)")
+    return ok
+
+
 def _screen(res: SegmentResidual, cands, progress) -> tuple[list, list]:
     """Fit every start on every :data:`SUBSET`-th segment; the best one and all costs."""
     p = res.p
     fits, costs = [], []
+    cands = _finite_starts(res, cands, lambda xs: res.subset(xs[:p]))
     for k, xs in enumerate(cands):
         r = least_squares(res.subset, xs[:p], bounds=(res.lb[:p], res.ub[:p]), x_scale="jac",
                           diff_step=1e-4, xtol=1e-6, ftol=1e-8, max_nfev=25 * (p + 1))
@@ -334,7 +435,7 @@ def _refine(res: SegmentResidual, cands, costs, progress):
     """Each candidate on all segments; the lowest cost wins (``costs`` extended if the
     candidates were not screened)."""
     best = None
-    for xs in cands:
+    for xs in _finite_starts(res, cands, res):
         r = least_squares(res, xs, jac=res.jacobian, bounds=(res.lb, res.ub), x_scale="jac",
                           xtol=1e-8, ftol=1e-10, max_nfev=40)
         if progress:

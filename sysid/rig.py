@@ -18,8 +18,15 @@ identified output so it is a complete parameter file) plus what the user fixes::
     [options]
     offset = false      # estimate a constant offset torque (gravity, bias)
     input_delay = 1     # samples between a logged voltage and the sample it starts acting
-    encoder_zero = 0.0  # rotor angle (rad) at encoder count 0
+    encoder_zero = 0.0  # rotor angle (rad) at encoder count 0, or "estimate" (per log)
     zero_speed = 3.0    # |omega| (rad/s) below which inverse LS drops a sample
+    voltage_scale = 1.0 # volts per unit of the voltage column (a normalised command: supply)
+    [columns]           # the log's own column names (default: the names themselves)
+    time = "time_s"     # also voltage, encoder, current, reference
+    [logs."run1.csv"]   # per log (by file name): the part to use, its encoder zero
+    from = 0.5          # s, on the log's time column
+    until = 13.9
+    encoder_zero = 0.0  # rad, or "estimate"
 
 The known sections and ``[fixed]`` are each a :class:`PartialParams`: dotted keys of
 :data:`dsd_fmu.params.FIELDS`, every value checked by that table's rule (unit, admissible
@@ -54,7 +61,8 @@ from dsd_fmu.params import FIELDS, DriveParams, ParamError
 
 from .errors import IdentificationError
 
-__all__ = ["Rig", "load_rig", "PartialParams", "FIXABLE", "KNOWN_SECTIONS", "RIG_EXAMPLE"]
+__all__ = ["Rig", "load_rig", "PartialParams", "FIXABLE", "KNOWN_SECTIONS", "RIG_EXAMPLE",
+           "LogOptions", "COLUMNS"]
 
 _FIELD = {f.path: f for f in FIELDS}
 #: Parameters the identification estimates, hence that ``[fixed]`` may fix.
@@ -63,7 +71,13 @@ FIXABLE = tuple(f.path for f in FIELDS if f.section.startswith(("motor", "link."
 KNOWN_SECTIONS = ("geometry", "encoder", "experiment", "backstepping")
 
 _OPTIONS = {"offset": (bool, False), "input_delay": (int, 0), "encoder_zero": (float, 0.0),
-            "zero_speed": (float, 3.0)}
+            "zero_speed": (float, 3.0), "voltage_scale": (float, 1.0)}
+#: The columns a log may have (``[columns]`` maps them to the log's own names).
+COLUMNS = ("time", "voltage", "encoder", "current", "reference")
+#: Keys of a ``[logs."NAME.csv"]`` table.
+_LOG_KEYS = ("from", "until", "encoder_zero")
+#: The value of ``encoder_zero`` that asks for each log's zero to be fitted.
+ESTIMATE = "estimate"
 
 RIG_EXAMPLE = """\
 [geometry]
@@ -174,6 +188,16 @@ class PartialParams(Mapping):
 
 
 @dataclass(frozen=True)
+class LogOptions:
+    """A ``[logs."NAME.csv"]`` table: the part of the log to use (``start``, ``stop`` in s on
+    its time column; None: from its first / to its last sample) and its encoder zero (rad,
+    ``"estimate"``, or None: the rig's ``options.encoder_zero``)."""
+    start: float | None = None
+    stop: float | None = None
+    encoder_zero: float | str | None = None
+
+
+@dataclass(frozen=True)
 class Rig:
     """What is known about a rig (see the module docstring for the file format).
 
@@ -184,9 +208,25 @@ class Rig:
     fixed: PartialParams = field(default_factory=PartialParams)
     offset: bool = False
     input_delay: int = 0
-    encoder_zero: float = 0.0
+    encoder_zero: float | str = 0.0
     zero_speed: float = 3.0
     source: str = "<memory>"
+    voltage_scale: float = 1.0
+    columns: Mapping[str, str] = field(default_factory=dict)
+    log_options: Mapping[str, LogOptions] = field(default_factory=dict)
+
+    def column_names(self) -> dict[str, str]:
+        """Every log column -> its name in the logs (``[columns]``, else the same name)."""
+        return {c: self.columns.get(c, c) for c in COLUMNS}
+
+    def options_of(self, name: str) -> LogOptions:
+        """The ``[logs."NAME"]`` table of the log file ``name`` (empty if none)."""
+        return self.log_options.get(name, LogOptions())
+
+    def zero_of(self, name: str) -> float | str:
+        """The encoder zero of log ``name``: its own, else the rig's (rad or "estimate")."""
+        z = self.options_of(name).encoder_zero
+        return self.encoder_zero if z is None else z
 
     @property
     def fixed_ratio(self) -> bool:
@@ -233,7 +273,7 @@ def _read_toml(path: Path) -> dict:
 
 
 def _sections(data: dict, src: str) -> None:
-    allowed = {*KNOWN_SECTIONS, "fixed", "options"}
+    allowed = {*KNOWN_SECTIONS, "fixed", "options", "columns", "logs"}
     for k in data:
         if k not in allowed:
             raise IdentificationError(
@@ -247,12 +287,32 @@ def _sections(data: dict, src: str) -> None:
             raise IdentificationError(f"{src}: '{sec}' must be a table")
 
 
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _zero(v, where: str, src: str):
+    """An ``encoder_zero``: a finite number (rad) or "estimate"."""
+    if v == ESTIMATE:
+        return ESTIMATE
+    if not _number(v):
+        raise IdentificationError(f"{src}: '{where}' must be a number (rad) or \"estimate\", "
+                                  f"got {v!r}")
+    return float(v)
+
+
 def _options(table: Mapping, src: str) -> dict:
     opts = {}
     for k, v in table.items():
         if k not in _OPTIONS:
             raise IdentificationError(f"{src}: unknown key 'options.{k}' (known: "
                                       f"{', '.join(_OPTIONS)})")
+        if k == "encoder_zero":
+            opts[k] = _zero(v, "options.encoder_zero", src)
+            continue
+        if k == "voltage_scale" and not (_number(v) and v != 0):
+            raise IdentificationError(f"{src}: 'options.voltage_scale' must be a non-zero "
+                                      f"number (volts per unit of the voltage column), got {v!r}")
         typ = _OPTIONS[k][0]
         ok = isinstance(v, bool) if typ is bool else (
             isinstance(v, int) and not isinstance(v, bool) and v >= 0 if typ is int else
@@ -262,6 +322,55 @@ def _options(table: Mapping, src: str) -> dict:
             raise IdentificationError(f"{src}: 'options.{k}' must be {need}, got {v!r}")
         opts[k] = typ(v)
     return {k: opts.get(k, d) for k, (_, d) in _OPTIONS.items()}
+
+
+def _columns(table, src: str) -> dict[str, str]:
+    """``[columns]``: known log columns -> non-empty names, no name used twice."""
+    if not isinstance(table, dict):
+        raise IdentificationError(f"{src}: 'columns' must be a table")
+    out = {}
+    for k, v in table.items():
+        if k not in COLUMNS:
+            raise IdentificationError(f"{src}: unknown key 'columns.{k}' (a log's columns are "
+                                      f"{', '.join(COLUMNS)})")
+        if not isinstance(v, str) or not v.strip():
+            raise IdentificationError(f"{src}: 'columns.{k}' must be the name of a column of "
+                                      f"the logs (a string), got {v!r}")
+        out[k] = v.strip()
+    names = list(out.values())
+    dup = next((n for n in names if names.count(n) > 1), None)
+    if dup is not None:
+        both = [k for k, v in out.items() if v == dup]
+        raise IdentificationError(f"{src}: [columns] maps {' and '.join(both)} to the same "
+                                  f"column '{dup}'")
+    return out
+
+
+def _log_tables(table, src: str) -> dict[str, LogOptions]:
+    """``[logs."NAME.csv"]`` tables: ``from`` < ``until`` (s), ``encoder_zero``."""
+    if not isinstance(table, dict):
+        raise IdentificationError(f"{src}: 'logs' must be tables [logs.\"NAME.csv\"]")
+    out = {}
+    for name, t in table.items():
+        where = f'logs."{name}"'
+        if not isinstance(t, dict):
+            raise IdentificationError(f"{src}: [{where}] must be a table (from, until, "
+                                      "encoder_zero)")
+        for k, v in t.items():
+            if k not in _LOG_KEYS:
+                raise IdentificationError(f"{src}: unknown key '{k}' in [{where}] (known: "
+                                          f"{', '.join(_LOG_KEYS)})")
+            if k in ("from", "until") and not _number(v):
+                raise IdentificationError(f"{src}: [{where}] {k} must be a time in s (a "
+                                          f"number), got {v!r}")
+        a, b = t.get("from"), t.get("until")
+        if a is not None and b is not None and not b > a:
+            raise IdentificationError(f"{src}: [{where}] until = {b!r} s is not after "
+                                      f"from = {a!r} s")
+        z = t.get("encoder_zero")
+        out[name] = LogOptions(None if a is None else float(a), None if b is None else float(b),
+                               None if z is None else _zero(z, f"{where}.encoder_zero", src))
+    return out
 
 
 def load_rig(path) -> Rig:
@@ -282,7 +391,9 @@ def load_rig(path) -> Rig:
                                       allowed=known_keys, kind="a key of a copied section")
     fixed = PartialParams.from_tables(data.get("fixed", {}), src, allowed=FIXABLE,
                                       label="[fixed] key", kind="an identified parameter")
-    rig = Rig(known=known, fixed=fixed, source=src, **_options(data.get("options", {}), src))
+    rig = Rig(known=known, fixed=fixed, source=src, **_options(data.get("options", {}), src),
+              columns=_columns(data.get("columns", {}), src),
+              log_options=_log_tables(data.get("logs", {}), src))
     if rig.fixed_ratio and any(p.startswith("link.regime2") for p in fixed):
         raise IdentificationError(f"{src}: a fixed-ratio drive (geometry.K_D) has no "
                                   "link.regime2")
