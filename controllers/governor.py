@@ -130,61 +130,23 @@ def _largest_feasible(a2, a1, a0, lim, lo, hi):
 
 
 @numba.njit(cache=True)
-def _smallest_feasible(a2, a1, a0, lim, lo, hi):
-    """The smallest ``r`` in ``[lo, hi]`` with ``|u(r)| <= lim`` (-1 if none)."""
-    tol = FEASIBLE_TOL
-    if _violation(a2, a1, a0, lo, lim) <= tol:
-        return lo
-    best = 2.0 * hi + 1.0
-    for c in (a0 - lim, a0 + lim):
-        r1, r2 = _roots(a2, a1, c)
-        for r in (r1, r2):
-            if r == r and lo <= r <= hi and r < best:
-                if _violation(a2, a1, a0, r, lim) <= tol:
-                    best = r
-    return best if best <= hi else -1.0
-
-
-@numba.njit(cache=True)
-def max_feasible_rate(a2, a1, a0, lim, r_cap, r_hi=-1.0):
+def max_feasible_rate(a2, a1, a0, lim, r_cap):
     """The largest path speed ``r`` in ``[0, r_cap]`` whose demand ``u(r) = a2 r^2 + a1 r +
     a0`` satisfies ``|u| <= lim``, and whether one exists.
 
-    With ``r_hi > r_cap`` and nothing feasible below the cap, the smallest feasible ``r`` in
-    ``[r_cap, r_hi]`` (the cap is approached as fast as the supply allows).  Without any
-    feasible ``r`` it returns the one of least excess over ``lim`` among ``0``, the upper
-    bound and the vertex of the parabola (the caller clips the voltage)."""
+    Without a feasible ``r`` it returns the one of least excess over ``lim`` among ``0``,
+    ``r_cap`` and the vertex of the parabola (the caller clips the voltage)."""
     r = _largest_feasible(a2, a1, a0, lim, 0.0, r_cap)
     if r >= 0.0:
         return r, True
-    top = r_cap
-    if r_hi > r_cap:
-        top = r_hi
-        r = _smallest_feasible(a2, a1, a0, lim, r_cap, r_hi)
-        if r >= 0.0:
-            return r, True
-    # nothing is feasible: the least excess
-    best, vb = top, _violation(a2, a1, a0, top, lim)
+    best, vb = r_cap, _violation(a2, a1, a0, r_cap, lim)
     v0 = _violation(a2, a1, a0, 0.0, lim)
     if v0 < vb:
         best, vb = 0.0, v0
     if a2 != 0.0:
         rv = -a1 / (2.0 * a2)
-        if 0.0 < rv < top:
+        if 0.0 < rv < r_cap:
             vv = _violation(a2, a1, a0, rv, lim)
             if vv < vb:
                 best, vb = rv, vv
     return best, False
-
-
-@numba.njit(cache=True)
-def table_lin(Y, x):
-    """``Y`` at the fractional index ``x`` by linear interpolation (clamped to the ends)."""
-    n = Y.shape[0]
-    if x <= 0.0:
-        return Y[0]
-    if x >= n - 1:
-        return Y[n - 1]
-    j = int(math.floor(x))
-    s = x - j
-    return (1.0 - s) * Y[j] + s * Y[j + 1]
