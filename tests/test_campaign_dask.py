@@ -11,7 +11,7 @@ import psutil
 import pytest
 
 from controllers.campaign import Campaign, release_worker, spawn_seeds, worker_file
-from controllers.validation import validate
+from controllers.validation import CONTROLLERS, VARIANTS, n_runs, validate
 from dsd_cli.main import main
 from dsd_fmu.io import UserError
 from dsd_fmu.params import nominal
@@ -85,7 +85,8 @@ def test_cli_scheduler_address_equals_serial_through_the_fmu(tmp_path, scheduler
         x = pd.read_csv(outs["serial"] / "logs" / f)
         y = pd.read_csv(outs["dask"] / "logs" / f)
         pd.testing.assert_frame_equal(x, y, check_exact=True)
-    assert len(pd.read_csv(outs["dask"] / "logs" / "robustness.csv")) == 8 * 3
+    assert len(pd.read_csv(outs["dask"] / "logs" / "robustness.csv")) == 8 * len(
+        CONTROLLERS + VARIANTS)
     assert "Dask scheduler tcp://" in (outs["dask"] / "report.html").read_text()
 
 
@@ -151,8 +152,8 @@ def test_progress_bar_on_stderr_and_quiet(tmp_path, capsys, scheduler):
             "--backend", "python", "--scheduler", scheduler]
     assert main(argv + ["-o", str(tmp_path / "a")]) == 0
     cap = capsys.readouterr()
-    # a tqdm bar of the 7 runs (and the FMU tick) on stderr, nothing on stdout
-    assert "validate:" in cap.err and "/7 [" in cap.err and cap.out == ""
+    # a tqdm bar of the runs (and the FMU tick) on stderr, nothing on stdout
+    assert "validate:" in cap.err and f"/{n_runs(1, False, 1)} [" in cap.err and cap.out == ""
     assert main(argv + ["--quiet", "-o", str(tmp_path / "b")]) == 0
     cap = capsys.readouterr()
     assert cap.err == "" and cap.out == ""
