@@ -1,9 +1,13 @@
-"""Cost of one controller sample (goal: backstepping ``step()`` < 50 us in Python).
+"""Cost of one controller sample (goal: backstepping ``step()`` < 50 us in Python, with the
+reference governor too).
 
 Prints microseconds per sample for: the whole ``Backstepping.step`` (Kalman filter from
-``sysid.kalman`` + prediction + law), its parts (the Kalman step alone, the compiled law
-alone), the PD + feed-forward step, and as a peer the same law written with the numpy
-``dsd_fmu.dynamics.terms`` on scalars (no compiled kernel), with the ratio.
+``sysid.kalman`` + prediction + law) with the governor idle (the nominal move) and engaged
+(the readings of a closed loop on a plant whose motor constant is 20 % high: the governor
+slows the reference on most samples), without the governor, its parts (the Kalman step
+alone, the compiled law alone), the PD + feed-forward step with and without the governor
+(engaged), and as a peer the same law written with the numpy ``dsd_fmu.dynamics.terms`` on
+scalars (no compiled kernel), with the ratio.
 
     .venv/bin/python benchmarks/bench_control_step.py [--samples N]
 """
@@ -16,6 +20,7 @@ import time
 import numpy as np
 
 from controllers.backstepping import Backstepping, backstepping_law, make_estimator
+from controllers.closed_loop import PythonPlant, run_closed_loop
 from controllers.pid import PDFeedForward
 from controllers.planner import plan
 from dsd_fmu import kinematics as kin
@@ -57,9 +62,29 @@ def main():
     counts = encoder_counts(simulate(p, t, tr.u_at(t)).phi, p.encoder.counts_per_rev).tolist()
     P = p.vector()
     g = p.backstepping
+    # readings of a governed closed loop on a weaker motor (the governor acts on them)
+    weak = p.with_values({"motor.k_m": 1.2 * p.motor.k_m, "motor.k_E": 1.2 * p.motor.k_E})
+    gov_counts = run_closed_loop(Backstepping(p, tr), PythonPlant(weak), tr, p).encoder.tolist()
+    engaged = Backstepping(p, tr)
+    active = 0
+    for i in range(n):
+        engaged.step(i * 1e-3, gov_counts[i])
+        active += engaged.governed
+    print(f"governor engaged on {active} of {n} samples of the motor +20 % readings "
+          f"({1e3 * engaged.lag:.1f} ms given up)")
 
     def run_bs(k):
         c = Backstepping(p, tr)
+        for i in range(k):
+            c.step(i * 1e-3, counts[i])
+
+    def run_bs_gov(k):
+        c = Backstepping(p, tr)
+        for i in range(k):
+            c.step(i * 1e-3, gov_counts[i])
+
+    def run_bs_clip(k):
+        c = Backstepping(p, tr, governor=False)
         for i in range(k):
             c.step(i * 1e-3, counts[i])
 
@@ -67,6 +92,11 @@ def main():
         c = PDFeedForward(p, tr, tuning=tun)
         for i in range(k):
             c.step(i * 1e-3, counts[i])
+
+    def run_pd_gov(k):
+        c = PDFeedForward(p, tr, tuning=tun, governor=True)
+        for i in range(k):
+            c.step(i * 1e-3, gov_counts[i])
 
     def run_kf(k):
         e = make_estimator(p, 1e-3)
@@ -85,18 +115,26 @@ def main():
 
     from controllers.pid import tune_pd
     tun = tune_pd(p, 1)
-    run_bs(10), run_pd(10), run_law(10), run_law_np(10), run_kf(10)      # compile / warm up
+    for fn in (run_bs, run_bs_gov, run_bs_clip, run_pd, run_pd_gov, run_law, run_law_np,
+               run_kf):
+        fn(10)                                                      # compile / warm up
     best = {}
-    for name, fn in (("backstepping step (total)", run_bs), ("  Kalman step (sysid.kalman)", run_kf),
+    for name, fn in (("backstepping step (total)", run_bs),
+                     ("  governor engaged (motor +20 %)", run_bs_gov),
+                     ("  without the governor", run_bs_clip),
+                     ("  Kalman step (sysid.kalman)", run_kf),
                      ("  compiled law (numba)", run_law), ("PD + feed-forward step", run_pd),
+                     ("  governor engaged (motor +20 %) ", run_pd_gov),
                      ("peer: law with numpy scalars", run_law_np)):
         best[name] = min(per_sample(fn, n) for _ in range(5))
         print(f"{name:34s} {best[name]:8.2f} us/sample")
-    tot = best["backstepping step (total)"]
-    print(f"goal 50 us: {'met' if tot < 50 else 'NOT met'} ({tot:.1f} us, "
-          f"{1000 / tot:.0f}x real time at 1 kHz)")
-    print(f"compiled law vs numpy peer: {best['peer: law with numpy scalars'] / best['  compiled law (numba)']:.1f}x faster")
-    print(f"Kalman share of the step: {100 * best['  Kalman step (sysid.kalman)'] / tot:.0f} %")
+    tot = max(best["backstepping step (total)"], best["  governor engaged (motor +20 %)"])
+    print(f"goal 50 us (governor idle and engaged): {'met' if tot < 50 else 'NOT met'} "
+          f"({tot:.1f} us, {1000 / tot:.0f}x real time at 1 kHz)")
+    ratio = best["peer: law with numpy scalars"] / best["  compiled law (numba)"]
+    print(f"compiled law vs numpy peer: {ratio:.1f}x faster")
+    idle = best["backstepping step (total)"]
+    print(f"Kalman share of the step: {100 * best['  Kalman step (sysid.kalman)'] / idle:.0f} %")
 
 
 if __name__ == "__main__":
