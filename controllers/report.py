@@ -604,19 +604,23 @@ def _comparison_section(v: ValidationResult) -> str:
                 row[c] = Marked(Html(txt), None if not bad else
                                 ("weak" if c == "open_loop" else "bad"))
             if a is not None and case in a.index:
-                row["adv"] = Html(f"<b>{html.escape(a.loc[case, 'advantage'])}</b> "
-                                  f"<span class='small'>{html.escape(a.loc[case, 'reason'])}"
-                                  "</span>")
+                row["adv"] = a.loc[case, "advantage"]
                 lag = by["backstepping"]["governor_lag"] if "backstepping" in by else 0.0
-                row["gov"] = Html(f"<b>{html.escape(a.loc[case, 'governor'])}</b>" + (
-                    f" <span class='small'>({eng(1e3 * lag, 3)} ms given up)</span>"
+                row["gov"] = Html(f"{html.escape(a.loc[case, 'governor'])}" + (
+                    f" <span class='small'>({eng(1e3 * lag, 2)} ms)</span>"
                     if lag > 0 else ""))
             rows.append(row)
         cols = ([("case", "case", "")] + [(c, names[c], "") for c in ctrls]
-                + [("adv", "advantage of backstepping", ""), ("gov", "governor", "")])
+                + [("adv", "advantage", ""), ("gov", "governor (time given up)", "")])
         parts.append(f"<h3>Regime {regime}</h3>")
         parts.append(html_table(rows, cols))
         if a is not None and len(a):
+            parts.append("<ul class='small'>" + "".join(
+                f"<li>{html.escape(c)}: advantage {html.escape(a.loc[c, 'advantage'])} "
+                f"({html.escape(a.loc[c, 'reason'])}); governor "
+                f"{html.escape(a.loc[c, 'governor'])} "
+                f"({html.escape(a.loc[c, 'governor_reason'])})</li>" for c in a.index)
+                + "</ul>")
             none = [c for c in a.index if a.loc[c, "advantage"] != "backstepping"]
             if none:
                 parts.append("<p>Backstepping has <b>no advantage</b> over PD + feed-forward in "

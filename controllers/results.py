@@ -271,7 +271,8 @@ def _governor_effect(bs, clip) -> tuple[str, str]:
 
 def _regime_json(rr: RegimeRuns) -> dict:
     meta = {k: rr.trajectory.meta.get(k) for k in
-            ("regime", "u_max", "sequence", "t_switch", "t_final", "phi0", "phi_final")}
+            ("regime", "u_max", "u_supply", "headroom", "sequence", "t_switch", "t_final",
+             "t_final_no_headroom", "phi0", "phi_final")}
     bs = rr.metrics.get("backstepping")
     return {"trajectory": meta,
             "controllers": {k: m.to_dict() for k, m in rr.metrics.items()},

@@ -124,5 +124,5 @@ def _robustness_lines(v) -> list[str]:
         lag = g[g.governor_lag > 0]
         if not lag.empty:
             out.append(f"regime {regime}: the governor gave up " + ", ".join(
-                f"{1e3 * r.governor_lag:.1f} ms ({r.case})" for r in lag.itertuples()))
+                f"{1e3 * r.governor_lag:.3g} ms ({r.case})" for r in lag.itertuples()))
     return out

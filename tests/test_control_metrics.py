@@ -27,7 +27,8 @@ def test_v2_monotone_fraction_and_floor():
     sat[1] = True      # removes the steps 5->4 and 4->4.5
     assert v2_monotone_fraction(V, sat, 1.0) == 1.0
     q = 2 * math.pi / 8000
-    assert v2_floor(8000, 1e-3, 50.0, 1.0) == pytest.approx(0.5 * q * q + 0.5 * (50 * q + q / 1e-3) ** 2)
+    assert v2_floor(8000, 1e-3, 50.0, 1.0) == pytest.approx(
+        0.5 * q * q + 0.5 * (50 * q + q / 1e-3) ** 2)
 
 
 def test_metrics_by_hand():
@@ -46,6 +47,32 @@ def test_metrics_by_hand():
     impulse = r.u[:n + 1].sum() * 1e-3
     tt = np.linspace(0, tr.t_final, 200001)
     assert impulse == pytest.approx(np.trapezoid(tr.u_at(tt), tt), abs=2e-3)
+
+
+def test_overshoot_lateness_and_settled_error_by_hand():
+    """A backward move (regime 2) that passes its target by 3 counts and comes back: the
+    overshoot in the move's direction, the mean error of the last 50 ms, the time lost
+    against the plan; the tracked reference defaults to the plan."""
+    p = nominal()
+    tr = plan(p, 2)
+    r = run_closed_loop(OpenLoop(tr, 1e-3), PythonPlant(p), tr, p)
+    q = 2 * math.pi / p.encoder.counts_per_rev
+    k_end = int(round(tr.t_final / 1e-3)) + 1
+    phi = np.where(np.arange(r.t.size) < k_end, r.phi_d, r.phi_target)
+    phi[k_end + 10] = r.phi_target - 3.0 * q            # past the target, backwards
+    r.phi = phi
+    m = compute_metrics(r)
+    assert m.overshoot_counts == pytest.approx(3.0)
+    assert m.final_counts == pytest.approx(0.0, abs=1e-9)
+    assert m.settled_counts == pytest.approx(0.0, abs=1e-9)
+    assert m.t_late == pytest.approx(r.t[k_end + 11] - tr.t_final)
+    assert m.rms_phi_tracked == m.rms_phi and m.governor_lag == 0.0
+    # never within one count: no time of arrival
+    r.phi = phi + 5 * q
+    assert math.isnan(compute_metrics(r).t_late)
+    # the governed reference in meta is the tracked one
+    r.meta["phi_tracked"] = r.phi
+    assert compute_metrics(r).rms_phi_tracked == 0.0
 
 
 @pytest.fixture(scope="module")

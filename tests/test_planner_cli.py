@@ -72,8 +72,45 @@ def test_move_across_extremes(nominal, capsys):
     assert d["regimes"] == [1, 2, 1] and d["t_final"] == pytest.approx(ref["t_final"])
 
 
+def test_headroom_and_its_cost_in_move_time(nominal, capsys):
+    """--headroom PCT plans at u_max = (1 - PCT/100) u_supply and prints what it costs against
+    the move at the supply voltage: the paper's 10.8 V of 12 V is a headroom of 10 %."""
+    from controllers.planner import u_max_of_headroom
+    assert main(["plan", "--regime", "1", "--headroom", "10", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    ref, full = plan(nominal, regime=1), plan(nominal, regime=1, u_max=12.0)
+    assert d["u_max"] == pytest.approx(10.8, abs=1e-12) and d["u_supply"] == 12.0
+    assert d["headroom"] == pytest.approx(0.1, abs=1e-12)
+    assert d["t_final"] == pytest.approx(ref.meta["t_final"], abs=1e-9)
+    assert d["t_final_no_headroom"] == pytest.approx(full.meta["t_final"], abs=1e-9)
+    assert d["headroom_cost"] == pytest.approx(ref.t_final - full.t_final, abs=1e-9)
+    # a bang-bang move at a lower bound is slower: the cost grows with the headroom
+    costs = [plan(nominal, regime=2, headroom=h).t_final for h in (0.0, 0.1, 0.2, 0.3)]
+    assert all(b > a for a, b in zip(costs, costs[1:]))
+    assert u_max_of_headroom(nominal, 0.25) == pytest.approx(9.0)
+    # the summary line says it
+    assert main(["plan", "--regime", "2", "--headroom", "25"]) == 0
+    out = capsys.readouterr().out
+    assert "headroom 25.0 % (u_max 9 V of the 12 V supply): costs" in out
+    assert main(["plan", "--regime", "2"]) == 0
+    assert "headroom 10.0 %" in capsys.readouterr().out
+
+
+def test_headroom_in_the_library(nominal):
+    from controllers.planner import PlanningError
+    tr = plan(nominal, regime=1, headroom=0.1)
+    assert tr.meta["u_max"] == pytest.approx(10.8) and tr.meta["sequence"][0] == tr.meta["u_max"]
+    with pytest.raises(PlanningError, match="not both"):
+        plan(nominal, regime=1, u_max=10.0, headroom=0.1)
+    with pytest.raises(PlanningError, match=r"headroom must be a fraction .* got 1"):
+        plan(nominal, regime=1, headroom=1.0)
+
+
 @pytest.mark.parametrize("argv,msg", [
     (["--u-max", "13"], "exceeds the supply voltage"),
+    (["--u-max", "10", "--headroom", "10"], "choose one"),
+    (["--headroom", "100"], "--headroom must be a percentage in [0, 100)"),
+    (["--headroom", "nan"], "--headroom must be a finite number"),
     (["--from", "nan"], "--from must be a finite number"),
     (["--to", "inf"], "--to must be a finite number"),
     (["--to", "300"], "dsd plan --cross"),

@@ -18,8 +18,27 @@ def test_validate_fast_path(tmp_path):
     for r in ("1", "2"):
         assert met["regimes"][r]["checks"] == {"final_within_one_count": True,
                                                "beta_rms_below_0.5_deg": True}
-    assert "Monte-Carlo" in (out / "report.html").read_text()
+    html = (out / "report.html").read_text()
+    assert "Monte-Carlo" in html
     assert not (out / "logs" / "robustness.csv").exists()
+    # the comparison (issue 13): every controller, nominal and the Monte-Carlo, in metrics.json
+    # and in the report under human headers; nominally the governor is idle
+    comp = pd.DataFrame(met["comparison"]["rows"])
+    assert set(comp.controller) == {"backstepping", "backstepping_clip", "pd_ff", "pd_ff_gov",
+                                    "open_loop"}
+    assert set(comp.case) == {"nominal", "Monte-Carlo U(0.8, 1.2)"}
+    assert met["comparison"]["mc_source"] == "monte_carlo_uniform_20pct"
+    adv = pd.DataFrame(met["comparison"]["advantages"])
+    assert (adv[adv.case == "nominal"].governor == "idle").all()
+    nom = comp[comp.case == "nominal"].set_index(["regime", "controller"])
+    for r in (1, 2):
+        assert nom.loc[(r, "backstepping"), "final_counts"] == nom.loc[
+            (r, "backstepping_clip"), "final_counts"]
+    i = html.index("id='comparison'")
+    heads = re.findall(r"<th[^>]*>(.*?)</th>", html[i:html.index("id='files'")])
+    assert "backstepping (governor)" in heads and "PD + FF (governor)" in heads
+    assert not [h for h in heads if re.search(r"\b[a-z0-9]+_[a-z0-9_]+\b", h)]
+    assert "Planned headroom, regime 1: u_max = 10.8 V of the 12 V supply (10.0 %)" in html
 
 
 @pytest.mark.slow
@@ -37,11 +56,22 @@ def test_validate_regime1_fmu(tmp_path, capsys):
     assert r1["pd_tuning"]["phase_margin_deg"] > 45
     assert met["monte_carlo"]["n"] == 2 and met["monte_carlo"]["seed"] == 3
     rob = pd.read_csv(out / "logs" / "robustness.csv")
-    assert len(rob) == 8 * 3 and set(rob.controller) == {"backstepping", "pd_ff", "open_loop"}
-    # backstepping holds the target in every +-20% case but the infeasible motor +20%
-    bsr = rob[(rob.controller == "backstepping") & ~rob.case.str.contains("motor constant \\+")
-              & ~rob.case.str.contains("noise")]
-    assert (bsr.final_counts.abs() < 1.0).all()
+    assert len(rob) == 8 * 5 and set(rob.controller) == {
+        "backstepping", "backstepping_clip", "pd_ff", "pd_ff_gov", "open_loop"}
+    # governed backstepping ends within half a count in every case, the weaker motor too,
+    # within the supply; without the governor that one misses by more than a count
+    bsr = rob[rob.controller == "backstepping"].set_index("case")
+    assert (bsr.final_counts.abs() <= 0.5).all() and (bsr.u_peak <= 12.0).all()
+    assert bsr.loc["motor constant +20%", "overshoot_counts"] <= 1.0
+    assert bsr.loc["motor constant +20%", "governor_lag"] > 0.05
+    clip = rob[rob.controller == "backstepping_clip"].set_index("case")
+    assert abs(clip.loc["motor constant +20%", "final_counts"]) > 1.0
+    # the nominal governor is idle: the same numbers as the law without it
+    nom = met["comparison"]["rows"]
+    f = {r["controller"]: r["final_counts"] for r in nom if r["case"] == "nominal"}
+    assert f["backstepping"] == f["backstepping_clip"]
+    err = capsys.readouterr().err
+    assert "regime 1: the governor gave up" in err and "(motor constant +20%)" in err
     log = pd.read_csv(out / "logs" / "regime1_backstepping.csv")
     assert {"time", "phi", "encoder", "voltage", "phi_d", "V2", "omega_hat"} <= set(log.columns)
     assert log.voltage.abs().max() <= 12.0
@@ -50,7 +80,24 @@ def test_validate_regime1_fmu(tmp_path, capsys):
         assert fig in html
     imgs = re.findall(r'<img[^>]*src="([^"]+)"', html)
     assert len(imgs) >= 8 and all(s.startswith("data:image/png;base64,") for s in imgs)
-    assert "regime 1: backstepping final error" in capsys.readouterr().err
+    assert "regime 1: backstepping final error" in err
+
+
+def test_validate_headroom_option(tmp_path):
+    """--headroom 20: the moves planned at 9.6 V of 12 V, longer than at the supply voltage by
+    what the report and metrics.json say."""
+    out = tmp_path / "val"
+    rc = main(["validate", "--regime", "2", "--monte-carlo", "0", "--no-robustness",
+               "--backend", "python", "--headroom", "20", "--quiet", "-o", str(out)])
+    assert rc == 0
+    tr = json.loads((out / "metrics.json").read_text())["regimes"]["2"]["trajectory"]
+    assert tr["u_max"] == pytest.approx(9.6) and tr["headroom"] == pytest.approx(0.2)
+    assert tr["t_final_no_headroom"] < tr["t_final"]
+    cost = 1e3 * (tr["t_final"] - tr["t_final_no_headroom"])
+    html = (out / "report.html").read_text()
+    assert "u_max = 9.6 V of the 12 V supply (20.0 %)" in html
+    assert f"the headroom costs {cost:.1f} ms" in html
+    assert main(["validate", "--headroom", "100", "-o", str(tmp_path / "x")]) == 2
 
 
 def test_validate_model_error_degrades_open_loop(tmp_path):
