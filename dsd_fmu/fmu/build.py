@@ -116,7 +116,8 @@ def _write_sources(dst: Path, ms: ModelSources, fmi_version: int) -> list[str]:
     for name, text in ms.extra_headers:
         (dst / name).write_text(text, encoding="utf-8")
     if fmi_version == 3:
-        (dst / "buildDescription.xml").write_text(build_description(), encoding="utf-8")
+        (dst / "buildDescription.xml").write_text(build_description(ms.identifier),
+                                                  encoding="utf-8")
     return list(SOURCE_FILES[fmi_version])
 
 

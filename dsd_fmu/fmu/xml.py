@@ -176,12 +176,12 @@ def _md3(vs, params) -> str:
     return "\n".join(out)
 
 
-def build_description() -> str:
+def build_description(model_identifier: str = MODEL_IDENTIFIER) -> str:
     """``sources/buildDescription.xml`` (FMI 3.0): how to rebuild the binary elsewhere."""
     files = "\n".join(f'      <SourceFile name="{f}"/>' for f in SOURCE_FILES[3])
     return (f'<?xml version="1.0" encoding="UTF-8"?>\n'
             f'<fmiBuildDescription fmiVersion="3.0">\n'
-            f'  <BuildConfiguration modelIdentifier="{MODEL_IDENTIFIER}">\n'
+            f'  <BuildConfiguration modelIdentifier="{model_identifier}">\n'
             f'    <SourceFileSet language="C99">\n{files}\n    </SourceFileSet>\n'
             f'    <Library name="m" description="C math library (libm)"/>\n'
             f'  </BuildConfiguration>\n</fmiBuildDescription>\n')

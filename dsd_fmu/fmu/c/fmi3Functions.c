@@ -50,15 +50,15 @@ fmi3Instance fmi3InstantiateModelExchange(fmi3String instanceName,
                                           fmi3String resourcePath, fmi3Boolean visible,
                                           fmi3Boolean loggingOn,
                                           fmi3InstanceEnvironment instanceEnvironment,
-                                          fmi3LogMessageCallback logMessage) {
+                                          fmi3LogMessageCallback logCallback) {
     (void)resourcePath; (void)visible;
     if (!HAS_MODEL_EXCHANGE) {
-        logRaw(logMessage, instanceEnvironment, "fmi3InstantiateModelExchange: this FMU has "
+        logRaw(logCallback, instanceEnvironment, "fmi3InstantiateModelExchange: this FMU has "
                "no model-exchange interface");
         return NULL;
     }
     return instantiate(instanceName, instantiationToken, loggingOn, instanceEnvironment,
-                       logMessage, ModelExchange);
+                       logCallback, ModelExchange);
 }
 
 fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName,
@@ -69,32 +69,32 @@ fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName,
                                          const fmi3ValueReference requiredIntermediateVariables[],
                                          size_t nRequiredIntermediateVariables,
                                          fmi3InstanceEnvironment instanceEnvironment,
-                                         fmi3LogMessageCallback logMessage,
+                                         fmi3LogMessageCallback logCallback,
                                          fmi3IntermediateUpdateCallback intermediateUpdate) {
     (void)resourcePath; (void)visible; (void)earlyReturnAllowed;
     (void)requiredIntermediateVariables; (void)intermediateUpdate;
     if (eventModeUsed) {
-        logRaw(logMessage, instanceEnvironment, "fmi3InstantiateCoSimulation: event mode is "
+        logRaw(logCallback, instanceEnvironment, "fmi3InstantiateCoSimulation: event mode is "
                "not supported (hasEventMode = false); events are handled inside doStep");
         return NULL;
     }
     if (nRequiredIntermediateVariables > 0) {
-        logRaw(logMessage, instanceEnvironment, "fmi3InstantiateCoSimulation: intermediate "
+        logRaw(logCallback, instanceEnvironment, "fmi3InstantiateCoSimulation: intermediate "
                "variable access is not provided");
         return NULL;
     }
     return instantiate(instanceName, instantiationToken, loggingOn, instanceEnvironment,
-                       logMessage, CoSimulation);
+                       logCallback, CoSimulation);
 }
 
 fmi3Instance fmi3InstantiateScheduledExecution(
     fmi3String instanceName, fmi3String instantiationToken, fmi3String resourcePath,
     fmi3Boolean visible, fmi3Boolean loggingOn, fmi3InstanceEnvironment instanceEnvironment,
-    fmi3LogMessageCallback logMessage, fmi3ClockUpdateCallback clockUpdate,
+    fmi3LogMessageCallback logCallback, fmi3ClockUpdateCallback clockUpdate,
     fmi3LockPreemptionCallback lockPreemption, fmi3UnlockPreemptionCallback unlockPreemption) {
     (void)instanceName; (void)instantiationToken; (void)resourcePath; (void)visible;
     (void)loggingOn; (void)clockUpdate; (void)lockPreemption; (void)unlockPreemption;
-    logRaw(logMessage, instanceEnvironment, "fmi3InstantiateScheduledExecution: this FMU "
+    logRaw(logCallback, instanceEnvironment, "fmi3InstantiateScheduledExecution: this FMU "
            "provides model exchange and co-simulation only");
     return NULL;
 }
