@@ -47,7 +47,8 @@ if TYPE_CHECKING:
     from .trajectory import Trajectory
 
 __all__ = ["build_system", "system_structure", "read_system", "run_fmpy", "run_libcosim",
-           "SspRun", "PLANT", "CONTROLLER", "PLANT_OUTPUTS", "CONTROLLER_OUTPUTS"]
+           "simulate_slaves", "SspRun", "PLANT", "CONTROLLER", "PLANT_OUTPUTS",
+           "CONTROLLER_OUTPUTS", "OSP_NS", "OMS_NS"]
 
 PLANT, CONTROLLER = "plant", "controller"
 #: Connectors of the plant (name, kind, type, unit) and of the controller.
@@ -72,14 +73,28 @@ PLANT_OUTPUTS = tuple(c[0] for c in PLANT_CONNECTORS if c[1] == "output")
 CONTROLLER_OUTPUTS = tuple(c[0] for c in CONTROLLER_CONNECTORS if c[1] == "output")
 CONNECTIONS = ((PLANT, "encoder", CONTROLLER, "encoder"), (CONTROLLER, "u", PLANT, "u"))
 
+#: Namespaces of the SSD.  The vendor annotations (``ssc:Annotation``, the SSP standard's
+#: mechanism for tool data) are read by tools that match qualified names literally
+#: (OMSimulator's pugixml, libcosim's boost property tree): the prefixes are part of the format.
+OSP_NS = "http://opensimulationplatform.com/SSP/OSPAnnotations"
+OMS_NS = "https://raw.githubusercontent.com/OpenModelica/OMSimulator/master/schema/oms.xsd"
 _NS = ('xmlns:ssc="http://ssp-standard.org/SSP1/SystemStructureCommon" '
        'xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescription" '
        'xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues" '
-       'xmlns:osp="http://opensimulationplatform.com/SSP/OSPAnnotations"')
+       f'xmlns:osp="{OSP_NS}" xmlns:oms="{OMS_NS}"')
+#: OMSimulator's fixed-step co-simulation master (its name for it) and the tolerances it writes
+#: with it (unused by a fixed-step master of co-simulation FMUs; its schema requires them).
+OMS_MASTER, OMS_TOLERANCE = "oms-ma", 1e-4
 
 
 def _num(x) -> str:
     return repr(float(x))
+
+
+def _decimal(x) -> str:
+    """``x`` as an ``xs:decimal`` (no exponent), every digit of ``repr``: 1e-05 -> 0.00001."""
+    from decimal import Decimal
+    return format(Decimal(repr(float(x))), "f")
 
 
 def _connectors(conns, indent) -> list[str]:
@@ -133,7 +148,18 @@ def system_structure(*, plant_source: str, controller_source: str, phi_start: fl
     for a, ca, b, cb in CONNECTIONS:
         out.append(f'      <ssd:Connection startElement="{a}" startConnector="{ca}" '
                    f'endElement="{b}" endConnector="{cb}"/>')
-    out += ["    </ssd:Connections>", "  </ssd:System>", "  <ssd:Units>"]
+    out += ["    </ssd:Connections>",
+            # OMSimulator: the system's master algorithm (without it the system has no type:
+            # "[NewSystem] internal error"); it reads only the first ssc:Annotation here
+            "    <ssd:Annotations>",
+            '      <ssc:Annotation type="org.openmodelica">',
+            "        <oms:Annotations>", "          <oms:SimulationInformation>",
+            f'            <oms:FixedStepMaster description="{OMS_MASTER}" '
+            f'stepSize="{_decimal(step_size)}" absoluteTolerance="{_decimal(OMS_TOLERANCE)}" '
+            f'relativeTolerance="{_decimal(OMS_TOLERANCE)}"/>',
+            "          </oms:SimulationInformation>", "        </oms:Annotations>",
+            "      </ssc:Annotation>", "    </ssd:Annotations>",
+            "  </ssd:System>", "  <ssd:Units>"]
     for unit in sorted(used):
         exps = "".join(f' {k}="{v}"' for k, v in UNITS[unit].items())
         out.append(f'    <ssc:Unit name="{unit}"><ssc:BaseUnit{exps}/></ssc:Unit>')
@@ -152,7 +178,7 @@ def system_structure(*, plant_source: str, controller_source: str, phi_start: fl
 
 
 def build_system(model: DriveParams, output_path: str | Path, *,
-                 plant: DriveParams | None = None, regime: int = 1,
+                 plant: DriveParams | None = None, regime: int = 1, fmi_version: int = 2,
                  progress: Callable[[str], None] | None = None) -> Path:
     """Build both FMUs and write the SSP package (atomically).
 
@@ -163,6 +189,7 @@ def build_system(model: DriveParams, output_path: str | Path, *,
     plant : the plant's parameters (default ``model``); the plant starts at its own
         ``phi0``, as in ``dsd validate --plant``.
     regime : 1 or 2, the paper's move.
+    fmi_version : 2 (default) or 3: the FMI version of both FMUs.
     progress : ``progress(message)`` or None.
     """
     from dsd_fmu.fmu import build_fmu
@@ -177,10 +204,11 @@ def build_system(model: DriveParams, output_path: str | Path, *,
     with tempfile.TemporaryDirectory(prefix="dsd_ssp_") as tmp:
         res = Path(tmp) / "resources"
         res.mkdir()
-        say(f"building the controller FMU (regime {regime})")
-        build_controller(model, res / "Controller.fmu", regime, t_start=t_start)
-        say("building the plant FMU")
-        build_fmu(plant, res / "DualSmartDrive.fmu", 2)
+        say(f"building the FMI {fmi_version}.0 controller FMU (regime {regime})")
+        build_controller(model, res / "Controller.fmu", regime, t_start=t_start,
+                         fmi_version=fmi_version)
+        say(f"building the FMI {fmi_version}.0 plant FMU")
+        build_fmu(plant, res / "DualSmartDrive.fmu", fmi_version)
         # the controller's model file, for tools that plan the reference or compute metrics
         # (an SSP may carry any resource; simulators ignore it)
         from dsd_fmu.params import params_to_toml
@@ -210,6 +238,22 @@ class SystemInfo:
     t_start: float
     model: DriveParams
     regime: int
+    fmi_versions: dict | None = None     # {component: "2.0" or "3.0"}
+
+
+def _fmi_versions(zf: zipfile.ZipFile, root) -> dict:
+    """``{component: fmiVersion}`` of the FMUs the SSD names (read from the nested zips)."""
+    import io
+    import xml.etree.ElementTree as ET
+    out = {}
+    for comp in root.iter("{http://ssp-standard.org/SSP1/SystemStructureDescription}Component"):
+        src = comp.get("source")
+        if src not in zf.namelist():
+            raise UserError(f"component '{comp.get('name')}': {src} is not in the package")
+        with zipfile.ZipFile(io.BytesIO(zf.read(src))) as fmu:
+            md = ET.fromstring(fmu.read("modelDescription.xml"))
+        out[comp.get("name")] = md.get("fmiVersion")
+    return out
 
 
 def read_system(ssp_path: str | Path) -> SystemInfo:
@@ -231,6 +275,7 @@ def read_system(ssp_path: str | Path) -> SystemInfo:
                 raise UserError(f"{ssp_path}: {', '.join(missing)} missing (not a package of "
                                 "'dsd fmu build-system')")
             root = ET.fromstring(zf.read("SystemStructure.ssd"))
+            versions = _fmi_versions(zf, root)
             zf.extract("resources/Controller.fmu", tmp)
             zf.extract("resources/model.toml", tmp)
         md = read_model_description(str(Path(tmp) / "resources" / "Controller.fmu"))
@@ -251,7 +296,7 @@ def read_system(ssp_path: str | Path) -> SystemInfo:
                 t_start = float(next(iter(par)).get("value"))
     m = re.search(r"regime ([12]) move", head)
     return SystemInfo(float(de.get("stopTime")), float(md.defaultExperiment.stepSize), t_start,
-                      model, int(m.group(1)) if m else 1)
+                      model, int(m.group(1)) if m else 1, versions)
 
 
 @dataclass
@@ -333,27 +378,113 @@ def _attach_reference(run: SspRun, info: SystemInfo) -> SspRun:
     return run
 
 
-def run_fmpy(ssp_path: str | Path, stop_time: float | None = None) -> SspRun:
-    """Run the package with FMPy's SSP runner (``fmpy.ssp.simulate_ssp``) as it is.
+def run_fmpy(ssp_path: str | Path, stop_time: float | None = None, *,
+             slaves: bool | None = None) -> SspRun:
+    """Run the package with FMPy: its SSP runner (``fmpy.ssp.simulate_ssp``) as it is, or, for
+    FMI 3.0 FMUs (which FMPy 0.3.32's runner cannot instantiate: it knows FMI 1.0 and 2.0),
+    FMPy's slave classes in the same loop (:func:`simulate_slaves`).
 
     FMPy steps every component from ``time`` to ``time + h`` and then moves the values along
     the connections (Jacobi); a row of its result holds the values after the step, i.e. at
     ``time + h``.  FMPy 0.3.32 does not apply the package's ``ssd:ParameterBindings`` by
     itself; they are handed to it as its ``parameter_set`` (with the values written by
-    :func:`build_system` this changes nothing: they equal the FMUs' start values).
+    :func:`build_system` this changes nothing: they equal the FMUs' start values).  Nor does
+    it read the package's default experiment: the stop time and step are passed.
+    ``slaves=None`` picks the slave loop where an FMU is FMI 3.0; ``True`` forces it.
     """
     from fmpy.ssp.simulation import simulate_ssp
     info = read_system(ssp_path)
     stop = _stop_time(info, stop_time)
     h = info.step_size
+    if slaves is None:
+        slaves = any(v != "2.0" for v in (info.fmi_versions or {}).values())
     # FMPy advances its time by repeated addition; stop half a step early so that rounding
     # cannot add one more step
-    res = simulate_ssp(str(ssp_path), start_time=0.0, stop_time=stop - 0.5 * h, step_size=h,
-                       parameter_set=_bindings_of(ssp_path))
-    names = [n for n in res.dtype.names if n != "time"]
-    times = np.asarray(res["time"]) + h
-    values = {n: np.asarray(res[n]) for n in names}
-    return _attach_reference(SspRun("FMPy", times, values, info.t_start, h), info)
+    if slaves:
+        res = simulate_slaves(ssp_path, stop_time=stop - 0.5 * h, step_size=h)
+        tool = "FMPy slaves"
+    else:
+        res = simulate_ssp(str(ssp_path), start_time=0.0, stop_time=stop - 0.5 * h,
+                           step_size=h, parameter_set=_bindings_of(ssp_path))
+        res = {n: np.asarray(res[n]) for n in res.dtype.names}
+        tool = "FMPy"
+    times = res.pop("time") + h
+    return _attach_reference(SspRun(tool, times, res, info.t_start, h), info)
+
+
+def simulate_slaves(ssp_path: str | Path, stop_time: float, step_size: float,
+                    start_time: float = 0.0, *, clip: bool = False) -> dict:
+    """The loop of ``fmpy.ssp.simulate_ssp`` on FMPy's ``FMU2Slave`` / ``FMU3Slave``: FMI 2.0
+    and 3.0 components alike, the package's parameter bindings applied before initialization.
+
+    Every connector starts at 0; at ``time`` each component (in the order of the SSD) gets its
+    inputs, steps to ``time + step_size`` and gives its outputs, then the values move along
+    the connections and a row is recorded; ``time += step_size`` while ``time < stop_time``.
+    Returns ``{"time": ..., "component.connector": ...}`` (arrays), as ``simulate_ssp``'s
+    columns.  ``clip=True`` ends the last step at ``stop_time`` exactly, as OMSimulator's
+    fixed-step master (``oms-ma``: ``min(time + h, stop)``, time advanced by addition), which
+    makes the last step a few ulps long where ``stop_time`` is a multiple of the step.
+    """
+    import xml.etree.ElementTree as ET
+    from dsd_fmu.fmu.drive import open_slave
+    ssd_ns = "{http://ssp-standard.org/SSP1/SystemStructureDescription}"
+    with tempfile.TemporaryDirectory(prefix="dsd_ssp_run_") as tmp:
+        with zipfile.ZipFile(ssp_path) as zf:
+            zf.extractall(tmp)
+        root = ET.parse(Path(tmp) / "SystemStructure.ssd").getroot()
+        bindings: dict = {}
+        for p in _bindings_of(ssp_path).parameters:
+            comp, var = p.name.split(".", 1)
+            bindings.setdefault(comp, {})[var] = p.value
+        comps, conns = [], []
+        for el in root.iter(f"{ssd_ns}Component"):
+            cs = [(c.get("name"), c.get("kind"), next(iter(c)).tag.rsplit("}", 1)[-1])
+                  for c in el.iter(f"{ssd_ns}Connector")]
+            comps.append((el.get("name"), el.get("source"), cs))
+        for c in root.iter(f"{ssd_ns}Connection"):
+            conns.append(((c.get("startElement"), c.get("startConnector")),
+                          (c.get("endElement"), c.get("endConnector"))))
+        values = {(name, c): 0.0 for name, _, cs in comps for c, _, _ in cs}
+        opened = []
+        try:
+            for name, src, cs in comps:
+                s = open_slave(Path(tmp) / src, bindings.get(name), start_time=start_time,
+                               instance_name=name)
+                opened.append((name, s, cs))
+            rows, time = [], float(start_time)
+            while time < stop_time:
+                h = min(time + step_size, stop_time) - time if clip else step_size
+                for name, s, cs in opened:
+                    for c, kind, typ in cs:
+                        if kind == "input":
+                            _set(s, c, typ, values[(name, c)])
+                    s.fmu.doStep(currentCommunicationPoint=time, communicationStepSize=h)
+                    for c, kind, typ in cs:
+                        if kind == "output":
+                            values[(name, c)] = _get(s, c, typ)
+                for a, b in conns:
+                    values[b] = values[a]
+                rows.append([time] + list(values.values()))
+                time += h
+        finally:
+            for _, s, _ in opened:
+                s.close()
+    cols = np.array(rows, dtype=float).T if rows else np.zeros((len(values) + 1, 0))
+    out = {"time": cols[0]}
+    for (name, c), col in zip(values, cols[1:]):
+        out[f"{name}.{c}"] = col
+    return out
+
+
+def _set(s, name, typ, value):
+    if typ == "Integer":
+        (s.fmu.setInteger if s.fmi_version == 2 else s.fmu.setInt32)([s.vr[name]], [int(value)])
+    else:
+        s.set_real([name], [float(value)])
+
+
+def _get(s, name, typ):
+    return s.get_int([name])[0] if typ == "Integer" else s.get_real([name])[0]
 
 
 def _bindings_of(ssp_path):
@@ -389,6 +520,10 @@ def run_libcosim(ssp_path: str | Path, stop_time: float | None = None) -> SspRun
     info = read_system(ssp_path)
     stop = _stop_time(info, stop_time)
     h = info.step_size
+    newer = sorted({v for v in (info.fmi_versions or {}).values() if v != "2.0"})
+    if newer:
+        raise UserError(f"{ssp_path}: libcosim (libcosimpy 0.0.6) loads FMI 2.0 FMUs only, "
+                        f"this package holds FMI {', '.join(newer)} (run it with FMPy)")
     log_output_level(CosimLogLevel.ERROR)
     # the package itself: libcosim unpacks it, takes the step size from the OSP annotation
     # of the default experiment and applies the parameter bindings

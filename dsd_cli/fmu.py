@@ -37,12 +37,15 @@ def register(sub) -> None:
                         description="Compile the backstepping controller (Kalman speed "
                                     "estimate, delay compensation, the planned time-optimal "
                                     "reference of the paper's move built in) as a native FMI "
-                                    "2.0 co-simulation FMU: input 'encoder' (counts), output "
-                                    "'u' (V) and diagnostics.")
+                                    "2.0 or 3.0 co-simulation FMU: input 'encoder' (counts), "
+                                    "output 'u' (V) and diagnostics; any master step (the "
+                                    "samples inside a step hold the input of its start).")
     c.add_argument("--params", metavar="FILE", default=str(NOMINAL_PATH),
                    help="controller model, gains and experiment (default: the nominal set)")
     c.add_argument("--regime", type=int, choices=(1, 2), default=1,
                    help="the paper's move in regime 1 (default) or 2")
+    c.add_argument("--fmi", type=int, choices=(2, 3), default=2,
+                   help="FMI version (default 2)")
     c.add_argument("--cc", default=None, help="C compiler (default: $CC, cc, gcc)")
     c.add_argument("-o", "--output", default="Controller.fmu",
                    help="output file (default Controller.fmu)")
@@ -52,21 +55,25 @@ def register(sub) -> None:
                         description="Build the plant and controller FMUs and write a System "
                                     "Structure and Parameterization package (SSP 1.0) that "
                                     "connects them (plant.encoder -> controller.encoder, "
-                                    "controller.u -> plant.u), for FMPy, libcosim and other "
-                                    "SSP tools.")
+                                    "controller.u -> plant.u), for FMPy, libcosim, "
+                                    "OMSimulator and other SSP tools (the default experiment "
+                                    "and each tool's master-algorithm annotation included).")
     s.add_argument("--params", metavar="MODEL", default=str(NOMINAL_PATH),
                    help="controller/planner model (default: the nominal set)")
     s.add_argument("--plant", metavar="PLANT",
                    help="plant parameters (default: MODEL), as 'dsd validate --plant'")
     s.add_argument("--regime", type=int, choices=(1, 2), default=1,
                    help="the paper's move in regime 1 (default) or 2")
+    s.add_argument("--fmi", type=int, choices=(2, 3), default=2,
+                   help="FMI version of both FMUs (default 2; libcosim runs 2 only)")
     s.add_argument("-o", "--output", default="DualSmartDrive.ssp",
                    help="output file (default DualSmartDrive.ssp)")
     s.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
     s.set_defaults(func=_build_system)
     r = fsub.add_parser("run-system", help="run an SSP package with FMPy or libcosim",
                         description="Run a package written by 'dsd fmu build-system' as it "
-                                    "is, with FMPy's SSP runner or libcosim, print the "
+                                    "is, with FMPy (its SSP runner; FMPy's slave classes in "
+                                    "the same loop for FMI 3.0) or libcosim, print the "
                                     "tracking metrics of 'dsd validate' and optionally write "
                                     "the samples as CSV.")
     r.add_argument("file", help="an .ssp file")
@@ -102,9 +109,9 @@ def _build_controller(args) -> int:
     if not args.output.endswith(".fmu"):
         raise UserError(f"-o {args.output}: the output file must end in .fmu")
     if not args.quiet:
-        print(f"planning regime {args.regime} and building the controller FMU from "
-              f"{args.params} ...", file=sys.stderr)
-    out = build_controller(params, args.output, args.regime, cc=args.cc)
+        print(f"planning regime {args.regime} and building the FMI {args.fmi}.0 controller "
+              f"FMU from {args.params} ...", file=sys.stderr)
+    out = build_controller(params, args.output, args.regime, fmi_version=args.fmi, cc=args.cc)
     if not args.quiet:
         print(f"wrote {out} ({Path(out).stat().st_size} bytes)", file=sys.stderr)
     return 0
@@ -119,9 +126,13 @@ def _build_system(args) -> int:
     if args.regime == 2 and model.fixed_ratio:
         raise UserError(f"{args.params}: a fixed-ratio drive has only regime 1")
     say = None if args.quiet else (lambda m: print(m + " ...", file=sys.stderr))
-    out = build_system(model, args.output, plant=plant, regime=args.regime, progress=say)
+    out = build_system(model, args.output, plant=plant, regime=args.regime,
+                       fmi_version=args.fmi, progress=say)
     if not args.quiet:
-        print(f"wrote {out} ({Path(out).stat().st_size} bytes)", file=sys.stderr)
+        from controllers.ssp import read_system
+        info = read_system(out)
+        print(f"wrote {out} ({Path(out).stat().st_size} bytes): default experiment "
+              f"{0.0:g} .. {info.stop_time:g} s, step {info.step_size:g} s", file=sys.stderr)
     return 0
 
 

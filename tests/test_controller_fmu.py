@@ -35,8 +35,15 @@ def fmus(tmp_path_factory, nominal):
     d = tmp_path_factory.mktemp("controller")
     # -Werror -Wpedantic -Wshadow: the controller and the shared plumbing compile cleanly
     flags = ("-Werror", "-Wpedantic", "-Wshadow")
-    return {r: build_controller(nominal, d / f"Controller{r}.fmu", r, extra_cflags=flags)
-            for r in (1, 2)}
+    out = {r: build_controller(nominal, d / f"Controller{r}.fmu", r, extra_cflags=flags)
+           for r in (1, 2)}
+    out["fmi3"] = build_controller(nominal, d / "Controller3.fmu", 1, fmi_version=3,
+                                   extra_cflags=flags)
+    return out
+
+
+def set_int(s, name, value):
+    (s.fmu.setInteger if s.fmi_version == 2 else s.fmu.setInt32)([s.vr[name]], [int(value)])
 
 
 @pytest.fixture(scope="module")
@@ -55,11 +62,10 @@ def drive_fmu(fmu, encoder, start=None, phi=None):
     k0 = int(round(t_start / DT))
     names = ("u", "phi_hat", "omega_hat", "e1", "z2", "V2", "u_unsat", "phi_d")
     out = {n: [] for n in names + ("saturated",)}
-    vr_enc = s.vr["encoder"]
     try:
         for j in range(len(encoder) + k0 - 1):
             k = j - k0                                  # reference sample of this step
-            s.fmu.setInteger([vr_enc], [int(encoder[max(k, 0)])])
+            set_int(s, "encoder", encoder[max(k, 0)])
             if phi is not None:
                 s.set_real(["phi"], [float(phi[max(k, 0)])])
             s.fmu.doStep(currentCommunicationPoint=j * DT, communicationStepSize=DT)
@@ -212,26 +218,188 @@ def test_every_config_macro_is_used(fmus):
 
 def test_bad_steps_are_errors(fmus):
     msgs = []
+    # the first reading (at t_start - dt) is before the start of the simulation
+    t_start = 2 * DT
+    s = open_slave(fmus[1], logger=lambda st, cat, m: msgs.append(m), start_time=t_start)
+    try:
+        with pytest.raises(FMICallException):
+            s.fmu.doStep(currentCommunicationPoint=t_start, communicationStepSize=DT)
+    finally:
+        s.close()
+    assert any("missed its first reading" in m for m in msgs)
+    # a step of 1e6 s holds more samples than a step may
+    msgs.clear()
     s = open_slave(fmus[1], logger=lambda st, cat, m: msgs.append(m))
     try:
         with pytest.raises(FMICallException):
-            s.fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=2 * DT)
+            s.fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=1e6)
+        assert any("samples of" in m and "limit" in m for m in msgs)
     finally:
         s.close()
-    assert any("needs exactly that step" in m for m in msgs)
-    msgs.clear()
-    s = open_slave(fmus[1], logger=lambda st, cat, m: msgs.append(m), start_time=0.25 * DT)
-    try:
-        with pytest.raises(FMICallException):
-            s.fmu.doStep(currentCommunicationPoint=0.25 * DT, communicationStepSize=DT)
-    finally:
-        s.close()
-    assert any("not on the controller's sample grid" in m for m in msgs)
     # a gain out of range is refused before anything runs
     msgs.clear()
     with pytest.raises(FMICallException):
         open_slave(fmus[1], {"k1": -1.0}, logger=lambda st, cat, m: msgs.append(m))
     assert any("'k1'" in m and "out of range" in m for m in msgs)
+
+
+# ---- any master: the controller as a sampled component (issue 15) ----
+
+def held_voltages(params, traj, ends, readings, t_start=2 * DT, start=0.0):
+    """What the FMU must output after a master's steps ``[start, ends[0]), [ends[0], ends[1]),
+    ...`` with input ``readings[i]`` over step ``i``: Python's :class:`Backstepping` run at the
+    sample instants ``t_start + k dt`` (``k >= -1``), each fed the reading of the step it lies
+    in (held from the step's start), and the voltage held at each step's end."""
+    c = Backstepping(params, traj, **_NO_GOVERNOR)
+    ends = np.asarray(ends, float)
+    x_end = (ends - t_start) / DT
+    last = np.ceil(x_end - 1e-6) - 1          # the last instant before each step's end
+    held = {}                                  # j -> the voltage of [t_j, t_j+1)
+    k, out = -1, []
+    for i in range(ends.size):
+        while k <= last[i]:
+            if k == -1 or k >= 1:              # k = 0 reads nothing (its voltage is known)
+                j = max(k, 0)
+                held[j] = c.step(j * DT, int(readings[i]))
+                held[j + 1] = c.u_next
+            k += 1
+        j = int(np.floor(x_end[i] + 1e-6))
+        out.append(0.0 if j < 0 else held[j])
+    return np.asarray(out)
+
+
+def step_fmu(fmu, starts, hs, readings, start_values=None):
+    """Step the controller FMU by ``doStep(starts[i], hs[i])`` with ``encoder = readings[i]``;
+    the output ``u`` after each step, and the instance's ``phi_hat`` after each."""
+    s = open_slave(fmu, start_values or {}, start_time=float(starts[0]))
+    u, phi_hat = [], []
+    try:
+        for t, h, c in zip(starts, hs, readings):
+            set_int(s, "encoder", c)
+            s.fmu.doStep(currentCommunicationPoint=float(t), communicationStepSize=float(h))
+            u.append(s.get_real(["u"])[0])
+            phi_hat.append(s.get_real(["phi_hat"])[0])
+    finally:
+        s.close()
+    return np.asarray(u), np.asarray(phi_hat)
+
+
+def _readings_at(r, times, t_start=2 * DT):
+    """The closed loop's encoder at the sample at or before each time (the drive at rest
+    before the move): readings a master would deliver at those times."""
+    k = np.floor((np.asarray(times) - t_start) / DT + 1e-6).astype(int)
+    return r.encoder[np.clip(k, 0, r.encoder.size - 1)]
+
+
+@pytest.fixture(scope="module")
+def paper_loop(nominal, trajs):
+    return python_loop(nominal, nominal, trajs[1])
+
+
+def test_a_step_of_stop_time_over_500_runs_each_sample_with_the_held_input(
+        fmus, nominal, trajs, paper_loop):
+    """The Compliance Checker's default step (stopTime / 500 = 2.962 ms, 2-3 samples each):
+    every instant in a step runs with the reading of the step's start, as Python fed that."""
+    from fmpy import read_model_description
+    stop = float(read_model_description(str(fmus[1])).defaultExperiment.stopTime)
+    H = stop / 500
+    starts = H * np.arange(500)
+    readings = _readings_at(paper_loop, starts)
+    u, _ = step_fmu(fmus[1], starts, np.full(500, H), readings)
+    want = held_voltages(nominal, trajs[1], starts + H, readings)
+    assert np.max(np.abs(u - want)) <= TOL_V
+    assert np.isfinite(u).all() and np.max(np.abs(u)) <= nominal.experiment.u_supply
+    # FMPy's own driver with that step runs it to the end as well
+    from fmpy import simulate_fmu
+    res = simulate_fmu(str(fmus[1]), stop_time=stop, output_interval=H, output=["u"])
+    assert res["time"][-1] == pytest.approx(stop) and np.isfinite(res["u"]).all()
+
+
+def test_steps_shorter_than_the_sample_period(fmus, nominal, trajs, paper_loop):
+    """Sub-steps aligned with the samples give the 1 ms voltages bit for bit; irregular steps
+    (0.3 / 0.7 / 1.6 ms) run each instant once, with the input held since the step's start."""
+    n = 1200
+    t1 = DT * np.arange(n)
+    u1, _ = step_fmu(fmus[1], t1, np.full(n, DT), _readings_at(paper_loop, t1))
+    for split in (2, 4):
+        ts = (DT / split) * np.arange(n * split)
+        us, _ = step_fmu(fmus[1], ts, np.full(ts.size, DT / split),
+                         _readings_at(paper_loop, ts))
+        assert np.array_equal(us[split - 1::split], u1)
+    hs = np.resize([0.3e-3, 0.7e-3, 1.6e-3, 0.4e-3], 900)
+    starts = np.concatenate([[0.0], np.cumsum(hs)[:-1]])
+    readings = _readings_at(paper_loop, starts)
+    u, _ = step_fmu(fmus[1], starts, hs, readings)
+    want = held_voltages(nominal, trajs[1], starts + hs, readings)
+    assert np.max(np.abs(u - want)) <= TOL_V
+
+
+@pytest.mark.parametrize("last", [1e-13, 5.24e-14])
+def test_a_last_step_of_a_few_ulps_is_accepted(fmus, paper_loop, last):
+    """A master that advances time by repeated addition ends with a step of a few ulps
+    (OMSimulator: 5.24e-14 s): accepted, no new sample, then terminate and free as usual."""
+    t, starts = 0.0, []
+    for _ in range(1000):
+        starts.append(t)
+        t += DT
+    starts.append(t)
+    hs = [DT] * 1000 + [last]
+    u, phi_hat = step_fmu(fmus[1], starts, hs, _readings_at(paper_loop, starts))
+    assert u[-1] == u[-2] and phi_hat[-1] == phi_hat[-2]
+    # and the next step samples as usual (the instant at t is not lost)
+    s = open_slave(fmus[1])
+    try:
+        for t0, h in zip(starts, hs):
+            s.fmu.doStep(currentCommunicationPoint=t0, communicationStepSize=h)
+        before = s.get_real(["phi_hat", "u"])
+        set_int(s, "encoder", 10 ** 6)
+        s.fmu.doStep(currentCommunicationPoint=starts[-1] + last, communicationStepSize=DT)
+        assert s.get_real(["phi_hat"])[0] != before[0]
+    finally:
+        s.close()
+
+
+def test_variable_step_size_is_declared(fmus):
+    from fmpy import read_model_description
+    for key in (1, "fmi3"):
+        md = read_model_description(str(fmus[key]))
+        assert md.coSimulation.canHandleVariableCommunicationStepSize is True
+
+
+# ---- FMI 3.0 ----
+
+def test_fmi3_controller_is_valid_and_gives_python_s_voltages(fmus, trajs, nominal, paper_loop):
+    from fmpy import read_model_description
+    from fmpy.validation import validate_fmu
+    assert validate_fmu(str(fmus["fmi3"])) == []
+    md = read_model_description(str(fmus["fmi3"]))
+    assert md.fmiVersion == "3.0" and md.modelExchange is None
+    with zipfile.ZipFile(fmus["fmi3"]) as zf:
+        names = set(zf.namelist())
+        build = zf.read("sources/buildDescription.xml").decode()
+    assert {"sources/fmi3Functions.c", "sources/reference.h",
+            "binaries/x86_64-linux/DualSmartDriveController.so"} <= names
+    assert 'modelIdentifier="DualSmartDriveController"' in build
+    r = paper_loop
+    out3, out2 = drive_fmu(fmus["fmi3"], r.encoder), drive_fmu(fmus[1], r.encoder)
+    n = len(r.u) - 1
+    assert np.max(np.abs(out3["u"][:n] - r.u[:n])) <= TOL_V
+    for k in out2:
+        assert np.array_equal(out3[k], out2[k])            # the same C, bit for bit
+    # and any step in 3.0 as well
+    H = 2.962e-3
+    starts = H * np.arange(300)
+    readings = _readings_at(r, starts)
+    u, _ = step_fmu(fmus["fmi3"], starts, np.full(300, H), readings)
+    assert np.max(np.abs(u - held_voltages(nominal, trajs[1], starts + H, readings))) <= TOL_V
+
+
+def test_cli_builds_an_fmi3_controller(tmp_path, capsys):
+    from fmpy import read_model_description
+    out = tmp_path / "C3.fmu"
+    assert main(["fmu", "build-controller", "--fmi", "3", "-o", str(out)]) == 0
+    assert "FMI 3.0" in capsys.readouterr().err
+    assert read_model_description(str(out)).fmiVersion == "3.0"
 
 
 def test_no_model_exchange_interface(fmus):

@@ -1,12 +1,14 @@
-"""The backstepping controller as a second native FMU (FMI 2.0, co-simulation only).
+"""The backstepping controller as a second native FMU (FMI 2.0 or 3.0, co-simulation only).
 
-``build_controller(params, output_path, regime=1)`` plans the reference with
+``build_controller(params, output_path, regime=1, fmi_version=2)`` plans the reference with
 :func:`controllers.planner.plan` (or takes a given :class:`~controllers.trajectory.Trajectory`),
 samples it like :class:`controllers.backstepping.ReferenceTable` into a generated C header
 (``reference.h``) and compiles ``model.c`` of this folder with the package's shared FMI
 plumbing (:mod:`dsd_fmu.fmu.build`).  Input: ``encoder`` (Integer counts); output: ``u`` (V)
 and diagnostics (``phi_hat``, ``omega_hat``, ``phi_d``, ``omega_d``, ``e1``, ``z2``, ``V2``,
-``u_unsat``, ``saturated``).  See ``docs/fmu.md`` for the timing.
+``u_unsat``, ``saturated``).  A sampled component: any master step is accepted (the
+instants inside a step run with the input held at the step's start); see ``docs/fmu.md``
+for the timing.
 
 Examples
 --------
@@ -43,47 +45,71 @@ _DESCRIPTION = ("Backstepping tracking controller of the Dual Smart Drive (finit
                 "planned time-optimal reference built in)")
 
 
-def controller_description(vs, trajectory, dt, t_start, token) -> str:
-    """``modelDescription.xml`` (FMI 2.0, co-simulation) of the controller."""
+def controller_description(vs, trajectory, dt, t_start, token, fmi_version: int = 2) -> str:
+    """``modelDescription.xml`` (FMI 2.0 or 3.0, co-simulation) of the controller."""
     from dsd_fmu import __version__
-    vs = [v for v in vs if v.causality != "independent"]
-    idx = {v.name: i + 1 for i, v in enumerate(vs)}
+    if fmi_version not in (2, 3):
+        raise ValueError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
     stop = t_start + trajectory.t_final + SETTLE
+    token_attr = "guid" if fmi_version == 2 else "instantiationToken"
     out = ['<?xml version="1.0" encoding="UTF-8"?>',
-           f'<fmiModelDescription fmiVersion="2.0" modelName="{CONTROLLER_IDENTIFIER}" '
-           f'guid="{token}"{_attrs(description=_DESCRIPTION)} '
-           f'generationTool="dsd_fmu {__version__}" variableNamingConvention="structured" '
-           f'numberOfEventIndicators="0">',
-           f'  <CoSimulation modelIdentifier="{CONTROLLER_IDENTIFIER}" '
-           'canHandleVariableCommunicationStepSize="false" canInterpolateInputs="false" '
-           'maxOutputDerivativeOrder="0" canGetAndSetFMUstate="true" '
-           'canSerializeFMUstate="true">',
-           '    <SourceFiles>' + "".join(f'<File name="{f}"/>' for f in SOURCE_FILES[2])
-           + '</SourceFiles>',
-           "  </CoSimulation>", *_units(), *_log_categories(),
-           f'  <DefaultExperiment startTime="0.0" stopTime="{_num(round(stop / dt) * dt)}" '
-           f'stepSize="{_num(dt)}"/>', "  <ModelVariables>"]
+           f'<fmiModelDescription fmiVersion="{fmi_version}.0" '
+           f'modelName="{CONTROLLER_IDENTIFIER}" {token_attr}="{token}"'
+           f'{_attrs(description=_DESCRIPTION)} generationTool="dsd_fmu {__version__}" '
+           'variableNamingConvention="structured"'
+           + (' numberOfEventIndicators="0">' if fmi_version == 2 else ">")]
+    # a sampled component: any communication step (the instants inside it run with the input
+    # of its start), no interpolation of inputs, FMU state
+    caps = ('canHandleVariableCommunicationStepSize="true" maxOutputDerivativeOrder="0" '
+            + ('canInterpolateInputs="false" canGetAndSetFMUstate="true" '
+               'canSerializeFMUstate="true"' if fmi_version == 2 else
+               'hasEventMode="false" canGetAndSetFMUState="true" canSerializeFMUState="true"'))
+    if fmi_version == 2:
+        out += [f'  <CoSimulation modelIdentifier="{CONTROLLER_IDENTIFIER}" {caps}>',
+                '    <SourceFiles>' + "".join(f'<File name="{f}"/>' for f in SOURCE_FILES[2])
+                + '</SourceFiles>', "  </CoSimulation>"]
+    else:
+        out.append(f'  <CoSimulation modelIdentifier="{CONTROLLER_IDENTIFIER}" {caps}/>')
+    out += [*_units(), *_log_categories(),
+            f'  <DefaultExperiment startTime="0.0" stopTime="{_num(round(stop / dt) * dt)}" '
+            f'stepSize="{_num(dt)}"/>', "  <ModelVariables>"]
+    if fmi_version == 2:
+        # FMI 2.0 needs no independent variable (and FMI Library rejects one without start)
+        vs = [v for v in vs if v.causality != "independent"]
+    idx = {v.name: i + 1 for i, v in enumerate(vs)}
     for v in vs:
-        head = _attrs(name=v.name, valueReference=v.vr, description=v.description,
-                      causality=v.causality, variability=v.variability, initial=v.initial)
         t = {"unit": v.unit}
         if v.min is not None:
             t["min"], t["max"] = _num(v.min), _num(v.max)
         if v.start is not None and v.initial != "calculated":
             t["start"] = _num(v.start)
-        out.append(f"    <ScalarVariable{head}><{v.type}{_attrs(**t)}/></ScalarVariable>")
+        head = dict(name=v.name, valueReference=v.vr, description=v.description,
+                    causality=v.causality, variability=v.variability, initial=v.initial)
+        if fmi_version == 2:
+            out.append(f"    <ScalarVariable{_attrs(**head)}><{v.type}{_attrs(**t)}/>"
+                       "</ScalarVariable>")
+        else:
+            type3 = "Float64" if v.type == "Real" else "Int32"
+            out.append(f"    <{type3}{_attrs(**head, **t)}/>")
     out.append("  </ModelVariables>")
     outputs = [v for v in vs if v.causality == "output"]
     # no direct feedthrough: an output is computed in doStep from the input of that step
-    out += ["  <ModelStructure>", "    <Outputs>",
-            *[f'      <Unknown index="{idx[v.name]}" dependencies=""/>' for v in outputs],
-            "    </Outputs>", "    <InitialUnknowns>",
-            *[f'      <Unknown index="{idx[v.name]}" dependencies=""/>' for v in outputs],
-            "    </InitialUnknowns>", "  </ModelStructure>", "</fmiModelDescription>", ""]
+    if fmi_version == 2:
+        out += ["  <ModelStructure>", "    <Outputs>",
+                *[f'      <Unknown index="{idx[v.name]}" dependencies=""/>' for v in outputs],
+                "    </Outputs>", "    <InitialUnknowns>",
+                *[f'      <Unknown index="{idx[v.name]}" dependencies=""/>' for v in outputs],
+                "    </InitialUnknowns>", "  </ModelStructure>"]
+    else:
+        out += ["  <ModelStructure>",
+                *[f'    <Output valueReference="{v.vr}" dependencies=""/>' for v in outputs],
+                *[f'    <InitialUnknown valueReference="{v.vr}" dependencies=""/>'
+                  for v in outputs], "  </ModelStructure>"]
+    out += ["</fmiModelDescription>", ""]
     return "\n".join(out)
 
 
-def _documentation(vs, trajectory, t_start) -> str:
+def _documentation(vs, trajectory, t_start, dt, fmi_version: int = 2) -> str:
     rows = "\n".join(
         "<tr>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in (
             v.name, v.vr, v.causality, v.variability, v.type, v.unit or "",
@@ -92,15 +118,18 @@ def _documentation(vs, trajectory, t_start) -> str:
     m = trajectory.meta
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{CONTROLLER_IDENTIFIER} FMU</title></head>
-<body><h1>{CONTROLLER_IDENTIFIER} (FMI 2.0, co-simulation)</h1>
+<body><h1>{CONTROLLER_IDENTIFIER} (FMI {fmi_version}.0, co-simulation)</h1>
 <p>{html.escape(_DESCRIPTION)}. Built by <code>dsd fmu build-controller</code>; the same
 equations as <code>controllers.backstepping.Backstepping</code>.</p>
 <h2>Reference</h2><p>Regime {m.get('regime')}, from {m.get('phi0')} rad to
 {m.get('phi_final')} rad, switch at {m.get('t_switch')} s, end at {trajectory.t_final} s
 (reference time; reference time 0 is simulation time t_start = {t_start} s).</p>
-<h2>Timing</h2><p>The communication step must be the sample period.  doStep(t, h) reads the
-input <code>encoder</code> at t; at its end <code>u</code> is the voltage for [t + h, t + 2h)
-(one-sample computation delay).  The reading at t_start - h is the first one (the drive at
+<h2>Timing</h2><p>The controller samples at t_start + k dt (dt = {dt:g} s), whatever the
+master's step.  doStep(t, h) runs every sample instant in [t, t + h) with the input
+<code>encoder</code> held at its value at t, and leaves in <code>u</code> the voltage held at
+t + h; a step with no instant in it (shorter than dt, a last step of a few ulps) only advances
+time.  With h = dt on the grid: the reading at t gives the voltage for [t + h, t + 2h)
+(one-sample computation delay).  The reading at t_start - dt is the first one (the drive at
 rest); u = 0 V before t_start.</p>
 <h2>Variables</h2><table border="1"><tr><th>name</th><th>vr</th><th>causality</th>
 <th>variability</th><th>type</th><th>unit</th><th>start</th><th>description</th></tr>
@@ -109,8 +138,8 @@ rest); u = 0 V before t_start.</p>
 
 
 def build_controller(params: DriveParams, output_path, regime: int = 1, *, trajectory=None,
-                     t_start: float | None = None, cc: str | None = None,
-                     extra_cflags=()) -> Path:
+                     t_start: float | None = None, fmi_version: int = 2,
+                     cc: str | None = None, extra_cflags=()) -> Path:
     """Build the controller FMU for the model ``params`` (atomically).
 
     Parameters
@@ -121,9 +150,13 @@ def build_controller(params: DriveParams, output_path, regime: int = 1, *, traje
         when ``trajectory`` is given).
     trajectory : a :class:`~controllers.trajectory.Trajectory` to track instead.
     t_start : simulation time of reference time 0 (default two samples).
+    fmi_version : 2 (FMI 2.0, default) or 3 (FMI 3.0), co-simulation either way.
+    cc, extra_cflags : C compiler and more compiler flags (as :func:`dsd_fmu.fmu.build_fmu`).
     """
     if not isinstance(params, DriveParams):
         raise TypeError(f"params must be a DriveParams, got {type(params).__name__}")
+    if fmi_version not in (2, 3) or isinstance(fmi_version, bool):
+        raise UserError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
     if trajectory is None:
         if regime not in (1, 2) or isinstance(regime, bool):
             raise UserError(f"regime must be 1 or 2, got {regime!r}")
@@ -137,8 +170,9 @@ def build_controller(params: DriveParams, output_path, regime: int = 1, *, traje
     vs = controller_variables(params, t_start=t_start)
     t0 = next(v for v in vs if v.name == "t_start").start
     ref_h = reference_header(ReferenceTable(trajectory, dt), dt)
-    ms = ModelSources(CONTROLLER_IDENTIFIER, MODEL_C, controller_header(vs, ref_h, 2),
+    v = fmi_version
+    ms = ModelSources(CONTROLLER_IDENTIFIER, MODEL_C, controller_header(vs, ref_h, v),
                       controller_description(vs, trajectory, dt, t0,
-                                             controller_token(vs, ref_h)),
-                      _documentation(vs, trajectory, t0), (("reference.h", ref_h),))
-    return package_fmu(ms, output_path, 2, cc=cc, extra_cflags=extra_cflags)
+                                             controller_token(vs, ref_h, v), v),
+                      _documentation(vs, trajectory, t0, dt, v), (("reference.h", ref_h),))
+    return package_fmu(ms, output_path, v, cc=cc, extra_cflags=extra_cflags)

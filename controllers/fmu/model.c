@@ -15,12 +15,14 @@
  *   K = K_Mb / M, with M, A, F of the shared drive.h), clipped to +-u_supply.
  *
  * Timing (one-sample computation delay, as the rig and `dsd validate`): the controller samples
- * at every communication point t_k, the event at the start of doStep(t_k, h) (eventUpdate):
- * it reads the encoder input at t_k and outputs the voltage the plant holds on [t_k+1, t_k+2).
- * Reference time tau = t - t_start.  The sample at tau = -dt is the first reading (drive at
- * rest): it gives the voltage of [0, dt) (law at the first reading, fixed-point passes) and
- * of [dt, 2 dt); before it the output is 0 V.  A sampled model without continuous states:
- * no derivatives, event indicators or directional derivatives (config.h: NX = NZ = 0).
+ * at its own instants t_k = t_start + k dt, whatever the master's step: doStep(t, h) runs the
+ * instants in [t, t + h) with the input held at its value at t (eventUpdate), and leaves in u
+ * the voltage held at t + h.  With h = dt on the grid that is one reading at t_k and the
+ * voltage of [t_k+1, t_k+2).  Reference time tau = t - t_start.  The sample at tau = -dt is
+ * the first reading (drive at rest): it gives the voltage of [0, dt) (law at the first
+ * reading, fixed-point passes) and of [dt, 2 dt); before it the output is 0 V.  A sampled
+ * model without continuous states: no derivatives, event indicators or directional
+ * derivatives (config.h: NX = NZ = 0).
  */
 #include <math.h>
 
@@ -34,9 +36,10 @@
 
 /* the order of controllers.fmu.variables.INTERNAL */
 enum { X_x0, X_x1, X_x2, X_p00, X_p01, X_p02, X_p11, X_p12, X_p22, X_u_now, X_u_next,
-       X_sat_now, X_sat_next, X_started };
+       X_sat_now, X_sat_next, X_started, X_instants };
 
-#define GRID_TOL 1e-6        /* a communication point off the sample grid by more: error */
+#define GRID_TOL 1e-6        /* samples: a time this close to a sample instant is at it */
+#define MAX_SAMPLES_PER_STEP 1e8   /* sample instants one communication step may hold */
 #define OMEGA_VAR0 1e2       /* initial variances of the Kalman filter (EncoderKalman) */
 #define ACC_VAR0 1e6
 
@@ -52,7 +55,9 @@ void setStartValues(ModelInstance *comp) {
 }
 
 int validModes(const ModelData *d) {
-    return d->mode[0] == 0 && (d->X[X_started] == 0.0 || d->X[X_started] == 1.0);
+    const double n = d->X[X_instants];
+    return d->mode[0] == 0 && (d->X[X_started] == 0.0 || d->X[X_started] == 1.0) &&
+           n >= 0.0 && n < 9e15 && n == floor(n) && (n >= 1.0) == (d->X[X_started] == 1.0);
 }
 
 Status checkParameters(ModelInstance *comp) {
@@ -250,23 +255,9 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     X(sat_next) = sat;
 }
 
-/* The sample at the communication point comp->d.time (the start of a doStep). */
-Status eventUpdate(ModelInstance *comp) {
-    const double dt = SAMPLE_PERIOD, h = comp->communicationStepSize;
-    if (fabs(h - dt) > 1e-9 * dt) {
-        logMessage(comp, Error, LOG_STATUS_ERROR, "communication step %.17g s: the controller "
-                   "samples every %.17g s and needs exactly that step", h, dt);
-        return Error;
-    }
-    const double x = (comp->d.time - R(t_start)) / dt;
-    const double k = floor(x + 0.5);
-    if (fabs(x - k) > GRID_TOL) {
-        logMessage(comp, Error, LOG_STATUS_ERROR, "communication point %.17g s is not on the "
-                   "controller's sample grid t_start + k * %.17g s (t_start = %.17g s)",
-                   comp->d.time, dt, R(t_start));
-        return Error;
-    }
-    int32_t c = I(encoder);
+/* The reading for the samples of this step: the input at its start. */
+static Status reading(ModelInstance *comp, int32_t *c) {
+    *c = I(encoder);
     if (I(input_phi)) {                 /* the encoder model of the plant, on the input phi */
         const double counts = floor(R(phi) * (double)I(counts_per_rev) / (2.0 * PI));
         if (!(counts >= -2147483648.0 && counts <= 2147483647.0)) {
@@ -274,32 +265,60 @@ Status eventUpdate(ModelInstance *comp) {
                        "the Int32 range", R(phi));
             return Error;
         }
-        c = (int32_t)counts;
+        *c = (int32_t)counts;
     }
-    if (k < -1.0) {                     /* before the first reading: 0 V */
-        R(u) = R(u_unsat) = 0.0;
-        I(saturated) = 0;
-        return OK;
+    return OK;
+}
+
+/* The communication step [t, t + h) (the event at its start; any h > 0).  The sample
+ * instants are t_k = t_start + k dt, k >= -1: k = -1 is the first reading (drive at rest),
+ * giving the voltages of [t_0, t_1) and [t_1, t_2); k = 0 reads nothing (its voltage was
+ * computed at k = -1); k >= 1 is the reading at reference time k dt, giving the voltage of
+ * [t_k+1, t_k+2).  Every instant in [t, t + h) runs, in order, with the input held at its
+ * value at t (a step covering several instants is a zero-order hold of the reading); a step
+ * with no instant in it (shorter than dt, or a last step of a few ulps) only advances time.
+ * A time within GRID_TOL samples of an instant is at it (masters' rounding of time).  At the
+ * end, u is the voltage held at t + h: 0 V before t_0. */
+Status eventUpdate(ModelInstance *comp) {
+    const double dt = SAMPLE_PERIOD, t = comp->d.time, h = comp->communicationStepSize;
+    const double x0 = (t - R(t_start)) / dt, x1 = (t + h - R(t_start)) / dt;
+    long next = (long)X(instants) - 1;            /* the next instant to run */
+    const double last = ceil(x1 - GRID_TOL) - 1.0;  /* the last instant before t + h */
+    if (next == -1 && x0 > -1.0 + GRID_TOL) {
+        logMessage(comp, Error, LOG_STATUS_ERROR, "t = %.17g s: the controller missed its "
+                   "first reading at t_start - %g s = %.17g s (start the simulation before it)",
+                   t, dt, R(t_start) - dt);
+        return Error;
     }
-    if (k == -1.0) {                    /* first reading: voltages of [0, dt) and [dt, 2 dt) */
-        sample(comp, 0, c);
-        R(u) = X(u_now);
-        I(saturated) = X(sat_now) != 0.0;
-    } else if (k == 0.0) {              /* the voltage of [dt, 2 dt), computed last step */
-        R(u) = X(u_next);
-        I(saturated) = X(sat_next) != 0.0;
-        return OK;
-    } else {                            /* reading at tau = k dt: voltage of [(k+1) dt, ...) */
-        if (X(started) == 0.0) {
-            logMessage(comp, Error, LOG_STATUS_ERROR, "t = %.17g s: the controller missed its "
-                       "first reading at t_start - %g s (start the simulation before it)",
-                       comp->d.time, dt);
+    const int sampled = last >= (double)next;
+    if (sampled) {
+        if (last - (double)next + 1.0 > MAX_SAMPLES_PER_STEP) {
+            logMessage(comp, Error, LOG_STATUS_ERROR, "communication step %g s holds %g "
+                       "samples of %g s (limit %g)", h, last - (double)next + 1.0, dt,
+                       MAX_SAMPLES_PER_STEP);
             return Error;
         }
-        sample(comp, (long)k, c);
-        R(u) = X(u_next);
-        I(saturated) = X(sat_next) != 0.0;
+        int32_t c;
+        if (reading(comp, &c) >= Error) return Error;
+        for (; (double)next <= last; next++) {
+            if (next == -1) sample(comp, 0, c);     /* first reading */
+            else if (next >= 1) sample(comp, next, c);
+        }
+        X(instants) = (double)(next + 1);
     }
+    /* the voltage held at t + h: next - 1 is the last instant run */
+    if (next <= -1 || (next == 0 && x1 < -GRID_TOL)) {
+        R(u) = 0.0;                                 /* before t_0 */
+        I(saturated) = 0;
+        if (next <= -1) R(u_unsat) = 0.0;
+    } else if (next >= 1 && x1 >= (double)next - GRID_TOL) {
+        R(u) = X(u_next);                           /* at t_next: the voltage from there */
+        I(saturated) = X(sat_next) != 0.0;
+    } else {
+        R(u) = X(u_now);                            /* inside [t_next-1, t_next) */
+        I(saturated) = X(sat_now) != 0.0;
+    }
+    if (!sampled) return OK;
     for (int i = 0; i < N_VARIABLES; i++) {
         if (VARIABLES[i].type == T_REAL && !isfinite(comp->d.R[i])) {
             logMessage(comp, Error, LOG_STATUS_ERROR, "%s is not finite at t = %.17g (reading "

@@ -19,17 +19,18 @@ import math
 
 from dsd_fmu.params import KERNEL_FIELDS, DriveParams
 from dsd_fmu.fmu.variables import (BIG, Variable, _bounds, by_name, c_header, fmi_unit,
-                                   parameter_values,
-                         instantiation_token)
+                                   instantiation_token, parameter_values)
 
-__all__ = ["CONTROLLER_IDENTIFIER", "controller_variables", "controller_header", "controller_token",
-           "reference_header", "N_INTERNAL", "by_name", "DEFAULT_T_START_SAMPLES"]
+__all__ = ["CONTROLLER_IDENTIFIER", "controller_variables", "controller_header",
+           "controller_token", "reference_header", "N_INTERNAL", "by_name",
+           "DEFAULT_T_START_SAMPLES"]
 
 CONTROLLER_IDENTIFIER = "DualSmartDriveController"
 #: Internal values kept in ModelData.X (Kalman state and covariance, the voltages of the
-#: one-sample delay, flags); the order is the enum of controller/model.c.
+#: one-sample delay, flags, the number of sample instants run); the order is the enum of
+#: controllers/fmu/model.c.
 INTERNAL = ("x0", "x1", "x2", "p00", "p01", "p02", "p11", "p12", "p22", "u_now", "u_next",
-            "sat_now", "sat_next", "started")
+            "sat_now", "sat_next", "started", "instants")
 N_INTERNAL = len(INTERNAL)
 #: Default start of the move in samples after the start of the simulation.  The sample before
 #: the start is the controller's first reading (the drive at rest); one more sample in front
@@ -115,10 +116,11 @@ def controller_variables(params: DriveParams, *, jerk_psd: float | None = None,
     return tuple(rows)
 
 
-def controller_token(vs, reference_h: str) -> str:
+def controller_token(vs, reference_h: str, fmi_version: int = 2) -> str:
     """Instantiation token of the table *and* the reference (two moves, two tokens)."""
     import hashlib
-    return instantiation_token((vs, hashlib.sha1(reference_h.encode()).hexdigest()), 2)
+    return instantiation_token((vs, hashlib.sha1(reference_h.encode()).hexdigest()),
+                               fmi_version)
 
 
 def controller_header(vs, reference_h: str, fmi_version: int = 2) -> str:
@@ -126,7 +128,7 @@ def controller_header(vs, reference_h: str, fmi_version: int = 2) -> str:
     return c_header(vs, fmi_version, model_identifier=CONTROLLER_IDENTIFIER, states=(),
                     derivatives=(), event_indicators=(), knowns=(), n_modes=1,
                     n_internal=N_INTERNAL, model_exchange=False,
-                    token=controller_token(vs, reference_h))
+                    token=controller_token(vs, reference_h, fmi_version))
 
 
 def _c_list(xs) -> str:
