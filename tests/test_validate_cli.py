@@ -96,7 +96,8 @@ def test_validate_headroom_option(tmp_path):
     cost = 1e3 * (tr["t_final"] - tr["t_final_no_headroom"])
     html = (out / "report.html").read_text()
     assert "u_max = 9.6 V of the 12 V supply (20.0 %)" in html
-    assert f"the headroom costs {cost:.1f} ms" in html
+    from dsd_fmu.plotstyle import eng
+    assert f"the headroom costs {eng(cost, 3)} ms" in html
     assert main(["validate", "--headroom", "100", "-o", str(tmp_path / "x")]) == 2
 
 
