@@ -163,7 +163,12 @@ class Physical:
 
 @dataclass
 class Validation:
-    """The identified model on a held-out log."""
+    """The identified model on a held-out log: simulated over the whole log from its first
+    smoothed state (``fit_percent_position``, ``fit_percent_speed``, ``rms_counts``), and
+    segment by segment as fitted (``segment`` s, each from its smoothed start:
+    ``fit_percent_segments`` of the motion within the segments, ``rms_counts_segments``).
+    An integrating axis in closed loop drifts in a whole-log open-loop simulation; the
+    segment-wise numbers are its prediction skill."""
     name: str
     fit_percent_position: float
     fit_percent_speed: float
@@ -173,6 +178,25 @@ class Validation:
     simulated: np.ndarray
     speed_smoothed: np.ndarray
     speed_simulated: np.ndarray
+    fit_percent_segments: float = float("nan")
+    rms_counts_segments: float = float("nan")
+    segment: float = float("nan")
+    simulated_segments: np.ndarray | None = None
+
+
+def segment_fit(z, sim, starts) -> float:
+    """Fit percent of the motion within segments: ``z`` and ``sim`` taken relative to the
+    simulated start of each segment (``starts``: first samples), so a log's total travel
+    does not count, only what the model predicts over each segment.
+
+    >>> z = np.array([0.0, 1.0, 2.0, 10.0, 12.0, 14.0]); starts = np.array([0, 3])
+    >>> sim = np.array([0.0, 1.1, 2.2, 10.0, 12.2, 14.4])       # 10 % too fast
+    >>> segment_fit(z, z, starts), round(segment_fit(z, sim, starts), 3)
+    (100.0, 85.256)
+    """
+    z, sim = np.asarray(z, float), np.asarray(sim, float)
+    idx = np.repeat(np.asarray(starts), np.diff(np.append(starts, len(z))))
+    return fit_percent(z - sim[idx], sim - sim[idx])
 
 
 @dataclass
@@ -241,16 +265,17 @@ def read_rig_log(path, rig: Rig | None = None) -> Log:
                     start=opt.start, stop=opt.stop, sample_rate=rate, rig=rig.source)
 
 
-def read_logs(paths, say=_NO_SAY, rig: Rig | None = None) -> LogSet:
+def read_logs(paths, say=_NO_SAY, rig: Rig | None = None, also=()) -> LogSet:
     """Stage ``read``: every log read and validated (:func:`read_rig_log`); a
-    ``[logs."NAME"]`` table of the rig that names none of them is a note."""
+    ``[logs."NAME"]`` table of the rig that names no file beside the logs (``paths`` and
+    ``also``, the held-out ones) is a note (a typo?)."""
     from pathlib import Path
     logs = [read_rig_log(p, rig) for p in paths]
     notes = [n for lg in logs for n in lg.notes]
     if rig is not None:
-        given = {Path(p).name for p in paths}
-        notes += [f"{rig.source}: [logs.\"{n}\"] names none of the logs given" for n in
-                  rig.log_options if n not in given]
+        dirs = {Path(p).parent for p in (*paths, *also)}
+        notes += [f"{rig.source}: [logs.\"{n}\"] names no file beside the logs given" for n in
+                  rig.log_options if not any((d / n).exists() for d in dirs)]
     for n in notes:
         say(n)
     return LogSet(logs, notes)
@@ -311,7 +336,24 @@ def smooth_logs(logset: LogSet, rig: Rig, say=_NO_SAY) -> SmoothedLogs:
             say(note)
         states.append(est)
         say(f"smoothed {lg.name}: {len(lg)} samples, jerk density {states[-1].jerk_psd:.3g}")
-    return SmoothedLogs(states, [applied_voltage(lg, rig.input_delay) for lg in logset.logs])
+    return SmoothedLogs(states, [_supplied(lg, rig, logset.notes, say) for lg in logset.logs])
+
+
+def _supplied(lg: Log, rig: Rig, notes=None, say=_NO_SAY) -> np.ndarray:
+    """The voltage acting on each sample, clipped to the supply ``experiment.u_supply`` when
+    the log holds commands beyond it (more than 2 % over: an unsaturated controller output
+    the drive clipped; a note says so); logged noise around the supply is left as it is."""
+    u = applied_voltage(lg, rig.input_delay)
+    lim = rig.known.get("experiment.u_supply")
+    if lim is None or not np.any(np.abs(u) > 1.02 * lim):
+        return u
+    n = int(np.count_nonzero(np.abs(u) > lim))
+    note = (f"{lg.name}: {n} samples of the voltage command exceed the supply +-{lim:g} V "
+            "(experiment.u_supply): clipped to it, what the drive applied")
+    if notes is not None and note not in notes:
+        notes.append(note)
+        say(note)
+    return np.clip(u, -lim, lim)
 
 
 def electrical_scale(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, say=_NO_SAY) -> Scale:
@@ -542,7 +584,7 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
     offset = rig.offset if offset is None else bool(offset)
     timer = _Timer()
     with timer("read"):
-        logset = read_logs(log_paths, say, rig)
+        logset = read_logs(log_paths, say, rig, also=validate_paths)
     with timer("smooth"):
         smoothed = smooth_logs(logset, rig, say)
     with timer("electrical"):
@@ -565,7 +607,9 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
         res.params = _with_identification(res.params, {
             **res.params.identification, "validation": {v.name.replace(".", "_"): {
                 "fit_percent_position": v.fit_percent_position,
-                "fit_percent_speed": v.fit_percent_speed, "rms_counts": v.rms_counts}
+                "fit_percent_speed": v.fit_percent_speed, "rms_counts": v.rms_counts,
+                "fit_percent_segments": v.fit_percent_segments,
+                "rms_counts_segments": v.rms_counts_segments, "segment_s": v.segment}
                 for v in res.validation}})
     return res
 
@@ -573,7 +617,8 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
 def _validated(res, path, say) -> Validation:
     v = validate(res, path)
     say(f"validation on {v.name}: fit {v.fit_percent_position:.3f} % (position), "
-        f"{v.fit_percent_speed:.2f} % (speed)")
+        f"{v.fit_percent_speed:.2f} % (speed) over the whole log; "
+        f"{v.fit_percent_segments:.2f} % over {v.segment:g} s segments")
     return v
 
 
@@ -587,7 +632,7 @@ def validate(res: Identification, path) -> Validation:
     from .output_error import sample_steps, simulate_states_var
     lg = read_rig_log(path, res.rig)
     est, _ = time_base(lg, res.rig.counts_per_rev, _zero(res.rig, lg))
-    u = applied_voltage(lg, res.rig.input_delay) + res.oe.theta.get("u0", 0.0)
+    u = _supplied(lg, res.rig) + res.oe.theta.get("u0", 0.0)
     P = pack_theta(res.oe.theta, res.P_template)
     steps = sample_steps(est.t)
     if steps is None:
@@ -596,6 +641,9 @@ def validate(res: Identification, path) -> Validation:
     else:
         phi, om = simulate_states_var(P, est.phi[0], est.omega[0], u[:-1].copy(), steps, 2)
     q = 2 * math.pi / res.rig.counts_per_rev
+    seg, starts = simulate_log(res.oe.theta, res.P_template, est, u - res.oe.theta.get("u0", 0.0),
+                               segment=res.oe_segment)
     return Validation(lg.name, fit_percent(est.z, phi), fit_percent(est.omega, om),
                       float(np.sqrt(np.mean((phi - est.z) ** 2)) / q), lg.t, est.z, phi,
-                      est.omega, om)
+                      est.omega, om, segment_fit(est.z, seg, starts),
+                      float(np.sqrt(np.mean((seg - est.z) ** 2)) / q), res.oe_segment, seg)

@@ -125,7 +125,7 @@ def test_from_until_uses_part_of_a_log(logs, tmp_path):
     rig = load_rig(_rig(tmp_path, table))
     res = identify([tmp_path / "cut.csv", tmp_path / "other.csv"], rig, starts=1)
     assert len(res.logs[0]) == 4991 and res.logs[0].t[-1] == pytest.approx(4.99)   # ends in
-    assert any('[logs."nothere.csv"] names none of the logs' in n for n in res.notes)
+    assert any('[logs."nothere.csv"] names no file beside the logs' in n for n in res.notes)
     t = res.to_pandas().set_index("name")
     assert t.loc["link.regime1.J", "estimate"] == pytest.approx(0.12, rel=0.05)
     # from inside the garbage: the first bad cell of the part is named on its file line
