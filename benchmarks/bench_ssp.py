@@ -1,6 +1,6 @@
-"""Wall time of the closed loop as an SSP package (FMPy, libcosim) against ``dsd validate``'s
-in-process loop (Python controller + plant FMU), and of one controller sample (C FMU against
-the Python controller).
+"""Wall time of the closed loop as an SSP package (FMPy, libcosim; FMI 3.0 in FMPy's slave
+loop) against ``dsd validate``'s in-process loop (Python controller + plant FMU), and of one
+controller sample (C FMU against the Python controller).
 
 Run: ``.venv/bin/python benchmarks/bench_ssp.py [--repeat N]``.  Prints figures and ratios.
 """
@@ -41,6 +41,7 @@ def main() -> None:
     t0 = time.perf_counter()
     ssp = build_system(p, tmp / "DSD.ssp", regime=1)
     t_bs = time.perf_counter() - t0
+    ssp3 = build_system(p, tmp / "DSD3.ssp", regime=1, fmi_version=3)
     build_fmu(p, tmp / "P.fmu")
     traj = plan(p, 1)
     n = int(round((traj.t_final + 0.3) * p.experiment.sample_rate)) + 1
@@ -55,6 +56,8 @@ def main() -> None:
     t_val = best(validate_loop, args.repeat)
     t_fmpy = best(lambda: run_fmpy(ssp), args.repeat)
     t_cosim = best(lambda: run_libcosim(ssp), args.repeat)
+    t_slaves = best(lambda: run_fmpy(ssp, slaves=True), args.repeat)
+    t_fmi3 = best(lambda: run_fmpy(ssp3), args.repeat)
     print(f"build-controller (plan + compile): {t_bc:.2f} s; build-system (both FMUs): "
           f"{t_bs:.2f} s")
     print(f"closed loop, regime 1, {n} samples at 1 kHz (best of {args.repeat}):")
@@ -63,6 +66,10 @@ def main() -> None:
           f"({t_fmpy / t_val:.2f} x validate)")
     print(f"  SSP in libcosim (from_ssp_file, observer reads)   : {t_cosim * 1e3:8.1f} ms "
           f"({t_cosim / t_val:.2f} x validate)")
+    print(f"  SSP, FMI 2.0, FMPy slaves (simulate_slaves)       : {t_slaves * 1e3:8.1f} ms "
+          f"({t_slaves / t_val:.2f} x validate)")
+    print(f"  SSP, FMI 3.0, FMPy slaves (simulate_slaves)       : {t_fmi3 * 1e3:8.1f} ms "
+          f"({t_fmi3 / t_val:.2f} x validate)")
 
     # one controller sample: C FMU doStep (through FMPy's ctypes) against Backstepping.step
     r = run_closed_loop(Backstepping(p, traj), PythonPlant(p), traj, p)
