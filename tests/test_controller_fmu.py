@@ -6,13 +6,12 @@ Fed the encoder counts of a Python closed loop, the FMU must give the voltages o
 those of ``controllers/backstepping.py``, so the measured difference is 0.0 V (bit for bit,
 both regimes, with and without prediction, smoothed and exact friction sign); the tolerance is
 1e-9 V.  The readings come from closed loops against other plants (saturation, encoder noise)
-too, so the FMU is not only checked on its own trajectory.  The Python side runs without the
-reference governor (``governor=False`` where ``Backstepping`` has one): the C controller has
-none yet (issue 13).
+too, so the FMU is not only checked on its own trajectory.  Both sides run the reference
+governor (issue 13: the C functions of controllers/governor.py), idle on the paper's moves and
+engaged on the readings of a weaker motor, and both can run without it (``governor = 0``).
 """
 from __future__ import annotations
 
-import inspect
 import zipfile
 
 import numpy as np
@@ -78,14 +77,9 @@ def drive_fmu(fmu, encoder, start=None, phi=None):
     return {n: np.asarray(v[k0 - 1:]) for n, v in out.items()}
 
 
-#: The C controller has no reference governor yet (issue 13): compare with the plain clip.
-_NO_GOVERNOR = ({"governor": False}
-                if "governor" in inspect.signature(Backstepping).parameters else {})
-
-
 def python_loop(params, plant_params, traj, **kw):
-    c = Backstepping(params, traj, **_NO_GOVERNOR, **{k: v for k, v in kw.items()
-                                                      if k in ("predict", "omega_eps")})
+    c = Backstepping(params, traj, **{k: v for k, v in kw.items()
+                                      if k in ("predict", "omega_eps", "governor")})
     r = run_closed_loop(c, PythonPlant(plant_params), traj, params,
                         encoder_noise=kw.get("noise", 0.0),
                         rng=np.random.default_rng(kw.get("seed", 0)))
@@ -122,6 +116,63 @@ def test_voltages_equal_python_against_another_plant_with_noise(fmus, trajs, nom
     n = len(r.u) - 1
     assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
     assert np.array_equal(out["saturated"][:n].astype(bool), r.saturated[:n])
+
+
+@pytest.mark.parametrize("regime", [1, 2])
+def test_governor_engaged_equals_python(fmus, trajs, nominal, regime):
+    """Motor constant +20 %: the demand would exceed the supply, the governor slows the
+    reference (tens of ms given up); the C governor gives Python's voltages, reference, lag
+    and path speed, and nothing is clipped."""
+    plant = nominal.with_values({"motor.k_m": 1.2 * nominal.motor.k_m,
+                                 "motor.k_E": 1.2 * nominal.motor.k_E})
+    c = Backstepping(nominal, trajs[regime])
+    lags, rs, phi_r = [], [], []
+    pl = PythonPlant(plant)
+    enc = []
+    n = int(round((trajs[regime].t_final + 0.3) / DT))
+    for k in range(n):
+        y = pl.output()
+        enc.append(y.encoder)
+        pl.step(c.step(k * DT, y.encoder), 0.0, DT)
+        lags.append(c.lag)
+        rs.append(c.r)
+        phi_r.append(c.phi_hat - c.e1)          # the governed reference at the reading
+    r = python_loop(nominal, plant, trajs[regime])
+    assert np.array_equal(r.encoder[:n], enc) and c.lag > 0.02 and min(rs) < 0.95
+    s = open_slave(fmus[regime])
+    k0 = int(round(s.get_real(["t_start"])[0] / DT))
+    got = {"u": [], "lag": [], "path_speed": [], "phi_d": [], "saturated": []}
+    try:
+        for j in range(n + k0 - 1):
+            set_int(s, "encoder", enc[max(j - k0, 0)])
+            s.fmu.doStep(currentCommunicationPoint=j * DT, communicationStepSize=DT)
+            for name, v in zip(("u", "lag", "path_speed", "phi_d"),
+                               s.get_real(["u", "lag", "path_speed", "phi_d"])):
+                got[name].append(v)
+            got["saturated"].append(s.get_int(["saturated"])[0])
+    finally:
+        s.close()
+    got = {k: np.asarray(v[k0 - 1:]) for k, v in got.items()}
+    assert np.max(np.abs(got["u"][:n] - r.u[:n])) <= TOL_V
+    assert not got["saturated"].any() and not r.saturated.any()
+    # the governor's state after reading k is output with the voltage of sample k+1
+    np.testing.assert_allclose(got["lag"][1:n], lags[:n - 1], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(got["path_speed"][1:n], rs[:n - 1], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(got["phi_d"][1:n], phi_r[:n - 1], rtol=0, atol=1e-12)
+
+
+def test_without_the_governor_equals_python_without(fmus, trajs, nominal):
+    """governor = 0: the law only clipped, as Backstepping(governor=False), saturating."""
+    plant = nominal.with_values({"motor.k_m": 1.2 * nominal.motor.k_m,
+                                 "motor.k_E": 1.2 * nominal.motor.k_E})
+    r = python_loop(nominal, plant, trajs[1], governor=False)
+    assert r.saturated.sum() > 500
+    out = drive_fmu(fmus[1], r.encoder, {"governor": 0})
+    n = len(r.u) - 1
+    assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
+    assert np.array_equal(out["saturated"][:n].astype(bool), r.saturated[:n])
+    # fed the same (clip-only) readings, the governed FMU does not give those voltages
+    assert np.max(np.abs(drive_fmu(fmus[1], r.encoder)["u"][:n] - r.u[:n])) > 0.1
 
 
 @pytest.mark.parametrize("regime", [1, 2])
@@ -250,7 +301,7 @@ def held_voltages(params, traj, ends, readings, t_start=2 * DT, start=0.0):
     ...`` with input ``readings[i]`` over step ``i``: Python's :class:`Backstepping` run at the
     sample instants ``t_start + k dt`` (``k >= -1``), each fed the reading of the step it lies
     in (held from the step's start), and the voltage held at each step's end."""
-    c = Backstepping(params, traj, **_NO_GOVERNOR)
+    c = Backstepping(params, traj)
     ends = np.asarray(ends, float)
     x_end = (ends - t_start) / DT
     last = np.ceil(x_end - 1e-6) - 1          # the last instant before each step's end

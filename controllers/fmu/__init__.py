@@ -6,9 +6,10 @@ samples it like :class:`controllers.backstepping.ReferenceTable` into a generate
 (``reference.h``) and compiles ``model.c`` of this folder with the package's shared FMI
 plumbing (:mod:`dsd_fmu.fmu.build`).  Input: ``encoder`` (Integer counts); output: ``u`` (V)
 and diagnostics (``phi_hat``, ``omega_hat``, ``phi_d``, ``omega_d``, ``e1``, ``z2``, ``V2``,
-``u_unsat``, ``saturated``).  A sampled component: any master step is accepted (the
-instants inside a step run with the input held at the step's start); see ``docs/fmu.md``
-for the timing.
+``u_unsat``, ``saturated``; the reference governor's ``lag`` and ``path_speed``, parameters
+``governor`` and ``recovery``: :mod:`controllers.governor`).  A sampled component: any
+master step is accepted (the instants inside a step run with the input held at the step's
+start); see ``docs/fmu.md`` for the timing.
 
 Examples
 --------

@@ -5,7 +5,7 @@
  * _predict, _rk2; sysid/kalman.py: EncoderKalman.step, predict_update, _fill_model;
  * dsd_fmu/dynamics.py: terms_nb, through drive.h), so that fed the same readings it gives the
  * same voltages bit for bit (tests/test_controller_fmu.py: measured 0.0 V, tolerance 1e-9 V;
- * against Backstepping without the reference governor, which is not in C yet):
+ * against Backstepping with its reference governor, idle or not):
  *
  *   reading c at t_k -> Kalman filter (state phi, omega, acc; white jerk; cell-centre
  *   measurement) -> (phi_hat, omega_hat);  e1 = phi_hat - phi_d,  z2 = omega_hat - omega_d
@@ -36,7 +36,7 @@
 
 /* the order of controllers.fmu.variables.INTERNAL */
 enum { X_x0, X_x1, X_x2, X_p00, X_p01, X_p02, X_p11, X_p12, X_p22, X_u_now, X_u_next,
-       X_sat_now, X_sat_next, X_started, X_instants };
+       X_sat_now, X_sat_next, X_started, X_instants, X_lag, X_path_speed };
 
 #define GRID_TOL 1e-6        /* samples: a time this close to a sample instant is at it */
 #define MAX_SAMPLES_PER_STEP 1e8   /* sample instants one communication step may hold */
@@ -48,6 +48,7 @@ static const double PI = 3.141592653589793;
 void setStartValues(ModelInstance *comp) {
     /* the variable table's start values are already in place (instance.c) */
     for (int k = 0; k < N_INTERNAL; k++) comp->d.X[k] = 0.0;
+    X(path_speed) = 1.0;                /* the reference governor idle: the plan's pace */
     comp->d.mode[0] = 0;
     comp->d.initialized = 0;
     R(phi_d) = REF_PHI[0];
@@ -71,6 +72,9 @@ Status checkParameters(ModelInstance *comp) {
 
 void initializeModes(ModelInstance *comp) {
     for (int k = 0; k < N_INTERNAL; k++) comp->d.X[k] = 0.0;
+    X(path_speed) = 1.0;
+    R(lag) = 0.0;
+    R(path_speed) = 1.0;
     R(u) = R(u_unsat) = 0.0;
     I(saturated) = 0;
     R(phi_hat) = R(omega_hat) = R(e1) = R(z2) = R(V2) = 0.0;
@@ -205,6 +209,138 @@ static void kalman(ModelInstance *comp, int32_t counts, double dt, double *phi, 
     *phi = xn[0]; *om = xn[1];
 }
 
+/* ---- the reference governor (controllers/governor.py, governed_law of
+ * controllers/backstepping.py), in their arithmetic order ----
+ * The reference is the plan slowed along its path: path time s = tau - lag, path speed
+ * r = ds/dt in [0, 1], phi_r = phi_d(s), omega_r = r omega_d(s), domega_r = r^2 domega_d(s)
+ * + (r - r_prev)/dt omega_d(s).  The law's demand is then a quadratic in r; the governor takes
+ * the largest r (at most r_prev + recovery dt) whose demand fits u_supply.  Idle (lag == 0,
+ * r == 1) until a demand would exceed the supply: the voltages of the law alone. */
+#define GOV_TOL 1e-9         /* V: controllers.governor.FEASIBLE_TOL */
+
+static double govHermite(double s, double h, double y0, double y1, double d0, double d1) {
+    const double s2 = s * s;
+    const double s3 = s2 * s;
+    return ((2.0 * s3 - 3.0 * s2 + 1.0) * y0 + (s3 - 2.0 * s2 + s) * h * d0
+            + (-2.0 * s3 + 3.0 * s2) * y1 + (s3 - s2) * h * d1);
+}
+
+/* (phi_d, omega_d, acc) at the fractional half-sample index x (governor.table_at) */
+static void govTableAt(double x, double h, double *phi, double *om, double *acc) {
+    if (x <= 0.0) {
+        *phi = REF_PHI[0]; *om = REF_OMEGA[0]; *acc = REF_ACC[0];
+        return;
+    }
+    if (x >= (double)(REF_N - 1)) {
+        *phi = REF_PHI[REF_N - 1]; *om = REF_OMEGA[REF_N - 1]; *acc = REF_ACC[REF_N - 1];
+        return;
+    }
+    const int j = (int)floor(x);
+    const double s = x - (double)j;
+    *phi = govHermite(s, h, REF_PHI[j], REF_PHI[j + 1], REF_OMEGA[j], REF_OMEGA[j + 1]);
+    *om = govHermite(s, h, REF_OMEGA[j], REF_OMEGA[j + 1], REF_ACC[j], REF_ACC[j + 1]);
+    *acc = (1.0 - s) * REF_ACC[j] + s * REF_ACC[j + 1];
+}
+
+static double govViolation(double a2, double a1, double a0, double r, double lim) {
+    const double u = (a2 * r + a1) * r + a0;
+    const double v = fabs(u) - lim;
+    return v < 0.0 ? 0.0 : v;
+}
+
+/* real roots of a2 r^2 + a1 r + c = 0 (NAN where there is none) */
+static void govRoots(double a2, double a1, double c, double *r1, double *r2) {
+    *r1 = *r2 = NAN;
+    if (a2 == 0.0) {
+        if (a1 != 0.0) *r1 = -c / a1;
+        return;
+    }
+    const double disc = a1 * a1 - 4.0 * a2 * c;
+    if (disc < 0.0) return;
+    const double sq = sqrt(disc);
+    const double q = a1 >= 0.0 ? -0.5 * (a1 + sq) : -0.5 * (a1 - sq);
+    if (q == 0.0) {
+        *r1 = 0.0;
+        return;
+    }
+    *r1 = q / a2;
+    *r2 = c / q;
+}
+
+/* the largest r in [lo, hi] with |u(r)| <= lim, -1 if none (governor._largest_feasible) */
+static double govLargestFeasible(double a2, double a1, double a0, double lim, double lo,
+                                 double hi) {
+    if (govViolation(a2, a1, a0, hi, lim) <= GOV_TOL) return hi;
+    double best = -1.0;
+    const double cs[2] = {a0 - lim, a0 + lim};
+    for (int i = 0; i < 2; i++) {
+        double rr[2];
+        govRoots(a2, a1, cs[i], &rr[0], &rr[1]);
+        for (int k = 0; k < 2; k++) {
+            const double r = rr[k];
+            if (r == r && lo <= r && r <= hi && r > best &&
+                govViolation(a2, a1, a0, r, lim) <= GOV_TOL)
+                best = r;
+        }
+    }
+    if (best < 0.0 && govViolation(a2, a1, a0, lo, lim) <= GOV_TOL) best = lo;
+    return best;
+}
+
+/* governor.max_feasible_rate: the path speed, and through *ok whether its demand fits */
+static double govMaxFeasibleRate(double a2, double a1, double a0, double lim, double r_cap,
+                                 int *ok) {
+    const double r = govLargestFeasible(a2, a1, a0, lim, 0.0, r_cap);
+    *ok = r >= 0.0;
+    if (*ok) return r;
+    double best = r_cap, vb = govViolation(a2, a1, a0, r_cap, lim);
+    const double v0 = govViolation(a2, a1, a0, 0.0, lim);
+    if (v0 < vb) { best = 0.0; vb = v0; }
+    if (a2 != 0.0) {
+        const double rv = -a1 / (2.0 * a2);
+        if (0.0 < rv && rv < r_cap) {
+            const double vv = govViolation(a2, a1, a0, rv, lim);
+            if (vv < vb) { best = rv; vb = vv; }
+        }
+    }
+    return best;
+}
+
+/* (phi_r, omega_r) of the (governed) reference at half-sample index jc */
+static void govReferenceNow(const ModelInstance *comp, int jc, double *pd, double *od) {
+    const double lag = X(lag), r = X(path_speed), dt = SAMPLE_PERIOD;
+    if (lag == 0.0 && r == 1.0) {
+        *pd = REF_PHI[jc];
+        *od = REF_OMEGA[jc];
+        return;
+    }
+    double acc;
+    govTableAt((double)jc - lag / (0.5 * dt), 0.5 * dt, pd, od, &acc);
+    *od = r * *od;
+}
+
+/* Eq. (21) at (phi, om) against the governed reference at half-sample index x of the plan's
+ * time axis; advances the governor's lag and path speed; *ok: the demand fits the supply. */
+static double governedLaw(const Drive *m, ModelInstance *comp, double phi, double om,
+                          double x, int *ok) {
+    const double dt = SAMPLE_PERIOD, h = 0.5 * dt;
+    const double lag = X(lag), r_prev = X(path_speed);
+    const double k1 = R(k1), k2 = R(k2), lim = R(u_supply);
+    double pd, od, ad, M, A, F;
+    govTableAt(x - lag / h, h, &pd, &od, &ad);
+    terms(m, phi, om, 0.0, &M, &A, &F);
+    const double K = m->K_Mb / M;
+    const double a0 = law(m, comp, phi, om, pd, 0.0, -r_prev * od / dt);
+    const double a2 = ad / K;
+    const double a1 = od * (1.0 / dt + k1 + k2) / K;
+    const double rc = r_prev + R(recovery) * dt;
+    const double r = govMaxFeasibleRate(a2, a1, a0, lim, rc < 1.0 ? rc : 1.0, ok);
+    const double u = law(m, comp, phi, om, pd, r * od, r * r * ad + (r - r_prev) * od / dt);
+    X(path_speed) = r;
+    X(lag) = lag + (1.0 - r) * dt;
+    return u;
+}
+
 /* One sample of Backstepping.step at reference time tau = j * dt (j >= 0) with reading c:
  * returns through the outputs the voltage computed for the next sample. */
 static void sample(ModelInstance *comp, long j, int32_t c) {
@@ -237,10 +373,12 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
         X(sat_now) = X(sat_next);
     }
     const int jc = refIndex(jn);
-    const double e1 = phi - REF_PHI[jc];
-    const double z2 = om - REF_OMEGA[jc] + k1 * e1;
-    R(phi_d) = REF_PHI[jc];
-    R(omega_d) = REF_OMEGA[jc];
+    double pd, od;
+    govReferenceNow(comp, jc, &pd, &od);
+    const double e1 = phi - pd;
+    const double z2 = om - od + k1 * e1;
+    R(phi_d) = pd;
+    R(omega_d) = od;
     R(e1) = e1;
     R(z2) = z2;
     R(V2) = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2;
@@ -249,10 +387,25 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
         predict(m, &phi, &om, X(u_now), dt, X(u_now), 0.5 * dt, eps);
         jl = refIndex(jn + 3);
     }
-    const double uu = law(m, comp, phi, om, REF_PHI[jl], REF_OMEGA[jl], REF_ACC[jl]);
+    double uu;
+    if (X(lag) == 0.0 && X(path_speed) == 1.0) {
+        uu = law(m, comp, phi, om, REF_PHI[jl], REF_OMEGA[jl], REF_ACC[jl]);
+        if (!I(governor) || (uu >= -lim && uu <= lim)) {
+            R(u_unsat) = uu;
+            X(u_next) = clip(uu, lim, &sat);
+            X(sat_next) = sat;
+            R(lag) = X(lag);
+            R(path_speed) = X(path_speed);
+            return;
+        }
+    }
+    int ok;
+    uu = governedLaw(m, comp, phi, om, (double)jl, &ok);
     R(u_unsat) = uu;
     X(u_next) = clip(uu, lim, &sat);
-    X(sat_next) = sat;
+    X(sat_next) = !ok;
+    R(lag) = X(lag);
+    R(path_speed) = X(path_speed);
 }
 
 /* The reading for the samples of this step: the input at its start. */

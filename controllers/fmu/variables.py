@@ -30,7 +30,7 @@ CONTROLLER_IDENTIFIER = "DualSmartDriveController"
 #: one-sample delay, flags, the number of sample instants run); the order is the enum of
 #: controllers/fmu/model.c.
 INTERNAL = ("x0", "x1", "x2", "p00", "p01", "p02", "p11", "p12", "p22", "u_now", "u_next",
-            "sat_now", "sat_next", "started", "instants")
+            "sat_now", "sat_next", "started", "instants", "lag", "path_speed")
 N_INTERNAL = len(INTERNAL)
 #: Default start of the move in samples after the start of the simulation.  The sample before
 #: the start is the controller's first reading (the drive at rest); one more sample in front
@@ -113,6 +113,20 @@ def controller_variables(params: DriveParams, *, jerk_psd: float | None = None,
     add("counts_per_rev", "Integer", "parameter", "fixed", None,
         "encoder counts per motor revolution", start=int(params.encoder.counts_per_rev), min=1,
         max=100_000_000, initial="exact", source="encoder.counts_per_rev")
+    # the reference governor (controllers.governor), last: the rows above keep their numbers
+    from ..governor import DEFAULT_RECOVERY
+    add("governor", "Integer", "parameter", "fixed", None,
+        "1: slow the reference along its path when the demand would exceed u_supply (the "
+        "reference governor), 0: only clip", start=1, min=0, max=1, initial="exact")
+    add("recovery", "Real", "parameter", "tunable", None,
+        "fastest return of the governor's path speed to 1 (1/s)", start=float(DEFAULT_RECOVERY),
+        min=1e-12, max=BIG, initial="exact")
+    add("lag", "Real", "output", "discrete", "s",
+        "time of the plan the governor has given up (the move ends that much later)",
+        initial="calculated")
+    add("path_speed", "Real", "output", "discrete", None,
+        "the governor's path speed ds/dt of the reference (1: the plan's own pace)",
+        initial="calculated")
     return tuple(rows)
 
 
