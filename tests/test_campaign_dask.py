@@ -183,6 +183,7 @@ def test_larger_campaign_both_regimes_through_the_fmu(tmp_path):
     for f in ("monte_carlo.csv", "robustness.csv"):
         x, y = (pd.read_csv(outs[k] / "logs" / f) for k in ("serial", "dask"))
         pd.testing.assert_frame_equal(x, y, check_exact=True)
-    assert len(pd.read_csv(outs["dask"] / "logs" / "monte_carlo.csv")) == 2 * 20 * 3
+    assert len(pd.read_csv(outs["dask"] / "logs" / "monte_carlo.csv")) == 2 * 20 * len(
+        CONTROLLERS + VARIANTS)
     a, b = (json.loads((outs[k] / "metrics.json").read_text()) for k in ("serial", "dask"))
     assert a == b
