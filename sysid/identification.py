@@ -62,7 +62,8 @@ from .kalman import KalmanEstimate, smooth_log
 from .logs import Log, read_log
 from .model import physical_name
 from .output_error import OutputErrorFit, fit_output_error, simulate_log
-from .physical import SCALE, Plan, make_plan, physical_table, scale_mode
+from .physical import SCALE, Plan, _row, make_plan, physical_table, scale_mode
+from .zero import shifted
 from .rig import Rig
 
 __all__ = ["Identification", "identify", "validate", "fit_percent", "applied_voltage",
@@ -182,6 +183,7 @@ class Validation:
     rms_counts_segments: float = float("nan")
     segment: float = float("nan")
     simulated_segments: np.ndarray | None = None
+    encoder_zero: float = float("nan")      # fitted on this log when the rig says "estimate"
 
 
 def segment_fit(z, sim, starts) -> float:
@@ -317,11 +319,79 @@ def time_base(lg: Log, counts_per_rev: int, zero: float) -> tuple[KalmanEstimate
 
 
 def _zero(rig: Rig, lg: Log) -> float:
+    """The log's encoder zero (rad); 0 for one to be estimated (:mod:`sysid.zero`)."""
     z = rig.zero_of(lg.name)
-    if isinstance(z, str):
-        raise IdentificationError(f"{rig.source}: encoder_zero = \"estimate\" ({lg.name}) is "
-                                  "not available in this version")
-    return z
+    return 0.0 if isinstance(z, str) else z
+
+
+def _estimated(rig: Rig, logs) -> list[int]:
+    """The logs whose encoder zero the rig file asks to estimate."""
+    return [i for i, lg in enumerate(logs) if rig.zero_of(lg.name) == "estimate"]
+
+
+@dataclass(frozen=True)
+class Zeros:
+    """Stage ``encoder_zero``: the coarse zero (rad) of each log to estimate, the states
+    shifted by it, and for the ambiguous logs another zero that fits about as well."""
+    coarse: dict[int, float]
+    smoothed: SmoothedLogs
+    rivals: dict[int, float] = field(default_factory=dict)
+
+
+def zero_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, scale: Scale, offset: bool,
+               say=_NO_SAY) -> Zeros:
+    """Stage ``encoder_zero``: a coarse zero for every log with ``encoder_zero =
+    "estimate"`` (:func:`sysid.zero.coarse_zeros`); the output-error fit refines them.  On a
+    fixed-ratio drive the angle does not enter the dynamics: nothing to estimate (a note)."""
+    from .zero import coarse_zeros
+    idx = _estimated(rig, logset.logs)
+    if not idx:
+        return Zeros({}, smoothed)
+    if rig.fixed_ratio:
+        note = (f"{rig.source}: encoder_zero = \"estimate\" on a fixed-ratio drive: the angle "
+                "does not enter its dynamics, the zero is taken as 0 ("
+                + ", ".join(logset.logs[i].name for i in idx) + ")")
+        logset.notes.append(note)
+        say(note)
+        return Zeros({}, smoothed)
+    plan = _plan(rig, scale, offset)
+    with _about([logset.logs[i] for i in idx]):
+        coarse, rivals = coarse_zeros(smoothed.states, smoothed.voltages, rig.template(),
+                                      plan, idx, rig.zero_speed, rig.K_G)
+    for i, z in coarse.items():
+        say(f"encoder zero of {logset.logs[i].name}: {z:.4g} rad (coarse, inverse LS)")
+    states = [shifted(st, coarse.get(i, 0.0)) for i, st in enumerate(smoothed.states)]
+    return Zeros(coarse, SmoothedLogs(states, smoothed.voltages), rivals)
+
+
+def zero_rows(logs, zeros: Zeros, oe: OutputErrorFit, rig: Rig, notes=None,
+              say=_NO_SAY) -> list[dict]:
+    """Table rows ``encoder_zero[LOG]`` of the estimated zeros (coarse + the output-error
+    offset, in ``[0, 2 pi K_G)``, with the output-error interval); a warning where the 95 %
+    interval spans more than :data:`sysid.zero.WEAK_CRANK_DEG` of crank."""
+    from .zero import WEAK_CRANK_DEG, period
+    rows = []
+    P = period(rig.K_G)
+    for i, z0 in zeros.coarse.items():
+        d = oe.zeros[i] if oe.zeros else 0.0
+        sd = oe.zero_std[i] if oe.zero_std else float("nan")
+        z = (z0 + d) % P
+        half = 1.96 * sd / rig.K_G * 180.0 / math.pi            # degrees of crank
+        rival = zeros.rivals.get(i)
+        weak = not np.isfinite(sd) or half > WEAK_CRANK_DEG or rival is not None
+        also = (f"; {rival:.4g} rad fits about as well" if rival is not None else "")
+        note = (f"rotor angle at count 0; 95 % interval +-{half:.2g} deg of crank{also}" +
+                ("; the data cannot pin it down" if weak else ""))
+        rows.append(_row(f"encoder_zero[{logs[i].name}]", z, sd, "weak" if weak else
+                         "identified", note))
+        if weak:
+            msg = (f"warning: {logs[i].name}: encoder_zero = {z:.4g} rad, 95 % interval "
+                   f"+-{half:.2g} deg of crank{also}: the data cannot pin it down (the crank "
+                   "must turn through its range while the drive moves)")
+            if notes is not None:
+                notes.append(msg)
+            say(msg)
+    return rows
 
 
 def smooth_logs(logset: LogSet, rig: Rig, say=_NO_SAY) -> SmoothedLogs:
@@ -449,14 +519,16 @@ def inverse_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, scale: Scale
 
 
 def output_error_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, inv: InverseStage,
-                       *, segment=0.5, starts=3, progress=None, say=_NO_SAY) -> OutputErrorFit:
+                       *, segment=0.5, starts=3, progress=None, say=_NO_SAY,
+                       zero_logs=()) -> OutputErrorFit:
     """Stage ``output_error``: the free per-volt parameters refined by simulation."""
     with _about(logset.logs):
         oe = fit_output_error(smoothed.states, smoothed.voltages,
                               [st.t for st in smoothed.states], rig.template().vector(),
                               inv.free, inv.result.theta, inv.fixed, segment=segment,
                               starts=starts, counts_per_rev=rig.counts_per_rev,
-                              progress=progress, tied=inv.plan.tied if inv.plan else None)
+                              progress=progress, tied=inv.plan.tied if inv.plan else None,
+                              zero_logs=zero_logs)
     say(f"output error: rms residual {oe.rms_counts:.3g} counts over {oe.n_segments} segments")
     return oe
 
@@ -481,7 +553,8 @@ def to_physical(oe, scale: Scale, inv: InverseStage, rig: Rig, offset: bool) -> 
         pt = physical_table(plan, rig, oe.theta, oe.cov, oe.effect_to_noise or {},
                             scale.electrical)
     table = pt.rows
-    values = {r["name"]: _file_value(r) for r in table if r["name"] != "offset.M_0"}
+    values = {r["name"]: _file_value(r) for r in table if r["name"] != "offset.M_0"
+              and not r["name"].startswith("encoder_zero[")}
     offset_torque = None
     if offset:
         row = next(r for r in table if r["name"] == "offset.M_0")
@@ -505,7 +578,10 @@ def _identification_table(phys: Physical, inv: InverseResult, oe: OutputErrorFit
     params = {}
     for r in phys.table:
         node = params
-        *head, key = r["name"].split(".")
+        if r["name"].startswith("encoder_zero["):       # encoder_zero."LOG.csv"
+            head, key = ["encoder_zero"], r["name"][len("encoder_zero["):-1]
+        else:
+            *head, key = r["name"].split(".")
         for h in head:
             node = node.setdefault(h, {})
         node[key] = {"estimate": r["estimate"], "std_error": r["std_error"],
@@ -589,12 +665,22 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
         smoothed = smooth_logs(logset, rig, say)
     with timer("electrical"):
         scale = electrical_scale(logset, smoothed, rig, say)
+    zeros = Zeros({}, smoothed)
+    if _estimated(rig, logset.logs):
+        with timer("encoder_zero"):
+            zeros = zero_stage(logset, smoothed, rig, scale, offset, say)
+        smoothed = zeros.smoothed
     with timer("inverse"):
         inv = inverse_stage(logset, smoothed, rig, scale, offset, say)
     with timer("output_error"):
         oe = output_error_stage(logset, smoothed, rig, inv, segment=segment, starts=starts,
+                                zero_logs=sorted(zeros.coarse),
                                 progress=progress, say=say)
     phys = to_physical(oe, scale, inv, rig, offset)
+    if zeros.coarse:
+        phys.table.extend(zero_rows(logset.logs, zeros, oe, rig, logset.notes, say))
+        smoothed = SmoothedLogs([shifted(st, oe.zeros[i]) for i, st in
+                                 enumerate(smoothed.states)], smoothed.voltages)
     res = Identification(
         params=parameter_file(logset, rig, inv, oe, phys, offset), table=phys.table,
         combos=phys.combos, rig=rig, logs=logset.logs, states=smoothed.states,
@@ -609,7 +695,8 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
                 "fit_percent_position": v.fit_percent_position,
                 "fit_percent_speed": v.fit_percent_speed, "rms_counts": v.rms_counts,
                 "fit_percent_segments": v.fit_percent_segments,
-                "rms_counts_segments": v.rms_counts_segments, "segment_s": v.segment}
+                "rms_counts_segments": v.rms_counts_segments, "segment_s": v.segment,
+                **({"encoder_zero": v.encoder_zero} if np.isfinite(v.encoder_zero) else {})}
                 for v in res.validation}})
     return res
 
@@ -632,6 +719,18 @@ def validate(res: Identification, path) -> Validation:
     from .output_error import sample_steps, simulate_states_var
     lg = read_rig_log(path, res.rig)
     est, _ = time_base(lg, res.rig.counts_per_rev, _zero(res.rig, lg))
+    zero = float("nan")
+    if _estimated(res.rig, [lg]) and not res.rig.fixed_ratio:
+        from .zero import held_out_zero
+        u0 = _supplied(lg, res.rig)
+
+        def cost(z):
+            sim, _ = simulate_log(res.oe.theta, res.P_template, shifted(est, z), u0,
+                                  segment=res.oe_segment)
+            return float(np.sum((sim - est.z - z) ** 2))
+
+        zero = held_out_zero(cost, res.rig.K_G)
+        est = shifted(est, zero)
     u = _supplied(lg, res.rig) + res.oe.theta.get("u0", 0.0)
     P = pack_theta(res.oe.theta, res.P_template)
     steps = sample_steps(est.t)
@@ -646,4 +745,5 @@ def validate(res: Identification, path) -> Validation:
     return Validation(lg.name, fit_percent(est.z, phi), fit_percent(est.omega, om),
                       float(np.sqrt(np.mean((phi - est.z) ** 2)) / q), lg.t, est.z, phi,
                       est.omega, om, segment_fit(est.z, seg, starts),
-                      float(np.sqrt(np.mean((seg - est.z) ** 2)) / q), res.oe_segment, seg)
+                      float(np.sqrt(np.mean((seg - est.z) ** 2)) / q), res.oe_segment, seg,
+                      zero)

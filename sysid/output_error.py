@@ -40,7 +40,7 @@ True
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -206,6 +206,9 @@ class OutputErrorFit:
     rms_counts: float
     residuals: list          # per log, rad
     effect_to_noise: dict    # RMS of a parameter's first-order effect / RMS residual
+    zeros: list = field(default_factory=list)      # per log: fitted encoder-zero offset (rad)
+    zero_std: list = field(default_factory=list)   # its standard error (0: not fitted)
+    zero_logs: list = field(default_factory=list)  # the logs whose zero was fitted
 
     def corr(self):
         d = np.sqrt(np.diag(self.cov))
@@ -217,6 +220,8 @@ class OutputErrorFit:
 SUBSET = 4
 #: rad/s per unit of a scaled initial-speed offset (``fit_initial_speed``).
 W_UNIT = 0.1
+#: Finite-difference step of an encoder-zero offset (rad at the motor shaft).
+ZERO_STEP = 1e-3
 
 
 class SegmentResidual:
@@ -224,8 +229,11 @@ class SegmentResidual:
 
     Holds the logs (smoothed states, applied voltages, sample intervals), their segments and
     the parameter packing: ``x`` is the free per-volt values divided by their start
-    magnitudes (``scale``), then with ``fit_initial_speed`` one initial-speed offset per
-    segment (in :data:`W_UNIT`).  ``r(x)`` is ``(simulated - encoder cell centre) / sigma``
+    magnitudes (``scale``), then one encoder-zero offset (rad) per log of ``zero_logs`` (the
+    log's angles, its segment starts and its encoder cells shifted together: only the
+    crank-angle-dependent dynamics see it), then with ``fit_initial_speed`` one
+    initial-speed offset per segment (in :data:`W_UNIT`).  ``q`` counts the first two
+    blocks.  ``r(x)`` is ``(simulated - encoder cell centre) / sigma``
     stacked over all logs, ``sigma = q / sqrt(12)``; :meth:`subset` the same on every
     :data:`SUBSET`-th segment; :meth:`jacobian` by forward differences.
 
@@ -246,7 +254,7 @@ class SegmentResidual:
 
     def __init__(self, states, voltages, times, P_template, names, theta0, fixed=None,
                  segment=1.0, nsub=1, counts_per_rev=8000, fit_initial_speed=False,
-                 progress=None, tied=None):
+                 progress=None, tied=None, zero_logs=()):
         self.states, self.voltages, self.P_template = states, voltages, P_template
         self.names, self.fixed = list(names), dict(fixed or {})
         self.tied = dict(tied or {})
@@ -255,14 +263,17 @@ class SegmentResidual:
         self.dts = [float(np.mean(np.diff(t))) for t in times]
         self.steps = [sample_steps(t) for t in times]      # None: uniform
         self.p = len(self.names)
+        self.zero_logs = list(zero_logs)
+        self.Z = len(self.zero_logs)
+        self.q = self.p + self.Z
         self.scale = np.array([max(abs(theta0[n]), 1e-9) for n in self.names])
         self.seg_len = [max(int(round(segment / dt)), 2) for dt in self.dts]
         self.seg_starts = [np.arange(0, len(u), L, dtype=np.int64)
                            for u, L in zip(voltages, self.seg_len)]
         self.S = int(sum(len(a) for a in self.seg_starts)) if fit_initial_speed else 0
         self.lb = np.concatenate([np.array([lower_bound(n) for n in self.names]) / self.scale,
-                                  np.full(self.S, -np.inf)])
-        self.ub = np.full(self.p + self.S, np.inf)
+                                  np.full(self.Z + self.S, -np.inf)])
+        self.ub = np.full(self.q + self.S, np.inf)
         self.rows = self._rows()
         self.sub = self._subset_segments()
         self.nfev = 0
@@ -289,7 +300,7 @@ class SegmentResidual:
     def x0(self, theta0) -> np.ndarray:
         """The packed start of ``theta0`` (projected inside the bounds)."""
         x0 = np.concatenate([np.array([theta0[n] for n in self.names]) / self.scale,
-                             np.zeros(self.S)])
+                             np.zeros(self.Z + self.S)])
         x0[:self.p] = np.maximum(x0[:self.p], self.lb[:self.p] + 1e-9)
         return x0
 
@@ -305,23 +316,31 @@ class SegmentResidual:
     def __call__(self, x) -> np.ndarray:
         return np.concatenate(self.per_log(x))
 
+    def zeros(self, x) -> list:
+        """The encoder-zero offset (rad) of every log (0 for those not fitted)."""
+        z = [0.0] * len(self.states)
+        for j, i in enumerate(self.zero_logs):
+            z[i] = float(x[self.p + j])
+        return z
+
     def per_log(self, x) -> list:
         """The residual of each log (scaled by ``1/sigma``)."""
         th = self.unpack(x)
         P = pack_theta(th, self.P_template)
-        out, k = [], self.p
-        for est, u, dt, a, st in zip(self.states, self.voltages, self.dts, self.seg_starts,
-                                     self.steps):
+        out, k = [], self.q
+        for est, u, dt, a, st, dz in zip(self.states, self.voltages, self.dts, self.seg_starts,
+                                         self.steps, self.zeros(x)):
             om0 = est.omega[a].copy()
             if self.S:
                 om0 += W_UNIT * x[k:k + len(a)]
                 k += len(a)
             uu = np.asarray(u, float) + th.get("u0", 0.0)
+            phi0 = est.phi[a] + dz
             if st is None:
-                sim = simulate_segments(P, a, est.phi[a].copy(), om0, uu, dt, self.nsub)
+                sim = simulate_segments(P, a, phi0, om0, uu, dt, self.nsub)
             else:
-                sim = simulate_segments_var(P, a, est.phi[a].copy(), om0, uu, st, self.nsub)
-            out.append((sim - est.z) / self.sig)
+                sim = simulate_segments_var(P, a, phi0, om0, uu, st, self.nsub)
+            out.append((sim - (est.z + dz)) / self.sig)
         self.nfev += 1
         if self.progress and self.nfev % 50 == 0:
             c = 0.5 * sum(float(r @ r) for r in out)
@@ -333,46 +352,47 @@ class SegmentResidual:
         th = self.unpack(x)
         P = pack_theta(th, self.P_template)
         out = []
-        for est, u, dt, (st, en, idx), steps in zip(self.states, self.voltages, self.dts,
-                                                    self.sub, self.steps):
+        for est, u, dt, (st, en, idx), steps, dz in zip(self.states, self.voltages, self.dts,
+                                                        self.sub, self.steps, self.zeros(x)):
             uu = np.asarray(u, float) + th.get("u0", 0.0)
+            phi0 = est.phi[st] + dz
             if steps is None:
-                sim = _simulate_selected(P, st, en, est.phi[st].copy(), est.omega[st].copy(),
-                                         uu, dt, self.nsub)
+                sim = _simulate_selected(P, st, en, phi0, est.omega[st].copy(), uu, dt,
+                                         self.nsub)
             else:
-                sim = _simulate_selected_var(P, st, en, est.phi[st].copy(),
-                                             est.omega[st].copy(), uu, steps, self.nsub)
-            out.append((sim - est.z[idx]) / self.sig)
+                sim = _simulate_selected_var(P, st, en, phi0, est.omega[st].copy(), uu, steps,
+                                             self.nsub)
+            out.append((sim - (est.z[idx] + dz)) / self.sig)
         self.nfev += 1
         return np.concatenate(out)
 
     def jacobian(self, x) -> np.ndarray:
         """Forward differences; all initial-speed columns from one simulation (a segment's
         start only moves that segment)."""
-        p, S = self.p, self.S
+        p, q, S = self.p, self.q, self.S
         r0 = self(x)
-        J = np.zeros((r0.size, p + S))
-        for j in range(p):
-            h = 1e-4 * max(abs(x[j]), 1e-2)
+        J = np.zeros((r0.size, q + S))
+        for j in range(q):
+            h = 1e-4 * max(abs(x[j]), 1e-2) if j < p else ZERO_STEP
             xp = x.copy()
             xp[j] += h
             J[:, j] = (self(xp) - r0) / h
         if S:
             h = 1e-2
             xp = x.copy()
-            xp[p:] += h
+            xp[q:] += h
             d = (self(xp) - r0) / h
             for c, (a, b) in enumerate(self.rows):
-                J[a:b, p + c] = d[a:b]
+                J[a:b, q + c] = d[a:b]
         return J
 
     def covariance(self, x, J, r) -> tuple[np.ndarray, np.ndarray]:
         """Cluster-robust (jackknife CR3 over segments) and white-residual covariances of
-        the per-volt values at ``x`` (see the module docstring)."""
-        p, S = self.p, self.S
+        the per-volt values and the zero offsets at ``x`` (see the module docstring)."""
+        q, S = self.q, self.S
         H = J.T @ J
         JTJi = np.linalg.pinv(H)
-        B = np.zeros((p + S, p + S))
+        B = np.zeros((q + S, q + S))
         for a, b in self.rows:
             Jg = J[a:b]
             g = Jg.T @ r[a:b]
@@ -382,10 +402,10 @@ class SegmentResidual:
                 d = JTJi @ g
             B += np.outer(d, d)
         nseg = len(self.rows)
-        cov_x = (B * (nseg - 1) / nseg)[:p, :p]
-        s2 = float(r @ r) / max(len(r) - p - S, 1)
-        cov_white = s2 * JTJi[:p, :p]
-        Sc = np.diag(self.scale)
+        cov_x = (B * (nseg - 1) / nseg)[:q, :q]
+        s2 = float(r @ r) / max(len(r) - q - S, 1)
+        cov_white = s2 * JTJi[:q, :q]
+        Sc = np.diag(np.concatenate([self.scale, np.ones(self.Z)]))
         return Sc @ cov_x @ Sc, Sc @ cov_white @ Sc
 
 
@@ -417,7 +437,7 @@ def _finite_starts(res: SegmentResidual, cands, f) -> list:
 
 def _screen(res: SegmentResidual, cands, progress) -> tuple[list, list]:
     """Fit every start on every :data:`SUBSET`-th segment; the best one and all costs."""
-    p = res.p
+    p = res.q
     fits, costs = [], []
     cands = _finite_starts(res, cands, lambda xs: res.subset(xs[:p]))
     for k, xs in enumerate(cands):
@@ -463,7 +483,8 @@ def _held(res: SegmentResidual) -> OutputErrorFit:
 
 def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=None,
                      segment=1.0, starts=3, nsub=1, seed=0, counts_per_rev=8000,
-                     progress=None, fit_initial_speed=False, tied=None) -> OutputErrorFit:
+                     progress=None, fit_initial_speed=False, tied=None,
+                     zero_logs=()) -> OutputErrorFit:
     """Fit the per-volt parameters ``names`` from ``theta0`` on all logs at once.
 
     Parameters
@@ -483,6 +504,9 @@ def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=N
     tied : dict, optional
         ``name -> (c0, c1)``: per-volt values ``c0 + c1 s_K`` of the fitted scale ``s_K``
         (held physical values when the scale is unknown, :mod:`sysid.physical`).
+    zero_logs : sequence of int
+        Logs whose encoder zero is fitted too: an offset (rad) to their angles
+        (``OutputErrorFit.zeros``, with standard errors in ``zero_std``).
     segment : float
         Segment length (s).
     starts : int
@@ -502,8 +526,9 @@ def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=N
     """
     res = SegmentResidual(states, voltages, times, P_template, names, theta0, fixed,
                           segment=segment, nsub=nsub, counts_per_rev=counts_per_rev,
-                          fit_initial_speed=fit_initial_speed, progress=progress, tied=tied)
-    if not res.p and not res.S:
+                          fit_initial_speed=fit_initial_speed, progress=progress, tied=tied,
+                          zero_logs=zero_logs)
+    if not res.q and not res.S:
         return _held(res)
     cands = _candidates(res, res.x0(theta0), starts, seed)
     costs = []
@@ -514,13 +539,20 @@ def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=N
     J = res.jacobian(x)
     per_log = res.per_log(x)
     rall = np.concatenate(per_log)
-    cov, cov_white = res.covariance(x, J, rall)
+    cov_q, cov_white_q = res.covariance(x, J, rall)
+    p = res.p
+    cov, cov_white = cov_q[:p, :p], cov_white_q[:p, :p]
     rr = math.sqrt(float(np.mean(rall ** 2)))
     effect = {n: float(np.sqrt(np.mean((J[:, j] * x[j]) ** 2)) / rr)
               for j, n in enumerate(res.names)}
+    zeros = res.zeros(x)
+    zero_std = [0.0] * len(zeros)
+    for j, i in enumerate(res.zero_logs):
+        zero_std[i] = float(np.sqrt(max(cov_q[p + j, p + j], 0.0)))
     return OutputErrorFit(theta=res.unpack(x), names=list(names), cov=cov, cov_white=cov_white,
                           std={n: float(np.sqrt(max(cov[j, j], 0)))
                                for j, n in enumerate(res.names)},
                           cost=float(best.cost), start_costs=costs, nfev=res.nfev,
                           n_segments=len(res.rows), rms_counts=rr / math.sqrt(12),
-                          residuals=[r * res.sig for r in per_log], effect_to_noise=effect)
+                          residuals=[r * res.sig for r in per_log], effect_to_noise=effect,
+                          zeros=zeros, zero_std=zero_std, zero_logs=list(res.zero_logs))
