@@ -11,6 +11,7 @@ scalars (no compiled kernel), with the ratio.
 
     .venv/bin/python benchmarks/bench_control_step.py [--samples N]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,8 +37,22 @@ def law_numpy(phi, om, pd_, od, dd, p, k1, k2, kappa, eps):
     reg = 1 if 1 + lam * math.cos(a) >= 0 else 2
     link = p.link(reg)
     m = p.motor
-    M, A0, F = terms(kin.g(a, lam), kin.dg_dalpha(a, lam), om, 0.0, 0.0, p.geometry.K_G,
-                     m.J_M, m.k_m, m.k_E, m.R_M, m.b_M, link.J, link.b, link.M_FR)
+    M, A0, F = terms(
+        kin.g(a, lam),
+        kin.dg_dalpha(a, lam),
+        om,
+        0.0,
+        0.0,
+        p.geometry.K_G,
+        m.J_M,
+        m.k_m,
+        m.k_E,
+        m.R_M,
+        m.b_M,
+        link.J,
+        link.b,
+        link.M_FR,
+    )
     f = (A0 - F * np.tanh(om / eps)) / M
     K = m.k_m / m.R_M / M
     e1 = phi - pd_
@@ -70,8 +85,10 @@ def main():
     for i in range(n):
         engaged.step(i * 1e-3, gov_counts[i])
         active += engaged.governed
-    print(f"governor engaged on {active} of {n} samples of the motor +20 % readings "
-          f"({1e3 * engaged.lag:.1f} ms given up)")
+    print(
+        f"governor engaged on {active} of {n} samples of the motor +20 % readings "
+        f"({1e3 * engaged.lag:.1f} ms given up)"
+    )
 
     def run_bs(k):
         c = Backstepping(p, tr)
@@ -114,23 +131,28 @@ def main():
             law_numpy(phis[i], 100.0, phis[i], 100.0, 50.0, p, g.k1, g.k2, g.kappa, 1.57)
 
     from controllers.pid import tune_pd
+
     tun = tune_pd(p, 1)
-    for fn in (run_bs, run_bs_gov, run_bs_clip, run_pd, run_pd_gov, run_law, run_law_np,
-               run_kf):
-        fn(10)                                                      # compile / warm up
+    for fn in (run_bs, run_bs_gov, run_bs_clip, run_pd, run_pd_gov, run_law, run_law_np, run_kf):
+        fn(10)  # compile / warm up
     best = {}
-    for name, fn in (("backstepping step (total)", run_bs),
-                     ("  governor engaged (motor +20 %)", run_bs_gov),
-                     ("  without the governor", run_bs_clip),
-                     ("  Kalman step (sysid.kalman)", run_kf),
-                     ("  compiled law (numba)", run_law), ("PD + feed-forward step", run_pd),
-                     ("  governor engaged (motor +20 %) ", run_pd_gov),
-                     ("peer: law with numpy scalars", run_law_np)):
+    for name, fn in (
+        ("backstepping step (total)", run_bs),
+        ("  governor engaged (motor +20 %)", run_bs_gov),
+        ("  without the governor", run_bs_clip),
+        ("  Kalman step (sysid.kalman)", run_kf),
+        ("  compiled law (numba)", run_law),
+        ("PD + feed-forward step", run_pd),
+        ("  governor engaged (motor +20 %) ", run_pd_gov),
+        ("peer: law with numpy scalars", run_law_np),
+    ):
         best[name] = min(per_sample(fn, n) for _ in range(5))
         print(f"{name:34s} {best[name]:8.2f} us/sample")
     tot = max(best["backstepping step (total)"], best["  governor engaged (motor +20 %)"])
-    print(f"goal 50 us (governor idle and engaged): {'met' if tot < 50 else 'NOT met'} "
-          f"({tot:.1f} us, {1000 / tot:.0f}x real time at 1 kHz)")
+    print(
+        f"goal 50 us (governor idle and engaged): {'met' if tot < 50 else 'NOT met'} "
+        f"({tot:.1f} us, {1000 / tot:.0f}x real time at 1 kHz)"
+    )
     ratio = best["peer: law with numpy scalars"] / best["  compiled law (numba)"]
     print(f"compiled law vs numpy peer: {ratio:.1f}x faster")
     idle = best["backstepping step (total)"]

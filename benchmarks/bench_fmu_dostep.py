@@ -20,6 +20,7 @@ Run::
 
     .venv/bin/python benchmarks/bench_fmu_dostep.py [--steps 5000] [--repeat 5]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -92,7 +93,7 @@ class DualSmartDrivePy(Fmi2Slave):
         return True
 '''
 
-NULL_C = r'''
+NULL_C = r"""
 #include <stddef.h>
 #include "fmi2Functions.h"
 static int dummy;
@@ -151,9 +152,9 @@ OKF(fmi2GetRealStatus, fmi2Component c, const fmi2StatusKind s, fmi2Real *v)
 OKF(fmi2GetIntegerStatus, fmi2Component c, const fmi2StatusKind s, fmi2Integer *v)
 OKF(fmi2GetBooleanStatus, fmi2Component c, const fmi2StatusKind s, fmi2Boolean *v)
 OKF(fmi2GetStringStatus, fmi2Component c, const fmi2StatusKind s, fmi2String *v)
-'''
+"""
 
-NULL_XML = '''<?xml version="1.0" encoding="UTF-8"?>
+NULL_XML = """<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="2.0" modelName="Null" guid="{null}">
   <CoSimulation modelIdentifier="Null" canHandleVariableCommunicationStepSize="true"/>
   <ModelVariables>
@@ -169,7 +170,7 @@ NULL_XML = '''<?xml version="1.0" encoding="UTF-8"?>
   <ModelStructure><Outputs><Unknown index="3"/><Unknown index="4"/><Unknown index="5"/><Unknown index="6"/><Unknown index="7"/><Unknown index="8"/></Outputs>
   <InitialUnknowns><Unknown index="3"/><Unknown index="4"/><Unknown index="5"/><Unknown index="6"/><Unknown index="7"/><Unknown index="8"/></InitialUnknowns></ModelStructure>
 </fmiModelDescription>
-'''
+"""
 
 OUTPUTS = ("phi", "omega", "beta", "beta_dot", "i")
 
@@ -184,8 +185,20 @@ def build_null(dst: Path) -> Path:
     folder, suffix = platform_folder(2)
     lib = root / "binaries" / folder / f"Null{suffix}"
     lib.parent.mkdir(parents=True)
-    subprocess.run([find_compiler(), "-shared", "-fPIC", "-O2", "-std=c99", f"-I{src}", "-o",
-                    str(lib), str(src / "null.c")], check=True)
+    subprocess.run(
+        [
+            find_compiler(),
+            "-shared",
+            "-fPIC",
+            "-O2",
+            "-std=c99",
+            f"-I{src}",
+            "-o",
+            str(lib),
+            str(src / "null.c"),
+        ],
+        check=True,
+    )
     (root / "modelDescription.xml").write_text(NULL_XML)
     out = dst / "Null.fmu"
     with zipfile.ZipFile(out, "w") as zf:
@@ -198,16 +211,23 @@ def build_null(dst: Path) -> Path:
 def build_peer(dst: Path) -> Path:
     script = dst / "DualSmartDrivePy.py"
     script.write_text(PEER_SCRIPT)
-    subprocess.run([sys.executable, "-m", "pythonfmu", "build", "-f", str(script), "-d",
-                    str(dst)], check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "pythonfmu", "build", "-f", str(script), "-d", str(dst)],
+        check=True,
+        capture_output=True,
+    )
     return dst / "DualSmartDrivePy.fmu"
 
 
 def open_fmu(path: Path, tmp: Path, name: str):
     md = read_model_description(str(path))
     d = extract(str(path), unzipdir=tmp / f"x_{name}")
-    f = FMU2Slave(guid=md.guid, unzipDirectory=d,
-                  modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
+    f = FMU2Slave(
+        guid=md.guid,
+        unzipDirectory=d,
+        modelIdentifier=md.coSimulation.modelIdentifier,
+        instanceName=name,
+    )
     f.instantiate()
     f.setupExperiment(startTime=0.0)
     f.enterInitializationMode()
@@ -221,7 +241,7 @@ def rate(f, vr, steps, repeat, loop, clock):
     out_ref = [vr[n] for n in OUTPUTS]
     enc_ref = [vr["encoder"]]
     best_cpu = best_wall = float("inf")
-    t = clock[0]          # the FMU's time carries over from the warm-up
+    t = clock[0]  # the FMU's time carries over from the warm-up
     f.setReal(u_ref, [10.8])
     for _ in range(repeat):
         c0, w0 = time.process_time(), time.perf_counter()
@@ -250,29 +270,37 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_fmu_") as tmp:
         tmp = Path(tmp)
         print("building the three FMUs ...", file=sys.stderr)
-        fmus = {"native": build_fmu(nominal(), tmp / "DualSmartDrive.fmu", 2),
-                "pythonfmu": build_peer(tmp),
-                "null": build_null(tmp)}
+        fmus = {
+            "native": build_fmu(nominal(), tmp / "DualSmartDrive.fmu", 2),
+            "pythonfmu": build_peer(tmp),
+            "null": build_null(tmp),
+        }
         results = {}
         for loop in ("doStep", "controller loop"):
             for name, path in fmus.items():
                 f, vr = open_fmu(path, tmp, f"{name}_{loop[:4]}")
                 clock = [0.0]
-                rate(f, vr, 200, 1, loop, clock)        # warm-up (numba, caches)
+                rate(f, vr, 200, 1, loop, clock)  # warm-up (numba, caches)
                 results[name, loop] = rate(f, vr, args.steps, args.repeat, loop, clock)
                 f.terminate()
                 f.freeInstance()
-        print(f"doStep at 1 ms through fmpy.fmi2.FMU2Slave, best of {args.repeat} x "
-              f"{args.steps} steps (calls per second, CPU time; wall clock in brackets)")
+        print(
+            f"doStep at 1 ms through fmpy.fmi2.FMU2Slave, best of {args.repeat} x "
+            f"{args.steps} steps (calls per second, CPU time; wall clock in brackets)"
+        )
         for loop in ("doStep", "controller loop"):
-            print(f"\n{loop}{' (set u, doStep, get 5 reals + encoder)' if loop != 'doStep' else ''}:")
+            print(
+                f"\n{loop}{' (set u, doStep, get 5 reals + encoder)' if loop != 'doStep' else ''}:"
+            )
             for name in fmus:
                 cpu, wall = results[name, loop]
                 print(f"  {name:10s} {cpu:12,.0f} /s   ({wall:,.0f} /s wall)")
             n, p, z = (results[k, loop][0] for k in ("native", "pythonfmu", "null"))
             print(f"  native / pythonfmu = {n / p:6.1f}   (goal >= 3)")
-            print(f"  null / native      = {z / n:6.2f}   (goal <= 2: within 2x of FMPy's "
-                  "own call overhead)")
+            print(
+                f"  null / native      = {z / n:6.2f}   (goal <= 2: within 2x of FMPy's "
+                "own call overhead)"
+            )
     return 0
 
 

@@ -7,6 +7,7 @@ cores are shared: a loaded machine stretches wall time, not CPU time).
 
     .venv/bin/python benchmarks/bench_pipeline.py [--monte-carlo N] [--repeat R]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,16 +25,28 @@ DATA = Path(__file__).resolve().parents[1] / "data"
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--monte-carlo", type=int, default=None,
-                    help="passed to dsd pipeline (default: its own default)")
+    ap.add_argument(
+        "--monte-carlo",
+        type=int,
+        default=None,
+        help="passed to dsd pipeline (default: its own default)",
+    )
     ap.add_argument("--repeat", type=int, default=1)
     args = ap.parse_args()
     walls = []
     for i in range(args.repeat):
         with tempfile.TemporaryDirectory() as d:
             out = Path(d) / "out"
-            cmd = [sys.executable, "-m", "dsd_cli", "pipeline", str(DATA), "-o", str(out),
-                   "--quiet"]
+            cmd = [
+                sys.executable,
+                "-m",
+                "dsd_cli",
+                "pipeline",
+                str(DATA),
+                "-o",
+                str(out),
+                "--quiet",
+            ]
             if args.monte_carlo is not None:
                 cmd += ["--monte-carlo", str(args.monte_carlo)]
             load0 = os.getloadavg()[0]
@@ -44,19 +57,23 @@ def main():
             r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
             cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
             walls.append(wall)
-            stages = dict(re.findall(r"<li>(\w+): ([0-9.]+) s</li>",
-                                     (out / "index.html").read_text()))
-            print(f"run {i + 1}: wall {wall:.1f} s, CPU {cpu:.1f} s, load average "
-                  f"{load0:.2f} at start")
+            stages = dict(
+                re.findall(r"<li>(\w+): ([0-9.]+) s</li>", (out / "index.html").read_text())
+            )
+            print(
+                f"run {i + 1}: wall {wall:.1f} s, CPU {cpu:.1f} s, load average "
+                f"{load0:.2f} at start"
+            )
             tot = float(stages.get("total", wall))
             for k, v in stages.items():
                 if k != "total":
                     print(f"  {k:10s} {float(v):7.2f} s  {100 * float(v) / tot:5.1f} %")
-            print(f"  in-process total {tot:.2f} s; start-up and imports "
-                  f"{wall - tot:.2f} s")
+            print(f"  in-process total {tot:.2f} s; start-up and imports {wall - tot:.2f} s")
     best = min(walls)
-    print(f"best wall {best:.1f} s: goal 60 s {'met' if best < 60 else 'NOT met'} "
-          f"({best / 60:.2f} of the goal)")
+    print(
+        f"best wall {best:.1f} s: goal 60 s {'met' if best < 60 else 'NOT met'} "
+        f"({best / 60:.2f} of the goal)"
+    )
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ Examples
 ...     c.map(square, [1, 2, 3], context={"k": 2})
 [2, 8, 18]
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -47,8 +48,15 @@ import numpy as np
 
 from dsd_fmu.io import UserError
 
-__all__ = ["Campaign", "spawn_seeds", "worker_file", "worker_cached", "release_worker",
-           "LOCAL_WORKERS", "SERIAL_NAMES"]
+__all__ = [
+    "Campaign",
+    "spawn_seeds",
+    "worker_file",
+    "worker_cached",
+    "release_worker",
+    "LOCAL_WORKERS",
+    "SERIAL_NAMES",
+]
 
 #: Workers of the default local cluster (the machine has 2 cores).
 LOCAL_WORKERS = 2
@@ -84,8 +92,9 @@ class Campaign:
         server before it forks the workers (they then start warm; see :func:`_start_method`).
     """
 
-    def __init__(self, scheduler=None, *, serial=False, n_workers=LOCAL_WORKERS, say=None,
-                 preload=()):
+    def __init__(
+        self, scheduler=None, *, serial=False, n_workers=LOCAL_WORKERS, say=None, preload=()
+    ):
         if scheduler is not None and str(scheduler).strip().lower() in SERIAL_NAMES:
             serial, scheduler = True, None
         if n_workers < 1:
@@ -123,10 +132,10 @@ class Campaign:
     def _start(self):
         import dask
         from distributed import Client, LocalCluster
+
         if self.scheduler:
             try:
-                self._client = Client(self.scheduler, timeout="5s",
-                                      set_as_default=False)
+                self._client = Client(self.scheduler, timeout="5s", set_as_default=False)
             except (OSError, TimeoutError, ValueError) as e:
                 raise UserError(f"--scheduler {self.scheduler}: cannot connect: {e}") from None
             return
@@ -136,18 +145,27 @@ class Campaign:
         # FMUs they extract) in a directory of ours: removed at close whatever they left
         self._scratch = tempfile.mkdtemp(prefix="dsd_dask_")
         try:
-            with dask.config.set({"distributed.worker.multiprocessing-method":
-                                  _start_method(self.preload),
-                                  # the scheduler's and nannies' lock files too
-                                  "temporary-directory": self._scratch}), \
-                    warnings.catch_warnings():
+            with (
+                dask.config.set(
+                    {
+                        "distributed.worker.multiprocessing-method": _start_method(self.preload),
+                        # the scheduler's and nannies' lock files too
+                        "temporary-directory": self._scratch,
+                    }
+                ),
+                warnings.catch_warnings(),
+            ):
                 # without a dashboard the scheduler still serves its HTTP routes, on 8787 or
                 # on a free port with a warning when another cluster holds 8787
                 warnings.filterwarnings("ignore", message="Port .* is already in use")
-                self._cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,
-                                             processes=True, dashboard_address=None,
-                                             local_directory=self._scratch,
-                                             silence_logs=logging.CRITICAL)
+                self._cluster = LocalCluster(
+                    n_workers=self.n_workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=None,
+                    local_directory=self._scratch,
+                    silence_logs=logging.CRITICAL,
+                )
             self._client = Client(self._cluster, set_as_default=False)
         except BaseException:
             self.close()
@@ -159,7 +177,7 @@ class Campaign:
             if self._client is not None:
                 try:
                     self._client.run(release_worker, self._token)
-                except Exception:       # a worker gone already: its files went with it
+                except Exception:  # a worker gone already: its files went with it
                     pass
                 self._client.close()
             if self._cluster is not None:
@@ -175,7 +193,7 @@ class Campaign:
 
     def __enter__(self):
         if self.scheduler:
-            _ = self.client     # a wrong address fails now, before any work
+            _ = self.client  # a wrong address fails now, before any work
         return self
 
     def __exit__(self, *exc):
@@ -214,6 +232,7 @@ class Campaign:
                 _RUNNING.token = prev
             return out
         from distributed import as_completed
+
         client = self.client
         if batch is None:
             # runs of tens of ms: one Dask task each would spend a few ms of the client's
@@ -221,17 +240,22 @@ class Campaign:
             # load balanced and the progress moving
             workers = max(1, sum(client.nthreads().values()))
             batch = max(1, -(-len(items) // (8 * workers)))
-        chunks = [list(range(i, min(i + batch, len(items))))
-                  for i in range(0, len(items), batch)]
+        chunks = [list(range(i, min(i + batch, len(items)))) for i in range(0, len(items), batch)]
         ctx = client.scatter(context, broadcast=True, hash=False)
-        futs = client.map(_apply_batch, [[items[i] for i in c] for c in chunks], fn=fn,
-                          context=ctx, token=self._token, pure=False)
+        futs = client.map(
+            _apply_batch,
+            [[items[i] for i in c] for c in chunks],
+            fn=fn,
+            context=ctx,
+            token=self._token,
+            pure=False,
+        )
         index = {f.key: k for k, f in enumerate(futs)}
         out = [None] * len(items)
         try:
             for f in as_completed(futs, loop=client.loop):
                 k = index[f.key]
-                for i, r in zip(chunks[k], f.result()):   # re-raises a run's exception
+                for i, r in zip(chunks[k], f.result()):  # re-raises a run's exception
                     out[i] = r
                     tick(labels[i])
         except BaseException:
@@ -258,6 +282,7 @@ def _start_method(preload=()) -> str:
     import multiprocessing
 
     import dask
+
     method = dask.config.get("distributed.worker.multiprocessing-method", "spawn")
     if method == "spawn" and "forkserver" in multiprocessing.get_all_start_methods():
         _preload_fork_server([*PRELOAD, *preload])
@@ -273,7 +298,8 @@ PRELOAD = ["distributed", "numpy", "pandas", "scipy", "numba", "fmpy", "fmpy.fmi
 def _stop_fork_server() -> None:
     """Stop the fork server with the cluster: no process of ours outlives the command."""
     import multiprocessing.forkserver as fs
-    stop = getattr(fs._forkserver, "_stop", None)    # private, present in CPython 3.8-3.13
+
+    stop = getattr(fs._forkserver, "_stop", None)  # private, present in CPython 3.8-3.13
     if stop is not None:
         stop()
 
@@ -283,6 +309,7 @@ def _preload_fork_server(modules) -> None:
 
     import dask
     import distributed.utils as du
+
     # distributed sets its own preload list the first time it makes a forkserver context:
     # let it, then replace the list with ours (which includes it), before the server starts
     with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
@@ -294,9 +321,9 @@ def _preload_fork_server(modules) -> None:
 # Per process (a Dask worker, or this one when serial), per campaign: a shared cluster may
 # serve several commands at once, each releases only what its own runs cached.
 _LOCK = threading.RLock()
-_CACHE = {}          # (campaign token, key) -> object
-_FILES_DIRS = {}     # campaign token -> directory of its worker files
-_RUNNING = threading.local()     # the campaign token of the batch this thread runs
+_CACHE = {}  # (campaign token, key) -> object
+_FILES_DIRS = {}  # campaign token -> directory of its worker files
+_RUNNING = threading.local()  # the campaign token of the batch this thread runs
 
 
 def _apply_batch(items, fn, context, token):
@@ -315,8 +342,9 @@ def _files_dir(token) -> Path:
     with _LOCK:
         if token not in _FILES_DIRS:
             base = None
-            try:    # on a Dask worker: its own local directory (removed with the worker)
+            try:  # on a Dask worker: its own local directory (removed with the worker)
                 from distributed import get_worker
+
                 base = get_worker().local_directory
             except (ImportError, ValueError):
                 pass
@@ -337,6 +365,7 @@ def worker_file(name: str, data: bytes) -> Path:
         p = d / Path(name).name
         p.write_bytes(data)
         return p
+
     return worker_cached(("file", digest, name), make)
 
 

@@ -29,6 +29,7 @@ Examples
 >>> plant.output().encoder == int(np.floor(p.phi0 * p.counts_per_rad))
 True
 """
+
 from __future__ import annotations
 
 import math
@@ -52,8 +53,18 @@ if TYPE_CHECKING:
 
     from .trajectory import Trajectory
 
-__all__ = ["Controller", "Measurement", "PythonPlant", "FmuPlant", "FmuImage", "OpenLoop",
-           "ClosedLoopResult", "run_closed_loop", "fmu_parameters", "sample_means"]
+__all__ = [
+    "Controller",
+    "Measurement",
+    "PythonPlant",
+    "FmuPlant",
+    "FmuImage",
+    "OpenLoop",
+    "ClosedLoopResult",
+    "run_closed_loop",
+    "fmu_parameters",
+    "sample_means",
+]
 
 
 class Controller(Protocol):
@@ -66,6 +77,7 @@ class Controller(Protocol):
 
 class Measurement(NamedTuple):
     """Plant outputs at one sample (true state and the encoder reading)."""
+
     phi: float
     omega: float
     encoder: int
@@ -86,8 +98,9 @@ class PythonPlant:
 
     name = "python"
 
-    def __init__(self, params: DriveParams, phi0: float | None = None, omega0: float = 0.0,
-                 substeps: int = 8):
+    def __init__(
+        self, params: DriveParams, phi0: float | None = None, omega0: float = 0.0, substeps: int = 8
+    ):
         self.params = params
         self.P = params.vector()
         self.cpr = params.encoder.counts_per_rev
@@ -106,8 +119,9 @@ class PythonPlant:
 
     def step(self, u: float, m_ext: float, dt: float) -> None:
         self.u = float(u)
-        self.phi, self.omega = _advance(self.phi, self.omega, float(u), float(m_ext), self.P,
-                                        dt / self.substeps, self.substeps)
+        self.phi, self.omega = _advance(
+            self.phi, self.omega, float(u), float(m_ext), self.P, dt / self.substeps, self.substeps
+        )
 
     def close(self) -> None:
         pass
@@ -128,6 +142,7 @@ class FmuImage:
 
     def __init__(self, fmu_path: str | Path, tmpdir: str | Path | None = None):
         from fmpy import extract, read_model_description
+
         self.path = Path(fmu_path)
         if not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: no such FMU")
@@ -138,8 +153,22 @@ class FmuImage:
         self.unzipdir = extract(str(self.path), unzipdir=self._tmp)
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.types = {v.name: v.type for v in self.md.modelVariables}
-        missing = [n for n in ("u", "M_ext", "phi", "omega", "encoder", "beta", "beta_dot", "i",
-                               "phi_start", "omega_start") if n not in self.vr]
+        missing = [
+            n
+            for n in (
+                "u",
+                "M_ext",
+                "phi",
+                "omega",
+                "encoder",
+                "beta",
+                "beta_dot",
+                "i",
+                "phi_start",
+                "omega_start",
+            )
+            if n not in self.vr
+        ]
         if missing:
             raise ValueError(f"{self.path}: FMU lacks variables {missing}")
         self._n = 0
@@ -167,16 +196,25 @@ class FmuPlant:
 
     name = "fmu"
 
-    def __init__(self, image: FmuImage | str | Path, params: DriveParams | None = None,
-                 phi0: float | None = None, omega0: float = 0.0):
+    def __init__(
+        self,
+        image: FmuImage | str | Path,
+        params: DriveParams | None = None,
+        phi0: float | None = None,
+        omega0: float = 0.0,
+    ):
         from fmpy.fmi2 import FMU2Slave
+
         self._own = not isinstance(image, FmuImage)
         self.image = image if not self._own else FmuImage(image)
         im = self.image
         im._n += 1
-        fmu = FMU2Slave(guid=im.md.guid, unzipDirectory=im.unzipdir,
-                        modelIdentifier=im.md.coSimulation.modelIdentifier,
-                        instanceName=f"plant{im._n}")
+        fmu = FMU2Slave(
+            guid=im.md.guid,
+            unzipDirectory=im.unzipdir,
+            modelIdentifier=im.md.coSimulation.modelIdentifier,
+            instanceName=f"plant{im._n}",
+        )
         fmu.instantiate()
         self.fmu = fmu
         vr = im.vr
@@ -201,11 +239,13 @@ class FmuPlant:
         fmu.exitInitializationMode()
         # ctypes arrays allocated once: FMPy's getReal/setReal build them on every call
         from fmpy.fmi2 import fmi2Integer, fmi2Real, fmi2ValueReference
+
         self._c = fmu.component
         self._vr_in = (fmi2ValueReference * 2)(vr["u"], vr["M_ext"])
         self._in = (fmi2Real * 2)()
-        self._vr_out = (fmi2ValueReference * 5)(*[vr[n] for n in ("phi", "omega", "beta",
-                                                                   "beta_dot", "i")])
+        self._vr_out = (fmi2ValueReference * 5)(
+            *[vr[n] for n in ("phi", "omega", "beta", "beta_dot", "i")]
+        )
         self._out = (fmi2Real * 5)()
         self._vr_enc = (fmi2ValueReference * 1)(vr["encoder"])
         self._enc = (fmi2Integer * 1)()
@@ -238,8 +278,9 @@ class FmuPlant:
                 self.image.close()
 
 
-def sample_means(trajectory: Trajectory, dt: float, t0: float = 0.0, extra: float = 2.0,
-                 sub: int = 64) -> np.ndarray:
+def sample_means(
+    trajectory: Trajectory, dt: float, t0: float = 0.0, extra: float = 2.0, sub: int = 64
+) -> np.ndarray:
     """Mean planned voltage over each sample ``[t0 + k dt, t0 + (k+1) dt)`` (zero after the end).
 
     The plan switches between samples; the mean is what a PWM stage with duty-cycle
@@ -277,6 +318,7 @@ class OpenLoop:
 @dataclass
 class ClosedLoopResult:
     """One closed-loop run.  Arrays per sample ``t_k``; ``u[k]`` acts on ``[t_k, t_k+1)``."""
+
     controller: str
     plant: str
     t: np.ndarray
@@ -316,17 +358,34 @@ class ClosedLoopResult:
     @property
     def V2(self) -> np.ndarray:
         """``e1^2/2 + kappa z2^2/2`` on the true plant state (eq. 19)."""
-        return 0.5 * self.e1 ** 2 + 0.5 * self.kappa * self.z2 ** 2
+        return 0.5 * self.e1**2 + 0.5 * self.kappa * self.z2**2
 
     def to_pandas(self) -> pd.DataFrame:
-        return pd.DataFrame({
-            "time": self.t, "phi": self.phi, "omega": self.omega, "encoder": self.encoder,
-            "beta": self.beta, "beta_dot": self.beta_dot, "current": self.current,
-            "voltage": self.u, "M_ext": self.m_ext, "phi_hat": self.phi_hat,
-            "omega_hat": self.omega_hat, "saturated": self.saturated.astype(int),
-            "phi_d": self.phi_d, "omega_d": self.omega_d, "domega_d": self.domega_d,
-            "beta_d": self.beta_d, "beta_dot_d": self.beta_dot_d, "e1": self.e1,
-            "z2": self.z2, "V2": self.V2, "V2_hat": self.V2_hat})
+        return pd.DataFrame(
+            {
+                "time": self.t,
+                "phi": self.phi,
+                "omega": self.omega,
+                "encoder": self.encoder,
+                "beta": self.beta,
+                "beta_dot": self.beta_dot,
+                "current": self.current,
+                "voltage": self.u,
+                "M_ext": self.m_ext,
+                "phi_hat": self.phi_hat,
+                "omega_hat": self.omega_hat,
+                "saturated": self.saturated.astype(int),
+                "phi_d": self.phi_d,
+                "omega_d": self.omega_d,
+                "domega_d": self.domega_d,
+                "beta_d": self.beta_d,
+                "beta_dot_d": self.beta_dot_d,
+                "e1": self.e1,
+                "z2": self.z2,
+                "V2": self.V2,
+                "V2_hat": self.V2_hat,
+            }
+        )
 
 
 def _as_fun(m_ext) -> Callable[[float], float]:
@@ -338,11 +397,19 @@ def _as_fun(m_ext) -> Callable[[float], float]:
     return lambda t: v
 
 
-def run_closed_loop(controller: Controller, plant: FmuPlant | PythonPlant, trajectory: Trajectory,
-                    params: DriveParams, *, t_end: float | None = None, settle: float = 0.3,
-                    m_ext: float | Callable[[float], float] | None = None,
-                    encoder_noise: float = 0.0, rng: np.random.Generator | None = None,
-                    dt: float | None = None) -> ClosedLoopResult:
+def run_closed_loop(
+    controller: Controller,
+    plant: FmuPlant | PythonPlant,
+    trajectory: Trajectory,
+    params: DriveParams,
+    *,
+    t_end: float | None = None,
+    settle: float = 0.3,
+    m_ext: float | Callable[[float], float] | None = None,
+    encoder_noise: float = 0.0,
+    rng: np.random.Generator | None = None,
+    dt: float | None = None,
+) -> ClosedLoopResult:
     """Co-simulate ``controller`` against ``plant`` at the control rate.
 
     Parameters
@@ -368,14 +435,32 @@ def run_closed_loop(controller: Controller, plant: FmuPlant | PythonPlant, traje
     target = float(trajectory.meta.get("phi_final", trajectory.phi[-1]))
     return ClosedLoopResult(
         controller=getattr(controller, "name", type(controller).__name__),
-        plant=getattr(plant, "name", type(plant).__name__), t=t,
-        phi=cols[:, 0], omega=cols[:, 1], encoder=enc, beta=cols[:, 2], beta_dot=cols[:, 3],
-        current=cols[:, 4], u=cols[:, 5], m_ext=cols[:, 6], phi_hat=cols[:, 7],
-        omega_hat=cols[:, 8], V2_hat=cols[:, 9], saturated=sat, phi_d=phi_d, omega_d=om_d,
-        domega_d=dom_d, beta_d=beta_d, beta_dot_d=beta_dot_d,
-        k1=params.backstepping.k1, kappa=params.backstepping.kappa,
-        u_supply=params.experiment.u_supply, phi_target=target,
-        t_final=trajectory.t_final, counts_per_rev=params.encoder.counts_per_rev)
+        plant=getattr(plant, "name", type(plant).__name__),
+        t=t,
+        phi=cols[:, 0],
+        omega=cols[:, 1],
+        encoder=enc,
+        beta=cols[:, 2],
+        beta_dot=cols[:, 3],
+        current=cols[:, 4],
+        u=cols[:, 5],
+        m_ext=cols[:, 6],
+        phi_hat=cols[:, 7],
+        omega_hat=cols[:, 8],
+        V2_hat=cols[:, 9],
+        saturated=sat,
+        phi_d=phi_d,
+        omega_d=om_d,
+        domega_d=dom_d,
+        beta_d=beta_d,
+        beta_dot_d=beta_dot_d,
+        k1=params.backstepping.k1,
+        kappa=params.backstepping.kappa,
+        u_supply=params.experiment.u_supply,
+        phi_target=target,
+        t_final=trajectory.t_final,
+        counts_per_rev=params.encoder.counts_per_rev,
+    )
 
 
 def _count_noise(encoder_noise, rng, n) -> np.ndarray:
@@ -383,13 +468,14 @@ def _count_noise(encoder_noise, rng, n) -> np.ndarray:
     if not encoder_noise > 0:
         return np.zeros(n, np.int64)
     if rng is None:
-        raise UserError(f"encoder_noise = {encoder_noise:g} counts needs rng, a numpy "
-                        "Generator (np.random.default_rng(seed))")
+        raise UserError(
+            f"encoder_noise = {encoder_noise:g} counts needs rng, a numpy "
+            "Generator (np.random.default_rng(seed))"
+        )
     return np.rint(rng.normal(0.0, encoder_noise, n)).astype(np.int64)
 
 
-def _co_simulate(controller, plant, mf, noise, dt, n) -> tuple[np.ndarray, np.ndarray,
-                                                               np.ndarray]:
+def _co_simulate(controller, plant, mf, noise, dt, n) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The loop of :func:`run_closed_loop` over samples ``k = 0..n``: ``(columns, encoder,
     saturated)``, the columns ``phi, omega, beta, beta_dot, current, u, m_ext, phi_hat,
     omega_hat, V2_hat`` (nan where the controller has no estimate)."""
@@ -412,8 +498,16 @@ def _co_simulate(controller, plant, mf, noise, dt, n) -> tuple[np.ndarray, np.nd
         else:
             u = 0.0
         sat[k] = controller.saturated if has_sat else False
-        rows[k] = (y.phi, y.omega, y.beta, y.beta_dot, y.current, u, m,
-                   controller.phi_hat if has_est else nan,
-                   controller.omega_hat if has_est else nan,
-                   controller.V2 if has_v2 else nan)
+        rows[k] = (
+            y.phi,
+            y.omega,
+            y.beta,
+            y.beta_dot,
+            y.current,
+            u,
+            m,
+            controller.phi_hat if has_est else nan,
+            controller.omega_hat if has_est else nan,
+            controller.V2 if has_v2 else nan,
+        )
     return np.array(rows, dtype=float), enc, sat

@@ -10,6 +10,7 @@ Examples
 >>> settle_time(t, np.exp(-10 * t), 0.0, 1e-2)      # |x| < 0.01 from t = ln(100)/10 on
 0.461
 """
+
 from __future__ import annotations
 
 import math
@@ -18,8 +19,16 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
-__all__ = ["Metrics", "compute_metrics", "settle_time", "v2_floor", "v2_monotone_fraction",
-           "overshoot_counts", "metrics_table", "SETTLED_WINDOW"]
+__all__ = [
+    "Metrics",
+    "compute_metrics",
+    "settle_time",
+    "v2_floor",
+    "v2_monotone_fraction",
+    "overshoot_counts",
+    "metrics_table",
+    "SETTLED_WINDOW",
+]
 
 #: Length of the end of a run whose mean error is ``settled_counts`` (s).
 SETTLED_WINDOW = 0.05
@@ -76,6 +85,7 @@ def overshoot_counts(phi, phi_start, phi_target, counts_per_rev) -> float:
 @dataclass
 class Metrics:
     """The table of one run (SI units; angles in rad unless the name says deg/counts)."""
+
     controller: str
     rms_phi: float
     max_phi: float
@@ -99,8 +109,10 @@ class Metrics:
     rms_phi_tracked: float = math.nan
 
     def to_dict(self):
-        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                for k, v in asdict(self).items()}
+        return {
+            k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in asdict(self).items()
+        }
 
 
 def compute_metrics(r) -> Metrics:
@@ -131,21 +143,27 @@ def compute_metrics(r) -> Metrics:
     t_in = settle_time(r.t, r.phi, r.phi_target, q)
     return Metrics(
         controller=r.controller,
-        rms_phi=float(np.sqrt(np.mean(e ** 2))), max_phi=float(np.max(np.abs(e))),
-        rms_beta_deg=float(np.sqrt(np.mean(eb ** 2))), max_beta_deg=float(np.max(np.abs(eb))),
+        rms_phi=float(np.sqrt(np.mean(e**2))),
+        max_phi=float(np.max(np.abs(e))),
+        rms_beta_deg=float(np.sqrt(np.mean(eb**2))),
+        max_beta_deg=float(np.max(np.abs(eb))),
         final_phi=float(r.phi[-1] - r.phi_target),
         final_counts=float((r.phi[-1] - r.phi_target) / q),
         final_beta_deg=float(eb[-1]),
         t_within_count=t_in,
-        u_peak=float(np.max(np.abs(u))), u_rms=float(np.sqrt(np.mean(u ** 2))),
+        u_peak=float(np.max(np.abs(u))),
+        u_rms=float(np.sqrt(np.mean(u**2))),
         t_saturated=float(np.count_nonzero(r.saturated[:-1]) * dt),
-        V2_max=float(np.max(V2)), V2_final=float(V2[-1]),
-        V2_monotone=v2_monotone_fraction(V2, r.saturated, floor), V2_floor=floor,
+        V2_max=float(np.max(V2)),
+        V2_final=float(V2[-1]),
+        V2_monotone=v2_monotone_fraction(V2, r.saturated, floor),
+        V2_floor=floor,
         overshoot_counts=overshoot_counts(r.phi, r.phi[0], r.phi_target, r.counts_per_rev),
         settled_counts=float(np.mean(r.phi[-n_end:] - r.phi_target) / q),
         t_late=float(t_in - r.t_final),
         governor_lag=float(r.meta.get("governor_lag", 0.0)),
-        rms_phi_tracked=float(np.sqrt(np.mean((r.phi - phi_tr) ** 2))))
+        rms_phi_tracked=float(np.sqrt(np.mean((r.phi - phi_tr) ** 2))),
+    )
 
 
 def metrics_table(metrics) -> pd.DataFrame:

@@ -14,6 +14,7 @@ Examples
 >>> [a.get_xlabel() for a in fig.axes]
 ['rotor angle phi (rad)']
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -34,18 +35,47 @@ def constant_voltage_trajectory(params, phi_c, u, phi_range, n=400):
     lo, hi = phi_range
     d = 1.0 if u > 0 else -1.0
     # before the rest point it moves with sign -d (decelerated by u); after it, with sign d
-    before = integrate_arc(params, phi_c, 0.0, u, -d, stop_phi=lo if d < 0 else hi,
-                           stop_at_zero=False, backward=True, t_end=-2.0, rtol=1e-8,
-                           atol=1e-10)
-    after = integrate_arc(params, phi_c, 0.0, u, d, stop_phi=hi if d > 0 else lo,
-                          stop_at_zero=False, t_end=2.0, rtol=1e-8, atol=1e-10)
+    before = integrate_arc(
+        params,
+        phi_c,
+        0.0,
+        u,
+        -d,
+        stop_phi=lo if d < 0 else hi,
+        stop_at_zero=False,
+        backward=True,
+        t_end=-2.0,
+        rtol=1e-8,
+        atol=1e-10,
+    )
+    after = integrate_arc(
+        params,
+        phi_c,
+        0.0,
+        u,
+        d,
+        stop_phi=hi if d > 0 else lo,
+        stop_at_zero=False,
+        t_end=2.0,
+        rtol=1e-8,
+        atol=1e-10,
+    )
     yb = before(np.linspace(before.t1, 0.0, n))
     ya = after(np.linspace(0.0, after.t1, n))
     return np.concatenate([yb[0], ya[0]]), np.concatenate([yb[1], ya[1]])
 
 
-def phase_plane_figure(params, regime=1, trajectory: Trajectory | None = None, *, u_max=None,
-                       n_family=7, ax=None, title=None, inset=True):
+def phase_plane_figure(
+    params,
+    regime=1,
+    trajectory: Trajectory | None = None,
+    *,
+    u_max=None,
+    n_family=7,
+    ax=None,
+    title=None,
+    inset=True,
+):
     """Phase-plane plot of a time-optimal move (matplotlib Figure).
 
     Parameters
@@ -78,16 +108,30 @@ def phase_plane_figure(params, regime=1, trajectory: Trajectory | None = None, *
     for k, phi_c in enumerate(np.linspace(rng[0], rng[1], n_family)):
         for u, style, color in ((u_max, "-", "tab:blue"), (-u_max, "--", "tab:red")):
             x, y = constant_voltage_trajectory(params, phi_c, u, rng)
-            ax.plot(x, y, style, color=color, lw=0.8, alpha=0.6,
-                    label=(f"u = {u:+g} V" if k == 0 else None))
+            ax.plot(
+                x,
+                y,
+                style,
+                color=color,
+                lw=0.8,
+                alpha=0.6,
+                label=(f"u = {u:+g} V" if k == 0 else None),
+            )
     curve = switching_curve(params, m["phi_target"], u_max, phi_range=rng)
     ax.plot(*curve.minus, color="k", lw=2.2, label=r"$\gamma_-$ (reach target with $-u_{max}$)")
     ax.plot(*curve.plus, color="0.45", lw=2.2, label=r"$\gamma_+$ (reach target with $+u_{max}$)")
-    ax.plot(tr.phi, tr.omega, color="tab:green", lw=2.5, alpha=0.9,
-            label=f"optimal path {m['sequence']} V, T = {m['t_final']:.4f} s")
+    ax.plot(
+        tr.phi,
+        tr.omega,
+        color="tab:green",
+        lw=2.5,
+        alpha=0.9,
+        label=f"optimal path {m['sequence']} V, T = {m['t_final']:.4f} s",
+    )
     ps, ws = m["switch_state"]
-    ax.plot([ps], [ws], "o", color="tab:green", mec="k",
-            label=f"switch at t = {m['t_switch']:.4f} s")
+    ax.plot(
+        [ps], [ws], "o", color="tab:green", mec="k", label=f"switch at t = {m['t_switch']:.4f} s"
+    )
     ax.plot([phi0], [0], "s", color="k", label="start")
     ax.plot([phi1], [0], "*", color="k", ms=12, label="target")
     ax.set_xlim(*rng)
@@ -103,9 +147,11 @@ def phase_plane_figure(params, regime=1, trajectory: Trajectory | None = None, *
         # the end of the move, where the switch happens, is a thin sliver at full scale
         ins = ax.inset_axes([0.36, 0.3, 0.28, 0.4])
         half = 1.5 * abs(phi1 - ps)
-        for x, y, kw in ((*curve.minus, dict(color="k", lw=1.8)),
-                         (*curve.plus, dict(color="0.45", lw=1.8)),
-                         (tr.phi, tr.omega, dict(color="tab:green", lw=2.0))):
+        for x, y, kw in (
+            (*curve.minus, dict(color="k", lw=1.8)),
+            (*curve.plus, dict(color="0.45", lw=1.8)),
+            (tr.phi, tr.omega, dict(color="tab:green", lw=2.0)),
+        ):
             ins.plot(x, y, **kw)
         ins.plot([ps], [ws], "o", color="tab:green", mec="k")
         ins.plot([phi1], [0], "*", color="k", ms=10)

@@ -29,6 +29,7 @@ Examples
 >>> t.phase_margin_deg > 45 and t.gain_margin_db > 6
 True
 """
+
 from __future__ import annotations
 
 import math
@@ -59,6 +60,7 @@ def _mid_alpha(params, regime):
 def linear_model(params, regime=1) -> control.TransferFunction:
     """``phi(s)/u(s) = K_Mb / (s (M s + c))`` at the middle of ``regime``."""
     import control  # lazily: python-control loads matplotlib (~2 s at start-up)
+
     m = params.motor
     K_G = params.geometry.K_G
     link = params.link(regime)
@@ -66,8 +68,8 @@ def linear_model(params, regime=1) -> control.TransferFunction:
         g = 1.0 / params.geometry.K_D
     else:
         g = float(kin.g(_mid_alpha(params, regime), params.geometry.lam))
-    M = m.J_M + link.J / K_G ** 2 * g * g
-    c = m.b_M + m.k_E * m.k_m / m.R_M + link.b / K_G ** 2 * g * g
+    M = m.J_M + link.J / K_G**2 * g * g
+    c = m.b_M + m.k_E * m.k_m / m.R_M + link.b / K_G**2 * g * g
     return control.tf([m.k_m / m.R_M], [M, c, 0.0])
 
 
@@ -84,6 +86,7 @@ def kalman_gain(params, dt, n=4000) -> tuple[np.ndarray, np.ndarray]:
 def _estimator_ss(params, dt):
     """Kalman filter as a linear system: measured phi -> (phi_hat, omega_hat), posterior."""
     import control  # lazily: python-control loads matplotlib (~2 s at start-up)
+
     F, K = kalman_gain(params, dt)
     H = np.array([[1.0, 0.0, 0.0]])
     A = (np.eye(3) - K @ H) @ F
@@ -95,6 +98,7 @@ def _estimator_ss(params, dt):
 @dataclass
 class PDTuning:
     """Gains and margins of one regime's PD loop (sampled, with delay and Kalman filter)."""
+
     regime: int
     Kp: float
     Kd: float
@@ -114,6 +118,7 @@ class PDTuning:
 def loop_transfer(params, regime, Kp, Kd, dt) -> control.StateSpace:
     """Sampled open loop ``L(z) = [Kp Kd] E(z) z^-1 P_zoh(z)`` (break at the plant input)."""
     import control  # lazily: python-control loads matplotlib (~2 s at start-up)
+
     Pd = control.c2d(control.ss(linear_model(params, regime)), dt, "zoh")
     delay = control.tf([1.0], [1.0, 0.0], dt)
     E = _estimator_ss(params, dt)
@@ -124,6 +129,7 @@ def loop_transfer(params, regime, Kp, Kd, dt) -> control.StateSpace:
 def tune_pd(params, regime=1, dt=None, pm_min=45.0) -> PDTuning:
     """PD gains for ``regime`` (pole placement at ``-k1, -k2``) and their sampled margins."""
     import control  # lazily: python-control loads matplotlib (~2 s at start-up)
+
     dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
     G = linear_model(params, regime)
     b = float(G.num[0][0][-1])
@@ -134,7 +140,7 @@ def tune_pd(params, regime=1, dt=None, pm_min=45.0) -> PDTuning:
         Kp = M * wn * wn / b
         Kd = max((2.0 * zeta * wn * M - c) / b, 0.0)
         L = loop_transfer(params, regime, Kp, Kd, dt)
-        with warnings.catch_warnings():     # python-control falls back to its FRD method
+        with warnings.catch_warnings():  # python-control falls back to its FRD method
             warnings.simplefilter("ignore")
             gm, pm, wpc, wgc = control.margin(L)
         if pm >= pm_min:
@@ -156,8 +162,19 @@ class PDFeedForward:
 
     name = "pd_ff"
 
-    def __init__(self, params, trajectory, *, regime=None, dt=None, estimator=None,
-                 tuning=None, t0=0.0, governor=False, recovery=DEFAULT_RECOVERY):
+    def __init__(
+        self,
+        params,
+        trajectory,
+        *,
+        regime=None,
+        dt=None,
+        estimator=None,
+        tuning=None,
+        t0=0.0,
+        governor=False,
+        recovery=DEFAULT_RECOVERY,
+    ):
         self.params = params
         self.dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
         regime = regime if regime is not None else trajectory.meta.get("regime", 1)
@@ -178,6 +195,7 @@ class PDFeedForward:
         self.P = params.vector()
         self._K_Mb = params.motor.k_m / params.motor.R_M
         from .backstepping import default_omega_eps
+
         self._eps = default_omega_eps(params)
         self.u = self.u_next = 0.0
         self.saturated = self._sat_next = False
@@ -199,11 +217,11 @@ class PDFeedForward:
         first = self._t_last is None
         dt = self.dt if first else t - self._t_last
         if abs(dt - self.dt) <= 1e-9 * self.dt:
-            dt = self.dt        # rounding of t: keep the filter's F and Q (rebuilt on a change)
+            dt = self.dt  # rounding of t: keep the filter's F and Q (rebuilt on a change)
         self._t_last = t
         phi, om = self.estimator.step(counts, dt)
         self.phi_hat, self.omega_hat = float(phi), float(om)
-        if first:      # the loop ran before the move, at rest (see Backstepping.step)
+        if first:  # the loop ran before the move, at rest (see Backstepping.step)
             self.u, self.saturated = self._law(phi, om, t, t)
         else:
             self.u, self.saturated = self.u_next, self._sat_next
@@ -227,10 +245,10 @@ class PDFeedForward:
         x = (t - ref.t0) / h - self.lag / h
         pd_, od, _ = table_at(*ref.arrays, x, h)
         fb = self.Kp * (pd_ - phi) + self.Kd * (self.r * od - om)
-        pa, oa, aa = table_at(*ref.arrays, x + 3.0, h)      # t + 1.5 dt on the path
+        pa, oa, aa = table_at(*ref.arrays, x + 3.0, h)  # t + 1.5 dt on the path
         M, A1, F = terms_nb(pa, oa, 0.0, 0.0, self.P)
         _, Am, _ = terms_nb(pa, -oa, 0.0, 0.0, self.P)
-        lin, quad = 0.5 * (A1 - Am), 0.5 * (A1 + Am)        # A0(r oa) = r lin + r^2 quad
+        lin, quad = 0.5 * (A1 - Am), 0.5 * (A1 + Am)  # A0(r oa) = r lin + r^2 quad
         s = math.tanh(oa / self._eps)
         Kb = self._K_Mb
         a2 = (M * aa - quad) / Kb

@@ -15,6 +15,7 @@ Everything is written into a temporary directory renamed to ``OUT`` at the end: 
 any stage leaves no partial output.  Links and labels inside the pages are relative to ``OUT``
 or name the data files as given, so nothing has to be rewritten after the rename.
 """
+
 from __future__ import annotations
 
 import html
@@ -34,8 +35,14 @@ from .planner import plan
 from .trajectory import Trajectory
 from .validation import ValidationResult, validate, write_validation
 
-__all__ = ["run_pipeline", "PipelineResult", "PipelineInputs", "find_data_dir", "find_inputs",
-           "STAGES"]
+__all__ = [
+    "run_pipeline",
+    "PipelineResult",
+    "PipelineInputs",
+    "find_data_dir",
+    "find_inputs",
+    "STAGES",
+]
 
 STAGES = ("identify", "fmu", "plan", "validate", "index")
 
@@ -46,6 +53,7 @@ _REPO_DATA = Path(__file__).resolve().parents[1] / "data"
 @dataclass
 class PipelineInputs:
     """What the pipeline reads from a data directory."""
+
     data: Path
     rig: Path
     truth: Path
@@ -56,6 +64,7 @@ class PipelineInputs:
 @dataclass
 class PipelineResult:
     """What :func:`run_pipeline` found and where it wrote it (paths inside ``out``)."""
+
     identification: Identification
     fmu: Path
     plans: dict[int, Trajectory]
@@ -123,8 +132,16 @@ class _Stages:
         return self.times
 
 
-def run_pipeline(data_dir, out, *, monte_carlo: int = 10, seed: int = 0, campaign=None,
-                 progress=None, starts: int = 3) -> PipelineResult:
+def run_pipeline(
+    data_dir,
+    out,
+    *,
+    monte_carlo: int = 10,
+    seed: int = 0,
+    campaign=None,
+    progress=None,
+    starts: int = 3,
+) -> PipelineResult:
     """Run the whole chain into the directory ``out`` (all or nothing).
 
     Parameters
@@ -146,19 +163,24 @@ def run_pipeline(data_dir, out, *, monte_carlo: int = 10, seed: int = 0, campaig
     say = progress or (lambda line: None)
     inp = find_inputs(data_dir)
     rig = load_rig(inp.rig)
-    truth = load_params(inp.truth)              # fail early on a bad truth file
+    truth = load_params(inp.truth)  # fail early on a bad truth file
     out = Path(out)
     stage = _Stages(say)
     with atomic_dir(out) as tmp:
         tmp = Path(tmp)
-        stage("identify", f"identify from {len(inp.fit)} log(s) "
-                          f"({', '.join(x.name for x in inp.fit)})"
-              + (f", held out: {', '.join(x.name for x in inp.held_out)}" if inp.held_out
-                 else ""))
+        stage(
+            "identify",
+            f"identify from {len(inp.fit)} log(s) "
+            f"({', '.join(x.name for x in inp.fit)})"
+            + (f", held out: {', '.join(x.name for x in inp.held_out)}" if inp.held_out else ""),
+        )
         ident = identify(inp.fit, rig, validate_paths=inp.held_out, starts=starts)
         model = ident.params
-        save_params(model, tmp / "identified.toml", header="Identified by dsd pipeline from "
-                    + ", ".join(x.name for x in inp.fit))
+        save_params(
+            model,
+            tmp / "identified.toml",
+            header="Identified by dsd pipeline from " + ", ".join(x.name for x in inp.fit),
+        )
         write_identification_report(ident, tmp / "identification")
         stage.done("identify")
 
@@ -167,8 +189,11 @@ def run_pipeline(data_dir, out, *, monte_carlo: int = 10, seed: int = 0, campaig
         stage.done("fmu")
 
         regimes = (1,) if model.fixed_ratio else (1, 2)
-        stage("plan", f"plan regime{'s' if len(regimes) > 1 else ''} "
-                      f"{', '.join(map(str, regimes))} on the identified model")
+        stage(
+            "plan",
+            f"plan regime{'s' if len(regimes) > 1 else ''} "
+            f"{', '.join(map(str, regimes))} on the identified model",
+        )
         plans = {r: plan(model, r) for r in regimes}
         (tmp / "plans").mkdir()
         for r, traj in plans.items():
@@ -176,11 +201,17 @@ def run_pipeline(data_dir, out, *, monte_carlo: int = 10, seed: int = 0, campaig
         stage.done("plan")
 
         stage("validate", f"validate against the true rig ({inp.truth.name}) through the FMU")
-        val = validate(model, truth, fmu=tmp / "identified.fmu", trajectories=plans,
-                       monte_carlo=monte_carlo, seed=seed, campaign=campaign,
-                       model_label="identified.toml",
-                       plant_label=f"identified.fmu with the parameters of {inp.truth.name} "
-                                   "(set by name)")
+        val = validate(
+            model,
+            truth,
+            fmu=tmp / "identified.fmu",
+            trajectories=plans,
+            monte_carlo=monte_carlo,
+            seed=seed,
+            campaign=campaign,
+            model_label="identified.toml",
+            plant_label=f"identified.fmu with the parameters of {inp.truth.name} (set by name)",
+        )
         write_validation(val, tmp / "validation")
         stage.done("validate")
 
@@ -194,7 +225,7 @@ def run_pipeline(data_dir, out, *, monte_carlo: int = 10, seed: int = 0, campaig
 
 
 def _status(p: DriveParams, path: str) -> str:
-    info = p.identification               # nested tables: identification.motor.R_M
+    info = p.identification  # nested tables: identification.motor.R_M
     for part in path.split("."):
         info = info.get(part) if isinstance(info, dict) else None
     return str(info.get("status", "")) if isinstance(info, dict) else ""
@@ -204,6 +235,7 @@ def _param_table(pi: DriveParams, pt: DriveParams) -> str:
     """Identified against true values, per parameter with its unit; weak or combined rows
     marked."""
     from dsd_fmu.plotstyle import Html, Marked, eng, html_table, unit_html
+
     rows, marks = [], []
     vi, vt = dict(pi.items()), dict(pt.items())
     for f in FIELDS:
@@ -215,15 +247,25 @@ def _param_table(pi: DriveParams, pt: DriveParams) -> str:
         rel = (a - b) / b if b else math.nan
         st = _status(pi, f.path)
         split = st in ("weak", "combination")
-        rows.append({"name": Html(f"<code>{html.escape(f.path)}</code>"),
-                     "unit": Marked(Html(unit_html(f.unit) or "-"), "u"),
-                     "identified": Html(eng(a, 5)),
-                     "true": Html(eng(b, 5)),
-                     "error": Html(f"{100 * rel:+.2f}" if math.isfinite(rel) else "-"),
-                     "status": Marked(st, "weak" if split else None)})
+        rows.append(
+            {
+                "name": Html(f"<code>{html.escape(f.path)}</code>"),
+                "unit": Marked(Html(unit_html(f.unit) or "-"), "u"),
+                "identified": Html(eng(a, 5)),
+                "true": Html(eng(b, 5)),
+                "error": Html(f"{100 * rel:+.2f}" if math.isfinite(rel) else "-"),
+                "status": Marked(st, "weak" if split else None),
+            }
+        )
         marks.append("weak" if split else None)
-    cols = [("name", "parameter", ""), ("unit", "unit", ""), ("identified", "identified", ""),
-            ("true", "true", ""), ("error", "error", "%"), ("status", "status", "")]
+    cols = [
+        ("name", "parameter", ""),
+        ("unit", "unit", ""),
+        ("identified", "identified", ""),
+        ("true", "true", ""),
+        ("error", "error", "%"),
+        ("status", "status", ""),
+    ]
     return html_table(rows, cols, marks=marks)
 
 
@@ -231,23 +273,36 @@ def _closed_loop_table(val: ValidationResult) -> str:
     from dsd_fmu.plotstyle import Marked, html_table
 
     from .report import bands, label
+
     rows = []
     for rr in val.regimes:
         band = bands(rr)
         for name, m in rr.metrics.items():
             fb = name != "open_loop"
             cls = "bad" if fb else "weak"
-            rows.append({"regime": rr.regime, "controller": label(name),
-                         "final": Marked(m.final_counts, cls if not abs(m.final_counts) <
-                                         band["final_counts"] else None),
-                         "rms_phi": Marked(m.rms_phi, cls if not m.rms_phi < band["rms_phi"]
-                                           else None),
-                         "rms_beta": Marked(m.rms_beta_deg, cls if not m.rms_beta_deg <
-                                            band["rms_beta_deg"] else None),
-                         "sat": m.t_saturated})
-    cols = [("regime", "regime", ""), ("controller", "controller", ""),
-            ("final", "final error", "counts"), ("rms_phi", "RMS φ error", "rad"),
-            ("rms_beta", "RMS β error", "deg"), ("sat", "time saturated", "s")]
+            rows.append(
+                {
+                    "regime": rr.regime,
+                    "controller": label(name),
+                    "final": Marked(
+                        m.final_counts,
+                        cls if not abs(m.final_counts) < band["final_counts"] else None,
+                    ),
+                    "rms_phi": Marked(m.rms_phi, cls if not m.rms_phi < band["rms_phi"] else None),
+                    "rms_beta": Marked(
+                        m.rms_beta_deg, cls if not m.rms_beta_deg < band["rms_beta_deg"] else None
+                    ),
+                    "sat": m.t_saturated,
+                }
+            )
+    cols = [
+        ("regime", "regime", ""),
+        ("controller", "controller", ""),
+        ("final", "final error", "counts"),
+        ("rms_phi", "RMS φ error", "rad"),
+        ("rms_beta", "RMS β error", "deg"),
+        ("sat", "time saturated", "s"),
+    ]
     return html_table(rows, cols)
 
 
@@ -268,39 +323,56 @@ def _answer(s: dict | None, val: ValidationResult) -> list[tuple[str, str]]:
     from sysid.report import verdict
 
     from .report import checks
+
     items = []
     if s is not None:
         for kind, text in verdict(s):
-            if text.startswith("Residual of"):      # one short line for all the logs
+            if text.startswith("Residual of"):  # one short line for all the logs
                 continue
             items.append((kind, "Identification: " + text))
         bad = [w for w in s["residual"] if not w["white"]]
         if bad:
-            ms = ", ".join(f"{w['t_inside_ms']:.0f} ms" if w["t_inside_ms"] else
-                           f"&gt; {w['max_lag_ms']:.0f} ms" for w in bad)
-            items.append(("weak", f"Identification: the residual is not white in {len(bad)} of "
-                                  f"{len(s['residual'])} logs (correlated over about {ms}; see "
-                                  '<a href="identification/index.html">the report</a>)'))
+            ms = ", ".join(
+                f"{w['t_inside_ms']:.0f} ms"
+                if w["t_inside_ms"]
+                else f"&gt; {w['max_lag_ms']:.0f} ms"
+                for w in bad
+            )
+            items.append(
+                (
+                    "weak",
+                    f"Identification: the residual is not white in {len(bad)} of "
+                    f"{len(s['residual'])} logs (correlated over about {ms}; see "
+                    '<a href="identification/index.html">the report</a>)',
+                )
+            )
         elif s["residual"]:
             items.append(("ok", "Identification: the residual is white in every log"))
     else:
         items.append(("weak", "Identification: no summary.json beside the index"))
     ol = []
     for kind, text in checks(val):
-        if kind == "weak":          # the open loop, outside its bands as expected
+        if kind == "weak":  # the open loop, outside its bands as expected
             ol.append(text)
             continue
-        items.append((kind, "Validation: " + text.replace('href="#', 'href="validation/'
-                                                                       'report.html#')))
+        items.append(
+            (kind, "Validation: " + text.replace('href="#', 'href="validation/report.html#'))
+        )
     if ol:
-        items.append(("weak", "Validation: the open loop (no feedback, for comparison) is "
-                              'outside the bands nominally and in robustness and Monte-Carlo '
-                              'runs, as expected (<a href="validation/report.html">report</a>)'))
+        items.append(
+            (
+                "weak",
+                "Validation: the open loop (no feedback, for comparison) is "
+                "outside the bands nominally and in robustness and Monte-Carlo "
+                'runs, as expected (<a href="validation/report.html">report</a>)',
+            )
+        )
     return items
 
 
 def _heldout_figures(s: dict | None, out: Path) -> list[str]:
     from dsd_fmu.plotstyle import png_size
+
     figs = []
     for v in (s or {}).get("held_out", []):
         src = Path("identification") / v["figure"]
@@ -308,16 +380,26 @@ def _heldout_figures(s: dict | None, out: Path) -> list[str]:
             w, h = png_size((out / src).read_bytes())
         except (OSError, ValueError):
             continue
-        cap = html.escape(f"Held-out log {v['name']}: measured against simulated with the "
-                          f"identified model (fit {v['fit_percent_position']:.3f} % of the "
-                          "angle), their difference in encoder counts, speed")
-        figs.append(f'<figure><img alt="{cap}" src="{src.as_posix()}" width="{w // 2}" '
-                    f'height="{h // 2}"><figcaption>{cap}</figcaption></figure>')
+        cap = html.escape(
+            f"Held-out log {v['name']}: measured against simulated with the "
+            f"identified model (fit {v['fit_percent_position']:.3f} % of the "
+            "angle), their difference in encoder counts, speed"
+        )
+        figs.append(
+            f'<figure><img alt="{cap}" src="{src.as_posix()}" width="{w // 2}" '
+            f'height="{h // 2}"><figcaption>{cap}</figcaption></figure>'
+        )
     return figs
 
 
-def write_index(path, model: DriveParams, truth: DriveParams, val: ValidationResult,
-                times: dict, inputs: PipelineInputs) -> None:
+def write_index(
+    path,
+    model: DriveParams,
+    truth: DriveParams,
+    val: ValidationResult,
+    times: dict,
+    inputs: PipelineInputs,
+) -> None:
     """``index.html`` of a pipeline output directory (links relative to it).
 
     It opens with both answers (the identification's summary, read from
@@ -329,43 +411,56 @@ def write_index(path, model: DriveParams, truth: DriveParams, val: ValidationRes
     from dsd_fmu.plotstyle import link_index, page, verdict_html
 
     from .report import figure_monte_carlo, figure_tracking
+
     path = Path(path)
     out = path.parent
     s = _identification_summary(path)
-    plans = ", ".join(f'<a href="plans/regime{rr.regime}.csv">regime {rr.regime}</a>'
-                      for rr in val.regimes)
+    plans = ", ".join(
+        f'<a href="plans/regime{rr.regime}.csv">regime {rr.regime}</a>' for rr in val.regimes
+    )
     # a stage still running while this page is written (the index itself) has no time yet
     t = "".join(f"<li>{k}: {v:.2f} s</li>" for k, v in times.items() if v >= 0)
-    nav = [("identification report", "identification/index.html"),
-           ("validation report", "validation/report.html"),
-           ("metrics.json", "validation/metrics.json"), ("logs/", "validation/logs/"),
-           ("identified.toml", "identified.toml"), ("identified.fmu", "identified.fmu")]
-    body = ["<h1>Dual Smart Drive: identification and closed-loop validation</h1>",
-            verdict_html("Answer", _answer(s, val)),
-            f"<p>Data: <code>{html.escape(str(inputs.data))}</code>. The drive identified from "
-            f"{', '.join(html.escape(x.name) for x in inputs.fit)}"
-            + (f" (held out: {', '.join(html.escape(x.name) for x in inputs.held_out)})"
-               if inputs.held_out else "")
-            + ': <a href="identified.toml">identified.toml</a>, its FMU <a href="identified.fmu">'
-            f"identified.fmu</a>, the time-optimal plans on it: {plans}. The controllers use the "
-            "identified model; the plant is the FMU with the true rig's parameters "
-            f"(<code>{html.escape(inputs.truth.name)}</code>).</p>",
-            "<ul><li><a href='identification/index.html'>Identification report</a> "
-            "(<a href='identification/parameters.csv'>parameters.csv</a>, "
-            "<a href='identification/summary.json'>summary.json</a>)</li>"
-            "<li><a href='validation/report.html'>Validation report</a> "
-            "(<a href='validation/metrics.json'>metrics.json</a>, every run in "
-            "<a href='validation/logs/'>logs/</a>)</li></ul>",
-            "<h2 id='figures'>Key figures</h2>"]
+    nav = [
+        ("identification report", "identification/index.html"),
+        ("validation report", "validation/report.html"),
+        ("metrics.json", "validation/metrics.json"),
+        ("logs/", "validation/logs/"),
+        ("identified.toml", "identified.toml"),
+        ("identified.fmu", "identified.fmu"),
+    ]
+    body = [
+        "<h1>Dual Smart Drive: identification and closed-loop validation</h1>",
+        verdict_html("Answer", _answer(s, val)),
+        f"<p>Data: <code>{html.escape(str(inputs.data))}</code>. The drive identified from "
+        f"{', '.join(html.escape(x.name) for x in inputs.fit)}"
+        + (
+            f" (held out: {', '.join(html.escape(x.name) for x in inputs.held_out)})"
+            if inputs.held_out
+            else ""
+        )
+        + ': <a href="identified.toml">identified.toml</a>, its FMU <a href="identified.fmu">'
+        f"identified.fmu</a>, the time-optimal plans on it: {plans}. The controllers use the "
+        "identified model; the plant is the FMU with the true rig's parameters "
+        f"(<code>{html.escape(inputs.truth.name)}</code>).</p>",
+        "<ul><li><a href='identification/index.html'>Identification report</a> "
+        "(<a href='identification/parameters.csv'>parameters.csv</a>, "
+        "<a href='identification/summary.json'>summary.json</a>)</li>"
+        "<li><a href='validation/report.html'>Validation report</a> "
+        "(<a href='validation/metrics.json'>metrics.json</a>, every run in "
+        "<a href='validation/logs/'>logs/</a>)</li></ul>",
+        "<h2 id='figures'>Key figures</h2>",
+    ]
     body += _heldout_figures(s, out)
     body += [figure_tracking(rr) for rr in val.regimes]
     if val.monte_carlo is not None and len(val.monte_carlo):
         body.append(figure_monte_carlo(val.monte_carlo, val))
-    body += ["<h2 id='parameters'>Identified against true parameters</h2>",
-             _param_table(model, truth),
-             "<h2 id='closed-loop'>Closed loop on the identified model against the true rig</h2>",
-             _closed_loop_table(val),
-             f"<h2 id='times'>Stage times</h2><ul>{t}</ul>"]
+    body += [
+        "<h2 id='parameters'>Identified against true parameters</h2>",
+        _param_table(model, truth),
+        "<h2 id='closed-loop'>Closed loop on the identified model against the true rig</h2>",
+        _closed_loop_table(val),
+        f"<h2 id='times'>Stage times</h2><ul>{t}</ul>",
+    ]
     atomic_write_text(path, page("Dual Smart Drive pipeline", body, nav=nav, index_slot=False))
     for report in (out / "identification" / "index.html", out / "validation" / "report.html"):
         if report.is_file():

@@ -27,6 +27,7 @@ Examples
 >>> tr.meta["sequence"], round(tr.meta["t_switch"], 3), round(tr.meta["t_final"], 3)
 ([10.8, -10.8], 1.168, 1.179)
 """
+
 from __future__ import annotations
 
 import math
@@ -44,8 +45,20 @@ from dsd_fmu.params import DriveParams
 
 from .trajectory import Trajectory
 
-__all__ = ["PlanningError", "plan", "plan_move", "default_target", "integrate_arc", "Arc",
-           "u_max_of_headroom", "RTOL", "ATOL", "XTOL_SWITCH", "SNAP", "MAX_ARC_TIME"]
+__all__ = [
+    "PlanningError",
+    "plan",
+    "plan_move",
+    "default_target",
+    "integrate_arc",
+    "Arc",
+    "u_max_of_headroom",
+    "RTOL",
+    "ATOL",
+    "XTOL_SWITCH",
+    "SNAP",
+    "MAX_ARC_TIME",
+]
 
 #: Relative / absolute tolerance of the arc integrations (DOP853).
 RTOL = 1e-10
@@ -72,6 +85,7 @@ class Arc:
     extreme positions); ``reason`` says why it ended: ``"zero"`` (speed reached zero),
     ``"phi"`` (reached the stop angle), ``"time"`` (``t_end`` reached).
     """
+
     u: float
     s: float
     t0: float
@@ -87,8 +101,9 @@ class Arc:
         lo, hi = min(self.t0, self.t1), max(self.t0, self.t1)
         if np.any((t < lo - 1e-12) | (t > hi + 1e-12)):
             bad = t[(t < lo - 1e-12) | (t > hi + 1e-12)]
-            raise PlanningError(f"t = {bad[0]:.9g} s is outside the arc: expected a time in "
-                                f"[{lo:.9g}, {hi:.9g}] s")
+            raise PlanningError(
+                f"t = {bad[0]:.9g} s is outside the arc: expected a time in [{lo:.9g}, {hi:.9g}] s"
+            )
         done = np.zeros(t.size, bool)
         for ta, tb, sol in self.pieces:
             a, b = min(ta, tb), max(ta, tb)
@@ -103,6 +118,7 @@ def _rhs_factory(P, u, s):
     def rhs(t, y):
         M, A, F = terms_nb(y[0], y[1], u, 0.0, P)
         return np.array([y[1], (A - F * s) / M])
+
     return rhs
 
 
@@ -118,10 +134,21 @@ def _next_boundary(params, phi, direction):
     return float(ahead[0]) if ahead.size else None
 
 
-def integrate_arc(params: DriveParams, phi0: float, omega0: float, u: float, s: float, *,
-                  t0: float = 0.0, t_end: float | None = None, stop_phi: float | None = None,
-                  stop_at_zero: bool = True, backward: bool = False, rtol: float = RTOL,
-                  atol: float = ATOL) -> Arc:
+def integrate_arc(
+    params: DriveParams,
+    phi0: float,
+    omega0: float,
+    u: float,
+    s: float,
+    *,
+    t0: float = 0.0,
+    t_end: float | None = None,
+    stop_phi: float | None = None,
+    stop_at_zero: bool = True,
+    backward: bool = False,
+    rtol: float = RTOL,
+    atol: float = ATOL,
+) -> Arc:
     """Integrate the plant under constant voltage ``u`` with dry-friction sign ``s`` fixed.
 
     Parameters
@@ -147,7 +174,7 @@ def integrate_arc(params: DriveParams, phi0: float, omega0: float, u: float, s: 
     if t_end is None:
         t_end = t0 + tdir * MAX_ARC_TIME
     rhs = _rhs_factory(params.vector(), float(u), float(s))
-    pdir = s * tdir                    # direction in which phi moves
+    pdir = s * tdir  # direction in which phi moves
     y = np.array([float(phi0), float(omega0)])
     t = float(t0)
     pieces = []
@@ -155,10 +182,18 @@ def integrate_arc(params: DriveParams, phi0: float, omega0: float, u: float, s: 
         # restart at the next extreme position ahead (the right-hand side has a kink there)
         nb = _next_boundary(params, y[0], pdir)
         if nb is not None and stop_phi is not None and (nb - stop_phi) * pdir >= 0:
-            nb = None                  # the stop angle comes first
+            nb = None  # the stop angle comes first
         events = _arc_events(s, stop_at_zero and not backward, stop_phi, nb)
-        sol = solve_ivp(rhs, (t, t_end), y, method="DOP853", rtol=rtol, atol=atol,
-                        dense_output=True, events=[e for _, e in events])
+        sol = solve_ivp(
+            rhs,
+            (t, t_end),
+            y,
+            method="DOP853",
+            rtol=rtol,
+            atol=atol,
+            dense_output=True,
+            events=[e for _, e in events],
+        )
         if not sol.success:
             raise PlanningError(f"integration failed at t = {t:.6g} s: {sol.message}")
         pieces.append((t, float(sol.t[-1]), sol.sol))
@@ -168,7 +203,7 @@ def integrate_arc(params: DriveParams, phi0: float, omega0: float, u: float, s: 
         t = float(sol.t[-1])
         y = np.array(ye, float)
         if name == "boundary":
-            y[0] = nb                  # sit exactly on the boundary, restart beyond it
+            y[0] = nb  # sit exactly on the boundary, restart beyond it
             continue
         if name == "phi":
             y[0] = float(stop_phi)
@@ -184,14 +219,18 @@ def _arc_events(s, zero, stop_phi, boundary) -> list:
     ``boundary``); ``None`` leaves an event out."""
     events = []
     if zero:
+
         def ev_zero(tt, yy):
             return yy[1]
+
         ev_zero.terminal, ev_zero.direction = True, -s
         events.append(("zero", ev_zero))
     for name, at in (("phi", stop_phi), ("boundary", boundary)):
         if at is not None:
+
             def ev(tt, yy, v=float(at)):
                 return yy[0] - v
+
             ev.terminal = True
             events.append((name, ev))
     return events
@@ -200,8 +239,11 @@ def _arc_events(s, zero, stop_phi, boundary) -> list:
 def _first_event(sol, events, tdir) -> tuple:
     """``(name, state)`` of the event that ended ``sol``: the earliest in the direction of
     time (the first listed of simultaneous ones)."""
-    hits = [(tdir * float(sol.t_events[i][0]), name, sol.y_events[i][0])
-            for i, (name, _) in enumerate(events) if sol.t_events[i].size]
+    hits = [
+        (tdir * float(sol.t_events[i][0]), name, sol.y_events[i][0])
+        for i, (name, _) in enumerate(events)
+        if sol.t_events[i].size
+    ]
     _, name, ye = min(hits, key=lambda h: h[0])
     return name, ye
 
@@ -222,8 +264,10 @@ def _check_u_max(params, u_max) -> float:
     if u_max <= 0:
         raise PlanningError(f"u_max must be > 0 V, got {u_max:g}")
     if u_max > params.experiment.u_supply:
-        raise PlanningError(f"u_max = {u_max:g} V exceeds the supply voltage "
-                            f"experiment.u_supply = {params.experiment.u_supply:g} V")
+        raise PlanningError(
+            f"u_max = {u_max:g} V exceeds the supply voltage "
+            f"experiment.u_supply = {params.experiment.u_supply:g} V"
+        )
     return u_max
 
 
@@ -259,8 +303,9 @@ def _regimes_between(params, phi0, phi1, tol=None):
 
 def _nearest_extreme(params, phi):
     K_G = params.geometry.K_G
-    xs = kin.extreme_positions(params.geometry.lam, K_G, phi - 4 * math.pi * K_G,
-                               phi + 4 * math.pi * K_G)
+    xs = kin.extreme_positions(
+        params.geometry.lam, K_G, phi - 4 * math.pi * K_G, phi + 4 * math.pi * K_G
+    )
     return float(xs[np.argmin(np.abs(xs - phi))])
 
 
@@ -282,11 +327,12 @@ def default_target(params: DriveParams, regime: int, phi0: float | None = None) 
     if regime not in (1, 2):
         raise PlanningError(f"regime must be 1 or 2, got {regime!r}")
     if params.fixed_ratio:
-        raise PlanningError("a fixed-ratio drive has no extreme position: give the target "
-                            "angle phi1")
+        raise PlanningError(
+            "a fixed-ratio drive has no extreme position: give the target angle phi1"
+        )
     phi0 = params.phi0 if phi0 is None else _finite("phi0", phi0)
     K_G = params.geometry.K_G
-    reg = lambda x: int(link_arrays(np.array([x]), params)[2][0])   # noqa: E731
+    reg = lambda x: int(link_arrays(np.array([x]), params)[2][0])  # noqa: E731
     preferred = +1 if regime == 1 else -1
     x_e = _nearest_extreme(params, phi0)
     if abs(x_e - phi0) <= SNAP:
@@ -295,14 +341,23 @@ def default_target(params: DriveParams, regime: int, phi0: float | None = None) 
         return float(_next_boundary(params, x_e + d * SNAP, d))
     here = reg(phi0)
     if here != regime:
-        raise PlanningError(f"phi0 = {phi0:.6g} rad (crank angle {phi0 / K_G:.6g} rad) lies in "
-                            f"regime {here}, not next to regime {regime}")
+        raise PlanningError(
+            f"phi0 = {phi0:.6g} rad (crank angle {phi0 / K_G:.6g} rad) lies in "
+            f"regime {here}, not next to regime {regime}"
+        )
     return float(_next_boundary(params, phi0, preferred))
 
 
 # ---- the planner -------------------------------------------------------------------------
-def plan_move(params: DriveParams, phi0: float, phi1: float, u_max: float | None = None, *,
-              dt_out: float = 1e-4, headroom: float | None = None) -> Trajectory:
+def plan_move(
+    params: DriveParams,
+    phi0: float,
+    phi1: float,
+    u_max: float | None = None,
+    *,
+    dt_out: float = 1e-4,
+    headroom: float | None = None,
+) -> Trajectory:
     """Time-optimal rest-to-rest move from ``phi0`` to ``phi1`` (rotor angles, rad).
 
     The move may stay in one regime or cross extreme positions.  Raises
@@ -327,7 +382,7 @@ def plan_move(params: DriveParams, phi0: float, phi1: float, u_max: float | None
             raise PlanningError(f"give u_max ({u_max!r}) or headroom ({headroom!r}), not both")
         u_max = u_max_of_headroom(params, headroom)
     phi0, phi1, u_max, dt_out = _check_move(params, phi0, phi1, u_max, dt_out)
-    d = 1.0 if phi1 > phi0 else -1.0        # the sequence: d u_max towards phi1, then -d u_max
+    d = 1.0 if phi1 > phi0 else -1.0  # the sequence: d u_max towards phi1, then -d u_max
     _check_breakaway(params, phi0, d, u_max)
     arc1 = _arc_to_target(params, phi0, phi1, d, u_max)
     arc2 = _shoot_switch(params, arc1, phi0, phi1)
@@ -354,9 +409,11 @@ def _check_breakaway(params, phi0, d, u_max) -> None:
     """The drive must break away from rest under ``d u_max``: drive torque > dry friction."""
     _, A0, F0 = terms_nb(phi0, 0.0, d * u_max, 0.0, params.vector())
     if d * A0 <= F0:
-        raise PlanningError(f"u_max = {u_max:g} V cannot break the drive away from rest at "
-                            f"phi0 = {phi0:.6g} rad (drive torque {abs(A0):.3g} N m <= dry "
-                            f"friction {F0:.3g} N m at the motor)")
+        raise PlanningError(
+            f"u_max = {u_max:g} V cannot break the drive away from rest at "
+            f"phi0 = {phi0:.6g} rad (drive torque {abs(A0):.3g} N m <= dry "
+            f"friction {F0:.3g} N m at the motor)"
+        )
 
 
 def _arc_to_target(params, phi0, phi1, d, u_max) -> Arc:
@@ -364,10 +421,15 @@ def _arc_to_target(params, phi0, phi1, d, u_max) -> Arc:
     switch lies before); a :class:`PlanningError` if the drive stalls or takes too long."""
     arc1 = integrate_arc(params, phi0, 0.0, d * u_max, d, stop_phi=phi1)
     if arc1.reason != "phi":
-        where = f"stalls at phi = {arc1.y1[0]:.6g} rad" if arc1.reason == "zero" else \
-            f"does not get there within {MAX_ARC_TIME:g} s"
-        raise PlanningError(f"target phi1 = {phi1:.6g} rad is out of reach with u_max = "
-                            f"{u_max:g} V: the drive {where}")
+        where = (
+            f"stalls at phi = {arc1.y1[0]:.6g} rad"
+            if arc1.reason == "zero"
+            else f"does not get there within {MAX_ARC_TIME:g} s"
+        )
+        raise PlanningError(
+            f"target phi1 = {phi1:.6g} rad is out of reach with u_max = "
+            f"{u_max:g} V: the drive {where}"
+        )
     return arc1
 
 
@@ -386,8 +448,7 @@ def _shoot_switch(params, arc1, phi0, phi1) -> Arc:
             return d * (phi0 - phi1)
         return d * (stop_arc(ts).y1[0] - phi1)
 
-    t_s = brentq(miss, 0.0, arc1.t1, xtol=XTOL_SWITCH, rtol=4 * np.finfo(float).eps,
-                 maxiter=200)
+    t_s = brentq(miss, 0.0, arc1.t1, xtol=XTOL_SWITCH, rtol=4 * np.finfo(float).eps, maxiter=200)
     arc2 = stop_arc(t_s)
     if arc2.reason != "zero":
         raise PlanningError("the decelerating arc did not come to rest (numerical failure)")
@@ -402,8 +463,7 @@ def _reference_table(params, arc1, arc2, dt_out) -> tuple[np.ndarray, ...]:
     g1 = grid[grid < t_s]
     g2 = grid[(grid > t_s) & (grid < t_f)]
     t = np.concatenate([g1, [t_s, t_s], g2, [t_f]])
-    y = np.concatenate([arc1(np.append(g1, t_s)), arc2(np.concatenate([[t_s], g2, [t_f]]))],
-                       axis=1)
+    y = np.concatenate([arc1(np.append(g1, t_s)), arc2(np.concatenate([[t_s], g2, [t_f]]))], axis=1)
     phi, om = y[0], y[1]
     om[0], om[-1] = 0.0, 0.0
     u = np.concatenate([np.full(g1.size + 1, arc1.u), np.full(g2.size + 2, arc2.u)])
@@ -441,8 +501,14 @@ def _move_meta(params, arc1, arc2, phi0, phi1, u_max, dt_out) -> dict:
     }
 
 
-def plan(params: DriveParams, regime: int = 1, phi0: float | None = None,
-         phi1: float | None = None, u_max: float | None = None, **kw) -> Trajectory:
+def plan(
+    params: DriveParams,
+    regime: int = 1,
+    phi0: float | None = None,
+    phi1: float | None = None,
+    u_max: float | None = None,
+    **kw,
+) -> Trajectory:
     """Time-optimal move through one regime; the defaults are the paper's experiment.
 
     From rest at ``phi0`` (default ``params.phi0``, the extreme position) to ``phi1``
@@ -469,9 +535,11 @@ def plan(params: DriveParams, regime: int = 1, phi0: float | None = None,
     if phi1 != phi0:
         regs = _regimes_between(params, phi0, phi1, tol=SNAP)
         if regs != [regime]:
-            raise PlanningError(f"the move {phi0:.6g} -> {phi1:.6g} rad passes through regimes "
-                                f"{regs}, not only regime {regime}; use plan_move for moves "
-                                "across extreme positions (dsd plan --cross)")
+            raise PlanningError(
+                f"the move {phi0:.6g} -> {phi1:.6g} rad passes through regimes "
+                f"{regs}, not only regime {regime}; use plan_move for moves "
+                "across extreme positions (dsd plan --cross)"
+            )
     tr = plan_move(params, phi0, phi1, u_max, **kw)
-    tr.meta["regime"] = regime      # a start within SNAP of the extreme is still this regime
+    tr.meta["regime"] = regime  # a start within SNAP of the extreme is still this regime
     return tr

@@ -11,6 +11,7 @@ governor, ``pd_ff_gov``: PD + feed-forward with it) fill ``variant_results``/``v
 and ``robustness_variants``/``monte_carlo_variants``.  :meth:`ValidationResult.comparison`
 puts them all side by side.
 """
+
 from __future__ import annotations
 
 import math
@@ -19,8 +20,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-__all__ = ["RegimeRuns", "ValidationResult", "COMPARED", "MC_CASE", "MC_SOURCE", "FINAL_BAND",
-           "OVERSHOOT_BAND"]
+__all__ = [
+    "RegimeRuns",
+    "ValidationResult",
+    "COMPARED",
+    "MC_CASE",
+    "MC_SOURCE",
+    "FINAL_BAND",
+    "OVERSHOOT_BAND",
+]
 
 #: The controllers of :meth:`ValidationResult.comparison`, in its order.
 COMPARED = ("backstepping", "backstepping_clip", "pd_ff", "pd_ff_gov", "open_loop")
@@ -38,29 +46,31 @@ OVERSHOOT_BAND = 1.0
 @dataclass
 class RegimeRuns:
     """The nominal runs of one regime: results and metrics per controller, the PD tuning."""
+
     regime: int
     trajectory: object
-    results: dict            # controller name -> ClosedLoopResult
-    metrics: dict            # controller name -> Metrics
+    results: dict  # controller name -> ClosedLoopResult
+    metrics: dict  # controller name -> Metrics
     pd_tuning: object = None
-    variant_results: dict = field(default_factory=dict)   # the comparison's variants
+    variant_results: dict = field(default_factory=dict)  # the comparison's variants
     variant_metrics: dict = field(default_factory=dict)
 
 
 @dataclass
 class ValidationResult:
     """Everything :func:`controllers.validate` computed, ready to render or serialise."""
+
     title: str
     model: str
     plant: str
     backend: str
-    regimes: list                               # of RegimeRuns
-    robustness: pd.DataFrame | None = None      # one row per (regime, case, controller)
-    monte_carlo: pd.DataFrame | None = None     # one row per (regime, sample, controller)
+    regimes: list  # of RegimeRuns
+    robustness: pd.DataFrame | None = None  # one row per (regime, case, controller)
+    monte_carlo: pd.DataFrame | None = None  # one row per (regime, sample, controller)
     mc_seed: int | None = None
     notes: list = field(default_factory=list)
-    links: dict = field(default_factory=dict)   # label -> relative href
-    robustness_variants: pd.DataFrame | None = None   # the same rows, comparison's variants
+    links: dict = field(default_factory=dict)  # label -> relative href
+    robustness_variants: pd.DataFrame | None = None  # the same rows, comparison's variants
     monte_carlo_variants: pd.DataFrame | None = None
 
     def regime(self, regime: int) -> RegimeRuns:
@@ -72,8 +82,13 @@ class ValidationResult:
 
     def to_pandas(self) -> pd.DataFrame:
         """The nominal metrics: one row per regime and controller."""
-        return pd.DataFrame([{"regime": rr.regime, "controller": name, **m.to_dict()}
-                             for rr in self.regimes for name, m in rr.metrics.items()])
+        return pd.DataFrame(
+            [
+                {"regime": rr.regime, "controller": name, **m.to_dict()}
+                for rr in self.regimes
+                for name, m in rr.metrics.items()
+            ]
+        )
 
     def all_robustness(self) -> pd.DataFrame | None:
         """The robustness rows of every controller (the page's and the variants')."""
@@ -104,15 +119,30 @@ class ValidationResult:
                 rows.append(_cmp_row(rr.regime, "nominal", "nominal", name, [m.to_dict()], us))
         rob = self.all_robustness()
         if rob is not None and len(rob):
-            for (regime, case, c), g in rob.groupby(["regime", "case", "controller"],
-                                                    sort=False):
-                rows.append(_cmp_row(regime, case, "robustness", c,
-                                     g.to_dict(orient="records"), self._u_supply(regime)))
+            for (regime, case, c), g in rob.groupby(["regime", "case", "controller"], sort=False):
+                rows.append(
+                    _cmp_row(
+                        regime,
+                        case,
+                        "robustness",
+                        c,
+                        g.to_dict(orient="records"),
+                        self._u_supply(regime),
+                    )
+                )
         mc = self.all_monte_carlo()
         if mc is not None and len(mc):
             for (regime, c), g in mc.groupby(["regime", "controller"], sort=False):
-                rows.append(_cmp_row(regime, MC_CASE, MC_SOURCE, c, g.to_dict(orient="records"),
-                                     self._u_supply(regime)))
+                rows.append(
+                    _cmp_row(
+                        regime,
+                        MC_CASE,
+                        MC_SOURCE,
+                        c,
+                        g.to_dict(orient="records"),
+                        self._u_supply(regime),
+                    )
+                )
         if not rows:
             return pd.DataFrame()
         d = pd.DataFrame(rows)
@@ -120,8 +150,11 @@ class ValidationResult:
         order = {c: i for i, c in enumerate(COMPARED)}
         d["_c"] = d["case"].map({c: i for i, c in enumerate(cases)})
         d["_k"] = d["controller"].map(lambda c: order.get(c, len(order)))
-        return (d.sort_values(["regime", "_c", "_k"], kind="stable")
-                .drop(columns=["_c", "_k"]).reset_index(drop=True))
+        return (
+            d.sort_values(["regime", "_c", "_k"], kind="stable")
+            .drop(columns=["_c", "_k"])
+            .reset_index(drop=True)
+        )
 
     def advantages(self) -> pd.DataFrame:
         """Per (regime, case) of :meth:`comparison`: where backstepping (governed) stands
@@ -149,8 +182,16 @@ class ValidationResult:
                 pd_ = min(pds, key=lambda r: (-r["within_bands"], r["rms_phi_tracked"]))
                 adv, why = _advantage(bs, pd_)
             gov, gwhy = _governor_effect(bs, by.get("backstepping_clip"))
-            out.append({"regime": regime, "case": case, "advantage": adv, "reason": why,
-                        "governor": gov, "governor_reason": gwhy})
+            out.append(
+                {
+                    "regime": regime,
+                    "case": case,
+                    "advantage": adv,
+                    "reason": why,
+                    "governor": gov,
+                    "governor_reason": gwhy,
+                }
+            )
         return pd.DataFrame(out)
 
     def _u_supply(self, regime) -> float:
@@ -163,21 +204,29 @@ class ValidationResult:
         """The numbers (``metrics.json``): nominal metrics and checks per regime, the
         robustness rows (every controller), the Monte-Carlo summary, the comparison and its
         verdicts; JSON types only (non-finite -> None)."""
-        d = {"model": self.model, "plant": self.plant, "backend": self.backend,
-             "regimes": {str(rr.regime): _regime_json(rr) for rr in self.regimes}}
+        d = {
+            "model": self.model,
+            "plant": self.plant,
+            "backend": self.backend,
+            "regimes": {str(rr.regime): _regime_json(rr) for rr in self.regimes},
+        }
         rob, mc = self.all_robustness(), self.all_monte_carlo()
         if rob is not None:
             d["robustness"] = rob.to_dict(orient="records")
         if mc is not None:
-            d["monte_carlo"] = {"seed": self.mc_seed,
-                                "n": int(mc["sample"].nunique()),
-                                "summary": _mc_summary(mc)}
+            d["monte_carlo"] = {
+                "seed": self.mc_seed,
+                "n": int(mc["sample"].nunique()),
+                "summary": _mc_summary(mc),
+            }
         comp = self.comparison()
         if not comp.empty:
-            d["comparison"] = {"mc_source": MC_SOURCE, "bands": {
-                "final_counts": FINAL_BAND, "overshoot_counts": OVERSHOOT_BAND},
+            d["comparison"] = {
+                "mc_source": MC_SOURCE,
+                "bands": {"final_counts": FINAL_BAND, "overshoot_counts": OVERSHOOT_BAND},
                 "rows": comp.to_dict(orient="records"),
-                "advantages": self.advantages().to_dict(orient="records")}
+                "advantages": self.advantages().to_dict(orient="records"),
+            }
         return _jsonable(d)
 
 
@@ -201,23 +250,35 @@ def _num(x) -> float:
 def _cmp_row(regime, case, source, controller, recs, u_supply) -> dict:
     """One comparison row from the metric dicts of its runs (the worst over several)."""
     fin = np.array([_num(r["final_counts"]) for r in recs])
-    ok = [abs(_num(r["final_counts"])) <= FINAL_BAND
-          and _num(r.get("overshoot_counts", 0.0)) <= OVERSHOOT_BAND
-          and _num(r["u_peak"]) <= u_supply + 1e-9 for r in recs]
+    ok = [
+        abs(_num(r["final_counts"])) <= FINAL_BAND
+        and _num(r.get("overshoot_counts", 0.0)) <= OVERSHOOT_BAND
+        and _num(r["u_peak"]) <= u_supply + 1e-9
+        for r in recs
+    ]
     late = np.array([_num(r.get("t_late")) for r in recs])
 
     def worst(key, default=math.nan):
         v = np.array([_num(r.get(key, default)) for r in recs])
         return float(np.max(np.abs(v))) if v.size else math.nan
 
-    return {"regime": int(regime), "case": case, "source": source, "controller": controller,
-            "n": len(recs), "final_counts": float(fin[np.argmax(np.abs(fin))]),
-            "final_abs": float(np.max(np.abs(fin))), "settled_abs": worst("settled_counts"),
-            "overshoot_counts": worst("overshoot_counts", 0.0), "u_peak": worst("u_peak"),
-            "rms_phi": worst("rms_phi"), "rms_phi_tracked": worst("rms_phi_tracked"),
-            "t_late": math.nan if np.isnan(late).any() else float(np.max(late)),
-            "governor_lag": worst("governor_lag", 0.0),
-            "within_bands": float(np.mean(ok))}
+    return {
+        "regime": int(regime),
+        "case": case,
+        "source": source,
+        "controller": controller,
+        "n": len(recs),
+        "final_counts": float(fin[np.argmax(np.abs(fin))]),
+        "final_abs": float(np.max(np.abs(fin))),
+        "settled_abs": worst("settled_counts"),
+        "overshoot_counts": worst("overshoot_counts", 0.0),
+        "u_peak": worst("u_peak"),
+        "rms_phi": worst("rms_phi"),
+        "rms_phi_tracked": worst("rms_phi_tracked"),
+        "t_late": math.nan if np.isnan(late).any() else float(np.max(late)),
+        "governor_lag": worst("governor_lag", 0.0),
+        "within_bands": float(np.mean(ok)),
+    }
 
 
 def _advantage(bs, pd_) -> tuple[str, str]:
@@ -229,8 +290,7 @@ def _advantage(bs, pd_) -> tuple[str, str]:
         return "PD + FF", f"only {name} keeps the bands"
     a, b = bs["rms_phi_tracked"], pd_["rms_phi_tracked"]
     if a <= 0.8 * b:
-        return "backstepping", (f"RMS tracking error {100 * (1 - a / b):.0f} % below "
-                                f"{name}'s")
+        return "backstepping", (f"RMS tracking error {100 * (1 - a / b):.0f} % below {name}'s")
     if b <= 0.8 * a:
         return "PD + FF", f"{name}'s RMS tracking error {100 * (1 - b / a):.0f} % below"
     both = "both keep" if bs["within_bands"] == 1.0 else "neither keeps"
@@ -243,25 +303,34 @@ def _governor_effect(bs, clip) -> tuple[str, str]:
     20 % of RMS tracking error count as none (``neutral``)."""
     if clip is None:
         return "-", "no run without the governor"
-    if bs["governor_lag"] == 0.0 and bs["final_counts"] == clip["final_counts"] \
-            and bs["u_peak"] == clip["u_peak"]:
+    if (
+        bs["governor_lag"] == 0.0
+        and bs["final_counts"] == clip["final_counts"]
+        and bs["u_peak"] == clip["u_peak"]
+    ):
         return "idle", "the demand never exceeded the supply: the same run"
+
     def change(key, tol):
         x, y = clip[key], bs[key]
         return x - y if abs(x - y) > max(tol, 0.05 * max(abs(x), abs(y))) else 0.0
 
-    gain = {"bands": bs["within_bands"] - clip["within_bands"],
-            "final": change("final_abs", 0.05), "overshoot": change("overshoot_counts", 0.5),
-            "rms": 0.0}
+    gain = {
+        "bands": bs["within_bands"] - clip["within_bands"],
+        "final": change("final_abs", 0.05),
+        "overshoot": change("overshoot_counts", 0.5),
+        "rms": 0.0,
+    }
     a, b = bs["rms_phi_tracked"], clip["rms_phi_tracked"]
     if a <= 0.8 * b or b <= 0.8 * a:
         gain["rms"] = b - a
     better = any(v > 0 for v in gain.values())
     worse = any(v < 0 for v in gain.values())
     lost = f"{1e3 * bs['governor_lag']:.1f} ms given up"
-    what = (f"|final| {bs['final_abs']:.3g} against {clip['final_abs']:.3g} counts, overshoot "
-            f"{bs['overshoot_counts']:.3g} against {clip['overshoot_counts']:.3g} counts, RMS "
-            f"tracking error {a:.3g} against {b:.3g} rad; {lost}")
+    what = (
+        f"|final| {bs['final_abs']:.3g} against {clip['final_abs']:.3g} counts, overshoot "
+        f"{bs['overshoot_counts']:.3g} against {clip['overshoot_counts']:.3g} counts, RMS "
+        f"tracking error {a:.3g} against {b:.3g} rad; {lost}"
+    )
     if better and not worse:
         return "helps", what
     if worse and not better:
@@ -270,16 +339,33 @@ def _governor_effect(bs, clip) -> tuple[str, str]:
 
 
 def _regime_json(rr: RegimeRuns) -> dict:
-    meta = {k: rr.trajectory.meta.get(k) for k in
-            ("regime", "u_max", "u_supply", "headroom", "sequence", "t_switch", "t_final",
-             "t_final_no_headroom", "phi0", "phi_final")}
+    meta = {
+        k: rr.trajectory.meta.get(k)
+        for k in (
+            "regime",
+            "u_max",
+            "u_supply",
+            "headroom",
+            "sequence",
+            "t_switch",
+            "t_final",
+            "t_final_no_headroom",
+            "phi0",
+            "phi_final",
+        )
+    }
     bs = rr.metrics.get("backstepping")
-    return {"trajectory": meta,
-            "controllers": {k: m.to_dict() for k, m in rr.metrics.items()},
-            "pd_tuning": rr.pd_tuning.to_dict() if rr.pd_tuning is not None else None,
-            "checks": None if bs is None else {
-                "final_within_one_count": bool(abs(bs.final_counts) < 1.0),
-                "beta_rms_below_0.5_deg": bool(bs.rms_beta_deg < 0.5)}}
+    return {
+        "trajectory": meta,
+        "controllers": {k: m.to_dict() for k, m in rr.metrics.items()},
+        "pd_tuning": rr.pd_tuning.to_dict() if rr.pd_tuning is not None else None,
+        "checks": None
+        if bs is None
+        else {
+            "final_within_one_count": bool(abs(bs.final_counts) < 1.0),
+            "beta_rms_below_0.5_deg": bool(bs.rms_beta_deg < 0.5),
+        },
+    }
 
 
 def _mc_summary(mc: pd.DataFrame) -> dict:
@@ -287,13 +373,15 @@ def _mc_summary(mc: pd.DataFrame) -> dict:
     for (regime, c), g in mc.groupby(["regime", "controller"], sort=False):
         fe = np.abs(g["final_counts"].to_numpy())
         summ.setdefault(str(regime), {})[c] = {
-            "n": int(len(g)), "final_counts_abs_median": float(np.median(fe)),
+            "n": int(len(g)),
+            "final_counts_abs_median": float(np.median(fe)),
             "final_counts_abs_p95": float(np.percentile(fe, 95)),
             "final_counts_abs_max": float(fe.max()),
             "fraction_within_one_count": float(np.mean(fe < 1.0)),
             "rms_phi_median": float(np.median(g["rms_phi"])),
             "rms_phi_p95": float(np.percentile(g["rms_phi"], 95)),
-            "rms_beta_deg_median": float(np.median(g["rms_beta_deg"]))}
+            "rms_beta_deg_median": float(np.median(g["rms_beta_deg"])),
+        }
     return summ
 
 

@@ -28,6 +28,7 @@ Examples
 >>> float(law(-145.4, 0.0)), float(law(145.0, 300.0)), float(law(145.4, 0.0))
 (10.8, -10.8, 0.0)
 """
+
 from __future__ import annotations
 
 import math
@@ -44,8 +45,13 @@ from dsd_fmu.simulate import substep
 
 from .planner import PlanningError, _check_u_max, _finite, integrate_arc
 
-__all__ = ["SwitchingCurve", "switching_curve", "BangBangLaw", "FeedbackResult",
-           "simulate_feedback"]
+__all__ = [
+    "SwitchingCurve",
+    "switching_curve",
+    "BangBangLaw",
+    "FeedbackResult",
+    "simulate_feedback",
+]
 
 
 def _branch_samples(params, arc, n_per_piece):
@@ -57,8 +63,12 @@ def _branch_samples(params, arc, n_per_piece):
         ts.append(np.asarray(sol.ts))
     t = np.unique(np.concatenate(ts))
     y = arc(t)
-    acc = np.array([(lambda M, A, F: (A - F * arc.s) / M)(*terms_nb(a, b, arc.u, 0.0, P))
-                    for a, b in zip(y[0], y[1])])
+    acc = np.array(
+        [
+            (lambda M, A, F: (A - F * arc.s) / M)(*terms_nb(a, b, arc.u, 0.0, P))
+            for a, b in zip(y[0], y[1])
+        ]
+    )
     return y[0], y[1], acc
 
 
@@ -70,6 +80,7 @@ class SwitchingCurve:
     ``omega >= 0``) and gamma+ (``phi >= phi1``, ``omega <= 0``); ``W`` is the spline of
     ``omega |omega|`` over ``phi_range``.
     """
+
     phi1: float
     u_max: float
     phi_range: tuple
@@ -90,23 +101,33 @@ class SwitchingCurve:
     def _check(self, phi):
         phi = np.asarray(phi, float)
         lo, hi = self.phi_range
-        bad = ~((phi >= lo) & (phi <= hi))          # nan is outside too
+        bad = ~((phi >= lo) & (phi <= hi))  # nan is outside too
         if np.any(bad):
-            raise PlanningError(f"rotor angle {np.asarray(phi)[bad].flat[0]:.6g} rad outside the "
-                                f"switching curve's range [{lo:.6g}, {hi:.6g}] rad: rebuild "
-                                "it with a wider phi_range")
+            raise PlanningError(
+                f"rotor angle {np.asarray(phi)[bad].flat[0]:.6g} rad outside the "
+                f"switching curve's range [{lo:.6g}, {hi:.6g}] rad: rebuild "
+                "it with a wider phi_range"
+            )
         return phi
 
     def to_pandas(self) -> pd.DataFrame:
         """Columns: branch ('gamma-'/'gamma+'), phi, omega."""
-        return pd.concat([pd.DataFrame({"branch": name, "phi": b[0], "omega": b[1]})
-                          for name, b in (("gamma-", self.minus), ("gamma+", self.plus))],
-                         ignore_index=True)
+        return pd.concat(
+            [
+                pd.DataFrame({"branch": name, "phi": b[0], "omega": b[1]})
+                for name, b in (("gamma-", self.minus), ("gamma+", self.plus))
+            ],
+            ignore_index=True,
+        )
 
 
-def switching_curve(params: DriveParams, phi1: float, u_max: float | None = None,
-                    phi_range: tuple[float, float] | None = None,
-                    n_per_piece: int = 4000) -> SwitchingCurve:
+def switching_curve(
+    params: DriveParams,
+    phi1: float,
+    u_max: float | None = None,
+    phi_range: tuple[float, float] | None = None,
+    n_per_piece: int = 4000,
+) -> SwitchingCurve:
     """Build gamma+/gamma- through ``(phi1, 0)`` by backward integration with ``-/+ u_max``.
 
     Parameters
@@ -127,10 +148,12 @@ def switching_curve(params: DriveParams, phi1: float, u_max: float | None = None
     if not lo < phi1 < hi:
         raise PlanningError(f"phi_range ({lo:g}, {hi:g}) must contain phi1 = {phi1:g}")
     # gamma-: reached under -u_max moving forward (s = +1); backwards in time phi decreases
-    am = integrate_arc(params, phi1, 0.0, -u_max, +1, stop_phi=lo, stop_at_zero=False,
-                       backward=True)
-    ap = integrate_arc(params, phi1, 0.0, +u_max, -1, stop_phi=hi, stop_at_zero=False,
-                       backward=True)
+    am = integrate_arc(
+        params, phi1, 0.0, -u_max, +1, stop_phi=lo, stop_at_zero=False, backward=True
+    )
+    ap = integrate_arc(
+        params, phi1, 0.0, +u_max, -1, stop_phi=hi, stop_at_zero=False, backward=True
+    )
     for a, end in ((am, lo), (ap, hi)):
         if a.reason != "phi":
             raise PlanningError(f"the switching curve does not reach phi = {end:g} rad")
@@ -142,8 +165,8 @@ def switching_curve(params: DriveParams, phi1: float, u_max: float | None = None
     # the ends sit on the stop events (located to ~1e-12 s): pin them to the range exactly
     pm[0], pp[-1] = lo, hi
     # W = omega|omega|, dW/dphi = 2 sign(omega) domega/dt (gamma-: omega > 0, gamma+: < 0)
-    x = np.concatenate([pm[:-1], pp])             # pm[-1] == pp[0] == phi1
-    w = np.concatenate([om[:-1] ** 2, -op ** 2])
+    x = np.concatenate([pm[:-1], pp])  # pm[-1] == pp[0] == phi1
+    w = np.concatenate([om[:-1] ** 2, -(op**2)])
     dw = np.concatenate([2 * accm[:-1], -2 * accp])
     keep = np.concatenate([[True], np.diff(x) > 0])
     W = CubicHermiteSpline(x[keep], w[keep], dw[keep], extrapolate=False)
@@ -181,6 +204,7 @@ class FeedbackResult:
     ``t_arrival`` is when the drive first comes back to rest (located inside the RK4
     substep by linear interpolation of the speed), ``phi_arrival`` the angle there.
     """
+
     t: np.ndarray
     phi: np.ndarray
     omega: np.ndarray
@@ -195,13 +219,21 @@ class FeedbackResult:
         return self.phi_arrival - self.phi_target
 
     def to_pandas(self) -> pd.DataFrame:
-        return pd.DataFrame({"time": self.t, "phi": self.phi, "omega": self.omega,
-                             "voltage": self.u})
+        return pd.DataFrame(
+            {"time": self.t, "phi": self.phi, "omega": self.omega, "voltage": self.u}
+        )
 
 
-def simulate_feedback(params: DriveParams, law: BangBangLaw, phi0: float | None = None,
-                      omega0: float = 0.0, *, dt: float | None = None, nsub: int = 20,
-                      t_max: float = 60.0) -> FeedbackResult:
+def simulate_feedback(
+    params: DriveParams,
+    law: BangBangLaw,
+    phi0: float | None = None,
+    omega0: float = 0.0,
+    *,
+    dt: float | None = None,
+    nsub: int = 20,
+    t_max: float = 60.0,
+) -> FeedbackResult:
     """Run ``law`` as a sampled controller on the plant from ``(phi0, omega0)``.
 
     The voltage is computed from the state at each sample ``k dt`` (``dt`` default
@@ -252,8 +284,16 @@ def simulate_feedback(params: DriveParams, law: BangBangLaw, phi0: float | None 
         if not math.isnan(t_arr):
             break
     us.append(0.0)
-    return FeedbackResult(np.array(ts), np.array(ps), np.array(os_), np.array(us), t_arr,
-                          phi_arr, law.curve.phi1, n_sw)
+    return FeedbackResult(
+        np.array(ts),
+        np.array(ps),
+        np.array(os_),
+        np.array(us),
+        t_arr,
+        phi_arr,
+        law.curve.phi1,
+        n_sw,
+    )
 
 
 def _check_feedback(params, phi0, omega0, dt, nsub, t_max) -> tuple[float, float, float, float]:

@@ -15,6 +15,7 @@ Examples
 >>> [round(float(v), 12) for v in tr.at(0.505)[:2]]
 [0.1275125, 0.505]
 """
+
 from __future__ import annotations
 
 import json
@@ -41,6 +42,7 @@ class Trajectory:
     ``t`` is non-decreasing; a repeated time marks a jump of ``domega_d``/``u_d`` (the left
     limit first).  ``meta`` carries the planner's description (regime, sequence, switch time).
     """
+
     t: np.ndarray
     phi: np.ndarray
     omega: np.ndarray
@@ -53,18 +55,23 @@ class Trajectory:
     def __post_init__(self):
         self.t = np.asarray(self.t, float)
         if self.t.ndim != 1 or self.t.size < 2:
-            raise UserError(f"a trajectory needs a 1-D time column of >= 2 rows, got shape "
-                            f"{self.t.shape}")
+            raise UserError(
+                f"a trajectory needs a 1-D time column of >= 2 rows, got shape {self.t.shape}"
+            )
         for name in ("phi", "omega", "domega", "u"):
             a = np.asarray(getattr(self, name), float)
             if a.shape != self.t.shape:
-                raise UserError(f"trajectory column {name} has shape {a.shape}, expected the "
-                                f"shape of the time column {self.t.shape}")
+                raise UserError(
+                    f"trajectory column {name} has shape {a.shape}, expected the "
+                    f"shape of the time column {self.t.shape}"
+                )
             setattr(self, name, a)
         if np.any(np.diff(self.t) < 0):
             i = int(np.flatnonzero(np.diff(self.t) < 0)[0]) + 1
-            raise UserError(f"trajectory times must be non-decreasing, got t[{i}] = "
-                            f"{self.t[i]:.9g} s after t[{i - 1}] = {self.t[i - 1]:.9g} s")
+            raise UserError(
+                f"trajectory times must be non-decreasing, got t[{i}] = "
+                f"{self.t[i]:.9g} s after t[{i - 1}] = {self.t[i - 1]:.9g} s"
+            )
 
     @property
     def t_final(self) -> float:
@@ -103,8 +110,13 @@ class Trajectory:
 
     # -- conversion ---------------------------------------------------------------------
     def to_pandas(self) -> pd.DataFrame:
-        cols = {"time": self.t, "phi_d": self.phi, "omega_d": self.omega,
-                "domega_d": self.domega, "u_d": self.u}
+        cols = {
+            "time": self.t,
+            "phi_d": self.phi,
+            "omega_d": self.omega,
+            "domega_d": self.domega,
+            "u_d": self.u,
+        }
         if self.beta is not None:
             cols["beta_d"] = self.beta
         if self.beta_dot is not None:
@@ -134,26 +146,42 @@ class Trajectory:
         missing = [c for c in CSV_COLUMNS[:5] if c not in df.columns]
         if missing:
             raise UserError(f"{path}: missing trajectory columns {missing}")
-        col = {c: pd.to_numeric(df[c], errors="coerce").to_numpy(float)
-               for c in CSV_COLUMNS if c in df.columns}
+        col = {
+            c: pd.to_numeric(df[c], errors="coerce").to_numpy(float)
+            for c in CSV_COLUMNS
+            if c in df.columns
+        }
         for c, v in col.items():
             if not np.all(np.isfinite(v)):
                 r = int(np.flatnonzero(~np.isfinite(v))[0])
-                raise UserError(f"{path}: row {r + 2}, column '{c}': not a finite number "
-                                f"({df[c].iloc[r]!r})")
+                raise UserError(
+                    f"{path}: row {r + 2}, column '{c}': not a finite number ({df[c].iloc[r]!r})"
+                )
         meta_path = path.with_suffix(path.suffix + ".json")
         try:
             meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
         except json.JSONDecodeError as e:
             raise UserError(f"{meta_path}: not valid JSON: {e}") from None
         try:
-            return cls(col["time"], col["phi_d"], col["omega_d"], col["domega_d"], col["u_d"],
-                       col.get("beta_d"), col.get("beta_dot_d"), meta)
+            return cls(
+                col["time"],
+                col["phi_d"],
+                col["omega_d"],
+                col["domega_d"],
+                col["u_d"],
+                col.get("beta_d"),
+                col.get("beta_dot_d"),
+                meta,
+            )
         except UserError as e:
             raise UserError(f"{path}: {e}") from None
 
 
 def _hermite(s, h, y0, y1, d0, d1):
     s2, s3 = s * s, s * s * s
-    return ((2 * s3 - 3 * s2 + 1) * y0 + (s3 - 2 * s2 + s) * h * d0
-            + (-2 * s3 + 3 * s2) * y1 + (s3 - s2) * h * d1)
+    return (
+        (2 * s3 - 3 * s2 + 1) * y0
+        + (s3 - 2 * s2 + s) * h * d0
+        + (-2 * s3 + 3 * s2) * y1
+        + (s3 - s2) * h * d1
+    )

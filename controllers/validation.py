@@ -9,6 +9,7 @@
 * **write**: :func:`write_validation` writes ``DIR/report.html``, ``DIR/metrics.json`` and the
   logs as CSV (``DIR/logs/``), a directory that appears complete or not at all.
 """
+
 from __future__ import annotations
 
 import json
@@ -33,11 +34,24 @@ from .planner import PlanningError, plan
 from .report import write_report
 from .results import RegimeRuns, ValidationResult
 
-__all__ = ["validate", "ValidationResult", "write_validation", "CONTROLLERS", "VARIANTS",
-           "PARAM_GROUPS",
-           "robustness_cases", "monte_carlo_plants", "params_from_fmu", "plan_regimes",
-           "nominal_runs", "campaign_tasks", "campaign_context", "campaign_run",
-           "campaign_rows", "n_runs"]
+__all__ = [
+    "validate",
+    "ValidationResult",
+    "write_validation",
+    "CONTROLLERS",
+    "VARIANTS",
+    "PARAM_GROUPS",
+    "robustness_cases",
+    "monte_carlo_plants",
+    "params_from_fmu",
+    "plan_regimes",
+    "nominal_runs",
+    "campaign_tasks",
+    "campaign_context",
+    "campaign_run",
+    "campaign_rows",
+    "n_runs",
+]
 
 #: The report's controllers: backstepping with the reference governor
 #: (:mod:`controllers.governor`), PD + feed-forward and the open-loop time-optimal voltage.
@@ -53,8 +67,13 @@ SETTLE = 0.3
 #: Parameter groups of the robustness runs (dotted keys of DriveParams).
 PARAM_GROUPS = {
     "inertia": ("motor.J_M", "link.regime1.J", "link.regime2.J"),
-    "friction": ("motor.b_M", "link.regime1.b", "link.regime2.b", "link.regime1.M_FR",
-                 "link.regime2.M_FR"),
+    "friction": (
+        "motor.b_M",
+        "link.regime1.b",
+        "link.regime2.b",
+        "link.regime1.M_FR",
+        "link.regime2.M_FR",
+    ),
     "motor constant": ("motor.k_m", "motor.k_E"),
 }
 #: Encoder noise of the robustness case (counts, standard deviation) and of the Monte-Carlo.
@@ -68,9 +87,14 @@ LOAD_STEP = 1.0
 
 def params_from_fmu(image: FmuImage, template):
     """The plant parameters an FMU carries (its start values), on top of ``template``."""
-    return params_from_values({v.name: float(v.start) for v in image.md.modelVariables
-                               if v.start is not None and v.causality == "parameter"},
-                              template)
+    return params_from_values(
+        {
+            v.name: float(v.start)
+            for v in image.md.modelVariables
+            if v.start is not None and v.causality == "parameter"
+        },
+        template,
+    )
 
 
 def robustness_cases(plant):
@@ -78,11 +102,11 @@ def robustness_cases(plant):
     cases = []
     for group, keys in PARAM_GROUPS.items():
         for k in (0.8, 1.2):
-            pv = plant.with_values({key: plant.get(key) * k for key in keys
-                                    if _defined(plant, key)})
+            pv = plant.with_values(
+                {key: plant.get(key) * k for key in keys if _defined(plant, key)}
+            )
             cases.append((f"{group} {'+' if k > 1 else '-'}20%", pv, {}))
-    cases.append((f"encoder noise {NOISE_COUNTS:g} counts", plant,
-                  {"encoder_noise": NOISE_COUNTS}))
+    cases.append((f"encoder noise {NOISE_COUNTS:g} counts", plant, {"encoder_noise": NOISE_COUNTS}))
     cases.append((f"load step {LOAD_STEP:g} N m", plant, {"load_step": LOAD_STEP}))
     return cases
 
@@ -105,8 +129,9 @@ def monte_carlo_plants(plant, n, rng):
                 f = rng.uniform(0.8, 1.2)
                 vals.update({k: plant.get(k) * f for k in keys})
             else:
-                vals.update({k: plant.get(k) * rng.uniform(0.8, 1.2) for k in keys
-                             if _defined(plant, k)})
+                vals.update(
+                    {k: plant.get(k) * rng.uniform(0.8, 1.2) for k in keys if _defined(plant, k)}
+                )
         out.append(plant.with_values(vals))
     return out
 
@@ -158,8 +183,9 @@ class _LagLog:
         return getattr(self.controller, name)
 
 
-def _one_run(plants, name, model, plant_params, traj, tuning, rng=None, encoder_noise=0.0,
-             load_step=0.0):
+def _one_run(
+    plants, name, model, plant_params, traj, tuning, rng=None, encoder_noise=0.0, load_step=0.0
+):
     """One closed loop of controller ``name``, ``SETTLE`` s past the end of the reference.
 
     A governed controller that gave up time (``lag`` > 0 at the end) tracked a reference that
@@ -176,8 +202,17 @@ def _one_run(plants, name, model, plant_params, traj, tuning, rng=None, encoder_
         ctl = _LagLog(c) if governed else c
         if state is not None:
             rng.bit_generator.state = state
-        r = _run(plants, ctl, model, plant_params, traj, rng, encoder_noise, load_step,
-                 t_end=traj.t_final + SETTLE + lag)
+        r = _run(
+            plants,
+            ctl,
+            model,
+            plant_params,
+            traj,
+            rng,
+            encoder_noise,
+            load_step,
+            t_end=traj.t_final + SETTLE + lag,
+        )
         if not governed or c.lag == 0.0 or lag > 0.0:
             break
         lag = c.lag
@@ -193,10 +228,11 @@ def _run(plants, c, model, plant_params, traj, rng, encoder_noise, load_step, t_
     m_ext = None
     if load_step:
         t_on = 0.5 * traj.t_final
-        m_ext = (lambda t, L=load_step: -L if t >= t_on else 0.0)
+        m_ext = lambda t, L=load_step: -L if t >= t_on else 0.0
     try:
-        return run_closed_loop(c, pl, traj, model, m_ext=m_ext, encoder_noise=encoder_noise,
-                               rng=rng, t_end=t_end)
+        return run_closed_loop(
+            c, pl, traj, model, m_ext=m_ext, encoder_noise=encoder_noise, rng=rng, t_end=t_end
+        )
     finally:
         pl.close()
 
@@ -216,15 +252,24 @@ def _context_plants(ctx) -> "_Plants":
     if ctx["backend"] != "fmu":
         return _Plants("python")
     path = worker_file(ctx["fmu_name"], ctx["fmu_bytes"])
-    return worker_cached(("plants", str(path)),
-                         lambda: _Plants("fmu", FmuImage(path, tmpdir=path.parent)))
+    return worker_cached(
+        ("plants", str(path)), lambda: _Plants("fmu", FmuImage(path, tmpdir=path.parent))
+    )
 
 
 def campaign_run(ctx, task):
     """One robustness or Monte-Carlo run on a worker: its metrics as a dict."""
     (kind, regime, key), name, pv, kw, seedseq = task
-    r = _one_run(_context_plants(ctx), name, ctx["model"], pv, ctx["trajs"][regime],
-                 ctx["tunings"][regime], rng=np.random.default_rng(seedseq), **kw)
+    r = _one_run(
+        _context_plants(ctx),
+        name,
+        ctx["model"],
+        pv,
+        ctx["trajs"][regime],
+        ctx["tunings"][regime],
+        rng=np.random.default_rng(seedseq),
+        **kw,
+    )
     return compute_metrics(r).to_dict()
 
 
@@ -255,11 +300,13 @@ def campaign_tasks(plant, regimes, *, robustness=True, monte_carlo=0, seed=0) ->
         for regime in regimes:
             rng = np.random.default_rng([seed, 1000 + regime])
             plants = monte_carlo_plants(plant, monte_carlo, rng)
-            for i, (pv, ss) in enumerate(zip(plants, spawn_seeds([seed, 2000 + regime],
-                                                                 monte_carlo))):
+            for i, (pv, ss) in enumerate(
+                zip(plants, spawn_seeds([seed, 2000 + regime], monte_carlo))
+            ):
                 for name in CONTROLLERS + VARIANTS:
-                    tasks.append((("mc", regime, i), name, pv,
-                                  {"encoder_noise": MC_NOISE_COUNTS}, ss))
+                    tasks.append(
+                        (("mc", regime, i), name, pv, {"encoder_noise": MC_NOISE_COUNTS}, ss)
+                    )
     return tasks
 
 
@@ -269,7 +316,7 @@ def _open_fmu(fmu, base, tmpdir, say) -> tuple[Path, FmuImage]:
         say("building the plant FMU")
         try:
             fmu = build_fmu(base, Path(tmpdir) / "plant.fmu", fmi_version=2)
-        except Exception as e:      # no compiler, failed build: say what and where
+        except Exception as e:  # no compiler, failed build: say what and where
             raise BuildError(f"cannot build the plant FMU: {e}") from None
     try:
         return Path(fmu), FmuImage(fmu, tmpdir=tmpdir)
@@ -305,8 +352,9 @@ def _cost_of_headroom(model, regime, traj) -> None:
     if "t_final_no_headroom" in m or "phi0" not in m or "phi_target" not in m:
         return
     try:
-        full = plan(model, regime, phi0=m["phi0"], phi1=m["phi_target"],
-                    u_max=model.experiment.u_supply)
+        full = plan(
+            model, regime, phi0=m["phi0"], phi1=m["phi_target"], u_max=model.experiment.u_supply
+        )
     except PlanningError:
         return
     m["t_final_no_headroom"] = full.t_final
@@ -321,15 +369,17 @@ def nominal_runs(plants, model, plant, trajs, tunings, say) -> list[RegimeRuns]:
         for name in CONTROLLERS + VARIANTS:
             say(f"regime {regime}: {name}")
             r = _one_run(plants, name, model, plant, traj, tunings[regime])
-            results, metrics = ((rr.results, rr.metrics) if name in CONTROLLERS
-                                else (rr.variant_results, rr.variant_metrics))
+            results, metrics = (
+                (rr.results, rr.metrics)
+                if name in CONTROLLERS
+                else (rr.variant_results, rr.variant_metrics)
+            )
             results[name], metrics[name] = r, compute_metrics(r)
         out.append(rr)
     return out
 
 
-def campaign_rows(tasks, results, names=None) -> tuple[pd.DataFrame | None,
-                                                       pd.DataFrame | None]:
+def campaign_rows(tasks, results, names=None) -> tuple[pd.DataFrame | None, pd.DataFrame | None]:
     """The robustness and Monte-Carlo tables of the campaign's results (in task order), of
     the controllers ``names`` (default: all)."""
     rob, mc = [], []
@@ -361,14 +411,28 @@ _NOTES = [
     "Eq. 22 (V2 decreasing) is only claimed where nothing saturates. V2 is evaluated on the "
     "true state; below the quantisation floor (one count of position, one count per sample "
     "of speed) its sample-to-sample changes are encoder noise, so the non-increasing "
-    "fraction counts only the steps above it."]
+    "fraction counts only the steps above it.",
+]
 
 
-def validate(model: DriveParams, plant: DriveParams | None = None, *, fmu=None,
-             trajectories: dict | None = None, regimes=None, monte_carlo: int = 10,
-             robustness: bool = True, seed: int = 0, backend: str = "fmu", campaign=None,
-             progress=None, model_label: str | None = None, plant_label: str | None = None,
-             workdir=None, headroom: float | None = None) -> ValidationResult:
+def validate(
+    model: DriveParams,
+    plant: DriveParams | None = None,
+    *,
+    fmu=None,
+    trajectories: dict | None = None,
+    regimes=None,
+    monte_carlo: int = 10,
+    robustness: bool = True,
+    seed: int = 0,
+    backend: str = "fmu",
+    campaign=None,
+    progress=None,
+    model_label: str | None = None,
+    plant_label: str | None = None,
+    workdir=None,
+    headroom: float | None = None,
+) -> ValidationResult:
     """Co-simulate every controller against the plant, compute the metrics.
 
     Parameters
@@ -398,8 +462,9 @@ def validate(model: DriveParams, plant: DriveParams | None = None, *, fmu=None,
     if monte_carlo < 0:
         raise UserError(f"monte_carlo must be >= 0, got {monte_carlo}")
     if regimes is None:
-        regimes = (tuple(sorted(trajectories)) if trajectories
-                   else (1,) if model.fixed_ratio else (1, 2))
+        regimes = (
+            tuple(sorted(trajectories)) if trajectories else (1,) if model.fixed_ratio else (1, 2)
+        )
     say = progress or (lambda msg: None)
     plant_given, fmu_given = plant is not None, fmu is not None
     image = None
@@ -415,11 +480,20 @@ def validate(model: DriveParams, plant: DriveParams | None = None, *, fmu=None,
             runs = nominal_runs(_Plants(backend, image), model, plant, trajs, tunings, say)
             # robustness and Monte-Carlo runs: independent tasks on the campaign (seeds fixed
             # per task: the result does not depend on the order or the number of workers)
-            tasks = campaign_tasks(plant, regimes, robustness=robustness,
-                                   monte_carlo=monte_carlo, seed=seed)
-            results = campaign.map(campaign_run, tasks,
-                                   context=campaign_context(backend, fmu, model, trajs, tunings),
-                                   progress=say, labels=[_label(t) for t in tasks]) if tasks else []
+            tasks = campaign_tasks(
+                plant, regimes, robustness=robustness, monte_carlo=monte_carlo, seed=seed
+            )
+            results = (
+                campaign.map(
+                    campaign_run,
+                    tasks,
+                    context=campaign_context(backend, fmu, model, trajs, tunings),
+                    progress=say,
+                    labels=[_label(t) for t in tasks],
+                )
+                if tasks
+                else []
+            )
         finally:
             if image is not None:
                 image.close()
@@ -430,9 +504,14 @@ def validate(model: DriveParams, plant: DriveParams | None = None, *, fmu=None,
         model=model_label or str(model.source),
         plant=plant_label or _plant_label(backend, fmu, fmu_given, plant, plant_given),
         backend=("FMU via FMPy FMI 2 slave API" if backend == "fmu" else "Python ZOH stepper"),
-        regimes=runs, robustness=rob, monte_carlo=mc, mc_seed=seed,
-        robustness_variants=rob_v, monte_carlo_variants=mc_v,
-        notes=_NOTES + ([f"Robustness and Monte-Carlo runs: {campaign.where}."] if tasks else []))
+        regimes=runs,
+        robustness=rob,
+        monte_carlo=mc,
+        mc_seed=seed,
+        robustness_variants=rob_v,
+        monte_carlo_variants=mc_v,
+        notes=_NOTES + ([f"Robustness and Monte-Carlo runs: {campaign.where}."] if tasks else []),
+    )
 
 
 def _plant_label(backend, fmu, fmu_given, plant, plant_given):
@@ -454,8 +533,9 @@ def write_validation(v: ValidationResult, out_dir) -> None:
         for rr in v.regimes:
             rr.trajectory.save(logs / f"regime{rr.regime}_reference.csv")
             for name, r in {**rr.results, **rr.variant_results}.items():
-                r.to_pandas().to_csv(logs / f"regime{rr.regime}_{name}.csv", index=False,
-                                     float_format="%.10g")
+                r.to_pandas().to_csv(
+                    logs / f"regime{rr.regime}_{name}.csv", index=False, float_format="%.10g"
+                )
         rob, mc = v.all_robustness(), v.all_monte_carlo()
         if rob is not None:
             rob.to_csv(logs / "robustness.csv", index=False, float_format="%.8g")

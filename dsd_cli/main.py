@@ -7,6 +7,7 @@ function and prints or writes its result.  Any :class:`~dsd_fmu.errors.DsdError`
 raises is printed as one line ``dsd: error: ...`` with its exit code (2).  Nothing imports this
 package: it is the top layer.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -22,12 +23,12 @@ from dsd_fmu.errors import DsdError
 COMMANDS = {
     "params": "dsd_cli.plant",
     "simulate": "dsd_cli.plant",
-    "fmu": "dsd_cli.fmu",                   # fmu build, build-controller, build-system, ...
+    "fmu": "dsd_cli.fmu",  # fmu build, build-controller, build-system, ...
     "plan": "dsd_cli.plan",
     "identify": "dsd_cli.identify",
     "validate": "dsd_cli.validate",
     "pipeline": "dsd_cli.pipeline",
-    "sweep": "dsd_cli.sweep",               # sweep identify
+    "sweep": "dsd_cli.sweep",  # sweep identify
 }
 COMMAND_MODULES = list(dict.fromkeys(COMMANDS.values()))
 
@@ -37,8 +38,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dsd",
         description="Dual Smart Drive toolkit: plant model and FMU, system identification, "
-                    "time-optimal planning, backstepping control and validation.",
-        epilog="Run 'dsd COMMAND --help' for the options of a command.")
+        "time-optimal planning, backstepping control and validation.",
+        epilog="Run 'dsd COMMAND --help' for the options of a command.",
+    )
     parser.add_argument("--version", action="version", version=f"dsd {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     modules = [COMMANDS[command]] if command in COMMANDS else COMMAND_MODULES
@@ -63,7 +65,7 @@ def main(argv=None) -> int:
     except DsdError as e:
         print(f"dsd: error: {e}", file=sys.stderr)
         return getattr(e, "code", 2)
-    except BrokenPipeError:       # output piped into head & co.
+    except BrokenPipeError:  # output piped into head & co.
         sys.stderr.close()
         return 0
     except KeyboardInterrupt:
@@ -71,5 +73,5 @@ def main(argv=None) -> int:
         return 130
 
 
-if __name__ == "__main__":   # pragma: no cover
+if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

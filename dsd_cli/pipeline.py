@@ -1,4 +1,5 @@
 """``dsd pipeline [DATA_DIR] -o OUT``: the main job (:func:`controllers.run_pipeline`)."""
+
 from __future__ import annotations
 
 import sys
@@ -12,19 +13,30 @@ __all__ = ["register"]
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "pipeline", help="identify from logs, build the FMU, plan, validate: one report",
+        "pipeline",
+        help="identify from logs, build the FMU, plan, validate: one report",
         description="The main job: identify the drive from DATA_DIR/logs/*.csv with "
-                    "DATA_DIR/rig.toml (as dsd identify), build the FMU of the identified "
-                    "model, plan both regimes, validate the controllers on the identified model "
-                    "against the true rig DATA_DIR/rig_true.toml through the FMU (as dsd "
-                    "validate), and write OUT/index.html linking both reports.")
-    p.add_argument("data", nargs="?", metavar="DATA_DIR",
-                   help="directory with rig.toml, rig_true.toml and logs/*.csv (default ./data, "
-                        "else the repository's data/)")
+        "DATA_DIR/rig.toml (as dsd identify), build the FMU of the identified "
+        "model, plan both regimes, validate the controllers on the identified model "
+        "against the true rig DATA_DIR/rig_true.toml through the FMU (as dsd "
+        "validate), and write OUT/index.html linking both reports.",
+    )
+    p.add_argument(
+        "data",
+        nargs="?",
+        metavar="DATA_DIR",
+        help="directory with rig.toml, rig_true.toml and logs/*.csv (default ./data, "
+        "else the repository's data/)",
+    )
     p.add_argument("-o", "--output", metavar="OUT", required=True, help="output directory")
-    p.add_argument("--monte-carlo", metavar="N", type=int, default=10,
-                   help="Monte-Carlo plants per regime in the validation (default 10: keeps "
-                        "the whole pipeline under a minute on 2 cores)")
+    p.add_argument(
+        "--monte-carlo",
+        metavar="N",
+        type=int,
+        default=10,
+        help="Monte-Carlo plants per regime in the validation (default 10: keeps "
+        "the whole pipeline under a minute on 2 cores)",
+    )
     p.add_argument("--seed", type=int, default=0, help="Monte-Carlo / noise seed")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     add_arguments(p)
@@ -33,14 +45,25 @@ def register(sub) -> None:
 
 def _pipeline(args) -> int:
     check_positive(args.monte_carlo, "--monte-carlo", minimum=0)
-    say = None if args.quiet else (lambda line: print(f"pipeline: {line}", file=sys.stderr,
-                                                      flush=True))
+    say = (
+        None
+        if args.quiet
+        else (lambda line: print(f"pipeline: {line}", file=sys.stderr, flush=True))
+    )
     with from_args(args, say=say, preload=("controllers.validation",)) as campaign:
-        res = run_pipeline(args.data, args.output, monte_carlo=args.monte_carlo, seed=args.seed,
-                           campaign=campaign, progress=say)
+        res = run_pipeline(
+            args.data,
+            args.output,
+            monte_carlo=args.monte_carlo,
+            seed=args.seed,
+            campaign=campaign,
+            progress=say,
+        )
     if not args.quiet:
         for rr in res.validation.regimes:
             m = rr.metrics["backstepping"]
-            print(f"regime {rr.regime}: backstepping final error {m.final_counts:+.3f} counts",
-                  file=sys.stderr)
+            print(
+                f"regime {rr.regime}: backstepping final error {m.final_counts:+.3f} counts",
+                file=sys.stderr,
+            )
     return 0

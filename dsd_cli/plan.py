@@ -7,6 +7,7 @@ Examples
 regime 2: sequence [-10.8, 10.8] V, switch 0.507994 s, end 0.518932 s, ...
 0
 """
+
 from __future__ import annotations
 
 import json
@@ -18,59 +19,124 @@ from dsd_fmu.params import NOMINAL_PATH, load_params
 
 __all__ = ["register"]
 
-_JSON_KEYS = ("regime", "regimes", "u_max", "u_supply", "headroom", "sequence", "t_switch",
-              "t_final", "phi0", "phi_target", "phi_final", "switch_state", "direction")
+_JSON_KEYS = (
+    "regime",
+    "regimes",
+    "u_max",
+    "u_supply",
+    "headroom",
+    "sequence",
+    "t_switch",
+    "t_final",
+    "phi0",
+    "phi_target",
+    "phi_final",
+    "switch_state",
+    "direction",
+)
 
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "plan", help="time-optimal bang-bang reference of a rest-to-rest move",
+        "plan",
+        help="time-optimal bang-bang reference of a rest-to-rest move",
         description="Plan the time-optimal rest-to-rest move of the drive (bang-bang with one "
-                    "switch, switch time by shooting with event location). Defaults: the "
-                    "paper's experiment, from rest at the extreme position to the far extreme "
-                    "through --regime, u_max from the parameter file.")
+        "switch, switch time by shooting with event location). Defaults: the "
+        "paper's experiment, from rest at the extreme position to the far extreme "
+        "through --regime, u_max from the parameter file.",
+    )
     p.add_argument("--params", default=str(NOMINAL_PATH), help="parameter file (default nominal)")
-    p.add_argument("--regime", type=int, choices=(1, 2), default=1,
-                   help="regime the move goes through (default 1: forward through Gamma_1; "
-                        "2: backwards through Gamma_2)")
-    p.add_argument("--from", dest="phi0", type=float, default=None, metavar="PHI0",
-                   help="start rotor angle, rad, at rest (default experiment.phi0)")
-    p.add_argument("--to", dest="phi1", type=float, default=None, metavar="PHI1",
-                   help="target rotor angle, rad (default: the far extreme position)")
-    p.add_argument("--cross", action="store_true",
-                   help="allow the move to cross extreme positions (--regime is then ignored; "
-                        "needs --to)")
-    p.add_argument("--u-max", type=float, default=None, metavar="V",
-                   help="voltage bound, V (default experiment.u_max; at most experiment.u_supply)")
-    p.add_argument("--headroom", type=float, default=None, metavar="PCT",
-                   help="planned headroom instead of --u-max: the percentage of "
-                        "experiment.u_supply left to the feedback (u_max = (1 - PCT/100) "
-                        "u_supply; the paper's 10.8 V of 12 V is 10). The move time it costs "
-                        "against u_max = u_supply is printed")
-    p.add_argument("--dt-out", type=float, default=1e-4, metavar="S",
-                   help="time step of the trajectory table, s (default 1e-4)")
-    p.add_argument("-o", "--output", metavar="CSV",
-                   help="write the trajectory (time, phi_d, omega_d, domega_d, u_d, beta_d, "
-                        "beta_dot_d) to CSV, with its description in CSV.json; '-' writes the "
-                        "CSV to standard output")
-    p.add_argument("--json", action="store_true",
-                   help="print one JSON object describing the plan on standard output")
+    p.add_argument(
+        "--regime",
+        type=int,
+        choices=(1, 2),
+        default=1,
+        help="regime the move goes through (default 1: forward through Gamma_1; "
+        "2: backwards through Gamma_2)",
+    )
+    p.add_argument(
+        "--from",
+        dest="phi0",
+        type=float,
+        default=None,
+        metavar="PHI0",
+        help="start rotor angle, rad, at rest (default experiment.phi0)",
+    )
+    p.add_argument(
+        "--to",
+        dest="phi1",
+        type=float,
+        default=None,
+        metavar="PHI1",
+        help="target rotor angle, rad (default: the far extreme position)",
+    )
+    p.add_argument(
+        "--cross",
+        action="store_true",
+        help="allow the move to cross extreme positions (--regime is then ignored; needs --to)",
+    )
+    p.add_argument(
+        "--u-max",
+        type=float,
+        default=None,
+        metavar="V",
+        help="voltage bound, V (default experiment.u_max; at most experiment.u_supply)",
+    )
+    p.add_argument(
+        "--headroom",
+        type=float,
+        default=None,
+        metavar="PCT",
+        help="planned headroom instead of --u-max: the percentage of "
+        "experiment.u_supply left to the feedback (u_max = (1 - PCT/100) "
+        "u_supply; the paper's 10.8 V of 12 V is 10). The move time it costs "
+        "against u_max = u_supply is printed",
+    )
+    p.add_argument(
+        "--dt-out",
+        type=float,
+        default=1e-4,
+        metavar="S",
+        help="time step of the trajectory table, s (default 1e-4)",
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        metavar="CSV",
+        help="write the trajectory (time, phi_d, omega_d, domega_d, u_d, beta_d, "
+        "beta_dot_d) to CSV, with its description in CSV.json; '-' writes the "
+        "CSV to standard output",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON object describing the plan on standard output",
+    )
     p.add_argument("--plot", metavar="PNG", help="save the phase-plane figure (PNG)")
-    p.add_argument("--feedback", action="store_true",
-                   help="also run the eq. (10) state-feedback law on the switching curve, "
-                        "sampled at experiment.sample_rate, and report when it arrives")
+    p.add_argument(
+        "--feedback",
+        action="store_true",
+        help="also run the eq. (10) state-feedback law on the switching curve, "
+        "sampled at experiment.sample_rate, and report when it arrives",
+    )
     p.add_argument("--quiet", action="store_true", help="no messages on standard error")
     p.set_defaults(func=_plan)
 
 
 def _plan(args) -> int:
     from controllers.planner import PlanningError, plan, plan_move
+
     params = load_params(args.params)
     for name in ("phi0", "phi1", "u_max", "dt_out", "headroom"):
         v = getattr(args, name)
         if v is not None and not math.isfinite(v):
-            opt = {"phi0": "--from", "phi1": "--to", "u_max": "--u-max",
-                   "dt_out": "--dt-out", "headroom": "--headroom"}[name]
+            opt = {
+                "phi0": "--from",
+                "phi1": "--to",
+                "u_max": "--u-max",
+                "dt_out": "--dt-out",
+                "headroom": "--headroom",
+            }[name]
             raise UserError(f"{opt} must be a finite number, got {v}")
     if args.headroom is not None and args.u_max is not None:
         raise UserError("--u-max and --headroom both set the voltage bound: choose one")
@@ -86,11 +152,19 @@ def _plan(args) -> int:
             if args.phi1 is None:
                 raise UserError("--cross needs --to PHI1")
             phi0 = params.phi0 if args.phi0 is None else args.phi0
-            tr = plan_move(params, phi0, args.phi1, args.u_max, dt_out=args.dt_out,
-                           headroom=headroom)
+            tr = plan_move(
+                params, phi0, args.phi1, args.u_max, dt_out=args.dt_out, headroom=headroom
+            )
         else:
-            tr = plan(params, regime=args.regime, phi0=args.phi0, phi1=args.phi1,
-                      u_max=args.u_max, dt_out=args.dt_out, headroom=headroom)
+            tr = plan(
+                params,
+                regime=args.regime,
+                phi0=args.phi0,
+                phi1=args.phi1,
+                u_max=args.u_max,
+                dt_out=args.dt_out,
+                headroom=headroom,
+            )
     except PlanningError as e:
         raise UserError(f"{args.params}: cannot plan this move: {e}") from None
     m = tr.meta
@@ -98,17 +172,23 @@ def _plan(args) -> int:
     fb = None
     if args.feedback:
         from controllers.switching import BangBangLaw, simulate_feedback, switching_curve
+
         lo, hi = sorted((m["phi0"], m["phi_target"]))
         pad = 0.1 * (hi - lo) + 1.0
-        curve = switching_curve(params, m["phi_target"], m["u_max"],
-                                phi_range=(lo - pad, hi + pad))
+        curve = switching_curve(params, m["phi_target"], m["u_max"], phi_range=(lo - pad, hi + pad))
         r = simulate_feedback(params, BangBangLaw(curve), phi0=m["phi0"])
-        fb = {"sample_rate": params.experiment.sample_rate, "t_arrival": r.t_arrival,
-              "late": r.t_arrival - m["t_final"], "phi_arrival": r.phi_arrival,
-              "miss": r.miss, "n_switches": r.n_switches}
+        fb = {
+            "sample_rate": params.experiment.sample_rate,
+            "t_arrival": r.t_arrival,
+            "late": r.t_arrival - m["t_final"],
+            "phi_arrival": r.phi_arrival,
+            "miss": r.miss,
+            "n_switches": r.n_switches,
+        }
     fig = None
     if args.plot:
         from controllers.phase_plot import phase_plane_figure
+
         fig = phase_plane_figure(params, trajectory=tr)
     # every result computed: now write the outputs (each atomically)
     to_stdout = args.output == "-"
@@ -132,28 +212,36 @@ def _plan(args) -> int:
     else:
         # the CSV owns standard output with -o -: the summary goes to standard error then
         say = (lambda msg: _say(args, msg)) if to_stdout else print
-        say(f"regime {m['regime']}: sequence {m['sequence']} V, switch {m['t_switch']:.6f} s, "
-            f"end {m['t_final']:.6f} s, phi {m['phi0']:.6f} -> {m['phi_final']:.6f} rad")
+        say(
+            f"regime {m['regime']}: sequence {m['sequence']} V, switch {m['t_switch']:.6f} s, "
+            f"end {m['t_final']:.6f} s, phi {m['phi0']:.6f} -> {m['phi_final']:.6f} rad"
+        )
         if cost is not None:
-            say(f"headroom {100 * m['headroom']:.1f} % (u_max {m['u_max']:g} V of the "
+            say(
+                f"headroom {100 * m['headroom']:.1f} % (u_max {m['u_max']:g} V of the "
                 f"{m['u_supply']:g} V supply): costs {1e3 * (m['t_final'] - cost):.3f} ms "
                 f"({100 * (m['t_final'] / cost - 1):+.2f} %) against u_max = u_supply "
-                f"(end {cost:.6f} s)")
+                f"(end {cost:.6f} s)"
+            )
         if fb is not None:
-            say(f"eq. (10) feedback at {fb['sample_rate']:g} Hz: arrives {fb['t_arrival']:.6f} s "
+            say(
+                f"eq. (10) feedback at {fb['sample_rate']:g} Hz: arrives {fb['t_arrival']:.6f} s "
                 f"({1e3 * fb['late']:+.3f} ms), {fb['miss']:+.4g} rad from the target, "
-                f"{fb['n_switches']} switch(es)")
+                f"{fb['n_switches']} switch(es)"
+            )
     return 0
 
 
 def _cost_of_headroom(params, m, dt_out):
     """End time of the same move planned at ``u_max = u_supply`` (None if it cannot be)."""
     from controllers.planner import PlanningError, plan_move
+
     if m["headroom"] == 0.0:
         return m["t_final"]
     try:
-        return plan_move(params, m["phi0"], m["phi_target"], params.experiment.u_supply,
-                         dt_out=dt_out).t_final
+        return plan_move(
+            params, m["phi0"], m["phi_target"], params.experiment.u_supply, dt_out=dt_out
+        ).t_final
     except PlanningError:
         return None
 

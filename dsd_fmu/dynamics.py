@@ -20,6 +20,7 @@ Dry friction at zero speed (stick/slip): at ``omega = 0`` the drive sticks while
 This is what :func:`omega_dot` returns at ``omega == 0`` and what the simulators do; it has
 no chattering because a stuck drive stays exactly at rest.
 """
+
 from __future__ import annotations
 
 import numba
@@ -28,8 +29,17 @@ import numpy as np
 from . import kinematics as kin
 from .params import KERNEL_FIELDS
 
-__all__ = ["terms", "omega_dot", "current", "mechanical_energy", "motor_power", "pack",
-           "IDX", "NPAR", "link_arrays"]
+__all__ = [
+    "terms",
+    "omega_dot",
+    "current",
+    "mechanical_energy",
+    "motor_power",
+    "pack",
+    "IDX",
+    "NPAR",
+    "link_arrays",
+]
 
 # Layout of the packed parameter vector used by the compiled kernels: one slot per plant
 # parameter of FIELDS (those with an FMU name), in that order, keyed by dotted path.
@@ -39,7 +49,7 @@ NPAR = len(IDX)
 _K_G, _LAM, _K_D = IDX["geometry.K_G"], IDX["geometry.lam"], IDX["geometry.K_D"]
 _J_M, _K_M, _K_E = IDX["motor.J_M"], IDX["motor.k_m"], IDX["motor.k_E"]
 _R_M, _B_M = IDX["motor.R_M"], IDX["motor.b_M"]
-_LINK1, _LINK2 = IDX["link.regime1.J"], IDX["link.regime2.J"]   # then b, M_FR
+_LINK1, _LINK2 = IDX["link.regime1.J"], IDX["link.regime2.J"]  # then b, M_FR
 
 
 def pack(p) -> np.ndarray:
@@ -64,8 +74,7 @@ def terms(g, dg, omega, u, m_ext, K_G, J_M, k_m, k_E, R_M, b_M, J, b, M_FR):
     K_Mb = k_m / R_M
     K_Ma = b_M + k_E * k_m / R_M
     M = J_M + JG * g * g
-    A = (K_Mb * u - (K_Ma + bG * g * g) * omega - JG * g * dg * omega * omega / K_G
-         + g * m_ext / K_G)
+    A = K_Mb * u - (K_Ma + bG * g * g) * omega - JG * g * dg * omega * omega / K_G + g * m_ext / K_G
     F = (M_FR / K_G) * np.abs(g)
     return M, A, F
 
@@ -79,7 +88,7 @@ _terms_nb = numba.njit(cache=True)(terms)
 @numba.njit(cache=True)
 def kin_nb(phi, P):
     """(g, dg/dalpha, regime) at rotor angle ``phi`` for packed parameters ``P``."""
-    if np.isnan(P[_LAM]):                   # fixed-ratio drive
+    if np.isnan(P[_LAM]):  # fixed-ratio drive
         return 1.0 / P[_K_D], 0.0, 1
     a = phi / P[_K_G]
     lam = P[_LAM]
@@ -92,8 +101,22 @@ def terms_nb(phi, omega, u, m_ext, P):
     """Scalar (M, A, F) at a state for packed parameters (see :func:`terms`)."""
     g, dg, reg = kin_nb(phi, P)
     o = _LINK1 if reg == 1 else _LINK2
-    return _terms_nb(g, dg, omega, u, m_ext, P[_K_G], P[_J_M], P[_K_M], P[_K_E], P[_R_M],
-                     P[_B_M], P[o], P[o + 1], P[o + 2])
+    return _terms_nb(
+        g,
+        dg,
+        omega,
+        u,
+        m_ext,
+        P[_K_G],
+        P[_J_M],
+        P[_K_M],
+        P[_K_E],
+        P[_R_M],
+        P[_B_M],
+        P[o],
+        P[o + 1],
+        P[o + 2],
+    )
 
 
 # ---- numpy (vectorised) API --------------------------------------------------------------
@@ -104,22 +127,48 @@ def link_arrays(phi, p):
     if p.fixed_ratio:
         one = np.ones_like(phi)
         r = p.regime1
-        return (one / p.geometry.K_D, 0.0 * one, one.astype(int), r.J * one, r.b * one,
-                r.M_FR * one)
+        return (
+            one / p.geometry.K_D,
+            0.0 * one,
+            one.astype(int),
+            r.J * one,
+            r.b * one,
+            r.M_FR * one,
+        )
     a = phi / K_G
     lam = p.geometry.lam
     reg = kin.regime(a, lam)
     r1, r2 = p.regime1, p.regime2
     sel = reg == 1
-    return (kin.g(a, lam), kin.dg_dalpha(a, lam), reg, np.where(sel, r1.J, r2.J),
-            np.where(sel, r1.b, r2.b), np.where(sel, r1.M_FR, r2.M_FR))
+    return (
+        kin.g(a, lam),
+        kin.dg_dalpha(a, lam),
+        reg,
+        np.where(sel, r1.J, r2.J),
+        np.where(sel, r1.b, r2.b),
+        np.where(sel, r1.M_FR, r2.M_FR),
+    )
 
 
 def _terms_np(phi, omega, u, m_ext, p):
     g, dg, _, J, b, M_FR = link_arrays(phi, p)
     m = p.motor
-    return terms(g, dg, np.asarray(omega, float), u, m_ext, p.geometry.K_G, m.J_M, m.k_m,
-                 m.k_E, m.R_M, m.b_M, J, b, M_FR)
+    return terms(
+        g,
+        dg,
+        np.asarray(omega, float),
+        u,
+        m_ext,
+        p.geometry.K_G,
+        m.J_M,
+        m.k_m,
+        m.k_E,
+        m.R_M,
+        m.b_M,
+        J,
+        b,
+        M_FR,
+    )
 
 
 def omega_dot(phi, omega, u, p, m_ext=0.0):
@@ -144,7 +193,7 @@ def mechanical_energy(phi, omega, p):
     """Kinetic energy of rotor and link: ``(J_M + J_Gi g^2) omega^2 / 2`` (J)."""
     g, _, _, J, _, _ = link_arrays(phi, p)
     K_G = p.geometry.K_G
-    return 0.5 * (p.motor.J_M + J / K_G ** 2 * g * g) * np.asarray(omega, float) ** 2
+    return 0.5 * (p.motor.J_M + J / K_G**2 * g * g) * np.asarray(omega, float) ** 2
 
 
 def motor_power(omega, u, p):

@@ -7,6 +7,7 @@ row, key or value).
 >>> issubclass(ParamError, DsdError) and issubclass(BuildError, DsdError)
 True
 """
+
 from __future__ import annotations
 
 __all__ = ["DsdError", "UserError", "ParamError", "BuildError"]

@@ -3,6 +3,7 @@
 A command either leaves its complete output or none: files are written to a temporary name
 beside the target and renamed into place only when finished.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -14,8 +15,6 @@ from pathlib import Path
 from .errors import UserError
 
 __all__ = ["UserError", "atomic_path", "atomic_dir", "atomic_write_text"]
-
-
 
 
 @contextlib.contextmanager
@@ -37,7 +36,7 @@ def atomic_path(path: str | os.PathLike):
     try:
         yield tmp
         if tmp.exists():
-            os.chmod(tmp, 0o666 & ~_umask())     # mkstemp makes 0600; give the usual mode
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual mode
         os.replace(tmp, path)
     finally:
         if tmp.exists():

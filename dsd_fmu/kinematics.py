@@ -24,6 +24,7 @@ True
 >>> float(abs(g(alpha_extreme(lam), lam))) < 1e-12
 True
 """
+
 from __future__ import annotations
 
 import math
@@ -37,8 +38,19 @@ from numpy.typing import ArrayLike
 if TYPE_CHECKING:
     from .params import DriveParams
 
-__all__ = ["beta", "g", "dg_dalpha", "K_D", "regime", "alpha_extreme", "beta_max",
-           "beta_dot", "extreme_positions", "LinkState", "link_state"]
+__all__ = [
+    "beta",
+    "g",
+    "dg_dalpha",
+    "K_D",
+    "regime",
+    "alpha_extreme",
+    "beta_max",
+    "beta_dot",
+    "extreme_positions",
+    "LinkState",
+    "link_state",
+]
 
 
 @register_jitable
@@ -106,6 +118,7 @@ def extreme_positions(lam: float, K_G: float, phi_min: float, phi_max: float) ->
 
 class LinkState(NamedTuple):
     """Crank angle ``alpha`` (rad), link angle ``beta`` (rad), link speed ``beta_dot`` (rad/s)."""
+
     alpha: np.ndarray
     beta: np.ndarray
     beta_dot: np.ndarray

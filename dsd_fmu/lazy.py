@@ -4,6 +4,7 @@
 >>> getattr_("nominal").__name__
 'nominal'
 """
+
 from __future__ import annotations
 
 import importlib

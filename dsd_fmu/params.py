@@ -21,6 +21,7 @@ Examples
 >>> p.with_values({"motor.J_M": 2e-5}).motor.J_M
 2e-05
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -37,9 +38,25 @@ from .errors import ParamError
 from .io import atomic_write_text
 
 __all__ = [
-    "ParamError", "Field", "FIELDS", "Geometry", "Motor", "Link", "Experiment", "Encoder",
-    "Gains", "DriveParams", "load_params", "save_params", "NOMINAL_PATH", "nominal",
-    "params_to_toml", "KERNEL_FIELDS", "FMU_NAME_TO_PATH", "PATH_TO_FMU_NAME", "field_of",
+    "ParamError",
+    "Field",
+    "FIELDS",
+    "Geometry",
+    "Motor",
+    "Link",
+    "Experiment",
+    "Encoder",
+    "Gains",
+    "DriveParams",
+    "load_params",
+    "save_params",
+    "NOMINAL_PATH",
+    "nominal",
+    "params_to_toml",
+    "KERNEL_FIELDS",
+    "FMU_NAME_TO_PATH",
+    "PATH_TO_FMU_NAME",
+    "field_of",
 ]
 
 #: The nominal parameter file shipped with the package (a copy of ``data/nominal.toml``).
@@ -49,15 +66,16 @@ NOMINAL_PATH = Path(__file__).with_name("nominal.toml")
 @dataclass(frozen=True)
 class Field:
     """One parameter: where it lives in the file, its unit and its admissible range."""
-    section: str        # dotted TOML table, e.g. "link.regime1"
+
+    section: str  # dotted TOML table, e.g. "link.regime1"
     key: str
     unit: str
-    rule: str           # "pos" (> 0), "nonneg" (>= 0), "gt1" (> 1), "nonzero", "int_pos", "decoding", "phi0"
+    rule: str  # "pos" (> 0), "nonneg" (>= 0), "gt1" (> 1), "nonzero", "int_pos", "decoding", "phi0"
     description: str
-    optional: bool = False   # present in some drive kinds only (lam vs K_D)
-    fmu: str | None = None   # name of the plant FMU's parameter (and the kernel slot), if any
+    optional: bool = False  # present in some drive kinds only (lam vs K_D)
+    fmu: str | None = None  # name of the plant FMU's parameter (and the kernel slot), if any
     per_volt: str | None = None  # sysid's per-volt name: value R_M / (k_m K_G^gear_power)
-    gear_power: int = 0      # power of K_G reflecting it to the motor shaft (J_G = J / K_G^2)
+    gear_power: int = 0  # power of K_G reflecting it to the motor shaft (J_G = J / K_G^2)
 
     @property
     def path(self) -> str:
@@ -84,19 +102,44 @@ _LINK_FIELDS = [  # key, unit, rule, description, per-volt prefix, gear power
 
 FIELDS: tuple[Field, ...] = (
     Field("geometry", "K_G", "1", "pos", "gear ratio, phi = K_G * alpha", fmu="K_G"),
-    Field("geometry", "lam", "1", "gt1", "l_ML / l_C of the crank linkage (> 1)", optional=True,
-          fmu="lam"),
-    Field("geometry", "K_D", "1", "nonzero", "constant transmission ratio of a fixed-ratio drive",
-          optional=True, fmu="K_D_fixed"),
+    Field(
+        "geometry",
+        "lam",
+        "1",
+        "gt1",
+        "l_ML / l_C of the crank linkage (> 1)",
+        optional=True,
+        fmu="lam",
+    ),
+    Field(
+        "geometry",
+        "K_D",
+        "1",
+        "nonzero",
+        "constant transmission ratio of a fixed-ratio drive",
+        optional=True,
+        fmu="K_D_fixed",
+    ),
     Field("motor", "J_M", "kg m^2", "pos", "rotor (+ gear) inertia", fmu="J_M", per_volt="a_M"),
     Field("motor", "k_m", "N m/A", "pos", "torque constant", fmu="k_m"),
     Field("motor", "k_E", "V s/rad", "pos", "back-EMF constant", fmu="k_E"),
     Field("motor", "R_M", "ohm", "pos", "terminal resistance", fmu="R_M"),
-    Field("motor", "b_M", "N m s/rad", "nonneg", "viscous friction on the motor shaft",
-          fmu="b_M"),
-    *[Field(f"link.regime{i}", k, u, r, f"{d}, regime {i}", optional=(i == 2), fmu=f"{k}_{i}",
-            per_volt=f"{pv}{i}", gear_power=gp)
-      for i in (1, 2) for (k, u, r, d, pv, gp) in _LINK_FIELDS],
+    Field("motor", "b_M", "N m s/rad", "nonneg", "viscous friction on the motor shaft", fmu="b_M"),
+    *[
+        Field(
+            f"link.regime{i}",
+            k,
+            u,
+            r,
+            f"{d}, regime {i}",
+            optional=(i == 2),
+            fmu=f"{k}_{i}",
+            per_volt=f"{pv}{i}",
+            gear_power=gp,
+        )
+        for i in (1, 2)
+        for (k, u, r, d, pv, gp) in _LINK_FIELDS
+    ],
     Field("experiment", "phi0", "rad", "phi0", 'start rotor angle, or "extreme"'),
     Field("experiment", "u_max", "V", "pos", "voltage bound of the time-optimal planner"),
     Field("experiment", "u_supply", "V", "pos", "voltage the PWM stage can deliver"),
@@ -125,18 +168,28 @@ def field_of(path: str) -> Field:
     try:
         return _FIELD_BY_PATH[path]
     except KeyError:
-        raise ParamError(f"unknown parameter '{path}' (known: "
-                         f"{', '.join(_FIELD_BY_PATH)})") from None
-_SECTIONS = ("geometry", "motor", "link.regime1", "link.regime2", "experiment", "encoder",
-             "backstepping")
-_FREEFORM = ("identification",)   # tables kept as they are (written by sysid)
+        raise ParamError(
+            f"unknown parameter '{path}' (known: {', '.join(_FIELD_BY_PATH)})"
+        ) from None
+
+
+_SECTIONS = (
+    "geometry",
+    "motor",
+    "link.regime1",
+    "link.regime2",
+    "experiment",
+    "encoder",
+    "backstepping",
+)
+_FREEFORM = ("identification",)  # tables kept as they are (written by sysid)
 
 
 @dataclass(frozen=True)
 class Geometry:
     K_G: float
-    lam: float | None = None     # crank drive
-    K_D: float | None = None     # fixed-ratio drive
+    lam: float | None = None  # crank drive
+    K_D: float | None = None  # fixed-ratio drive
 
     @property
     def fixed_ratio(self) -> bool:
@@ -187,6 +240,7 @@ class Gains:
 @dataclass(frozen=True)
 class DriveParams:
     """All parameters of one drive, SI units.  Immutable: use :meth:`with_values`."""
+
     geometry: Geometry
     motor: Motor
     regime1: Link
@@ -249,9 +303,15 @@ class DriveParams:
         if path not in _FIELD_BY_PATH:
             raise ParamError(f"{self.source}: unknown parameter '{path}'")
         sec, key = path.rsplit(".", 1)
-        obj = {"geometry": self.geometry, "motor": self.motor, "link.regime1": self.regime1,
-               "link.regime2": self.regime2, "experiment": self.experiment,
-               "encoder": self.encoder, "backstepping": self.backstepping}[sec]
+        obj = {
+            "geometry": self.geometry,
+            "motor": self.motor,
+            "link.regime1": self.regime1,
+            "link.regime2": self.regime2,
+            "experiment": self.experiment,
+            "encoder": self.encoder,
+            "backstepping": self.backstepping,
+        }[sec]
         if obj is None:
             raise ParamError(f"{self.source}: '{path}' is not defined for this drive")
         return obj, key
@@ -276,10 +336,14 @@ class DriveParams:
         link = {"regime1": dataclasses.asdict(self.regime1)}
         if self.regime2 is not None:
             link["regime2"] = dataclasses.asdict(self.regime2)
-        d = {"geometry": g, "motor": dataclasses.asdict(self.motor), "link": link,
-             "experiment": dataclasses.asdict(self.experiment),
-             "encoder": dataclasses.asdict(self.encoder),
-             "backstepping": dataclasses.asdict(self.backstepping)}
+        d = {
+            "geometry": g,
+            "motor": dataclasses.asdict(self.motor),
+            "link": link,
+            "experiment": dataclasses.asdict(self.experiment),
+            "encoder": dataclasses.asdict(self.encoder),
+            "backstepping": dataclasses.asdict(self.backstepping),
+        }
         if self.identification:
             d["identification"] = dict(self.identification)
         return d
@@ -297,9 +361,15 @@ class DriveParams:
         row, in that order (``dsd_fmu.dynamics.IDX``).  A crank drive has ``K_D = nan``; a
         fixed-ratio drive has ``lam = nan`` and regime 2 equal to regime 1 (never used)."""
         values = dict(self.items())
-        return np.array([values.get(f.path.replace("regime2", "regime1")
-                                    if self.regime2 is None else f.path, np.nan)
-                         for f in KERNEL_FIELDS], dtype=np.float64)
+        return np.array(
+            [
+                values.get(
+                    f.path.replace("regime2", "regime1") if self.regime2 is None else f.path, np.nan
+                )
+                for f in KERNEL_FIELDS
+            ],
+            dtype=np.float64,
+        )
 
 
 # ---------------------------------------------------------------------------------------
@@ -344,17 +414,20 @@ def _check_layout(d: Mapping[str, Any], source: str) -> None:
     """No unknown section or key anywhere."""
     if not isinstance(d, Mapping):
         raise ParamError(f"{source}: expected a table of sections, got {type(d).__name__}")
-    allowed_top = {"geometry", "motor", "link", "experiment", "encoder", "backstepping",
-                   *_FREEFORM}
+    allowed_top = {"geometry", "motor", "link", "experiment", "encoder", "backstepping", *_FREEFORM}
     for k in d:
         if k not in allowed_top:
-            raise ParamError(f"{source}: unknown section [{k}] (expected one of "
-                             f"{', '.join(sorted(allowed_top))})")
+            raise ParamError(
+                f"{source}: unknown section [{k}] (expected one of "
+                f"{', '.join(sorted(allowed_top))})"
+            )
     link = d.get("link", {})
     if isinstance(link, Mapping):
         for k in link:
             if k not in ("regime1", "regime2"):
-                raise ParamError(f"{source}: unknown section [link.{k}] (expected regime1, regime2)")
+                raise ParamError(
+                    f"{source}: unknown section [link.{k}] (expected regime1, regime2)"
+                )
     for sec in _SECTIONS:
         t = _table(d, sec)
         if t is None:
@@ -372,17 +445,23 @@ def _drive_kind(d: Mapping[str, Any], source: str) -> tuple[bool, bool, bool]:
     geo = _table(d, "geometry") or {}
     has_lam, has_kd = "lam" in geo, "K_D" in geo
     if has_lam and has_kd:
-        raise ParamError(f"{source}: give either 'geometry.lam' (crank drive) or 'geometry.K_D' "
-                         "(fixed-ratio drive), not both")
+        raise ParamError(
+            f"{source}: give either 'geometry.lam' (crank drive) or 'geometry.K_D' "
+            "(fixed-ratio drive), not both"
+        )
     if not has_lam and not has_kd:
-        raise ParamError(f"{source}: missing key 'geometry.lam' (or 'geometry.K_D' for a "
-                         "fixed-ratio drive)")
+        raise ParamError(
+            f"{source}: missing key 'geometry.lam' (or 'geometry.K_D' for a fixed-ratio drive)"
+        )
     has_r2 = _table(d, "link.regime2") is not None
     if has_kd and has_r2:
-        raise ParamError(f"{source}: a fixed-ratio drive (geometry.K_D) has one regime; remove "
-                         "[link.regime2]")
+        raise ParamError(
+            f"{source}: a fixed-ratio drive (geometry.K_D) has one regime; remove [link.regime2]"
+        )
     if has_lam and not has_r2:
-        raise ParamError(f"{source}: missing section [link.regime2] (a crank drive has two regimes)")
+        raise ParamError(
+            f"{source}: missing section [link.regime2] (a crank drive has two regimes)"
+        )
     return has_lam, has_kd, has_r2
 
 
@@ -410,22 +489,33 @@ def _parse(d: Mapping[str, Any], source: str) -> DriveParams:
         s = f"link.regime{i}"
         return Link(vals[f"{s}.J"], vals[f"{s}.b"], vals[f"{s}.M_FR"]) if f"{s}.J" in vals else None
 
-    exp = Experiment(vals["experiment.phi0"], vals["experiment.u_max"],
-                     vals["experiment.u_supply"], vals["experiment.sample_rate"])
+    exp = Experiment(
+        vals["experiment.phi0"],
+        vals["experiment.u_max"],
+        vals["experiment.u_supply"],
+        vals["experiment.sample_rate"],
+    )
     if exp.u_max > exp.u_supply:
-        raise ParamError(f"{source}: 'experiment.u_max' = {exp.u_max} V exceeds "
-                         f"'experiment.u_supply' = {exp.u_supply} V")
+        raise ParamError(
+            f"{source}: 'experiment.u_max' = {exp.u_max} V exceeds "
+            f"'experiment.u_supply' = {exp.u_supply} V"
+        )
     ident = d.get("identification", {})
     if not isinstance(ident, Mapping):
         raise ParamError(f"{source}: 'identification' must be a table")
     return DriveParams(
         geometry=Geometry(vals["geometry.K_G"], vals.get("geometry.lam"), vals.get("geometry.K_D")),
         motor=Motor(*(vals[f"motor.{k}"] for k in ("J_M", "k_m", "k_E", "R_M", "b_M"))),
-        regime1=link(1), regime2=link(2), experiment=exp,
+        regime1=link(1),
+        regime2=link(2),
+        experiment=exp,
         encoder=Encoder(vals["encoder.ppr"], vals["encoder.decoding"]),
-        backstepping=Gains(vals["backstepping.k1"], vals["backstepping.k2"],
-                           vals["backstepping.kappa"]),
-        identification=dict(ident), source=source)
+        backstepping=Gains(
+            vals["backstepping.k1"], vals["backstepping.k2"], vals["backstepping.kappa"]
+        ),
+        identification=dict(ident),
+        source=source,
+    )
 
 
 def load_params(path: str | os.PathLike) -> DriveParams:

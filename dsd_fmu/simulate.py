@@ -28,6 +28,7 @@ Examples
 >>> r.to_pandas().columns[:4].tolist()
 ['time', 'phi', 'omega', 'alpha']
 """
+
 from __future__ import annotations
 
 import math
@@ -45,8 +46,14 @@ from .dynamics import current, link_arrays, terms_nb
 from .errors import UserError
 from .params import DriveParams
 
-__all__ = ["SimResult", "simulate", "simulate_zoh", "encoder_counts", "step_profile",
-           "paper_bang_bang"]
+__all__ = [
+    "SimResult",
+    "simulate",
+    "simulate_zoh",
+    "encoder_counts",
+    "step_profile",
+    "paper_bang_bang",
+]
 
 
 # ---- compiled fixed-step kernel ----------------------------------------------------------
@@ -62,8 +69,10 @@ def _rk4(phi, om, u, m, P, s, h):
     k2p, k2o = om + 0.5 * h * k1o, _acc(phi + 0.5 * h * k1p, om + 0.5 * h * k1o, u, m, P, s)
     k3p, k3o = om + 0.5 * h * k2o, _acc(phi + 0.5 * h * k2p, om + 0.5 * h * k2o, u, m, P, s)
     k4p, k4o = om + h * k3o, _acc(phi + h * k3p, om + h * k3o, u, m, P, s)
-    return (phi + h / 6.0 * (k1p + 2 * k2p + 2 * k3p + k4p),
-            om + h / 6.0 * (k1o + 2 * k2o + 2 * k3o + k4o))
+    return (
+        phi + h / 6.0 * (k1p + 2 * k2p + 2 * k3p + k4p),
+        om + h / 6.0 * (k1o + 2 * k2o + 2 * k3o + k4o),
+    )
 
 
 @numba.njit(cache=True)
@@ -114,7 +123,7 @@ def substep(phi, om, u, m, P, h):
     if s2 == 0.0 or rest <= 0.0:
         return phic, 0.0
     phi2, om2 = _rk4(phic, 0.0, u, m, P, s2, rest)
-    if om2 * s2 < 0.0:          # cannot reverse twice within one substep: it sticks
+    if om2 * s2 < 0.0:  # cannot reverse twice within one substep: it sticks
         return phic, 0.0
     return phi2, om2
 
@@ -144,6 +153,7 @@ def simulate_zoh(P, phi0, om0, u, m_ext, dt, nsub):
 @dataclass
 class SimResult:
     """Time histories of a simulation; derived signals are computed from (phi, omega)."""
+
     params: DriveParams
     t: np.ndarray
     phi: np.ndarray
@@ -187,10 +197,20 @@ class SimResult:
     def to_pandas(self) -> pd.DataFrame:
         """Columns: time, phi, omega, alpha, beta, beta_dot, regime, current, voltage, M_ext."""
         alpha, beta, beta_dot = self.link
-        return pd.DataFrame({"time": self.t, "phi": self.phi, "omega": self.omega,
-                             "alpha": alpha, "beta": beta, "beta_dot": beta_dot,
-                             "regime": self.regime, "current": self.current, "voltage": self.u,
-                             "M_ext": self.m_ext})
+        return pd.DataFrame(
+            {
+                "time": self.t,
+                "phi": self.phi,
+                "omega": self.omega,
+                "alpha": alpha,
+                "beta": beta,
+                "beta_dot": beta_dot,
+                "regime": self.regime,
+                "current": self.current,
+                "voltage": self.u,
+                "M_ext": self.m_ext,
+            }
+        )
 
 
 def encoder_counts(phi: ArrayLike, counts_per_rev: int, phi_ref: float = 0.0) -> np.ndarray:
@@ -214,16 +234,18 @@ def step_profile(steps: Sequence[tuple[float, float]]) -> Callable[[ArrayLike], 
         raise UserError("a step profile needs at least one step (t_start, value), got none")
     if not (np.all(np.isfinite(ts)) and np.all(np.isfinite(vs))):
         i = int(np.flatnonzero(~(np.isfinite(ts) & np.isfinite(vs)))[0])
-        raise UserError(f"step {i + 1} ({ts[i]:g} s, {vs[i]:g}): times and values must be "
-                        "finite")
+        raise UserError(f"step {i + 1} ({ts[i]:g} s, {vs[i]:g}): times and values must be finite")
     if np.any(np.diff(ts) <= 0):
         i = int(np.flatnonzero(np.diff(ts) <= 0)[0]) + 1
-        raise UserError(f"step {i + 1} starts at {ts[i]:g} s, not after step {i} at "
-                        f"{ts[i - 1]:g} s: step times must be strictly increasing")
+        raise UserError(
+            f"step {i + 1} starts at {ts[i]:g} s, not after step {i} at "
+            f"{ts[i - 1]:g} s: step times must be strictly increasing"
+        )
 
     def f(t):
         i = np.searchsorted(ts, t, side="right") - 1
         return np.where(i < 0, 0.0, vs[np.clip(i, 0, None)])
+
     f.breakpoints = ts
     return f
 
@@ -252,16 +274,17 @@ def _check_times(t) -> np.ndarray:
         raise UserError(f"t must be finite, got t[{i}] = {t[i]}")
     if np.any(np.diff(t) <= 0):
         i = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
-        raise UserError(f"t must be strictly increasing, got t[{i}] = {t[i]:.9g} s after "
-                        f"t[{i - 1}] = {t[i - 1]:.9g} s")
+        raise UserError(
+            f"t must be strictly increasing, got t[{i}] = {t[i]:.9g} s after "
+            f"t[{i - 1}] = {t[i - 1]:.9g} s"
+        )
     return t
 
 
 def _sampled(name, x, fun, t) -> np.ndarray:
     """Input ``x`` at the times ``t``: ``fun(t)`` for a function, else ``x`` broadcast to the
     shape of ``t`` (a number or an array like ``t``)."""
-    what = (f"{name} must be a number, a function of time or an array of the shape of t "
-            f"{t.shape}")
+    what = f"{name} must be a number, a function of time or an array of the shape of t {t.shape}"
     try:
         a = np.asarray(fun(t) if fun is not None else x, dtype=float)
         if fun is None:
@@ -291,16 +314,27 @@ def _uniform_step(t) -> float:
     dts = np.diff(t)
     dt = dts.mean()
     if np.max(np.abs(dts - dt)) > 1e-9 * max(dt, 1.0):
-        raise UserError(f"method='rk4' needs a uniform time grid, got steps from "
-                        f"{dts.min():.9g} to {dts.max():.9g} s; use method='reference'")
+        raise UserError(
+            f"method='rk4' needs a uniform time grid, got steps from "
+            f"{dts.min():.9g} to {dts.max():.9g} s; use method='reference'"
+        )
     return dt
 
 
 # ---- entry point ---------------------------------------------------------------------------
-def simulate(params: DriveParams, t: ArrayLike, u: ArrayLike | Callable, m_ext: ArrayLike |
-             Callable = 0.0, *, phi0: float | None = None, omega0: float = 0.0,
-             method: str = "rk4", substeps: int = 8, rtol: float = 1e-11,
-             atol: float = 1e-12) -> SimResult:
+def simulate(
+    params: DriveParams,
+    t: ArrayLike,
+    u: ArrayLike | Callable,
+    m_ext: ArrayLike | Callable = 0.0,
+    *,
+    phi0: float | None = None,
+    omega0: float = 0.0,
+    method: str = "rk4",
+    substeps: int = 8,
+    rtol: float = 1e-11,
+    atol: float = 1e-12,
+) -> SimResult:
     """Simulate the drive on the time grid ``t``.
 
     Parameters
@@ -323,12 +357,16 @@ def simulate(params: DriveParams, t: ArrayLike, u: ArrayLike | Callable, m_ext: 
     u_s, m_s = _sampled("u", u, ufun, t), _sampled("m_ext", m_ext, mfun, t)
     P = params.vector()
     if method == "rk4":
-        if not (isinstance(substeps, (int, np.integer)) and not isinstance(substeps, bool)
-                and substeps >= 1):
+        if not (
+            isinstance(substeps, (int, np.integer))
+            and not isinstance(substeps, bool)
+            and substeps >= 1
+        ):
             raise UserError(f"substeps must be a whole number >= 1, got {substeps!r}")
         # simulate_zoh returns the states at t[0], ..., t[-1]: len(u_s) - 1 samples
-        phi, om = simulate_zoh(P, phi0, omega0, u_s[:-1].copy(), m_s[:-1].copy(),
-                               _uniform_step(t), int(substeps))
+        phi, om = simulate_zoh(
+            P, phi0, omega0, u_s[:-1].copy(), m_s[:-1].copy(), _uniform_step(t), int(substeps)
+        )
     elif method == "reference":
         phi, om = _reference(P, t, u_s, m_s, ufun, mfun, phi0, omega0, rtol, atol)
     else:
@@ -349,8 +387,9 @@ def _reference(P, t, u_s, m_s, ufun, mfun, phi0, om0, rtol, atol):
     def held(fun, samples):
         if fun is not None:
             return lambda tt: float(fun(tt))
-        return lambda tt: float(samples[min(max(np.searchsorted(t, tt, side="right") - 1, 0),
-                                            len(t) - 1)])
+        return lambda tt: float(
+            samples[min(max(np.searchsorted(t, tt, side="right") - 1, 0), len(t) - 1)]
+        )
 
     uf, mf = held(ufun, u_s), held(mfun, m_s)
     phi_out = np.empty_like(t)
@@ -379,12 +418,12 @@ def _segment(P, a, b, y, uf, mf, t, phi_out, om_out, rtol, atol):
     """Integrate one input segment [a, b], splitting at speed zero crossings."""
     tc = a
     sel_all = (t >= a) & (t < b)
-    forced = 0.0                        # slip direction right after a breakaway
+    forced = 0.0  # slip direction right after a breakaway
     while tc < b:
         phi, om = float(y[0]), float(y[1])
         if om == 0.0 and forced != 0.0:
             s, forced = forced, 0.0
-        else:                           # sign(omega); at rest sign(A), or 0 while stuck
+        else:  # sign(omega); at rest sign(A), or 0 while stuck
             s = _slip_sign(phi, om, uf(tc), mf(tc), P)
         if s == 0.0:
             te = _breakaway_time(P, phi, tc, b, uf, mf, rtol, atol)
@@ -418,27 +457,39 @@ def _segment(P, a, b, y, uf, mf, t, phi_out, om_out, rtol, atol):
 def _breakaway_time(P, phi, tc, b, uf, mf, rtol, atol) -> float:
     """First time in ``[tc, b]`` at which the drive stuck at ``phi`` breaks away,
     ``|A(t)| > F`` (only possible if the input varies); ``b`` if it stays stuck."""
+
     def brk(tt, yy):
         M, A, F = terms_nb(phi, 0.0, uf(tt), mf(tt), P)
         return abs(A) - F
+
     brk.terminal, brk.direction = True, 1
-    sol = solve_ivp(lambda tt, yy: [0.0], (tc, b), [0.0], events=brk, rtol=rtol,
-                    atol=atol, max_step=(b - tc) / 4)
+    sol = solve_ivp(
+        lambda tt, yy: [0.0],
+        (tc, b),
+        [0.0],
+        events=brk,
+        rtol=rtol,
+        atol=atol,
+        max_step=(b - tc) / 4,
+    )
     return sol.t_events[0][0] if sol.t_events[0].size else b
 
 
 def _slip(P, tc, b, y, s, uf, mf, rtol, atol):
     """DOP853 from ``(tc, y)`` to ``b`` with friction sign ``s``, ending where the speed
     falls to zero (``status == 1``)."""
+
     def rhs(tt, yy):
         M, A, F = terms_nb(yy[0], yy[1], uf(tt), mf(tt), P)
         return [yy[1], (A - F * s) / M]
 
     def zero(tt, yy):
         return yy[1]
+
     zero.terminal, zero.direction = True, -s
-    sol = solve_ivp(rhs, (tc, b), y, method="DOP853", rtol=rtol, atol=atol,
-                    events=zero, dense_output=True)
+    sol = solve_ivp(
+        rhs, (tc, b), y, method="DOP853", rtol=rtol, atol=atol, events=zero, dense_output=True
+    )
     if not sol.success:
         raise RuntimeError(f"reference integration failed at t={tc}: {sol.message}")
     return sol

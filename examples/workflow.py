@@ -5,6 +5,7 @@
 identify -> build_fmu -> plan -> validate on the sample data (``data/``), then the same chain
 in one call, :func:`controllers.run_pipeline`.  Prints what each step found.
 """
+
 from __future__ import annotations
 
 import sys
@@ -23,7 +24,7 @@ def main(data: Path, out: Path) -> controllers.PipelineResult:
     rig = sysid.load_rig(data / "rig.toml")
     logs = sorted(p for p in (data / "logs").glob("*.csv") if "validate" not in p.name)
     ident = sysid.identify(logs, rig, validate_paths=sorted((data / "logs").glob("*validate*")))
-    model = ident.params                                   # a DriveParams
+    model = ident.params  # a DriveParams
     print(ident.to_pandas()[["name", "estimate", "std_error", "status"]].to_string(index=False))
 
     # 2. the identified model as a native FMU
@@ -36,15 +37,19 @@ def main(data: Path, out: Path) -> controllers.PipelineResult:
 
     # 4. the controllers (on the identified model) against the true rig through the FMU
     truth = dsd_fmu.load_params(data / "rig_true.toml")
-    val = controllers.validate(model, truth, fmu=fmu, trajectories=plans, monte_carlo=2,
-                               robustness=False)
-    print(val.to_pandas()[["regime", "controller", "final_counts", "rms_phi"]]
-          .to_string(index=False))
+    val = controllers.validate(
+        model, truth, fmu=fmu, trajectories=plans, monte_carlo=2, robustness=False
+    )
+    print(
+        val.to_pandas()[["regime", "controller", "final_counts", "rms_phi"]].to_string(index=False)
+    )
 
     # 5. all of it in one call, written as reports
     res = controllers.run_pipeline(data, out / "pipeline", monte_carlo=2)
-    print(f"pipeline: {res.out / 'index.html'} "
-          f"({', '.join(f'{k} {v:.1f} s' for k, v in res.times.items())})")
+    print(
+        f"pipeline: {res.out / 'index.html'} "
+        f"({', '.join(f'{k} {v:.1f} s' for k, v in res.times.items())})"
+    )
     return res
 
 

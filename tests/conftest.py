@@ -1,4 +1,5 @@
 """Shared fixtures: the nominal parameters and a helper to write parameter files."""
+
 from __future__ import annotations
 
 import pytest
@@ -15,5 +16,12 @@ def nominal():
 @pytest.fixture
 def frictionless(nominal):
     """Nominal drive with every friction term zero (motor and link)."""
-    return nominal.with_values({"motor.b_M": 0.0, "link.regime1.b": 0.0, "link.regime1.M_FR": 0.0,
-                                "link.regime2.b": 0.0, "link.regime2.M_FR": 0.0})
+    return nominal.with_values(
+        {
+            "motor.b_M": 0.0,
+            "link.regime1.b": 0.0,
+            "link.regime1.M_FR": 0.0,
+            "link.regime2.b": 0.0,
+            "link.regime2.M_FR": 0.0,
+        }
+    )

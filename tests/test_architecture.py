@@ -1,6 +1,7 @@
 """The structure the project promises: one direction of imports, one parameter table, a
 library API at package level.  The import graph here is our own, from the AST (lazy imports
 inside functions included), independent of the import-linter contract CI also runs."""
+
 from __future__ import annotations
 
 import ast
@@ -64,8 +65,12 @@ def test_imports_run_one_way(graph):
 
 
 def test_nothing_imports_the_cli(graph):
-    bad = [f"{m} -> {t}" for m, ts in graph.items() for t in ts
-           if t.startswith("dsd_cli") and not m.startswith("dsd_cli")]
+    bad = [
+        f"{m} -> {t}"
+        for m, ts in graph.items()
+        for t in ts
+        if t.startswith("dsd_cli") and not m.startswith("dsd_cli")
+    ]
     assert not bad
 
 
@@ -79,7 +84,7 @@ def test_no_import_cycle(graph):
         stack.append(m)
         for t in edges[m]:
             if state.get(t) == 1:
-                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(t):] + [t]))
+                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(t) :] + [t]))
             if t not in state:
                 visit(t)
         stack.pop()
@@ -97,18 +102,31 @@ def test_the_checker_sees_an_upward_import(tmp_path):
     assert _imports("dsd_fmu.x", mods["dsd_fmu.x"], mods) == {"controllers.planner"}
 
 
-@pytest.mark.parametrize("pkg, names", [
-    ("dsd_fmu", ["DriveParams", "load_params", "nominal", "build_fmu", "simulate", "DsdError"]),
-    ("sysid", ["load_rig", "identify", "Identification", "IdentificationError"]),
-    ("controllers", ["plan", "Trajectory", "PlanningError", "validate", "ValidationResult",
-                     "run_pipeline", "PipelineResult"]),
-])
+@pytest.mark.parametrize(
+    "pkg, names",
+    [
+        ("dsd_fmu", ["DriveParams", "load_params", "nominal", "build_fmu", "simulate", "DsdError"]),
+        ("sysid", ["load_rig", "identify", "Identification", "IdentificationError"]),
+        (
+            "controllers",
+            [
+                "plan",
+                "Trajectory",
+                "PlanningError",
+                "validate",
+                "ValidationResult",
+                "run_pipeline",
+                "PipelineResult",
+            ],
+        ),
+    ],
+)
 def test_library_api_at_package_level(pkg, names):
     mod = importlib.import_module(pkg)
     for n in names:
         assert n in mod.__all__, n
         assert getattr(mod, n) is not None
-    for n in mod.__all__:                 # every advertised name resolves
+    for n in mod.__all__:  # every advertised name resolves
         getattr(mod, n)
 
 
@@ -116,6 +134,7 @@ def test_one_error_base_class():
     from controllers import PlanningError
     from dsd_fmu.errors import BuildError, DsdError, ParamError, UserError
     from sysid import IdentificationError
+
     for e in (BuildError, ParamError, UserError, IdentificationError, PlanningError):
         assert issubclass(e, DsdError)
 
@@ -125,11 +144,12 @@ def test_fmu_names_and_kernel_slots_come_from_fields(nominal):
     from dsd_fmu.dynamics import IDX
     from dsd_fmu.fmu.variables import parameter_values, params_from_values, variables
     from dsd_fmu.params import KERNEL_FIELDS
+
     vs = [v for v in variables(nominal) if v.source in {f.path for f in KERNEL_FIELDS}]
     assert [(v.name, v.source) for v in vs] == [(f.fmu, f.path) for f in KERNEL_FIELDS]
     P = nominal.vector()
     for f in KERNEL_FIELDS:
-        if f.path != "geometry.K_D":          # a crank drive: nan in the kernels, 0 in the FMU
+        if f.path != "geometry.K_D":  # a crank drive: nan in the kernels, 0 in the FMU
             assert P[IDX[f.path]] == parameter_values(nominal)[f.fmu] == nominal.get(f.path)
     other = nominal.with_values({"motor.R_M": 3.0, "link.regime2.M_FR": 0.4})
     assert params_from_values(parameter_values(other), nominal) == other

@@ -1,6 +1,7 @@
 """Campaigns on Dask: a real LocalCluster (2 worker processes) and a scheduler address give
 the same numbers as the serial run, files travel as bytes, errors come back, nothing is left
 behind."""
+
 import json
 import os
 import tempfile
@@ -23,17 +24,29 @@ def scheduler(tmp_path_factory):
     forked like the command's own: spawned ones would spend 8 s importing on 2 busy cores)."""
     import dask
     from distributed import LocalCluster
+
     d = tmp_path_factory.mktemp("dask")
-    with dask.config.set({"temporary-directory": str(d),
-                          "distributed.worker.multiprocessing-method": "fork"}), \
-            LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                         dashboard_address=None, local_directory=str(d)) as cluster:
+    with (
+        dask.config.set(
+            {"temporary-directory": str(d), "distributed.worker.multiprocessing-method": "fork"}
+        ),
+        LocalCluster(
+            n_workers=2,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            local_directory=str(d),
+        ) as cluster,
+    ):
         yield cluster.scheduler_address
 
 
 def _children():
-    return [p for p in psutil.Process().children(recursive=True)
-            if "resource_tracker" not in " ".join(p.cmdline())]
+    return [
+        p
+        for p in psutil.Process().children(recursive=True)
+        if "resource_tracker" not in " ".join(p.cmdline())
+    ]
 
 
 def test_seeds_do_not_depend_on_the_order():
@@ -56,8 +69,9 @@ def test_local_cluster_equals_serial_and_leaves_nothing(tmp_path, monkeypatch):
     with Campaign() as c:
         assert len(c.client.nthreads()) == 2
         scratch = c._scratch
-        pids = {w["pid"] if "pid" in w else None for w in
-                c.client.scheduler_info()["workers"].values()}
+        pids = {
+            w["pid"] if "pid" in w else None for w in c.client.scheduler_info()["workers"].values()
+        }
         got = validate(p, campaign=c, **kw).monte_carlo
     pd.testing.assert_frame_equal(ref, got, check_exact=True)
     assert len(ref) == 9 and ref["final_counts"].notna().all()
@@ -76,8 +90,24 @@ def test_cli_scheduler_address_equals_serial_through_the_fmu(tmp_path, scheduler
     outs = {}
     for how, extra in (("serial", ["--serial"]), ("dask", ["--scheduler", scheduler])):
         out = tmp_path / how
-        assert main(["validate", "--regime", "2", "--monte-carlo", "2", "--seed", "4",
-                     "--quiet", "-o", str(out), *extra]) == 0
+        assert (
+            main(
+                [
+                    "validate",
+                    "--regime",
+                    "2",
+                    "--monte-carlo",
+                    "2",
+                    "--seed",
+                    "4",
+                    "--quiet",
+                    "-o",
+                    str(out),
+                    *extra,
+                ]
+            )
+            == 0
+        )
         outs[how] = out
     a, b = (json.loads((outs[k] / "metrics.json").read_text()) for k in ("serial", "dask"))
     assert a == b and "FMU" in a["backend"]
@@ -86,7 +116,8 @@ def test_cli_scheduler_address_equals_serial_through_the_fmu(tmp_path, scheduler
         y = pd.read_csv(outs["dask"] / "logs" / f)
         pd.testing.assert_frame_equal(x, y, check_exact=True)
     assert len(pd.read_csv(outs["dask"] / "logs" / "robustness.csv")) == 8 * len(
-        CONTROLLERS + VARIANTS)
+        CONTROLLERS + VARIANTS
+    )
     assert "Dask scheduler tcp://" in (outs["dask"] / "report.html").read_text()
 
 
@@ -106,8 +137,8 @@ def test_campaigns_sharing_a_cluster_release_only_their_own(scheduler):
         pa = a.map(_read_back, [1, 2], context={"data": b"A"})
         with Campaign(scheduler) as b:
             pb = b.map(_read_back, [1, 2], context={"data": b"A"})
-        assert not any(os.path.exists(p) for _, p in pb)      # b's files gone with b
-        assert all(os.path.exists(p) for _, p in pa)          # a's still there
+        assert not any(os.path.exists(p) for _, p in pb)  # b's files gone with b
+        assert all(os.path.exists(p) for _, p in pa)  # a's still there
         assert a.map(_read_back, [3], context={"data": b"A"})[0][0] == b"A"
     assert not any(os.path.exists(p) for _, p in pa)
 
@@ -120,8 +151,9 @@ def _read_back(ctx, i):
 def test_progress_ticks_each_run_once(scheduler):
     seen = []
     with Campaign(scheduler) as c:
-        got = c.map(_fail_at_3, [0, 1, 2, 4, 5], progress=seen.append, batch=2,
-                    labels=list("abcde"))
+        got = c.map(
+            _fail_at_3, [0, 1, 2, 4, 5], progress=seen.append, batch=2, labels=list("abcde")
+        )
     assert got == [0, 2, 4, 8, 10] and sorted(seen) == list("abcde")
 
 
@@ -129,7 +161,7 @@ def test_a_failing_run_raises_its_error(scheduler):
     with Campaign(scheduler) as c:
         with pytest.raises(UserError, match="run 3 is bad"):
             c.map(_fail_at_3, range(6), batch=1)
-        assert c.map(_fail_at_3, [0, 1]) == [0, 2]     # the client still works
+        assert c.map(_fail_at_3, [0, 1]) == [0, 2]  # the client still works
 
 
 def _fail_at_3(ctx, i):
@@ -143,13 +175,23 @@ def test_serial_map_and_release(tmp_path):
         assert c.serial
         got = c.map(_read_back, [1, 2], context={"data": b"abc"})
     assert [g[0] for g in got] == [b"abc", b"abc"]
-    assert not os.path.exists(got[0][1])        # removed at close
+    assert not os.path.exists(got[0][1])  # removed at close
     assert release_worker() == 0
 
 
 def test_progress_bar_on_stderr_and_quiet(tmp_path, capsys, scheduler):
-    argv = ["validate", "--regime", "2", "--monte-carlo", "1", "--no-robustness",
-            "--backend", "python", "--scheduler", scheduler]
+    argv = [
+        "validate",
+        "--regime",
+        "2",
+        "--monte-carlo",
+        "1",
+        "--no-robustness",
+        "--backend",
+        "python",
+        "--scheduler",
+        scheduler,
+    ]
     assert main(argv + ["-o", str(tmp_path / "a")]) == 0
     cap = capsys.readouterr()
     # a tqdm bar of the runs (and the FMU tick) on stderr, nothing on stdout
@@ -159,11 +201,14 @@ def test_progress_bar_on_stderr_and_quiet(tmp_path, capsys, scheduler):
     assert cap.err == "" and cap.out == ""
 
 
-@pytest.mark.parametrize("argv,msg", [
-    (["--scheduler", "tcp://127.0.0.1:9"], "--scheduler tcp://127.0.0.1:9: cannot connect"),
-    (["--serial", "--scheduler", "tcp://127.0.0.1:9"], "exclude each other"),
-    (["--workers", "0"], "--workers must be >= 1"),
-])
+@pytest.mark.parametrize(
+    "argv,msg",
+    [
+        (["--scheduler", "tcp://127.0.0.1:9"], "--scheduler tcp://127.0.0.1:9: cannot connect"),
+        (["--serial", "--scheduler", "tcp://127.0.0.1:9"], "exclude each other"),
+        (["--workers", "0"], "--workers must be >= 1"),
+    ],
+)
 def test_bad_campaign_options(tmp_path, capsys, argv, msg):
     out = tmp_path / "val"
     assert main(["validate", "--backend", "python", "--quiet", *argv, "-o", str(out)]) == 2
@@ -184,6 +229,7 @@ def test_larger_campaign_both_regimes_through_the_fmu(tmp_path):
         x, y = (pd.read_csv(outs[k] / "logs" / f) for k in ("serial", "dask"))
         pd.testing.assert_frame_equal(x, y, check_exact=True)
     assert len(pd.read_csv(outs["dask"] / "logs" / "monte_carlo.csv")) == 2 * 20 * len(
-        CONTROLLERS + VARIANTS)
+        CONTROLLERS + VARIANTS
+    )
     a, b = (json.loads((outs[k] / "metrics.json").read_text()) for k in ("serial", "dask"))
     assert a == b

@@ -1,5 +1,6 @@
 """dsd sweep identify: one identification per log on a local Dask cluster, the same numbers
 as serially and as ``dsd identify`` on each log alone, near the synthetic rig's truth."""
+
 import pandas as pd
 import pytest
 
@@ -21,13 +22,26 @@ def logs(tmp_path_factory):
 
 
 def _sweep(rig, paths, out, *extra):
-    return main(["sweep", "identify", *map(str, paths), "--rig", str(rig), "-o", str(out),
-                 "--starts", "1", "--quiet", *extra])
+    return main(
+        [
+            "sweep",
+            "identify",
+            *map(str, paths),
+            "--rig",
+            str(rig),
+            "-o",
+            str(out),
+            "--starts",
+            "1",
+            "--quiet",
+            *extra,
+        ]
+    )
 
 
 def test_sweep_dask_equals_serial_and_single_identify(tmp_path, logs):
     rig, paths = logs
-    assert _sweep(rig, paths, tmp_path / "dask") == 0           # default: local cluster
+    assert _sweep(rig, paths, tmp_path / "dask") == 0  # default: local cluster
     assert _sweep(rig, paths, tmp_path / "serial", "--serial") == 0
     a = pd.read_csv(tmp_path / "dask" / "estimates.csv")
     b = pd.read_csv(tmp_path / "serial" / "estimates.csv")
@@ -35,16 +49,37 @@ def test_sweep_dask_equals_serial_and_single_identify(tmp_path, logs):
     assert list(dict.fromkeys(a["log"])) == [str(p) for p in paths]
     # each log identified on its own: the same file as dsd identify on that log alone
     one = tmp_path / "one.toml"
-    assert main(["identify", str(paths[1]), "--rig", str(rig), "-o", str(one), "--starts", "1",
-                 "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "identify",
+                str(paths[1]),
+                "--rig",
+                str(rig),
+                "-o",
+                str(one),
+                "--starts",
+                "1",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     swept = load_params(tmp_path / "dask" / "params" / f"{paths[1].stem}.toml")
     alone = load_params(one)
     for key in TRUE_VALUES:
         assert swept.get(key) == alone.get(key), key
     # and near the truth the logs were made from (the identified, well-excited ones)
     w = pd.read_csv(tmp_path / "dask" / "estimates_wide.csv").set_index("log")
-    for key in ("motor.R_M", "motor.k_E", "motor.J_M", "link.regime1.J", "link.regime2.J",
-                "link.regime1.M_FR", "link.regime2.M_FR"):
+    for key in (
+        "motor.R_M",
+        "motor.k_E",
+        "motor.J_M",
+        "link.regime1.J",
+        "link.regime2.J",
+        "link.regime1.M_FR",
+        "link.regime2.M_FR",
+    ):
         assert (abs(w[key] / TRUE_VALUES[key] - 1) < 0.05).all(), key
     # the two logs are different experiments: different estimates
     assert w["link.regime1.J"].nunique() == 2

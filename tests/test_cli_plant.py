@@ -1,4 +1,5 @@
 """The dsd console script: help, params show/check, simulate, and its errors."""
+
 from __future__ import annotations
 
 import subprocess
@@ -13,8 +14,9 @@ from dsd_fmu.params import NOMINAL_PATH
 
 
 def test_console_script_lists_subcommands():
-    out = subprocess.run([sys.executable, "-m", "dsd_cli", "--help"], capture_output=True,
-                         text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "dsd_cli", "--help"], capture_output=True, text=True, check=True
+    ).stdout
     for cmd in ("params", "simulate"):
         assert cmd in out
 
@@ -41,8 +43,8 @@ def test_simulate_paper_profile(tmp_path):
     assert list(df.columns[:7]) == ["time", "phi", "omega", "alpha", "beta", "beta_dot", "regime"]
     assert "current" in df and "encoder" in df
     assert df["time"].iloc[-1] == pytest.approx(0.518)
-    assert set(df["regime"].iloc[1:-30]) == {2}        # the start is the boundary (regime 1)
-    assert df["omega"].iloc[100] < 0                   # regime 2 turns the crank backwards
+    assert set(df["regime"].iloc[1:-30]) == {2}  # the start is the boundary (regime 1)
+    assert df["omega"].iloc[100] < 0  # regime 2 turns the crank backwards
 
 
 def test_simulate_from_input_csv(tmp_path):
@@ -54,12 +56,15 @@ def test_simulate_from_input_csv(tmp_path):
     np.testing.assert_allclose(df["voltage"].iloc[[0, 150, 250]], [6.0, -6.0, 0.0])
 
 
-@pytest.mark.parametrize("content,words", [
-    ("time,volts\n0,1\n", ["missing column 'voltage'"]),
-    ("time,voltage\n0,1\n0.1,abc\n", ["row 3", "'voltage'", "abc"]),
-    ("time,voltage\n0,1\n0.1,nan\n", ["row 3", "'voltage'"]),
-    ("time,voltage\n0,1\n0.2,1\n0.1,2\n", ["row 4", "'time'", "increasing"]),
-])
+@pytest.mark.parametrize(
+    "content,words",
+    [
+        ("time,volts\n0,1\n", ["missing column 'voltage'"]),
+        ("time,voltage\n0,1\n0.1,abc\n", ["row 3", "'voltage'", "abc"]),
+        ("time,voltage\n0,1\n0.1,nan\n", ["row 3", "'voltage'"]),
+        ("time,voltage\n0,1\n0.2,1\n0.1,2\n", ["row 4", "'time'", "increasing"]),
+    ],
+)
 def test_simulate_bad_input_leaves_nothing(tmp_path, capsys, content, words):
     prof = tmp_path / "u.csv"
     prof.write_text(content)
@@ -77,6 +82,7 @@ def test_every_command_is_registered_by_its_module():
     import argparse
 
     from dsd_cli.main import COMMANDS, build_parser
+
     full = build_parser()
     sub = next(a for a in full._actions if isinstance(a, argparse._SubParsersAction))
     assert list(sub.choices) == list(COMMANDS)
@@ -87,8 +93,11 @@ def test_every_command_is_registered_by_its_module():
 
 
 def test_a_command_imports_only_its_module():
-    code = ("import sys; from dsd_cli.main import main; main(['params', 'check', sys.argv[1]]);"
-            "print('controllers.validation' in sys.modules, 'distributed' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code, str(NOMINAL_PATH)], capture_output=True,
-                         text=True, check=True).stdout
+    code = (
+        "import sys; from dsd_cli.main import main; main(['params', 'check', sys.argv[1]]);"
+        "print('controllers.validation' in sys.modules, 'distributed' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(NOMINAL_PATH)], capture_output=True, text=True, check=True
+    ).stdout
     assert out.strip().endswith("False False")

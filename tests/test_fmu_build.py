@@ -1,4 +1,5 @@
 """Building the native FMU: validation, contents, the one variable table, CLI, rebuild."""
+
 from __future__ import annotations
 
 import re
@@ -30,10 +31,18 @@ def test_archive_contents(nominal, fmi):
     folder, suffix = platform_folder(fmi)
     names = set(zipfile.ZipFile(build_cached(nominal, fmi)).namelist())
     assert f"binaries/{folder}/DualSmartDrive{suffix}" in names
-    assert {"modelDescription.xml", "documentation/index.html", "sources/model.c",
-            "sources/instance.c", "sources/cosimulation.c", f"sources/fmi{fmi}Functions.c",
-            "sources/config.h", "sources/model.h", "sources/drive.h",
-            f"sources/fmi{fmi}Functions.h"} <= names
+    assert {
+        "modelDescription.xml",
+        "documentation/index.html",
+        "sources/model.c",
+        "sources/instance.c",
+        "sources/cosimulation.c",
+        f"sources/fmi{fmi}Functions.c",
+        "sources/config.h",
+        "sources/model.h",
+        "sources/drive.h",
+        f"sources/fmi{fmi}Functions.h",
+    } <= names
     assert ("sources/buildDescription.xml" in names) == (fmi == 3)
     doc = zipfile.ZipFile(build_cached(nominal, fmi)).read("documentation/index.html").decode()
     assert "J_M + J_Gi g^2" in doc and "counts_per_rev" in doc
@@ -46,18 +55,45 @@ def test_xml_and_header_come_from_one_table(nominal, fmi):
     md = read_model_description(str(fmu))
     header = zipfile.ZipFile(fmu).read("sources/config.h").decode()
     enum = {m[0]: int(m[1]) for m in re.findall(r"vr_(\w+) = (\d+),", header)}
-    xml_vrs = {v.name.replace("(", "_").replace(")", ""): v.valueReference
-               for v in md.modelVariables}
+    xml_vrs = {
+        v.name.replace("(", "_").replace(")", ""): v.valueReference for v in md.modelVariables
+    }
     if fmi == 2:
-        assert enum.pop("time") == 0        # FMI 2.0 lists no independent variable
+        assert enum.pop("time") == 0  # FMI 2.0 lists no independent variable
     assert enum == xml_vrs
     assert header == c_header(variables(nominal), fmi)
     # the required interface names
     names = {v.name for v in md.modelVariables}
-    assert {"u", "M_ext", "phi", "omega", "alpha", "beta", "beta_dot", "g", "K_D", "regime",
-            "i", "encoder", "K_G", "lam", "J_M", "k_m", "k_E", "R_M", "b_M", "J_1", "b_1",
-            "M_FR_1", "J_2", "b_2", "M_FR_2", "counts_per_rev", "phi_start",
-            "omega_start"} <= names
+    assert {
+        "u",
+        "M_ext",
+        "phi",
+        "omega",
+        "alpha",
+        "beta",
+        "beta_dot",
+        "g",
+        "K_D",
+        "regime",
+        "i",
+        "encoder",
+        "K_G",
+        "lam",
+        "J_M",
+        "k_m",
+        "k_E",
+        "R_M",
+        "b_M",
+        "J_1",
+        "b_1",
+        "M_FR_1",
+        "J_2",
+        "b_2",
+        "M_FR_2",
+        "counts_per_rev",
+        "phi_start",
+        "omega_start",
+    } <= names
 
 
 def _code(text):
@@ -77,9 +113,13 @@ def config_macros_unused(sources: dict) -> list:
 @pytest.mark.parametrize("fmi", FMI)
 def test_every_config_macro_is_used(nominal, fmi):
     with zipfile.ZipFile(build_cached(nominal, fmi)) as zf:
-        sources = {n[len("sources/"):]: zf.read(n).decode() for n in zf.namelist()
-                   if n.startswith("sources/") and n.endswith((".c", ".h"))
-                   and not re.match(r"sources/fmi\d\w*\.h$", n)}   # not the standard's
+        sources = {
+            n[len("sources/") :]: zf.read(n).decode()
+            for n in zf.namelist()
+            if n.startswith("sources/")
+            and n.endswith((".c", ".h"))
+            and not re.match(r"sources/fmi\d\w*\.h$", n)
+        }  # not the standard's
     assert config_macros_unused(sources) == []
 
 
@@ -90,21 +130,23 @@ def test_the_plumbing_never_mentions_the_physics():
     """Shared C files name no variable of a model and evaluate no kinematics."""
     for name in PLUMBING:
         code = _code((C_DIR / name).read_text())
-        assert not re.search(r"\bvr_(?!time\b)\w+", code), name     # time: every model's
+        assert not re.search(r"\bvr_(?!time\b)\w+", code), name  # time: every model's
         assert not re.search(r"\b(sin|cos|atan2|tanh)\(", code), name
 
 
 def test_the_drive_terms_and_the_stepping_are_written_once():
     """drive.h holds the drive's terms for both models; cosimulation.c the integrator."""
     from controllers.fmu import MODEL_C
-    models = {"plant": _code((C_DIR / "model.c").read_text()),
-              "controller": _code(MODEL_C.read_text())}
+
+    models = {
+        "plant": _code((C_DIR / "model.c").read_text()),
+        "controller": _code(MODEL_C.read_text()),
+    }
     drive = _code((C_DIR / "drive.h").read_text())
     for name, code in models.items():
         assert '#include "drive.h"' in code, name
         # no kinematics or drive coefficients of their own
-        assert not re.search(r"\b(sin|cos|atan2)\(|K_G\s*\*\s*\w*K_G|lam\s*\*\s*\w*lam",
-                             code), name
+        assert not re.search(r"\b(sin|cos|atan2)\(|K_G\s*\*\s*\w*K_G|lam\s*\*\s*\w*lam", code), name
         # no integrator and no step of their own (cosimulation.c steps every model)
         assert not re.search(r"\b(rk4|doStep|locate)\b", code), name
     assert re.search(r"J\[r\] / \(d->K_G \* d->K_G\)", drive)
@@ -122,7 +164,7 @@ def test_default_experiment_has_no_stop_time(nominal, fmi):
     for kind in ("CoSimulation", "ModelExchange"):
         res = simulate_fmu(str(fmu), fmi_type=kind, output=["phi", "omega"])
         assert res["time"][-1] == pytest.approx(1.0)
-        assert np.all(res["omega"] == 0.0)     # no voltage: the drive stays at rest
+        assert np.all(res["omega"] == 0.0)  # no voltage: the drive stays at rest
 
 
 def test_parameter_rows_follow_the_parameter_table(nominal):
@@ -157,7 +199,7 @@ def test_cli_build_and_info(nominal, tmp_path, capsys):
 
 
 def test_cli_missing_compiler_is_a_clear_error(tmp_path, capsys, monkeypatch):
-    monkeypatch.setenv("PATH", str(tmp_path))      # no cc, no gcc
+    monkeypatch.setenv("PATH", str(tmp_path))  # no cc, no gcc
     monkeypatch.delenv("CC", raising=False)
     out = tmp_path / "x.fmu"
     assert main(["fmu", "build", "-o", str(out)]) == 2
@@ -208,6 +250,7 @@ def test_fixed_ratio_drive_builds(nominal, tmp_path):
     d["experiment"]["phi0"] = 0.0
     del d["link"]["regime2"]
     from dsd_fmu.params import DriveParams
+
     p = DriveParams.from_dict(d)
     fmu = build_fmu(p, tmp_path / "fixed.fmu")
     assert validate_fmu(str(fmu)) == []
@@ -222,6 +265,7 @@ def test_fmpy_rebuilds_the_binary_from_the_description(nominal, fmi, tmp_path):
     """An independent tool (FMPy's CMake build, which reads SourceFiles in 2.0 and
     buildDescription.xml in 3.0) rebuilds a working binary from the FMU alone."""
     from fmpy.build import build_platform_binary
+
     fmu = build_cached(nominal, fmi)
     root = tmp_path / "fmu"
     zipfile.ZipFile(fmu).extractall(root)

@@ -1,4 +1,5 @@
 """Directional derivatives (for linearisation) against finite differences of the Python model."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,8 +23,17 @@ def python_unknowns(p, phi, omega, u, m):
     a = phi / p.geometry.K_G
     lam = p.geometry.lam
     g = kin.g(a, lam)
-    return np.array([omega, float(omega_dot(phi, omega, u, p, m)), a, kin.beta(a, lam),
-                     g * omega / p.geometry.K_G, g, float(current(omega, u, p))])
+    return np.array(
+        [
+            omega,
+            float(omega_dot(phi, omega, u, p, m)),
+            a,
+            kin.beta(a, lam),
+            g * omega / p.geometry.K_G,
+            g,
+            float(current(omega, u, p)),
+        ]
+    )
 
 
 def python_jacobian(p, x):
@@ -42,8 +52,12 @@ def _model_exchange(fmu_path, fmi, start):
     d = extract(str(fmu_path))
     vr = {v.name: v.valueReference for v in md.modelVariables}
     cls = FMU2Model if fmi == 2 else FMU3Model
-    m = cls(guid=md.guid, unzipDirectory=d, modelIdentifier=md.modelExchange.modelIdentifier,
-            instanceName="me")
+    m = cls(
+        guid=md.guid,
+        unzipDirectory=d,
+        modelIdentifier=md.modelExchange.modelIdentifier,
+        instanceName="me",
+    )
     m.instantiate()
     setr = m.setReal if fmi == 2 else m.setFloat64
     if fmi == 2:
@@ -64,8 +78,11 @@ def _model_exchange(fmu_path, fmi, start):
 @pytest.mark.parametrize("phi,omega", [(-100.0, 80.0), (30.0, -40.0), (-200.0, 120.0)])
 def test_directional_derivatives_match_finite_differences(nominal, fmi, phi, omega):
     u, m_ext = 7.0, 0.3
-    model, vr = _model_exchange(build_cached(nominal, fmi), fmi,
-                                {"phi_start": phi, "omega_start": omega, "u": u, "M_ext": m_ext})
+    model, vr = _model_exchange(
+        build_cached(nominal, fmi),
+        fmi,
+        {"phi_start": phi, "omega_start": omega, "u": u, "M_ext": m_ext},
+    )
     try:
         J_py = python_jacobian(nominal, [phi, omega, u, m_ext])
         unk = [vr[n] for n in UNKNOWNS]
@@ -73,9 +90,13 @@ def test_directional_derivatives_match_finite_differences(nominal, fmi, phi, ome
             seed = [0.0] * 4
             seed[j] = 1.0
             col = np.array(model.getDirectionalDerivative(unk, [vr[n] for n in KNOWNS], seed))
-            np.testing.assert_allclose(col, J_py[:, j], rtol=1e-6,
-                                       atol=1e-9 * (1 + np.abs(J_py[:, j]).max()),
-                                       err_msg=f"d/d{name}")
+            np.testing.assert_allclose(
+                col,
+                J_py[:, j],
+                rtol=1e-6,
+                atol=1e-9 * (1 + np.abs(J_py[:, j]).max()),
+                err_msg=f"d/d{name}",
+            )
         # linearity in the seed: a combined direction is the sum of the columns
         seed = [0.5, -2.0, 3.0, 1.5]
         comb = np.array(model.getDirectionalDerivative(unk, [vr[n] for n in KNOWNS], seed))

@@ -1,4 +1,5 @@
 """Bad input and wrong use: an FMI error status and a logged message, never a crash or a NaN."""
+
 from __future__ import annotations
 
 import ctypes
@@ -54,8 +55,10 @@ def test_bad_input_value_is_an_error_with_a_message(nominal, fmi, value):
 
 
 @pytest.mark.parametrize("fmi", FMI)
-@pytest.mark.parametrize("name,value", [("R_M", -1.0), ("J_M", 0.0), ("lam", 1.0),
-                                        ("K_G", math.nan), ("cs_max_step", 1.0)])
+@pytest.mark.parametrize(
+    "name,value",
+    [("R_M", -1.0), ("J_M", 0.0), ("lam", 1.0), ("K_G", math.nan), ("cs_max_step", 1.0)],
+)
 def test_out_of_range_parameter_is_rejected(nominal, fmi, name, value):
     log = Log()
     with pytest.raises(FMICallException):
@@ -78,19 +81,26 @@ def test_fixed_parameter_after_initialization_is_an_error(nominal, fmi):
 def test_tunable_parameter_between_steps(nominal, fmi):
     """R_M changed in step mode: the continuation equals the Python model with the new R_M."""
     from dsd_fmu.simulate import simulate
+
     s, _ = _open(nominal, fmi)
     try:
         _setr(s, "u", 10.8)
         s.do_step(0.05)
         phi1, w1 = s.get_real(("phi", "omega"))
-        _setr(s, "R_M", 4.0)          # tunable: allowed in step mode
+        _setr(s, "R_M", 4.0)  # tunable: allowed in step mode
         s.do_step(0.05)
         t = np.array([0.0, 0.05])
-        ref = simulate(nominal.with_values({"motor.R_M": 4.0}), t, np.full(2, 10.8),
-                       phi0=phi1, omega0=w1, method="reference")
+        ref = simulate(
+            nominal.with_values({"motor.R_M": 4.0}),
+            t,
+            np.full(2, 10.8),
+            phi0=phi1,
+            omega0=w1,
+            method="reference",
+        )
         assert abs(s.get_real(("phi",))[0] - ref.phi[-1]) < 1e-6
         same = simulate(nominal, t, np.full(2, 10.8), phi0=phi1, omega0=w1, method="reference")
-        assert abs(same.phi[-1] - ref.phi[-1]) > 1e-3         # the change matters
+        assert abs(same.phi[-1] - ref.phi[-1]) > 1e-3  # the change matters
     finally:
         s.close()
 
@@ -123,16 +133,21 @@ def test_wrong_state_calls(nominal, fmi, tmp_path):
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
     from fmpy.fmi3 import FMU3Slave
+
     fmu = build_cached(nominal, fmi)
     md = read_model_description(str(fmu))
     cls = FMU2Slave if fmi == 2 else FMU3Slave
-    f = cls(guid=md.guid, unzipDirectory=extract(str(fmu), unzipdir=tmp_path),
-            modelIdentifier="DualSmartDrive", instanceName="w")
+    f = cls(
+        guid=md.guid,
+        unzipDirectory=extract(str(fmu), unzipdir=tmp_path),
+        modelIdentifier="DualSmartDrive",
+        instanceName="w",
+    )
     f.instantiate()
-    with pytest.raises(FMICallException):           # doStep before initialization
+    with pytest.raises(FMICallException):  # doStep before initialization
         f.doStep(0.0, 1e-3)
-    f.reset()                                 # reset leaves the error state
-    with pytest.raises(FMICallException):           # exit without enter
+    f.reset()  # reset leaves the error state
+    with pytest.raises(FMICallException):  # exit without enter
         f.exitInitializationMode()
     f.freeInstance()
 
@@ -144,20 +159,24 @@ def test_null_pointers_return_an_error(nominal, fmi):
         dll = s.fmu.dll
         c = ctypes.c_void_p(s.fmu.component)
         p = f"fmi{fmi}"
-        for name, args in [("GetReal" if fmi == 2 else "GetFloat64",
-                            (c, None, ctypes.c_size_t(1), None) + ((ctypes.c_size_t(1),)
-                                                                   if fmi == 3 else ())),
-                           ("GetFMUstate" if fmi == 2 else "GetFMUState", (c, None)),
-                           ("SetContinuousStates", (c, None, ctypes.c_size_t(2))),
-                           ("GetDirectionalDerivative",
-                            (c, None, ctypes.c_size_t(1), None, ctypes.c_size_t(1), None)
-                            + ((ctypes.c_size_t(1), None, ctypes.c_size_t(1))
-                               if fmi == 3 else (None,)))]:
+        for name, args in [
+            (
+                "GetReal" if fmi == 2 else "GetFloat64",
+                (c, None, ctypes.c_size_t(1), None) + ((ctypes.c_size_t(1),) if fmi == 3 else ()),
+            ),
+            ("GetFMUstate" if fmi == 2 else "GetFMUState", (c, None)),
+            ("SetContinuousStates", (c, None, ctypes.c_size_t(2))),
+            (
+                "GetDirectionalDerivative",
+                (c, None, ctypes.c_size_t(1), None, ctypes.c_size_t(1), None)
+                + ((ctypes.c_size_t(1), None, ctypes.c_size_t(1)) if fmi == 3 else (None,)),
+            ),
+        ]:
             fn = getattr(dll, p + name)
             fn.restype = ctypes.c_int
             n_null = log.text().count("must not be NULL")
             assert fn(*args) == ERROR, name
-            if "ContinuousStates" not in name:      # (a CS instance refuses it by state)
+            if "ContinuousStates" not in name:  # (a CS instance refuses it by state)
                 assert log.text().count("must not be NULL") == n_null + 1, name
             s.fmu.reset()
             if fmi == 2:
@@ -229,9 +248,13 @@ def test_wrong_token_fails_to_instantiate(nominal, fmi, tmp_path):
     from fmpy import extract
     from fmpy.fmi2 import FMU2Slave
     from fmpy.fmi3 import FMU3Slave
+
     cls = FMU2Slave if fmi == 2 else FMU3Slave
-    f = cls(guid="{not-the-token}", unzipDirectory=extract(str(build_cached(nominal, fmi)),
-                                                           unzipdir=tmp_path),
-            modelIdentifier="DualSmartDrive", instanceName="x")
+    f = cls(
+        guid="{not-the-token}",
+        unzipDirectory=extract(str(build_cached(nominal, fmi)), unzipdir=tmp_path),
+        modelIdentifier="DualSmartDrive",
+        instanceName="x",
+    )
     with pytest.raises(Exception, match="Failed to instantiate"):
         f.instantiate()

@@ -1,27 +1,30 @@
 """The FMU in a second, independent importer: libcosim (Open Simulation Platform, FMI Library
 loader, C++ master) gives the same results as FMPy's slave API."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 libcosim = pytest.importorskip("libcosimpy")
-from libcosimpy.CosimExecution import CosimExecution          # noqa: E402
+from libcosimpy.CosimExecution import CosimExecution  # noqa: E402
 from libcosimpy.CosimLogging import CosimLogLevel, log_output_level  # noqa: E402
-from libcosimpy.CosimManipulator import CosimManipulator      # noqa: E402
-from libcosimpy.CosimObserver import CosimObserver            # noqa: E402
-from libcosimpy.CosimSlave import CosimLocalSlave             # noqa: E402
+from libcosimpy.CosimManipulator import CosimManipulator  # noqa: E402
+from libcosimpy.CosimObserver import CosimObserver  # noqa: E402
+from libcosimpy.CosimSlave import CosimLocalSlave  # noqa: E402
 
-from dsd_fmu.fmu import build_cached                          # noqa: E402
-from dsd_fmu.fmu.drive import run_cosim                       # noqa: E402
-from dsd_fmu.simulate import simulate, step_profile           # noqa: E402
+from dsd_fmu.fmu import build_cached  # noqa: E402
+from dsd_fmu.fmu.drive import run_cosim  # noqa: E402
+from dsd_fmu.simulate import simulate, step_profile  # noqa: E402
 
 
 def _libcosim_run(fmu, n, k_switch, u0, m_ext=0.0, n_instances=1):
     log_output_level(CosimLogLevel.ERROR)
-    ex = CosimExecution.from_step_size(1_000_000)          # 1 ms in ns
-    idx = [ex.add_local_slave(CosimLocalSlave(fmu_path=str(fmu), instance_name=f"dsd{j}"))
-           for j in range(n_instances)]
+    ex = CosimExecution.from_step_size(1_000_000)  # 1 ms in ns
+    idx = [
+        ex.add_local_slave(CosimLocalSlave(fmu_path=str(fmu), instance_name=f"dsd{j}"))
+        for j in range(n_instances)
+    ]
     refs = {v.name.decode(): v.reference for v in ex.slave_variables(idx[0])}
     obs = CosimObserver.create_last_value()
     ex.add_observer(obs)
@@ -68,4 +71,4 @@ def test_libcosim_several_instances_are_independent(nominal):
         u = np.where(np.arange(301) < 200, u0, -u0)
         r = run_cosim(fmu, t, u, np.full(301, 0.3))
         assert np.max(np.abs(phi[j] - r.phi[1:])) < 1e-10
-    assert np.min(np.abs(np.diff(phi[:, -1]))) > 1.0      # the instances really differ
+    assert np.min(np.abs(np.diff(phi[:, -1]))) > 1.0  # the instances really differ

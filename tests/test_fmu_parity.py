@@ -6,6 +6,7 @@ bang-bang of eq. (23) through its communication grid: the switch happens at the 
 communication point at or after the paper's switching time, and the reference gets exactly
 that profile.
 """
+
 from __future__ import annotations
 
 import functools
@@ -21,9 +22,9 @@ from dsd_fmu.params import DriveParams, nominal
 from dsd_fmu.simulate import simulate, step_profile
 
 FMI = [2, 3]
-PAPER = {1: (10.8, 1.165, 1.183), 2: (-10.8, 0.500, 0.518)}   # u0, t_switch, t_end
+PAPER = {1: (10.8, 1.165, 1.183), 2: (-10.8, 0.500, 0.518)}  # u0, t_switch, t_end
 STEPS = [1e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2]
-TOL = 1e-6   # rad
+TOL = 1e-6  # rad
 
 
 @functools.lru_cache(maxsize=None)
@@ -51,8 +52,9 @@ def on_ms_grid(t):
 
 
 # FMI 3.0 shares model.c with 2.0: its smallest and largest step suffice (keeps tests fast)
-CASES = [(2, r, H) for r in (1, 2) for H in STEPS] + [(3, r, H) for r in (1, 2)
-                                                        for H in (STEPS[0], STEPS[-1])]
+CASES = [(2, r, H) for r in (1, 2) for H in STEPS] + [
+    (3, r, H) for r in (1, 2) for H in (STEPS[0], STEPS[-1])
+]
 
 
 @pytest.mark.parametrize("fmi,regime,H", CASES)
@@ -83,18 +85,26 @@ def test_cosim_variable_step_size(nominal, fmi):
     r = run_cosim(build_cached(nominal, fmi), t, u)
     ref = simulate(nominal, t, step_profile([(0.0, 10.8), (1.165, -10.8)]), method="reference")
     assert np.max(np.abs(r.phi - ref.phi)) < TOL
-    assert len(set(np.round(np.diff(t), 9))) > 100     # really variable
+    assert len(set(np.round(np.diff(t), 9))) > 100  # really variable
 
 
 def _me_or_cs(nominal, fmi, regime, kind):
     u0, ts, te = PAPER[regime]
-    sig = np.array([(0.0, u0, 0.0), (ts, u0, 0.0), (ts, -u0, 0.0), (te, -u0, 0.0)],
-                   dtype=[("time", float), ("u", float), ("M_ext", float)])
-    res = simulate_fmu(str(build_cached(nominal, fmi)), fmi_type=kind, stop_time=te,
-                       output_interval=1e-3, input=sig, relative_tolerance=1e-10,
-                       output=["phi", "omega", "regime", "encoder"])
+    sig = np.array(
+        [(0.0, u0, 0.0), (ts, u0, 0.0), (ts, -u0, 0.0), (te, -u0, 0.0)],
+        dtype=[("time", float), ("u", float), ("M_ext", float)],
+    )
+    res = simulate_fmu(
+        str(build_cached(nominal, fmi)),
+        fmi_type=kind,
+        stop_time=te,
+        output_interval=1e-3,
+        input=sig,
+        relative_tolerance=1e-10,
+        output=["phi", "omega", "regime", "encoder"],
+    )
     tt = res["time"]
-    last = np.r_[tt[1:] != tt[:-1], True]        # after an event: the value after it
+    last = np.r_[tt[1:] != tt[:-1], True]  # after an event: the value after it
     ref = reference(regime, ts, te)
     phi = np.interp(ref.t, tt[last], res["phi"][last])
     return res, ref, phi
@@ -139,7 +149,7 @@ def test_cosim_stick_slip_with_external_torque(nominal, fmi, H):
     assert np.max(np.abs(r.phi - ref.phi[::every])) < TOL
     n_stuck = 50 // every
     assert np.all(r.phi[:n_stuck] == 0.0) and np.all(r.omega[:n_stuck] == 0.0)  # stuck exactly
-    assert r.phi[150 // every] > 0.5 and np.min(r.omega) < -1.0       # moved and reversed
+    assert r.phi[150 // every] > 0.5 and np.min(r.omega) < -1.0  # moved and reversed
     assert np.all(r.omega[-n_stuck:] == 0.0) and np.ptp(r.phi[-n_stuck:]) == 0.0  # stuck again
 
 
@@ -162,11 +172,18 @@ def test_stick_slip_me_and_cs_through_simulate_fmu(nominal, kind):
     ref = simulate(p, t, prof, method="reference")
     times = [0.0, 0.05, 0.05, 0.15, 0.15, 0.25, 0.25, 0.40]
     vals = [0.1, 0.1, 2.0, 2.0, -2.0, -2.0, 0.05, 0.05]
-    sig = np.array(list(zip(times, vals, [0.0] * 8)),
-                   dtype=[("time", float), ("u", float), ("M_ext", float)])
-    res = simulate_fmu(str(build_cached(p, 2)), fmi_type=kind, stop_time=0.4,
-                       output_interval=1e-3, input=sig, relative_tolerance=1e-10,
-                       output=["phi", "omega"])
+    sig = np.array(
+        list(zip(times, vals, [0.0] * 8)), dtype=[("time", float), ("u", float), ("M_ext", float)]
+    )
+    res = simulate_fmu(
+        str(build_cached(p, 2)),
+        fmi_type=kind,
+        stop_time=0.4,
+        output_interval=1e-3,
+        input=sig,
+        relative_tolerance=1e-10,
+        output=["phi", "omega"],
+    )
     tt = res["time"]
     last = np.r_[tt[1:] != tt[:-1], True]
     phi = np.interp(t, tt[last], res["phi"][last])

@@ -1,5 +1,6 @@
 """FMU state: get/set and serialize/deserialize reproduce the continuation bit for bit;
 several instances at once; reset."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -33,7 +34,7 @@ def test_get_set_state_round_trip_is_bit_for_bit(nominal, fmi):
         _run(s, 1100, _u)
         state = s.fmu.getFMUState() if fmi == 3 else s.fmu.getFMUstate()
         t_saved = s.time
-        a = _run(s, 83, _u, k0=1100)       # through the switch and the stop at the end
+        a = _run(s, 83, _u, k0=1100)  # through the switch and the stop at the end
         (s.fmu.setFMUState if fmi == 3 else s.fmu.setFMUstate)(state)
         s.time = t_saved
         b = _run(s, 83, _u, k0=1100)
@@ -87,7 +88,7 @@ def test_several_instances_at_once(nominal, fmi):
     slaves = [open_slave(fmu, {"R_M": 2.0 + j}, instance_name=f"i{j}") for j in range(3)]
     try:
         for _ in range(200):
-            for s in slaves:           # interleaved
+            for s in slaves:  # interleaved
                 s.set_real(("u",), (10.8,))
                 s.do_step(1e-3)
         phis = [s.get_real(("phi",))[0] for s in slaves]
@@ -97,7 +98,7 @@ def test_several_instances_at_once(nominal, fmi):
             alone.do_step(1e-3)
         assert alone.get_real(("phi",))[0] == phis[1]
         alone.close()
-        assert phis[0] > phis[1] > phis[2]     # higher resistance, slower
+        assert phis[0] > phis[1] > phis[2]  # higher resistance, slower
     finally:
         for s in slaves:
             s.close()

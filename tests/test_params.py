@@ -1,4 +1,5 @@
 """Parameter files: round trip, and one clear error per kind of fault."""
+
 from __future__ import annotations
 
 import math
@@ -38,28 +39,36 @@ def test_round_trip(tmp_path, nominal):
 
 
 def test_identification_table_round_trips(tmp_path, nominal):
-    p = nominal.from_dict({**nominal.to_dict(),
-                           "identification": {"J_M": {"estimate": 1.4e-5, "status": "identified"}}})
+    p = nominal.from_dict(
+        {
+            **nominal.to_dict(),
+            "identification": {"J_M": {"estimate": 1.4e-5, "status": "identified"}},
+        }
+    )
     f = tmp_path / "id.toml"
     save_params(p, f)
     assert load_params(f).identification["J_M"]["status"] == "identified"
 
 
-@pytest.mark.parametrize("old,new,words", [
-    ("lam = 1.6922", "lam = 1.0", ["geometry.lam", "> 1"]),
-    ("lam = 1.6922", "lam = 0.5", ["geometry.lam", "> 1"]),
-    ("J_M = 1.42e-5", "J_M = -1.42e-5", ["motor.J_M", "> 0"]),
-    ("J = 0.02", "J = -0.02", ["link.regime2.J", "> 0"]),
-    ("M_FR = 0.50", "M_FR = -0.5", ["link.regime1.M_FR", ">= 0"]),
-    ("R_M = 2.0", "R_M = nan", ["motor.R_M", "finite"]),
-    ("k_m = 0.0424", "k_m = inf", ["motor.k_m", "finite"]),
-    ("k_E = 0.0424", 'k_E = "0.0424"', ["motor.k_E", "number"]),
-    ("b_M = 1.0e-6", "b_M = true", ["motor.b_M", "number"]),
-    ("decoding = 4", "decoding = 3", ["encoder.decoding", "1, 2 or 4"]),
-    ("ppr = 2000", "ppr = 2000.5", ["encoder.ppr", "whole"]),
-    ('phi0 = "extreme"', 'phi0 = "start"', ["experiment.phi0", "extreme"]),
-    ("u_max = 10.8", "u_max = 13.0", ["u_max", "u_supply"]),
-], ids=lambda x: x if isinstance(x, str) and len(x) < 30 else None)
+@pytest.mark.parametrize(
+    "old,new,words",
+    [
+        ("lam = 1.6922", "lam = 1.0", ["geometry.lam", "> 1"]),
+        ("lam = 1.6922", "lam = 0.5", ["geometry.lam", "> 1"]),
+        ("J_M = 1.42e-5", "J_M = -1.42e-5", ["motor.J_M", "> 0"]),
+        ("J = 0.02", "J = -0.02", ["link.regime2.J", "> 0"]),
+        ("M_FR = 0.50", "M_FR = -0.5", ["link.regime1.M_FR", ">= 0"]),
+        ("R_M = 2.0", "R_M = nan", ["motor.R_M", "finite"]),
+        ("k_m = 0.0424", "k_m = inf", ["motor.k_m", "finite"]),
+        ("k_E = 0.0424", 'k_E = "0.0424"', ["motor.k_E", "number"]),
+        ("b_M = 1.0e-6", "b_M = true", ["motor.b_M", "number"]),
+        ("decoding = 4", "decoding = 3", ["encoder.decoding", "1, 2 or 4"]),
+        ("ppr = 2000", "ppr = 2000.5", ["encoder.ppr", "whole"]),
+        ('phi0 = "extreme"', 'phi0 = "start"', ["experiment.phi0", "extreme"]),
+        ("u_max = 10.8", "u_max = 13.0", ["u_max", "u_supply"]),
+    ],
+    ids=lambda x: x if isinstance(x, str) and len(x) < 30 else None,
+)
 def test_invalid_value_names_key_and_file(tmp_path, old, new, words):
     f = write(tmp_path, edit(old, new))
     with pytest.raises(ParamError) as e:
@@ -139,6 +148,7 @@ def test_with_values_rejects_unknown_and_invalid(nominal):
 
 def test_saved_file_has_the_usual_permissions(tmp_path, nominal):
     import os
+
     f = tmp_path / "p.toml"
     save_params(nominal, f)
     mask = os.umask(0)

@@ -1,4 +1,5 @@
 """dsd pipeline: bad input (fast) and the whole chain on the shipped logs (slow)."""
+
 import json
 import re
 import shutil

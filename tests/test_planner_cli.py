@@ -1,4 +1,5 @@
 """dsd plan: JSON, CSV + meta, the phase-plane PNG, and its errors (exit 2, no output)."""
+
 from __future__ import annotations
 
 import io
@@ -37,8 +38,9 @@ def test_feedback_report(capsys):
 
 def test_csv_meta_and_plot(tmp_path, nominal, capsys):
     csv, png = tmp_path / "out" / "traj.csv", tmp_path / "phase.png"
-    rc = main(["plan", "--regime", "1", "--u-max", "10", "-o", str(csv), "--plot", str(png),
-               "--quiet"])
+    rc = main(
+        ["plan", "--regime", "1", "--u-max", "10", "-o", str(csv), "--plot", str(png), "--quiet"]
+    )
     assert rc == 0
     cap = capsys.readouterr()
     assert cap.err == "" and "regime 1" in cap.out
@@ -52,8 +54,12 @@ def test_csv_meta_and_plot(tmp_path, nominal, capsys):
     np.testing.assert_allclose(tr.phi, ref.phi, rtol=1e-11, atol=1e-9)
     np.testing.assert_allclose(tr.domega, ref.domega, rtol=1e-10, atol=1e-6)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert sorted(p.name for p in tmp_path.rglob("*")) == ["out", "phase.png", "traj.csv",
-                                                           "traj.csv.json"]
+    assert sorted(p.name for p in tmp_path.rglob("*")) == [
+        "out",
+        "phase.png",
+        "traj.csv",
+        "traj.csv.json",
+    ]
 
 
 def test_csv_to_standard_output(nominal, capsys):
@@ -76,6 +82,7 @@ def test_headroom_and_its_cost_in_move_time(nominal, capsys):
     """--headroom PCT plans at u_max = (1 - PCT/100) u_supply and prints what it costs against
     the move at the supply voltage: the paper's 10.8 V of 12 V is a headroom of 10 %."""
     from controllers.planner import u_max_of_headroom
+
     assert main(["plan", "--regime", "1", "--headroom", "10", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     ref, full = plan(nominal, regime=1), plan(nominal, regime=1, u_max=12.0)
@@ -98,6 +105,7 @@ def test_headroom_and_its_cost_in_move_time(nominal, capsys):
 
 def test_headroom_in_the_library(nominal):
     from controllers.planner import PlanningError
+
     tr = plan(nominal, regime=1, headroom=0.1)
     assert tr.meta["u_max"] == pytest.approx(10.8) and tr.meta["sequence"][0] == tr.meta["u_max"]
     with pytest.raises(PlanningError, match="not both"):
@@ -106,25 +114,29 @@ def test_headroom_in_the_library(nominal):
         plan(nominal, regime=1, headroom=1.0)
 
 
-@pytest.mark.parametrize("argv,msg", [
-    (["--u-max", "13"], "exceeds the supply voltage"),
-    (["--u-max", "10", "--headroom", "10"], "choose one"),
-    (["--headroom", "100"], "--headroom must be a percentage in [0, 100)"),
-    (["--headroom", "nan"], "--headroom must be a finite number"),
-    (["--from", "nan"], "--from must be a finite number"),
-    (["--to", "inf"], "--to must be a finite number"),
-    (["--to", "300"], "dsd plan --cross"),
-    (["--cross"], "--cross needs --to"),
-    (["--regime", "2", "--from", "0"], "not next to regime 2"),
-    (["--plot", "fig.pdf"], "use a .png name"),
-    (["--json", "-o", "-"], "choose one"),
-    (["--json", "-o", "-", "--plot", "p.png"], "choose one"),
-    (["--params", "missing.toml"], "no such parameter file"),
-])
+@pytest.mark.parametrize(
+    "argv,msg",
+    [
+        (["--u-max", "13"], "exceeds the supply voltage"),
+        (["--u-max", "10", "--headroom", "10"], "choose one"),
+        (["--headroom", "100"], "--headroom must be a percentage in [0, 100)"),
+        (["--headroom", "nan"], "--headroom must be a finite number"),
+        (["--from", "nan"], "--from must be a finite number"),
+        (["--to", "inf"], "--to must be a finite number"),
+        (["--to", "300"], "dsd plan --cross"),
+        (["--cross"], "--cross needs --to"),
+        (["--regime", "2", "--from", "0"], "not next to regime 2"),
+        (["--plot", "fig.pdf"], "use a .png name"),
+        (["--json", "-o", "-"], "choose one"),
+        (["--json", "-o", "-", "--plot", "p.png"], "choose one"),
+        (["--params", "missing.toml"], "no such parameter file"),
+    ],
+)
 def test_errors_exit_2_without_output(tmp_path, monkeypatch, capsys, argv, msg):
     monkeypatch.chdir(tmp_path)
-    extra = ([] if "-o" in argv else ["-o", "t.csv"]) + ([] if "--plot" in argv
-                                                         else ["--plot", "p.png"])
+    extra = ([] if "-o" in argv else ["-o", "t.csv"]) + (
+        [] if "--plot" in argv else ["--plot", "p.png"]
+    )
     rc = main(["plan", *argv, *extra])
     assert rc == 2
     cap = capsys.readouterr()
@@ -134,13 +146,18 @@ def test_errors_exit_2_without_output(tmp_path, monkeypatch, capsys, argv, msg):
 
 
 def test_console_script_exit_code(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "dsd_cli", "plan", "--u-max", "13"],
-                       capture_output=True, text=True, cwd=tmp_path)
+    r = subprocess.run(
+        [sys.executable, "-m", "dsd_cli", "plan", "--u-max", "13"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
     assert r.returncode == 2 and "u_supply" in r.stderr and r.stdout == ""
 
 
 def test_a_bad_trajectory_file_names_the_file_row_and_column(tmp_path, nominal):
     from dsd_fmu.errors import UserError
+
     csv = tmp_path / "traj.csv"
     plan(nominal, regime=2).save(csv)
     with pytest.raises(UserError, match="nope.csv: no such file"):
@@ -150,8 +167,11 @@ def test_a_bad_trajectory_file_names_the_file_row_and_column(tmp_path, nominal):
     row[CSV_COLUMNS.index("omega_d")] = "fast"
     lines[4] = ",".join(row)
     csv.write_text("\n".join(lines) + "\n")
-    with pytest.raises(UserError, match=r"traj.csv: row 5, column 'omega_d': not a finite number "
-                                        r"\('fast'\)"):
+    with pytest.raises(
+        UserError,
+        match=r"traj.csv: row 5, column 'omega_d': not a finite number "
+        r"\('fast'\)",
+    ):
         Trajectory.load(csv)
     df = pd.read_csv(csv).drop(columns="u_d")
     df.to_csv(csv, index=False)

@@ -6,6 +6,7 @@ arc 1 (+u) reaches omega_s = c1 (1 - exp(-t_s/tau)), c1 = (K_Mb u - F)/K; arc 2 
 after Delta = tau ln((omega_s + c2)/c2), c2 = (K_Mb u + F)/K, and the distance is
 D = c1 t_s - c2 Delta (the tau*omega_s terms of both arcs cancel).
 """
+
 from __future__ import annotations
 
 import math
@@ -40,8 +41,9 @@ def closed_form(p, distance, u):
         ws = c1 * (1 - math.exp(-ts / tau))
         return tau * math.log((ws + c2) / c2)
 
-    ts = brentq(lambda ts: c1 * ts - c2 * delta(ts) - distance, 1e-12, 100.0, xtol=1e-15,
-                rtol=1e-15)
+    ts = brentq(
+        lambda ts: c1 * ts - c2 * delta(ts) - distance, 1e-12, 100.0, xtol=1e-15, rtol=1e-15
+    )
     return ts, ts + delta(ts)
 
 

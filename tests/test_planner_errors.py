@@ -1,4 +1,5 @@
 """Moves that cannot be planned get a clear PlanningError (a ValueError)."""
+
 from __future__ import annotations
 
 import math
@@ -13,11 +14,17 @@ def test_planning_error_is_a_value_error():
     assert issubclass(PlanningError, ValueError)
 
 
-@pytest.mark.parametrize("u_max,match", [(12.5, "exceeds the supply voltage experiment.u_supply"),
-                                         (0.0, "must be > 0"), (-3.0, "must be > 0"),
-                                         (math.nan, "u_max must be finite"),
-                                         (math.inf, "u_max must be finite"),
-                                         ("ten", "u_max must be a number")])
+@pytest.mark.parametrize(
+    "u_max,match",
+    [
+        (12.5, "exceeds the supply voltage experiment.u_supply"),
+        (0.0, "must be > 0"),
+        (-3.0, "must be > 0"),
+        (math.nan, "u_max must be finite"),
+        (math.inf, "u_max must be finite"),
+        ("ten", "u_max must be a number"),
+    ],
+)
 def test_bad_voltage_bound(nominal, u_max, match):
     with pytest.raises(PlanningError, match=match):
         plan(nominal, regime=1, u_max=u_max)
@@ -68,8 +75,9 @@ def test_explicit_move_inside_a_regime(nominal):
     tr = plan(nominal, regime=2, phi0=-200.0, phi1=-250.0)
     assert tr.meta["regime"] == 2 and tr.meta["sequence"] == [-10.8, 10.8]
     # the default target from inside regime 1 is the extreme ahead (forward for regime 1)
-    assert default_target(nominal, 1, 0.0) == pytest.approx(nominal.geometry.K_G
-                                                            * nominal.alpha_extreme)
+    assert default_target(nominal, 1, 0.0) == pytest.approx(
+        nominal.geometry.K_G * nominal.alpha_extreme
+    )
 
 
 def test_fixed_ratio_drive(nominal):
@@ -86,6 +94,7 @@ def test_fixed_ratio_drive(nominal):
 
 def test_planning_error_is_a_toolkit_error():
     from dsd_fmu.errors import DsdError
+
     assert issubclass(PlanningError, DsdError)
 
 
@@ -96,7 +105,11 @@ def test_default_target_needs_a_regime_1_or_2(nominal):
 
 def test_an_arc_is_evaluated_inside_its_times_only(nominal):
     from controllers.planner import integrate_arc
+
     arc = integrate_arc(nominal, nominal.phi0, 0.0, 10.8, +1, stop_phi=0.0)
-    with pytest.raises(PlanningError, match=r"t = -0\.5 s is outside the arc: expected a time in "
-                                            r"\[0, "):
+    with pytest.raises(
+        PlanningError,
+        match=r"t = -0\.5 s is outside the arc: expected a time in "
+        r"\[0, ",
+    ):
         arc([0.1, -0.5])

@@ -1,5 +1,6 @@
 """The planned voltage, applied open loop to the plant's reference simulator, ends at the
 target at rest and follows the planned states all the way."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -51,14 +52,26 @@ def test_short_backward_move_with_friction(nominal):
     assert abs(r.omega[-1]) < 1e-4
 
 
-@pytest.mark.parametrize("seed,regime", [(0, 2), (1, 2), (2, 2),
-                                         pytest.param(3, 1, marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "seed,regime", [(0, 2), (1, 2), (2, 2), pytest.param(3, 1, marks=pytest.mark.slow)]
+)
 def test_perturbed_drives(nominal, seed, regime):
     """Identified parameters differ from the nominal ones: the plan stays exact for them."""
     rng = np.random.default_rng(seed)
-    keys = ["motor.J_M", "motor.k_m", "motor.k_E", "motor.R_M", "motor.b_M", "link.regime1.J",
-            "link.regime1.b", "link.regime1.M_FR", "link.regime2.J", "link.regime2.b",
-            "link.regime2.M_FR", "geometry.lam"]
+    keys = [
+        "motor.J_M",
+        "motor.k_m",
+        "motor.k_E",
+        "motor.R_M",
+        "motor.b_M",
+        "link.regime1.J",
+        "link.regime1.b",
+        "link.regime1.M_FR",
+        "link.regime2.J",
+        "link.regime2.b",
+        "link.regime2.M_FR",
+        "geometry.lam",
+    ]
     vals = {k: nominal.get(k) * float(rng.uniform(0.5, 1.5)) for k in keys}
     vals["geometry.lam"] = 1.0 + (nominal.geometry.lam - 1.0) * float(rng.uniform(0.5, 1.5))
     p = nominal.with_values(vals)

@@ -10,6 +10,7 @@ At ``T = t_final`` the search must find the plan's own solution (miss ~ 3e-8, th
 at 0.5 ms steps: it can find a solution when one exists); one sample earlier the best miss
 is large.
 """
+
 from __future__ import annotations
 
 import math
@@ -57,9 +58,17 @@ def best_miss(p, tr, T, n_grid=15, n_starts=2, hmax=5e-4):
     for u0 in (m["u_max"], -m["u_max"]):
         vals = sorted((miss(u0, a, b), a, b) for i, a in enumerate(g) for b in g[i:])
         for _, a, b in vals[:n_starts]:
-            r = minimize(lambda x, u0=u0: miss(u0, x[0], x[1]), [a, b], method="Nelder-Mead",
-                         options=dict(xatol=1e-8, fatol=1e-10, maxiter=400,
-                                      initial_simplex=[[a, b], [a + T / 40, b], [a, b - T / 40]]))
+            r = minimize(
+                lambda x, u0=u0: miss(u0, x[0], x[1]),
+                [a, b],
+                method="Nelder-Mead",
+                options=dict(
+                    xatol=1e-8,
+                    fatol=1e-10,
+                    maxiter=400,
+                    initial_simplex=[[a, b], [a + T / 40, b], [a, b - T / 40]],
+                ),
+            )
             if r.fun < best[0]:
                 best = (float(r.fun), (u0, *r.x))
     return best
@@ -73,7 +82,7 @@ def test_no_two_switch_sequence_arrives_sooner(nominal, regime):
     # the search finds the plan at T = t_final: one switch, at the planner's switch time
     found, (u0, t1, t2) = best_miss(nominal, tr, tf)
     assert found < 1e-6
-    assert u0 == m["sequence"][0] or t1 <= 0.0        # a leading empty arc is the same control
+    assert u0 == m["sequence"][0] or t1 <= 0.0  # a leading empty arc is the same control
     assert m["t_switch"] in (pytest.approx(t1, abs=1e-6), pytest.approx(t2, abs=1e-6))
     # one sample (1 ms) sooner nothing gets there: the miss is ~ peak speed * 1 ms; a tenth
     # of a sample sooner, a tenth of that (far above the 3e-8 floor of the search)
@@ -88,7 +97,8 @@ def test_no_two_switch_sequence_arrives_sooner(nominal, regime):
 def test_no_two_switch_sequence_arrives_much_sooner(nominal, regime):
     tr = plan(nominal, regime=regime)
     tf = tr.meta["t_final"]
-    misses = [best_miss(nominal, tr, T, n_grid=31, n_starts=3)[0]
-              for T in (tf - 3e-3, 0.9 * tf, 0.5 * tf)]
+    misses = [
+        best_miss(nominal, tr, T, n_grid=31, n_starts=3)[0] for T in (tf - 3e-3, 0.9 * tf, 0.5 * tf)
+    ]
     assert min(misses) > 0.3
-    assert misses == sorted(misses)       # the sooner, the farther from the target
+    assert misses == sorted(misses)  # the sooner, the farther from the target

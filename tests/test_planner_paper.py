@@ -1,4 +1,5 @@
 """The planner reproduces the paper's experiment (eq. 23) and returns a consistent, dense table."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,6 +16,7 @@ PAPER = {1: (+1, 1.165, 1.183), 2: (-1, 0.500, 0.518)}
 @pytest.fixture(scope="module", params=[1, 2])
 def paper_plan(request):
     from dsd_fmu.params import nominal
+
     p = nominal()
     return request.param, p, plan(p, regime=request.param)
 
@@ -59,7 +61,7 @@ def test_table_is_dense_with_the_switch_twice(paper_plan):
     assert i.size == 2 and i[1] == i[0] + 1
     s0, s1 = m["sequence"]
     assert tr.u[i[0]] == s0 and tr.u[i[1]] == s1
-    assert np.all(tr.u[: i[0] + 1] == s0) and np.all(tr.u[i[1]:] == s1)
+    assert np.all(tr.u[: i[0] + 1] == s0) and np.all(tr.u[i[1] :] == s1)
     # state continuous at the switch, acceleration jumps
     assert tr.phi[i[0]] == pytest.approx(tr.phi[i[1]], abs=1e-9)
     assert tr.omega[i[0]] == pytest.approx(tr.omega[i[1]], abs=1e-6)
@@ -83,13 +85,14 @@ def test_columns_are_consistent_with_each_other(paper_plan):
 
     def d4(f):
         return (-f[4:] + 8 * f[3:-1] - 8 * f[1:-3] + f[:-4]) / (12 * h)
-    assert np.max(np.abs(d4(phi) - om[2:-2])) < 1e-5            # |omega| up to 255 rad/s
-    assert np.max(np.abs(d4(om) - dom[2:-2])) < 1e-3            # |domega| up to 1.6e4 rad/s^2
-    np.testing.assert_allclose(tr.domega[1:-1],
-                               omega_dot(tr.phi[1:-1], tr.omega[1:-1], tr.u[1:-1], p), rtol=1e-12)
+
+    assert np.max(np.abs(d4(phi) - om[2:-2])) < 1e-5  # |omega| up to 255 rad/s
+    assert np.max(np.abs(d4(om) - dom[2:-2])) < 1e-3  # |domega| up to 1.6e4 rad/s^2
+    np.testing.assert_allclose(
+        tr.domega[1:-1], omega_dot(tr.phi[1:-1], tr.omega[1:-1], tr.u[1:-1], p), rtol=1e-12
+    )
     np.testing.assert_allclose(tr.beta, kin.beta(tr.phi / K_G, lam), atol=1e-14)
-    np.testing.assert_allclose(tr.beta_dot, kin.g(tr.phi / K_G, lam) * tr.omega / K_G,
-                               atol=1e-12)
+    np.testing.assert_allclose(tr.beta_dot, kin.g(tr.phi / K_G, lam) * tr.omega / K_G, atol=1e-12)
     # the end rows carry the slipping branch (direction of motion), not the stick rule
     d = np.sign(m["sequence"][0])
     for k in (0, -1):
@@ -104,6 +107,7 @@ def test_evaluation_between_samples(paper_plan):
     t = tr.t[odd][:-1]
     t = t[np.abs(t - tr.meta["t_switch"]) > 2e-4]
     from controllers.trajectory import Trajectory
+
     half = Trajectory(tr.t[even], tr.phi[even], tr.omega[even], tr.domega[even], tr.u[even])
     ph, om, _ = half.at(t)
     idx = np.searchsorted(tr.t, t)

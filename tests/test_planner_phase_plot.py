@@ -1,4 +1,5 @@
 """The phase-plane figure (paper Figs. 5-7) draws what it says it draws."""
+
 from __future__ import annotations
 
 import matplotlib
@@ -36,11 +37,11 @@ def test_constant_voltage_trajectory_through_rest(nominal, u):
     """Through rest at phi_c it arrives moving against u and leaves along u; far from the
     rest point it settles at the steady speed (the paper's lines x2 = +-c1)."""
     x, y = constant_voltage_trajectory(nominal, 0.0, u, (-100.0, 100.0))
-    rest = np.flatnonzero(y == 0.0)           # the rest point ends one part, starts the other
+    rest = np.flatnonzero(y == 0.0)  # the rest point ends one part, starts the other
     assert rest.size == 2 and rest[1] == rest[0] + 1
     assert np.all(np.abs(x[rest]) < 1e-9)
     d = np.sign(u)
-    assert np.all(np.sign(y[:rest[0]]) == -d) and np.all(np.sign(y[rest[1] + 1:]) == d)
+    assert np.all(np.sign(y[: rest[0]]) == -d) and np.all(np.sign(y[rest[1] + 1 :]) == d)
     acc0 = abs(float(omega_dot(0.0, d * 1e-300, u, nominal)))
     acc_end = abs(float(omega_dot(x[-1], y[-1], u, nominal)))
-    assert acc_end < 1e-2 * acc0        # quasi-steady: the link terms still vary with phi
+    assert acc_end < 1e-2 * acc0  # quasi-steady: the link terms still vary with phi

@@ -1,4 +1,5 @@
 """The switching curve and the eq. (10) state feedback built on it."""
+
 from __future__ import annotations
 
 import re
@@ -15,6 +16,7 @@ from dsd_fmu.simulate import simulate
 @pytest.fixture(scope="module", params=[1, 2])
 def setup(request):
     from dsd_fmu.params import nominal
+
     p = nominal()
     tr = plan(p, regime=request.param)
     m = tr.meta
@@ -51,15 +53,28 @@ def test_curve_shape(setup):
     x = np.linspace(*curve.phi_range, 20001)
     assert np.all(np.diff(curve.W(x)) < 0)
     # the spline reproduces the curve's own samples between knots (dense output of DOP853)
-    am = integrate_arc(p, curve.phi1, 0.0, -curve.u_max, +1, stop_phi=curve.phi_range[0],
-                       stop_at_zero=False, backward=True)
+    am = integrate_arc(
+        p,
+        curve.phi1,
+        0.0,
+        -curve.u_max,
+        +1,
+        stop_phi=curve.phi_range[0],
+        stop_at_zero=False,
+        backward=True,
+    )
     tt = np.linspace(am.t1, 0.0, 20001)[1:-1]
     y = am(tt)
     assert np.max(np.abs(curve.omega(y[0]) - y[1])) < 1e-5
     lo, hi = curve.phi_range
-    with pytest.raises(PlanningError, match=re.escape(f"rotor angle {hi + 1.0:.6g} rad outside "
-                                                      f"the switching curve's range [{lo:.6g}, "
-                                                      f"{hi:.6g}] rad")):
+    with pytest.raises(
+        PlanningError,
+        match=re.escape(
+            f"rotor angle {hi + 1.0:.6g} rad outside "
+            f"the switching curve's range [{lo:.6g}, "
+            f"{hi:.6g}] rad"
+        ),
+    ):
         curve.omega(hi + 1.0)
 
 
@@ -81,10 +96,10 @@ def test_law_regions(setup):
     left, right = 0.5 * (lo + phi1), 0.5 * (phi1 + hi)
     w_left = float(curve.omega(left))
     w_right = float(curve.omega(right))
-    assert law(left, 0.0) == u and law(right, 0.0) == -u            # from rest: toward phi1
+    assert law(left, 0.0) == u and law(right, 0.0) == -u  # from rest: toward phi1
     assert law(left, 1.01 * w_left) == -u and law(left, 0.99 * w_left) == u
     assert law(right, 1.01 * w_right) == u and law(right, 0.99 * w_right) == -u
-    assert abs(float(curve.sigma(left, w_left))) < 1e-12 * w_left ** 2     # on the curve
+    assert abs(float(curve.sigma(left, w_left))) < 1e-12 * w_left**2  # on the curve
     assert law(phi1, 0.0) == 0.0
     assert law(phi1 + 1e-3, 0.0) == -u and law(phi1 - 1e-3, 0.0) == u
     np.testing.assert_array_equal(law(np.array([left, right]), np.zeros(2)), [u, -u])
@@ -113,8 +128,9 @@ def test_sampled_feedback_cost_is_the_late_switch(setup, dt):
     arrives delta late and omega_s * delta too far (-> the plan as dt -> 0)."""
     p, tr, curve = setup
     m = tr.meta
-    r = simulate_feedback(p, BangBangLaw(curve), phi0=m["phi0"], dt=dt,
-                          nsub=max(2, int(round(dt / 5e-5))))
+    r = simulate_feedback(
+        p, BangBangLaw(curve), phi0=m["phi0"], dt=dt, nsub=max(2, int(round(dt / 5e-5)))
+    )
     delta = np.ceil(m["t_switch"] / dt) * dt - m["t_switch"]
     om_s = m["switch_state"][1]
     assert r.t_arrival - m["t_final"] == pytest.approx(delta, abs=0.01 * delta + 1e-6)
@@ -124,10 +140,12 @@ def test_sampled_feedback_cost_is_the_late_switch(setup, dt):
 def test_bad_feedback_settings_are_planning_errors(setup):
     p, tr, curve = setup
     law = BangBangLaw(curve)
-    for kw, match in (({"dt": 0.0}, "dt must be > 0 s, got 0"),
-                      ({"nsub": 0}, "nsub must be a whole number >= 1, got 0"),
-                      ({"nsub": 2.5}, "nsub must be a whole number >= 1, got 2.5"),
-                      ({"t_max": float("nan")}, "t_max must be finite"),
-                      ({"omega0": "fast"}, "omega0 must be a number, got 'fast'")):
+    for kw, match in (
+        ({"dt": 0.0}, "dt must be > 0 s, got 0"),
+        ({"nsub": 0}, "nsub must be a whole number >= 1, got 0"),
+        ({"nsub": 2.5}, "nsub must be a whole number >= 1, got 2.5"),
+        ({"t_max": float("nan")}, "t_max must be finite"),
+        ({"omega0": "fast"}, "omega0 must be a number, got 'fast'"),
+    ):
         with pytest.raises(PlanningError, match=match):
             simulate_feedback(p, law, **kw)

@@ -1,4 +1,5 @@
 """The finite-form dynamics against the paper's eq. (6), an energy balance and stick/slip."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -24,8 +25,9 @@ def eq6_omega_dot(phi, omega, u, p):
     JG, bG, MFRG = J / K_G**2, b / K_G**2, MFR / K_G
     K_Mb, K_Ma = m.k_m / m.R_M, m.b_M + m.k_E * m.k_m / m.R_M
     JD = KD**2 / (m.J_M * KD**2 + JG)
-    f = JD * ((JG * KD_dot / KD**3 - K_Ma - bG / KD**2) * omega
-              - MFRG / KD * np.sign(omega / (KD * K_G)))
+    f = JD * (
+        (JG * KD_dot / KD**3 - K_Ma - bG / KD**2) * omega - MFRG / KD * np.sign(omega / (KD * K_G))
+    )
     return f + K_Mb * JD * u
 
 
@@ -55,8 +57,22 @@ def test_finite_at_extreme_positions(nominal):
 def _terms_regime1(p, alpha, omega):
     """``dyn.terms`` at crank angle ``alpha`` in regime 1, with the values of ``p``."""
     lam, m, r1 = p.geometry.lam, p.motor, p.regime1
-    return dyn.terms(kin.g(alpha, lam), kin.dg_dalpha(alpha, lam), omega, 0.0, 0.0,
-                     p.geometry.K_G, m.J_M, m.k_m, m.k_E, m.R_M, m.b_M, r1.J, r1.b, r1.M_FR)
+    return dyn.terms(
+        kin.g(alpha, lam),
+        kin.dg_dalpha(alpha, lam),
+        omega,
+        0.0,
+        0.0,
+        p.geometry.K_G,
+        m.J_M,
+        m.k_m,
+        m.k_E,
+        m.R_M,
+        m.b_M,
+        r1.J,
+        r1.b,
+        r1.M_FR,
+    )
 
 
 def test_external_torque_enters_through_g(nominal):
@@ -72,13 +88,14 @@ def test_energy_balance_without_losses(frictionless):
     k_m i omega plus the link torque's power M_ext beta_dot (i^2 R is not mechanical)."""
     p = frictionless
     t = np.linspace(0.0, 3.0, 30001)
-    u = lambda tt: 10.0 * np.sin(2 * np.pi * 0.7 * tt) + 4.0   # turns through both regimes
+    u = lambda tt: 10.0 * np.sin(2 * np.pi * 0.7 * tt) + 4.0  # turns through both regimes
     m_ext = lambda tt: 0.3 * np.cos(2 * np.pi * 1.3 * tt)
     r = simulate(p, t, u, m_ext, method="reference", rtol=1e-12, atol=1e-12)
     assert set(np.unique(r.regime)) == {1, 2}
     E = dyn.mechanical_energy(r.phi, r.omega, p)
     power = dyn.motor_power(r.omega, r.u, p) + r.m_ext * r.beta_dot
     from scipy.integrate import cumulative_simpson
+
     work = cumulative_simpson(power, x=t, initial=0.0)
     scale = np.max(np.abs(E))
     assert np.max(np.abs(E - E[0] - work)) < 1e-6 * scale
@@ -91,9 +108,9 @@ def test_energy_balance_without_losses(frictionless):
 
 
 def test_stick_slip_rule_at_zero_speed(nominal):
-    phi = 0.2 * nominal.geometry.K_G             # regime 1, g > 0: friction acts
+    phi = 0.2 * nominal.geometry.K_G  # regime 1, g > 0: friction acts
     _, _, F = _terms_regime1(nominal, 0.2, 0.0)
-    u_break = F / (nominal.motor.k_m / nominal.motor.R_M)      # K_Mb u = F
+    u_break = F / (nominal.motor.k_m / nominal.motor.R_M)  # K_Mb u = F
     assert dyn.omega_dot(phi, 0.0, 0.99 * u_break, nominal) == 0.0
     assert dyn.omega_dot(phi, 0.0, -0.99 * u_break, nominal) == 0.0
     assert dyn.omega_dot(phi, 0.0, 1.01 * u_break, nominal) > 0.0

@@ -1,4 +1,5 @@
 """Kinematics against finite differences of eq. (2) and the regime boundary."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -9,8 +10,12 @@ from dsd_fmu import kinematics as kin
 LAM = 1.6922
 # crank angles away from the extreme positions (K_D is infinite there)
 A_STAR = float(kin.alpha_extreme(LAM))
-ALPHA = np.concatenate([np.linspace(-A_STAR + 0.05, A_STAR - 0.05, 41),
-                        np.linspace(A_STAR + 0.05, 2 * np.pi - A_STAR - 0.05, 17)])
+ALPHA = np.concatenate(
+    [
+        np.linspace(-A_STAR + 0.05, A_STAR - 0.05, 41),
+        np.linspace(A_STAR + 0.05, 2 * np.pi - A_STAR - 0.05, 17),
+    ]
+)
 
 
 def test_K_D_is_dalpha_dbeta_of_eq2():
@@ -23,12 +28,15 @@ def test_eq2_as_written_in_the_paper():
     # beta = arctg(sin(phi/K_G) / (lam + cos(phi/K_G)))
     K_G = 66.0
     phi = ALPHA * K_G
-    np.testing.assert_allclose(kin.beta(phi / K_G, LAM),
-                               np.arctan(np.sin(phi / K_G) / (LAM + np.cos(phi / K_G))), atol=1e-15)
+    np.testing.assert_allclose(
+        kin.beta(phi / K_G, LAM),
+        np.arctan(np.sin(phi / K_G) / (LAM + np.cos(phi / K_G))),
+        atol=1e-15,
+    )
 
 
 def test_g_and_dg_against_finite_differences():
-    alpha = np.linspace(-np.pi, np.pi, 201)     # g is finite everywhere, extremes included
+    alpha = np.linspace(-np.pi, np.pi, 201)  # g is finite everywhere, extremes included
     h = 1e-6
     dbeta = (kin.beta(alpha + h, LAM) - kin.beta(alpha - h, LAM)) / (2 * h)
     np.testing.assert_allclose(kin.g(alpha, LAM), dbeta, atol=1e-9)
@@ -73,6 +81,7 @@ def test_extreme_positions_listed():
 
 def _fixed_ratio(nominal, K_D=4.0):
     from dsd_fmu.params import DriveParams
+
     d = nominal.to_dict()
     d["geometry"] = {"K_G": 66.0, "K_D": K_D}
     del d["link"]["regime2"]
@@ -92,7 +101,7 @@ def test_link_state_of_a_crank_drive(nominal):
 def test_link_state_of_a_fixed_ratio_drive(nominal):
     p = _fixed_ratio(nominal)
     phi = np.linspace(-50.0, 50.0, 11)
-    s = kin.link_state(phi, 132.0, p)           # omega broadcast against phi
+    s = kin.link_state(phi, 132.0, p)  # omega broadcast against phi
     np.testing.assert_array_equal(s.beta, phi / 66.0 / 4.0)
     assert s.beta_dot.shape == phi.shape and np.all(s.beta_dot == 0.5)
 
@@ -102,8 +111,9 @@ def test_link_state_of_one_sample_equals_the_array_one(nominal, drive):
     """Two floats go through the compiled kernel; the same numbers as the numpy path."""
     p = nominal if drive == "crank" else _fixed_ratio(nominal)
     rng = np.random.default_rng(3)
-    phi = np.concatenate([rng.uniform(-2000.0, 2000.0, 500),
-                          kin.extreme_positions(LAM, 66.0, -300.0, 300.0)])
+    phi = np.concatenate(
+        [rng.uniform(-2000.0, 2000.0, 500), kin.extreme_positions(LAM, 66.0, -300.0, 300.0)]
+    )
     omega = rng.normal(0.0, 300.0, phi.size)
     arrays = kin.link_state(phi, omega, p)
     for i in range(phi.size):

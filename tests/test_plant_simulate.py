@@ -1,4 +1,5 @@
 """The two integrators agree; dry friction stops the drive without chattering."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -25,8 +26,9 @@ def test_rk4_matches_reference_on_the_paper_bang_bang(nominal, regime, t_switch,
     s = 1.0 if regime == 1 else -1.0
     u = np.where(np.arange(t.size) < t_switch, s * 10.8, -s * 10.8)
     fast = simulate(nominal, t, u)
-    ref = simulate(nominal, t, step_profile([(0.0, s * 10.8), (t[t_switch], -s * 10.8)]),
-                   method="reference")
+    ref = simulate(
+        nominal, t, step_profile([(0.0, s * 10.8), (t[t_switch], -s * 10.8)]), method="reference"
+    )
     assert np.max(np.abs(fast.phi - ref.phi)) < 1e-6
     assert np.max(np.abs(fast.omega - ref.omega)) < 1e-4
     # the move really goes through its regime, from one extreme towards the other
@@ -45,7 +47,7 @@ def test_free_deceleration_with_dry_friction_only(nominal):
     for method in ("rk4", "reference"):
         r = simulate(p, t, 0.0, phi0=0.0, omega0=omega0, method=method)
         stopped = t > t_stop + 2 * (t[1] - t[0])
-        assert np.all(r.omega[stopped] == 0.0), method       # exactly at rest: no chattering
+        assert np.all(r.omega[stopped] == 0.0), method  # exactly at rest: no chattering
         assert np.all(r.omega[t < t_stop - 1e-3] > 0.0), method
         assert r.phi[-1] == pytest.approx(phi_stop, rel=1e-6), method
         assert np.ptp(r.phi[stopped]) == 0.0, method
@@ -56,7 +58,7 @@ def test_crank_drive_stops_and_stays_stopped(nominal):
     t = np.arange(0, 1.0, 1e-3)
     r = simulate(p, t, 0.0, phi0=0.4 * 66, omega0=60.0)
     k = np.flatnonzero(r.omega == 0.0)
-    assert k.size > 100 and np.all(np.diff(k) == 1)          # one stop, then rest to the end
+    assert k.size > 100 and np.all(np.diff(k) == 1)  # one stop, then rest to the end
     assert np.all(r.omega[: k[0]] > 0)
 
 
@@ -104,8 +106,11 @@ def test_bad_inputs_are_rejected(nominal):
         simulate(nominal, t[:1], 1.0)
     with pytest.raises(UserError, match=r"u must be finite, got u\[0\] = nan at t = 0 s"):
         simulate(nominal, t, np.full(t.shape, np.nan))
-    with pytest.raises(UserError, match=r"m_ext must be a number, a function of time or an "
-                                        r"array of the shape of t \(100,\), got"):
+    with pytest.raises(
+        UserError,
+        match=r"m_ext must be a number, a function of time or an "
+        r"array of the shape of t \(100,\), got",
+    ):
         simulate(nominal, t, 1.0, np.zeros(7))
     with pytest.raises(UserError, match="the initial state must be finite, got omega0 = inf"):
         simulate(nominal, t, 1.0, omega0=np.inf)
@@ -132,7 +137,7 @@ def test_bad_step_profiles_are_rejected():
 
 def test_a_constant_input_is_a_full_array(nominal):
     t = np.arange(0, 0.01, 1e-3)
-    r = simulate(nominal, t, 10.8, np.zeros(1))     # broadcast to the shape of t
+    r = simulate(nominal, t, 10.8, np.zeros(1))  # broadcast to the shape of t
     assert r.u.shape == r.m_ext.shape == r.phi.shape == t.shape and r.u.flags.writeable
 
 

@@ -13,6 +13,7 @@ a few ulps; the FMI Compliance Checker steps with stopTime / 500.  Tested: the S
 SSP 1.0 schemas, the annotations as those tools parse them, those masters' steps on the closed
 loop (FMPy's slave classes), and the FMI 3.0 package against the 2.0 one.
 """
+
 from __future__ import annotations
 
 import zipfile
@@ -39,8 +40,9 @@ def packages(tmp_path_factory, nominal):
 @pytest.fixture(scope="module")
 def package3(tmp_path_factory, nominal):
     """The regime-1 package with FMI 3.0 FMUs."""
-    return build_system(nominal, tmp_path_factory.mktemp("ssp3") / "DSD3.ssp", regime=1,
-                        fmi_version=3)
+    return build_system(
+        nominal, tmp_path_factory.mktemp("ssp3") / "DSD3.ssp", regime=1, fmi_version=3
+    )
 
 
 @pytest.fixture(scope="module")
@@ -88,25 +90,38 @@ def test_the_two_tools_agree(packages):
 
 def test_package_layout_and_schema(packages):
     from fmpy.ssp.ssd import read_ssd
+
     with zipfile.ZipFile(packages[1]) as zf:
         names = set(zf.namelist())
-    assert names == {"SystemStructure.ssd", "resources/DualSmartDrive.fmu",
-                     "resources/Controller.fmu", "resources/model.toml"}
-    ssd = read_ssd(str(packages[1]), validate=True)     # the SSP 1.0 XML schema
+    assert names == {
+        "SystemStructure.ssd",
+        "resources/DualSmartDrive.fmu",
+        "resources/Controller.fmu",
+        "resources/model.toml",
+    }
+    ssd = read_ssd(str(packages[1]), validate=True)  # the SSP 1.0 XML schema
     comps = {c.name: c.source for c in ssd.system.elements}
-    assert comps == {"plant": "resources/DualSmartDrive.fmu",
-                     "controller": "resources/Controller.fmu"}
-    cons = {(c.startElement, c.startConnector, c.endElement, c.endConnector)
-            for c in ssd.system.connections}
-    assert cons == {("plant", "encoder", "controller", "encoder"),
-                    ("controller", "u", "plant", "u")}
+    assert comps == {
+        "plant": "resources/DualSmartDrive.fmu",
+        "controller": "resources/Controller.fmu",
+    }
+    cons = {
+        (c.startElement, c.startConnector, c.endElement, c.endConnector)
+        for c in ssd.system.connections
+    }
+    assert cons == {
+        ("plant", "encoder", "controller", "encoder"),
+        ("controller", "u", "plant", "u"),
+    }
     # every input connector is connected (FMPy's runner would wire a loose one to the
     # previous connection's source)
     for c in ssd.system.elements:
         for k in c.connectors:
             if k.kind == "input":
-                assert any(x.endElement == c.name and x.endConnector == k.name
-                           for x in ssd.system.connections)
+                assert any(
+                    x.endElement == c.name and x.endConnector == k.name
+                    for x in ssd.system.connections
+                )
     info = read_system(packages[1])
     assert info.step_size == 1e-3 and info.t_start == 2e-3 and info.regime == 1
     assert read_system(packages[2]).regime == 2
@@ -115,8 +130,9 @@ def test_package_layout_and_schema(packages):
 @pytest.mark.slow
 def test_mismatched_plant_matches_validate_with_plant(tmp_path, nominal):
     """``--plant``: the plant FMU carries other parameters than the controller's model."""
-    plant = nominal.with_values({"motor.J_M": nominal.motor.J_M * 1.1,
-                                 "link.regime1.M_FR": nominal.regime1.M_FR * 1.5})
+    plant = nominal.with_values(
+        {"motor.J_M": nominal.motor.J_M * 1.1, "link.regime1.M_FR": nominal.regime1.M_FR * 1.5}
+    )
     ssp = build_system(nominal, tmp_path / "m.ssp", plant=plant, regime=1)
     v = validate(nominal, plant, regimes=(1,), robustness=False, monte_carlo=0)
     ref = v.regimes[0].results["backstepping"]
@@ -134,6 +150,7 @@ def test_cli_build_and_run(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err
     assert "final error" in err and "libcosim" in err
     import pandas as pd
+
     df = pd.read_csv(tmp_path / "run.csv")
     assert {"time", "phi", "voltage", "phi_d", "e1"} <= set(df.columns)
     assert len(df) == 1480
@@ -157,6 +174,7 @@ def test_fmpy_as_it_is_without_the_bindings(packages):
     """``simulate_ssp`` with nothing but the package, stop time and step: the same run (the
     bindings written by build_system repeat the FMUs' start values)."""
     from fmpy.ssp.simulation import simulate_ssp
+
     run = run_fmpy(packages[2])
     res = simulate_ssp(str(packages[2]), stop_time=run.times[-1], step_size=1e-3)
     n = run.times.size
@@ -185,8 +203,10 @@ def test_parameter_bindings_are_applied_by_both_tools(packages, tmp_path):
 
 # ---- issue 15: every importer ----
 
-SSD_NS = {"ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
-          "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon"}
+SSD_NS = {
+    "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
+    "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
+}
 
 
 def _ssd_bytes(ssp):
@@ -201,6 +221,7 @@ def test_ssd_is_valid_against_the_ssp_1_0_schemas(packages, package3, which):
     import os
     import fmpy.ssp
     from lxml import etree
+
     schema_dir = os.path.join(os.path.dirname(fmpy.ssp.__file__), "schema")
     schema = etree.XMLSchema(file=os.path.join(schema_dir, "SystemStructureDescription.xsd"))
     doc = etree.fromstring(_ssd_bytes(packages[1] if which == "fmi2" else package3))
@@ -216,12 +237,13 @@ def test_omsimulator_annotation_is_present_and_well_formed(packages):
     import re
     import xml.etree.ElementTree as ET
     from controllers.ssp import OMS_NS
+
     text = _ssd_bytes(packages[1]).decode()
-    assert f'xmlns:oms="{OMS_NS}"' in text                 # the prefix is part of the format
+    assert f'xmlns:oms="{OMS_NS}"' in text  # the prefix is part of the format
     root = ET.fromstring(text)
     system = root.find("ssd:System", SSD_NS)
     annotations = system.findall("ssd:Annotations", SSD_NS)
-    assert len(annotations) == 1 and list(system)[-1] is annotations[0]   # last, as the xsd
+    assert len(annotations) == 1 and list(system)[-1] is annotations[0]  # last, as the xsd
     first = annotations[0].find("ssc:Annotation", SSD_NS)
     assert first.get("type") == "org.openmodelica"
     oms = {"oms": OMS_NS}
@@ -234,8 +256,12 @@ def test_omsimulator_annotation_is_present_and_well_formed(packages):
         assert decimal.match(master.get(a)), (a, master.get(a))
     assert float(master.get("stepSize")) == read_system(packages[1]).step_size
     # written with the prefixes OMSimulator matches literally
-    for tag in ("<ssc:Annotation type=\"org.openmodelica\">", "<oms:Annotations>",
-                "<oms:SimulationInformation>", "<oms:FixedStepMaster "):
+    for tag in (
+        '<ssc:Annotation type="org.openmodelica">',
+        "<oms:Annotations>",
+        "<oms:SimulationInformation>",
+        "<oms:FixedStepMaster ",
+    ):
         assert text.count(tag) == 1, tag
 
 
@@ -247,6 +273,7 @@ def test_default_experiment_where_each_tool_reads_it(packages):
     import xml.etree.ElementTree as ET
     from fmpy import read_model_description
     from controllers.ssp import OSP_NS, OMS_NS
+
     ssp = packages[1]
     root = ET.fromstring(_ssd_bytes(ssp))
     de = root.find("ssd:DefaultExperiment", SSD_NS)
@@ -256,8 +283,11 @@ def test_default_experiment_where_each_tool_reads_it(packages):
     alg = osp.find(f"{{{OSP_NS}}}Algorithm")
     assert alg.attrib == {}
     assert float(alg.find(f"{{{OSP_NS}}}FixedStepAlgorithm").get("baseStepSize")) == 1e-3
-    oms = root.find(f"ssd:System/ssd:Annotations/ssc:Annotation/{{{OMS_NS}}}Annotations/"
-                    f"{{{OMS_NS}}}SimulationInformation/{{{OMS_NS}}}FixedStepMaster", SSD_NS)
+    oms = root.find(
+        f"ssd:System/ssd:Annotations/ssc:Annotation/{{{OMS_NS}}}Annotations/"
+        f"{{{OMS_NS}}}SimulationInformation/{{{OMS_NS}}}FixedStepMaster",
+        SSD_NS,
+    )
     assert float(oms.get("stepSize")) == 1e-3
     with zipfile.ZipFile(ssp) as zf:
         zf.extract("resources/Controller.fmu", str(ssp.parent / "x"))
@@ -270,10 +300,11 @@ def test_omsimulator_master_to_the_stop_time_with_a_last_step_of_ulps(packages):
     """OMSimulator's oms-ma stepping (``min(time + h, stop)``, time by addition) ends with a
     step of 5.24e-14 s, which the controller accepts; before it, the run is FMPy's."""
     from controllers.ssp import simulate_slaves
+
     info = read_system(packages[1])
     res = simulate_slaves(packages[1], info.stop_time, info.step_size, clip=True)
     last = info.stop_time - res["time"][-1]
-    assert 0 < last < 1e-12                                  # the step of a few ulps
+    assert 0 < last < 1e-12  # the step of a few ulps
     ref = run_fmpy(packages[1])
     n = ref.times.size
     assert np.array_equal(res["controller.u"][:n], ref.values["controller.u"])
@@ -290,18 +321,19 @@ def test_checker_step_stop_time_over_500_in_closed_loop(packages, nominal):
     from test_controller_fmu import held_voltages
     from controllers.planner import plan
     from controllers.ssp import simulate_slaves
+
     info = read_system(packages[1])
     H = info.stop_time / 500
     res = simulate_slaves(packages[1], info.stop_time - 0.5 * H, H)
     assert res["time"].size == 500
     # the controller's input over step i is the plant's encoder after step i - 1
     readings = np.concatenate([[0], res["plant.encoder"][:-1]])
-    want = held_voltages(nominal, plan(nominal, 1), res["time"] + H, readings,
-                         t_start=info.t_start)
+    want = held_voltages(nominal, plan(nominal, 1), res["time"] + H, readings, t_start=info.t_start)
     assert np.max(np.abs(res["controller.u"] - want)) <= 1e-9
     assert np.isfinite(res["plant.phi"]).all()
     # and FMPy's runner as it is, with its defaults (1 s, steps of 10 ms: 10 samples each)
     from fmpy.ssp.simulation import simulate_ssp
+
     out = simulate_ssp(str(packages[1]))
     assert np.isfinite(out["plant.phi"]).all() and out["time"].size == 100
 
@@ -322,5 +354,6 @@ def test_fmi3_package_runs_in_fmpy_equal_to_fmi2(packages, package3):
 
 def test_libcosim_refuses_fmi3_clearly(package3):
     from dsd_fmu.errors import UserError
+
     with pytest.raises(UserError, match="FMI 2.0 FMUs only"):
         run_libcosim(package3)

@@ -1,4 +1,5 @@
 """dsd validate end to end (in-process) and its bad-input behaviour."""
+
 import json
 import re
 
@@ -16,26 +17,35 @@ def test_validate_fast_path(tmp_path):
     assert rc == 0
     met = json.loads((out / "metrics.json").read_text())
     for r in ("1", "2"):
-        assert met["regimes"][r]["checks"] == {"final_within_one_count": True,
-                                               "beta_rms_below_0.5_deg": True}
+        assert met["regimes"][r]["checks"] == {
+            "final_within_one_count": True,
+            "beta_rms_below_0.5_deg": True,
+        }
     html = (out / "report.html").read_text()
     assert "Monte-Carlo" in html
     assert not (out / "logs" / "robustness.csv").exists()
     # the comparison (issue 13): every controller, nominal and the Monte-Carlo, in metrics.json
     # and in the report under human headers; nominally the governor is idle
     comp = pd.DataFrame(met["comparison"]["rows"])
-    assert set(comp.controller) == {"backstepping", "backstepping_clip", "pd_ff", "pd_ff_gov",
-                                    "open_loop"}
+    assert set(comp.controller) == {
+        "backstepping",
+        "backstepping_clip",
+        "pd_ff",
+        "pd_ff_gov",
+        "open_loop",
+    }
     assert set(comp.case) == {"nominal", "Monte-Carlo U(0.8, 1.2)"}
     assert met["comparison"]["mc_source"] == "monte_carlo_uniform_20pct"
     adv = pd.DataFrame(met["comparison"]["advantages"])
     assert (adv[adv.case == "nominal"].governor == "idle").all()
     nom = comp[comp.case == "nominal"].set_index(["regime", "controller"])
     for r in (1, 2):
-        assert nom.loc[(r, "backstepping"), "final_counts"] == nom.loc[
-            (r, "backstepping_clip"), "final_counts"]
+        assert (
+            nom.loc[(r, "backstepping"), "final_counts"]
+            == nom.loc[(r, "backstepping_clip"), "final_counts"]
+        )
     i = html.index("id='comparison'")
-    heads = re.findall(r"<th[^>]*>(.*?)</th>", html[i:html.index("id='files'")])
+    heads = re.findall(r"<th[^>]*>(.*?)</th>", html[i : html.index("id='files'")])
     assert "backstepping (governor)" in heads and "PD + FF (governor)" in heads
     assert not [h for h in heads if re.search(r"\b[a-z0-9]+_[a-z0-9_]+\b", h)]
     assert "Planned headroom, regime 1: u_max = 10.8 V of the 12 V supply (10.0 %)" in html
@@ -57,7 +67,12 @@ def test_validate_regime1_fmu(tmp_path, capsys):
     assert met["monte_carlo"]["n"] == 2 and met["monte_carlo"]["seed"] == 3
     rob = pd.read_csv(out / "logs" / "robustness.csv")
     assert len(rob) == 8 * 5 and set(rob.controller) == {
-        "backstepping", "backstepping_clip", "pd_ff", "pd_ff_gov", "open_loop"}
+        "backstepping",
+        "backstepping_clip",
+        "pd_ff",
+        "pd_ff_gov",
+        "open_loop",
+    }
     # governed backstepping ends within half a count in every case, the weaker motor too,
     # within the supply; without the governor that one misses by more than a count
     bsr = rob[rob.controller == "backstepping"].set_index("case")
@@ -87,8 +102,23 @@ def test_validate_headroom_option(tmp_path):
     """--headroom 20: the moves planned at 9.6 V of 12 V, longer than at the supply voltage by
     what the report and metrics.json say."""
     out = tmp_path / "val"
-    rc = main(["validate", "--regime", "2", "--monte-carlo", "0", "--no-robustness",
-               "--backend", "python", "--headroom", "20", "--quiet", "-o", str(out)])
+    rc = main(
+        [
+            "validate",
+            "--regime",
+            "2",
+            "--monte-carlo",
+            "0",
+            "--no-robustness",
+            "--backend",
+            "python",
+            "--headroom",
+            "20",
+            "--quiet",
+            "-o",
+            str(out),
+        ]
+    )
     assert rc == 0
     tr = json.loads((out / "metrics.json").read_text())["regimes"]["2"]["trajectory"]
     assert tr["u_max"] == pytest.approx(9.6) and tr["headroom"] == pytest.approx(0.2)
@@ -97,6 +127,7 @@ def test_validate_headroom_option(tmp_path):
     html = (out / "report.html").read_text()
     assert "u_max = 9.6 V of the 12 V supply (20.0 %)" in html
     from dsd_fmu.plotstyle import eng
+
     assert f"the headroom costs {eng(cost, 3)} ms" in html
     assert main(["validate", "--headroom", "100", "-o", str(tmp_path / "x")]) == 2
 
@@ -104,11 +135,29 @@ def test_validate_headroom_option(tmp_path):
 def test_validate_model_error_degrades_open_loop(tmp_path):
     p = nominal()
     plant = tmp_path / "plant.toml"
-    p.with_values({"motor.J_M": 1.2 * p.motor.J_M, "link.regime2.J": 1.2 * p.regime2.J,
-                   "link.regime1.J": 1.2 * p.regime1.J}).save(plant)
+    p.with_values(
+        {
+            "motor.J_M": 1.2 * p.motor.J_M,
+            "link.regime2.J": 1.2 * p.regime2.J,
+            "link.regime1.J": 1.2 * p.regime1.J,
+        }
+    ).save(plant)
     out = tmp_path / "val"
-    rc = main(["validate", "--plant", str(plant), "--regime", "2", "--monte-carlo", "0",
-               "--no-robustness", "--quiet", "-o", str(out)])
+    rc = main(
+        [
+            "validate",
+            "--plant",
+            str(plant),
+            "--regime",
+            "2",
+            "--monte-carlo",
+            "0",
+            "--no-robustness",
+            "--quiet",
+            "-o",
+            str(out),
+        ]
+    )
     assert rc == 0
     c = json.loads((out / "metrics.json").read_text())["regimes"]["2"]["controllers"]
     assert abs(c["backstepping"]["final_counts"]) < 1.0
@@ -116,11 +165,14 @@ def test_validate_model_error_degrades_open_loop(tmp_path):
     assert c["open_loop"]["rms_phi"] > 5 * c["backstepping"]["rms_phi"]
 
 
-@pytest.mark.parametrize("argv,msg", [
-    (["--fmu", "missing.fmu"], "missing.fmu: no such file"),
-    (["--params", "nope.toml"], "nope.toml: no such parameter file"),
-    (["--monte-carlo", "-1"], "--monte-carlo must be >= 0"),
-])
+@pytest.mark.parametrize(
+    "argv,msg",
+    [
+        (["--fmu", "missing.fmu"], "missing.fmu: no such file"),
+        (["--params", "nope.toml"], "nope.toml: no such parameter file"),
+        (["--monte-carlo", "-1"], "--monte-carlo must be >= 0"),
+    ],
+)
 def test_validate_bad_input(tmp_path, capsys, argv, msg):
     out = tmp_path / "val"
     rc = main(["validate", *argv, "-o", str(out)])

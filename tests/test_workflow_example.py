@@ -1,4 +1,5 @@
 """examples/workflow.py, the library API end to end, runs and finds what the CLI finds."""
+
 from __future__ import annotations
 
 import importlib.util

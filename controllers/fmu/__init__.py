@@ -19,6 +19,7 @@ Examples
 >>> out.name
 'Controller.fmu'
 """
+
 from __future__ import annotations
 
 import html
@@ -31,49 +32,75 @@ from dsd_fmu.params import DriveParams
 
 from ..backstepping import ReferenceTable
 from ..planner import PlanningError, plan
-from .variables import (CONTROLLER_IDENTIFIER, DEFAULT_T_START_SAMPLES, controller_header,
-                        controller_token, controller_variables, reference_header)
+from .variables import (
+    CONTROLLER_IDENTIFIER,
+    DEFAULT_T_START_SAMPLES,
+    controller_header,
+    controller_token,
+    controller_variables,
+    reference_header,
+)
 
-__all__ = ["build_controller", "controller_variables", "CONTROLLER_IDENTIFIER",
-           "controller_description", "DEFAULT_T_START_SAMPLES", "SETTLE"]
+__all__ = [
+    "build_controller",
+    "controller_variables",
+    "CONTROLLER_IDENTIFIER",
+    "controller_description",
+    "DEFAULT_T_START_SAMPLES",
+    "SETTLE",
+]
 
 MODEL_C = Path(__file__).with_name("model.c")
 #: Time simulated after the end of the planned move by default (as ``dsd validate``).
 SETTLE = 0.3
 
-_DESCRIPTION = ("Backstepping tracking controller of the Dual Smart Drive (finite form, "
-                "Kalman speed estimate from the encoder, one-sample delay compensation, "
-                "planned time-optimal reference built in)")
+_DESCRIPTION = (
+    "Backstepping tracking controller of the Dual Smart Drive (finite form, "
+    "Kalman speed estimate from the encoder, one-sample delay compensation, "
+    "planned time-optimal reference built in)"
+)
 
 
 def controller_description(vs, trajectory, dt, t_start, token, fmi_version: int = 2) -> str:
     """``modelDescription.xml`` (FMI 2.0 or 3.0, co-simulation) of the controller."""
     from dsd_fmu import __version__
+
     if fmi_version not in (2, 3):
         raise ValueError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
     stop = t_start + trajectory.t_final + SETTLE
     token_attr = "guid" if fmi_version == 2 else "instantiationToken"
-    out = ['<?xml version="1.0" encoding="UTF-8"?>',
-           f'<fmiModelDescription fmiVersion="{fmi_version}.0" '
-           f'modelName="{CONTROLLER_IDENTIFIER}" {token_attr}="{token}"'
-           f'{_attrs(description=_DESCRIPTION)} generationTool="dsd_fmu {__version__}" '
-           'variableNamingConvention="structured"'
-           + (' numberOfEventIndicators="0">' if fmi_version == 2 else ">")]
+    out = [
+        '<?xml version="1.0" encoding="UTF-8"?>',
+        f'<fmiModelDescription fmiVersion="{fmi_version}.0" '
+        f'modelName="{CONTROLLER_IDENTIFIER}" {token_attr}="{token}"'
+        f'{_attrs(description=_DESCRIPTION)} generationTool="dsd_fmu {__version__}" '
+        'variableNamingConvention="structured"'
+        + (' numberOfEventIndicators="0">' if fmi_version == 2 else ">"),
+    ]
     # a sampled component: any communication step (the instants inside it run with the input
     # of its start), no interpolation of inputs, FMU state
-    caps = ('canHandleVariableCommunicationStepSize="true" maxOutputDerivativeOrder="0" '
-            + ('canInterpolateInputs="false" canGetAndSetFMUstate="true" '
-               'canSerializeFMUstate="true"' if fmi_version == 2 else
-               'hasEventMode="false" canGetAndSetFMUState="true" canSerializeFMUState="true"'))
+    caps = 'canHandleVariableCommunicationStepSize="true" maxOutputDerivativeOrder="0" ' + (
+        'canInterpolateInputs="false" canGetAndSetFMUstate="true" canSerializeFMUstate="true"'
+        if fmi_version == 2
+        else 'hasEventMode="false" canGetAndSetFMUState="true" canSerializeFMUState="true"'
+    )
     if fmi_version == 2:
-        out += [f'  <CoSimulation modelIdentifier="{CONTROLLER_IDENTIFIER}" {caps}>',
-                '    <SourceFiles>' + "".join(f'<File name="{f}"/>' for f in SOURCE_FILES[2])
-                + '</SourceFiles>', "  </CoSimulation>"]
+        out += [
+            f'  <CoSimulation modelIdentifier="{CONTROLLER_IDENTIFIER}" {caps}>',
+            "    <SourceFiles>"
+            + "".join(f'<File name="{f}"/>' for f in SOURCE_FILES[2])
+            + "</SourceFiles>",
+            "  </CoSimulation>",
+        ]
     else:
         out.append(f'  <CoSimulation modelIdentifier="{CONTROLLER_IDENTIFIER}" {caps}/>')
-    out += [*_units(), *_log_categories(),
-            f'  <DefaultExperiment startTime="0.0" stopTime="{_num(round(stop / dt) * dt)}" '
-            f'stepSize="{_num(dt)}"/>', "  <ModelVariables>"]
+    out += [
+        *_units(),
+        *_log_categories(),
+        f'  <DefaultExperiment startTime="0.0" stopTime="{_num(round(stop / dt) * dt)}" '
+        f'stepSize="{_num(dt)}"/>',
+        "  <ModelVariables>",
+    ]
     if fmi_version == 2:
         # FMI 2.0 needs no independent variable (and FMI Library rejects one without start)
         vs = [v for v in vs if v.causality != "independent"]
@@ -84,11 +111,18 @@ def controller_description(vs, trajectory, dt, t_start, token, fmi_version: int 
             t["min"], t["max"] = _num(v.min), _num(v.max)
         if v.start is not None and v.initial != "calculated":
             t["start"] = _num(v.start)
-        head = dict(name=v.name, valueReference=v.vr, description=v.description,
-                    causality=v.causality, variability=v.variability, initial=v.initial)
+        head = dict(
+            name=v.name,
+            valueReference=v.vr,
+            description=v.description,
+            causality=v.causality,
+            variability=v.variability,
+            initial=v.initial,
+        )
         if fmi_version == 2:
-            out.append(f"    <ScalarVariable{_attrs(**head)}><{v.type}{_attrs(**t)}/>"
-                       "</ScalarVariable>")
+            out.append(
+                f"    <ScalarVariable{_attrs(**head)}><{v.type}{_attrs(**t)}/></ScalarVariable>"
+            )
         else:
             type3 = "Float64" if v.type == "Real" else "Int32"
             out.append(f"    <{type3}{_attrs(**head, **t)}/>")
@@ -96,34 +130,54 @@ def controller_description(vs, trajectory, dt, t_start, token, fmi_version: int 
     outputs = [v for v in vs if v.causality == "output"]
     # no direct feedthrough: an output is computed in doStep from the input of that step
     if fmi_version == 2:
-        out += ["  <ModelStructure>", "    <Outputs>",
-                *[f'      <Unknown index="{idx[v.name]}" dependencies=""/>' for v in outputs],
-                "    </Outputs>", "    <InitialUnknowns>",
-                *[f'      <Unknown index="{idx[v.name]}" dependencies=""/>' for v in outputs],
-                "    </InitialUnknowns>", "  </ModelStructure>"]
+        out += [
+            "  <ModelStructure>",
+            "    <Outputs>",
+            *[f'      <Unknown index="{idx[v.name]}" dependencies=""/>' for v in outputs],
+            "    </Outputs>",
+            "    <InitialUnknowns>",
+            *[f'      <Unknown index="{idx[v.name]}" dependencies=""/>' for v in outputs],
+            "    </InitialUnknowns>",
+            "  </ModelStructure>",
+        ]
     else:
-        out += ["  <ModelStructure>",
-                *[f'    <Output valueReference="{v.vr}" dependencies=""/>' for v in outputs],
-                *[f'    <InitialUnknown valueReference="{v.vr}" dependencies=""/>'
-                  for v in outputs], "  </ModelStructure>"]
+        out += [
+            "  <ModelStructure>",
+            *[f'    <Output valueReference="{v.vr}" dependencies=""/>' for v in outputs],
+            *[f'    <InitialUnknown valueReference="{v.vr}" dependencies=""/>' for v in outputs],
+            "  </ModelStructure>",
+        ]
     out += ["</fmiModelDescription>", ""]
     return "\n".join(out)
 
 
 def _documentation(vs, trajectory, t_start, dt, fmi_version: int = 2) -> str:
     rows = "\n".join(
-        "<tr>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in (
-            v.name, v.vr, v.causality, v.variability, v.type, v.unit or "",
-            "" if v.start is None or v.initial == "calculated" else v.start, v.description))
-        + "</tr>" for v in vs)
+        "<tr>"
+        + "".join(
+            f"<td>{html.escape(str(x))}</td>"
+            for x in (
+                v.name,
+                v.vr,
+                v.causality,
+                v.variability,
+                v.type,
+                v.unit or "",
+                "" if v.start is None or v.initial == "calculated" else v.start,
+                v.description,
+            )
+        )
+        + "</tr>"
+        for v in vs
+    )
     m = trajectory.meta
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{CONTROLLER_IDENTIFIER} FMU</title></head>
 <body><h1>{CONTROLLER_IDENTIFIER} (FMI {fmi_version}.0, co-simulation)</h1>
 <p>{html.escape(_DESCRIPTION)}. Built by <code>dsd fmu build-controller</code>; the same
 equations as <code>controllers.backstepping.Backstepping</code>.</p>
-<h2>Reference</h2><p>Regime {m.get('regime')}, from {m.get('phi0')} rad to
-{m.get('phi_final')} rad, switch at {m.get('t_switch')} s, end at {trajectory.t_final} s
+<h2>Reference</h2><p>Regime {m.get("regime")}, from {m.get("phi0")} rad to
+{m.get("phi_final")} rad, switch at {m.get("t_switch")} s, end at {trajectory.t_final} s
 (reference time; reference time 0 is simulation time t_start = {t_start} s).</p>
 <h2>Timing</h2><p>The controller samples at t_start + k dt (dt = {dt:g} s), whatever the
 master's step.  doStep(t, h) runs every sample instant in [t, t + h) with the input
@@ -138,9 +192,17 @@ rest); u = 0 V before t_start.</p>
 """
 
 
-def build_controller(params: DriveParams, output_path, regime: int = 1, *, trajectory=None,
-                     t_start: float | None = None, fmi_version: int = 2,
-                     cc: str | None = None, extra_cflags=()) -> Path:
+def build_controller(
+    params: DriveParams,
+    output_path,
+    regime: int = 1,
+    *,
+    trajectory=None,
+    t_start: float | None = None,
+    fmi_version: int = 2,
+    cc: str | None = None,
+    extra_cflags=(),
+) -> Path:
     """Build the controller FMU for the model ``params`` (atomically).
 
     Parameters
@@ -172,8 +234,12 @@ def build_controller(params: DriveParams, output_path, regime: int = 1, *, traje
     t0 = next(v for v in vs if v.name == "t_start").start
     ref_h = reference_header(ReferenceTable(trajectory, dt), dt)
     v = fmi_version
-    ms = ModelSources(CONTROLLER_IDENTIFIER, MODEL_C, controller_header(vs, ref_h, v),
-                      controller_description(vs, trajectory, dt, t0,
-                                             controller_token(vs, ref_h, v), v),
-                      _documentation(vs, trajectory, t0, dt, v), (("reference.h", ref_h),))
+    ms = ModelSources(
+        CONTROLLER_IDENTIFIER,
+        MODEL_C,
+        controller_header(vs, ref_h, v),
+        controller_description(vs, trajectory, dt, t0, controller_token(vs, ref_h, v), v),
+        _documentation(vs, trajectory, t0, dt, v),
+        (("reference.h", ref_h),),
+    )
     return package_fmu(ms, output_path, v, cc=cc, extra_cflags=extra_cflags)

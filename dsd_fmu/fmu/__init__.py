@@ -4,6 +4,7 @@
 (physics in ``model.c``, FMI plumbing in ``instance.c``, ``fmi2Functions.c``,
 ``fmi3Functions.c``), the variable table in :mod:`dsd_fmu.fmu.variables`.
 """
+
 from .build import build_cached, build_fmu, find_compiler
 from .variables import Variable, by_name, variables
 

@@ -14,6 +14,7 @@ Examples
 >>> out.name
 'DualSmartDrive.fmu'
 """
+
 from __future__ import annotations
 
 import os
@@ -31,23 +32,44 @@ from ..params import DriveParams
 from .variables import MODEL_IDENTIFIER, c_header, variables
 from .xml import SOURCE_FILES, build_description, documentation_html, model_description
 
-__all__ = ["build_fmu", "build_cached", "find_compiler", "platform_folder", "fmi_headers_dir",
-           "C_DIR", "CFLAGS", "ModelSources", "package_fmu", "compile_sources"]
+__all__ = [
+    "build_fmu",
+    "build_cached",
+    "find_compiler",
+    "platform_folder",
+    "fmi_headers_dir",
+    "C_DIR",
+    "CFLAGS",
+    "ModelSources",
+    "package_fmu",
+    "compile_sources",
+]
 
 #: Folder of the hand-written C sources (package data).
 C_DIR = Path(__file__).with_name("c")
 #: Compiler flags; ``-fvisibility=hidden`` exports only the FMI functions (FMI2_Export/FMI3_Export).
-CFLAGS = ("-shared", "-fPIC", "-O2", "-std=c99", "-fvisibility=hidden", "-Wall", "-Wextra",
-          "-Wno-unused-parameter")
+CFLAGS = (
+    "-shared",
+    "-fPIC",
+    "-O2",
+    "-std=c99",
+    "-fvisibility=hidden",
+    "-Wall",
+    "-Wextra",
+    "-Wno-unused-parameter",
+)
 
-_HEADERS = {2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
-            3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h")}
-_OWN_HEADERS = ("model.h", "drive.h")   # the shared plumbing's and the drive's terms
+_HEADERS = {
+    2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
+    3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h"),
+}
+_OWN_HEADERS = ("model.h", "drive.h")  # the shared plumbing's and the drive's terms
 
 
 def fmi_headers_dir() -> Path:
     """The FMI standard headers shipped with fmpy (``fmpy/c-code``)."""
     import fmpy
+
     return Path(fmpy.__file__).parent / "c-code"
 
 
@@ -64,8 +86,10 @@ def find_compiler(cc: str | None = None) -> str:
         path = shutil.which(c)
         if path:
             return path
-    raise UserError(f"no C compiler found (tried {', '.join(candidates)}); install gcc or "
-                    "set CC to a C99 compiler")
+    raise UserError(
+        f"no C compiler found (tried {', '.join(candidates)}); install gcc or "
+        "set CC to a C99 compiler"
+    )
 
 
 def platform_folder(fmi_version: int) -> tuple[str, str]:
@@ -80,7 +104,7 @@ def platform_folder(fmi_version: int) -> tuple[str, str]:
         raise UserError(f"building on {sys.platform} is not supported (Linux or macOS)")
     if fmi_version == 3:
         return f"{arch}-{os_name}", suffix
-    bits = "64" if sys.maxsize > 2 ** 32 else "32"
+    bits = "64" if sys.maxsize > 2**32 else "32"
     return f"{os_name}{bits}", suffix
 
 
@@ -94,12 +118,13 @@ class ModelSources:
     ``modelDescription.xml`` and documentation, and optionally more generated headers
     (e.g. the controller's reference table).
     """
+
     identifier: str
     model_c: Path
     config_h: str
     model_description: str
     documentation: str
-    extra_headers: tuple = ()        # ((file name, text), ...) written into sources/
+    extra_headers: tuple = ()  # ((file name, text), ...) written into sources/
 
 
 def _write_sources(dst: Path, ms: ModelSources, fmi_version: int) -> list[str]:
@@ -116,36 +141,52 @@ def _write_sources(dst: Path, ms: ModelSources, fmi_version: int) -> list[str]:
     for name, text in ms.extra_headers:
         (dst / name).write_text(text, encoding="utf-8")
     if fmi_version == 3:
-        (dst / "buildDescription.xml").write_text(build_description(ms.identifier),
-                                                  encoding="utf-8")
+        (dst / "buildDescription.xml").write_text(
+            build_description(ms.identifier), encoding="utf-8"
+        )
     return list(SOURCE_FILES[fmi_version])
 
 
-def compile_sources(sources: Path, out_lib: Path, fmi_version: int, cc: str | None = None,
-                    extra_flags=()) -> None:
+def compile_sources(
+    sources: Path, out_lib: Path, fmi_version: int, cc: str | None = None, extra_flags=()
+) -> None:
     """Compile the FMU's ``sources/`` folder into the shared library ``out_lib``."""
     compiler = find_compiler(cc)
     out_lib.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [compiler, *CFLAGS, *extra_flags, f"-I{sources}", "-o", str(out_lib),
-           *[str(sources / f) for f in SOURCE_FILES[fmi_version]], "-lm"]
+    cmd = [
+        compiler,
+        *CFLAGS,
+        *extra_flags,
+        f"-I{sources}",
+        "-o",
+        str(out_lib),
+        *[str(sources / f) for f in SOURCE_FILES[fmi_version]],
+        "-lm",
+    ]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         raise UserError(f"compiling the FMU failed ({' '.join(cmd)}):\n{res.stderr.strip()}")
 
 
-def package_fmu(ms: ModelSources, output_path, fmi_version: int = 2, *, cc: str | None = None,
-                extra_cflags=()) -> Path:
+def package_fmu(
+    ms: ModelSources, output_path, fmi_version: int = 2, *, cc: str | None = None, extra_cflags=()
+) -> Path:
     """Write ``sources/``, compile, and zip the FMU of model ``ms`` to ``output_path``
     (atomically: the file appears only when everything succeeded)."""
     output_path = Path(output_path)
-    find_compiler(cc)                      # fail early and clearly
+    find_compiler(cc)  # fail early and clearly
     folder, suffix = platform_folder(fmi_version)
     with tempfile.TemporaryDirectory(prefix="dsd_fmu_build_") as tmp:
         root = Path(tmp) / "fmu"
         src = root / "sources"
         _write_sources(src, ms, fmi_version)
-        compile_sources(src, root / "binaries" / folder / f"{ms.identifier}{suffix}",
-                        fmi_version, cc, extra_cflags)
+        compile_sources(
+            src,
+            root / "binaries" / folder / f"{ms.identifier}{suffix}",
+            fmi_version,
+            cc,
+            extra_cflags,
+        )
         (root / "modelDescription.xml").write_text(ms.model_description, encoding="utf-8")
         (root / "documentation").mkdir()
         (root / "documentation" / "index.html").write_text(ms.documentation, encoding="utf-8")
@@ -157,8 +198,14 @@ def package_fmu(ms: ModelSources, output_path, fmi_version: int = 2, *, cc: str 
     return output_path
 
 
-def build_fmu(params: DriveParams, output_path, fmi_version: int = 2, *, cc: str | None = None,
-              extra_cflags=()) -> Path:
+def build_fmu(
+    params: DriveParams,
+    output_path,
+    fmi_version: int = 2,
+    *,
+    cc: str | None = None,
+    extra_cflags=(),
+) -> Path:
     """Build the native FMU for ``params`` and write it to ``output_path`` (atomically).
 
     Parameters
@@ -180,9 +227,13 @@ def build_fmu(params: DriveParams, output_path, fmi_version: int = 2, *, cc: str
     if not isinstance(params, DriveParams):
         raise TypeError(f"params must be a DriveParams, got {type(params).__name__}")
     vs = variables(params)
-    ms = ModelSources(MODEL_IDENTIFIER, C_DIR / "model.c", c_header(vs, fmi_version),
-                      model_description(vs, fmi_version, params),
-                      documentation_html(vs, fmi_version))
+    ms = ModelSources(
+        MODEL_IDENTIFIER,
+        C_DIR / "model.c",
+        c_header(vs, fmi_version),
+        model_description(vs, fmi_version, params),
+        documentation_html(vs, fmi_version),
+    )
     return package_fmu(ms, output_path, fmi_version, cc=cc, extra_cflags=extra_cflags)
 
 
@@ -195,6 +246,7 @@ def build_cached(params: DriveParams, fmi_version: int = 2, extra_cflags=()) -> 
     parameter set, FMI version and flags (tests and loops: a build takes about a second)."""
     import atexit
     from .variables import instantiation_token
+
     key = (instantiation_token(variables(params), fmi_version), tuple(extra_cflags))
     if key not in _CACHE:
         if not _CACHE_DIR:

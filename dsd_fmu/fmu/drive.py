@@ -16,6 +16,7 @@ Examples
 >>> bool(r.omega[-1] > 0)
 True
 """
+
 from __future__ import annotations
 
 import shutil
@@ -35,6 +36,7 @@ INT_OUTPUTS = ("regime", "encoder")
 @dataclass
 class Slave:
     """An initialized co-simulation instance with name -> value reference lookup."""
+
     fmu: object
     model_description: object
     unzip_dir: str
@@ -58,13 +60,11 @@ class Slave:
 
     def get_real(self, names):
         refs = [self.vr[n] for n in names]
-        return (self.fmu.getReal(refs) if self.fmi_version == 2
-                else self.fmu.getFloat64(refs))
+        return self.fmu.getReal(refs) if self.fmi_version == 2 else self.fmu.getFloat64(refs)
 
     def get_int(self, names):
         refs = [self.vr[n] for n in names]
-        return (self.fmu.getInteger(refs) if self.fmi_version == 2
-                else self.fmu.getInt32(refs))
+        return self.fmu.getInteger(refs) if self.fmi_version == 2 else self.fmu.getInt32(refs)
 
     def do_step(self, h: float):
         self.fmu.doStep(currentCommunicationPoint=self.time, communicationStepSize=h)
@@ -73,7 +73,7 @@ class Slave:
     def close(self):
         try:
             self.fmu.terminate()
-        except Exception:      # already in an error state: free it anyway
+        except Exception:  # already in an error state: free it anyway
             pass
         self.fmu.freeInstance()
         if self._owns_dir:
@@ -86,9 +86,15 @@ class Slave:
         self.close()
 
 
-def open_slave(fmu_path, start_values: dict | None = None, start_time: float = 0.0,
-               instance_name: str = "dsd", unzip_dir: str | None = None,
-               logger=None, logging_on: bool = False) -> Slave:
+def open_slave(
+    fmu_path,
+    start_values: dict | None = None,
+    start_time: float = 0.0,
+    instance_name: str = "dsd",
+    unzip_dir: str | None = None,
+    logger=None,
+    logging_on: bool = False,
+) -> Slave:
     """Extract, instantiate (co-simulation) and initialize the FMU.
 
     ``start_values`` maps variable names to values set before initialization (parameters,
@@ -98,6 +104,7 @@ def open_slave(fmu_path, start_values: dict | None = None, start_time: float = 0
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
     from fmpy.fmi3 import FMU3Slave
+
     md = read_model_description(str(fmu_path))
     owns = unzip_dir is None
     if owns:
@@ -108,8 +115,12 @@ def open_slave(fmu_path, start_values: dict | None = None, start_time: float = 0
         types = {v.name: v.type for v in md.modelVariables}
         version = 2 if md.fmiVersion == "2.0" else 3
         cls = FMU2Slave if version == 2 else FMU3Slave
-        fmu = cls(guid=md.guid, unzipDirectory=unzip_dir,
-                  modelIdentifier=md.coSimulation.modelIdentifier, instanceName=instance_name)
+        fmu = cls(
+            guid=md.guid,
+            unzipDirectory=unzip_dir,
+            modelIdentifier=md.coSimulation.modelIdentifier,
+            instanceName=instance_name,
+        )
         kw = {"loggingOn": logging_on}
         keep = None
         if logger is not None:
@@ -118,7 +129,7 @@ def open_slave(fmu_path, start_values: dict | None = None, start_time: float = 0
         fmu.instantiate(**kw)
         instantiated = fmu
         s = Slave(fmu, md, unzip_dir, vr, version, start_time, owns)
-        s._logger = keep          # the ctypes callback must outlive the instance
+        s._logger = keep  # the ctypes callback must outlive the instance
         if version == 2:
             fmu.setupExperiment(startTime=start_time)
         for name, value in (start_values or {}).items():
@@ -148,16 +159,22 @@ def open_slave(fmu_path, start_values: dict | None = None, start_time: float = 0
 
 def _wrap_logger(logger, version):
     """``logger(status, category, message)`` as the FMI 2.0 callbacks / FMI 3.0 callback."""
+
     def text(b):
         return b.decode("utf-8", "replace") if b else ""
+
     if version == 3:
-        return lambda env, status, category, message: logger(int(status), text(category),
-                                                             text(message))
+        return lambda env, status, category, message: logger(
+            int(status), text(category), text(message)
+        )
     from fmpy.fmi2 import defaultCallbacks, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+
     cb = fmi2CallbackFunctions()
     cb.logger = fmi2CallbackLoggerTYPE(
-        lambda env, name, status, category, message: logger(int(status), text(category),
-                                                            text(message)))
+        lambda env, name, status, category, message: logger(
+            int(status), text(category), text(message)
+        )
+    )
     cb.allocateMemory = defaultCallbacks.allocateMemory
     cb.freeMemory = defaultCallbacks.freeMemory
     return cb
@@ -166,6 +183,7 @@ def _wrap_logger(logger, version):
 @dataclass
 class CosimResult:
     """Outputs at the communication points (row k after the step ending at ``t[k]``)."""
+
     t: np.ndarray
     values: dict
 
@@ -179,8 +197,9 @@ class CosimResult:
         return pd.DataFrame({"time": self.t, **self.values})
 
 
-def run_cosim(fmu_path, t, u, m_ext=None, start_values=None, slave: Slave | None = None
-              ) -> CosimResult:
+def run_cosim(
+    fmu_path, t, u, m_ext=None, start_values=None, slave: Slave | None = None
+) -> CosimResult:
     """Step the FMU over the grid ``t`` (any, also non-uniform) with ``u[k]``, ``m_ext[k]`` held
     on ``[t[k], t[k+1])``; returns every output at every ``t[k]``."""
     t = np.asarray(t, float)
@@ -197,13 +216,15 @@ def run_cosim(fmu_path, t, u, m_ext=None, start_values=None, slave: Slave | None
                 out[n][k] = v
             for n, v in zip(INT_OUTPUTS, s.get_int(INT_OUTPUTS)):
                 out[n][k] = v
+
         s.time = float(t[0])
         s.set_real(("u", "M_ext"), (u[0], m[0]))
         record(0)
         for k in range(t.size - 1):
             s.set_real(("u", "M_ext"), (u[k], m[k]))
-            s.fmu.doStep(currentCommunicationPoint=float(t[k]),
-                         communicationStepSize=float(t[k + 1] - t[k]))
+            s.fmu.doStep(
+                currentCommunicationPoint=float(t[k]), communicationStepSize=float(t[k + 1] - t[k])
+            )
             s.time = float(t[k + 1])
             record(k + 1)
     finally:

@@ -20,6 +20,7 @@ Examples
 >>> by_name(vs)["K_G"].start
 66.0
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -28,35 +29,49 @@ from dataclasses import dataclass
 
 from ..params import FMU_NAME_TO_PATH, KERNEL_FIELDS, DriveParams
 
-__all__ = ["Variable", "variables", "by_name", "c_header", "fmi_unit", "UNITS",
-           "MODEL_IDENTIFIER", "instantiation_token", "STATES", "DERIVATIVES",
-           "EVENT_INDICATORS", "KNOWNS", "parameter_values", "params_from_values"]
+__all__ = [
+    "Variable",
+    "variables",
+    "by_name",
+    "c_header",
+    "fmi_unit",
+    "UNITS",
+    "MODEL_IDENTIFIER",
+    "instantiation_token",
+    "STATES",
+    "DERIVATIVES",
+    "EVENT_INDICATORS",
+    "KNOWNS",
+    "parameter_values",
+    "params_from_values",
+]
 
 MODEL_IDENTIFIER = "DualSmartDrive"
 
 #: Bounds the C code enforces on inputs (never a saturation: out of range is an FMI error).
-U_LIMIT = 1.0e3          # V
-M_EXT_LIMIT = 1.0e6      # N m
-BIG = 1.0e12             # bound of "positive" / "non-negative" parameters
+U_LIMIT = 1.0e3  # V
+M_EXT_LIMIT = 1.0e6  # N m
+BIG = 1.0e12  # bound of "positive" / "non-negative" parameters
 
 
 @dataclass(frozen=True)
 class Variable:
     """One FMU variable (scalar).  ``type`` is ``"Real"`` (Float64) or ``"Integer"`` (Int32)."""
+
     name: str
     vr: int
     type: str
-    causality: str           # independent, input, output, parameter, local
-    variability: str         # fixed, tunable, discrete, continuous
+    causality: str  # independent, input, output, parameter, local
+    variability: str  # fixed, tunable, discrete, continuous
     unit: str | None
     description: str
     start: float | int | None = None
     min: float | int | None = None
     max: float | int | None = None
-    initial: str | None = None       # exact, calculated (None: the standard's default)
+    initial: str | None = None  # exact, calculated (None: the standard's default)
     derivative_of: str | None = None  # name of the state this is the derivative of
     nominal: float | None = None
-    source: str | None = None         # dotted DriveParams key this parameter comes from
+    source: str | None = None  # dotted DriveParams key this parameter comes from
 
     @property
     def c_name(self) -> str:
@@ -66,16 +81,32 @@ class Variable:
 
 #: FMI unit names and their SI base-unit exponents (kg, m, s, A, rad).
 UNITS = {
-    "rad": {"rad": 1}, "rad/s": {"rad": 1, "s": -1}, "rad/s2": {"rad": 1, "s": -2},
-    "s": {"s": 1}, "V": {"kg": 1, "m": 2, "s": -3, "A": -1}, "A": {"A": 1},
-    "Ohm": {"kg": 1, "m": 2, "s": -3, "A": -2}, "N.m": {"kg": 1, "m": 2, "s": -2},
-    "kg.m2": {"kg": 1, "m": 2}, "N.m/A": {"kg": 1, "m": 2, "s": -2, "A": -1},
+    "rad": {"rad": 1},
+    "rad/s": {"rad": 1, "s": -1},
+    "rad/s2": {"rad": 1, "s": -2},
+    "s": {"s": 1},
+    "V": {"kg": 1, "m": 2, "s": -3, "A": -1},
+    "A": {"A": 1},
+    "Ohm": {"kg": 1, "m": 2, "s": -3, "A": -2},
+    "N.m": {"kg": 1, "m": 2, "s": -2},
+    "kg.m2": {"kg": 1, "m": 2},
+    "N.m/A": {"kg": 1, "m": 2, "s": -2, "A": -1},
     "V.s/rad": {"kg": 1, "m": 2, "s": -2, "A": -1, "rad": -1},
     "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
 }
-_UNIT_OF_FIELD = {"kg m^2": "kg.m2", "N m/A": "N.m/A", "V s/rad": "V.s/rad", "ohm": "Ohm",
-                  "N m s/rad": "N.m.s/rad", "N m": "N.m", "rad": "rad", "1": None, "V": "V",
-                  "Hz": None, "1/s": None}
+_UNIT_OF_FIELD = {
+    "kg m^2": "kg.m2",
+    "N m/A": "N.m/A",
+    "V s/rad": "V.s/rad",
+    "ohm": "Ohm",
+    "N m s/rad": "N.m.s/rad",
+    "N m": "N.m",
+    "rad": "rad",
+    "1": None,
+    "V": "V",
+    "Hz": None,
+    "1/s": None,
+}
 
 
 def fmi_unit(field_unit: str) -> str | None:
@@ -85,8 +116,12 @@ def fmi_unit(field_unit: str) -> str | None:
 
 def _bounds(rule: str) -> tuple[float, float]:
     # XML min/max are inclusive: "> 0" and "> 1" become the smallest value the C code accepts.
-    return {"pos": (1e-12, BIG), "nonneg": (0.0, BIG), "gt1": (1.000000001, 1e6),
-            "nonzero": (-BIG, BIG)}[rule]
+    return {
+        "pos": (1e-12, BIG),
+        "nonneg": (0.0, BIG),
+        "gt1": (1.000000001, 1e6),
+        "nonzero": (-BIG, BIG),
+    }[rule]
 
 
 def _variability(f) -> str:
@@ -121,8 +156,11 @@ def params_from_values(values, template: DriveParams) -> DriveParams:
     FMU's start values); the inverse of :func:`parameter_values` for the template's kind of
     drive (its geometry's ``lam`` or ``K_D`` and its regimes decide which rows apply)."""
     defined = dict(template.items())
-    new = {FMU_NAME_TO_PATH[n]: float(v) for n, v in values.items()
-           if n in FMU_NAME_TO_PATH and FMU_NAME_TO_PATH[n] in defined}
+    new = {
+        FMU_NAME_TO_PATH[n]: float(v)
+        for n, v in values.items()
+        if n in FMU_NAME_TO_PATH and FMU_NAME_TO_PATH[n] in defined
+    }
     return template.with_values(new)
 
 
@@ -138,45 +176,157 @@ def variables(params: DriveParams) -> tuple[Variable, ...]:
     rows: list[Variable] = []
 
     def add(name, type_, causality, variability, unit, description, **kw):
-        rows.append(Variable(name, len(rows), type_, causality, variability, unit, description,
-                             **kw))
+        rows.append(
+            Variable(name, len(rows), type_, causality, variability, unit, description, **kw)
+        )
 
     add("time", "Real", "independent", "continuous", "s", "simulation time")
-    add("u", "Real", "input", "continuous", "V", "motor terminal voltage", start=0.0,
-        min=-U_LIMIT, max=U_LIMIT)
-    add("M_ext", "Real", "input", "continuous", "N.m", "external torque on the mobile link",
-        start=0.0, min=-M_EXT_LIMIT, max=M_EXT_LIMIT)
-    add("phi", "Real", "output", "continuous", "rad", "rotor angle (state)",
-        initial="calculated", nominal=100.0)
-    add("omega", "Real", "output", "continuous", "rad/s", "rotor speed (state)",
-        initial="calculated", nominal=100.0)
-    add("alpha", "Real", "output", "continuous", "rad", "crank angle phi / K_G",
-        initial="calculated")
-    add("beta", "Real", "output", "continuous", "rad", "mobile link angle",
-        initial="calculated")
-    add("beta_dot", "Real", "output", "continuous", "rad/s", "mobile link speed g omega / K_G",
-        initial="calculated")
-    add("g", "Real", "output", "continuous", None,
-        "inverse transmission ratio 1/K_D (zero at the extreme positions)", initial="calculated")
-    add("K_D", "Real", "output", "continuous", None,
+    add(
+        "u",
+        "Real",
+        "input",
+        "continuous",
+        "V",
+        "motor terminal voltage",
+        start=0.0,
+        min=-U_LIMIT,
+        max=U_LIMIT,
+    )
+    add(
+        "M_ext",
+        "Real",
+        "input",
+        "continuous",
+        "N.m",
+        "external torque on the mobile link",
+        start=0.0,
+        min=-M_EXT_LIMIT,
+        max=M_EXT_LIMIT,
+    )
+    add(
+        "phi",
+        "Real",
+        "output",
+        "continuous",
+        "rad",
+        "rotor angle (state)",
+        initial="calculated",
+        nominal=100.0,
+    )
+    add(
+        "omega",
+        "Real",
+        "output",
+        "continuous",
+        "rad/s",
+        "rotor speed (state)",
+        initial="calculated",
+        nominal=100.0,
+    )
+    add(
+        "alpha",
+        "Real",
+        "output",
+        "continuous",
+        "rad",
+        "crank angle phi / K_G",
+        initial="calculated",
+    )
+    add("beta", "Real", "output", "continuous", "rad", "mobile link angle", initial="calculated")
+    add(
+        "beta_dot",
+        "Real",
+        "output",
+        "continuous",
+        "rad/s",
+        "mobile link speed g omega / K_G",
+        initial="calculated",
+    )
+    add(
+        "g",
+        "Real",
+        "output",
+        "continuous",
+        None,
+        "inverse transmission ratio 1/K_D (zero at the extreme positions)",
+        initial="calculated",
+    )
+    add(
+        "K_D",
+        "Real",
+        "output",
+        "continuous",
+        None,
         "transmission ratio d(alpha)/d(beta); infinite at the extreme positions, where it is "
-        "reported as +-1e12", initial="calculated")
-    add("regime", "Integer", "output", "discrete", None,
+        "reported as +-1e12",
+        initial="calculated",
+    )
+    add(
+        "regime",
+        "Integer",
+        "output",
+        "discrete",
+        None,
         "1: heavy-load regime (1 + lam cos(alpha) >= 0), 2: light-load regime",
-        initial="calculated")
-    add("i", "Real", "output", "continuous", "A", "motor current (u - k_E omega) / R_M",
-        initial="calculated")
-    add("encoder", "Integer", "output", "discrete", None,
-        "quantized encoder count floor(phi counts_per_rev / 2 pi)", initial="calculated")
-    add("der(phi)", "Real", "local", "continuous", "rad/s", "derivative of phi",
-        initial="calculated", derivative_of="phi")
-    add("der(omega)", "Real", "local", "continuous", "rad/s2", "derivative of omega",
-        initial="calculated", derivative_of="omega")
-    add("z_regime", "Real", "local", "continuous", None,
-        "event indicator of the regime boundary, 1 + lam cos(alpha)", initial="calculated")
-    add("z_speed", "Real", "local", "continuous", "rad/s",
+        initial="calculated",
+    )
+    add(
+        "i",
+        "Real",
+        "output",
+        "continuous",
+        "A",
+        "motor current (u - k_E omega) / R_M",
+        initial="calculated",
+    )
+    add(
+        "encoder",
+        "Integer",
+        "output",
+        "discrete",
+        None,
+        "quantized encoder count floor(phi counts_per_rev / 2 pi)",
+        initial="calculated",
+    )
+    add(
+        "der(phi)",
+        "Real",
+        "local",
+        "continuous",
+        "rad/s",
+        "derivative of phi",
+        initial="calculated",
+        derivative_of="phi",
+    )
+    add(
+        "der(omega)",
+        "Real",
+        "local",
+        "continuous",
+        "rad/s2",
+        "derivative of omega",
+        initial="calculated",
+        derivative_of="omega",
+    )
+    add(
+        "z_regime",
+        "Real",
+        "local",
+        "continuous",
+        None,
+        "event indicator of the regime boundary, 1 + lam cos(alpha)",
+        initial="calculated",
+    )
+    add(
+        "z_speed",
+        "Real",
+        "local",
+        "continuous",
+        "rad/s",
         "event indicator of dry friction: s omega while slipping in direction s, "
-        "F - |A| while stuck", initial="calculated")
+        "F - |A| while stuck",
+        initial="calculated",
+    )
 
     values = parameter_values(params)
     for f in KERNEL_FIELDS:
@@ -188,19 +338,70 @@ def variables(params: DriveParams) -> tuple[Variable, ...]:
             desc += "; unused when K_D_fixed != 0"
         elif f.path.startswith("link.regime2"):
             desc += " (a fixed-ratio drive uses regime 1 only)"
-        add(f.fmu, "Real", "parameter", _variability(f), fmi_unit(f.unit), desc,
-            start=values[f.fmu], min=lo, max=hi, initial="exact", source=f.path)
-    add("counts_per_rev", "Integer", "parameter", "tunable", None,
+        add(
+            f.fmu,
+            "Real",
+            "parameter",
+            _variability(f),
+            fmi_unit(f.unit),
+            desc,
+            start=values[f.fmu],
+            min=lo,
+            max=hi,
+            initial="exact",
+            source=f.path,
+        )
+    add(
+        "counts_per_rev",
+        "Integer",
+        "parameter",
+        "tunable",
+        None,
         "encoder counts per motor revolution (pulses per revolution x decoding)",
-        start=int(params.encoder.counts_per_rev), min=1, max=100_000_000, initial="exact",
-        source="encoder.counts_per_rev")
-    add("phi_start", "Real", "parameter", "fixed", "rad", "initial rotor angle",
-        start=float(params.phi0), min=-1e9, max=1e9, initial="exact", source="experiment.phi0")
-    add("omega_start", "Real", "parameter", "fixed", "rad/s", "initial rotor speed",
-        start=0.0, min=-1e6, max=1e6, initial="exact")
-    add("cs_max_step", "Real", "parameter", "fixed", "s",
+        start=int(params.encoder.counts_per_rev),
+        min=1,
+        max=100_000_000,
+        initial="exact",
+        source="encoder.counts_per_rev",
+    )
+    add(
+        "phi_start",
+        "Real",
+        "parameter",
+        "fixed",
+        "rad",
+        "initial rotor angle",
+        start=float(params.phi0),
+        min=-1e9,
+        max=1e9,
+        initial="exact",
+        source="experiment.phi0",
+    )
+    add(
+        "omega_start",
+        "Real",
+        "parameter",
+        "fixed",
+        "rad/s",
+        "initial rotor speed",
+        start=0.0,
+        min=-1e6,
+        max=1e6,
+        initial="exact",
+    )
+    add(
+        "cs_max_step",
+        "Real",
+        "parameter",
+        "fixed",
+        "s",
         "largest internal RK4 substep of co-simulation (accuracy does not depend on the "
-        "communication step)", start=2.5e-4, min=1e-7, max=1e-2, initial="exact")
+        "communication step)",
+        start=2.5e-4,
+        min=1e-7,
+        max=1e-2,
+        initial="exact",
+    )
     return tuple(rows)
 
 
@@ -224,10 +425,19 @@ def _c_double(x) -> str:
     return repr(x)
 
 
-_C_CAUS = {"independent": "C_INDEPENDENT", "input": "C_INPUT", "output": "C_OUTPUT",
-           "parameter": "C_PARAMETER", "local": "C_LOCAL"}
-_C_VAR = {"fixed": "V_FIXED", "tunable": "V_TUNABLE", "discrete": "V_DISCRETE",
-          "continuous": "V_CONTINUOUS"}
+_C_CAUS = {
+    "independent": "C_INDEPENDENT",
+    "input": "C_INPUT",
+    "output": "C_OUTPUT",
+    "parameter": "C_PARAMETER",
+    "local": "C_LOCAL",
+}
+_C_VAR = {
+    "fixed": "V_FIXED",
+    "tunable": "V_TUNABLE",
+    "discrete": "V_DISCRETE",
+    "continuous": "V_CONTINUOUS",
+}
 
 
 def _c_array(ctype, name, size, items) -> str:
@@ -236,11 +446,21 @@ def _c_array(ctype, name, size, items) -> str:
     return f"static const {ctype} {name}[{size if items else 1}] = {{{body}}};"
 
 
-def c_header(vs, fmi_version: int, *, model_identifier: str = MODEL_IDENTIFIER,
-             states=STATES, derivatives=DERIVATIVES, event_indicators=EVENT_INDICATORS,
-             knowns=KNOWNS, n_modes: int = 2, n_internal: int = 0,
-             model_exchange: bool = True, token: str | None = None,
-             max_solver_step: str = "cs_max_step") -> str:
+def c_header(
+    vs,
+    fmi_version: int,
+    *,
+    model_identifier: str = MODEL_IDENTIFIER,
+    states=STATES,
+    derivatives=DERIVATIVES,
+    event_indicators=EVENT_INDICATORS,
+    knowns=KNOWNS,
+    n_modes: int = 2,
+    n_internal: int = 0,
+    model_exchange: bool = True,
+    token: str | None = None,
+    max_solver_step: str = "cs_max_step",
+) -> str:
     """The generated ``config.h``: token, sizes, ``ValueReference`` enum, variable table.
 
     The keyword arguments describe the model for the shared C plumbing (defaults: the plant):
@@ -265,7 +485,9 @@ def c_header(vs, fmi_version: int, *, model_identifier: str = MODEL_IDENTIFIER,
     lines = [
         f"/* Generated by dsd_fmu.fmu.variables from the variable table of {model_identifier}:"
         " do not edit. */",
-        "#ifndef DSD_CONFIG_H", "#define DSD_CONFIG_H", "",
+        "#ifndef DSD_CONFIG_H",
+        "#define DSD_CONFIG_H",
+        "",
         f'#define INSTANTIATION_TOKEN "{token}"',
         f"#define N_VARIABLES {len(vs)}",
         f"#define NX {len(states)}",
@@ -276,15 +498,19 @@ def c_header(vs, fmi_version: int, *, model_identifier: str = MODEL_IDENTIFIER,
         f"#define N_INTERNAL {int(n_internal)}",
         f"#define N_INTERNAL_ALLOC {max(int(n_internal), 1)}",
         f"#define HAS_MODEL_EXCHANGE {int(bool(model_exchange))}",
-        f'#define KNOWN_NAMES "{", ".join(knowns) if knowns else "none"}"', *solver, "",
+        f'#define KNOWN_NAMES "{", ".join(knowns) if knowns else "none"}"',
+        *solver,
+        "",
         "typedef enum {",
         *[f"    vr_{v.c_name} = {v.vr}," for v in vs],
-        "} ValueReference;", "",
+        "} ValueReference;",
+        "",
         _c_array("unsigned int", "STATE_VRS", "NX", [f"vr_{by[s].c_name}" for s in states]),
-        _c_array("double", "STATE_NOMINALS", "NX",
-                 [_c_double(by[s].nominal or 1.0) for s in states]),
-        _c_array("unsigned int", "KNOWN_VRS", "N_KNOWNS",
-                 [f"vr_{by[k].c_name}" for k in knowns]), "",
+        _c_array(
+            "double", "STATE_NOMINALS", "NX", [_c_double(by[s].nominal or 1.0) for s in states]
+        ),
+        _c_array("unsigned int", "KNOWN_VRS", "N_KNOWNS", [f"vr_{by[k].c_name}" for k in knowns]),
+        "",
         "/* name, type, causality, variability, start, min, max, has_bounds */",
         "static const VariableInfo VARIABLES[N_VARIABLES] = {",
     ]
@@ -293,6 +519,7 @@ def c_header(vs, fmi_version: int, *, model_identifier: str = MODEL_IDENTIFIER,
         lines.append(
             f'    {{"{v.name}", {"T_REAL" if v.type == "Real" else "T_INTEGER"}, '
             f"{_C_CAUS[v.causality]}, {_C_VAR[v.variability]}, {_c_double(v.start)}, "
-            f"{_c_double(v.min)}, {_c_double(v.max)}, {has_bounds}}},")
+            f"{_c_double(v.min)}, {_c_double(v.max)}, {has_bounds}}},"
+        )
     lines += ["};", "", "#endif", ""]
     return "\n".join(lines)

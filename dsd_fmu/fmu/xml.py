@@ -9,21 +9,35 @@ Examples
 >>> '<Float64 name="u" valueReference="1"' in xml
 True
 """
+
 from __future__ import annotations
 
 import html
 from xml.sax.saxutils import quoteattr
 
 from .. import __version__
-from .variables import (DERIVATIVES, EVENT_INDICATORS, MODEL_IDENTIFIER, UNITS, by_name,
-                        instantiation_token)
+from .variables import (
+    DERIVATIVES,
+    EVENT_INDICATORS,
+    MODEL_IDENTIFIER,
+    UNITS,
+    by_name,
+    instantiation_token,
+)
 
-__all__ = ["model_description", "build_description", "documentation_html", "SOURCE_FILES",
-           "LOG_CATEGORIES"]
+__all__ = [
+    "model_description",
+    "build_description",
+    "documentation_html",
+    "SOURCE_FILES",
+    "LOG_CATEGORIES",
+]
 
 #: C sources compiled into the binary, per FMI version (the headers come along).
-SOURCE_FILES = {2: ("model.c", "instance.c", "cosimulation.c", "fmi2Functions.c"),
-                3: ("model.c", "instance.c", "cosimulation.c", "fmi3Functions.c")}
+SOURCE_FILES = {
+    2: ("model.c", "instance.c", "cosimulation.c", "fmi2Functions.c"),
+    3: ("model.c", "instance.c", "cosimulation.c", "fmi3Functions.c"),
+}
 
 #: Log categories in the order of the C enum ``LogCategory``.
 LOG_CATEGORIES = (
@@ -35,9 +49,11 @@ LOG_CATEGORIES = (
     ("logAll", "every message"),
 )
 
-_DESCRIPTION = ("Dual Smart Drive: DC motor, gearbox and crank-slider whose transmission ratio "
-                "is infinite at the two extreme positions (finite form with g = 1/K_D, "
-                "stick/slip dry friction)")
+_DESCRIPTION = (
+    "Dual Smart Drive: DC motor, gearbox and crank-slider whose transmission ratio "
+    "is infinite at the two extreme positions (finite form with g = 1/K_D, "
+    "stick/slip dry friction)"
+)
 
 
 def _num(x) -> str:
@@ -59,23 +75,28 @@ def _units() -> list[str]:
 
 
 def _log_categories() -> list[str]:
-    return (["  <LogCategories>"]
-            + [f"    <Category{_attrs(name=n, description=d)}/>" for n, d in LOG_CATEGORIES]
-            + ["  </LogCategories>"])
+    return (
+        ["  <LogCategories>"]
+        + [f"    <Category{_attrs(name=n, description=d)}/>" for n, d in LOG_CATEGORIES]
+        + ["  </LogCategories>"]
+    )
 
 
 def _experiment(params) -> str:
     # No stopTime: the plant has no end of its own (a move's end belongs to the experiment that
     # drives it, e.g. the controller FMU's default experiment); hosts use their default (FMPy:
     # startTime + 1 s).  The step is the controller's sample period of the parameters.
-    return (f'  <DefaultExperiment startTime="0.0" '
-            f'stepSize="{_num(1.0 / params.experiment.sample_rate)}"/>')
+    return (
+        f'  <DefaultExperiment startTime="0.0" '
+        f'stepSize="{_num(1.0 / params.experiment.sample_rate)}"/>'
+    )
 
 
 def model_description(vs, fmi_version: int, params=None) -> str:
     """The ``modelDescription.xml`` text for FMI ``fmi_version`` (2 or 3)."""
     if params is None:
         from ..params import nominal
+
         params = nominal()
     if fmi_version == 2:
         return _md2(vs, params)
@@ -91,25 +112,38 @@ def _md2(vs, params) -> str:
     vs = [v for v in vs if v.causality != "independent"]
     idx = {v.name: i + 1 for i, v in enumerate(vs)}
     files = "".join(f'<File name="{f}"/>' for f in SOURCE_FILES[2])
-    caps = ('canGetAndSetFMUstate="true" canSerializeFMUstate="true" '
-            'providesDirectionalDerivative="true"')
-    out = ['<?xml version="1.0" encoding="UTF-8"?>',
-           f'<fmiModelDescription fmiVersion="2.0" modelName="{MODEL_IDENTIFIER}" '
-           f'guid="{token}"{_attrs(description=_DESCRIPTION)} '
-           f'generationTool="dsd_fmu {__version__}" variableNamingConvention="structured" '
-           f'numberOfEventIndicators="{len(EVENT_INDICATORS)}">',
-           f'  <ModelExchange modelIdentifier="{MODEL_IDENTIFIER}" {caps}>',
-           f"    <SourceFiles>{files}</SourceFiles>",
-           "  </ModelExchange>",
-           f'  <CoSimulation modelIdentifier="{MODEL_IDENTIFIER}" '
-           f'canHandleVariableCommunicationStepSize="true" canInterpolateInputs="false" '
-           f'maxOutputDerivativeOrder="0" {caps}>',
-           f"    <SourceFiles>{files}</SourceFiles>",
-           "  </CoSimulation>",
-           *_units(), *_log_categories(), _experiment(params), "  <ModelVariables>"]
+    caps = (
+        'canGetAndSetFMUstate="true" canSerializeFMUstate="true" '
+        'providesDirectionalDerivative="true"'
+    )
+    out = [
+        '<?xml version="1.0" encoding="UTF-8"?>',
+        f'<fmiModelDescription fmiVersion="2.0" modelName="{MODEL_IDENTIFIER}" '
+        f'guid="{token}"{_attrs(description=_DESCRIPTION)} '
+        f'generationTool="dsd_fmu {__version__}" variableNamingConvention="structured" '
+        f'numberOfEventIndicators="{len(EVENT_INDICATORS)}">',
+        f'  <ModelExchange modelIdentifier="{MODEL_IDENTIFIER}" {caps}>',
+        f"    <SourceFiles>{files}</SourceFiles>",
+        "  </ModelExchange>",
+        f'  <CoSimulation modelIdentifier="{MODEL_IDENTIFIER}" '
+        f'canHandleVariableCommunicationStepSize="true" canInterpolateInputs="false" '
+        f'maxOutputDerivativeOrder="0" {caps}>',
+        f"    <SourceFiles>{files}</SourceFiles>",
+        "  </CoSimulation>",
+        *_units(),
+        *_log_categories(),
+        _experiment(params),
+        "  <ModelVariables>",
+    ]
     for v in vs:
-        head = _attrs(name=v.name, valueReference=v.vr, description=v.description,
-                      causality=v.causality, variability=v.variability, initial=v.initial)
+        head = _attrs(
+            name=v.name,
+            valueReference=v.vr,
+            description=v.description,
+            causality=v.causality,
+            variability=v.variability,
+            initial=v.initial,
+        )
         tattrs = {"unit": v.unit}
         if v.derivative_of:
             tattrs["derivative"] = idx[v.derivative_of]
@@ -125,35 +159,56 @@ def _md2(vs, params) -> str:
     outputs = [v for v in vs if v.causality == "output"]
     by = by_name(vs)
     initial = sorted({idx[v.name] for v in outputs} | {idx[d] for d in DERIVATIVES})
-    out += ["  <ModelStructure>", "    <Outputs>",
-            *[f'      <Unknown index="{idx[v.name]}"/>' for v in outputs],
-            "    </Outputs>", "    <Derivatives>",
-            *[f'      <Unknown index="{idx[by[d].name]}"/>' for d in DERIVATIVES],
-            "    </Derivatives>", "    <InitialUnknowns>",
-            *[f'      <Unknown index="{i}"/>' for i in initial],
-            "    </InitialUnknowns>", "  </ModelStructure>", "</fmiModelDescription>", ""]
+    out += [
+        "  <ModelStructure>",
+        "    <Outputs>",
+        *[f'      <Unknown index="{idx[v.name]}"/>' for v in outputs],
+        "    </Outputs>",
+        "    <Derivatives>",
+        *[f'      <Unknown index="{idx[by[d].name]}"/>' for d in DERIVATIVES],
+        "    </Derivatives>",
+        "    <InitialUnknowns>",
+        *[f'      <Unknown index="{i}"/>' for i in initial],
+        "    </InitialUnknowns>",
+        "  </ModelStructure>",
+        "</fmiModelDescription>",
+        "",
+    ]
     return "\n".join(out)
 
 
 def _md3(vs, params) -> str:
     token = instantiation_token(vs, 3)
     by = by_name(vs)
-    caps = ('canGetAndSetFMUState="true" canSerializeFMUState="true" '
-            'providesDirectionalDerivatives="true"')
-    out = ['<?xml version="1.0" encoding="UTF-8"?>',
-           f'<fmiModelDescription fmiVersion="3.0" modelName="{MODEL_IDENTIFIER}" '
-           f'instantiationToken="{token}"{_attrs(description=_DESCRIPTION)} '
-           f'generationTool="dsd_fmu {__version__}" variableNamingConvention="structured">',
-           f'  <ModelExchange modelIdentifier="{MODEL_IDENTIFIER}" {caps}/>',
-           f'  <CoSimulation modelIdentifier="{MODEL_IDENTIFIER}" '
-           f'canHandleVariableCommunicationStepSize="true" hasEventMode="false" '
-           f'maxOutputDerivativeOrder="0" {caps}/>',
-           *_units(), *_log_categories(), _experiment(params), "  <ModelVariables>"]
+    caps = (
+        'canGetAndSetFMUState="true" canSerializeFMUState="true" '
+        'providesDirectionalDerivatives="true"'
+    )
+    out = [
+        '<?xml version="1.0" encoding="UTF-8"?>',
+        f'<fmiModelDescription fmiVersion="3.0" modelName="{MODEL_IDENTIFIER}" '
+        f'instantiationToken="{token}"{_attrs(description=_DESCRIPTION)} '
+        f'generationTool="dsd_fmu {__version__}" variableNamingConvention="structured">',
+        f'  <ModelExchange modelIdentifier="{MODEL_IDENTIFIER}" {caps}/>',
+        f'  <CoSimulation modelIdentifier="{MODEL_IDENTIFIER}" '
+        f'canHandleVariableCommunicationStepSize="true" hasEventMode="false" '
+        f'maxOutputDerivativeOrder="0" {caps}/>',
+        *_units(),
+        *_log_categories(),
+        _experiment(params),
+        "  <ModelVariables>",
+    ]
     for v in vs:
         t = "Float64" if v.type == "Real" else "Int32"
-        a = dict(name=v.name, valueReference=v.vr, description=v.description,
-                 causality=v.causality, variability=v.variability, initial=v.initial,
-                 unit=v.unit)
+        a = dict(
+            name=v.name,
+            valueReference=v.vr,
+            description=v.description,
+            causality=v.causality,
+            variability=v.variability,
+            initial=v.initial,
+            unit=v.unit,
+        )
         if v.nominal is not None:
             a["nominal"] = _num(v.nominal)
         if v.min is not None:
@@ -166,25 +221,30 @@ def _md3(vs, params) -> str:
     out.append("  </ModelVariables>")
     outputs = [v for v in vs if v.causality == "output"]
     initial = sorted({v.vr for v in outputs} | {by[d].vr for d in DERIVATIVES})
-    out += ["  <ModelStructure>",
-            *[f'    <Output valueReference="{v.vr}"/>' for v in outputs],
-            *[f'    <ContinuousStateDerivative valueReference="{by[d].vr}"/>'
-              for d in DERIVATIVES],
-            *[f'    <InitialUnknown valueReference="{r}"/>' for r in initial],
-            *[f'    <EventIndicator valueReference="{by[z].vr}"/>' for z in EVENT_INDICATORS],
-            "  </ModelStructure>", "</fmiModelDescription>", ""]
+    out += [
+        "  <ModelStructure>",
+        *[f'    <Output valueReference="{v.vr}"/>' for v in outputs],
+        *[f'    <ContinuousStateDerivative valueReference="{by[d].vr}"/>' for d in DERIVATIVES],
+        *[f'    <InitialUnknown valueReference="{r}"/>' for r in initial],
+        *[f'    <EventIndicator valueReference="{by[z].vr}"/>' for z in EVENT_INDICATORS],
+        "  </ModelStructure>",
+        "</fmiModelDescription>",
+        "",
+    ]
     return "\n".join(out)
 
 
 def build_description(model_identifier: str = MODEL_IDENTIFIER) -> str:
     """``sources/buildDescription.xml`` (FMI 3.0): how to rebuild the binary elsewhere."""
     files = "\n".join(f'      <SourceFile name="{f}"/>' for f in SOURCE_FILES[3])
-    return (f'<?xml version="1.0" encoding="UTF-8"?>\n'
-            f'<fmiBuildDescription fmiVersion="3.0">\n'
-            f'  <BuildConfiguration modelIdentifier="{model_identifier}">\n'
-            f'    <SourceFileSet language="C99">\n{files}\n    </SourceFileSet>\n'
-            f'    <Library name="m" description="C math library (libm)"/>\n'
-            f'  </BuildConfiguration>\n</fmiBuildDescription>\n')
+    return (
+        f'<?xml version="1.0" encoding="UTF-8"?>\n'
+        f'<fmiBuildDescription fmiVersion="3.0">\n'
+        f'  <BuildConfiguration modelIdentifier="{model_identifier}">\n'
+        f'    <SourceFileSet language="C99">\n{files}\n    </SourceFileSet>\n'
+        f'    <Library name="m" description="C math library (libm)"/>\n'
+        f"  </BuildConfiguration>\n</fmiBuildDescription>\n"
+    )
 
 
 _EQUATIONS = """\
@@ -231,11 +291,24 @@ knowns phi, omega, u, M_ext.
 def documentation_html(vs, fmi_version: int) -> str:
     """``documentation/index.html``: the equations, the numerics and the variable table."""
     rows = "\n".join(
-        "<tr>" + "".join(f"<td>{html.escape(str(x))}</td>" for x in (
-            v.name, v.vr, v.causality, v.variability, v.type, v.unit or "",
-            "" if v.start is None or v.initial == "calculated" else v.start,
-            "" if v.min is None else f"[{v.min}, {v.max}]", v.description)) + "</tr>"
-        for v in vs)
+        "<tr>"
+        + "".join(
+            f"<td>{html.escape(str(x))}</td>"
+            for x in (
+                v.name,
+                v.vr,
+                v.causality,
+                v.variability,
+                v.type,
+                v.unit or "",
+                "" if v.start is None or v.initial == "calculated" else v.start,
+                "" if v.min is None else f"[{v.min}, {v.max}]",
+                v.description,
+            )
+        )
+        + "</tr>"
+        for v in vs
+    )
     cats = "\n".join(f"<li><code>{n}</code>: {html.escape(d)}</li>" for n, d in LOG_CATEGORIES)
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{MODEL_IDENTIFIER} FMU</title>
@@ -262,6 +335,6 @@ from the project's Python variable table; the same equations as <code>dsd_fmu.dy
 <h2>Rebuilding</h2>
 <p>The <code>sources/</code> folder holds every file needed, including the FMI headers:
 <code>cc -shared -fPIC -O2 -std=c99 -o {MODEL_IDENTIFIER}.so \
-{' '.join(SOURCE_FILES[fmi_version])} -lm</code>.</p>
+{" ".join(SOURCE_FILES[fmi_version])} -lm</code>.</p>
 </body></html>
 """
