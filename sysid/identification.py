@@ -62,6 +62,7 @@ from .kalman import KalmanEstimate, smooth_log
 from .logs import Log, read_log
 from .model import physical_name
 from .output_error import OutputErrorFit, fit_output_error, simulate_log
+from .choice import Choice, choose, held_out_rms
 from .physical import SCALE, Plan, _row, make_plan, physical_table, scale_mode
 from .zero import shifted
 from .rig import Rig
@@ -220,15 +221,26 @@ class Identification:
     offset_torque: tuple | None = None     # (estimate, std) N m at the motor shaft
     P_template: np.ndarray | None = None  # the rig's kernel vector (geometry for simulation)
     oe_segment: float = 0.5               # output-error segment length (s)
+    choice: Choice | None = None          # which estimate is reported, and why
+    theta: dict | None = None             # the reported per-volt values (None: oe.theta)
 
     def to_pandas(self) -> pd.DataFrame:
-        """The parameter table: name, estimate, std_error, ci95_low, ci95_high, status, note."""
+        """The parameter table: name, estimate, std_error, ci95_low, ci95_high, status, note
+        (of the reported method, :attr:`choice`), then per method ``inverse_estimate``,
+        ``inverse_std_error``, ``inverse_ci95_low``, ``inverse_ci95_high`` and the same for
+        ``output_error`` (and ``didim`` with a declared controller)."""
         return pd.DataFrame(self.table)
 
+    @property
+    def reported(self) -> dict:
+        """The per-volt values of the reported estimate (what the parameter file holds)."""
+        return self.theta if self.theta is not None else self.oe.theta
+
     def simulated(self, i, segment=None):
-        """Simulated angle of log ``i``: segment-wise with ``segment`` seconds (as fitted with
-        ``self.oe_segment``), or over the whole log from its first smoothed state (None)."""
-        return simulate_log(self.oe.theta, self.P_template, self.states[i], self.voltages[i],
+        """Simulated angle of log ``i`` with the reported estimate: segment-wise with
+        ``segment`` seconds (as fitted with ``self.oe_segment``), or over the whole log from
+        its first smoothed state (None)."""
+        return simulate_log(self.reported, self.P_template, self.states[i], self.voltages[i],
                             segment=segment)[0]
 
 
@@ -563,10 +575,53 @@ def to_physical(oe, scale: Scale, inv: InverseStage, rig: Rig, offset: bool) -> 
     return Physical(resolved, table, pt.combos, values, offset_torque)
 
 
+# ---- which estimate is reported ------------------------------------------------------------
+def choice_stage(logset: LogSet, inv: InverseStage, oe: OutputErrorFit,
+                 say=_NO_SAY) -> Choice:
+    """Stage ``choice``: the inverse and output-error estimates scored by held-out prediction
+    (:mod:`sysid.choice`: cross-validation over log halves, segment-wise simulation error);
+    the lower is reported."""
+    res = oe.residual
+    if res is None or not inv.free or not oe.fold_x:
+        return Choice("output_error", {}, "nothing fitted by simulation: the held values")
+    L = res.seg_len
+    off = np.cumsum([0] + [len(a) for a in res.seg_starts])[:-1]
+    r = inv.result
+    seg = off[r.row_log] + r.row_k // np.asarray(L)[r.row_log]
+    xs = [res.x0(r.without(np.isin(seg, f))) for f in oe.folds]
+    scores = {"inverse": held_out_rms(res, xs, oe.folds),
+              "output_error": held_out_rms(res, oe.fold_x, oe.folds)}
+    c = choose(scores, unit="counts")
+    say(f"reported: {c.reason}")
+    return c
+
+
+def _merge(chosen: Physical, by_method: dict[str, Physical]) -> list[dict]:
+    """The chosen table's rows with every method's estimate, std_error and interval."""
+    idx = {m: {r["name"]: r for r in ph.table} for m, ph in by_method.items()}
+    rows = []
+    for r in chosen.table:
+        row = dict(r)
+        for m, tab in idx.items():
+            o = tab.get(r["name"])
+            for k in ("estimate", "std_error", "ci95_low", "ci95_high"):
+                row[f"{m}_{k}"] = o[k] if o is not None else float("nan")
+        rows.append(row)
+    return rows
+
+
+def reported_physical(choice: Choice, by_method: dict[str, Physical]) -> Physical:
+    """The reported method's :class:`Physical` with every method's columns in its rows."""
+    chosen = by_method[choice.method]
+    return dataclasses.replace(chosen, table=_merge(chosen, by_method))
+
+
 # ---- the parameter file ------------------------------------------------------------------------
 def _identification_table(phys: Physical, inv: InverseResult, oe: OutputErrorFit, logs,
-                          offset: bool, rig: Rig) -> dict:
-    """The ``[identification]`` table of the parameter file."""
+                          offset: bool, rig: Rig, choice: Choice | None = None) -> dict:
+    """The ``[identification]`` table of the parameter file: per parameter the reported
+    estimate with standard error, interval and status, and every method's estimate and
+    interval (``inverse``, ``output_error``, ...); the choice and its reason."""
     d = {"method": "RTS-smoothed encoder, inverse-dynamics weighted LS, segment-wise "
                    "output-error least squares (cluster-robust covariance)",
          "logs": [lg.name for lg in logs], "offset": bool(offset),
@@ -590,7 +645,14 @@ def _identification_table(phys: Physical, inv: InverseResult, oe: OutputErrorFit
             node[key]["effect_to_noise"] = r["effect_to_noise"]
         if r["note"]:
             node[key]["note"] = r["note"]
+        for m in ("inverse", "output_error", "didim"):
+            if f"{m}_estimate" in r and np.isfinite(r[f"{m}_estimate"]):
+                node[key][m] = {"estimate": r[f"{m}_estimate"],
+                                "std_error": r[f"{m}_std_error"],
+                                "ci95": [r[f"{m}_ci95_low"], r[f"{m}_ci95_high"]]}
     d.update(params)
+    if choice is not None:
+        d["choice"] = choice.to_dict()
     d["combination"] = {f"c{i + 1}": {"expression": c["expression"], "estimate": c["estimate"],
                                        "std_error": c["std_error"], "unit": c["unit"]}
                         for i, c in enumerate(phys.combos)}
@@ -602,7 +664,7 @@ def _with_identification(p, ident: dict):
 
 
 def parameter_file(logset: LogSet, rig: Rig, inv: InverseStage, oe: OutputErrorFit,
-                   phys: Physical, offset: bool):
+                   phys: Physical, offset: bool, choice: Choice | None = None):
     """The identified DriveParams: the rig's known sections, the values, the
     ``[identification]`` table (method, logs, fit statistics, every row, combinations)."""
     logs = logset.logs
@@ -611,7 +673,7 @@ def parameter_file(logset: LogSet, rig: Rig, inv: InverseStage, oe: OutputErrorF
     except ParamError as e:
         raise IdentificationError(f"{', '.join(lg.name for lg in logs)}: the identified values "
                                   f"are not a valid parameter set: {e}") from None
-    ident = _identification_table(phys, inv.result, oe, logs, offset, rig)
+    ident = _identification_table(phys, inv.result, oe, logs, offset, rig, choice)
     return _with_identification(p, ident)
 
 
@@ -676,17 +738,23 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
         oe = output_error_stage(logset, smoothed, rig, inv, segment=segment, starts=starts,
                                 zero_logs=sorted(zeros.coarse),
                                 progress=progress, say=say)
-    phys = to_physical(oe, scale, inv, rig, offset)
+    with timer("choice"):
+        choice = choice_stage(logset, inv, oe, say)
+    by_method = {"inverse": to_physical(inv.result, scale, inv, rig, offset),
+                 "output_error": to_physical(oe, scale, inv, rig, offset)}
+    phys = reported_physical(choice, by_method)
+    theta = oe.theta if choice.method == "output_error" else inv.plan.expand(inv.result.theta)
     if zeros.coarse:
         phys.table.extend(zero_rows(logset.logs, zeros, oe, rig, logset.notes, say))
-        smoothed = SmoothedLogs([shifted(st, oe.zeros[i]) for i, st in
-                                 enumerate(smoothed.states)], smoothed.voltages)
+        if choice.method == "output_error":
+            smoothed = SmoothedLogs([shifted(st, oe.zeros[i]) for i, st in
+                                     enumerate(smoothed.states)], smoothed.voltages)
     res = Identification(
-        params=parameter_file(logset, rig, inv, oe, phys, offset), table=phys.table,
+        params=parameter_file(logset, rig, inv, oe, phys, offset, choice), table=phys.table,
         combos=phys.combos, rig=rig, logs=logset.logs, states=smoothed.states,
         voltages=smoothed.voltages, electrical=scale.electrical, inverse=inv.result, oe=oe,
         timing=timer.timing, notes=logset.notes, offset_torque=phys.offset_torque,
-        P_template=rig.template().vector(), oe_segment=segment)
+        P_template=rig.template().vector(), oe_segment=segment, choice=choice, theta=theta)
     if validate_paths:
         with timer("validate"):
             res.validation = [_validated(res, vp, say) for vp in validate_paths]
@@ -725,14 +793,15 @@ def validate(res: Identification, path) -> Validation:
         u0 = _supplied(lg, res.rig)
 
         def cost(z):
-            sim, _ = simulate_log(res.oe.theta, res.P_template, shifted(est, z), u0,
+            sim, _ = simulate_log(res.reported, res.P_template, shifted(est, z), u0,
                                   segment=res.oe_segment)
             return float(np.sum((sim - est.z - z) ** 2))
 
         zero = held_out_zero(cost, res.rig.K_G)
         est = shifted(est, zero)
-    u = _supplied(lg, res.rig) + res.oe.theta.get("u0", 0.0)
-    P = pack_theta(res.oe.theta, res.P_template)
+    th = res.reported
+    u = _supplied(lg, res.rig) + th.get("u0", 0.0)
+    P = pack_theta(th, res.P_template)
     steps = sample_steps(est.t)
     if steps is None:
         phi, om = simulate_zoh(P, est.phi[0], est.omega[0], u[:-1].copy(),
@@ -740,7 +809,7 @@ def validate(res: Identification, path) -> Validation:
     else:
         phi, om = simulate_states_var(P, est.phi[0], est.omega[0], u[:-1].copy(), steps, 2)
     q = 2 * math.pi / res.rig.counts_per_rev
-    seg, starts = simulate_log(res.oe.theta, res.P_template, est, u - res.oe.theta.get("u0", 0.0),
+    seg, starts = simulate_log(th, res.P_template, est, u - th.get("u0", 0.0),
                                segment=res.oe_segment)
     return Validation(lg.name, fit_percent(est.z, phi), fit_percent(est.omega, om),
                       float(np.sqrt(np.mean((phi - est.z) ** 2)) / q), lg.t, est.z, phi,

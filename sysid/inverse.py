@@ -12,6 +12,13 @@ weighted by the inverse of ``sigma_r^2 + M_k^2 var(acc_k)``, where ``M_k = a_M +
 (about ``a_M``) is its per-volt inertia, so that samples whose acceleration the smoother knows
 poorly (at voltage steps) count less.
 
+Covariance: the equation errors of smoothed states are correlated over many samples, so the
+white-noise formula gives intervals far too narrow; the covariance is cluster-robust over
+blocks of ``cluster`` seconds (the jackknife form of :mod:`sysid.output_error`).  It covers
+the noise, not a bias (errors in the smoothed acceleration attenuate the inertias, dynamics
+the model lacks move everything): the output-error refinement and the held-out choice of
+:mod:`sysid.choice` are there for that.
+
 >>> from sysid.synth import synth_log, true_params
 >>> from sysid.kalman import smooth_log
 >>> from sysid.model import theta_names, theta_of
@@ -36,6 +43,35 @@ from .model import physical_name, regressor
 __all__ = ["InverseResult", "inverse_ls"]
 
 
+def _cluster_cov(X, r, cluster) -> np.ndarray:
+    """Jackknife (CR3) covariance of the LS estimate of ``X th = y`` (residual ``r``) over
+    the clusters ``cluster`` (a label per row): ``(G-1)/G sum_g d_g d_g'``,
+    ``d_g = (X'X - X_g'X_g)^-1 X_g' r_g`` (``(X'X)^-1 X_g' r_g`` for a cluster without which
+    the fit is singular); the white-noise one if fewer than 3 clusters."""
+    A = X.T @ X
+    labels, inv = np.unique(cluster, return_inverse=True)
+    G = len(labels)
+    if G < 3:
+        return float(r @ r) / max(len(r) - X.shape[1], 1) * np.linalg.pinv(A)
+    p = X.shape[1]
+    Ag = np.zeros((G, p, p))
+    bg = np.zeros((G, p))
+    np.add.at(Ag, inv, X[:, :, None] * X[:, None, :])
+    np.add.at(bg, inv, X * r[:, None])
+    B = np.zeros((p, p))
+    Ai = np.linalg.pinv(A)
+    n = np.sqrt(np.maximum(np.diag(A), 1e-300))
+    An = A / np.outer(n, n)
+    for g in range(G):
+        M = A - Ag[g]
+        # a block holding nearly all of the information on some direction (a regime seen
+        # only there): leaving it out is (nearly) singular; its term is the sandwich's
+        lam = np.linalg.eigvals(np.linalg.solve(An, M / np.outer(n, n))).real.min()
+        d = np.linalg.solve(M, bg[g]) if lam > 1e-3 else Ai @ bg[g]
+        B += np.outer(d, d)
+    return B * (G - 1) / G
+
+
 @dataclass
 class InverseResult:
     """Per-volt estimates of the inverse fit."""
@@ -50,10 +86,23 @@ class InverseResult:
     weights: np.ndarray
     cov: np.ndarray | None = None        # of the free values, order ``names``
     effect_to_noise: dict | None = None  # RMS of a term's share of the voltage / RMS residual
+    y: np.ndarray | None = None          # the left-hand side (voltage minus held terms)
+    row_log: np.ndarray | None = None    # log of each row of Phi
+    row_k: np.ndarray | None = None      # its sample index in that log
+
+    def without(self, drop) -> dict:
+        """The weighted LS estimate without the rows ``drop`` (a boolean mask or indices):
+        the exact downdate of the normal equations, for cross-validation."""
+        sw = np.sqrt(self.weights)
+        keep = np.ones(len(self.y), bool)
+        keep[drop] = False
+        X, y = self.Phi[keep] * sw[keep, None], self.y[keep] * sw[keep]
+        th = np.linalg.lstsq(X, y, rcond=None)[0]
+        return {n: float(v) for n, v in zip(self.names, th)}
 
 
 def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
-               edge=20, tied=None) -> InverseResult:
+               edge=20, tied=None, cluster=0.5) -> InverseResult:
     """Weighted LS of the per-volt parameters ``names``.
 
     Parameters
@@ -72,6 +121,8 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
         Samples with ``|omega|`` at or below it (rad/s) are dropped.
     edge : int
         Samples dropped at each end of a log (the smoother's start-up).
+    cluster : float
+        Block length (s) of the cluster-robust covariance.
 
     Raises
     ------
@@ -82,9 +133,9 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
     tied = dict(tied or {})
     held = [n for n in (*fixed, *tied) if n not in names]
     cols = [n for n in names if n != "s_K"] + held
-    rows, ys, vars_ = [], [], []
+    rows, ys, vars_, logs_, ks, blocks = [], [], [], [], [], []
     n_total = 0
-    for est, u in zip(states, voltages):
+    for li, (est, u) in enumerate(zip(states, voltages)):
         sl = slice(edge, len(est.t) - edge)
         R = regressor(est.phi[sl], est.omega[sl], est.acc[sl], template, cols)
         col = {n: R[:, j] for j, n in enumerate(cols)}
@@ -100,6 +151,10 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
         rows.append(Phi[keep])
         ys.append(np.asarray(u, float)[sl][keep])
         vars_.append(est.var_acc[sl][keep])
+        logs_.append(np.full(int(keep.sum()), li))
+        ks.append(np.arange(sl.start, sl.stop)[keep])
+        tt = np.asarray(est.t, float)
+        blocks.append(li * 10 ** 7 + np.floor((tt[sl] - tt[0]) / cluster)[keep].astype(int))
     Phi_all = np.vstack(rows)
     y = np.concatenate(ys)
     va = np.concatenate(vars_)
@@ -110,9 +165,10 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
             "and friction")
     y = y - Phi_all[:, -1]
     Phi = Phi_all[:, :-1]
+    row_log, row_k = np.concatenate(logs_), np.concatenate(ks)
     if not names:
         return InverseResult({}, {}, [], float("nan"), len(y), n_total, [], Phi,
-                             np.ones(len(y)), np.zeros((0, 0)), {})
+                             np.ones(len(y)), np.zeros((0, 0)), {}, y, row_log, row_k)
     norms = np.linalg.norm(Phi, axis=0)
     for j, n in enumerate(names):
         if norms[j] == 0 or np.count_nonzero(Phi[:, j]) < 50:
@@ -134,8 +190,7 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
     sw = np.sqrt(w)
     th, *_ = np.linalg.lstsq(Phi * sw[:, None], y * sw, rcond=None)
     r = (y - Phi @ th) * sw
-    dof = max(len(y) - len(names), 1)
-    cov = float(r @ r) / dof * np.linalg.pinv((Phi * sw[:, None]).T @ (Phi * sw[:, None]))
+    cov = _cluster_cov(Phi * sw[:, None], r, np.concatenate(blocks))
     rr = float(np.sqrt(np.mean(r ** 2)))
     effect = {n: float(np.sqrt(np.mean((Phi[:, j] * sw * th[j]) ** 2))) / max(rr, 1e-300)
               for j, n in enumerate(names)}
@@ -143,4 +198,5 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
                          std={n: float(np.sqrt(max(cov[j, j], 0))) for j, n in enumerate(names)},
                          names=list(names), condition_number=condition_number(Phi * sw[:, None]),
                          n_used=len(y), n_total=n_total, combinations=combos, Phi=Phi,
-                         weights=w, cov=cov, effect_to_noise=effect)
+                         weights=w, cov=cov, effect_to_noise=effect, y=y, row_log=row_log,
+                         row_k=row_k)

@@ -209,6 +209,10 @@ class OutputErrorFit:
     zeros: list = field(default_factory=list)      # per log: fitted encoder-zero offset (rad)
     zero_std: list = field(default_factory=list)   # its standard error (0: not fitted)
     zero_logs: list = field(default_factory=list)  # the logs whose zero was fitted
+    x: np.ndarray | None = field(default=None, repr=False)          # the packed optimum
+    residual: "SegmentResidual | None" = field(default=None, repr=False)
+    folds: list = field(default_factory=list, repr=False)           # segment indices
+    fold_x: list = field(default_factory=list, repr=False)          # x without each fold
 
     def corr(self):
         d = np.sqrt(np.diag(self.cov))
@@ -478,7 +482,7 @@ def _held(res: SegmentResidual) -> OutputErrorFit:
                           cov_white=np.zeros((0, 0)), std={}, cost=0.5 * float(rall @ rall),
                           start_costs=[], nfev=res.nfev, n_segments=len(res.rows),
                           rms_counts=rr / math.sqrt(12), residuals=[r * res.sig for r in per_log],
-                          effect_to_noise={})
+                          effect_to_noise={}, x=x, residual=res)
 
 
 def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=None,
@@ -540,6 +544,9 @@ def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=N
     per_log = res.per_log(x)
     rall = np.concatenate(per_log)
     cov_q, cov_white_q = res.covariance(x, J, rall)
+    from .choice import folds_of, leave_out_steps
+    folds = folds_of(res)
+    fold_x = leave_out_steps(res, x, J, rall, folds) if res.q and not res.S else []
     p = res.p
     cov, cov_white = cov_q[:p, :p], cov_white_q[:p, :p]
     rr = math.sqrt(float(np.mean(rall ** 2)))
@@ -555,4 +562,5 @@ def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=N
                           cost=float(best.cost), start_costs=costs, nfev=res.nfev,
                           n_segments=len(res.rows), rms_counts=rr / math.sqrt(12),
                           residuals=[r * res.sig for r in per_log], effect_to_noise=effect,
-                          zeros=zeros, zero_std=zero_std, zero_logs=list(res.zero_logs))
+                          zeros=zeros, zero_std=zero_std, zero_logs=list(res.zero_logs),
+                          x=x, residual=res, folds=folds, fold_x=fold_x)

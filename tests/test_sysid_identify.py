@@ -164,11 +164,16 @@ def test_stages_compose_to_identify(tmp_path):
     scale = ident.electrical_scale(logset, smoothed, rig)
     inv = ident.inverse_stage(logset, smoothed, rig, scale, offset=False)
     oe = ident.output_error_stage(logset, smoothed, rig, inv, starts=1)
-    phys = ident.to_physical(oe, scale, inv, rig, offset=False)
-    p = ident.parameter_file(logset, rig, inv, oe, phys, offset=False)
+    choice = ident.choice_stage(logset, inv, oe)
+    by_method = {"inverse": ident.to_physical(inv.result, scale, inv, rig, offset=False),
+                 "output_error": ident.to_physical(oe, scale, inv, rig, offset=False)}
+    phys = ident.reported_physical(choice, by_method)
+    p = ident.parameter_file(logset, rig, inv, oe, phys, offset=False, choice=choice)
     assert isinstance(scale, ident.Scale) and scale.electrical is not None
     assert inv.free == inv.names and inv.lumped == {}
+    assert choice.method == "output_error" and set(choice.scores) == {"inverse", "output_error"}
     res = identify(paths, rig, starts=1)
     assert p == res.params and p.identification == res.params.identification
     pd.testing.assert_frame_equal(pd.DataFrame(phys.table), res.to_pandas())
-    assert list(res.timing) == ["read", "smooth", "electrical", "inverse", "output_error"]
+    assert list(res.timing) == ["read", "smooth", "electrical", "inverse", "output_error",
+                                "choice"]
