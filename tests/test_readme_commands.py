@@ -6,7 +6,7 @@ and ``.ci/run`` cover) is split into commands (``\\`` continues a line, ``#`` st
 and each command runs through bash, in README order, in a fresh directory holding a copy of
 ``data/``, with this interpreter's ``dsd`` first on PATH.  Each must exit 0 without a traceback.
 The quick ones (``params``, ``simulate``, ``plan``, ``fmu``, ``--help``) always run; the whole
-list, long ones included (identify, pipeline, validate, sweep), under the slow mark.
+long ones (identify, pipeline, validate, sweep) under the slow mark.
 """
 
 from __future__ import annotations
@@ -70,8 +70,9 @@ def test_readme_quick_commands(tmp_path):
 
 
 @pytest.mark.slow
-def test_readme_every_command(tmp_path):
-    _run_all(readme_commands(), tmp_path)
+def test_readme_long_commands(tmp_path):
+    # the quick ones ran above; none of the long ones reads their output
+    _run_all([c for c in readme_commands() if _slow(c)], tmp_path)
     for f in (
         "out/index.html",
         "out/val/report.html",
