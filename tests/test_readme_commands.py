@@ -5,7 +5,7 @@ The README keeps synopses (``[--option]`` forms) in ``text`` blocks and runnable
 and ``.ci/run`` cover) is split into commands (``\\`` continues a line, ``#`` starts a comment),
 and each command runs through bash, in README order, in a fresh directory holding a copy of
 ``data/``, with this interpreter's ``dsd`` first on PATH.  Each must exit 0 without a traceback.
-The quick ones (``params``, ``simulate``, ``plan``, ``fmu``, ``--help``) always run; the whole
+The quick ones (``params``, ``simulate``, ``plan``, ``fmu``, ``--help``) always run; the
 long ones (identify, pipeline, validate, sweep) under the slow mark.
 """
 
