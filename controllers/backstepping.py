@@ -53,6 +53,7 @@ Examples
 >>> max(abs(v) for v in u) < 0.01                 # only the half-count offset of the cell centre
 True
 """
+
 from __future__ import annotations
 
 import math
@@ -64,10 +65,17 @@ from dsd_fmu.dynamics import IDX, terms_nb
 
 from .governor import DEFAULT_RECOVERY, max_feasible_rate, table_at
 
-_K_M, _R_M = IDX["motor.k_m"], IDX["motor.R_M"]   # kernel slots (compiled in)
+_K_M, _R_M = IDX["motor.k_m"], IDX["motor.R_M"]  # kernel slots (compiled in)
 
-__all__ = ["Backstepping", "backstepping_law", "governed_law", "default_omega_eps",
-           "make_estimator", "ReferenceTable", "CONTROL_JERK_PSD"]
+__all__ = [
+    "Backstepping",
+    "backstepping_law",
+    "governed_law",
+    "default_omega_eps",
+    "make_estimator",
+    "ReferenceTable",
+    "CONTROL_JERK_PSD",
+]
 
 
 def default_omega_eps(params) -> float:
@@ -87,7 +95,7 @@ def backstepping_law(phi, om, phi_d, om_d, dom_d, P, k1, k2, kappa, omega_eps):
     else:
         s = 1.0 if om > 0.0 else (-1.0 if om < 0.0 else 0.0)
     f = (A0 - F * s) / M
-    K = (P[_K_M] / P[_R_M]) / M                # K_Mb / M(x)
+    K = (P[_K_M] / P[_R_M]) / M  # K_Mb / M(x)
     e1 = phi - phi_d
     z2 = om - om_d + k1 * e1
     u = (-e1 / kappa + dom_d - k1 * (om - om_d) - f - k2 * z2) / K
@@ -140,7 +148,7 @@ class ReferenceTable:
         phi, om, _ = (np.asarray(a, float) for a in trajectory.at(tj))
         acc = (om[2:] - om[:-2]) / self.dt
         self.phi, self.omega, self.acc = phi[1:-1].tolist(), om[1:-1].tolist(), acc.tolist()
-        self.arrays = (phi[1:-1].copy(), om[1:-1].copy(), acc.copy())   # for the kernel
+        self.arrays = (phi[1:-1].copy(), om[1:-1].copy(), acc.copy())  # for the kernel
         self.n = n
 
     def index(self, t):
@@ -163,8 +171,7 @@ class ReferenceTable:
 
 
 @numba.njit(cache=True)
-def governed_law(phi, om, x, lag, r_prev, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim,
-                 recovery):
+def governed_law(phi, om, x, lag, r_prev, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim, recovery):
     """Eq. (21) at ``(phi, om)`` against the governed reference (:mod:`controllers.governor`).
 
     ``x`` is the half-sample index of the evaluation time on the planned time axis, ``lag``
@@ -183,8 +190,9 @@ def governed_law(phi, om, x, lag, r_prev, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt,
     a1 = od * (1.0 / dt + k1 + k2) / K
     r_cap = min(1.0, r_prev + recovery * dt)
     r, ok = max_feasible_rate(a2, a1, a0, lim, r_cap)
-    u, _, _ = backstepping_law(phi, om, pd_, r * od, r * r * ad + (r - r_prev) * od / dt, P, k1,
-                               k2, kappa, eps)
+    u, _, _ = backstepping_law(
+        phi, om, pd_, r * od, r * r * ad + (r - r_prev) * od / dt, P, k1, k2, kappa, eps
+    )
     return u, ok, r, lag + (1.0 - r) * dt
 
 
@@ -198,8 +206,28 @@ def _reference_now(Rp, Ro, Ra, jn, lag, r, dt):
 
 
 @numba.njit(cache=True)
-def _step_kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim, predict,
-                 govern, lag, r, recovery):
+def _step_kernel(
+    phi,
+    om,
+    u_now,
+    jn,
+    jl,
+    Rp,
+    Ro,
+    Ra,
+    P,
+    k1,
+    k2,
+    kappa,
+    eps,
+    dt,
+    lim,
+    predict,
+    govern,
+    lag,
+    r,
+    recovery,
+):
     """One sample of :meth:`Backstepping.step` on the grid: ``(u_next, clipped, u_unsat, e1,
     z2, V2, lag, r)`` from the estimate, the voltage applied now, the reference indices of now
     (``jn``) and of the middle of the next sample (``jl``) and the governor's state (``lag``,
@@ -218,8 +246,9 @@ def _step_kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, 
         if not govern or (-lim <= u <= lim):
             uc = lim if u > lim else (-lim if u < -lim else u)
             return uc, (u > lim or u < -lim), u, e1, z2, V2, lag, r
-    u, ok, r, lag = governed_law(phi, om, float(j), lag, r, Rp, Ro, Ra, P, k1, k2, kappa, eps,
-                                 dt, lim, recovery)
+    u, ok, r, lag = governed_law(
+        phi, om, float(j), lag, r, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim, recovery
+    )
     uc = lim if u > lim else (-lim if u < -lim else u)
     return uc, not ok, u, e1, z2, V2, lag, r
 
@@ -235,6 +264,7 @@ CONTROL_JERK_PSD = 1.0e9
 def make_estimator(params, dt, jerk_psd=CONTROL_JERK_PSD):
     """The causal encoder Kalman filter of :mod:`sysid.kalman` for this drive and rate."""
     from sysid.kalman import EncoderKalman
+
     return EncoderKalman(params.encoder.counts_per_rev, dt=dt, jerk_psd=jerk_psd)
 
 
@@ -277,8 +307,20 @@ class Backstepping:
 
     name = "backstepping"
 
-    def __init__(self, params, trajectory, *, dt=None, omega_eps=None, estimator=None,
-                 predict=True, gains=None, t0=0.0, governor=True, recovery=DEFAULT_RECOVERY):
+    def __init__(
+        self,
+        params,
+        trajectory,
+        *,
+        dt=None,
+        omega_eps=None,
+        estimator=None,
+        predict=True,
+        gains=None,
+        t0=0.0,
+        governor=True,
+        recovery=DEFAULT_RECOVERY,
+    ):
         self.params = params
         self.dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
         g = params.backstepping
@@ -302,7 +344,7 @@ class Backstepping:
         self.reset()
 
     def reset(self):
-        self.u = 0.0            # voltage on [t_k, t_k+1): computed at k-1
+        self.u = 0.0  # voltage on [t_k, t_k+1): computed at k-1
         self.u_next = 0.0
         self.u_unsat = 0.0
         self.saturated = self._sat_next = False
@@ -322,7 +364,7 @@ class Backstepping:
         first = self._t_last is None
         dt = self.dt if first else t - self._t_last
         if abs(dt - self.dt) <= 1e-9 * self.dt:
-            dt = self.dt        # rounding of t: keep the filter's F and Q (rebuilt on a change)
+            dt = self.dt  # rounding of t: keep the filter's F and Q (rebuilt on a change)
         self._t_last = t
         phi, om = self.estimator.step(counts, dt)
         phi, om = float(phi), float(om)
@@ -335,20 +377,45 @@ class Backstepping:
             # itself: a few fixed-point passes.
             u = 0.0
             for _ in range(3 if self.predict else 1):
-                pm, om_m = _predict(phi, om, 0.0, 0.0, u, h if self.predict else 0.0,
-                                    self.P, self.omega_eps)
+                pm, om_m = _predict(
+                    phi, om, 0.0, 0.0, u, h if self.predict else 0.0, self.P, self.omega_eps
+                )
                 u, sat = self._law(pm, om_m, t + (h if self.predict else 0.0))
             self.u, self.saturated = u, sat
-        else:                                      # computed last sample, applied now
+        else:  # computed last sample, applied now
             self.u, self.saturated = self.u_next, self._sat_next
         ref = self.ref
         jn = ref.index(t)
-        if jn >= 0 and jn + 3 < ref.n:             # on the grid: one compiled call
-            (self.u_next, self._sat_next, self.u_unsat, self.e1, self.z2, self.V2, self.lag,
-             self.r) = _step_kernel(phi, om, self.u, jn, jn + 3, *ref.arrays, self.P,
-                                    self.k1, self.k2, self.kappa, self.omega_eps, self.dt,
-                                    self.u_supply, self.predict, self.governor, self.lag,
-                                    self.r, self.recovery)
+        if jn >= 0 and jn + 3 < ref.n:  # on the grid: one compiled call
+            (
+                self.u_next,
+                self._sat_next,
+                self.u_unsat,
+                self.e1,
+                self.z2,
+                self.V2,
+                self.lag,
+                self.r,
+            ) = _step_kernel(
+                phi,
+                om,
+                self.u,
+                jn,
+                jn + 3,
+                *ref.arrays,
+                self.P,
+                self.k1,
+                self.k2,
+                self.kappa,
+                self.omega_eps,
+                self.dt,
+                self.u_supply,
+                self.predict,
+                self.governor,
+                self.lag,
+                self.r,
+                self.recovery,
+            )
             return self.u
         # off the grid or past the table: the reference through ReferenceTable.at while the
         # governor is idle, the table at a fractional index once it is not
@@ -372,8 +439,21 @@ class Backstepping:
             if not (self.governor and self._sat_next):
                 return self.u
         u, ok, self.r, self.lag = governed_law(
-            phi, om, (t_eval - ref.t0) / h, self.lag, self.r, *ref.arrays, self.P, self.k1,
-            self.k2, self.kappa, self.omega_eps, self.dt, self.u_supply, self.recovery)
+            phi,
+            om,
+            (t_eval - ref.t0) / h,
+            self.lag,
+            self.r,
+            *ref.arrays,
+            self.P,
+            self.k1,
+            self.k2,
+            self.kappa,
+            self.omega_eps,
+            self.dt,
+            self.u_supply,
+            self.recovery,
+        )
         lim = self.u_supply
         self.u_unsat = u
         self.u_next, self._sat_next = (lim if u > lim else (-lim if u < -lim else u)), not ok
@@ -389,8 +469,9 @@ class Backstepping:
     def _law(self, phi, om, t):
         """Saturated eq. (21) at ``(phi, om)`` against the reference at ``t``; (u, clipped)."""
         pd_, od, dd = self.ref.at(t)
-        u, _, _ = backstepping_law(phi, om, pd_, od, dd, self.P, self.k1, self.k2, self.kappa,
-                                   self.omega_eps)
+        u, _, _ = backstepping_law(
+            phi, om, pd_, od, dd, self.P, self.k1, self.k2, self.kappa, self.omega_eps
+        )
         self.u_unsat = u
         lim = self.u_supply
         return (lim if u > lim else (-lim if u < -lim else u)), (u > lim or u < -lim)

@@ -44,6 +44,7 @@ Examples
 >>> max_feasible_rate(20.0, 2.0, -9.0, 12.0, 0.5)        # the cap is feasible: take it
 (0.5, True)
 """
+
 from __future__ import annotations
 
 import math
@@ -66,8 +67,12 @@ FEASIBLE_TOL = 1e-9
 def _hermite(s, h, y0, y1, d0, d1):
     s2 = s * s
     s3 = s2 * s
-    return ((2.0 * s3 - 3.0 * s2 + 1.0) * y0 + (s3 - 2.0 * s2 + s) * h * d0
-            + (-2.0 * s3 + 3.0 * s2) * y1 + (s3 - s2) * h * d1)
+    return (
+        (2.0 * s3 - 3.0 * s2 + 1.0) * y0
+        + (s3 - 2.0 * s2 + s) * h * d0
+        + (-2.0 * s3 + 3.0 * s2) * y1
+        + (s3 - s2) * h * d1
+    )
 
 
 @numba.njit(cache=True)

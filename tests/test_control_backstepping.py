@@ -1,4 +1,5 @@
 """Backstepping controller: tracking on the paper's moves, robustness, eq. (22), delay, limits."""
+
 import math
 
 import numpy as np
@@ -23,10 +24,17 @@ def refs(p):
     return {r: plan(p, r) for r in (1, 2)}
 
 
-GROUPS = {"inertia": ("motor.J_M", "link.regime1.J", "link.regime2.J"),
-          "friction": ("motor.b_M", "link.regime1.b", "link.regime2.b", "link.regime1.M_FR",
-                       "link.regime2.M_FR"),
-          "motor": ("motor.k_m", "motor.k_E")}
+GROUPS = {
+    "inertia": ("motor.J_M", "link.regime1.J", "link.regime2.J"),
+    "friction": (
+        "motor.b_M",
+        "link.regime1.b",
+        "link.regime2.b",
+        "link.regime1.M_FR",
+        "link.regime2.M_FR",
+    ),
+    "motor": ("motor.k_m", "motor.k_E"),
+}
 
 
 def scaled(p, group, k):
@@ -49,8 +57,10 @@ def test_nominal_tracking_within_one_count(p, refs, regime):
 
 # motor constant +20% is left out: k_E k_m/R_M grows by 44 %, the top speed at 12 V drops below
 # the reference's 255 rad/s and every controller saturates (shown in the validation report).
-@pytest.mark.parametrize("group,k", [("inertia", 0.8), ("inertia", 1.2), ("friction", 0.8),
-                                     ("friction", 1.2), ("motor", 0.8)])
+@pytest.mark.parametrize(
+    "group,k",
+    [("inertia", 0.8), ("inertia", 1.2), ("friction", 0.8), ("friction", 1.2), ("motor", 0.8)],
+)
 def test_open_loop_degrades_backstepping_holds(p, refs, group, k):
     plant = scaled(p, group, k)
     for regime in (1, 2):
@@ -76,7 +86,7 @@ def test_v2_monotone_without_saturation(p, regime):
     floor = v2_floor(p.encoder.counts_per_rev, 1e-3, p.backstepping.k1, p.backstepping.kappa)
     V = r.V2
     above = V[:-1] > floor
-    assert above.sum() > 20                   # the transient is well above the floor
+    assert above.sum() > 20  # the transient is well above the floor
     assert np.all(np.diff(V)[above] <= 0.0)
     assert compute_metrics(r).V2_monotone == 1.0
     # it converges: e1 ends within one count
@@ -102,13 +112,12 @@ def test_eq22_continuous_time(p):
         u, _, _ = ctrl(t, x)
         return [x[1], float(omega_dot(x[0], x[1], u, p))]
 
-    x = [p.phi0 - 0.2, 5.0]               # behind the reference, already moving forward
-    t1 = 0.25                             # the transient; the switch comes later (~1.8 s)
+    x = [p.phi0 - 0.2, 5.0]  # behind the reference, already moving forward
+    t1 = 0.25  # the transient; the switch comes later (~1.8 s)
     assert tr.meta["t_switch"] > t1
-    sol = solve_ivp(rhs, (0.0, t1), x, method="DOP853", rtol=1e-11, atol=1e-12,
-                    dense_output=True)
+    sol = solve_ivp(rhs, (0.0, t1), x, method="DOP853", rtol=1e-11, atol=1e-12, dense_output=True)
     assert sol.success
-    assert umax_seen[0] < p.experiment.u_supply         # eq. 22 holds only unsaturated
+    assert umax_seen[0] < p.experiment.u_supply  # eq. 22 holds only unsaturated
     tt = np.linspace(0.0, t1, 500)[1:-1]
     h = 1e-6
 
@@ -116,13 +125,13 @@ def test_eq22_continuous_time(p):
         xs = sol.sol(tq)
         e1 = xs[0] - tr.at(tq)[0]
         z2 = xs[1] - tr.at(tq)[1] + k1 * e1
-        return 0.5 * e1 ** 2 + 0.5 * kappa * z2 ** 2, e1, z2, xs
+        return 0.5 * e1**2 + 0.5 * kappa * z2**2, e1, z2, xs
 
     V, e1, z2, xs = v2(tt)
     dV = (v2(tt + h)[0] - v2(tt - h)[0]) / (2 * h)
-    pred = -k1 * e1 ** 2 - kappa * k2 * z2 ** 2
+    pred = -k1 * e1**2 - kappa * k2 * z2**2
     assert np.all(xs[1] > 0)
-    live = V > 1e-6 * V[0]                # above the integration's rounding level
+    live = V > 1e-6 * V[0]  # above the integration's rounding level
     assert live.sum() > 100
     np.testing.assert_allclose(dV[live], pred[live], rtol=1e-3)
     assert np.all(np.diff(V)[live[:-1]] < 0)
@@ -170,7 +179,7 @@ def test_compiled_step_equals_python_path(p, refs):
     tr = refs[2]
     r = run_closed_loop(Backstepping(p, tr), PythonPlant(p), tr, p)
     a, b = Backstepping(p, tr), Backstepping(p, tr)
-    b.ref.index = lambda t: -1            # force the Python path (reference via ref.at)
+    b.ref.index = lambda t: -1  # force the Python path (reference via ref.at)
     ua, ub, va, vb = [], [], [], []
     for k, c in enumerate(r.encoder[:-1]):
         ua.append(a.step(k * 1e-3, int(c)))

@@ -1,6 +1,7 @@
 """Reference governor (issue 13): idle = bit-identical, the demand kept within the supply, the
 governed reference the plan slowed along its path, and a weaker motor still brought to the
 target (final error, overshoot, voltage) in both regimes."""
+
 import math
 
 import numpy as np
@@ -72,10 +73,17 @@ def test_idle_governor_bit_identical_with_noise_and_a_load(nominal, refs):
     """Encoder noise and a load step that stay within the supply: still bit-identical."""
     tr = refs[1]
     kw = dict(encoder_noise=1.0, m_ext=lambda t: -0.5 if t > 0.5 else 0.0)
-    _, ug = voltages(Backstepping(nominal, tr), nominal, tr, nominal,
-                     rng=np.random.default_rng(4), **kw)
-    _, uc = voltages(Backstepping(nominal, tr, governor=False), nominal, tr, nominal,
-                     rng=np.random.default_rng(4), **kw)
+    _, ug = voltages(
+        Backstepping(nominal, tr), nominal, tr, nominal, rng=np.random.default_rng(4), **kw
+    )
+    _, uc = voltages(
+        Backstepping(nominal, tr, governor=False),
+        nominal,
+        tr,
+        nominal,
+        rng=np.random.default_rng(4),
+        **kw,
+    )
     assert np.max(np.abs(ug)) < nominal.experiment.u_supply
     assert np.array_equal(ug, uc)
 
@@ -94,21 +102,26 @@ def test_weaker_motor_arrives(nominal, refs, tunings, regime):
     assert abs(m.final_counts) <= 0.5
     assert m.overshoot_counts <= 1.0
     assert np.max(np.abs(r.u)) <= us
-    assert m.t_saturated == 0.0                    # the governor kept every demand feasible
+    assert m.t_saturated == 0.0  # the governor kept every demand feasible
     lag = r.meta["governor_lag"]
     # the time lost: where the plan is faster than the plant's top speed at the supply, the
     # drive covers the path at that speed instead, dt (1 - top / |omega_d|) lost per dt
     t = np.linspace(0.0, tr.t_final, 4001)
     phi_d, om_d, _ = tr.at(t)
-    expect = np.trapezoid(np.maximum(0.0, 1.0 - top_speed(plant, phi_d, np.sign(om_d) * us)
-                                     / np.maximum(np.abs(om_d), 1e-9)), t)
+    expect = np.trapezoid(
+        np.maximum(
+            0.0, 1.0 - top_speed(plant, phi_d, np.sign(om_d) * us) / np.maximum(np.abs(om_d), 1e-9)
+        ),
+        t,
+    )
     assert expect > 0.02
     assert lag == pytest.approx(expect, rel=0.15)
     # the reference it tracked is the plan, slowed: tracked closely, the plan left behind
     assert m.rms_phi_tracked < 1.0 and m.rms_phi > 2.0
     assert r.t[-1] == pytest.approx(tr.t_final + 0.3 + lag, abs=1e-3)
-    clip = compute_metrics(_one_run(_Plants("python"), "backstepping_clip", nominal, plant, tr,
-                                    tunings[regime]))
+    clip = compute_metrics(
+        _one_run(_Plants("python"), "backstepping_clip", nominal, plant, tr, tunings[regime])
+    )
     assert clip.max_phi > 5.0 and clip.t_saturated > 0.3
     assert m.max_phi > 0 and m.rms_phi_tracked < 0.2 * clip.rms_phi_tracked
 
@@ -184,10 +197,10 @@ def test_max_feasible_rate_against_a_grid():
 
 
 def test_max_feasible_rate_cases():
-    assert max_feasible_rate(0.0, 0.0, 5.0, 12.0, 1.0) == (1.0, True)     # no lever, feasible
-    r, ok = max_feasible_rate(0.0, 0.0, 15.0, 12.0, 1.0)                  # no lever, infeasible
+    assert max_feasible_rate(0.0, 0.0, 5.0, 12.0, 1.0) == (1.0, True)  # no lever, feasible
+    r, ok = max_feasible_rate(0.0, 0.0, 15.0, 12.0, 1.0)  # no lever, infeasible
     assert not ok and r in (0.0, 1.0)
-    r, ok = max_feasible_rate(0.0, 10.0, 5.0, 12.0, 1.0)                  # linear: r = 0.7
+    r, ok = max_feasible_rate(0.0, 10.0, 5.0, 12.0, 1.0)  # linear: r = 0.7
     assert ok and r == pytest.approx(0.7)
 
 
@@ -196,6 +209,7 @@ def test_table_interpolation_follows_the_plan(nominal, refs):
     table): within 1e-6 rad and 0.1 rad/s of Trajectory.at away from the switch; at a node
     exactly the table's values."""
     from controllers.backstepping import ReferenceTable
+
     tr = refs[1]
     ref = ReferenceTable(tr, 1e-3)
     Rp, Ro, Ra = ref.arrays

@@ -1,4 +1,5 @@
 """Metrics of a run against hand computations; the co-simulation back-ends agree."""
+
 import math
 
 import numpy as np
@@ -24,11 +25,12 @@ def test_v2_monotone_fraction_and_floor():
     sat = np.zeros(V.size, bool)
     # above floor 1: steps from 5, 4, 4.5, 3 -> one increase (4 -> 4.5) of four
     assert v2_monotone_fraction(V, sat, 1.0) == pytest.approx(0.75)
-    sat[1] = True      # removes the steps 5->4 and 4->4.5
+    sat[1] = True  # removes the steps 5->4 and 4->4.5
     assert v2_monotone_fraction(V, sat, 1.0) == 1.0
     q = 2 * math.pi / 8000
     assert v2_floor(8000, 1e-3, 50.0, 1.0) == pytest.approx(
-        0.5 * q * q + 0.5 * (50 * q + q / 1e-3) ** 2)
+        0.5 * q * q + 0.5 * (50 * q + q / 1e-3) ** 2
+    )
 
 
 def test_metrics_by_hand():
@@ -37,14 +39,14 @@ def test_metrics_by_hand():
     r = run_closed_loop(OpenLoop(tr, 1e-3), PythonPlant(p), tr, p)
     m = compute_metrics(r)
     e = r.phi - r.phi_d
-    assert m.rms_phi == pytest.approx(math.sqrt(np.mean(e ** 2)))
+    assert m.rms_phi == pytest.approx(math.sqrt(np.mean(e**2)))
     assert m.max_phi == pytest.approx(np.abs(e).max())
     assert m.final_counts == pytest.approx((r.phi[-1] - tr.meta["phi_final"]) * p.counts_per_rad)
     assert m.u_peak == pytest.approx(p.experiment.u_max)
     assert m.t_saturated == 0.0
     # the open loop applies the planned voltage: its mean over the move is the plan's
     n = int(tr.t_final / 1e-3)
-    impulse = r.u[:n + 1].sum() * 1e-3
+    impulse = r.u[: n + 1].sum() * 1e-3
     tt = np.linspace(0, tr.t_final, 200001)
     assert impulse == pytest.approx(np.trapezoid(tr.u_at(tt), tt), abs=2e-3)
 
@@ -59,7 +61,7 @@ def test_overshoot_lateness_and_settled_error_by_hand():
     q = 2 * math.pi / p.encoder.counts_per_rev
     k_end = int(round(tr.t_final / 1e-3)) + 1
     phi = np.where(np.arange(r.t.size) < k_end, r.phi_d, r.phi_target)
-    phi[k_end + 10] = r.phi_target - 3.0 * q            # past the target, backwards
+    phi[k_end + 10] = r.phi_target - 3.0 * q  # past the target, backwards
     r.phi = phi
     m = compute_metrics(r)
     assert m.overshoot_counts == pytest.approx(3.0)
@@ -78,6 +80,7 @@ def test_overshoot_lateness_and_settled_error_by_hand():
 @pytest.fixture(scope="module")
 def fmu_path(tmp_path_factory):
     from dsd_fmu.fmu import build_fmu
+
     return build_fmu(nominal(), tmp_path_factory.mktemp("fmu") / "plant.fmu")
 
 

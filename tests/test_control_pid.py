@@ -1,5 +1,6 @@
 """PD + feed-forward baseline: linear model, margins against an independent frequency
 response, tracking on the paper's moves."""
+
 import math
 
 import numpy as np

@@ -10,6 +10,7 @@ too, so the FMU is not only checked on its own trajectory.  Both sides run the r
 governor (issue 13: the C functions of controllers/governor.py), idle on the paper's moves and
 engaged on the readings of a weaker motor, and both can run without it (``governor = 0``).
 """
+
 from __future__ import annotations
 
 import zipfile
@@ -34,10 +35,13 @@ def fmus(tmp_path_factory, nominal):
     d = tmp_path_factory.mktemp("controller")
     # -Werror -Wpedantic -Wshadow: the controller and the shared plumbing compile cleanly
     flags = ("-Werror", "-Wpedantic", "-Wshadow")
-    out = {r: build_controller(nominal, d / f"Controller{r}.fmu", r, extra_cflags=flags)
-           for r in (1, 2)}
-    out["fmi3"] = build_controller(nominal, d / "Controller3.fmu", 1, fmi_version=3,
-                                   extra_cflags=flags)
+    out = {
+        r: build_controller(nominal, d / f"Controller{r}.fmu", r, extra_cflags=flags)
+        for r in (1, 2)
+    }
+    out["fmi3"] = build_controller(
+        nominal, d / "Controller3.fmu", 1, fmi_version=3, extra_cflags=flags
+    )
     return out
 
 
@@ -63,7 +67,7 @@ def drive_fmu(fmu, encoder, start=None, phi=None):
     out = {n: [] for n in names + ("saturated",)}
     try:
         for j in range(len(encoder) + k0 - 1):
-            k = j - k0                                  # reference sample of this step
+            k = j - k0  # reference sample of this step
             set_int(s, "encoder", encoder[max(k, 0)])
             if phi is not None:
                 s.set_real(["phi"], [float(phi[max(k, 0)])])
@@ -74,15 +78,21 @@ def drive_fmu(fmu, encoder, start=None, phi=None):
     finally:
         s.close()
     # the step at reference sample -1 outputs u_0
-    return {n: np.asarray(v[k0 - 1:]) for n, v in out.items()}
+    return {n: np.asarray(v[k0 - 1 :]) for n, v in out.items()}
 
 
 def python_loop(params, plant_params, traj, **kw):
-    c = Backstepping(params, traj, **{k: v for k, v in kw.items()
-                                      if k in ("predict", "omega_eps", "governor")})
-    r = run_closed_loop(c, PythonPlant(plant_params), traj, params,
-                        encoder_noise=kw.get("noise", 0.0),
-                        rng=np.random.default_rng(kw.get("seed", 0)))
+    c = Backstepping(
+        params, traj, **{k: v for k, v in kw.items() if k in ("predict", "omega_eps", "governor")}
+    )
+    r = run_closed_loop(
+        c,
+        PythonPlant(plant_params),
+        traj,
+        params,
+        encoder_noise=kw.get("noise", 0.0),
+        rng=np.random.default_rng(kw.get("seed", 0)),
+    )
     return r
 
 
@@ -95,9 +105,9 @@ def test_voltages_equal_python_on_the_paper_move(fmus, trajs, nominal, regime):
     assert np.max(du) <= TOL_V
     assert np.array_equal(out["saturated"][:n].astype(bool), r.saturated[:n])
     # diagnostics of reading k are output with the voltage of sample k+1
-    assert np.max(np.abs(out["phi_hat"][1:n + 1] - r.phi_hat[:n])) <= 1e-12
-    assert np.max(np.abs(out["omega_hat"][1:n + 1] - r.omega_hat[:n])) <= 1e-9
-    assert np.max(np.abs(out["V2"][1:n + 1] - r.V2_hat[:n])) <= 1e-9
+    assert np.max(np.abs(out["phi_hat"][1 : n + 1] - r.phi_hat[:n])) <= 1e-12
+    assert np.max(np.abs(out["omega_hat"][1 : n + 1] - r.omega_hat[:n])) <= 1e-9
+    assert np.max(np.abs(out["V2"][1 : n + 1] - r.V2_hat[:n])) <= 1e-9
     # the move was really tracked: the voltage leaves the bang-bang level and comes back
     assert np.max(np.abs(r.u)) > 10.8 and abs(r.phi[-1] - trajs[regime].meta["phi_final"]) < 0.01
 
@@ -105,8 +115,9 @@ def test_voltages_equal_python_on_the_paper_move(fmus, trajs, nominal, regime):
 def test_voltages_equal_python_against_another_plant_with_noise(fmus, trajs, nominal):
     """Readings of a mismatched plant (heavier, more friction) with encoder noise: the loop
     saturates and departs from the reference, the FMU still gives Python's voltages."""
-    plant = nominal.with_values({"motor.J_M": nominal.motor.J_M * 1.3,
-                                 "link.regime1.M_FR": nominal.regime1.M_FR * 2.0})
+    plant = nominal.with_values(
+        {"motor.J_M": nominal.motor.J_M * 1.3, "link.regime1.M_FR": nominal.regime1.M_FR * 2.0}
+    )
     r = python_loop(nominal, plant, trajs[1], noise=2.0, seed=7)
     assert r.saturated.any()
     # the noisy readings: rebuild them exactly as run_closed_loop drew them
@@ -123,8 +134,9 @@ def test_governor_engaged_equals_python(fmus, trajs, nominal, regime):
     """Motor constant +20 %: the demand would exceed the supply, the governor slows the
     reference (tens of ms given up); the C governor gives Python's voltages, reference, lag
     and path speed, and nothing is clipped."""
-    plant = nominal.with_values({"motor.k_m": 1.2 * nominal.motor.k_m,
-                                 "motor.k_E": 1.2 * nominal.motor.k_E})
+    plant = nominal.with_values(
+        {"motor.k_m": 1.2 * nominal.motor.k_m, "motor.k_E": 1.2 * nominal.motor.k_E}
+    )
     c = Backstepping(nominal, trajs[regime])
     lags, rs, phi_r = [], [], []
     pl = PythonPlant(plant)
@@ -136,7 +148,7 @@ def test_governor_engaged_equals_python(fmus, trajs, nominal, regime):
         pl.step(c.step(k * DT, y.encoder), 0.0, DT)
         lags.append(c.lag)
         rs.append(c.r)
-        phi_r.append(c.phi_hat - c.e1)          # the governed reference at the reading
+        phi_r.append(c.phi_hat - c.e1)  # the governed reference at the reading
     r = python_loop(nominal, plant, trajs[regime])
     assert np.array_equal(r.encoder[:n], enc) and c.lag > 0.02 and min(rs) < 0.95
     s = open_slave(fmus[regime])
@@ -146,25 +158,27 @@ def test_governor_engaged_equals_python(fmus, trajs, nominal, regime):
         for j in range(n + k0 - 1):
             set_int(s, "encoder", enc[max(j - k0, 0)])
             s.fmu.doStep(currentCommunicationPoint=j * DT, communicationStepSize=DT)
-            for name, v in zip(("u", "lag", "path_speed", "phi_d"),
-                               s.get_real(["u", "lag", "path_speed", "phi_d"])):
+            for name, v in zip(
+                ("u", "lag", "path_speed", "phi_d"), s.get_real(["u", "lag", "path_speed", "phi_d"])
+            ):
                 got[name].append(v)
             got["saturated"].append(s.get_int(["saturated"])[0])
     finally:
         s.close()
-    got = {k: np.asarray(v[k0 - 1:]) for k, v in got.items()}
+    got = {k: np.asarray(v[k0 - 1 :]) for k, v in got.items()}
     assert np.max(np.abs(got["u"][:n] - r.u[:n])) <= TOL_V
     assert not got["saturated"].any() and not r.saturated.any()
     # the governor's state after reading k is output with the voltage of sample k+1
-    np.testing.assert_allclose(got["lag"][1:n], lags[:n - 1], rtol=0, atol=1e-15)
-    np.testing.assert_allclose(got["path_speed"][1:n], rs[:n - 1], rtol=0, atol=1e-15)
-    np.testing.assert_allclose(got["phi_d"][1:n], phi_r[:n - 1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got["lag"][1:n], lags[: n - 1], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(got["path_speed"][1:n], rs[: n - 1], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(got["phi_d"][1:n], phi_r[: n - 1], rtol=0, atol=1e-12)
 
 
 def test_without_the_governor_equals_python_without(fmus, trajs, nominal):
     """governor = 0: the law only clipped, as Backstepping(governor=False), saturating."""
-    plant = nominal.with_values({"motor.k_m": 1.2 * nominal.motor.k_m,
-                                 "motor.k_E": 1.2 * nominal.motor.k_E})
+    plant = nominal.with_values(
+        {"motor.k_m": 1.2 * nominal.motor.k_m, "motor.k_E": 1.2 * nominal.motor.k_E}
+    )
     r = python_loop(nominal, plant, trajs[1], governor=False)
     assert r.saturated.sum() > 500
     out = drive_fmu(fmus[1], r.encoder, {"governor": 0})
@@ -185,7 +199,7 @@ def test_without_prediction_and_with_the_exact_sign(fmus, trajs, nominal, regime
     out = drive_fmu(fmus[regime], r.encoder, {"predict": 0, "omega_eps": 0.0})
     n = len(r.u) - 1
     assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
-    assert np.max(np.abs(out["omega_hat"][1:n + 1] - r.omega_hat[:n])) <= 1e-9
+    assert np.max(np.abs(out["omega_hat"][1 : n + 1] - r.omega_hat[:n])) <= 1e-9
 
 
 def test_phi_input_quantised_inside(fmus, trajs, nominal):
@@ -202,7 +216,7 @@ def test_zero_before_the_first_reading_and_reference_outputs(fmus, trajs, nomina
     s = open_slave(fmus[1])
     try:
         assert s.get_real(["u"]) == [0.0]
-        s.fmu.setInteger([s.vr["encoder"]], [123])      # a reading before t_start - dt: ignored
+        s.fmu.setInteger([s.vr["encoder"]], [123])  # a reading before t_start - dt: ignored
         s.fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=DT)
         assert s.get_real(["u"]) == [0.0]
         c0 = int(np.floor(nominal.phi0 * nominal.counts_per_rad))
@@ -211,7 +225,7 @@ def test_zero_before_the_first_reading_and_reference_outputs(fmus, trajs, nomina
         u0, phi_d, phi_hat = s.get_real(["u", "phi_d", "phi_hat"])
     finally:
         s.close()
-    assert u0 > 10.0                                   # the bang-bang start, plus feedback
+    assert u0 > 10.0  # the bang-bang start, plus feedback
     assert phi_d == pytest.approx(trajs[1].meta["phi0"], abs=1e-12)
     assert abs(phi_hat - nominal.phi0) < 2 * np.pi / nominal.encoder.counts_per_rev
 
@@ -229,6 +243,7 @@ def test_fmu_state_replays_the_same_voltages(fmus, nominal):
             s.fmu.doStep(currentCommunicationPoint=j * DT, communicationStepSize=DT)
             us.append(s.get_real(["u"])[0])
         return us
+
     try:
         run(0, 300)
         state = s.fmu.getFMUstate()
@@ -248,21 +263,33 @@ def test_fmu_state_replays_the_same_voltages(fmus, nominal):
 
 def test_validate_fmu_reports_no_problem(fmus):
     from fmpy.validation import validate_fmu
+
     assert validate_fmu(str(fmus[1])) == []
     with zipfile.ZipFile(fmus[1]) as zf:
         names = set(zf.namelist())
-    assert {"sources/model.c", "sources/reference.h", "sources/config.h", "sources/drive.h",
-            "sources/cosimulation.c", "binaries/linux64/DualSmartDriveController.so"} <= names
+    assert {
+        "sources/model.c",
+        "sources/reference.h",
+        "sources/config.h",
+        "sources/drive.h",
+        "sources/cosimulation.c",
+        "binaries/linux64/DualSmartDriveController.so",
+    } <= names
 
 
 def test_every_config_macro_is_used(fmus):
     """The controller's config.h (no states, no event indicators) has no dead macro either."""
     import re
     from test_fmu_build import config_macros_unused
+
     with zipfile.ZipFile(fmus[1]) as zf:
-        sources = {n[len("sources/"):]: zf.read(n).decode() for n in zf.namelist()
-                   if n.startswith("sources/") and n.endswith((".c", ".h"))
-                   and not re.match(r"sources/fmi\d\w*\.h$", n)}
+        sources = {
+            n[len("sources/") :]: zf.read(n).decode()
+            for n in zf.namelist()
+            if n.startswith("sources/")
+            and n.endswith((".c", ".h"))
+            and not re.match(r"sources/fmi\d\w*\.h$", n)
+        }
     assert "#define NX 0" in sources["config.h"]
     assert config_macros_unused(sources) == []
 
@@ -296,6 +323,7 @@ def test_bad_steps_are_errors(fmus):
 
 # ---- any master: the controller as a sampled component (issue 15) ----
 
+
 def held_voltages(params, traj, ends, readings, t_start=2 * DT, start=0.0):
     """What the FMU must output after a master's steps ``[start, ends[0]), [ends[0], ends[1]),
     ...`` with input ``readings[i]`` over step ``i``: Python's :class:`Backstepping` run at the
@@ -304,12 +332,12 @@ def held_voltages(params, traj, ends, readings, t_start=2 * DT, start=0.0):
     c = Backstepping(params, traj)
     ends = np.asarray(ends, float)
     x_end = (ends - t_start) / DT
-    last = np.ceil(x_end - 1e-6) - 1          # the last instant before each step's end
-    held = {}                                  # j -> the voltage of [t_j, t_j+1)
+    last = np.ceil(x_end - 1e-6) - 1  # the last instant before each step's end
+    held = {}  # j -> the voltage of [t_j, t_j+1)
     k, out = -1, []
     for i in range(ends.size):
         while k <= last[i]:
-            if k == -1 or k >= 1:              # k = 0 reads nothing (its voltage is known)
+            if k == -1 or k >= 1:  # k = 0 reads nothing (its voltage is known)
                 j = max(k, 0)
                 held[j] = c.step(j * DT, int(readings[i]))
                 held[j + 1] = c.u_next
@@ -348,10 +376,12 @@ def paper_loop(nominal, trajs):
 
 
 def test_a_step_of_stop_time_over_500_runs_each_sample_with_the_held_input(
-        fmus, nominal, trajs, paper_loop):
+    fmus, nominal, trajs, paper_loop
+):
     """The Compliance Checker's default step (stopTime / 500 = 2.962 ms, 2-3 samples each):
     every instant in a step runs with the reading of the step's start, as Python fed that."""
     from fmpy import read_model_description
+
     stop = float(read_model_description(str(fmus[1])).defaultExperiment.stopTime)
     H = stop / 500
     starts = H * np.arange(500)
@@ -362,6 +392,7 @@ def test_a_step_of_stop_time_over_500_runs_each_sample_with_the_held_input(
     assert np.isfinite(u).all() and np.max(np.abs(u)) <= nominal.experiment.u_supply
     # FMPy's own driver with that step runs it to the end as well
     from fmpy import simulate_fmu
+
     res = simulate_fmu(str(fmus[1]), stop_time=stop, output_interval=H, output=["u"])
     assert res["time"][-1] == pytest.approx(stop) and np.isfinite(res["u"]).all()
 
@@ -374,9 +405,8 @@ def test_steps_shorter_than_the_sample_period(fmus, nominal, trajs, paper_loop):
     u1, _ = step_fmu(fmus[1], t1, np.full(n, DT), _readings_at(paper_loop, t1))
     for split in (2, 4):
         ts = (DT / split) * np.arange(n * split)
-        us, _ = step_fmu(fmus[1], ts, np.full(ts.size, DT / split),
-                         _readings_at(paper_loop, ts))
-        assert np.array_equal(us[split - 1::split], u1)
+        us, _ = step_fmu(fmus[1], ts, np.full(ts.size, DT / split), _readings_at(paper_loop, ts))
+        assert np.array_equal(us[split - 1 :: split], u1)
     hs = np.resize([0.3e-3, 0.7e-3, 1.6e-3, 0.4e-3], 900)
     starts = np.concatenate([[0.0], np.cumsum(hs)[:-1]])
     readings = _readings_at(paper_loop, starts)
@@ -403,7 +433,7 @@ def test_a_last_step_of_a_few_ulps_is_accepted(fmus, paper_loop, last):
         for t0, h in zip(starts, hs):
             s.fmu.doStep(currentCommunicationPoint=t0, communicationStepSize=h)
         before = s.get_real(["phi_hat", "u"])
-        set_int(s, "encoder", 10 ** 6)
+        set_int(s, "encoder", 10**6)
         s.fmu.doStep(currentCommunicationPoint=starts[-1] + last, communicationStepSize=DT)
         assert s.get_real(["phi_hat"])[0] != before[0]
     finally:
@@ -412,6 +442,7 @@ def test_a_last_step_of_a_few_ulps_is_accepted(fmus, paper_loop, last):
 
 def test_variable_step_size_is_declared(fmus):
     from fmpy import read_model_description
+
     for key in (1, "fmi3"):
         md = read_model_description(str(fmus[key]))
         assert md.coSimulation.canHandleVariableCommunicationStepSize is True
@@ -419,24 +450,29 @@ def test_variable_step_size_is_declared(fmus):
 
 # ---- FMI 3.0 ----
 
+
 def test_fmi3_controller_is_valid_and_gives_python_s_voltages(fmus, trajs, nominal, paper_loop):
     from fmpy import read_model_description
     from fmpy.validation import validate_fmu
+
     assert validate_fmu(str(fmus["fmi3"])) == []
     md = read_model_description(str(fmus["fmi3"]))
     assert md.fmiVersion == "3.0" and md.modelExchange is None
     with zipfile.ZipFile(fmus["fmi3"]) as zf:
         names = set(zf.namelist())
         build = zf.read("sources/buildDescription.xml").decode()
-    assert {"sources/fmi3Functions.c", "sources/reference.h",
-            "binaries/x86_64-linux/DualSmartDriveController.so"} <= names
+    assert {
+        "sources/fmi3Functions.c",
+        "sources/reference.h",
+        "binaries/x86_64-linux/DualSmartDriveController.so",
+    } <= names
     assert 'modelIdentifier="DualSmartDriveController"' in build
     r = paper_loop
     out3, out2 = drive_fmu(fmus["fmi3"], r.encoder), drive_fmu(fmus[1], r.encoder)
     n = len(r.u) - 1
     assert np.max(np.abs(out3["u"][:n] - r.u[:n])) <= TOL_V
     for k in out2:
-        assert np.array_equal(out3[k], out2[k])            # the same C, bit for bit
+        assert np.array_equal(out3[k], out2[k])  # the same C, bit for bit
     # and any step in 3.0 as well
     H = 2.962e-3
     starts = H * np.arange(300)
@@ -447,6 +483,7 @@ def test_fmi3_controller_is_valid_and_gives_python_s_voltages(fmus, trajs, nomin
 
 def test_cli_builds_an_fmi3_controller(tmp_path, capsys):
     from fmpy import read_model_description
+
     out = tmp_path / "C3.fmu"
     assert main(["fmu", "build-controller", "--fmi", "3", "-o", str(out)]) == 0
     assert "FMI 3.0" in capsys.readouterr().err
@@ -456,11 +493,16 @@ def test_cli_builds_an_fmi3_controller(tmp_path, capsys):
 def test_no_model_exchange_interface(fmus):
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Model
+
     md = read_model_description(str(fmus[1]))
     assert md.modelExchange is None and md.coSimulation is not None
     d = extract(str(fmus[1]))
-    m = FMU2Model(guid=md.guid, unzipDirectory=d,
-                  modelIdentifier=md.coSimulation.modelIdentifier, instanceName="me")
+    m = FMU2Model(
+        guid=md.guid,
+        unzipDirectory=d,
+        modelIdentifier=md.coSimulation.modelIdentifier,
+        instanceName="me",
+    )
     with pytest.raises(Exception, match="Failed to instantiate"):
         m.instantiate()
 
@@ -488,6 +530,7 @@ def test_cli_builds_a_working_controller(tmp_path, capsys, fmus):
     assert main(["fmu", "build-controller", "--regime", "2", "-o", str(out)]) == 0
     assert "wrote" in capsys.readouterr().err
     from fmpy import read_model_description
+
     md = read_model_description(str(out))
     # the token covers the table and the reference: same for the same move, not for another
     assert md.guid == read_model_description(str(fmus[2])).guid

@@ -13,24 +13,57 @@ Examples
 >>> by_name(vs)["k1"].start
 50.0
 """
+
 from __future__ import annotations
 
 import math
 
 from dsd_fmu.params import KERNEL_FIELDS, DriveParams
-from dsd_fmu.fmu.variables import (BIG, Variable, _bounds, by_name, c_header, fmi_unit,
-                                   instantiation_token, parameter_values)
+from dsd_fmu.fmu.variables import (
+    BIG,
+    Variable,
+    _bounds,
+    by_name,
+    c_header,
+    fmi_unit,
+    instantiation_token,
+    parameter_values,
+)
 
-__all__ = ["CONTROLLER_IDENTIFIER", "controller_variables", "controller_header",
-           "controller_token", "reference_header", "N_INTERNAL", "by_name",
-           "DEFAULT_T_START_SAMPLES"]
+__all__ = [
+    "CONTROLLER_IDENTIFIER",
+    "controller_variables",
+    "controller_header",
+    "controller_token",
+    "reference_header",
+    "N_INTERNAL",
+    "by_name",
+    "DEFAULT_T_START_SAMPLES",
+]
 
 CONTROLLER_IDENTIFIER = "DualSmartDriveController"
 #: Internal values kept in ModelData.X (Kalman state and covariance, the voltages of the
 #: one-sample delay, flags, the number of sample instants run); the order is the enum of
 #: controllers/fmu/model.c.
-INTERNAL = ("x0", "x1", "x2", "p00", "p01", "p02", "p11", "p12", "p22", "u_now", "u_next",
-            "sat_now", "sat_next", "started", "instants", "lag", "path_speed")
+INTERNAL = (
+    "x0",
+    "x1",
+    "x2",
+    "p00",
+    "p01",
+    "p02",
+    "p11",
+    "p12",
+    "p22",
+    "u_now",
+    "u_next",
+    "sat_now",
+    "sat_next",
+    "started",
+    "instants",
+    "lag",
+    "path_speed",
+)
 N_INTERNAL = len(INTERNAL)
 #: Default start of the move in samples after the start of the simulation.  The sample before
 #: the start is the controller's first reading (the drive at rest); one more sample in front
@@ -38,69 +71,184 @@ N_INTERNAL = len(INTERNAL)
 DEFAULT_T_START_SAMPLES = 2
 
 
-def controller_variables(params: DriveParams, *, jerk_psd: float | None = None,
-                         omega_eps: float | None = None, t_start: float | None = None
-                         ) -> tuple[Variable, ...]:
+def controller_variables(
+    params: DriveParams,
+    *,
+    jerk_psd: float | None = None,
+    omega_eps: float | None = None,
+    t_start: float | None = None,
+) -> tuple[Variable, ...]:
     """All variables of the controller FMU for the model ``params`` (value references 0..n-1)."""
     from ..backstepping import CONTROL_JERK_PSD, default_omega_eps
+
     dt = 1.0 / params.experiment.sample_rate
     rows: list[Variable] = []
 
     def add(name, type_, causality, variability, unit, description, **kw):
-        rows.append(Variable(name, len(rows), type_, causality, variability, unit, description,
-                             **kw))
+        rows.append(
+            Variable(name, len(rows), type_, causality, variability, unit, description, **kw)
+        )
 
     add("time", "Real", "independent", "continuous", "s", "simulation time")
-    add("encoder", "Integer", "input", "discrete", None,
+    add(
+        "encoder",
+        "Integer",
+        "input",
+        "discrete",
+        None,
         "encoder reading (counts, floor(phi counts_per_rev / 2 pi)) at the communication point",
-        start=0, min=-2147483647, max=2147483647)
-    add("phi", "Real", "input", "discrete", "rad",
+        start=0,
+        min=-2147483647,
+        max=2147483647,
+    )
+    add(
+        "phi",
+        "Real",
+        "input",
+        "discrete",
+        "rad",
         "rotor angle, read instead of the encoder when input_phi = 1 (quantised inside the "
-        "controller as floor(phi counts_per_rev / 2 pi))", start=0.0, min=-1e9, max=1e9)
-    add("u", "Real", "output", "discrete", "V",
+        "controller as floor(phi counts_per_rev / 2 pi))",
+        start=0.0,
+        min=-1e9,
+        max=1e9,
+    )
+    add(
+        "u",
+        "Real",
+        "output",
+        "discrete",
+        "V",
         "motor voltage for the coming sample [t, t + sample period) (saturated to u_supply)",
-        initial="calculated")
-    add("u_unsat", "Real", "output", "discrete", "V", "u before the saturation",
-        initial="calculated")
-    add("saturated", "Integer", "output", "discrete", None, "1 where the saturation clipped u",
-        initial="calculated")
-    for name, desc in (("phi_hat", "Kalman estimate of phi at the last reading"),
-                       ("omega_hat", "Kalman estimate of omega at the last reading"),
-                       ("phi_d", "reference angle at the last reading"),
-                       ("omega_d", "reference speed at the last reading"),
-                       ("e1", "phi_hat - phi_d at the last reading"),
-                       ("z2", "omega_hat - omega_d + k1 e1 at the last reading"),
-                       ("V2", "e1^2/2 + kappa z2^2/2 at the last reading")):
-        unit = {"phi_hat": "rad", "phi_d": "rad", "e1": "rad", "omega_hat": "rad/s",
-                "omega_d": "rad/s", "z2": "rad/s"}.get(name)
+        initial="calculated",
+    )
+    add(
+        "u_unsat",
+        "Real",
+        "output",
+        "discrete",
+        "V",
+        "u before the saturation",
+        initial="calculated",
+    )
+    add(
+        "saturated",
+        "Integer",
+        "output",
+        "discrete",
+        None,
+        "1 where the saturation clipped u",
+        initial="calculated",
+    )
+    for name, desc in (
+        ("phi_hat", "Kalman estimate of phi at the last reading"),
+        ("omega_hat", "Kalman estimate of omega at the last reading"),
+        ("phi_d", "reference angle at the last reading"),
+        ("omega_d", "reference speed at the last reading"),
+        ("e1", "phi_hat - phi_d at the last reading"),
+        ("z2", "omega_hat - omega_d + k1 e1 at the last reading"),
+        ("V2", "e1^2/2 + kappa z2^2/2 at the last reading"),
+    ):
+        unit = {
+            "phi_hat": "rad",
+            "phi_d": "rad",
+            "e1": "rad",
+            "omega_hat": "rad/s",
+            "omega_d": "rad/s",
+            "z2": "rad/s",
+        }.get(name)
         add(name, "Real", "output", "discrete", unit, desc, initial="calculated")
     g = params.backstepping
-    for name, val, desc in (("k1", g.k1, "backstepping gain k1 (1/s)"),
-                            ("k2", g.k2, "backstepping gain k2 (1/s)"),
-                            ("kappa", g.kappa, "backstepping weight kappa")):
-        add(name, "Real", "parameter", "tunable", None, desc, start=float(val), min=1e-12,
-            max=BIG, initial="exact")
-    add("u_supply", "Real", "parameter", "tunable", "V", "saturation of the voltage",
-        start=float(params.experiment.u_supply), min=1e-12, max=BIG, initial="exact")
-    add("omega_eps", "Real", "parameter", "tunable", "rad/s",
+    for name, val, desc in (
+        ("k1", g.k1, "backstepping gain k1 (1/s)"),
+        ("k2", g.k2, "backstepping gain k2 (1/s)"),
+        ("kappa", g.kappa, "backstepping weight kappa"),
+    ):
+        add(
+            name,
+            "Real",
+            "parameter",
+            "tunable",
+            None,
+            desc,
+            start=float(val),
+            min=1e-12,
+            max=BIG,
+            initial="exact",
+        )
+    add(
+        "u_supply",
+        "Real",
+        "parameter",
+        "tunable",
+        "V",
+        "saturation of the voltage",
+        start=float(params.experiment.u_supply),
+        min=1e-12,
+        max=BIG,
+        initial="exact",
+    )
+    add(
+        "omega_eps",
+        "Real",
+        "parameter",
+        "tunable",
+        "rad/s",
         "width of the friction-sign smoothing tanh(omega/omega_eps); 0: exact sign",
-        start=float(default_omega_eps(params) if omega_eps is None else omega_eps), min=0.0,
-        max=BIG, initial="exact")
-    add("jerk_psd", "Real", "parameter", "fixed", None,
+        start=float(default_omega_eps(params) if omega_eps is None else omega_eps),
+        min=0.0,
+        max=BIG,
+        initial="exact",
+    )
+    add(
+        "jerk_psd",
+        "Real",
+        "parameter",
+        "fixed",
+        None,
         "white-jerk density of the Kalman speed estimator (rad^2/s^5)",
-        start=float(CONTROL_JERK_PSD if jerk_psd is None else jerk_psd), min=1e-12, max=BIG,
-        initial="exact")
-    add("predict", "Integer", "parameter", "fixed", None,
+        start=float(CONTROL_JERK_PSD if jerk_psd is None else jerk_psd),
+        min=1e-12,
+        max=BIG,
+        initial="exact",
+    )
+    add(
+        "predict",
+        "Integer",
+        "parameter",
+        "fixed",
+        None,
         "1: compensate the one-sample delay by a model prediction, 0: no prediction",
-        start=1, min=0, max=1, initial="exact")
-    add("input_phi", "Integer", "parameter", "fixed", None,
+        start=1,
+        min=0,
+        max=1,
+        initial="exact",
+    )
+    add(
+        "input_phi",
+        "Integer",
+        "parameter",
+        "fixed",
+        None,
         "0: read the input encoder (counts), 1: read the input phi and quantise it",
-        start=0, min=0, max=1, initial="exact")
-    add("t_start", "Real", "parameter", "fixed", "s",
+        start=0,
+        min=0,
+        max=1,
+        initial="exact",
+    )
+    add(
+        "t_start",
+        "Real",
+        "parameter",
+        "fixed",
+        "s",
         "time of the start of the move (reference time 0); the reading one sample before it "
-        "is the first (drive at rest); u = 0 before", start=float(
-            DEFAULT_T_START_SAMPLES * dt if t_start is None else t_start),
-        min=dt, max=1e6, initial="exact")
+        "is the first (drive at rest); u = 0 before",
+        start=float(DEFAULT_T_START_SAMPLES * dt if t_start is None else t_start),
+        min=dt,
+        max=1e6,
+        initial="exact",
+    )
     # the controller's model of the drive (fixed: the reference was planned on it)
     values = parameter_values(params)
     for f in KERNEL_FIELDS:
@@ -108,41 +256,103 @@ def controller_variables(params: DriveParams, *, jerk_psd: float | None = None,
         desc = "controller model: " + f.description
         if f.path == "geometry.K_D":
             desc += "; 0 means a crank drive (lam is used)"
-        add(f.fmu, "Real", "parameter", "fixed", fmi_unit(f.unit), desc, start=values[f.fmu],
-            min=lo, max=hi, initial="exact", source=f.path)
-    add("counts_per_rev", "Integer", "parameter", "fixed", None,
-        "encoder counts per motor revolution", start=int(params.encoder.counts_per_rev), min=1,
-        max=100_000_000, initial="exact", source="encoder.counts_per_rev")
+        add(
+            f.fmu,
+            "Real",
+            "parameter",
+            "fixed",
+            fmi_unit(f.unit),
+            desc,
+            start=values[f.fmu],
+            min=lo,
+            max=hi,
+            initial="exact",
+            source=f.path,
+        )
+    add(
+        "counts_per_rev",
+        "Integer",
+        "parameter",
+        "fixed",
+        None,
+        "encoder counts per motor revolution",
+        start=int(params.encoder.counts_per_rev),
+        min=1,
+        max=100_000_000,
+        initial="exact",
+        source="encoder.counts_per_rev",
+    )
     # the reference governor (controllers.governor), last: the rows above keep their numbers
     from ..governor import DEFAULT_RECOVERY
-    add("governor", "Integer", "parameter", "fixed", None,
+
+    add(
+        "governor",
+        "Integer",
+        "parameter",
+        "fixed",
+        None,
         "1: slow the reference along its path when the demand would exceed u_supply (the "
-        "reference governor), 0: only clip", start=1, min=0, max=1, initial="exact")
-    add("recovery", "Real", "parameter", "tunable", None,
-        "fastest return of the governor's path speed to 1 (1/s)", start=float(DEFAULT_RECOVERY),
-        min=1e-12, max=BIG, initial="exact")
-    add("lag", "Real", "output", "discrete", "s",
+        "reference governor), 0: only clip",
+        start=1,
+        min=0,
+        max=1,
+        initial="exact",
+    )
+    add(
+        "recovery",
+        "Real",
+        "parameter",
+        "tunable",
+        None,
+        "fastest return of the governor's path speed to 1 (1/s)",
+        start=float(DEFAULT_RECOVERY),
+        min=1e-12,
+        max=BIG,
+        initial="exact",
+    )
+    add(
+        "lag",
+        "Real",
+        "output",
+        "discrete",
+        "s",
         "time of the plan the governor has given up (the move ends that much later)",
-        initial="calculated")
-    add("path_speed", "Real", "output", "discrete", None,
+        initial="calculated",
+    )
+    add(
+        "path_speed",
+        "Real",
+        "output",
+        "discrete",
+        None,
         "the governor's path speed ds/dt of the reference (1: the plan's own pace)",
-        initial="calculated")
+        initial="calculated",
+    )
     return tuple(rows)
 
 
 def controller_token(vs, reference_h: str, fmi_version: int = 2) -> str:
     """Instantiation token of the table *and* the reference (two moves, two tokens)."""
     import hashlib
-    return instantiation_token((vs, hashlib.sha1(reference_h.encode()).hexdigest()),
-                               fmi_version)
+
+    return instantiation_token((vs, hashlib.sha1(reference_h.encode()).hexdigest()), fmi_version)
 
 
 def controller_header(vs, reference_h: str, fmi_version: int = 2) -> str:
     """``config.h`` of the controller (no states, no event indicators, co-simulation only)."""
-    return c_header(vs, fmi_version, model_identifier=CONTROLLER_IDENTIFIER, states=(),
-                    derivatives=(), event_indicators=(), knowns=(), n_modes=1,
-                    n_internal=N_INTERNAL, model_exchange=False,
-                    token=controller_token(vs, reference_h, fmi_version))
+    return c_header(
+        vs,
+        fmi_version,
+        model_identifier=CONTROLLER_IDENTIFIER,
+        states=(),
+        derivatives=(),
+        event_indicators=(),
+        knowns=(),
+        n_modes=1,
+        n_internal=N_INTERNAL,
+        model_exchange=False,
+        token=controller_token(vs, reference_h, fmi_version),
+    )
 
 
 def _c_list(xs) -> str:
@@ -165,12 +375,28 @@ def reference_header(table, sample_period: float) -> str:
     (phi_d, omega_d and the central mean acceleration on the grid ``j * sample_period / 2``)."""
     phi, om, acc = table.arrays
     n = len(phi)
-    return "\n".join([
-        "/* Generated by controllers.fmu from the planned trajectory: do not edit.",
-        " * Samples j = 0..REF_N-1 at reference time j * REF_H (half the sample period). */",
-        "#ifndef DSD_REFERENCE_H", "#define DSD_REFERENCE_H", "",
-        f"#define REF_N {n}", f"#define SAMPLE_PERIOD {float(sample_period)!r}",
-        f"#define REF_H {0.5 * float(sample_period)!r}", "",
-        "static const double REF_PHI[REF_N] = {", _c_list(phi), "};",
-        "static const double REF_OMEGA[REF_N] = {", _c_list(om), "};",
-        "static const double REF_ACC[REF_N] = {", _c_list(acc), "};", "", "#endif", ""])
+    return "\n".join(
+        [
+            "/* Generated by controllers.fmu from the planned trajectory: do not edit.",
+            " * Samples j = 0..REF_N-1 at reference time j * REF_H (half the sample period). */",
+            "#ifndef DSD_REFERENCE_H",
+            "#define DSD_REFERENCE_H",
+            "",
+            f"#define REF_N {n}",
+            f"#define SAMPLE_PERIOD {float(sample_period)!r}",
+            f"#define REF_H {0.5 * float(sample_period)!r}",
+            "",
+            "static const double REF_PHI[REF_N] = {",
+            _c_list(phi),
+            "};",
+            "static const double REF_OMEGA[REF_N] = {",
+            _c_list(om),
+            "};",
+            "static const double REF_ACC[REF_N] = {",
+            _c_list(acc),
+            "};",
+            "",
+            "#endif",
+            "",
+        ]
+    )
