@@ -54,8 +54,11 @@ class Choice:
     detail: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        return {"method": self.method, "reason": self.reason, "criterion": self.criterion,
-                "held_out_rms": {k: float(v) for k, v in self.scores.items()}}
+        d = {"method": self.method, "reason": self.reason, "criterion": self.criterion,
+             "held_out_rms": {k: float(v) for k, v in self.scores.items()}}
+        for k, v in self.detail.items():
+            d[k] = {m: float(x) for m, x in v.items()} if isinstance(v, dict) else v
+        return d
 
 
 def choose(scores: dict, criterion: str | None = None, unit: str = "") -> Choice:

@@ -185,6 +185,12 @@ class Validation:
     segment: float = float("nan")
     simulated_segments: np.ndarray | None = None
     encoder_zero: float = float("nan")      # fitted on this log when the rig says "estimate"
+    # with a declared controller: the loop simulated from the logged reference (no drift)
+    closed_loop_fit_position: float = float("nan")
+    closed_loop_fit_voltage: float = float("nan")
+    closed_loop_rms_voltage: float = float("nan")
+    closed_loop_simulated: np.ndarray | None = None
+    closed_loop_voltage: np.ndarray | None = None
 
 
 def segment_fit(z, sim, starts) -> float:
@@ -223,6 +229,7 @@ class Identification:
     oe_segment: float = 0.5               # output-error segment length (s)
     choice: Choice | None = None          # which estimate is reported, and why
     theta: dict | None = None             # the reported per-volt values (None: oe.theta)
+    closed_loop: object | None = None     # ClosedLoop (records, DIDIM fit) with a controller
 
     def to_pandas(self) -> pd.DataFrame:
         """The parameter table: name, estimate, std_error, ci95_low, ci95_high, status, note
@@ -287,6 +294,8 @@ def read_logs(paths, say=_NO_SAY, rig: Rig | None = None, also=()) -> LogSet:
     logs = [read_rig_log(p, rig) for p in paths]
     notes = [n for lg in logs for n in lg.notes]
     if rig is not None:
+        from .closed_loop import check_controller
+        check_controller(rig, logs)
         dirs = {Path(p).parent for p in (*paths, *also)}
         notes += [f"{rig.source}: [logs.\"{n}\"] names no file beside the logs given" for n in
                   rig.log_options if not any((d / n).exists() for d in dirs)]
@@ -610,6 +619,86 @@ def _merge(chosen: Physical, by_method: dict[str, Physical]) -> list[dict]:
     return rows
 
 
+def _fold_spans(oe: OutputErrorFit) -> list[tuple[int, int, int]]:
+    """The output error's folds as sample spans ``(log, a, b)``."""
+    res = oe.residual
+    off = np.cumsum([0] + [len(a) for a in res.seg_starts])
+    spans = []
+    for f in oe.folds:
+        i = int(np.searchsorted(off, f[0], side="right") - 1)
+        st = res.seg_starts[i]
+        a = int(st[f[0] - off[i]])
+        j = f[-1] - off[i]
+        b = int(st[j + 1]) if j + 1 < len(st) else len(res.voltages[i])
+        spans.append((i, a, b))
+    return spans
+
+
+@dataclass(frozen=True)
+class ClosedLoop:
+    """Stage ``didim``: the closed-loop records and the DIDIM estimate."""
+    records: list
+    fit: object
+
+
+def didim_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, inv: InverseStage,
+                say=_NO_SAY) -> ClosedLoop:
+    """Stage ``didim``: the closed-loop output-error fit with the declared controller
+    (:func:`sysid.closed_loop.fit_didim`), from the inverse estimate."""
+    from .closed_loop import fit_didim, records
+    recs = records(logset.logs, smoothed.states, smoothed.voltages, rig)
+    with _about(logset.logs):
+        fit = fit_didim(recs, rig, inv.plan, inv.plan.expand(inv.result.theta),
+                        rig.template().vector(), say=say)
+    say(f"closed-loop output error (DIDIM): voltage RMS {fit.rms_voltage:.4g} V, angle RMS "
+        f"{fit.rms_counts:.4g} counts after {fit.iterations} iterations")
+    return ClosedLoop(recs, fit)
+
+
+def closed_loop_choice(inv: InverseStage, oe: OutputErrorFit, cl: ClosedLoop, rig: Rig,
+                       say=_NO_SAY) -> Choice:
+    """Stage ``choice`` with a declared controller: the inverse, output-error and DIDIM
+    estimates, each re-estimated without a fold (log halves; DIDIM refitted on the rest),
+    scored by the held-out segment-wise simulation error as without a controller
+    (:mod:`sysid.choice`).  The loop simulated with the controller from the logged
+    reference over each fold is reported beside (``detail``: the voltage's RMS against the
+    logged one): it does not rank them well, since where a loop with dry friction comes to
+    rest within its dead band is not reproducible by any model."""
+    from .closed_loop import closed_loop_rms, fit_didim
+    P0 = rig.template().vector()
+    spec, delay = rig.controller, rig.input_delay
+    res = oe.residual
+    if res is None or not oe.fold_x:
+        return Choice("output_error", {}, "nothing fitted by simulation: the held values")
+    spans = _fold_spans(oe)
+    r = inv.result
+    plan = inv.plan
+    cands = {"inverse": [], "output_error": [], "didim": []}
+    for f, (i, a, b) in enumerate(spans):
+        drop = (r.row_log == i) & (r.row_k >= a) & (r.row_k < b)
+        cands["inverse"].append(res.x0(r.without(drop)))
+        cands["output_error"].append(oe.fold_x[f])
+        rest = [s for k, s in enumerate(spans) if k != f]
+        try:
+            th = fit_didim(cl.records, rig, plan, cl.fit.theta, P0, spans=rest, iters=8).theta
+        except IdentificationError:
+            th = cl.fit.theta
+        cands["didim"].append(res.x0(th))
+    scores = {m: held_out_rms(res, xs, oe.folds) for m, xs in cands.items()}
+    c = choose(scores, unit="counts")
+    loop = {}
+    for m, xs in cands.items():
+        ss, n = 0.0, 0
+        for x, span in zip(xs, spans):
+            u_rms, _ = closed_loop_rms(res.unpack(x), P0, cl.records, spec, delay, [span])
+            ss += u_rms ** 2 * (span[2] - span[1])
+            n += span[2] - span[1]
+        loop[m] = math.sqrt(ss / max(n, 1))
+    c.detail = {"closed_loop_voltage_rms": loop}
+    say(f"reported: {c.reason}")
+    return c
+
+
 def reported_physical(choice: Choice, by_method: dict[str, Physical]) -> Physical:
     """The reported method's :class:`Physical` with every method's columns in its rows."""
     chosen = by_method[choice.method]
@@ -738,12 +827,20 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
         oe = output_error_stage(logset, smoothed, rig, inv, segment=segment, starts=starts,
                                 zero_logs=sorted(zeros.coarse),
                                 progress=progress, say=say)
-    with timer("choice"):
-        choice = choice_stage(logset, inv, oe, say)
     by_method = {"inverse": to_physical(inv.result, scale, inv, rig, offset),
                  "output_error": to_physical(oe, scale, inv, rig, offset)}
+    thetas = {"inverse": inv.plan.expand(inv.result.theta), "output_error": oe.theta}
+    cl = None
+    if rig.controller is not None:
+        with timer("didim"):
+            cl = didim_stage(logset, smoothed, rig, inv, say)
+        by_method["didim"] = to_physical(cl.fit, scale, inv, rig, offset)
+        thetas["didim"] = cl.fit.theta
+    with timer("choice"):
+        choice = (closed_loop_choice(inv, oe, cl, rig, say) if cl is not None else
+                  choice_stage(logset, inv, oe, say))
     phys = reported_physical(choice, by_method)
-    theta = oe.theta if choice.method == "output_error" else inv.plan.expand(inv.result.theta)
+    theta = thetas[choice.method]
     if zeros.coarse:
         phys.table.extend(zero_rows(logset.logs, zeros, oe, rig, logset.notes, say))
         if choice.method == "output_error":
@@ -754,7 +851,8 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
         combos=phys.combos, rig=rig, logs=logset.logs, states=smoothed.states,
         voltages=smoothed.voltages, electrical=scale.electrical, inverse=inv.result, oe=oe,
         timing=timer.timing, notes=logset.notes, offset_torque=phys.offset_torque,
-        P_template=rig.template().vector(), oe_segment=segment, choice=choice, theta=theta)
+        P_template=rig.template().vector(), oe_segment=segment, choice=choice, theta=theta,
+        closed_loop=cl)
     if validate_paths:
         with timer("validate"):
             res.validation = [_validated(res, vp, say) for vp in validate_paths]
@@ -764,7 +862,11 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
                 "fit_percent_speed": v.fit_percent_speed, "rms_counts": v.rms_counts,
                 "fit_percent_segments": v.fit_percent_segments,
                 "rms_counts_segments": v.rms_counts_segments, "segment_s": v.segment,
-                **({"encoder_zero": v.encoder_zero} if np.isfinite(v.encoder_zero) else {})}
+                **({"encoder_zero": v.encoder_zero} if np.isfinite(v.encoder_zero) else {}),
+                **({"closed_loop_fit_percent_position": v.closed_loop_fit_position,
+                    "closed_loop_fit_percent_voltage": v.closed_loop_fit_voltage,
+                    "closed_loop_rms_voltage": v.closed_loop_rms_voltage}
+                   if np.isfinite(v.closed_loop_fit_voltage) else {})}
                 for v in res.validation}})
     return res
 
@@ -811,8 +913,20 @@ def validate(res: Identification, path) -> Validation:
     q = 2 * math.pi / res.rig.counts_per_rev
     seg, starts = simulate_log(th, res.P_template, est, u - th.get("u0", 0.0),
                                segment=res.oe_segment)
-    return Validation(lg.name, fit_percent(est.z, phi), fit_percent(est.omega, om),
-                      float(np.sqrt(np.mean((phi - est.z) ** 2)) / q), lg.t, est.z, phi,
-                      est.omega, om, segment_fit(est.z, seg, starts),
-                      float(np.sqrt(np.mean((seg - est.z) ** 2)) / q), res.oe_segment, seg,
-                      zero)
+    v = Validation(lg.name, fit_percent(est.z, phi), fit_percent(est.omega, om),
+                   float(np.sqrt(np.mean((phi - est.z) ** 2)) / q), lg.t, est.z, phi,
+                   est.omega, om, segment_fit(est.z, seg, starts),
+                   float(np.sqrt(np.mean((seg - est.z) ** 2)) / q), res.oe_segment, seg,
+                   zero)
+    if res.rig.controller is not None:
+        from .closed_loop import check_controller, records, simulate_record
+        check_controller(res.rig, [lg])
+        rec = records([lg], [est], [_supplied(lg, res.rig)], res.rig)[0]
+        cphi, _, cu = simulate_record(th, res.P_template, rec, res.rig.controller,
+                                      res.rig.input_delay)
+        v.closed_loop_fit_position = fit_percent(est.z, cphi)
+        v.closed_loop_fit_voltage = fit_percent(rec.u_logged, cu)
+        v.closed_loop_rms_voltage = float(np.sqrt(np.mean((cu - rec.u_logged) ** 2)))
+        v.closed_loop_simulated = cphi
+        v.closed_loop_voltage = cu
+    return v

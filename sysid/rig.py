@@ -27,6 +27,12 @@ identified output so it is a complete parameter file) plus what the user fixes::
     from = 0.5          # s, on the log's time column
     until = 13.9
     encoder_zero = 0.0  # rad, or "estimate"
+    [controller]        # the position loop that ran while the logs were recorded
+    kind = "pd"         # u = kp*kv*(reference - phi) - kv*omega_m, clipped to +-u_limit
+    kp = 160.18         # 1/s
+    kv = 0.0969         # V s/rad, at the motor shaft
+    speed = "average2"  # omega_m = (qf_k - qf_(k-1))/dt, qf_k = (q_k + q_(k-1))/2
+    u_limit = 10.0      # V
 
 The known sections and ``[fixed]`` are each a :class:`PartialParams`: dotted keys of
 :data:`dsd_fmu.params.FIELDS`, every value checked by that table's rule (unit, admissible
@@ -62,7 +68,7 @@ from dsd_fmu.params import FIELDS, DriveParams, ParamError
 from .errors import IdentificationError
 
 __all__ = ["Rig", "load_rig", "PartialParams", "FIXABLE", "KNOWN_SECTIONS", "RIG_EXAMPLE",
-           "LogOptions", "COLUMNS"]
+           "LogOptions", "COLUMNS", "ControllerSpec", "CONTROLLER_KINDS"]
 
 _FIELD = {f.path: f for f in FIELDS}
 #: Parameters the identification estimates, hence that ``[fixed]`` may fix.
@@ -187,6 +193,34 @@ class PartialParams(Mapping):
         return _nest(self.values)
 
 
+#: The controllers a rig file may declare, with their keys (required, optional: default).
+CONTROLLER_KINDS = {
+    "pd": ({"kp", "kv", "u_limit"}, {"speed": "average2"}),
+    "backstepping": (set(), {"u_limit": None, "params": None}),
+}
+#: Speed estimates of a declared PD loop.
+SPEEDS = ("average2", "difference")
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """The ``[controller]`` that ran while the logs were recorded (see the module docstring).
+
+    ``kind = "pd"``: ``u = kp kv (reference - phi) - kv omega_m`` clipped to ``+-u_limit``
+    (``phi`` and the log's ``reference`` column in encoder counts, turned into rad);
+    ``speed = "average2"``: ``omega_m = (qf_k - qf_(k-1))/dt`` with
+    ``qf_k = (q_k + q_(k-1))/2``, ``"difference"``: ``(q_k - q_(k-1))/dt``.
+    ``kind = "backstepping"``: the project's controller with the rig's ``[backstepping]``
+    gains, its model from ``params`` (a parameter file; default: the identified model) and
+    ``u_limit`` (default ``experiment.u_supply``)."""
+    kind: str
+    kp: float = 0.0
+    kv: float = 0.0
+    u_limit: float | None = None
+    speed: str = "average2"
+    params: str | None = None
+
+
 @dataclass(frozen=True)
 class LogOptions:
     """A ``[logs."NAME.csv"]`` table: the part of the log to use (``start``, ``stop`` in s on
@@ -214,6 +248,7 @@ class Rig:
     voltage_scale: float = 1.0
     columns: Mapping[str, str] = field(default_factory=dict)
     log_options: Mapping[str, LogOptions] = field(default_factory=dict)
+    controller: ControllerSpec | None = None
 
     def column_names(self) -> dict[str, str]:
         """Every log column -> its name in the logs (``[columns]``, else the same name)."""
@@ -273,7 +308,7 @@ def _read_toml(path: Path) -> dict:
 
 
 def _sections(data: dict, src: str) -> None:
-    allowed = {*KNOWN_SECTIONS, "fixed", "options", "columns", "logs"}
+    allowed = {*KNOWN_SECTIONS, "fixed", "options", "columns", "logs", "controller"}
     for k in data:
         if k not in allowed:
             raise IdentificationError(
@@ -346,6 +381,52 @@ def _columns(table, src: str) -> dict[str, str]:
     return out
 
 
+def _controller(table, src: str, base: Path) -> ControllerSpec | None:
+    """``[controller]``: a known kind, its keys, positive gains and limit."""
+    if table is None:
+        return None
+    if not isinstance(table, dict):
+        raise IdentificationError(f"{src}: 'controller' must be a table")
+    kind = table.get("kind")
+    if kind == "backstepping":
+        raise IdentificationError(
+            f"{src}: 'controller.kind = \"backstepping\"' is not available yet: the closed-"
+            "loop method can simulate kind = \"pd\" (declare it, or identify without "
+            "[controller] from the logged voltage)")
+    if kind not in CONTROLLER_KINDS:
+        raise IdentificationError(f"{src}: 'controller.kind' must be one of "
+                                  f"{', '.join(repr(k) for k in CONTROLLER_KINDS)}, got {kind!r}")
+    required, optional = CONTROLLER_KINDS[kind]
+    for k in table:
+        if k != "kind" and k not in required and k not in optional:
+            raise IdentificationError(
+                f"{src}: unknown key 'controller.{k}' for kind = \"{kind}\" (known: "
+                f"{', '.join(sorted(required | set(optional)))})")
+    for k in sorted(required):
+        if k not in table:
+            raise IdentificationError(f"{src}: 'controller.{k}' is missing (kind = \"{kind}\" "
+                                      f"needs {', '.join(sorted(required))})")
+    vals = {}
+    for k in ("kp", "kv", "u_limit"):
+        if k in table:
+            v = table[k]
+            if not (_number(v) and v > 0):
+                raise IdentificationError(f"{src}: 'controller.{k}' must be a number > 0, "
+                                          f"got {v!r}")
+            vals[k] = float(v)
+    speed = table.get("speed", "average2")
+    if speed not in SPEEDS:
+        raise IdentificationError(f"{src}: 'controller.speed' must be one of "
+                                  f"{', '.join(repr(x) for x in SPEEDS)}, got {speed!r}")
+    params = table.get("params")
+    if params is not None:
+        if not isinstance(params, str):
+            raise IdentificationError(f"{src}: 'controller.params' must be a file name")
+        params = str((base / params) if not Path(params).is_absolute() else Path(params))
+    return ControllerSpec(kind, vals.get("kp", 0.0), vals.get("kv", 0.0), vals.get("u_limit"),
+                          speed, params)
+
+
 def _log_tables(table, src: str) -> dict[str, LogOptions]:
     """``[logs."NAME.csv"]`` tables: ``from`` < ``until`` (s), ``encoder_zero``."""
     if not isinstance(table, dict):
@@ -393,7 +474,8 @@ def load_rig(path) -> Rig:
                                       label="[fixed] key", kind="an identified parameter")
     rig = Rig(known=known, fixed=fixed, source=src, **_options(data.get("options", {}), src),
               columns=_columns(data.get("columns", {}), src),
-              log_options=_log_tables(data.get("logs", {}), src))
+              log_options=_log_tables(data.get("logs", {}), src),
+              controller=_controller(data.get("controller"), src, path.parent))
     if rig.fixed_ratio and any(p.startswith("link.regime2") for p in fixed):
         raise IdentificationError(f"{src}: a fixed-ratio drive (geometry.K_D) has no "
                                   "link.regime2")

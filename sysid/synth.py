@@ -24,18 +24,22 @@ plus 0.01 A noise.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 import pandas as pd
 
 from dsd_fmu.io import atomic_path, atomic_write_text
 from dsd_fmu.params import nominal, save_params
-from dsd_fmu.simulate import encoder_counts, simulate_zoh
+from dsd_fmu.simulate import encoder_counts, simulate_zoh, substep
 
 __all__ = ["TRUE_VALUES", "true_params", "excitation", "synth_log", "write_sample_data",
-           "write_logs", "RIG_TOML"]
+           "write_logs", "RIG_TOML", "CLOSED_LOOP_RIG", "closed_loop_truth", "closed_loop_log",
+           "Effects", "moves"]
 
 #: The sample rig's truth: every motor and link value differs from nominal by 10-25 %.
 TRUE_VALUES = {
@@ -188,3 +192,182 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# ---- closed-loop records (issue 11): a position loop running while the log is recorded -----
+CLOSED_LOOP_RIG = """\
+# A fixed-ratio axis under a PD position loop (sysid.synth.closed_loop_log).
+[geometry]
+K_G = 66.0
+K_D = 3.0
+[encoder]
+ppr = 2000
+decoding = 4
+[experiment]
+phi0 = 0.0
+u_max = 10.0
+u_supply = 12.0
+sample_rate = 1000.0
+[backstepping]
+k1 = 50.0
+k2 = 80.0
+kappa = 1.0
+[fixed]           # the motor's datasheet
+motor.R_M = 2.3
+motor.k_E = 0.046
+motor.k_m = 0.046
+motor.b_M = 2e-6
+[options]
+offset = true
+input_delay = 1
+[controller]
+kind = "pd"
+kp = 60.0
+kv = 0.12
+speed = "average2"
+u_limit = 10.0
+"""
+
+
+def closed_loop_truth(J_1=0.6, M_0=0.0):
+    """The closed-loop benchmark's axis: the sample motor on a fixed-ratio drive (K_D = 3)
+    with a load as heavy as the rotor (``J_1/(K_G K_D)^2`` about ``J_M``)."""
+    return true_params(fixed_ratio_KD=3.0).with_values({"link.regime1.J": J_1})
+
+
+def moves(t, rng, travel=40.0, dwell=0.25):
+    """A position reference (rad at the motor): point-to-point moves of random length and
+    speed (smoothstep profiles, some short and steep enough to saturate the loop), dwells."""
+    ref = np.zeros_like(t)
+    T = t[-1]
+    t0, x = 0.1, 0.0
+    while t0 < T:
+        dur = rng.uniform(0.1, 0.2) if rng.random() < 0.35 else rng.uniform(0.25, 1.2)
+        dx = rng.choice([-1.0, 1.0]) * rng.uniform(0.2, 1.0) * travel
+        x1 = float(np.clip(x + dx, -travel, travel))
+        s = np.clip((t - t0) / dur, 0.0, 1.0)
+        seg = (t >= t0)
+        ref = np.where(seg, x + (x1 - x) * s * s * (3 - 2 * s), ref)
+        x, t0 = x1, t0 + dur + rng.uniform(0.5, 2.0) * dwell
+    return ref
+
+
+@dataclass(frozen=True)
+class Effects:
+    """What the closed-loop benchmark's plant has and the model lacks: a flexible load (the
+    load's share of the inertia, resonance in Hz, damping ratio), asymmetric dry friction
+    (``M_FR (1 +- asym)``), a voltage gain error (applied = ``gain`` x commanded)."""
+    load_share: float = 0.5
+    resonance_hz: float = 40.0
+    damping: float = 0.05
+    asym: float = 0.15
+    gain: float = 1.03
+
+
+@numba.njit(cache=True)
+def _two_mass(x, u, Jm, Jl, ks, cs, KMb, KMa, bl, Fp, Fn, M0, eps):
+    """Derivatives of (theta_m, omega_m, theta_l, omega_l): motor and load (at the motor
+    shaft) coupled by a spring; the load's dry friction Fp/Fn by direction, smoothed over
+    ``eps`` rad/s."""
+    tm, wm, tl, wl = x[0], x[1], x[2], x[3]
+    spring = ks * (tm - tl) + cs * (wm - wl)
+    F = (Fp if wl > 0 else Fn) * math.tanh(wl / eps)
+    return np.array([wm, (KMb * u - KMa * wm - spring) / Jm, wl,
+                     (spring - bl * wl - F + M0) / Jl])
+
+
+@numba.njit(cache=True)
+def _pd_truth(x0, ref_c, n, dt, nsub, kp, kv, lim, cpr, Jm, Jl, ks, cs, KMb, KMa, bl, Fp, Fn,
+              M0, eps, gain):
+    """The PD loop on the two-mass plant, quantised encoder, one-sample delay: counts and
+    commanded voltage per sample."""
+    q = 2.0 * math.pi / cpr
+    counts = np.empty(n)
+    ucmd = np.empty(n)
+    x = x0.copy()
+    q1 = q2 = math.floor(x[0] / q) * q
+    u_prev = 0.0
+    h = dt / nsub
+    for k in range(n):
+        c = math.floor(x[0] / q)
+        counts[k] = c
+        qk = c * q
+        w = (qk - q2) / (2.0 * dt)
+        u = kp * kv * (ref_c[k] * q - qk) - kv * w
+        u = min(max(u, -lim), lim)
+        ucmd[k] = u
+        q2, q1 = q1, qk
+        ua = gain * u_prev
+        for _ in range(nsub):
+            k1 = _two_mass(x, ua, Jm, Jl, ks, cs, KMb, KMa, bl, Fp, Fn, M0, eps)
+            k2 = _two_mass(x + 0.5 * h * k1, ua, Jm, Jl, ks, cs, KMb, KMa, bl, Fp, Fn, M0, eps)
+            k3 = _two_mass(x + 0.5 * h * k2, ua, Jm, Jl, ks, cs, KMb, KMa, bl, Fp, Fn, M0, eps)
+            k4 = _two_mass(x + h * k3, ua, Jm, Jl, ks, cs, KMb, KMa, bl, Fp, Fn, M0, eps)
+            x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        u_prev = u
+    return counts, ucmd
+
+
+def closed_loop_log(p, seed, duration=20.0, rate=1000.0, kp=60.0, kv=0.12, u_limit=10.0,
+                    effects: Effects | None = None, offset_torque=0.0, travel=40.0):
+    """One closed-loop record of the fixed-ratio drive ``p`` under the PD loop of
+    :data:`CLOSED_LOOP_RIG` (``u = kp kv (r - q) - kv omega``, ``average2`` speed, clipped,
+    one-sample delay, quantised encoder): DataFrame ``time, voltage, encoder, reference``
+    (the voltage column is the controller's command).  ``effects``: the plant is the
+    two-mass plant of :class:`Effects` instead of the model (rigid, stick/slip)."""
+    rng = np.random.default_rng(seed)
+    dt = 1.0 / rate
+    n = int(round(duration * rate))
+    t = np.arange(n) * dt
+    cpr = p.encoder.counts_per_rev
+    q = 2 * np.pi / cpr
+    ref_c = moves(t, rng, travel) / q
+    m = p.motor
+    K = (p.geometry.K_G * p.geometry.K_D) ** 2
+    KMb, KMa = m.k_m / m.R_M, m.b_M + m.k_E * m.k_m / m.R_M
+    J = m.J_M + p.regime1.J / K
+    bl, F = p.regime1.b / K, p.regime1.M_FR / (p.geometry.K_G * p.geometry.K_D)
+    if effects is None:
+        e = Effects(load_share=0.5, resonance_hz=1e4, damping=1.0, asym=0.0, gain=1.0)
+        rigid = True
+    else:
+        e, rigid = effects, False
+    Jl = e.load_share * J
+    Jm = J - Jl
+    wr = 2 * np.pi * e.resonance_hz
+    ks = wr * wr / (1 / Jm + 1 / Jl)
+    cs = 2 * e.damping * wr / (1 / Jm + 1 / Jl)
+    if rigid:
+        counts, ucmd = _pd_model(p.vector(), ref_c, n, dt, 8, kp, kv, u_limit, cpr,
+                                 offset_torque / KMb)
+    else:
+        counts, ucmd = _pd_truth(np.zeros(4), ref_c, n, dt, 16, kp, kv, u_limit, cpr, Jm, Jl,
+                                 ks, cs, KMb, KMa, bl, F * (1 + e.asym), F * (1 - e.asym),
+                                 offset_torque, 0.05, e.gain)
+    return pd.DataFrame({"time": t, "voltage": ucmd, "encoder": counts.astype(np.int64),
+                         "reference": np.round(ref_c, 3)})
+
+
+@numba.njit(cache=True)
+def _pd_model(P, ref_c, n, dt, nsub, kp, kv, lim, cpr, u_off):
+    """The PD loop on the model plant (:func:`dsd_fmu.simulate.substep`, stick/slip)."""
+    q = 2.0 * math.pi / cpr
+    counts = np.empty(n)
+    ucmd = np.empty(n)
+    p, o = 0.0, 0.0
+    q1 = q2 = 0.0
+    u_prev = 0.0
+    h = dt / nsub
+    for k in range(n):
+        c = math.floor(p / q)
+        counts[k] = c
+        qk = c * q
+        w = (qk - q2) / (2.0 * dt)
+        u = kp * kv * (ref_c[k] * q - qk) - kv * w
+        u = min(max(u, -lim), lim)
+        ucmd[k] = u
+        q2, q1 = q1, qk
+        for _ in range(nsub):
+            p, o = substep(p, o, u_prev + u_off, 0.0, P, h)
+        u_prev = u
+    return counts, ucmd
