@@ -1,6 +1,12 @@
-"""Shared fixtures: the nominal parameters and a helper to write parameter files."""
+"""Shared fixtures: the nominal parameters, and one pipeline run on the sample data that the
+slow tests of its output share (it takes half a minute)."""
 
 from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -25,3 +31,33 @@ def frictionless(nominal):
             "link.regime2.M_FR": 0.0,
         }
     )
+
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+@pytest.fixture(scope="session")
+def pipeline_out(tmp_path_factory) -> Path:
+    """``dsd pipeline data -o OUT --monte-carlo 4``, run once as a person runs it (the
+    installed command, in a fresh directory); the tests only read OUT."""
+    base = tmp_path_factory.mktemp("pipeline")
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dsd_cli",
+            "pipeline",
+            str(DATA),
+            "-o",
+            str(base / "out"),
+            "--monte-carlo",
+            "4",
+            "--quiet",
+        ],
+        check=True,
+        env=env,
+        cwd=base,
+        timeout=900,
+    )
+    return base / "out"

@@ -44,11 +44,10 @@ def test_pipeline_failing_stage_leaves_nothing(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_pipeline_end_to_end(tmp_path):
+def test_pipeline_end_to_end(pipeline_out):
     """Identified model from the shipped logs, FMU with the true rig's parameters: the
     backstepping loop meets the nominal final error (within one count) in both regimes."""
-    out = tmp_path / "out"
-    assert main(["pipeline", str(DATA), "-o", str(out), "--monte-carlo", "2", "--quiet"]) == 0
+    out = pipeline_out
     index = (out / "index.html").read_text()
     for href in re.findall(r'href="([^"#]+)"', index):
         assert (out / href).exists(), href

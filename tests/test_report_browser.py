@@ -253,21 +253,16 @@ def _check_page(
 
 
 @pytest.fixture(scope="module")
-def pages(tmp_path_factory):
-    """A pipeline run and a sweep over every shipped log (the rig fixing R_M, which the log
-    without current needs), through the command line as a person runs them."""
+def pages(tmp_path_factory, pipeline_out):
+    """The shared pipeline run (``pipeline_out``) and a sweep over every shipped log (the rig
+    fixing R_M, which the log without current needs), through the command line as a person
+    runs them."""
     base = tmp_path_factory.mktemp("pages")
+    shutil.copytree(pipeline_out, base / "out")
     env = dict(
         os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
     )
     dsd = [sys.executable, "-m", "dsd_cli"]
-    subprocess.run(
-        dsd + ["pipeline", str(DATA), "-o", str(base / "out"), "--monte-carlo", "4", "--quiet"],
-        check=True,
-        env=env,
-        cwd=base,
-        timeout=900,
-    )
     rig = (DATA / "rig.toml").read_text()
     rig = re.sub(r"^\[fixed\].*$", '[fixed]\n"motor.R_M" = 2.3', rig, flags=re.M)
     (base / "rig_R.toml").write_text(rig)
