@@ -50,6 +50,8 @@ __all__ = [
     "plan",
     "plan_move",
     "default_target",
+    "default_move",
+    "FIXED_RATIO_MOVE",
     "integrate_arc",
     "Arc",
     "u_max_of_headroom",
@@ -543,3 +545,30 @@ def plan(
     tr = plan_move(params, phi0, phi1, u_max, **kw)
     tr.meta["regime"] = regime  # a start within SNAP of the extreme is still this regime
     return tr
+
+
+#: The default move of a fixed-ratio drive (which has no extreme positions): one radian of the
+#: output, forward from ``experiment.phi0`` (``K_G |K_D|`` rad of rotor).
+FIXED_RATIO_MOVE = 1.0
+
+
+def default_move(params: DriveParams, regime: int = 1, **kw) -> Trajectory:
+    """The move ``dsd validate`` and the pipeline plan when none is given.
+
+    A crank drive: the paper's move through ``regime`` (:func:`plan`).  A fixed-ratio drive
+    (regime 1 only): :data:`FIXED_RATIO_MOVE` rad of the output forward from its start.
+
+    >>> from dsd_fmu.params import DriveParams, nominal
+    >>> d = nominal().to_dict(); d["geometry"] = {"K_G": 25.0, "K_D": 1.0}
+    >>> _ = d["link"].pop("regime2"); d["experiment"]["phi0"] = 0.0
+    >>> tr = default_move(DriveParams.from_dict(d))
+    >>> round(tr.meta["phi_target"], 6), tr.meta["regime"]
+    (25.0, 1)
+    """
+    if not params.fixed_ratio:
+        return plan(params, regime, **kw)
+    if regime != 1:
+        raise PlanningError("a fixed-ratio drive has only regime 1")
+    phi0 = params.phi0
+    step = FIXED_RATIO_MOVE * params.geometry.K_G * abs(params.geometry.K_D)
+    return plan(params, 1, phi0=phi0, phi1=phi0 + step, **kw)

@@ -30,7 +30,7 @@ from .campaign import Campaign, spawn_seeds, worker_cached, worker_file
 from .closed_loop import FmuImage, FmuPlant, OpenLoop, PythonPlant, run_closed_loop
 from .metrics import compute_metrics
 from .pid import PDFeedForward, tune_pd
-from .planner import PlanningError, plan
+from .planner import PlanningError, default_move, plan
 from .report import write_report
 from .results import RegimeRuns, ValidationResult
 
@@ -338,7 +338,7 @@ def plan_regimes(model, regimes, trajectories=None, headroom=None) -> tuple[dict
             trajs[regime] = trajectories[regime]
         else:
             try:
-                trajs[regime] = plan(model, regime, headroom=headroom)
+                trajs[regime] = default_move(model, regime, headroom=headroom)
             except PlanningError as e:
                 raise PlanningError(f"planning regime {regime} on {model.source}: {e}") from None
         _cost_of_headroom(model, regime, trajs[regime])

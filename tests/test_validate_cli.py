@@ -1,6 +1,7 @@
 """dsd validate end to end (in-process) and its bad-input behaviour."""
 
 import json
+import math
 import re
 
 import pandas as pd
@@ -189,3 +190,23 @@ def test_validate_bad_fmu_file(tmp_path, capsys):
     assert main(["validate", "--fmu", str(bad), "--quiet", "-o", str(out)]) == 2
     assert "bad.fmu" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_validate_fixed_ratio_drive_plans_its_default_move(nominal):
+    """A fixed-ratio drive has no extreme position: validate plans one radian of the output
+    (``controllers.planner.default_move``), regime 1 only, and every controller runs."""
+    from controllers.planner import FIXED_RATIO_MOVE
+    from controllers.validation import validate
+    from dsd_fmu.params import DriveParams
+
+    d = nominal.to_dict()
+    d["geometry"] = {"K_G": 66.0, "K_D": 4.0}
+    del d["link"]["regime2"]
+    d["experiment"]["phi0"] = 0.0
+    p = DriveParams.from_dict(d, source="fixed.toml")
+    v = validate(p, backend="python", monte_carlo=0, robustness=False)
+    assert [rr.regime for rr in v.regimes] == [1]
+    meta = v.regimes[0].trajectory.meta
+    assert meta["phi_target"] == pytest.approx(FIXED_RATIO_MOVE * 66.0 * 4.0)
+    for name, m in v.regimes[0].metrics.items():
+        assert math.isfinite(m.final_counts) and m.u_peak <= p.experiment.u_supply, name
