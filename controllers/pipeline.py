@@ -31,7 +31,7 @@ from dsd_fmu.params import FIELDS, DriveParams, load_params, save_params
 from sysid import Identification, identify, load_rig
 from sysid.report import write_report as write_identification_report
 
-from .planner import plan
+from .planner import default_move
 from .trajectory import Trajectory
 from .validation import ValidationResult, validate, write_validation
 
@@ -56,7 +56,7 @@ class PipelineInputs:
 
     data: Path
     rig: Path
-    truth: Path
+    truth: Path | None  # rig_true.toml of a simulated rig; a real rig has none
     fit: list[Path]
     held_out: list[Path]
 
@@ -92,19 +92,28 @@ def find_data_dir(arg=None) -> Path:
     raise UserError("no data directory: give DATA_DIR (with rig.toml, rig_true.toml, logs/*.csv)")
 
 
-def find_inputs(data_dir=None) -> PipelineInputs:
-    """The rig file, the truth file and the logs of a data directory (errors name the file)."""
+def find_inputs(data_dir=None, validate=()) -> PipelineInputs:
+    """The rig file, the logs and, for a simulated rig, the truth file of a data directory
+    (errors name the file).  Logs named ``*validate*`` and those of ``validate`` (paths) are
+    held out: simulated with the identified model, never fitted."""
     data = find_data_dir(data_dir)
     rig, truth = data / "rig.toml", data / "rig_true.toml"
+    if not rig.is_file():
+        raise UserError(f"{rig}: missing (the rig file: what is known about the rig)")
     logs = sorted((data / "logs").glob("*.csv")) if (data / "logs").is_dir() else []
-    for f, what in ((rig, "the rig file"), (truth, "the rig's true parameters")):
-        if not f.is_file():
-            raise UserError(f"{f}: missing ({what})")
-    fit = [x for x in logs if "validate" not in x.name]
-    held = [x for x in logs if "validate" in x.name]
+    extra = [Path(v) for v in validate]
+    for v in extra:
+        if not v.is_file():
+            raise UserError(f"--validate {v}: no such log file")
+    held = [x for x in logs if "validate" in x.name] + extra
+    fit = [
+        x
+        for x in logs
+        if "validate" not in x.name and x.resolve() not in {v.resolve() for v in extra}
+    ]
     if not fit:
         raise UserError(f"{data / 'logs'}: no identification logs (*.csv)")
-    return PipelineInputs(data, rig, truth, fit, held)
+    return PipelineInputs(data, rig, truth if truth.is_file() else None, fit, held)
 
 
 class _Stages:
@@ -141,18 +150,21 @@ def run_pipeline(
     campaign=None,
     progress=None,
     starts: int = 3,
+    validate_logs=(),
 ) -> PipelineResult:
     """Run the whole chain into the directory ``out`` (all or nothing).
 
     Parameters
     ----------
-    data_dir : directory with ``rig.toml``, ``rig_true.toml`` and ``logs/*.csv`` (None:
-        ``./data``, else the repository's sample data).
+    data_dir : directory with ``rig.toml`` and ``logs/*.csv``, and ``rig_true.toml`` where the
+        rig is simulated (None: ``./data``, else the repository's sample data).  Without a
+        truth file the closed loop runs on the identified model's FMU.
     out : output directory (must not exist, or is replaced only when everything succeeded).
     monte_carlo : Monte-Carlo plants per regime in the validation.
     campaign : where the validation's robustness and Monte-Carlo runs execute (a
         :class:`controllers.campaign.Campaign`; default: serial in this process).
     progress : callable ``progress(line)`` for stage lines and per-run progress, or None.
+    validate_logs : more held-out logs (paths), beside those named ``*validate*``.
 
     Returns
     -------
@@ -161,9 +173,9 @@ def run_pipeline(
     if monte_carlo < 0:
         raise UserError(f"monte_carlo must be >= 0, got {monte_carlo}")
     say = progress or (lambda line: None)
-    inp = find_inputs(data_dir)
+    inp = find_inputs(data_dir, validate_logs)
     rig = load_rig(inp.rig)
-    truth = load_params(inp.truth)  # fail early on a bad truth file
+    truth = load_params(inp.truth) if inp.truth else None  # fail early on a bad truth file
     out = Path(out)
     stage = _Stages(say)
     with atomic_dir(out) as tmp:
@@ -194,13 +206,18 @@ def run_pipeline(
             f"plan regime{'s' if len(regimes) > 1 else ''} "
             f"{', '.join(map(str, regimes))} on the identified model",
         )
-        plans = {r: plan(model, r) for r in regimes}
+        plans = {r: default_move(model, r) for r in regimes}
         (tmp / "plans").mkdir()
         for r, traj in plans.items():
             traj.save(tmp / "plans" / f"regime{r}.csv")
         stage.done("plan")
 
-        stage("validate", f"validate against the true rig ({inp.truth.name}) through the FMU")
+        against = (
+            f"the true rig ({inp.truth.name})"
+            if inp.truth
+            else "the identified model (no truth file)"
+        )
+        stage("validate", f"validate against {against} through the FMU")
         val = validate(
             model,
             truth,
@@ -210,7 +227,11 @@ def run_pipeline(
             seed=seed,
             campaign=campaign,
             model_label="identified.toml",
-            plant_label=f"identified.fmu with the parameters of {inp.truth.name} (set by name)",
+            plant_label=(
+                f"identified.fmu with the parameters of {inp.truth.name} (set by name)"
+                if inp.truth
+                else "identified.fmu (the identified model itself)"
+            ),
         )
         write_validation(val, tmp / "validation")
         stage.done("validate")
@@ -395,7 +416,7 @@ def _heldout_figures(s: dict | None, out: Path) -> list[str]:
 def write_index(
     path,
     model: DriveParams,
-    truth: DriveParams,
+    truth: DriveParams | None,
     val: ValidationResult,
     times: dict,
     inputs: PipelineInputs,
@@ -440,8 +461,15 @@ def write_index(
         )
         + ': <a href="identified.toml">identified.toml</a>, its FMU <a href="identified.fmu">'
         f"identified.fmu</a>, the time-optimal plans on it: {plans}. The controllers use the "
-        "identified model; the plant is the FMU with the true rig's parameters "
-        f"(<code>{html.escape(inputs.truth.name)}</code>).</p>",
+        + (
+            "identified model; the plant is the FMU with the true rig's parameters "
+            f"(<code>{html.escape(inputs.truth.name)}</code>).</p>"
+            if inputs.truth
+            else "identified model, and so does the plant (the identified model's FMU): there "
+            "is no truth file (<code>rig_true.toml</code>) for this rig, so the closed loop "
+            "shows how the controllers do on the model, and the Monte-Carlo plants how they "
+            "do when the rig differs from it.</p>"
+        ),
         "<ul><li><a href='identification/index.html'>Identification report</a> "
         "(<a href='identification/parameters.csv'>parameters.csv</a>, "
         "<a href='identification/summary.json'>summary.json</a>)</li>"
@@ -455,9 +483,17 @@ def write_index(
     if val.monte_carlo is not None and len(val.monte_carlo):
         body.append(figure_monte_carlo(val.monte_carlo, val))
     body += [
-        "<h2 id='parameters'>Identified against true parameters</h2>",
-        _param_table(model, truth),
-        "<h2 id='closed-loop'>Closed loop on the identified model against the true rig</h2>",
+        *(
+            [
+                "<h2 id='parameters'>Identified against true parameters</h2>",
+                _param_table(model, truth),
+            ]
+            if truth is not None
+            else []
+        ),
+        "<h2 id='closed-loop'>Closed loop of the controllers on the identified model"
+        + (" against the true rig" if truth is not None else "")
+        + "</h2>",
         _closed_loop_table(val),
         f"<h2 id='times'>Stage times</h2><ul>{t}</ul>",
     ]

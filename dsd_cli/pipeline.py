@@ -16,17 +16,27 @@ def register(sub) -> None:
         "pipeline",
         help="identify from logs, build the FMU, plan, validate: one report",
         description="The main job: identify the drive from DATA_DIR/logs/*.csv with "
-        "DATA_DIR/rig.toml (as dsd identify), build the FMU of the identified "
-        "model, plan both regimes, validate the controllers on the identified model "
-        "against the true rig DATA_DIR/rig_true.toml through the FMU (as dsd "
-        "validate), and write OUT/index.html linking both reports.",
+        "DATA_DIR/rig.toml (as dsd identify; logs named *validate* and --validate LOG are "
+        "held out), build the FMU of the identified model, plan its moves, validate the "
+        "controllers on the identified model through the FMU (as dsd validate): against "
+        "the true rig DATA_DIR/rig_true.toml where the rig is simulated and has one, on "
+        "the identified model itself where it has none (a real rig), and write "
+        "OUT/index.html linking both reports.",
     )
     p.add_argument(
         "data",
         nargs="?",
         metavar="DATA_DIR",
-        help="directory with rig.toml, rig_true.toml and logs/*.csv (default ./data, "
-        "else the repository's data/)",
+        help="directory with rig.toml and logs/*.csv, and rig_true.toml for a simulated "
+        "rig (default ./data, else the repository's data/)",
+    )
+    p.add_argument(
+        "--validate",
+        action="append",
+        default=[],
+        metavar="LOG",
+        help="a held-out log: simulated with the identified model, not fitted (repeatable; "
+        "beside the logs named *validate*)",
     )
     p.add_argument("-o", "--output", metavar="OUT", required=True, help="output directory")
     p.add_argument(
@@ -58,6 +68,7 @@ def _pipeline(args) -> int:
             seed=args.seed,
             campaign=campaign,
             progress=say,
+            validate_logs=args.validate,
         )
     if not args.quiet:
         for rr in res.validation.regimes:

@@ -19,15 +19,57 @@ def test_pipeline_missing_data_dir(tmp_path, capsys):
     assert not out.exists()
 
 
-def test_pipeline_missing_truth_file(tmp_path, capsys):
+def test_pipeline_missing_rig_file(tmp_path, capsys):
     d = tmp_path / "data"
     (d / "logs").mkdir(parents=True)
-    shutil.copy(DATA / "rig.toml", d / "rig.toml")
     (d / "logs" / "run.csv").write_text("time,voltage,encoder\n0,0,0\n")
     out = tmp_path / "out"
     assert main(["pipeline", str(d), "-o", str(out), "--quiet"]) == 2
-    assert "rig_true.toml: missing" in capsys.readouterr().err
+    assert "rig.toml: missing" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_pipeline_bad_validate_log_and_monte_carlo(tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(["pipeline", str(DATA), "-o", str(out), "--validate", "nope.csv", "--quiet"])
+    assert rc == 2 and "--validate nope.csv: no such log file" in capsys.readouterr().err
+    rc = main(["pipeline", str(DATA), "-o", str(out), "--monte-carlo", "-1", "--quiet"])
+    assert rc == 2 and "--monte-carlo" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_pipeline_on_a_real_rig_folder_without_truth(tmp_path):
+    """rig.toml and logs alone (what a real rig has): the closed loop runs on the identified
+    model's FMU, the index says there is no truth file, nothing names rig_true.toml."""
+    d = tmp_path / "rig"
+    (d / "logs").mkdir(parents=True)
+    shutil.copy(DATA / "rig.toml", d / "rig.toml")
+    shutil.copy(DATA / "logs" / "run1_current.csv", d / "logs")
+    held = tmp_path / "held.csv"
+    shutil.copy(DATA / "logs" / "run3_validate.csv", held)
+    out = tmp_path / "out"
+    argv = [
+        "pipeline",
+        str(d),
+        "-o",
+        str(out),
+        "--validate",
+        str(held),
+        "--monte-carlo",
+        "0",
+        "--serial",
+        "--quiet",
+    ]
+    assert main(argv) == 0
+    index = (out / "index.html").read_text()
+    assert "no truth file" in index and "Identified against true parameters" not in index
+    met = json.loads((out / "validation" / "metrics.json").read_text())
+    assert "identified model itself" in met["plant"]
+    for r in ("1", "2"):
+        assert abs(met["regimes"][r]["controllers"]["backstepping"]["final_counts"]) < 1.0
+    summary = json.loads((out / "identification" / "summary.json").read_text())
+    assert "held.csv" in json.dumps(summary)
 
 
 def test_pipeline_failing_stage_leaves_nothing(tmp_path, capsys):
