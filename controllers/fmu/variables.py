@@ -18,16 +18,14 @@ from __future__ import annotations
 
 import math
 
-from dsd_fmu.params import KERNEL_FIELDS, DriveParams
+from dsd_fmu.params import DriveParams
 from dsd_fmu.fmu.variables import (
     BIG,
     Variable,
-    _bounds,
     by_name,
     c_header,
-    fmi_unit,
     instantiation_token,
-    parameter_values,
+    parameter_rows,
 )
 
 __all__ = [
@@ -250,25 +248,8 @@ def controller_variables(
         initial="exact",
     )
     # the controller's model of the drive (fixed: the reference was planned on it)
-    values = parameter_values(params)
-    for f in KERNEL_FIELDS:
-        lo, hi = _bounds(f.rule)
-        desc = "controller model: " + f.description
-        if f.path == "geometry.K_D":
-            desc += "; 0 means a crank drive (lam is used)"
-        add(
-            f.fmu,
-            "Real",
-            "parameter",
-            "fixed",
-            fmi_unit(f.unit),
-            desc,
-            start=values[f.fmu],
-            min=lo,
-            max=hi,
-            initial="exact",
-            source=f.path,
-        )
+    for kw in parameter_rows(params, variability="fixed", prefix="controller model: "):
+        add(**kw)
     add(
         "counts_per_rev",
         "Integer",

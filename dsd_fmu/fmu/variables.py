@@ -44,6 +44,7 @@ __all__ = [
     "KNOWNS",
     "parameter_values",
     "params_from_values",
+    "parameter_rows",
 ]
 
 MODEL_IDENTIFIER = "DualSmartDrive"
@@ -169,6 +170,40 @@ DERIVATIVES = ("der(phi)", "der(omega)")
 EVENT_INDICATORS = ("z_regime", "z_speed")
 #: Knowns of the directional derivatives, in the order model.c's evaluateUnknowns takes them.
 KNOWNS = ("phi", "omega", "u", "M_ext")
+
+
+def parameter_rows(params: DriveParams, *, variability=None, prefix: str = "") -> list[dict]:
+    """The rows of the drive's physical parameters (one per :data:`KERNEL_FIELDS` entry) as
+    keyword arguments of a variable: name, unit, bounds and description from the table,
+    start values from ``params``; ``variability`` (default: geometry fixed, the rest tunable)
+    and a description ``prefix`` for a model that carries them as its own (the controller)."""
+    values = parameter_values(params)
+    rows = []
+    for f in KERNEL_FIELDS:
+        lo, hi = _bounds(f.rule)
+        desc = prefix + f.description
+        if f.path == "geometry.K_D":
+            desc += "; 0 means a crank drive (lam is used)"
+        elif f.path == "geometry.lam":
+            desc += "; unused when K_D_fixed != 0"
+        elif f.path.startswith("link.regime2"):
+            desc += " (a fixed-ratio drive uses regime 1 only)"
+        rows.append(
+            dict(
+                name=f.fmu,
+                type_="Real",
+                causality="parameter",
+                variability=variability or _variability(f),
+                unit=fmi_unit(f.unit),
+                description=desc,
+                start=values[f.fmu],
+                min=lo,
+                max=hi,
+                initial="exact",
+                source=f.path,
+            )
+        )
+    return rows
 
 
 def variables(params: DriveParams) -> tuple[Variable, ...]:
@@ -328,29 +363,8 @@ def variables(params: DriveParams) -> tuple[Variable, ...]:
         initial="calculated",
     )
 
-    values = parameter_values(params)
-    for f in KERNEL_FIELDS:
-        lo, hi = _bounds(f.rule)
-        desc = f.description
-        if f.path == "geometry.K_D":
-            desc += "; 0 means a crank drive (lam is used)"
-        elif f.path == "geometry.lam":
-            desc += "; unused when K_D_fixed != 0"
-        elif f.path.startswith("link.regime2"):
-            desc += " (a fixed-ratio drive uses regime 1 only)"
-        add(
-            f.fmu,
-            "Real",
-            "parameter",
-            _variability(f),
-            fmi_unit(f.unit),
-            desc,
-            start=values[f.fmu],
-            min=lo,
-            max=hi,
-            initial="exact",
-            source=f.path,
-        )
+    for kw in parameter_rows(params):
+        add(**kw)
     add(
         "counts_per_rev",
         "Integer",
