@@ -1,6 +1,6 @@
 """Wall time of ``dsd identify`` for two 20 s logs at 1 kHz, with the share of each stage.
 
-Goal: under 20 s on a 2-core machine.  Run: ``.venv/bin/python benchmarks/bench_sysid_identify.py``
+Goal: under 5 s warm on a 2-core machine (issue 11).  Run: ``.venv/bin/python benchmarks/bench_sysid_identify.py``
 (uses the shipped sample logs ``data/logs/run1_current.csv`` and ``run2_nocurrent.csv``; the
 first run also compiles the numba kernels, so the script runs the command once to warm the
 caches and reports the second run, a fresh ``dsd`` process; the stage split comes from a library
@@ -42,8 +42,8 @@ def main_():
         wall, timing = run_once(Path(d) / "id.toml", a.starts)
     total = sum(timing.values())
     print(f"dsd identify, 2 logs x 20 s at 1 kHz, {a.starts} output-error starts")
-    print(f"wall time of the dsd process: {wall:.2f} s   goal < 20 s   "
-          f"{'OK' if wall < 20 else 'OVER'}")
+    print(f"wall time of the dsd process: {wall:.2f} s   goal <= 5 s   "
+          f"{'OK' if wall <= 5 else 'OVER'}")
     print(f"stages (library call, {total:.2f} s in all):")
     for k, v in timing.items():
         print(f"  {k:14s} {v:7.2f} s  {100 * v / total:5.1f} %")

@@ -116,10 +116,9 @@ def held_out_rms(res, xs, folds) -> float:
     """RMS (counts) of each fold's residual simulated with its own parameters ``xs[f]``."""
     ss, n = 0.0, 0
     for x, f in zip(xs, folds):
-        rows = fold_rows(res, f)
-        r = res(x)[rows]
+        r = res.segments(x, f)
         if not np.all(np.isfinite(r)):
             return float("inf")
         ss += float(r @ r)
-        n += rows.size
+        n += r.size
     return math.sqrt(ss / max(n, 1)) / math.sqrt(12.0)

@@ -49,15 +49,15 @@ def _cluster_cov(X, r, cluster) -> np.ndarray:
     ``d_g = (X'X - X_g'X_g)^-1 X_g' r_g`` (``(X'X)^-1 X_g' r_g`` for a cluster without which
     the fit is singular); the white-noise one if fewer than 3 clusters."""
     A = X.T @ X
-    labels, inv = np.unique(cluster, return_inverse=True)
-    G = len(labels)
+    order = np.argsort(cluster, kind="stable")        # rows of a block are contiguous
+    X, r, cluster = X[order], r[order], np.asarray(cluster)[order]
+    first = np.flatnonzero(np.r_[True, cluster[1:] != cluster[:-1]])
+    G = len(first)
     if G < 3:
         return float(r @ r) / max(len(r) - X.shape[1], 1) * np.linalg.pinv(A)
     p = X.shape[1]
-    Ag = np.zeros((G, p, p))
-    bg = np.zeros((G, p))
-    np.add.at(Ag, inv, X[:, :, None] * X[:, None, :])
-    np.add.at(bg, inv, X * r[:, None])
+    Ag = np.add.reduceat(X[:, :, None] * X[:, None, :], first, axis=0)
+    bg = np.add.reduceat(X * r[:, None], first, axis=0)
     B = np.zeros((p, p))
     Ai = np.linalg.pinv(A)
     n = np.sqrt(np.maximum(np.diag(A), 1e-300))

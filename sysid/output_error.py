@@ -370,6 +370,34 @@ class SegmentResidual:
         self.nfev += 1
         return np.concatenate(out)
 
+    def segments(self, x, segs) -> np.ndarray:
+        """The residual (scaled by ``1/sigma``) of the segments ``segs`` only (indices into
+        :attr:`rows`, in order), simulating only them (``x`` without speeds)."""
+        th = self.unpack(x)
+        P = pack_theta(th, self.P_template)
+        zs = self.zeros(x)
+        out = []
+        off = np.cumsum([0] + [len(a) for a in self.seg_starts])
+        segs = np.asarray(segs)
+        for i, (est, u, dt, a, steps) in enumerate(zip(self.states, self.voltages, self.dts,
+                                                       self.seg_starts, self.steps)):
+            mine = segs[(segs >= off[i]) & (segs < off[i + 1])] - off[i]
+            if mine.size == 0:
+                continue
+            st = a[mine].astype(np.int64)
+            en = np.array([a[j + 1] if j + 1 < len(a) else len(u) for j in mine], np.int64)
+            idx = np.concatenate([np.arange(x0_, x1_) for x0_, x1_ in zip(st, en)])
+            uu = np.asarray(u, float) + th.get("u0", 0.0)
+            phi0 = est.phi[st] + zs[i]
+            if steps is None:
+                sim = _simulate_selected(P, st, en, phi0, est.omega[st].copy(), uu, dt,
+                                         self.nsub)
+            else:
+                sim = _simulate_selected_var(P, st, en, phi0, est.omega[st].copy(), uu, steps,
+                                             self.nsub)
+            out.append((sim - (est.z[idx] + zs[i])) / self.sig)
+        return np.concatenate(out) if out else np.zeros(0)
+
     def jacobian(self, x) -> np.ndarray:
         """Forward differences; all initial-speed columns from one simulation (a segment's
         start only moves that segment)."""
