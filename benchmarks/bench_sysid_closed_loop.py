@@ -21,6 +21,7 @@ logs give is the truth divided by the gain (the motor constants are fixed): the 
 
 Run: ``.venv/bin/python benchmarks/bench_sysid_closed_loop.py`` (about 30 s).
 """
+
 import sys
 import tempfile
 import time
@@ -34,8 +35,12 @@ from sysid.rig import load_rig  # noqa: E402
 from sysid.synth import CLOSED_LOOP_RIG, Effects, closed_loop_log, closed_loop_truth  # noqa: E402
 
 M0 = 0.002
-CASES = {"right": None, "flex": Effects(gain=1.0), "flex+gain": Effects(),
-         "soft": Effects(gain=1.0, resonance_hz=15.0, damping=0.03, load_share=0.6)}
+CASES = {
+    "right": None,
+    "flex": Effects(gain=1.0),
+    "flex+gain": Effects(),
+    "soft": Effects(gain=1.0, resonance_hz=15.0, damping=0.03, load_share=0.6),
+}
 
 
 def run_case(name, effects, d):
@@ -43,7 +48,8 @@ def run_case(name, effects, d):
     paths = []
     for s in (1, 2, 3):
         closed_loop_log(p, s, duration=20.0, effects=effects, offset_torque=M0).to_csv(
-            d / f"{name}{s}.csv", index=False)
+            d / f"{name}{s}.csv", index=False
+        )
         paths.append(d / f"{name}{s}.csv")
     (d / "rig.toml").write_text(CLOSED_LOOP_RIG)
     t0 = time.perf_counter()
@@ -51,16 +57,22 @@ def run_case(name, effects, d):
     wall = time.perf_counter() - t0
     K2 = (66.0 * 3.0) ** 2
     gain = effects.gain if effects is not None else 1.0
-    truth = {"J": p.motor.J_M + p.regime1.J / K2, "b_1": p.regime1.b, "M_FR": p.regime1.M_FR,
-             "M_0": M0}
+    truth = {
+        "J": p.motor.J_M + p.regime1.J / K2,
+        "b_1": p.regime1.b,
+        "M_FR": p.regime1.M_FR,
+        "M_0": M0,
+    }
     t = res.to_pandas().set_index("name")
     rows = []
     for m in ("inverse", "output_error", "didim"):
-        est = {"J": t.loc["motor.J_M", f"{m}_estimate"] + t.loc["link.regime1.J",
-                                                                 f"{m}_estimate"] / K2,
-               "b_1": t.loc["link.regime1.b", f"{m}_estimate"],
-               "M_FR": t.loc["link.regime1.M_FR", f"{m}_estimate"],
-               "M_0": t.loc["offset.M_0", f"{m}_estimate"]}
+        est = {
+            "J": t.loc["motor.J_M", f"{m}_estimate"]
+            + t.loc["link.regime1.J", f"{m}_estimate"] / K2,
+            "b_1": t.loc["link.regime1.b", f"{m}_estimate"],
+            "M_FR": t.loc["link.regime1.M_FR", f"{m}_estimate"],
+            "M_0": t.loc["offset.M_0", f"{m}_estimate"],
+        }
         err = {k: 100 * (est[k] / truth[k] - 1) for k in truth}
         seen = {k: 100 * (est[k] * gain / truth[k] - 1) for k in ("J", "M_FR")}
         rows.append((m, err, seen, res.choice.scores[m]))
@@ -69,8 +81,10 @@ def run_case(name, effects, d):
 
 
 def main():
-    print("| case | method | J | b_1 | M_FR1 | M_0 | J /gain | M_FR /gain | held-out RMS "
-          "(counts) | reported |")
+    print(
+        "| case | method | J | b_1 | M_FR1 | M_0 | J /gain | M_FR /gain | held-out RMS "
+        "(counts) | reported |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     notes = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -80,14 +94,18 @@ def main():
             res, rows, wall, v = run_case(name, eff, d)
             for m, err, seen, score in rows:
                 mark = "**yes**" if m == res.choice.method else ""
-                print(f"| {name} | {m} | {err['J']:+.2f} % | {err['b_1']:+.0f} % | "
-                      f"{err['M_FR']:+.2f} % | {err['M_0']:+.1f} % | {seen['J']:+.2f} % | "
-                      f"{seen['M_FR']:+.2f} % | {score:.3g} | {mark} |")
-            notes.append(f"{name}: {wall:.1f} s; held-out record in closed loop: position "
-                         f"fit {v.closed_loop_fit_position:.2f} %, voltage fit "
-                         f"{v.closed_loop_fit_voltage:.1f} % (RMS "
-                         f"{v.closed_loop_rms_voltage:.3f} V); over 0.5 s segments "
-                         f"{v.fit_percent_segments:.2f} %")
+                print(
+                    f"| {name} | {m} | {err['J']:+.2f} % | {err['b_1']:+.0f} % | "
+                    f"{err['M_FR']:+.2f} % | {err['M_0']:+.1f} % | {seen['J']:+.2f} % | "
+                    f"{seen['M_FR']:+.2f} % | {score:.3g} | {mark} |"
+                )
+            notes.append(
+                f"{name}: {wall:.1f} s; held-out record in closed loop: position "
+                f"fit {v.closed_loop_fit_position:.2f} %, voltage fit "
+                f"{v.closed_loop_fit_voltage:.1f} % (RMS "
+                f"{v.closed_loop_rms_voltage:.3f} V); over 0.5 s segments "
+                f"{v.fit_percent_segments:.2f} %"
+            )
     print()
     for n in notes:
         print(n)

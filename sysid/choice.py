@@ -26,6 +26,7 @@ refinement that predicts worse than the inverse estimate is never the answer.
 >>> choose({"inverse": 3.0, "output_error": 3.5}).method
 'inverse'
 """
+
 from __future__ import annotations
 
 import math
@@ -33,19 +34,31 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Choice", "choose", "folds_of", "fold_rows", "leave_out_steps", "held_out_rms",
-           "PARTS", "LABEL"]
+__all__ = [
+    "Choice",
+    "choose",
+    "folds_of",
+    "fold_rows",
+    "leave_out_steps",
+    "held_out_rms",
+    "PARTS",
+    "LABEL",
+]
 
 #: Contiguous parts per log: the folds of the cross-validation.
 PARTS = 2
 #: Human names of the candidates.
-LABEL = {"inverse": "inverse LS", "output_error": "output error",
-         "didim": "closed-loop output error (DIDIM)"}
+LABEL = {
+    "inverse": "inverse LS",
+    "output_error": "output error",
+    "didim": "closed-loop output error (DIDIM)",
+}
 
 
 @dataclass
 class Choice:
     """The reported method, the held-out scores of every candidate and why."""
+
     method: str
     scores: dict
     reason: str
@@ -54,8 +67,12 @@ class Choice:
     detail: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        d = {"method": self.method, "reason": self.reason, "criterion": self.criterion,
-             "held_out_rms": {k: float(v) for k, v in self.scores.items()}}
+        d = {
+            "method": self.method,
+            "reason": self.reason,
+            "criterion": self.criterion,
+            "held_out_rms": {k: float(v) for k, v in self.scores.items()},
+        }
         for k, v in self.detail.items():
             d[k] = {m: float(x) for m, x in v.items()} if isinstance(v, dict) else v
         return d
@@ -70,9 +87,12 @@ def choose(scores: dict, criterion: str | None = None, unit: str = "") -> Choice
     best = min(finite, key=lambda k: (finite[k], k != "inverse"))
     others = ", ".join(f"{finite[k]:.4g} for {LABEL.get(k, k)}" for k in finite if k != best)
     u = f" {unit}" if unit else ""
-    reason = (f"{LABEL.get(best, best)} predicts the held-out folds best (RMS "
-              f"{finite[best]:.4g}{u} against {others})" if others else
-              f"{LABEL.get(best, best)}: the only candidate")
+    reason = (
+        f"{LABEL.get(best, best)} predicts the held-out folds best (RMS "
+        f"{finite[best]:.4g}{u} against {others})"
+        if others
+        else f"{LABEL.get(best, best)}: the only candidate"
+    )
     c = Choice(best, scores, reason)
     if criterion:
         c.criterion = criterion

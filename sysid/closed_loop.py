@@ -30,6 +30,7 @@ at sample ``k`` acts ``input_delay`` samples later, as the logged one does.
 >>> pd_voltage(spec, 1.0, 0.5, 0.4, 0.3, 1e-3)    # 100*0.1*(1-0.5) - 0.1*(0.5-0.3)/(2e-3)
 -5.0
 """
+
 from __future__ import annotations
 
 import math
@@ -45,8 +46,16 @@ from .inverse import InverseResult, inverse_ls
 from .kalman import KalmanEstimate
 from .model import pack_theta
 
-__all__ = ["Record", "records", "simulate_record", "fit_didim", "DidimFit", "pd_voltage",
-           "closed_loop_rms", "check_controller"]
+__all__ = [
+    "Record",
+    "records",
+    "simulate_record",
+    "fit_didim",
+    "DidimFit",
+    "pd_voltage",
+    "closed_loop_rms",
+    "check_controller",
+]
 
 
 def pd_voltage(spec, r, q, q1, q2, dt) -> float:
@@ -59,8 +68,7 @@ def pd_voltage(spec, r, q, q1, q2, dt) -> float:
 
 
 @numba.njit(cache=True)
-def _pd_loop(P, phi0, om0, q1, q2, ref, u_pre, steps, nsub, kp, kv, lim, off, delay, avg2,
-             dtc):
+def _pd_loop(P, phi0, om0, q1, q2, ref, u_pre, steps, nsub, kp, kv, lim, off, delay, avg2, dtc):
     """The PD loop from ``(phi0, om0)``: angles, speeds and controller voltages per sample.
 
     ``off``: the state angle minus the encoder angle (zero + half a count); ``q1``, ``q2``:
@@ -100,6 +108,7 @@ class Record:
     """One closed-loop log ready to simulate: its smoothed states, the logged controller
     voltage (as the log's column: the command at each sample), the applied voltage
     (``input_delay`` later), the reference and the encoder angle (rad), the steps."""
+
     name: str
     t: np.ndarray
     est: KalmanEstimate
@@ -109,7 +118,7 @@ class Record:
     q: np.ndarray
     off: float
     steps: np.ndarray
-    count: float = 1.0          # rad per encoder count
+    count: float = 1.0  # rad per encoder count
 
 
 def check_controller(rig, logs) -> None:
@@ -122,7 +131,8 @@ def check_controller(rig, logs) -> None:
             raise IdentificationError(
                 f"{lg.name}: missing column '{name}' (the rig file {rig.source} declares the "
                 "[controller] that ran: each log needs the position reference it ran on, in "
-                "encoder counts)")
+                "encoder counts)"
+            )
 
 
 def records(logs, states, applied, rig) -> list[Record]:
@@ -134,14 +144,33 @@ def records(logs, states, applied, rig) -> list[Record]:
         q = lg.counts * qs
         off = float(np.mean(est.z - q)) if est.z is not None else 0.0
         t = np.asarray(est.t, float)
-        out.append(Record(lg.name, t, est, np.asarray(lg.voltage, float),
-                          np.asarray(ua, float), lg.reference * qs, q, off,
-                          np.append(np.diff(t), np.mean(np.diff(t))), qs))
+        out.append(
+            Record(
+                lg.name,
+                t,
+                est,
+                np.asarray(lg.voltage, float),
+                np.asarray(ua, float),
+                lg.reference * qs,
+                q,
+                off,
+                np.append(np.diff(t), np.mean(np.diff(t))),
+                qs,
+            )
+        )
     return out
 
 
-def simulate_record(theta, P_template, rec: Record, spec, delay: int, a: int = 0,
-                    b: int | None = None, nsub: int = 2):
+def simulate_record(
+    theta,
+    P_template,
+    rec: Record,
+    spec,
+    delay: int,
+    a: int = 0,
+    b: int | None = None,
+    nsub: int = 2,
+):
     """The loop simulated on samples ``[a, b)`` of a record from its smoothed state at ``a``
     (the controller's history from the encoder before ``a``): ``(phi, omega, voltage)``."""
     if spec.kind != "pd":
@@ -156,10 +185,24 @@ def simulate_record(theta, P_template, rec: Record, spec, delay: int, a: int = 0
     pre = np.zeros(max(delay, 1))
     for k in range(delay):
         pre[k] = rec.u_applied[min(a + k, len(rec.u_applied) - 1)] + u0
-    phi, om, uc = _pd_loop(P, float(rec.est.phi[a]), float(rec.est.omega[a]), q1, q2,
-                           rec.ref[a:b].copy(), pre, rec.steps[a:b].copy(), nsub,
-                           spec.kp, spec.kv, spec.u_limit, rec.off, delay,
-                           spec.speed == "average2", dtc)
+    phi, om, uc = _pd_loop(
+        P,
+        float(rec.est.phi[a]),
+        float(rec.est.omega[a]),
+        q1,
+        q2,
+        rec.ref[a:b].copy(),
+        pre,
+        rec.steps[a:b].copy(),
+        nsub,
+        spec.kp,
+        spec.kv,
+        spec.u_limit,
+        rec.off,
+        delay,
+        spec.speed == "average2",
+        dtc,
+    )
     return phi, om, uc
 
 
@@ -185,6 +228,7 @@ class DidimFit:
     """The closed-loop output-error estimate: per-volt values (all, ``theta``; the free ones
     ``names`` with ``cov`` and ``effect_to_noise`` of the last LS), the simulated voltage's
     RMS against the logged one, the iterations' costs."""
+
     theta: dict
     names: list
     cov: np.ndarray
@@ -206,13 +250,20 @@ def _sim_states(theta, P_template, recs, spec, delay, spans):
         t = r.t[a:b]
         acc = np.gradient(om, t)
         z = np.zeros_like(phi)
-        out.append((KalmanEstimate(t, phi, om, acc, z, z, z, 0.0, True, 0.0, phi),
-                    uc, r.u_logged[a:b], r.u_applied[a:b]))
+        out.append(
+            (
+                KalmanEstimate(t, phi, om, acc, z, z, z, 0.0, True, 0.0, phi),
+                uc,
+                r.u_logged[a:b],
+                r.u_applied[a:b],
+            )
+        )
     return out
 
 
-def fit_didim(recs, rig, plan, theta0, P_template, spans=None, iters: int = 25,
-              tol: float = 1e-7, say=None) -> DidimFit:
+def fit_didim(
+    recs, rig, plan, theta0, P_template, spans=None, iters: int = 25, tol: float = 1e-7, say=None
+) -> DidimFit:
     """The DIDIM iteration (see the module docstring) from ``theta0`` (all per-volt values)
     on ``spans`` of the records (default: all of them)."""
     spec, delay = rig.controller, rig.input_delay
@@ -226,22 +277,29 @@ def fit_didim(recs, rig, plan, theta0, P_template, spans=None, iters: int = 25,
         sims = _sim_states(full, P_template, recs, spec, delay, spans)
         if not all(np.all(np.isfinite(s[0].phi)) for s in sims):
             break
-        cost = math.sqrt(sum(float(np.sum((s[1] - s[2]) ** 2)) for s in sims)
-                         / sum(len(s[1]) for s in sims))
+        cost = math.sqrt(
+            sum(float(np.sum((s[1] - s[2]) ** 2)) for s in sims) / sum(len(s[1]) for s in sims)
+        )
         costs.append(cost)
         if best is None or cost < best[1]:
             best = (dict(th), cost, last[2] if last else None, sims)
-        if len(costs) > 3 and cost > 1.5 * min(costs):        # diverging: keep the best
+        if len(costs) > 3 and cost > 1.5 * min(costs):  # diverging: keep the best
             last = None
             break
         try:
-            inv = inverse_ls([s[0] for s in sims], [s[3] for s in sims], template, plan.free,
-                             plan.const, zero_speed=rig.zero_speed, tied=plan.tied)
+            inv = inverse_ls(
+                [s[0] for s in sims],
+                [s[3] for s in sims],
+                template,
+                plan.free,
+                plan.const,
+                zero_speed=rig.zero_speed,
+                tied=plan.tied,
+            )
         except IdentificationError:
             break
         new = {n: inv.theta[n] for n in plan.free}
-        change = max((abs(new[n] - th[n]) / max(abs(th[n]), 1e-12) for n in plan.free),
-                     default=0.0)
+        change = max((abs(new[n] - th[n]) / max(abs(th[n]), 1e-12) for n in plan.free), default=0.0)
         if say:
             say(f"  DIDIM iteration {it + 1}: voltage RMS {cost:.4g} V, change {change:.2g}")
         last = (new, cost, inv, sims)
@@ -249,18 +307,37 @@ def fit_didim(recs, rig, plan, theta0, P_template, spans=None, iters: int = 25,
         if change < tol:
             break
     if last is None and (best is None or best[2] is None):
-        raise IdentificationError("closed-loop output error: the loop simulated with the "
-                                  "inverse estimate diverges")
+        raise IdentificationError(
+            "closed-loop output error: the loop simulated with the inverse estimate diverges"
+        )
     # the fixed point of the iteration (the last LS); the best iterate if it diverged
     th, cost, inv, sims = last if last is not None else best
     full = plan.expand(th)
     sims = _sim_states(full, P_template, recs, spec, delay, spans)
-    cost = math.sqrt(sum(float(np.sum((s[1] - s[2]) ** 2)) for s in sims)
-                     / sum(len(s[1]) for s in sims))
+    cost = math.sqrt(
+        sum(float(np.sum((s[1] - s[2]) ** 2)) for s in sims) / sum(len(s[1]) for s in sims)
+    )
     full = plan.expand(th)
     qs = 2 * math.pi / rig.counts_per_rev
-    pos = math.sqrt(sum(float(np.sum((s[0].phi - recs[i].est.z[a:b]) ** 2))
-                        for s, (i, a, b) in zip(sims, spans))
-                    / sum(b - a for _, a, b in spans)) / qs
-    return DidimFit(full, list(plan.free), inv.cov, dict(inv.std), dict(inv.effect_to_noise),
-                    cost, pos, costs, len(costs), inv)
+    pos = (
+        math.sqrt(
+            sum(
+                float(np.sum((s[0].phi - recs[i].est.z[a:b]) ** 2))
+                for s, (i, a, b) in zip(sims, spans)
+            )
+            / sum(b - a for _, a, b in spans)
+        )
+        / qs
+    )
+    return DidimFit(
+        full,
+        list(plan.free),
+        inv.cov,
+        dict(inv.std),
+        dict(inv.effect_to_noise),
+        cost,
+        pos,
+        costs,
+        len(costs),
+        inv,
+    )

@@ -15,6 +15,7 @@ conversion seen from both sides), so this fixes the scale of every per-volt comb
 >>> round(fit.R_M, 6), round(fit.k_E, 6)
 (2.0, 0.05)
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ __all__ = ["ElectricalFit", "fit_electrical"]
 @dataclass
 class ElectricalFit:
     """Least-squares estimate of ``R_M`` and ``k_E`` with covariance (order R_M, k_E)."""
+
     R_M: float
     k_E: float
     cov: np.ndarray
@@ -51,36 +53,41 @@ def fit_electrical(u, i, omega, R_fixed=None, kE_fixed=None) -> ElectricalFit:
     cov = np.zeros((2, 2))
     if R_fixed is not None and kE_fixed is not None:
         r = i - (u - kE_fixed * omega) / R_fixed
-        return ElectricalFit(R_fixed, kE_fixed, cov, float(np.sqrt(np.mean(r ** 2))), len(u),
-                             ("R_M", "k_E"))
-    if R_fixed is not None:          # i - u/R = -(k_E/R) omega
+        return ElectricalFit(
+            R_fixed, kE_fixed, cov, float(np.sqrt(np.mean(r**2))), len(u), ("R_M", "k_E")
+        )
+    if R_fixed is not None:  # i - u/R = -(k_E/R) omega
         X, y = omega[:, None], i - u / R_fixed
-    elif kE_fixed is not None:       # i = (u - k_E omega) / R
+    elif kE_fixed is not None:  # i = (u - k_E omega) / R
         X, y = (u - kE_fixed * omega)[:, None], i
     else:
         X, y = np.column_stack([u, omega]), i
     n = np.linalg.norm(X, axis=0)
     if np.any(n == 0) or (X.shape[1] == 2 and np.linalg.svd(X / n, compute_uv=False)[-1] < 1e-6):
-        raise IdentificationError("current column: voltage and speed are proportional (or "
-                                  "zero); R_M and k_E cannot be separated from these logs")
+        raise IdentificationError(
+            "current column: voltage and speed are proportional (or "
+            "zero); R_M and k_E cannot be separated from these logs"
+        )
     th, *_ = np.linalg.lstsq(X, y, rcond=None)
     r = y - X @ th
     s2 = float(r @ r) / max(len(y) - len(th), 1)
     C = s2 * np.linalg.inv(X.T @ X)
     if R_fixed is not None:
         R, kE = R_fixed, -th[0] * R_fixed
-        cov[1, 1] = C[0, 0] * R_fixed ** 2
+        cov[1, 1] = C[0, 0] * R_fixed**2
     elif kE_fixed is not None:
         R, kE = 1.0 / th[0], kE_fixed
         cov[0, 0] = C[0, 0] / th[0] ** 4
     else:
         a, b = th
         R, kE = 1.0 / a, -b / a
-        G = np.array([[-1.0 / a ** 2, 0.0], [b / a ** 2, -1.0 / a]])
+        G = np.array([[-1.0 / a**2, 0.0], [b / a**2, -1.0 / a]])
         cov = G @ C @ G.T
     for k, v in (("R_M", R), ("k_E", kE)):
         if not v > 0:
-            raise IdentificationError(f"current column: the electrical fit gives {k} = {v:.4g} "
-                                      "<= 0; check the sign of the current and of the encoder")
+            raise IdentificationError(
+                f"current column: the electrical fit gives {k} = {v:.4g} "
+                "<= 0; check the sign of the current and of the encoder"
+            )
     fixed = tuple(k for k, v in (("R_M", R_fixed), ("k_E", kE_fixed)) if v is not None)
-    return ElectricalFit(float(R), float(kE), cov, float(np.sqrt(np.mean(r ** 2))), len(y), fixed)
+    return ElectricalFit(float(R), float(kE), cov, float(np.sqrt(np.mean(r**2))), len(y), fixed)

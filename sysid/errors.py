@@ -4,6 +4,7 @@
 >>> issubclass(IdentificationError, DsdError)
 True
 """
+
 from __future__ import annotations
 
 from dsd_fmu.errors import UserError

@@ -20,6 +20,7 @@ Two questions, answered separately:
 >>> combinations(np.column_stack([x, 3 * x, x ** 2]), ["a", "b", "c"])
 [['a', 'b']]
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -87,7 +88,10 @@ def status_of(estimate: float, std: float, effect_to_noise: float = np.inf) -> s
     >>> status_of(1.0, 0.1), status_of(1.0, 0.4), status_of(1.0, 0.01, effect_to_noise=0.3)
     ('identified', 'weak', 'weak')
     """
-    if (not np.isfinite(std) or 1.96 * std > WEAK_REL_HALFWIDTH * abs(estimate)
-            or effect_to_noise < 1.0):
+    if (
+        not np.isfinite(std)
+        or 1.96 * std > WEAK_REL_HALFWIDTH * abs(estimate)
+        or effect_to_noise < 1.0
+    ):
         return "weak"
     return "identified"

@@ -41,6 +41,7 @@ Traceback (most recent call last):
 ...
 sysid.errors.IdentificationError: .../rig.toml: the scale of the drive cannot be identified ...
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -67,12 +68,29 @@ from .physical import SCALE, Plan, _row, make_plan, physical_table, scale_mode
 from .zero import shifted
 from .rig import Rig
 
-__all__ = ["Identification", "identify", "validate", "fit_percent", "applied_voltage",
-           "Validation", "LogSet", "SmoothedLogs", "Scale", "InverseStage", "Physical",
-           "read_logs", "smooth_logs", "electrical_scale", "fixed_per_volt", "inverse_stage",
-           "output_error_stage", "to_physical", "parameter_file"]
+__all__ = [
+    "Identification",
+    "identify",
+    "validate",
+    "fit_percent",
+    "applied_voltage",
+    "Validation",
+    "LogSet",
+    "SmoothedLogs",
+    "Scale",
+    "InverseStage",
+    "Physical",
+    "read_logs",
+    "smooth_logs",
+    "electrical_scale",
+    "fixed_per_volt",
+    "inverse_stage",
+    "output_error_stage",
+    "to_physical",
+    "parameter_file",
+]
 
-_NO_SAY = (lambda line: None)
+_NO_SAY = lambda line: None
 
 
 def applied_voltage(log: Log, delay: int) -> np.ndarray:
@@ -103,6 +121,7 @@ def fit_percent(y, yhat) -> float:
 @dataclass(frozen=True)
 class LogSet:
     """Stage ``read``: the validated logs and their notes (counter rollovers)."""
+
     logs: list[Log]
     notes: list[str]
 
@@ -110,6 +129,7 @@ class LogSet:
 @dataclass(frozen=True)
 class SmoothedLogs:
     """Stage ``smooth``: per log the smoothed states and the voltage acting on each sample."""
+
     states: list[KalmanEstimate]
     voltages: list[np.ndarray]
 
@@ -123,6 +143,7 @@ class Scale:
     (:mod:`sysid.physical`).  ``cov`` is the covariance of ``(R_M, k_E)`` of the electrical
     fit; ``fixed`` the rig's ``[fixed]`` values.
     """
+
     R_M: float | None
     k_E: float | None
     k_m: float | None
@@ -144,6 +165,7 @@ class InverseStage:
     parameter only seen together with its representative ``lumped[name]``); ``plan`` the
     whole :class:`~sysid.physical.Plan` (values tied to a fitted scale too).
     """
+
     names: list[str]
     free: list[str]
     fixed: dict[str, float]
@@ -156,11 +178,12 @@ class InverseStage:
 class Physical:
     """The physical parameter table: rows (name, estimate, std_error, ci95_low, ci95_high,
     status, effect_to_noise, note), the combinations, the values for the parameter file."""
+
     scale: Scale
     table: list[dict]
     combos: list[dict]
     values: dict[str, float]
-    offset_torque: tuple | None = None     # (estimate, std) N m at the motor shaft
+    offset_torque: tuple | None = None  # (estimate, std) N m at the motor shaft
 
 
 @dataclass
@@ -171,6 +194,7 @@ class Validation:
     ``fit_percent_segments`` of the motion within the segments, ``rms_counts_segments``).
     An integrating axis in closed loop drifts in a whole-log open-loop simulation; the
     segment-wise numbers are its prediction skill."""
+
     name: str
     fit_percent_position: float
     fit_percent_speed: float
@@ -184,7 +208,7 @@ class Validation:
     rms_counts_segments: float = float("nan")
     segment: float = float("nan")
     simulated_segments: np.ndarray | None = None
-    encoder_zero: float = float("nan")      # fitted on this log when the rig says "estimate"
+    encoder_zero: float = float("nan")  # fitted on this log when the rig says "estimate"
     # with a declared controller: the loop simulated from the logged reference (no drift)
     closed_loop_fit_position: float = float("nan")
     closed_loop_fit_voltage: float = float("nan")
@@ -211,9 +235,10 @@ def segment_fit(z, sim, starts) -> float:
 @dataclass
 class Identification:
     """Everything ``dsd identify`` found; :attr:`params` is the identified parameter set."""
+
     params: object
-    table: list                  # rows: dict(name, estimate, std_error, ci95_low, ci95_high, ...)
-    combos: list                 # rows: dict(expression, estimate, std_error, unit)
+    table: list  # rows: dict(name, estimate, std_error, ci95_low, ci95_high, ...)
+    combos: list  # rows: dict(expression, estimate, std_error, unit)
     rig: Rig
     logs: list
     states: list
@@ -224,12 +249,12 @@ class Identification:
     timing: dict
     notes: list = field(default_factory=list)
     validation: list = field(default_factory=list)
-    offset_torque: tuple | None = None     # (estimate, std) N m at the motor shaft
+    offset_torque: tuple | None = None  # (estimate, std) N m at the motor shaft
     P_template: np.ndarray | None = None  # the rig's kernel vector (geometry for simulation)
-    oe_segment: float = 0.5               # output-error segment length (s)
-    choice: Choice | None = None          # which estimate is reported, and why
-    theta: dict | None = None             # the reported per-volt values (None: oe.theta)
-    closed_loop: object | None = None     # ClosedLoop (records, DIDIM fit) with a controller
+    oe_segment: float = 0.5  # output-error segment length (s)
+    choice: Choice | None = None  # which estimate is reported, and why
+    theta: dict | None = None  # the reported per-volt values (None: oe.theta)
+    closed_loop: object | None = None  # ClosedLoop (records, DIDIM fit) with a controller
 
     def to_pandas(self) -> pd.DataFrame:
         """The parameter table: name, estimate, std_error, ci95_low, ci95_high, status, note
@@ -247,8 +272,9 @@ class Identification:
         """Simulated angle of log ``i`` with the reported estimate: segment-wise with
         ``segment`` seconds (as fitted with ``self.oe_segment``), or over the whole log from
         its first smoothed state (None)."""
-        return simulate_log(self.reported, self.P_template, self.states[i], self.voltages[i],
-                            segment=segment)[0]
+        return simulate_log(
+            self.reported, self.P_template, self.states[i], self.voltages[i], segment=segment
+        )[0]
 
 
 # ---- stages --------------------------------------------------------------------------------
@@ -280,10 +306,18 @@ def read_rig_log(path, rig: Rig | None = None) -> Log:
     if rig is None:
         return read_log(path)
     from pathlib import Path
+
     opt = rig.options_of(Path(path).name)
     rate = rig.known.get("experiment.sample_rate")
-    return read_log(path, columns=rig.columns, voltage_scale=rig.voltage_scale,
-                    start=opt.start, stop=opt.stop, sample_rate=rate, rig=rig.source)
+    return read_log(
+        path,
+        columns=rig.columns,
+        voltage_scale=rig.voltage_scale,
+        start=opt.start,
+        stop=opt.stop,
+        sample_rate=rate,
+        rig=rig.source,
+    )
 
 
 def read_logs(paths, say=_NO_SAY, rig: Rig | None = None, also=()) -> LogSet:
@@ -291,14 +325,19 @@ def read_logs(paths, say=_NO_SAY, rig: Rig | None = None, also=()) -> LogSet:
     ``[logs."NAME"]`` table of the rig that names no file beside the logs (``paths`` and
     ``also``, the held-out ones) is a note (a typo?)."""
     from pathlib import Path
+
     logs = [read_rig_log(p, rig) for p in paths]
     notes = [n for lg in logs for n in lg.notes]
     if rig is not None:
         from .closed_loop import check_controller
+
         check_controller(rig, logs)
         dirs = {Path(p).parent for p in (*paths, *also)}
-        notes += [f"{rig.source}: [logs.\"{n}\"] names no file beside the logs given" for n in
-                  rig.log_options if not any((d / n).exists() for d in dirs)]
+        notes += [
+            f'{rig.source}: [logs."{n}"] names no file beside the logs given'
+            for n in rig.log_options
+            if not any((d / n).exists() for d in dirs)
+        ]
     for n in notes:
         say(n)
     return LogSet(logs, notes)
@@ -329,13 +368,18 @@ def time_base(lg: Log, counts_per_rev: int, zero: float) -> tuple[KalmanEstimate
     note = None
     if jit > JITTER_NOTE:
         dev = float(np.max(np.abs(lg.t - (t0 + T * k))))
-        how = (f"uniform sampling: identified on the grid {t0:g} s + k {T * 1e3:.6g} ms "
-               f"(stamps up to {dev * 1e3:.3g} ms from it)" if uniform else
-               "the logged stamps: the model is integrated on them")
-        note = (f"{lg.name}: sample intervals jitter by up to {100 * jit:.0f} % of the "
-                f"{T * 1e3:.4g} ms period; the encoder agrees better with {how} (Kalman "
-                f"log-likelihood {max(grid.log_likelihood, est.log_likelihood):.6g} against "
-                f"{min(grid.log_likelihood, est.log_likelihood):.6g})")
+        how = (
+            f"uniform sampling: identified on the grid {t0:g} s + k {T * 1e3:.6g} ms "
+            f"(stamps up to {dev * 1e3:.3g} ms from it)"
+            if uniform
+            else "the logged stamps: the model is integrated on them"
+        )
+        note = (
+            f"{lg.name}: sample intervals jitter by up to {100 * jit:.0f} % of the "
+            f"{T * 1e3:.4g} ms period; the encoder agrees better with {how} (Kalman "
+            f"log-likelihood {max(grid.log_likelihood, est.log_likelihood):.6g} against "
+            f"{min(grid.log_likelihood, est.log_likelihood):.6g})"
+        )
     return (grid if uniform else est), note
 
 
@@ -354,61 +398,74 @@ def _estimated(rig: Rig, logs) -> list[int]:
 class Zeros:
     """Stage ``encoder_zero``: the coarse zero (rad) of each log to estimate, the states
     shifted by it, and for the ambiguous logs another zero that fits about as well."""
+
     coarse: dict[int, float]
     smoothed: SmoothedLogs
     rivals: dict[int, float] = field(default_factory=dict)
 
 
-def zero_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, scale: Scale, offset: bool,
-               say=_NO_SAY) -> Zeros:
+def zero_stage(
+    logset: LogSet, smoothed: SmoothedLogs, rig: Rig, scale: Scale, offset: bool, say=_NO_SAY
+) -> Zeros:
     """Stage ``encoder_zero``: a coarse zero for every log with ``encoder_zero =
     "estimate"`` (:func:`sysid.zero.coarse_zeros`); the output-error fit refines them.  On a
     fixed-ratio drive the angle does not enter the dynamics: nothing to estimate (a note)."""
     from .zero import coarse_zeros
+
     idx = _estimated(rig, logset.logs)
     if not idx:
         return Zeros({}, smoothed)
     if rig.fixed_ratio:
-        note = (f"{rig.source}: encoder_zero = \"estimate\" on a fixed-ratio drive: the angle "
-                "does not enter its dynamics, the zero is taken as 0 ("
-                + ", ".join(logset.logs[i].name for i in idx) + ")")
+        note = (
+            f'{rig.source}: encoder_zero = "estimate" on a fixed-ratio drive: the angle '
+            "does not enter its dynamics, the zero is taken as 0 ("
+            + ", ".join(logset.logs[i].name for i in idx)
+            + ")"
+        )
         logset.notes.append(note)
         say(note)
         return Zeros({}, smoothed)
     plan = _plan(rig, scale, offset)
     with _about([logset.logs[i] for i in idx]):
-        coarse, rivals = coarse_zeros(smoothed.states, smoothed.voltages, rig.template(),
-                                      plan, idx, rig.zero_speed, rig.K_G)
+        coarse, rivals = coarse_zeros(
+            smoothed.states, smoothed.voltages, rig.template(), plan, idx, rig.zero_speed, rig.K_G
+        )
     for i, z in coarse.items():
         say(f"encoder zero of {logset.logs[i].name}: {z:.4g} rad (coarse, inverse LS)")
     states = [shifted(st, coarse.get(i, 0.0)) for i, st in enumerate(smoothed.states)]
     return Zeros(coarse, SmoothedLogs(states, smoothed.voltages), rivals)
 
 
-def zero_rows(logs, zeros: Zeros, oe: OutputErrorFit, rig: Rig, notes=None,
-              say=_NO_SAY) -> list[dict]:
+def zero_rows(
+    logs, zeros: Zeros, oe: OutputErrorFit, rig: Rig, notes=None, say=_NO_SAY
+) -> list[dict]:
     """Table rows ``encoder_zero[LOG]`` of the estimated zeros (coarse + the output-error
     offset, in ``[0, 2 pi K_G)``, with the output-error interval); a warning where the 95 %
     interval spans more than :data:`sysid.zero.WEAK_CRANK_DEG` of crank."""
     from .zero import WEAK_CRANK_DEG, period
+
     rows = []
     P = period(rig.K_G)
     for i, z0 in zeros.coarse.items():
         d = oe.zeros[i] if oe.zeros else 0.0
         sd = oe.zero_std[i] if oe.zero_std else float("nan")
         z = (z0 + d) % P
-        half = 1.96 * sd / rig.K_G * 180.0 / math.pi            # degrees of crank
+        half = 1.96 * sd / rig.K_G * 180.0 / math.pi  # degrees of crank
         rival = zeros.rivals.get(i)
         weak = not np.isfinite(sd) or half > WEAK_CRANK_DEG or rival is not None
-        also = (f"; {rival:.4g} rad fits about as well" if rival is not None else "")
-        note = (f"rotor angle at count 0; 95 % interval +-{half:.2g} deg of crank{also}" +
-                ("; the data cannot pin it down" if weak else ""))
-        rows.append(_row(f"encoder_zero[{logs[i].name}]", z, sd, "weak" if weak else
-                         "identified", note))
+        also = f"; {rival:.4g} rad fits about as well" if rival is not None else ""
+        note = f"rotor angle at count 0; 95 % interval +-{half:.2g} deg of crank{also}" + (
+            "; the data cannot pin it down" if weak else ""
+        )
+        rows.append(
+            _row(f"encoder_zero[{logs[i].name}]", z, sd, "weak" if weak else "identified", note)
+        )
         if weak:
-            msg = (f"warning: {logs[i].name}: encoder_zero = {z:.4g} rad, 95 % interval "
-                   f"+-{half:.2g} deg of crank{also}: the data cannot pin it down (the crank "
-                   "must turn through its range while the drive moves)")
+            msg = (
+                f"warning: {logs[i].name}: encoder_zero = {z:.4g} rad, 95 % interval "
+                f"+-{half:.2g} deg of crank{also}: the data cannot pin it down (the crank "
+                "must turn through its range while the drive moves)"
+            )
             if notes is not None:
                 notes.append(msg)
             say(msg)
@@ -439,8 +496,10 @@ def _supplied(lg: Log, rig: Rig, notes=None, say=_NO_SAY) -> np.ndarray:
     if lim is None or not np.any(np.abs(u) > 1.02 * lim):
         return u
     n = int(np.count_nonzero(np.abs(u) > lim))
-    note = (f"{lg.name}: {n} samples of the voltage command exceed the supply +-{lim:g} V "
-            "(experiment.u_supply): clipped to it, what the drive applied")
+    note = (
+        f"{lg.name}: {n} samples of the voltage command exceed the supply +-{lim:g} V "
+        "(experiment.u_supply): clipped to it, what the drive applied"
+    )
     if notes is not None and note not in notes:
         notes.append(note)
         say(note)
@@ -464,9 +523,13 @@ def electrical_scale(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, say=_NO_S
                 np.concatenate([us[k][s] for k, s in zip(with_i, sel)]),
                 np.concatenate([logs[k].current[s] for k, s in zip(with_i, sel)]),
                 np.concatenate([states[k].omega[s] for k, s in zip(with_i, sel)]),
-                R_fix, kE_fix)
-        say(f"electrical: R_M = {elec.R_M:.5g} ohm, k_E = {elec.k_E:.5g} V s/rad from "
-            f"{len(with_i)} log(s) with current")
+                R_fix,
+                kE_fix,
+            )
+        say(
+            f"electrical: R_M = {elec.R_M:.5g} ohm, k_E = {elec.k_E:.5g} V s/rad from "
+            f"{len(with_i)} log(s) with current"
+        )
         R, kE, cov = elec.R_M, elec.k_E, elec.cov
     else:
         R, kE, cov, elec = R_fix, kE_fix, np.zeros((2, 2)), None
@@ -476,8 +539,9 @@ def electrical_scale(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, say=_NO_S
 
 def _plan(rig: Rig, scale: Scale, offset: bool) -> Plan:
     elec = scale.electrical
-    return make_plan(rig, elec.R_M if elec is not None else None,
-                     elec.k_E if elec is not None else None, offset)
+    return make_plan(
+        rig, elec.R_M if elec is not None else None, elec.k_E if elec is not None else None, offset
+    )
 
 
 def fixed_per_volt(rig: Rig, scale: Scale) -> dict[str, float]:
@@ -504,17 +568,24 @@ def _data_lumped(groups, plan: Plan) -> dict[str, str]:
         if "c_M" in group and set(group) <= {"c_M", "c_b1", "c_b2"}:
             lumped.update({g: "c_M" for g in group if g != "c_M"})
             continue
-        phys = ", ".join("the scale k_m/R_M given by the fixed values" if g == SCALE
-                         else physical_name(g) for g in group)
-        hint = (" (offset and dry friction look alike unless the drive turns both ways)"
-                if "u0" in group else "; fix all but one of them in [fixed] of the rig file")
-        raise IdentificationError(f"not exciting enough: {phys} are only identifiable "
-                                  f"together on these logs{hint}")
+        phys = ", ".join(
+            "the scale k_m/R_M given by the fixed values" if g == SCALE else physical_name(g)
+            for g in group
+        )
+        hint = (
+            " (offset and dry friction look alike unless the drive turns both ways)"
+            if "u0" in group
+            else "; fix all but one of them in [fixed] of the rig file"
+        )
+        raise IdentificationError(
+            f"not exciting enough: {phys} are only identifiable together on these logs{hint}"
+        )
     return lumped
 
 
-def inverse_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, scale: Scale,
-                  offset: bool, say=_NO_SAY) -> InverseStage:
+def inverse_stage(
+    logset: LogSet, smoothed: SmoothedLogs, rig: Rig, scale: Scale, offset: bool, say=_NO_SAY
+) -> InverseStage:
     """Stage ``inverse``: the per-volt parameters the rig's ``[fixed]`` set leaves free
     (:func:`sysid.physical.make_plan`) by inverse LS; viscous terms seen only together are
     set to 0 and the fit repeated without them."""
@@ -523,8 +594,9 @@ def inverse_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, scale: Scale
     states, us = smoothed.states, smoothed.voltages
 
     def fit(pl):
-        return inverse_ls(states, us, template, pl.free, pl.const, zero_speed=rig.zero_speed,
-                          tied=pl.tied)
+        return inverse_ls(
+            states, us, template, pl.free, pl.const, zero_speed=rig.zero_speed, tied=pl.tied
+        )
 
     with _about(logset.logs):
         inv = fit(plan)
@@ -534,22 +606,42 @@ def inverse_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, scale: Scale
             plan = plan.with_lumped(extra)
             inv = fit(plan)
             inv.combinations = combos
-    say(f"inverse LS: {inv.n_used} of {inv.n_total} samples (|omega| > {rig.zero_speed:g} "
-        f"rad/s), condition number {inv.condition_number:.3g}")
+    say(
+        f"inverse LS: {inv.n_used} of {inv.n_total} samples (|omega| > {rig.zero_speed:g} "
+        f"rad/s), condition number {inv.condition_number:.3g}"
+    )
     return InverseStage(plan.names, plan.free, plan.const, plan.lumped, inv, plan)
 
 
-def output_error_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, inv: InverseStage,
-                       *, segment=0.5, starts=3, progress=None, say=_NO_SAY,
-                       zero_logs=()) -> OutputErrorFit:
+def output_error_stage(
+    logset: LogSet,
+    smoothed: SmoothedLogs,
+    rig: Rig,
+    inv: InverseStage,
+    *,
+    segment=0.5,
+    starts=3,
+    progress=None,
+    say=_NO_SAY,
+    zero_logs=(),
+) -> OutputErrorFit:
     """Stage ``output_error``: the free per-volt parameters refined by simulation."""
     with _about(logset.logs):
-        oe = fit_output_error(smoothed.states, smoothed.voltages,
-                              [st.t for st in smoothed.states], rig.template().vector(),
-                              inv.free, inv.result.theta, inv.fixed, segment=segment,
-                              starts=starts, counts_per_rev=rig.counts_per_rev,
-                              progress=progress, tied=inv.plan.tied if inv.plan else None,
-                              zero_logs=zero_logs)
+        oe = fit_output_error(
+            smoothed.states,
+            smoothed.voltages,
+            [st.t for st in smoothed.states],
+            rig.template().vector(),
+            inv.free,
+            inv.result.theta,
+            inv.fixed,
+            segment=segment,
+            starts=starts,
+            counts_per_rev=rig.counts_per_rev,
+            progress=progress,
+            tied=inv.plan.tied if inv.plan else None,
+            zero_logs=zero_logs,
+        )
     say(f"output error: rms residual {oe.rms_counts:.3g} counts over {oe.n_segments} segments")
     return oe
 
@@ -571,11 +663,13 @@ def to_physical(oe, scale: Scale, inv: InverseStage, rig: Rig, offset: bool) -> 
     stage's :class:`~sysid.inverse.InverseResult` too)."""
     plan = inv.plan if inv.plan is not None else _plan(rig, scale, offset)
     with _about_rig(rig):
-        pt = physical_table(plan, rig, oe.theta, oe.cov, oe.effect_to_noise or {},
-                            scale.electrical)
+        pt = physical_table(plan, rig, oe.theta, oe.cov, oe.effect_to_noise or {}, scale.electrical)
     table = pt.rows
-    values = {r["name"]: _file_value(r) for r in table if r["name"] != "offset.M_0"
-              and not r["name"].startswith("encoder_zero[")}
+    values = {
+        r["name"]: _file_value(r)
+        for r in table
+        if r["name"] != "offset.M_0" and not r["name"].startswith("encoder_zero[")
+    }
     offset_torque = None
     if offset:
         row = next(r for r in table if r["name"] == "offset.M_0")
@@ -585,8 +679,7 @@ def to_physical(oe, scale: Scale, inv: InverseStage, rig: Rig, offset: bool) -> 
 
 
 # ---- which estimate is reported ------------------------------------------------------------
-def choice_stage(logset: LogSet, inv: InverseStage, oe: OutputErrorFit,
-                 say=_NO_SAY) -> Choice:
+def choice_stage(logset: LogSet, inv: InverseStage, oe: OutputErrorFit, say=_NO_SAY) -> Choice:
     """Stage ``choice``: the inverse and output-error estimates scored by held-out prediction
     (:mod:`sysid.choice`: cross-validation over log halves, segment-wise simulation error);
     the lower is reported."""
@@ -598,8 +691,10 @@ def choice_stage(logset: LogSet, inv: InverseStage, oe: OutputErrorFit,
     r = inv.result
     seg = off[r.row_log] + r.row_k // np.asarray(L)[r.row_log]
     xs = [res.x0(r.without(np.isin(seg, f))) for f in oe.folds]
-    scores = {"inverse": held_out_rms(res, xs, oe.folds),
-              "output_error": held_out_rms(res, oe.fold_x, oe.folds)}
+    scores = {
+        "inverse": held_out_rms(res, xs, oe.folds),
+        "output_error": held_out_rms(res, oe.fold_x, oe.folds),
+    }
     c = choose(scores, unit="counts")
     say(f"reported: {c.reason}")
     return c
@@ -637,26 +732,33 @@ def _fold_spans(oe: OutputErrorFit) -> list[tuple[int, int, int]]:
 @dataclass(frozen=True)
 class ClosedLoop:
     """Stage ``didim``: the closed-loop records and the DIDIM estimate."""
+
     records: list
     fit: object
 
 
-def didim_stage(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, inv: InverseStage,
-                say=_NO_SAY) -> ClosedLoop:
+def didim_stage(
+    logset: LogSet, smoothed: SmoothedLogs, rig: Rig, inv: InverseStage, say=_NO_SAY
+) -> ClosedLoop:
     """Stage ``didim``: the closed-loop output-error fit with the declared controller
     (:func:`sysid.closed_loop.fit_didim`), from the inverse estimate."""
     from .closed_loop import fit_didim, records
+
     recs = records(logset.logs, smoothed.states, smoothed.voltages, rig)
     with _about(logset.logs):
-        fit = fit_didim(recs, rig, inv.plan, inv.plan.expand(inv.result.theta),
-                        rig.template().vector(), say=say)
-    say(f"closed-loop output error (DIDIM): voltage RMS {fit.rms_voltage:.4g} V, angle RMS "
-        f"{fit.rms_counts:.4g} counts after {fit.iterations} iterations")
+        fit = fit_didim(
+            recs, rig, inv.plan, inv.plan.expand(inv.result.theta), rig.template().vector(), say=say
+        )
+    say(
+        f"closed-loop output error (DIDIM): voltage RMS {fit.rms_voltage:.4g} V, angle RMS "
+        f"{fit.rms_counts:.4g} counts after {fit.iterations} iterations"
+    )
     return ClosedLoop(recs, fit)
 
 
-def closed_loop_choice(inv: InverseStage, oe: OutputErrorFit, cl: ClosedLoop, rig: Rig,
-                       say=_NO_SAY) -> Choice:
+def closed_loop_choice(
+    inv: InverseStage, oe: OutputErrorFit, cl: ClosedLoop, rig: Rig, say=_NO_SAY
+) -> Choice:
     """Stage ``choice`` with a declared controller: the inverse, output-error and DIDIM
     estimates, each re-estimated without a fold (log halves; DIDIM refitted on the rest),
     scored by the held-out segment-wise simulation error as without a controller
@@ -665,6 +767,7 @@ def closed_loop_choice(inv: InverseStage, oe: OutputErrorFit, cl: ClosedLoop, ri
     logged one): it does not rank them well, since where a loop with dry friction comes to
     rest within its dead band is not reproducible by any model."""
     from .closed_loop import closed_loop_rms, fit_didim
+
     P0 = rig.template().vector()
     spec, delay = rig.controller, rig.input_delay
     res = oe.residual
@@ -691,7 +794,7 @@ def closed_loop_choice(inv: InverseStage, oe: OutputErrorFit, cl: ClosedLoop, ri
         ss, n = 0.0, 0
         for x, span in zip(xs, spans):
             u_rms, _ = closed_loop_rms(res.unpack(x), P0, cl.records, spec, delay, [span])
-            ss += u_rms ** 2 * (span[2] - span[1])
+            ss += u_rms**2 * (span[2] - span[1])
             n += span[2] - span[1]
         loop[m] = math.sqrt(ss / max(n, 1))
     c.detail = {"closed_loop_voltage_rms": loop}
@@ -706,45 +809,67 @@ def reported_physical(choice: Choice, by_method: dict[str, Physical]) -> Physica
 
 
 # ---- the parameter file ------------------------------------------------------------------------
-def _identification_table(phys: Physical, inv: InverseResult, oe: OutputErrorFit, logs,
-                          offset: bool, rig: Rig, choice: Choice | None = None) -> dict:
+def _identification_table(
+    phys: Physical,
+    inv: InverseResult,
+    oe: OutputErrorFit,
+    logs,
+    offset: bool,
+    rig: Rig,
+    choice: Choice | None = None,
+) -> dict:
     """The ``[identification]`` table of the parameter file: per parameter the reported
     estimate with standard error, interval and status, and every method's estimate and
     interval (``inverse``, ``output_error``, ...); the choice and its reason."""
-    d = {"method": "RTS-smoothed encoder, inverse-dynamics weighted LS, segment-wise "
-                   "output-error least squares (cluster-robust covariance)",
-         "logs": [lg.name for lg in logs], "offset": bool(offset),
-         "input_delay": rig.input_delay,
-         "regressor_condition_number": float(inv.condition_number),
-         "inverse_samples_used": int(inv.n_used),
-         "output_error_rms_counts": float(oe.rms_counts),
-         "output_error_start_costs": [float(c) for c in oe.start_costs]}
+    d = {
+        "method": "RTS-smoothed encoder, inverse-dynamics weighted LS, segment-wise "
+        "output-error least squares (cluster-robust covariance)",
+        "logs": [lg.name for lg in logs],
+        "offset": bool(offset),
+        "input_delay": rig.input_delay,
+        "regressor_condition_number": float(inv.condition_number),
+        "inverse_samples_used": int(inv.n_used),
+        "output_error_rms_counts": float(oe.rms_counts),
+        "output_error_start_costs": [float(c) for c in oe.start_costs],
+    }
     params = {}
     for r in phys.table:
         node = params
-        if r["name"].startswith("encoder_zero["):       # encoder_zero."LOG.csv"
-            head, key = ["encoder_zero"], r["name"][len("encoder_zero["):-1]
+        if r["name"].startswith("encoder_zero["):  # encoder_zero."LOG.csv"
+            head, key = ["encoder_zero"], r["name"][len("encoder_zero[") : -1]
         else:
             *head, key = r["name"].split(".")
         for h in head:
             node = node.setdefault(h, {})
-        node[key] = {"estimate": r["estimate"], "std_error": r["std_error"],
-                     "ci95": [r["ci95_low"], r["ci95_high"]], "status": r["status"]}
+        node[key] = {
+            "estimate": r["estimate"],
+            "std_error": r["std_error"],
+            "ci95": [r["ci95_low"], r["ci95_high"]],
+            "status": r["status"],
+        }
         if np.isfinite(r["effect_to_noise"]):
             node[key]["effect_to_noise"] = r["effect_to_noise"]
         if r["note"]:
             node[key]["note"] = r["note"]
         for m in ("inverse", "output_error", "didim"):
             if f"{m}_estimate" in r and np.isfinite(r[f"{m}_estimate"]):
-                node[key][m] = {"estimate": r[f"{m}_estimate"],
-                                "std_error": r[f"{m}_std_error"],
-                                "ci95": [r[f"{m}_ci95_low"], r[f"{m}_ci95_high"]]}
+                node[key][m] = {
+                    "estimate": r[f"{m}_estimate"],
+                    "std_error": r[f"{m}_std_error"],
+                    "ci95": [r[f"{m}_ci95_low"], r[f"{m}_ci95_high"]],
+                }
     d.update(params)
     if choice is not None:
         d["choice"] = choice.to_dict()
-    d["combination"] = {f"c{i + 1}": {"expression": c["expression"], "estimate": c["estimate"],
-                                       "std_error": c["std_error"], "unit": c["unit"]}
-                        for i, c in enumerate(phys.combos)}
+    d["combination"] = {
+        f"c{i + 1}": {
+            "expression": c["expression"],
+            "estimate": c["estimate"],
+            "std_error": c["std_error"],
+            "unit": c["unit"],
+        }
+        for i, c in enumerate(phys.combos)
+    }
     return d
 
 
@@ -752,16 +877,25 @@ def _with_identification(p, ident: dict):
     return type(p).from_dict({**p.to_dict(), "identification": ident}, source=p.source)
 
 
-def parameter_file(logset: LogSet, rig: Rig, inv: InverseStage, oe: OutputErrorFit,
-                   phys: Physical, offset: bool, choice: Choice | None = None):
+def parameter_file(
+    logset: LogSet,
+    rig: Rig,
+    inv: InverseStage,
+    oe: OutputErrorFit,
+    phys: Physical,
+    offset: bool,
+    choice: Choice | None = None,
+):
     """The identified DriveParams: the rig's known sections, the values, the
     ``[identification]`` table (method, logs, fit statistics, every row, combinations)."""
     logs = logset.logs
     try:
         p = rig.params_with(phys.values)
     except ParamError as e:
-        raise IdentificationError(f"{', '.join(lg.name for lg in logs)}: the identified values "
-                                  f"are not a valid parameter set: {e}") from None
+        raise IdentificationError(
+            f"{', '.join(lg.name for lg in logs)}: the identified values "
+            f"are not a valid parameter set: {e}"
+        ) from None
     ident = _identification_table(phys, inv.result, oe, logs, offset, rig, choice)
     return _with_identification(p, ident)
 
@@ -780,8 +914,9 @@ class _Timer:
         self.timing[stage] = time.perf_counter() - t0
 
 
-def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, segment=0.5,
-             progress=None) -> Identification:
+def identify(
+    log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, segment=0.5, progress=None
+) -> Identification:
     """Identify the drive from logs; see the module docstring.
 
     Parameters
@@ -824,11 +959,21 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
     with timer("inverse"):
         inv = inverse_stage(logset, smoothed, rig, scale, offset, say)
     with timer("output_error"):
-        oe = output_error_stage(logset, smoothed, rig, inv, segment=segment, starts=starts,
-                                zero_logs=sorted(zeros.coarse),
-                                progress=progress, say=say)
-    by_method = {"inverse": to_physical(inv.result, scale, inv, rig, offset),
-                 "output_error": to_physical(oe, scale, inv, rig, offset)}
+        oe = output_error_stage(
+            logset,
+            smoothed,
+            rig,
+            inv,
+            segment=segment,
+            starts=starts,
+            zero_logs=sorted(zeros.coarse),
+            progress=progress,
+            say=say,
+        )
+    by_method = {
+        "inverse": to_physical(inv.result, scale, inv, rig, offset),
+        "output_error": to_physical(oe, scale, inv, rig, offset),
+    }
     thetas = {"inverse": inv.plan.expand(inv.result.theta), "output_error": oe.theta}
     cl = None
     if rig.controller is not None:
@@ -837,45 +982,80 @@ def identify(log_paths, rig: Rig, *, offset=None, validate_paths=(), starts=3, s
         by_method["didim"] = to_physical(cl.fit, scale, inv, rig, offset)
         thetas["didim"] = cl.fit.theta
     with timer("choice"):
-        choice = (closed_loop_choice(inv, oe, cl, rig, say) if cl is not None else
-                  choice_stage(logset, inv, oe, say))
+        choice = (
+            closed_loop_choice(inv, oe, cl, rig, say)
+            if cl is not None
+            else choice_stage(logset, inv, oe, say)
+        )
     phys = reported_physical(choice, by_method)
     theta = thetas[choice.method]
     if zeros.coarse:
         phys.table.extend(zero_rows(logset.logs, zeros, oe, rig, logset.notes, say))
         if choice.method == "output_error":
-            smoothed = SmoothedLogs([shifted(st, oe.zeros[i]) for i, st in
-                                     enumerate(smoothed.states)], smoothed.voltages)
+            smoothed = SmoothedLogs(
+                [shifted(st, oe.zeros[i]) for i, st in enumerate(smoothed.states)],
+                smoothed.voltages,
+            )
     res = Identification(
-        params=parameter_file(logset, rig, inv, oe, phys, offset, choice), table=phys.table,
-        combos=phys.combos, rig=rig, logs=logset.logs, states=smoothed.states,
-        voltages=smoothed.voltages, electrical=scale.electrical, inverse=inv.result, oe=oe,
-        timing=timer.timing, notes=logset.notes, offset_torque=phys.offset_torque,
-        P_template=rig.template().vector(), oe_segment=segment, choice=choice, theta=theta,
-        closed_loop=cl)
+        params=parameter_file(logset, rig, inv, oe, phys, offset, choice),
+        table=phys.table,
+        combos=phys.combos,
+        rig=rig,
+        logs=logset.logs,
+        states=smoothed.states,
+        voltages=smoothed.voltages,
+        electrical=scale.electrical,
+        inverse=inv.result,
+        oe=oe,
+        timing=timer.timing,
+        notes=logset.notes,
+        offset_torque=phys.offset_torque,
+        P_template=rig.template().vector(),
+        oe_segment=segment,
+        choice=choice,
+        theta=theta,
+        closed_loop=cl,
+    )
     if validate_paths:
         with timer("validate"):
             res.validation = [_validated(res, vp, say) for vp in validate_paths]
-        res.params = _with_identification(res.params, {
-            **res.params.identification, "validation": {v.name.replace(".", "_"): {
-                "fit_percent_position": v.fit_percent_position,
-                "fit_percent_speed": v.fit_percent_speed, "rms_counts": v.rms_counts,
-                "fit_percent_segments": v.fit_percent_segments,
-                "rms_counts_segments": v.rms_counts_segments, "segment_s": v.segment,
-                **({"encoder_zero": v.encoder_zero} if np.isfinite(v.encoder_zero) else {}),
-                **({"closed_loop_fit_percent_position": v.closed_loop_fit_position,
-                    "closed_loop_fit_percent_voltage": v.closed_loop_fit_voltage,
-                    "closed_loop_rms_voltage": v.closed_loop_rms_voltage}
-                   if np.isfinite(v.closed_loop_fit_voltage) else {})}
-                for v in res.validation}})
+        res.params = _with_identification(
+            res.params,
+            {
+                **res.params.identification,
+                "validation": {
+                    v.name.replace(".", "_"): {
+                        "fit_percent_position": v.fit_percent_position,
+                        "fit_percent_speed": v.fit_percent_speed,
+                        "rms_counts": v.rms_counts,
+                        "fit_percent_segments": v.fit_percent_segments,
+                        "rms_counts_segments": v.rms_counts_segments,
+                        "segment_s": v.segment,
+                        **({"encoder_zero": v.encoder_zero} if np.isfinite(v.encoder_zero) else {}),
+                        **(
+                            {
+                                "closed_loop_fit_percent_position": v.closed_loop_fit_position,
+                                "closed_loop_fit_percent_voltage": v.closed_loop_fit_voltage,
+                                "closed_loop_rms_voltage": v.closed_loop_rms_voltage,
+                            }
+                            if np.isfinite(v.closed_loop_fit_voltage)
+                            else {}
+                        ),
+                    }
+                    for v in res.validation
+                },
+            },
+        )
     return res
 
 
 def _validated(res, path, say) -> Validation:
     v = validate(res, path)
-    say(f"validation on {v.name}: fit {v.fit_percent_position:.3f} % (position), "
+    say(
+        f"validation on {v.name}: fit {v.fit_percent_position:.3f} % (position), "
         f"{v.fit_percent_speed:.2f} % (speed) over the whole log; "
-        f"{v.fit_percent_segments:.2f} % over {v.segment:g} s segments")
+        f"{v.fit_percent_segments:.2f} % over {v.segment:g} s segments"
+    )
     return v
 
 
@@ -887,16 +1067,19 @@ def validate(res: Identification, path) -> Validation:
 
     from .model import pack_theta
     from .output_error import sample_steps, simulate_states_var
+
     lg = read_rig_log(path, res.rig)
     est, _ = time_base(lg, res.rig.counts_per_rev, _zero(res.rig, lg))
     zero = float("nan")
     if _estimated(res.rig, [lg]) and not res.rig.fixed_ratio:
         from .zero import held_out_zero
+
         u0 = _supplied(lg, res.rig)
 
         def cost(z):
-            sim, _ = simulate_log(res.reported, res.P_template, shifted(est, z), u0,
-                                  segment=res.oe_segment)
+            sim, _ = simulate_log(
+                res.reported, res.P_template, shifted(est, z), u0, segment=res.oe_segment
+            )
             return float(np.sum((sim - est.z - z) ** 2))
 
         zero = held_out_zero(cost, res.rig.K_G)
@@ -906,24 +1089,39 @@ def validate(res: Identification, path) -> Validation:
     P = pack_theta(th, res.P_template)
     steps = sample_steps(est.t)
     if steps is None:
-        phi, om = simulate_zoh(P, est.phi[0], est.omega[0], u[:-1].copy(),
-                               np.zeros(len(u) - 1), lg.dt, 2)
+        phi, om = simulate_zoh(
+            P, est.phi[0], est.omega[0], u[:-1].copy(), np.zeros(len(u) - 1), lg.dt, 2
+        )
     else:
         phi, om = simulate_states_var(P, est.phi[0], est.omega[0], u[:-1].copy(), steps, 2)
     q = 2 * math.pi / res.rig.counts_per_rev
-    seg, starts = simulate_log(th, res.P_template, est, u - th.get("u0", 0.0),
-                               segment=res.oe_segment)
-    v = Validation(lg.name, fit_percent(est.z, phi), fit_percent(est.omega, om),
-                   float(np.sqrt(np.mean((phi - est.z) ** 2)) / q), lg.t, est.z, phi,
-                   est.omega, om, segment_fit(est.z, seg, starts),
-                   float(np.sqrt(np.mean((seg - est.z) ** 2)) / q), res.oe_segment, seg,
-                   zero)
+    seg, starts = simulate_log(
+        th, res.P_template, est, u - th.get("u0", 0.0), segment=res.oe_segment
+    )
+    v = Validation(
+        lg.name,
+        fit_percent(est.z, phi),
+        fit_percent(est.omega, om),
+        float(np.sqrt(np.mean((phi - est.z) ** 2)) / q),
+        lg.t,
+        est.z,
+        phi,
+        est.omega,
+        om,
+        segment_fit(est.z, seg, starts),
+        float(np.sqrt(np.mean((seg - est.z) ** 2)) / q),
+        res.oe_segment,
+        seg,
+        zero,
+    )
     if res.rig.controller is not None:
         from .closed_loop import check_controller, records, simulate_record
+
         check_controller(res.rig, [lg])
         rec = records([lg], [est], [_supplied(lg, res.rig)], res.rig)[0]
-        cphi, _, cu = simulate_record(th, res.P_template, rec, res.rig.controller,
-                                      res.rig.input_delay)
+        cphi, _, cu = simulate_record(
+            th, res.P_template, rec, res.rig.controller, res.rig.input_delay
+        )
         v.closed_loop_fit_position = fit_percent(est.z, cphi)
         v.closed_loop_fit_voltage = fit_percent(rec.u_logged, cu)
         v.closed_loop_rms_voltage = float(np.sqrt(np.mean((cu - rec.u_logged) ** 2)))

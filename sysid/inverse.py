@@ -29,6 +29,7 @@ the model lacks move everything): the output-error refinement and the held-out c
 >>> abs(r.theta["a_M"] / theta_of(p)["a_M"] - 1) < 0.05
 True
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -49,7 +50,7 @@ def _cluster_cov(X, r, cluster) -> np.ndarray:
     ``d_g = (X'X - X_g'X_g)^-1 X_g' r_g`` (``(X'X)^-1 X_g' r_g`` for a cluster without which
     the fit is singular); the white-noise one if fewer than 3 clusters."""
     A = X.T @ X
-    order = np.argsort(cluster, kind="stable")        # rows of a block are contiguous
+    order = np.argsort(cluster, kind="stable")  # rows of a block are contiguous
     X, r, cluster = X[order], r[order], np.asarray(cluster)[order]
     first = np.flatnonzero(np.r_[True, cluster[1:] != cluster[:-1]])
     G = len(first)
@@ -75,6 +76,7 @@ def _cluster_cov(X, r, cluster) -> np.ndarray:
 @dataclass
 class InverseResult:
     """Per-volt estimates of the inverse fit."""
+
     theta: dict
     std: dict
     names: list
@@ -84,11 +86,11 @@ class InverseResult:
     combinations: list
     Phi: np.ndarray
     weights: np.ndarray
-    cov: np.ndarray | None = None        # of the free values, order ``names``
+    cov: np.ndarray | None = None  # of the free values, order ``names``
     effect_to_noise: dict | None = None  # RMS of a term's share of the voltage / RMS residual
-    y: np.ndarray | None = None          # the left-hand side (voltage minus held terms)
-    row_log: np.ndarray | None = None    # log of each row of Phi
-    row_k: np.ndarray | None = None      # its sample index in that log
+    y: np.ndarray | None = None  # the left-hand side (voltage minus held terms)
+    row_log: np.ndarray | None = None  # log of each row of Phi
+    row_k: np.ndarray | None = None  # its sample index in that log
 
     def without(self, drop) -> dict:
         """The weighted LS estimate without the rows ``drop`` (a boolean mask or indices):
@@ -101,8 +103,9 @@ class InverseResult:
         return {n: float(v) for n, v in zip(self.names, th)}
 
 
-def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
-               edge=20, tied=None, cluster=0.5) -> InverseResult:
+def inverse_ls(
+    states, voltages, template, names, fixed=None, zero_speed=3.0, edge=20, tied=None, cluster=0.5
+) -> InverseResult:
     """Weighted LS of the per-volt parameters ``names``.
 
     Parameters
@@ -139,12 +142,10 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
         sl = slice(edge, len(est.t) - edge)
         R = regressor(est.phi[sl], est.omega[sl], est.acc[sl], template, cols)
         col = {n: R[:, j] for j, n in enumerate(cols)}
-        base = sum((col[n] * v for n, v in fixed.items() if n not in names),
-                   np.zeros(R.shape[0]))
+        base = sum((col[n] * v for n, v in fixed.items() if n not in names), np.zeros(R.shape[0]))
         base = base + sum((col[n] * c0 for n, (c0, _) in tied.items()), np.zeros(R.shape[0]))
         if "s_K" in names:
-            col["s_K"] = sum((col[n] * c1 for n, (_, c1) in tied.items()),
-                             np.zeros(R.shape[0]))
+            col["s_K"] = sum((col[n] * c1 for n, (_, c1) in tied.items()), np.zeros(R.shape[0]))
         Phi = np.column_stack([col[n] for n in names] + [base])
         keep = np.abs(est.omega[sl]) > zero_speed
         n_total += keep.size
@@ -154,7 +155,7 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
         logs_.append(np.full(int(keep.sum()), li))
         ks.append(np.arange(sl.start, sl.stop)[keep])
         tt = np.asarray(est.t, float)
-        blocks.append(li * 10 ** 7 + np.floor((tt[sl] - tt[0]) / cluster)[keep].astype(int))
+        blocks.append(li * 10**7 + np.floor((tt[sl] - tt[0]) / cluster)[keep].astype(int))
     Phi_all = np.vstack(rows)
     y = np.concatenate(ys)
     va = np.concatenate(vars_)
@@ -162,41 +163,72 @@ def inverse_ls(states, voltages, template, names, fixed=None, zero_speed=3.0,
         raise IdentificationError(
             f"not exciting enough: only {len(y)} samples move faster than {zero_speed:g} rad/s "
             f"(need at least {10 * len(names)}); the drive must turn to identify its inertias "
-            "and friction")
+            "and friction"
+        )
     y = y - Phi_all[:, -1]
     Phi = Phi_all[:, :-1]
     row_log, row_k = np.concatenate(logs_), np.concatenate(ks)
     if not names:
-        return InverseResult({}, {}, [], float("nan"), len(y), n_total, [], Phi,
-                             np.ones(len(y)), np.zeros((0, 0)), {}, y, row_log, row_k)
+        return InverseResult(
+            {},
+            {},
+            [],
+            float("nan"),
+            len(y),
+            n_total,
+            [],
+            Phi,
+            np.ones(len(y)),
+            np.zeros((0, 0)),
+            {},
+            y,
+            row_log,
+            row_k,
+        )
     norms = np.linalg.norm(Phi, axis=0)
     for j, n in enumerate(names):
         if norms[j] == 0 or np.count_nonzero(Phi[:, j]) < 50:
             raise IdentificationError(
                 f"not exciting enough: {physical_name(n)} ({n}) is not excited by these logs"
-                + (" (that regime is never reached while moving)"
-                   if "regime" in physical_name(n) else ""))
+                + (
+                    " (that regime is never reached while moving)"
+                    if "regime" in physical_name(n)
+                    else ""
+                )
+            )
     combos = combinations(Phi, names)
     th, *_ = np.linalg.lstsq(Phi, y, rcond=None)
     r = y - Phi @ th
-    s2 = float(np.mean(r ** 2))
+    s2 = float(np.mean(r**2))
     # per-volt inertia a_M + a_Ji g^2: the a_J column is (g^2 acc + ...), so g^2 is not at
     # hand here; a_M is the larger part and sets the scale of the acceleration error
     full = {**fixed, **dict(zip(names, th))}
     for n, (c0, c1) in tied.items():
         full[n] = c0 + c1 * full["s_K"]
     M = full["a_M"]
-    w = 1.0 / (s2 + M ** 2 * va)
+    w = 1.0 / (s2 + M**2 * va)
     sw = np.sqrt(w)
     th, *_ = np.linalg.lstsq(Phi * sw[:, None], y * sw, rcond=None)
     r = (y - Phi @ th) * sw
     cov = _cluster_cov(Phi * sw[:, None], r, np.concatenate(blocks))
-    rr = float(np.sqrt(np.mean(r ** 2)))
-    effect = {n: float(np.sqrt(np.mean((Phi[:, j] * sw * th[j]) ** 2))) / max(rr, 1e-300)
-              for j, n in enumerate(names)}
-    return InverseResult(theta={n: float(v) for n, v in zip(names, th)},
-                         std={n: float(np.sqrt(max(cov[j, j], 0))) for j, n in enumerate(names)},
-                         names=list(names), condition_number=condition_number(Phi * sw[:, None]),
-                         n_used=len(y), n_total=n_total, combinations=combos, Phi=Phi,
-                         weights=w, cov=cov, effect_to_noise=effect, y=y, row_log=row_log,
-                         row_k=row_k)
+    rr = float(np.sqrt(np.mean(r**2)))
+    effect = {
+        n: float(np.sqrt(np.mean((Phi[:, j] * sw * th[j]) ** 2))) / max(rr, 1e-300)
+        for j, n in enumerate(names)
+    }
+    return InverseResult(
+        theta={n: float(v) for n, v in zip(names, th)},
+        std={n: float(np.sqrt(max(cov[j, j], 0))) for j, n in enumerate(names)},
+        names=list(names),
+        condition_number=condition_number(Phi * sw[:, None]),
+        n_used=len(y),
+        n_total=n_total,
+        combinations=combos,
+        Phi=Phi,
+        weights=w,
+        cov=cov,
+        effect_to_noise=effect,
+        y=y,
+        row_log=row_log,
+        row_k=row_k,
+    )

@@ -52,6 +52,7 @@ True
 >>> float(np.sqrt(np.mean((est.omega[50:-50] - 20.0) ** 2))) < 0.05
 True
 """
+
 from __future__ import annotations
 
 import math
@@ -62,8 +63,18 @@ import numpy as np
 import pandas as pd
 from filterpy.kalman import rts_smoother
 
-__all__ = ["EncoderKalman", "KalmanEstimate", "predict_update", "transition", "process_noise",
-           "filter_log", "smooth_log", "tune_jerk", "count_step", "DEFAULT_JERK_PSD"]
+__all__ = [
+    "EncoderKalman",
+    "KalmanEstimate",
+    "predict_update",
+    "transition",
+    "process_noise",
+    "filter_log",
+    "smooth_log",
+    "tune_jerk",
+    "count_step",
+    "DEFAULT_JERK_PSD",
+]
 
 #: Default white-jerk density for causal use (rad^2/s^5): a motor acceleration of the order
 #: of 1e3 rad/s^2 changing within ~10 ms.  Batch functions tune it from the log instead.
@@ -147,7 +158,7 @@ def predict_update(x, P, F, Q, R, z, K):
     xp = np.empty(3)
     FP = np.empty((3, 3))
     Pp = np.empty((3, 3))
-    for i in range(3):                  # x = F x, F P
+    for i in range(3):  # x = F x, F P
         s = 0.0
         for j in range(3):
             s += F[i, j] * x[j, 0]
@@ -157,14 +168,14 @@ def predict_update(x, P, F, Q, R, z, K):
             for m in range(3):
                 s += F[i, m] * P[m, j]
             FP[i, j] = s
-    for i in range(3):                  # P = F P F' + Q
+    for i in range(3):  # P = F P F' + Q
         for j in range(3):
             s = Q[i, j]
             for m in range(3):
                 s += FP[i, m] * F[j, m]
             Pp[i, j] = s
     r, S = np.nan, np.nan
-    if np.isnan(z):                     # no reading: the prediction
+    if np.isnan(z):  # no reading: the prediction
         for i in range(3):
             x[i, 0] = xp[i]
             for j in range(3):
@@ -172,13 +183,13 @@ def predict_update(x, P, F, Q, R, z, K):
     else:
         S = Pp[0, 0] + R[0, 0]
         r = z - xp[0]
-        for i in range(3):              # K = P H' / S, x += K r, P -= K H P
+        for i in range(3):  # K = P H' / S, x += K r, P -= K H P
             K[i, 0] = Pp[i, 0] / S
             x[i, 0] = xp[i] + K[i, 0] * r
         for i in range(3):
             for j in range(3):
                 P[i, j] = Pp[i, j] - K[i, 0] * Pp[0, j]
-    for i in range(3):                  # symmetric to rounding
+    for i in range(3):  # symmetric to rounding
         for j in range(i + 1, 3):
             a = 0.5 * (P[i, j] + P[j, i])
             P[i, j] = a
@@ -222,18 +233,25 @@ class EncoderKalman:
     ((3, 1), (3, 3), 0.999)
     """
 
-    def __init__(self, counts_per_rev: float, dt: float = 1e-3,
-                 jerk_psd: float = DEFAULT_JERK_PSD, phi0: float | None = None,
-                 omega_var0: float = 1e2, acc_var0: float = 1e6, use_filterpy: bool = False):
+    def __init__(
+        self,
+        counts_per_rev: float,
+        dt: float = 1e-3,
+        jerk_psd: float = DEFAULT_JERK_PSD,
+        phi0: float | None = None,
+        omega_var0: float = 1e2,
+        acc_var0: float = 1e6,
+        use_filterpy: bool = False,
+    ):
         if not (counts_per_rev > 0 and dt > 0 and jerk_psd > 0):
             raise ValueError("counts_per_rev, dt and jerk_psd must be > 0")
         self.q = count_step(counts_per_rev)
         self.jerk_psd = float(jerk_psd)
         self.use_filterpy = bool(use_filterpy)
         self.x = np.zeros((3, 1))
-        self.P = np.diag([self.q ** 2 / 12.0, float(omega_var0), float(acc_var0)])
+        self.P = np.diag([self.q**2 / 12.0, float(omega_var0), float(acc_var0)])
         self.H = np.array([[1.0, 0.0, 0.0]])
-        self.R = np.array([[self.q ** 2 / 12.0]])
+        self.R = np.array([[self.q**2 / 12.0]])
         self.K = np.zeros((3, 1))
         self.y = self.S = math.nan
         self.F = self.Q = None
@@ -279,6 +297,7 @@ class EncoderKalman:
     def _filterpy_step(self, z: float) -> None:
         if self._filterpy is None:
             from filterpy.kalman import KalmanFilter
+
             self._filterpy = KalmanFilter(dim_x=3, dim_z=1)
         kf = self._filterpy
         kf.x, kf.P, kf.F, kf.Q, kf.H, kf.R = self.x, self.P, self.F, self.Q, self.H, self.R
@@ -292,6 +311,7 @@ class EncoderKalman:
 @dataclass
 class KalmanEstimate:
     """States of a log: angle, speed, acceleration and their variances, per sample."""
+
     t: np.ndarray
     phi: np.ndarray
     omega: np.ndarray
@@ -302,13 +322,21 @@ class KalmanEstimate:
     jerk_psd: float
     smoothed: bool
     log_likelihood: float
-    z: np.ndarray | None = None      # the measurements: encoder cell centres (rad)
+    z: np.ndarray | None = None  # the measurements: encoder cell centres (rad)
 
     def to_pandas(self) -> pd.DataFrame:
         """Columns time, phi, omega, acc, var_phi, var_omega, var_acc."""
-        return pd.DataFrame({"time": self.t, "phi": self.phi, "omega": self.omega,
-                             "acc": self.acc, "var_phi": self.var_phi,
-                             "var_omega": self.var_omega, "var_acc": self.var_acc})
+        return pd.DataFrame(
+            {
+                "time": self.t,
+                "phi": self.phi,
+                "omega": self.omega,
+                "acc": self.acc,
+                "var_phi": self.var_phi,
+                "var_omega": self.var_omega,
+                "var_acc": self.var_acc,
+            }
+        )
 
 
 @numba.njit(cache=True)
@@ -368,48 +396,69 @@ def tune_jerk(t, counts, counts_per_rev, grid=None, omega_var0=1e2, acc_var0=1e6
     ll = np.array([_kf_batch(t, z, R, float(j), P0)[4] for j in grid])
     i = int(np.argmax(ll))
     if 0 < i < len(grid) - 1:
-        xg = np.log10(grid[i - 1:i + 2])
-        a, b, _ = np.polyfit(xg, ll[i - 1:i + 2], 2)
+        xg = np.log10(grid[i - 1 : i + 2])
+        a, b, _ = np.polyfit(xg, ll[i - 1 : i + 2], 2)
         if a < 0:
             return float(10 ** np.clip(-b / (2 * a), xg[0], xg[-1]))
     return float(grid[i])
 
 
-def filter_log(t, counts, counts_per_rev, jerk_psd=None, omega_var0=1e2,
-               acc_var0=1e6, phi_offset=0.0) -> KalmanEstimate:
+def filter_log(
+    t, counts, counts_per_rev, jerk_psd=None, omega_var0=1e2, acc_var0=1e6, phi_offset=0.0
+) -> KalmanEstimate:
     """Causal (forward) Kalman estimates for a whole log; variable ``dt`` allowed.
 
     ``jerk_psd=None`` tunes it by maximum likelihood (:func:`tune_jerk`); ``phi_offset``
     is the rotor angle at count 0 (rad).
     """
-    est, _, _ = _forward(t, counts, counts_per_rev, jerk_psd, omega_var0, acc_var0,
-                         phi_offset)
+    est, _, _ = _forward(t, counts, counts_per_rev, jerk_psd, omega_var0, acc_var0, phi_offset)
     return est
 
 
 def _forward(t, counts, counts_per_rev, jerk_psd, omega_var0, acc_var0, phi_offset=0.0):
     if jerk_psd is None:
-        jerk_psd = tune_jerk(t, counts, counts_per_rev, omega_var0=omega_var0,
-                             acc_var0=acc_var0)
+        jerk_psd = tune_jerk(t, counts, counts_per_rev, omega_var0=omega_var0, acc_var0=acc_var0)
     tt, z, R = _prepare(t, counts, counts_per_rev, phi_offset)
     xs, Ps, Fs, Qs, ll = _kf_batch(tt, z, R, float(jerk_psd), _p0(omega_var0, acc_var0))
-    est = KalmanEstimate(tt, xs[:, 0].copy(), xs[:, 1].copy(), xs[:, 2].copy(),
-                         Ps[:, 0, 0].copy(), Ps[:, 1, 1].copy(), Ps[:, 2, 2].copy(),
-                         float(jerk_psd), False, float(ll), z)
+    est = KalmanEstimate(
+        tt,
+        xs[:, 0].copy(),
+        xs[:, 1].copy(),
+        xs[:, 2].copy(),
+        Ps[:, 0, 0].copy(),
+        Ps[:, 1, 1].copy(),
+        Ps[:, 2, 2].copy(),
+        float(jerk_psd),
+        False,
+        float(ll),
+        z,
+    )
     return est, (xs, Ps, Fs, Qs), ll
 
 
-def smooth_log(t, counts, counts_per_rev, jerk_psd=None, omega_var0=1e2,
-               acc_var0=1e6, phi_offset=0.0) -> KalmanEstimate:
+def smooth_log(
+    t, counts, counts_per_rev, jerk_psd=None, omega_var0=1e2, acc_var0=1e6, phi_offset=0.0
+) -> KalmanEstimate:
     """Rauch-Tung-Striebel smoothed estimates (offline): filterpy's ``rts_smoother``.
 
     filterpy 2's ``rts_smoother(Xs, Ps, Fs, Qs)`` uses ``Fs[k]``, ``Qs[k]`` as the step from
     sample ``k`` to ``k+1``; that is how they are passed (the indexing is checked in the
     tests against an independent RTS and an exact batch least-squares solution).
     """
-    est, (xs, Ps, Fs, Qs), ll = _forward(t, counts, counts_per_rev, jerk_psd, omega_var0,
-                                         acc_var0, phi_offset)
+    est, (xs, Ps, Fs, Qs), ll = _forward(
+        t, counts, counts_per_rev, jerk_psd, omega_var0, acc_var0, phi_offset
+    )
     x, P, _, _ = rts_smoother(xs, Ps, Fs, Qs)
-    return KalmanEstimate(est.t, x[:, 0].copy(), x[:, 1].copy(), x[:, 2].copy(),
-                          P[:, 0, 0].copy(), P[:, 1, 1].copy(), P[:, 2, 2].copy(),
-                          est.jerk_psd, True, est.log_likelihood, est.z)
+    return KalmanEstimate(
+        est.t,
+        x[:, 0].copy(),
+        x[:, 1].copy(),
+        x[:, 2].copy(),
+        P[:, 0, 0].copy(),
+        P[:, 1, 1].copy(),
+        P[:, 2, 2].copy(),
+        est.jerk_psd,
+        True,
+        est.log_likelihood,
+        est.z,
+    )

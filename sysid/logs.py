@@ -45,6 +45,7 @@ A semicolon file with decimal commas, its own column names, a normalised command
 >>> len(log), float(log.voltage[0]), log.notes[0]
 (601, 6.0, "b.csv: read as ';'-separated with decimal commas")
 """
+
 from __future__ import annotations
 
 import re
@@ -67,13 +68,14 @@ MIN_SAMPLES = 500
 @dataclass
 class Log:
     """One validated experiment (``first_row``: the file line of its first sample)."""
+
     name: str
     t: np.ndarray
     voltage: np.ndarray
-    counts: np.ndarray          # unwrapped, float64 (exact integers)
+    counts: np.ndarray  # unwrapped, float64 (exact integers)
     current: np.ndarray | None = None
     notes: list = field(default_factory=list)
-    reference: np.ndarray | None = None     # counts
+    reference: np.ndarray | None = None  # counts
     first_row: int = 2
 
     @property
@@ -114,8 +116,11 @@ def unwrap_counter(raw: np.ndarray):
         jumps = np.abs(d) > (span >> 1)
         if fits and jumps.any():
             dd = (d + (span >> 1)) % span - (span >> 1)
-            return (np.concatenate([[raw[0]], raw[0] + np.cumsum(dd)]).astype(float), bits,
-                    int(jumps.sum()))
+            return (
+                np.concatenate([[raw[0]], raw[0] + np.cumsum(dd)]).astype(float),
+                bits,
+                int(jumps.sum()),
+            )
     return raw.astype(float), None, 0
 
 
@@ -133,8 +138,9 @@ def _dialect(path: Path) -> tuple[str, bool]:
     except IsADirectoryError:
         raise IdentificationError(f"{path}: is a directory, not a log file") from None
     except UnicodeDecodeError as e:
-        raise IdentificationError(f"{path}: not a readable CSV file (not UTF-8 text: "
-                                  f"{e.reason} at byte {e.start})") from None
+        raise IdentificationError(
+            f"{path}: not a readable CSV file (not UTF-8 text: {e.reason} at byte {e.start})"
+        ) from None
     lines = [ln.rstrip("\r\n") for ln in head if ln.strip()]
     if not lines:
         raise IdentificationError(f"{path}: not a readable CSV file: the file is empty")
@@ -152,7 +158,8 @@ def _dialect(path: Path) -> tuple[str, bool]:
                 raise IdentificationError(
                     f"{path}: row {k}: {len(ln.split(','))} comma-separated fields, the header "
                     f"has {n}: decimal commas in a comma-separated file cannot be read; write "
-                    "decimals with '.' or separate the columns with ';'")
+                    "decimals with '.' or separate the columns with ';'"
+                )
         comma = False
     return sep, comma
 
@@ -162,23 +169,32 @@ def _read_csv(path: Path, names: dict[str, str]) -> tuple[pd.DataFrame, bool, st
     commas, its separator; the required columns present (by the log's own ``names``)."""
     sep, comma = _dialect(path)
     try:
-        df = pd.read_csv(path, dtype=str, keep_default_na=False, sep=sep,
-                         engine="python" if sep == r"\s+" else "c", encoding="utf-8-sig")
+        df = pd.read_csv(
+            path,
+            dtype=str,
+            keep_default_na=False,
+            sep=sep,
+            engine="python" if sep == r"\s+" else "c",
+            encoding="utf-8-sig",
+        )
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
         raise IdentificationError(f"{path}: not a readable CSV file: {str(e).strip()}") from None
     df.columns = [str(c).strip().strip('"') for c in df.columns]
     missing = [c for c in REQUIRED if names[c] not in df.columns]
     if missing:
         c = missing[0]
-        mapped = f" (the rig's [columns] {c} = \"{names[c]}\")" if names[c] != c else ""
-        raise IdentificationError(f"{path}: missing column '{names[c]}'{mapped} (a log needs "
-                                  f"columns {', '.join(names[r] for r in REQUIRED)}; have: "
-                                  f"{', '.join(df.columns)})")
+        mapped = f' (the rig\'s [columns] {c} = "{names[c]}")' if names[c] != c else ""
+        raise IdentificationError(
+            f"{path}: missing column '{names[c]}'{mapped} (a log needs "
+            f"columns {', '.join(names[r] for r in REQUIRED)}; have: "
+            f"{', '.join(df.columns)})"
+        )
     return df, comma, sep
 
 
-def _numbers(df: pd.DataFrame, path: Path, names: dict[str, str], comma: bool,
-             first_row: int = 2) -> dict:
+def _numbers(
+    df: pd.DataFrame, path: Path, names: dict[str, str], comma: bool, first_row: int = 2
+) -> dict:
     """The known columns as finite floats; the first bad cell is an error (row, column)."""
     vals = {}
     for c in REQUIRED + OPTIONAL:
@@ -186,17 +202,24 @@ def _numbers(df: pd.DataFrame, path: Path, names: dict[str, str], comma: bool,
         if name not in df.columns:
             continue
         s = df[name].str.strip()
-        num = pd.to_numeric(s.str.replace(",", ".", regex=False) if comma else s,
-                            errors="coerce").to_numpy(dtype=float)
+        num = pd.to_numeric(
+            s.str.replace(",", ".", regex=False) if comma else s, errors="coerce"
+        ).to_numpy(dtype=float)
         bad = np.flatnonzero(~np.isfinite(num))
         if bad.size:
             r = int(bad[0])
             cell = s.iloc[r]
             what = "an empty cell" if cell == "" else repr(cell)
-            hint = (" (a decimal comma in a comma-separated file: write decimals with '.' or "
-                    "separate the columns with ';')" if _DECIMAL_COMMA.match(cell) else "")
-            raise IdentificationError(f"{path}: row {r + first_row}, column '{name}': expected "
-                                      f"a finite number, got {what}{hint}")
+            hint = (
+                " (a decimal comma in a comma-separated file: write decimals with '.' or "
+                "separate the columns with ';')"
+                if _DECIMAL_COMMA.match(cell)
+                else ""
+            )
+            raise IdentificationError(
+                f"{path}: row {r + first_row}, column '{name}': expected "
+                f"a finite number, got {what}{hint}"
+            )
         vals[c] = num
     return vals
 
@@ -216,23 +239,29 @@ def _check_time(t: np.ndarray, path: Path, first_row: int = 2, col: str = "time"
 
     if np.any(dt == 0):
         r = int(np.flatnonzero(dt == 0)[0]) + 1
-        raise IdentificationError(f"{at(r)}: duplicated sample (time {t[r]:g} s repeats row "
-                                  f"{r + first_row - 1})")
+        raise IdentificationError(
+            f"{at(r)}: duplicated sample (time {t[r]:g} s repeats row {r + first_row - 1})"
+        )
     if np.any(dt < 0):
         r = int(np.flatnonzero(dt < 0)[0]) + 1
-        raise IdentificationError(f"{at(r)}: time not strictly increasing ({t[r]:g} s after "
-                                  f"{t[r - 1]:g} s)")
+        raise IdentificationError(
+            f"{at(r)}: time not strictly increasing ({t[r]:g} s after {t[r - 1]:g} s)"
+        )
     med = float(np.median(dt))
     gap = np.flatnonzero(dt > 1.5 * med)
     if gap.size:
         r = int(gap[0]) + 1
-        raise IdentificationError(f"{at(r)}: missing samples (a gap of {dt[r - 1]:g} s after "
-                                  f"{t[r - 1]:g} s, the sample interval is {med:g} s)")
+        raise IdentificationError(
+            f"{at(r)}: missing samples (a gap of {dt[r - 1]:g} s after "
+            f"{t[r - 1]:g} s, the sample interval is {med:g} s)"
+        )
     short = np.flatnonzero(dt < 0.5 * med)
     if short.size:
         r = int(short[0]) + 1
-        raise IdentificationError(f"{at(r)}: sample interval {dt[r - 1]:g} s is less than half "
-                                  f"the log's {med:g} s (an extra sample?)")
+        raise IdentificationError(
+            f"{at(r)}: sample interval {dt[r - 1]:g} s is less than half "
+            f"the log's {med:g} s (an extra sample?)"
+        )
 
 
 def _span(t_raw: np.ndarray, path: Path, start, stop, where: str) -> tuple[int, int]:
@@ -243,15 +272,18 @@ def _span(t_raw: np.ndarray, path: Path, start, stop, where: str) -> tuple[int, 
     if start is not None:
         idx = np.flatnonzero(tf >= start)
         if idx.size == 0:
-            raise IdentificationError(f"{path}: {where} from = {start:g} s is after the log's "
-                                      f"last sample ({np.nanmax(tf):g} s)")
+            raise IdentificationError(
+                f"{path}: {where} from = {start:g} s is after the log's "
+                f"last sample ({np.nanmax(tf):g} s)"
+            )
         a = int(idx[0])
     if stop is not None:
         idx = np.flatnonzero(tf[a:] > stop)
         b = a + int(idx[0]) if idx.size else b
         if b <= a:
-            raise IdentificationError(f"{path}: {where} until = {stop:g} s is before the "
-                                      f"log's first sample ({tf[a]:g} s)")
+            raise IdentificationError(
+                f"{path}: {where} until = {stop:g} s is before the log's first sample ({tf[a]:g} s)"
+            )
     return a, b
 
 
@@ -266,18 +298,28 @@ def _check_rate(t: np.ndarray, path: Path, sample_rate: float, col: str, rig: st
             raise IdentificationError(
                 f"{path}: column '{col}': the sample interval is {med:g}, the rig's "
                 f"experiment.sample_rate = {sample_rate:g} Hz means {want:g} s: the time "
-                f"column looks like {unit}; it must be in seconds (divide it by {factor:g})")
+                f"column looks like {unit}; it must be in seconds (divide it by {factor:g})"
+            )
     if abs(ratio - 1) > 0.05:
         raise IdentificationError(
             f"{path}: column '{col}': the sample interval is {med:g} s ({1 / med:.4g} Hz), "
             f"the rig's experiment.sample_rate is {sample_rate:g} Hz ({rig}): set "
-            "sample_rate to the rate of the logs, or check the time column's unit")
+            "sample_rate to the rate of the logs, or check the time column's unit"
+        )
 
 
-def read_log(path, min_samples: int = MIN_SAMPLES, max_step_counts: float | None = None, *,
-             columns=None, voltage_scale: float = 1.0, start: float | None = None,
-             stop: float | None = None, sample_rate: float | None = None,
-             rig: str = "the rig file") -> Log:
+def read_log(
+    path,
+    min_samples: int = MIN_SAMPLES,
+    max_step_counts: float | None = None,
+    *,
+    columns=None,
+    voltage_scale: float = 1.0,
+    start: float | None = None,
+    stop: float | None = None,
+    sample_rate: float | None = None,
+    rig: str = "the rig file",
+) -> Log:
     """Read and validate one log (see the module docstring).
 
     ``max_step_counts``: if given, an encoder step larger than this between two samples that
@@ -296,13 +338,16 @@ def read_log(path, min_samples: int = MIN_SAMPLES, max_step_counts: float | None
     df, comma, sep = _read_csv(path, names)
     notes = []
     if comma or sep != ",":
-        notes.append(f"{path.name}: read as {_SEP_NAME[sep]}-separated"
-                     + (" with decimal commas" if comma else ""))
+        notes.append(
+            f"{path.name}: read as {_SEP_NAME[sep]}-separated"
+            + (" with decimal commas" if comma else "")
+        )
     where = f'[logs."{path.name}"] of {rig}'
     if start is not None or stop is not None:
         ts = df[names["time"]].str.strip()
-        t_raw = pd.to_numeric(ts.str.replace(",", ".", regex=False) if comma else ts,
-                              errors="coerce").to_numpy(dtype=float)
+        t_raw = pd.to_numeric(
+            ts.str.replace(",", ".", regex=False) if comma else ts, errors="coerce"
+        ).to_numpy(dtype=float)
         a, b = _span(t_raw, path, start, stop, where)
         df = df.iloc[a:b].reset_index(drop=True)
     else:
@@ -311,22 +356,27 @@ def read_log(path, min_samples: int = MIN_SAMPLES, max_step_counts: float | None
     vals = _numbers(df, path, names, comma, first)
     if len(df) < min_samples:
         part = " between from and until" if a or start is not None or stop is not None else ""
-        raise IdentificationError(f"{path}: too short to identify: {len(df)} samples{part}, "
-                                  f"need at least {min_samples}")
+        raise IdentificationError(
+            f"{path}: too short to identify: {len(df)} samples{part}, need at least {min_samples}"
+        )
     enc = vals["encoder"]
     frac = np.flatnonzero(enc != np.round(enc))
     if frac.size:
         r = int(frac[0])
-        raise IdentificationError(f"{path}: row {r + first}, column '{names['encoder']}': "
-                                  f"expected integer counts, got "
-                                  f"{df[names['encoder']].iloc[r].strip()!r}")
+        raise IdentificationError(
+            f"{path}: row {r + first}, column '{names['encoder']}': "
+            f"expected integer counts, got "
+            f"{df[names['encoder']].iloc[r].strip()!r}"
+        )
     _check_time(vals["time"], path, first, names["time"])
     if sample_rate is not None:
         _check_rate(vals["time"], path, sample_rate, names["time"], rig)
     counts, bits, nwrap = unwrap_counter(vals["encoder"].astype(np.int64))
     if bits:
-        notes.append(f"{path.name}: encoder counter wrapped around {nwrap} time"
-                     f"{'s' if nwrap > 1 else ''} ({bits}-bit rollover); unwrapped")
+        notes.append(
+            f"{path.name}: encoder counter wrapped around {nwrap} time"
+            f"{'s' if nwrap > 1 else ''} ({bits}-bit rollover); unwrapped"
+        )
     if max_step_counts is not None:
         big = np.flatnonzero(np.abs(np.diff(counts)) > max_step_counts)
         if big.size:
@@ -334,7 +384,15 @@ def read_log(path, min_samples: int = MIN_SAMPLES, max_step_counts: float | None
             raise IdentificationError(
                 f"{path}: row {r + first}, column '{names['encoder']}': jump of "
                 f"{int(counts[r] - counts[r - 1])} counts in one sample (more than "
-                f"{max_step_counts:g}); not a counter rollover")
-    return Log(name=path.name, t=vals["time"], voltage=vals["voltage"] * float(voltage_scale),
-               counts=counts, current=vals.get("current"), notes=notes,
-               reference=vals.get("reference"), first_row=first)
+                f"{max_step_counts:g}); not a counter rollover"
+            )
+    return Log(
+        name=path.name,
+        t=vals["time"],
+        voltage=vals["voltage"] * float(voltage_scale),
+        counts=counts,
+        current=vals.get("current"),
+        notes=notes,
+        reference=vals.get("reference"),
+        first_row=first,
+    )

@@ -33,6 +33,7 @@ so that ``K_Mb = 1`` and every per-volt value is used as it is.
 >>> PER_VOLT["a_J2"]
 PerVolt(name='a_J2', path='link.regime2.J', gear_power=2, description='J_2 R_M/(k_m K_G^2)')
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -42,13 +43,24 @@ import numpy as np
 from dsd_fmu.dynamics import IDX, link_arrays
 from dsd_fmu.params import FIELDS, Field
 
-__all__ = ["theta_names", "theta_of", "pack_theta", "regressor", "DESCRIPTION",
-           "physical_name", "PerVolt", "PER_VOLT", "gear_factor", "per_volt_of"]
+__all__ = [
+    "theta_names",
+    "theta_of",
+    "pack_theta",
+    "regressor",
+    "DESCRIPTION",
+    "physical_name",
+    "PerVolt",
+    "PER_VOLT",
+    "gear_factor",
+    "per_volt_of",
+]
 
 
 @dataclass(frozen=True)
 class PerVolt:
     """One per-volt parameter: its name, the dotted key it stands for, its power of ``K_G``."""
+
     name: str
     path: str
     gear_power: int
@@ -108,8 +120,13 @@ def theta_names(fixed_ratio: bool, offset: bool) -> list[str]:
     ['a_M', 'a_J1', 'c_M', 'c_b1', 'c_F1', 'u0']
     """
     regs = (1,) if fixed_ratio else (1, 2)
-    names = ["a_M", *[f"a_J{i}" for i in regs], "c_M", *[f"c_b{i}" for i in regs],
-             *[f"c_F{i}" for i in regs]]
+    names = [
+        "a_M",
+        *[f"a_J{i}" for i in regs],
+        "c_M",
+        *[f"c_b{i}" for i in regs],
+        *[f"c_F{i}" for i in regs],
+    ]
     return names + (["u0"] if offset else [])
 
 
@@ -118,8 +135,11 @@ def theta_of(p, offset_torque: float = 0.0) -> dict:
     m = p.motor
     K_Mb = m.k_m / m.R_M
     K_G = p.geometry.K_G
-    th = {pv.name: p.get(pv.path) / K_G ** pv.gear_power / K_Mb for pv in _SCALED
-          if not (p.fixed_ratio and "regime2" in pv.path)}
+    th = {
+        pv.name: p.get(pv.path) / K_G**pv.gear_power / K_Mb
+        for pv in _SCALED
+        if not (p.fixed_ratio and "regime2" in pv.path)
+    }
     th["c_M"] = (m.b_M + m.k_E * m.k_m / m.R_M) / K_Mb
     th["u0"] = offset_torque / K_Mb
     return th
@@ -133,9 +153,9 @@ def pack_theta(theta: dict, P_template: np.ndarray) -> np.ndarray:
     P[IDX["motor.R_M"]] = 1.0
     P[IDX["motor.b_M"]] = 0.0
     P[IDX["motor.k_E"]] = theta["c_M"]
-    for pv in _SCALED:                  # fixed-ratio: regime 2 mirrors regime 1
+    for pv in _SCALED:  # fixed-ratio: regime 2 mirrors regime 1
         name = pv.name if pv.name in theta else _OF_PATH[pv.path.replace("regime2", "regime1")]
-        P[IDX[pv.path]] = theta[name] * K_G ** pv.gear_power
+        P[IDX[pv.path]] = theta[name] * K_G**pv.gear_power
     return P
 
 

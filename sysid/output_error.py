@@ -37,6 +37,7 @@ screens the starts, refines the best and summarises.
 >>> abs(fit.theta["a_M"] / theta_of(p)["a_M"] - 1) < 0.03
 True
 """
+
 from __future__ import annotations
 
 import math
@@ -51,9 +52,19 @@ from dsd_fmu.simulate import substep
 from .errors import IdentificationError
 from .model import pack_theta
 
-__all__ = ["OutputErrorFit", "SegmentResidual", "fit_output_error", "simulate_segments",
-           "simulate_segments_var", "simulate_states_var", "sample_steps", "simulate_log",
-           "lower_bound", "SUBSET", "W_UNIT"]
+__all__ = [
+    "OutputErrorFit",
+    "SegmentResidual",
+    "fit_output_error",
+    "simulate_segments",
+    "simulate_segments_var",
+    "simulate_states_var",
+    "sample_steps",
+    "simulate_log",
+    "lower_bound",
+    "SUBSET",
+    "W_UNIT",
+]
 
 
 @numba.njit(cache=True)
@@ -194,6 +205,7 @@ def lower_bound(name: str) -> float:
 @dataclass
 class OutputErrorFit:
     """Refined per-volt parameters with their covariance (order ``names``)."""
+
     theta: dict
     names: list
     cov: np.ndarray
@@ -204,15 +216,15 @@ class OutputErrorFit:
     nfev: int
     n_segments: int
     rms_counts: float
-    residuals: list          # per log, rad
-    effect_to_noise: dict    # RMS of a parameter's first-order effect / RMS residual
-    zeros: list = field(default_factory=list)      # per log: fitted encoder-zero offset (rad)
-    zero_std: list = field(default_factory=list)   # its standard error (0: not fitted)
+    residuals: list  # per log, rad
+    effect_to_noise: dict  # RMS of a parameter's first-order effect / RMS residual
+    zeros: list = field(default_factory=list)  # per log: fitted encoder-zero offset (rad)
+    zero_std: list = field(default_factory=list)  # its standard error (0: not fitted)
     zero_logs: list = field(default_factory=list)  # the logs whose zero was fitted
-    x: np.ndarray | None = field(default=None, repr=False)          # the packed optimum
+    x: np.ndarray | None = field(default=None, repr=False)  # the packed optimum
     residual: "SegmentResidual | None" = field(default=None, repr=False)
-    folds: list = field(default_factory=list, repr=False)           # segment indices
-    fold_x: list = field(default_factory=list, repr=False)          # x without each fold
+    folds: list = field(default_factory=list, repr=False)  # segment indices
+    fold_x: list = field(default_factory=list, repr=False)  # x without each fold
 
     def corr(self):
         d = np.sqrt(np.diag(self.cov))
@@ -256,27 +268,46 @@ class SegmentResidual:
     ((2000,), 2, True)
     """
 
-    def __init__(self, states, voltages, times, P_template, names, theta0, fixed=None,
-                 segment=1.0, nsub=1, counts_per_rev=8000, fit_initial_speed=False,
-                 progress=None, tied=None, zero_logs=()):
+    def __init__(
+        self,
+        states,
+        voltages,
+        times,
+        P_template,
+        names,
+        theta0,
+        fixed=None,
+        segment=1.0,
+        nsub=1,
+        counts_per_rev=8000,
+        fit_initial_speed=False,
+        progress=None,
+        tied=None,
+        zero_logs=(),
+    ):
         self.states, self.voltages, self.P_template = states, voltages, P_template
         self.names, self.fixed = list(names), dict(fixed or {})
         self.tied = dict(tied or {})
         self.nsub, self.progress = nsub, progress
         self.sig = 2 * math.pi / counts_per_rev / math.sqrt(12.0)
         self.dts = [float(np.mean(np.diff(t))) for t in times]
-        self.steps = [sample_steps(t) for t in times]      # None: uniform
+        self.steps = [sample_steps(t) for t in times]  # None: uniform
         self.p = len(self.names)
         self.zero_logs = list(zero_logs)
         self.Z = len(self.zero_logs)
         self.q = self.p + self.Z
         self.scale = np.array([max(abs(theta0[n]), 1e-9) for n in self.names])
         self.seg_len = [max(int(round(segment / dt)), 2) for dt in self.dts]
-        self.seg_starts = [np.arange(0, len(u), L, dtype=np.int64)
-                           for u, L in zip(voltages, self.seg_len)]
+        self.seg_starts = [
+            np.arange(0, len(u), L, dtype=np.int64) for u, L in zip(voltages, self.seg_len)
+        ]
         self.S = int(sum(len(a) for a in self.seg_starts)) if fit_initial_speed else 0
-        self.lb = np.concatenate([np.array([lower_bound(n) for n in self.names]) / self.scale,
-                                  np.full(self.Z + self.S, -np.inf)])
+        self.lb = np.concatenate(
+            [
+                np.array([lower_bound(n) for n in self.names]) / self.scale,
+                np.full(self.Z + self.S, -np.inf),
+            ]
+        )
         self.ub = np.full(self.q + self.S, np.inf)
         self.rows = self._rows()
         self.sub = self._subset_segments()
@@ -303,16 +334,17 @@ class SegmentResidual:
 
     def x0(self, theta0) -> np.ndarray:
         """The packed start of ``theta0`` (projected inside the bounds)."""
-        x0 = np.concatenate([np.array([theta0[n] for n in self.names]) / self.scale,
-                             np.zeros(self.Z + self.S)])
-        x0[:self.p] = np.maximum(x0[:self.p], self.lb[:self.p] + 1e-9)
+        x0 = np.concatenate(
+            [np.array([theta0[n] for n in self.names]) / self.scale, np.zeros(self.Z + self.S)]
+        )
+        x0[: self.p] = np.maximum(x0[: self.p], self.lb[: self.p] + 1e-9)
         return x0
 
     def unpack(self, x) -> dict:
         """Per-volt values of ``x``, the fixed and the tied ones included (a tied value is
         ``c0 + c1 s_K``, :mod:`sysid.physical`)."""
         th = dict(self.fixed)
-        th.update({n: float(v) for n, v in zip(self.names, x[:self.p] * self.scale)})
+        th.update({n: float(v) for n, v in zip(self.names, x[: self.p] * self.scale)})
         for n, (c0, c1) in self.tied.items():
             th[n] = c0 + c1 * th["s_K"]
         return th
@@ -332,11 +364,12 @@ class SegmentResidual:
         th = self.unpack(x)
         P = pack_theta(th, self.P_template)
         out, k = [], self.q
-        for est, u, dt, a, st, dz in zip(self.states, self.voltages, self.dts, self.seg_starts,
-                                         self.steps, self.zeros(x)):
+        for est, u, dt, a, st, dz in zip(
+            self.states, self.voltages, self.dts, self.seg_starts, self.steps, self.zeros(x)
+        ):
             om0 = est.omega[a].copy()
             if self.S:
-                om0 += W_UNIT * x[k:k + len(a)]
+                om0 += W_UNIT * x[k : k + len(a)]
                 k += len(a)
             uu = np.asarray(u, float) + th.get("u0", 0.0)
             phi0 = est.phi[a] + dz
@@ -356,16 +389,17 @@ class SegmentResidual:
         th = self.unpack(x)
         P = pack_theta(th, self.P_template)
         out = []
-        for est, u, dt, (st, en, idx), steps, dz in zip(self.states, self.voltages, self.dts,
-                                                        self.sub, self.steps, self.zeros(x)):
+        for est, u, dt, (st, en, idx), steps, dz in zip(
+            self.states, self.voltages, self.dts, self.sub, self.steps, self.zeros(x)
+        ):
             uu = np.asarray(u, float) + th.get("u0", 0.0)
             phi0 = est.phi[st] + dz
             if steps is None:
-                sim = _simulate_selected(P, st, en, phi0, est.omega[st].copy(), uu, dt,
-                                         self.nsub)
+                sim = _simulate_selected(P, st, en, phi0, est.omega[st].copy(), uu, dt, self.nsub)
             else:
-                sim = _simulate_selected_var(P, st, en, phi0, est.omega[st].copy(), uu, steps,
-                                             self.nsub)
+                sim = _simulate_selected_var(
+                    P, st, en, phi0, est.omega[st].copy(), uu, steps, self.nsub
+                )
             out.append((sim - (est.z[idx] + dz)) / self.sig)
         self.nfev += 1
         return np.concatenate(out)
@@ -379,8 +413,9 @@ class SegmentResidual:
         out = []
         off = np.cumsum([0] + [len(a) for a in self.seg_starts])
         segs = np.asarray(segs)
-        for i, (est, u, dt, a, steps) in enumerate(zip(self.states, self.voltages, self.dts,
-                                                       self.seg_starts, self.steps)):
+        for i, (est, u, dt, a, steps) in enumerate(
+            zip(self.states, self.voltages, self.dts, self.seg_starts, self.steps)
+        ):
             mine = segs[(segs >= off[i]) & (segs < off[i + 1])] - off[i]
             if mine.size == 0:
                 continue
@@ -390,11 +425,11 @@ class SegmentResidual:
             uu = np.asarray(u, float) + th.get("u0", 0.0)
             phi0 = est.phi[st] + zs[i]
             if steps is None:
-                sim = _simulate_selected(P, st, en, phi0, est.omega[st].copy(), uu, dt,
-                                         self.nsub)
+                sim = _simulate_selected(P, st, en, phi0, est.omega[st].copy(), uu, dt, self.nsub)
             else:
-                sim = _simulate_selected_var(P, st, en, phi0, est.omega[st].copy(), uu, steps,
-                                             self.nsub)
+                sim = _simulate_selected_var(
+                    P, st, en, phi0, est.omega[st].copy(), uu, steps, self.nsub
+                )
             out.append((sim - (est.z[idx] + zs[i])) / self.sig)
         return np.concatenate(out) if out else np.zeros(0)
 
@@ -429,7 +464,7 @@ class SegmentResidual:
             Jg = J[a:b]
             g = Jg.T @ r[a:b]
             try:
-                d = np.linalg.solve(H - Jg.T @ Jg, g)      # leave-one-segment-out step
+                d = np.linalg.solve(H - Jg.T @ Jg, g)  # leave-one-segment-out step
             except np.linalg.LinAlgError:
                 d = JTJi @ g
             B += np.outer(d, d)
@@ -463,7 +498,8 @@ def _finite_starts(res: SegmentResidual, cands, f) -> list:
         raise IdentificationError(
             "output error: the model simulated from the inverse-LS estimate diverges "
             f"({vals}): these logs do not determine the dynamics (check the time column's "
-            "unit and jitter, the encoder's sign and counts per revolution, the voltage scale)")
+            "unit and jitter, the encoder's sign and counts per revolution, the voltage scale)"
+        )
     return ok
 
 
@@ -473,13 +509,23 @@ def _screen(res: SegmentResidual, cands, progress) -> tuple[list, list]:
     fits, costs = [], []
     cands = _finite_starts(res, cands, lambda xs: res.subset(xs[:p]))
     for k, xs in enumerate(cands):
-        r = least_squares(res.subset, xs[:p], bounds=(res.lb[:p], res.ub[:p]), x_scale="jac",
-                          diff_step=1e-4, xtol=1e-6, ftol=1e-8, max_nfev=25 * (p + 1))
+        r = least_squares(
+            res.subset,
+            xs[:p],
+            bounds=(res.lb[:p], res.ub[:p]),
+            x_scale="jac",
+            diff_step=1e-4,
+            xtol=1e-6,
+            ftol=1e-8,
+            max_nfev=25 * (p + 1),
+        )
         fits.append(r)
         costs.append(float(r.cost))
         if progress:
-            progress(f"  output error: start {k + 1}/{len(cands)} (every {SUBSET}th "
-                     f"segment): cost {r.cost:.6g}")
+            progress(
+                f"  output error: start {k + 1}/{len(cands)} (every {SUBSET}th "
+                f"segment): cost {r.cost:.6g}"
+            )
     return [fits[int(np.argmin(costs))].x], costs
 
 
@@ -488,11 +534,21 @@ def _refine(res: SegmentResidual, cands, costs, progress):
     candidates were not screened)."""
     best = None
     for xs in _finite_starts(res, cands, res):
-        r = least_squares(res, xs, jac=res.jacobian, bounds=(res.lb, res.ub), x_scale="jac",
-                          xtol=1e-8, ftol=1e-10, max_nfev=40)
+        r = least_squares(
+            res,
+            xs,
+            jac=res.jacobian,
+            bounds=(res.lb, res.ub),
+            x_scale="jac",
+            xtol=1e-8,
+            ftol=1e-10,
+            max_nfev=40,
+        )
         if progress:
-            progress(f"  output error: all segments: cost {r.cost:.6g} ({r.nfev} iterations, "
-                     f"status {r.status})")
+            progress(
+                f"  output error: all segments: cost {r.cost:.6g} ({r.nfev} iterations, "
+                f"status {r.status})"
+            )
         if len(costs) < len(cands) or res.S:
             costs.append(float(r.cost))
         if best is None or r.cost < best.cost:
@@ -505,18 +561,43 @@ def _held(res: SegmentResidual) -> OutputErrorFit:
     x = np.zeros(0)
     per_log = res.per_log(x)
     rall = np.concatenate(per_log)
-    rr = math.sqrt(float(np.mean(rall ** 2)))
-    return OutputErrorFit(theta=res.unpack(x), names=[], cov=np.zeros((0, 0)),
-                          cov_white=np.zeros((0, 0)), std={}, cost=0.5 * float(rall @ rall),
-                          start_costs=[], nfev=res.nfev, n_segments=len(res.rows),
-                          rms_counts=rr / math.sqrt(12), residuals=[r * res.sig for r in per_log],
-                          effect_to_noise={}, x=x, residual=res)
+    rr = math.sqrt(float(np.mean(rall**2)))
+    return OutputErrorFit(
+        theta=res.unpack(x),
+        names=[],
+        cov=np.zeros((0, 0)),
+        cov_white=np.zeros((0, 0)),
+        std={},
+        cost=0.5 * float(rall @ rall),
+        start_costs=[],
+        nfev=res.nfev,
+        n_segments=len(res.rows),
+        rms_counts=rr / math.sqrt(12),
+        residuals=[r * res.sig for r in per_log],
+        effect_to_noise={},
+        x=x,
+        residual=res,
+    )
 
 
-def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=None,
-                     segment=1.0, starts=3, nsub=1, seed=0, counts_per_rev=8000,
-                     progress=None, fit_initial_speed=False, tied=None,
-                     zero_logs=()) -> OutputErrorFit:
+def fit_output_error(
+    states,
+    voltages,
+    times,
+    P_template,
+    names,
+    theta0,
+    fixed=None,
+    segment=1.0,
+    starts=3,
+    nsub=1,
+    seed=0,
+    counts_per_rev=8000,
+    progress=None,
+    fit_initial_speed=False,
+    tied=None,
+    zero_logs=(),
+) -> OutputErrorFit:
     """Fit the per-volt parameters ``names`` from ``theta0`` on all logs at once.
 
     Parameters
@@ -556,10 +637,22 @@ def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=N
     OutputErrorFit
         Values, cluster-robust covariance, costs of every start, residuals.
     """
-    res = SegmentResidual(states, voltages, times, P_template, names, theta0, fixed,
-                          segment=segment, nsub=nsub, counts_per_rev=counts_per_rev,
-                          fit_initial_speed=fit_initial_speed, progress=progress, tied=tied,
-                          zero_logs=zero_logs)
+    res = SegmentResidual(
+        states,
+        voltages,
+        times,
+        P_template,
+        names,
+        theta0,
+        fixed,
+        segment=segment,
+        nsub=nsub,
+        counts_per_rev=counts_per_rev,
+        fit_initial_speed=fit_initial_speed,
+        progress=progress,
+        tied=tied,
+        zero_logs=zero_logs,
+    )
     if not res.q and not res.S:
         return _held(res)
     cands = _candidates(res, res.x0(theta0), starts, seed)
@@ -573,22 +666,37 @@ def fit_output_error(states, voltages, times, P_template, names, theta0, fixed=N
     rall = np.concatenate(per_log)
     cov_q, cov_white_q = res.covariance(x, J, rall)
     from .choice import folds_of, leave_out_steps
+
     folds = folds_of(res)
     fold_x = leave_out_steps(res, x, J, rall, folds) if res.q and not res.S else []
     p = res.p
     cov, cov_white = cov_q[:p, :p], cov_white_q[:p, :p]
-    rr = math.sqrt(float(np.mean(rall ** 2)))
-    effect = {n: float(np.sqrt(np.mean((J[:, j] * x[j]) ** 2)) / rr)
-              for j, n in enumerate(res.names)}
+    rr = math.sqrt(float(np.mean(rall**2)))
+    effect = {
+        n: float(np.sqrt(np.mean((J[:, j] * x[j]) ** 2)) / rr) for j, n in enumerate(res.names)
+    }
     zeros = res.zeros(x)
     zero_std = [0.0] * len(zeros)
     for j, i in enumerate(res.zero_logs):
         zero_std[i] = float(np.sqrt(max(cov_q[p + j, p + j], 0.0)))
-    return OutputErrorFit(theta=res.unpack(x), names=list(names), cov=cov, cov_white=cov_white,
-                          std={n: float(np.sqrt(max(cov[j, j], 0)))
-                               for j, n in enumerate(res.names)},
-                          cost=float(best.cost), start_costs=costs, nfev=res.nfev,
-                          n_segments=len(res.rows), rms_counts=rr / math.sqrt(12),
-                          residuals=[r * res.sig for r in per_log], effect_to_noise=effect,
-                          zeros=zeros, zero_std=zero_std, zero_logs=list(res.zero_logs),
-                          x=x, residual=res, folds=folds, fold_x=fold_x)
+    return OutputErrorFit(
+        theta=res.unpack(x),
+        names=list(names),
+        cov=cov,
+        cov_white=cov_white,
+        std={n: float(np.sqrt(max(cov[j, j], 0))) for j, n in enumerate(res.names)},
+        cost=float(best.cost),
+        start_costs=costs,
+        nfev=res.nfev,
+        n_segments=len(res.rows),
+        rms_counts=rr / math.sqrt(12),
+        residuals=[r * res.sig for r in per_log],
+        effect_to_noise=effect,
+        zeros=zeros,
+        zero_std=zero_std,
+        zero_logs=list(res.zero_logs),
+        x=x,
+        residual=res,
+        folds=folds,
+        fold_x=fold_x,
+    )

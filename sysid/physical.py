@@ -43,6 +43,7 @@ Examples
 >>> plan.mode, plan.free, plan.tied          # M_FR gives the scale: c_F1 = 0.5/66 s_K
 ('tied', ['a_M', 'c_M', 's_K'], {'c_F1': (0.0, 0.007575757575757576)})
 """
+
 from __future__ import annotations
 
 import math
@@ -55,16 +56,34 @@ from .errors import IdentificationError
 from .identifiability import status_of
 from .model import gear_factor, physical_name, theta_names
 
-__all__ = ["SCALE", "Plan", "make_plan", "scale_mode", "resolve", "physical_table",
-           "groups_of", "ORDER"]
+__all__ = [
+    "SCALE",
+    "Plan",
+    "make_plan",
+    "scale_mode",
+    "resolve",
+    "physical_table",
+    "groups_of",
+    "ORDER",
+]
 
 #: The fitted scale ``R_M/k_m`` (``1/K_Mb``, V/(N m)) when fixed values give it.
 SCALE = "s_K"
 
 #: Rows of the parameter table, in this order.
-ORDER = ("motor.R_M", "motor.k_E", "motor.k_m", "motor.J_M", "link.regime1.J",
-         "link.regime2.J", "link.regime1.b", "link.regime2.b", "link.regime1.M_FR",
-         "link.regime2.M_FR", "motor.b_M")
+ORDER = (
+    "motor.R_M",
+    "motor.k_E",
+    "motor.k_m",
+    "motor.J_M",
+    "link.regime1.J",
+    "link.regime2.J",
+    "link.regime1.b",
+    "link.regime2.b",
+    "link.regime1.M_FR",
+    "link.regime2.M_FR",
+    "motor.b_M",
+)
 
 
 def groups_of(rig) -> tuple[dict[str, list[tuple[str, float]]], dict[str, str]]:
@@ -79,12 +98,19 @@ def groups_of(rig) -> tuple[dict[str, list[tuple[str, float]]], dict[str, str]]:
     K_G = rig.K_G
     if rig.fixed_ratio:
         g2 = 1.0 / float(rig.known["geometry.K_D"]) ** 2
-        return ({"a_M": [("motor.J_M", 1.0), ("link.regime1.J", g2 / K_G ** 2)],
-                 "c_F1": [("link.regime1.M_FR", 1.0 / K_G)],
-                 "c_M": [("motor.b_M", 1.0), ("link.regime1.b", g2 / K_G ** 2)]},
-                {"a_J1": "a_M", "c_b1": "c_M"})
-    groups = {n: [(physical_name(n), 1.0 / gear_factor(n, K_G))]
-              for n in theta_names(False, False) if n != "c_M"}
+        return (
+            {
+                "a_M": [("motor.J_M", 1.0), ("link.regime1.J", g2 / K_G**2)],
+                "c_F1": [("link.regime1.M_FR", 1.0 / K_G)],
+                "c_M": [("motor.b_M", 1.0), ("link.regime1.b", g2 / K_G**2)],
+            },
+            {"a_J1": "a_M", "c_b1": "c_M"},
+        )
+    groups = {
+        n: [(physical_name(n), 1.0 / gear_factor(n, K_G))]
+        for n in theta_names(False, False)
+        if n != "c_M"
+    }
     groups["c_M"] = [("motor.b_M", 1.0)]
     return groups, {}
 
@@ -118,14 +144,16 @@ def scale_mode(rig, R_M=None, k_E=None) -> str:
             raise IdentificationError(
                 f"{rig.source}: without a current column the fixed {held} give only the ratio "
                 "k_m/R_M, not R_M and k_m apart: fix motor.R_M (or motor.k_m) in [fixed] of "
-                "the rig file, or add a 'current' column to a log")
+                "the rig file, or add a 'current' column to a log"
+            )
         return "tied"
     if R is not None:
         return "damping"
     raise IdentificationError(
         f"{rig.source}: the scale of the drive cannot be identified from voltage and position "
         "alone: add a 'current' column to a log or fix motor.R_M in [fixed] of the rig file "
-        "(or fix motor.k_m and a motor or link value such as motor.J_M)")
+        "(or fix motor.k_m and a motor or link value such as motor.J_M)"
+    )
 
 
 @dataclass(frozen=True)
@@ -137,6 +165,7 @@ class Plan:
     held values (0 for the lumped ones); ``tied``: ``name -> (c0, c1)``, the value
     ``c0 + c1 s_K``; ``lumped``: name -> its representative; ``K_Mb``: the scale when known.
     """
+
     names: list[str]
     free: list[str]
     const: dict[str, float]
@@ -144,7 +173,7 @@ class Plan:
     lumped: dict[str, str]
     mode: str
     K_Mb: float | None
-    data_lumped: dict[str, str] = field(default_factory=dict)   # found by the inverse stage
+    data_lumped: dict[str, str] = field(default_factory=dict)  # found by the inverse stage
 
     def expand(self, values: Mapping[str, float]) -> dict[str, float]:
         """Every per-volt value (``s_K`` included) from the free ones.
@@ -164,10 +193,13 @@ class Plan:
         """The plan with more names lumped (set to 0, no longer fitted)."""
         if not extra:
             return self
-        return replace(self, free=[n for n in self.free if n not in extra],
-                       const={**self.const, **{n: 0.0 for n in extra}},
-                       lumped={**self.lumped, **extra},
-                       data_lumped={**self.data_lumped, **extra})
+        return replace(
+            self,
+            free=[n for n in self.free if n not in extra],
+            const={**self.const, **{n: 0.0 for n in extra}},
+            lumped={**self.lumped, **extra},
+            data_lumped={**self.data_lumped, **extra},
+        )
 
 
 def make_plan(rig, R_M=None, k_E=None, offset=False) -> Plan:
@@ -185,8 +217,7 @@ def make_plan(rig, R_M=None, k_E=None, offset=False) -> Plan:
             const[n] = 0.0
             continue
         mem = groups.get(n)
-        held = mem is not None and all(p in fx for p, _ in mem) and (n != "c_M" or
-                                                                      kE is not None)
+        held = mem is not None and all(p in fx for p, _ in mem) and (n != "c_M" or kE is not None)
         if not held:
             free.append(n)
             continue
@@ -194,19 +225,18 @@ def make_plan(rig, R_M=None, k_E=None, offset=False) -> Plan:
         c0 = kE if n == "c_M" else 0.0
         if mode == "known":
             const[n] = c0 + B / K_Mb
-        else:                                   # tied (damping has no held group)
+        else:  # tied (damping has no held group)
             tied[n] = (c0, B)
     if mode == "tied":
         free.append(SCALE)
-    return Plan(names + ([SCALE] if mode == "tied" else []), free, const, tied, lumped, mode,
-                K_Mb)
+    return Plan(names + ([SCALE] if mode == "tied" else []), free, const, tied, lumped, mode, K_Mb)
 
 
 # ---- per-volt -> physical ------------------------------------------------------------------
 @dataclass
 class _Resolved:
-    values: dict          # physical path -> value (offset.M_0 too)
-    combos: dict          # expression -> (value, unit)
+    values: dict  # physical path -> value (offset.M_0 too)
+    combos: dict  # expression -> (value, unit)
     K_Mb: float
 
 
@@ -232,35 +262,36 @@ def resolve(plan: Plan, rig, th: Mapping[str, float], R_meas=None, kE_meas=None)
                 # k_E = k_m (SI) while a viscous term is free to take the rest of the
                 # damping; with every viscous term held, the damping gives k_E
                 kE = km if visc_unknown else cM - sum(w * fx[p] for p, w in visc) / K
-    else:                                           # damping: c_M = k + B R/k
+    else:  # damping: c_M = k + B R/k
         B = sum(w * fx[p] for p, w in visc if p in fx)
         disc = cM * cM - 4.0 * B * R
         if not disc > 0:
             held = ", ".join(p for p, _ in visc if p in fx)
             raise IdentificationError(
                 f"{rig.source}: the fixed {held} is too large for the identified damping "
-                f"k_E + b_M R_M/k_m = {cM:.4g} V s/rad")
+                f"k_E + b_M R_M/k_m = {cM:.4g} V s/rad"
+            )
         k = 0.5 * (cM + math.sqrt(disc))
         K, km, kE = k / R, k, k
     vals = {"motor.R_M": R, "motor.k_E": kE, "motor.k_m": km}
     combos = {}
     for n, mem in groups.items():
-        total = (th[n] - (kE if n == "c_M" else 0.0)) * K      # sum(weight * value)
+        total = (th[n] - (kE if n == "c_M" else 0.0)) * K  # sum(weight * value)
         unknown = [(p, w) for p, w in mem if p not in fx]
         vals.update({p: fx[p] for p, _ in mem if p in fx})
         if not unknown:
             continue
         if plan.mode == "damping" and n == "c_M":
             for p, _ in unknown:
-                vals[p] = 0.0                       # absorbed by k_E
+                vals[p] = 0.0  # absorbed by k_E
             continue
         rest = total - sum(w * fx[p] for p, w in mem if p in fx)
         (p0, w0), others = unknown[0], unknown[1:]
         for p, _ in others:
-            vals[p] = 0.0                           # only the sum is identifiable
+            vals[p] = 0.0  # only the sum is identifiable
         vals[p0] = rest / w0
         if others:
-            expr = ("J_M + J_1/(K_G K_D)^2" if n == "a_M" else "b_M + b_1/(K_G K_D)^2")
+            expr = "J_M + J_1/(K_G K_D)^2" if n == "a_M" else "b_M + b_1/(K_G K_D)^2"
             unit = "kg m^2" if n == "a_M" else "N m s/rad"
             combos[expr] = (vals[p0], unit)
     # data-dependent lumps (crank drive: a link viscous term seen only with the motor's)
@@ -269,10 +300,14 @@ def resolve(plan: Plan, rig, th: Mapping[str, float], R_meas=None, kE_meas=None)
             vals[physical_name(n)] = 0.0
     if plan.data_lumped and "motor.b_M" not in fx:
         combos["b_M + " + " + ".join(f"b_{n[-1]} g^2/K_G^2" for n in plan.data_lumped)] = (
-            vals["motor.b_M"], "N m s/rad")
+            vals["motor.b_M"],
+            "N m s/rad",
+        )
     lump_b = rig.fixed_ratio and "motor.b_M" not in fx and "link.regime1.b" not in fx
     combos["K_Ma = b_M + k_E k_m/R_M" + (" + b_1/(K_G K_D)^2" if lump_b else "")] = (
-        vals["motor.b_M"] + kE * K, "N m s/rad")
+        vals["motor.b_M"] + kE * K,
+        "N m s/rad",
+    )
     if "u0" in th:
         vals["offset.M_0"] = th["u0"] * K
     return _Resolved(vals, combos, K)
@@ -291,25 +326,41 @@ def _kinds(plan: Plan, rig, electrical: bool) -> dict[str, tuple[str, str, str |
     if electrical:
         out.setdefault("motor.R_M", ("measured", "from u = R_M i + k_E omega", None))
         held_k = "motor.k_E" in fx or "motor.k_m" in fx
-        out.setdefault("motor.k_E", ("derived", "k_E = k_m (SI)", None) if held_k else
-                       ("measured", "from u = R_M i + k_E omega", None))
-        out.setdefault("motor.k_m", ("derived" if held_k else "measured", "k_m = k_E (SI)",
-                                     None))
+        out.setdefault(
+            "motor.k_E",
+            ("derived", "k_E = k_m (SI)", None)
+            if held_k
+            else ("measured", "from u = R_M i + k_E omega", None),
+        )
+        out.setdefault("motor.k_m", ("derived" if held_k else "measured", "k_m = k_E (SI)", None))
     elif mode == "known":
         out.setdefault("motor.k_E", ("derived", "k_E = k_m (SI)", None))
         out.setdefault("motor.k_m", ("derived", "k_m = k_E (SI)", None))
     elif mode == "tied":
         held = ", ".join(p for n in plan.tied for p, _ in groups[n])
         if "motor.R_M" not in out:
-            out["motor.R_M"] = ("derived", f"R_M = k_m (R_M/k_m), the ratio from the fixed "
-                                           f"{held}", SCALE)
+            out["motor.R_M"] = (
+                "derived",
+                f"R_M = k_m (R_M/k_m), the ratio from the fixed {held}",
+                SCALE,
+            )
         if "motor.k_m" not in out:
-            out["motor.k_m"] = ("derived", f"k_m = R_M/(R_M/k_m), the ratio from the fixed "
-                                           f"{held}", SCALE)
+            out["motor.k_m"] = (
+                "derived",
+                f"k_m = R_M/(R_M/k_m), the ratio from the fixed {held}",
+                SCALE,
+            )
         visc_unknown = [p for p, _ in groups["c_M"] if p not in fx]
-        out.setdefault("motor.k_E", ("derived", "k_E = k_m (SI)" if visc_unknown else
-                                     "from the damping k_E + b_M R_M/k_m (viscous terms "
-                                     "fixed)", "c_M"))
+        out.setdefault(
+            "motor.k_E",
+            (
+                "derived",
+                "k_E = k_m (SI)"
+                if visc_unknown
+                else "from the damping k_E + b_M R_M/k_m (viscous terms fixed)",
+                "c_M",
+            ),
+        )
     else:
         for path in ("motor.k_E", "motor.k_m"):
             out.setdefault(path, ("derived", "from k_E + b_M R_M/k_m (k_m = k_E)", "c_M"))
@@ -322,33 +373,60 @@ def _kinds(plan: Plan, rig, electrical: bool) -> dict[str, tuple[str, str, str |
             continue
         if mode == "damping" and n == "c_M":
             for p in unknown:
-                out[p] = ("combination", "only k_E + b_M R_M/k_m is identifiable without "
-                          "current: set to 0" if p == "motor.b_M" else
-                          "absorbed by the damping k_E + b_M R_M/k_m without current: set to 0",
-                          None)
+                out[p] = (
+                    "combination",
+                    "only k_E + b_M R_M/k_m is identifiable without current: set to 0"
+                    if p == "motor.b_M"
+                    else "absorbed by the damping k_E + b_M R_M/k_m without current: set to 0",
+                    None,
+                )
             continue
         if len(unknown) == 1:
             out[unknown[0]] = ("estimated", "", n)
         elif n == "a_M":
-            out[unknown[0]] = ("combination", "contains the link inertia: only J_M + "
-                               "J_1/(K_G K_D)^2 is identifiable (fixed-ratio drive)", n)
-            out[unknown[1]] = ("combination", "only in J_M + J_1/(K_G K_D)^2: set to 0 (the "
-                               "file holds 1e-30), see the combination table", None)
+            out[unknown[0]] = (
+                "combination",
+                "contains the link inertia: only J_M + "
+                "J_1/(K_G K_D)^2 is identifiable (fixed-ratio drive)",
+                n,
+            )
+            out[unknown[1]] = (
+                "combination",
+                "only in J_M + J_1/(K_G K_D)^2: set to 0 (the "
+                "file holds 1e-30), see the combination table",
+                None,
+            )
         else:
-            out[unknown[0]] = ("combination", "contains the link viscous friction: only their "
-                               "sum is identifiable", n)
-            out[unknown[1]] = ("combination", "only in b_M + b_1/(K_G K_D)^2: set to 0, see "
-                               "the combination table", None)
+            out[unknown[0]] = (
+                "combination",
+                "contains the link viscous friction: only their sum is identifiable",
+                n,
+            )
+            out[unknown[1]] = (
+                "combination",
+                "only in b_M + b_1/(K_G K_D)^2: set to 0, see the combination table",
+                None,
+            )
     for n in plan.data_lumped:
-        out[physical_name(n)] = ("combination", f"only with the motor's viscous friction "
-                                 f"(b_M + b_{n[-1]} g^2/K_G^2): set to 0, see the combination "
-                                 "table", None)
+        out[physical_name(n)] = (
+            "combination",
+            f"only with the motor's viscous friction "
+            f"(b_M + b_{n[-1]} g^2/K_G^2): set to 0, see the combination "
+            "table",
+            None,
+        )
         if "motor.b_M" not in fx:
-            out["motor.b_M"] = ("combination", "contains the link viscous friction: only "
-                                "their sum is identifiable", "c_M")
+            out["motor.b_M"] = (
+                "combination",
+                "contains the link viscous friction: only their sum is identifiable",
+                "c_M",
+            )
     if "u0" in plan.names:
-        out["offset.M_0"] = ("estimated", "constant torque at the motor shaft (not part of "
-                             "the model file)", "u0")
+        out["offset.M_0"] = (
+            "estimated",
+            "constant torque at the motor shaft (not part of the model file)",
+            "u0",
+        )
     return out
 
 
@@ -361,6 +439,7 @@ def _flat(r: _Resolved) -> tuple[list, np.ndarray]:
 class PhysicalTable:
     """Rows (name, estimate, std_error, ci95_low, ci95_high, status, effect_to_noise, note),
     combinations (expression, estimate, std_error, unit), the resolved scale."""
+
     rows: list[dict]
     combos: list[dict]
     values: dict
@@ -372,13 +451,26 @@ class PhysicalTable:
 
 def _row(name, est, std, status, note="", effect=float("nan")):
     lo, hi = (est - 1.96 * std, est + 1.96 * std) if np.isfinite(std) else (est, est)
-    return {"name": name, "estimate": float(est), "std_error": float(std),
-            "ci95_low": float(lo), "ci95_high": float(hi), "status": status,
-            "effect_to_noise": float(effect), "note": note}
+    return {
+        "name": name,
+        "estimate": float(est),
+        "std_error": float(std),
+        "ci95_low": float(lo),
+        "ci95_high": float(hi),
+        "status": status,
+        "effect_to_noise": float(effect),
+        "note": note,
+    }
 
 
-def physical_table(plan: Plan, rig, theta: Mapping[str, float], cov: np.ndarray,
-                   effect: Mapping[str, float], electrical=None) -> PhysicalTable:
+def physical_table(
+    plan: Plan,
+    rig,
+    theta: Mapping[str, float],
+    cov: np.ndarray,
+    effect: Mapping[str, float],
+    electrical=None,
+) -> PhysicalTable:
     """The parameter table of a fit: ``theta`` its per-volt values (the free ones at least),
     ``cov`` their covariance (order ``plan.free``), ``effect`` each free value's effect to
     noise; ``electrical`` the :class:`~sysid.electrical.ElectricalFit` or None."""
@@ -389,13 +481,18 @@ def physical_table(plan: Plan, rig, theta: Mapping[str, float], cov: np.ndarray,
     e_cov = np.asarray(electrical.cov, float) if electrical is not None else np.zeros((2, 2))
     v0 = np.concatenate([x, [R_e or 0.0, k_e or 0.0]])
     C = np.zeros((len(v0), len(v0)))
-    C[:len(x), :len(x)] = np.asarray(cov, float).reshape(len(x), len(x))
-    C[len(x):, len(x):] = e_cov
+    C[: len(x), : len(x)] = np.asarray(cov, float).reshape(len(x), len(x))
+    C[len(x) :, len(x) :] = e_cov
 
     def f(v):
-        th = plan.expand(dict(zip(free, v[:len(x)])))
-        return resolve(plan, rig, th, v[len(x)] if R_e is not None else None,
-                       v[len(x) + 1] if k_e is not None else None)
+        th = plan.expand(dict(zip(free, v[: len(x)])))
+        return resolve(
+            plan,
+            rig,
+            th,
+            v[len(x)] if R_e is not None else None,
+            v[len(x) + 1] if k_e is not None else None,
+        )
 
     r0 = f(v0)
     keys, y0 = _flat(r0)
@@ -428,20 +525,45 @@ def physical_table(plan: Plan, rig, theta: Mapping[str, float], cov: np.ndarray,
         elif kind == "derived":
             rows.append(_row(path, est, s, "derived", note))
         elif kind == "combination":
-            rows.append(_row(path, est, s if carrier else float("nan"), "combination", note,
-                             eff if carrier else float("nan")))
+            rows.append(
+                _row(
+                    path,
+                    est,
+                    s if carrier else float("nan"),
+                    "combination",
+                    note,
+                    eff if carrier else float("nan"),
+                )
+            )
         else:
             eff = eff if np.isfinite(eff) else float("inf")
             st = status_of(est, s, eff)
-            rows.append(_row(path, est, s, st, note or ("effect below the noise of these logs"
-                                                       if st == "weak" else ""), eff))
-    combos = [{"expression": e, "estimate": float(v), "std_error": float(sd[("c", e)]),
-               "unit": u}
-              for e, (v, u) in r0.combos.items()]
-    combos = ([c for c in combos if not c["expression"].startswith("K_Ma")]
-              + [c for c in combos if c["expression"].startswith("K_Ma")])
-    return PhysicalTable(rows, combos, dict(r0.values), r0.values["motor.R_M"],
-                         r0.values["motor.k_E"], r0.values["motor.k_m"], r0.K_Mb)
+            rows.append(
+                _row(
+                    path,
+                    est,
+                    s,
+                    st,
+                    note or ("effect below the noise of these logs" if st == "weak" else ""),
+                    eff,
+                )
+            )
+    combos = [
+        {"expression": e, "estimate": float(v), "std_error": float(sd[("c", e)]), "unit": u}
+        for e, (v, u) in r0.combos.items()
+    ]
+    combos = [c for c in combos if not c["expression"].startswith("K_Ma")] + [
+        c for c in combos if c["expression"].startswith("K_Ma")
+    ]
+    return PhysicalTable(
+        rows,
+        combos,
+        dict(r0.values),
+        r0.values["motor.R_M"],
+        r0.values["motor.k_E"],
+        r0.values["motor.k_m"],
+        r0.K_Mb,
+    )
 
 
 def _share(path, carrier, r: _Resolved, groups, rig) -> float:

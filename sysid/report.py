@@ -13,6 +13,7 @@ Beside it :func:`write_report` writes ``parameters.csv``, ``summary.json`` (the 
 numbers) and ``heldout_STEM.png`` per held-out log (for a page that links this report, such as
 the pipeline's index).
 """
+
 from __future__ import annotations
 
 import html
@@ -38,11 +39,18 @@ from dsd_fmu.plotstyle import (
     verdict_html,
 )
 
-__all__ = ["write_report", "autocorrelation", "render_html", "whiteness", "summary", "verdict",
-           "heldout_figure"]
+__all__ = [
+    "write_report",
+    "autocorrelation",
+    "render_html",
+    "whiteness",
+    "summary",
+    "verdict",
+    "heldout_figure",
+]
 
 _MEASURED, _SIMULATED = "#000000", "#D55E00"
-_SPLIT = ("weak", "combination")            # statuses a reader must not take as identified
+_SPLIT = ("weak", "combination")  # statuses a reader must not take as identified
 
 
 def autocorrelation(r, max_lag):
@@ -54,7 +62,7 @@ def autocorrelation(r, max_lag):
     r = np.asarray(r, float) - np.mean(r)
     n = len(r)
     f = np.fft.rfft(r, 2 * n)
-    ac = np.fft.irfft(f * np.conj(f))[:max_lag + 1]
+    ac = np.fft.irfft(f * np.conj(f))[: max_lag + 1]
     return ac / ac[0] if ac[0] > 0 else ac
 
 
@@ -82,16 +90,24 @@ def whiteness(r, dt, max_lag_s=0.5) -> dict:
     t_in = float((inside[0] + 1) * dt * 1e3) if inside.size else None
     t_e = float((below[0] + 1) * dt * 1e3) if below.size else None
     outside = float(np.mean(np.abs(ac[1:]) >= band))
-    after = float(np.max(np.abs(ac[inside[0] + 1:]))) if inside.size else float("nan")
-    return {"band": band, "t_inside_ms": t_in, "t_1e_ms": t_e, "max_lag_ms": lag * dt * 1e3,
-            "outside": outside, "after": after, "white": outside <= 0.1,
-            "lags_ms": np.arange(lag + 1) * dt * 1e3, "acf": ac}
+    after = float(np.max(np.abs(ac[inside[0] + 1 :]))) if inside.size else float("nan")
+    return {
+        "band": band,
+        "t_inside_ms": t_in,
+        "t_1e_ms": t_e,
+        "max_lag_ms": lag * dt * 1e3,
+        "outside": outside,
+        "after": after,
+        "white": outside <= 0.1,
+        "lags_ms": np.arange(lag + 1) * dt * 1e3,
+        "acf": ac,
+    }
 
 
 def _unit(name: str) -> str:
     try:
         return field_of(name).unit
-    except Exception:       # not a parameter file key (an offset torque, a combination)
+    except Exception:  # not a parameter file key (an offset torque, a combination)
         return ""
 
 
@@ -112,20 +128,45 @@ def summary(res, residuals=None) -> dict:
     white = []
     for lg, r in zip(res.logs, residuals):
         w = whiteness(r, lg.dt)
-        white.append({"log": lg.name, "rms_counts": float(np.sqrt(np.mean(r ** 2))),
-                      **{k: w[k] for k in ("band", "t_inside_ms", "t_1e_ms", "white",
-                                           "max_lag_ms", "outside", "after")}})
-    return {"logs": [lg.name for lg in res.logs],
-            "held_out": [{"name": v.name, "fit_percent_position": float(v.fit_percent_position),
-                          "fit_percent_speed": float(v.fit_percent_speed),
-                          "rms_counts": float(v.rms_counts),
-                          "figure": f"heldout_{Path(v.name).stem}.png"}
-                         for v in res.validation],
-            "status": by,
-            "combinations": [{k: (float(x) if isinstance(x, (float, np.floating)) else x)
-                              for k, x in c.items()} for c in res.combos],
-            "residual": white, "segment_s": float(res.oe_segment),
-            "quantisation_rms_counts": 1 / math.sqrt(12)}
+        white.append(
+            {
+                "log": lg.name,
+                "rms_counts": float(np.sqrt(np.mean(r**2))),
+                **{
+                    k: w[k]
+                    for k in (
+                        "band",
+                        "t_inside_ms",
+                        "t_1e_ms",
+                        "white",
+                        "max_lag_ms",
+                        "outside",
+                        "after",
+                    )
+                },
+            }
+        )
+    return {
+        "logs": [lg.name for lg in res.logs],
+        "held_out": [
+            {
+                "name": v.name,
+                "fit_percent_position": float(v.fit_percent_position),
+                "fit_percent_speed": float(v.fit_percent_speed),
+                "rms_counts": float(v.rms_counts),
+                "figure": f"heldout_{Path(v.name).stem}.png",
+            }
+            for v in res.validation
+        ],
+        "status": by,
+        "combinations": [
+            {k: (float(x) if isinstance(x, (float, np.floating)) else x) for k, x in c.items()}
+            for c in res.combos
+        ],
+        "residual": white,
+        "segment_s": float(res.oe_segment),
+        "quantisation_rms_counts": 1 / math.sqrt(12),
+    }
 
 
 def verdict(s: dict) -> list[tuple[str, str]]:
@@ -134,15 +175,24 @@ def verdict(s: dict) -> list[tuple[str, str]]:
     if s["held_out"]:
         for v in s["held_out"]:
             ok = v["fit_percent_position"] >= 99.0
-            items.append(("ok" if ok else "bad",
-                          f"Held-out log <b>{html.escape(v['name'])}</b> (not used in the fit), "
-                          "simulated whole from its first state: fit "
-                          f"{v['fit_percent_position']:.3f} % of the angle and "
-                          f"{v['fit_percent_speed']:.2f} % of the speed "
-                          f"(NRMSE), RMS error {eng(v['rms_counts'], 3)} counts"))
+            items.append(
+                (
+                    "ok" if ok else "bad",
+                    f"Held-out log <b>{html.escape(v['name'])}</b> (not used in the fit), "
+                    "simulated whole from its first state: fit "
+                    f"{v['fit_percent_position']:.3f} % of the angle and "
+                    f"{v['fit_percent_speed']:.2f} % of the speed "
+                    f"(NRMSE), RMS error {eng(v['rms_counts'], 3)} counts",
+                )
+            )
     else:
-        items.append(("weak", "No held-out log: the fit is not checked on data it was not "
-                              "fitted to (give <code>--validate LOG</code>)."))
+        items.append(
+            (
+                "weak",
+                "No held-out log: the fit is not checked on data it was not "
+                "fitted to (give <code>--validate LOG</code>).",
+            )
+        )
     st = s["status"]
     n_id = len(st.get("identified", []))
     line = f"{n_id} parameters identified"
@@ -154,48 +204,74 @@ def verdict(s: dict) -> list[tuple[str, str]]:
     else:
         items.append(("ok" if n_id else "weak", line + "."))
         if st.get("weak"):
-            items.append(("weak", f"<b>Weak</b> (effect on the angle below the noise, or 95 % "
-                                  f"interval wider than half the estimate): "
-                                  f"{', '.join(map(html.escape, st['weak']))}. Their values are "
-                                  "not to be trusted."))
+            items.append(
+                (
+                    "weak",
+                    f"<b>Weak</b> (effect on the angle below the noise, or 95 % "
+                    f"interval wider than half the estimate): "
+                    f"{', '.join(map(html.escape, st['weak']))}. Their values are "
+                    "not to be trusted.",
+                )
+            )
         if st.get("combination"):
-            combos = "; ".join(html.escape(f"{c['expression']} = {eng(c['estimate'], 4)} "
-                                           f"{c.get('unit', '')}") for c in s["combinations"])
-            items.append(("weak", f"<b>Only in combination</b>: "
-                                  f"{', '.join(map(html.escape, st['combination']))} &mdash; "
-                                  f"the logs determine {combos}, not each value alone."))
+            combos = "; ".join(
+                html.escape(f"{c['expression']} = {eng(c['estimate'], 4)} {c.get('unit', '')}")
+                for c in s["combinations"]
+            )
+            items.append(
+                (
+                    "weak",
+                    f"<b>Only in combination</b>: "
+                    f"{', '.join(map(html.escape, st['combination']))} &mdash; "
+                    f"the logs determine {combos}, not each value alone.",
+                )
+            )
     for w in s["residual"]:
         q = s["quantisation_rms_counts"]
         if w["white"]:
-            items.append(("ok", f"Residual of {html.escape(w['log'])}: white (autocorrelation "
-                                f"outside the white-noise band at {100 * w['outside']:.0f} % "
-                                f"of the lags up to {w['max_lag_ms']:.0f} ms), RMS "
-                                f"{eng(w['rms_counts'], 3)} counts."))
+            items.append(
+                (
+                    "ok",
+                    f"Residual of {html.escape(w['log'])}: white (autocorrelation "
+                    f"outside the white-noise band at {100 * w['outside']:.0f} % "
+                    f"of the lags up to {w['max_lag_ms']:.0f} ms), RMS "
+                    f"{eng(w['rms_counts'], 3)} counts.",
+                )
+            )
             continue
-        items.append(("weak", f"Residual of {html.escape(w['log'])} is <b>not white</b>: "
-                              f"{_correlated(w)}. RMS "
-                              f"{eng(w['rms_counts'], 3)} counts against {q:.2f} of encoder "
-                              "quantisation alone: what remains is slow error of the simulated "
-                              "angle (noise on the logged voltage, model error, the segments' "
-                              "initial states), not encoder noise. The standard errors are "
-                              f"cluster-robust per {s['segment_s']:g} s segment: they allow for "
-                              "correlation within a segment, not between segments."))
+        items.append(
+            (
+                "weak",
+                f"Residual of {html.escape(w['log'])} is <b>not white</b>: "
+                f"{_correlated(w)}. RMS "
+                f"{eng(w['rms_counts'], 3)} counts against {q:.2f} of encoder "
+                "quantisation alone: what remains is slow error of the simulated "
+                "angle (noise on the logged voltage, model error, the segments' "
+                "initial states), not encoder noise. The standard errors are "
+                f"cluster-robust per {s['segment_s']:g} s segment: they allow for "
+                "correlation within a segment, not between segments.",
+            )
+        )
     return items
 
 
 def _correlated(w) -> str:
     """``correlated over about 326 ms (...)`` of a :func:`whiteness` result."""
     if w["t_inside_ms"] is None:
-        return (f"correlated beyond {w['max_lag_ms']:.0f} ms (autocorrelation outside the "
-                f"white-noise band &plusmn;{w['band']:.3f} at every lag)")
+        return (
+            f"correlated beyond {w['max_lag_ms']:.0f} ms (autocorrelation outside the "
+            f"white-noise band &plusmn;{w['band']:.3f} at every lag)"
+        )
     txt = f"correlated over about {w['t_inside_ms']:.0f} ms (autocorrelation "
     if w["t_1e_ms"] is not None and w["t_1e_ms"] < w["t_inside_ms"]:
         txt += f"1/e at {w['t_1e_ms']:.0f} ms, "
     txt += f"first inside the white-noise band &plusmn;{w['band']:.3f} at {w['t_inside_ms']:.0f} ms"
     if w["after"] >= w["band"]:
         txt += f", then up to {w['after']:.2f} again"
-    return txt + f"; outside it at {100 * w['outside']:.0f} % of the lags up to " \
-                 f"{w['max_lag_ms']:.0f} ms)"
+    return (
+        txt + f"; outside it at {100 * w['outside']:.0f} % of the lags up to "
+        f"{w['max_lag_ms']:.0f} ms)"
+    )
 
 
 def _time_panels(axes):
@@ -207,11 +283,18 @@ def _time_panels(axes):
 def heldout_figure(v, counts_per_rev: int):
     """The held-out log's whole-log simulation against the measurement (a matplotlib
     figure): angle, the error in encoder counts on its own scale, speed."""
-    fig, ax = new_figure(3, 1, size=(9.5, 7.6), sharex=True,
-                         gridspec_kw={"height_ratios": [1.4, 1, 1.2]})
+    fig, ax = new_figure(
+        3, 1, size=(9.5, 7.6), sharex=True, gridspec_kw={"height_ratios": [1.4, 1, 1.2]}
+    )
     ax[0].plot(v.t, v.measured, color=_MEASURED, lw=1.6, label="measured (encoder)")
-    ax[0].plot(v.t, v.simulated, "--", color=_SIMULATED, lw=1.3,
-               label="simulated (whole log, identified model)")
+    ax[0].plot(
+        v.t,
+        v.simulated,
+        "--",
+        color=_SIMULATED,
+        lw=1.3,
+        label="simulated (whole log, identified model)",
+    )
     ax[0].set_ylabel("φ (rad)")
     ax[0].legend(loc="best")
     ax[0].set_title(f"Held-out log {v.name}: measured against simulated")
@@ -228,19 +311,31 @@ def heldout_figure(v, counts_per_rev: int):
 
 def _heldout_section(v, counts_per_rev: int) -> str:
     fig = heldout_figure(v, counts_per_rev)
-    return (f"<h2 id='held-out'>Held-out log {html.escape(v.name)}</h2><p>Simulated over the "
-            "whole log from its first smoothed state with the identified parameters (nothing of "
-            f"this log was fitted): fit {v.fit_percent_position:.4f} % of the angle, "
-            f"{v.fit_percent_speed:.3f} % of the speed (NRMSE), RMS error "
-            f"{eng(v.rms_counts, 4)} counts.</p>"
-            + figure_html(fig, f"Held-out log {v.name}: rotor angle measured and simulated, "
-                               "their difference in encoder counts, speed"))
+    return (
+        f"<h2 id='held-out'>Held-out log {html.escape(v.name)}</h2><p>Simulated over the "
+        "whole log from its first smoothed state with the identified parameters (nothing of "
+        f"this log was fitted): fit {v.fit_percent_position:.4f} % of the angle, "
+        f"{v.fit_percent_speed:.3f} % of the speed (NRMSE), RMS error "
+        f"{eng(v.rms_counts, 4)} counts.</p>"
+        + figure_html(
+            fig,
+            f"Held-out log {v.name}: rotor angle measured and simulated, "
+            "their difference in encoder counts, speed",
+        )
+    )
 
 
-_COLS = [("name", "parameter", ""), ("unit", "unit", ""), ("estimate", "estimate", ""),
-         ("std_error", "standard error", ""), ("ci95", "95 % interval", ""),
-         ("rel", "rel. std. error", "%"), ("status", "status", ""),
-         ("effect_to_noise", "effect / noise", ""), ("note", "note", "")]
+_COLS = [
+    ("name", "parameter", ""),
+    ("unit", "unit", ""),
+    ("estimate", "estimate", ""),
+    ("std_error", "standard error", ""),
+    ("ci95", "95 % interval", ""),
+    ("rel", "rel. std. error", "%"),
+    ("status", "status", ""),
+    ("effect_to_noise", "effect / noise", ""),
+    ("note", "note", ""),
+]
 
 
 def _param_table(res) -> str:
@@ -251,33 +346,60 @@ def _param_table(res) -> str:
         rel = 100 * abs(se / est) if est and se is not None and math.isfinite(se) else None
         lo, hi = r.get("ci95_low"), r.get("ci95_high")
         ci = "-" if lo is None or not math.isfinite(lo) else f"{eng(lo, 5)} .. {eng(hi, 5)}"
-        rows.append({"name": Html(f"<code>{html.escape(r['name'])}</code>"),
-                     "unit": Marked(Html(unit_html(_unit(r["name"])) or "-"), "u"),
-                     "estimate": Html(eng(est, 5)),
-                     "std_error": se, "ci95": ci, "rel": rel,
-                     "status": Marked(st, "weak" if st in _SPLIT else None),
-                     "effect_to_noise": r.get("effect_to_noise"), "note": r.get("note") or ""})
+        rows.append(
+            {
+                "name": Html(f"<code>{html.escape(r['name'])}</code>"),
+                "unit": Marked(Html(unit_html(_unit(r["name"])) or "-"), "u"),
+                "estimate": Html(eng(est, 5)),
+                "std_error": se,
+                "ci95": ci,
+                "rel": rel,
+                "status": Marked(st, "weak" if st in _SPLIT else None),
+                "effect_to_noise": r.get("effect_to_noise"),
+                "note": r.get("note") or "",
+            }
+        )
         marks.append("weak" if st in _SPLIT else None)
     return html_table(rows, _COLS, marks=marks)
 
 
 def _combo_table(res) -> str:
-    rows = [{"expression": c["expression"],
-             "unit": Marked(Html(unit_html(c.get("unit", "")) or "-"), "u"),
-             "estimate": c["estimate"], "std_error": c["std_error"]} for c in res.combos]
-    return html_table(rows, [("expression", "combination", ""), ("unit", "unit", ""),
-                             ("estimate", "estimate", ""), ("std_error", "standard error", "")])
+    rows = [
+        {
+            "expression": c["expression"],
+            "unit": Marked(Html(unit_html(c.get("unit", "")) or "-"), "u"),
+            "estimate": c["estimate"],
+            "std_error": c["std_error"],
+        }
+        for c in res.combos
+    ]
+    return html_table(
+        rows,
+        [
+            ("expression", "combination", ""),
+            ("unit", "unit", ""),
+            ("estimate", "estimate", ""),
+            ("std_error", "standard error", ""),
+        ],
+    )
 
 
 def _log_section(res, i, sim, r) -> str:
     """One fitted log: angle, residual and smoothed speed against time; the residual's
     autocorrelation."""
     lg, est = res.logs[i], res.states[i]
-    fig, ax = new_figure(3, 1, size=(9.5, 7.6), sharex=True,
-                         gridspec_kw={"height_ratios": [1.3, 1, 1]})
+    fig, ax = new_figure(
+        3, 1, size=(9.5, 7.6), sharex=True, gridspec_kw={"height_ratios": [1.3, 1, 1]}
+    )
     ax[0].plot(lg.t, est.z, color=_MEASURED, lw=1.6, label="measured (encoder)")
-    ax[0].plot(lg.t, sim, "--", color=_SIMULATED, lw=1.2,
-               label=f"simulated ({res.oe_segment:g} s segments, as fitted)")
+    ax[0].plot(
+        lg.t,
+        sim,
+        "--",
+        color=_SIMULATED,
+        lw=1.2,
+        label=f"simulated ({res.oe_segment:g} s segments, as fitted)",
+    )
     ax[0].set_ylabel("φ (rad)")
     ax[0].legend(loc="best")
     ax[0].set_title(f"Log {lg.name}: fit")
@@ -291,31 +413,45 @@ def _log_section(res, i, sim, r) -> str:
     a.plot(w["lags_ms"], w["acf"], color=_SIMULATED, lw=1.4, label="residual")
     a.axhspan(-w["band"], w["band"], color="0.8", lw=0, zorder=0, label="white noise (95 %)")
     if w["t_inside_ms"] is not None:
-        a.axvline(w["t_inside_ms"], color="0.3", ls="--", lw=0.9,
-                  label=f"first inside the band: {w['t_inside_ms']:.0f} ms")
+        a.axvline(
+            w["t_inside_ms"],
+            color="0.3",
+            ls="--",
+            lw=0.9,
+            label=f"first inside the band: {w['t_inside_ms']:.0f} ms",
+        )
     a.set_xlabel("lag (ms)")
     a.set_ylabel("autocorrelation")
     a.set_title(f"Log {lg.name}: residual autocorrelation")
     a.legend(loc="upper right")
     words = "white" if w["white"] else "not white: " + _correlated(w)
-    return (f"<h2 id='log{i + 1}'>Fitted log {html.escape(lg.name)}</h2><p>RMS residual "
-            f"{eng(float(np.sqrt(np.mean(r ** 2))), 3)} counts; the residual is {words}.</p>"
-            + figure_html(fig, f"Log {lg.name}: measured and simulated angle (segment-wise, as "
-                               "fitted), the residual in encoder counts, the smoothed speed")
-            + figure_html(fig2, f"Log {lg.name}: autocorrelation of the residual (grey: the "
-                                "95 % band of white noise)"))
+    return (
+        f"<h2 id='log{i + 1}'>Fitted log {html.escape(lg.name)}</h2><p>RMS residual "
+        f"{eng(float(np.sqrt(np.mean(r**2))), 3)} counts; the residual is {words}.</p>"
+        + figure_html(
+            fig,
+            f"Log {lg.name}: measured and simulated angle (segment-wise, as "
+            "fitted), the residual in encoder counts, the smoothed speed",
+        )
+        + figure_html(
+            fig2,
+            f"Log {lg.name}: autocorrelation of the residual (grey: the 95 % band of white noise)",
+        )
+    )
 
 
 def _details(res) -> str:
     inv, oe = res.inverse, res.oe
-    return (f"<h2 id='method'>Fit</h2><p>Logs fitted together: "
-            f"{', '.join(html.escape(lg.name) for lg in res.logs)}. Rig file: "
-            f"<code>{html.escape(str(res.rig.source))}</code>. Inverse-dynamics least squares: "
-            f"regressor condition number (column-normalised) {inv.condition_number:.3g}, "
-            f"{inv.n_used} of {inv.n_total} samples used. Output error: RMS residual "
-            f"{eng(oe.rms_counts, 3)} counts over {oe.n_segments} segments of "
-            f"{res.oe_segment:g} s; costs of the starts "
-            f"{', '.join(eng(c, 7) for c in oe.start_costs)}.</p>")
+    return (
+        f"<h2 id='method'>Fit</h2><p>Logs fitted together: "
+        f"{', '.join(html.escape(lg.name) for lg in res.logs)}. Rig file: "
+        f"<code>{html.escape(str(res.rig.source))}</code>. Inverse-dynamics least squares: "
+        f"regressor condition number (column-normalised) {inv.condition_number:.3g}, "
+        f"{inv.n_used} of {inv.n_total} samples used. Output error: RMS residual "
+        f"{eng(oe.rms_counts, 3)} counts over {oe.n_segments} segments of "
+        f"{res.oe_segment:g} s; costs of the starts "
+        f"{', '.join(eng(c, 7) for c in oe.start_costs)}.</p>"
+    )
 
 
 def _render(res, residuals, s) -> str:
@@ -325,19 +461,25 @@ def _render(res, residuals, s) -> str:
     parts += [_heldout_section(v, res.rig.counts_per_rev) for v in res.validation]
     parts.append("<h2 id='parameters'>Parameters</h2>")
     parts.append(_param_table(res))
-    parts.append("<p class='small'>status: <i>identified</i>; <i>fixed</i> by the rig file; "
-                 "<i>weak</i> (amber): effect on the angle below the residual noise or 95 % "
-                 "interval wider than half the estimate; <i>combination</i> (amber): only "
-                 "identifiable together with others (below). Effect / noise: the RMS of the "
-                 "parameter's first-order effect on the fitted angle (Jacobian column times "
-                 "value) over the RMS residual.</p>")
+    parts.append(
+        "<p class='small'>status: <i>identified</i>; <i>fixed</i> by the rig file; "
+        "<i>weak</i> (amber): effect on the angle below the residual noise or 95 % "
+        "interval wider than half the estimate; <i>combination</i> (amber): only "
+        "identifiable together with others (below). Effect / noise: the RMS of the "
+        "parameter's first-order effect on the fitted angle (Jacobian column times "
+        "value) over the RMS residual.</p>"
+    )
     if res.combos:
         parts.append("<h2 id='combinations'>Identifiable combinations</h2>" + _combo_table(res))
     parts.append(_details(res))
     parts += [_log_section(res, i, *residuals[i]) for i in range(len(res.logs))]
-    parts.append("<h2 id='times'>Stage times</h2>" + html_table(
-        [{"stage": k, "seconds": v} for k, v in res.timing.items()],
-        [("stage", "stage", ""), ("seconds", "time", "s")]))
+    parts.append(
+        "<h2 id='times'>Stage times</h2>"
+        + html_table(
+            [{"stage": k, "seconds": v} for k, v in res.timing.items()],
+            [("stage", "stage", ""), ("seconds", "time", "s")],
+        )
+    )
     nav = [("parameters.csv", "parameters.csv"), ("summary.json", "summary.json")]
     return page("Identification report", parts, nav=nav)
 

@@ -53,6 +53,7 @@ Traceback (most recent call last):
 ...
 sysid.errors.IdentificationError: .../bad.toml: 'motor.R_M' must be > 0 [ohm], got -1.0
 """
+
 from __future__ import annotations
 
 import math
@@ -67,8 +68,18 @@ from dsd_fmu.params import FIELDS, DriveParams, ParamError
 
 from .errors import IdentificationError
 
-__all__ = ["Rig", "load_rig", "PartialParams", "FIXABLE", "KNOWN_SECTIONS", "RIG_EXAMPLE",
-           "LogOptions", "COLUMNS", "ControllerSpec", "CONTROLLER_KINDS"]
+__all__ = [
+    "Rig",
+    "load_rig",
+    "PartialParams",
+    "FIXABLE",
+    "KNOWN_SECTIONS",
+    "RIG_EXAMPLE",
+    "LogOptions",
+    "COLUMNS",
+    "ControllerSpec",
+    "CONTROLLER_KINDS",
+]
 
 _FIELD = {f.path: f for f in FIELDS}
 #: Parameters the identification estimates, hence that ``[fixed]`` may fix.
@@ -76,8 +87,13 @@ FIXABLE = tuple(f.path for f in FIELDS if f.section.startswith(("motor", "link."
 #: Sections copied from the rig file into the identified parameter file.
 KNOWN_SECTIONS = ("geometry", "encoder", "experiment", "backstepping")
 
-_OPTIONS = {"offset": (bool, False), "input_delay": (int, 0), "encoder_zero": (float, 0.0),
-            "zero_speed": (float, 3.0), "voltage_scale": (float, 1.0)}
+_OPTIONS = {
+    "offset": (bool, False),
+    "input_delay": (int, 0),
+    "encoder_zero": (float, 0.0),
+    "zero_speed": (float, 3.0),
+    "voltage_scale": (float, 1.0),
+}
 #: The columns a log may have (``[columns]`` maps them to the log's own names).
 COLUMNS = ("time", "voltage", "encoder", "current", "reference")
 #: Keys of a ``[logs."NAME.csv"]`` table.
@@ -109,9 +125,16 @@ input_delay = 1
 """
 
 # placeholder values: only used to validate the known sections with the parameter loader
-_PLACEHOLDER = {"motor.J_M": 1.0, "motor.k_m": 1.0, "motor.k_E": 1.0, "motor.R_M": 1.0,
-                "motor.b_M": 0.0, **{f"link.regime{i}.{k}": v for i in (1, 2)
-                                     for k, v in (("J", 1.0), ("b", 0.0), ("M_FR", 0.0))}}
+_PLACEHOLDER = {
+    "motor.J_M": 1.0,
+    "motor.k_m": 1.0,
+    "motor.k_E": 1.0,
+    "motor.R_M": 1.0,
+    "motor.b_M": 0.0,
+    **{
+        f"link.regime{i}.{k}": v for i in (1, 2) for k, v in (("J", 1.0), ("b", 0.0), ("M_FR", 0.0))
+    },
+}
 
 
 def _nest(values: Mapping[str, Any]) -> dict:
@@ -155,6 +178,7 @@ class PartialParams(Mapping):
     ...
     sysid.errors.IdentificationError: rig.toml: key 'motor.R' is not a parameter (expected ...
     """
+
     values: Mapping[str, Any] = field(default_factory=dict)
     source: str = "<memory>"
     allowed: tuple[str, ...] | None = field(default=None, compare=False, repr=False)
@@ -166,8 +190,10 @@ class PartialParams(Mapping):
         for path, v in dict(self.values).items():
             if path not in _FIELD or (self.allowed is not None and path not in self.allowed):
                 known = self.allowed if self.allowed is not None else tuple(_FIELD)
-                raise IdentificationError(f"{self.source}: {self.label} '{path}' is not "
-                                          f"{self.kind} (expected one of {', '.join(known)})")
+                raise IdentificationError(
+                    f"{self.source}: {self.label} '{path}' is not "
+                    f"{self.kind} (expected one of {', '.join(known)})"
+                )
             try:
                 checked[path] = _check_value(_FIELD[path], v, self.source)
             except ParamError as e:
@@ -213,6 +239,7 @@ class ControllerSpec:
     ``kind = "backstepping"``: the project's controller with the rig's ``[backstepping]``
     gains, its model from ``params`` (a parameter file; default: the identified model) and
     ``u_limit`` (default ``experiment.u_supply``)."""
+
     kind: str
     kp: float = 0.0
     kv: float = 0.0
@@ -226,6 +253,7 @@ class LogOptions:
     """A ``[logs."NAME.csv"]`` table: the part of the log to use (``start``, ``stop`` in s on
     its time column; None: from its first / to its last sample) and its encoder zero (rad,
     ``"estimate"``, or None: the rig's ``options.encoder_zero``)."""
+
     start: float | None = None
     stop: float | None = None
     encoder_zero: float | str | None = None
@@ -238,6 +266,7 @@ class Rig:
     ``known``: the geometry, encoder, experiment and backstepping values (copied into the
     identified file); ``fixed``: the motor and link values the identification holds.
     """
+
     known: PartialParams
     fixed: PartialParams = field(default_factory=PartialParams)
     offset: bool = False
@@ -291,8 +320,7 @@ class Rig:
 
     def template(self) -> DriveParams:
         """The rig's known sections with placeholder motor/link values (for kinematics)."""
-        vals = {k: v for k, v in _PLACEHOLDER.items()
-                if not (self.fixed_ratio and "regime2" in k)}
+        vals = {k: v for k, v in _PLACEHOLDER.items() if not (self.fixed_ratio and "regime2" in k)}
         vals.update(self.fixed)
         return self.params_with(vals)
 
@@ -313,11 +341,13 @@ def _sections(data: dict, src: str) -> None:
         if k not in allowed:
             raise IdentificationError(
                 f"{src}: unknown section [{k}] (a rig file has {', '.join(sorted(allowed))}; "
-                "motor and link values go in [fixed])")
+                "motor and link values go in [fixed])"
+            )
     for sec in KNOWN_SECTIONS:
         if sec not in data:
-            raise IdentificationError(f"{src}: missing section [{sec}] (copied into the "
-                                      "identified file)")
+            raise IdentificationError(
+                f"{src}: missing section [{sec}] (copied into the identified file)"
+            )
         if not isinstance(data[sec], dict):
             raise IdentificationError(f"{src}: '{sec}' must be a table")
 
@@ -331,8 +361,9 @@ def _zero(v, where: str, src: str):
     if v == ESTIMATE:
         return ESTIMATE
     if not _number(v):
-        raise IdentificationError(f"{src}: '{where}' must be a number (rad) or \"estimate\", "
-                                  f"got {v!r}")
+        raise IdentificationError(
+            f"{src}: '{where}' must be a number (rad) or \"estimate\", got {v!r}"
+        )
     return float(v)
 
 
@@ -340,18 +371,27 @@ def _options(table: Mapping, src: str) -> dict:
     opts = {}
     for k, v in table.items():
         if k not in _OPTIONS:
-            raise IdentificationError(f"{src}: unknown key 'options.{k}' (known: "
-                                      f"{', '.join(_OPTIONS)})")
+            raise IdentificationError(
+                f"{src}: unknown key 'options.{k}' (known: {', '.join(_OPTIONS)})"
+            )
         if k == "encoder_zero":
             opts[k] = _zero(v, "options.encoder_zero", src)
             continue
         if k == "voltage_scale" and not (_number(v) and v != 0):
-            raise IdentificationError(f"{src}: 'options.voltage_scale' must be a non-zero "
-                                      f"number (volts per unit of the voltage column), got {v!r}")
+            raise IdentificationError(
+                f"{src}: 'options.voltage_scale' must be a non-zero "
+                f"number (volts per unit of the voltage column), got {v!r}"
+            )
         typ = _OPTIONS[k][0]
-        ok = isinstance(v, bool) if typ is bool else (
-            isinstance(v, int) and not isinstance(v, bool) and v >= 0 if typ is int else
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v))
+        ok = (
+            isinstance(v, bool)
+            if typ is bool
+            else (
+                isinstance(v, int) and not isinstance(v, bool) and v >= 0
+                if typ is int
+                else isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            )
+        )
         if not ok:
             need = {bool: "true or false", int: "an integer >= 0", float: "a finite number"}[typ]
             raise IdentificationError(f"{src}: 'options.{k}' must be {need}, got {v!r}")
@@ -366,18 +406,22 @@ def _columns(table, src: str) -> dict[str, str]:
     out = {}
     for k, v in table.items():
         if k not in COLUMNS:
-            raise IdentificationError(f"{src}: unknown key 'columns.{k}' (a log's columns are "
-                                      f"{', '.join(COLUMNS)})")
+            raise IdentificationError(
+                f"{src}: unknown key 'columns.{k}' (a log's columns are {', '.join(COLUMNS)})"
+            )
         if not isinstance(v, str) or not v.strip():
-            raise IdentificationError(f"{src}: 'columns.{k}' must be the name of a column of "
-                                      f"the logs (a string), got {v!r}")
+            raise IdentificationError(
+                f"{src}: 'columns.{k}' must be the name of a column of "
+                f"the logs (a string), got {v!r}"
+            )
         out[k] = v.strip()
     names = list(out.values())
     dup = next((n for n in names if names.count(n) > 1), None)
     if dup is not None:
         both = [k for k, v in out.items() if v == dup]
-        raise IdentificationError(f"{src}: [columns] maps {' and '.join(both)} to the same "
-                                  f"column '{dup}'")
+        raise IdentificationError(
+            f"{src}: [columns] maps {' and '.join(both)} to the same column '{dup}'"
+        )
     return out
 
 
@@ -391,40 +435,50 @@ def _controller(table, src: str, base: Path) -> ControllerSpec | None:
     if kind == "backstepping":
         raise IdentificationError(
             f"{src}: 'controller.kind = \"backstepping\"' is not available yet: the closed-"
-            "loop method can simulate kind = \"pd\" (declare it, or identify without "
-            "[controller] from the logged voltage)")
+            'loop method can simulate kind = "pd" (declare it, or identify without '
+            "[controller] from the logged voltage)"
+        )
     if kind not in CONTROLLER_KINDS:
-        raise IdentificationError(f"{src}: 'controller.kind' must be one of "
-                                  f"{', '.join(repr(k) for k in CONTROLLER_KINDS)}, got {kind!r}")
+        raise IdentificationError(
+            f"{src}: 'controller.kind' must be one of "
+            f"{', '.join(repr(k) for k in CONTROLLER_KINDS)}, got {kind!r}"
+        )
     required, optional = CONTROLLER_KINDS[kind]
     for k in table:
         if k != "kind" and k not in required and k not in optional:
             raise IdentificationError(
                 f"{src}: unknown key 'controller.{k}' for kind = \"{kind}\" (known: "
-                f"{', '.join(sorted(required | set(optional)))})")
+                f"{', '.join(sorted(required | set(optional)))})"
+            )
     for k in sorted(required):
         if k not in table:
-            raise IdentificationError(f"{src}: 'controller.{k}' is missing (kind = \"{kind}\" "
-                                      f"needs {', '.join(sorted(required))})")
+            raise IdentificationError(
+                f"{src}: 'controller.{k}' is missing (kind = \"{kind}\" "
+                f"needs {', '.join(sorted(required))})"
+            )
     vals = {}
     for k in ("kp", "kv", "u_limit"):
         if k in table:
             v = table[k]
             if not (_number(v) and v > 0):
-                raise IdentificationError(f"{src}: 'controller.{k}' must be a number > 0, "
-                                          f"got {v!r}")
+                raise IdentificationError(
+                    f"{src}: 'controller.{k}' must be a number > 0, got {v!r}"
+                )
             vals[k] = float(v)
     speed = table.get("speed", "average2")
     if speed not in SPEEDS:
-        raise IdentificationError(f"{src}: 'controller.speed' must be one of "
-                                  f"{', '.join(repr(x) for x in SPEEDS)}, got {speed!r}")
+        raise IdentificationError(
+            f"{src}: 'controller.speed' must be one of "
+            f"{', '.join(repr(x) for x in SPEEDS)}, got {speed!r}"
+        )
     params = table.get("params")
     if params is not None:
         if not isinstance(params, str):
             raise IdentificationError(f"{src}: 'controller.params' must be a file name")
         params = str((base / params) if not Path(params).is_absolute() else Path(params))
-    return ControllerSpec(kind, vals.get("kp", 0.0), vals.get("kv", 0.0), vals.get("u_limit"),
-                          speed, params)
+    return ControllerSpec(
+        kind, vals.get("kp", 0.0), vals.get("kv", 0.0), vals.get("u_limit"), speed, params
+    )
 
 
 def _log_tables(table, src: str) -> dict[str, LogOptions]:
@@ -435,22 +489,29 @@ def _log_tables(table, src: str) -> dict[str, LogOptions]:
     for name, t in table.items():
         where = f'logs."{name}"'
         if not isinstance(t, dict):
-            raise IdentificationError(f"{src}: [{where}] must be a table (from, until, "
-                                      "encoder_zero)")
+            raise IdentificationError(
+                f"{src}: [{where}] must be a table (from, until, encoder_zero)"
+            )
         for k, v in t.items():
             if k not in _LOG_KEYS:
-                raise IdentificationError(f"{src}: unknown key '{k}' in [{where}] (known: "
-                                          f"{', '.join(_LOG_KEYS)})")
+                raise IdentificationError(
+                    f"{src}: unknown key '{k}' in [{where}] (known: {', '.join(_LOG_KEYS)})"
+                )
             if k in ("from", "until") and not _number(v):
-                raise IdentificationError(f"{src}: [{where}] {k} must be a time in s (a "
-                                          f"number), got {v!r}")
+                raise IdentificationError(
+                    f"{src}: [{where}] {k} must be a time in s (a number), got {v!r}"
+                )
         a, b = t.get("from"), t.get("until")
         if a is not None and b is not None and not b > a:
-            raise IdentificationError(f"{src}: [{where}] until = {b!r} s is not after "
-                                      f"from = {a!r} s")
+            raise IdentificationError(
+                f"{src}: [{where}] until = {b!r} s is not after from = {a!r} s"
+            )
         z = t.get("encoder_zero")
-        out[name] = LogOptions(None if a is None else float(a), None if b is None else float(b),
-                               None if z is None else _zero(z, f"{where}.encoder_zero", src))
+        out[name] = LogOptions(
+            None if a is None else float(a),
+            None if b is None else float(b),
+            None if z is None else _zero(z, f"{where}.encoder_zero", src),
+        )
     return out
 
 
@@ -468,17 +529,30 @@ def load_rig(path) -> Rig:
     data = _read_toml(path)
     _sections(data, src)
     known_keys = tuple(f.path for f in FIELDS if f.section in KNOWN_SECTIONS)
-    known = PartialParams.from_tables({s: data[s] for s in KNOWN_SECTIONS}, src,
-                                      allowed=known_keys, kind="a key of a copied section")
-    fixed = PartialParams.from_tables(data.get("fixed", {}), src, allowed=FIXABLE,
-                                      label="[fixed] key", kind="an identified parameter")
-    rig = Rig(known=known, fixed=fixed, source=src, **_options(data.get("options", {}), src),
-              columns=_columns(data.get("columns", {}), src),
-              log_options=_log_tables(data.get("logs", {}), src),
-              controller=_controller(data.get("controller"), src, path.parent))
+    known = PartialParams.from_tables(
+        {s: data[s] for s in KNOWN_SECTIONS},
+        src,
+        allowed=known_keys,
+        kind="a key of a copied section",
+    )
+    fixed = PartialParams.from_tables(
+        data.get("fixed", {}),
+        src,
+        allowed=FIXABLE,
+        label="[fixed] key",
+        kind="an identified parameter",
+    )
+    rig = Rig(
+        known=known,
+        fixed=fixed,
+        source=src,
+        **_options(data.get("options", {}), src),
+        columns=_columns(data.get("columns", {}), src),
+        log_options=_log_tables(data.get("logs", {}), src),
+        controller=_controller(data.get("controller"), src, path.parent),
+    )
     if rig.fixed_ratio and any(p.startswith("link.regime2") for p in fixed):
-        raise IdentificationError(f"{src}: a fixed-ratio drive (geometry.K_D) has no "
-                                  "link.regime2")
+        raise IdentificationError(f"{src}: a fixed-ratio drive (geometry.K_D) has no link.regime2")
     try:
         rig.template()
     except ParamError as e:

@@ -21,6 +21,7 @@ plus 0.01 A noise.
 >>> list(df.columns), len(df)
 (['time', 'voltage', 'encoder', 'current'], 1000)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,16 +38,34 @@ from dsd_fmu.io import atomic_path, atomic_write_text
 from dsd_fmu.params import nominal, save_params
 from dsd_fmu.simulate import encoder_counts, simulate_zoh, substep
 
-__all__ = ["TRUE_VALUES", "true_params", "excitation", "synth_log", "write_sample_data",
-           "write_logs", "RIG_TOML", "CLOSED_LOOP_RIG", "closed_loop_truth", "closed_loop_log",
-           "Effects", "moves"]
+__all__ = [
+    "TRUE_VALUES",
+    "true_params",
+    "excitation",
+    "synth_log",
+    "write_sample_data",
+    "write_logs",
+    "RIG_TOML",
+    "CLOSED_LOOP_RIG",
+    "closed_loop_truth",
+    "closed_loop_log",
+    "Effects",
+    "moves",
+]
 
 #: The sample rig's truth: every motor and link value differs from nominal by 10-25 %.
 TRUE_VALUES = {
-    "motor.J_M": 1.6e-5, "motor.k_m": 0.046, "motor.k_E": 0.046, "motor.R_M": 2.3,
+    "motor.J_M": 1.6e-5,
+    "motor.k_m": 0.046,
+    "motor.k_E": 0.046,
+    "motor.R_M": 2.3,
     "motor.b_M": 2.0e-6,
-    "link.regime1.J": 0.12, "link.regime1.b": 0.08, "link.regime1.M_FR": 0.6,
-    "link.regime2.J": 0.025, "link.regime2.b": 0.06, "link.regime2.M_FR": 0.3,
+    "link.regime1.J": 0.12,
+    "link.regime1.b": 0.08,
+    "link.regime1.M_FR": 0.6,
+    "link.regime2.J": 0.025,
+    "link.regime2.b": 0.06,
+    "link.regime2.M_FR": 0.3,
 }
 
 RIG_TOML = """\
@@ -107,12 +126,25 @@ def excitation(t, rng, bias=6.0, amp=3.0, u_supply=12.0):
         env += level * (x_in * x_in * (3 - 2 * x_in)) * (x_out * x_out * (3 - 2 * x_out))
     u = env * bias + np.abs(env) * amp * ms
     rest = np.abs(env) == 0.0
-    u = np.where(rest, 0.05 * np.sin(2 * np.pi * 3 * t), u)     # below breakaway
+    u = np.where(rest, 0.05 * np.sin(2 * np.pi * 3 * t), u)  # below breakaway
     return np.clip(u, -u_supply, u_supply)
 
 
-def synth_log(p, seed, duration=20.0, rate=1000.0, current=True, u_noise=0.02, i_noise=0.01,
-              delay=1, offset_torque=0.0, bias=6.0, amp=3.0, nsub=8, u_cmd=None):
+def synth_log(
+    p,
+    seed,
+    duration=20.0,
+    rate=1000.0,
+    current=True,
+    u_noise=0.02,
+    i_noise=0.01,
+    delay=1,
+    offset_torque=0.0,
+    bias=6.0,
+    amp=3.0,
+    nsub=8,
+    u_cmd=None,
+):
     """One log of drive ``p``: (DataFrame time/voltage/encoder[/current], truth dict).
 
     ``u_cmd``: a command voltage per sample instead of :func:`excitation`.
@@ -125,13 +157,18 @@ def synth_log(p, seed, duration=20.0, rate=1000.0, current=True, u_noise=0.02, i
     if u_cmd is None:
         u_cmd = excitation(t, rng, bias, amp, p.experiment.u_supply)
     u_cmd = np.asarray(u_cmd, float)
-    u_app = np.concatenate([np.full(delay, u_cmd[0]), u_cmd[:n - delay]]) if delay else u_cmd
+    u_app = np.concatenate([np.full(delay, u_cmd[0]), u_cmd[: n - delay]]) if delay else u_cmd
     K_Mb = p.motor.k_m / p.motor.R_M
-    u_eff = u_app + offset_torque / K_Mb        # an offset torque acts like a voltage bias
+    u_eff = u_app + offset_torque / K_Mb  # an offset torque acts like a voltage bias
     phi, om = simulate_zoh(p.vector(), p.phi0, 0.0, u_eff.copy(), np.zeros(n), dt, nsub)
     phi, om = phi[:n], om[:n]
-    df = pd.DataFrame({"time": t, "voltage": u_cmd + u_noise * rng.standard_normal(n),
-                       "encoder": encoder_counts(phi, p.encoder.counts_per_rev)})
+    df = pd.DataFrame(
+        {
+            "time": t,
+            "voltage": u_cmd + u_noise * rng.standard_normal(n),
+            "encoder": encoder_counts(phi, p.encoder.counts_per_rev),
+        }
+    )
     if current:
         df["current"] = (u_app - p.motor.k_E * om) / p.motor.R_M + i_noise * rng.standard_normal(n)
     return df, {"t": t, "phi": phi, "omega": om, "u_applied": u_app}
@@ -162,18 +199,24 @@ def write_sample_data(log_dir, rig_dir=None, quiet=False):
     log_dir = Path(log_dir)
     rig_dir = Path(rig_dir) if rig_dir is not None else log_dir.parent
     p = true_params()
-    runs = [("run1_current.csv", 1, 20.0, True), ("run2_nocurrent.csv", 2, 20.0, False),
-            ("run3_validate.csv", 3, 10.0, True)]
+    runs = [
+        ("run1_current.csv", 1, 20.0, True),
+        ("run2_nocurrent.csv", 2, 20.0, False),
+        ("run3_validate.csv", 3, 10.0, True),
+    ]
     for name, seed, dur, cur in runs:
         df, _ = synth_log(p, seed, duration=dur, current=cur)
         _write_csv(df, log_dir / name)
         if not quiet:
             print(f"wrote {log_dir / name}: {len(df)} rows", file=sys.stderr)
-    save_params(p, rig_dir / "rig_true.toml",
-                header="True parameters of the synthetic sample rig (sysid.synth.TRUE_VALUES).\n"
-                       "Logs: input delay 1 sample, voltage noise 0.02 V, current noise 0.01 A,\n"
-                       "encoder quantization 8000 counts/rev. Made by: "
-                       "python -m sysid.synth data/logs")
+    save_params(
+        p,
+        rig_dir / "rig_true.toml",
+        header="True parameters of the synthetic sample rig (sysid.synth.TRUE_VALUES).\n"
+        "Logs: input delay 1 sample, voltage noise 0.02 V, current noise 0.01 A,\n"
+        "encoder quantization 8000 counts/rev. Made by: "
+        "python -m sysid.synth data/logs",
+    )
     atomic_write_text(rig_dir / "rig.toml", RIG_TOML)
     if not quiet:
         print(f"wrote {rig_dir / 'rig_true.toml'} and {rig_dir / 'rig.toml'}", file=sys.stderr)
@@ -182,8 +225,10 @@ def write_sample_data(log_dir, rig_dir=None, quiet=False):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sysid.synth", description=__doc__.split("\n")[0])
     ap.add_argument("log_dir", help="directory for the CSV logs (e.g. data/logs)")
-    ap.add_argument("--rig-dir", help="directory for rig.toml and rig_true.toml "
-                                      "(default: the parent of LOG_DIR)")
+    ap.add_argument(
+        "--rig-dir",
+        help="directory for rig.toml and rig_true.toml (default: the parent of LOG_DIR)",
+    )
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     write_sample_data(a.log_dir, a.rig_dir, a.quiet)
@@ -246,7 +291,7 @@ def moves(t, rng, travel=40.0, dwell=0.25):
         dx = rng.choice([-1.0, 1.0]) * rng.uniform(0.2, 1.0) * travel
         x1 = float(np.clip(x + dx, -travel, travel))
         s = np.clip((t - t0) / dur, 0.0, 1.0)
-        seg = (t >= t0)
+        seg = t >= t0
         ref = np.where(seg, x + (x1 - x) * s * s * (3 - 2 * s), ref)
         x, t0 = x1, t0 + dur + rng.uniform(0.5, 2.0) * dwell
     return ref
@@ -257,6 +302,7 @@ class Effects:
     """What the closed-loop benchmark's plant has and the model lacks: a flexible load (the
     load's share of the inertia, resonance in Hz, damping ratio), asymmetric dry friction
     (``M_FR (1 +- asym)``), a voltage gain error (applied = ``gain`` x commanded)."""
+
     load_share: float = 0.5
     resonance_hz: float = 40.0
     damping: float = 0.05
@@ -272,13 +318,13 @@ def _two_mass(x, u, Jm, Jl, ks, cs, KMb, KMa, bl, Fp, Fn, M0, eps):
     tm, wm, tl, wl = x[0], x[1], x[2], x[3]
     spring = ks * (tm - tl) + cs * (wm - wl)
     F = (Fp if wl > 0 else Fn) * math.tanh(wl / eps)
-    return np.array([wm, (KMb * u - KMa * wm - spring) / Jm, wl,
-                     (spring - bl * wl - F + M0) / Jl])
+    return np.array([wm, (KMb * u - KMa * wm - spring) / Jm, wl, (spring - bl * wl - F + M0) / Jl])
 
 
 @numba.njit(cache=True)
-def _pd_truth(x0, ref_c, n, dt, nsub, kp, kv, lim, cpr, Jm, Jl, ks, cs, KMb, KMa, bl, Fp, Fn,
-              M0, eps, gain):
+def _pd_truth(
+    x0, ref_c, n, dt, nsub, kp, kv, lim, cpr, Jm, Jl, ks, cs, KMb, KMa, bl, Fp, Fn, M0, eps, gain
+):
     """The PD loop on the two-mass plant, quantised encoder, one-sample delay: counts and
     commanded voltage per sample."""
     q = 2.0 * math.pi / cpr
@@ -308,8 +354,18 @@ def _pd_truth(x0, ref_c, n, dt, nsub, kp, kv, lim, cpr, Jm, Jl, ks, cs, KMb, KMa
     return counts, ucmd
 
 
-def closed_loop_log(p, seed, duration=20.0, rate=1000.0, kp=60.0, kv=0.12, u_limit=10.0,
-                    effects: Effects | None = None, offset_torque=0.0, travel=40.0):
+def closed_loop_log(
+    p,
+    seed,
+    duration=20.0,
+    rate=1000.0,
+    kp=60.0,
+    kv=0.12,
+    u_limit=10.0,
+    effects: Effects | None = None,
+    offset_torque=0.0,
+    travel=40.0,
+):
     """One closed-loop record of the fixed-ratio drive ``p`` under the PD loop of
     :data:`CLOSED_LOOP_RIG` (``u = kp kv (r - q) - kv omega``, ``average2`` speed, clipped,
     one-sample delay, quantised encoder): DataFrame ``time, voltage, encoder, reference``
@@ -338,14 +394,41 @@ def closed_loop_log(p, seed, duration=20.0, rate=1000.0, kp=60.0, kv=0.12, u_lim
     ks = wr * wr / (1 / Jm + 1 / Jl)
     cs = 2 * e.damping * wr / (1 / Jm + 1 / Jl)
     if rigid:
-        counts, ucmd = _pd_model(p.vector(), ref_c, n, dt, 8, kp, kv, u_limit, cpr,
-                                 offset_torque / KMb)
+        counts, ucmd = _pd_model(
+            p.vector(), ref_c, n, dt, 8, kp, kv, u_limit, cpr, offset_torque / KMb
+        )
     else:
-        counts, ucmd = _pd_truth(np.zeros(4), ref_c, n, dt, 16, kp, kv, u_limit, cpr, Jm, Jl,
-                                 ks, cs, KMb, KMa, bl, F * (1 + e.asym), F * (1 - e.asym),
-                                 offset_torque, 0.05, e.gain)
-    return pd.DataFrame({"time": t, "voltage": ucmd, "encoder": counts.astype(np.int64),
-                         "reference": np.round(ref_c, 3)})
+        counts, ucmd = _pd_truth(
+            np.zeros(4),
+            ref_c,
+            n,
+            dt,
+            16,
+            kp,
+            kv,
+            u_limit,
+            cpr,
+            Jm,
+            Jl,
+            ks,
+            cs,
+            KMb,
+            KMa,
+            bl,
+            F * (1 + e.asym),
+            F * (1 - e.asym),
+            offset_torque,
+            0.05,
+            e.gain,
+        )
+    return pd.DataFrame(
+        {
+            "time": t,
+            "voltage": ucmd,
+            "encoder": counts.astype(np.int64),
+            "reference": np.round(ref_c, 3),
+        }
+    )
 
 
 @numba.njit(cache=True)

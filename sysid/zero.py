@@ -28,6 +28,7 @@ is 0).
 >>> shifted(e, 2.0).phi.tolist(), shifted(e, 2.0).z.tolist(), e.phi.tolist()
 ([2.0, 2.0, 2.0], [2.0, 2.0, 2.0], [0.0, 0.0, 0.0])
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -45,7 +46,7 @@ __all__ = ["shifted", "coarse_zeros", "period", "GRID", "WEAK_CRANK_DEG", "held_
 GRID = 48
 #: A 95 % interval of the zero wider than this (degrees of crank, each side) is a warning.
 WEAK_CRANK_DEG = 5.0
-_EVERY = 4          # the coarse search uses every 4th sample
+_EVERY = 4  # the coarse search uses every 4th sample
 
 
 def period(K_G: float) -> float:
@@ -57,8 +58,7 @@ def shifted(est: KalmanEstimate, dz: float) -> KalmanEstimate:
     """The states with the angle (and the encoder cells) shifted by ``dz`` rad."""
     if dz == 0.0:
         return est
-    return dataclasses.replace(est, phi=est.phi + dz,
-                               z=None if est.z is None else est.z + dz)
+    return dataclasses.replace(est, phi=est.phi + dz, z=None if est.z is None else est.z + dz)
 
 
 def _rows(est, u, template, names, const, tied, zero_speed, edge=20):
@@ -104,11 +104,11 @@ def paired_t(r_best, r_alt, block=BLOCK) -> float:
     >>> paired_t(r, r + 0.02 * e) < 2 < paired_t(r, r + 0.5 * e)
     True
     """
-    d = r_alt ** 2 - r_best ** 2
+    d = r_alt**2 - r_best**2
     nb = len(d) // block
     if nb < 2:
         return float("inf")
-    s = d[:nb * block].reshape(nb, block).sum(axis=1)
+    s = d[: nb * block].reshape(nb, block).sum(axis=1)
     sd = float(np.std(s, ddof=1))
     return float(s.sum() / (math.sqrt(nb) * sd)) if sd > 0 else float("inf")
 
@@ -134,8 +134,9 @@ def _ss(parts) -> float:
     return float(yy - (bv / d) @ th)
 
 
-def coarse_zeros(states, voltages, template, plan, logs, zero_speed, K_G,
-                 sweeps: int = 2) -> tuple[dict[int, float], dict[int, float]]:
+def coarse_zeros(
+    states, voltages, template, plan, logs, zero_speed, K_G, sweeps: int = 2
+) -> tuple[dict[int, float], dict[int, float]]:
     """The coarse zero (rad, in ``[0, 2 pi K_G)``) of each log of ``logs`` (indices), the
     states given with zero 0 (see the module docstring), and ``{log: another zero that fits
     about as well}`` for the ambiguous ones.
@@ -149,8 +150,7 @@ def coarse_zeros(states, voltages, template, plan, logs, zero_speed, K_G,
     grid = np.arange(GRID) * step
 
     def rows(i, z):
-        return _rows(shifted(states[i], z), voltages[i], template, names, const, tied,
-                     zero_speed)
+        return _rows(shifted(states[i], z), voltages[i], template, names, const, tied, zero_speed)
 
     zeros = {i: 0.0 for i in logs}
     blocks = {i: _Normal(*rows(i, 0.0)) for i in range(len(states))}
@@ -159,16 +159,21 @@ def coarse_zeros(states, voltages, template, plan, logs, zero_speed, K_G,
         def cost(z):
             own = _Normal(*rows(i, z))
             return _ss([own] + ([blocks[j] for j in blocks if j != i] if joint else []))
+
         c = np.array([cost(z) for z in grid])
         k = int(np.argmin(c))
-        r = minimize_scalar(cost, bounds=(grid[k] - step, grid[k] + step), method="bounded",
-                            options={"xatol": 1e-3 * step})
+        r = minimize_scalar(
+            cost,
+            bounds=(grid[k] - step, grid[k] + step),
+            method="bounded",
+            options={"xatol": 1e-3 * step},
+        )
         z = float(r.x % P) if r.fun <= c[k] else float(grid[k])
         return z, c, cost
 
     last = {}
     known = [j for j in range(len(states)) if j not in zeros]
-    for i in logs:                                   # alone (or with the known-zero logs)
+    for i in logs:  # alone (or with the known-zero logs)
         if known:
             break
         zeros[i], last[i], _ = search(i, joint=False)
@@ -183,8 +188,12 @@ def coarse_zeros(states, voltages, template, plan, logs, zero_speed, K_G,
     best = _residual(full)
     for i, (c, cost) in last.items():
         for k in _local_minima(c, exclude=zeros[i] / step):
-            r = minimize_scalar(cost, bounds=(grid[k] - step, grid[k] + step),
-                                method="bounded", options={"xatol": 1e-3 * step})
+            r = minimize_scalar(
+                cost,
+                bounds=(grid[k] - step, grid[k] + step),
+                method="bounded",
+                options={"xatol": 1e-3 * step},
+            )
             alt = list(full)
             alt[i] = rows(i, r.x)
             if paired_t(best, _residual(alt)) < 2.0:
@@ -210,6 +219,10 @@ def held_out_zero(simulate_cost, K_G) -> float:
     c = np.array([simulate_cost(z) for z in grid])
     k = int(np.argmin(c))
     step = P / GRID
-    r = minimize_scalar(simulate_cost, bounds=(grid[k] - step, grid[k] + step),
-                        method="bounded", options={"xatol": 1e-4 * step})
+    r = minimize_scalar(
+        simulate_cost,
+        bounds=(grid[k] - step, grid[k] + step),
+        method="bounded",
+        options={"xatol": 1e-4 * step},
+    )
     return float(r.x % P) if r.fun <= c[k] else float(grid[k])

@@ -4,6 +4,7 @@ Checked against independent computations: the one-step leave-out estimate of the
 error against an actual refit without the fold (scipy's least squares on the other folds'
 rows), the inverse's leave-out against a fresh LS on the kept rows, and the report holding
 the chosen method's values (table, parameter file, simulation)."""
+
 import numpy as np
 import pytest
 from scipy.optimize import least_squares
@@ -27,12 +28,19 @@ def test_leave_out_step_matches_a_refit(res):
     against least squares run to convergence on the other folds' rows."""
     oe, r = res.oe, res.oe.residual
     keep = np.setdiff1d(np.arange(sum(len(u) for u in r.voltages)), fold_rows(r, oe.folds[0]))
-    fit = least_squares(lambda x: r(x)[keep], oe.x, jac=lambda x: r.jacobian(x)[keep],
-                        bounds=(r.lb, r.ub), x_scale="jac", xtol=1e-10, ftol=1e-12)
+    fit = least_squares(
+        lambda x: r(x)[keep],
+        oe.x,
+        jac=lambda x: r.jacobian(x)[keep],
+        bounds=(r.lb, r.ub),
+        x_scale="jac",
+        xtol=1e-10,
+        ftol=1e-12,
+    )
     step, refit = oe.fold_x[0], fit.x
     sd = np.sqrt(np.diag(oe.cov)) / r.scale
     assert np.all(np.abs(step - refit) < 0.2 * sd + 1e-9), (step - refit) / sd
-    assert np.max(np.abs(step - oe.x) / sd) > 0.05       # the fold does move the estimate
+    assert np.max(np.abs(step - oe.x) / sd) > 0.05  # the fold does move the estimate
 
 
 def test_inverse_leave_out_is_the_ls_without_the_rows(res):
@@ -52,13 +60,15 @@ def test_the_report_holds_the_chosen_estimate(res):
     assert res.reported == res.oe.theta
     ident = res.params.identification
     assert ident["choice"]["method"] == c.method and "predicts" in ident["choice"]["reason"]
-    assert ident["link"]["regime1"]["J"]["inverse"]["estimate"] == \
-        t.loc["link.regime1.J", "inverse_estimate"]
+    assert (
+        ident["link"]["regime1"]["J"]["inverse"]["estimate"]
+        == t.loc["link.regime1.J", "inverse_estimate"]
+    )
 
 
 def test_a_refinement_that_predicts_worse_is_not_reported():
     assert choose({"inverse": 2.0, "output_error": 2.5, "didim": 3.0}).method == "inverse"
-    assert choose({"inverse": 2.0, "output_error": 2.0}).method == "inverse"       # a tie
+    assert choose({"inverse": 2.0, "output_error": 2.0}).method == "inverse"  # a tie
     assert choose({"inverse": 2.0, "output_error": float("nan")}).method == "inverse"
     c = choose({"inverse": 2.0, "output_error": 1.0, "didim": 1.5}, unit="counts")
     assert c.method == "output_error" and "1 counts against 2 for inverse LS" in c.reason

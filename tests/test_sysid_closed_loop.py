@@ -8,6 +8,7 @@ independent evaluation of it on the logged counts), the inverse, output-error an
 estimates all reported with intervals, the reported one chosen by held-out prediction and
 right where the model is, never worse than the inverse estimate where it is not, and bad
 input refused naming file and key."""
+
 import math
 
 import numpy as np
@@ -28,7 +29,8 @@ def _logs(d, effects=None, n=3, duration=12.0):
     paths = []
     for s in range(1, n + 1):
         closed_loop_log(p, s, duration=duration, effects=effects, offset_torque=M0).to_csv(
-            d / f"cl{s}.csv", index=False)
+            d / f"cl{s}.csv", index=False
+        )
         paths.append(d / f"cl{s}.csv")
     (d / "rig.toml").write_text(CLOSED_LOOP_RIG)
     return p, paths
@@ -36,9 +38,14 @@ def _logs(d, effects=None, n=3, duration=12.0):
 
 def _errors(res, p, method):
     t = res.to_pandas().set_index("name")
-    J = t.loc["motor.J_M", f"{method}_estimate"] + t.loc["link.regime1.J", f"{method}_estimate"] / K2
-    return {"J": J / (p.motor.J_M + p.regime1.J / K2) - 1,
-            "M_FR": t.loc["link.regime1.M_FR", f"{method}_estimate"] / p.regime1.M_FR - 1}
+    J = (
+        t.loc["motor.J_M", f"{method}_estimate"]
+        + t.loc["link.regime1.J", f"{method}_estimate"] / K2
+    )
+    return {
+        "J": J / (p.motor.J_M + p.regime1.J / K2) - 1,
+        "M_FR": t.loc["link.regime1.M_FR", f"{method}_estimate"] / p.regime1.M_FR - 1,
+    }
 
 
 def test_records_obey_the_declared_law(tmp_path):
@@ -46,14 +53,17 @@ def test_records_obey_the_declared_law(tmp_path):
     here sample by sample, independently of the generator), clipped part of the time."""
     p, paths = _logs(tmp_path, n=1, duration=6.0)
     import pandas as pd
+
     df = pd.read_csv(paths[0])
     spec = ControllerSpec("pd", kp=60.0, kv=0.12, u_limit=10.0)
     q = 2 * math.pi / 8000
     c, r, u = df.encoder.to_numpy() * q, df.reference.to_numpy() * q, df.voltage.to_numpy()
-    law = [pd_voltage(spec, r[k], c[k], c[max(k - 1, 0)], c[max(k - 2, 0)], 1e-3)
-           for k in range(len(u))]
-    np.testing.assert_allclose(law[2:], u[2:], atol=2e-3)       # the reference rounded
-    assert 0.002 < np.mean(np.abs(u) >= 10.0 - 1e-9) < 0.1        # saturating part of the time
+    law = [
+        pd_voltage(spec, r[k], c[k], c[max(k - 1, 0)], c[max(k - 2, 0)], 1e-3)
+        for k in range(len(u))
+    ]
+    np.testing.assert_allclose(law[2:], u[2:], atol=2e-3)  # the reference rounded
+    assert 0.002 < np.mean(np.abs(u) >= 10.0 - 1e-9) < 0.1  # saturating part of the time
 
 
 @pytest.fixture(scope="module")
@@ -72,8 +82,8 @@ def test_model_right_reported_within_1_and_3_percent(right):
     assert abs(err["J"]) < 0.01 and abs(err["M_FR"]) < 0.03, err
     t = res.to_pandas().set_index("name")
     assert t.loc["offset.M_0", "estimate"] == pytest.approx(M0, rel=0.03)
-    assert t.loc["motor.J_M", "status"] == "combination"            # rotor + load, one inertia
-    for m in ("inverse", "output_error", "didim"):                   # every method, intervals
+    assert t.loc["motor.J_M", "status"] == "combination"  # rotor + load, one inertia
+    for m in ("inverse", "output_error", "didim"):  # every method, intervals
         row = t.loc["link.regime1.M_FR"]
         assert row[f"{m}_ci95_low"] < row[f"{m}_estimate"] < row[f"{m}_ci95_high"], m
     ident = res.params.identification
@@ -97,8 +107,17 @@ def test_model_lacks_flexibility_and_asymmetric_friction(tmp_path):
 def _fails(tmp_path, capsys, rig_text, logs, *match):
     (tmp_path / "bad.toml").write_text(rig_text)
     out = tmp_path / "out.toml"
-    rc = main(["identify", *map(str, logs), "--rig", str(tmp_path / "bad.toml"), "-o",
-               str(out), "--quiet"])
+    rc = main(
+        [
+            "identify",
+            *map(str, logs),
+            "--rig",
+            str(tmp_path / "bad.toml"),
+            "-o",
+            str(out),
+            "--quiet",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and not out.exists(), err
     assert err.startswith("dsd: error: ") and err.count("\n") == 1
@@ -110,19 +129,52 @@ def test_bad_controller_input(tmp_path, capsys):
     p, paths = _logs(tmp_path, n=1, duration=3.0)
     rig = str(tmp_path / "bad.toml")
     text = CLOSED_LOOP_RIG
-    _fails(tmp_path, capsys, text.replace('kind = "pd"', 'kind = "pid"'), paths, rig,
-           "'controller.kind' must be one of 'pd'", "got 'pid'")
-    _fails(tmp_path, capsys, text.replace('kind = "pd"', 'kind = "backstepping"'), paths, rig,
-           "backstepping")
-    _fails(tmp_path, capsys, text.replace("kp = 60.0\n", ""), paths, rig,
-           "'controller.kp' is missing")
-    _fails(tmp_path, capsys, text.replace("kv = 0.12", "kv = -0.12"), paths, rig,
-           "'controller.kv' must be a number > 0")
-    _fails(tmp_path, capsys, text.replace('speed = "average2"', 'speed = "kalman"'), paths,
-           rig, "'controller.speed'")
+    _fails(
+        tmp_path,
+        capsys,
+        text.replace('kind = "pd"', 'kind = "pid"'),
+        paths,
+        rig,
+        "'controller.kind' must be one of 'pd'",
+        "got 'pid'",
+    )
+    _fails(
+        tmp_path,
+        capsys,
+        text.replace('kind = "pd"', 'kind = "backstepping"'),
+        paths,
+        rig,
+        "backstepping",
+    )
+    _fails(
+        tmp_path, capsys, text.replace("kp = 60.0\n", ""), paths, rig, "'controller.kp' is missing"
+    )
+    _fails(
+        tmp_path,
+        capsys,
+        text.replace("kv = 0.12", "kv = -0.12"),
+        paths,
+        rig,
+        "'controller.kv' must be a number > 0",
+    )
+    _fails(
+        tmp_path,
+        capsys,
+        text.replace('speed = "average2"', 'speed = "kalman"'),
+        paths,
+        rig,
+        "'controller.speed'",
+    )
     _fails(tmp_path, capsys, text + "ki = 3.0\n", paths, rig, "unknown key 'controller.ki'")
     import pandas as pd
-    pd.read_csv(paths[0]).drop(columns=["reference"]).to_csv(tmp_path / "noref.csv",
-                                                             index=False)
-    _fails(tmp_path, capsys, text, [tmp_path / "noref.csv"], "noref.csv",
-           "missing column 'reference'", "declares the [controller]")
+
+    pd.read_csv(paths[0]).drop(columns=["reference"]).to_csv(tmp_path / "noref.csv", index=False)
+    _fails(
+        tmp_path,
+        capsys,
+        text,
+        [tmp_path / "noref.csv"],
+        "noref.csv",
+        "missing column 'reference'",
+        "declares the [controller]",
+    )

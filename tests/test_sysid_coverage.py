@@ -1,5 +1,6 @@
 """Several seeds with known truth: accuracy bounds hold for each, 95 % intervals cover the truth
 in about 95 % of cases (slow: 12 identifications)."""
+
 import pytest
 
 from sysid.identification import identify
@@ -18,8 +19,9 @@ def test_accuracy_and_interval_coverage_over_seeds(tmp_path):
     for s in SEEDS:
         d = tmp_path / f"s{s}"
         d.mkdir()
-        res = identify(write_logs(d, p, seeds=(1000 + 2 * s, 1001 + 2 * s), duration=10.0),
-                       rig, starts=1)
+        res = identify(
+            write_logs(d, p, seeds=(1000 + 2 * s, 1001 + 2 * s), duration=10.0), rig, starts=1
+        )
         for row in res.table:
             k = row["name"]
             if k not in TRUE_VALUES:

@@ -1,6 +1,7 @@
 """The encoder zero per log (issue 11, part 3): an incremental encoder starts at an arbitrary
 count, and on a crank drive the angle matters.  ``[options] encoder_zero`` is the default,
 ``[logs."NAME"] encoder_zero`` a log's own, ``"estimate"`` fits it from the data."""
+
 import math
 import re
 
@@ -15,7 +16,7 @@ from sysid.synth import RIG_TOML, TRUE_VALUES, synth_log, true_params, write_log
 
 Q = 2 * math.pi / 8000
 PERIOD = 2 * math.pi * 66.0
-OFFSETS = (-734121, 402317)          # arbitrary start counts
+OFFSETS = (-734121, 402317)  # arbitrary start counts
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +38,11 @@ def _shifted(d, paths):
 
 
 def _rig(d, extra, name="rig2.toml"):
-    (d / name).write_text(RIG_TOML.replace("input_delay = 1", "input_delay = 1\n" + extra)
-                          if not extra.startswith("[") else RIG_TOML + extra)
+    (d / name).write_text(
+        RIG_TOML.replace("input_delay = 1", "input_delay = 1\n" + extra)
+        if not extra.startswith("[")
+        else RIG_TOML + extra
+    )
     return load_rig(d / name)
 
 
@@ -46,8 +50,9 @@ def test_per_log_zero_in_the_rig_file(zeroed, tmp_path):
     """Each log with its own known zero: the same identification as the zeroed logs."""
     d, paths, a = zeroed
     shifted = _shifted(tmp_path, paths)
-    table = "".join(f'[logs."{p.name}"]\nencoder_zero = {-off * Q!r}\n'
-                    for p, off in zip(shifted, OFFSETS))
+    table = "".join(
+        f'[logs."{p.name}"]\nencoder_zero = {-off * Q!r}\n' for p, off in zip(shifted, OFFSETS)
+    )
     b = identify(shifted, _rig(tmp_path, table), starts=1)
     for ra, rb in zip(a.table, b.table):
         assert rb["estimate"] == pytest.approx(ra["estimate"], rel=1e-6), ra["name"]
@@ -70,7 +75,7 @@ def test_estimated_zero_gives_the_accuracy_of_zeroed_logs(zeroed, tmp_path):
         r = tb.loc[f"encoder_zero[{p.name}]"]
         true = (-off * Q) % PERIOD
         assert r["status"] == "identified" and abs(r["estimate"] - true) < 3 * r["std_error"]
-        assert r["std_error"] / 66.0 < math.radians(0.5)          # under half a crank degree
+        assert r["std_error"] / 66.0 < math.radians(0.5)  # under half a crank degree
     assert "encoder_zero" in b.timing
     assert set(b.params.identification["encoder_zero"]) == {p.name for p in shifted}
 
@@ -82,8 +87,7 @@ def test_zero_the_data_cannot_pin_down_is_a_warning(zeroed, tmp_path):
     d, paths, _ = zeroed
     p0 = true_params().with_values({"experiment.phi0": 5.0})
     t = np.arange(6000) * 1e-3
-    df, tr = synth_log(p0, 5, duration=6.0, current=False,
-                       u_cmd=1.2 * np.sin(2 * np.pi * 3.0 * t))
+    df, tr = synth_log(p0, 5, duration=6.0, current=False, u_cmd=1.2 * np.sin(2 * np.pi * 3.0 * t))
     assert np.ptp(tr["phi"]) / 66.0 < math.radians(3)
     df["encoder"] += 123457
     df.to_csv(tmp_path / "osc.csv", index=False)
@@ -117,21 +121,39 @@ def test_held_out_log_with_an_unknown_zero(zeroed, tmp_path):
 
 def test_fixed_ratio_and_bad_values(tmp_path, capsys):
     from sysid.synth import write_logs as wl
+
     p = true_params(fixed_ratio_KD=3.0)
     paths = wl(tmp_path, p, seeds=(1311,), duration=6.0, currents=(True,))
-    text = (RIG_TOML.replace("lam = 1.6922", "K_D = 3.0").replace('phi0 = "extreme"', "phi0 = 0.0")
-            .replace("input_delay = 1", 'input_delay = 1\nencoder_zero = "estimate"'))
+    text = (
+        RIG_TOML.replace("lam = 1.6922", "K_D = 3.0")
+        .replace('phi0 = "extreme"', "phi0 = 0.0")
+        .replace("input_delay = 1", 'input_delay = 1\nencoder_zero = "estimate"')
+    )
     (tmp_path / "fr.toml").write_text(text)
     res = identify(paths, load_rig(tmp_path / "fr.toml"), starts=1)
     assert any("fixed-ratio drive" in n and "taken as 0" in n for n in res.notes)
     assert not any(r["name"].startswith("encoder_zero[") for r in res.table)
-    for bad, where in (('encoder_zero = "guess"', "options.encoder_zero"),
-                       ('[logs."a.csv"]\nencoder_zero = true', 'logs."a.csv".encoder_zero')):
+    for bad, where in (
+        ('encoder_zero = "guess"', "options.encoder_zero"),
+        ('[logs."a.csv"]\nencoder_zero = true', 'logs."a.csv".encoder_zero'),
+    ):
         rig = tmp_path / "bad.toml"
-        rig.write_text(RIG_TOML.replace("input_delay = 1", "input_delay = 1\n" + bad)
-                       if not bad.startswith("[") else RIG_TOML + bad + "\n")
-        rc = main(["identify", str(paths[0]), "--rig", str(rig), "-o",
-                   str(tmp_path / "o.toml"), "--quiet"])
+        rig.write_text(
+            RIG_TOML.replace("input_delay = 1", "input_delay = 1\n" + bad)
+            if not bad.startswith("[")
+            else RIG_TOML + bad + "\n"
+        )
+        rc = main(
+            [
+                "identify",
+                str(paths[0]),
+                "--rig",
+                str(rig),
+                "-o",
+                str(tmp_path / "o.toml"),
+                "--quiet",
+            ]
+        )
         err = capsys.readouterr().err
         assert rc == 2 and str(rig) in err and where in err and '"estimate"' in err, err
         assert not (tmp_path / "o.toml").exists()

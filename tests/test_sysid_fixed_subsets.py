@@ -16,6 +16,7 @@ The fast test takes a seeded sample of subsets (with the empty, full, one-parame
 all-but-one sets); the slow one takes all 2^11 + 2^8.  A second part runs the whole
 identification (output error too) on the issue's cases.
 """
+
 import itertools
 
 import numpy as np
@@ -40,18 +41,30 @@ def _exact(fr, current, dur=2.5):
         u = tr["u_applied"]
         acc = omega_dot(tr["phi"], tr["omega"], u, p)
         z = np.zeros(len(u))
-        logs.append(Log(f"s{seed}.csv", tr["t"], u, df.encoder.to_numpy(float),
-                        df.current.to_numpy() if cur else None))
-        states.append(KalmanEstimate(tr["t"], tr["phi"], tr["omega"], acc, z, z, z + 1e-9,
-                                     0.0, True, 0.0, tr["phi"]))
+        logs.append(
+            Log(
+                f"s{seed}.csv",
+                tr["t"],
+                u,
+                df.encoder.to_numpy(float),
+                df.current.to_numpy() if cur else None,
+            )
+        )
+        states.append(
+            KalmanEstimate(
+                tr["t"], tr["phi"], tr["omega"], acc, z, z, z + 1e-9, 0.0, True, 0.0, tr["phi"]
+            )
+        )
         us.append(u)
     known = PartialParams({k: v for k, v in p.items() if k.split(".")[0] in KNOWN})
     return p, ident.LogSet(logs, []), ident.SmoothedLogs(states, us), known
 
 
-@pytest.fixture(scope="module", params=[(False, True), (False, False), (True, True),
-                                        (True, False)],
-                ids=["crank-current", "crank-no-current", "ratio-current", "ratio-no-current"])
+@pytest.fixture(
+    scope="module",
+    params=[(False, True), (False, False), (True, True), (True, False)],
+    ids=["crank-current", "crank-no-current", "ratio-current", "ratio-no-current"],
+)
 def case(request):
     fr, current = request.param
     return (fr, current, *_exact(fr, current))
@@ -76,8 +89,12 @@ def _expect_refusal(sub, fr, current):
 
 def _damping_only(sub, fr, current):
     """No current, R_M fixed, no k and no fully fixed group: the damping gives k."""
-    return (not current and "motor.R_M" in sub and not {"motor.k_m", "motor.k_E"} & sub
-            and not any(g <= sub for g in _groups(fr)))
+    return (
+        not current
+        and "motor.R_M" in sub
+        and not {"motor.k_m", "motor.k_E"} & sub
+        and not any(g <= sub for g in _groups(fr))
+    )
 
 
 def _check(sub, fr, current, p, logset, sm, known):
@@ -102,8 +119,10 @@ def _check(sub, fr, current, p, logset, sm, known):
         if r["status"] != "combination" and not damping:
             assert r["estimate"] == pytest.approx(truth[k], rel=1e-6), (sub, r)
     K = 66.0 * 3.0
-    sums = {"J_M + J_1/(K_G K_D)^2": truth["motor.J_M"] + truth["link.regime1.J"] / K ** 2,
-            "b_M + b_1/(K_G K_D)^2": truth["motor.b_M"] + truth["link.regime1.b"] / K ** 2}
+    sums = {
+        "J_M + J_1/(K_G K_D)^2": truth["motor.J_M"] + truth["link.regime1.J"] / K**2,
+        "b_M + b_1/(K_G K_D)^2": truth["motor.b_M"] + truth["link.regime1.b"] / K**2,
+    }
     for c in phys.combos:
         if c["expression"] in sums and not damping:
             assert c["estimate"] == pytest.approx(sums[c["expression"]], rel=1e-6), (sub, c)
@@ -125,8 +144,9 @@ def _subsets(fr, sample=None, seed=0):
     if sample is None:
         return every
     rng = np.random.default_rng(seed)
-    edge = [(), tuple(keys)] + [(k,) for k in keys] + [tuple(x for x in keys if x != k)
-                                                     for k in keys]
+    edge = (
+        [(), tuple(keys)] + [(k,) for k in keys] + [tuple(x for x in keys if x != k) for k in keys]
+    )
     pick = rng.choice(len(every), size=sample, replace=False)
     return edge + [every[i] for i in pick]
 
@@ -156,35 +176,60 @@ def _rig_file(tmp_path, p, fixed, offset=False):
     lines = []
     for sec in KNOWN:
         lines.append(f"[{sec}]")
-        lines += [f"{k.split('.', 1)[1]} = {v!r}" for k, v in p.items() if k.startswith(sec)
-                  and not isinstance(v, str)]
-        lines += [f'{k.split(".", 1)[1]} = "{v}"' for k, v in p.items() if k.startswith(sec)
-                  and isinstance(v, str)]
+        lines += [
+            f"{k.split('.', 1)[1]} = {v!r}"
+            for k, v in p.items()
+            if k.startswith(sec) and not isinstance(v, str)
+        ]
+        lines += [
+            f'{k.split(".", 1)[1]} = "{v}"'
+            for k, v in p.items()
+            if k.startswith(sec) and isinstance(v, str)
+        ]
     lines.append("[fixed]")
     lines += [f"{k} = {dict(p.items())[k]!r}" for k in fixed]
     lines += ["[options]", "input_delay = 1", f"offset = {str(offset).lower()}"]
     (tmp_path / "rig.toml").write_text("\n".join(lines) + "\n")
     from sysid.rig import load_rig
+
     return load_rig(tmp_path / "rig.toml")
 
 
 @pytest.fixture(scope="module")
 def ratio_logs(tmp_path_factory):
     from sysid.synth import write_logs
+
     d = tmp_path_factory.mktemp("ratio")
     p = true_params(fixed_ratio_KD=3.0)
-    return p, d, write_logs(d, p, seeds=(61, 62), duration=6.0, currents=(False, False),
-                            offset_torque=0.003)
+    return (
+        p,
+        d,
+        write_logs(
+            d, p, seeds=(61, 62), duration=6.0, currents=(False, False), offset_torque=0.003
+        ),
+    )
 
 
-@pytest.mark.parametrize("fixed", [
-    ("motor.R_M", "motor.k_E", "motor.k_m", "motor.J_M"),        # 'a_M' is not in list
-    ("motor.R_M", "motor.k_E", "motor.k_m", "motor.b_M"),        # KeyError: 'c_M'
-    ("motor.R_M", "motor.k_m"),                                  # the Inteco case
-    ("motor.R_M", "link.regime1.J"),                             # the scale from the damping
-    ("motor.R_M", "motor.k_E", "motor.k_m", "motor.b_M", "motor.J_M", "link.regime1.J",
-     "link.regime1.b", "link.regime1.M_FR"),                     # nothing left but the offset
-], ids=["J_M", "k_E-k_m-b_M", "R-k", "R-J_1", "all"])
+@pytest.mark.parametrize(
+    "fixed",
+    [
+        ("motor.R_M", "motor.k_E", "motor.k_m", "motor.J_M"),  # 'a_M' is not in list
+        ("motor.R_M", "motor.k_E", "motor.k_m", "motor.b_M"),  # KeyError: 'c_M'
+        ("motor.R_M", "motor.k_m"),  # the Inteco case
+        ("motor.R_M", "link.regime1.J"),  # the scale from the damping
+        (
+            "motor.R_M",
+            "motor.k_E",
+            "motor.k_m",
+            "motor.b_M",
+            "motor.J_M",
+            "link.regime1.J",
+            "link.regime1.b",
+            "link.regime1.M_FR",
+        ),  # nothing left but the offset
+    ],
+    ids=["J_M", "k_E-k_m-b_M", "R-k", "R-J_1", "all"],
+)
 def test_fixed_ratio_axis_with_offset(ratio_logs, tmp_path, fixed):
     """The ball-screw axis of the issue: a fixed-ratio drive without current, offset on, the
     motor constants from the datasheet; no traceback, fixed values held, the rest right."""
@@ -196,28 +241,32 @@ def test_fixed_ratio_axis_with_offset(ratio_logs, tmp_path, fixed):
     for k in fixed:
         assert t.loc[k, "status"] == "fixed" and t.loc[k, "estimate"] == truth[k]
     K = 66.0 * 3.0
-    S = truth["motor.J_M"] + truth["link.regime1.J"] / K ** 2
+    S = truth["motor.J_M"] + truth["link.regime1.J"] / K**2
     est = res.params
-    assert est.motor.J_M + est.regime1.J / K ** 2 == pytest.approx(S, rel=0.02)
+    assert est.motor.J_M + est.regime1.J / K**2 == pytest.approx(S, rel=0.02)
     assert est.regime1.M_FR == pytest.approx(truth["link.regime1.M_FR"], rel=0.05)
     assert t.loc["offset.M_0", "estimate"] == pytest.approx(0.003, rel=0.1)
     if "motor.J_M" in fixed and "link.regime1.J" not in fixed:
         assert est.regime1.J == pytest.approx(truth["link.regime1.J"], rel=0.1)
     if not {"motor.J_M", "link.regime1.J"} & set(fixed):
-        assert t.loc["motor.J_M", "status"] == t.loc["link.regime1.J", "status"] == \
-            "combination"
+        assert t.loc["motor.J_M", "status"] == t.loc["link.regime1.J", "status"] == "combination"
 
 
 def test_crank_scale_from_a_fixed_inertia(tmp_path):
     """No current and no R_M: k_m and J_M from a datasheet give the scale (R_M derived)."""
     from sysid.synth import TRUE_VALUES, write_logs
+
     p = true_params()
     rig = _rig_file(tmp_path, p, ("motor.k_m", "motor.J_M"))
-    res = ident.identify(write_logs(tmp_path, p, seeds=(71, 72), duration=8.0,
-                                    currents=(False, False)), rig, starts=1)
+    res = ident.identify(
+        write_logs(tmp_path, p, seeds=(71, 72), duration=8.0, currents=(False, False)),
+        rig,
+        starts=1,
+    )
     t = res.to_pandas().set_index("name")
     assert t.loc["motor.R_M", "status"] == "derived" and "s_K" in res.oe.names
     for k in ("motor.R_M", "link.regime1.J", "link.regime2.J", "link.regime1.M_FR"):
         assert t.loc[k, "estimate"] == pytest.approx(TRUE_VALUES[k], rel=0.03), k
-    assert t.loc["motor.R_M", "ci95_low"] < TRUE_VALUES["motor.R_M"] < \
-        t.loc["motor.R_M", "ci95_high"]
+    assert (
+        t.loc["motor.R_M", "ci95_low"] < TRUE_VALUES["motor.R_M"] < t.loc["motor.R_M", "ci95_high"]
+    )

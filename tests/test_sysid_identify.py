@@ -1,4 +1,5 @@
 """``dsd identify`` on logs with known truth: accuracy, output file, report, validation."""
+
 import math
 
 import numpy as np
@@ -12,8 +13,14 @@ from sysid.rig import load_rig
 from sysid.synth import RIG_TOML, TRUE_VALUES, true_params, write_logs
 
 DATA = __import__("pathlib").Path(__file__).resolve().parents[1] / "data"
-INERTIA_MOTOR = ("motor.J_M", "link.regime1.J", "link.regime2.J", "motor.k_m", "motor.k_E",
-                 "motor.R_M")
+INERTIA_MOTOR = (
+    "motor.J_M",
+    "link.regime1.J",
+    "link.regime2.J",
+    "motor.k_m",
+    "motor.k_E",
+    "motor.R_M",
+)
 DRY = ("link.regime1.M_FR", "link.regime2.M_FR")
 
 
@@ -35,17 +42,31 @@ def test_cli_on_shipped_sample_data(tmp_path, capsys):
         c0 = int(df.encoder.iloc[0])
         df["encoder"] = (df.encoder - c0) % 65536
         df.to_csv(tmp_path / f"{name}_16bit.csv", index=False)
-    rig = (DATA / "rig.toml").read_text().replace(
-        "input_delay = 1", f"input_delay = 1\nencoder_zero = {c0 * 2 * math.pi / 8000!r}")
+    rig = (
+        (DATA / "rig.toml")
+        .read_text()
+        .replace("input_delay = 1", f"input_delay = 1\nencoder_zero = {c0 * 2 * math.pi / 8000!r}")
+    )
     (tmp_path / "rig.toml").write_text(rig)
-    rc = main(["identify", str(tmp_path / "run1_current_16bit.csv"),
-               str(tmp_path / "run2_nocurrent_16bit.csv"), "--rig", str(tmp_path / "rig.toml"),
-               "-o", str(out), "--report", str(rep),
-               "--validate", str(tmp_path / "run3_validate_16bit.csv")])
+    rc = main(
+        [
+            "identify",
+            str(tmp_path / "run1_current_16bit.csv"),
+            str(tmp_path / "run2_nocurrent_16bit.csv"),
+            "--rig",
+            str(tmp_path / "rig.toml"),
+            "-o",
+            str(out),
+            "--report",
+            str(rep),
+            "--validate",
+            str(tmp_path / "run3_validate_16bit.csv"),
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 0, err
     assert "16-bit rollover" in err and "unwrapped" in err and "output error" in err
-    p = load_params(out)                       # the output is a complete parameter file
+    p = load_params(out)  # the output is a complete parameter file
     truth = load_params(DATA / "rig_true.toml")
     _check_accuracy(p, dict(truth.items()))
     assert p.geometry == truth.geometry and p.encoder == truth.encoder
@@ -73,11 +94,16 @@ def test_fixed_ratio_drive_with_offset(tmp_path):
     """Constant K_D: J_M and J_1 only appear as J_M + J_1/(K_G K_D)^2, the viscous terms as
     one sum; with J_1 fixed and the offset on, the rest is identified as well as the crank."""
     p = true_params(fixed_ratio_KD=3.0)
-    rig = _rig(tmp_path, RIG_TOML.replace("lam = 1.6922", "K_D = 3.0")
-               .replace('phi0 = "extreme"', "phi0 = 0.0")
-               .replace("[fixed]           # nothing fixed: the logs with current give R_M and k_E",
-                        "[fixed]\nlink.regime1.J = 0.12")
-               .replace("offset = false", "offset = true"))
+    rig = _rig(
+        tmp_path,
+        RIG_TOML.replace("lam = 1.6922", "K_D = 3.0")
+        .replace('phi0 = "extreme"', "phi0 = 0.0")
+        .replace(
+            "[fixed]           # nothing fixed: the logs with current give R_M and k_E",
+            "[fixed]\nlink.regime1.J = 0.12",
+        )
+        .replace("offset = false", "offset = true"),
+    )
     M0 = 0.004
     paths = write_logs(tmp_path, p, seeds=(11, 12), duration=12.0, offset_torque=M0)
     res = identify(paths, rig, starts=1)
@@ -110,12 +136,25 @@ def test_scale_needs_current_or_fixed_R(tmp_path, capsys):
     p = true_params()
     paths = write_logs(tmp_path, p, seeds=(31,), duration=6.0, currents=(False,))
     rig = _rig(tmp_path, RIG_TOML)
-    rc = main(["identify", str(paths[0]), "--rig", str(tmp_path / "rig.toml"), "-o",
-               str(tmp_path / "o.toml"), "--quiet"])
+    rc = main(
+        [
+            "identify",
+            str(paths[0]),
+            "--rig",
+            str(tmp_path / "rig.toml"),
+            "-o",
+            str(tmp_path / "o.toml"),
+            "--quiet",
+        ]
+    )
     assert rc == 2 and "motor.R_M" in capsys.readouterr().err
-    rig = _rig(tmp_path, RIG_TOML.replace("[fixed]           # nothing fixed: the logs with "
-                                          "current give R_M and k_E",
-                                          "[fixed]\nmotor.R_M = 2.3\nmotor.b_M = 2e-6"))
+    rig = _rig(
+        tmp_path,
+        RIG_TOML.replace(
+            "[fixed]           # nothing fixed: the logs with current give R_M and k_E",
+            "[fixed]\nmotor.R_M = 2.3\nmotor.b_M = 2e-6",
+        ),
+    )
     res = identify(paths, rig, starts=1)
     t = res.to_pandas().set_index("name")
     assert t.loc["motor.R_M", "status"] == "fixed"
@@ -126,11 +165,16 @@ def test_scale_needs_current_or_fixed_R(tmp_path, capsys):
 def test_fixed_rotor_inertia_is_held(tmp_path):
     """motor.J_M fixed in the rig (a datasheet value): held as given, the rest identified."""
     p = true_params()
-    rig = _rig(tmp_path, RIG_TOML.replace(
-        "[fixed]           # nothing fixed: the logs with current give R_M and k_E",
-        f"[fixed]\nmotor.J_M = {TRUE_VALUES['motor.J_M']!r}"))
-    res = identify(write_logs(tmp_path, p, seeds=(41,), duration=8.0, currents=(True,)), rig,
-                   starts=1)
+    rig = _rig(
+        tmp_path,
+        RIG_TOML.replace(
+            "[fixed]           # nothing fixed: the logs with current give R_M and k_E",
+            f"[fixed]\nmotor.J_M = {TRUE_VALUES['motor.J_M']!r}",
+        ),
+    )
+    res = identify(
+        write_logs(tmp_path, p, seeds=(41,), duration=8.0, currents=(True,)), rig, starts=1
+    )
     t = res.to_pandas().set_index("name")
     assert t.loc["motor.J_M", "status"] == "fixed" and "a_M" not in res.oe.names
     assert res.params.motor.J_M == TRUE_VALUES["motor.J_M"]
@@ -144,11 +188,15 @@ def test_stage_errors_are_identification_errors(tmp_path):
     from dsd_fmu.errors import UserError
     from sysid.errors import IdentificationError
     from sysid.synth import synth_log
+
     t = np.arange(3000) * 1e-3
     df, _ = synth_log(true_params(), seed=1, duration=3.0, u_cmd=2.0 + 0.5 * np.sin(9 * t))
     df.to_csv(tmp_path / "slow.csv", index=False)
-    with pytest.raises(IdentificationError, match=r"^slow.csv: not exciting enough: "
-                                                  r"link.regime2") as e:
+    with pytest.raises(
+        IdentificationError,
+        match=r"^slow.csv: not exciting enough: "
+        r"link.regime2",
+    ) as e:
         identify([tmp_path / "slow.csv"], _rig(tmp_path, RIG_TOML), starts=1)
     assert isinstance(e.value, UserError) and e.value.code == 2
 
@@ -157,6 +205,7 @@ def test_stages_compose_to_identify(tmp_path):
     """The stage functions run one by one give what identify gives (a script can stop at any
     stage and inspect its typed result)."""
     from sysid import identification as ident
+
     rig = _rig(tmp_path, RIG_TOML)
     paths = write_logs(tmp_path, true_params(), seeds=(51,), duration=6.0, currents=(True,))
     logset = ident.read_logs(paths)
@@ -165,8 +214,10 @@ def test_stages_compose_to_identify(tmp_path):
     inv = ident.inverse_stage(logset, smoothed, rig, scale, offset=False)
     oe = ident.output_error_stage(logset, smoothed, rig, inv, starts=1)
     choice = ident.choice_stage(logset, inv, oe)
-    by_method = {"inverse": ident.to_physical(inv.result, scale, inv, rig, offset=False),
-                 "output_error": ident.to_physical(oe, scale, inv, rig, offset=False)}
+    by_method = {
+        "inverse": ident.to_physical(inv.result, scale, inv, rig, offset=False),
+        "output_error": ident.to_physical(oe, scale, inv, rig, offset=False),
+    }
     phys = ident.reported_physical(choice, by_method)
     p = ident.parameter_file(logset, rig, inv, oe, phys, offset=False, choice=choice)
     assert isinstance(scale, ident.Scale) and scale.electrical is not None
@@ -175,5 +226,4 @@ def test_stages_compose_to_identify(tmp_path):
     res = identify(paths, rig, starts=1)
     assert p == res.params and p.identification == res.params.identification
     pd.testing.assert_frame_equal(pd.DataFrame(phys.table), res.to_pandas())
-    assert list(res.timing) == ["read", "smooth", "electrical", "inverse", "output_error",
-                                "choice"]
+    assert list(res.timing) == ["read", "smooth", "electrical", "inverse", "output_error", "choice"]

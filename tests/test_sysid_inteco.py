@@ -6,6 +6,7 @@ The truth is unknown; the checks are what the data can say: the held-out positio
 encoder's speed against the independent tachometer, the structure (rotor, disc and output
 disc are one inertia; no current, so R and k are held), and the authors' own values as a
 plausibility band (they are one team's fit, not ground truth)."""
+
 import shutil
 from pathlib import Path
 
@@ -20,18 +21,25 @@ from sysid.rig import load_rig
 
 INTECO = Path(__file__).resolve().parents[1] / "data" / "inteco"
 LOGS = INTECO / "logs"
-FIT = ["identification_tacho.csv", "friction_ident.csv", "experiment1_closedloop.csv",
-       "experiment2_closedloop.csv"]
-HELD_OUT = ["friction_ident_neg.csv", "experiment3_closedloop.csv",
-            "experiment4_closedloop.csv"]
+FIT = [
+    "identification_tacho.csv",
+    "friction_ident.csv",
+    "experiment1_closedloop.csv",
+    "experiment2_closedloop.csv",
+]
+HELD_OUT = ["friction_ident_neg.csv", "experiment3_closedloop.csv", "experiment4_closedloop.csv"]
 #: The authors' fit (data/README.md): J, beta, f0 at the motor shaft.
 AUTHORS = {"J": 1.118e-3, "beta": 3.6e-4, "f0": 0.018}
 
 
 @pytest.fixture(scope="module")
 def res():
-    return identify([LOGS / f for f in FIT], load_rig(INTECO / "rig.toml"), starts=3,
-                    validate_paths=[LOGS / f for f in HELD_OUT])
+    return identify(
+        [LOGS / f for f in FIT],
+        load_rig(INTECO / "rig.toml"),
+        starts=3,
+        validate_paths=[LOGS / f for f in HELD_OUT],
+    )
 
 
 def test_data_ships_with_its_licence_and_credit():
@@ -71,8 +79,8 @@ def test_encoder_speed_agrees_with_the_tachometer(res):
     scale, the scatter the tach's own."""
     for lg, st in zip(res.logs, res.states):
         df = pd.read_csv(LOGS / lg.name)
-        tach = df.tach_rad_s.to_numpy()[lg.first_row - 2:lg.first_row - 2 + len(lg)]
-        scale = np.sqrt(np.mean(tach ** 2))
+        tach = df.tach_rad_s.to_numpy()[lg.first_row - 2 : lg.first_row - 2 + len(lg)]
+        scale = np.sqrt(np.mean(tach**2))
         assert abs(np.mean(st.omega - tach)) < 0.3 + 0.01 * scale, lg.name
         assert np.sqrt(np.mean((st.omega - tach) ** 2)) < 0.07 * scale, lg.name
 
@@ -82,11 +90,22 @@ def test_cli_on_the_shipped_files(tmp_path, capsys):
     d = tmp_path / "inteco"
     shutil.copytree(INTECO, d)
     out = tmp_path / "inteco.toml"
-    rc = main(["identify", *[str(d / "logs" / f) for f in FIT], "--rig", str(d / "rig.toml"),
-               "-o", str(out), "--validate", str(d / "logs" / HELD_OUT[0]), "--starts", "1"])
+    rc = main(
+        [
+            "identify",
+            *[str(d / "logs" / f) for f in FIT],
+            "--rig",
+            str(d / "rig.toml"),
+            "-o",
+            str(out),
+            "--validate",
+            str(d / "logs" / HELD_OUT[0]),
+            "--starts",
+            "1",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 0, err
     p = load_params(out)
     assert p.fixed_ratio and p.experiment.sample_rate == 100.0
-    assert p.identification["validation"]["friction_ident_neg_csv"][
-        "fit_percent_position"] >= 95.0
+    assert p.identification["validation"]["friction_ident_neg_csv"]["fit_percent_position"] >= 95.0

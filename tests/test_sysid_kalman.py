@@ -1,12 +1,12 @@
 """Encoder Kalman filter and RTS smoother against independent computations."""
+
 import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
 from dsd_fmu.params import nominal
 from dsd_fmu.simulate import encoder_counts, simulate
-from sysid.kalman import (EncoderKalman, filter_log, process_noise, smooth_log, transition,
-                          tune_jerk)
+from sysid.kalman import EncoderKalman, filter_log, process_noise, smooth_log, transition, tune_jerk
 
 CPR = 8000
 Q_STEP = 2 * np.pi / CPR
@@ -28,7 +28,7 @@ def _log(seed=0, n=4000, variable_dt=False):
 
 def test_measurement_noise_is_quantization_and_F_Q_rebuilt_for_dt():
     kf = EncoderKalman(CPR, dt=1e-3, jerk_psd=1e6)
-    assert kf.R[0, 0] == pytest.approx(Q_STEP ** 2 / 12)
+    assert kf.R[0, 0] == pytest.approx(Q_STEP**2 / 12)
     kf.step(0)
     kf.step(3, dt=2.5e-3)
     np.testing.assert_allclose(kf.F, transition(2.5e-3))
@@ -37,8 +37,9 @@ def test_measurement_noise_is_quantization_and_F_Q_rebuilt_for_dt():
     dt, s = 2.5e-3, np.linspace(0, 2.5e-3, 20001)
     Fs = np.stack([transition(x) for x in s])
     integrand = Fs[:, :, 2][:, :, None] * Fs[:, :, 2][:, None, :]
-    np.testing.assert_allclose(np.trapezoid(integrand, s, axis=0) * 1e6, process_noise(dt, 1e6),
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        np.trapezoid(integrand, s, axis=0) * 1e6, process_noise(dt, 1e6), rtol=1e-6
+    )
 
 
 def test_compiled_step_equals_filterpy():
@@ -47,13 +48,13 @@ def test_compiled_step_equals_filterpy():
     t, c, _ = _log(1, n=1500, variable_dt=True)
     a = EncoderKalman(CPR, jerk_psd=1e7)
     b = EncoderKalman(CPR, jerk_psd=1e7, use_filterpy=True)
-    ref = KalmanFilter(dim_x=3, dim_z=1)           # filterpy alone, set up here
-    ref.H, ref.R = np.array([[1.0, 0.0, 0.0]]), np.array([[Q_STEP ** 2 / 12]])
-    ref.P = np.diag([Q_STEP ** 2 / 12, 1e2, 1e6])
+    ref = KalmanFilter(dim_x=3, dim_z=1)  # filterpy alone, set up here
+    ref.H, ref.R = np.array([[1.0, 0.0, 0.0]]), np.array([[Q_STEP**2 / 12]])
+    ref.P = np.diag([Q_STEP**2 / 12, 1e2, 1e6])
     prev = None
     for k, (tk, ck) in enumerate(zip(t, c)):
         dt = None if prev is None else tk - prev
-        ck = None if k % 97 == 50 else ck            # a missed reading: predict only
+        ck = None if k % 97 == 50 else ck  # a missed reading: predict only
         ra, rb = a.step(ck, dt), b.step(ck, dt)
         if prev is None:
             ref.x = np.array([[(ck + 0.5) * Q_STEP], [0.0], [0.0]])
@@ -80,7 +81,7 @@ def test_batch_filter_is_the_causal_step():
     for tk, ck in zip(t, c):
         out.append(a.step(ck, None if prev is None else tk - prev))
         if prev is not None:
-            ll += -0.5 * (np.log(2 * np.pi * a.S) + a.y ** 2 / a.S)
+            ll += -0.5 * (np.log(2 * np.pi * a.S) + a.y**2 / a.S)
         prev = tk
     est = filter_log(t, c, CPR, jerk_psd=1e7)
     np.testing.assert_array_equal(np.column_stack([est.phi, est.omega]), np.array(out))
@@ -105,9 +106,9 @@ def _batch_ls(t, c, jerk, omega_var0=1e2, acc_var0=1e6):
     measurement factor (the smoother must reproduce its mean and its marginal covariances)."""
     n = len(t)
     z = (np.asarray(c, float) + 0.5) * Q_STEP
-    z0 = z[0]           # solve for the offset from the first reading: better conditioned
+    z0 = z[0]  # solve for the offset from the first reading: better conditioned
     z = z - z0
-    R = Q_STEP ** 2 / 12
+    R = Q_STEP**2 / 12
     A = np.zeros((3 * n, 3 * n))
     b = np.zeros(3 * n)
     A[1, 1] += 1 / omega_var0
@@ -119,14 +120,13 @@ def _batch_ls(t, c, jerk, omega_var0=1e2, acc_var0=1e6):
         F = transition(t[k + 1] - t[k])
         Qi = np.linalg.inv(process_noise(t[k + 1] - t[k], jerk))
         G = np.zeros((3, 3 * n))
-        G[:, 3 * k:3 * k + 3] = -F
-        G[:, 3 * k + 3:3 * k + 6] = np.eye(3)
+        G[:, 3 * k : 3 * k + 3] = -F
+        G[:, 3 * k + 3 : 3 * k + 6] = np.eye(3)
         A += G.T @ Qi @ G
     cov = np.linalg.inv(A)
     x = (cov @ b).reshape(n, 3)
     x[:, 0] += z0
-    return x, np.array([cov[3 * k:3 * k + 3, 3 * k:3 * k + 3]
-                                              for k in range(n)])
+    return x, np.array([cov[3 * k : 3 * k + 3, 3 * k : 3 * k + 3] for k in range(n)])
 
 
 @pytest.mark.parametrize("variable_dt", [False, True])
@@ -161,7 +161,7 @@ def test_filterpy_smoother_matches_own_rts_and_batch_least_squares(variable_dt):
 def test_smoothed_speed_ten_times_better_than_differencing():
     t, c, om = _log(3, n=6000)
     s = smooth_log(t, c, CPR)
-    diff = np.diff(c) * Q_STEP / np.diff(t)          # backward difference at each sample
+    diff = np.diff(c) * Q_STEP / np.diff(t)  # backward difference at each sample
     e_diff = np.sqrt(np.mean((diff - om[1:]) ** 2))
     e_kf = np.sqrt(np.mean((s.omega[1:] - om[1:]) ** 2))
     assert e_kf * 10 < e_diff, (e_kf, e_diff)

@@ -1,4 +1,5 @@
 """Bad input to ``dsd identify``: exit code 2, a message naming file/row/column, no output."""
+
 import pickle
 
 import numpy as np
@@ -27,12 +28,24 @@ def _run(d, df, capsys, name="bad.csv", text=None, extra=()):
     else:
         df.to_csv(path, index=False)
     out = d / "out.toml"
-    rc = main(["identify", str(path), "--rig", str(d / "rig.toml"), "-o", str(out), "--quiet",
-               "--report", str(d / "rep"), *extra])
+    rc = main(
+        [
+            "identify",
+            str(path),
+            "--rig",
+            str(d / "rig.toml"),
+            "-o",
+            str(out),
+            "--quiet",
+            "--report",
+            str(d / "rep"),
+            *extra,
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2, err
     assert not out.exists() and not (d / "rep").exists()
-    assert not list(d.glob(".out.toml*"))             # no temp file left behind
+    assert not list(d.glob(".out.toml*"))  # no temp file left behind
     assert err.startswith("dsd: error: ") and err.count("\n") == 1
     return err
 
@@ -43,8 +56,10 @@ def test_missing_column(good, capsys):
     assert "bad.csv" in err and "missing column 'encoder'" in err
 
 
-@pytest.mark.parametrize("col, row, cell", [("voltage", 7, "abc"), ("encoder", 100, "nan"),
-                                            ("time", 50, ""), ("current", 12, "inf")])
+@pytest.mark.parametrize(
+    "col, row, cell",
+    [("voltage", 7, "abc"), ("encoder", 100, "nan"), ("time", 50, ""), ("current", 12, "inf")],
+)
 def test_non_numeric_nan_empty(good, capsys, col, row, cell):
     d, df = good
     bad = df.astype(object)
@@ -95,8 +110,17 @@ def test_bad_rig_file(good, capsys):
     d, df = good
     (d / "badrig.toml").write_text(RIG_TOML.replace("[options]", "[options]\nspeed = 3"))
     df.to_csv(d / "ok.csv", index=False)
-    rc = main(["identify", str(d / "ok.csv"), "--rig", str(d / "badrig.toml"), "-o",
-               str(d / "o.toml"), "--quiet"])
+    rc = main(
+        [
+            "identify",
+            str(d / "ok.csv"),
+            "--rig",
+            str(d / "badrig.toml"),
+            "-o",
+            str(d / "o.toml"),
+            "--quiet",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "badrig.toml" in err and "options.speed" in err
     assert not (d / "o.toml").exists()
@@ -105,29 +129,42 @@ def test_bad_rig_file(good, capsys):
 FIXED_LINE = "[fixed]           # nothing fixed: the logs with current give R_M and k_E"
 
 
-@pytest.mark.parametrize("fixed, expect", [
-    ("motor.R = 2.3", "[fixed] key 'motor.R' is not an identified parameter"),
-    ("geometry.K_G = 3.0", "[fixed] key 'geometry.K_G' is not an identified parameter"),
-    ("link.regime1.J = 0.0", "'link.regime1.J' must be > 0 [kg m^2], got 0.0"),
-    ("link.regime2.b = -1", "'link.regime2.b' must be >= 0 [N m s/rad], got -1.0"),
-    ("motor.R_M = true", "'motor.R_M' must be a number, got True"),
-    ('motor.k_E = "0.05"', "'motor.k_E' must be a number"),
-])
+@pytest.mark.parametrize(
+    "fixed, expect",
+    [
+        ("motor.R = 2.3", "[fixed] key 'motor.R' is not an identified parameter"),
+        ("geometry.K_G = 3.0", "[fixed] key 'geometry.K_G' is not an identified parameter"),
+        ("link.regime1.J = 0.0", "'link.regime1.J' must be > 0 [kg m^2], got 0.0"),
+        ("link.regime2.b = -1", "'link.regime2.b' must be >= 0 [N m s/rad], got -1.0"),
+        ("motor.R_M = true", "'motor.R_M' must be a number, got True"),
+        ('motor.k_E = "0.05"', "'motor.k_E' must be a number"),
+    ],
+)
 def test_bad_fixed_key_or_value_names_file_and_key(good, capsys, fixed, expect):
     """[fixed] is checked against the parameter table (key, unit, admissible range)."""
     d, df = good
     (d / "badfix.toml").write_text(RIG_TOML.replace(FIXED_LINE, f"[fixed]\n{fixed}"))
     df.to_csv(d / "ok.csv", index=False)
-    rc = main(["identify", str(d / "ok.csv"), "--rig", str(d / "badfix.toml"), "-o",
-               str(d / "o.toml"), "--quiet"])
+    rc = main(
+        [
+            "identify",
+            str(d / "ok.csv"),
+            "--rig",
+            str(d / "badfix.toml"),
+            "-o",
+            str(d / "o.toml"),
+            "--quiet",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and f"{d / 'badfix.toml'}: " in err and expect in err, err
     assert not (d / "o.toml").exists()
 
 
 def test_bad_known_value_names_file_and_key(tmp_path):
-    (tmp_path / "rig.toml").write_text(RIG_TOML.replace("ppr = 2000", "ppr = 0")
-                                       .replace("[geometry]", "[geometry]\nlength = 1"))
+    (tmp_path / "rig.toml").write_text(
+        RIG_TOML.replace("ppr = 2000", "ppr = 0").replace("[geometry]", "[geometry]\nlength = 1")
+    )
     with pytest.raises(IdentificationError, match=r"rig.toml: key 'geometry.length' is not"):
         load_rig(tmp_path / "rig.toml")
     (tmp_path / "rig.toml").write_text(RIG_TOML.replace("ppr = 2000", "ppr = 0"))
@@ -149,7 +186,7 @@ def test_rig_values_are_typed_and_picklable(tmp_path):
 @pytest.mark.parametrize("bits, signed", [(16, False), (16, True), (32, False)])
 def test_counter_rollover_unwrapped(tmp_path, bits, signed):
     rng = np.random.default_rng(bits)
-    true = np.cumsum(rng.integers(-900, 2500, 3000))          # up to ~2.5k counts/sample
+    true = np.cumsum(rng.integers(-900, 2500, 3000))  # up to ~2.5k counts/sample
     span = 1 << bits
     raw = true % span
     if signed:
@@ -161,7 +198,8 @@ def test_counter_rollover_unwrapped(tmp_path, bits, signed):
     assert b == bits and n > 0
     np.testing.assert_array_equal(c - c[0], true - true[0])
     pd.DataFrame({"time": np.arange(3000) * 1e-3, "voltage": 1.0, "encoder": raw}).to_csv(
-        tmp_path / "w.csv", index=False)
+        tmp_path / "w.csv", index=False
+    )
     log = read_log(tmp_path / "w.csv")
     np.testing.assert_array_equal(log.counts - log.counts[0], true - true[0])
     assert f"{bits}-bit rollover" in log.notes[0] and "w.csv" in log.notes[0]
@@ -174,7 +212,16 @@ def test_counter_without_rollover_untouched():
 
 def test_missing_file(good, capsys):
     d, _ = good
-    rc = main(["identify", str(d / "nope.csv"), "--rig", str(d / "rig.toml"), "-o",
-               str(d / "o.toml"), "--quiet"])
+    rc = main(
+        [
+            "identify",
+            str(d / "nope.csv"),
+            "--rig",
+            str(d / "rig.toml"),
+            "-o",
+            str(d / "o.toml"),
+            "--quiet",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "nope.csv: no such log file" in err and not (d / "o.toml").exists()

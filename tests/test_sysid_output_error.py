@@ -1,5 +1,6 @@
 """Output-error refinement: recovers the truth from a wrong start, holds fixed values, keeps
 bounds, several starts, segment initial speeds as nuisance parameters."""
+
 import numpy as np
 import pytest
 
@@ -20,8 +21,9 @@ def setup():
 
 def test_simulate_log_segmented_matches_the_truth_with_true_theta(setup):
     p, est, u, t, tr = setup
-    sim, starts = simulate_log(theta_of(p), p.vector(), est, tr["u_applied"], 1e-3,
-                               segment=0.5, nsub=8)
+    sim, starts = simulate_log(
+        theta_of(p), p.vector(), est, tr["u_applied"], 1e-3, segment=0.5, nsub=8
+    )
     assert len(starts) == 12
     # only the smoother's error at each segment start remains: well under 2 counts
     assert np.sqrt(np.mean((sim - tr["phi"]) ** 2)) < 2 * 2 * np.pi / 8000
@@ -33,8 +35,8 @@ def test_recovers_truth_from_a_wrong_start_with_several_starts(setup):
     truth = theta_of(p)
     th0 = {n: truth[n] * f for n, f in zip(names, (1.2, 0.8, 1.25, 1.05, 0.5, 1.6, 0.8, 1.3))}
     fit = fit_output_error([est], [u], [t], p.vector(), names, th0, segment=0.5, starts=2)
-    assert len(fit.start_costs) == 2          # the starts (on a quarter of the segments)
-    for n in names:                # 6 s of data: within the reported uncertainty
+    assert len(fit.start_costs) == 2  # the starts (on a quarter of the segments)
+    for n in names:  # 6 s of data: within the reported uncertainty
         assert abs(fit.theta[n] - truth[n]) < 4 * fit.std[n], n
     for n in ("a_M", "a_J1", "c_M", "c_F1"):
         assert fit.theta[n] == pytest.approx(truth[n], rel=0.03), n
@@ -52,9 +54,10 @@ def test_fixed_values_held_and_bounds_kept(setup):
     names = ["a_M", "a_J1", "a_J2", "c_M", "c_b2", "c_F1", "c_F2"]
     fixed = {"c_b1": truth["c_b1"]}
     th0 = {n: truth[n] for n in names}
-    th0["c_b2"] = -1e-3                    # outside the bound: projected inside
-    fit = fit_output_error([est], [u], [t], p.vector(), names, th0, fixed=fixed, starts=1,
-                           segment=0.5)
+    th0["c_b2"] = -1e-3  # outside the bound: projected inside
+    fit = fit_output_error(
+        [est], [u], [t], p.vector(), names, th0, fixed=fixed, starts=1, segment=0.5
+    )
     assert fit.theta["c_b1"] == truth["c_b1"] and "c_b1" not in fit.std
     assert fit.theta["c_b2"] >= 0.0
 
@@ -63,7 +66,8 @@ def test_initial_speeds_as_nuisance_parameters(setup):
     p, est, u, t, _ = setup
     names = theta_names(False, False)
     truth = theta_of(p)
-    fit = fit_output_error([est], [u], [t], p.vector(), names, truth, starts=1, segment=0.5,
-                           fit_initial_speed=True)
+    fit = fit_output_error(
+        [est], [u], [t], p.vector(), names, truth, starts=1, segment=0.5, fit_initial_speed=True
+    )
     for n in ("a_M", "a_J1", "c_M", "c_F1"):
         assert fit.theta[n] == pytest.approx(truth[n], rel=0.03), n
