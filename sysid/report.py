@@ -338,6 +338,52 @@ _COLS = [
 ]
 
 
+_METHODS = (("inverse", "inverse LS"), ("output_error", "output error"), ("didim", "DIDIM"))
+
+
+def _methods_section(res) -> str:
+    """Every method's estimate with its 95 % interval beside the reported one, and why that
+    one is reported (held-out prediction)."""
+    rows = list(res.table)
+    methods = [(m, lab) for m, lab in _METHODS if rows and f"{m}_estimate" in rows[0]]
+    if len(methods) < 2:
+        return ""
+    chosen = res.choice.method if res.choice is not None else None
+    out, marks = [], []
+    for r in rows:
+        if str(r.get("status")) == "fixed" or r["name"].startswith("encoder_zero["):
+            continue
+        row = {
+            "name": Html(f"<code>{html.escape(r['name'])}</code>"),
+            "unit": Marked(Html(unit_html(_unit(r["name"])) or "-"), "u"),
+        }
+        for m, _ in methods:
+            est, lo, hi = (r.get(f"{m}_{k}") for k in ("estimate", "ci95_low", "ci95_high"))
+            txt = "-" if est is None or not math.isfinite(est) else eng(est, 5)
+            if lo is not None and math.isfinite(lo) and est is not None and math.isfinite(est):
+                txt += f" <span class='small'>({eng(lo, 4)} .. {eng(hi, 4)})</span>"
+            row[m] = Html(f"<b>{txt}</b>" if m == chosen else txt)
+        out.append(row)
+        marks.append(None)
+    cols = [("name", "parameter", ""), ("unit", "unit", "")] + [
+        (m, lab + (" (reported)" if m == chosen else ""), "") for m, lab in methods
+    ]
+    why = ""
+    if res.choice is not None:
+        name = dict(_METHODS).get(chosen, str(chosen))
+        why = (
+            f"<p>Reported: <b>{html.escape(name)}</b>: {html.escape(res.choice.reason)} "
+            f"(criterion: {html.escape(res.choice.criterion)}).</p>"
+        )
+    return (
+        "<h2 id='methods'>Estimates by method</h2>"
+        + why
+        + html_table(out, cols, marks=marks)
+        + "<p class='small'>Each method's estimate with its 95 % interval; the reported "
+        "one (bold) is the one that predicts held-out data best.</p>"
+    )
+
+
 def _param_table(res) -> str:
     rows, marks = [], []
     for r in res.table:
@@ -469,6 +515,7 @@ def _render(res, residuals, s) -> str:
         "parameter's first-order effect on the fitted angle (Jacobian column times "
         "value) over the RMS residual.</p>"
     )
+    parts.append(_methods_section(res))
     if res.combos:
         parts.append("<h2 id='combinations'>Identifiable combinations</h2>" + _combo_table(res))
     parts.append(_details(res))

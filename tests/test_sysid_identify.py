@@ -6,6 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from dsd_fmu.plotstyle import eng
+
 from dsd_cli.main import main
 from dsd_fmu.params import load_params
 from sysid.identification import identify
@@ -82,7 +84,12 @@ def test_cli_on_shipped_sample_data(tmp_path, capsys):
     html = (rep / "index.html").read_text()
     assert html.count("data:image/png;base64,") >= 3 and "link.regime2.M_FR" in html
     assert "autocorrelation" in (rep / "index.html").read_text()
-    assert pd.read_csv(rep / "parameters.csv").shape[0] == len(ident["motor"]) + 6
+    params_csv = pd.read_csv(rep / "parameters.csv")
+    assert params_csv.shape[0] == len(ident["motor"]) + 6
+    # the page gives every method's estimate beside the reported one, and says why
+    assert "Estimates by method" in html and "inverse LS" in html and "(reported)" in html
+    inv = params_csv.set_index("name").loc["link.regime1.J", "inverse_estimate"]
+    assert eng(inv, 5) in html
 
 
 def _rig(tmp_path, text):
