@@ -56,16 +56,22 @@ def test_free_deceleration_with_dry_friction_only(nominal):
 def test_crank_drive_stops_and_stays_stopped(nominal):
     p = nominal.with_values({"motor.b_M": 0.0, "link.regime1.b": 0.0, "link.regime2.b": 0.0})
     t = np.arange(0, 1.0, 1e-3)
-    r = simulate(p, t, 0.0, phi0=0.4 * 66, omega0=60.0)
+    r = simulate(p, t, 0.0, phi0=0.4 * p.geometry.K_G, omega0=60.0)
     k = np.flatnonzero(r.omega == 0.0)
     assert k.size > 100 and np.all(np.diff(k) == 1)  # one stop, then rest to the end
     assert np.all(r.omega[: k[0]] > 0)
 
 
+def _breakaway(p, alpha):
+    """Rotor angle at crank angle ``alpha`` (regime 1) and the voltage whose torque equals the
+    dry friction there, with g = 1/K_D written out here (independent of dsd_fmu.kinematics)."""
+    K_G, lam = p.geometry.K_G, p.geometry.lam
+    g = (1 + lam * np.cos(alpha)) / (1 + lam**2 + 2 * lam * np.cos(alpha))
+    return alpha * K_G, (p.regime1.M_FR / K_G * g) / (p.motor.k_m / p.motor.R_M)
+
+
 def test_sticks_below_breakaway_and_slips_above(nominal):
-    phi = 0.2 * 66.0
-    g = (1 + 1.6922 * np.cos(0.2)) / (1 + 1.6922**2 + 2 * 1.6922 * np.cos(0.2))
-    u_break = (0.5 / 66.0 * g) / (0.0424 / 2.0)
+    phi, u_break = _breakaway(nominal, 0.2)
     t = np.arange(0, 0.2, 1e-3)
     for method in ("rk4", "reference"):
         still = simulate(nominal, t, 0.98 * u_break, phi0=phi, method=method)
@@ -76,9 +82,7 @@ def test_sticks_below_breakaway_and_slips_above(nominal):
 
 def test_breakaway_when_a_ramp_exceeds_friction(nominal):
     """A slowly rising voltage: the reference integrator locates the breakaway time."""
-    phi = 0.2 * 66.0
-    g = (1 + 1.6922 * np.cos(0.2)) / (1 + 1.6922**2 + 2 * 1.6922 * np.cos(0.2))
-    u_break = (0.5 / 66.0 * g) / (0.0424 / 2.0)
+    phi, u_break = _breakaway(nominal, 0.2)
     t = np.linspace(0, 0.1, 101)
     r = simulate(nominal, t, lambda tt: u_break * tt / 0.05, phi0=phi, method="reference")
     assert np.all(r.omega[t <= 0.05] == 0.0)
@@ -91,9 +95,10 @@ def test_outputs_and_encoder(nominal):
     df = r.to_pandas()
     for c in ("time", "phi", "omega", "beta", "beta_dot", "regime", "current"):
         assert c in df
-    np.testing.assert_allclose(df["current"], (10.8 - 0.0424 * r.omega) / 2.0)
-    counts = encoder_counts(r.phi, 8000)
-    assert np.all(np.abs(counts * 2 * np.pi / 8000 + np.pi / 8000 - r.phi) <= np.pi / 8000 + 1e-12)
+    m, n = nominal.motor, nominal.encoder.counts_per_rev
+    np.testing.assert_allclose(df["current"], (10.8 - m.k_E * r.omega) / m.R_M)
+    counts = encoder_counts(r.phi, n)
+    assert np.all(np.abs(counts * 2 * np.pi / n + np.pi / n - r.phi) <= np.pi / n + 1e-12)
     # beta_dot is the derivative of beta
     np.testing.assert_allclose(np.gradient(r.beta, t)[5:-5], r.beta_dot[5:-5], atol=2e-3)
 
