@@ -26,7 +26,14 @@ import html
 from pathlib import Path
 
 from dsd_fmu.fmu.build import ModelSources, package_fmu
-from dsd_fmu.fmu.xml import SOURCE_FILES, _attrs, _log_categories, _num, _units
+from dsd_fmu.fmu.xml import (
+    SOURCE_FILES,
+    _attrs,
+    _log_categories,
+    _num,
+    _units,
+    variable_table_html,
+)
 from dsd_fmu.io import UserError
 from dsd_fmu.params import DriveParams
 
@@ -152,24 +159,6 @@ def controller_description(vs, trajectory, dt, t_start, token, fmi_version: int 
 
 
 def _documentation(vs, trajectory, t_start, dt, fmi_version: int = 2) -> str:
-    rows = "\n".join(
-        "<tr>"
-        + "".join(
-            f"<td>{html.escape(str(x))}</td>"
-            for x in (
-                v.name,
-                v.vr,
-                v.causality,
-                v.variability,
-                v.type,
-                v.unit or "",
-                "" if v.start is None or v.initial == "calculated" else v.start,
-                v.description,
-            )
-        )
-        + "</tr>"
-        for v in vs
-    )
     m = trajectory.meta
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{CONTROLLER_IDENTIFIER} FMU</title></head>
@@ -186,9 +175,7 @@ t + h; a step with no instant in it (shorter than dt, a last step of a few ulps)
 time.  With h = dt on the grid: the reading at t gives the voltage for [t + h, t + 2h)
 (one-sample computation delay).  The reading at t_start - dt is the first one (the drive at
 rest); u = 0 V before t_start.</p>
-<h2>Variables</h2><table border="1"><tr><th>name</th><th>vr</th><th>causality</th>
-<th>variability</th><th>type</th><th>unit</th><th>start</th><th>description</th></tr>
-{rows}</table></body></html>
+<h2>Variables</h2>{variable_table_html(vs)}</body></html>
 """
 
 

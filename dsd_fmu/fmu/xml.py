@@ -288,8 +288,15 @@ knowns phi, omega, u, M_ext.
 """
 
 
-def documentation_html(vs, fmi_version: int) -> str:
-    """``documentation/index.html``: the equations, the numerics and the variable table."""
+def variable_table_html(vs) -> str:
+    """The variables as an HTML table (name, value reference, causality, variability, type,
+    unit, start, range, description): the documentation page of every FMU of the project.
+
+    >>> from dsd_fmu.params import nominal
+    >>> from dsd_fmu.fmu.variables import variables
+    >>> variable_table_html(variables(nominal())).count("<tr>") == len(variables(nominal())) + 1
+    True
+    """
     rows = "\n".join(
         "<tr>"
         + "".join(
@@ -309,6 +316,15 @@ def documentation_html(vs, fmi_version: int) -> str:
         + "</tr>"
         for v in vs
     )
+    return (
+        "<table><tr><th>name</th><th>value reference</th><th>causality</th><th>variability</th>"
+        "<th>type</th><th>unit</th><th>start</th><th>range</th><th>description</th></tr>\n"
+        f"{rows}\n</table>"
+    )
+
+
+def documentation_html(vs, fmi_version: int) -> str:
+    """``documentation/index.html``: the equations, the numerics and the variable table."""
     cats = "\n".join(f"<li><code>{n}</code>: {html.escape(d)}</li>" for n, d in LOG_CATEGORIES)
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{MODEL_IDENTIFIER} FMU</title>
@@ -328,10 +344,7 @@ from the project's Python variable table; the same equations as <code>dsd_fmu.dy
 {cats}
 </ul>
 <h2>Variables</h2>
-<table><tr><th>name</th><th>value reference</th><th>causality</th><th>variability</th>
-<th>type</th><th>unit</th><th>start</th><th>range</th><th>description</th></tr>
-{rows}
-</table>
+{variable_table_html(vs)}
 <h2>Rebuilding</h2>
 <p>The <code>sources/</code> folder holds every file needed, including the FMI headers:
 <code>cc -shared -fPIC -O2 -std=c99 -o {MODEL_IDENTIFIER}.so \
