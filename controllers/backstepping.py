@@ -72,10 +72,48 @@ __all__ = [
     "backstepping_law",
     "governed_law",
     "default_omega_eps",
+    "default_rest_deadband",
+    "friction_sign",
+    "sampled_gains",
+    "MAX_LOOP_GAIN",
     "make_estimator",
     "ReferenceTable",
     "CONTROL_JERK_PSD",
 ]
+
+
+#: Largest loop gain of the sampled law on its own voltage (:func:`sampled_gains`).
+MAX_LOOP_GAIN = 0.5
+
+
+def sampled_gains(k1, k2, kappa, dt, max_loop_gain=MAX_LOOP_GAIN):
+    """``(k1, k2)`` scaled by one factor ``s <= 1`` so the sampled loop stays stable.
+
+    The law is evaluated 1.5 samples ahead, at the state predicted under the voltage already
+    committed: a change ``du`` of that voltage moves the predicted speed by ``K du (3 dt/2)``
+    and the angle by ``K du (3 dt/2)^2 / 2``, so the next voltage changes by ``-m du`` with
+    ``m = (k1 + k2) (3 dt/2) + (1/kappa + k1 k2) (3 dt/2)^2 / 2``.  With ``m > 1`` the loop
+    diverges into a +-u_supply limit cycle at half the sample rate (the Inteco rig's
+    k1 = 50, k2 = 80 /s at 100 Hz: m = 2.4).  Gains with ``m <= max_loop_gain`` are returned
+    unchanged (the 1 kHz drive: m = 0.2); otherwise both are scaled until ``m =
+    max_loop_gain``.  Costs the bandwidth above ``1/(3 dt)`` or so, which the sampled loop
+    could not use anyway.
+    """
+    h = 1.5 * dt
+    a = (k1 + k2) * h
+    b = k1 * k2 * h * h / 2.0
+    c = h * h / (2.0 * kappa)
+    if a + b + c <= max_loop_gain:
+        return float(k1), float(k2)
+    if c >= max_loop_gain:
+        raise ValueError(f"kappa = {kappa} is too small for the sample time {dt} s")
+    sc = (-a + math.sqrt(a * a - 4.0 * b * (c - max_loop_gain))) / (2.0 * b)
+    return float(k1 * sc), float(k2 * sc)
+
+
+def default_rest_deadband(params) -> float:
+    """Half an encoder count (rad): at rest inside it the friction is not compensated."""
+    return math.pi / params.encoder.counts_per_rev
 
 
 def default_omega_eps(params) -> float:
@@ -84,42 +122,76 @@ def default_omega_eps(params) -> float:
 
 
 @numba.njit(cache=True)
-def backstepping_law(phi, om, phi_d, om_d, dom_d, P, k1, k2, kappa, omega_eps):
+def friction_sign(om, e1, omega_eps, e_rest):
+    """The sign of the dry friction the law compensates.
+
+    Moving: ``tanh(omega/omega_eps)`` (``omega_eps <= 0``: the exact sign).  At rest the
+    smoothed sign is zero, and the linear feedback of a few counts of error is below the
+    stiction: the drive sticks short of the target.  With ``e_rest > 0`` the rest of the sign
+    goes to the direction the error asks for, ``-sign(e1)``, outside the deadband
+    ``|e1| <= e_rest``: ``s = t + (1 - |t|) d``, ``t = tanh(omega/omega_eps)``, ``d =
+    -sign(e1)`` if ``|e1| > e_rest`` else 0.  Fully moving (``|t| = 1``) nothing changes.
+    """
+    if omega_eps > 0.0:
+        t = math.tanh(om / omega_eps)
+    else:
+        t = 1.0 if om > 0.0 else (-1.0 if om < 0.0 else 0.0)
+    if e_rest > 0.0:
+        if e1 > e_rest:
+            t = t + (1.0 - abs(t)) * -1.0
+        elif e1 < -e_rest:
+            t = t + (1.0 - abs(t))
+    return t
+
+
+@numba.njit(cache=True)
+def backstepping_law(phi, om, phi_d, om_d, dom_d, P, k1, k2, kappa, omega_eps, e_rest=0.0):
     """Unsaturated voltage of eq. (21) in the finite form, plus ``(e1, z2)``.
 
     ``omega_eps <= 0`` uses the exact ``sign(omega)``; otherwise ``tanh(omega/omega_eps)``.
+    ``e_rest > 0`` (rad): at rest the friction sign is the direction the position error asks
+    for, outside the deadband ``|e1| <= e_rest`` (:func:`friction_sign`).
     """
     M, A0, F = terms_nb(phi, om, 0.0, 0.0, P)
-    if omega_eps > 0.0:
-        s = math.tanh(om / omega_eps)
-    else:
-        s = 1.0 if om > 0.0 else (-1.0 if om < 0.0 else 0.0)
+    e1 = phi - phi_d
+    s = friction_sign(om, e1, omega_eps, e_rest)
     f = (A0 - F * s) / M
     K = (P[_K_M] / P[_R_M]) / M  # K_Mb / M(x)
-    e1 = phi - phi_d
     z2 = om - om_d + k1 * e1
     u = (-e1 / kappa + dom_d - k1 * (om - om_d) - f - k2 * z2) / K
     return u, e1, z2
 
 
 @numba.njit(cache=True)
-def _rk2(phi, om, u, P, h, eps):
+def _accel(phi, om, u, P, eps, stick):
+    """Model acceleration, the friction sign smoothed; ``stick``: at rest (``|tanh| < 1``) the
+    rest of the sign holds the drive up to the dry friction, ``clip(A/F, -1, 1)`` (a smooth
+    Karnopp model: stuck while the drive torque is below the stiction)."""
     M, A, F = terms_nb(phi, om, u, 0.0, P)
-    a1 = (A - F * math.tanh(om / eps)) / M
+    t = math.tanh(om / eps)
+    if stick and F > 0.0:
+        c = A / F
+        t = t + (1.0 - abs(t)) * (1.0 if c > 1.0 else (-1.0 if c < -1.0 else c))
+    return (A - F * t) / M
+
+
+@numba.njit(cache=True)
+def _rk2(phi, om, u, P, h, eps, stick):
+    a1 = _accel(phi, om, u, P, eps, stick)
     pm, omm = phi + 0.5 * h * om, om + 0.5 * h * a1
-    M, A, F = terms_nb(pm, omm, u, 0.0, P)
-    a2 = (A - F * math.tanh(omm / eps)) / M
+    a2 = _accel(pm, omm, u, P, eps, stick)
     return phi + h * omm, om + h * a2
 
 
 @numba.njit(cache=True)
-def _predict(phi, om, u_a, h_a, u_b, h_b, P, eps):
-    """Model state after ``h_a`` under ``u_a`` then ``h_b`` under ``u_b`` (RK2, smooth sign)."""
+def _predict(phi, om, u_a, h_a, u_b, h_b, P, eps, stick=False):
+    """Model state after ``h_a`` under ``u_a`` then ``h_b`` under ``u_b`` (RK2, smooth sign;
+    ``stick``: see :func:`_accel`)."""
     eps = eps if eps > 0.0 else 1e-9
     if h_a > 0.0:
-        phi, om = _rk2(phi, om, u_a, P, h_a, eps)
+        phi, om = _rk2(phi, om, u_a, P, h_a, eps, stick)
     if h_b > 0.0:
-        phi, om = _rk2(phi, om, u_b, P, h_b, eps)
+        phi, om = _rk2(phi, om, u_b, P, h_b, eps, stick)
     return phi, om
 
 
@@ -171,7 +243,9 @@ class ReferenceTable:
 
 
 @numba.njit(cache=True)
-def governed_law(phi, om, x, lag, r_prev, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim, recovery):
+def governed_law(
+    phi, om, x, lag, r_prev, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim, recovery, e_rest=0.0
+):
     """Eq. (21) at ``(phi, om)`` against the governed reference (:mod:`controllers.governor`).
 
     ``x`` is the half-sample index of the evaluation time on the planned time axis, ``lag``
@@ -185,13 +259,13 @@ def governed_law(phi, om, x, lag, r_prev, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt,
     pd_, od, ad = table_at(Rp, Ro, Ra, x - lag / h, h)
     M, _, _ = terms_nb(phi, om, 0.0, 0.0, P)
     K = (P[_K_M] / P[_R_M]) / M
-    a0, _, _ = backstepping_law(phi, om, pd_, 0.0, -r_prev * od / dt, P, k1, k2, kappa, eps)
+    a0, _, _ = backstepping_law(phi, om, pd_, 0.0, -r_prev * od / dt, P, k1, k2, kappa, eps, e_rest)
     a2 = ad / K
     a1 = od * (1.0 / dt + k1 + k2) / K
     r_cap = min(1.0, r_prev + recovery * dt)
     r, ok = max_feasible_rate(a2, a1, a0, lim, r_cap)
     u, _, _ = backstepping_law(
-        phi, om, pd_, r * od, r * r * ad + (r - r_prev) * od / dt, P, k1, k2, kappa, eps
+        phi, om, pd_, r * od, r * r * ad + (r - r_prev) * od / dt, P, k1, k2, kappa, eps, e_rest
     )
     return u, ok, r, lag + (1.0 - r) * dt
 
@@ -227,6 +301,7 @@ def _step_kernel(
     lag,
     r,
     recovery,
+    e_rest,
 ):
     """One sample of :meth:`Backstepping.step` on the grid: ``(u_next, clipped, u_unsat, e1,
     z2, V2, lag, r)`` from the estimate, the voltage applied now, the reference indices of now
@@ -239,15 +314,15 @@ def _step_kernel(
     V2 = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2
     j = jn
     if predict:
-        phi, om = _predict(phi, om, u_now, dt, u_now, 0.5 * dt, P, eps)
+        phi, om = _predict(phi, om, u_now, dt, u_now, 0.5 * dt, P, eps, e_rest > 0.0)
         j = jl
     if idle:
-        u, _, _ = backstepping_law(phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, kappa, eps)
+        u, _, _ = backstepping_law(phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, kappa, eps, e_rest)
         if not govern or (-lim <= u <= lim):
             uc = lim if u > lim else (-lim if u < -lim else u)
             return uc, (u > lim or u < -lim), u, e1, z2, V2, lag, r
     u, ok, r, lag = governed_law(
-        phi, om, float(j), lag, r, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim, recovery
+        phi, om, float(j), lag, r, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim, recovery, e_rest
     )
     uc = lim if u > lim else (-lim if u < -lim else u)
     return uc, not ok, u, e1, z2, V2, lag, r
@@ -320,6 +395,7 @@ class Backstepping:
         t0=0.0,
         governor=True,
         recovery=DEFAULT_RECOVERY,
+        rest_deadband=None,
     ):
         self.params = params
         self.dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
@@ -327,7 +403,12 @@ class Backstepping:
         self.k1, self.k2, self.kappa = gains if gains is not None else (g.k1, g.k2, g.kappa)
         if min(self.k1, self.k2, self.kappa) <= 0:
             raise ValueError(f"backstepping gains must be > 0, got {self.k1, self.k2, self.kappa}")
+        self.gains_given = (self.k1, self.k2, self.kappa)
+        self.k1, self.k2 = sampled_gains(self.k1, self.k2, self.kappa, self.dt)
         self.omega_eps = float(default_omega_eps(params) if omega_eps is None else omega_eps)
+        self.rest_deadband = float(
+            default_rest_deadband(params) if rest_deadband is None else rest_deadband
+        )
         self.u_supply = float(params.experiment.u_supply)
         self.P = params.vector()
         self.trajectory = trajectory
@@ -378,7 +459,15 @@ class Backstepping:
             u = 0.0
             for _ in range(3 if self.predict else 1):
                 pm, om_m = _predict(
-                    phi, om, 0.0, 0.0, u, h if self.predict else 0.0, self.P, self.omega_eps
+                    phi,
+                    om,
+                    0.0,
+                    0.0,
+                    u,
+                    h if self.predict else 0.0,
+                    self.P,
+                    self.omega_eps,
+                    self.rest_deadband > 0.0,
                 )
                 u, sat = self._law(pm, om_m, t + (h if self.predict else 0.0))
             self.u, self.saturated = u, sat
@@ -415,6 +504,7 @@ class Backstepping:
                 self.lag,
                 self.r,
                 self.recovery,
+                self.rest_deadband,
             )
             return self.u
         # off the grid or past the table: the reference through ReferenceTable.at while the
@@ -432,7 +522,17 @@ class Backstepping:
             # state at the middle of the next sample: one sample under the voltage already
             # committed, half a sample under the same voltage (the one being computed is not
             # known yet; it differs by the change of the law over one sample)
-            phi, om = _predict(phi, om, self.u, self.dt, self.u, h, self.P, self.omega_eps)
+            phi, om = _predict(
+                phi,
+                om,
+                self.u,
+                self.dt,
+                self.u,
+                h,
+                self.P,
+                self.omega_eps,
+                self.rest_deadband > 0.0,
+            )
             t_eval = t + self.dt + h
         if not self.governed:
             self.u_next, self._sat_next = self._law(phi, om, t_eval)
@@ -453,6 +553,7 @@ class Backstepping:
             self.dt,
             self.u_supply,
             self.recovery,
+            self.rest_deadband,
         )
         lim = self.u_supply
         self.u_unsat = u
@@ -470,7 +571,17 @@ class Backstepping:
         """Saturated eq. (21) at ``(phi, om)`` against the reference at ``t``; (u, clipped)."""
         pd_, od, dd = self.ref.at(t)
         u, _, _ = backstepping_law(
-            phi, om, pd_, od, dd, self.P, self.k1, self.k2, self.kappa, self.omega_eps
+            phi,
+            om,
+            pd_,
+            od,
+            dd,
+            self.P,
+            self.k1,
+            self.k2,
+            self.kappa,
+            self.omega_eps,
+            self.rest_deadband,
         )
         self.u_unsat = u
         lim = self.u_supply

@@ -98,38 +98,63 @@ static void terms(const Drive *m, double phi, double omega, double u, double *M,
     driveTerms(m, g, dg, omega, u, 0.0, driveRegime(z), M, A, F);
 }
 
+/* The sign of the dry friction the law compensates (controllers.backstepping.friction_sign):
+ * tanh(omega/omega_eps) moving; at rest the rest of it in the direction the error asks for,
+ * outside the deadband |e1| <= e_rest. */
+static double frictionSign(double om, double e1, double eps, double e_rest) {
+    double t;
+    if (eps > 0.0) t = tanh(om / eps);
+    else t = om > 0.0 ? 1.0 : (om < 0.0 ? -1.0 : 0.0);
+    if (e_rest > 0.0) {
+        if (e1 > e_rest) t = t + (1.0 - fabs(t)) * -1.0;
+        else if (e1 < -e_rest) t = t + (1.0 - fabs(t));
+    }
+    return t;
+}
+
 /* Unsaturated eq. (21) in the finite form (controllers.backstepping.backstepping_law). */
 static double law(const Drive *m, const ModelInstance *comp, double phi, double om,
                   double phi_d, double om_d, double dom_d) {
-    double M, A0, F, s;
+    double M, A0, F;
     terms(m, phi, om, 0.0, &M, &A0, &F);
     const double eps = R(omega_eps), k1 = R(k1), k2 = R(k2), kappa = R(kappa);
-    if (eps > 0.0) s = tanh(om / eps);
-    else s = om > 0.0 ? 1.0 : (om < 0.0 ? -1.0 : 0.0);
+    const double e1 = phi - phi_d;
+    const double s = frictionSign(om, e1, eps, R(rest_deadband));
     const double f = (A0 - F * s) / M;
     const double K = m->K_Mb / M;
-    const double e1 = phi - phi_d;
     const double z2 = om - om_d + k1 * e1;
     return (-e1 / kappa + dom_d - k1 * (om - om_d) - f - k2 * z2) / K;
 }
 
-static void rk2(const Drive *m, double *phi, double *om, double u, double h, double eps) {
+/* Model acceleration (controllers.backstepping._accel); stick: at rest the rest of the
+ * friction sign holds the drive up to the dry friction, clip(A/F, -1, 1). */
+static double accel(const Drive *m, double phi, double om, double u, double eps, int stick) {
     double M, A, F;
-    terms(m, *phi, *om, u, &M, &A, &F);
-    const double a1 = (A - F * tanh(*om / eps)) / M;
+    terms(m, phi, om, u, &M, &A, &F);
+    double t = tanh(om / eps);
+    if (stick && F > 0.0) {
+        const double c = A / F;
+        t = t + (1.0 - fabs(t)) * (c > 1.0 ? 1.0 : (c < -1.0 ? -1.0 : c));
+    }
+    return (A - F * t) / M;
+}
+
+static void rk2(const Drive *m, double *phi, double *om, double u, double h, double eps,
+                int stick) {
+    const double a1 = accel(m, *phi, *om, u, eps, stick);
     const double pm = *phi + 0.5 * h * *om, omm = *om + 0.5 * h * a1;
-    terms(m, pm, omm, u, &M, &A, &F);
-    const double a2 = (A - F * tanh(omm / eps)) / M;
+    const double a2 = accel(m, pm, omm, u, eps, stick);
     *phi = *phi + h * omm;
     *om = *om + h * a2;
 }
 
 /* Model state after h_a under u_a, then h_b under u_b (controllers.backstepping._predict). */
-static void predict(const Drive *m, double *phi, double *om, double u_a, double h_a,
-                    double u_b, double h_b, double eps) {
+static void predict(const Drive *m, const ModelInstance *comp, double *phi, double *om,
+                    double u_a, double h_a, double u_b, double h_b, double eps) {
+    const int stick = R(rest_deadband) > 0.0;
     eps = eps > 0.0 ? eps : 1e-9;
-    if (h_a > 0.0) rk2(m, phi, om, u_a, h_a, eps);
-    if (h_b > 0.0) rk2(m, phi, om, u_b, h_b, eps);
+    if (h_a > 0.0) rk2(m, phi, om, u_a, h_a, eps, stick);
+    if (h_b > 0.0) rk2(m, phi, om, u_b, h_b, eps, stick);
 }
 
 static int refIndex(long j) { return j < 0 ? 0 : (j >= REF_N ? REF_N - 1 : (int)j); }
@@ -361,7 +386,7 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
         double u = 0.0, uu = 0.0;
         for (int it = 0; it < (pred ? 3 : 1); it++) {
             double pm = phi, omm = om;
-            predict(m, &pm, &omm, 0.0, 0.0, u, pred ? h : 0.0, eps);
+            predict(m, comp, &pm, &omm, 0.0, 0.0, u, pred ? h : 0.0, eps);
             const int jj = refIndex(jn + (pred ? 1 : 0));
             uu = law(m, comp, pm, omm, REF_PHI[jj], REF_OMEGA[jj], REF_ACC[jj]);
             u = clip(uu, lim, &sat);
@@ -384,7 +409,7 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     R(V2) = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2;
     int jl = jc;
     if (pred) {
-        predict(m, &phi, &om, X(u_now), dt, X(u_now), 0.5 * dt, eps);
+        predict(m, comp, &phi, &om, X(u_now), dt, X(u_now), 0.5 * dt, eps);
         jl = refIndex(jn + 3);
     }
     double uu;

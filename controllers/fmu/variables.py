@@ -75,9 +75,15 @@ def controller_variables(
     jerk_psd: float | None = None,
     omega_eps: float | None = None,
     t_start: float | None = None,
+    rest_deadband: float | None = None,
 ) -> tuple[Variable, ...]:
     """All variables of the controller FMU for the model ``params`` (value references 0..n-1)."""
-    from ..backstepping import CONTROL_JERK_PSD, default_omega_eps
+    from ..backstepping import (
+        CONTROL_JERK_PSD,
+        default_omega_eps,
+        default_rest_deadband,
+        sampled_gains,
+    )
 
     dt = 1.0 / params.experiment.sample_rate
     rows: list[Variable] = []
@@ -157,9 +163,15 @@ def controller_variables(
         }.get(name)
         add(name, "Real", "output", "discrete", unit, desc, initial="calculated")
     g = params.backstepping
+    k1, k2 = sampled_gains(g.k1, g.k2, g.kappa, dt)  # as Backstepping: stable when sampled
     for name, val, desc in (
-        ("k1", g.k1, "backstepping gain k1 (1/s)"),
-        ("k2", g.k2, "backstepping gain k2 (1/s)"),
+        (
+            "k1",
+            k1,
+            "backstepping gain k1 (1/s; the rig's, scaled down where the sampled loop "
+            "would be unstable: controllers.backstepping.sampled_gains)",
+        ),
+        ("k2", k2, "backstepping gain k2 (1/s; scaled with k1)"),
         ("kappa", g.kappa, "backstepping weight kappa"),
     ):
         add(
@@ -308,6 +320,20 @@ def controller_variables(
         None,
         "the governor's path speed ds/dt of the reference (1: the plan's own pace)",
         initial="calculated",
+    )
+    # the stiction at rest (controllers.backstepping.friction_sign), last: as above
+    add(
+        "rest_deadband",
+        "Real",
+        "parameter",
+        "tunable",
+        "rad",
+        "at rest and |e1| above it the law compensates the dry friction in the direction of "
+        "the error (and the prediction holds the drive up to the stiction); 0: off",
+        start=float(default_rest_deadband(params) if rest_deadband is None else rest_deadband),
+        min=0.0,
+        max=BIG,
+        initial="exact",
     )
     return tuple(rows)
 
