@@ -33,6 +33,12 @@ identified output so it is a complete parameter file) plus what the user fixes::
     kv = 0.0969         # V s/rad, at the motor shaft
     speed = "average2"  # omega_m = (qf_k - qf_(k-1))/dt, qf_k = (q_k + q_(k-1))/2
     u_limit = 10.0      # V
+    # or the project's backstepping controller (a plugin, controllers.didim_loop):
+    # kind = "backstepping"
+    # model = "controller_model.toml"     # the parameter file it ran with (gains included)
+    # trajectory = "plans/moves.csv"      # the reference it tracked (dsd plan -o's CSV)
+    # [controller.trajectories]           # per log, instead or overriding
+    # "run2.csv" = { file = "plans/back.csv", start = 0.5 }   # log time of its t = 0
 
 The known sections and ``[fixed]`` are each a :class:`PartialParams`: dotted keys of
 :data:`dsd_fmu.params.FIELDS`, every value checked by that table's rule (unit, admissible
@@ -219,10 +225,11 @@ class PartialParams(Mapping):
         return _nest(self.values)
 
 
-#: The controllers a rig file may declare, with their keys (required, optional: default).
+#: The built-in controller kinds, with their keys (required, optional: default); the other
+#: kinds are plugins of the entry-point group ``dsd.loop_controllers``
+#: (:mod:`sysid.closed_loop`), which read their own keys.
 CONTROLLER_KINDS = {
     "pd": ({"kp", "kv", "u_limit"}, {"speed": "average2"}),
-    "backstepping": (set(), {"u_limit": None, "params": None}),
 }
 #: Speed estimates of a declared PD loop.
 SPEEDS = ("average2", "difference")
@@ -236,16 +243,16 @@ class ControllerSpec:
     (``phi`` and the log's ``reference`` column in encoder counts, turned into rad);
     ``speed = "average2"``: ``omega_m = (qf_k - qf_(k-1))/dt`` with
     ``qf_k = (q_k + q_(k-1))/2``, ``"difference"``: ``(q_k - q_(k-1))/dt``.
-    ``kind = "backstepping"``: the project's controller with the rig's ``[backstepping]``
-    gains, its model from ``params`` (a parameter file; default: the identified model) and
-    ``u_limit`` (default ``experiment.u_supply``)."""
+    Another kind (a plugin, :func:`sysid.closed_loop.loop_kind`; ``"backstepping"``: the
+    project's controller, :mod:`controllers.didim_loop`) keeps its keys, as its plugin read
+    them, in ``options``."""
 
     kind: str
     kp: float = 0.0
     kv: float = 0.0
     u_limit: float | None = None
     speed: str = "average2"
-    params: str | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -426,23 +433,19 @@ def _columns(table, src: str) -> dict[str, str]:
 
 
 def _controller(table, src: str, base: Path) -> ControllerSpec | None:
-    """``[controller]``: a known kind, its keys, positive gains and limit."""
+    """``[controller]``: a known kind (built-in or a plugin's), its keys, positive gains and
+    limit."""
     if table is None:
         return None
     if not isinstance(table, dict):
         raise IdentificationError(f"{src}: 'controller' must be a table")
     kind = table.get("kind")
-    if kind == "backstepping":
-        raise IdentificationError(
-            f"{src}: 'controller.kind = \"backstepping\"' is not available yet: the closed-"
-            'loop method can simulate kind = "pd" (declare it, or identify without '
-            "[controller] from the logged voltage)"
-        )
-    if kind not in CONTROLLER_KINDS:
-        raise IdentificationError(
-            f"{src}: 'controller.kind' must be one of "
-            f"{', '.join(repr(k) for k in CONTROLLER_KINDS)}, got {kind!r}"
-        )
+    if kind not in CONTROLLER_KINDS:  # a plugin's kind: it reads its own keys
+        from .closed_loop import loop_kind
+
+        cls = loop_kind(kind, src)
+        rest = {k: v for k, v in table.items() if k != "kind"}
+        return ControllerSpec(kind, options=cls.options(rest, src, base))
     required, optional = CONTROLLER_KINDS[kind]
     for k in table:
         if k != "kind" and k not in required and k not in optional:
@@ -471,13 +474,8 @@ def _controller(table, src: str, base: Path) -> ControllerSpec | None:
             f"{src}: 'controller.speed' must be one of "
             f"{', '.join(repr(x) for x in SPEEDS)}, got {speed!r}"
         )
-    params = table.get("params")
-    if params is not None:
-        if not isinstance(params, str):
-            raise IdentificationError(f"{src}: 'controller.params' must be a file name")
-        params = str((base / params) if not Path(params).is_absolute() else Path(params))
     return ControllerSpec(
-        kind, vals.get("kp", 0.0), vals.get("kv", 0.0), vals.get("u_limit"), speed, params
+        kind, vals.get("kp", 0.0), vals.get("kv", 0.0), vals.get("u_limit"), speed
     )
 
 
