@@ -33,7 +33,7 @@ from sysid.report import write_report as write_identification_report
 
 from .planner import default_move
 from .trajectory import Trajectory
-from .validation import ValidationResult, validate, write_validation
+from .validation import MonteCarloPlants, ValidationResult, validate, write_validation
 
 __all__ = [
     "run_pipeline",
@@ -194,6 +194,7 @@ def run_pipeline(
             header="Identified by dsd pipeline from " + ", ".join(x.name for x in inp.fit),
         )
         write_identification_report(ident, tmp / "identification")
+        mc = _draws(ident, monte_carlo, seed, tmp, say)
         stage.done("identify")
 
         stage("fmu", "build the FMU of the identified model")
@@ -223,7 +224,7 @@ def run_pipeline(
             truth,
             fmu=tmp / "identified.fmu",
             trajectories=plans,
-            monte_carlo=monte_carlo,
+            monte_carlo=mc if mc is not None else 0,
             seed=seed,
             campaign=campaign,
             model_label="identified.toml",
@@ -238,11 +239,32 @@ def run_pipeline(
 
         stage("index", "index")
         # the page shows the stages before it and the total so far (its own time is tiny)
-        write_index(tmp / "index.html", model, truth, val, stage.finished(), inp)
+        write_index(tmp / "index.html", model, truth, val, stage.finished(), inp, ident)
         stage.done("index")
         times = stage.total()
     say(f"done in {times['total']:.1f} s: {out}/index.html")
     return PipelineResult(ident, out / "identified.fmu", plans, val, times, out, inp)
+
+
+def _draws(ident: Identification, n: int, seed: int, out: Path, say) -> MonteCarloPlants | None:
+    """``n`` plants drawn from the identification's covariance
+    (:func:`sysid.uncertainty.draw_plants`), written to ``out/monte_carlo_plants.csv``; None
+    for ``n = 0``."""
+    if n == 0:
+        say("--monte-carlo 0: no Monte-Carlo plants drawn (the closed loop runs nominal only)")
+        return None
+    d = ident.draw_plants(n, rng=[seed, 7])
+    d.to_pandas().to_csv(out / "monte_carlo_plants.csv", index_label="sample", float_format="%.10g")
+    weak = f", weak values clipped at 0 in {sum(d.clipped.values())}" if d.clipped else ""
+    label = {"inverse": "inverse LS", "output_error": "output-error", "didim": "DIDIM"}
+    about = (
+        f"{n} plants drawn from the {label.get(d.method, d.method)} estimate and its "
+        "covariance (correlated draws in the identified parameters, the electrical fit's too; "
+        f"fixed values held, combinations kept; {d.rejected} draws with a negative "
+        f"identified value rejected{weak})"
+    )
+    say(f"drew {about}")
+    return MonteCarloPlants(d.plants, about=about[0].upper() + about[1:])
 
 
 def _status(p: DriveParams, path: str) -> str:
@@ -337,10 +359,11 @@ def _identification_summary(path: Path) -> dict | None:
         return None
 
 
-def _answer(s: dict | None, val: ValidationResult) -> list[tuple[str, str]]:
-    """Both answers in a few lines: the identification's (held-out fit, weak or combined
-    parameters, residual) and the validation's (nominal runs of the feedback controllers, the
-    robustness and Monte-Carlo summaries with every flagged run)."""
+def _answer(s: dict | None, val: ValidationResult, outlook=()) -> list[tuple[str, str]]:
+    """The answers in a few lines: the identification's (held-out fit, weak or combined
+    parameters, residual), then ``outlook`` (how the closed loop will do on this rig), then
+    the validation's (nominal runs of the feedback controllers, the Monte-Carlo summary, the
+    stress test's with every flagged run)."""
     from sysid.report import verdict
 
     from .report import checks
@@ -371,13 +394,22 @@ def _answer(s: dict | None, val: ValidationResult) -> list[tuple[str, str]]:
             items.append(("ok", "Identification: the residual is white in every log"))
     else:
         items.append(("weak", "Identification: no summary.json beside the index"))
+    items += list(outlook)
     ol = []
     for kind, text in checks(val):
         if kind == "weak":  # the open loop, outside its bands as expected
             ol.append(text)
             continue
+        if text.startswith("Robustness, regime"):  # each flagged case: in the report
+            continue
+        stress = text.startswith('<a href="#robustness')
+        text = text.replace('href="#', 'href="validation/report.html#')
         items.append(
-            (kind, "Validation: " + text.replace('href="#', 'href="validation/report.html#'))
+            (
+                kind,
+                ("Stress test (±20 %, not this rig's uncertainty): " if stress else "Validation: ")
+                + text,
+            )
         )
     if ol:
         items.append(
@@ -420,6 +452,7 @@ def write_index(
     val: ValidationResult,
     times: dict,
     inputs: PipelineInputs,
+    ident: Identification | None = None,
 ) -> None:
     """``index.html`` of a pipeline output directory (links relative to it).
 
@@ -431,6 +464,7 @@ def write_index(
     """
     from dsd_fmu.plotstyle import link_index, page, verdict_html
 
+    from .outlook import outlook_items, outlook_table, uncertain_item, uncertain_parameters
     from .report import figure_monte_carlo, figure_tracking
 
     path = Path(path)
@@ -451,7 +485,15 @@ def write_index(
     ]
     body = [
         "<h1>Dual Smart Drive: identification and closed-loop validation</h1>",
-        verdict_html("Answer", _answer(s, val)),
+        verdict_html(
+            "Answer",
+            _answer(
+                s,
+                val,
+                ([uncertain_item(ident.table)] if ident is not None else [])
+                + outlook_items(val, truth is not None),
+            ),
+        ),
         f"<p>Data: <code>{html.escape(str(inputs.data))}</code>. The drive identified from "
         f"{', '.join(html.escape(x.name) for x in inputs.fit)}"
         + (
@@ -483,6 +525,16 @@ def write_index(
     if val.monte_carlo is not None and len(val.monte_carlo):
         body.append(figure_monte_carlo(val.monte_carlo, val))
     body += [
+        "<h2 id='outlook'>How the closed loop will do on this rig</h2>",
+        outlook_table(val),
+        *(
+            [
+                "<h2 id='uncertain'>Where the model is uncertain</h2>",
+                uncertain_parameters(ident.table),
+            ]
+            if ident is not None
+            else []
+        ),
         *(
             [
                 "<h2 id='parameters'>Identified against true parameters</h2>",

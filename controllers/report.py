@@ -411,8 +411,9 @@ def _regime_band(v: ValidationResult | None, regime) -> dict:
 
 def _robustness_section(rob: pd.DataFrame, v: ValidationResult | None = None) -> str:
     parts = [
-        "<h2 id='robustness'>Robustness</h2>",
-        "<p>The same moves with the plant changed and the controllers' model unchanged: "
+        "<h2 id='robustness'>Robustness: stress test</h2>",
+        "<p>A stress test, not a statement about this rig: the same moves with the plant "
+        "changed and the controllers' model unchanged: "
         "parameter groups off by &plusmn;20 % (inertias J_M, J_1, J_2; friction b_M, b_i, "
         "M_FR_i; motor constant k_m = k_E), noise on the encoder counts the controller "
         "reads, and a load torque step on the link. Red: a feedback controller outside "
@@ -544,10 +545,10 @@ def figure_monte_carlo(
 def _mc_section(mc: pd.DataFrame, seed, v: ValidationResult | None = None) -> str:
     n = int(mc["sample"].nunique())
     parts = [
-        f"<h2 id='monte-carlo'>Monte-Carlo ({n} plants, seed {seed})</h2>",
-        "<p>Each sample multiplies every plant parameter (J_M, J_1, J_2, b_M, b_i, M_FR_i, "
-        "and k_m = k_E together) by an independent factor uniform in [0.8, 1.2] and adds "
-        "encoder noise (1 count standard deviation); the controllers keep their model. "
+        f"<h2 id='monte-carlo'>{html.escape(v.mc_case if v else 'Monte-Carlo')} "
+        f"({n} plants, seed {seed})</h2>",
+        f"<p>{html.escape(v.mc_about if v else '')}; every run adds encoder noise (1 count "
+        "standard deviation); the controllers keep their model. "
         "Red: a feedback controller outside its band; amber: the open loop.</p>",
     ]
     cols = [
@@ -699,7 +700,7 @@ def _comparison_section(v: ValidationResult) -> str:
     controller (with and without the reference governor) with |final error|, overshoot and the
     time lost against the plan, and per case where backstepping stands and what the governor
     did; then the planned headroom and its cost in move time."""
-    from .results import FINAL_BAND, MC_CASE, OVERSHOOT_BAND
+    from .results import FINAL_BAND, OVERSHOOT_BAND
 
     comp = v.comparison()
     if comp.empty:
@@ -720,8 +721,7 @@ def _comparison_section(v: ValidationResult) -> str:
         f"&infin;: never). Bands of the governed tracking: |final| &le; {FINAL_BAND:g} "
         f"count, overshoot &le; {OVERSHOOT_BAND:g} count, |u| &le; the supply; red: a "
         f"feedback controller outside them in a run, amber: the open loop. The "
-        f"{html.escape(MC_CASE)} row is the worst over its plants (today's Monte-Carlo; "
-        "the one over the identified uncertainty will take its place). Governor: idle = "
+        f"{html.escape(v.mc_case)} row is the worst over its plants. Governor: idle = "
         "the demand never exceeded the supply (the same voltages as without it).</p>",
     ]
     for regime, d in comp.groupby("regime", sort=False):
@@ -729,7 +729,7 @@ def _comparison_section(v: ValidationResult) -> str:
         rows = []
         for case, g in d.groupby("case", sort=False):
             by = {r["controller"]: r for r in g.to_dict(orient="records")}
-            row = {"case": case if case != MC_CASE else f"{case} ({int(g['n'].max())} plants)"}
+            row = {"case": case if case != v.mc_case else f"{case} ({int(g['n'].max())} plants)"}
             for c in ctrls:
                 r = by.get(c)
                 if r is None:

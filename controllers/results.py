@@ -26,18 +26,25 @@ __all__ = [
     "COMPARED",
     "MC_CASE",
     "MC_SOURCE",
+    "MC_COV_CASE",
+    "MC_COV_SOURCE",
     "FINAL_BAND",
     "OVERSHOOT_BAND",
 ]
 
 #: The controllers of :meth:`ValidationResult.comparison`, in its order.
 COMPARED = ("backstepping", "backstepping_clip", "pd_ff", "pd_ff_gov", "open_loop")
-#: The comparison's Monte-Carlo row: today's plants, every parameter U(0.8, 1.2) around the
-#: plant.  The Monte-Carlo over the identified uncertainty (the pipeline's, another issue) will
-#: take its place under its own label; ``MC_SOURCE`` (the ``source`` column) says which one a
-#: row summarises.
+#: The comparison's Monte-Carlo row without an identification (``dsd validate``): every
+#: parameter U(0.8, 1.2) around the plant.  The pipeline's plants drawn from the identified
+#: covariance come under :data:`MC_COV_CASE`; the ``source`` column says which one a row is.
 MC_CASE = "Monte-Carlo U(0.8, 1.2)"
 MC_SOURCE = "monte_carlo_uniform_20pct"
+MC_ABOUT = (
+    "Each sample multiplies every plant parameter (J_M, J_1, J_2, b_M, b_i, M_FR_i, and "
+    "k_m = k_E together) by an independent factor uniform in [0.8, 1.2]"
+)
+MC_COV_CASE = "Monte-Carlo over the identified uncertainty"
+MC_COV_SOURCE = "monte_carlo_identified_covariance"
 #: The governed tracking's bands (issue 13): |final error| and overshoot, in counts.
 FINAL_BAND = 0.5
 OVERSHOOT_BAND = 1.0
@@ -72,6 +79,9 @@ class ValidationResult:
     links: dict = field(default_factory=dict)  # label -> relative href
     robustness_variants: pd.DataFrame | None = None  # the same rows, comparison's variants
     monte_carlo_variants: pd.DataFrame | None = None
+    mc_case: str = MC_CASE  # the Monte-Carlo's label and source (uniform or covariance)
+    mc_source: str = MC_SOURCE
+    mc_about: str = MC_ABOUT  # how its plants were made, in words
 
     def regime(self, regime: int) -> RegimeRuns:
         """The nominal runs of one regime."""
@@ -136,8 +146,8 @@ class ValidationResult:
                 rows.append(
                     _cmp_row(
                         regime,
-                        MC_CASE,
-                        MC_SOURCE,
+                        self.mc_case,
+                        self.mc_source,
                         c,
                         g.to_dict(orient="records"),
                         self._u_supply(regime),
@@ -200,6 +210,22 @@ class ValidationResult:
         except KeyError:
             return math.inf
 
+    def monte_carlo_summary(self) -> pd.DataFrame:
+        """Per regime and controller over the Monte-Carlo plants: ``n``, the median, p95 and
+        largest |final error| (counts), the fraction within one count, the RMS errors'
+        median and p95, the largest peak |u| (V) and the signed final error's 2.5 / 97.5 %
+        quantiles (the draws' 95 % band); empty without Monte-Carlo runs."""
+        mc = self.all_monte_carlo()
+        if mc is None or not len(mc):
+            return pd.DataFrame()
+        return pd.DataFrame(
+            [
+                {"regime": int(r), "controller": c, **x}
+                for r, d in _mc_summary(mc).items()
+                for c, x in d.items()
+            ]
+        )
+
     def to_json(self) -> dict:
         """The numbers (``metrics.json``): nominal metrics and checks per regime, the
         robustness rows (every controller), the Monte-Carlo summary, the comparison and its
@@ -215,6 +241,8 @@ class ValidationResult:
             d["robustness"] = rob.to_dict(orient="records")
         if mc is not None:
             d["monte_carlo"] = {
+                "source": self.mc_source,
+                "about": self.mc_about,
                 "seed": self.mc_seed,
                 "n": int(mc["sample"].nunique()),
                 "summary": _mc_summary(mc),
@@ -222,7 +250,7 @@ class ValidationResult:
         comp = self.comparison()
         if not comp.empty:
             d["comparison"] = {
-                "mc_source": MC_SOURCE,
+                "mc_source": self.mc_source,
                 "bands": {"final_counts": FINAL_BAND, "overshoot_counts": OVERSHOOT_BAND},
                 "rows": comp.to_dict(orient="records"),
                 "advantages": self.advantages().to_dict(orient="records"),
@@ -381,6 +409,9 @@ def _mc_summary(mc: pd.DataFrame) -> dict:
             "rms_phi_median": float(np.median(g["rms_phi"])),
             "rms_phi_p95": float(np.percentile(g["rms_phi"], 95)),
             "rms_beta_deg_median": float(np.median(g["rms_beta_deg"])),
+            "u_peak_max": float(np.max(np.abs(g["u_peak"]))) if "u_peak" in g else math.nan,
+            "final_counts_p2_5": float(np.percentile(g["final_counts"], 2.5)),
+            "final_counts_p97_5": float(np.percentile(g["final_counts"], 97.5)),
         }
     return summ
 

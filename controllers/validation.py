@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ from .metrics import compute_metrics
 from .pid import PDFeedForward, tune_pd
 from .planner import PlanningError, default_move, plan
 from .report import write_report
-from .results import RegimeRuns, ValidationResult
+from .results import MC_COV_CASE, MC_COV_SOURCE, RegimeRuns, ValidationResult
 
 __all__ = [
     "validate",
@@ -43,6 +44,7 @@ __all__ = [
     "PARAM_GROUPS",
     "robustness_cases",
     "monte_carlo_plants",
+    "MonteCarloPlants",
     "params_from_fmu",
     "plan_regimes",
     "nominal_runs",
@@ -279,6 +281,21 @@ def _label(task):
     return f"regime {regime}: {what}: {name}"
 
 
+@dataclass
+class MonteCarloPlants:
+    """Given Monte-Carlo plants (the same in every regime) and how they were made: what
+    :func:`validate` runs instead of its U(0.8, 1.2) plants (the pipeline's draws from the
+    identified covariance, :func:`sysid.uncertainty.draw_plants`)."""
+
+    plants: list
+    case: str = MC_COV_CASE
+    source: str = MC_COV_SOURCE
+    about: str = "Plants drawn from the identification's estimate and covariance"
+
+    def __len__(self):
+        return len(self.plants)
+
+
 def campaign_tasks(plant, regimes, *, robustness=True, monte_carlo=0, seed=0) -> list:
     """The robustness and Monte-Carlo runs of :func:`validate`, in report order.
 
@@ -287,7 +304,8 @@ def campaign_tasks(plant, regimes, *, robustness=True, monte_carlo=0, seed=0) ->
     plant and its seed (the same encoder noise: a fair comparison); seeds are
     ``SeedSequence([seed, regime]).spawn(8)`` per robustness case and
     ``SeedSequence([seed, 2000 + regime]).spawn(N)`` per Monte-Carlo plant, so a sample's
-    numbers do not depend on the other options or on the scheduling.
+    numbers do not depend on the other options or on the scheduling.  ``monte_carlo`` is a
+    count (U(0.8, 1.2) plants around ``plant``) or :class:`MonteCarloPlants`.
     """
     tasks = []
     if robustness:
@@ -298,10 +316,13 @@ def campaign_tasks(plant, regimes, *, robustness=True, monte_carlo=0, seed=0) ->
                     tasks.append((("rob", regime, case), name, pv, kw, ss))
     if monte_carlo:
         for regime in regimes:
-            rng = np.random.default_rng([seed, 1000 + regime])
-            plants = monte_carlo_plants(plant, monte_carlo, rng)
+            if isinstance(monte_carlo, MonteCarloPlants):
+                plants = monte_carlo.plants
+            else:
+                rng = np.random.default_rng([seed, 1000 + regime])
+                plants = monte_carlo_plants(plant, monte_carlo, rng)
             for i, (pv, ss) in enumerate(
-                zip(plants, spawn_seeds([seed, 2000 + regime], monte_carlo))
+                zip(plants, spawn_seeds([seed, 2000 + regime], len(plants)))
             ):
                 for name in CONTROLLERS + VARIANTS:
                     tasks.append(
@@ -444,7 +465,9 @@ def validate(
     trajectories : ``{regime: Trajectory}`` to track (default: planned on ``model``).
     regimes : the regimes to run (default: those of ``trajectories``, else 1 and 2, or 1 for
         a fixed-ratio drive).
-    monte_carlo : random plants per regime (0: none); robustness: the +-20 % cases.
+    monte_carlo : random plants per regime, U(0.8, 1.2) around ``plant`` (0: none), or
+        :class:`MonteCarloPlants` (given plants, e.g. drawn from an identification);
+        robustness: the +-20 % cases (a stress test).
     backend : ``"fmu"`` (FMPy slave API) or ``"python"`` (compiled ZOH stepper, no FMU).
     campaign : :class:`controllers.campaign.Campaign` running the robustness and
         Monte-Carlo runs (a local Dask cluster, a scheduler, or serial); default: serial in
@@ -459,7 +482,7 @@ def validate(
     """
     if backend not in ("fmu", "python"):
         raise UserError(f"backend must be 'fmu' or 'python', got {backend!r}")
-    if monte_carlo < 0:
+    if not isinstance(monte_carlo, MonteCarloPlants) and monte_carlo < 0:
         raise UserError(f"monte_carlo must be >= 0, got {monte_carlo}")
     if regimes is None:
         regimes = (
@@ -510,6 +533,15 @@ def validate(
         mc_seed=seed,
         robustness_variants=rob_v,
         monte_carlo_variants=mc_v,
+        **(
+            {
+                "mc_case": monte_carlo.case,
+                "mc_source": monte_carlo.source,
+                "mc_about": monte_carlo.about,
+            }
+            if isinstance(monte_carlo, MonteCarloPlants)
+            else {}
+        ),
         notes=_NOTES + ([f"Robustness and Monte-Carlo runs: {campaign.where}."] if tasks else []),
     )
 

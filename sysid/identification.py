@@ -255,6 +255,7 @@ class Identification:
     choice: Choice | None = None  # which estimate is reported, and why
     theta: dict | None = None  # the reported per-volt values (None: oe.theta)
     closed_loop: object | None = None  # ClosedLoop (records, DIDIM fit) with a controller
+    plan: Plan | None = None  # what was fitted, held, tied, lumped (sysid.physical.Plan)
 
     def to_pandas(self) -> pd.DataFrame:
         """The parameter table: name, estimate, std_error, ci95_low, ci95_high, status, note
@@ -267,6 +268,13 @@ class Identification:
     def reported(self) -> dict:
         """The per-volt values of the reported estimate (what the parameter file holds)."""
         return self.theta if self.theta is not None else self.oe.theta
+
+    def draw_plants(self, n: int, rng=None):
+        """``n`` plants drawn from the reported estimate and its covariance
+        (:func:`sysid.uncertainty.draw_plants`, a :class:`~sysid.uncertainty.PlantDraws`)."""
+        from .uncertainty import draw_plants
+
+        return draw_plants(self, n, rng)
 
     def simulated(self, i, segment=None):
         """Simulated angle of log ``i`` with the reported estimate: segment-wise with
@@ -1015,6 +1023,7 @@ def identify(
         choice=choice,
         theta=theta,
         closed_loop=cl,
+        plan=inv.plan,
     )
     if validate_paths:
         with timer("validate"):

@@ -36,10 +36,14 @@ def frictionless(nominal):
 DATA = Path(__file__).resolve().parents[1] / "data"
 
 
+PIPELINE_DRAWS = 20
+
+
 @pytest.fixture(scope="session")
 def pipeline_out(tmp_path_factory) -> Path:
-    """``dsd pipeline data -o OUT --monte-carlo 4``, run once as a person runs it (the
-    installed command, in a fresh directory); the tests only read OUT."""
+    """``dsd pipeline data -o OUT --monte-carlo 20``, run once as a person runs it (the
+    installed command, in a fresh directory); the tests only read OUT.  20 plants drawn from
+    the identified covariance: enough for a 95 % band (their extremes)."""
     base = tmp_path_factory.mktemp("pipeline")
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
     subprocess.run(
@@ -52,7 +56,7 @@ def pipeline_out(tmp_path_factory) -> Path:
             "-o",
             str(base / "out"),
             "--monte-carlo",
-            "4",
+            str(PIPELINE_DRAWS),
             "--quiet",
         ],
         check=True,

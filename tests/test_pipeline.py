@@ -64,6 +64,8 @@ def test_pipeline_on_a_real_rig_folder_without_truth(tmp_path):
     assert main(argv) == 0
     index = (out / "index.html").read_text()
     assert "no truth file" in index and "Identified against true parameters" not in index
+    assert "no Monte-Carlo plants (--monte-carlo 0)" in index  # skipped, and it says so
+    assert not (out / "monte_carlo_plants.csv").exists()
     met = json.loads((out / "validation" / "metrics.json").read_text())
     assert "identified model itself" in met["plant"]
     for r in ("1", "2"):
