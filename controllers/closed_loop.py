@@ -231,10 +231,19 @@ class FmuPlant:
         reals = {k: v for k, v in start.items() if k in vr and im.types[k] == "Real"}
         ints = {k: v for k, v in start.items() if k in vr and im.types[k] == "Integer"}
         fmu.setupExperiment(startTime=0.0)
-        if reals:
-            fmu.setReal([vr[k] for k in reals], [float(v) for v in reals.values()])
-        if ints:
-            fmu.setInteger([vr[k] for k in ints], [int(v) for v in ints.values()])
+        from fmpy.fmi1 import FMICallException
+
+        try:
+            if reals:
+                fmu.setReal([vr[k] for k in reals], [float(v) for v in reals.values()])
+            if ints:
+                fmu.setInteger([vr[k] for k in ints], [int(v) for v in ints.values()])
+        except FMICallException:
+            what = getattr(params, "source", None) or "the parameters given"
+            raise UserError(
+                f"the plant FMU refused the parameters of {what} (its message above names "
+                "the value and its range)"
+            ) from None
         fmu.enterInitializationMode()
         fmu.exitInitializationMode()
         # ctypes arrays allocated once: FMPy's getReal/setReal build them on every call

@@ -135,10 +135,18 @@ def outlook_table(val: ValidationResult) -> str:
     )
 
 
+def _rel(r: dict) -> float:
+    est, sd = r["estimate"], r["std_error"]
+    return abs(sd / est) if est and math.isfinite(sd) else math.nan
+
+
 def _least_certain(table: list[dict]) -> list[dict]:
-    seen = [r for r in table if r.get("status") in ("identified", "derived")]
-    seen = [r for r in seen if r["estimate"] and math.isfinite(r["std_error"])]
-    return sorted(seen, key=lambda r: -abs(r["std_error"] / r["estimate"]))
+    """Values the logs see (identified, derived, a combination's carrier) with a standard
+    error of their own (a value derived from fixed ones has none: relative 1e-9 or less),
+    the least certain first."""
+    seen = [r for r in table if r.get("status") in ("identified", "derived", "combination")]
+    seen = [r for r in seen if _rel(r) > 1e-9]
+    return sorted(seen, key=lambda r: -_rel(r))
 
 
 def uncertain_item(table: list[dict], n: int = 3) -> tuple[str, str]:
@@ -151,17 +159,15 @@ def uncertain_item(table: list[dict], n: int = 3) -> tuple[str, str]:
         "ok",
         "Identification: least certain values "
         + ", ".join(
-            f"<code>{html.escape(r['name'])}</code> &plusmn;"
-            f"{100 * abs(r['std_error'] / r['estimate']):.2g} %"
-            for r in worst
+            f"<code>{html.escape(r['name'])}</code> &plusmn;{100 * _rel(r):.2g} %" for r in worst
         )
         + ' (one standard error; <a href="#uncertain">table</a>)',
     )
 
 
 def uncertain_parameters(table: list[dict], n: int = 5) -> str:
-    """Where the model is uncertain: the ``n`` identified values with the largest relative
-    standard error, then every weak and combined one (HTML)."""
+    """Where the model is uncertain: the ``n`` values the logs see with the largest relative
+    standard error, then every other weak and combined one (HTML)."""
     from dsd_fmu.params import ParamError, field_of
     from dsd_fmu.plotstyle import Html, eng, html_table, unit_html
 
@@ -171,21 +177,17 @@ def uncertain_parameters(table: list[dict], n: int = 5) -> str:
         except (ParamError, KeyError):  # encoder zeros and offsets are not parameters
             return "-"
 
-    seen = _least_certain(table)
-    rest = [r for r in table if r.get("status") in ("weak", "combination")]
+    seen = _least_certain(table)[:n]
+    rest = [r for r in table if r.get("status") in ("weak", "combination") and r not in seen]
     rows = [
         {
             "name": Html(f"<code>{html.escape(r['name'])}</code>"),
             "unit": unit(r["name"]),
             "estimate": Html(eng(r["estimate"], 4)),
-            "rel": (
-                Html(f"{100 * abs(r['std_error'] / r['estimate']):.2g}")
-                if r["estimate"] and math.isfinite(r["std_error"])
-                else Html("-")
-            ),
+            "rel": Html(f"{100 * _rel(r):.2g}" if math.isfinite(_rel(r)) else "-"),
             "status": r["status"],
         }
-        for r in seen[:n] + rest
+        for r in seen + rest
     ]
     cols = [
         ("name", "parameter", ""),

@@ -178,7 +178,7 @@ def _error_panels(axes, t, res, err, ylabel, band=None):
     others' on a shared one)."""
     for ax, (name, r) in zip(axes, res.items()):
         e = err(r)
-        ax.plot(t, e, color=_COLORS.get(name), lw=1.1)
+        ax.plot(r.t, e, color=_COLORS.get(name), lw=1.1)
         if band is not None:
             ax.axhspan(-band, band, color="0.88", lw=0, zorder=0)
         ax.set_ylabel(ylabel)
@@ -214,7 +214,7 @@ def figure_tracking(rr: RegimeRuns, caption: str | None = None) -> str:
     a0 = axes[0]
     _ref_line(a0, t, any_r.phi_d)
     for name, r in res.items():
-        a0.plot(t, r.phi, color=_COLORS.get(name), lw=1.1, label=label(name))
+        a0.plot(r.t, r.phi, color=_COLORS.get(name), lw=1.1, label=label(name))
     a0.set_ylabel("φ (rad)")
     a0.legend(loc="best")
     a0.set_title(f"Fig. 8 (regime {rr.regime}): rotor angle and tracking error per controller")
@@ -241,7 +241,7 @@ def _figures(rr: RegimeRuns) -> list[str]:
     fig, ax = new_figure()
     _ref_line(ax, t, any_r.omega_d)
     for name, r in res.items():
-        ax.plot(t, r.omega, color=_COLORS.get(name), lw=1.1, label=label(name))
+        ax.plot(r.t, r.omega, color=_COLORS.get(name), lw=1.1, label=label(name))
     ax.set_ylabel("ω (rad/s)")
     ax.set_title(f"Fig. 9 (regime {rr.regime}): rotor speed")
     ax.legend(loc="best")
@@ -266,7 +266,7 @@ def _figures(rr: RegimeRuns) -> list[str]:
     # Fig. 11: control voltage
     fig, ax = new_figure()
     for name, r in res.items():
-        ax.step(t, r.u, where="post", color=_COLORS.get(name), lw=1.1, label=label(name))
+        ax.step(r.t, r.u, where="post", color=_COLORS.get(name), lw=1.1, label=label(name))
     us = any_r.u_supply
     ax.axhline(us, color="k", lw=0.8, ls="--")
     ax.axhline(-us, color="k", lw=0.8, ls="--", label=f"supply ±{us:g} V")
@@ -287,7 +287,7 @@ def _figures(rr: RegimeRuns) -> list[str]:
     )
     _ref_line(axes[0], t, any_r.beta_d)
     for name, r in res.items():
-        axes[0].plot(t, r.beta, color=_COLORS.get(name), lw=1.1, label=label(name))
+        axes[0].plot(r.t, r.beta, color=_COLORS.get(name), lw=1.1, label=label(name))
     axes[0].set_ylabel("β (rad)")
     axes[0].set_title(f"Regime {rr.regime}: link angle β and its error per controller")
     axes[0].legend(loc="best")
@@ -308,10 +308,12 @@ def _figures(rr: RegimeRuns) -> list[str]:
     top = max(float(np.nanmax(r.V2)) for r in res.values())
     lo = floor * 1e-3
     for name, r in res.items():
-        ax.semilogy(t, np.clip(r.V2, lo, None), color=_COLORS.get(name), lw=1.0, label=label(name))
+        ax.semilogy(
+            r.t, np.clip(r.V2, lo, None), color=_COLORS.get(name), lw=1.0, label=label(name)
+        )
         if r.saturated.any():
             ax.semilogy(
-                t[r.saturated],
+                r.t[r.saturated],
                 np.clip(r.V2[r.saturated], lo, None),
                 "x",
                 color=_COLORS.get(name),

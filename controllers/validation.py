@@ -24,7 +24,7 @@ from dsd_fmu.errors import BuildError, ParamError, UserError
 from dsd_fmu.fmu import build_fmu
 from dsd_fmu.fmu.variables import params_from_values
 from dsd_fmu.io import atomic_dir
-from dsd_fmu.params import DriveParams
+from dsd_fmu.params import POSITIVE_FLOOR, DriveParams
 
 from .backstepping import Backstepping
 from .campaign import Campaign, spawn_seeds, worker_cached, worker_file
@@ -104,13 +104,17 @@ def robustness_cases(plant):
     cases = []
     for group, keys in PARAM_GROUPS.items():
         for k in (0.8, 1.2):
-            pv = plant.with_values(
-                {key: plant.get(key) * k for key in keys if _defined(plant, key)}
-            )
+            pv = plant.with_values({key: plant.get(key) * k for key in _scaled(plant, keys)})
             cases.append((f"{group} {'+' if k > 1 else '-'}20%", pv, {}))
     cases.append((f"encoder noise {NOISE_COUNTS:g} counts", plant, {"encoder_noise": NOISE_COUNTS}))
     cases.append((f"load step {LOAD_STEP:g} N m", plant, {"load_step": LOAD_STEP}))
     return cases
+
+
+def _scaled(p, keys):
+    """The keys of a +-20 % group that hold a value of their own: defined, and not the
+    placeholder of a value only seen in a sum (:data:`~dsd_fmu.params.POSITIVE_FLOOR`)."""
+    return [k for k in keys if _defined(p, k) and p.get(k) != POSITIVE_FLOOR]
 
 
 def _defined(p, key):
@@ -131,9 +135,7 @@ def monte_carlo_plants(plant, n, rng):
                 f = rng.uniform(0.8, 1.2)
                 vals.update({k: plant.get(k) * f for k in keys})
             else:
-                vals.update(
-                    {k: plant.get(k) * rng.uniform(0.8, 1.2) for k in keys if _defined(plant, k)}
-                )
+                vals.update({k: plant.get(k) * rng.uniform(0.8, 1.2) for k in _scaled(plant, keys)})
         out.append(plant.with_values(vals))
     return out
 

@@ -59,6 +59,11 @@ __all__ = [
     "field_of",
 ]
 
+#: The smallest value written for a "pos" (> 0) parameter that has none of its own (a link
+#: inertia a fixed-ratio drive only sees in the motor's sum); also the FMU's XML minimum of
+#: such parameters (XML bounds are inclusive).  Its cost: 1e-12 kg m^2 beside inertias of
+#: 1e-5 .. 1e-1.
+POSITIVE_FLOOR = 1e-12
 #: The nominal parameter file shipped with the package (a copy of ``data/nominal.toml``).
 NOMINAL_PATH = Path(__file__).with_name("nominal.toml")
 

@@ -54,7 +54,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from dsd_fmu.params import ParamError, field_of
+from dsd_fmu.params import POSITIVE_FLOOR, ParamError, field_of
 
 from .electrical import ElectricalFit, fit_electrical
 from .errors import IdentificationError
@@ -661,7 +661,7 @@ def _file_value(row) -> float:
     path, est = row["name"], row["estimate"]
     if path in ("motor.R_M", "motor.k_E", "motor.k_m"):
         return est
-    return max(est, 1e-30) if field_of(path).rule == "pos" else max(est, 0.0)
+    return max(est, POSITIVE_FLOOR) if field_of(path).rule == "pos" else max(est, 0.0)
 
 
 def to_physical(oe, scale: Scale, inv: InverseStage, rig: Rig, offset: bool) -> Physical:

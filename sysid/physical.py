@@ -393,7 +393,7 @@ def _kinds(plan: Plan, rig, electrical: bool) -> dict[str, tuple[str, str, str |
             out[unknown[1]] = (
                 "combination",
                 "only in J_M + J_1/(K_G K_D)^2: set to 0 (the "
-                "file holds 1e-30), see the combination table",
+                "file holds POSITIVE_FLOOR = 1e-12), see the combination table",
                 None,
             )
         else:

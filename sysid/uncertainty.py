@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dsd_fmu.params import DriveParams, field_of
+from dsd_fmu.params import POSITIVE_FLOOR, DriveParams, field_of
 
 from .errors import IdentificationError
 from .physical import resolve
@@ -163,12 +163,12 @@ def _admissible(values: dict, status: dict, clipped: dict) -> tuple[dict, str | 
             continue
         pos = field_of(path).rule == "pos"
         if v == 0.0:  # a value only seen in a sum: 0, its carrier holds the sum
-            v = 1e-30 if pos else 0.0
+            v = POSITIVE_FLOOR if pos else 0.0
         elif v < 0.0:
             if status.get(path) != "weak" or path in _ALWAYS_SEEN:
                 return out, path
             clipped[path] = clipped.get(path, 0) + 1
-            v = 1e-30 if pos else 0.0
+            v = POSITIVE_FLOOR if pos else 0.0
         out[path] = float(v)
     return out, None
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dsd_fmu.params import load_params
+from dsd_fmu.params import POSITIVE_FLOOR, load_params
 from sysid import IdentificationError, identify, load_rig
 from sysid.uncertainty import _admissible, mvn_draws
 
@@ -83,7 +83,7 @@ def test_fixed_held_and_combinations_kept(inteco):
     d = inteco.draw_plants(300, rng=4)
     df = d.to_pandas()
     assert np.all(df["motor.R_M"] == 2.71) and np.all(df["motor.k_m"] == 0.053)
-    assert np.all(df["link.regime1.J"] == 1e-30) and np.all(df["link.regime1.b"] == 0.0)
+    assert np.all(df["link.regime1.J"] == POSITIVE_FLOOR) and np.all(df["link.regime1.b"] == 0.0)
     for name in ("motor.J_M", "motor.b_M", "link.regime1.M_FR"):
         assert np.all(df[name] > 0) and df[name].std() > 0, name
     for p in d.plants[:3]:
@@ -99,7 +99,7 @@ def test_negative_draws_rejected_weak_ones_clipped():
     assert bad == "link.regime1.M_FR"
     vals, bad = _admissible({"link.regime1.J": 0.0, "offset.M_0": -1.0}, {}, {})
     assert bad is None and vals == {
-        "link.regime1.J": 1e-30
+        "link.regime1.J": POSITIVE_FLOOR
     }  # structural 0, offset not a plant value
 
 

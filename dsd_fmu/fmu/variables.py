@@ -27,7 +27,7 @@ import hashlib
 import math
 from dataclasses import dataclass
 
-from ..params import FMU_NAME_TO_PATH, KERNEL_FIELDS, DriveParams
+from ..params import FMU_NAME_TO_PATH, KERNEL_FIELDS, POSITIVE_FLOOR, DriveParams
 
 __all__ = [
     "Variable",
@@ -118,7 +118,7 @@ def fmi_unit(field_unit: str) -> str | None:
 def _bounds(rule: str) -> tuple[float, float]:
     # XML min/max are inclusive: "> 0" and "> 1" become the smallest value the C code accepts.
     return {
-        "pos": (1e-12, BIG),
+        "pos": (POSITIVE_FLOOR, BIG),
         "nonneg": (0.0, BIG),
         "gt1": (1.000000001, 1e6),
         "nonzero": (-BIG, BIG),
