@@ -113,3 +113,31 @@ def test_pipeline_end_to_end(pipeline_out):
         assert abs(c["open_loop"]["final_counts"]) > 5.0
     for stage in ("plans/regime1.csv", "plans/regime2.csv", "identified.fmu", "identified.toml"):
         assert (out / stage).is_file()
+
+
+def test_pipeline_data_folder_without_logs(tmp_path, capsys):
+    d = tmp_path / "data"
+    (d / "logs").mkdir(parents=True)
+    shutil.copy(DATA / "rig.toml", d / "rig.toml")
+    out = tmp_path / "out"
+    assert main(["pipeline", str(d), "-o", str(out), "--quiet"]) == 2
+    assert "logs: no identification logs (*.csv)" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_pipeline_held_out_log_failing_its_checks(tmp_path, capsys):
+    """A held-out log with a bad value: the message names the file and the row; exit 2,
+    no OUT, nothing left beside it."""
+    d = tmp_path / "data"
+    (d / "logs").mkdir(parents=True)
+    shutil.copy(DATA / "rig.toml", d / "rig.toml")
+    shutil.copy(DATA / "logs" / "run1_current.csv", d / "logs")
+    lines = (DATA / "logs" / "run3_validate.csv").read_text().splitlines()
+    lines[5] = ",".join(["nan"] + lines[5].split(",")[1:])
+    (d / "logs" / "run3_validate.csv").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    assert main(["pipeline", str(d), "-o", str(out), "--monte-carlo", "0", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "run3_validate.csv" in err and "Traceback" not in err
+    assert re.search(r"row \d+|line \d+", err), err
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["data"]
