@@ -13,6 +13,7 @@ The rig file::
     kind = "backstepping"
     model = "controller_model.toml"     # the parameter file the controller ran with
     trajectory = "plans/moves.csv"      # the trajectory it tracked (dsd plan -o's CSV)
+    governor = true                     # optional: Backstepping(governor=...), predict too
     [controller.trajectories]           # per log (file name): its own, overriding trajectory
     "run2.csv" = "plans/back.csv"
     "run3.csv" = { file = "plans/back.csv", start = 1.5 }
@@ -29,16 +30,20 @@ bang-bang plan's acceleration jumps between samples; differentiating a logged po
 cannot give that back, the planner's CSV is what the controller read.
 
 The controller runs with :class:`~controllers.backstepping.Backstepping`'s defaults (the
-shipped configuration: one-step prediction, governor, the causal Kalman filter); it starts at
+shipped configuration: one-step prediction, governor, the causal Kalman filter) but for the
+switches ``governor`` and ``predict`` the rig file states (true or false); it starts at
 the log's first sample as at the start of a run (at rest: a log cut by ``from`` after the
 controller started begins with its start-up transient).  A simulation from a later sample
 ``a`` first runs the controller on the logged counts before ``a`` (what it read on the rig),
-so its filter and governor are in the state they had.
+so its filter and governor are in the state they had.  It reads the simulated angle as the
+encoder gives it, in whole counts (``floor``; the record's encoder zero and cell centre
+``off`` removed): the controller's logic at rest depends on whether a count changed, so an
+unquantised angle (what the PD loop of :mod:`sysid.closed_loop` reads) would not be the
+controller that ran.
 """
 
 from __future__ import annotations
 
-import copy
 import math
 from pathlib import Path
 
@@ -55,7 +60,9 @@ from .trajectory import Trajectory
 
 __all__ = ["BacksteppingLoop"]
 
-_KEYS = ("model", "trajectory", "trajectories")
+_KEYS = ("model", "trajectory", "trajectories", "governor", "predict")
+#: Switches of :class:`Backstepping` a rig file may state (default: the class's own).
+_SWITCHES = ("governor", "predict")
 
 
 @numba.njit(cache=True)
@@ -153,7 +160,15 @@ class BacksteppingLoop:
                 'the trajectory the controller tracked: trajectory = "PLAN.csv", or '
                 "[controller.trajectories] per log)"
             )
-        return {"model": model, "trajectory": default, "trajectories": per}
+        switches = {}
+        for k in _SWITCHES:
+            if k in table:
+                if not isinstance(table[k], bool):
+                    raise IdentificationError(
+                        f"{source}: 'controller.{k}' must be true or false, got {table[k]!r}"
+                    )
+                switches[k] = table[k]
+        return {"model": model, "trajectory": default, "trajectories": per, **switches}
 
     def __init__(self, spec):
         o = spec.options
@@ -161,8 +176,8 @@ class BacksteppingLoop:
         self.params = load_params(self.model_path)
         self.default = o.get("trajectory")
         self.per_log = dict(o.get("trajectories", {}))
+        self.switches = {k: o[k] for k in _SWITCHES if k in o}
         self._traj: dict[str, Trajectory] = {}
-        self._warm: dict = {}  # (id(record), a) -> (record, controller after the logged a)
 
     def entry(self, name: str) -> dict | None:
         """The trajectory entry (``file``, ``start``) of log ``name``."""
@@ -197,22 +212,17 @@ class BacksteppingLoop:
                 )
 
     def _controller(self, rec, a: int) -> Backstepping:
-        """The controller as it was at sample ``a`` of ``rec`` (a copy: run it freely)."""
-        key = (id(rec), a)
-        hit = self._warm.get(key)
-        if hit is None or hit[0] is not rec:
-            if len(self._warm) > 64:
-                self._warm.clear()
-            if a > 0:
-                c = self._controller(rec, 0)
-                t = rec.t - self.entry(rec.name)["start"]
-                counts = rec.q / rec.count
-                for k in range(a):
-                    c.step(float(t[k]), float(counts[k]))
-            else:
-                c = Backstepping(self.params, self.trajectory(rec.name))
-            hit = self._warm[key] = (rec, c)
-        return copy.deepcopy(hit[1])
+        """The controller as it was at sample ``a`` of ``rec``: built (its reference table
+        from the record's first sample on, so every sample is on its grid: the values are
+        those of a table from t = 0, faster), then run on the logged counts before ``a``."""
+        t = rec.t - self.entry(rec.name)["start"]
+        c = Backstepping(self.params, self.trajectory(rec.name), t0=float(t[0]), **self.switches)
+        if a > 0:
+            counts = np.rint(rec.q[:a] / rec.count).astype(np.int64).tolist()
+            tl = t[:a].tolist()
+            for k in range(a):
+                c.step(tl[k], counts[k])
+        return c
 
     def simulate(self, P, u0, rec, a, b, delay, nsub):
         ctrl = self._controller(rec, a)
@@ -227,7 +237,7 @@ class BacksteppingLoop:
         for k in range(n):
             phi[k] = p
             om[k] = o
-            u = step(t[k], (p - off) / q)
+            u = step(t[k], math.floor((p - off) / q + 0.5))  # the encoder's whole count
             uc[k] = u
             if k + 1 < n:
                 if k >= delay:

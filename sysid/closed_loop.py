@@ -412,30 +412,50 @@ def _sim_states(theta, P_template, recs, spec, delay, spans):
 
 
 def fit_didim(
-    recs, rig, plan, theta0, P_template, spans=None, iters: int = 25, tol: float = 1e-7, say=None
+    recs,
+    rig,
+    plan,
+    theta0,
+    P_template,
+    spans=None,
+    iters: int = 25,
+    tol: float = 1e-7,
+    say=None,
+    patience: int = 6,
 ) -> DidimFit:
     """The DIDIM iteration (see the module docstring) from ``theta0`` (all per-volt values)
-    on ``spans`` of the records (default: all of them)."""
+    on ``spans`` of the records (default: all of them): at most ``iters`` LS steps, stopped
+    when every parameter changes by less than ``tol`` (of its value, or of its standard
+    error near 0), when the loop diverges, or when ``patience`` iterations found no smaller
+    voltage RMS.  The estimate is the iterate (``theta0`` excluded) whose simulated
+    controller voltage is closest to the logged one: the fixed point where the iteration
+    settles, the best iterate where it does not (a loop through a quantised encoder maps
+    nearby parameters to different count sequences, so the iteration wanders in a small
+    region instead of settling).  Its covariance is that of the LS that gave it."""
     spec, delay = rig.controller, rig.input_delay
     spans = spans if spans is not None else [(i, 0, len(r.t)) for i, r in enumerate(recs)]
     template = rig.template()
     th = {n: theta0[n] for n in plan.free}
-    best = last = None
+    made_by = None  # the LS that gave th (None: theta0)
+    best = None  # (cost, theta, LS, sims) of the iterate with the smallest voltage RMS
     costs = []
-    for it in range(iters):
-        full = plan.expand(th)
-        sims = _sim_states(full, P_template, recs, spec, delay, spans)
+    settled = False
+    for it in range(iters + 1):
+        sims = _sim_states(plan.expand(th), P_template, recs, spec, delay, spans)
         if not all(np.all(np.isfinite(s[4])) for s in sims):
             break
         cost = math.sqrt(
             sum(float(np.sum((s[1] - s[2]) ** 2)) for s in sims) / sum(len(s[1]) for s in sims)
         )
         costs.append(cost)
-        if best is None or cost < best[1]:
-            best = (dict(th), cost, last[2] if last else None, sims)
-        if len(costs) > 3 and cost > 1.5 * min(costs):  # diverging: keep the best
-            last = None
+        if made_by is not None and (best is None or cost < best[0]):
+            best = (cost, dict(th), made_by, sims)
+        if settled or it == iters:
             break
+        if len(costs) > 3 and cost > 1.5 * min(costs):  # diverging: keep the best
+            break
+        if len(costs) > patience and min(costs[-patience:]) > min(costs[:-patience]):
+            break  # no better iterate for `patience` iterations (a noisy map: quantised loop)
         try:
             inv = inverse_ls(
                 [s[0] for s in sims],
@@ -449,24 +469,23 @@ def fit_didim(
         except IdentificationError:
             break
         new = {n: inv.theta[n] for n in plan.free}
-        change = max((abs(new[n] - th[n]) / max(abs(th[n]), 1e-12) for n in plan.free), default=0.0)
+        # the change against the value, or its standard error where the value is near 0 (u0)
+        change = max(
+            (
+                abs(new[n] - th[n]) / max(abs(th[n]), float(inv.std.get(n, 0.0)), 1e-12)
+                for n in plan.free
+            ),
+            default=0.0,
+        )
         if say:
             say(f"  DIDIM iteration {it + 1}: voltage RMS {cost:.4g} V, change {change:.2g}")
-        last = (new, cost, inv, sims)
-        th = new
-        if change < tol:
-            break
-    if last is None and (best is None or best[2] is None):
+        th, made_by = new, inv
+        settled = change < tol
+    if best is None:
         raise IdentificationError(
             "closed-loop output error: the loop simulated with the inverse estimate diverges"
         )
-    # the fixed point of the iteration (the last LS); the best iterate if it diverged
-    th, cost, inv, sims = last if last is not None else best
-    full = plan.expand(th)
-    sims = _sim_states(full, P_template, recs, spec, delay, spans)
-    cost = math.sqrt(
-        sum(float(np.sum((s[1] - s[2]) ** 2)) for s in sims) / sum(len(s[1]) for s in sims)
-    )
+    cost, th, inv, sims = best
     full = plan.expand(th)
     qs = 2 * math.pi / rig.counts_per_rev
     pos = (

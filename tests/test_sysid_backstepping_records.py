@@ -11,7 +11,6 @@ DIDIM recovers the inertia and the dry friction, the held-out record simulated i
 loop fits; without the plugin registered, and on bad input, a clear error naming file and
 key."""
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -33,20 +32,23 @@ from sysid.synth import CLOSED_LOOP_RIG, closed_loop_truth
 K2 = (66.0 * 3.0) ** 2  # (K_G K_D)^2: the link's inertia at the motor shaft
 #: The runs: rest-to-rest moves planned by ``dsd plan`` (target rad, u_max V), one per log
 #: (the controller tracks one planned move); the last is held out.
-MOVES = [(20.0, 6.0), (-15.0, 9.0), (10.0, 4.0), (-25.0, 7.0), (18.0, 8.0)]
-SETTLE = 0.6  # s logged after the move's end
-START = 0.5  # the second log's time column: the trajectory's t = 0 at 0.5 s
+MOVES = [(20.0, 6.0), (-15.0, 9.0), (10.0, 4.0), (-25.0, 7.0), (30.0, 9.5), (-20.0, 5.0)]
+SETTLE = 0.4  # s logged after the move's end
+LEAD = 0.2  # s logged at rest before the move starts: the trajectory's t = 0 at 0.2 s
+START = 0.5  # the second log's time column starts at 0.5 s: its trajectory's t = 0 at 0.7 s
 
 RIG = CLOSED_LOOP_RIG.split("[controller]")[0].replace("input_delay = 1", "input_delay = 0") + (
     """[controller]
 kind = "backstepping"
 model = "controller_model.toml"
-trajectory = "plans/move1.csv"
+governor = false
+trajectory = { file = "plans/move1.csv", start = 0.2 }
 [controller.trajectories]
-"bs2.csv" = { file = "plans/move2.csv", start = 0.5 }
-"bs3.csv" = "plans/move3.csv"
-"bs4.csv" = "plans/move4.csv"
-"bs5.csv" = "plans/move5.csv"
+"bs2.csv" = { file = "plans/move2.csv", start = 0.7 }
+"bs3.csv" = { file = "plans/move3.csv", start = 0.2 }
+"bs4.csv" = { file = "plans/move4.csv", start = 0.2 }
+"bs5.csv" = { file = "plans/move5.csv", start = 0.2 }
+"bs6.csv" = { file = "plans/move6.csv", start = 0.2 }
 """
 )
 
@@ -64,6 +66,23 @@ def controller_model(p):
     )
 
 
+class Delayed:
+    """The controller started ``lead`` s before the trajectory's t = 0 (its clock, as
+    :meth:`Backstepping.step` reads it, runs from ``-lead``)."""
+
+    def __init__(self, c, lead):
+        self.c, self.lead, self.name = c, lead, c.name
+
+    def step(self, t, counts):
+        u = self.c.step(t - self.lead, counts)
+        self.saturated, self.phi_hat, self.omega_hat = (
+            self.c.saturated,
+            self.c.phi_hat,
+            self.c.omega_hat,
+        )
+        return u
+
+
 def write_rig(d: Path):
     """The truth, the rig directory (rig, model, plans, logs ``bs1..5.csv``) and the runs:
     each move planned on the controller's model (as ``dsd plan --params
@@ -77,8 +96,10 @@ def write_rig(d: Path):
     for s, (target, u_max) in enumerate(MOVES, 1):
         tr = plan_move(model, 0.0, target, u_max)
         tr.save(d / "plans" / f"move{s}.csv")
-        c = Backstepping(model, tr)
-        r = run_closed_loop(c, PythonPlant(p), tr, model, t_end=tr.t_final + SETTLE)
+        c = Backstepping(model, tr, governor=False)
+        r = run_closed_loop(
+            Delayed(c, LEAD), PythonPlant(p), tr, model, t_end=LEAD + tr.t_final + SETTLE
+        )
         k = len(r.t) - 1  # the last sample has no voltage
         shift = START if s == 2 else 0.0
         pd.DataFrame(
@@ -131,11 +152,11 @@ def test_the_loop_simulated_is_the_run(rig_dir):
         assert np.sqrt(np.mean((om - run.omega[:n])[moving] ** 2)) < 0.02 * np.sqrt(
             np.mean(run.omega[:n][moving] ** 2)
         )
-        assert np.sqrt(np.mean((u - rec.u_logged) ** 2)) < 0.15  # V, of up to 10 V
+        assert np.sqrt(np.mean((u - rec.u_logged) ** 2)) < 0.25  # V, of up to 12 V
         a = int(np.argmax(np.abs(run.omega[:n])))  # mid-move, at full speed
         phi2, _, u2 = closed_loop.simulate_record(th, P0, rec, rig.controller, 0, a, n)
         assert abs(phi2[0] - run.phi[a]) < 3 * rec.count
-        assert np.sqrt(np.mean((u2 - rec.u_logged[a:]) ** 2)) < 0.15
+        assert np.sqrt(np.mean((u2 - rec.u_logged[a:]) ** 2)) < 0.25
         # the controller replayed on the logged counts gives the logged voltage (the time stamps
         # as the CSV holds them)
         assert u2[0] == pytest.approx(rec.u_logged[a], abs=1e-6)
@@ -275,7 +296,7 @@ def test_bad_input_names_file_and_key(rig_dir, capsys):
         capsys,
         RIG.replace("plans/move1.csv", "plans/none.csv"),
         logs,
-        "'controller.trajectory'",
+        "controller.trajectory",
         "none.csv",
     )
     _fails(
@@ -289,7 +310,7 @@ def test_bad_input_names_file_and_key(rig_dir, capsys):
     _fails(
         d,
         capsys,
-        RIG.replace("start = 0.5", "begin = 0.5"),
+        RIG.replace("start = 0.7", "begin = 0.7"),
         logs,
         "unknown key 'begin'",
         'controller.trajectories."bs2.csv"',
@@ -297,7 +318,7 @@ def test_bad_input_names_file_and_key(rig_dir, capsys):
     _fails(
         d,
         capsys,
-        RIG.replace("start = 0.5", 'start = "late"'),
+        RIG.replace("start = 0.7", 'start = "late"'),
         logs,
         'controller.trajectories."bs2.csv".start',
     )
@@ -336,7 +357,7 @@ def test_bad_input_names_file_and_key(rig_dir, capsys):
         capsys,
         RIG.replace("plans/move1.csv", "plans/broken.csv"),
         logs,
-        "'controller.trajectory'",
+        "controller.trajectory",
         "missing trajectory columns",
     )
     # the controller's model on another encoder than the rig's
@@ -353,20 +374,19 @@ def test_bad_input_names_file_and_key(rig_dir, capsys):
 
 
 def test_trajectory_time_offset_matters(rig_dir):
-    """The second log's trajectory starts at 0.5 s of its time column: simulated with the
-    wrong start the loop does not reproduce it (so ``start`` is used, and needed)."""
+    """The second log's time column starts at 0.5 s and its move 0.2 s later: with its
+    ``start`` (0.7 s) the loop reproduces it, with the others' (0.2 s) it does not (so
+    ``start`` is used, and needed)."""
     d, p, paths, _ = rig_dir
     th = true_theta(p, ["a_M", "c_M", "c_F1"])
     rms = {}
-    for start in (START, 0.0):
-        text = RIG.replace("start = 0.5", f"start = {start}")
-        (d / f"rig_{start}.toml").write_text(text)
+    for start in (START + LEAD, LEAD):
+        (d / f"rig_{start}.toml").write_text(RIG.replace("start = 0.7", f"start = {start}"))
         rig = load_rig(d / f"rig_{start}.toml")
         logset = read_logs(paths[1:2], rig=rig)
         sm = smooth_logs(logset, rig)
         recs = closed_loop.records(logset.logs, sm.states, sm.voltages, rig)
         rms[start] = closed_loop.closed_loop_rms(
             th, rig.template().vector(), recs, rig.controller, 0
-        )[0]
-    assert rms[START] < 0.15 and rms[0.0] > 3 * rms[START], rms
-    assert math.isfinite(rms[0.0])
+        )[1]  # counts
+    assert rms[START + LEAD] < 2.0 and rms[LEAD] > 100.0, rms
