@@ -82,6 +82,18 @@ __all__ = [
 ]
 
 
+#: Braking voltage of the governor's stopping look-ahead, a fraction of the supply.
+BRAKE_FRACTION = 0.95
+#: Step of the stopping look-ahead's RK2, a fraction of the sample.
+#: Bisections of the stop guard's voltage (24 V / 2^40: 2e-11 V).
+GUARD_BISECTIONS = 40
+#: The stop guard lands the drive on the braking curve that ends this far short (counts).
+GUARD_LAND_COUNTS = 5.0
+#: The stop guard acts where the drive would stop more than this past the target (counts).
+GUARD_TOL_COUNTS = 3.8
+#: The stop guard acts above this many friction-smoothing widths of speed (two counts per
+#: sample each): below, the speed estimate is encoder noise at rest.
+GUARD_SPEED = 4.0
 #: Largest loop gain of the sampled law on its own voltage (:func:`sampled_gains`).
 MAX_LOOP_GAIN = 0.5
 
@@ -242,9 +254,256 @@ class ReferenceTable:
         return float(phi), float(om), float(acc)
 
 
+_J_M, _K_E, _B_M = IDX["motor.J_M"], IDX["motor.k_E"], IDX["motor.b_M"]
+_J_1, _J_2 = IDX["link.regime1.J"], IDX["link.regime2.J"]  # then b, M_FR
+#: Layout of the estimator's state (:func:`adapt_step`): per regressor (u: voltage, e:
+#: back-EMF, f: friction, c: link coupling) its single and double integral, the normal
+#: equations (upper triangle), and the estimates.
+ADAPT_STATE = (
+    "Vu",
+    "Ve",
+    "Vf",
+    "Vc",
+    "Xu",
+    "Xe",
+    "Xf",
+    "Xc",
+    "A11",
+    "A12",
+    "A13",
+    "A22",
+    "A23",
+    "A33",
+    "b1",
+    "b2",
+    "b3",
+    "phi0",
+    "alpha",
+    "beta",
+    "gamma",
+)
+N_ADAPT = len(ADAPT_STATE)
+#: Prior weight of the estimator (rad^2: the estimate starts at the model, and is the
+#: model's until the regressors' double integrals reach a few milliradians).
+ADAPT_PRIOR = (1e-4, 1e-2)
+#: The estimator integrates this long from the first reading (s), then holds its estimate:
+#: the acceleration from rest, where the voltage and back-EMF regressors are far from
+#: collinear, fixes the scales to 0.1-0.5 %; a disturbance later in the move (a load step)
+#: would bias a growing-window fit and is left to the feedback, as without adaptation.
+ADAPT_WINDOW = 0.2
+#: Box of the estimates (projection): each factor at most 2 from the model's.
+ADAPT_BOUNDS = (0.5, 2.0)
+
+
+@numba.njit(cache=True)
+def _clip(x, lo, hi):
+    return lo if x < lo else (hi if x > hi else x)
+
+
+@numba.njit(cache=True)
+def adapt_step(S, P0, P, phi_prev, om_prev, om_now, u_prev, z, dt, eps, prior, prior_f, lo, hi):
+    """One sample of the least-squares estimate of the plant's scales; updates ``P``.
+
+    The plant is the model ``P0`` with every inertia scaled by ``s_J``, the motor constant
+    (``k_m = k_E``) by ``s_k`` and every friction (viscous and dry) by ``s_F``, so that
+    ``domega/dt = alpha w_u + beta w_e + gamma w_f + w_c``: ``w_u = K_Mb u / M``, ``w_e =
+    -K_Mb k_E omega / M``, ``w_f`` the friction and ``w_c`` the link coupling (``J_G g g'
+    omega^2``, the same for any ``s_J``) of the model, per unit of ``M``; ``alpha = s_k /
+    s_J``, ``beta = s_k^2 / s_J``, ``gamma = s_F / s_J``.  Integrated twice from the first
+    reading (the drive at rest there) the angle is linear in them: ``phi - phi_0 - X_c =
+    alpha X_u + beta X_e + gamma X_f`` (``X`` the double integrals of the regressors along
+    the estimate: the voltage of each sample held, the speed the Kalman estimate's mean over
+    the sample), measured by the encoder itself (``z``, the cell centre): no differentiated
+    speed, hence no Kalman lag in the equation error.  Least squares over every sample so
+    far with the prior ``(1, 1, 1)`` of weight ``prior``, each estimate projected onto
+    ``[lo, hi]``.  ``P`` becomes ``P0`` with ``J_M, J_1, J_2`` times ``s_J = beta /
+    alpha^2``, ``k_m, k_E`` times ``s_k = beta / alpha`` and ``b_M, b_i, M_FR_i`` times ``s_F
+    = gamma s_J``: the law, its prediction, the governor and the stop guard use it.
+    """
+    om = 0.5 * (om_prev + om_now)
+    M, Ap, F = terms_nb(phi_prev, om, 0.0, 0.0, P0)
+    _, An, _ = terms_nb(phi_prev, -om, 0.0, 0.0, P0)
+    Kb = P0[_K_M] / P0[_R_M]
+    ke = Kb * P0[_K_E]
+    wu = Kb * u_prev / M
+    we = -ke * om / M
+    wf = (0.5 * (Ap - An) + ke * om - F * math.tanh(om / eps)) / M
+    wc = 0.5 * (Ap + An) / M
+    h2 = 0.5 * dt * dt
+    S[4] += S[0] * dt + wu * h2
+    S[0] += wu * dt
+    S[5] += S[1] * dt + we * h2
+    S[1] += we * dt
+    S[6] += S[2] * dt + wf * h2
+    S[2] += wf * dt
+    S[7] += S[3] * dt + wc * h2
+    S[3] += wc * dt
+    y = z - S[17] - S[7]
+    x1, x2, x3 = S[4], S[5], S[6]
+    S[8] += x1 * x1
+    S[9] += x1 * x2
+    S[10] += x1 * x3
+    S[11] += x2 * x2
+    S[12] += x2 * x3
+    S[13] += x3 * x3
+    S[14] += x1 * y
+    S[15] += x2 * y
+    S[16] += x3 * y
+    # (A + prior I) theta = b + prior (1, 1, 1): Cramer's rule on the symmetric 3x3
+    a11, a12, a13 = S[8] + prior, S[9], S[10]
+    a22, a23, a33 = S[11] + prior, S[12], S[13] + prior_f
+    b1, b2, b3 = S[14] + prior, S[15] + prior, S[16] + prior_f
+    c11 = a22 * a33 - a23 * a23
+    c12 = a13 * a23 - a12 * a33
+    c13 = a12 * a23 - a13 * a22
+    c22 = a11 * a33 - a13 * a13
+    c23 = a12 * a13 - a11 * a23
+    c33 = a11 * a22 - a12 * a12
+    det = a11 * c11 + a12 * c12 + a13 * c13
+    al = _clip((c11 * b1 + c12 * b2 + c13 * b3) / det, lo, hi)
+    be = _clip((c12 * b1 + c22 * b2 + c23 * b3) / det, lo, hi)
+    ga = _clip((c13 * b1 + c23 * b2 + c33 * b3) / det, lo, hi)
+    S[18], S[19], S[20] = al, be, ga
+    sk = be / al
+    sj = sk / al
+    sf = ga * sj
+    P[_J_M] = P0[_J_M] * sj
+    P[_J_1] = P0[_J_1] * sj
+    P[_J_2] = P0[_J_2] * sj
+    P[_K_M] = P0[_K_M] * sk
+    P[_K_E] = P0[_K_E] * sk
+    P[_B_M] = P0[_B_M] * sf
+    P[_J_1 + 1] = P0[_J_1 + 1] * sf
+    P[_J_1 + 2] = P0[_J_1 + 2] * sf
+    P[_J_2 + 1] = P0[_J_2 + 1] * sf
+    P[_J_2 + 2] = P0[_J_2 + 2] * sf
+
+
+@numba.njit(cache=True)
+def _stop_distance(phi, om, sgn, u_b, P, eps, h):
+    """Distance (along ``sgn``, the move's direction) the model needs to stop from ``(phi,
+    om)`` braking at ``-sgn u_b``: RK2 steps of ``h`` until the speed turns, the last step cut
+    at the turn (constant deceleration within it)."""
+    phi0 = phi
+    for _ in range(100000):
+        if sgn * om <= 0.0:
+            break
+        p1, o1 = _rk2(phi, om, -sgn * u_b, P, h, eps, False)
+        if sgn * o1 <= 0.0:
+            a = (om - o1) / h
+            phi = phi + 0.5 * om * om / a
+            break
+        phi, om = p1, o1
+    return sgn * (phi - phi0)
+
+
+@numba.njit(cache=True)
+def stop_rate(Rp, Ro, Ra, x, h, P, eps, u_b, tol):
+    """The largest path speed ``r <= 1`` at which the reference at the fractional half-sample
+    index ``x`` could still stop at the target braking at ``u_b`` on the law's model: the
+    governed reference ``(phi_d(s), r omega_d(s))`` never runs faster than the model stops
+    from within the distance to go.  1 where the plan itself can (every sample of the
+    nominal model with ``u_b`` above the plan's ``u_max``)."""
+    if u_b <= 0.0:
+        return 1.0
+    n = Rp.shape[0]
+    target = Rp[n - 1]
+    sgn = 1.0 if target >= Rp[0] else -1.0
+    pd_, od, _ = table_at(Rp, Ro, Ra, x, h)
+    d = sgn * (target - pd_)
+    if sgn * od <= 0.0:
+        return 1.0
+    eps = eps if eps > 0.0 else 1e-9
+    D = _stop_distance(pd_, od, sgn, u_b, P, eps, 2.0 * h)
+    if D <= d + tol:  # (within tol of the target the plan's own end: no deadlock at r = 0)
+        return 1.0
+    if d <= 0.0:
+        return 0.0
+    r = math.sqrt(d / D)  # stop distance ~ speed^2: two corrections
+    for _ in range(2):
+        Dr = _stop_distance(pd_, r * od, sgn, u_b, P, eps, 2.0 * h)
+        if Dr <= 0.0:
+            break
+        r = min(1.0, r * math.sqrt(d / Dr))
+    return r
+
+
+@numba.njit(cache=True)
+def _overrun(phi, om, u, sgn, target, u_b, P, eps, dt):
+    """How far (along ``sgn``) past ``target`` the model stops when ``u`` is held for one
+    sample from ``(phi, om)`` and it brakes at ``u_b`` from then on (<= 0: it stops short)."""
+    p2, o2 = _rk2(phi, om, u, P, dt, eps, False)
+    return _stop_distance(p2, o2, sgn, u_b, P, eps, dt) - sgn * (target - p2)
+
+
+@numba.njit(cache=True)
+def stop_guard(phi, om, phi2, om2, u, Rp, P, eps, dt, lim, u_b, tol, om_min, land):
+    """The voltage for the next sample with the drive still able to stop at the target.
+
+    ``(phi, om)`` is the model state at the start of that sample, ``u`` the law's voltage.
+    If holding ``u`` for the sample leaves a state from which braking at ``u_b`` (below the
+    supply ``lim``: the rest is the feedback's margin) stops past the target, the voltage is
+    lowered (along the move's direction) to the one that lands on that braking curve
+    (bisection), at most to ``-lim``.  Returns ``(u, guarded)``."""
+    if u_b <= 0.0:
+        return u, False
+    n = Rp.shape[0]
+    target = Rp[n - 1]
+    sgn = 1.0 if target >= Rp[0] else -1.0
+    if sgn * om <= om_min or not sgn * om2 > om_min:
+        return u, False
+    eps = eps if eps > 0.0 else 1e-9
+    if _overrun(phi, om, u, sgn, target, u_b, P, eps, dt) <= tol:
+        return u, False
+    # the same state predicted one sample earlier must agree: at a bang-bang switch the
+    # Kalman speed lags the switch for a sample or two, the model prediction does not
+    if _overrun(phi2, om2, u, sgn, target, u_b, P, eps, dt) <= tol:
+        return u, False
+    lo = -sgn * lim  # the strongest braking
+    if _overrun(phi, om, lo, sgn, target, u_b, P, eps, dt) >= -land:
+        return lo, True
+    hi = u
+    for _ in range(GUARD_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        if _overrun(phi, om, mid, sgn, target, u_b, P, eps, dt) > -land:
+            hi = mid
+        else:
+            lo = mid
+    return lo, True
+
+
+@numba.njit(cache=True)
+def _guard_states(phi, om, u_now, dt, P, eps, G):
+    """The model state at the start of the next sample from this estimate and from the last
+    one (``G``: its prediction for this sample's start, NaN at first; updated)."""
+    ps, os_ = _predict(phi, om, u_now, dt, u_now, 0.0, P, eps, False)
+    p2, o2 = math.nan, math.nan
+    if G[0] == G[0]:
+        p2, o2 = _predict(G[0], G[1], u_now, dt, u_now, 0.0, P, eps, False)
+    G[0], G[1] = ps, os_
+    return ps, os_, p2, o2
+
+
 @numba.njit(cache=True)
 def governed_law(
-    phi, om, x, lag, r_prev, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim, recovery, e_rest=0.0
+    phi,
+    om,
+    x,
+    lag,
+    r_prev,
+    Rp,
+    Ro,
+    Ra,
+    P,
+    k1,
+    k2,
+    kappa,
+    eps,
+    dt,
+    lim,
+    recovery,
+    e_rest=0.0,
+    r_stop=1.0,
 ):
     """Eq. (21) at ``(phi, om)`` against the governed reference (:mod:`controllers.governor`).
 
@@ -262,7 +521,7 @@ def governed_law(
     a0, _, _ = backstepping_law(phi, om, pd_, 0.0, -r_prev * od / dt, P, k1, k2, kappa, eps, e_rest)
     a2 = ad / K
     a1 = od * (1.0 / dt + k1 + k2) / K
-    r_cap = min(1.0, r_prev + recovery * dt)
+    r_cap = min(1.0, r_prev + recovery * dt, r_stop)
     r, ok = max_feasible_rate(a2, a1, a0, lim, r_cap)
     u, _, _ = backstepping_law(
         phi, om, pd_, r * od, r * r * ad + (r - r_prev) * od / dt, P, k1, k2, kappa, eps, e_rest
@@ -302,6 +561,11 @@ def _step_kernel(
     r,
     recovery,
     e_rest,
+    u_brake,
+    Pb,
+    guard_tol,
+    G,
+    guard_land,
 ):
     """One sample of :meth:`Backstepping.step` on the grid: ``(u_next, clipped, u_unsat, e1,
     z2, V2, lag, r)`` from the estimate, the voltage applied now, the reference indices of now
@@ -313,18 +577,78 @@ def _step_kernel(
     z2 = om - od + k1 * e1
     V2 = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2
     j = jn
+    ps, os_, p2, o2 = _guard_states(phi, om, u_now, dt, Pb, eps, G)
     if predict:
         phi, om = _predict(phi, om, u_now, dt, u_now, 0.5 * dt, P, eps, e_rest > 0.0)
         j = jl
+    r_stop = 1.0
+    if govern:
+        r_stop = stop_rate(
+            Rp, Ro, Ra, float(j) - lag / (0.5 * dt), 0.5 * dt, Pb, eps, u_brake, guard_tol
+        )
     if idle:
         u, _, _ = backstepping_law(phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, kappa, eps, e_rest)
-        if not govern or (-lim <= u <= lim):
+        if not govern or (-lim <= u <= lim and r_stop >= 1.0):
             uc = lim if u > lim else (-lim if u < -lim else u)
+            if govern:
+                ug, g = stop_guard(
+                    ps,
+                    os_,
+                    p2,
+                    o2,
+                    uc,
+                    Rp,
+                    Pb,
+                    eps,
+                    dt,
+                    lim,
+                    u_brake,
+                    guard_tol,
+                    GUARD_SPEED * eps,
+                    guard_land,
+                )
+                if g:
+                    return ug, True, u, e1, z2, V2, lag, r
             return uc, (u > lim or u < -lim), u, e1, z2, V2, lag, r
     u, ok, r, lag = governed_law(
-        phi, om, float(j), lag, r, Rp, Ro, Ra, P, k1, k2, kappa, eps, dt, lim, recovery, e_rest
+        phi,
+        om,
+        float(j),
+        lag,
+        r,
+        Rp,
+        Ro,
+        Ra,
+        P,
+        k1,
+        k2,
+        kappa,
+        eps,
+        dt,
+        lim,
+        recovery,
+        e_rest,
+        r_stop,
     )
     uc = lim if u > lim else (-lim if u < -lim else u)
+    ug, g = stop_guard(
+        ps,
+        os_,
+        p2,
+        o2,
+        uc,
+        Rp,
+        Pb,
+        eps,
+        dt,
+        lim,
+        u_brake,
+        guard_tol,
+        GUARD_SPEED * eps,
+        guard_land,
+    )
+    if g:
+        return ug, True, u, e1, z2, V2, lag, r
     return uc, not ok, u, e1, z2, V2, lag, r
 
 
@@ -396,6 +720,12 @@ class Backstepping:
         governor=True,
         recovery=DEFAULT_RECOVERY,
         rest_deadband=None,
+        u_brake=None,
+        adapt=True,
+        adapt_prior=None,
+        adapt_window=None,
+        guard_tol=None,
+        guard_land=None,
     ):
         self.params = params
         self.dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
@@ -411,6 +741,17 @@ class Backstepping:
         )
         self.u_supply = float(params.experiment.u_supply)
         self.P = params.vector()
+        self.u_brake = float(BRAKE_FRACTION * self.u_supply if u_brake is None else u_brake)
+        self._q = 2.0 * math.pi / params.encoder.counts_per_rev
+        self.P0 = self.P.copy()  # the model as given: the estimator's regressors
+        self.Pb = self.P  # the adapted model, updated in place
+        self.adapt = bool(adapt)
+        self.adapt_samples = int(
+            round((ADAPT_WINDOW if adapt_window is None else adapt_window) / self.dt)
+        )
+        self.adapt_prior = tuple(ADAPT_PRIOR if adapt_prior is None else adapt_prior)
+        self.guard_tol = float(GUARD_TOL_COUNTS * self._q if guard_tol is None else guard_tol)
+        self.guard_land = float(GUARD_LAND_COUNTS * self._q if guard_land is None else guard_land)
         self.trajectory = trajectory
         self.ref = ReferenceTable(trajectory, self.dt, t0)
         self.estimator = estimator if estimator is not None else make_estimator(params, self.dt)
@@ -433,6 +774,11 @@ class Backstepping:
         self.e1 = self.z2 = self.V2 = math.nan
         self.lag, self.r = 0.0, 1.0
         self._t_last = None
+        self.P[:] = self.P0
+        self._G = np.full(2, math.nan)
+        self._n_adapt = 0  # the state predicted for the next sample's start
+        self.adapt_state = np.zeros(N_ADAPT)
+        self.adapt_state[18:] = 1.0
 
     @property
     def governed(self) -> bool:
@@ -447,9 +793,31 @@ class Backstepping:
         if abs(dt - self.dt) <= 1e-9 * self.dt:
             dt = self.dt  # rounding of t: keep the filter's F and Q (rebuilt on a change)
         self._t_last = t
+        om_prev, phi_prev = self.omega_hat, self.phi_hat
         phi, om = self.estimator.step(counts, dt)
         phi, om = float(phi), float(om)
         self.phi_hat, self.omega_hat = phi, om
+        z = (counts + 0.5) * self._q
+        if first:
+            self.adapt_state[17] = z
+        elif self.adapt and self._n_adapt < self.adapt_samples:
+            self._n_adapt += 1
+            adapt_step(
+                self.adapt_state,
+                self.P0,
+                self.P,
+                phi_prev,
+                om_prev,
+                om,
+                self.u,
+                z,
+                dt,
+                self.omega_eps if self.omega_eps > 0.0 else 1e-9,
+                self.adapt_prior[0],
+                self.adapt_prior[1],
+                ADAPT_BOUNDS[0],
+                ADAPT_BOUNDS[1],
+            )
         h = 0.5 * self.dt
         if first:
             # The loop runs before the move starts, with the drive at rest: the voltage for
@@ -505,10 +873,16 @@ class Backstepping:
                 self.r,
                 self.recovery,
                 self.rest_deadband,
+                self.u_brake,
+                self.Pb,
+                self.guard_tol,
+                self._G,
+                self.guard_land,
             )
             return self.u
         # off the grid or past the table: the reference through ReferenceTable.at while the
-        # governor is idle, the table at a fractional index once it is not
+        # governor is idle, the table at a fractional index once it is not; the same steps
+        # as _step_kernel
         if self.governed:
             pd_, od = self._governed_now(t)
         else:
@@ -517,48 +891,75 @@ class Backstepping:
         z2 = om - od + self.k1 * e1
         self.e1, self.z2 = e1, z2
         self.V2 = 0.5 * e1 * e1 + 0.5 * self.kappa * z2 * z2
+        P, eps, lim = self.P, self.omega_eps, self.u_supply
+        ps, os_, p2, o2 = _guard_states(phi, om, self.u, self.dt, P, eps, self._G)
         t_eval = t
         if self.predict:
             # state at the middle of the next sample: one sample under the voltage already
             # committed, half a sample under the same voltage (the one being computed is not
             # known yet; it differs by the change of the law over one sample)
             phi, om = _predict(
-                phi,
-                om,
-                self.u,
-                self.dt,
-                self.u,
-                h,
-                self.P,
-                self.omega_eps,
-                self.rest_deadband > 0.0,
+                phi, om, self.u, self.dt, self.u, h, P, eps, self.rest_deadband > 0.0
             )
             t_eval = t + self.dt + h
+        x = (t_eval - ref.t0) / h
+        if abs(x - round(x)) < 1e-6:  # on the grid to rounding (as ReferenceTable.index)
+            x = float(round(x))
+        r_stop = 1.0
+        if self.governor:
+            r_stop = stop_rate(
+                *ref.arrays, x - self.lag / h, h, P, eps, self.u_brake, self.guard_tol
+            )
         if not self.governed:
             self.u_next, self._sat_next = self._law(phi, om, t_eval)
-            if not (self.governor and self._sat_next):
+            if not self.governor:
+                return self.u
+            if not self._sat_next and r_stop >= 1.0:
+                self._guard(ps, os_, p2, o2)
                 return self.u
         u, ok, self.r, self.lag = governed_law(
             phi,
             om,
-            (t_eval - ref.t0) / h,
+            x,
             self.lag,
             self.r,
             *ref.arrays,
-            self.P,
+            P,
             self.k1,
             self.k2,
             self.kappa,
+            eps,
+            self.dt,
+            lim,
+            self.recovery,
+            self.rest_deadband,
+            r_stop,
+        )
+        self.u_unsat = u
+        self.u_next, self._sat_next = (lim if u > lim else (-lim if u < -lim else u)), not ok
+        self._guard(ps, os_, p2, o2)
+        return self.u
+
+    def _guard(self, ps, os_, p2, o2):
+        """:func:`stop_guard` on ``u_next`` (the off-grid path)."""
+        ug, g = stop_guard(
+            ps,
+            os_,
+            p2,
+            o2,
+            self.u_next,
+            self.ref.arrays[0],
+            self.P,
             self.omega_eps,
             self.dt,
             self.u_supply,
-            self.recovery,
-            self.rest_deadband,
+            self.u_brake,
+            self.guard_tol,
+            GUARD_SPEED * self.omega_eps,
+            self.guard_land,
         )
-        lim = self.u_supply
-        self.u_unsat = u
-        self.u_next, self._sat_next = (lim if u > lim else (-lim if u < -lim else u)), not ok
-        return self.u
+        if g:
+            self.u_next, self._sat_next = ug, True
 
     def _governed_now(self, t):
         """``(phi_r, omega_r)`` of the governed reference at ``t`` (off the grid)."""

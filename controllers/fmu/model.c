@@ -36,7 +36,10 @@
 
 /* the order of controllers.fmu.variables.INTERNAL */
 enum { X_x0, X_x1, X_x2, X_p00, X_p01, X_p02, X_p11, X_p12, X_p22, X_u_now, X_u_next,
-       X_sat_now, X_sat_next, X_started, X_instants, X_lag, X_path_speed };
+       X_sat_now, X_sat_next, X_started, X_instants, X_lag, X_path_speed,
+       X_S0, X_n_adapt = X_S0 + 21, X_g_phi, X_g_om };
+/* the estimator's state (controllers.backstepping.ADAPT_STATE, 21 values from X_S0) */
+#define S(k) (comp->d.X[X_S0 + (k)])
 
 #define GRID_TOL 1e-6        /* samples: a time this close to a sample instant is at it */
 #define MAX_SAMPLES_PER_STEP 1e8   /* sample instants one communication step may hold */
@@ -49,6 +52,8 @@ void setStartValues(ModelInstance *comp) {
     /* the variable table's start values are already in place (instance.c) */
     for (int k = 0; k < N_INTERNAL; k++) comp->d.X[k] = 0.0;
     X(path_speed) = 1.0;                /* the reference governor idle: the plan's pace */
+    S(18) = S(19) = S(20) = 1.0;        /* the estimates start at the model */
+    X(g_phi) = X(g_om) = NAN;
     comp->d.mode[0] = 0;
     comp->d.initialized = 0;
     R(phi_d) = REF_PHI[0];
@@ -73,6 +78,8 @@ Status checkParameters(ModelInstance *comp) {
 void initializeModes(ModelInstance *comp) {
     for (int k = 0; k < N_INTERNAL; k++) comp->d.X[k] = 0.0;
     X(path_speed) = 1.0;
+    S(18) = S(19) = S(20) = 1.0;
+    X(g_phi) = X(g_om) = NAN;
     R(lag) = 0.0;
     R(path_speed) = 1.0;
     R(u) = R(u_unsat) = 0.0;
@@ -347,7 +354,7 @@ static void govReferenceNow(const ModelInstance *comp, int jc, double *pd, doubl
 /* Eq. (21) at (phi, om) against the governed reference at half-sample index x of the plan's
  * time axis; advances the governor's lag and path speed; *ok: the demand fits the supply. */
 static double governedLaw(const Drive *m, ModelInstance *comp, double phi, double om,
-                          double x, int *ok) {
+                          double x, double r_stop, int *ok) {
     const double dt = SAMPLE_PERIOD, h = 0.5 * dt;
     const double lag = X(lag), r_prev = X(path_speed);
     const double k1 = R(k1), k2 = R(k2), lim = R(u_supply);
@@ -359,25 +366,200 @@ static double governedLaw(const Drive *m, ModelInstance *comp, double phi, doubl
     const double a2 = ad / K;
     const double a1 = od * (1.0 / dt + k1 + k2) / K;
     const double rc = r_prev + R(recovery) * dt;
-    const double r = govMaxFeasibleRate(a2, a1, a0, lim, rc < 1.0 ? rc : 1.0, ok);
+    double cap = rc < 1.0 ? rc : 1.0;
+    cap = r_stop < cap ? r_stop : cap;          /* the stopping look-ahead (stop_rate) */
+    const double r = govMaxFeasibleRate(a2, a1, a0, lim, cap, ok);
     const double u = law(m, comp, phi, om, pd, r * od, r * r * ad + (r - r_prev) * od / dt);
     X(path_speed) = r;
     X(lag) = lag + (1.0 - r) * dt;
     return u;
 }
 
+/* ---- the adapted model (controllers.backstepping.adapt_step) ----
+ * The plant is the model with every inertia scaled by s_J, the motor constant by s_k and every
+ * friction by s_F: domega/dt = alpha w_u + beta w_e + gamma w_f + w_c, alpha = s_k/s_J,
+ * beta = s_k^2/s_J, gamma = s_F/s_J.  Integrated twice from the first reading the angle is
+ * linear in them; least squares over the samples of the adaptation window, with a prior. */
+static double adaptClip(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+static void adaptStep(const Drive *m0, ModelInstance *comp, double phi_prev, double om_prev,
+                      double om_now, double u_prev, double z, double dt, double eps) {
+    const double om = 0.5 * (om_prev + om_now);
+    double M, Ap, F, Mn, An, Fn;
+    terms(m0, phi_prev, om, 0.0, &M, &Ap, &F);
+    terms(m0, phi_prev, -om, 0.0, &Mn, &An, &Fn);
+    const double Kb = R(k_m) / R(R_M);
+    const double ke = Kb * R(k_E);
+    const double wu = Kb * u_prev / M;
+    const double we = -ke * om / M;
+    const double wf = (0.5 * (Ap - An) + ke * om - F * tanh(om / eps)) / M;
+    const double wc = 0.5 * (Ap + An) / M;
+    const double h2 = 0.5 * dt * dt;
+    S(4) += S(0) * dt + wu * h2;
+    S(0) += wu * dt;
+    S(5) += S(1) * dt + we * h2;
+    S(1) += we * dt;
+    S(6) += S(2) * dt + wf * h2;
+    S(2) += wf * dt;
+    S(7) += S(3) * dt + wc * h2;
+    S(3) += wc * dt;
+    const double y = z - S(17) - S(7);
+    const double x1 = S(4), x2 = S(5), x3 = S(6);
+    S(8) += x1 * x1;
+    S(9) += x1 * x2;
+    S(10) += x1 * x3;
+    S(11) += x2 * x2;
+    S(12) += x2 * x3;
+    S(13) += x3 * x3;
+    S(14) += x1 * y;
+    S(15) += x2 * y;
+    S(16) += x3 * y;
+    const double prior = R(adapt_prior), prior_f = R(adapt_prior_friction);
+    const double lo = R(adapt_min), hi = R(adapt_max);
+    const double a11 = S(8) + prior, a12 = S(9), a13 = S(10);
+    const double a22 = S(11) + prior, a23 = S(12), a33 = S(13) + prior_f;
+    const double b1 = S(14) + prior, b2 = S(15) + prior, b3 = S(16) + prior_f;
+    const double c11 = a22 * a33 - a23 * a23;
+    const double c12 = a13 * a23 - a12 * a33;
+    const double c13 = a12 * a23 - a13 * a22;
+    const double c22 = a11 * a33 - a13 * a13;
+    const double c23 = a12 * a13 - a11 * a23;
+    const double c33 = a11 * a22 - a12 * a12;
+    const double det = a11 * c11 + a12 * c12 + a13 * c13;
+    S(18) = adaptClip((c11 * b1 + c12 * b2 + c13 * b3) / det, lo, hi);
+    S(19) = adaptClip((c12 * b1 + c22 * b2 + c23 * b3) / det, lo, hi);
+    S(20) = adaptClip((c13 * b1 + c23 * b2 + c33 * b3) / det, lo, hi);
+}
+
+/* The drive of the adapted model: the parameters scaled as adapt_step scales P. */
+static void adaptedDrive(const ModelInstance *comp, Drive *d) {
+    double Rs[N_VARIABLES];
+    for (int i = 0; i < N_VARIABLES; i++) Rs[i] = comp->d.R[i];
+    const double al = S(18), be = S(19), ga = S(20);
+    const double sk = be / al;
+    const double sj = sk / al;
+    const double sf = ga * sj;
+    Rs[vr_J_M] = comp->d.R[vr_J_M] * sj;
+    Rs[vr_J_1] = comp->d.R[vr_J_1] * sj;
+    Rs[vr_J_2] = comp->d.R[vr_J_2] * sj;
+    Rs[vr_k_m] = comp->d.R[vr_k_m] * sk;
+    Rs[vr_k_E] = comp->d.R[vr_k_E] * sk;
+    Rs[vr_b_M] = comp->d.R[vr_b_M] * sf;
+    Rs[vr_b_1] = comp->d.R[vr_b_1] * sf;
+    Rs[vr_M_FR_1] = comp->d.R[vr_M_FR_1] * sf;
+    Rs[vr_b_2] = comp->d.R[vr_b_2] * sf;
+    Rs[vr_M_FR_2] = comp->d.R[vr_M_FR_2] * sf;
+    driveSet(d, Rs);
+}
+
+/* ---- the stopping look-ahead (controllers.backstepping: _stop_distance, stop_rate,
+ * _overrun, stop_guard, _guard_states) ---- */
+#define GUARD_BISECTIONS 40  /* controllers.backstepping.GUARD_BISECTIONS */
+
+/* distance along sgn the model needs to stop from (phi, om) braking at -sgn u_b */
+static double stopDistance(const Drive *m, double phi, double om, double sgn, double u_b,
+                           double eps, double h) {
+    const double phi0 = phi;
+    for (long k = 0; k < 100000; k++) {
+        if (sgn * om <= 0.0) break;
+        double p1 = phi, o1 = om;
+        rk2(m, &p1, &o1, -sgn * u_b, h, eps, 0);
+        if (sgn * o1 <= 0.0) {
+            const double a = (om - o1) / h;
+            phi = phi + 0.5 * om * om / a;
+            break;
+        }
+        phi = p1;
+        om = o1;
+    }
+    return sgn * (phi - phi0);
+}
+
+static double refSign(void) { return REF_PHI[REF_N - 1] >= REF_PHI[0] ? 1.0 : -1.0; }
+
+/* the largest path speed <= 1 at which the reference at half-sample index x can still stop
+ * at the target braking at u_b (stop_rate) */
+static double stopRate(const Drive *m, double x, double h, double eps, double u_b,
+                       double tol) {
+    if (u_b <= 0.0) return 1.0;
+    const double target = REF_PHI[REF_N - 1], sgn = refSign();
+    double pd, od, ad;
+    govTableAt(x, h, &pd, &od, &ad);
+    const double d = sgn * (target - pd);
+    if (sgn * od <= 0.0) return 1.0;
+    eps = eps > 0.0 ? eps : 1e-9;
+    const double D = stopDistance(m, pd, od, sgn, u_b, eps, 2.0 * h);
+    if (D <= d + tol) return 1.0;
+    if (d <= 0.0) return 0.0;
+    double r = sqrt(d / D);
+    for (int k = 0; k < 2; k++) {
+        const double Dr = stopDistance(m, pd, r * od, sgn, u_b, eps, 2.0 * h);
+        if (Dr <= 0.0) break;
+        const double v = r * sqrt(d / Dr);
+        r = v < 1.0 ? v : 1.0;
+    }
+    return r;
+}
+
+static double overrun(const Drive *m, double phi, double om, double u, double sgn,
+                      double target, double u_b, double eps, double dt) {
+    double p2 = phi, o2 = om;
+    rk2(m, &p2, &o2, u, dt, eps, 0);
+    return stopDistance(m, p2, o2, sgn, u_b, eps, dt) - sgn * (target - p2);
+}
+
+/* the voltage for the next sample with the drive still able to stop at the target
+ * (stop_guard); *guarded: it lowered u */
+static double stopGuard(const Drive *m, const ModelInstance *comp, double phi, double om,
+                        double phi2, double om2, double u, int *guarded) {
+    const double dt = SAMPLE_PERIOD, lim = R(u_supply), u_b = R(u_brake);
+    const double tol = R(guard_tol), om_min = R(guard_speed) * R(omega_eps);
+    const double land = R(guard_land);
+    *guarded = 0;
+    if (u_b <= 0.0) return u;
+    const double target = REF_PHI[REF_N - 1], sgn = refSign();
+    if (sgn * om <= om_min || !(sgn * om2 > om_min)) return u;
+    double eps = R(omega_eps);
+    eps = eps > 0.0 ? eps : 1e-9;
+    if (overrun(m, phi, om, u, sgn, target, u_b, eps, dt) <= tol) return u;
+    if (overrun(m, phi2, om2, u, sgn, target, u_b, eps, dt) <= tol) return u;
+    *guarded = 1;
+    double lo = -sgn * lim;
+    if (overrun(m, phi, om, lo, sgn, target, u_b, eps, dt) >= -land) return lo;
+    double hi = u;
+    for (int k = 0; k < GUARD_BISECTIONS; k++) {
+        const double mid = 0.5 * (lo + hi);
+        if (overrun(m, phi, om, mid, sgn, target, u_b, eps, dt) > -land) hi = mid;
+        else lo = mid;
+    }
+    return lo;
+}
+
 /* One sample of Backstepping.step at reference time tau = j * dt (j >= 0) with reading c:
  * returns through the outputs the voltage computed for the next sample. */
 static void sample(ModelInstance *comp, long j, int32_t c) {
-    const Drive *m = &driveCache(comp)->d;
+    const Drive *m0 = &driveCache(comp)->d;
     const double dt = SAMPLE_PERIOD, h = 0.5 * dt;
     const double eps = R(omega_eps), k1 = R(k1), kappa = R(kappa), lim = R(u_supply);
     const int pred = I(predict) != 0;
     const int first = X(started) == 0.0;
+    const double phi_prev = R(phi_hat), om_prev = R(omega_hat);
     double phi, om;
     kalman(comp, c, dt, &phi, &om);
     R(phi_hat) = phi;
     R(omega_hat) = om;
+    /* the estimator (Backstepping.step): the reading at the cell centre, the voltage held
+     * over the last sample */
+    const double z = ((double)c + 0.5) * (2.0 * PI / (double)I(counts_per_rev));
+    if (first) {
+        S(17) = z;
+    } else if (I(adapt) && X(n_adapt) < floor(R(adapt_window) / dt + 0.5)) {
+        X(n_adapt) += 1.0;
+        adaptStep(m0, comp, phi_prev, om_prev, om, X(u_now), z, dt, eps > 0.0 ? eps : 1e-9);
+    }
+    Drive ma;
+    adaptedDrive(comp, &ma);
+    const Drive *m = &ma;
     const long jn = 2 * j;
     int sat;
     if (first) {
@@ -407,28 +589,59 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     R(e1) = e1;
     R(z2) = z2;
     R(V2) = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2;
+    /* the model state at the start of the next sample from this estimate and from the last
+     * one (_guard_states) */
+    const double eg = eps > 0.0 ? eps : 1e-9;
+    double ps = phi, os = om, p2 = NAN, o2 = NAN;
+    rk2(m, &ps, &os, X(u_now), dt, eg, 0);
+    if (X(g_phi) == X(g_phi)) {
+        p2 = X(g_phi);
+        o2 = X(g_om);
+        rk2(m, &p2, &o2, X(u_now), dt, eg, 0);
+    }
+    X(g_phi) = ps;
+    X(g_om) = os;
     int jl = jc;
     if (pred) {
         predict(m, comp, &phi, &om, X(u_now), dt, X(u_now), 0.5 * dt, eps);
         jl = refIndex(jn + 3);
     }
+    double r_stop = 1.0;
+    if (I(governor))
+        r_stop = stopRate(m, (double)jl - X(lag) / (0.5 * dt), 0.5 * dt, eps, R(u_brake),
+                          R(guard_tol));
     double uu;
+    int guarded;
     if (X(lag) == 0.0 && X(path_speed) == 1.0) {
         uu = law(m, comp, phi, om, REF_PHI[jl], REF_OMEGA[jl], REF_ACC[jl]);
-        if (!I(governor) || (uu >= -lim && uu <= lim)) {
+        if (!I(governor) || (uu >= -lim && uu <= lim && r_stop >= 1.0)) {
             R(u_unsat) = uu;
             X(u_next) = clip(uu, lim, &sat);
             X(sat_next) = sat;
+            if (I(governor)) {
+                const double ug = stopGuard(m, comp, ps, os, p2, o2, X(u_next), &guarded);
+                if (guarded) {
+                    X(u_next) = ug;
+                    X(sat_next) = 1.0;
+                }
+            }
             R(lag) = X(lag);
             R(path_speed) = X(path_speed);
             return;
         }
     }
     int ok;
-    uu = governedLaw(m, comp, phi, om, (double)jl, &ok);
+    uu = governedLaw(m, comp, phi, om, (double)jl, r_stop, &ok);
     R(u_unsat) = uu;
     X(u_next) = clip(uu, lim, &sat);
     X(sat_next) = !ok;
+    {
+        const double ug = stopGuard(m, comp, ps, os, p2, o2, X(u_next), &guarded);
+        if (guarded) {
+            X(u_next) = ug;
+            X(sat_next) = 1.0;
+        }
+    }
     R(lag) = X(lag);
     R(path_speed) = X(path_speed);
 }

@@ -61,6 +61,10 @@ INTERNAL = (
     "instants",
     "lag",
     "path_speed",
+    *(f"S{k}" for k in range(21)),  # the estimator (controllers.backstepping.ADAPT_STATE)
+    "n_adapt",
+    "g_phi",
+    "g_om",
 )
 N_INTERNAL = len(INTERNAL)
 #: Default start of the move in samples after the start of the simulation.  The sample before
@@ -335,6 +339,83 @@ def controller_variables(
         max=BIG,
         initial="exact",
     )
+    # the adapted model and the stopping look-ahead (controllers.backstepping), last
+    from .. import backstepping as bs
+
+    q = 2.0 * math.pi / params.encoder.counts_per_rev
+    for name, type_, unit, val, lo, desc in (
+        (
+            "adapt",
+            "Integer",
+            None,
+            1,
+            0,
+            "1: estimate the plant's inertia, motor-constant and "
+            "friction scales online (least squares) and use the adapted model, 0: the model",
+        ),
+        (
+            "adapt_window",
+            "Real",
+            "s",
+            bs.ADAPT_WINDOW,
+            0.0,
+            "the estimator integrates this long from the first reading, then holds its estimate",
+        ),
+        (
+            "adapt_prior",
+            "Real",
+            None,
+            bs.ADAPT_PRIOR[0],
+            0.0,
+            "prior weight of the torque and back-EMF factors (toward the model's)",
+        ),
+        (
+            "adapt_prior_friction",
+            "Real",
+            None,
+            bs.ADAPT_PRIOR[1],
+            0.0,
+            "prior weight of the friction factor",
+        ),
+        ("adapt_min", "Real", None, bs.ADAPT_BOUNDS[0], 1e-12, "lower bound of each factor"),
+        ("adapt_max", "Real", None, bs.ADAPT_BOUNDS[1], 1e-12, "upper bound of each factor"),
+        (
+            "u_brake",
+            "Real",
+            "V",
+            bs.BRAKE_FRACTION * params.experiment.u_supply,
+            0.0,
+            "braking voltage of the stopping look-ahead (the governor's and the stop guard's); "
+            "0: off",
+        ),
+        (
+            "guard_tol",
+            "Real",
+            "rad",
+            bs.GUARD_TOL_COUNTS * q,
+            0.0,
+            "the stop guard acts where the drive would stop more than this past the target",
+        ),
+        (
+            "guard_land",
+            "Real",
+            "rad",
+            bs.GUARD_LAND_COUNTS * q,
+            0.0,
+            "the stop guard lands the "
+            "drive on the braking curve that ends this far short of the target",
+        ),
+        (
+            "guard_speed",
+            "Real",
+            None,
+            bs.GUARD_SPEED,
+            0.0,
+            "the stop guard acts above this many omega_eps of speed",
+        ),
+    ):
+        kw = dict(min=lo, max=1 if type_ == "Integer" else BIG)
+        add(name, type_, "parameter", "fixed", unit, desc, start=val, initial="exact", **kw)
     return tuple(rows)
 
 
