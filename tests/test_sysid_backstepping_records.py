@@ -390,3 +390,49 @@ def test_trajectory_time_offset_matters(rig_dir):
             th, rig.template().vector(), recs, rig.controller, 0
         )[1]  # counts
     assert rms[START + LEAD] < 2.0 and rms[LEAD] > 100.0, rms
+
+
+def measure(offset=True, governor=False):
+    """The errors against the truth of every method (the docs/sysid.md table): ``python
+    tests/test_sysid_backstepping_records.py [--no-offset] [--governor]``."""
+    import tempfile
+    import time
+
+    global RIG
+    rig_text = RIG
+    if not offset:
+        RIG = RIG.replace("offset = true", "offset = false")
+    if governor:
+        RIG = RIG.replace("governor = false\n", "")
+    real = Backstepping.__init__
+    Backstepping.__init__ = lambda self, *a, **k: real(self, *a, **{**k, "governor": governor})
+    try:
+        d = Path(tempfile.mkdtemp())
+        p, paths, _ = write_rig(d)
+        t0 = time.perf_counter()
+        res = identify(paths[:-1], load_rig(d / "rig.toml"), starts=1, validate_paths=paths[-1:])
+        wall = time.perf_counter() - t0
+    finally:
+        RIG = rig_text
+        Backstepping.__init__ = real
+    t = res.to_pandas().set_index("name")
+    print(f"offset {offset}, governor {governor}: {wall:.1f} s, reported {res.choice.method}")
+    print("| method | J | M_FR1 | b_1 | held-out RMS (counts) |\n|---|---|---|---|---|")
+    for m in ("inverse", "output_error", "didim"):
+        err = _errors(res, p, m)
+        b = t.loc["link.regime1.b", f"{m}_estimate"] / p.regime1.b - 1
+        print(
+            f"| {m} | {100 * err['J']:+.3f} % | {100 * err['M_FR']:+.2f} % | {100 * b:+.0f} % "
+            f"| {res.choice.scores[m]:.3g} |"
+        )
+    v = res.validation[0]
+    print(
+        f"held-out {v.name} in closed loop: position fit {v.closed_loop_fit_position:.3f} %, "
+        f"voltage fit {v.closed_loop_fit_voltage:.1f} % (RMS {v.closed_loop_rms_voltage:.3g} V)"
+    )
+
+
+if __name__ == "__main__":
+    import sys
+
+    measure(offset="--no-offset" not in sys.argv, governor="--governor" in sys.argv)

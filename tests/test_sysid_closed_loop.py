@@ -80,6 +80,9 @@ def test_model_right_reported_within_1_and_3_percent(right):
     assert "held-out" in res.choice.criterion and "predicts the held-out folds" in res.choice.reason
     err = _errors(res, p, res.choice.method)
     assert abs(err["J"]) < 0.01 and abs(err["M_FR"]) < 0.03, err
+    # DIDIM itself (the zero-order-hold regressor, the offset inside the simulated loop)
+    err = _errors(res, p, "didim")
+    assert abs(err["J"]) < 0.002 and abs(err["M_FR"]) < 0.01, err
     t = res.to_pandas().set_index("name")
     assert t.loc["offset.M_0", "estimate"] == pytest.approx(M0, rel=0.03)
     assert t.loc["motor.J_M", "status"] == "combination"  # rotor + load, one inertia
@@ -144,7 +147,7 @@ def test_bad_controller_input(tmp_path, capsys):
         text.replace('kind = "pd"', 'kind = "backstepping"'),
         paths,
         rig,
-        "backstepping",
+        "unknown key 'controller.kp' for kind = \"backstepping\"",
     )
     _fails(
         tmp_path, capsys, text.replace("kp = 60.0\n", ""), paths, rig, "'controller.kp' is missing"
