@@ -279,10 +279,11 @@ def loop_kind(kind, source: str = "<rig>"):
 _LOOPS: dict = {}
 
 
-def loop_of(spec) -> LoopController:
-    """The loop simulator of a declared controller (one per spec, kept)."""
+def loop_of(spec, fresh: bool = False) -> LoopController:
+    """The loop simulator of a declared controller: one per spec, kept; ``fresh`` makes it
+    again (its files read again: :func:`check_controller` does, at each identification)."""
     key = (spec.kind, repr(spec))
-    if key not in _LOOPS:
+    if fresh or key not in _LOOPS:
         _LOOPS[key] = loop_kind(spec.kind)(spec)
     return _LOOPS[key]
 
@@ -292,7 +293,7 @@ def check_controller(rig, logs) -> None:
     what its kind checks (a trajectory per log for the backstepping), naming the log."""
     if rig.controller is None:
         return
-    loop = loop_of(rig.controller)
+    loop = loop_of(rig.controller, fresh=True)
     name = rig.columns.get("reference", "reference")
     for lg in logs:
         if loop.needs_reference and lg.reference is None:
