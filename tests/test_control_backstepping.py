@@ -189,3 +189,99 @@ def test_compiled_step_equals_python_path(p, refs):
     np.testing.assert_allclose(ua, ub, rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(va, vb, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(ua, r.u[:-1], rtol=0, atol=0)
+
+
+# ---- the adapted model (issue 13) ----
+
+
+@pytest.mark.parametrize(
+    "group, keys, k, want",
+    [
+        ("inertia", ("motor.J_M", "link.regime1.J", "link.regime2.J"), 1.2, (1 / 1.2, 1 / 1.2)),
+        ("motor constant", ("motor.k_m", "motor.k_E"), 0.8, (0.8, 0.64)),
+    ],
+)
+def test_adapted_scales(p, refs, group, keys, k, want):
+    """The least-squares estimate of ``alpha = s_k / s_J`` and ``beta = s_k^2 / s_J`` after
+    its window (the acceleration from rest) is within 0.5 % of the plant's, and the
+    controller's model is the plant's to that accuracy."""
+    from controllers.backstepping import ADAPT_STATE
+
+    plant = p.with_values({key: p.get(key) * k for key in keys})
+    c = Backstepping(p, refs[1])
+    run_closed_loop(c, PythonPlant(plant), refs[1], p)
+    i = ADAPT_STATE.index("alpha")
+    al, be = c.adapt_state[i], c.adapt_state[i + 1]
+    assert al == pytest.approx(want[0], rel=5e-3) and be == pytest.approx(want[1], rel=5e-3)
+    for key in keys:
+        assert c.P[__import__("dsd_fmu.dynamics").dynamics.IDX[key]] == pytest.approx(
+            plant.get(key), rel=1e-2
+        )
+
+
+def test_adaptation_off_keeps_the_model(p, refs):
+    c = Backstepping(p, refs[1], adapt=False)
+    run_closed_loop(c, PythonPlant(p), refs[1], p)
+    assert np.array_equal(c.P, p.vector(), equal_nan=True)
+
+
+def test_nominal_final_error_unchanged(p, refs):
+    """Model = plant: the final errors of before the adaptation and the look-ahead (+0.147 /
+    +0.143 counts, docs/control.md) within 0.05 count."""
+    for regime, before in ((1, 0.147), (2, 0.143)):
+        r = run_closed_loop(Backstepping(p, refs[regime]), PythonPlant(p), refs[regime], p)
+        m = compute_metrics(r)
+        assert abs(m.final_counts - before) <= 0.05 and m.overshoot_counts <= 1.0
+
+
+# ---- a fixed-ratio drive at 100 Hz with dry friction (issue 12) ----
+
+
+@pytest.fixture(scope="module")
+def servo(p):
+    """A fixed-ratio servo like the Inteco rig's identified model (data/inteco): 25:1 gear,
+    100 Hz, 4096 counts per motor turn, dry friction 0.29 N m at the output (0.59 V)."""
+    from dsd_fmu.params import DriveParams
+
+    d = p.to_dict()
+    del d["geometry"]["lam"]
+    del d["link"]["regime2"]
+    d["geometry"].update(K_G=25.0, K_D=1.0)
+    d["motor"].update(J_M=1.5e-3, k_m=0.053, k_E=0.053, R_M=2.71, b_M=2.46e-4)
+    d["link"]["regime1"].update(J=1e-6, b=0.0, M_FR=0.2877)
+    d["encoder"].update(ppr=1024, decoding=4)
+    d["experiment"].update(phi0=0.0, u_max=12.0, u_supply=12.0, sample_rate=100.0)
+    return DriveParams.from_dict(d)
+
+
+def test_sampled_gains(p, servo):
+    """At 1 kHz the gains are the rig's; at 100 Hz k1 = 50, k2 = 80 /s would make the sampled
+    loop diverge (loop gain 2.4 on its own voltage): both are scaled to loop gain 0.5."""
+    from controllers.backstepping import MAX_LOOP_GAIN, sampled_gains
+
+    assert sampled_gains(50.0, 80.0, 1.0, 1e-3) == (50.0, 80.0)
+    k1, k2 = sampled_gains(50.0, 80.0, 1.0, 1e-2)
+    h = 1.5e-2
+    assert k1 / k2 == pytest.approx(50.0 / 80.0)
+    assert (k1 + k2) * h + (1 + k1 * k2) * h * h / 2 == pytest.approx(MAX_LOOP_GAIN)
+
+
+def test_fixed_ratio_drive_with_stiction_reaches_the_target(servo):
+    """Without the stiction compensation at rest the drive sticks counts from the target
+    (the linear feedback there is below the dry friction); with it, within 0.5 count one
+    second after the move, and no +-u_supply limit cycle at rest."""
+    from controllers.planner import default_move
+
+    tr = default_move(servo, 1)
+    q = 2 * math.pi / servo.encoder.counts_per_rev
+
+    def final(**kw):
+        c = Backstepping(servo, tr, **kw)
+        r = run_closed_loop(c, PythonPlant(servo), tr, servo, t_end=tr.t_final + 1.0)
+        return (r.phi[-1] - tr.meta["phi_final"]) / q, r.u
+
+    e_off, _ = final(rest_deadband=0.0)
+    e_on, u = final()
+    assert abs(e_off) > 2.0
+    assert abs(e_on) <= 0.5
+    assert np.max(np.abs(u[-20:])) < 1.0

@@ -230,3 +230,47 @@ def test_no_governor_is_named_clip(nominal, refs):
     assert Backstepping(nominal, refs[1], governor=False).name == "backstepping_clip"
     assert Backstepping(nominal, refs[1]).name == "backstepping"
     assert math.isfinite(Backstepping(nominal, refs[1]).recovery)
+
+
+# ---- issue 13: the bands in every robustness case of `dsd validate` (Python plant) ----
+
+
+@pytest.fixture(scope="module")
+def robustness_metrics(nominal, refs, tunings):
+    """Governed backstepping in every robustness case of ``dsd validate``, both regimes,
+    through the campaign's own run function on the Python plant (the FMU gives the same)."""
+    from controllers.validation import campaign_context, campaign_run, campaign_tasks
+
+    ctx = campaign_context("python", None, nominal, refs, tunings)
+    tasks = [t for t in campaign_tasks(nominal, (1, 2)) if t[1] == "backstepping"]
+    return {(t[0][1], t[0][2]): campaign_run(ctx, t) for t in tasks}
+
+
+def test_robustness_cases_within_the_bands(robustness_metrics, nominal):
+    """Final error <= 0.5 count, overshoot <= 1 count, |u| <= u_supply in every robustness
+    case of both regimes but one: encoder noise of 2 counts in regime 2, where the drive
+    dithers about the target under the noise (the last sample -0.65 count, the mean of the
+    last 50 ms +0.12: docs/control.md)."""
+    assert len(robustness_metrics) == 16
+    noise_r2 = (2, "encoder noise 2 counts")
+    for key, m in robustness_metrics.items():
+        assert m["u_peak"] <= nominal.experiment.u_supply + 1e-12, key
+        assert m["overshoot_counts"] <= 1.0, key
+        if key == noise_r2:
+            assert abs(m["settled_counts"]) <= 0.5 and abs(m["final_counts"]) < 1.0
+        else:
+            assert abs(m["final_counts"]) <= 0.5, key
+
+
+def test_weaker_braking_needs_the_look_ahead(robustness_metrics, nominal, refs, tunings):
+    """Inertia +20 %: the plan's braking is infeasible for the plant at the supply. The
+    adapted model and the stopping look-ahead bring it to the target without overshoot
+    (387 counts before them); without the look-ahead (u_brake = 0) it overshoots by hundreds
+    of counts even with the adapted model."""
+    assert robustness_metrics[(1, "inertia +20%")]["overshoot_counts"] <= 1.0
+    plant = nominal.with_values(
+        {k: 1.2 * nominal.get(k) for k in ("motor.J_M", "link.regime1.J", "link.regime2.J")}
+    )
+    c = Backstepping(nominal, refs[1], u_brake=0.0)
+    r = run_closed_loop(c, PythonPlant(plant), refs[1], nominal)
+    assert compute_metrics(r).overshoot_counts > 100.0

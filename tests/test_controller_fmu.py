@@ -54,15 +54,17 @@ def trajs(nominal):
     return {r: plan(nominal, r) for r in (1, 2)}
 
 
-def drive_fmu(fmu, encoder, start=None, phi=None):
-    """Step the controller FMU at 1 kHz with reading ``encoder[k]`` at reference sample k.
+def drive_fmu(fmu, encoder, start=None, phi=None, dt=None):
+    """Step the controller FMU at 1 kHz (or ``dt``) with reading ``encoder[k]`` at reference
+    sample k.
 
     Returns the outputs after each step, aligned with the Python loop: row k is the voltage
     held on [t_k, t_k+1) (and the diagnostics of reading k-1).
     """
+    DT_ = DT if dt is None else dt
     s = open_slave(fmu, start or {})
     t_start = s.get_real(["t_start"])[0]
-    k0 = int(round(t_start / DT))
+    k0 = int(round(t_start / DT_))
     names = ("u", "phi_hat", "omega_hat", "e1", "z2", "V2", "u_unsat", "phi_d")
     out = {n: [] for n in names + ("saturated",)}
     try:
@@ -71,7 +73,7 @@ def drive_fmu(fmu, encoder, start=None, phi=None):
             set_int(s, "encoder", encoder[max(k, 0)])
             if phi is not None:
                 s.set_real(["phi"], [float(phi[max(k, 0)])])
-            s.fmu.doStep(currentCommunicationPoint=j * DT, communicationStepSize=DT)
+            s.fmu.doStep(currentCommunicationPoint=j * DT_, communicationStepSize=DT_)
             for n, v in zip(names, s.get_real(names)):
                 out[n].append(v)
             out["saturated"].append(s.get_int(["saturated"])[0])
@@ -535,3 +537,57 @@ def test_cli_builds_a_working_controller(tmp_path, capsys, fmus):
     # the token covers the table and the reference: same for the same move, not for another
     assert md.guid == read_model_description(str(fmus[2])).guid
     assert md.guid != read_model_description(str(fmus[1])).guid
+
+
+# ---- the adapted model, the stopping look-ahead and the stiction at rest (issues 12, 13) ----
+
+
+@pytest.mark.parametrize("regime", [1, 2])
+def test_adapted_model_and_stop_guard_equal_python(fmus, trajs, nominal, regime):
+    """Inertia +20 %: the estimator adapts the model (alpha = beta = 1/1.2), the governor's
+    look-ahead slows the reference and the stop guard lowers the braking voltage; the C
+    controller gives Python's voltages and flags."""
+    keys = ("motor.J_M", "link.regime1.J", "link.regime2.J")
+    plant = nominal.with_values({k: 1.2 * nominal.get(k) for k in keys})
+    c = Backstepping(nominal, trajs[regime])
+    r = run_closed_loop(c, PythonPlant(plant), trajs[regime], nominal)
+    assert c.adapt_state[18] == pytest.approx(1 / 1.2, rel=5e-3) and c.lag > 0.0
+    assert r.saturated.any()  # the stop guard acted (its samples are flagged)
+    out = drive_fmu(fmus[regime], r.encoder)
+    n = len(r.u) - 1
+    assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
+    assert np.array_equal(out["saturated"][:n].astype(bool), r.saturated[:n])
+
+
+@pytest.fixture(scope="module")
+def servo(nominal):
+    """A fixed-ratio servo at 100 Hz like the Inteco rig's identified model (data/inteco)."""
+    from dsd_fmu.params import DriveParams
+
+    d = nominal.to_dict()
+    del d["geometry"]["lam"]
+    del d["link"]["regime2"]
+    d["geometry"].update(K_G=25.0, K_D=1.0)
+    d["motor"].update(J_M=1.5e-3, k_m=0.053, k_E=0.053, R_M=2.71, b_M=2.46e-4)
+    d["link"]["regime1"].update(J=1e-6, b=0.0, M_FR=0.2877)
+    d["encoder"].update(ppr=1024, decoding=4)
+    d["experiment"].update(phi0=0.0, u_max=12.0, u_supply=12.0, sample_rate=100.0)
+    return DriveParams.from_dict(d)
+
+
+def test_fixed_ratio_servo_with_stiction_equals_python(servo, tmp_path):
+    """100 Hz, dry friction: the sampled gains (scaled from k1 = 50, k2 = 80 /s), the stiction
+    compensation at rest and the adapted model of the C controller give Python's voltages;
+    the drive reaches the target within half a count."""
+    from controllers.planner import default_move
+
+    tr = default_move(servo, 1)
+    fmu = build_controller(servo, tmp_path / "Servo.fmu", 1, trajectory=tr)
+    r = run_closed_loop(
+        Backstepping(servo, tr), PythonPlant(servo), tr, servo, t_end=tr.t_final + 1.0
+    )
+    q = 2 * np.pi / servo.encoder.counts_per_rev
+    assert abs(r.phi[-1] - tr.meta["phi_final"]) <= 0.5 * q
+    out = drive_fmu(fmu, r.encoder, dt=0.01)
+    n = len(r.u) - 1
+    assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
