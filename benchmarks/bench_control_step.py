@@ -4,7 +4,9 @@ reference governor too).
 Prints microseconds per sample for: the whole ``Backstepping.step`` (Kalman filter from
 ``sysid.kalman`` + prediction + law) with the governor idle (the nominal move) and engaged
 (the readings of a closed loop on a plant whose motor constant is 20 % high: the governor
-slows the reference on most samples), without the governor, its parts (the Kalman step
+slows the reference on most samples) and with the stopping look-ahead acting (the readings of
+a plant with 20 % more inertia: the adapted model finds the plan's braking infeasible, the
+governor's look-ahead and the stop guard act at the end of the move), without the governor, its parts (the Kalman step
 alone, the compiled law alone), the PD + feed-forward step with and without the governor
 (engaged), and as a peer the same law written with the numpy ``dsd_fmu.dynamics.terms`` on
 scalars (no compiled kernel), with the ratio.
@@ -80,6 +82,11 @@ def main():
     # readings of a governed closed loop on a weaker motor (the governor acts on them)
     weak = p.with_values({"motor.k_m": 1.2 * p.motor.k_m, "motor.k_E": 1.2 * p.motor.k_E})
     gov_counts = run_closed_loop(Backstepping(p, tr), PythonPlant(weak), tr, p).encoder.tolist()
+    heavy = p.with_values(
+        {k: 1.2 * p.get(k) for k in ("motor.J_M", "link.regime1.J", "link.regime2.J")}
+    )
+    guard_counts = run_closed_loop(Backstepping(p, tr), PythonPlant(heavy), tr, p).encoder
+    guard_counts = guard_counts.tolist()
     engaged = Backstepping(p, tr)
     active = 0
     for i in range(n):
@@ -99,6 +106,11 @@ def main():
         c = Backstepping(p, tr)
         for i in range(k):
             c.step(i * 1e-3, gov_counts[i])
+
+    def run_bs_guard(k):
+        c = Backstepping(p, tr)
+        for i in range(k):
+            c.step(i * 1e-3, guard_counts[i])
 
     def run_bs_clip(k):
         c = Backstepping(p, tr, governor=False)
@@ -133,12 +145,23 @@ def main():
     from controllers.pid import tune_pd
 
     tun = tune_pd(p, 1)
-    for fn in (run_bs, run_bs_gov, run_bs_clip, run_pd, run_pd_gov, run_law, run_law_np, run_kf):
+    for fn in (
+        run_bs,
+        run_bs_gov,
+        run_bs_guard,
+        run_bs_clip,
+        run_pd,
+        run_pd_gov,
+        run_law,
+        run_law_np,
+        run_kf,
+    ):
         fn(10)  # compile / warm up
     best = {}
     for name, fn in (
         ("backstepping step (total)", run_bs),
         ("  governor engaged (motor +20 %)", run_bs_gov),
+        ("  stop look-ahead (inertia +20 %)", run_bs_guard),
         ("  without the governor", run_bs_clip),
         ("  Kalman step (sysid.kalman)", run_kf),
         ("  compiled law (numba)", run_law),
@@ -148,7 +171,11 @@ def main():
     ):
         best[name] = min(per_sample(fn, n) for _ in range(5))
         print(f"{name:34s} {best[name]:8.2f} us/sample")
-    tot = max(best["backstepping step (total)"], best["  governor engaged (motor +20 %)"])
+    tot = max(
+        best["backstepping step (total)"],
+        best["  governor engaged (motor +20 %)"],
+        best["  stop look-ahead (inertia +20 %)"],
+    )
     print(
         f"goal 50 us (governor idle and engaged): {'met' if tot < 50 else 'NOT met'} "
         f"({tot:.1f} us, {1000 / tot:.0f}x real time at 1 kHz)"
