@@ -34,10 +34,23 @@ What the discrete controller adds to the law, and why:
   estimate is quantisation noise, and a hard sign would flip the friction compensation
   (about 0.13 V nominal) with that noise, i.e. chatter at rest.  ``omega_eps=0`` gives the
   exact sign (used by the continuous-time check of eq. 22).
+  At rest the rest of the sign goes to the direction the error asks for, outside a deadband
+  of half a count (:func:`friction_sign`), and the prediction holds the drive up to the
+  stiction (:func:`_accel`): a drive stuck a few counts off the target breaks away.
+* **Sampled gains** (:func:`sampled_gains`): gains too high for the sample rate (the law's
+  loop gain on its own voltage above 0.5) are scaled down together.
+* **Adapted model** (:func:`adapt_step`): the plant's inertia, motor-constant and friction
+  scales by least squares on the double-integrated encoder angle over the first
+  :data:`ADAPT_WINDOW` s; the law, its prediction, the governor and the stop guard use the
+  adapted model (certainty equivalence).
 * **Saturation** to ``+-u_supply``: the time-optimal reference uses ``u_max`` (10.8 V) and
   leaves the headroom up to the supply (12 V) to the feedback.  The law is clipped, not
   re-designed: it has no integrator, so nothing winds up; ``saturated`` flags the samples
-  where the clip acted, and eq. 22 is only claimed where it did not.
+  where the clip (or the stop guard) acted, and eq. 22 is only claimed where it did not.
+  With the governor (default) the reference is slowed where the demand would exceed the
+  supply, and a stopping look-ahead on the adapted model braking at :data:`BRAKE_FRACTION`
+  of the supply caps the path speed (:func:`stop_rate`) and the voltage
+  (:func:`stop_guard`) so that the reference and the drive can still stop at the target.
 
 Examples
 --------
@@ -695,13 +708,29 @@ class Backstepping:
     recovery : float
         Fastest return of the governor's path speed to 1 (1/s, default
         :data:`controllers.governor.DEFAULT_RECOVERY`).
+    rest_deadband : float, optional
+        Half-width (rad) of the deadband of the stiction compensation at rest (default half
+        a count, :func:`default_rest_deadband`; 0: off).
+    adapt : bool
+        Estimate the plant's scales and use the adapted model (:func:`adapt_step`; default
+        True); ``adapt_prior`` (weights of the torque/back-EMF and the friction factors),
+        ``adapt_window`` (s) override :data:`ADAPT_PRIOR`, :data:`ADAPT_WINDOW`.
+    u_brake : float, optional
+        Braking voltage of the stopping look-ahead (default :data:`BRAKE_FRACTION` of
+        ``u_supply``; 0: off); ``guard_tol``, ``guard_land`` (rad) override
+        :data:`GUARD_TOL_COUNTS`, :data:`GUARD_LAND_COUNTS`.
+
+    The gains used are ``sampled_gains`` of the given ones (``gains_given``): scaled down
+    only where the sample rate is too low for them.
 
     Attributes after each step: ``u`` (voltage applied on this sample), ``saturated`` (whether
     ``u`` was clipped), ``u_next`` (computed for the next sample), ``u_unsat`` (``u_next``
     before the clip), ``phi_hat``, ``omega_hat``, ``e1``, ``z2``,
     ``V2`` (all at the current sample, against the governed reference); the governor's
     ``lag`` (s of the plan given up so far: the move ends that much later) and path speed
-    ``r`` after the computation of ``u_next``.
+    ``r`` after the computation of ``u_next``; ``adapt_state`` (the estimator's state,
+    :data:`ADAPT_STATE`: ``alpha, beta, gamma`` last) and ``P`` (the adapted model's packed
+    parameters; ``P0`` the given model's).
     """
 
     name = "backstepping"

@@ -12,7 +12,11 @@
  *   + k1 e1,  V2 = e1^2/2 + kappa z2^2/2;  state predicted 1.5 samples ahead (RK2, model
  *   under the voltage already committed);  u = (-e1/kappa + domega_d - k1 (omega - omega_d)
  *   - f(x) - k2 z2) / K(x) there (finite form: f = (A(u=0) - F tanh(omega/omega_eps)) / M,
- *   K = K_Mb / M, with M, A, F of the shared drive.h), clipped to +-u_supply.
+ *   K = K_Mb / M, with M, A, F of the shared drive.h), clipped to +-u_supply.  The model is
+ *   the adapted one (adaptStep: least-squares scales of inertia, motor constant and friction
+ *   over the first adapt_window s), the friction sign at rest points where the error asks
+ *   (frictionSign), and the governor's stopping look-ahead (stopRate, stopGuard) keeps the
+ *   reference and the drive able to stop at the target braking at u_brake.
  *
  * Timing (one-sample computation delay, as the rig and `dsd validate`): the controller samples
  * at its own instants t_k = t_start + k dt, whatever the master's step: doStep(t, h) runs the
