@@ -75,13 +75,16 @@ def test_validate_regime1_fmu(tmp_path, capsys):
         "open_loop",
     }
     # governed backstepping ends within half a count in every case, the weaker motor too,
-    # within the supply; without the governor that one misses by more than a count
+    # within the supply; without the governor that one is clipped for over a second and
+    # falls far behind its reference (the adapted model still brings it home at the end)
     bsr = rob[rob.controller == "backstepping"].set_index("case")
     assert (bsr.final_counts.abs() <= 0.5).all() and (bsr.u_peak <= 12.0).all()
     assert bsr.loc["motor constant +20%", "overshoot_counts"] <= 1.0
     assert bsr.loc["motor constant +20%", "governor_lag"] > 0.05
     clip = rob[rob.controller == "backstepping_clip"].set_index("case")
-    assert abs(clip.loc["motor constant +20%", "final_counts"]) > 1.0
+    weak, gov = clip.loc["motor constant +20%"], bsr.loc["motor constant +20%"]
+    assert weak.t_saturated > 1.0 and gov.t_saturated == 0.0
+    assert weak.rms_phi_tracked > 100 * gov.rms_phi_tracked
     # the nominal governor is idle: the same numbers as the law without it
     nom = met["comparison"]["rows"]
     f = {r["controller"]: r["final_counts"] for r in nom if r["case"] == "nominal"}
