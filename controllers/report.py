@@ -463,6 +463,15 @@ def _robustness_section(rob: pd.DataFrame, v: ValidationResult | None = None) ->
 _MC_METRICS = (("final_counts", True), ("rms_phi", False), ("rms_beta_deg", False))
 
 
+def _supply_of(v: ValidationResult | None, regime) -> float:
+    """The supply voltage of a regime's runs (inf without them)."""
+    try:
+        rr = v.regime(int(regime))
+    except (AttributeError, KeyError):
+        return math.inf
+    return next((float(r.u_supply) for r in rr.results.values()), math.inf)
+
+
 def _mc_rows(mc: pd.DataFrame, v: ValidationResult | None):
     """Per (regime, controller): the summary row, the band and the plants outside it."""
     out = []
@@ -484,6 +493,8 @@ def _mc_rows(mc: pd.DataFrame, v: ValidationResult | None):
         for k in ("rms_phi", "rms_beta_deg"):
             x = d[k].to_numpy()
             row[k + "_med"], row[k + "_p95"] = np.median(x), np.percentile(x, 95)
+        up = np.abs(d["u_peak"].to_numpy()) if "u_peak" in d else np.array([np.nan])
+        row["u_med"], row["u_max"] = np.median(up), np.max(up)
         cls = "bad" if c in _FEEDBACK else "weak"
         for key, lim in (
             ("fe_p95", band["final_counts"]),
@@ -493,6 +504,8 @@ def _mc_rows(mc: pd.DataFrame, v: ValidationResult | None):
         ):
             row[key] = Marked(row[key], cls if not row[key] < lim else None)
         row["outside"] = Marked(row["outside"], cls if bad else None)
+        us = _supply_of(v, regime)
+        row["u_max"] = Marked(row["u_max"], cls if row["u_max"] > us + 1e-9 else None)
         out.append((regime, c, row, band, bad))
     return out
 
@@ -564,6 +577,8 @@ def _mc_section(mc: pd.DataFrame, seed, v: ValidationResult | None = None) -> st
         ("rms_phi_p95", "RMS φ p95", "rad"),
         ("rms_beta_deg_med", "RMS β median", "deg"),
         ("rms_beta_deg_p95", "RMS β p95", "deg"),
+        ("u_med", "peak |u| median", "V"),
+        ("u_max", "peak |u| max", "V"),
         ("outside", "plants outside", ""),
     ]
     parts.append(html_table([row for _, _, row, _, _ in _mc_rows(mc, v)], cols))

@@ -1,5 +1,9 @@
 """Shared fixtures: the nominal parameters, and one pipeline run on the sample data that the
-slow tests of its output share (it takes half a minute)."""
+slow tests of its output share (it takes half a minute).
+
+The suite runs on two processes (pytest-xdist, ``-n 2 --dist loadgroup`` in the README's test
+command): every test that reads ``pipeline_out`` goes to the same one, so the run is made
+once."""
 
 from __future__ import annotations
 
@@ -34,6 +38,14 @@ def frictionless(nominal):
 
 
 DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+def pytest_collection_modifyitems(config, items):
+    # one xdist worker for the readers of the shared pipeline run (a session fixture is
+    # per worker: two would run it twice)
+    for item in items:
+        if "pipeline_out" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("pipeline_out"))
 
 
 PIPELINE_DRAWS = 20

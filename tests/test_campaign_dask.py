@@ -2,9 +2,12 @@
 the same numbers as the serial run, files travel as bytes, errors come back, nothing is left
 behind."""
 
+import atexit
 import json
 import os
+import shutil
 import tempfile
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -56,11 +59,14 @@ def test_seeds_do_not_depend_on_the_order():
     assert not np.array_equal(a[0], a[1])
 
 
-def test_local_cluster_equals_serial_and_leaves_nothing(tmp_path, monkeypatch):
+def test_local_cluster_equals_serial_and_leaves_nothing(monkeypatch):
     """Monte-Carlo rows bit-identical serial vs a LocalCluster of 2 processes; after the
     command no worker process and no file in the temporary directory remain."""
-    tmp = tmp_path / "tmp"
-    tmp.mkdir()
+    # a short directory of the system's own: the fork server started here keeps its socket
+    # in it for the rest of the process (AF_UNIX paths are limited to 107 bytes, and
+    # pytest-xdist's tmp_path is longer), removed at exit
+    tmp = Path(tempfile.mkdtemp(prefix="dsd_t_"))
+    atexit.register(shutil.rmtree, tmp, True)
     monkeypatch.setattr(tempfile, "tempdir", str(tmp))
     p = nominal()
     kw = dict(regimes=(2,), backend="python", monte_carlo=3, robustness=False, seed=11)
