@@ -20,8 +20,9 @@ def register(sub) -> None:
         "held out), build the FMU of the identified model, plan its moves, validate the "
         "controllers on the identified model through the FMU (as dsd validate): against "
         "the true rig DATA_DIR/rig_true.toml where the rig is simulated and has one, on "
-        "the identified model itself where it has none (a real rig), and write "
-        "OUT/index.html linking both reports.",
+        "the identified model itself where it has none (a real rig), then on N plants "
+        "drawn from the identification's covariance (how the closed loop will do on this "
+        "rig), and write OUT/index.html answering both and linking both reports.",
     )
     p.add_argument(
         "data",
@@ -44,8 +45,9 @@ def register(sub) -> None:
         metavar="N",
         type=int,
         default=10,
-        help="Monte-Carlo plants per regime in the validation (default 10: keeps "
-        "the whole pipeline under a minute on 2 cores)",
+        help="plants drawn from the identified estimate and its covariance, run in every "
+        "regime (default 10; 50 keep a real rig's pipeline under a minute on 2 cores; "
+        "0: none)",
     )
     p.add_argument("--seed", type=int, default=0, help="Monte-Carlo / noise seed")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
