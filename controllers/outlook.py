@@ -29,16 +29,6 @@ ANSWERED = {"backstepping": "backstepping", "pd_ff": "PD + feed-forward"}
 P_WITHIN_OK = 0.95
 
 
-def _supply(val: ValidationResult, regime: int) -> float:
-    try:
-        rr = val.regime(regime)
-    except KeyError:
-        return math.inf
-    for r in rr.results.values():
-        return float(r.u_supply)
-    return math.inf
-
-
 def truth_in_band(val: ValidationResult, regime: int, controller: str = "backstepping"):
     """``(final, low, high, inside)``: the nominal run's final error (counts) against the
     Monte-Carlo draws' 2.5-97.5 % band of the same controller; None without draws."""
@@ -66,7 +56,7 @@ def outlook_items(val: ValidationResult, truth: bool) -> list[tuple[str, str]]:
         if not len(row):
             continue
         x = row.iloc[0]
-        us = _supply(val, int(regime))
+        us = val.u_supply(regime)
         ok = x["fraction_within_one_count"] >= P_WITHIN_OK and x["u_peak_max"] <= us + 1e-9
         items.append(
             (

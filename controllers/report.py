@@ -463,15 +463,6 @@ def _robustness_section(rob: pd.DataFrame, v: ValidationResult | None = None) ->
 _MC_METRICS = (("final_counts", True), ("rms_phi", False), ("rms_beta_deg", False))
 
 
-def _supply_of(v: ValidationResult | None, regime) -> float:
-    """The supply voltage of a regime's runs (inf without them)."""
-    try:
-        rr = v.regime(int(regime))
-    except (AttributeError, KeyError):
-        return math.inf
-    return next((float(r.u_supply) for r in rr.results.values()), math.inf)
-
-
 def _mc_rows(mc: pd.DataFrame, v: ValidationResult | None):
     """Per (regime, controller): the summary row, the band and the plants outside it."""
     out = []
@@ -504,7 +495,7 @@ def _mc_rows(mc: pd.DataFrame, v: ValidationResult | None):
         ):
             row[key] = Marked(row[key], cls if not row[key] < lim else None)
         row["outside"] = Marked(row["outside"], cls if bad else None)
-        us = _supply_of(v, regime)
+        us = v.u_supply(regime) if v is not None else math.inf
         row["u_max"] = Marked(row["u_max"], cls if row["u_max"] > us + 1e-9 else None)
         out.append((regime, c, row, band, bad))
     return out

@@ -137,7 +137,7 @@ class ValidationResult:
                         "robustness",
                         c,
                         g.to_dict(orient="records"),
-                        self._u_supply(regime),
+                        self.u_supply(regime),
                     )
                 )
         mc = self.all_monte_carlo()
@@ -150,7 +150,7 @@ class ValidationResult:
                         self.mc_source,
                         c,
                         g.to_dict(orient="records"),
-                        self._u_supply(regime),
+                        self.u_supply(regime),
                     )
                 )
         if not rows:
@@ -204,7 +204,8 @@ class ValidationResult:
             )
         return pd.DataFrame(out)
 
-    def _u_supply(self, regime) -> float:
+    def u_supply(self, regime) -> float:
+        """The supply voltage of a regime's runs (inf without them)."""
         try:
             return _u_supply(self.regime(int(regime)))
         except KeyError:
