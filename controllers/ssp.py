@@ -485,10 +485,10 @@ def _stop_time(info: SystemInfo, stop_time) -> float:
 
 
 def _attach_reference(run: SspRun, info: SystemInfo) -> SspRun:
-    from .planner import plan
+    from .planner import default_move
 
     run.model = info.model
-    run.trajectory = plan(info.model, info.regime)
+    run.trajectory = default_move(info.model, info.regime)
     return run
 
 

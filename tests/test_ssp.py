@@ -357,3 +357,21 @@ def test_libcosim_refuses_fmi3_clearly(package3):
 
     with pytest.raises(UserError, match="FMI 2.0 FMUs only"):
         run_libcosim(package3)
+
+
+def test_fixed_ratio_drive_package_matches_validate(tmp_path, nominal):
+    """A fixed-ratio drive (no crank, regime 1 only): the package plans the move ``dsd
+    validate`` plans (``default_move``), and both tools reproduce validate's counts."""
+    d = nominal.to_dict()
+    d["geometry"] = {"K_G": 25.0, "K_D": 1.0}
+    d["link"].pop("regime2")
+    d["experiment"]["phi0"] = 0.0
+    servo = type(nominal).from_dict(d)
+    ssp = build_system(servo, tmp_path / "servo.ssp", regime=1)
+    ref = validate(servo, regimes=(1,), robustness=False, monte_carlo=0).regimes[0]
+    ref = ref.results["backstepping"]
+    for runner in (run_fmpy, run_libcosim):
+        cl = runner(ssp).closed_loop()
+        n = min(len(cl.encoder), len(ref.encoder))
+        assert np.array_equal(cl.encoder[:n], ref.encoder[:n]), runner.__name__
+        assert abs(compute_metrics(cl).final_counts) < 1.0

@@ -41,7 +41,7 @@ from dsd_fmu.io import UserError
 from dsd_fmu.params import DriveParams
 
 from ..backstepping import ReferenceTable
-from ..planner import PlanningError, plan
+from ..planner import PlanningError, default_move
 from .variables import (
     CONTROLLER_IDENTIFIER,
     DEFAULT_T_START_SAMPLES,
@@ -216,7 +216,7 @@ def build_controller(
         if regime == 2 and params.fixed_ratio:
             raise UserError(f"{params.source}: a fixed-ratio drive has only regime 1")
         try:
-            trajectory = plan(params, regime)
+            trajectory = default_move(params, regime)
         except PlanningError as e:
             raise UserError(f"planning regime {regime} on {params.source}: {e}") from None
     dt = 1.0 / params.experiment.sample_rate
