@@ -330,7 +330,7 @@ def default_target(params: DriveParams, regime: int, phi0: float | None = None) 
         raise PlanningError(f"regime must be 1 or 2, got {regime!r}")
     if params.fixed_ratio:
         raise PlanningError(
-            "a fixed-ratio drive has no extreme position: give the target angle phi1"
+            "a fixed-ratio drive has no extreme position: give the target angle phi1 (dsd plan --to)"
         )
     phi0 = params.phi0 if phi0 is None else _finite("phi0", phi0)
     K_G = params.geometry.K_G
