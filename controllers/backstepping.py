@@ -87,6 +87,9 @@ __all__ = [
     "default_omega_eps",
     "default_rest_deadband",
     "friction_sign",
+    "rest_integral",
+    "REST_RATE",
+    "REST_MAX",
     "sampled_gains",
     "MAX_LOOP_GAIN",
     "make_estimator",
@@ -109,6 +112,12 @@ GUARD_TOL_COUNTS = 3.8
 GUARD_SPEED = 4.0
 #: Largest loop gain of the sampled law on its own voltage (:func:`sampled_gains`).
 MAX_LOOP_GAIN = 0.5
+#: Growth of the stiction margin while the drive rests outside the deadband (fraction of the
+#: model's dry friction per second, :func:`rest_integral`).
+REST_RATE = 5.0
+#: Bound of the stiction margin (anti-windup): the kick at rest at most this much above the
+#: model's dry friction (a fraction of it).
+REST_MAX = 0.5
 
 
 def sampled_gains(k1, k2, kappa, dt, max_loop_gain=MAX_LOOP_GAIN):
@@ -147,15 +156,17 @@ def default_omega_eps(params) -> float:
 
 
 @numba.njit(cache=True)
-def friction_sign(om, e1, omega_eps, e_rest):
+def friction_sign(om, e1, omega_eps, e_rest, w=0.0):
     """The sign of the dry friction the law compensates.
 
     Moving: ``tanh(omega/omega_eps)`` (``omega_eps <= 0``: the exact sign).  At rest the
     smoothed sign is zero, and the linear feedback of a few counts of error is below the
     stiction: the drive sticks short of the target.  With ``e_rest > 0`` the rest of the sign
     goes to the direction the error asks for, ``-sign(e1)``, outside the deadband
-    ``|e1| <= e_rest``: ``s = t + (1 - |t|) d``, ``t = tanh(omega/omega_eps)``, ``d =
-    -sign(e1)`` if ``|e1| > e_rest`` else 0.  Fully moving (``|t| = 1``) nothing changes.
+    ``|e1| <= e_rest``: ``s = t + (1 - |t|) d (1 + w)``, ``t = tanh(omega/omega_eps)``, ``d =
+    -sign(e1)`` if ``|e1| > e_rest`` else 0; ``w >= 0`` is the stiction the drive showed above
+    the model's (:func:`rest_integral`, a fraction of it; 0: the model's).  Fully moving
+    (``|t| = 1``) nothing changes.
     """
     if omega_eps > 0.0:
         t = math.tanh(om / omega_eps)
@@ -163,23 +174,65 @@ def friction_sign(om, e1, omega_eps, e_rest):
         t = 1.0 if om > 0.0 else (-1.0 if om < 0.0 else 0.0)
     if e_rest > 0.0:
         if e1 > e_rest:
-            t = t + (1.0 - abs(t)) * -1.0
+            if w > 0.0 and 0.0 < om < omega_eps:
+                t = 0.0
+            t = t + (1.0 - abs(t)) * -(1.0 + w)
         elif e1 < -e_rest:
-            t = t + (1.0 - abs(t))
+            if w > 0.0 and -omega_eps < om < 0.0:
+                t = 0.0
+            t = t + (1.0 - abs(t)) * (1.0 + w)
     return t
 
 
 @numba.njit(cache=True)
-def backstepping_law(phi, om, phi_d, om_d, dom_d, P, k1, k2, kappa, omega_eps, e_rest=0.0):
+def rest_integral(w, e1, phi, om, u_now, P, omega_eps, e_rest, rate, w_max, dt, ref_rest, k_lin):
+    """The stiction margin at rest after one more reading: an integral action that acts only
+    while the drive is stuck outside the deadband at the end of the move.
+
+    ``w`` (signed, a fraction of the model's dry friction, in the direction of the push) grows
+    by ``rate dt`` per reading while (i) the reference rests (``ref_rest``: from the end of
+    the governed reference on, :func:`rest_index`), (ii) the error is outside the deadband
+    ``|e1| <= e_rest``, (iii) the drive rests (``|omega_hat| < omega_eps``), (iv) the voltage
+    held over the last sample, ``u_now``, pushed toward the target with at least the model's
+    dry friction (``-sign(e1) (A(u_now) - A(0)) >= F`` at rest) and (v) that dry friction is
+    more than the linear feedback asks for one count of error (``F > 2 e_rest k_lin M``,
+    ``k_lin = 1/kappa + k1 k2``: where it is not, the feedback breaks the drive away by
+    itself; the crank drive at its dead centre has none).  Bounded by ``w_max``
+    (anti-windup); held otherwise; reset to 0 inside the deadband, when the error changes
+    sign (the drive passed the target) and while the reference moves.  The law pushes with
+    ``1 + |w|`` times the model's dry friction at rest and the prediction holds the drive up to
+    that (:func:`friction_sign`, :func:`_accel`): ``w`` is the stiction the drive has shown
+    above the model's by not breaking away.  ``rate <= 0`` or ``e_rest <= 0``: always 0.
+    """
+    if not ref_rest or rate <= 0.0 or e_rest <= 0.0 or not (abs(e1) > e_rest):
+        return 0.0
+    d = -1.0 if e1 > 0.0 else 1.0
+    if w * d < 0.0:
+        w = 0.0
+    if abs(om) < omega_eps:
+        M, A, F = terms_nb(phi, 0.0, u_now, 0.0, P)
+        _, A0, _ = terms_nb(phi, 0.0, 0.0, 0.0, P)
+        if F > 2.0 * e_rest * k_lin * M and d * (A - A0) >= F:
+            w = w + d * rate * dt
+        if w > w_max:
+            w = w_max
+        elif w < -w_max:
+            w = -w_max
+    return w
+
+
+@numba.njit(cache=True)
+def backstepping_law(phi, om, phi_d, om_d, dom_d, P, k1, k2, kappa, omega_eps, e_rest=0.0, w=0.0):
     """Unsaturated voltage of eq. (21) in the finite form, plus ``(e1, z2)``.
 
     ``omega_eps <= 0`` uses the exact ``sign(omega)``; otherwise ``tanh(omega/omega_eps)``.
     ``e_rest > 0`` (rad): at rest the friction sign is the direction the position error asks
-    for, outside the deadband ``|e1| <= e_rest`` (:func:`friction_sign`).
+    for, outside the deadband ``|e1| <= e_rest``, with the margin ``w >= 0`` over the model's
+    stiction (:func:`friction_sign`).
     """
     M, A0, F = terms_nb(phi, om, 0.0, 0.0, P)
     e1 = phi - phi_d
-    s = friction_sign(om, e1, omega_eps, e_rest)
+    s = friction_sign(om, e1, omega_eps, e_rest, w)
     f = (A0 - F * s) / M
     K = (P[_K_M] / P[_R_M]) / M  # K_Mb / M(x)
     z2 = om - om_d + k1 * e1
@@ -189,14 +242,15 @@ def backstepping_law(phi, om, phi_d, om_d, dom_d, P, k1, k2, kappa, omega_eps, e
 
 @numba.njit(cache=True)
 def _accel(phi, om, u, P, eps, stick):
-    """Model acceleration, the friction sign smoothed; ``stick``: at rest (``|tanh| < 1``) the
-    rest of the sign holds the drive up to the dry friction, ``clip(A/F, -1, 1)`` (a smooth
-    Karnopp model: stuck while the drive torque is below the stiction)."""
+    """Model acceleration, the friction sign smoothed; ``stick > 0``: at rest (``|tanh| < 1``)
+    the rest of the sign holds the drive up to ``stick`` times the dry friction, ``clip(A/F,
+    -stick, stick)`` (a smooth Karnopp model: stuck while the drive torque is below the
+    stiction; ``stick = 1 + |w|``, :func:`rest_integral`); 0: off."""
     M, A, F = terms_nb(phi, om, u, 0.0, P)
     t = math.tanh(om / eps)
-    if stick and F > 0.0:
+    if stick > 0.0 and F > 0.0:
         c = A / F
-        t = t + (1.0 - abs(t)) * (1.0 if c > 1.0 else (-1.0 if c < -1.0 else c))
+        t = t + (1.0 - abs(t)) * (stick if c > stick else (-stick if c < -stick else c))
     return (A - F * t) / M
 
 
@@ -209,7 +263,7 @@ def _rk2(phi, om, u, P, h, eps, stick):
 
 
 @numba.njit(cache=True)
-def _predict(phi, om, u_a, h_a, u_b, h_b, P, eps, stick=False):
+def _predict(phi, om, u_a, h_a, u_b, h_b, P, eps, stick=0.0):
     """Model state after ``h_a`` under ``u_a`` then ``h_b`` under ``u_b`` (RK2, smooth sign;
     ``stick``: see :func:`_accel`)."""
     eps = eps if eps > 0.0 else 1e-9
@@ -218,6 +272,17 @@ def _predict(phi, om, u_a, h_a, u_b, h_b, P, eps, stick=False):
     if h_b > 0.0:
         phi, om = _rk2(phi, om, u_b, P, h_b, eps, stick)
     return phi, om
+
+
+@numba.njit(cache=True)
+def rest_index(Rp, Ro, Ra):
+    """The first half-sample index from which the reference rests to the table's end (its
+    speed and mean acceleration zero): the stiction margin (:func:`rest_integral`) acts only
+    there."""
+    j = Ro.shape[0]
+    while j > 0 and Ro[j - 1] == 0.0 and Ra[j - 1] == 0.0:
+        j -= 1
+    return j
 
 
 class ReferenceTable:
@@ -247,6 +312,7 @@ class ReferenceTable:
         self.phi, self.omega, self.acc = phi[1:-1].tolist(), om[1:-1].tolist(), acc.tolist()
         self.arrays = (phi[1:-1].copy(), om[1:-1].copy(), acc.copy())  # for the kernel
         self.n = n
+        self.j_end = rest_index(*self.arrays)
 
     def index(self, t):
         """Half-sample index of ``t`` if it is on the grid and inside the table, else -1."""
@@ -401,7 +467,7 @@ def _stop_distance(phi, om, sgn, u_b, P, eps, h):
     for _ in range(100000):
         if sgn * om <= 0.0:
             break
-        p1, o1 = _rk2(phi, om, -sgn * u_b, P, h, eps, False)
+        p1, o1 = _rk2(phi, om, -sgn * u_b, P, h, eps, 0.0)
         if sgn * o1 <= 0.0:
             a = (om - o1) / h
             phi = phi + 0.5 * om * om / a
@@ -445,7 +511,7 @@ def stop_rate(Rp, Ro, Ra, x, h, P, eps, u_b, tol):
 def _overrun(phi, om, u, sgn, target, u_b, P, eps, dt):
     """How far (along ``sgn``) past ``target`` the model stops when ``u`` is held for one
     sample from ``(phi, om)`` and it brakes at ``u_b`` from then on (<= 0: it stops short)."""
-    p2, o2 = _rk2(phi, om, u, P, dt, eps, False)
+    p2, o2 = _rk2(phi, om, u, P, dt, eps, 0.0)
     return _stop_distance(p2, o2, sgn, u_b, P, eps, dt) - sgn * (target - p2)
 
 
@@ -489,10 +555,10 @@ def stop_guard(phi, om, phi2, om2, u, Rp, P, eps, dt, lim, u_b, tol, om_min, lan
 def _guard_states(phi, om, u_now, dt, P, eps, G):
     """The model state at the start of the next sample from this estimate and from the last
     one (``G``: its prediction for this sample's start, NaN at first; updated)."""
-    ps, os_ = _predict(phi, om, u_now, dt, u_now, 0.0, P, eps, False)
+    ps, os_ = _predict(phi, om, u_now, dt, u_now, 0.0, P, eps, 0.0)
     p2, o2 = math.nan, math.nan
     if G[0] == G[0]:
-        p2, o2 = _predict(G[0], G[1], u_now, dt, u_now, 0.0, P, eps, False)
+        p2, o2 = _predict(G[0], G[1], u_now, dt, u_now, 0.0, P, eps, 0.0)
     G[0], G[1] = ps, os_
     return ps, os_, p2, o2
 
@@ -517,6 +583,7 @@ def governed_law(
     recovery,
     e_rest=0.0,
     r_stop=1.0,
+    w=0.0,
 ):
     """Eq. (21) at ``(phi, om)`` against the governed reference (:mod:`controllers.governor`).
 
@@ -531,13 +598,26 @@ def governed_law(
     pd_, od, ad = table_at(Rp, Ro, Ra, x - lag / h, h)
     M, _, _ = terms_nb(phi, om, 0.0, 0.0, P)
     K = (P[_K_M] / P[_R_M]) / M
-    a0, _, _ = backstepping_law(phi, om, pd_, 0.0, -r_prev * od / dt, P, k1, k2, kappa, eps, e_rest)
+    a0, _, _ = backstepping_law(
+        phi, om, pd_, 0.0, -r_prev * od / dt, P, k1, k2, kappa, eps, e_rest, w
+    )
     a2 = ad / K
     a1 = od * (1.0 / dt + k1 + k2) / K
     r_cap = min(1.0, r_prev + recovery * dt, r_stop)
     r, ok = max_feasible_rate(a2, a1, a0, lim, r_cap)
     u, _, _ = backstepping_law(
-        phi, om, pd_, r * od, r * r * ad + (r - r_prev) * od / dt, P, k1, k2, kappa, eps, e_rest
+        phi,
+        om,
+        pd_,
+        r * od,
+        r * r * ad + (r - r_prev) * od / dt,
+        P,
+        k1,
+        k2,
+        kappa,
+        eps,
+        e_rest,
+        w,
     )
     return u, ok, r, lag + (1.0 - r) * dt
 
@@ -579,9 +659,13 @@ def _step_kernel(
     guard_tol,
     G,
     guard_land,
+    w,
+    rest_rate,
+    rest_max,
+    j_end,
 ):
     """One sample of :meth:`Backstepping.step` on the grid: ``(u_next, clipped, u_unsat, e1,
-    z2, V2, lag, r)`` from the estimate, the voltage applied now, the reference indices of now
+    z2, V2, lag, r, w)`` from the estimate, the voltage applied now, the reference indices of now
     (``jn``) and of the middle of the next sample (``jl``) and the governor's state (``lag``,
     path speed ``r``; ``lag == 0, r == 1``: idle, the ungoverned law on the table)."""
     idle = lag == 0.0 and r == 1.0
@@ -589,10 +673,27 @@ def _step_kernel(
     e1 = phi - pd_
     z2 = om - od + k1 * e1
     V2 = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2
+    w = rest_integral(
+        w,
+        e1,
+        phi,
+        om,
+        u_now,
+        P,
+        eps,
+        e_rest,
+        rest_rate,
+        rest_max,
+        dt,
+        float(jn) - lag / (0.5 * dt) >= j_end,
+        1.0 / kappa + k1 * k2,
+    )
+    a = abs(w)
+    stick = 1.0 + a if e_rest > 0.0 else 0.0
     j = jn
     ps, os_, p2, o2 = _guard_states(phi, om, u_now, dt, Pb, eps, G)
     if predict:
-        phi, om = _predict(phi, om, u_now, dt, u_now, 0.5 * dt, P, eps, e_rest > 0.0)
+        phi, om = _predict(phi, om, u_now, dt, u_now, 0.5 * dt, P, eps, stick)
         j = jl
     r_stop = 1.0
     if govern:
@@ -600,7 +701,7 @@ def _step_kernel(
             Rp, Ro, Ra, float(j) - lag / (0.5 * dt), 0.5 * dt, Pb, eps, u_brake, guard_tol
         )
     if idle:
-        u, _, _ = backstepping_law(phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, kappa, eps, e_rest)
+        u, _, _ = backstepping_law(phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, kappa, eps, e_rest, a)
         if not govern or (-lim <= u <= lim and r_stop >= 1.0):
             uc = lim if u > lim else (-lim if u < -lim else u)
             if govern:
@@ -621,8 +722,8 @@ def _step_kernel(
                     guard_land,
                 )
                 if g:
-                    return ug, True, u, e1, z2, V2, lag, r
-            return uc, (u > lim or u < -lim), u, e1, z2, V2, lag, r
+                    return ug, True, u, e1, z2, V2, lag, r, w
+            return uc, (u > lim or u < -lim), u, e1, z2, V2, lag, r, w
     u, ok, r, lag = governed_law(
         phi,
         om,
@@ -642,6 +743,7 @@ def _step_kernel(
         recovery,
         e_rest,
         r_stop,
+        a,
     )
     uc = lim if u > lim else (-lim if u < -lim else u)
     ug, g = stop_guard(
@@ -661,8 +763,8 @@ def _step_kernel(
         guard_land,
     )
     if g:
-        return ug, True, u, e1, z2, V2, lag, r
-    return uc, not ok, u, e1, z2, V2, lag, r
+        return ug, True, u, e1, z2, V2, lag, r, w
+    return uc, not ok, u, e1, z2, V2, lag, r, w
 
 
 #: White-jerk density of the controller's Kalman filter (rad^2/s^5).  Larger than the
@@ -755,6 +857,8 @@ class Backstepping:
         adapt_window=None,
         guard_tol=None,
         guard_land=None,
+        rest_rate=None,
+        rest_max=None,
     ):
         self.params = params
         self.dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
@@ -768,6 +872,10 @@ class Backstepping:
         self.rest_deadband = float(
             default_rest_deadband(params) if rest_deadband is None else rest_deadband
         )
+        self.rest_rate = float(REST_RATE if rest_rate is None else rest_rate)
+        self.rest_max = float(REST_MAX if rest_max is None else rest_max)
+        if not (self.rest_rate >= 0.0 and self.rest_max >= 0.0):
+            raise ValueError(f"rest_rate, rest_max must be >= 0, got {rest_rate!r}, {rest_max!r}")
         self.u_supply = float(params.experiment.u_supply)
         self.P = params.vector()
         self.u_brake = float(BRAKE_FRACTION * self.u_supply if u_brake is None else u_brake)
@@ -802,6 +910,7 @@ class Backstepping:
         self.phi_hat = self.omega_hat = math.nan
         self.e1 = self.z2 = self.V2 = math.nan
         self.lag, self.r = 0.0, 1.0
+        self.w_rest = 0.0  # the stiction margin at rest (rest_integral)
         self._t_last = None
         self.P[:] = self.P0
         self._G = np.full(2, math.nan)
@@ -864,7 +973,7 @@ class Backstepping:
                     h if self.predict else 0.0,
                     self.P,
                     self.omega_eps,
-                    self.rest_deadband > 0.0,
+                    self._stick(),
                 )
                 u, sat = self._law(pm, om_m, t + (h if self.predict else 0.0))
             self.u, self.saturated = u, sat
@@ -882,6 +991,7 @@ class Backstepping:
                 self.V2,
                 self.lag,
                 self.r,
+                self.w_rest,
             ) = _step_kernel(
                 phi,
                 om,
@@ -907,6 +1017,10 @@ class Backstepping:
                 self.guard_tol,
                 self._G,
                 self.guard_land,
+                self.w_rest,
+                self.rest_rate,
+                self.rest_max,
+                self.ref.j_end,
             )
             return self.u
         # off the grid or past the table: the reference through ReferenceTable.at while the
@@ -921,15 +1035,28 @@ class Backstepping:
         self.e1, self.z2 = e1, z2
         self.V2 = 0.5 * e1 * e1 + 0.5 * self.kappa * z2 * z2
         P, eps, lim = self.P, self.omega_eps, self.u_supply
+        self.w_rest = rest_integral(
+            self.w_rest,
+            e1,
+            phi,
+            om,
+            self.u,
+            self.P,
+            eps,
+            self.rest_deadband,
+            self.rest_rate,
+            self.rest_max,
+            self.dt,
+            (t - ref.t0) / h - self.lag / h >= ref.j_end,
+            1.0 / self.kappa + self.k1 * self.k2,
+        )
         ps, os_, p2, o2 = _guard_states(phi, om, self.u, self.dt, P, eps, self._G)
         t_eval = t
         if self.predict:
             # state at the middle of the next sample: one sample under the voltage already
             # committed, half a sample under the same voltage (the one being computed is not
             # known yet; it differs by the change of the law over one sample)
-            phi, om = _predict(
-                phi, om, self.u, self.dt, self.u, h, P, eps, self.rest_deadband > 0.0
-            )
+            phi, om = _predict(phi, om, self.u, self.dt, self.u, h, P, eps, self._stick())
             t_eval = t + self.dt + h
         x = (t_eval - ref.t0) / h
         if abs(x - round(x)) < 1e-6:  # on the grid to rounding (as ReferenceTable.index)
@@ -963,6 +1090,7 @@ class Backstepping:
             self.recovery,
             self.rest_deadband,
             r_stop,
+            abs(self.w_rest),
         )
         self.u_unsat = u
         self.u_next, self._sat_next = (lim if u > lim else (-lim if u < -lim else u)), not ok
@@ -990,6 +1118,11 @@ class Backstepping:
         if g:
             self.u_next, self._sat_next = ug, True
 
+    def _stick(self):
+        """The prediction's stiction factor (:func:`_accel`): ``1 + |w|``, 0 without the
+        compensation at rest."""
+        return 1.0 + abs(self.w_rest) if self.rest_deadband > 0.0 else 0.0
+
     def _governed_now(self, t):
         """``(phi_r, omega_r)`` of the governed reference at ``t`` (off the grid)."""
         ref = self.ref
@@ -1012,6 +1145,7 @@ class Backstepping:
             self.kappa,
             self.omega_eps,
             self.rest_deadband,
+            abs(self.w_rest),
         )
         self.u_unsat = u
         lim = self.u_supply

@@ -285,3 +285,80 @@ def test_fixed_ratio_drive_with_stiction_reaches_the_target(servo):
     assert abs(e_off) > 2.0
     assert abs(e_on) <= 0.5
     assert np.max(np.abs(u[-20:])) < 1.0
+
+
+def test_more_dry_friction_than_the_model_reaches_within_one_count(servo):
+    """The plant's dry friction 3 % (and 10 %) above the model's, 100 Hz: at rest outside the
+    deadband the model's stiction plus the sampled-gain-reduced linear feedback (12 / 19 /s)
+    is too little and the drive sticks counts short; the stiction margin at rest (an integral
+    that grows while the drive is stuck, bounded) breaks it away: within one count 0.3 s
+    after the move, no overshoot past one count, the margin within its bound."""
+    from controllers.backstepping import REST_MAX
+    from controllers.planner import default_move
+
+    tr = default_move(servo, 1)
+    q = 2 * math.pi / servo.encoder.counts_per_rev
+    for k, stuck in ((1.03, 2.0), (1.10, 4.0)):
+        plant = servo.with_values({"link.regime1.M_FR": k * servo.regime1.M_FR})
+
+        def final(plant=plant, **kw):
+            c = Backstepping(servo, tr, **kw)
+            log = MarginLog(c)
+            r = run_closed_loop(log, PythonPlant(plant), tr, servo, t_end=tr.t_final + 0.3)
+            e = (r.phi - tr.meta["phi_final"]) / q
+            return e[-1], e.max(), np.asarray(log.ws)
+
+        e_off, _, w_off = final(rest_rate=0.0)
+        e_on, e_max, w = final()
+        assert e_off < -stuck and not w_off.any()  # stuck short without the margin
+        assert abs(e_on) <= 1.0 and e_max <= 1.0
+        assert 0.0 < np.max(np.abs(w)) <= REST_MAX
+
+
+def test_no_stiction_margin_where_the_feedback_breaks_away(p, refs):
+    """The crank drive ends at its dead centre, where the model's dry friction is nil: the
+    margin never grows and the voltages are those without it, bit for bit."""
+    for regime in (1, 2):
+        tr = refs[regime]
+        a = run_closed_loop(Backstepping(p, tr), PythonPlant(p), tr, p)
+        b = run_closed_loop(Backstepping(p, tr, rest_rate=0.0), PythonPlant(p), tr, p)
+        assert np.array_equal(a.u, b.u)
+
+
+def test_rest_integral_rules(servo):
+    """Grows only at rest, outside the deadband, with the reference at rest and the voltage
+    pushing with at least the model's stiction; bounded; reset in the deadband and on a sign
+    change."""
+    from controllers.backstepping import rest_integral
+
+    P = servo.vector()
+    q = 2 * math.pi / servo.encoder.counts_per_rev
+    eps, db, k_lin, dt = 0.3, 0.5 * q, 236.0, 0.01
+    push = 0.7  # V, above the model's 0.59 V stiction
+
+    def w1(w, e1, om=0.0, u=push, rest=True):
+        return rest_integral(w, e1, 0.0, om, u, P, eps, db, 5.0, 0.5, dt, rest, k_lin)
+
+    assert w1(0.0, -3 * q) == pytest.approx(0.05)  # behind: push forward
+    assert w1(0.0, 3 * q, u=-push) == pytest.approx(-0.05)
+    assert w1(0.2, -3 * q, om=1.0) == 0.2  # moving: held
+    assert w1(0.2, -3 * q, u=0.3) == 0.2  # pushed below the stiction: held
+    assert w1(0.2, -3 * q, rest=False) == 0.0  # the reference moves
+    assert w1(0.2, -0.4 * q) == 0.0  # in the deadband
+    assert w1(0.2, 3 * q, u=-push) == pytest.approx(-0.05)  # passed the target: reset
+    assert w1(0.49, -3 * q) == 0.5  # bounded
+
+
+class MarginLog:
+    """A Backstepping controller, forwarded, with its stiction margin logged per step."""
+
+    def __init__(self, controller):
+        self.controller, self.ws = controller, []
+
+    def step(self, t, n):
+        u = self.controller.step(t, n)
+        self.ws.append(self.controller.w_rest)
+        return u
+
+    def __getattr__(self, name):
+        return getattr(self.controller, name)

@@ -591,3 +591,39 @@ def test_fixed_ratio_servo_with_stiction_equals_python(servo, tmp_path):
     out = drive_fmu(fmu, r.encoder, dt=0.01)
     n = len(r.u) - 1
     assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
+
+
+@pytest.mark.parametrize("k", [1.03, 1.10])
+def test_stiction_margin_at_rest_equals_python(servo, tmp_path, k):
+    """The plant's dry friction 3 % / 10 % above the model's: the stiction margin at rest
+    (rest_integral, its state w_rest and parameters rest_rate, rest_max) grows while the drive
+    is stuck short; the C controller gives Python's voltages, and rest_rate = 0 gives those
+    of Backstepping(rest_rate=0)."""
+    from controllers.planner import default_move
+
+    tr = default_move(servo, 1)
+    fmu = build_controller(servo, tmp_path / "Servo.fmu", 1, trajectory=tr)
+    plant = servo.with_values({"link.regime1.M_FR": k * servo.regime1.M_FR})
+    for kw, start in (({}, {}), ({"rest_rate": 0.0}, {"rest_rate": 0.0})):
+        c = Backstepping(servo, tr, **kw)
+        log = MarginLog(c)
+        r = run_closed_loop(log, PythonPlant(plant), tr, servo, t_end=tr.t_final + 0.5)
+        assert (np.max(np.abs(log.ws)) > 0.05) == (not kw)
+        out = drive_fmu(fmu, r.encoder, start, dt=0.01)
+        n = len(r.u) - 1
+        assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
+
+
+class MarginLog:
+    """A Backstepping controller, forwarded, with its stiction margin logged per step."""
+
+    def __init__(self, controller):
+        self.controller, self.ws = controller, []
+
+    def step(self, t, n):
+        u = self.controller.step(t, n)
+        self.ws.append(self.controller.w_rest)
+        return u
+
+    def __getattr__(self, name):
+        return getattr(self.controller, name)

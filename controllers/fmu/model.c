@@ -41,7 +41,7 @@
 /* the order of controllers.fmu.variables.INTERNAL */
 enum { X_x0, X_x1, X_x2, X_p00, X_p01, X_p02, X_p11, X_p12, X_p22, X_u_now, X_u_next,
        X_sat_now, X_sat_next, X_started, X_instants, X_lag, X_path_speed,
-       X_S0, X_n_adapt = X_S0 + 21, X_g_phi, X_g_om };
+       X_S0, X_n_adapt = X_S0 + 21, X_g_phi, X_g_om, X_w_rest };
 /* the estimator's state (controllers.backstepping.ADAPT_STATE, 21 values from X_S0) */
 #define S(k) (comp->d.X[X_S0 + (k)])
 
@@ -110,48 +110,82 @@ static void terms(const Drive *m, double phi, double omega, double u, double *M,
 }
 
 /* The sign of the dry friction the law compensates (controllers.backstepping.friction_sign):
- * tanh(omega/omega_eps) moving; at rest the rest of it in the direction the error asks for,
- * outside the deadband |e1| <= e_rest. */
-static double frictionSign(double om, double e1, double eps, double e_rest) {
+ * tanh(omega/omega_eps) moving; at rest the rest of it, times 1 + w (the stiction margin),
+ * in the direction the error asks for, outside the deadband |e1| <= e_rest; with a margin
+ * (w > 0) a speed below omega_eps against that direction counts as rest. */
+static double frictionSign(double om, double e1, double eps, double e_rest, double w) {
     double t;
     if (eps > 0.0) t = tanh(om / eps);
     else t = om > 0.0 ? 1.0 : (om < 0.0 ? -1.0 : 0.0);
     if (e_rest > 0.0) {
-        if (e1 > e_rest) t = t + (1.0 - fabs(t)) * -1.0;
-        else if (e1 < -e_rest) t = t + (1.0 - fabs(t));
+        if (e1 > e_rest) {
+            if (w > 0.0 && 0.0 < om && om < eps) t = 0.0;
+            t = t + (1.0 - fabs(t)) * -(1.0 + w);
+        } else if (e1 < -e_rest) {
+            if (w > 0.0 && -eps < om && om < 0.0) t = 0.0;
+            t = t + (1.0 - fabs(t)) * (1.0 + w);
+        }
     }
     return t;
 }
 
-/* Unsaturated eq. (21) in the finite form (controllers.backstepping.backstepping_law). */
+/* The stiction margin at rest after one more reading (controllers.backstepping.rest_integral):
+ * grows by rest_rate dt while the reference rests (ref_rest), the error is outside the
+ * deadband, the drive rests, the voltage held pushed toward the target with at least the
+ * model's dry friction and that friction exceeds the linear feedback of one count; bounded by
+ * rest_max; reset inside the deadband, on a sign change of the error and while the reference
+ * moves. */
+static double restIntegral(const Drive *m, const ModelInstance *comp, double w, double e1,
+                           double phi, double om, double u_now, int ref_rest) {
+    const double eps = R(omega_eps), e_rest = R(rest_deadband), rate = R(rest_rate);
+    const double w_max = R(rest_max), dt = SAMPLE_PERIOD;
+    const double k_lin = 1.0 / R(kappa) + R(k1) * R(k2);
+    if (!ref_rest || rate <= 0.0 || e_rest <= 0.0 || !(fabs(e1) > e_rest)) return 0.0;
+    const double d = e1 > 0.0 ? -1.0 : 1.0;
+    if (w * d < 0.0) w = 0.0;
+    if (fabs(om) < eps) {
+        double M, A, F, M0, A0, F0;
+        terms(m, phi, 0.0, u_now, &M, &A, &F);
+        terms(m, phi, 0.0, 0.0, &M0, &A0, &F0);
+        if (F > 2.0 * e_rest * k_lin * M && d * (A - A0) >= F) w = w + d * rate * dt;
+        if (w > w_max) w = w_max;
+        else if (w < -w_max) w = -w_max;
+    }
+    return w;
+}
+
+/* Unsaturated eq. (21) in the finite form (controllers.backstepping.backstepping_law); a: the
+ * stiction margin |w| at rest. */
 static double law(const Drive *m, const ModelInstance *comp, double phi, double om,
                   double phi_d, double om_d, double dom_d) {
     double M, A0, F;
     terms(m, phi, om, 0.0, &M, &A0, &F);
     const double eps = R(omega_eps), k1 = R(k1), k2 = R(k2), kappa = R(kappa);
     const double e1 = phi - phi_d;
-    const double s = frictionSign(om, e1, eps, R(rest_deadband));
+    const double s = frictionSign(om, e1, eps, R(rest_deadband), fabs(X(w_rest)));
     const double f = (A0 - F * s) / M;
     const double K = m->K_Mb / M;
     const double z2 = om - om_d + k1 * e1;
     return (-e1 / kappa + dom_d - k1 * (om - om_d) - f - k2 * z2) / K;
 }
 
-/* Model acceleration (controllers.backstepping._accel); stick: at rest the rest of the
- * friction sign holds the drive up to the dry friction, clip(A/F, -1, 1). */
-static double accel(const Drive *m, double phi, double om, double u, double eps, int stick) {
+/* Model acceleration (controllers.backstepping._accel); stick > 0: at rest the rest of the
+ * friction sign holds the drive up to stick times the dry friction, clip(A/F, -stick, stick)
+ * (stick = 1 + |w|, the stiction margin). */
+static double accel(const Drive *m, double phi, double om, double u, double eps,
+                    double stick) {
     double M, A, F;
     terms(m, phi, om, u, &M, &A, &F);
     double t = tanh(om / eps);
-    if (stick && F > 0.0) {
+    if (stick > 0.0 && F > 0.0) {
         const double c = A / F;
-        t = t + (1.0 - fabs(t)) * (c > 1.0 ? 1.0 : (c < -1.0 ? -1.0 : c));
+        t = t + (1.0 - fabs(t)) * (c > stick ? stick : (c < -stick ? -stick : c));
     }
     return (A - F * t) / M;
 }
 
 static void rk2(const Drive *m, double *phi, double *om, double u, double h, double eps,
-                int stick) {
+                double stick) {
     const double a1 = accel(m, *phi, *om, u, eps, stick);
     const double pm = *phi + 0.5 * h * *om, omm = *om + 0.5 * h * a1;
     const double a2 = accel(m, pm, omm, u, eps, stick);
@@ -162,7 +196,7 @@ static void rk2(const Drive *m, double *phi, double *om, double u, double h, dou
 /* Model state after h_a under u_a, then h_b under u_b (controllers.backstepping._predict). */
 static void predict(const Drive *m, const ModelInstance *comp, double *phi, double *om,
                     double u_a, double h_a, double u_b, double h_b, double eps) {
-    const int stick = R(rest_deadband) > 0.0;
+    const double stick = R(rest_deadband) > 0.0 ? 1.0 + fabs(X(w_rest)) : 0.0;
     eps = eps > 0.0 ? eps : 1e-9;
     if (h_a > 0.0) rk2(m, phi, om, u_a, h_a, eps, stick);
     if (h_b > 0.0) rk2(m, phi, om, u_b, h_b, eps, stick);
@@ -467,7 +501,7 @@ static double stopDistance(const Drive *m, double phi, double om, double sgn, do
     for (long k = 0; k < 100000; k++) {
         if (sgn * om <= 0.0) break;
         double p1 = phi, o1 = om;
-        rk2(m, &p1, &o1, -sgn * u_b, h, eps, 0);
+        rk2(m, &p1, &o1, -sgn * u_b, h, eps, 0.0);
         if (sgn * o1 <= 0.0) {
             const double a = (om - o1) / h;
             phi = phi + 0.5 * om * om / a;
@@ -508,7 +542,7 @@ static double stopRate(const Drive *m, double x, double h, double eps, double u_
 static double overrun(const Drive *m, double phi, double om, double u, double sgn,
                       double target, double u_b, double eps, double dt) {
     double p2 = phi, o2 = om;
-    rk2(m, &p2, &o2, u, dt, eps, 0);
+    rk2(m, &p2, &o2, u, dt, eps, 0.0);
     return stopDistance(m, p2, o2, sgn, u_b, eps, dt) - sgn * (target - p2);
 }
 
@@ -593,15 +627,18 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     R(e1) = e1;
     R(z2) = z2;
     R(V2) = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2;
+    /* the stiction margin at rest (rest_integral), from the end of the governed reference */
+    X(w_rest) = restIntegral(m, comp, X(w_rest), e1, phi, om, X(u_now),
+                             (double)jn - X(lag) / (0.5 * dt) >= (double)REF_REST);
     /* the model state at the start of the next sample from this estimate and from the last
      * one (_guard_states) */
     const double eg = eps > 0.0 ? eps : 1e-9;
     double ps = phi, os = om, p2 = NAN, o2 = NAN;
-    rk2(m, &ps, &os, X(u_now), dt, eg, 0);
+    rk2(m, &ps, &os, X(u_now), dt, eg, 0.0);
     if (X(g_phi) == X(g_phi)) {
         p2 = X(g_phi);
         o2 = X(g_om);
-        rk2(m, &p2, &o2, X(u_now), dt, eg, 0);
+        rk2(m, &p2, &o2, X(u_now), dt, eg, 0.0);
     }
     X(g_phi) = ps;
     X(g_om) = os;

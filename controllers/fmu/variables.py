@@ -65,6 +65,7 @@ INTERNAL = (
     "n_adapt",
     "g_phi",
     "g_om",
+    "w_rest",  # the stiction margin at rest (controllers.backstepping.rest_integral)
 )
 N_INTERNAL = len(INTERNAL)
 #: Default start of the move in samples after the start of the simulation.  The sample before
@@ -416,6 +417,32 @@ def controller_variables(
     ):
         kw = dict(min=lo, max=1 if type_ == "Integer" else BIG)
         add(name, type_, "parameter", "fixed", unit, desc, start=val, initial="exact", **kw)
+    # the stiction margin at rest (controllers.backstepping.rest_integral), last: as above
+    add(
+        "rest_rate",
+        "Real",
+        "parameter",
+        "tunable",
+        None,
+        "growth of the stiction margin (1/s: a fraction of the model's dry friction per second) "
+        "while the drive is stuck outside rest_deadband after the move; 0: off",
+        start=float(bs.REST_RATE),
+        min=0.0,
+        max=BIG,
+        initial="exact",
+    )
+    add(
+        "rest_max",
+        "Real",
+        "parameter",
+        "tunable",
+        None,
+        "bound of the stiction margin (a fraction of the model's dry friction): anti-windup",
+        start=float(bs.REST_MAX),
+        min=0.0,
+        max=BIG,
+        initial="exact",
+    )
     return tuple(rows)
 
 
@@ -473,6 +500,8 @@ def reference_header(table, sample_period: float) -> str:
             f"#define REF_N {n}",
             f"#define SAMPLE_PERIOD {float(sample_period)!r}",
             f"#define REF_H {0.5 * float(sample_period)!r}",
+            "/* first sample from which the reference rests to the end (ReferenceTable.j_end) */",
+            f"#define REF_REST {int(table.j_end)}",
             "",
             "static const double REF_PHI[REF_N] = {",
             _c_list(phi),
