@@ -118,6 +118,16 @@ REST_RATE = 5.0
 #: Bound of the stiction margin (anti-windup): the kick at rest at most this much above the
 #: model's dry friction (a fraction of it).
 REST_MAX = 0.5
+#: Encoder noise at rest: the residual of the readings against the model's one-step
+#: prediction (rms over :data:`NOISE_TIME`) above this many counts is noise, which quantisation
+#: and the model's error at the end of the move stay below (at most 3.4 counts in the
+#: noiseless robustness cases of ``dsd validate``; 2 counts of noise give 4-8).
+REST_NOISE_COUNTS = 3.7
+#: Time constant of that rms (s).
+NOISE_TIME = 0.02
+#: Gains at rest under encoder noise, a fraction of the tracking gains: the noise reaches the
+#: voltage through the speed estimate times ``k1 + k2``.
+REST_GAIN = 0.7
 
 
 def sampled_gains(k1, k2, kappa, dt, max_loop_gain=MAX_LOOP_GAIN):
@@ -859,6 +869,9 @@ class Backstepping:
         guard_land=None,
         rest_rate=None,
         rest_max=None,
+        rest_noise=None,
+        rest_gain=None,
+        noise_time=None,
     ):
         self.params = params
         self.dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
@@ -876,6 +889,18 @@ class Backstepping:
         self.rest_max = float(REST_MAX if rest_max is None else rest_max)
         if not (self.rest_rate >= 0.0 and self.rest_max >= 0.0):
             raise ValueError(f"rest_rate, rest_max must be >= 0, got {rest_rate!r}, {rest_max!r}")
+        self.rest_noise = float(
+            REST_NOISE_COUNTS * 2.0 * math.pi / params.encoder.counts_per_rev
+            if rest_noise is None
+            else rest_noise
+        )
+        self.rest_gain = float(REST_GAIN if rest_gain is None else rest_gain)
+        self.noise_time = float(NOISE_TIME if noise_time is None else noise_time)
+        if not (self.rest_gain > 0.0 and self.noise_time > 0.0):
+            raise ValueError(
+                f"rest_gain, noise_time must be > 0, got {rest_gain!r}, {noise_time!r}"
+            )
+        self._noise_a = min(1.0, self.dt / self.noise_time)
         self.u_supply = float(params.experiment.u_supply)
         self.P = params.vector()
         self.u_brake = float(BRAKE_FRACTION * self.u_supply if u_brake is None else u_brake)
@@ -911,6 +936,8 @@ class Backstepping:
         self.e1 = self.z2 = self.V2 = math.nan
         self.lag, self.r = 0.0, 1.0
         self.w_rest = 0.0  # the stiction margin at rest (rest_integral)
+        self.noise_var = 0.0  # mean square residual of the readings (NOISE_TIME)
+        self.noisy = False  # encoder noise detected at rest: the rest gains
         self._t_last = None
         self.P[:] = self.P0
         self._G = np.full(2, math.nan)
@@ -957,6 +984,26 @@ class Backstepping:
                 ADAPT_BOUNDS[1],
             )
         h = 0.5 * self.dt
+        # encoder noise at rest: the readings against the model's prediction of this sample
+        # from the last estimate (_guard_states); above rest_noise the gains drop to rest_gain
+        jx = self.ref.index(t)
+        x_now = float(jx) if jx >= 0 else (t - self.ref.t0) / h  # half-sample index of now
+        at_rest = x_now - self.lag / h >= self.ref.j_end  # the (governed) reference rests
+        if not at_rest:
+            self.noisy = False
+        elif not self.noisy and math.sqrt(self.noise_var) > self.rest_noise:
+            # only where the drive floats: its dry friction below what the linear feedback
+            # asks for one count (where stiction holds it, noise below it moves nothing)
+            M, _, F = terms_nb(phi, 0.0, 0.0, 0.0, self.P)
+            k_lin = 1.0 / self.kappa + self.k1 * self.k2
+            self.noisy = not F > 2.0 * self.rest_deadband * k_lin * M
+        g0 = self._G[0]
+        if g0 == g0:
+            res = z - g0
+            self.noise_var += (res * res - self.noise_var) * self._noise_a
+        g = self.rest_gain if self.noisy else 1.0
+        k1, k2 = self.k1 * g, self.k2 * g
+        self._ke = (k1, k2)
         if first:
             # The loop runs before the move starts, with the drive at rest: the voltage for
             # [t0, t0 + dt) was computed at t0 - dt from the same reading (nothing moved).
@@ -1000,8 +1047,8 @@ class Backstepping:
                 jn + 3,
                 *ref.arrays,
                 self.P,
-                self.k1,
-                self.k2,
+                k1,
+                k2,
                 self.kappa,
                 self.omega_eps,
                 self.dt,
@@ -1031,7 +1078,7 @@ class Backstepping:
         else:
             pd_, od, _ = ref.at(t)
         e1 = phi - pd_
-        z2 = om - od + self.k1 * e1
+        z2 = om - od + k1 * e1
         self.e1, self.z2 = e1, z2
         self.V2 = 0.5 * e1 * e1 + 0.5 * self.kappa * z2 * z2
         P, eps, lim = self.P, self.omega_eps, self.u_supply
@@ -1047,8 +1094,8 @@ class Backstepping:
             self.rest_rate,
             self.rest_max,
             self.dt,
-            (t - ref.t0) / h - self.lag / h >= ref.j_end,
-            1.0 / self.kappa + self.k1 * self.k2,
+            at_rest,
+            1.0 / self.kappa + k1 * k2,
         )
         ps, os_, p2, o2 = _guard_states(phi, om, self.u, self.dt, P, eps, self._G)
         t_eval = t
@@ -1081,8 +1128,8 @@ class Backstepping:
             self.r,
             *ref.arrays,
             P,
-            self.k1,
-            self.k2,
+            k1,
+            k2,
             self.kappa,
             eps,
             self.dt,
@@ -1140,8 +1187,8 @@ class Backstepping:
             od,
             dd,
             self.P,
-            self.k1,
-            self.k2,
+            self._ke[0],
+            self._ke[1],
             self.kappa,
             self.omega_eps,
             self.rest_deadband,

@@ -349,6 +349,50 @@ def test_rest_integral_rules(servo):
     assert w1(0.49, -3 * q) == 0.5  # bounded
 
 
+def test_encoder_noise_at_rest_within_half_a_count(p, refs):
+    """2 counts of encoder noise, model = plant, eight seeds, both regimes: the drive floats at
+    the crank's dead centre (no dry friction there) and the noise reaches the voltage through
+    the speed estimate; with the rest gains (the residual's rms above REST_NOISE_COUNTS: 0.7 of
+    k1, k2 once the reference rests) the last sample is within half a count and nothing
+    overshoots a count; with the tracking gains at rest (rest_gain = 1) it is not."""
+    out = {}
+    for g in (None, 1.0):
+        for regime in (1, 2):
+            tr = refs[regime]
+            for seed in range(8):
+                c = Backstepping(p, tr, rest_gain=g)
+                r = run_closed_loop(
+                    c,
+                    PythonPlant(p),
+                    tr,
+                    p,
+                    encoder_noise=2.0,
+                    rng=np.random.default_rng(seed),
+                    t_end=tr.t_final + 0.3,
+                )
+                m = compute_metrics(r)
+                assert c.noisy  # detected
+                out[g, regime, seed] = (abs(m.final_counts), m.overshoot_counts)
+    on = np.array([v for k, v in out.items() if k[0] is None])
+    off = np.array([v for k, v in out.items() if k[0] == 1.0])
+    assert np.all(on[:, 0] <= 0.5) and np.all(on[:, 1] < 1.0)
+    assert np.sum(off[:, 0] > 0.5) >= 2 and np.max(off[:, 1]) > 1.0
+
+
+def test_no_noise_no_rest_gains(p, refs):
+    """Without encoder noise the residual stays below REST_NOISE_COUNTS: the gains at rest are
+    the tracking gains, the voltages those with rest_gain = 1 bit for bit (here and in every
+    noiseless robustness case of ``dsd validate``: docs/control.md)."""
+    for regime in (1, 2):
+        tr = refs[regime]
+        c = Backstepping(p, tr)
+        a = run_closed_loop(c, PythonPlant(p), tr, p, t_end=tr.t_final + 0.3)
+        b = run_closed_loop(
+            Backstepping(p, tr, rest_gain=1.0), PythonPlant(p), tr, p, t_end=tr.t_final + 0.3
+        )
+        assert not c.noisy and np.array_equal(a.u, b.u)
+
+
 class MarginLog:
     """A Backstepping controller, forwarded, with its stiction margin logged per step."""
 

@@ -248,18 +248,14 @@ def robustness_metrics(nominal, refs, tunings):
 
 def test_robustness_cases_within_the_bands(robustness_metrics, nominal):
     """Final error <= 0.5 count, overshoot <= 1 count, |u| <= u_supply in every robustness
-    case of both regimes but one: encoder noise of 2 counts in regime 2, where the drive
-    dithers about the target under the noise (the last sample -0.65 count, the mean of the
-    last 50 ms +0.12: docs/control.md)."""
+    case of both regimes, the encoder noise of 2 counts included (the rest gains under noise:
+    before them regime 2 ended -0.65 count, the drive dithering about the target;
+    docs/control.md)."""
     assert len(robustness_metrics) == 16
-    noise_r2 = (2, "encoder noise 2 counts")
     for key, m in robustness_metrics.items():
         assert m["u_peak"] <= nominal.experiment.u_supply + 1e-12, key
         assert m["overshoot_counts"] <= 1.0, key
-        if key == noise_r2:
-            assert abs(m["settled_counts"]) <= 0.5 and abs(m["final_counts"]) < 1.0
-        else:
-            assert abs(m["final_counts"]) <= 0.5, key
+        assert abs(m["final_counts"]) <= 0.5, key
 
 
 def test_weaker_braking_needs_the_look_ahead(robustness_metrics, nominal, refs, tunings):

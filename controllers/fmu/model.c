@@ -41,7 +41,8 @@
 /* the order of controllers.fmu.variables.INTERNAL */
 enum { X_x0, X_x1, X_x2, X_p00, X_p01, X_p02, X_p11, X_p12, X_p22, X_u_now, X_u_next,
        X_sat_now, X_sat_next, X_started, X_instants, X_lag, X_path_speed,
-       X_S0, X_n_adapt = X_S0 + 21, X_g_phi, X_g_om, X_w_rest };
+       X_S0, X_n_adapt = X_S0 + 21, X_g_phi, X_g_om, X_w_rest, X_noise_var, X_noisy,
+       X_k1_eff, X_k2_eff };
 /* the estimator's state (controllers.backstepping.ADAPT_STATE, 21 values from X_S0) */
 #define S(k) (comp->d.X[X_S0 + (k)])
 
@@ -139,7 +140,7 @@ static double restIntegral(const Drive *m, const ModelInstance *comp, double w, 
                            double phi, double om, double u_now, int ref_rest) {
     const double eps = R(omega_eps), e_rest = R(rest_deadband), rate = R(rest_rate);
     const double w_max = R(rest_max), dt = SAMPLE_PERIOD;
-    const double k_lin = 1.0 / R(kappa) + R(k1) * R(k2);
+    const double k_lin = 1.0 / R(kappa) + X(k1_eff) * X(k2_eff);
     if (!ref_rest || rate <= 0.0 || e_rest <= 0.0 || !(fabs(e1) > e_rest)) return 0.0;
     const double d = e1 > 0.0 ? -1.0 : 1.0;
     if (w * d < 0.0) w = 0.0;
@@ -160,7 +161,7 @@ static double law(const Drive *m, const ModelInstance *comp, double phi, double 
                   double phi_d, double om_d, double dom_d) {
     double M, A0, F;
     terms(m, phi, om, 0.0, &M, &A0, &F);
-    const double eps = R(omega_eps), k1 = R(k1), k2 = R(k2), kappa = R(kappa);
+    const double eps = R(omega_eps), k1 = X(k1_eff), k2 = X(k2_eff), kappa = R(kappa);
     const double e1 = phi - phi_d;
     const double s = frictionSign(om, e1, eps, R(rest_deadband), fabs(X(w_rest)));
     const double f = (A0 - F * s) / M;
@@ -395,7 +396,7 @@ static double governedLaw(const Drive *m, ModelInstance *comp, double phi, doubl
                           double x, double r_stop, int *ok) {
     const double dt = SAMPLE_PERIOD, h = 0.5 * dt;
     const double lag = X(lag), r_prev = X(path_speed);
-    const double k1 = R(k1), k2 = R(k2), lim = R(u_supply);
+    const double k1 = X(k1_eff), k2 = X(k2_eff), lim = R(u_supply);
     double pd, od, ad, M, A, F;
     govTableAt(x - lag / h, h, &pd, &od, &ad);
     terms(m, phi, om, 0.0, &M, &A, &F);
@@ -578,7 +579,7 @@ static double stopGuard(const Drive *m, const ModelInstance *comp, double phi, d
 static void sample(ModelInstance *comp, long j, int32_t c) {
     const Drive *m0 = &driveCache(comp)->d;
     const double dt = SAMPLE_PERIOD, h = 0.5 * dt;
-    const double eps = R(omega_eps), k1 = R(k1), kappa = R(kappa), lim = R(u_supply);
+    const double eps = R(omega_eps), kappa = R(kappa), lim = R(u_supply);
     const int pred = I(predict) != 0;
     const int first = X(started) == 0.0;
     const double phi_prev = R(phi_hat), om_prev = R(omega_hat);
@@ -600,6 +601,29 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     const Drive *m = &ma;
     const long jn = 2 * j;
     int sat;
+    /* encoder noise at rest (Backstepping.step): the rms residual of the readings against the
+     * model's prediction of this sample from the last estimate (g_phi); above rest_noise, where
+     * the drive floats (its dry friction below the linear feedback of one count), the gains
+     * drop to rest_gain of the tracking gains until the reference moves again */
+    if (!((double)jn - X(lag) / (0.5 * dt) >= (double)REF_REST)) {
+        X(noisy) = 0.0;
+    } else if (X(noisy) == 0.0 && sqrt(X(noise_var)) > R(rest_noise)) {
+        double M, A, F;
+        terms(m, phi, 0.0, 0.0, &M, &A, &F);
+        const double k_lin = 1.0 / R(kappa) + R(k1) * R(k2);
+        X(noisy) = !(F > 2.0 * R(rest_deadband) * k_lin * M);
+    }
+    if (X(g_phi) == X(g_phi)) {
+        const double res = z - X(g_phi);
+        const double na = dt / R(noise_time) < 1.0 ? dt / R(noise_time) : 1.0;
+        X(noise_var) += (res * res - X(noise_var)) * na;
+    }
+    {
+        const double g = X(noisy) != 0.0 ? R(rest_gain) : 1.0;
+        X(k1_eff) = R(k1) * g;
+        X(k2_eff) = R(k2) * g;
+    }
+    const double k1 = X(k1_eff);
     if (first) {
         /* the voltage of [0, dt) was computed one sample earlier from the same reading; it
          * is evaluated at the middle of its sample, which depends on itself: fixed point */

@@ -66,6 +66,10 @@ INTERNAL = (
     "g_phi",
     "g_om",
     "w_rest",  # the stiction margin at rest (controllers.backstepping.rest_integral)
+    "noise_var",  # encoder noise at rest (Backstepping.noise_var, noisy) and the gains used
+    "noisy",
+    "k1_eff",
+    "k2_eff",
 )
 N_INTERNAL = len(INTERNAL)
 #: Default start of the move in samples after the start of the simulation.  The sample before
@@ -443,6 +447,38 @@ def controller_variables(
         max=BIG,
         initial="exact",
     )
+    # the gains at rest under encoder noise (Backstepping.step), last: as above
+    for name, unit, val, lo, desc in (
+        (
+            "rest_noise",
+            "rad",
+            bs.REST_NOISE_COUNTS * q,
+            0.0,
+            "rms residual of the readings against the model's one-step prediction above which "
+            "the readings at rest are taken as noisy",
+        ),
+        (
+            "rest_gain",
+            None,
+            bs.REST_GAIN,
+            1e-12,
+            "the gains at rest under encoder noise, a fraction of k1, k2 (where the drive "
+            "floats: its dry friction below the linear feedback of one count)",
+        ),
+        ("noise_time", "s", bs.NOISE_TIME, 1e-12, "time constant of that rms"),
+    ):
+        add(
+            name,
+            "Real",
+            "parameter",
+            "tunable",
+            unit,
+            desc,
+            start=float(val),
+            min=lo,
+            max=BIG,
+            initial="exact",
+        )
     return tuple(rows)
 
 
