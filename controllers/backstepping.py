@@ -36,7 +36,13 @@ What the discrete controller adds to the law, and why:
   exact sign (used by the continuous-time check of eq. 22).
   At rest the rest of the sign goes to the direction the error asks for, outside a deadband
   of half a count (:func:`friction_sign`), and the prediction holds the drive up to the
-  stiction (:func:`_accel`): a drive stuck a few counts off the target breaks away.
+  stiction (:func:`_accel`): a drive stuck a few counts off the target breaks away.  A drive
+  stuck although pushed with the model's dry friction (the plant's is larger) gets a stiction
+  margin that grows while it stays stuck after the move (:func:`rest_integral`, bounded).
+* **Gains at rest under encoder noise**: where the readings scatter about the model's
+  one-step prediction by more than :data:`REST_NOISE_COUNTS` (rms) once the reference rests,
+  and the drive floats (no stiction to hold it), the gains drop to :data:`REST_GAIN` of the
+  tracking gains: the noise reaches the voltage through the speed estimate times ``k1 + k2``.
 * **Sampled gains** (:func:`sampled_gains`): gains too high for the sample rate (the law's
   loop gain on its own voltage above 0.5) are scaled down together.
 * **Adapted model** (:func:`adapt_step`): the plant's inertia, motor-constant and friction
@@ -827,6 +833,15 @@ class Backstepping:
         Estimate the plant's scales and use the adapted model (:func:`adapt_step`; default
         True); ``adapt_prior`` (weights of the torque/back-EMF and the friction factors),
         ``adapt_window`` (s) override :data:`ADAPT_PRIOR`, :data:`ADAPT_WINDOW`.
+    rest_rate, rest_max : float, optional
+        Growth (1/s) and bound of the stiction margin at rest, fractions of the model's dry
+        friction (:func:`rest_integral`; defaults :data:`REST_RATE`, :data:`REST_MAX`;
+        ``rest_rate = 0``: off).
+    rest_noise, rest_gain, noise_time : float, optional
+        The gains at rest under encoder noise: threshold (rad) of the readings' rms residual
+        against the model's one-step prediction, the gains' factor, the rms's time constant
+        (s) (defaults :data:`REST_NOISE_COUNTS` counts, :data:`REST_GAIN`,
+        :data:`NOISE_TIME`; ``rest_gain = 1``: off).
     u_brake : float, optional
         Braking voltage of the stopping look-ahead (default :data:`BRAKE_FRACTION` of
         ``u_supply``; 0: off); ``guard_tol``, ``guard_land`` (rad) override
@@ -842,7 +857,8 @@ class Backstepping:
     ``lag`` (s of the plan given up so far: the move ends that much later) and path speed
     ``r`` after the computation of ``u_next``; ``adapt_state`` (the estimator's state,
     :data:`ADAPT_STATE`: ``alpha, beta, gamma`` last) and ``P`` (the adapted model's packed
-    parameters; ``P0`` the given model's).
+    parameters; ``P0`` the given model's); ``w_rest`` (the stiction margin), ``noise_var``
+    (the readings' mean square residual, rad^2) and ``noisy`` (the rest gains in use).
     """
 
     name = "backstepping"
