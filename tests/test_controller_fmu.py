@@ -638,6 +638,46 @@ def test_rest_gains_under_noise_equal_python(fmus, trajs, nominal, regime):
     assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
 
 
+def test_fmu_state_holds_the_rest_state(fmus, trajs, nominal):
+    """The FMU state carries the rest gains' state (noise_var, noisy, the gains in use): saved
+    at rest under noise, restored, the same voltages, which are Python's."""
+    tr = trajs[2]
+    r = run_closed_loop(
+        Backstepping(nominal, tr),
+        PythonPlant(nominal),
+        tr,
+        nominal,
+        encoder_noise=2.0,
+        rng=np.random.default_rng(5),
+        t_end=tr.t_final + 0.3,
+    )
+    rng = np.random.default_rng(5)
+    enc = r.encoder + np.rint(rng.normal(0.0, 2.0, len(r.encoder))).astype(np.int64)
+    s = open_slave(fmus[2])
+    vr = s.vr["encoder"]
+    j_save = int(round((tr.t_final + 0.1) / DT)) + 2
+
+    def run(j0, j1):
+        us = []
+        for j in range(j0, j1):
+            s.fmu.setInteger([vr], [int(enc[max(j - 2, 0)])])
+            s.fmu.doStep(currentCommunicationPoint=j * DT, communicationStepSize=DT)
+            us.append(s.get_real(["u"])[0])
+        return us
+
+    try:
+        run(0, j_save)
+        state = s.fmu.getFMUstate()
+        a = run(j_save, j_save + 100)
+        s.fmu.setFMUstate(state)
+        b = run(j_save, j_save + 100)
+        s.fmu.freeFMUstate(state)
+    finally:
+        s.close()
+    assert a == b
+    assert np.max(np.abs(np.asarray(a) - r.u[j_save - 1 : j_save + 99])) <= TOL_V
+
+
 class MarginLog:
     """A Backstepping controller, forwarded, with its stiction margin logged per step."""
 
