@@ -716,52 +716,41 @@ def _step_kernel(
         r_stop = stop_rate(
             Rp, Ro, Ra, float(j) - lag / (0.5 * dt), 0.5 * dt, Pb, eps, u_brake, guard_tol
         )
+    governed_now = True
+    sat = False
     if idle:
         u, _, _ = backstepping_law(phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, kappa, eps, e_rest, a)
         if not govern or (-lim <= u <= lim and r_stop >= 1.0):
-            uc = lim if u > lim else (-lim if u < -lim else u)
-            if govern:
-                ug, g = stop_guard(
-                    ps,
-                    os_,
-                    p2,
-                    o2,
-                    uc,
-                    Rp,
-                    Pb,
-                    eps,
-                    dt,
-                    lim,
-                    u_brake,
-                    guard_tol,
-                    GUARD_SPEED * eps,
-                    guard_land,
-                )
-                if g:
-                    return ug, True, u, e1, z2, V2, lag, r, w
-            return uc, (u > lim or u < -lim), u, e1, z2, V2, lag, r, w
-    u, ok, r, lag = governed_law(
-        phi,
-        om,
-        float(j),
-        lag,
-        r,
-        Rp,
-        Ro,
-        Ra,
-        P,
-        k1,
-        k2,
-        kappa,
-        eps,
-        dt,
-        lim,
-        recovery,
-        e_rest,
-        r_stop,
-        a,
-    )
+            governed_now = False
+            sat = u > lim or u < -lim
+            if not govern:
+                uc = lim if u > lim else (-lim if u < -lim else u)
+                return uc, sat, u, e1, z2, V2, lag, r, w
+    if governed_now:
+        u, ok, r, lag = governed_law(
+            phi,
+            om,
+            float(j),
+            lag,
+            r,
+            Rp,
+            Ro,
+            Ra,
+            P,
+            k1,
+            k2,
+            kappa,
+            eps,
+            dt,
+            lim,
+            recovery,
+            e_rest,
+            r_stop,
+            a,
+        )
+        sat = not ok
     uc = lim if u > lim else (-lim if u < -lim else u)
+    # the stop guard, governed or idle: the voltage lowered where the drive could not stop
     ug, g = stop_guard(
         ps,
         os_,
@@ -780,7 +769,7 @@ def _step_kernel(
     )
     if g:
         return ug, True, u, e1, z2, V2, lag, r, w
-    return uc, not ok, u, e1, z2, V2, lag, r, w
+    return uc, sat, u, e1, z2, V2, lag, r, w
 
 
 #: White-jerk density of the controller's Kalman filter (rad^2/s^5).  Larger than the
