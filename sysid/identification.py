@@ -132,6 +132,8 @@ class SmoothedLogs:
 
     states: list[KalmanEstimate]
     voltages: list[np.ndarray]
+    # per log: samples whose applied voltage is unknown (a command the drive clipped), or None
+    unknown: list | None = None
 
 
 @dataclass(frozen=True)
@@ -441,7 +443,7 @@ def zero_stage(
     for i, z in coarse.items():
         say(f"encoder zero of {logset.logs[i].name}: {z:.4g} rad (coarse, inverse LS)")
     states = [shifted(st, coarse.get(i, 0.0)) for i, st in enumerate(smoothed.states)]
-    return Zeros(coarse, SmoothedLogs(states, smoothed.voltages), rivals)
+    return Zeros(coarse, SmoothedLogs(states, smoothed.voltages, smoothed.unknown), rivals)
 
 
 def zero_rows(
@@ -492,26 +494,33 @@ def smooth_logs(logset: LogSet, rig: Rig, say=_NO_SAY) -> SmoothedLogs:
             say(note)
         states.append(est)
         say(f"smoothed {lg.name}: {len(lg)} samples, jerk density {states[-1].jerk_psd:.3g}")
-    return SmoothedLogs(states, [_supplied(lg, rig, logset.notes, say) for lg in logset.logs])
+    supplied = [_supplied(lg, rig, logset.notes, say) for lg in logset.logs]
+    return SmoothedLogs(states, [u for u, _ in supplied], [m for _, m in supplied])
 
 
-def _supplied(lg: Log, rig: Rig, notes=None, say=_NO_SAY) -> np.ndarray:
-    """The voltage acting on each sample, clipped to the supply ``experiment.u_supply`` when
-    the log holds commands beyond it (more than 2 % over: an unsaturated controller output
-    the drive clipped; a note says so); logged noise around the supply is left as it is."""
+def _supplied(lg: Log, rig: Rig, notes=None, say=_NO_SAY) -> tuple[np.ndarray, np.ndarray | None]:
+    """The voltage acting on each sample and the mask of samples where it is unknown.
+
+    A log holding commands beyond the supply ``experiment.u_supply`` (more than 2 % over: an
+    unsaturated controller output the drive clipped) is clipped to it, and the samples
+    beyond it are marked unknown: what a drive applies at full duty is not what it was told,
+    nor exactly the supply (its current limit, its drop), and it was not measured.  The fit
+    leaves them out (the inverse LS drops them, the output error the segments holding them);
+    a note says so.  Logged noise around the supply is left as it is (mask None)."""
     u = applied_voltage(lg, rig.input_delay)
     lim = rig.known.get("experiment.u_supply")
     if lim is None or not np.any(np.abs(u) > 1.02 * lim):
-        return u
-    n = int(np.count_nonzero(np.abs(u) > lim))
+        return u, None
+    over = np.abs(u) > lim
     note = (
-        f"{lg.name}: {n} samples of the voltage command exceed the supply +-{lim:g} V "
-        "(experiment.u_supply): clipped to it, what the drive applied"
+        f"{lg.name}: {int(np.count_nonzero(over))} samples of the voltage command exceed the "
+        f"supply +-{lim:g} V (experiment.u_supply): the drive clipped them and what it applied "
+        "there is not measured, so they are left out of the fit"
     )
     if notes is not None and note not in notes:
         notes.append(note)
         say(note)
-    return np.clip(u, -lim, lim)
+    return np.clip(u, -lim, lim), over
 
 
 def electrical_scale(logset: LogSet, smoothed: SmoothedLogs, rig: Rig, say=_NO_SAY) -> Scale:
@@ -603,7 +612,14 @@ def inverse_stage(
 
     def fit(pl):
         return inverse_ls(
-            states, us, template, pl.free, pl.const, zero_speed=rig.zero_speed, tied=pl.tied
+            states,
+            us,
+            template,
+            pl.free,
+            pl.const,
+            zero_speed=rig.zero_speed,
+            tied=pl.tied,
+            unknown=smoothed.unknown,
         )
 
     with _about(logset.logs):
@@ -649,6 +665,7 @@ def output_error_stage(
             progress=progress,
             tied=inv.plan.tied if inv.plan else None,
             zero_logs=zero_logs,
+            unknown=smoothed.unknown,
         )
     say(f"output error: rms residual {oe.rms_counts:.3g} counts over {oe.n_segments} segments")
     return oe
@@ -1003,6 +1020,7 @@ def identify(
             smoothed = SmoothedLogs(
                 [shifted(st, oe.zeros[i]) for i, st in enumerate(smoothed.states)],
                 smoothed.voltages,
+                smoothed.unknown,
             )
     res = Identification(
         params=parameter_file(logset, rig, inv, oe, phys, offset, choice),
@@ -1083,7 +1101,7 @@ def validate(res: Identification, path) -> Validation:
     if _estimated(res.rig, [lg]) and not res.rig.fixed_ratio:
         from .zero import held_out_zero
 
-        u0 = _supplied(lg, res.rig)
+        u0 = _supplied(lg, res.rig)[0]
 
         def cost(z):
             sim, _ = simulate_log(
@@ -1094,7 +1112,7 @@ def validate(res: Identification, path) -> Validation:
         zero = held_out_zero(cost, res.rig.K_G)
         est = shifted(est, zero)
     th = res.reported
-    u = _supplied(lg, res.rig) + th.get("u0", 0.0)
+    u = _supplied(lg, res.rig)[0] + th.get("u0", 0.0)
     P = pack_theta(th, res.P_template)
     steps = sample_steps(est.t)
     if steps is None:
@@ -1127,7 +1145,7 @@ def validate(res: Identification, path) -> Validation:
         from .closed_loop import check_controller, records, simulate_record
 
         check_controller(res.rig, [lg])
-        rec = records([lg], [est], [_supplied(lg, res.rig)], res.rig)[0]
+        rec = records([lg], [est], [_supplied(lg, res.rig)[0]], res.rig)[0]
         cphi, _, cu = simulate_record(
             th, res.P_template, rec, res.rig.controller, res.rig.input_delay
         )

@@ -104,7 +104,16 @@ class InverseResult:
 
 
 def inverse_ls(
-    states, voltages, template, names, fixed=None, zero_speed=3.0, edge=20, tied=None, cluster=0.5
+    states,
+    voltages,
+    template,
+    names,
+    fixed=None,
+    zero_speed=3.0,
+    edge=20,
+    tied=None,
+    cluster=0.5,
+    unknown=None,
 ) -> InverseResult:
     """Weighted LS of the per-volt parameters ``names``.
 
@@ -126,6 +135,9 @@ def inverse_ls(
         Samples dropped at each end of a log (the smoother's start-up).
     cluster : float
         Block length (s) of the cluster-robust covariance.
+    unknown : list of ndarray or None, optional
+        Per log, a boolean mask of the samples whose applied voltage is unknown (a command
+        the drive clipped): dropped.
 
     Raises
     ------
@@ -148,6 +160,8 @@ def inverse_ls(
             col["s_K"] = sum((col[n] * c1 for n, (_, c1) in tied.items()), np.zeros(R.shape[0]))
         Phi = np.column_stack([col[n] for n in names] + [base])
         keep = np.abs(est.omega[sl]) > zero_speed
+        if unknown is not None and unknown[li] is not None:
+            keep &= ~np.asarray(unknown[li], bool)[sl]
         n_total += keep.size
         rows.append(Phi[keep])
         ys.append(np.asarray(u, float)[sl][keep])

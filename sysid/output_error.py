@@ -284,6 +284,7 @@ class SegmentResidual:
         progress=None,
         tied=None,
         zero_logs=(),
+        unknown=None,
     ):
         self.states, self.voltages, self.P_template = states, voltages, P_template
         self.names, self.fixed = list(names), dict(fixed or {})
@@ -302,6 +303,7 @@ class SegmentResidual:
             np.arange(0, len(u), L, dtype=np.int64) for u, L in zip(voltages, self.seg_len)
         ]
         self.S = int(sum(len(a) for a in self.seg_starts)) if fit_initial_speed else 0
+        self.w = _segment_weights(self.seg_starts, voltages, unknown)
         self.lb = np.concatenate(
             [
                 np.array([lower_bound(n) for n in self.names]) / self.scale,
@@ -378,6 +380,7 @@ class SegmentResidual:
             else:
                 sim = simulate_segments_var(P, a, phi0, om0, uu, st, self.nsub)
             out.append((sim - (est.z + dz)) / self.sig)
+        out = [r if w is None else r * w for r, w in zip(out, self.w)]
         self.nfev += 1
         if self.progress and self.nfev % 50 == 0:
             c = 0.5 * sum(float(r @ r) for r in out)
@@ -389,8 +392,8 @@ class SegmentResidual:
         th = self.unpack(x)
         P = pack_theta(th, self.P_template)
         out = []
-        for est, u, dt, (st, en, idx), steps, dz in zip(
-            self.states, self.voltages, self.dts, self.sub, self.steps, self.zeros(x)
+        for est, u, dt, (st, en, idx), steps, dz, w in zip(
+            self.states, self.voltages, self.dts, self.sub, self.steps, self.zeros(x), self.w
         ):
             uu = np.asarray(u, float) + th.get("u0", 0.0)
             phi0 = est.phi[st] + dz
@@ -400,7 +403,8 @@ class SegmentResidual:
                 sim = _simulate_selected_var(
                     P, st, en, phi0, est.omega[st].copy(), uu, steps, self.nsub
                 )
-            out.append((sim - (est.z[idx] + dz)) / self.sig)
+            r = (sim - (est.z[idx] + dz)) / self.sig
+            out.append(r if w is None else r * w[idx])
         self.nfev += 1
         return np.concatenate(out)
 
@@ -413,8 +417,8 @@ class SegmentResidual:
         out = []
         off = np.cumsum([0] + [len(a) for a in self.seg_starts])
         segs = np.asarray(segs)
-        for i, (est, u, dt, a, steps) in enumerate(
-            zip(self.states, self.voltages, self.dts, self.seg_starts, self.steps)
+        for i, (est, u, dt, a, steps, w) in enumerate(
+            zip(self.states, self.voltages, self.dts, self.seg_starts, self.steps, self.w)
         ):
             mine = segs[(segs >= off[i]) & (segs < off[i + 1])] - off[i]
             if mine.size == 0:
@@ -430,7 +434,8 @@ class SegmentResidual:
                 sim = _simulate_selected_var(
                     P, st, en, phi0, est.omega[st].copy(), uu, steps, self.nsub
                 )
-            out.append((sim - (est.z[idx] + zs[i])) / self.sig)
+            r = (sim - (est.z[idx] + zs[i])) / self.sig
+            out.append(r if w is None else r * w[idx])
         return np.concatenate(out) if out else np.zeros(0)
 
     def jacobian(self, x) -> np.ndarray:
@@ -474,6 +479,22 @@ class SegmentResidual:
         cov_white = s2 * JTJi[:q, :q]
         Sc = np.diag(np.concatenate([self.scale, np.ones(self.Z)]))
         return Sc @ cov_x @ Sc, Sc @ cov_white @ Sc
+
+
+def _segment_weights(seg_starts, voltages, unknown) -> list:
+    """Per log the residual's weight of each sample: 0 in every segment holding a sample
+    whose applied voltage is unknown (``unknown[i]``, a boolean mask: a command the drive
+    clipped), 1 elsewhere; None for a log without such samples (its residual untouched)."""
+    out = []
+    for i, (a, u) in enumerate(zip(seg_starts, voltages)):
+        m = None if unknown is None else unknown[i]
+        if m is None or not np.any(m):
+            out.append(None)
+            continue
+        ends = np.append(a[1:], len(u))
+        bad = np.array([np.any(m[x0_:x1_]) for x0_, x1_ in zip(a, ends)])
+        out.append(np.repeat(np.where(bad, 0.0, 1.0), ends - a))
+    return out
 
 
 def _candidates(res: SegmentResidual, x0, starts, seed) -> list:
@@ -597,6 +618,7 @@ def fit_output_error(
     fit_initial_speed=False,
     tied=None,
     zero_logs=(),
+    unknown=None,
 ) -> OutputErrorFit:
     """Fit the per-volt parameters ``names`` from ``theta0`` on all logs at once.
 
@@ -652,6 +674,7 @@ def fit_output_error(
         progress=progress,
         tied=tied,
         zero_logs=zero_logs,
+        unknown=unknown,
     )
     if not res.q and not res.S:
         return _held(res)

@@ -109,3 +109,30 @@ def test_cli_on_the_shipped_files(tmp_path, capsys):
     p = load_params(out)
     assert p.fixed_ratio and p.experiment.sample_rate == 100.0
     assert p.identification["validation"]["friction_ident_neg_csv"]["fit_percent_position"] >= 95.0
+
+
+def test_clipped_commands_left_out_of_the_fit():
+    """Experiment 3's controller asked for up to 1.44 x the supply (the drive clipped it):
+    what it applied there is not measured, so those samples and their output-error segments
+    are left out. Fitted with it, the inertia stays where the four logs put it (before: +66 %
+    when the clipped command was taken as 12 V) and the authors' value is within 5 %."""
+    rig = load_rig(INTECO / "rig.toml")
+    base = identify([LOGS / f for f in FIT], rig, starts=1)
+    more = identify([LOGS / f for f in FIT + ["experiment3_closedloop.csv"]], rig, starts=1)
+    j = {r["name"]: r["estimate"] for r in more.table}["motor.J_M"]
+    j0 = {r["name"]: r["estimate"] for r in base.table}["motor.J_M"]
+    assert abs(j / j0 - 1) < 0.03, (j, j0)
+    assert abs(j / AUTHORS["J"] - 1) < 0.05
+    assert any("experiment3_closedloop.csv" in n and "left out of the fit" in n for n in more.notes)
+
+
+def test_segment_weights_zero_only_where_the_voltage_is_unknown():
+    from sysid.output_error import _segment_weights
+
+    starts = [np.arange(0, 10, 4)]  # segments [0, 4), [4, 8), [8, 10)
+    m = np.zeros(10, bool)
+    m[5] = True
+    (w,) = _segment_weights(starts, [np.zeros(10)], [m])
+    assert w.tolist() == [1, 1, 1, 1, 0, 0, 0, 0, 1, 1]
+    assert _segment_weights(starts, [np.zeros(10)], [None]) == [None]
+    assert _segment_weights(starts, [np.zeros(10)], None) == [None]
