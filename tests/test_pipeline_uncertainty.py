@@ -50,6 +50,10 @@ def test_true_rig_inside_the_draws_band(pipeline_out, met):
             lo, hi = np.percentile(x, [2.5, 97.5])
             fe = met["regimes"][r]["controllers"][c]["final_counts"]
             assert lo <= fe <= hi, (r, c, fe, lo, hi)
+            # not a band wide enough to hold anything: the draws' final errors stay within a
+            # count (their spread is the encoder noise and the identified uncertainty; that
+            # the covariance itself covers the truth is tests/test_sysid_uncertainty.py's)
+            assert hi - lo < 1.0, (r, c, lo, hi)
 
 
 def test_index_answers_at_a_glance(pipeline_out, met):
