@@ -103,7 +103,10 @@ def test_fmu_and_python_plants_agree(fmu_path):
             pl.close()
     rp = run_closed_loop(Backstepping(p, tr), PythonPlant(p), tr, p)
     rp2 = run_closed_loop(OpenLoop(tr, 1e-3), PythonPlant(pv), tr, p)
-    np.testing.assert_array_equal(rf.encoder, rp.encoder)
+    # two integrators (C and numba) agree to ~1e-12 rad, not bit for bit: a sample whose
+    # angle lies that close to a count boundary may read one count apart
+    d = np.abs(rf.encoder - rp.encoder)
+    assert d.max() <= 1 and np.count_nonzero(d) <= 0.01 * d.size
     assert np.max(np.abs(rf.phi - rp.phi)) < 1e-6
     assert np.max(np.abs(rf2.phi - rp2.phi)) < 1e-6
     assert np.max(np.abs(rf.beta - rp.beta)) < 1e-8

@@ -108,7 +108,11 @@ def test_link_state_of_a_fixed_ratio_drive(nominal):
 
 @pytest.mark.parametrize("drive", ["crank", "fixed"])
 def test_link_state_of_one_sample_equals_the_array_one(nominal, drive):
-    """Two floats go through the compiled kernel; the same numbers as the numpy path."""
+    """Two floats go through the compiled kernel; the numpy path's numbers to 4 ulps.
+
+    Not bit for bit: numpy's ``arctan2``/``cos`` dispatch to SIMD kernels chosen by the CPU
+    (AVX-512, AVX2, NEON), the compiled kernel calls libm; both are within an ulp or two of
+    the true value, so they may differ by a few ulps on some machines."""
     p = nominal if drive == "crank" else _fixed_ratio(nominal)
     rng = np.random.default_rng(3)
     phi = np.concatenate(
@@ -119,4 +123,4 @@ def test_link_state_of_one_sample_equals_the_array_one(nominal, drive):
     for i in range(phi.size):
         one = kin.link_state(float(phi[i]), float(omega[i]), p)
         assert all(type(v) is float for v in one)
-        assert one == tuple(a[i] for a in arrays)
+        np.testing.assert_array_max_ulp(np.array(one), np.array([a[i] for a in arrays]), 4)
