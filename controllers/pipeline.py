@@ -31,7 +31,7 @@ from dsd_fmu.params import FIELDS, DriveParams, load_params, save_params
 from sysid import Identification, identify, load_rig
 from sysid.report import write_report as write_identification_report
 
-from .planner import default_move
+from .planner import PlanningError, plan_moves
 from .trajectory import Trajectory
 from .validation import MonteCarloPlants, ValidationResult, validate, write_validation
 
@@ -207,7 +207,14 @@ def run_pipeline(
             f"plan regime{'s' if len(regimes) > 1 else ''} "
             f"{', '.join(map(str, regimes))} on the identified model",
         )
-        plans = {r: default_move(model, r) for r in regimes}
+        plans, unplanned = plan_moves(model, regimes)
+        for r, why in unplanned.items():
+            say(f"warning: regime {r} is not validated: it cannot be planned: {why}")
+        if not plans:
+            raise PlanningError(
+                f"no regime can be planned on the identified model ({inp.rig}): "
+                + "; ".join(f"regime {r}: {why}" for r, why in unplanned.items())
+            )
         (tmp / "plans").mkdir()
         for r, traj in plans.items():
             traj.save(tmp / "plans" / f"regime{r}.csv")
@@ -224,6 +231,7 @@ def run_pipeline(
             truth,
             fmu=tmp / "identified.fmu",
             trajectories=plans,
+            regimes=tuple(plans),
             monte_carlo=mc if mc is not None else 0,
             seed=seed,
             campaign=campaign,
@@ -234,6 +242,13 @@ def run_pipeline(
                 else "identified.fmu (the identified model itself)"
             ),
         )
+        val.warnings += [
+            f"regime {r} is not validated: it cannot be planned: {why}"
+            for r, why in unplanned.items()
+        ]
+        val.unplanned.update(unplanned)
+        for w in val.warnings:
+            say(f"warning: {w}")
         write_validation(val, tmp / "validation")
         stage.done("validate")
 
@@ -494,6 +509,7 @@ def write_index(
                 + outlook_items(val, truth is not None),
             ),
         ),
+        *(f"<p class='warning'><b>Warning:</b> {html.escape(w)}</p>" for w in val.warnings),
         f"<p>Data: <code>{html.escape(str(inputs.data))}</code>. The drive identified from "
         f"{', '.join(html.escape(x.name) for x in inputs.fit)}"
         + (

@@ -51,6 +51,10 @@ __all__ = [
     "plan_move",
     "default_target",
     "default_move",
+    "move_start",
+    "headroom_warning",
+    "THIN_HEADROOM",
+    "plan_moves",
     "FIXED_RATIO_MOVE",
     "integrate_arc",
     "Arc",
@@ -67,6 +71,9 @@ RTOL = 1e-10
 ATOL = 1e-12
 #: Absolute tolerance of the switch time (s) in the shooting.
 XTOL_SWITCH = 1e-11
+#: A plan whose ``u_max`` is within this fraction of the supply leaves the feedback no
+#: voltage: ``dsd plan``, ``dsd validate`` and the pipeline warn (:func:`headroom_warning`).
+THIN_HEADROOM = 0.02
 #: Longest arc the planner integrates (s) before declaring the target out of reach.
 MAX_ARC_TIME = 600.0
 #: A start this close (rad, rotor) to an extreme position counts as on it for the default
@@ -552,10 +559,85 @@ def plan(
 FIXED_RATIO_MOVE = 1.0
 
 
+def move_start(params: DriveParams, regime: int) -> float:
+    """Where the paper's move through ``regime`` starts for a rig resting at
+    ``experiment.phi0``: ``phi0`` itself on (within :data:`SNAP` of) an extreme position, else
+    the nearer of the two extreme positions that bound the crank's arc around ``phi0``.
+
+    Both ends of that arc are reached without leaving the regime the rig rests in, and each
+    extreme position borders both regimes, so every regime's move can start there (the rig
+    is brought there first; that positioning move is not part of the plan).  A fixed-ratio
+    drive has no extreme position: ``phi0``.
+
+    >>> from dsd_fmu.params import nominal
+    >>> p = nominal()
+    >>> move_start(p, 1) == p.phi0                        # the paper's start: an extreme
+    True
+    >>> q = p.with_values({"experiment.phi0": 0.0})      # crank angle 0: inside regime 1
+    >>> round(move_start(q, 1), 4), round(move_start(q, 2), 4)
+    (-145.3999, -145.3999)
+    """
+    phi0 = params.phi0
+    if params.fixed_ratio:
+        return phi0
+    x_e = _nearest_extreme(params, phi0)
+    if abs(x_e - phi0) <= SNAP:
+        return phi0
+    ends = [_next_boundary(params, phi0, d) for d in (-1, +1)]
+    return float(min(ends, key=lambda x: abs(x - phi0)))
+
+
+def headroom_warning(params: DriveParams, traj: Trajectory) -> str | None:
+    """The warning for a plan whose bound ``u_max`` lies within :data:`THIN_HEADROOM` of the
+    supply (the feedback has no voltage left), with what 10 % headroom would cost in move
+    time; None when the plan leaves headroom.
+
+    >>> from dsd_fmu.params import nominal
+    >>> p = nominal()                                    # the paper's 10.8 V of 12 V
+    >>> headroom_warning(p, plan(p, 2)) is None
+    True
+    >>> print(headroom_warning(p, plan(p, 2, u_max=12.0)))  # doctest: +ELLIPSIS
+    regime 2: the plan uses u_max = 12 V of the 12 V supply (0.0 % headroom): no voltage is left for feedback; 10 % headroom (--headroom 10, u_max = 10.8 V) makes the move 0.0... s longer (0.519 s)
+    """
+    m = traj.meta
+    u_s = float(params.experiment.u_supply)
+    u_max = float(m.get("u_max", params.experiment.u_max))
+    if u_max < (1.0 - THIN_HEADROOM) * u_s:
+        return None
+    msg = (
+        f"regime {m.get('regime', 1)}: the plan uses u_max = {u_max:g} V of the {u_s:g} V "
+        f"supply ({100 * (1 - u_max / u_s):.1f} % headroom): no voltage is left for feedback"
+    )
+    u10 = u_max_of_headroom(params, 0.1)
+    try:
+        slower = plan_move(params, m["phi0"], m["phi_target"], u10, dt_out=m.get("dt_out", 1e-4))
+    except (PlanningError, KeyError):
+        return msg + "; plan with headroom (--headroom 10) to leave the feedback some"
+    return msg + (
+        f"; 10 % headroom (--headroom 10, u_max = {u10:g} V) makes the move "
+        f"{slower.t_final - traj.t_final:.3g} s longer ({slower.t_final:.3g} s)"
+    )
+
+
+def plan_moves(params: DriveParams, regimes, **kw) -> tuple[dict, dict]:
+    """``(plans, unplanned)``: :func:`default_move` of each regime, and for each regime that
+    cannot be planned the reason (a :class:`PlanningError`'s text), so that one regime out
+    of reach does not stop the others.  ``kw`` goes to :func:`default_move`."""
+    plans, unplanned = {}, {}
+    for regime in regimes:
+        try:
+            plans[regime] = default_move(params, regime, **kw)
+        except PlanningError as e:
+            unplanned[regime] = str(e)
+    return plans, unplanned
+
+
 def default_move(params: DriveParams, regime: int = 1, **kw) -> Trajectory:
     """The move ``dsd validate`` and the pipeline plan when none is given.
 
-    A crank drive: the paper's move through ``regime`` (:func:`plan`).  A fixed-ratio drive
+    A crank drive: the paper's move through ``regime`` (:func:`plan`), from
+    :func:`move_start` (``experiment.phi0``, or the nearest extreme position when the rig
+    rests inside a regime; ``meta["phi_rest"]`` then keeps ``phi0``).  A fixed-ratio drive
     (regime 1 only): :data:`FIXED_RATIO_MOVE` rad of the output forward from its start.
 
     >>> from dsd_fmu.params import DriveParams, nominal
@@ -566,7 +648,12 @@ def default_move(params: DriveParams, regime: int = 1, **kw) -> Trajectory:
     (25.0, 1)
     """
     if not params.fixed_ratio:
-        return plan(params, regime, **kw)
+        start = move_start(params, regime)
+        if start == params.phi0:
+            return plan(params, regime, **kw)
+        tr = plan(params, regime, phi0=start, **kw)
+        tr.meta["phi_rest"] = float(params.phi0)
+        return tr
     if regime != 1:
         raise PlanningError("a fixed-ratio drive has only regime 1")
     phi0 = params.phi0

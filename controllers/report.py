@@ -819,6 +819,8 @@ def render_html(v: ValidationResult) -> str:
         + html.escape(v.plant)
         + f"</code> (back-end: {html.escape(v.backend)})</p>",
     ]
+    for w in v.warnings:
+        h.append(f"<p class='warning'><b>Warning:</b> {html.escape(w)}</p>")
     for note in v.notes:
         h.append(f"<p>{note}</p>")
     for rr in v.regimes:

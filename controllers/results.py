@@ -82,6 +82,8 @@ class ValidationResult:
     mc_case: str = MC_CASE  # the Monte-Carlo's label and source (uniform or covariance)
     mc_source: str = MC_SOURCE
     mc_about: str = MC_ABOUT  # how its plants were made, in words
+    warnings: list = field(default_factory=list)  # what a user must see (thin headroom, ...)
+    unplanned: dict = field(default_factory=dict)  # regime -> why it could not be planned
 
     def regime(self, regime: int) -> RegimeRuns:
         """The nominal runs of one regime."""
@@ -236,6 +238,8 @@ class ValidationResult:
             "plant": self.plant,
             "backend": self.backend,
             "regimes": {str(rr.regime): _regime_json(rr) for rr in self.regimes},
+            "warnings": list(self.warnings),
+            "unplanned": {str(r): why for r, why in self.unplanned.items()},
         }
         rob, mc = self.all_robustness(), self.all_monte_carlo()
         if rob is not None:

@@ -31,9 +31,10 @@ from .campaign import Campaign, spawn_seeds, worker_cached, worker_file
 from .closed_loop import FmuImage, FmuPlant, OpenLoop, PythonPlant, run_closed_loop
 from .metrics import compute_metrics
 from .pid import PDFeedForward, tune_pd
-from .planner import PlanningError, default_move, plan
+from .planner import PlanningError, headroom_warning, plan, plan_moves
 from .report import write_report
 from .results import MC_COV_CASE, MC_COV_SOURCE, RegimeRuns, ValidationResult
+from .trajectory import Trajectory
 
 __all__ = [
     "validate",
@@ -47,6 +48,8 @@ __all__ = [
     "MonteCarloPlants",
     "params_from_fmu",
     "plan_regimes",
+    "as_trajectories",
+    "headroom_warnings",
     "nominal_runs",
     "campaign_tasks",
     "campaign_context",
@@ -161,10 +164,11 @@ class _Plants:
         self.backend = backend
         self.image = image
 
-    def make(self, params):
+    def make(self, params, phi0=None):
+        """A plant at rest at ``phi0`` (the plan's start; None: ``params.phi0``)."""
         if self.backend == "fmu":
-            return FmuPlant(self.image, params)
-        return PythonPlant(params)
+            return FmuPlant(self.image, params, phi0=phi0)
+        return PythonPlant(params, phi0=phi0)
 
     def close(self):
         if self.image is not None:
@@ -228,7 +232,7 @@ def _one_run(
 
 
 def _run(plants, c, model, plant_params, traj, rng, encoder_noise, load_step, t_end):
-    pl = plants.make(plant_params)
+    pl = plants.make(plant_params, traj.meta.get("phi0"))
     m_ext = None
     if load_step:
         t_on = 0.5 * traj.t_final
@@ -349,24 +353,59 @@ def _open_fmu(fmu, base, tmpdir, say) -> tuple[Path, FmuImage]:
         raise UserError(f"{fmu}: not a readable FMU: {e}") from None
 
 
-def plan_regimes(model, regimes, trajectories=None, headroom=None) -> tuple[dict, dict]:
-    """``(trajectories, PD tunings)`` per regime: the given plans, or planned on ``model``
-    (with ``headroom``, a fraction of the supply, instead of ``experiment.u_max``: see
-    :func:`controllers.planner.plan_move`).  Each plan's ``meta`` gains
-    ``t_final_no_headroom``, the end of the same move planned at ``u_max = u_supply``: what
-    the headroom costs in move time."""
-    trajs, tunings = {}, {}
-    for regime in regimes:
-        if trajectories is not None and regime in trajectories:
-            trajs[regime] = trajectories[regime]
-        else:
-            try:
-                trajs[regime] = default_move(model, regime, headroom=headroom)
-            except PlanningError as e:
-                raise PlanningError(f"planning regime {regime} on {model.source}: {e}") from None
-        _cost_of_headroom(model, regime, trajs[regime])
+def plan_regimes(model, regimes, trajectories=None, headroom=None) -> tuple[dict, dict, dict]:
+    """``(trajectories, PD tunings, unplanned)`` per regime: the given plans, or planned on
+    ``model`` (:func:`controllers.planner.plan_moves`: from the nearest extreme position when
+    the rig rests inside a regime; with ``headroom``, a fraction of the supply, instead of
+    ``experiment.u_max``).  ``unplanned`` maps each regime that cannot be planned to the
+    reason; the others go on.  Each plan's ``meta`` gains ``t_final_no_headroom``, the end of
+    the same move planned at ``u_max = u_supply``: what the headroom costs in move time."""
+    given = {r: t for r, t in (trajectories or {}).items() if r in regimes}
+    planned, unplanned = plan_moves(
+        model, [r for r in regimes if r not in given], headroom=headroom
+    )
+    trajs = {r: given[r] if r in given else planned[r] for r in regimes if r not in unplanned}
+    tunings = {}
+    for regime, traj in trajs.items():
+        _cost_of_headroom(model, regime, traj)
         tunings[regime] = tune_pd(model, regime)
-    return trajs, tunings
+    return trajs, tunings, unplanned
+
+
+def as_trajectories(trajectories) -> dict | None:
+    """``{regime: Trajectory}`` of what a caller passed: a dict, a list (or tuple) of
+    :class:`Trajectory` (each one's regime from its ``meta["regime"]``), one Trajectory, or
+    None."""
+    if trajectories is None or isinstance(trajectories, dict):
+        items = (trajectories or {}).items()
+    elif isinstance(trajectories, Trajectory):
+        items = [(trajectories.meta.get("regime"), trajectories)]
+    elif isinstance(trajectories, (list, tuple)):
+        items = [(getattr(t, "meta", {}).get("regime"), t) for t in trajectories]
+    else:
+        raise UserError(
+            "trajectories must be a dict {regime: Trajectory} or a list of Trajectory, got "
+            f"{type(trajectories).__name__}"
+        )
+    out = {}
+    for regime, t in items:
+        if not isinstance(t, Trajectory):
+            raise UserError(f"trajectories: expected a Trajectory, got {type(t).__name__}")
+        if regime not in (1, 2):
+            raise UserError(
+                f"trajectories: a plan for regime {regime!r}; each needs regime 1 or 2 "
+                "(as a dict key, or in its meta['regime'])"
+            )
+        if regime in out:
+            raise UserError(f"trajectories: two plans for regime {regime}")
+        out[int(regime)] = t
+    return out if trajectories is not None else None
+
+
+def headroom_warnings(model, trajs) -> list[str]:
+    """:func:`controllers.planner.headroom_warning` of each plan that has one."""
+    out = [headroom_warning(model, traj) for traj in trajs.values()]
+    return [w for w in out if w]
 
 
 def _cost_of_headroom(model, regime, traj) -> None:
@@ -464,7 +503,10 @@ def validate(
     plant : DriveParams of the true rig (default: ``model``; with ``fmu`` and no ``plant``,
         the FMU's own parameter values).
     fmu : path of a plant FMU; default: built from ``plant`` with :func:`dsd_fmu.build_fmu`.
-    trajectories : ``{regime: Trajectory}`` to track (default: planned on ``model``).
+    trajectories : ``{regime: Trajectory}`` or a list of :class:`Trajectory` (each one's
+        regime from its ``meta["regime"]``) to track (default: planned on ``model``, each
+        regime's paper move from the nearest extreme position; a regime that cannot be
+        planned is listed in ``unplanned`` and the warnings, the others are validated).
     regimes : the regimes to run (default: those of ``trajectories``, else 1 and 2, or 1 for
         a fixed-ratio drive).
     monte_carlo : random plants per regime, U(0.8, 1.2) around ``plant`` (0: none), or
@@ -486,6 +528,7 @@ def validate(
         raise UserError(f"backend must be 'fmu' or 'python', got {backend!r}")
     if not isinstance(monte_carlo, MonteCarloPlants) and monte_carlo < 0:
         raise UserError(f"monte_carlo must be >= 0, got {monte_carlo}")
+    trajectories = as_trajectories(trajectories)
     if regimes is None:
         regimes = (
             tuple(sorted(trajectories)) if trajectories else (1,) if model.fixed_ratio else (1, 2)
@@ -501,12 +544,20 @@ def validate(
                 if plant is None:
                     plant = params_from_fmu(image, model)
             plant = plant if plant is not None else model
-            trajs, tunings = plan_regimes(model, regimes, trajectories, headroom)
+            trajs, tunings, unplanned = plan_regimes(model, regimes, trajectories, headroom)
+            if not trajs:
+                raise PlanningError(
+                    "no regime can be planned on "
+                    f"{model.source}: "
+                    + "; ".join(f"regime {r}: {why}" for r, why in unplanned.items())
+                )
+            for r, why in unplanned.items():
+                say(f"regime {r} is not validated: it cannot be planned: {why}")
             runs = nominal_runs(_Plants(backend, image), model, plant, trajs, tunings, say)
             # robustness and Monte-Carlo runs: independent tasks on the campaign (seeds fixed
             # per task: the result does not depend on the order or the number of workers)
             tasks = campaign_tasks(
-                plant, regimes, robustness=robustness, monte_carlo=monte_carlo, seed=seed
+                plant, tuple(trajs), robustness=robustness, monte_carlo=monte_carlo, seed=seed
             )
             results = (
                 campaign.map(
@@ -545,6 +596,12 @@ def validate(
             else {}
         ),
         notes=_NOTES + ([f"Robustness and Monte-Carlo runs: {campaign.where}."] if tasks else []),
+        warnings=headroom_warnings(model, trajs)
+        + [
+            f"regime {r} is not validated: it cannot be planned: {why}"
+            for r, why in unplanned.items()
+        ],
+        unplanned=unplanned,
     )
 
 

@@ -124,7 +124,7 @@ def register(sub) -> None:
 
 
 def _plan(args) -> int:
-    from controllers.planner import PlanningError, plan, plan_move
+    from controllers.planner import PlanningError, headroom_warning, plan, plan_move
 
     params = load_params(args.params)
     for name in ("phi0", "phi1", "u_max", "dt_out", "headroom"):
@@ -169,6 +169,9 @@ def _plan(args) -> int:
         raise UserError(f"{args.params}: cannot plan this move: {e}") from None
     m = tr.meta
     cost = _cost_of_headroom(params, m, args.dt_out)
+    warning = headroom_warning(params, tr)
+    if warning:  # on standard error, even with --quiet: the plan leaves the feedback nothing
+        print(f"dsd plan: warning: {warning}", file=sys.stderr)
     fb = None
     if args.feedback:
         from controllers.switching import BangBangLaw, simulate_feedback, switching_curve
@@ -208,6 +211,8 @@ def _plan(args) -> int:
             out["headroom_cost"] = m["t_final"] - cost
         if fb is not None:
             out["feedback"] = fb
+        if warning:
+            out["warning"] = warning
         print(json.dumps(out))
     else:
         # the CSV owns standard output with -o -: the summary goes to standard error then

@@ -123,6 +123,8 @@ def _validate(args) -> int:
     finally:
         if bar is not None:
             bar.close()
+    for w in v.warnings:  # even with --quiet
+        print(f"dsd validate: warning: {w}", file=sys.stderr)
     if not args.quiet:
         for rr in v.regimes:
             m = rr.metrics["backstepping"]

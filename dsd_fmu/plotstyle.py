@@ -297,6 +297,7 @@ section.verdict li.weak .sym{color:#b07000} section.verdict .sym{display:inline-
 .grid2{display:grid;grid-template-columns:repeat(auto-fit,minmax(520px,1fr));gap:0 18px}
 code{background:#f1f1f1;padding:0 3px;border-radius:3px}
 p.small{font-size:0.9em;color:#444}
+p.warning{border-left:4px solid #b07000;background:#fff4d6;padding:0.4em 0.8em}
 """
 
 
