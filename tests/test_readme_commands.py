@@ -3,16 +3,19 @@
 The README keeps synopses (``[--option]`` forms) in ``text`` blocks and runnable examples in
 ``sh`` blocks; here every ``sh`` block outside "Set-up" (whose two commands ``test_readme.py``
 and ``.ci/run`` cover) is split into commands (``\\`` continues a line, ``#`` starts a comment),
-and each command runs through bash, in README order, in a fresh directory holding a copy of
-``data/``, with this interpreter's ``dsd`` first on PATH.  Each must exit 0 without a traceback.
-The quick ones (``params``, ``simulate``, ``plan``, ``fmu``, ``--help``) always run; the
-long ones (identify, pipeline, validate, sweep) under the slow mark.
+and each command runs in README order, in a fresh directory holding a copy of ``data/``.  Each
+must exit 0 without a traceback.  The quick ones (``params``, ``simulate``, ``plan``, ``fmu``,
+``--help``) always run, in this process through :func:`dsd_cli.main.main` (the same argument
+vector the shell would pass: 16 interpreter start-ups saved); the long ones (identify,
+pipeline, validate, sweep) under the slow mark, through bash with this interpreter's ``dsd``
+first on PATH (the installed entry point, as a person runs it).
 """
 
 from __future__ import annotations
 
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -64,8 +67,21 @@ def test_readme_sh_blocks_hold_only_dsd_commands():
     assert any("sweep identify" in c for c in cmds)
 
 
-def test_readme_quick_commands(tmp_path):
-    _run_all([c for c in readme_commands() if not _slow(c)], tmp_path)
+def test_readme_quick_commands(tmp_path, monkeypatch, capsys):
+    from dsd_cli.main import main
+
+    shutil.copytree(ROOT / "data", tmp_path / "data")
+    monkeypatch.chdir(tmp_path)
+    for cmd in [c for c in readme_commands() if not _slow(c)]:
+        argv = shlex.split(cmd)
+        assert argv[0] == "dsd" and not set(argv) & {"|", ">", "<", "&&", ";"}, cmd
+        try:
+            rc = main(argv[1:])
+        except SystemExit as e:  # argparse's --help exits 0
+            rc = e.code
+        err = capsys.readouterr().err
+        assert rc == 0, (cmd, rc, err[-2000:])
+        assert "Traceback" not in err, (cmd, err[-2000:])
     assert (tmp_path / "sim2.csv").is_file() and (tmp_path / "DualSmartDrive.fmu").is_file()
 
 
