@@ -51,6 +51,7 @@ __all__ = [
     "closed_loop_log",
     "Effects",
     "moves",
+    "disturbance_of",
 ]
 
 #: The sample rig's truth: every motor and link value differs from nominal by 10-25 %.
@@ -365,12 +366,21 @@ def closed_loop_log(
     effects: Effects | None = None,
     offset_torque=0.0,
     travel=40.0,
+    disturbance=0.0,
+    disturbance_hz=2.0,
 ):
     """One closed-loop record of the fixed-ratio drive ``p`` under the PD loop of
     :data:`CLOSED_LOOP_RIG` (``u = kp kv (r - q) - kv omega``, ``average2`` speed, clipped,
     one-sample delay, quantised encoder): DataFrame ``time, voltage, encoder, reference``
     (the voltage column is the controller's command).  ``effects``: the plant is the
-    two-mass plant of :class:`Effects` instead of the model (rigid, stick/slip)."""
+    two-mass plant of :class:`Effects` instead of the model (rigid, stick/slip).
+
+    ``disturbance`` (V, RMS; the rigid plant only): an unmeasured voltage the drive adds to
+    the command (supply ripple, a load torque per volt), white noise low-passed at
+    ``disturbance_hz`` (first order).  The loop rejects it; an open-loop simulation from the
+    logged command does not see it and drifts (:func:`disturbance_of`)."""
+    if disturbance and effects is not None:
+        raise ValueError("disturbance: only on the rigid plant (effects=None)")
     rng = np.random.default_rng(seed)
     dt = 1.0 / rate
     n = int(round(duration * rate))
@@ -378,6 +388,9 @@ def closed_loop_log(
     cpr = p.encoder.counts_per_rev
     q = 2 * np.pi / cpr
     ref_c = moves(t, rng, travel) / q
+    u_off = offset_torque / (p.motor.k_m / p.motor.R_M) + disturbance_of(
+        n, dt, disturbance, disturbance_hz, np.random.default_rng([seed, 1])
+    )
     m = p.motor
     K = (p.geometry.K_G * p.geometry.K_D) ** 2
     KMb, KMa = m.k_m / m.R_M, m.b_M + m.k_E * m.k_m / m.R_M
@@ -394,9 +407,7 @@ def closed_loop_log(
     ks = wr * wr / (1 / Jm + 1 / Jl)
     cs = 2 * e.damping * wr / (1 / Jm + 1 / Jl)
     if rigid:
-        counts, ucmd = _pd_model(
-            p.vector(), ref_c, n, dt, 8, kp, kv, u_limit, cpr, offset_torque / KMb
-        )
+        counts, ucmd = _pd_model(p.vector(), ref_c, n, dt, 8, kp, kv, u_limit, cpr, u_off)
     else:
         counts, ucmd = _pd_truth(
             np.zeros(4),
@@ -431,9 +442,31 @@ def closed_loop_log(
     )
 
 
+def disturbance_of(n, dt, rms, hz, rng) -> np.ndarray:
+    """``n`` samples of white noise low-passed at ``hz`` (first order, started in its
+    stationary state), scaled to ``rms``; zeros for ``rms = 0``.
+
+    >>> d = disturbance_of(200_000, 1e-3, 0.5, 2.0, np.random.default_rng(0))
+    >>> round(float(np.sqrt(np.mean(d**2))), 1), disturbance_of(3, 1e-3, 0.0, 2.0, None)
+    (0.5, array([0., 0., 0.]))
+    """
+    if rms == 0:
+        return np.zeros(n)
+    a = math.exp(-2.0 * math.pi * hz * dt)
+    w = rng.standard_normal(n) * math.sqrt(1.0 - a * a)
+    w[0] = rng.standard_normal()
+    d = np.empty(n)
+    d[0] = w[0]
+    for k in range(1, n):
+        d[k] = a * d[k - 1] + w[k]
+    return rms * d
+
+
 @numba.njit(cache=True)
 def _pd_model(P, ref_c, n, dt, nsub, kp, kv, lim, cpr, u_off):
-    """The PD loop on the model plant (:func:`dsd_fmu.simulate.substep`, stick/slip)."""
+    """The PD loop on the model plant (:func:`dsd_fmu.simulate.substep`, stick/slip); the
+    drive sees the command one sample late plus ``u_off[k]`` (V: the offset torque per volt
+    and the disturbance)."""
     q = 2.0 * math.pi / cpr
     counts = np.empty(n)
     ucmd = np.empty(n)
@@ -451,6 +484,6 @@ def _pd_model(P, ref_c, n, dt, nsub, kp, kv, lim, cpr, u_off):
         ucmd[k] = u
         q2, q1 = q1, qk
         for _ in range(nsub):
-            p, o = substep(p, o, u_prev + u_off, 0.0, P, h)
+            p, o = substep(p, o, u_prev + u_off[k], 0.0, P, h)
         u_prev = u
     return counts, ucmd
