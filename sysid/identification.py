@@ -63,7 +63,7 @@ from .kalman import KalmanEstimate, smooth_log
 from .logs import Log, read_log
 from .model import physical_name
 from .output_error import OutputErrorFit, fit_output_error, simulate_log
-from .choice import Choice, choose, held_out_rms
+from .choice import Choice, Criterion, decide, held_out_folds
 from .physical import SCALE, Plan, _row, make_plan, physical_table, scale_mode
 from .zero import shifted
 from .rig import Rig
@@ -716,13 +716,24 @@ def choice_stage(logset: LogSet, inv: InverseStage, oe: OutputErrorFit, say=_NO_
     r = inv.result
     seg = off[r.row_log] + r.row_k // np.asarray(L)[r.row_log]
     xs = [res.x0(r.without(np.isin(seg, f))) for f in oe.folds]
-    scores = {
-        "inverse": held_out_rms(res, xs, oe.folds),
-        "output_error": held_out_rms(res, oe.fold_x, oe.folds),
-    }
-    c = choose(scores, unit="counts")
+    c = decide(
+        _open_loop_criterion(res, {"inverse": xs, "output_error": oe.fold_x}, oe.folds), False
+    )
     say(f"reported: {c.reason}")
     return c
+
+
+def _open_loop_criterion(res, cands: dict, folds) -> Criterion:
+    """The held-out segment-wise open-loop simulation error of each candidate's fold
+    estimates ``cands[method]`` (:func:`sysid.choice.held_out_folds`)."""
+    per = {m: held_out_folds(res, xs, folds) for m, xs in cands.items()}
+    return Criterion(
+        "open_loop_segments",
+        "held-out segment-wise simulation error (RMS counts)",
+        "counts",
+        {m: v[0] for m, v in per.items()},
+        next(iter(per.values()))[1],
+    )
 
 
 def _merge(chosen: Physical, by_method: dict[str, Physical]) -> list[dict]:
@@ -786,11 +797,12 @@ def closed_loop_choice(
 ) -> Choice:
     """Stage ``choice`` with a declared controller: the inverse, output-error and DIDIM
     estimates, each re-estimated without a fold (log halves; DIDIM refitted on the rest),
-    scored by the held-out segment-wise simulation error as without a controller
-    (:mod:`sysid.choice`).  The loop simulated with the controller from the logged
-    reference over each fold is reported beside (``detail``: the voltage's RMS against the
-    logged one): it does not rank them well, since where a loop with dry friction comes to
-    rest within its dead band is not reproducible by any model."""
+    scored by simulating the loop with the declared controller from the logged reference
+    over the fold, as DIDIM does (:func:`sysid.closed_loop.closed_loop_rms`): the simulated
+    controller voltage against the logged one decides (:func:`sysid.choice.decide`, DIDIM
+    where it cannot tell them apart); the simulated encoder against the measured one and
+    the open-loop segment-wise error are shown beside it, not deciding (an open-loop
+    simulation of a record whose loop held the axis drifts with what the loop rejected)."""
     from .closed_loop import closed_loop_rms, fit_didim
 
     P0 = rig.template().vector()
@@ -812,17 +824,35 @@ def closed_loop_choice(
         except IdentificationError:
             th = cl.fit.theta
         cands["didim"].append(res.x0(th))
-    scores = {m: held_out_rms(res, xs, oe.folds) for m, xs in cands.items()}
-    c = choose(scores, unit="counts")
-    loop = {}
+    volts, counts = {}, {}
     for m, xs in cands.items():
-        ss, n = 0.0, 0
-        for x, span in zip(xs, spans):
-            u_rms, _ = closed_loop_rms(res.unpack(x), P0, cl.records, spec, delay, [span])
-            ss += u_rms**2 * (span[2] - span[1])
-            n += span[2] - span[1]
-        loop[m] = math.sqrt(ss / max(n, 1))
-    c.detail = {"closed_loop_voltage_rms": loop}
+        loop = [
+            closed_loop_rms(res.unpack(x), P0, cl.records, spec, delay, [s])
+            for x, s in zip(xs, spans)
+        ]
+        volts[m], counts[m] = [v for v, _ in loop], [q for _, q in loop]
+    sizes = [b - a for _, a, b in spans]
+    what = f"closed loop with the declared controller ({spec.kind})"
+    c = decide(
+        Criterion(
+            "closed_loop_voltage",
+            f"held-out {what}: controller voltage against the logged one (RMS V)",
+            "V",
+            volts,
+            sizes,
+        ),
+        True,
+        others=(
+            Criterion(
+                "closed_loop_encoder",
+                f"held-out {what}: encoder against the measured one (RMS counts)",
+                "counts",
+                counts,
+                sizes,
+            ),
+            _open_loop_criterion(res, cands, oe.folds),
+        ),
+    )
     say(f"reported: {c.reason}")
     return c
 
