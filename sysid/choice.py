@@ -244,15 +244,17 @@ def decide(crit: Criterion, closed_loop: bool, others=()) -> Choice:
         names = ", ".join(
             f"{LABEL.get(m, m)} {scores[m]:.4g} +- {se[m]:.2g}{u}" for m in (best, *tied)
         )
-        why = (
-            "DIDIM, which models the loop the record came from, is reported"
-            if method == "didim" and closed_loop
-            else f"the lowest, {LABEL.get(method, method)}, is reported"
+        noise = (
+            f"the held-out folds cannot tell {names} apart (paired differences within "
+            f"{SEPARATION:g} standard errors of their fold-to-fold spread)"
         )
-        reason = (
-            f"the held-out folds cannot tell {names} apart (differences within "
-            f"{SEPARATION:g} standard errors of their fold-to-fold spread): {why}"
-        )
+        loop = f"{LABEL[method]}, which models the loop the record came from, is reported"
+        if method != best:
+            reason = f"{noise}: {loop}"
+        elif closed_loop and method == "didim":
+            reason = f"{base.reason}; but {noise}: {loop}"
+        else:
+            reason = f"{base.reason}; but {noise}, and the lowest is reported"
     return Choice(
         method,
         scores,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from sysid.choice import choose, fold_rows
+from sysid.choice import Criterion, choose, decide, fold_rows, held_out_rms, prefer
 from sysid.identification import identify
 from sysid.rig import load_rig
 from sysid.synth import RIG_TOML, true_params, write_logs
@@ -72,3 +72,49 @@ def test_a_refinement_that_predicts_worse_is_not_reported():
     assert choose({"inverse": 2.0, "output_error": float("nan")}).method == "inverse"
     c = choose({"inverse": 2.0, "output_error": 1.0, "didim": 1.5}, unit="counts")
     assert c.method == "output_error" and "1 counts against 2 for inverse LS" in c.reason
+
+
+def test_an_open_loop_record_is_chosen_as_before(res):
+    """No controller declared: one criterion, the held-out segment-wise simulation error,
+    and the lowest score wins, exactly as the rule before closed-loop records were judged in
+    closed loop (recomputed here with the pooled :func:`held_out_rms` from each method's
+    fold estimates)."""
+    c, oe, r, inv = res.choice, res.oe, res.oe.residual, res.inverse
+    assert not c.closed_loop and c.decided_by == "open_loop_segments" and len(c.criteria) == 1
+    off = np.cumsum([0] + [len(a) for a in r.seg_starts])[:-1]
+    seg = off[inv.row_log] + inv.row_k // np.asarray(r.seg_len)[inv.row_log]
+    xs = [r.x0(inv.without(np.isin(seg, f))) for f in oe.folds]
+    old = {
+        "inverse": held_out_rms(r, xs, oe.folds),
+        "output_error": held_out_rms(r, oe.fold_x, oe.folds),
+    }
+    assert c.method == choose(old).method == "output_error"
+    for m, v in old.items():
+        assert c.scores[m] == pytest.approx(v, rel=1e-12)
+    se = c.criteria[0].std_errors
+    assert all(np.isfinite(v) and v > 0 for v in se.values())
+    assert res.params.identification["choice"]["record"] == "open loop"
+
+
+def test_within_the_noise_the_data_decide():
+    """Scores within two standard errors of their fold-to-fold spread: DIDIM on a
+    closed-loop record, the lowest on an open-loop one; told apart: the lowest on both."""
+    tied = {"inverse": [1.0, 2.0, 1.5, 3.0], "didim": [1.1, 2.2, 1.4, 3.3]}
+    clear = {"inverse": [1.0, 2.0, 1.5, 3.0], "didim": [1.2, 2.3, 1.7, 3.4]}
+    for folds, closed, method, apart in (
+        (tied, True, "didim", False),
+        (tied, False, "inverse", False),
+        (clear, True, "inverse", True),
+        (clear, False, "inverse", True),
+    ):
+        c = decide(Criterion("k", "a criterion", "V", folds), closed)
+        assert (c.method, c.distinguishable) == (method, apart), (folds, closed, c.reason)
+        assert ("cannot tell" in c.reason) == (not apart)
+    # a candidate that diverged on a fold is told apart; one fold has no spread to judge by
+    inf = Criterion("k", "k", "V", {"inverse": [1.0, float("inf")], "didim": [1.1, 1.2]})
+    assert inf.separated("inverse", "didim") and decide(inf, True).method == "didim"
+    one = Criterion("k", "k", "V", {"inverse": [1.0], "didim": [1.1]})
+    assert not one.separated("inverse", "didim") and decide(one, True).method == "didim"
+    assert prefer("output_error", ["inverse"], closed_loop=True) == "output_error"
+    with pytest.raises(ValueError, match="the same folds"):
+        Criterion("k", "k", "V", {"inverse": [1.0, 2.0], "didim": [1.1]})

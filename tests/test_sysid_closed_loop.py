@@ -24,13 +24,13 @@ M0 = 0.002
 K2 = (66.0 * 3.0) ** 2
 
 
-def _logs(d, effects=None, n=3, duration=12.0):
+def _logs(d, effects=None, n=3, duration=12.0, seeds=None, disturbance=0.0):
     p = closed_loop_truth()
     paths = []
-    for s in range(1, n + 1):
-        closed_loop_log(p, s, duration=duration, effects=effects, offset_torque=M0).to_csv(
-            d / f"cl{s}.csv", index=False
-        )
+    for s in seeds or range(1, n + 1):
+        closed_loop_log(
+            p, s, duration=duration, effects=effects, offset_torque=M0, disturbance=disturbance
+        ).to_csv(d / f"cl{s}.csv", index=False)
         paths.append(d / f"cl{s}.csv")
     (d / "rig.toml").write_text(CLOSED_LOOP_RIG)
     return p, paths
@@ -75,9 +75,14 @@ def right(tmp_path_factory):
 
 def test_model_right_reported_within_1_and_3_percent(right):
     p, res = right
-    assert res.choice.method in ("output_error", "didim")
-    assert set(res.choice.scores) == {"inverse", "output_error", "didim"}
-    assert "held-out" in res.choice.criterion and "predicts the held-out folds" in res.choice.reason
+    # judged in closed loop: the output error and DIDIM predict the loop equally well (within
+    # the folds' noise), so DIDIM, which models the loop, is reported
+    c = res.choice
+    assert c.method == "didim" and c.decided_by == "closed_loop_voltage", c.reason
+    assert set(c.scores) == {"inverse", "output_error", "didim"}
+    assert "held-out closed loop" in c.criterion and c.unit == "V"
+    assert not c.distinguishable and "cannot tell" in c.reason and "models the loop" in c.reason
+    assert c.scores["inverse"] > c.scores["didim"]  # the inverse estimate's bias shows
     err = _errors(res, p, res.choice.method)
     assert abs(err["J"]) < 0.01 and abs(err["M_FR"]) < 0.03, err
     # DIDIM itself (the zero-order-hold regressor, the offset inside the simulated loop)
@@ -98,13 +103,52 @@ def test_model_right_reported_within_1_and_3_percent(right):
 
 
 def test_model_lacks_flexibility_and_asymmetric_friction(tmp_path):
-    """A flexible load (40 Hz) and +-15 % asymmetric dry friction: the reported inertia and
-    dry friction are no further from the truth than the inverse estimate's."""
+    """A flexible load (40 Hz) and +-15 % asymmetric dry friction: the reported estimate
+    predicts the held-out loop no worse than any other, and its inertia is no further from
+    the truth than the inverse estimate's.  (Its dry friction may be: DIDIM, which the
+    closed-loop criterion reports here, trades it against the missing mode, -12 % against
+    the inverse's +9 %; the criterion cannot see that, and the old open-loop one was noise.)"""
     p, paths = _logs(tmp_path, effects=Effects(gain=1.0))
     res = identify(paths[:2], load_rig(tmp_path / "rig.toml"), starts=1)
-    rep, inv = _errors(res, p, res.choice.method), _errors(res, p, "inverse")
-    for k in ("J", "M_FR"):
-        assert abs(rep[k]) <= abs(inv[k]) + 1e-3, (k, rep, inv)
+    c = res.choice
+    assert c.decided_by == "closed_loop_voltage"
+    assert c.scores[c.method] == min(c.scores.values()) or not c.distinguishable
+    rep, inv = _errors(res, p, c.method), _errors(res, p, "inverse")
+    assert abs(rep["J"]) <= abs(inv["J"]) + 1e-3, (rep, inv)
+
+
+@pytest.fixture(scope="module")
+def drifting(tmp_path_factory):
+    """A PD loop on a plant that drifts in open loop: the drive adds an unmeasured 0.01 V
+    (RMS, low-passed at 2 Hz) to the command, which the loop rejects and an open-loop
+    simulation from the logged command does not see."""
+    d = tmp_path_factory.mktemp("drifting")
+    p, paths = _logs(d, seeds=(11, 12), disturbance=0.01)
+    return p, identify(paths, load_rig(d / "rig.toml"), starts=1)
+
+
+def test_closed_loop_record_is_judged_in_closed_loop(drifting):
+    """The reported estimate is DIDIM's, within 1 % of the truth (inertia and dry friction),
+    chosen by the held-out loop simulated with the declared controller; the open-loop
+    segment-wise error is shown, not used: it drifts to many times the closed-loop error."""
+    p, res = drifting
+    c = res.choice
+    assert c.method == "didim" and c.closed_loop and c.decided_by == "closed_loop_voltage"
+    err = _errors(res, p, "didim")
+    assert abs(err["J"]) < 0.01 and abs(err["M_FR"]) < 0.01, err
+    # what is reported is DIDIM's, in the table and the parameter file
+    t = res.to_pandas().set_index("name")
+    assert (t["estimate"] == t["didim_estimate"]).all()
+    crit = {k.key: k for k in c.criteria}
+    assert list(crit) == ["closed_loop_voltage", "closed_loop_encoder", "open_loop_segments"]
+    for m in ("inverse", "output_error", "didim"):
+        assert crit["open_loop_segments"].scores[m] > 4 * crit["closed_loop_encoder"].scores[m]
+        assert all(np.isfinite(k.std_errors[m]) and k.std_errors[m] > 0 for k in c.criteria)
+    ident = res.params.identification["choice"]
+    assert ident["method"] == "didim" and ident["decided_by"] == "closed_loop_voltage"
+    assert ident["record"] == "closed loop"
+    assert set(ident["criteria"]["open_loop_segments"]["scores"]) == set(c.scores)
+    assert ident["distinguishable"] == c.distinguishable
 
 
 def _fails(tmp_path, capsys, rig_text, logs, *match):
