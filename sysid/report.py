@@ -401,9 +401,52 @@ def _methods_section(res) -> str:
     return (
         "<h2 id='methods'>Estimates by method</h2>"
         + why
+        + _criteria_table(res.choice, [m for m, _ in methods])
         + html_table(out, cols, marks=marks)
         + "<p class='small'>Each method's estimate with its 95 % interval; the reported "
         "one (bold) is the one that predicts held-out data best.</p>"
+    )
+
+
+def _criteria_table(choice, methods) -> str:
+    """Every held-out criterion (columns) with every method's score and its standard error
+    from the fold-to-fold spread (rows); the deciding criterion marked, and whether it told
+    the methods apart (:mod:`sysid.choice`)."""
+    if choice is None or not choice.criteria:
+        return ""
+    names = dict(_METHODS)
+    rows = []
+    for m in methods:
+        row = {"method": Html(f"<b>{names[m]}</b>" if m == choice.method else names[m])}
+        for c in choice.criteria:
+            v, se = c.scores.get(m), c.std_errors.get(m)
+            txt = "-" if v is None else ("diverged" if not math.isfinite(v) else eng(v, 4))
+            if v is not None and math.isfinite(v) and se is not None and math.isfinite(se):
+                txt += f" <span class='small'>&plusmn; {eng(se, 2)}</span>"
+            row[c.key] = Html(f"<b>{txt}</b>" if m == choice.method else txt)
+        rows.append(row)
+    cols = [("method", "method", "")] + [
+        (c.key, c.label + (" [decided]" if c.key == choice.decided_by else ""), "")
+        for c in choice.criteria
+    ]
+    record = (
+        "closed-loop record (the rig file declares the controller)"
+        if choice.closed_loop
+        else "open-loop record"
+    )
+    told = (
+        "it told the reported method from every other (paired fold-by-fold differences of at "
+        "least two standard errors)"
+        if choice.distinguishable
+        else "it could <b>not</b> tell them apart (paired fold-by-fold differences within two "
+        "standard errors), so the method whose assumptions match the data is reported"
+        + (": DIDIM, which models the loop" if choice.closed_loop else ": the lowest score")
+    )
+    return (
+        html_table(rows, cols)
+        + f"<p class='small'>Held-out folds (log halves, each estimate refitted without its "
+        f"fold); score &plusmn; standard error from the fold-to-fold spread; {record}: the "
+        f"criterion marked [decided] chose, and {told}. The others are shown, not used.</p>"
     )
 
 

@@ -9,12 +9,14 @@ estimates all reported with intervals, the reported one chosen by held-out predi
 right where the model is, never worse than the inverse estimate where it is not, and bad
 input refused naming file and key."""
 
+import html
 import math
 
 import numpy as np
 import pytest
 
 from dsd_cli.main import main
+from dsd_fmu.plotstyle import eng
 from sysid.closed_loop import pd_voltage
 from sysid.identification import identify
 from sysid.rig import ControllerSpec, load_rig
@@ -225,3 +227,24 @@ def test_bad_controller_input(tmp_path, capsys):
         "missing column 'reference'",
         "declares the [controller]",
     )
+
+
+def test_the_page_shows_every_criterion_with_every_method(drifting):
+    """The identification page: a table of every held-out criterion (columns) with every
+    method's score and standard error (rows), the deciding criterion marked and whether it
+    could tell the methods apart."""
+    from sysid.report import render_html
+
+    _, res = drifting
+    page = render_html(res)
+    c = res.choice
+    head = page.index("Estimates by method")
+    table = page[head : page.index("</table>", head)]
+    for k in c.criteria:
+        assert html.escape(k.label) in table
+        for v in k.scores.values():
+            assert eng(v, 4) in table
+    assert table.count("[decided]") == 1 and f"{html.escape(c.criterion)} [decided]" in table
+    assert table.count("<tr>") == 1 + 3  # the header and one row per method
+    told = "could <b>not</b> tell them apart" in page
+    assert told == (not c.distinguishable) and "closed-loop record" in page
