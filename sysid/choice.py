@@ -28,8 +28,8 @@ against the logged one decides, the simulated encoder and the open-loop segment-
 are shown beside it (:class:`Criterion`, every method's score on every criterion).
 
 **Within the noise.**  A criterion tells two candidates apart when their fold-by-fold score
-difference is at least :data:`SEPARATION` standard errors of its fold-to-fold spread
-(:meth:`Criterion.separated`, a paired comparison over the folds).  Where it cannot, the
+difference (relative: the log of the ratio) is at least :data:`SEPARATION` standard errors of
+its fold-to-fold spread (:meth:`Criterion.separated`, a paired comparison over the folds).  Where it cannot, the
 Choice says so, and :func:`prefer` picks among the tied ones by what the data are: DIDIM on a
 closed-loop record (the one method that models the loop), the lowest score (the rule above)
 on an open-loop one.
@@ -60,6 +60,7 @@ __all__ = [
     "decide",
     "prefer",
     "SEPARATION",
+    "SIGN_FOLDS",
     "held_out_folds",
     "folds_of",
     "fold_rows",
@@ -80,6 +81,8 @@ LABEL = {
 #: Standard errors (of the fold-to-fold spread of a paired score difference) below which a
 #: criterion cannot tell two candidates apart.
 SEPARATION = 2.0
+#: Folds from which one candidate better on every fold is told apart whatever the spread.
+SIGN_FOLDS = 6
 
 
 @dataclass
@@ -123,11 +126,19 @@ class Criterion:
     def separated(self, a: str, b: str) -> bool:
         """Whether the criterion tells ``a`` from ``b``: their fold-by-fold difference is at
         least :data:`SEPARATION` standard errors of its spread from 0 (a paired
-        comparison), or one diverged on a fold where the other did not."""
+        comparison), or one diverged on a fold where the other did not, or every one of at
+        least :data:`SIGN_FOLDS` folds favours the same one (a sign test: by chance at most
+        ``2^(1 - n)``, 1/32).
+
+        The difference is relative, ``log(a_f/b_f)`` (absolute where a score is 0): folds
+        differ in how hard they are to predict (a fast move, a simulation that diverges to
+        1e67 counts on one fold and 1e3 on the next), and a ratio weighs each fold alike."""
         fa, fb = self.folds[a], self.folds[b]
         if not (np.all(np.isfinite(fa)) and np.all(np.isfinite(fb))):
             return bool(np.all(np.isfinite(fa)) != np.all(np.isfinite(fb)))
-        d = fa - fb
+        d = np.log(fa / fb) if np.all(fa > 0) and np.all(fb > 0) else fa - fb
+        if d.size >= SIGN_FOLDS and (np.all(d > 0) or np.all(d < 0)):
+            return True
         se = _se(d)
         if not np.isfinite(se):
             return False
@@ -245,7 +256,7 @@ def decide(crit: Criterion, closed_loop: bool, others=()) -> Choice:
             f"{LABEL.get(m, m)} {scores[m]:.4g} +- {se[m]:.2g}{u}" for m in (best, *tied)
         )
         noise = (
-            f"the held-out folds cannot tell {names} apart (paired differences within "
+            f"the held-out folds cannot tell {names} apart (paired relative differences within "
             f"{SEPARATION:g} standard errors of their fold-to-fold spread)"
         )
         loop = f"{LABEL[method]}, which models the loop the record came from, is reported"

@@ -435,10 +435,10 @@ def _criteria_table(choice, methods) -> str:
         else "open-loop record"
     )
     told = (
-        "it told the reported method from every other (paired fold-by-fold differences of at "
+        "it told the reported method from every other (paired fold-by-fold relative differences of at "
         "least two standard errors)"
         if choice.distinguishable
-        else "it could <b>not</b> tell them apart (paired fold-by-fold differences within two "
+        else "it could <b>not</b> tell them apart (paired fold-by-fold relative differences within two "
         "standard errors), so the method whose assumptions match the data is reported"
         + (": DIDIM, which models the loop" if choice.closed_loop else ": the lowest score")
     )

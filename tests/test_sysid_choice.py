@@ -113,6 +113,11 @@ def test_within_the_noise_the_data_decide():
     # a candidate that diverged on a fold is told apart; one fold has no spread to judge by
     inf = Criterion("k", "k", "V", {"inverse": [1.0, float("inf")], "didim": [1.1, 1.2]})
     assert inf.separated("inverse", "didim") and decide(inf, True).method == "didim"
+    # better on each of 6 folds: told apart, however wild the spread (a diverging simulation)
+    wild = [1e67, 2e3, 5e8, 1e3, 7e9, 1e4]
+    sign = Criterion("k", "k", "counts", {"inverse": wild, "output_error": [150.0] * 6})
+    assert sign.separated("inverse", "output_error") and decide(sign, False).distinguishable
+    assert not Criterion("k", "k", "c", {"a": wild[:4], "b": [150.0] * 4}).separated("a", "b")
     one = Criterion("k", "k", "V", {"inverse": [1.0], "didim": [1.1]})
     assert not one.separated("inverse", "didim") and decide(one, True).method == "didim"
     assert prefer("output_error", ["inverse"], closed_loop=True) == "output_error"
