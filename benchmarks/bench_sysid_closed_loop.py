@@ -14,7 +14,9 @@ Two 20 s records fitted, a third held out.  Cases (``sysid.synth.Effects``):
 
 Printed per case and method (inverse LS, output error, DIDIM) the error of the inertia
 ``J_M + J_1/(K_G K_D)^2``, the link viscous ``b_1``, the dry friction ``M_FR1`` and the offset
-against the truth, the held-out segment-wise score, which one is reported, and the
+against the truth, the held-out scores (the loop simulated with the declared controller:
+its voltage, which decides; the open-loop segment-wise error, shown), which one is reported
+(``*``: the closed-loop criterion could not tell it from another, DIDIM preferred), and the
 closed-loop validation on the held-out record.  With a gain error every physical value the
 logs give is the truth divided by the gain (the motor constants are fixed): the column
 ``/gain`` is the error against that.
@@ -75,17 +77,18 @@ def run_case(name, effects, d):
         }
         err = {k: 100 * (est[k] / truth[k] - 1) for k in truth}
         seen = {k: 100 * (est[k] * gain / truth[k] - 1) for k in ("J", "M_FR")}
-        rows.append((m, err, seen, res.choice.scores[m]))
+        crit = {c.key: c.scores[m] for c in res.choice.criteria}
+        rows.append((m, err, seen, crit))
     v = res.validation[0]
     return res, rows, wall, v
 
 
 def main():
     print(
-        "| case | method | J | b_1 | M_FR1 | M_0 | J /gain | M_FR /gain | held-out RMS "
-        "(counts) | reported |"
+        "| case | method | J | b_1 | M_FR1 | M_0 | J /gain | M_FR /gain | held-out loop "
+        "voltage (V) | held-out open-loop segments (counts) | reported |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     notes = []
     with tempfile.TemporaryDirectory() as tmp:
         for name, eff in CASES.items():
@@ -93,11 +96,13 @@ def main():
             d.mkdir()
             res, rows, wall, v = run_case(name, eff, d)
             for m, err, seen, score in rows:
-                mark = "**yes**" if m == res.choice.method else ""
+                tied = "" if res.choice.distinguishable else "*"
+                mark = f"**yes**{tied}" if m == res.choice.method else ""
                 print(
                     f"| {name} | {m} | {err['J']:+.2f} % | {err['b_1']:+.0f} % | "
                     f"{err['M_FR']:+.2f} % | {err['M_0']:+.1f} % | {seen['J']:+.2f} % | "
-                    f"{seen['M_FR']:+.2f} % | {score:.3g} | {mark} |"
+                    f"{seen['M_FR']:+.2f} % | {score['closed_loop_voltage']:.3g} | "
+                    f"{score['open_loop_segments']:.3g} | {mark} |"
                 )
             notes.append(
                 f"{name}: {wall:.1f} s; held-out record in closed loop: position "

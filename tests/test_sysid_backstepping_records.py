@@ -417,13 +417,18 @@ def measure(offset=True, governor=False):
         Backstepping.__init__ = real
     t = res.to_pandas().set_index("name")
     print(f"offset {offset}, governor {governor}: {wall:.1f} s, reported {res.choice.method}")
-    print("| method | J | M_FR1 | b_1 | held-out RMS (counts) |\n|---|---|---|---|---|")
+    print(f"  {res.choice.reason}")
+    print(
+        "| method | J | M_FR1 | b_1 | held-out loop voltage (V) | held-out open-loop segments "
+        "(counts) |\n|---|---|---|---|---|---|"
+    )
+    crit = {c.key: c.scores for c in res.choice.criteria}
     for m in ("inverse", "output_error", "didim"):
         err = _errors(res, p, m)
         b = t.loc["link.regime1.b", f"{m}_estimate"] / p.regime1.b - 1
         print(
             f"| {m} | {100 * err['J']:+.3f} % | {100 * err['M_FR']:+.2f} % | {100 * b:+.0f} % "
-            f"| {res.choice.scores[m]:.3g} |"
+            f"| {crit['closed_loop_voltage'][m]:.3g} | {crit['open_loop_segments'][m]:.3g} |"
         )
     v = res.validation[0]
     print(
