@@ -59,6 +59,7 @@ def test_seeds_do_not_depend_on_the_order():
     assert not np.array_equal(a[0], a[1])
 
 
+@pytest.mark.slow  # a cluster of worker processes: seconds to start on 2 cores
 def test_local_cluster_equals_serial_and_leaves_nothing(monkeypatch):
     """Monte-Carlo rows bit-identical serial vs a LocalCluster of 2 processes; after the
     command no worker process and no file in the temporary directory remain."""
@@ -90,6 +91,7 @@ def test_local_cluster_equals_serial_and_leaves_nothing(monkeypatch):
     assert set(_children()) <= before and not [q for q in pids if q and psutil.pid_exists(q)]
 
 
+@pytest.mark.slow  # a cluster of worker processes: seconds to start on 2 cores
 def test_cli_scheduler_address_equals_serial_through_the_fmu(tmp_path, scheduler):
     """``dsd validate --scheduler ADDRESS`` (the FMU sent to the workers as bytes) against
     ``--serial``: identical Monte-Carlo and robustness tables and metrics.json numbers."""
@@ -127,6 +129,7 @@ def test_cli_scheduler_address_equals_serial_through_the_fmu(tmp_path, scheduler
     assert "Dask scheduler tcp://" in (outs["dask"] / "report.html").read_text()
 
 
+@pytest.mark.slow  # a cluster of worker processes: seconds to start on 2 cores
 def test_files_reach_the_workers_as_bytes(scheduler):
     data = os.urandom(4096)
     with Campaign(scheduler) as c:
@@ -138,6 +141,7 @@ def test_files_reach_the_workers_as_bytes(scheduler):
     assert len({path for _, path in got}) <= 2
 
 
+@pytest.mark.slow  # a cluster of worker processes: seconds to start on 2 cores
 def test_campaigns_sharing_a_cluster_release_only_their_own(scheduler):
     with Campaign(scheduler) as a:
         pa = a.map(_read_back, [1, 2], context={"data": b"A"})
@@ -154,6 +158,7 @@ def _read_back(ctx, i):
     return p.read_bytes(), str(p)
 
 
+@pytest.mark.slow  # a cluster of worker processes: seconds to start on 2 cores
 def test_progress_ticks_each_run_once(scheduler):
     seen = []
     with Campaign(scheduler) as c:
@@ -163,6 +168,7 @@ def test_progress_ticks_each_run_once(scheduler):
     assert got == [0, 2, 4, 8, 10] and sorted(seen) == list("abcde")
 
 
+@pytest.mark.slow  # a cluster of worker processes: seconds to start on 2 cores
 def test_a_failing_run_raises_its_error(scheduler):
     with Campaign(scheduler) as c:
         with pytest.raises(UserError, match="run 3 is bad"):
@@ -185,6 +191,7 @@ def test_serial_map_and_release(tmp_path):
     assert release_worker() == 0
 
 
+@pytest.mark.slow  # a cluster of worker processes: seconds to start on 2 cores
 def test_progress_bar_on_stderr_and_quiet(tmp_path, capsys, scheduler):
     argv = [
         "validate",

@@ -39,6 +39,7 @@ def _sweep(rig, paths, out, *extra):
     )
 
 
+@pytest.mark.slow  # a local cluster and three identifications
 def test_sweep_dask_equals_serial_and_single_identify(tmp_path, logs):
     rig, paths = logs
     assert _sweep(rig, paths, tmp_path / "dask") == 0  # default: local cluster
