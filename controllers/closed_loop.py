@@ -32,6 +32,7 @@ True
 
 from __future__ import annotations
 
+import inspect
 import math
 import shutil
 import tempfile
@@ -397,13 +398,32 @@ class ClosedLoopResult:
         )
 
 
-def _as_fun(m_ext) -> Callable[[float], float]:
+def _as_fun(m_ext) -> Callable[[float, Measurement], float]:
+    """``m_ext`` of :func:`run_closed_loop` as a function of ``(t, measurement)``: a number,
+    a function of time, or a function of time and the plant's :class:`Measurement` (two
+    positional parameters without defaults, e.g. a load of :mod:`controllers.loads`)."""
     if m_ext is None:
-        return lambda t: 0.0
+        return lambda t, y: 0.0
     if callable(m_ext):
-        return m_ext
+        if _n_required(m_ext) >= 2:
+            return m_ext
+        return lambda t, y: m_ext(t)
     v = float(m_ext)
-    return lambda t: v
+    return lambda t, y: v
+
+
+def _n_required(f) -> int:
+    """Positional parameters of ``f`` without a default (2 for ``lambda t, y: ...``)."""
+    try:
+        sig = inspect.signature(f)
+    except (TypeError, ValueError):
+        return 1
+    kinds = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    return sum(
+        1
+        for q in sig.parameters.values()
+        if q.kind in kinds and q.default is inspect.Parameter.empty
+    )
 
 
 def run_closed_loop(
@@ -414,7 +434,7 @@ def run_closed_loop(
     *,
     t_end: float | None = None,
     settle: float = 0.3,
-    m_ext: float | Callable[[float], float] | None = None,
+    m_ext: float | Callable[[float], float] | Callable[[float, Measurement], float] | None = None,
     encoder_noise: float = 0.0,
     rng: np.random.Generator | None = None,
     dt: float | None = None,
@@ -429,7 +449,9 @@ def run_closed_loop(
     trajectory : the reference (for the logs and the metrics).
     params : the controller's model (gains ``k1, kappa`` for ``V2``, ``u_supply``, encoder).
     t_end : end time (default ``trajectory.t_final + settle``).
-    m_ext : external link torque, a number or a function of time (N m).
+    m_ext : external link torque (N m): a number, a function of time ``m_ext(t)``, or a
+        function of time and the plant's outputs at that sample ``m_ext(t, y)`` (``y`` a
+        :class:`Measurement`: ``y.beta`` the link angle; :mod:`controllers.loads`).
     encoder_noise : standard deviation of noise added to the counts the controller reads
         (counts, rounded to whole counts); needs ``rng``.
     """
@@ -500,7 +522,7 @@ def _co_simulate(controller, plant, mf, noise, dt, n) -> tuple[np.ndarray, np.nd
         t = k * dt
         y = plant.output()
         enc[k] = y.encoder
-        m = mf(t)
+        m = mf(t, y)
         if k < n:
             u = controller.step(t, y.encoder + noise_l[k])
             plant.step(u, m, dt)

@@ -30,6 +30,9 @@ __all__ = [
     "MC_COV_SOURCE",
     "FINAL_BAND",
     "OVERSHOOT_BAND",
+    "BAND_SETTLE",
+    "BAND_SETTLE_SAMPLES",
+    "band_settle",
 ]
 
 #: The controllers of :meth:`ValidationResult.comparison`, in its order.
@@ -48,6 +51,20 @@ MC_COV_SOURCE = "monte_carlo_identified_covariance"
 #: The governed tracking's bands (issue 13): |final error| and overshoot, in counts.
 FINAL_BAND = 0.5
 OVERSHOOT_BAND = 1.0
+#: Where the load rows (and ``benchmarks/bench_control_families.py``) judge the bands (issue
+#: 19): the plan's end plus the longer of ``BAND_SETTLE`` s and ``BAND_SETTLE_SAMPLES``
+#: samples (:func:`band_settle`), the same for a 1 kHz and a 100 Hz drive.
+BAND_SETTLE = 0.6
+BAND_SETTLE_SAMPLES = 60
+
+
+def band_settle(sample_rate: float) -> float:
+    """The time (s) after the plan's end at which the bands are judged.
+
+    >>> band_settle(1000.0), band_settle(50.0)
+    (0.6, 1.2)
+    """
+    return max(BAND_SETTLE, BAND_SETTLE_SAMPLES / float(sample_rate))
 
 
 @dataclass

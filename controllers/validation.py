@@ -29,11 +29,13 @@ from dsd_fmu.params import POSITIVE_FLOOR, DriveParams
 from .backstepping import Backstepping
 from .campaign import Campaign, spawn_seeds, worker_cached, worker_file
 from .closed_loop import FmuImage, FmuPlant, OpenLoop, PythonPlant, run_closed_loop
+from .loads import DEFAULT_LOADS
+from .loads import parse as parse_load
 from .metrics import compute_metrics
 from .pid import PDFeedForward, tune_pd
 from .planner import PlanningError, default_move, plan
 from .report import write_report
-from .results import MC_COV_CASE, MC_COV_SOURCE, RegimeRuns, ValidationResult
+from .results import MC_COV_CASE, MC_COV_SOURCE, RegimeRuns, ValidationResult, band_settle
 
 __all__ = [
     "validate",
@@ -81,10 +83,6 @@ PARAM_GROUPS = {
 #: Encoder noise of the robustness case (counts, standard deviation) and of the Monte-Carlo.
 NOISE_COUNTS = 2.0
 MC_NOISE_COUNTS = 1.0
-#: Load torque step on the link (N m), opposing the link's motion, from half the move on:
-#: twice the regime-1 dry friction, about 1 V at the motor in mid regime 2 (within the 1.2 V
-#: headroom between u_max and the supply).
-LOAD_STEP = 1.0
 
 
 def params_from_fmu(image: FmuImage, template):
@@ -99,15 +97,20 @@ def params_from_fmu(image: FmuImage, template):
     )
 
 
-def robustness_cases(plant):
-    """``[(case name, plant params, kwargs of run_closed_loop)]`` of the robustness section."""
+def robustness_cases(plant, loads=DEFAULT_LOADS):
+    """``[(case name, plant params, kwargs of _one_run)]`` of the robustness section: the
+    parameter groups off by +-20 %, encoder noise, and one row per load of ``loads`` (specs of
+    :mod:`controllers.loads`, default one of each kind), judged at the plan's end plus
+    :func:`~controllers.results.band_settle`."""
     cases = []
     for group, keys in PARAM_GROUPS.items():
         for k in (0.8, 1.2):
             pv = plant.with_values({key: plant.get(key) * k for key in _scaled(plant, keys)})
             cases.append((f"{group} {'+' if k > 1 else '-'}20%", pv, {}))
     cases.append((f"encoder noise {NOISE_COUNTS:g} counts", plant, {"encoder_noise": NOISE_COUNTS}))
-    cases.append((f"load step {LOAD_STEP:g} N m", plant, {"load_step": LOAD_STEP}))
+    settle = band_settle(plant.experiment.sample_rate)
+    for spec in map(parse_load, loads):
+        cases.append((spec.label, plant, {"load": spec, "settle": settle}))
     return cases
 
 
@@ -188,13 +191,24 @@ class _LagLog:
 
 
 def _one_run(
-    plants, name, model, plant_params, traj, tuning, rng=None, encoder_noise=0.0, load_step=0.0
+    plants,
+    name,
+    model,
+    plant_params,
+    traj,
+    tuning,
+    rng=None,
+    encoder_noise=0.0,
+    load=None,
+    settle=SETTLE,
 ):
-    """One closed loop of controller ``name``, ``SETTLE`` s past the end of the reference.
+    """One closed loop of controller ``name``, ``settle`` s past the end of the reference,
+    under the link load ``load`` (a :class:`controllers.loads.LoadSpec`, bound to the plant
+    and the plan; None: no load).
 
     A governed controller that gave up time (``lag`` > 0 at the end) tracked a reference that
     ended ``lag`` later than the plan: the run is repeated (same plant, same noise: ``rng``
-    is re-seeded from a copy of its state) over ``t_final + lag + SETTLE``, so every
+    is re-seeded from a copy of its state) over ``t_final + lag + settle``, so every
     controller gets the same settle time after the end of the reference it tracked.  The
     result's ``meta`` carries ``governor_lag`` and ``phi_tracked`` (the governed reference).
     """
@@ -214,8 +228,8 @@ def _one_run(
             traj,
             rng,
             encoder_noise,
-            load_step,
-            t_end=traj.t_final + SETTLE + lag,
+            load,
+            t_end=traj.t_final + settle + lag,
         )
         if not governed or c.lag == 0.0 or lag > 0.0:
             break
@@ -227,12 +241,9 @@ def _one_run(
     return r
 
 
-def _run(plants, c, model, plant_params, traj, rng, encoder_noise, load_step, t_end):
+def _run(plants, c, model, plant_params, traj, rng, encoder_noise, load, t_end):
     pl = plants.make(plant_params)
-    m_ext = None
-    if load_step:
-        t_on = 0.5 * traj.t_final
-        m_ext = lambda t, L=load_step: -L if t >= t_on else 0.0
+    m_ext = None if load is None else load.bind(plant_params, traj)
     try:
         return run_closed_loop(
             c, pl, traj, model, m_ext=m_ext, encoder_noise=encoder_noise, rng=rng, t_end=t_end
@@ -298,21 +309,25 @@ class MonteCarloPlants:
         return len(self.plants)
 
 
-def campaign_tasks(plant, regimes, *, robustness=True, monte_carlo=0, seed=0) -> list:
+def campaign_tasks(
+    plant, regimes, *, robustness=True, monte_carlo=0, seed=0, loads=DEFAULT_LOADS
+) -> list:
     """The robustness and Monte-Carlo runs of :func:`validate`, in report order.
 
     Each task is ``((kind, regime, key), controller, plant params, run kwargs, SeedSequence)``.
     The controllers (:data:`CONTROLLERS` and :data:`VARIANTS`) of one case or sample share its
     plant and its seed (the same encoder noise: a fair comparison); seeds are
-    ``SeedSequence([seed, regime]).spawn(8)`` per robustness case and
+    ``SeedSequence([seed, regime]).spawn(n)`` per robustness case (child ``i`` does not
+    depend on ``n``) and
     ``SeedSequence([seed, 2000 + regime]).spawn(N)`` per Monte-Carlo plant, so a sample's
     numbers do not depend on the other options or on the scheduling.  ``monte_carlo`` is a
-    count (U(0.8, 1.2) plants around ``plant``) or :class:`MonteCarloPlants`.
+    count (U(0.8, 1.2) plants around ``plant``) or :class:`MonteCarloPlants`; ``loads`` the
+    load specs of the robustness rows (:func:`robustness_cases`).
     """
     tasks = []
     if robustness:
         for regime in regimes:
-            cases = robustness_cases(plant)
+            cases = robustness_cases(plant, loads)
             for (case, pv, kw), ss in zip(cases, spawn_seeds([seed, regime], len(cases))):
                 for name in CONTROLLERS + VARIANTS:
                     tasks.append((("rob", regime, case), name, pv, kw, ss))
@@ -455,6 +470,7 @@ def validate(
     plant_label: str | None = None,
     workdir=None,
     headroom: float | None = None,
+    loads=DEFAULT_LOADS,
 ) -> ValidationResult:
     """Co-simulate every controller against the plant, compute the metrics.
 
@@ -477,6 +493,9 @@ def validate(
     progress : callable ``progress(message)`` per run, or None.
     headroom : planned headroom, the fraction of the supply left to the feedback (default:
         ``experiment.u_max`` of ``model``; ignored for given ``trajectories``).
+    loads : the load rows of the robustness section: specs of :mod:`controllers.loads`
+        (``"constant:0.8V"`` or :class:`~controllers.loads.LoadSpec`; default one of each
+        kind at its default magnitude).
 
     Returns
     -------
@@ -486,6 +505,7 @@ def validate(
         raise UserError(f"backend must be 'fmu' or 'python', got {backend!r}")
     if not isinstance(monte_carlo, MonteCarloPlants) and monte_carlo < 0:
         raise UserError(f"monte_carlo must be >= 0, got {monte_carlo}")
+    loads = tuple(map(parse_load, loads))  # a bad spec fails before any run
     if regimes is None:
         regimes = (
             tuple(sorted(trajectories)) if trajectories else (1,) if model.fixed_ratio else (1, 2)
@@ -506,7 +526,12 @@ def validate(
             # robustness and Monte-Carlo runs: independent tasks on the campaign (seeds fixed
             # per task: the result does not depend on the order or the number of workers)
             tasks = campaign_tasks(
-                plant, regimes, robustness=robustness, monte_carlo=monte_carlo, seed=seed
+                plant,
+                regimes,
+                robustness=robustness,
+                monte_carlo=monte_carlo,
+                seed=seed,
+                loads=loads,
             )
             results = (
                 campaign.map(
@@ -579,8 +604,11 @@ def write_validation(v: ValidationResult, out_dir) -> None:
         write_report(tmp / "report.html", v)
 
 
-def n_runs(n_regimes, robustness, monte_carlo):
-    """Number of progress ticks of :func:`validate` (runs plus the FMU build)."""
+def n_runs(n_regimes, robustness, monte_carlo, n_loads=None):
+    """Number of progress ticks of :func:`validate` (runs plus the FMU build), with
+    ``n_loads`` load rows in the robustness section (default: one of each kind)."""
+    n_loads = len(DEFAULT_LOADS) if n_loads is None else n_loads
     per = len(CONTROLLERS) + len(VARIANTS)
-    n = n_regimes * per * (1 + (8 if robustness else 0) + monte_carlo)
+    n_rob = 2 * len(PARAM_GROUPS) + 1 + n_loads
+    n = n_regimes * per * (1 + (n_rob if robustness else 0) + monte_carlo)
     return n + 1
