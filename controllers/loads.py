@@ -147,7 +147,10 @@ def holding_voltage(params, phi: float, torque: float) -> float:
     >>> bool(abs(u + 1.0 / (1 + p.geometry.lam) / p.geometry.K_G / K_Mb) < 1e-12)
     True
     """
-    P = params.vector()
+    return _holding(params.vector(), phi, torque)
+
+
+def _holding(P, phi, torque) -> float:
     _, a_load, _ = terms_nb(float(phi), 0.0, 0.0, float(torque), P)
     _, a_volt, _ = terms_nb(float(phi), 0.0, 1.0, 0.0, P)
     return float(-a_load / a_volt)
@@ -167,7 +170,8 @@ def peak_holding_voltage(params, trajectory, load, n: int = 1001) -> float:
     """
     phi = np.asarray(trajectory.at(np.linspace(0.0, float(trajectory.t_final), n))[0], float)
     beta = np.asarray(kin.link_state(phi, 0.0 * phi, params).beta, float)
-    u = np.array([holding_voltage(params, x, load.torque(math.inf, b)) for x, b in zip(phi, beta)])
+    P = params.vector()
+    u = np.array([_holding(P, x, load.torque(math.inf, b)) for x, b in zip(phi, beta)])
     return float(u[np.argmax(np.abs(u))])
 
 

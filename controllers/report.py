@@ -8,7 +8,7 @@ robustness case and Monte-Carlo plant outside them, in words and in colour.  For
 follow the paper's figures 8-11 (rotor angle, with each controller's error on its own scale;
 speed; the mobile link's phase plane; the control voltage), the link angle ``beta(t)``, ``V2``
 along the run, the metrics table and the PD tuning with its margins; then the robustness runs
-(parameters off by +-20 %, encoder noise, load step) and the Monte-Carlo distribution of final
+(parameters off by +-20 %, encoder noise, link loads: :mod:`controllers.loads`) and the Monte-Carlo distribution of final
 and RMS errors.  Figures, tables and numbers take their style from :mod:`dsd_fmu.plotstyle`.
 
 Examples
@@ -418,7 +418,10 @@ def _robustness_section(rob: pd.DataFrame, v: ValidationResult | None = None) ->
         "changed and the controllers' model unchanged: "
         "parameter groups off by &plusmn;20 % (inertias J_M, J_1, J_2; friction b_M, b_i, "
         "M_FR_i; motor constant k_m = k_E), noise on the encoder counts the controller "
-        "reads, and a load torque step on the link. Red: a feedback controller outside "
+        "reads, and loads on the link (a constant torque from the start, a step at half the "
+        "move, a leg's weight m g l sin(beta); each sized by its holding voltage, the largest "
+        "voltage that holds it at rest along the move, or in N m; their runs last 0.6 s or 60 "
+        "samples, whichever is longer, past the end of the reference). Red: a feedback controller outside "
         "its band; amber: the open loop outside it (it has no feedback to hold one).</p>",
     ]
     for regime, d in rob.groupby("regime"):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from controllers.loads import DEFAULT_LOADS, SYNTAX, parse
 from controllers.validation import n_runs, validate, write_validation
 from dsd_fmu.io import UserError
 from dsd_fmu.params import NOMINAL_PATH, load_params
@@ -56,6 +57,17 @@ def register(sub) -> None:
     )
     p.add_argument("--no-robustness", action="store_true", help="skip the robustness runs")
     p.add_argument(
+        "--load",
+        metavar="SPEC",
+        action="append",
+        help="a link load of the robustness section, repeatable (default: "
+        + ", ".join(DEFAULT_LOADS)
+        + "). SPEC is "
+        + SYNTAX.replace("%", "%%")
+        + ". constant: from the start; step: from half the plan's duration; leg: "
+        "M_ext = -m g l sin(beta)",
+    )
+    p.add_argument(
         "--headroom",
         metavar="PCT",
         type=float,
@@ -96,12 +108,17 @@ def _validate(args) -> int:
     if args.headroom is not None and not 0.0 <= args.headroom < 100.0:
         raise UserError(f"--headroom must be a percentage in [0, 100), got {args.headroom:g}")
     headroom = None if args.headroom is None else args.headroom / 100.0
+    if args.load and args.no_robustness:
+        raise UserError("--load adds rows to the robustness section: drop --no-robustness")
+    loads = tuple(parse(s) for s in args.load) if args.load else DEFAULT_LOADS
     regimes = (1, 2) if args.regime == "both" else (int(args.regime),)
     if model.fixed_ratio and 2 in regimes:
         if args.regime == "2":
             raise UserError(f"{args.params}: a fixed-ratio drive has only regime 1")
         regimes = (1,)
-    say, bar = _progress(args.quiet, n_runs(len(regimes), not args.no_robustness, args.monte_carlo))
+    say, bar = _progress(
+        args.quiet, n_runs(len(regimes), not args.no_robustness, args.monte_carlo, len(loads))
+    )
     status = None if bar is None else (lambda line: bar.write(line, file=sys.stderr))
     try:
         # one campaign (a local cluster starts on its first runs) for the whole command
@@ -118,6 +135,7 @@ def _validate(args) -> int:
                 progress=say,
                 campaign=campaign,
                 headroom=headroom,
+                loads=loads,
             )
         write_validation(v, args.output)
     finally:

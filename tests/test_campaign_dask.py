@@ -121,7 +121,7 @@ def test_cli_scheduler_address_equals_serial_through_the_fmu(tmp_path, scheduler
         x = pd.read_csv(outs["serial"] / "logs" / f)
         y = pd.read_csv(outs["dask"] / "logs" / f)
         pd.testing.assert_frame_equal(x, y, check_exact=True)
-    assert len(pd.read_csv(outs["dask"] / "logs" / "robustness.csv")) == 8 * len(
+    assert len(pd.read_csv(outs["dask"] / "logs" / "robustness.csv")) == 10 * len(
         CONTROLLERS + VARIANTS
     )
     assert "Dask scheduler tcp://" in (outs["dask"] / "report.html").read_text()

@@ -242,7 +242,10 @@ def robustness_metrics(nominal, refs, tunings):
     from controllers.validation import campaign_context, campaign_run, campaign_tasks
 
     ctx = campaign_context("python", None, nominal, refs, tunings)
-    tasks = [t for t in campaign_tasks(nominal, (1, 2)) if t[1] == "backstepping"]
+    # the cases of issue 13 and its load step, -1 N m from half the move (the load rows of
+    # issue 19 at their defaults are the controller redesign's to pass)
+    tasks = campaign_tasks(nominal, (1, 2), loads=("step:-1Nm",))
+    tasks = [t for t in tasks if t[1] == "backstepping"]
     return {(t[0][1], t[0][2]): campaign_run(ctx, t) for t in tasks}
 
 

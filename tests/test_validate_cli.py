@@ -67,7 +67,7 @@ def test_validate_regime1_fmu(tmp_path, capsys):
     assert r1["pd_tuning"]["phase_margin_deg"] > 45
     assert met["monte_carlo"]["n"] == 2 and met["monte_carlo"]["seed"] == 3
     rob = pd.read_csv(out / "logs" / "robustness.csv")
-    assert len(rob) == 8 * 5 and set(rob.controller) == {
+    assert len(rob) == 10 * 5 and set(rob.controller) == {
         "backstepping",
         "backstepping_clip",
         "pd_ff",
