@@ -59,6 +59,7 @@ __all__ = [
     "KINDS",
     "DEFAULT_LOADS",
     "SYNTAX",
+    "KIND_HELP",
     "parse",
     "holding_voltage",
     "peak_holding_voltage",
@@ -77,10 +78,11 @@ _UNITS = {"v": "V", "nm": "Nm", "n m": "Nm", "n*m": "Nm"}
 SYNTAX = (
     "KIND[:VALUE UNIT] with KIND constant, step or leg, UNIT V (the largest holding voltage "
     "along the move) or Nm (the link torque M_ext; for a leg its weight m g l), e.g. "
-    "constant:0.8V, "
-    "step:-1.2Nm, leg:0.5V; without a value: "
+    "constant:0.8V, step:-1.2Nm, leg:0.5V; without a value: "
     + ", ".join(f"{k} {v:g} {u}" for k, (v, u, _) in KINDS.items())
 )
+#: What each kind is, in words (``--help``).
+KIND_HELP = "; ".join(f"{k}: {what}" for k, (_, _, what) in KINDS.items())
 _VALUE = re.compile(r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(.*?)\s*$")
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from controllers.loads import DEFAULT_LOADS, SYNTAX, parse
+from controllers.loads import DEFAULT_LOADS, KIND_HELP, SYNTAX, parse
 from controllers.validation import n_runs, validate, write_validation
 from dsd_fmu.io import UserError
 from dsd_fmu.params import NOMINAL_PATH, load_params
@@ -64,8 +64,8 @@ def register(sub) -> None:
         + ", ".join(DEFAULT_LOADS)
         + "). SPEC is "
         + SYNTAX.replace("%", "%%")
-        + ". constant: from the start; step: from half the plan's duration; leg: "
-        "M_ext = -m g l sin(beta)",
+        + ". "
+        + KIND_HELP.replace("%", "%%"),
     )
     p.add_argument(
         "--headroom",
