@@ -54,7 +54,9 @@ PIPELINE_DRAWS = 20
 @pytest.fixture(scope="session")
 def pipeline_out(tmp_path_factory) -> Path:
     """``dsd pipeline data -o OUT --monte-carlo 20``, run once as a person runs it (the
-    installed command, in a fresh directory); the tests only read OUT.  20 plants drawn from
+    package's command, in a fresh directory): the README's pipeline example, which
+    ``test_readme_commands`` reads from here instead of running it again; the tests only read
+    OUT.  20 plants drawn from
     the identified covariance: enough for a 95 % band (their extremes)."""
     base = tmp_path_factory.mktemp("pipeline")
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")

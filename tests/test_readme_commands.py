@@ -23,6 +23,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import PIPELINE_DRAWS
+
 ROOT = Path(__file__).resolve().parents[1]
 SLOW = ("identify", "pipeline", "validate", "sweep")
 
@@ -86,11 +88,16 @@ def test_readme_quick_commands(tmp_path, monkeypatch, capsys):
 
 
 @pytest.mark.slow
-def test_readme_long_commands(tmp_path):
-    # the quick ones ran above; none of the long ones reads their output
-    _run_all([c for c in readme_commands() if _slow(c)], tmp_path)
+def test_readme_long_commands(tmp_path, pipeline_out):
+    # the quick ones ran above; none of the long ones reads their output.  The README's
+    # pipeline command is the one the shared pipeline run makes (the same data, the same
+    # draws, the installed command): it is read from there, not run twice
+    shared = f"dsd pipeline -o out --monte-carlo {PIPELINE_DRAWS}"
+    cmds = [c for c in readme_commands() if _slow(c)]
+    assert shared in cmds, cmds
+    _run_all([c for c in cmds if c != shared], tmp_path)
+    assert (pipeline_out / "index.html").is_file()
     for f in (
-        "out/index.html",
         "out/val/report.html",
         "out/sweep/index.html",
         "identified.toml",
