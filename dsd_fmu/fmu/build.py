@@ -2,7 +2,8 @@
 
 The C sources of :mod:`dsd_fmu.fmu` (``c/``), the generated ``config.h`` and the FMI standard
 headers that fmpy ships (the Modelica Association's) are copied into the FMU's ``sources/``,
-compiled into ``binaries/<platform>/DualSmartDrive.so`` and zipped together with the generated
+compiled into ``binaries/<platform>/DualSmartDrive.so`` (``.dll`` on Windows; this machine's
+platform, or several: :mod:`dsd_fmu.fmu.platforms`) and zipped together with the generated
 ``modelDescription.xml``, ``documentation/index.html`` and, for FMI 3.0,
 ``sources/buildDescription.xml``.  The output file appears only when everything succeeded.
 
@@ -17,20 +18,19 @@ Examples
 
 from __future__ import annotations
 
-import os
-import platform
 import shutil
 import subprocess
-import sys
 import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..io import UserError, atomic_path
+from ..errors import BuildError, UserError
+from ..io import atomic_path
 from ..params import DriveParams
+from .platforms import Platform, compiler_for, host, resolve
 from .variables import MODEL_IDENTIFIER, c_header, variables
-from .xml import SOURCE_FILES, build_description, documentation_html, model_description
+from .xml import LIBRARIES, SOURCE_FILES, build_description, documentation_html, model_description
 
 __all__ = [
     "build_fmu",
@@ -40,6 +40,7 @@ __all__ = [
     "fmi_headers_dir",
     "C_DIR",
     "CFLAGS",
+    "LIBRARIES",
     "ModelSources",
     "package_fmu",
     "compile_sources",
@@ -47,10 +48,10 @@ __all__ = [
 
 #: Folder of the hand-written C sources (package data).
 C_DIR = Path(__file__).with_name("c")
-#: Compiler flags; ``-fvisibility=hidden`` exports only the FMI functions (FMI2_Export/FMI3_Export).
+#: Compiler flags of every platform; ``-fvisibility=hidden`` exports only the FMI functions
+#: (FMI2_Export/FMI3_Export).  Each platform adds its own (:mod:`dsd_fmu.fmu.platforms`).
 CFLAGS = (
     "-shared",
-    "-fPIC",
     "-O2",
     "-std=c99",
     "-fvisibility=hidden",
@@ -58,7 +59,6 @@ CFLAGS = (
     "-Wextra",
     "-Wno-unused-parameter",
 )
-
 _HEADERS = {
     2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
     3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h"),
@@ -74,38 +74,21 @@ def fmi_headers_dir() -> Path:
 
 
 def find_compiler(cc: str | None = None) -> str:
-    """Path of the C compiler: ``cc`` argument, ``$CC``, then ``cc``, then ``gcc``.
+    """Path of this machine's C compiler: ``cc`` argument, ``$CC``, then ``cc``, then ``gcc``.
 
     Raises
     ------
-    UserError
+    BuildError
         If none is found (exit code 2 in the CLI).
     """
-    candidates = [cc] if cc else [c for c in (os.environ.get("CC"), "cc", "gcc") if c]
-    for c in candidates:
-        path = shutil.which(c)
-        if path:
-            return path
-    raise UserError(
-        f"no C compiler found (tried {', '.join(candidates)}); install gcc or "
-        "set CC to a C99 compiler"
-    )
+    return compiler_for(host(), cc)
 
 
-def platform_folder(fmi_version: int) -> tuple[str, str]:
-    """``(binaries/ folder, shared-library suffix)`` for this machine and FMI version."""
-    machine = platform.machine().lower()
-    arch = {"amd64": "x86_64", "x64": "x86_64", "arm64": "aarch64"}.get(machine, machine)
-    if sys.platform.startswith("linux"):
-        os_name, suffix = "linux", ".so"
-    elif sys.platform == "darwin":
-        os_name, suffix = "darwin", ".dylib"
-    else:
-        raise UserError(f"building on {sys.platform} is not supported (Linux or macOS)")
-    if fmi_version == 3:
-        return f"{arch}-{os_name}", suffix
-    bits = "64" if sys.maxsize > 2**32 else "32"
-    return f"{os_name}{bits}", suffix
+def platform_folder(fmi_version: int, platform: Platform | None = None) -> tuple[str, str]:
+    """``(binaries/ folder, shared-library suffix)`` of ``platform`` (default this machine's)
+    in an FMI ``fmi_version`` FMU."""
+    p = platform or host()
+    return p.folder(fmi_version), p.suffix
 
 
 @dataclass(frozen=True)
@@ -148,45 +131,57 @@ def _write_sources(dst: Path, ms: ModelSources, fmi_version: int) -> list[str]:
 
 
 def compile_sources(
-    sources: Path, out_lib: Path, fmi_version: int, cc: str | None = None, extra_flags=()
+    sources: Path,
+    out_lib: Path,
+    fmi_version: int,
+    cc: str | None = None,
+    extra_flags=(),
+    platform: Platform | None = None,
 ) -> None:
-    """Compile the FMU's ``sources/`` folder into the shared library ``out_lib``."""
-    compiler = find_compiler(cc)
+    """Compile the FMU's ``sources/`` folder into the shared library ``out_lib`` for
+    ``platform`` (default this machine's; ``cc`` applies to this machine's only)."""
+    p = platform or host()
+    compiler = compiler_for(p, cc)
     out_lib.parent.mkdir(parents=True, exist_ok=True)
     cmd = [
         compiler,
         *CFLAGS,
+        *p.flags,
         *extra_flags,
         f"-I{sources}",
         "-o",
         str(out_lib),
         *[str(sources / f) for f in SOURCE_FILES[fmi_version]],
-        "-lm",
+        *[f"-l{lib}" for lib in LIBRARIES],
     ]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
-        raise UserError(f"compiling the FMU failed ({' '.join(cmd)}):\n{res.stderr.strip()}")
+        raise BuildError(
+            f"compiling the FMU for {p.name} failed ({' '.join(cmd)}):\n{res.stderr.strip()}"
+        )
 
 
 def package_fmu(
-    ms: ModelSources, output_path, fmi_version: int = 2, *, cc: str | None = None, extra_cflags=()
+    ms: ModelSources,
+    output_path,
+    fmi_version: int = 2,
+    *,
+    cc: str | None = None,
+    extra_cflags=(),
+    platforms=None,
 ) -> Path:
-    """Write ``sources/``, compile, and zip the FMU of model ``ms`` to ``output_path``
-    (atomically: the file appears only when everything succeeded)."""
+    """Write ``sources/``, compile for each of ``platforms`` (:func:`platforms.resolve`:
+    None for this machine's, names, ``"all"``), and zip the FMU of model ``ms`` to
+    ``output_path`` (atomically: the file appears only when everything succeeded)."""
     output_path = Path(output_path)
-    find_compiler(cc)  # fail early and clearly
-    folder, suffix = platform_folder(fmi_version)
+    targets = resolve(platforms, fmi_version, cc)  # fail early and clearly
     with tempfile.TemporaryDirectory(prefix="dsd_fmu_build_") as tmp:
         root = Path(tmp) / "fmu"
         src = root / "sources"
         _write_sources(src, ms, fmi_version)
-        compile_sources(
-            src,
-            root / "binaries" / folder / f"{ms.identifier}{suffix}",
-            fmi_version,
-            cc,
-            extra_cflags,
-        )
+        for p in targets:
+            lib = root / "binaries" / p.folder(fmi_version) / f"{ms.identifier}{p.suffix}"
+            compile_sources(src, lib, fmi_version, cc, extra_cflags, p)
         (root / "modelDescription.xml").write_text(ms.model_description, encoding="utf-8")
         (root / "documentation").mkdir()
         (root / "documentation" / "index.html").write_text(ms.documentation, encoding="utf-8")
@@ -205,6 +200,7 @@ def build_fmu(
     *,
     cc: str | None = None,
     extra_cflags=(),
+    platforms=None,
 ) -> Path:
     """Build the native FMU for ``params`` and write it to ``output_path`` (atomically).
 
@@ -215,8 +211,13 @@ def build_fmu(
     output_path : path of the ``.fmu`` to write.
     fmi_version : 2 (FMI 2.0, default) or 3 (FMI 3.0); both hold model exchange and
         co-simulation.
-    cc : C compiler (default ``$CC``, ``cc``, ``gcc``).
+    cc : this machine's C compiler (default ``$CC``, ``cc``, ``gcc``); other platforms use
+        their cross compilers.
     extra_cflags : more compiler flags (e.g. ``("-fsanitize=address", "-g")``).
+    platforms : the binaries the FMU carries: None (default) for this machine's, a platform
+        name (FMI 2.0 ``linux64``, ``win64``; FMI 3.0 ``x86_64-linux``, ``x86_64-windows``,
+        ``aarch64-linux``), a list of names, or ``"all"`` (every platform this machine can
+        build); see :mod:`dsd_fmu.fmu.platforms`.
 
     Returns
     -------
@@ -234,7 +235,9 @@ def build_fmu(
         model_description(vs, fmi_version, params),
         documentation_html(vs, fmi_version),
     )
-    return package_fmu(ms, output_path, fmi_version, cc=cc, extra_cflags=extra_cflags)
+    return package_fmu(
+        ms, output_path, fmi_version, cc=cc, extra_cflags=extra_cflags, platforms=platforms
+    )
 
 
 _CACHE: dict = {}

@@ -30,6 +30,7 @@ __all__ = [
     "build_description",
     "documentation_html",
     "SOURCE_FILES",
+    "LIBRARIES",
     "LOG_CATEGORIES",
 ]
 
@@ -38,6 +39,8 @@ SOURCE_FILES = {
     2: ("model.c", "instance.c", "cosimulation.c", "fmi2Functions.c"),
     3: ("model.c", "instance.c", "cosimulation.c", "fmi3Functions.c"),
 }
+#: Libraries the binary links (``-lm``; ``<Library>`` of FMI 3.0's ``buildDescription.xml``).
+LIBRARIES = {"m": "C math library (libm)"}
 
 #: Log categories in the order of the C enum ``LogCategory``.
 LOG_CATEGORIES = (
@@ -236,14 +239,14 @@ def _md3(vs, params) -> str:
 
 def build_description(model_identifier: str = MODEL_IDENTIFIER) -> str:
     """``sources/buildDescription.xml`` (FMI 3.0): how to rebuild the binary elsewhere."""
-    files = "\n".join(f'      <SourceFile name="{f}"/>' for f in SOURCE_FILES[3])
+    files = "".join(f'      <SourceFile name="{f}"/>\n' for f in SOURCE_FILES[3])
+    libs = "".join(f"    <Library{_attrs(name=n, description=d)}/>\n" for n, d in LIBRARIES.items())
     return (
         f'<?xml version="1.0" encoding="UTF-8"?>\n'
         f'<fmiBuildDescription fmiVersion="3.0">\n'
         f'  <BuildConfiguration modelIdentifier="{model_identifier}">\n'
-        f'    <SourceFileSet language="C99">\n{files}\n    </SourceFileSet>\n'
-        f'    <Library name="m" description="C math library (libm)"/>\n'
-        f"  </BuildConfiguration>\n</fmiBuildDescription>\n"
+        f'    <SourceFileSet language="C99">\n{files}    </SourceFileSet>\n'
+        f"{libs}  </BuildConfiguration>\n</fmiBuildDescription>\n"
     )
 
 
