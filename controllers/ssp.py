@@ -245,6 +245,7 @@ def build_system(
     regime: int = 1,
     fmi_version: int = 2,
     progress: Callable[[str], None] | None = None,
+    platforms=None,
 ) -> Path:
     """Build both FMUs and write the SSP package (atomically).
 
@@ -257,13 +258,17 @@ def build_system(
     regime : 1 or 2, the paper's move.
     fmi_version : 2 (default) or 3: the FMI version of both FMUs.
     progress : ``progress(message)`` or None.
+    platforms : the binaries both FMUs carry: None (this machine's), names or ``"all"`` (as
+        :func:`dsd_fmu.fmu.build_fmu`).
     """
     from dsd_fmu.fmu import build_fmu
+    from dsd_fmu.fmu.platforms import resolve
 
     from .fmu import build_controller
     from .fmu.variables import DEFAULT_T_START_SAMPLES
 
     say = progress or (lambda msg: None)
+    resolve(platforms, fmi_version)  # a bad platform fails before anything is built
     plant = model if plant is None else plant
     output_path = Path(output_path)
     dt = 1.0 / model.experiment.sample_rate
@@ -273,10 +278,15 @@ def build_system(
         res.mkdir()
         say(f"building the FMI {fmi_version}.0 controller FMU (regime {regime})")
         build_controller(
-            model, res / "Controller.fmu", regime, t_start=t_start, fmi_version=fmi_version
+            model,
+            res / "Controller.fmu",
+            regime,
+            t_start=t_start,
+            fmi_version=fmi_version,
+            platforms=platforms,
         )
         say(f"building the FMI {fmi_version}.0 plant FMU")
-        build_fmu(plant, res / "DualSmartDrive.fmu", fmi_version)
+        build_fmu(plant, res / "DualSmartDrive.fmu", fmi_version, platforms=platforms)
         # the controller's model file, for tools that plan the reference or compute metrics
         # (an SSP may carry any resource; simulators ignore it)
         from dsd_fmu.params import params_to_toml

@@ -13,6 +13,17 @@ from dsd_fmu.params import NOMINAL_PATH, load_params
 __all__ = ["register"]
 
 
+def _platform_option(parser) -> None:
+    parser.add_argument(
+        "--platform",
+        action="append",
+        metavar="NAME",
+        help="a platform whose binary the FMU carries, repeatable: FMI 2.0 linux64, win64; "
+        "FMI 3.0 x86_64-linux, x86_64-windows, aarch64-linux; 'all' = every platform this "
+        "machine can build (default: this machine's)",
+    )
+
+
 def register(sub) -> None:
     p = sub.add_parser(
         "fmu",
@@ -43,6 +54,7 @@ def register(sub) -> None:
         default="DualSmartDrive.fmu",
         help="output file (default DualSmartDrive.fmu)",
     )
+    _platform_option(b)
     b.add_argument("--quiet", action="store_true", help="no progress message on stderr")
     b.set_defaults(func=_build)
     c = fsub.add_parser(
@@ -73,6 +85,7 @@ def register(sub) -> None:
     c.add_argument(
         "-o", "--output", default="Controller.fmu", help="output file (default Controller.fmu)"
     )
+    _platform_option(c)
     c.add_argument("--quiet", action="store_true", help="no progress message on stderr")
     c.set_defaults(func=_build_controller)
     s = fsub.add_parser(
@@ -116,6 +129,7 @@ def register(sub) -> None:
         default="DualSmartDrive.ssp",
         help="output file (default DualSmartDrive.ssp)",
     )
+    _platform_option(s)
     s.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
     s.set_defaults(func=_build_system)
     r = fsub.add_parser(
@@ -148,6 +162,13 @@ def register(sub) -> None:
     i.set_defaults(func=_info)
 
 
+def _wrote(out) -> str:
+    """``wrote FILE (N bytes; binaries: linux64, win64)``: the platform folders in the FMU."""
+    with zipfile.ZipFile(out) as zf:
+        folders = sorted({n.split("/")[1] for n in zf.namelist() if n.startswith("binaries/")})
+    return f"wrote {out} ({Path(out).stat().st_size} bytes; binaries: {', '.join(folders)})"
+
+
 def _build(args) -> int:
     from dsd_fmu.fmu import build_fmu
 
@@ -156,9 +177,9 @@ def _build(args) -> int:
         raise UserError(f"-o {args.output}: the output file must end in .fmu")
     if not args.quiet:
         print(f"building FMI {args.fmi}.0 FMU from {args.params} ...", file=sys.stderr)
-    out = build_fmu(params, args.output, fmi_version=args.fmi, cc=args.cc)
+    out = build_fmu(params, args.output, fmi_version=args.fmi, cc=args.cc, platforms=args.platform)
     if not args.quiet:
-        print(f"wrote {out} ({Path(out).stat().st_size} bytes)", file=sys.stderr)
+        print(_wrote(out), file=sys.stderr)
     return 0
 
 
@@ -174,9 +195,16 @@ def _build_controller(args) -> int:
             f"FMU from {args.params} ...",
             file=sys.stderr,
         )
-    out = build_controller(params, args.output, args.regime, fmi_version=args.fmi, cc=args.cc)
+    out = build_controller(
+        params,
+        args.output,
+        args.regime,
+        fmi_version=args.fmi,
+        cc=args.cc,
+        platforms=args.platform,
+    )
     if not args.quiet:
-        print(f"wrote {out} ({Path(out).stat().st_size} bytes)", file=sys.stderr)
+        print(_wrote(out), file=sys.stderr)
     return 0
 
 
@@ -191,7 +219,13 @@ def _build_system(args) -> int:
         raise UserError(f"{args.params}: a fixed-ratio drive has only regime 1")
     say = None if args.quiet else (lambda m: print(m + " ...", file=sys.stderr))
     out = build_system(
-        model, args.output, plant=plant, regime=args.regime, fmi_version=args.fmi, progress=say
+        model,
+        args.output,
+        plant=plant,
+        regime=args.regime,
+        fmi_version=args.fmi,
+        progress=say,
+        platforms=args.platform,
     )
     if not args.quiet:
         from controllers.ssp import read_system

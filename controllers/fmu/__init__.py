@@ -29,6 +29,7 @@ import html
 from pathlib import Path
 
 from dsd_fmu.fmu.build import ModelSources, package_fmu
+from dsd_fmu.fmu.platforms import resolve
 from dsd_fmu.fmu.xml import (
     SOURCE_FILES,
     _attrs,
@@ -192,6 +193,7 @@ def build_controller(
     fmi_version: int = 2,
     cc: str | None = None,
     extra_cflags=(),
+    platforms=None,
 ) -> Path:
     """Build the controller FMU for the model ``params`` (atomically).
 
@@ -205,11 +207,14 @@ def build_controller(
     t_start : simulation time of reference time 0 (default two samples).
     fmi_version : 2 (FMI 2.0, default) or 3 (FMI 3.0), co-simulation either way.
     cc, extra_cflags : C compiler and more compiler flags (as :func:`dsd_fmu.fmu.build_fmu`).
+    platforms : the binaries it carries: None (this machine's), names or ``"all"`` (as
+        :func:`dsd_fmu.fmu.build_fmu`).
     """
     if not isinstance(params, DriveParams):
         raise TypeError(f"params must be a DriveParams, got {type(params).__name__}")
     if fmi_version not in (2, 3) or isinstance(fmi_version, bool):
         raise UserError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
+    resolve(platforms, fmi_version, cc)  # a bad platform fails before the planning
     if trajectory is None:
         if regime not in (1, 2) or isinstance(regime, bool):
             raise UserError(f"regime must be 1 or 2, got {regime!r}")
@@ -232,4 +237,4 @@ def build_controller(
         _documentation(vs, trajectory, t0, dt, v),
         (("reference.h", ref_h),),
     )
-    return package_fmu(ms, output_path, v, cc=cc, extra_cflags=extra_cflags)
+    return package_fmu(ms, output_path, v, cc=cc, extra_cflags=extra_cflags, platforms=platforms)
