@@ -148,9 +148,8 @@ def run_master(exe, p, cwd: Path, plant: Path, *, controller=None, stop, dt=1e-3
         cvr = {v.name: v.valueReference for v in cmd.modelVariables}
         args += fmu_args("controller", controller, cmd)
         args += [f"c_encoder={cvr['encoder']}", f"c_u={cvr['u']}"]
-    exe_arg = exe.name if p.is_windows else str(exe)
-    if p.is_windows:
-        shutil.copy2(exe, cwd / exe.name)
+    exe_arg = exe.name if p.is_windows else str(exe)  # wine: a path relative to cwd
+    assert exe.parent == cwd or not p.is_windows
     res = subprocess.run(
         [*p.runner, exe_arg, *args], cwd=cwd, capture_output=True, text=True, timeout=300
     )
@@ -322,7 +321,8 @@ def test_host_master_closed_loop_equals_fmpy(systems, v):
     rows = _host_run(systems, v, "closed")
     assert rows.shape[0] == ref["time"].size
     assert np.array_equal(rows[:, 1], ref["plant.phi"])
-    assert np.array_equal(rows[:, 3], ref["plant.u"]) and np.ptp(rows[:, 3]) > 10
+    # the master prints the voltage applied in the step, FMPy's row the one for the next
+    assert np.array_equal(rows[1:, 3], ref["plant.u"][:-1]) and np.ptp(rows[:, 3]) > 10
 
 
 CROSS = [(v, p.name) for v in (2, 3) for p in TARGETS[v] if p.runner]
