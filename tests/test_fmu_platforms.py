@@ -74,6 +74,18 @@ def test_folder_names_follow_the_standards():
     assert {p.package for p in TARGETS[3]} >= {"gcc-mingw-w64-x86-64", "gcc-aarch64-linux-gnu"}
 
 
+def test_ci_installs_every_platform_s_packages():
+    """.ci/run installs what the table names: the cross compilers and the runners."""
+    ci = (Path(__file__).resolve().parents[1] / ".ci" / "run").read_text()
+    installed: set = set()
+    for line in re.findall(r"^want \S+ (.+)$", ci, re.M):
+        installed |= set(line.split())
+    for p in TARGETS[3]:
+        wanted = {*p.runner_package.split(), *([p.package] if p != host() else [])}
+        assert wanted <= installed, (p.name, wanted - installed)
+    assert "cmake" in installed
+
+
 def test_a_platform_fmi2_cannot_name_is_an_error():
     with pytest.raises(UserError, match="--fmi 3"):
         resolve(["aarch64-linux"], 2)

@@ -98,7 +98,7 @@ PLATFORMS = (
         "gcc-mingw-w64-x86-64",
         _DLL_FLAGS,
         ("wine",),
-        "wine64",
+        "wine wine64",
     ),
     Platform(
         "aarch64-linux",
