@@ -66,7 +66,7 @@ def need_platform(p) -> None:
 
 
 def test_folder_names_follow_the_standards():
-    assert [p.fmi2 for p in PLATFORMS if p.fmi2] == ["linux64", "win64", "darwin64"]
+    assert {p.fmi2 for p in PLATFORMS if p.fmi2} == {"linux64", "win64", "darwin64"}
     assert {p.folder(3) for p in TARGETS[3]} == {"x86_64-linux", "x86_64-windows", "aarch64-linux"}
     assert {p.folder(2) for p in TARGETS[2]} == {"linux64", "win64"}
     assert by_name("win64") is by_name("x86_64-windows")

@@ -77,7 +77,7 @@ class Platform:
         if self.fmi2 is None:
             raise UserError(
                 f"platform {self.fmi3}: FMI 2.0 has no binaries/ folder for it (its names are "
-                f"{', '.join(p.fmi2 for p in PLATFORMS if p.fmi2)}); build it with --fmi 3"
+                f"{', '.join(_names(2))}); build it with --fmi 3"
             )
         return self.fmi2
 
@@ -111,19 +111,25 @@ PLATFORMS = (
         "qemu-user libc6-arm64-cross",
     ),
     Platform("x86_64-darwin", "darwin64", "x86_64-apple-darwin", ".dylib", None),
-    Platform("aarch64-darwin", None, "aarch64-apple-darwin", ".dylib", None),
+    # FMI 2.0 names one macOS folder for both architectures (as FMPy does on Apple silicon)
+    Platform("aarch64-darwin", "darwin64", "aarch64-apple-darwin", ".dylib", None),
 )
 
 
 def _names(fmi_version: int | None = None) -> list[str]:
     if fmi_version == 2:
-        return [p.fmi2 for p in PLATFORMS if p.fmi2]
+        return list(dict.fromkeys(p.fmi2 for p in PLATFORMS if p.fmi2))
     return [p.fmi3 for p in PLATFORMS]
 
 
 def by_name(name: str) -> Platform:
-    """The platform of a folder name, FMI 2.0 (``win64``) or FMI 3.0 (``x86_64-windows``)."""
-    for p in PLATFORMS:
+    """The platform of a folder name, FMI 2.0 (``win64``) or FMI 3.0 (``x86_64-windows``);
+    ``darwin64`` is this machine's on a Mac (either architecture)."""
+    try:
+        first = host()
+    except BuildError:
+        first = None
+    for p in sorted(PLATFORMS, key=lambda p: p != first):
         if name in (p.fmi3, p.fmi2):
             return p
     raise UserError(
