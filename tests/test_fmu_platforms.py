@@ -30,6 +30,7 @@ from dsd_fmu.fmu.platforms import PLATFORMS, buildable, by_name, compiler_for, h
 from dsd_fmu.simulate import paper_bang_bang
 
 MASTER_C = Path(__file__).with_name("cmaster") / "master.c"
+LIBM_C = MASTER_C.with_name("libm.c")
 #: Every platform Debian has a compiler for, per FMI version (the FMUs' binaries in CI).
 TARGETS = {
     v: [p for p in PLATFORMS if p.package and (v == 3 or p.fmi2)] for v in (2, 3)
@@ -354,6 +355,30 @@ def test_each_platform_runs_the_host_trajectory(systems, wine_prefix, v, name, k
     print(f"FMI {v} {name} {kind}: max |phi - phi_host| = {dphi:.3g} rad")
     assert dphi <= TOL and np.array_equal(got[:, 4], want[:, 4])
     assert np.max(np.abs(got[:, 3] - want[:, 3])) <= 1e-9  # the voltages
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted({p.name for p in TARGETS[3] if p.runner}))
+def test_each_platform_s_libm_against_the_host_s(wine_prefix, tmp_path, name):
+    """Why the trajectories can differ at all: sin, cos and atan2 of the platform's C library
+    (glibc on ARM, mingw-w64's own, linked into the DLL, on Windows) on 100000 arguments."""
+    p = by_name(name)
+    need_platform(p)
+    values = {}
+    for q in (host(), p):
+        exe = tmp_path / f"libm-{q.name}{'.exe' if q.is_windows else ''}"
+        cmd = [compiler_for(q), "-std=c99", "-O2", "-o", str(exe), str(LIBM_C)]
+        subprocess.run(cmd + (["-static"] if q.is_windows else ["-lm"]), check=True)
+        arg = exe.name if q.is_windows else str(exe)
+        out = subprocess.run([*q.runner, arg, "100000"], cwd=tmp_path, capture_output=True)
+        rows = out.stdout.decode().split()
+        values[q.name] = np.array([float.fromhex(x) for x in rows]).reshape(-1, 3)
+    a, b = values[host().name], values[p.name]
+    assert a.shape == b.shape == (100000, 3)
+    ulps = np.abs(a - b) / np.spacing(np.abs(a))
+    share = np.mean(a != b, axis=0)
+    print(f"{name} libm vs host: differ in {share * 100} % of sin/cos/atan2, max {ulps.max(0)} ulp")
+    assert np.all(ulps <= 8)  # a few ulp at most: the libms differ in their last bits
 
 
 # ---- binaries rebuilt from sources/ alone ----
