@@ -328,7 +328,10 @@ def variable_table_html(vs) -> str:
 
 def documentation_html(vs, fmi_version: int) -> str:
     """``documentation/index.html``: the equations, the numerics and the variable table."""
+    from .platforms import by_name
+
     cats = "\n".join(f"<li><code>{n}</code>: {html.escape(d)}</li>" for n, d in LOG_CATEGORIES)
+    win = by_name("x86_64-windows")
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{MODEL_IDENTIFIER} FMU</title>
 <style>body{{font-family:sans-serif;max-width:60em;margin:auto}}td,th{{border:1px solid #ccc;
@@ -351,6 +354,10 @@ from the project's Python variable table; the same equations as <code>dsd_fmu.dy
 <h2>Rebuilding</h2>
 <p>The <code>sources/</code> folder holds every file needed, including the FMI headers:
 <code>cc -shared -fPIC -O2 -std=c99 -o {MODEL_IDENTIFIER}.so \
-{" ".join(SOURCE_FILES[fmi_version])} -lm</code>.</p>
+{" ".join(SOURCE_FILES[fmi_version])} {" ".join("-l" + n for n in LIBRARIES)}</code>
+(Windows: <code>{win.triplet}-gcc -shared -O2 -std=c99 {" ".join(win.flags)} -o
+{MODEL_IDENTIFIER}{win.suffix} ...</code>).  On Linux the binary needs libm: a source build that
+leaves <code>-lm</code> out (FMPy's, for example) gives a binary a master without libm cannot
+load.</p>
 </body></html>
 """
