@@ -157,7 +157,7 @@ def compile_sources(
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         raise BuildError(
-            f"compiling the FMU for {p.name} failed ({' '.join(cmd)}):\n{res.stderr.strip()}"
+            f"compiling the FMU failed for {p.name} ({' '.join(cmd)}):\n{res.stderr.strip()}"
         )
 
 
