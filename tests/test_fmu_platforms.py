@@ -61,6 +61,11 @@ def need_platform(p) -> None:
         need(f"{p.triplet}-gcc")
     if p.runner:
         need(p.runner[0])
+    for root in p.runner[p.runner.index("-L") + 1 :] if "-L" in p.runner else ():
+        if not Path(root).is_dir():  # qemu's root of the target's C library
+            if os.environ.get("CI"):
+                pytest.fail(f"{root} is missing in CI ({p.runner_package})")
+            pytest.skip(f"{root} missing: install {p.runner_package}")
 
 
 # ---- the table (fast) ----

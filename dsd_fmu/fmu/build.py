@@ -18,9 +18,11 @@ Examples
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -179,9 +181,15 @@ def package_fmu(
         root = Path(tmp) / "fmu"
         src = root / "sources"
         _write_sources(src, ms, fmi_version)
-        for p in targets:
+
+        def compile_for(p):
             lib = root / "binaries" / p.folder(fmi_version) / f"{ms.identifier}{p.suffix}"
             compile_sources(src, lib, fmi_version, cc, extra_cflags, p)
+
+        # the compilers run side by side (one per core); the first failure is raised
+        with ThreadPoolExecutor(max_workers=min(len(targets), os.cpu_count() or 1)) as pool:
+            for job in [pool.submit(compile_for, p) for p in targets]:
+                job.result()
         (root / "modelDescription.xml").write_text(ms.model_description, encoding="utf-8")
         (root / "documentation").mkdir()
         (root / "documentation" / "index.html").write_text(ms.documentation, encoding="utf-8")
