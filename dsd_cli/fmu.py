@@ -47,7 +47,9 @@ def register(sub) -> None:
         help="parameter file (default: the shipped nominal set)",
     )
     b.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version (default 2)")
-    b.add_argument("--cc", default=None, help="C compiler (default: $CC, cc, gcc)")
+    b.add_argument(
+        "--cc", default=None, help="C compiler of this machine's platform (default: $CC, cc, gcc)"
+    )
     b.add_argument(
         "-o",
         "--output",
@@ -81,7 +83,9 @@ def register(sub) -> None:
         help="the paper's move in regime 1 (default) or 2",
     )
     c.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version (default 2)")
-    c.add_argument("--cc", default=None, help="C compiler (default: $CC, cc, gcc)")
+    c.add_argument(
+        "--cc", default=None, help="C compiler of this machine's platform (default: $CC, cc, gcc)"
+    )
     c.add_argument(
         "-o", "--output", default="Controller.fmu", help="output file (default Controller.fmu)"
     )

@@ -32,9 +32,7 @@ from dsd_fmu.simulate import paper_bang_bang
 MASTER_C = Path(__file__).with_name("cmaster") / "master.c"
 LIBM_C = MASTER_C.with_name("libm.c")
 #: Every platform Debian has a compiler for, per FMI version (the FMUs' binaries in CI).
-TARGETS = {
-    v: [p for p in PLATFORMS if p.package and (v == 3 or p.fmi2)] for v in (2, 3)
-}  # fmt: skip
+TARGETS = {v: [p for p in PLATFORMS if p.package and (v == 3 or p.fmi2)] for v in (2, 3)}
 #: DLLs every Windows has (the DLL may import these and nothing else).
 SYSTEM_DLLS = {"kernel32.dll", "msvcrt.dll", "ucrtbase.dll", "user32.dll", "advapi32.dll"}
 TOL = 1e-12  # rad: each platform's trajectory against the host's
@@ -191,7 +189,8 @@ def test_the_paper_profile_is_the_simulators():
 
 
 def test_host_master_links_libc_only_and_runs_the_paper_move(nominal, tmp_path):
-    """The host master (libc and libdl, no libm) loads the FMU and gives FMPy's trajectory."""
+    """The host master (libc and libdl, no libm) loads the FMU and gives FMPy's trajectory
+    (the paper's move, its first 0.3 s)."""
     p = host()
     exe = build_master(p, tmp_path)
     if p.suffix == ".so":
