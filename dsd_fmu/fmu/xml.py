@@ -30,6 +30,7 @@ __all__ = [
     "build_description",
     "documentation_html",
     "SOURCE_FILES",
+    "LIBRARIES",
     "LOG_CATEGORIES",
 ]
 
@@ -38,6 +39,8 @@ SOURCE_FILES = {
     2: ("model.c", "instance.c", "cosimulation.c", "fmi2Functions.c"),
     3: ("model.c", "instance.c", "cosimulation.c", "fmi3Functions.c"),
 }
+#: Libraries the binary links (``-lm``; ``<Library>`` of FMI 3.0's ``buildDescription.xml``).
+LIBRARIES = {"m": "C math library (libm)"}
 
 #: Log categories in the order of the C enum ``LogCategory``.
 LOG_CATEGORIES = (
@@ -236,14 +239,14 @@ def _md3(vs, params) -> str:
 
 def build_description(model_identifier: str = MODEL_IDENTIFIER) -> str:
     """``sources/buildDescription.xml`` (FMI 3.0): how to rebuild the binary elsewhere."""
-    files = "\n".join(f'      <SourceFile name="{f}"/>' for f in SOURCE_FILES[3])
+    files = "".join(f'      <SourceFile name="{f}"/>\n' for f in SOURCE_FILES[3])
+    libs = "".join(f"    <Library{_attrs(name=n, description=d)}/>\n" for n, d in LIBRARIES.items())
     return (
         f'<?xml version="1.0" encoding="UTF-8"?>\n'
         f'<fmiBuildDescription fmiVersion="3.0">\n'
         f'  <BuildConfiguration modelIdentifier="{model_identifier}">\n'
-        f'    <SourceFileSet language="C99">\n{files}\n    </SourceFileSet>\n'
-        f'    <Library name="m" description="C math library (libm)"/>\n'
-        f"  </BuildConfiguration>\n</fmiBuildDescription>\n"
+        f'    <SourceFileSet language="C99">\n{files}    </SourceFileSet>\n'
+        f"{libs}  </BuildConfiguration>\n</fmiBuildDescription>\n"
     )
 
 
@@ -325,7 +328,10 @@ def variable_table_html(vs) -> str:
 
 def documentation_html(vs, fmi_version: int) -> str:
     """``documentation/index.html``: the equations, the numerics and the variable table."""
+    from .platforms import by_name
+
     cats = "\n".join(f"<li><code>{n}</code>: {html.escape(d)}</li>" for n, d in LOG_CATEGORIES)
+    win = by_name("x86_64-windows")
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{MODEL_IDENTIFIER} FMU</title>
 <style>body{{font-family:sans-serif;max-width:60em;margin:auto}}td,th{{border:1px solid #ccc;
@@ -348,6 +354,10 @@ from the project's Python variable table; the same equations as <code>dsd_fmu.dy
 <h2>Rebuilding</h2>
 <p>The <code>sources/</code> folder holds every file needed, including the FMI headers:
 <code>cc -shared -fPIC -O2 -std=c99 -o {MODEL_IDENTIFIER}.so \
-{" ".join(SOURCE_FILES[fmi_version])} -lm</code>.</p>
+{" ".join(SOURCE_FILES[fmi_version])} {" ".join("-l" + n for n in LIBRARIES)}</code>
+(Windows: <code>{win.triplet}-gcc -shared -O2 -std=c99 {" ".join(win.flags)} -o
+{MODEL_IDENTIFIER}{win.suffix} ...</code>).  On Linux the binary needs libm: a source build that
+leaves <code>-lm</code> out (FMPy's, for example) gives a binary a master without libm cannot
+load.</p>
 </body></html>
 """
