@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import sys
 
-from controllers.pipeline import run_pipeline
-
 from ._common import add_arguments, check_positive, from_args
 
 __all__ = ["register"]
@@ -56,6 +54,8 @@ def register(sub) -> None:
 
 
 def _pipeline(args) -> int:
+    from controllers.pipeline import run_pipeline  # here: keeps `dsd --help` light
+
     check_positive(args.monte_carlo, "--monte-carlo", minimum=0)
     say = (
         None

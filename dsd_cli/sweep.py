@@ -12,7 +12,6 @@ from __future__ import annotations
 import sys
 
 from dsd_fmu.io import UserError
-from sysid.sweep import spread_table, sweep_identify, write_sweep
 
 from ._common import add_arguments, from_args, progress_bar
 
@@ -50,6 +49,8 @@ def register(sub) -> None:
 
 
 def _sweep_identify(args) -> int:
+    from sysid.sweep import sweep_identify, write_sweep  # here: keeps `dsd --help` light
+
     if args.starts < 1:
         raise UserError(f"--starts must be >= 1, got {args.starts}")
     tick, close = progress_bar(len(args.logs), "identify", args.quiet)
@@ -80,6 +81,7 @@ def _spread_text(res) -> str:
     """The spread over the logs for the terminal (weak, combined and fixed values left out),
     numbers in engineering notation."""
     from dsd_fmu.plotstyle import eng
+    from sysid.sweep import spread_table
 
     sp = spread_table(res)
     t = sp[["name", "n", "mean", "std", "rel_std", "min", "max", "excluded"]].copy()

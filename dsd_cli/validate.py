@@ -9,7 +9,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from controllers.validation import n_runs, validate, write_validation
 from dsd_fmu.io import UserError
 from dsd_fmu.params import NOMINAL_PATH, load_params
 
@@ -85,6 +84,9 @@ def _progress(quiet, total=None, prefix="validate"):
 
 
 def _validate(args) -> int:
+    # here, not at import: `dsd --help` must not load scipy, numba, pandas or fmpy
+    from controllers.validation import n_runs, validate, write_validation
+
     if args.monte_carlo < 0:
         raise UserError(f"--monte-carlo must be >= 0, got {args.monte_carlo}")
     model = load_params(args.params)
