@@ -140,6 +140,20 @@ class FmuImage:
     :meth:`close` (or the ``with`` block).
     """
 
+    #: Variables the FMU must have (the plant's inputs, outputs and start state).
+    required = (
+        "u",
+        "M_ext",
+        "phi",
+        "omega",
+        "encoder",
+        "beta",
+        "beta_dot",
+        "i",
+        "phi_start",
+        "omega_start",
+    )
+
     def __init__(self, fmu_path: str | Path, tmpdir: str | Path | None = None):
         from fmpy import extract, read_model_description
 
@@ -153,25 +167,18 @@ class FmuImage:
         self.unzipdir = extract(str(self.path), unzipdir=self._tmp)
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.types = {v.name: v.type for v in self.md.modelVariables}
-        missing = [
-            n
-            for n in (
-                "u",
-                "M_ext",
-                "phi",
-                "omega",
-                "encoder",
-                "beta",
-                "beta_dot",
-                "i",
-                "phi_start",
-                "omega_start",
-            )
-            if n not in self.vr
-        ]
+        missing = [n for n in self.required if n not in self.vr]
         if missing:
+            self.close()
             raise ValueError(f"{self.path}: FMU lacks variables {missing}")
         self._n = 0
+
+    def start(self, name: str):
+        """The start value of variable ``name`` in the FMU's description (None: none)."""
+        v = next(v for v in self.md.modelVariables if v.name == name)
+        if v.start is None:
+            return None
+        return int(v.start) if v.type == "Integer" else float(v.start)
 
     def close(self) -> None:
         shutil.rmtree(self._tmp, ignore_errors=True)
@@ -181,6 +188,23 @@ class FmuImage:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def plant_start_values(image: FmuImage, params=None, phi0=None, omega0: float = 0.0) -> dict:
+    """The plant FMU's start values by name for :class:`DriveParams` ``params`` (None: the
+    FMU's own) and the start state, the variables the FMU has: what :class:`FmuPlant` and
+    the compiled loop (:mod:`controllers.compiled_loop`) set before initialisation."""
+    start = {}
+    if params is not None:
+        start.update(fmu_parameters(params))
+        if "counts_per_rev" in image.vr:
+            start["counts_per_rev"] = params.encoder.counts_per_rev
+        if phi0 is None:
+            phi0 = params.phi0
+    if phi0 is not None:
+        start["phi_start"] = float(phi0)
+    start["omega_start"] = float(omega0)
+    return {k: v for k, v in start.items() if k in image.vr}
 
 
 class FmuPlant:
@@ -218,16 +242,7 @@ class FmuPlant:
         fmu.instantiate()
         self.fmu = fmu
         vr = im.vr
-        start = {}
-        if params is not None:
-            start.update(fmu_parameters(params))
-            if "counts_per_rev" in vr:
-                start["counts_per_rev"] = params.encoder.counts_per_rev
-            if phi0 is None:
-                phi0 = params.phi0
-        if phi0 is not None:
-            start["phi_start"] = float(phi0)
-        start["omega_start"] = float(omega0)
+        start = plant_start_values(im, params, phi0, omega0)
         reals = {k: v for k, v in start.items() if k in vr and im.types[k] == "Real"}
         ints = {k: v for k, v in start.items() if k in vr and im.types[k] == "Integer"}
         fmu.setupExperiment(startTime=0.0)
@@ -436,15 +451,34 @@ def run_closed_loop(
     dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
     t_end = trajectory.t_final + settle if t_end is None else float(t_end)
     n = int(round(t_end / dt))
-    noise = _count_noise(encoder_noise, rng, n + 1)
+    noise = count_noise(encoder_noise, rng, n + 1)
     cols, enc, sat = _co_simulate(controller, plant, _as_fun(m_ext), noise, dt, n)
+    return closed_loop_result(
+        getattr(controller, "name", type(controller).__name__),
+        getattr(plant, "name", type(plant).__name__),
+        cols,
+        enc,
+        sat,
+        trajectory,
+        params,
+        dt,
+        n,
+    )
+
+
+def closed_loop_result(
+    controller, plant, cols, enc, sat, trajectory, params, dt, n
+) -> ClosedLoopResult:
+    """The :class:`ClosedLoopResult` of a loop's columns (``phi, omega, beta, beta_dot,
+    current, u, m_ext, phi_hat, omega_hat, V2_hat`` per sample ``k = 0..n``), its encoder
+    readings and saturation flags, with the reference sampled at the same instants."""
     t = dt * np.arange(n + 1)
     phi_d, om_d, dom_d = (np.asarray(a, float) for a in trajectory.at(t))
     _, beta_d, beta_dot_d = kin.link_state(phi_d, om_d, params)
     target = float(trajectory.meta.get("phi_final", trajectory.phi[-1]))
     return ClosedLoopResult(
-        controller=getattr(controller, "name", type(controller).__name__),
-        plant=getattr(plant, "name", type(plant).__name__),
+        controller=controller,
+        plant=plant,
         t=t,
         phi=cols[:, 0],
         omega=cols[:, 1],
@@ -472,7 +506,7 @@ def run_closed_loop(
     )
 
 
-def _count_noise(encoder_noise, rng, n) -> np.ndarray:
+def count_noise(encoder_noise, rng, n) -> np.ndarray:
     """``n`` whole counts of encoder noise (standard deviation ``encoder_noise``), or zeros."""
     if not encoder_noise > 0:
         return np.zeros(n, np.int64)

@@ -82,6 +82,9 @@ class ValidationResult:
     mc_case: str = MC_CASE  # the Monte-Carlo's label and source (uniform or covariance)
     mc_source: str = MC_SOURCE
     mc_about: str = MC_ABOUT  # how its plants were made, in words
+    #: Where the time went (``timing.json``, not ``metrics.json``: it differs run to run):
+    #: seconds per part, runs, samples and FMU steps, and the campaign's path and why.
+    timing: dict = field(default_factory=dict)
 
     def regime(self, regime: int) -> RegimeRuns:
         """The nominal runs of one regime."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -501,8 +502,13 @@ def validate(
                 if plant is None:
                     plant = params_from_fmu(image, model)
             plant = plant if plant is not None else model
+            clock = time.perf_counter()
             trajs, tunings = plan_regimes(model, regimes, trajectories, headroom)
+            timing = {"plan_and_tune_s": time.perf_counter() - clock}
+            clock = time.perf_counter()
             runs = nominal_runs(_Plants(backend, image), model, plant, trajs, tunings, say)
+            timing["nominal_s"] = time.perf_counter() - clock
+            clock = time.perf_counter()
             # robustness and Monte-Carlo runs: independent tasks on the campaign (seeds fixed
             # per task: the result does not depend on the order or the number of workers)
             tasks = campaign_tasks(
@@ -519,6 +525,7 @@ def validate(
                 if tasks
                 else []
             )
+            timing["campaign_s"] = time.perf_counter() - clock
         finally:
             if image is not None:
                 image.close()
@@ -545,7 +552,33 @@ def validate(
             else {}
         ),
         notes=_NOTES + ([f"Robustness and Monte-Carlo runs: {campaign.where}."] if tasks else []),
+        timing={
+            **timing,
+            **_run_counts(runs, trajs, tasks, results, model),
+            "campaign": campaign.where,
+        },
     )
+
+
+def _run_counts(runs, trajs, tasks, results, model) -> dict:
+    """Runs, samples and plant FMU steps of a validation: each run has one sample per
+    ``dt`` over ``t_final + SETTLE`` (plus the first), the FMU one step fewer; a governed run
+    that gave up time ran twice, the second time ``governor_lag`` longer."""
+    dt = 1.0 / model.experiment.sample_rate
+    samples = steps = n = 0
+    for rr in runs:
+        for r in {**rr.results, **rr.variant_results}.values():
+            lag = float(r.meta.get("governor_lag", 0.0))
+            for t_end in (trajs[rr.regime].t_final + SETTLE,) + ((r.t[-1],) if lag > 0 else ()):
+                k = int(round(t_end / dt))
+                n, samples, steps = n + 1, samples + k + 1, steps + k
+    for task, m in zip(tasks, results):
+        lag = float(m.get("governor_lag") or 0.0)
+        t_final = trajs[task[0][1]].t_final
+        for t_end in (t_final + SETTLE,) + ((t_final + SETTLE + lag,) if lag > 0 else ()):
+            k = int(round(t_end / dt))
+            n, samples, steps = n + 1, samples + k + 1, steps + k
+    return {"runs": n, "samples": samples, "fmu_steps": steps, "dt": dt}
 
 
 def _plant_label(backend, fmu, fmu_given, plant, plant_given):
@@ -559,7 +592,8 @@ def _plant_label(backend, fmu, fmu_given, plant, plant_given):
 
 
 def write_validation(v: ValidationResult, out_dir) -> None:
-    """``report.html``, ``metrics.json`` and ``logs/*.csv`` into a new directory, atomically."""
+    """``report.html``, ``metrics.json``, ``logs/*.csv`` and ``timing.json`` (where the time
+    went: :attr:`ValidationResult.timing` and the report) into a new directory, atomically."""
     with atomic_dir(out_dir) as tmp:
         tmp = Path(tmp)
         logs = tmp / "logs"
@@ -576,7 +610,10 @@ def write_validation(v: ValidationResult, out_dir) -> None:
         if mc is not None:
             mc.to_csv(logs / "monte_carlo.csv", index=False, float_format="%.8g")
         (tmp / "metrics.json").write_text(json.dumps(v.to_json(), indent=2))
+        clock = time.perf_counter()
         write_report(tmp / "report.html", v)
+        v.timing["report_s"] = time.perf_counter() - clock
+        (tmp / "timing.json").write_text(json.dumps(v.timing, indent=2))
 
 
 def n_runs(n_regimes, robustness, monte_carlo):

@@ -57,7 +57,7 @@ def test_validate_regime1_fmu(tmp_path, capsys):
     out = tmp_path / "val"
     rc = main(["validate", "--regime", "1", "--monte-carlo", "2", "--seed", "3", "-o", str(out)])
     assert rc == 0
-    assert {p.name for p in out.iterdir()} == {"report.html", "metrics.json", "logs"}
+    assert {p.name for p in out.iterdir()} == {"report.html", "metrics.json", "logs", "timing.json"}
     met = json.loads((out / "metrics.json").read_text())
     assert "FMU" in met["backend"]
     r1 = met["regimes"]["1"]
