@@ -156,11 +156,22 @@ def _make_controller(name, model, traj, tuning):
 
 
 class _Plants:
-    """Plant factory for one back-end: ``make(params)`` -> a fresh plant at the start."""
+    """Plant factory for one back-end: ``make(params)`` -> a fresh plant at the start.
 
-    def __init__(self, backend, image=None):
+    With ``controllers`` (``{regime: ControllerImage}``, the controller FMU of each regime's
+    plan) the runs of :data:`~controllers.compiled_loop.COMPILED_CONTROLLERS` go through the
+    compiled loop (:mod:`controllers.compiled_loop`: both FMUs stepped in C), the others
+    through the Python loop against the same plant FMU."""
+
+    def __init__(self, backend, image=None, controllers=None):
         self.backend = backend
         self.image = image
+        self.controllers = controllers or {}
+
+    def compiled(self, name, regime) -> bool:
+        from .compiled_loop import COMPILED_CONTROLLERS
+
+        return self.backend == "fmu" and name in COMPILED_CONTROLLERS and regime in self.controllers
 
     def make(self, params):
         if self.backend == "fmu":
@@ -168,8 +179,9 @@ class _Plants:
         return PythonPlant(params)
 
     def close(self):
-        if self.image is not None:
-            self.image.close()
+        for im in (self.image, *self.controllers.values()):
+            if im is not None:
+                im.close()
 
 
 class _LagLog:
@@ -189,7 +201,16 @@ class _LagLog:
 
 
 def _one_run(
-    plants, name, model, plant_params, traj, tuning, rng=None, encoder_noise=0.0, load_step=0.0
+    plants,
+    name,
+    model,
+    plant_params,
+    traj,
+    tuning,
+    rng=None,
+    encoder_noise=0.0,
+    load_step=0.0,
+    regime=None,
 ):
     """One closed loop of controller ``name``, ``SETTLE`` s past the end of the reference.
 
@@ -199,6 +220,10 @@ def _one_run(
     controller gets the same settle time after the end of the reference it tracked.  The
     result's ``meta`` carries ``governor_lag`` and ``phi_tracked`` (the governed reference).
     """
+    if plants.compiled(name, regime):
+        return _compiled_run(
+            plants, name, model, plant_params, traj, rng, encoder_noise, load_step, regime
+        )
     state = None if rng is None else rng.bit_generator.state
     lag = 0.0
     for _ in range(2):
@@ -228,6 +253,49 @@ def _one_run(
     return r
 
 
+def _compiled_run(plants, name, model, plant_params, traj, rng, encoder_noise, load_step, regime):
+    """:func:`_one_run` through the compiled loop: the controller FMU of ``regime``
+    (``governor = 0`` for ``backstepping_clip``) or the open-loop voltage table, the same
+    noise draws, load and repeat of a governed run that gave up time."""
+    from .compiled_loop import LinkLoad, run_compiled
+
+    dt = 1.0 / model.experiment.sample_rate
+    load = LinkLoad(t_on=0.5 * traj.t_final, step=-load_step) if load_step else None
+    if name == "open_loop":
+        kw = {"u_table": OpenLoop(traj, dt).table}
+    else:
+        kw = {
+            "controller": plants.controllers[regime],
+            "controller_start": {} if name == "backstepping" else {"governor": 0},
+        }
+    governed = name == "backstepping"
+    state = None if rng is None else rng.bit_generator.state
+    lag = 0.0
+    for _ in range(2):
+        if state is not None:
+            rng.bit_generator.state = state
+        r = run_compiled(
+            plants.image,
+            plant_params,
+            traj,
+            model,
+            m_ext=load,
+            encoder_noise=encoder_noise,
+            rng=rng,
+            t_end=traj.t_final + SETTLE + lag,
+            name=name,
+            **kw,
+        )
+        lags = r.meta.pop("lags")
+        if not governed or lags[-1] == 0.0 or lag > 0.0:
+            break
+        lag = float(lags[-1])
+    if governed:
+        r.meta["governor_lag"] = float(lags[-1])
+        r.meta["phi_tracked"] = np.asarray(traj.at(r.t - lags)[0], float)
+    return r
+
+
 def _run(plants, c, model, plant_params, traj, rng, encoder_noise, load_step, t_end):
     pl = plants.make(plant_params)
     m_ext = None
@@ -242,12 +310,16 @@ def _run(plants, c, model, plant_params, traj, rng, encoder_noise, load_step, t_
         pl.close()
 
 
-def campaign_context(backend, fmu, model, trajs, tunings) -> dict:
-    """What every campaign run shares, sent to each Dask worker once: the FMU travels as
-    bytes (53 kB), so workers need not see the client's file system."""
+def campaign_context(backend, fmu, model, trajs, tunings, controllers=None) -> dict:
+    """What every campaign run shares, sent to each Dask worker once: the FMUs travel as
+    bytes (53 kB the plant's), so workers need not see the client's file system.
+    ``controllers``: ``{regime: controller FMU path}`` for the compiled loop."""
     ctx = {"backend": backend, "model": model, "trajs": trajs, "tunings": tunings}
     if backend == "fmu":
         ctx.update(fmu_name=Path(fmu).name, fmu_bytes=Path(fmu).read_bytes())
+        ctx["controllers"] = {
+            r: (Path(f).name, Path(f).read_bytes()) for r, f in (controllers or {}).items()
+        }
     return ctx
 
 
@@ -256,9 +328,17 @@ def _context_plants(ctx) -> "_Plants":
     worker process and FMU content, released by ``Campaign.close``)."""
     if ctx["backend"] != "fmu":
         return _Plants("python")
+    from .compiled_loop import ControllerImage
+
     path = worker_file(ctx["fmu_name"], ctx["fmu_bytes"])
+    ctls = {r: worker_file(name, data) for r, (name, data) in ctx.get("controllers", {}).items()}
     return worker_cached(
-        ("plants", str(path)), lambda: _Plants("fmu", FmuImage(path, tmpdir=path.parent))
+        ("plants", str(path), *sorted(map(str, ctls.values()))),
+        lambda: _Plants(
+            "fmu",
+            FmuImage(path, tmpdir=path.parent),
+            {r: ControllerImage(f, tmpdir=f.parent) for r, f in ctls.items()},
+        ),
     )
 
 
@@ -273,6 +353,7 @@ def campaign_run(ctx, task):
         ctx["trajs"][regime],
         ctx["tunings"][regime],
         rng=np.random.default_rng(seedseq),
+        regime=regime,
         **kw,
     )
     return compute_metrics(r).to_dict()
@@ -392,7 +473,7 @@ def nominal_runs(plants, model, plant, trajs, tunings, say) -> list[RegimeRuns]:
         rr = RegimeRuns(regime, traj, {}, {}, tunings[regime])
         for name in CONTROLLERS + VARIANTS:
             say(f"regime {regime}: {name}")
-            r = _one_run(plants, name, model, plant, traj, tunings[regime])
+            r = _one_run(plants, name, model, plant, traj, tunings[regime], regime=regime)
             results, metrics = (
                 (rr.results, rr.metrics)
                 if name in CONTROLLERS
@@ -456,6 +537,7 @@ def validate(
     plant_label: str | None = None,
     workdir=None,
     headroom: float | None = None,
+    loop: str = "compiled",
 ) -> ValidationResult:
     """Co-simulate every controller against the plant, compute the metrics.
 
@@ -478,6 +560,11 @@ def validate(
     progress : callable ``progress(message)`` per run, or None.
     headroom : planned headroom, the fraction of the supply left to the feedback (default:
         ``experiment.u_max`` of ``model``; ignored for given ``trajectories``).
+    loop : ``"compiled"`` (default): with the FMU back-end, backstepping (with and without
+        its governor) and the open loop run as the controller FMU of each regime's plan
+        (built here) against the plant FMU, both stepped in C
+        (:mod:`controllers.compiled_loop`); ``"fmpy"``: every run stepped from Python
+        through FMPy (the reference: the same numbers).
 
     Returns
     -------
@@ -485,6 +572,8 @@ def validate(
     """
     if backend not in ("fmu", "python"):
         raise UserError(f"backend must be 'fmu' or 'python', got {backend!r}")
+    if loop not in ("compiled", "fmpy"):
+        raise UserError(f"loop must be 'compiled' or 'fmpy', got {loop!r}")
     if not isinstance(monte_carlo, MonteCarloPlants) and monte_carlo < 0:
         raise UserError(f"monte_carlo must be >= 0, got {monte_carlo}")
     if regimes is None:
@@ -494,6 +583,7 @@ def validate(
     say = progress or (lambda msg: None)
     plant_given, fmu_given = plant is not None, fmu is not None
     image = None
+    controllers = {}
     campaign = campaign if campaign is not None else Campaign(serial=True)
     with tempfile.TemporaryDirectory(prefix="dsd_validate_", dir=workdir) as tmp:
         try:
@@ -506,7 +596,14 @@ def validate(
             trajs, tunings = plan_regimes(model, regimes, trajectories, headroom)
             timing = {"plan_and_tune_s": time.perf_counter() - clock}
             clock = time.perf_counter()
-            runs = nominal_runs(_Plants(backend, image), model, plant, trajs, tunings, say)
+            ctl_fmus = {}
+            if backend == "fmu" and loop == "compiled":
+                ctl_fmus = _controller_fmus(model, trajs, tmp, say)
+                controllers = {r: _open_controller(f, tmp) for r, f in ctl_fmus.items()}
+                timing["controller_fmus_s"] = time.perf_counter() - clock
+                clock = time.perf_counter()
+            plants = _Plants(backend, image, controllers)
+            runs = nominal_runs(plants, model, plant, trajs, tunings, say)
             timing["nominal_s"] = time.perf_counter() - clock
             clock = time.perf_counter()
             # robustness and Monte-Carlo runs: independent tasks on the campaign (seeds fixed
@@ -518,7 +615,7 @@ def validate(
                 campaign.map(
                     campaign_run,
                     tasks,
-                    context=campaign_context(backend, fmu, model, trajs, tunings),
+                    context=campaign_context(backend, fmu, model, trajs, tunings, ctl_fmus),
                     progress=say,
                     labels=[_label(t) for t in tasks],
                 )
@@ -527,15 +624,23 @@ def validate(
             )
             timing["campaign_s"] = time.perf_counter() - clock
         finally:
-            if image is not None:
-                image.close()
+            for im in (image, *controllers.values()):
+                if im is not None:
+                    im.close()
     rob, mc = campaign_rows(tasks, results, CONTROLLERS)
     rob_v, mc_v = campaign_rows(tasks, results, VARIANTS)
     return ValidationResult(
         title="Dual Smart Drive: closed-loop validation",
         model=model_label or str(model.source),
         plant=plant_label or _plant_label(backend, fmu, fmu_given, plant, plant_given),
-        backend=("FMU via FMPy FMI 2 slave API" if backend == "fmu" else "Python ZOH stepper"),
+        backend=(
+            "Python ZOH stepper"
+            if backend != "fmu"
+            else "FMU via FMPy FMI 2 slave API"
+            if loop == "fmpy"
+            else "FMU (FMI 2): backstepping and open loop with the controller FMU, both "
+            "stepped by the compiled master; PD + feed-forward via FMPy's slave API"
+        ),
         regimes=runs,
         robustness=rob,
         monte_carlo=mc,
@@ -579,6 +684,34 @@ def _run_counts(runs, trajs, tasks, results, model) -> dict:
             k = int(round(t_end / dt))
             n, samples, steps = n + 1, samples + k + 1, steps + k
     return {"runs": n, "samples": samples, "fmu_steps": steps, "dt": dt}
+
+
+def _controller_fmus(model, trajs, tmpdir, say) -> dict:
+    """The controller FMU of each regime's plan (``{regime: path}``), built side by side
+    (each build is a C compile)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from .fmu import build_controller
+
+    say("building the controller FMUs")
+
+    def build(regime):
+        out = Path(tmpdir) / f"controller_regime{regime}.fmu"
+        try:
+            return build_controller(model, out, trajectory=trajs[regime])
+        except UserError:
+            raise
+        except Exception as e:  # no compiler, failed build: say what and where
+            raise BuildError(f"cannot build the controller FMU of regime {regime}: {e}") from None
+
+    with ThreadPoolExecutor(max(1, len(trajs))) as ex:
+        return dict(zip(trajs, ex.map(build, trajs)))
+
+
+def _open_controller(path, tmpdir):
+    from .compiled_loop import ControllerImage
+
+    return ControllerImage(path, tmpdir=tmpdir)
 
 
 def _plant_label(backend, fmu, fmu_given, plant, plant_given):
