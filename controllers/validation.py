@@ -592,20 +592,18 @@ def validate(
                 if plant is None:
                     plant = params_from_fmu(image, model)
             plant = plant if plant is not None else model
-            clock = time.perf_counter()
+            timing = {}
+            clock = _Stopwatch(timing)
             trajs, tunings = plan_regimes(model, regimes, trajectories, headroom)
-            timing = {"plan_and_tune_s": time.perf_counter() - clock}
-            clock = time.perf_counter()
+            clock.lap("plan_and_tune")
             ctl_fmus = {}
             if backend == "fmu" and loop == "compiled":
                 ctl_fmus = _controller_fmus(model, trajs, tmp, say)
                 controllers = {r: _open_controller(f, tmp) for r, f in ctl_fmus.items()}
-                timing["controller_fmus_s"] = time.perf_counter() - clock
-                clock = time.perf_counter()
+                clock.lap("controller_fmus")
             plants = _Plants(backend, image, controllers)
             runs = nominal_runs(plants, model, plant, trajs, tunings, say)
-            timing["nominal_s"] = time.perf_counter() - clock
-            clock = time.perf_counter()
+            clock.lap("nominal")
             # robustness and Monte-Carlo runs: independent tasks on the campaign (seeds fixed
             # per task: the result does not depend on the order or the number of workers)
             tasks = campaign_tasks(
@@ -622,7 +620,7 @@ def validate(
                 if tasks
                 else []
             )
-            timing["campaign_s"] = time.perf_counter() - clock
+            clock.lap("campaign")
         finally:
             for im in (image, *controllers.values()):
                 if im is not None:
@@ -663,6 +661,21 @@ def validate(
             "campaign": campaign.where,
         },
     )
+
+
+class _Stopwatch:
+    """``lap(name)`` records ``name_s`` (wall) and ``name_cpu_s`` (this process's CPU; the
+    2 cores are shared, so wall time alone says little) since the last lap into ``into``."""
+
+    def __init__(self, into: dict):
+        self.into = into
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+
+    def lap(self, name: str) -> None:
+        wall, cpu = time.perf_counter(), time.process_time()
+        self.into[f"{name}_s"] = wall - self.wall
+        self.into[f"{name}_cpu_s"] = cpu - self.cpu
+        self.wall, self.cpu = wall, cpu
 
 
 def _run_counts(runs, trajs, tasks, results, model) -> dict:
@@ -743,9 +756,9 @@ def write_validation(v: ValidationResult, out_dir) -> None:
         if mc is not None:
             mc.to_csv(logs / "monte_carlo.csv", index=False, float_format="%.8g")
         (tmp / "metrics.json").write_text(json.dumps(v.to_json(), indent=2))
-        clock = time.perf_counter()
+        clock = _Stopwatch(v.timing)
         write_report(tmp / "report.html", v)
-        v.timing["report_s"] = time.perf_counter() - clock
+        clock.lap("report")
         (tmp / "timing.json").write_text(json.dumps(v.timing, indent=2))
 
 
