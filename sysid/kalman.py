@@ -36,7 +36,7 @@ The causal :class:`EncoderKalman` (the controllers' speed estimate), the batch f
 :func:`filter_log` and :func:`smooth_log` and the controllers' steady-state gain run it; the
 C controller (``controllers/fmu/model.c``) repeats the recursion and is tested equal to
 1e-9 V.  filterpy's ``KalmanFilter`` (``use_filterpy=True``) and its ``rts_smoother``
-are the independent checks and the smoother.
+are the independent checks; the smoother that runs is :func:`rts`, filterpy's compiled.
 
 Examples
 --------
@@ -61,7 +61,6 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 import pandas as pd
-from filterpy.kalman import rts_smoother
 
 __all__ = [
     "EncoderKalman",
@@ -71,6 +70,7 @@ __all__ = [
     "process_noise",
     "filter_log",
     "smooth_log",
+    "rts",
     "tune_jerk",
     "count_step",
     "DEFAULT_JERK_PSD",
@@ -436,10 +436,32 @@ def _forward(t, counts, counts_per_rev, jerk_psd, omega_var0, acc_var0, phi_offs
     return est, (xs, Ps, Fs, Qs), ll
 
 
+@numba.njit(cache=True)
+def rts(xs, Ps, Fs, Qs):
+    """Rauch-Tung-Striebel backward pass: filterpy 2's ``rts_smoother(Xs, Ps, Fs, Qs)``
+    compiled (the same recursion, ``Fs[k]``, ``Qs[k]`` the step from sample ``k`` to
+    ``k+1``), smoothed ``(x, P)``.  Tested equal to filterpy's to rounding; filterpy is the
+    reference, this the one that runs (20 000 samples in milliseconds, not a second)::
+
+        pP = F_k P_k F_k' + Q_k,  K = P_k F_k' pP^-1,
+        x_k += K (x_k+1 - F_k x_k),  P_k += K (P_k+1 - pP) K'
+    """
+    n = xs.shape[0]
+    x, P = xs.copy(), Ps.copy()
+    for k in range(n - 2, -1, -1):
+        F = Fs[k]
+        pP = F @ P[k] @ F.T + Qs[k]
+        K = P[k] @ F.T @ np.linalg.solve(pP, np.eye(3))  # numpy inv: gesv against I
+        x[k] += K @ (x[k + 1] - F @ x[k])
+        P[k] += K @ (P[k + 1] - pP) @ K.T
+    return x, P
+
+
 def smooth_log(
     t, counts, counts_per_rev, jerk_psd=None, omega_var0=1e2, acc_var0=1e6, phi_offset=0.0
 ) -> KalmanEstimate:
-    """Rauch-Tung-Striebel smoothed estimates (offline): filterpy's ``rts_smoother``.
+    """Rauch-Tung-Striebel smoothed estimates (offline): :func:`rts`, filterpy's
+    ``rts_smoother`` compiled.
 
     filterpy 2's ``rts_smoother(Xs, Ps, Fs, Qs)`` uses ``Fs[k]``, ``Qs[k]`` as the step from
     sample ``k`` to ``k+1``; that is how they are passed (the indexing is checked in the
@@ -448,7 +470,7 @@ def smooth_log(
     est, (xs, Ps, Fs, Qs), ll = _forward(
         t, counts, counts_per_rev, jerk_psd, omega_var0, acc_var0, phi_offset
     )
-    x, P, _, _ = rts_smoother(xs, Ps, Fs, Qs)
+    x, P = rts(xs, Ps, Fs, Qs)
     return KalmanEstimate(
         est.t,
         x[:, 0].copy(),

@@ -158,6 +158,22 @@ def test_filterpy_smoother_matches_own_rts_and_batch_least_squares(variable_dt):
     np.testing.assert_allclose(s.var_omega, Pb[:, 1, 1], rtol=1e-4)
 
 
+@pytest.mark.parametrize("variable_dt", [False, True])
+def test_compiled_rts_equals_filterpy_bit_for_bit(variable_dt):
+    """The smoother that runs (:func:`sysid.kalman.rts`, compiled) against filterpy's
+    ``rts_smoother`` on the same filtered states: the same numbers to the last bit."""
+    from filterpy.kalman import rts_smoother
+
+    from sysid.kalman import _forward, rts
+
+    t, c, _ = _log(5, n=3000, variable_dt=variable_dt)
+    _, (xs, Ps, Fs, Qs), _ = _forward(t, c, CPR, None, 1e2, 1e6)
+    x_ref, P_ref, _, _ = rts_smoother(xs, Ps, Fs, Qs)
+    x, P = rts(xs, Ps, Fs, Qs)
+    assert np.array_equal(x, x_ref) and np.array_equal(P, P_ref)
+    assert not np.array_equal(x, xs)  # the backward pass did change the filtered states
+
+
 def test_smoothed_speed_ten_times_better_than_differencing():
     t, c, om = _log(3, n=6000)
     s = smooth_log(t, c, CPR)
