@@ -60,6 +60,12 @@ __all__ = [
 
 #: Workers of the default local cluster (the machine has 2 cores).
 LOCAL_WORKERS = 2
+#: Wall time to start the default local cluster and get the first results back (s): the fork
+#: server importing the runs' modules (:data:`PRELOAD`), the scheduler, the workers, the
+#: context sent to them; measured 2.5-4 s on 2 cores (``benchmarks/bench_dask_sweep.py``).
+#: A campaign whose runs are estimated to take less than this plus their share on the
+#: workers runs serial instead (:meth:`Campaign.map` with ``cost``).
+LOCAL_STARTUP = 3.0
 
 SERIAL_NAMES = ("none", "serial")
 
@@ -90,10 +96,19 @@ class Campaign:
     say : callable ``say(line)`` for status lines (cluster start), or None.
     preload : names of the modules the runs need, imported once by the local cluster's fork
         server before it forks the workers (they then start warm; see :func:`_start_method`).
+    auto : the default local cluster only where it is faster than serial for the runs at
+        hand (:meth:`choose`, when :meth:`map` gets their ``cost``); False: always.
     """
 
     def __init__(
-        self, scheduler=None, *, serial=False, n_workers=LOCAL_WORKERS, say=None, preload=()
+        self,
+        scheduler=None,
+        *,
+        serial=False,
+        n_workers=LOCAL_WORKERS,
+        say=None,
+        preload=(),
+        auto=True,
     ):
         if scheduler is not None and str(scheduler).strip().lower() in SERIAL_NAMES:
             serial, scheduler = True, None
@@ -109,6 +124,9 @@ class Campaign:
         self._used = False
         self._token = uuid.uuid4().hex
         self.preload = tuple(preload)
+        self.auto = bool(auto)
+        #: The path the last :meth:`map` took and why (for the progress and the metrics).
+        self.path = None
 
     # ---- life cycle ---------------------------------------------------------------------
     @property
@@ -116,6 +134,8 @@ class Campaign:
         """Human-readable place of the runs (for reports)."""
         if self.serial:
             return "serial (in-process, no Dask)"
+        if self.path is not None:
+            return self.path
         if self.scheduler:
             return f"Dask scheduler {self.scheduler}"
         return f"local Dask cluster ({self.n_workers} worker processes)"
@@ -185,7 +205,7 @@ class Campaign:
                 _stop_fork_server()
         finally:
             self._client = self._cluster = None
-            if self._used and self.serial:
+            if self._used:  # serial runs (chosen or asked for) cached in this process
                 release_worker(self._token)
             if self._scratch is not None:
                 shutil.rmtree(self._scratch, ignore_errors=True)
@@ -200,7 +220,32 @@ class Campaign:
         self.close()
 
     # ---- mapping ------------------------------------------------------------------------
-    def map(self, fn, items, *, context=None, progress=None, labels=None, batch=None) -> list:
+    def choose(self, n: int, cost: float | None) -> bool:
+        """Whether ``n`` runs estimated at ``cost`` s in all (in this process) go to the
+        workers: always on a scheduler given, never when serial; on the default local cluster
+        (not started yet) only when ``LOCAL_STARTUP + cost / workers`` beats ``cost``.  The
+        choice and its reason are kept in :attr:`path` and said."""
+        if self.serial or self.scheduler or not self.auto or cost is None or self._client:
+            return not self.serial
+        parallel = LOCAL_STARTUP + cost / self.n_workers
+        if cost <= parallel:
+            self.path = (
+                f"serial in this process: {n} runs estimated at {cost:.1f} s, under the "
+                f"local cluster's {LOCAL_STARTUP:g} s start-up + {cost / self.n_workers:.1f} s "
+                f"on {self.n_workers} workers"
+            )
+            self._say(self.path)
+            return False
+        self.path = (
+            f"local Dask cluster ({self.n_workers} worker processes): {n} runs estimated at "
+            f"{cost:.1f} s serial, {parallel:.1f} s with its {LOCAL_STARTUP:g} s start-up"
+        )
+        self._say(self.path)
+        return True
+
+    def map(
+        self, fn, items, *, context=None, progress=None, labels=None, batch=None, cost=None
+    ) -> list:
         """``[fn(context, item) for item in items]``, on the workers, in item order.
 
         Parameters
@@ -211,6 +256,9 @@ class Campaign:
         progress : callable ``progress(label)`` called as each run finishes, or None.
         labels : one label per item for ``progress`` (default ``"run i"``).
         batch : runs per Dask task (default: 8 tasks per worker).
+        cost : estimated seconds of all the runs in this process (e.g. timed on a few of
+            them); with it the default local cluster is started only where it is faster
+            (:meth:`choose`).
 
         The first run that raises cancels the others and its exception is raised here.
         """
@@ -221,7 +269,7 @@ class Campaign:
         self._used = True
         if not items:
             return []
-        if self.serial:
+        if not self.choose(len(items), cost):
             out = []
             prev, _RUNNING.token = _token(), self._token
             try:

@@ -616,6 +616,9 @@ def validate(
                     context=campaign_context(backend, fmu, model, trajs, tunings, ctl_fmus),
                     progress=say,
                     labels=[_label(t) for t in tasks],
+                    # the nominal runs' mean time per run (the same controllers): where the
+                    # local cluster pays its start-up or not
+                    cost=timing["nominal_s"] / max(1, _n_nominal(runs)) * len(tasks),
                 )
                 if tasks
                 else []
@@ -661,6 +664,10 @@ def validate(
             "campaign": campaign.where,
         },
     )
+
+
+def _n_nominal(runs) -> int:
+    return sum(len(rr.results) + len(rr.variant_results) for rr in runs)
 
 
 class _Stopwatch:

@@ -28,8 +28,9 @@ def add_arguments(p) -> None:
         "--workers",
         metavar="N",
         type=int,
-        default=LOCAL_WORKERS,
-        help=f"worker processes of the local cluster (default {LOCAL_WORKERS})",
+        default=None,
+        help=f"worker processes of the local cluster (default {LOCAL_WORKERS}; given, the "
+        "cluster is used even where serial would be faster)",
     )
 
 
@@ -38,7 +39,12 @@ def from_args(args, say=None, preload=()) -> Campaign:
     if args.serial and args.scheduler and args.scheduler.lower() not in SERIAL_NAMES:
         raise UserError("--serial and --scheduler exclude each other")
     return Campaign(
-        args.scheduler, serial=args.serial, n_workers=args.workers, say=say, preload=preload
+        args.scheduler,
+        serial=args.serial,
+        n_workers=LOCAL_WORKERS if args.workers is None else args.workers,
+        say=say,
+        preload=preload,
+        auto=args.workers is None,
     )
 
 

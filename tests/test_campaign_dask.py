@@ -227,7 +227,9 @@ def test_larger_campaign_both_regimes_through_the_fmu(tmp_path):
     """dsd validate's default campaign (robustness and 20 Monte-Carlo plants, both regimes,
     the FMU): the local cluster's tables equal the serial ones bit for bit."""
     outs = {}
-    for how, extra in (("serial", ["--serial"]), ("dask", [])):
+    # --workers 2: the cluster even where the serial path would be faster (a campaign of
+    # compiled runs)
+    for how, extra in (("serial", ["--serial"]), ("dask", ["--workers", "2"])):
         out = tmp_path / how
         assert main(["validate", "--seed", "9", "--quiet", "-o", str(out), *extra]) == 0
         outs[how] = out
@@ -239,3 +241,26 @@ def test_larger_campaign_both_regimes_through_the_fmu(tmp_path):
     )
     a, b = (json.loads((outs[k] / "metrics.json").read_text()) for k in ("serial", "dask"))
     assert a == b
+
+
+def _square(ctx, x):
+    return ctx * x * x
+
+
+def test_local_cluster_only_where_it_is_faster():
+    """The default local cluster is chosen against serial from the runs' estimated cost: short
+    campaigns run in this process (no cluster started) and say why; long ones, an explicit
+    worker count (auto=False) and a scheduler go to Dask; --serial never does."""
+    from controllers.campaign import LOCAL_STARTUP
+
+    said = []
+    with Campaign(say=said.append) as c:
+        assert c.map(_square, [1, 2, 3], context=2, cost=0.01) == [2, 8, 18]
+        assert c._cluster is None and c._client is None
+        assert c.where.startswith("serial in this process: 3 runs") and said == [c.where]
+        assert c.choose(100, 10 * LOCAL_STARTUP) and "local Dask cluster" in c.where
+        assert not c.choose(100, 1.5 * LOCAL_STARTUP)  # 3.0 + 2.25 s > 4.5 s
+    assert Campaign(auto=False).choose(3, 0.01)
+    assert Campaign("tcp://127.0.0.1:1").choose(3, 0.01)
+    assert not Campaign(serial=True).choose(3, 1e3)
+    assert Campaign().choose(3, None)  # no estimate: the cluster, as before
