@@ -1,69 +1,153 @@
-"""Wall time of ``dsd identify`` for two 20 s logs at 1 kHz, with the share of each stage.
+"""Wall time of ``dsd identify`` for two 20 s logs at 1 kHz, with the share of each stage, and
+the estimates against a baseline revision's (issue 22: <= 3 s warm, estimates unchanged to
+1e-9 relative).
 
-Goal: under 5 s warm on a 2-core machine (issue 11).  Run: ``.venv/bin/python benchmarks/bench_sysid_identify.py``
-(uses the shipped sample logs ``data/logs/run1_current.csv`` and ``run2_nocurrent.csv``; the
-first run also compiles the numba kernels, so the script runs the command once to warm the
-caches and reports the second run, a fresh ``dsd`` process; the stage split comes from a library
-call of the same pipeline).
+Uses the shipped sample logs ``data/logs/run1_current.csv`` and ``run2_nocurrent.csv`` with
+``data/rig.toml``.  The first run of each tree also compiles or loads the numba kernels, so
+the command runs once to warm the caches and the figure is the best of ``--repeat`` further
+runs, each a fresh ``dsd`` process (interpreter start, imports, numba cache loads, the fit);
+the stage split comes from a library call of the same pipeline in a fresh process.
+
+``--baseline REF`` (default ``main``; ``none`` to skip) runs the same on the code of git
+revision REF (``git archive`` into a temporary folder, first on ``PYTHONPATH``) in this
+invocation: its wall time is the peer of the ratio, and its estimates (the ``[identification]``
+table it writes) are the reference this tree's must equal to ``--rtol`` (1e-9) relative,
+checked here: the script exits 1 when one differs more.
+
+    .venv/bin/python benchmarks/bench_sysid_identify.py [--baseline main] [--repeat 3]
 """
 
+from __future__ import annotations
+
 import argparse
+import json
+import os
 import subprocess
 import sys
 import tempfile
 import time
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+LOGS = [str(ROOT / "data" / "logs" / f) for f in ("run1_current.csv", "run2_nocurrent.csv")]
+RIG = str(ROOT / "data" / "rig.toml")
+GOAL = 3.0
 
-from sysid.identification import identify  # noqa: E402
-from sysid.rig import load_rig  # noqa: E402
+_STAGES = """
+import json, sys
+from sysid.identification import identify
+from sysid.rig import load_rig
+res = identify(sys.argv[1:3], load_rig(sys.argv[3]), starts=int(sys.argv[4]))
+print(json.dumps(res.timing))
+"""
 
 
-def run_once(out, starts):
-    logs = [str(ROOT / "data" / "logs" / f) for f in ("run1_current.csv", "run2_nocurrent.csv")]
-    dsd = Path(sys.executable).with_name("dsd")
+def _env(tree: Path, cache: Path) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(tree) + os.pathsep + env.get("PYTHONPATH", "")
+    env["NUMBA_CACHE_DIR"] = str(cache)
+    return env
+
+
+def _identify(env, out: Path, starts: int) -> float:
+    cmd = [sys.executable, "-m", "dsd_cli", "identify", *LOGS, "--rig", RIG, "-o", str(out)]
     t0 = time.perf_counter()
-    # the real command in a fresh process: interpreter start, imports, numba cache loads
-    subprocess.run(
-        [
-            str(dsd),
-            "identify",
-            *logs,
-            "--rig",
-            str(ROOT / "data" / "rig.toml"),
-            "-o",
-            str(out),
-            "--quiet",
-            "--starts",
-            str(starts),
-        ],
-        check=True,
+    subprocess.run([*cmd, "--quiet", "--starts", str(starts)], check=True, env=env, cwd=out.parent)
+    return time.perf_counter() - t0
+
+
+def _estimates(path: Path) -> dict:
+    """Every number of a written parameter file by its dotted path (the parameters, and the
+    ``[identification]`` table's estimates, standard errors and intervals of each method)."""
+    with open(path, "rb") as f:
+        doc = tomllib.load(f)
+    out = {}
+
+    def walk(prefix, v):
+        if isinstance(v, dict):
+            for k, x in v.items():
+                walk(f"{prefix}.{k}" if prefix else k, x)
+        elif isinstance(v, list):
+            for i, x in enumerate(v):
+                walk(f"{prefix}[{i}]", x)
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            out[prefix] = float(v)
+
+    walk("", doc)
+    return out
+
+
+def _tree(label, tree: Path, work: Path, starts: int, repeat: int) -> dict:
+    work.mkdir(parents=True)
+    env = _env(tree, work / "numba_cache")
+    _identify(env, work / "warm.toml", starts)  # compile / load the numba caches
+    walls = [_identify(env, work / f"id{i}.toml", starts) for i in range(repeat)]
+    timing = json.loads(
+        subprocess.run(
+            [sys.executable, "-c", _STAGES, *LOGS, RIG, str(starts)],
+            check=True,
+            env=env,
+            capture_output=True,
+            text=True,
+        ).stdout.splitlines()[-1]
     )
-    wall = time.perf_counter() - t0
-    # the stage split, from the library call (same code path as the command)
-    res = identify(logs, load_rig(ROOT / "data" / "rig.toml"), starts=starts)
-    return wall, res.timing
+    best = min(walls)
+    print(f"{label}: dsd identify wall {best:.2f} s (best of {repeat}: "
+          f"{', '.join(f'{w:.2f}' for w in walls)})")  # fmt: skip
+    total = sum(timing.values())
+    print(f"  stages (library call, {total:.2f} s in all):")
+    for k, v in timing.items():
+        print(f"    {k:14s} {v:7.2f} s  {100 * v / total:5.1f} %")
+    return {"wall": best, "estimates": _estimates(work / "id0.toml"), "timing": timing}
 
 
-def main_():
+def _archive(ref: str, dest: Path) -> Path:
+    dest.mkdir(parents=True)
+    tar = subprocess.run(
+        ["git", "-C", str(ROOT), "archive", ref], check=True, capture_output=True
+    ).stdout
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
+    return dest
+
+
+def main_() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--starts", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--baseline", default="main", metavar="REF", help="'none': no baseline")
+    ap.add_argument("--rtol", type=float, default=1e-9)
     a = ap.parse_args()
+    print(f"dsd identify, 2 logs x 20 s at 1 kHz, {a.starts} output-error starts; load "
+          f"average {os.getloadavg()[0]:.2f}")  # fmt: skip
     with tempfile.TemporaryDirectory() as d:
-        run_once(Path(d) / "warm.toml", 1)  # compile / load numba caches
-        wall, timing = run_once(Path(d) / "id.toml", a.starts)
-    total = sum(timing.values())
-    print(f"dsd identify, 2 logs x 20 s at 1 kHz, {a.starts} output-error starts")
+        d = Path(d)
+        this = _tree("this tree", ROOT, d / "this", a.starts, a.repeat)
+        print(f"  goal <= {GOAL:g} s warm: {'met' if this['wall'] <= GOAL else 'NOT met'}")
+        if a.baseline.lower() == "none":
+            return 0
+        base = _tree(
+            f"baseline {a.baseline}", _archive(a.baseline, d / "base"), d / "b", a.starts, a.repeat
+        )
+    print(f"this tree / baseline {a.baseline}: wall {this['wall']:.2f} / {base['wall']:.2f} s = "
+          f"{this['wall'] / base['wall']:.2f}")  # fmt: skip
+    for k in this["timing"]:
+        if base["timing"].get(k):
+            print(f"  {k:14s} {this['timing'][k]:6.2f} / {base['timing'][k]:6.2f} s = "
+                  f"{this['timing'][k] / base['timing'][k]:.2f}")  # fmt: skip
+    ea, eb = this["estimates"], base["estimates"]
+    if set(ea) != set(eb) or not ea:
+        print(f"estimates: different parameters {sorted(set(ea) ^ set(eb))}")
+        return 1
+    rel = {k: abs(ea[k] - eb[k]) / max(abs(eb[k]), 1e-300) if ea[k] != eb[k] else 0.0 for k in ea}
+    worst = max(rel, key=rel.get)
+    ok = rel[worst] <= a.rtol
     print(
-        f"wall time of the dsd process: {wall:.2f} s   goal <= 5 s   "
-        f"{'OK' if wall <= 5 else 'OVER'}"
+        f"estimates: {len(ea)} numbers of the written file, largest relative difference {rel[worst]:.2e} "
+        f"({worst}); tolerance {a.rtol:g}: {'the same' if ok else 'DIFFERENT'}"
     )
-    print(f"stages (library call, {total:.2f} s in all):")
-    for k, v in timing.items():
-        print(f"  {k:14s} {v:7.2f} s  {100 * v / total:5.1f} %")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
-    main_()
+    sys.exit(main_())
