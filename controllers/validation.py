@@ -616,9 +616,10 @@ def validate(
                     context=campaign_context(backend, fmu, model, trajs, tunings, ctl_fmus),
                     progress=say,
                     labels=[_label(t) for t in tasks],
-                    # the nominal runs' mean time per run (the same controllers): where the
+                    # the nominal runs' mean CPU time per run (the same controllers; wall
+                    # time on the shared cores says more of the load than of them): where the
                     # local cluster pays its start-up or not
-                    cost=timing["nominal_s"] / max(1, _n_nominal(runs)) * len(tasks),
+                    cost=timing["nominal_cpu_s"] / max(1, _n_nominal(runs)) * len(tasks),
                 )
                 if tasks
                 else []
