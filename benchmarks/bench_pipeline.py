@@ -177,7 +177,7 @@ def _run(tree: Path, data: Path, mc, env, what) -> dict:
 
 def _floor(res) -> None:
     """Time the two FMUs' doStep here, print the floor and each part's ratio to it."""
-    from controllers.closed_loop import FmuImage, OpenLoop
+    from controllers.closed_loop import FmuImage
     from controllers.compiled_loop import ControllerImage, step_costs
     from controllers.fmu import build_controller
     from controllers.planner import default_move
@@ -185,20 +185,18 @@ def _floor(res) -> None:
     from dsd_fmu.params import nominal
 
     p = nominal()
-    dt = 1.0 / p.experiment.sample_rate
     with tempfile.TemporaryDirectory() as d:
         traj = default_move(p, 1)
         plant = FmuImage(build_fmu(p, Path(d) / "plant.fmu"), tmpdir=d)
         ctl = ControllerImage(build_controller(p, Path(d) / "c.fmu", trajectory=traj), tmpdir=d)
-        table = OpenLoop(traj, dt).table
-        best = min((step_costs(plant, p, ctl, table, dt) for _ in range(5)), key=lambda c: sum(c))
+        best = step_costs(plant, p, ctl, traj)
         plant.close()
         ctl.close()
     step = sum(best)
     print(
-        f"== floor: plant doStep {best[0] * 1e6:.2f} us + controller doStep "
-        f"{best[1] * 1e6:.2f} us = {step * 1e6:.2f} us a sample (C, best of 5 x "
-        f"{len(table)} steps, this run)"
+        f"== floor: plant doStep {best[0] * 1e6:.2f} us + controller step "
+        f"{best[1] * 1e6:.2f} us = {step * 1e6:.2f} us a sample (the C master's loop on the "
+        "paper's regime-1 move, best of 5, this run)"
     )
     for which in ("cold", "warm"):
         r = res[which]

@@ -13,14 +13,12 @@
  * Built by controllers/compiled_loop.py with the system's C compiler into a shared library
  * called once per run through ctypes.
  */
-#define _POSIX_C_SOURCE 200809L
 #include <dlfcn.h>
 #include <math.h>
 #include <stdarg.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <time.h>
 
 #include "fmi2FunctionTypes.h"
 
@@ -256,51 +254,6 @@ int dsd_closed_loop(const dsd_slave_spec *plant_spec, const dsd_slave_spec *ctl_
     }
 done:
     if (ctl_spec) close_slave(&ctl);
-    close_slave(&plant);
-    err_buf = NULL;
-    return rc;
-}
-
-static double now(void) {
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return ts.tv_sec + 1e-9 * ts.tv_nsec;
-}
-
-/* Cost per call of the plant's and the controller's doStep (seconds, costs[0] and costs[1]),
- * measured over n steps of dt each: the plant fed the voltages of u_table (the open loop),
- * the controller a constant reading.  The compute floor of a closed-loop sample
- * (benchmarks/bench_pipeline.py). */
-int dsd_step_costs(const dsd_slave_spec *plant_spec, const dsd_slave_spec *ctl_spec,
-                   const unsigned int *pvr, const unsigned int *cvr, double dt, int n,
-                   const double *u_table, double *costs, char *err, int errlen) {
-    slave plant, ctl;
-    int rc = 0, k = 0;
-    err_buf = err;
-    err_len = errlen;
-    if (err && errlen > 0) err[0] = 0;
-    memset(&ctl, 0, sizeof ctl);
-    if ((rc = open_slave(&plant, plant_spec)) != 0) {
-        close_slave(&plant);
-        return rc;
-    }
-    if ((rc = open_slave(&ctl, ctl_spec)) != 0) goto done;
-    const fmi2ValueReference u_vr = pvr[P_U], cin_vr = cvr[C_ENC];
-    double t0 = now();
-    for (k = 0; k < n; k++) {
-        CHECK(plant.set_real(plant.c, &u_vr, 1, &u_table[k]));
-        CHECK(plant.do_step(plant.c, k * dt, dt, fmi2True));
-    }
-    costs[0] = (now() - t0) / n;
-    fmi2Integer reading = 0;
-    t0 = now();
-    for (k = 0; k < n; k++) {
-        CHECK(ctl.set_integer(ctl.c, &cin_vr, 1, &reading));
-        CHECK(ctl.do_step(ctl.c, k * dt, dt, fmi2True));
-    }
-    costs[1] = (now() - t0) / n;
-done:
-    close_slave(&ctl);
     close_slave(&plant);
     err_buf = NULL;
     return rc;

@@ -31,6 +31,7 @@ import os
 import subprocess
 import tempfile
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,19 +185,6 @@ def _lib():
                 ctypes.c_char_p,
                 ctypes.c_int,
             ]
-            lib.dsd_step_costs.restype = ctypes.c_int
-            lib.dsd_step_costs.argtypes = [
-                P(_Spec),
-                P(_Spec),
-                P(ctypes.c_uint),
-                P(ctypes.c_uint),
-                ctypes.c_double,
-                ctypes.c_int,
-                P(ctypes.c_double),
-                P(ctypes.c_double),
-                ctypes.c_char_p,
-                ctypes.c_int,
-            ]
             _LIB.append(lib)
         return _LIB[0]
 
@@ -329,6 +317,7 @@ def run_compiled(
     def ptr(a, t):
         return None if a is None else a.ctypes.data_as(P(t))
 
+    clock = time.perf_counter()
     rc = _lib().dsd_closed_loop(
         ctypes.byref(ps.spec),
         None if cs is None else ctypes.byref(cs.spec),
@@ -347,6 +336,7 @@ def run_compiled(
         err,
         len(err),
     )
+    seconds = time.perf_counter() - clock
     if rc != 0:
         msg = err.value.decode(errors="replace") or f"error {rc}"
         if rc == -2:
@@ -366,31 +356,26 @@ def run_compiled(
         n,
     )
     res.meta["lags"] = out[:, 10].copy()
+    res.meta["c_seconds"] = seconds  # the C call alone (instantiation and n steps)
     return res
 
 
-def step_costs(plant: FmuImage, plant_params, controller: ControllerImage, u_table, dt):
-    """``(plant doStep, controller doStep)`` in seconds per call, timed in C over the
-    samples of ``u_table`` (the plant fed those voltages, the controller a constant
-    reading): the compute floor of one closed-loop sample."""
-    n = len(u_table)
-    ut = np.ascontiguousarray(np.asarray(u_table, float))
-    ps = _SpecHolder(plant, plant_start_values(plant, plant_params), "plant")
-    cs = _SpecHolder(controller, {}, "controller")
-    costs = (ctypes.c_double * 2)()
-    err = ctypes.create_string_buffer(1024)
-    rc = _lib().dsd_step_costs(
-        ctypes.byref(ps.spec),
-        ctypes.byref(cs.spec),
-        _vrs(plant, PLANT_VARS),
-        _vrs(controller, CONTROLLER_VARS),
-        float(dt),
-        n,
-        ut.ctypes.data_as(ctypes.POINTER(ctypes.c_double)),
-        costs,
-        err,
-        len(err),
+def step_costs(plant: FmuImage, params, controller: ControllerImage, trajectory, repeat=5):
+    """``(plant doStep, controller step)`` in seconds per sample, timed on the C master's
+    own loop (best of ``repeat``): the open loop of ``trajectory`` (the plant alone) and the
+    closed loop with ``controller`` (the plant and the controller; the difference is the
+    controller's share).  The compute floor of one closed-loop sample."""
+    from .closed_loop import OpenLoop
+
+    dt = 1.0 / params.experiment.sample_rate
+    table = OpenLoop(trajectory, dt).table
+    n = int(round((trajectory.t_final + 0.3) / dt))
+    plant_only = min(
+        run_compiled(plant, params, trajectory, params, u_table=table).meta["c_seconds"]
+        for _ in range(repeat)
     )
-    if rc != 0:
-        raise RuntimeError(f"step costs: {err.value.decode(errors='replace')}")
-    return float(costs[0]), float(costs[1])
+    both = min(
+        run_compiled(plant, params, trajectory, params, controller=controller).meta["c_seconds"]
+        for _ in range(repeat)
+    )
+    return plant_only / n, max(both - plant_only, 0.0) / n

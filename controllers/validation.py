@@ -287,6 +287,7 @@ def _compiled_run(plants, name, model, plant_params, traj, rng, encoder_noise, l
             **kw,
         )
         lags = r.meta.pop("lags")
+        r.meta.pop("c_seconds")
         if not governed or lags[-1] == 0.0 or lag > 0.0:
             break
         lag = float(lags[-1])

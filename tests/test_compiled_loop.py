@@ -86,7 +86,7 @@ def test_angle_load_and_tables_equal_the_python_loop(images, nominal):
     n = int(round((traj.t_final + SETTLE) / 1e-3))
     table = 0.1 * np.sin(np.arange(n + 1) * 1e-2)
     b = run_compiled(plant, nominal, traj, nominal, controller=ctls[1], m_ext=load, m_table=table)
-    b.meta.pop("lags")
+    b.meta.pop("lags"), b.meta.pop("c_seconds")
     assert np.ptp(b.m_ext) > 0.5
     expected = [load(t, beta) + m for t, beta, m in zip(b.t, b.beta, table)]
     assert np.array_equal(b.m_ext, np.asarray(expected))
