@@ -49,6 +49,7 @@ __all__ = [
     "step_costs",
     "library_path",
     "COMPILED_CONTROLLERS",
+    "controller_fmu",
 ]
 
 SOURCE = Path(__file__).with_name("compiled_loop.c")
@@ -158,6 +159,40 @@ def library_path(cc: str | None = None) -> Path:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+    return out
+
+
+def controller_fmu(model, trajectory, cc: str | None = None) -> Path:
+    """The controller FMU (FMI 2.0) of ``model`` tracking ``trajectory``, from the cache
+    directory when the same one was built before (:func:`controllers.fmu.build_controller`
+    otherwise, then kept): keyed by its variable table, its sampled reference, the C sources
+    (``controllers/fmu/model.c`` and the shared plumbing) and the compiler, so any change to
+    one builds anew."""
+    from dsd_fmu.fmu.build import C_DIR
+
+    from .backstepping import ReferenceTable
+    from .fmu import MODEL_C, build_controller
+    from .fmu.variables import controller_variables, reference_header
+
+    dt = 1.0 / model.experiment.sample_rate
+    h = hashlib.sha256()
+
+    def add(b: bytes) -> None:
+        h.update(hashlib.sha256(b).digest())
+
+    add(repr(controller_variables(model)).encode())
+    add(reference_header(ReferenceTable(trajectory, dt), dt).encode())
+    for f in [MODEL_C, *sorted(C_DIR.iterdir())]:
+        if f.suffix in (".c", ".h"):
+            add(f.name.encode() + f.read_bytes())
+    add(find_compiler(cc).encode())
+    out = _cache_dir() / "controllers" / f"{h.hexdigest()[:20]}.fmu"
+    if out.is_file():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out.parent, prefix=".build-") as d:
+        built = build_controller(model, Path(d) / "Controller.fmu", trajectory=trajectory, cc=cc)
+        os.replace(built, out)  # atomic: a concurrent build leaves one complete file
     return out
 
 

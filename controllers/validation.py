@@ -709,18 +709,18 @@ def _run_counts(runs, trajs, tasks, results, model) -> dict:
 
 
 def _controller_fmus(model, trajs, tmpdir, say) -> dict:
-    """The controller FMU of each regime's plan (``{regime: path}``), built side by side
-    (each build is a C compile)."""
+    """The controller FMU of each regime's plan (``{regime: path}``): from the cache of
+    :func:`controllers.compiled_loop.controller_fmu`, or built side by side (each build is
+    a C compile)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from .fmu import build_controller
+    from .compiled_loop import controller_fmu
 
     say("building the controller FMUs")
 
     def build(regime):
-        out = Path(tmpdir) / f"controller_regime{regime}.fmu"
         try:
-            return build_controller(model, out, trajectory=trajs[regime])
+            return controller_fmu(model, trajs[regime])
         except UserError:
             raise
         except Exception as e:  # no compiler, failed build: say what and where

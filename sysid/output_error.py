@@ -41,6 +41,9 @@ True
 from __future__ import annotations
 
 import math
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numba
@@ -67,7 +70,7 @@ __all__ = [
 ]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # the screen's starts run in threads
 def simulate_segments(P, starts, phi0, om0, u, dt, nsub):
     """Angles of a log simulated segment by segment (restart at ``starts[j]`` from
     ``phi0[j], om0[j]``; ``u[k]`` acts on ``[k dt, (k+1) dt)``)."""
@@ -88,7 +91,7 @@ def simulate_segments(P, starts, phi0, om0, u, dt, nsub):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # the screen's starts run in threads
 def simulate_segments_var(P, starts, phi0, om0, u, steps, nsub):
     """:func:`simulate_segments` on the logged time stamps: ``u[k]`` acts on
     ``[t_k, t_k+1)`` of length ``steps[k]``."""
@@ -109,7 +112,7 @@ def simulate_segments_var(P, starts, phi0, om0, u, steps, nsub):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # the screen's starts run in threads
 def _simulate_selected_var(P, starts, ends, phi0, om0, u, steps, nsub):
     """:func:`_simulate_selected` on the logged time stamps (``steps[k] = t_k+1 - t_k``)."""
     total = 0
@@ -157,7 +160,7 @@ def sample_steps(t) -> np.ndarray | None:
     return None if np.max(np.abs(d - d.mean())) <= 1e-9 * d.mean() else d
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # the screen's starts run in threads
 def _simulate_selected(P, starts, ends, phi0, om0, u, dt, nsub):
     """Angles of the segments ``[starts[j], ends[j])`` only, concatenated."""
     total = 0
@@ -314,6 +317,7 @@ class SegmentResidual:
         self.rows = self._rows()
         self.sub = self._subset_segments()
         self.nfev = 0
+        self._lock = threading.Lock()
 
     def _rows(self):
         """``(first, end)`` rows of each segment in the stacked residual."""
@@ -381,7 +385,8 @@ class SegmentResidual:
                 sim = simulate_segments_var(P, a, phi0, om0, uu, st, self.nsub)
             out.append((sim - (est.z + dz)) / self.sig)
         out = [r if w is None else r * w for r, w in zip(out, self.w)]
-        self.nfev += 1
+        with self._lock:
+            self.nfev += 1
         if self.progress and self.nfev % 50 == 0:
             c = 0.5 * sum(float(r @ r) for r in out)
             self.progress(f"  output error: {self.nfev} simulations, cost {c:.6g}")
@@ -405,7 +410,8 @@ class SegmentResidual:
                 )
             r = (sim - (est.z[idx] + dz)) / self.sig
             out.append(r if w is None else r * w[idx])
-        self.nfev += 1
+        with self._lock:  # the screen's starts call this from threads
+            self.nfev += 1
         return np.concatenate(out)
 
     def segments(self, x, segs) -> np.ndarray:
@@ -524,13 +530,17 @@ def _finite_starts(res: SegmentResidual, cands, f) -> list:
     return ok
 
 
+#: Threads of the screen's starts (the machine's 2 cores).
+SCREEN_THREADS = 2
+
+
 def _screen(res: SegmentResidual, cands, progress) -> tuple[list, list]:
     """Fit every start on every :data:`SUBSET`-th segment; the best one and all costs."""
     p = res.q
-    fits, costs = [], []
     cands = _finite_starts(res, cands, lambda xs: res.subset(xs[:p]))
-    for k, xs in enumerate(cands):
-        r = least_squares(
+
+    def fit(xs):
+        return least_squares(
             res.subset,
             xs[:p],
             bounds=(res.lb[:p], res.ub[:p]),
@@ -540,8 +550,17 @@ def _screen(res: SegmentResidual, cands, progress) -> tuple[list, list]:
             ftol=1e-8,
             max_nfev=25 * (p + 1),
         )
-        fits.append(r)
-        costs.append(float(r.cost))
+
+    # the starts are independent: side by side on the cores (the simulations release the
+    # GIL), each the same computation as alone, the results in start order
+    threads = min(len(cands), os.cpu_count() or 1, SCREEN_THREADS)
+    if threads > 1:
+        with ThreadPoolExecutor(threads) as ex:
+            fits = list(ex.map(fit, cands))
+    else:
+        fits = [fit(xs) for xs in cands]
+    costs = [float(r.cost) for r in fits]
+    for k, r in enumerate(fits):
         if progress:
             progress(
                 f"  output error: start {k + 1}/{len(cands)} (every {SUBSET}th "

@@ -133,3 +133,28 @@ def test_no_compiler_names_what_to_install(monkeypatch, tmp_path):
     monkeypatch.delenv("CC", raising=False)
     with pytest.raises(UserError, match="install gcc"):
         library_path()
+
+
+def test_controller_fmu_cached_by_content(tmp_path, monkeypatch, nominal):
+    """The same model and plan: the cached controller FMU (no second build), whose voltages
+    are those of a fresh build; another plan: another file."""
+    from controllers.compiled_loop import controller_fmu
+
+    monkeypatch.setenv("DSD_CACHE_DIR", str(tmp_path))
+    t1, t2 = default_move(nominal, 1), default_move(nominal, 2)
+    a = controller_fmu(nominal, t1)
+    mtime = a.stat().st_mtime_ns
+    assert controller_fmu(nominal, t1) == a and a.stat().st_mtime_ns == mtime
+    b = controller_fmu(nominal, t2)
+    assert b != a and sorted(p.name for p in (tmp_path / "controllers").iterdir()) == sorted(
+        [a.name, b.name]
+    )
+    fresh = build_controller(nominal, tmp_path / "fresh.fmu", trajectory=t1)
+    plant = FmuImage(build_cached(nominal, 2), tmpdir=tmp_path)
+    runs = []
+    for f in (a, fresh):
+        ci = ControllerImage(f, tmpdir=tmp_path)
+        runs.append(run_compiled(plant, nominal, t1, nominal, controller=ci))
+        ci.close()
+    plant.close()
+    assert np.array_equal(runs[0].u, runs[1].u) and np.ptp(runs[0].u) > 20.0
