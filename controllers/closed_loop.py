@@ -207,6 +207,13 @@ def plant_start_values(image: FmuImage, params=None, phi0=None, omega0: float = 
     return {k: v for k, v in start.items() if k in image.vr}
 
 
+def _failed(function: str, status: int):
+    """An FMI call returned more than a warning: FMPy's exception, as its wrapper raises it."""
+    from fmpy.fmi1 import FMICallException
+
+    raise FMICallException(function=function, status=status)
+
+
 class FmuPlant:
     """The plant FMU through FMPy's FMI 2 slave API, stepped at the control rate.
 
@@ -273,23 +280,30 @@ class FmuPlant:
         self._out = (fmi2Real * 5)()
         self._vr_enc = (fmi2ValueReference * 1)(vr["encoder"])
         self._enc = (fmi2Integer * 1)()
+        # per sample, the FMI functions FMPy loaded (its argument types set) are called
+        # without its Python wrapper, the status checked here: the same calls, less overhead
+        dll = fmu.dll
+        self._get_real, self._get_int = dll.fmi2GetReal, dll.fmi2GetInteger
+        self._set_real, self._do_step = dll.fmi2SetReal, dll.fmi2DoStep
         self.t = 0.0
         self._k = 0
         self._dt = None
 
     def output(self) -> Measurement:
-        f = self.fmu
-        f.fmi2GetReal(self._c, self._vr_out, 5, self._out)
-        f.fmi2GetInteger(self._c, self._vr_enc, 1, self._enc)
+        if (st := self._get_real(self._c, self._vr_out, 5, self._out)) > 1:
+            _failed("fmi2GetReal", st)
+        if (st := self._get_int(self._c, self._vr_enc, 1, self._enc)) > 1:
+            _failed("fmi2GetInteger", st)
         o = self._out
         return Measurement(o[0], o[1], int(self._enc[0]), o[2], o[3], o[4])
 
     def step(self, u: float, m_ext: float, dt: float) -> None:
-        f = self.fmu
         self._in[0], self._in[1] = float(u), float(m_ext)
-        f.fmi2SetReal(self._c, self._vr_in, 2, self._in)
+        if (st := self._set_real(self._c, self._vr_in, 2, self._in)) > 1:
+            _failed("fmi2SetReal", st)
         # communication points from an integer count so they do not drift
-        f.fmi2DoStep(self._c, self._k * dt, dt, 1)
+        if (st := self._do_step(self._c, self._k * dt, dt, 1)) > 1:
+            _failed("fmi2DoStep", st)
         self._k += 1
         self.t = self._k * dt
 
