@@ -50,6 +50,7 @@ __all__ = [
     "library_path",
     "COMPILED_CONTROLLERS",
     "controller_fmu",
+    "link_load",
 ]
 
 SOURCE = Path(__file__).with_name("compiled_loop.c")
@@ -87,6 +88,25 @@ class LinkLoad:
         return np.array([self.a, self.b, self.t_on, self.step], float)
 
 
+def link_load(load) -> LinkLoad | None:
+    """The :class:`LinkLoad` of a bound load of :mod:`controllers.loads` (the same torque
+    at every ``(t, beta)``, bit for bit: ``ConstantLoad`` is ``a``, ``StepLoad`` the step,
+    ``LegLoad`` ``b = -m g l``), a :class:`LinkLoad` as it is, a number as ``a``, or None."""
+    from .loads import ConstantLoad, LegLoad, StepLoad
+
+    if load is None or isinstance(load, LinkLoad):
+        return load
+    if isinstance(load, ConstantLoad):
+        return LinkLoad(a=float(load.torque_nm))
+    if isinstance(load, StepLoad):
+        return LinkLoad(t_on=float(load.t_on), step=float(load.torque_nm))
+    if isinstance(load, LegLoad):
+        return LinkLoad(b=-float(load.weight))
+    if isinstance(load, (int, float)):
+        return LinkLoad(a=float(load))
+    raise TypeError(f"the compiled loop cannot evaluate the load {load!r}")
+
+
 class _Spec(ctypes.Structure):
     _fields_ = [
         ("library", ctypes.c_char_p),
@@ -119,10 +139,9 @@ def library_path(cc: str | None = None) -> Path:
 
     Raises
     ------
-    UserError
-        No C compiler (install gcc or set CC).
     BuildError
-        The compiler failed (its message).
+        No C compiler (the message says to install gcc or set CC), or the compiler failed
+        (its message).
     """
     src = SOURCE.read_bytes()
     compiler = find_compiler(cc)
@@ -302,6 +321,7 @@ def run_compiled(
     rng: np.random.Generator | None = None,
     dt: float | None = None,
     name: str | None = None,
+    phi0: float | None = None,
 ):
     """One closed loop of the plant FMU and the controller FMU (or the open-loop voltages
     ``u_table``), stepped in C; the :class:`~controllers.closed_loop.ClosedLoopResult` of
@@ -314,9 +334,11 @@ def run_compiled(
     controller : the extracted controller FMU, or None for the open loop ``u_table``
         (voltage of ``[t_k, t_k+1)`` per sample, zero after its end).
     controller_start : start values of the controller FMU by name (``{"governor": 0}``).
-    m_ext : :class:`LinkLoad` or a constant (N m); m_table : a torque per sample added to it.
+    m_ext : :class:`LinkLoad`, a load of :mod:`controllers.loads` (:func:`link_load`) or a
+        constant (N m); m_table : a torque per sample added to it.
     encoder_noise, rng : as ``run_closed_loop`` (the same draws: the same noise).
     name : the result's controller name.
+    phi0 : the plant's start angle at rest (None: ``plant_params.phi0``).
     """
     if (controller is None) == (u_table is None):
         raise ValueError("give either controller or u_table")
@@ -324,7 +346,7 @@ def run_compiled(
     t_end = trajectory.t_final + settle if t_end is None else float(t_end)
     n = int(round(t_end / dt))
     noise = np.ascontiguousarray(count_noise(encoder_noise, rng, n + 1), dtype=np.intc)
-    load = m_ext if isinstance(m_ext, LinkLoad) else LinkLoad(a=float(m_ext or 0.0))
+    load = link_load(m_ext) or LinkLoad()
     load_a = np.ascontiguousarray(load.array())
     P = ctypes.POINTER
     mt = None
@@ -335,7 +357,7 @@ def run_compiled(
         ut = np.zeros(n, float)
         u = np.asarray(u_table, float)[:n]
         ut[: len(u)] = u
-    ps = _SpecHolder(plant, plant_start_values(plant, plant_params), "plant")
+    ps = _SpecHolder(plant, plant_start_values(plant, plant_params, phi0), "plant")
     pvr = _vrs(plant, PLANT_VARS)
     cs = cvr = None
     k0 = 0

@@ -30,11 +30,14 @@ from dsd_fmu.params import POSITIVE_FLOOR, DriveParams
 from .backstepping import Backstepping
 from .campaign import Campaign, spawn_seeds, worker_cached, worker_file
 from .closed_loop import FmuImage, FmuPlant, OpenLoop, PythonPlant, run_closed_loop
+from .loads import DEFAULT_LOADS
+from .loads import parse as parse_load
 from .metrics import compute_metrics
 from .pid import PDFeedForward, tune_pd
-from .planner import PlanningError, default_move, plan
+from .planner import PlanningError, headroom_warning, plan, plan_moves
 from .report import write_report
-from .results import MC_COV_CASE, MC_COV_SOURCE, RegimeRuns, ValidationResult
+from .results import MC_COV_CASE, MC_COV_SOURCE, RegimeRuns, ValidationResult, band_settle
+from .trajectory import Trajectory
 
 __all__ = [
     "validate",
@@ -48,6 +51,8 @@ __all__ = [
     "MonteCarloPlants",
     "params_from_fmu",
     "plan_regimes",
+    "as_trajectories",
+    "headroom_warnings",
     "nominal_runs",
     "campaign_tasks",
     "campaign_context",
@@ -82,10 +87,6 @@ PARAM_GROUPS = {
 #: Encoder noise of the robustness case (counts, standard deviation) and of the Monte-Carlo.
 NOISE_COUNTS = 2.0
 MC_NOISE_COUNTS = 1.0
-#: Load torque step on the link (N m), opposing the link's motion, from half the move on:
-#: twice the regime-1 dry friction, about 1 V at the motor in mid regime 2 (within the 1.2 V
-#: headroom between u_max and the supply).
-LOAD_STEP = 1.0
 
 
 def params_from_fmu(image: FmuImage, template):
@@ -100,15 +101,20 @@ def params_from_fmu(image: FmuImage, template):
     )
 
 
-def robustness_cases(plant):
-    """``[(case name, plant params, kwargs of run_closed_loop)]`` of the robustness section."""
+def robustness_cases(plant, loads=DEFAULT_LOADS):
+    """``[(case name, plant params, kwargs of _one_run)]`` of the robustness section: the
+    parameter groups off by +-20 %, encoder noise, and one row per load of ``loads`` (specs of
+    :mod:`controllers.loads`, default one of each kind), judged at the plan's end plus
+    :func:`~controllers.results.band_settle`."""
     cases = []
     for group, keys in PARAM_GROUPS.items():
         for k in (0.8, 1.2):
             pv = plant.with_values({key: plant.get(key) * k for key in _scaled(plant, keys)})
             cases.append((f"{group} {'+' if k > 1 else '-'}20%", pv, {}))
     cases.append((f"encoder noise {NOISE_COUNTS:g} counts", plant, {"encoder_noise": NOISE_COUNTS}))
-    cases.append((f"load step {LOAD_STEP:g} N m", plant, {"load_step": LOAD_STEP}))
+    settle = band_settle(plant.experiment.sample_rate)
+    for spec in map(parse_load, loads):
+        cases.append((spec.label, plant, {"load": spec, "settle": settle}))
     return cases
 
 
@@ -173,10 +179,11 @@ class _Plants:
 
         return self.backend == "fmu" and name in COMPILED_CONTROLLERS and regime in self.controllers
 
-    def make(self, params):
+    def make(self, params, phi0=None):
+        """A plant at rest at ``phi0`` (the plan's start; None: ``params.phi0``)."""
         if self.backend == "fmu":
-            return FmuPlant(self.image, params)
-        return PythonPlant(params)
+            return FmuPlant(self.image, params, phi0=phi0)
+        return PythonPlant(params, phi0=phi0)
 
     def close(self):
         for im in (self.image, *self.controllers.values()):
@@ -209,20 +216,23 @@ def _one_run(
     tuning,
     rng=None,
     encoder_noise=0.0,
-    load_step=0.0,
+    load=None,
+    settle=SETTLE,
     regime=None,
 ):
-    """One closed loop of controller ``name``, ``SETTLE`` s past the end of the reference.
+    """One closed loop of controller ``name``, ``settle`` s past the end of the reference,
+    under the link load ``load`` (a :class:`controllers.loads.LoadSpec`, bound to the plant
+    and the plan; None: no load).
 
     A governed controller that gave up time (``lag`` > 0 at the end) tracked a reference that
     ended ``lag`` later than the plan: the run is repeated (same plant, same noise: ``rng``
-    is re-seeded from a copy of its state) over ``t_final + lag + SETTLE``, so every
+    is re-seeded from a copy of its state) over ``t_final + lag + settle``, so every
     controller gets the same settle time after the end of the reference it tracked.  The
     result's ``meta`` carries ``governor_lag`` and ``phi_tracked`` (the governed reference).
     """
     if plants.compiled(name, regime):
         return _compiled_run(
-            plants, name, model, plant_params, traj, rng, encoder_noise, load_step, regime
+            plants, name, model, plant_params, traj, rng, encoder_noise, load, settle, regime
         )
     state = None if rng is None else rng.bit_generator.state
     lag = 0.0
@@ -240,8 +250,8 @@ def _one_run(
             traj,
             rng,
             encoder_noise,
-            load_step,
-            t_end=traj.t_final + SETTLE + lag,
+            load,
+            t_end=traj.t_final + settle + lag,
         )
         if not governed or c.lag == 0.0 or lag > 0.0:
             break
@@ -253,14 +263,16 @@ def _one_run(
     return r
 
 
-def _compiled_run(plants, name, model, plant_params, traj, rng, encoder_noise, load_step, regime):
+def _compiled_run(
+    plants, name, model, plant_params, traj, rng, encoder_noise, load, settle, regime
+):
     """:func:`_one_run` through the compiled loop: the controller FMU of ``regime``
     (``governor = 0`` for ``backstepping_clip``) or the open-loop voltage table, the same
     noise draws, load and repeat of a governed run that gave up time."""
-    from .compiled_loop import LinkLoad, run_compiled
+    from .compiled_loop import link_load, run_compiled
 
     dt = 1.0 / model.experiment.sample_rate
-    load = LinkLoad(t_on=0.5 * traj.t_final, step=-load_step) if load_step else None
+    m_ext = None if load is None else link_load(load.bind(plant_params, traj))
     if name == "open_loop":
         kw = {"u_table": OpenLoop(traj, dt).table}
     else:
@@ -279,10 +291,11 @@ def _compiled_run(plants, name, model, plant_params, traj, rng, encoder_noise, l
             plant_params,
             traj,
             model,
-            m_ext=load,
+            m_ext=m_ext,
+            phi0=traj.meta.get("phi0"),
             encoder_noise=encoder_noise,
             rng=rng,
-            t_end=traj.t_final + SETTLE + lag,
+            t_end=traj.t_final + settle + lag,
             name=name,
             **kw,
         )
@@ -297,12 +310,9 @@ def _compiled_run(plants, name, model, plant_params, traj, rng, encoder_noise, l
     return r
 
 
-def _run(plants, c, model, plant_params, traj, rng, encoder_noise, load_step, t_end):
-    pl = plants.make(plant_params)
-    m_ext = None
-    if load_step:
-        t_on = 0.5 * traj.t_final
-        m_ext = lambda t, L=load_step: -L if t >= t_on else 0.0
+def _run(plants, c, model, plant_params, traj, rng, encoder_noise, load, t_end):
+    pl = plants.make(plant_params, traj.meta.get("phi0"))
+    m_ext = None if load is None else load.bind(plant_params, traj)
     try:
         return run_closed_loop(
             c, pl, traj, model, m_ext=m_ext, encoder_noise=encoder_noise, rng=rng, t_end=t_end
@@ -381,21 +391,25 @@ class MonteCarloPlants:
         return len(self.plants)
 
 
-def campaign_tasks(plant, regimes, *, robustness=True, monte_carlo=0, seed=0) -> list:
+def campaign_tasks(
+    plant, regimes, *, robustness=True, monte_carlo=0, seed=0, loads=DEFAULT_LOADS
+) -> list:
     """The robustness and Monte-Carlo runs of :func:`validate`, in report order.
 
     Each task is ``((kind, regime, key), controller, plant params, run kwargs, SeedSequence)``.
     The controllers (:data:`CONTROLLERS` and :data:`VARIANTS`) of one case or sample share its
     plant and its seed (the same encoder noise: a fair comparison); seeds are
-    ``SeedSequence([seed, regime]).spawn(8)`` per robustness case and
+    ``SeedSequence([seed, regime]).spawn(n)`` per robustness case (child ``i`` does not
+    depend on ``n``) and
     ``SeedSequence([seed, 2000 + regime]).spawn(N)`` per Monte-Carlo plant, so a sample's
     numbers do not depend on the other options or on the scheduling.  ``monte_carlo`` is a
-    count (U(0.8, 1.2) plants around ``plant``) or :class:`MonteCarloPlants`.
+    count (U(0.8, 1.2) plants around ``plant``) or :class:`MonteCarloPlants`; ``loads`` the
+    load specs of the robustness rows (:func:`robustness_cases`).
     """
     tasks = []
     if robustness:
         for regime in regimes:
-            cases = robustness_cases(plant)
+            cases = robustness_cases(plant, loads)
             for (case, pv, kw), ss in zip(cases, spawn_seeds([seed, regime], len(cases))):
                 for name in CONTROLLERS + VARIANTS:
                     tasks.append((("rob", regime, case), name, pv, kw, ss))
@@ -432,24 +446,59 @@ def _open_fmu(fmu, base, tmpdir, say) -> tuple[Path, FmuImage]:
         raise UserError(f"{fmu}: not a readable FMU: {e}") from None
 
 
-def plan_regimes(model, regimes, trajectories=None, headroom=None) -> tuple[dict, dict]:
-    """``(trajectories, PD tunings)`` per regime: the given plans, or planned on ``model``
-    (with ``headroom``, a fraction of the supply, instead of ``experiment.u_max``: see
-    :func:`controllers.planner.plan_move`).  Each plan's ``meta`` gains
-    ``t_final_no_headroom``, the end of the same move planned at ``u_max = u_supply``: what
-    the headroom costs in move time."""
-    trajs, tunings = {}, {}
-    for regime in regimes:
-        if trajectories is not None and regime in trajectories:
-            trajs[regime] = trajectories[regime]
-        else:
-            try:
-                trajs[regime] = default_move(model, regime, headroom=headroom)
-            except PlanningError as e:
-                raise PlanningError(f"planning regime {regime} on {model.source}: {e}") from None
-        _cost_of_headroom(model, regime, trajs[regime])
+def plan_regimes(model, regimes, trajectories=None, headroom=None) -> tuple[dict, dict, dict]:
+    """``(trajectories, PD tunings, unplanned)`` per regime: the given plans, or planned on
+    ``model`` (:func:`controllers.planner.plan_moves`: from the nearest extreme position when
+    the rig rests inside a regime; with ``headroom``, a fraction of the supply, instead of
+    ``experiment.u_max``).  ``unplanned`` maps each regime that cannot be planned to the
+    reason; the others go on.  Each plan's ``meta`` gains ``t_final_no_headroom``, the end of
+    the same move planned at ``u_max = u_supply``: what the headroom costs in move time."""
+    given = {r: t for r, t in (trajectories or {}).items() if r in regimes}
+    planned, unplanned = plan_moves(
+        model, [r for r in regimes if r not in given], headroom=headroom
+    )
+    trajs = {r: given[r] if r in given else planned[r] for r in regimes if r not in unplanned}
+    tunings = {}
+    for regime, traj in trajs.items():
+        _cost_of_headroom(model, regime, traj)
         tunings[regime] = tune_pd(model, regime)
-    return trajs, tunings
+    return trajs, tunings, unplanned
+
+
+def as_trajectories(trajectories) -> dict | None:
+    """``{regime: Trajectory}`` of what a caller passed: a dict, a list (or tuple) of
+    :class:`Trajectory` (each one's regime from its ``meta["regime"]``), one Trajectory, or
+    None."""
+    if trajectories is None or isinstance(trajectories, dict):
+        items = (trajectories or {}).items()
+    elif isinstance(trajectories, Trajectory):
+        items = [(trajectories.meta.get("regime"), trajectories)]
+    elif isinstance(trajectories, (list, tuple)):
+        items = [(getattr(t, "meta", {}).get("regime"), t) for t in trajectories]
+    else:
+        raise UserError(
+            "trajectories must be a dict {regime: Trajectory} or a list of Trajectory, got "
+            f"{type(trajectories).__name__}"
+        )
+    out = {}
+    for regime, t in items:
+        if not isinstance(t, Trajectory):
+            raise UserError(f"trajectories: expected a Trajectory, got {type(t).__name__}")
+        if regime not in (1, 2):
+            raise UserError(
+                f"trajectories: a plan for regime {regime!r}; each needs regime 1 or 2 "
+                "(as a dict key, or in its meta['regime'])"
+            )
+        if regime in out:
+            raise UserError(f"trajectories: two plans for regime {regime}")
+        out[int(regime)] = t
+    return out if trajectories is not None else None
+
+
+def headroom_warnings(model, trajs) -> list[str]:
+    """:func:`controllers.planner.headroom_warning` of each plan that has one."""
+    out = [headroom_warning(model, traj) for traj in trajs.values()]
+    return [w for w in out if w]
 
 
 def _cost_of_headroom(model, regime, traj) -> None:
@@ -539,6 +588,7 @@ def validate(
     workdir=None,
     headroom: float | None = None,
     loop: str = "compiled",
+    loads=DEFAULT_LOADS,
 ) -> ValidationResult:
     """Co-simulate every controller against the plant, compute the metrics.
 
@@ -548,7 +598,10 @@ def validate(
     plant : DriveParams of the true rig (default: ``model``; with ``fmu`` and no ``plant``,
         the FMU's own parameter values).
     fmu : path of a plant FMU; default: built from ``plant`` with :func:`dsd_fmu.build_fmu`.
-    trajectories : ``{regime: Trajectory}`` to track (default: planned on ``model``).
+    trajectories : ``{regime: Trajectory}`` or a list of :class:`Trajectory` (each one's
+        regime from its ``meta["regime"]``) to track (default: planned on ``model``, each
+        regime's paper move from the nearest extreme position; a regime that cannot be
+        planned is listed in ``unplanned`` and the warnings, the others are validated).
     regimes : the regimes to run (default: those of ``trajectories``, else 1 and 2, or 1 for
         a fixed-ratio drive).
     monte_carlo : random plants per regime, U(0.8, 1.2) around ``plant`` (0: none), or
@@ -566,6 +619,9 @@ def validate(
         (built here) against the plant FMU, both stepped in C
         (:mod:`controllers.compiled_loop`); ``"fmpy"``: every run stepped from Python
         through FMPy (the reference: the same numbers).
+    loads : the load rows of the robustness section: specs of :mod:`controllers.loads`
+        (``"constant:0.8V"`` or :class:`~controllers.loads.LoadSpec`; default one of each
+        kind at its default magnitude).
 
     Returns
     -------
@@ -577,6 +633,8 @@ def validate(
         raise UserError(f"loop must be 'compiled' or 'fmpy', got {loop!r}")
     if not isinstance(monte_carlo, MonteCarloPlants) and monte_carlo < 0:
         raise UserError(f"monte_carlo must be >= 0, got {monte_carlo}")
+    trajectories = as_trajectories(trajectories)
+    loads = tuple(map(parse_load, loads))  # a bad spec fails before any run
     if regimes is None:
         regimes = (
             tuple(sorted(trajectories)) if trajectories else (1,) if model.fixed_ratio else (1, 2)
@@ -595,7 +653,15 @@ def validate(
             plant = plant if plant is not None else model
             timing = {}
             clock = _Stopwatch(timing)
-            trajs, tunings = plan_regimes(model, regimes, trajectories, headroom)
+            trajs, tunings, unplanned = plan_regimes(model, regimes, trajectories, headroom)
+            if not trajs:
+                raise PlanningError(
+                    "no regime can be planned on "
+                    f"{model.source}: "
+                    + "; ".join(f"regime {r}: {why}" for r, why in unplanned.items())
+                )
+            for r, why in unplanned.items():
+                say(f"regime {r} is not validated: it cannot be planned: {why}")
             clock.lap("plan_and_tune")
             ctl_fmus = {}
             if backend == "fmu" and loop == "compiled":
@@ -608,7 +674,12 @@ def validate(
             # robustness and Monte-Carlo runs: independent tasks on the campaign (seeds fixed
             # per task: the result does not depend on the order or the number of workers)
             tasks = campaign_tasks(
-                plant, regimes, robustness=robustness, monte_carlo=monte_carlo, seed=seed
+                plant,
+                tuple(trajs),
+                robustness=robustness,
+                monte_carlo=monte_carlo,
+                seed=seed,
+                loads=loads,
             )
             results = (
                 campaign.map(
@@ -665,6 +736,12 @@ def validate(
             **_run_counts(runs, trajs, tasks, results, model),
             "campaign": campaign.where,
         },
+        warnings=headroom_warnings(model, trajs)
+        + [
+            f"regime {r} is not validated: it cannot be planned: {why}"
+            for r, why in unplanned.items()
+        ],
+        unplanned=unplanned,
     )
 
 
@@ -689,7 +766,7 @@ class _Stopwatch:
 
 def _run_counts(runs, trajs, tasks, results, model) -> dict:
     """Runs, samples and plant FMU steps of a validation: each run has one sample per
-    ``dt`` over ``t_final + SETTLE`` (plus the first), the FMU one step fewer; a governed run
+    ``dt`` over ``t_final + settle`` (plus the first), the FMU one step fewer; a governed run
     that gave up time ran twice, the second time ``governor_lag`` longer."""
     dt = 1.0 / model.experiment.sample_rate
     samples = steps = n = 0
@@ -702,7 +779,8 @@ def _run_counts(runs, trajs, tasks, results, model) -> dict:
     for task, m in zip(tasks, results):
         lag = float(m.get("governor_lag") or 0.0)
         t_final = trajs[task[0][1]].t_final
-        for t_end in (t_final + SETTLE,) + ((t_final + SETTLE + lag,) if lag > 0 else ()):
+        settle = task[3].get("settle", SETTLE)
+        for t_end in (t_final + settle,) + ((t_final + settle + lag,) if lag > 0 else ()):
             k = int(round(t_end / dt))
             n, samples, steps = n + 1, samples + k + 1, steps + k
     return {"runs": n, "samples": samples, "fmu_steps": steps, "dt": dt}
@@ -771,8 +849,11 @@ def write_validation(v: ValidationResult, out_dir) -> None:
         (tmp / "timing.json").write_text(json.dumps(v.timing, indent=2))
 
 
-def n_runs(n_regimes, robustness, monte_carlo):
-    """Number of progress ticks of :func:`validate` (runs plus the FMU build)."""
+def n_runs(n_regimes, robustness, monte_carlo, n_loads=None):
+    """Number of progress ticks of :func:`validate` (runs plus the FMU build), with
+    ``n_loads`` load rows in the robustness section (default: one of each kind)."""
+    n_loads = len(DEFAULT_LOADS) if n_loads is None else n_loads
     per = len(CONTROLLERS) + len(VARIANTS)
-    n = n_regimes * per * (1 + (8 if robustness else 0) + monte_carlo)
+    n_rob = 2 * len(PARAM_GROUPS) + 1 + n_loads
+    n = n_regimes * per * (1 + (n_rob if robustness else 0) + monte_carlo)
     return n + 1

@@ -17,7 +17,7 @@ from controllers.compiled_loop import ControllerImage, LinkLoad, library_path, r
 from controllers.fmu import build_controller
 from controllers.planner import default_move
 from controllers.validation import SETTLE, _one_run, _Plants, robustness_cases
-from dsd_fmu.errors import UserError
+from dsd_fmu.errors import DsdError, UserError
 from dsd_fmu.fmu import build_cached
 
 TOL_RAD = 1e-12
@@ -57,7 +57,9 @@ def test_every_robustness_case_equals_the_fmpy_loop(images, nominal, regime, nam
     plant, ctls, trajs = images
     traj = trajs[regime]
     cases = robustness_cases(nominal)
-    assert len(cases) == 8
+    assert len(cases) == 10 and {"constant", "step", "leg"} <= {
+        kw["load"].kind for _, _, kw in cases if "load" in kw
+    }
     compiled, ref = _Plants("fmu", plant, ctls), _Plants("fmu", plant)
     assert compiled.compiled(name, regime) and not ref.compiled(name, regime)
     lags = []
@@ -131,7 +133,7 @@ def test_no_compiler_names_what_to_install(monkeypatch, tmp_path):
     monkeypatch.setenv("DSD_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv("PATH", str(tmp_path))
     monkeypatch.delenv("CC", raising=False)
-    with pytest.raises(UserError, match="install gcc"):
+    with pytest.raises(DsdError, match="install gcc"):  # dsd: error: ..., exit 2
         library_path()
 
 
