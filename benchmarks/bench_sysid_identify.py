@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -50,11 +51,16 @@ def _env(tree: Path, cache: Path) -> dict:
     return env
 
 
-def _identify(env, out: Path, starts: int) -> float:
+def _identify(env, out: Path, starts: int) -> tuple[float, float]:
+    """Wall and CPU time (the child's ``getrusage``: on shared cores wall time measures the
+    load as much as the command) of one ``dsd identify``."""
     cmd = [sys.executable, "-m", "dsd_cli", "identify", *LOGS, "--rig", RIG, "-o", str(out)]
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run([*cmd, "--quiet", "--starts", str(starts)], check=True, env=env, cwd=out.parent)
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
 def _estimates(path: Path) -> dict:
@@ -92,14 +98,14 @@ def _tree(label, tree: Path, work: Path, starts: int, repeat: int) -> dict:
             text=True,
         ).stdout.splitlines()[-1]
     )
-    best = min(walls)
-    print(f"{label}: dsd identify wall {best:.2f} s (best of {repeat}: "
-          f"{', '.join(f'{w:.2f}' for w in walls)})")  # fmt: skip
+    best, cpu = min(walls)
+    print(f"{label}: dsd identify wall {best:.2f} s, CPU {cpu:.2f} s (best of {repeat}: "
+          f"{', '.join(f'{w:.2f}' for w, _ in walls)} s)")  # fmt: skip
     total = sum(timing.values())
     print(f"  stages (library call, {total:.2f} s in all):")
     for k, v in timing.items():
         print(f"    {k:14s} {v:7.2f} s  {100 * v / total:5.1f} %")
-    return {"wall": best, "estimates": _estimates(work / "id0.toml"), "timing": timing}
+    return {"wall": best, "cpu": cpu, "estimates": _estimates(work / "id0.toml"), "timing": timing}
 
 
 def _archive(ref: str, dest: Path) -> Path:
@@ -123,14 +129,15 @@ def main_() -> int:
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
         this = _tree("this tree", ROOT, d / "this", a.starts, a.repeat)
-        print(f"  goal <= {GOAL:g} s warm: {'met' if this['wall'] <= GOAL else 'NOT met'}")
+        print(f"  goal <= {GOAL:g} s warm (wall): {'met' if this['wall'] <= GOAL else 'NOT met'}")
         if a.baseline.lower() == "none":
             return 0
         base = _tree(
             f"baseline {a.baseline}", _archive(a.baseline, d / "base"), d / "b", a.starts, a.repeat
         )
     print(f"this tree / baseline {a.baseline}: wall {this['wall']:.2f} / {base['wall']:.2f} s = "
-          f"{this['wall'] / base['wall']:.2f}")  # fmt: skip
+          f"{this['wall'] / base['wall']:.2f}; CPU {this['cpu']:.2f} / {base['cpu']:.2f} s = "
+          f"{this['cpu'] / base['cpu']:.2f}")  # fmt: skip
     for k in this["timing"]:
         if base["timing"].get(k):
             print(f"  {k:14s} {this['timing'][k]:6.2f} / {base['timing'][k]:6.2f} s = "
