@@ -47,8 +47,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dsd_fmu import kinematics as kin
-from dsd_fmu.dynamics import terms_nb
 from dsd_fmu.errors import UserError
 
 __all__ = [
@@ -153,6 +151,8 @@ def holding_voltage(params, phi: float, torque: float) -> float:
 
 
 def _holding(P, phi, torque) -> float:
+    from dsd_fmu.dynamics import terms_nb  # here: `dsd --help` reads this module's specs
+
     _, a_load, _ = terms_nb(float(phi), 0.0, 0.0, float(torque), P)
     _, a_volt, _ = terms_nb(float(phi), 0.0, 1.0, 0.0, P)
     return float(-a_load / a_volt)
@@ -171,6 +171,8 @@ def peak_holding_voltage(params, trajectory, load, n: int = 1001) -> float:
     True
     """
     phi = np.asarray(trajectory.at(np.linspace(0.0, float(trajectory.t_final), n))[0], float)
+    from dsd_fmu import kinematics as kin  # numba: imported when a load is bound
+
     beta = np.asarray(kin.link_state(phi, 0.0 * phi, params).beta, float)
     P = params.vector()
     u = np.array([_holding(P, x, load.torque(math.inf, b)) for x, b in zip(phi, beta)])

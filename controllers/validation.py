@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -161,11 +162,22 @@ def _make_controller(name, model, traj, tuning):
 
 
 class _Plants:
-    """Plant factory for one back-end: ``make(params)`` -> a fresh plant at the start."""
+    """Plant factory for one back-end: ``make(params)`` -> a fresh plant at the start.
 
-    def __init__(self, backend, image=None):
+    With ``controllers`` (``{regime: ControllerImage}``, the controller FMU of each regime's
+    plan) the runs of :data:`~controllers.compiled_loop.COMPILED_CONTROLLERS` go through the
+    compiled loop (:mod:`controllers.compiled_loop`: both FMUs stepped in C), the others
+    through the Python loop against the same plant FMU."""
+
+    def __init__(self, backend, image=None, controllers=None):
         self.backend = backend
         self.image = image
+        self.controllers = controllers or {}
+
+    def compiled(self, name, regime) -> bool:
+        from .compiled_loop import COMPILED_CONTROLLERS
+
+        return self.backend == "fmu" and name in COMPILED_CONTROLLERS and regime in self.controllers
 
     def make(self, params, phi0=None):
         """A plant at rest at ``phi0`` (the plan's start; None: ``params.phi0``)."""
@@ -174,8 +186,9 @@ class _Plants:
         return PythonPlant(params, phi0=phi0)
 
     def close(self):
-        if self.image is not None:
-            self.image.close()
+        for im in (self.image, *self.controllers.values()):
+            if im is not None:
+                im.close()
 
 
 class _LagLog:
@@ -205,6 +218,7 @@ def _one_run(
     encoder_noise=0.0,
     load=None,
     settle=SETTLE,
+    regime=None,
 ):
     """One closed loop of controller ``name``, ``settle`` s past the end of the reference,
     under the link load ``load`` (a :class:`controllers.loads.LoadSpec`, bound to the plant
@@ -216,6 +230,10 @@ def _one_run(
     controller gets the same settle time after the end of the reference it tracked.  The
     result's ``meta`` carries ``governor_lag`` and ``phi_tracked`` (the governed reference).
     """
+    if plants.compiled(name, regime):
+        return _compiled_run(
+            plants, name, model, plant_params, traj, rng, encoder_noise, load, settle, regime
+        )
     state = None if rng is None else rng.bit_generator.state
     lag = 0.0
     for _ in range(2):
@@ -245,6 +263,53 @@ def _one_run(
     return r
 
 
+def _compiled_run(
+    plants, name, model, plant_params, traj, rng, encoder_noise, load, settle, regime
+):
+    """:func:`_one_run` through the compiled loop: the controller FMU of ``regime``
+    (``governor = 0`` for ``backstepping_clip``) or the open-loop voltage table, the same
+    noise draws, load and repeat of a governed run that gave up time."""
+    from .compiled_loop import link_load, run_compiled
+
+    dt = 1.0 / model.experiment.sample_rate
+    m_ext = None if load is None else link_load(load.bind(plant_params, traj))
+    if name == "open_loop":
+        kw = {"u_table": OpenLoop(traj, dt).table}
+    else:
+        kw = {
+            "controller": plants.controllers[regime],
+            "controller_start": {} if name == "backstepping" else {"governor": 0},
+        }
+    governed = name == "backstepping"
+    state = None if rng is None else rng.bit_generator.state
+    lag = 0.0
+    for _ in range(2):
+        if state is not None:
+            rng.bit_generator.state = state
+        r = run_compiled(
+            plants.image,
+            plant_params,
+            traj,
+            model,
+            m_ext=m_ext,
+            phi0=traj.meta.get("phi0"),
+            encoder_noise=encoder_noise,
+            rng=rng,
+            t_end=traj.t_final + settle + lag,
+            name=name,
+            **kw,
+        )
+        lags = r.meta.pop("lags")
+        r.meta.pop("c_seconds")
+        if not governed or lags[-1] == 0.0 or lag > 0.0:
+            break
+        lag = float(lags[-1])
+    if governed:
+        r.meta["governor_lag"] = float(lags[-1])
+        r.meta["phi_tracked"] = np.asarray(traj.at(r.t - lags)[0], float)
+    return r
+
+
 def _run(plants, c, model, plant_params, traj, rng, encoder_noise, load, t_end):
     pl = plants.make(plant_params, traj.meta.get("phi0"))
     m_ext = None if load is None else load.bind(plant_params, traj)
@@ -256,12 +321,16 @@ def _run(plants, c, model, plant_params, traj, rng, encoder_noise, load, t_end):
         pl.close()
 
 
-def campaign_context(backend, fmu, model, trajs, tunings) -> dict:
-    """What every campaign run shares, sent to each Dask worker once: the FMU travels as
-    bytes (53 kB), so workers need not see the client's file system."""
+def campaign_context(backend, fmu, model, trajs, tunings, controllers=None) -> dict:
+    """What every campaign run shares, sent to each Dask worker once: the FMUs travel as
+    bytes (53 kB the plant's), so workers need not see the client's file system.
+    ``controllers``: ``{regime: controller FMU path}`` for the compiled loop."""
     ctx = {"backend": backend, "model": model, "trajs": trajs, "tunings": tunings}
     if backend == "fmu":
         ctx.update(fmu_name=Path(fmu).name, fmu_bytes=Path(fmu).read_bytes())
+        ctx["controllers"] = {
+            r: (Path(f).name, Path(f).read_bytes()) for r, f in (controllers or {}).items()
+        }
     return ctx
 
 
@@ -270,9 +339,17 @@ def _context_plants(ctx) -> "_Plants":
     worker process and FMU content, released by ``Campaign.close``)."""
     if ctx["backend"] != "fmu":
         return _Plants("python")
+    from .compiled_loop import ControllerImage
+
     path = worker_file(ctx["fmu_name"], ctx["fmu_bytes"])
+    ctls = {r: worker_file(name, data) for r, (name, data) in ctx.get("controllers", {}).items()}
     return worker_cached(
-        ("plants", str(path)), lambda: _Plants("fmu", FmuImage(path, tmpdir=path.parent))
+        ("plants", str(path), *sorted(map(str, ctls.values()))),
+        lambda: _Plants(
+            "fmu",
+            FmuImage(path, tmpdir=path.parent),
+            {r: ControllerImage(f, tmpdir=f.parent) for r, f in ctls.items()},
+        ),
     )
 
 
@@ -287,6 +364,7 @@ def campaign_run(ctx, task):
         ctx["trajs"][regime],
         ctx["tunings"][regime],
         rng=np.random.default_rng(seedseq),
+        regime=regime,
         **kw,
     )
     return compute_metrics(r).to_dict()
@@ -445,7 +523,7 @@ def nominal_runs(plants, model, plant, trajs, tunings, say) -> list[RegimeRuns]:
         rr = RegimeRuns(regime, traj, {}, {}, tunings[regime])
         for name in CONTROLLERS + VARIANTS:
             say(f"regime {regime}: {name}")
-            r = _one_run(plants, name, model, plant, traj, tunings[regime])
+            r = _one_run(plants, name, model, plant, traj, tunings[regime], regime=regime)
             results, metrics = (
                 (rr.results, rr.metrics)
                 if name in CONTROLLERS
@@ -509,6 +587,7 @@ def validate(
     plant_label: str | None = None,
     workdir=None,
     headroom: float | None = None,
+    loop: str = "compiled",
     loads=DEFAULT_LOADS,
 ) -> ValidationResult:
     """Co-simulate every controller against the plant, compute the metrics.
@@ -535,6 +614,11 @@ def validate(
     progress : callable ``progress(message)`` per run, or None.
     headroom : planned headroom, the fraction of the supply left to the feedback (default:
         ``experiment.u_max`` of ``model``; ignored for given ``trajectories``).
+    loop : ``"compiled"`` (default): with the FMU back-end, backstepping (with and without
+        its governor) and the open loop run as the controller FMU of each regime's plan
+        (built here) against the plant FMU, both stepped in C
+        (:mod:`controllers.compiled_loop`); ``"fmpy"``: every run stepped from Python
+        through FMPy (the reference: the same numbers).
     loads : the load rows of the robustness section: specs of :mod:`controllers.loads`
         (``"constant:0.8V"`` or :class:`~controllers.loads.LoadSpec`; default one of each
         kind at its default magnitude).
@@ -545,6 +629,8 @@ def validate(
     """
     if backend not in ("fmu", "python"):
         raise UserError(f"backend must be 'fmu' or 'python', got {backend!r}")
+    if loop not in ("compiled", "fmpy"):
+        raise UserError(f"loop must be 'compiled' or 'fmpy', got {loop!r}")
     if not isinstance(monte_carlo, MonteCarloPlants) and monte_carlo < 0:
         raise UserError(f"monte_carlo must be >= 0, got {monte_carlo}")
     trajectories = as_trajectories(trajectories)
@@ -556,6 +642,7 @@ def validate(
     say = progress or (lambda msg: None)
     plant_given, fmu_given = plant is not None, fmu is not None
     image = None
+    controllers = {}
     campaign = campaign if campaign is not None else Campaign(serial=True)
     with tempfile.TemporaryDirectory(prefix="dsd_validate_", dir=workdir) as tmp:
         try:
@@ -564,6 +651,8 @@ def validate(
                 if plant is None:
                     plant = params_from_fmu(image, model)
             plant = plant if plant is not None else model
+            timing = {}
+            clock = _Stopwatch(timing)
             trajs, tunings, unplanned = plan_regimes(model, regimes, trajectories, headroom)
             if not trajs:
                 raise PlanningError(
@@ -573,7 +662,15 @@ def validate(
                 )
             for r, why in unplanned.items():
                 say(f"regime {r} is not validated: it cannot be planned: {why}")
-            runs = nominal_runs(_Plants(backend, image), model, plant, trajs, tunings, say)
+            clock.lap("plan_and_tune")
+            ctl_fmus = {}
+            if backend == "fmu" and loop == "compiled":
+                ctl_fmus = _controller_fmus(model, trajs, tmp, say)
+                controllers = {r: _open_controller(f, tmp) for r, f in ctl_fmus.items()}
+                clock.lap("controller_fmus")
+            plants = _Plants(backend, image, controllers)
+            runs = nominal_runs(plants, model, plant, trajs, tunings, say)
+            clock.lap("nominal")
             # robustness and Monte-Carlo runs: independent tasks on the campaign (seeds fixed
             # per task: the result does not depend on the order or the number of workers)
             tasks = campaign_tasks(
@@ -588,23 +685,36 @@ def validate(
                 campaign.map(
                     campaign_run,
                     tasks,
-                    context=campaign_context(backend, fmu, model, trajs, tunings),
+                    context=campaign_context(backend, fmu, model, trajs, tunings, ctl_fmus),
                     progress=say,
                     labels=[_label(t) for t in tasks],
+                    # the nominal runs' mean CPU time per run (the same controllers; wall
+                    # time on the shared cores says more of the load than of them): where the
+                    # local cluster pays its start-up or not
+                    cost=timing["nominal_cpu_s"] / max(1, _n_nominal(runs)) * len(tasks),
                 )
                 if tasks
                 else []
             )
+            clock.lap("campaign")
         finally:
-            if image is not None:
-                image.close()
+            for im in (image, *controllers.values()):
+                if im is not None:
+                    im.close()
     rob, mc = campaign_rows(tasks, results, CONTROLLERS)
     rob_v, mc_v = campaign_rows(tasks, results, VARIANTS)
     return ValidationResult(
         title="Dual Smart Drive: closed-loop validation",
         model=model_label or str(model.source),
         plant=plant_label or _plant_label(backend, fmu, fmu_given, plant, plant_given),
-        backend=("FMU via FMPy FMI 2 slave API" if backend == "fmu" else "Python ZOH stepper"),
+        backend=(
+            "Python ZOH stepper"
+            if backend != "fmu"
+            else "FMU via FMPy FMI 2 slave API"
+            if loop == "fmpy"
+            else "FMU (FMI 2): backstepping and open loop with the controller FMU, both "
+            "stepped by the compiled master; PD + feed-forward via FMPy's slave API"
+        ),
         regimes=runs,
         robustness=rob,
         monte_carlo=mc,
@@ -621,6 +731,11 @@ def validate(
             else {}
         ),
         notes=_NOTES + ([f"Robustness and Monte-Carlo runs: {campaign.where}."] if tasks else []),
+        timing={
+            **timing,
+            **_run_counts(runs, trajs, tasks, results, model),
+            "campaign": campaign.where,
+        },
         warnings=headroom_warnings(model, trajs)
         + [
             f"regime {r} is not validated: it cannot be planned: {why}"
@@ -628,6 +743,75 @@ def validate(
         ],
         unplanned=unplanned,
     )
+
+
+def _n_nominal(runs) -> int:
+    return sum(len(rr.results) + len(rr.variant_results) for rr in runs)
+
+
+class _Stopwatch:
+    """``lap(name)`` records ``name_s`` (wall) and ``name_cpu_s`` (this process's CPU; the
+    2 cores are shared, so wall time alone says little) since the last lap into ``into``."""
+
+    def __init__(self, into: dict):
+        self.into = into
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+
+    def lap(self, name: str) -> None:
+        wall, cpu = time.perf_counter(), time.process_time()
+        self.into[f"{name}_s"] = wall - self.wall
+        self.into[f"{name}_cpu_s"] = cpu - self.cpu
+        self.wall, self.cpu = wall, cpu
+
+
+def _run_counts(runs, trajs, tasks, results, model) -> dict:
+    """Runs, samples and plant FMU steps of a validation: each run has one sample per
+    ``dt`` over ``t_final + settle`` (plus the first), the FMU one step fewer; a governed run
+    that gave up time ran twice, the second time ``governor_lag`` longer."""
+    dt = 1.0 / model.experiment.sample_rate
+    samples = steps = n = 0
+    for rr in runs:
+        for r in {**rr.results, **rr.variant_results}.values():
+            lag = float(r.meta.get("governor_lag", 0.0))
+            for t_end in (trajs[rr.regime].t_final + SETTLE,) + ((r.t[-1],) if lag > 0 else ()):
+                k = int(round(t_end / dt))
+                n, samples, steps = n + 1, samples + k + 1, steps + k
+    for task, m in zip(tasks, results):
+        lag = float(m.get("governor_lag") or 0.0)
+        t_final = trajs[task[0][1]].t_final
+        settle = task[3].get("settle", SETTLE)
+        for t_end in (t_final + settle,) + ((t_final + settle + lag,) if lag > 0 else ()):
+            k = int(round(t_end / dt))
+            n, samples, steps = n + 1, samples + k + 1, steps + k
+    return {"runs": n, "samples": samples, "fmu_steps": steps, "dt": dt}
+
+
+def _controller_fmus(model, trajs, tmpdir, say) -> dict:
+    """The controller FMU of each regime's plan (``{regime: path}``): from the cache of
+    :func:`controllers.compiled_loop.controller_fmu`, or built side by side (each build is
+    a C compile)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from .compiled_loop import controller_fmu
+
+    say("building the controller FMUs")
+
+    def build(regime):
+        try:
+            return controller_fmu(model, trajs[regime])
+        except UserError:
+            raise
+        except Exception as e:  # no compiler, failed build: say what and where
+            raise BuildError(f"cannot build the controller FMU of regime {regime}: {e}") from None
+
+    with ThreadPoolExecutor(max(1, len(trajs))) as ex:
+        return dict(zip(trajs, ex.map(build, trajs)))
+
+
+def _open_controller(path, tmpdir):
+    from .compiled_loop import ControllerImage
+
+    return ControllerImage(path, tmpdir=tmpdir)
 
 
 def _plant_label(backend, fmu, fmu_given, plant, plant_given):
@@ -641,7 +825,8 @@ def _plant_label(backend, fmu, fmu_given, plant, plant_given):
 
 
 def write_validation(v: ValidationResult, out_dir) -> None:
-    """``report.html``, ``metrics.json`` and ``logs/*.csv`` into a new directory, atomically."""
+    """``report.html``, ``metrics.json``, ``logs/*.csv`` and ``timing.json`` (where the time
+    went: :attr:`ValidationResult.timing` and the report) into a new directory, atomically."""
     with atomic_dir(out_dir) as tmp:
         tmp = Path(tmp)
         logs = tmp / "logs"
@@ -658,7 +843,10 @@ def write_validation(v: ValidationResult, out_dir) -> None:
         if mc is not None:
             mc.to_csv(logs / "monte_carlo.csv", index=False, float_format="%.8g")
         (tmp / "metrics.json").write_text(json.dumps(v.to_json(), indent=2))
+        clock = _Stopwatch(v.timing)
         write_report(tmp / "report.html", v)
+        clock.lap("report")
+        (tmp / "timing.json").write_text(json.dumps(v.timing, indent=2))
 
 
 def n_runs(n_regimes, robustness, monte_carlo, n_loads=None):

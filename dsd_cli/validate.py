@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 from controllers.loads import DEFAULT_LOADS, KIND_HELP, SYNTAX, parse
-from controllers.validation import n_runs, validate, write_validation
 from dsd_fmu.io import UserError
 from dsd_fmu.params import NOMINAL_PATH, load_params
 
@@ -25,8 +24,10 @@ def register(sub) -> None:
         help="co-simulate the controllers against the plant FMU, write a report",
         description="Plan the paper's time-optimal moves on the controller model, co-simulate "
         "backstepping, PD + feed-forward and the open-loop bang-bang against the "
-        "plant FMU (FMPy slave API, 1 kHz, encoder counts), and write "
-        "DIR/report.html, DIR/metrics.json and DIR/logs/*.csv.",
+        "plant FMU (1 kHz, encoder counts; backstepping and the open loop as the "
+        "controller FMU stepped with the plant FMU by a compiled master, PD + "
+        "feed-forward through FMPy's slave API), and write DIR/report.html, "
+        "DIR/metrics.json, DIR/logs/*.csv and DIR/timing.json.",
     )
     p.add_argument(
         "--params",
@@ -97,6 +98,9 @@ def _progress(quiet, total=None, prefix="validate"):
 
 
 def _validate(args) -> int:
+    # here, not at import: `dsd --help` must not load scipy, numba, pandas or fmpy
+    from controllers.validation import n_runs, validate, write_validation
+
     if args.monte_carlo < 0:
         raise UserError(f"--monte-carlo must be >= 0, got {args.monte_carlo}")
     model = load_params(args.params)
