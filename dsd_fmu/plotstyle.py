@@ -58,6 +58,8 @@ __all__ = [
 
 #: Pixels per inch of the embedded PNGs: twice the 100 CSS px per inch they are shown at.
 DPI = 200
+#: zlib level of the figures' PNG (0-9; :func:`figure_png`).
+PNG_COMPRESS = 3
 #: Figure sizes (inches) of a full-width and a half-width figure: 1900 and 1100 px.
 FULL = (9.5, 3.6)
 HALF = (5.5, 4.2)
@@ -114,10 +116,12 @@ def png_size(data: bytes) -> tuple[int, int]:
 
 
 def figure_png(fig) -> bytes:
-    """The figure as PNG bytes at :data:`DPI` (the figure is closed)."""
+    """The figure as PNG bytes at :data:`DPI` (the figure is closed).  zlib level
+    :data:`PNG_COMPRESS`: the same pixels as the default level 6, about 8 % more bytes, a
+    third less time to write (a report's figures dominate ``dsd validate``'s time)."""
     plt = _pyplot()
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI)
+    fig.savefig(buf, format="png", dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESS})
     plt.close(fig)
     return buf.getvalue()
 
