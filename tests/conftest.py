@@ -12,6 +12,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+# one BLAS thread per test process (set before numpy loads; the subprocesses inherit it): the
+# suite runs a process per core (pytest-xdist), and OpenBLAS's own threads on top would
+# oversubscribe the cores, its idle threads spinning while they wait
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import pytest
 
 from dsd_fmu.params import nominal as _nominal

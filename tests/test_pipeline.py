@@ -5,9 +5,13 @@ import re
 import shutil
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
+from controllers.trajectory import Trajectory
 from dsd_cli.main import main
+from dsd_fmu import kinematics as kin
+from dsd_fmu.params import load_params
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 
@@ -41,10 +45,16 @@ def test_pipeline_bad_validate_log_and_monte_carlo(tmp_path, capsys):
 @pytest.mark.slow
 def test_pipeline_on_a_real_rig_folder_without_truth(tmp_path):
     """rig.toml and logs alone (what a real rig has): the closed loop runs on the identified
-    model's FMU, the index says there is no truth file, nothing names rig_true.toml."""
+    model's FMU, the index says there is no truth file, nothing names rig_true.toml.  The rig
+    rests inside regime 1 (``phi0 = 0.0``, crank angle 0) and plans at the supply (issue 20):
+    both regimes are planned from the nearest extreme position and validated, and the index
+    warns that the plans leave no voltage to the feedback."""
     d = tmp_path / "rig"
     (d / "logs").mkdir(parents=True)
-    shutil.copy(DATA / "rig.toml", d / "rig.toml")
+    text = (DATA / "rig.toml").read_text()
+    assert 'phi0 = "extreme"' in text and "u_max = 10.8" in text
+    text = text.replace('phi0 = "extreme"', "phi0 = 0.0").replace("u_max = 10.8", "u_max = 12.0")
+    (d / "rig.toml").write_text(text)
     shutil.copy(DATA / "logs" / "run1_current.csv", d / "logs")
     held = tmp_path / "held.csv"
     shutil.copy(DATA / "logs" / "run3_validate.csv", held)
@@ -72,6 +82,18 @@ def test_pipeline_on_a_real_rig_folder_without_truth(tmp_path):
         assert abs(met["regimes"][r]["controllers"]["backstepping"]["final_counts"]) < 1.0
     summary = json.loads((out / "identification" / "summary.json").read_text())
     assert "held.csv" in json.dumps(summary)
+    # any start: each plan from an extreme position (g = 0), each run from its plan's start
+    model = load_params(out / "identified.toml")
+    assert model.phi0 == 0.0 and met["unplanned"] == {}
+    for r in ("1", "2"):
+        tr = Trajectory.load(out / "plans" / f"regime{r}.csv")
+        start = tr.meta["phi0"]
+        assert abs(kin.g(start / model.geometry.K_G, model.geometry.lam)) < 1e-9
+        log = pd.read_csv(out / "validation" / "logs" / f"regime{r}_backstepping.csv")
+        assert log.phi.iloc[0] == pytest.approx(start, abs=1e-6)  # the CSV: 10 digits
+    # no headroom: warned, in metrics.json and on the index
+    assert len(met["warnings"]) == 2 and all("no voltage is left" in w for w in met["warnings"])
+    assert index.count("class='warning'") == 2 and "--headroom 10" in index
 
 
 def test_pipeline_failing_stage_leaves_nothing(tmp_path, capsys):
