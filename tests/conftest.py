@@ -18,9 +18,9 @@ from pathlib import Path
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import pytest
+import pytest  # noqa: E402  (after the BLAS setting above)
 
-from dsd_fmu.params import nominal as _nominal
+from dsd_fmu.params import nominal as _nominal  # noqa: E402
 
 
 @pytest.fixture(scope="session")
