@@ -68,6 +68,8 @@ LOCAL_WORKERS = 2
 LOCAL_STARTUP = 3.0
 
 SERIAL_NAMES = ("none", "serial")
+#: How long ``--scheduler ADDRESS`` waits for the scheduler before it names the address (s).
+CONNECT_TIMEOUT = "5s"
 
 
 def spawn_seeds(entropy, n):
@@ -155,7 +157,7 @@ class Campaign:
 
         if self.scheduler:
             try:
-                self._client = Client(self.scheduler, timeout="5s", set_as_default=False)
+                self._client = Client(self.scheduler, timeout=CONNECT_TIMEOUT, set_as_default=False)
             except (OSError, TimeoutError, ValueError) as e:
                 raise UserError(f"--scheduler {self.scheduler}: cannot connect: {e}") from None
             return

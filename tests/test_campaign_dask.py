@@ -222,7 +222,9 @@ def test_progress_bar_on_stderr_and_quiet(tmp_path, capsys, scheduler):
         (["--workers", "0"], "--workers must be >= 1"),
     ],
 )
-def test_bad_campaign_options(tmp_path, capsys, argv, msg):
+def test_bad_campaign_options(tmp_path, capsys, monkeypatch, argv, msg):
+    # nothing listens on port 9: refused at once, but distributed retries until its timeout
+    monkeypatch.setattr("controllers.campaign.CONNECT_TIMEOUT", "1s")
     out = tmp_path / "val"
     assert main(["validate", "--backend", "python", "--quiet", *argv, "-o", str(out)]) == 2
     assert msg in capsys.readouterr().err

@@ -203,6 +203,7 @@ def test_didim_with_backstepping_recovers_the_truth(identified):
     assert {"inverse", "output_error", "didim"} <= set(ident["link"]["regime1"]["M_FR"])
 
 
+@pytest.mark.slow  # the whole identification with DIDIM through the command
 def test_cli_identifies_from_backstepping_records(rig_dir, tmp_path, capsys):
     d, p, paths, _ = rig_dir
     out = tmp_path / "identified.toml"

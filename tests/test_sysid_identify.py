@@ -35,6 +35,7 @@ def _check_accuracy(p, truth, fixed_ratio=False):
         assert p.get(k) == pytest.approx(truth[k], rel=0.05), k
 
 
+@pytest.mark.slow  # the whole identification of the sample logs through the command
 def test_cli_on_shipped_sample_data(tmp_path, capsys):
     out, rep = tmp_path / "identified.toml", tmp_path / "report"
     # 16-bit counter versions of the shipped logs (both start at the same rest position, count

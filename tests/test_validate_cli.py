@@ -11,6 +11,7 @@ from dsd_cli.main import main
 from dsd_fmu.params import nominal
 
 
+@pytest.mark.slow  # both regimes of every controller through the FMU, and the report
 def test_validate_fast_path(tmp_path):
     """Both regimes through the FMU, no robustness, one Monte-Carlo plant."""
     out = tmp_path / "val"
