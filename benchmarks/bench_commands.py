@@ -24,6 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from baseline import archive  # benchmarks/ is on sys.path when a script runs
+
 ROOT = Path(__file__).resolve().parents[1]
 GOALS = {"--help": 0.3, "validate": 8.0}
 
@@ -71,15 +73,6 @@ def _tree(label, tree: Path, work: Path, repeat: int, repeat_validate: int) -> d
     return out
 
 
-def _archive(ref: str, dest: Path) -> Path:
-    dest.mkdir(parents=True)
-    tar = subprocess.run(
-        ["git", "-C", str(ROOT), "archive", ref], check=True, capture_output=True
-    ).stdout
-    subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
-    return dest
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeat", type=int, default=5)
@@ -96,7 +89,7 @@ def main():
             return
         base = _tree(
             f"baseline {a.baseline}",
-            _archive(a.baseline, d / "base"),
+            archive(a.baseline, d / "base"),
             d / "b",
             a.repeat,
             a.repeat_validate,

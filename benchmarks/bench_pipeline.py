@@ -40,6 +40,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from baseline import archive  # benchmarks/ is on sys.path when a script runs
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "data"
 GOAL_WARM, GOAL_COLD = 15.0, 30.0
@@ -69,7 +71,7 @@ def main():
         mc = args.monte_carlo if mc is None else mc
         trees = {"this tree": ROOT}
         if args.baseline:
-            trees[f"baseline {args.baseline}"] = _archive(args.baseline, work / "baseline")
+            trees[f"baseline {args.baseline}"] = archive(args.baseline, work / "baseline")
         results = {}
         for label, tree in trees.items():
             print(f"== {label} ({tree if tree != ROOT else 'the working tree'})")
@@ -110,16 +112,6 @@ def main():
                             f"    {k:10s} {a['stages'][k]:7.2f} / {b['stages'][k]:7.2f} s = "
                             f"{a['stages'][k] / b['stages'][k]:.2f}"
                         )
-
-
-def _archive(ref: str, dest: Path) -> Path:
-    """The tree of git revision ``ref`` in ``dest`` (``git archive``)."""
-    dest.mkdir(parents=True)
-    tar = subprocess.run(
-        ["git", "-C", str(ROOT), "archive", ref], check=True, capture_output=True
-    ).stdout
-    subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
-    return dest
 
 
 def _series(tree: Path, data: Path, mc, repeat: int, work: Path) -> dict:

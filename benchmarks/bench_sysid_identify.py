@@ -30,6 +30,8 @@ import time
 import tomllib
 from pathlib import Path
 
+from baseline import archive  # benchmarks/ is on sys.path when a script runs
+
 ROOT = Path(__file__).resolve().parents[1]
 LOGS = [str(ROOT / "data" / "logs" / f) for f in ("run1_current.csv", "run2_nocurrent.csv")]
 RIG = str(ROOT / "data" / "rig.toml")
@@ -108,15 +110,6 @@ def _tree(label, tree: Path, work: Path, starts: int, repeat: int) -> dict:
     return {"wall": best, "cpu": cpu, "estimates": _estimates(work / "id0.toml"), "timing": timing}
 
 
-def _archive(ref: str, dest: Path) -> Path:
-    dest.mkdir(parents=True)
-    tar = subprocess.run(
-        ["git", "-C", str(ROOT), "archive", ref], check=True, capture_output=True
-    ).stdout
-    subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
-    return dest
-
-
 def main_() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--starts", type=int, default=3)
@@ -133,7 +126,7 @@ def main_() -> int:
         if a.baseline.lower() == "none":
             return 0
         base = _tree(
-            f"baseline {a.baseline}", _archive(a.baseline, d / "base"), d / "b", a.starts, a.repeat
+            f"baseline {a.baseline}", archive(a.baseline, d / "base"), d / "b", a.starts, a.repeat
         )
     print(f"this tree / baseline {a.baseline}: wall {this['wall']:.2f} / {base['wall']:.2f} s = "
           f"{this['wall'] / base['wall']:.2f}; CPU {this['cpu']:.2f} / {base['cpu']:.2f} s = "
