@@ -62,10 +62,13 @@ __all__ = [
 LOCAL_WORKERS = 2
 #: Wall time to start the default local cluster and get the first results back (s): the fork
 #: server importing the runs' modules (:data:`PRELOAD`), the scheduler, the workers, the
-#: context sent to them; measured 2.5-4 s on 2 cores (``benchmarks/bench_dask_sweep.py``).
-#: A campaign whose runs are estimated to take less than this plus their share on the
-#: workers runs serial instead (:meth:`Campaign.map` with ``cost``).
-LOCAL_STARTUP = 3.0
+#: context sent to them, each worker's first (compiled-code loading) run.  Measured on 2 cores:
+#: ``dsd validate``'s default campaign took 4.6 s serial and 7.9 s on the cluster, whose runs
+#: took 2.3 s each worker: 5.6 s of start-up (2.5-4 s before the first run,
+#: ``benchmarks/bench_dask_sweep.py``).  A campaign whose runs are estimated to take less than
+#: this plus their share on the workers runs serial instead (:meth:`Campaign.map` with
+#: ``cost``).
+LOCAL_STARTUP = 5.5
 
 SERIAL_NAMES = ("none", "serial")
 #: How long ``--scheduler ADDRESS`` waits for the scheduler before it names the address (s).

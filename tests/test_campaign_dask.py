@@ -268,7 +268,7 @@ def test_local_cluster_only_where_it_is_faster():
         assert c._cluster is None and c._client is None
         assert c.where.startswith("serial in this process: 3 runs") and said == [c.where]
         assert c.choose(100, 10 * LOCAL_STARTUP) and "local Dask cluster" in c.where
-        assert not c.choose(100, 1.5 * LOCAL_STARTUP)  # 3.0 + 2.25 s > 4.5 s
+        assert not c.choose(100, 1.5 * LOCAL_STARTUP)  # start-up + 0.75 of it > 1.5 of it
     assert Campaign(auto=False).choose(3, 0.01)
     assert Campaign("tcp://127.0.0.1:1").choose(3, 0.01)
     assert not Campaign(serial=True).choose(3, 1e3)
