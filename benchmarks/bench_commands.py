@@ -74,10 +74,20 @@ def _tree(label, tree: Path, work: Path, repeat: int, repeat_validate: int) -> d
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--repeat", type=int, default=5)
-    ap.add_argument("--repeat-validate", type=int, default=1)
-    ap.add_argument("--baseline", default="main", metavar="REF", help="'none': no baseline")
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
+    ap.add_argument("--repeat", type=int, default=5, help="runs of each light command (best)")
+    ap.add_argument(
+        "--repeat-validate",
+        type=int,
+        default=1,
+        help="timed runs of dsd validate (after one warm-up)",
+    )
+    ap.add_argument(
+        "--baseline",
+        default="main",
+        metavar="REF",
+        help="git revision to compare; 'none': no baseline",
+    )
     a = ap.parse_args()
     print(f"load average {os.getloadavg()[0]:.2f} at start")
     with tempfile.TemporaryDirectory() as d:
