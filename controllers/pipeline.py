@@ -410,6 +410,8 @@ def _answer(s: dict | None, val: ValidationResult, outlook=()) -> list[tuple[str
     else:
         items.append(("weak", "Identification: no summary.json beside the index"))
     items += list(outlook)
+    # what the plans leave out or cannot do (no headroom, a regime out of reach): first seen
+    items += [("weak", "Plan: " + html.escape(w)) for w in val.warnings]
     ol = []
     for kind, text in checks(val):
         if kind == "weak":  # the open loop, outside its bands as expected
@@ -509,7 +511,6 @@ def write_index(
                 + outlook_items(val, truth is not None),
             ),
         ),
-        *(f"<p class='warning'><b>Warning:</b> {html.escape(w)}</p>" for w in val.warnings),
         f"<p>Data: <code>{html.escape(str(inputs.data))}</code>. The drive identified from "
         f"{', '.join(html.escape(x.name) for x in inputs.fit)}"
         + (

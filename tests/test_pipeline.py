@@ -93,7 +93,8 @@ def test_pipeline_on_a_real_rig_folder_without_truth(tmp_path):
         assert log.phi.iloc[0] == pytest.approx(start, abs=1e-6)  # the CSV: 10 digits
     # no headroom: warned, in metrics.json and on the index
     assert len(met["warnings"]) == 2 and all("no voltage is left" in w for w in met["warnings"])
-    assert index.count("class='warning'") == 2 and "--headroom 10" in index
+    answer = index[index.index('id="verdict"') : index.index("</section>")]
+    assert answer.count("Plan: regime") == 2 and "--headroom 10" in answer
 
 
 def test_pipeline_failing_stage_leaves_nothing(tmp_path, capsys):
