@@ -232,24 +232,28 @@ def test_bad_campaign_options(tmp_path, capsys, monkeypatch, argv, msg):
 
 
 @pytest.mark.slow
-def test_larger_campaign_both_regimes_through_the_fmu(tmp_path):
+def test_larger_campaign_both_regimes_through_the_fmu():
     """dsd validate's default campaign (robustness and 20 Monte-Carlo plants, both regimes,
-    the FMU): the local cluster's tables equal the serial ones bit for bit."""
-    outs = {}
-    # --workers 2: the cluster even where the serial path would be faster (a campaign of
-    # compiled runs)
-    for how, extra in (("serial", ["--serial"]), ("dask", ["--workers", "2"])):
-        out = tmp_path / how
-        assert main(["validate", "--seed", "9", "--quiet", "-o", str(out), *extra]) == 0
-        outs[how] = out
-    for f in ("monte_carlo.csv", "robustness.csv"):
-        x, y = (pd.read_csv(outs[k] / "logs" / f) for k in ("serial", "dask"))
+    the FMU), through the library (the command's own path to the cluster is
+    ``test_cli_scheduler_address_equals_serial_through_the_fmu``; no report is rendered): the
+    local cluster's tables equal the serial ones bit for bit."""
+    res = {}
+    # auto=False (as --workers 2): the cluster even where the serial path would be faster
+    for how, camp in (
+        ("serial", Campaign(serial=True)),
+        ("dask", Campaign(n_workers=2, auto=False, preload=("controllers.validation",))),
+    ):
+        with camp:
+            res[how] = validate(nominal(), monte_carlo=20, seed=9, campaign=camp)
+    a, b = res["serial"], res["dask"]
+    assert "local Dask cluster" in b.notes[-1] and "serial" in a.notes[-1]
+    for x, y in (
+        (a.all_robustness(), b.all_robustness()),
+        (a.all_monte_carlo(), b.all_monte_carlo()),
+    ):
         pd.testing.assert_frame_equal(x, y, check_exact=True)
-    assert len(pd.read_csv(outs["dask"] / "logs" / "monte_carlo.csv")) == 2 * 20 * len(
-        CONTROLLERS + VARIANTS
-    )
-    a, b = (json.loads((outs[k] / "metrics.json").read_text()) for k in ("serial", "dask"))
-    assert a == b
+    assert len(b.all_monte_carlo()) == 2 * 20 * len(CONTROLLERS + VARIANTS)
+    assert a.to_json() == b.to_json()
 
 
 def _square(ctx, x):
