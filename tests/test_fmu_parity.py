@@ -52,9 +52,13 @@ def on_ms_grid(t):
 
 
 # FMI 3.0 shares model.c with 2.0: its smallest and largest step suffice (keeps tests fast)
-CASES = [(2, r, H) for r in (1, 2) for H in STEPS] + [
-    (3, r, H) for r in (1, 2) for H in (STEPS[0], STEPS[-1])
-]
+# the fast tier keeps the 1 ms step of the drive's own sample rate; the rest of the grid of
+# steps runs in the slow one
+CASES = [
+    pytest.param(2, r, H, marks=() if H == 1e-3 else pytest.mark.slow)
+    for r in (1, 2)
+    for H in STEPS
+] + [(3, r, H) for r in (1, 2) for H in (STEPS[0], STEPS[-1])]
 
 
 @pytest.mark.parametrize("fmi,regime,H", CASES)
@@ -137,7 +141,7 @@ def _stiction_case(p):
 
 
 @pytest.mark.parametrize("fmi", FMI)
-@pytest.mark.parametrize("H", [1e-3, 1e-2])
+@pytest.mark.parametrize("H", [1e-3, pytest.param(1e-2, marks=pytest.mark.slow)])
 def test_cosim_stick_slip_with_external_torque(nominal, fmi, H):
     """Stuck, breakaway, reversal and a stop inside communication steps of 1 and 10 ms."""
     p = nominal.with_values({"experiment.phi0": 0.0})

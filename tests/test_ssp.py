@@ -56,6 +56,7 @@ def _close(a, b, rel=REL):
     return abs(a - b) <= rel * abs(b)
 
 
+@pytest.mark.slow  # the validation it reproduces: both regimes through the FMU
 @pytest.mark.parametrize("regime", [1, 2])
 @pytest.mark.parametrize("runner", [run_fmpy, run_libcosim], ids=["fmpy", "libcosim"])
 def test_ssp_reproduces_dsd_validate(packages, validation, runner, regime):
@@ -359,6 +360,7 @@ def test_libcosim_refuses_fmi3_clearly(package3):
         run_libcosim(package3)
 
 
+@pytest.mark.slow  # a fixed-ratio drive's validation and its package in two tools
 def test_fixed_ratio_drive_package_matches_validate(tmp_path, nominal):
     """A fixed-ratio drive (no crank, regime 1 only): the package plans the move ``dsd
     validate`` plans (``default_move``), and both tools reproduce validate's counts."""

@@ -180,6 +180,7 @@ def _errors(res, p, method):
     }
 
 
+@pytest.mark.slow  # DIDIM's identification of the backstepping records (the benchmark's case)
 def test_didim_with_backstepping_recovers_the_truth(identified):
     """DIDIM (the loop simulated with the declared backstepping controller, its own model
     10-30 % off) recovers the true inertia and dry friction; so does the reported estimate;
