@@ -22,6 +22,17 @@ supply in both.  The controller is built as ``dsd validate`` builds it (the publ
 on a new law.  The step cost is the best of 5 passes of a fresh controller stepped through
 the encoder readings of a nominal closed loop (at least 20 000 steps per pass).
 
+Two diagnostics per model say where the failures come from:
+
+* how many plant-regimes could stop within a count of the target braking at the supply
+  from the plan's switch state (:func:`stop_past_counts`), and the pass fraction among them
+  and among the others: a plant that cannot must be slowed before the switch, on an
+  estimate of its braking made before it brakes;
+* how well the controller's adaptation (where it has one, ``adapt_state``) estimated the
+  torque-per-inertia scale ``alpha = s_k / (s_J s_R)``, and how its error correlates with the
+  load: where the voltage and a constant torque enter alike (a fixed ratio at a saturated
+  voltage), the two cannot be told apart until the voltage changes.
+
     .venv/bin/python benchmarks/bench_control_families.py [--n 200] [--seed 0] [--csv OUT]
         [--models rig,inteco] [--workers N]
 
@@ -114,6 +125,41 @@ def plant_of(model, f):
     return model.with_values(vals)
 
 
+def stop_past_counts(plant, traj, load_nm, h=1e-4, u_brake=None) -> float:
+    """Where ``plant`` stops, in counts past the plan's target (negative: short of it), when it
+    brakes at ``u_brake`` (default the full supply) from the plan's switch state with its load
+    (link torque, N m): RK4 steps of ``h``
+    (s), the dry friction against the motion, until the speed turns (the last step cut
+    linearly).  Positive: a controller still on the plan at its switch overshoots at least
+    that much, so it must leave the plan earlier, on an estimate of the plant's braking made
+    before the plant brakes.  ``h`` = 0.1 ms costs under 0.01 count."""
+    from dsd_fmu.dynamics import terms_nb
+
+    meta = traj.meta
+    d = float(meta["direction"])
+    phi, om = (float(v) for v in meta["switch_state"])
+    u = -d * (plant.experiment.u_supply if u_brake is None else u_brake)
+    P = plant.vector()
+
+    def acc(p, o):
+        M, A, F = terms_nb(p, o, u, load_nm, P)
+        return (A - F * d) / M
+
+    for _ in range(1_000_000):
+        k1p, k1o = om, acc(phi, om)
+        k2p, k2o = om + 0.5 * h * k1o, acc(phi + 0.5 * h * k1p, om + 0.5 * h * k1o)
+        k3p, k3o = om + 0.5 * h * k2o, acc(phi + 0.5 * h * k2p, om + 0.5 * h * k2o)
+        k4p, k4o = om + h * k3o, acc(phi + h * k3p, om + h * k3o)
+        p1 = phi + h / 6.0 * (k1p + 2 * k2p + 2 * k3p + k4p)
+        o1 = om + h / 6.0 * (k1o + 2 * k2o + 2 * k3o + k4o)
+        if d * o1 <= 0.0:
+            phi += (p1 - phi) * om / (om - o1)
+            break
+        phi, om = p1, o1
+    target = float(meta["phi_final"])
+    return d * (phi - target) * plant.encoder.counts_per_rev / (2.0 * math.pi)
+
+
 def run_one(ctx, task) -> dict:
     """Both runs (clean, noisy) of one plant and regime: the row of the table."""
     label, i, regime, f, seed = task
@@ -122,10 +168,15 @@ def run_one(ctx, task) -> dict:
     load = LoadSpec("constant", f["load_V"], "V").bind(plant, traj)
     t_end = traj.t_final + band_settle(model.experiment.sample_rate)
     row = {"model": label, "plant": i, "regime": regime, **f, "load_Nm": load.torque_nm}
+    row["stop_past"] = stop_past_counts(plant, traj, load.torque_nm)
+    # the scales the controller's adaptation estimates: torque / inertia, back-EMF / inertia
+    s_k, s_j, s_r = f["motor constant"], f["inertia"], f["R_M"]
+    row.update(alpha=s_k / (s_j * s_r), beta=s_k * s_k / (s_j * s_r))
     us = model.experiment.u_supply
     for kind, noise in (("clean", 0.0), ("noisy", f["noise"])):
+        ctl = Backstepping(model, traj)
         r = run_closed_loop(
-            Backstepping(model, traj),
+            ctl,
             PythonPlant(plant),
             traj,
             model,
@@ -135,6 +186,9 @@ def run_one(ctx, task) -> dict:
             rng=np.random.default_rng(seed),
         )
         m = compute_metrics(r)
+        est = getattr(ctl, "adapt_state", None)
+        if kind == "clean" and est is not None:  # the adapted scales (Backstepping.adapt_step)
+            row.update(alpha_hat=float(est[-3]), beta_hat=float(est[-2]), gamma_hat=float(est[-1]))
         fb, ob = BANDS[kind]
         ok_f = bool(abs(m.final_counts) <= fb)
         ok_o = bool(m.overshoot_counts <= ob)
@@ -209,6 +263,22 @@ def table(label, rows, regimes, cost, say=print):
         cells = [_pct([ok(r) for r in rows if r["regime"] == g]) for g in regimes]
         say(f"| {name} | " + " | ".join(cells) + f" | {_pct([ok(r) for r in rows])} |")
     say(f"| step cost | {cost:.1f} us (goal <= {COST_GOAL_US:g} us) |")
+    can = [r for r in rows if r["stop_past"] <= BANDS["clean"][1]]
+    say(
+        f"\nplants that can stop within a count of the target braking at the supply from the "
+        f"plan's switch state: {len(can)} of {len(rows)} plant-regimes; every band among "
+        f"them {_pct([r['all_ok'] for r in can]) if can else 'n/a'}, among the others "
+        f"{_pct([r['all_ok'] for r in rows if r not in can]) if len(can) < len(rows) else 'n/a'}"
+    )
+    est = [r for r in rows if "alpha_hat" in r]
+    if len(est) > 2:
+        err = np.array([r["alpha_hat"] / r["alpha"] - 1.0 for r in est])
+        load = np.array([r["load_V"] for r in est])
+        say(
+            f"torque/inertia estimate alpha_hat/alpha - 1: median |.| {np.median(abs(err)):.1%},"
+            f" p95 {np.percentile(abs(err), 95):.1%}; correlation with the load's holding "
+            f"voltage {np.corrcoef(err, load)[0, 1]:+.2f}"
+        )
     worst = sorted(rows, key=lambda r: -max(r["clean_badness"], r["noisy_badness"]))[:5]
     say("\nworst cases (final / overshoot counts, peak V; clean | noisy):")
     for r in worst:

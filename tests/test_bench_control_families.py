@@ -27,3 +27,32 @@ def test_a_small_family_gives_its_table_and_csv(tmp_path):
     # a plant's factors are drawn once, shared by its regimes; each regime has its own torque
     assert d.groupby("plant").inertia.nunique().eq(1).all()
     assert (d.clean_u_peak <= 12.0 + 1e-9).all()
+
+
+def _bench():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_control_families", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("regime", [1, 2])
+def test_the_model_braking_at_the_plans_voltage_stops_at_the_plans_target(regime):
+    """An independent check of ``stop_past_counts`` against the planner's shooting: the
+    model itself, braking from the plan's switch state at the plan's own voltage, stops on
+    the target (the planner solved for exactly that); at the full supply it stops short, and
+    loads of either sign move the stop to either side of the unloaded one."""
+    from controllers.planner import default_move
+    from dsd_fmu.params import nominal
+
+    bench = _bench()
+    p = nominal()
+    traj = default_move(p, regime)
+    on_plan = bench.stop_past_counts(p, traj, 0.0, u_brake=traj.meta["u_max"])
+    assert abs(on_plan) < 0.05  # counts: RK4 at 0.1 ms against DOP853 at rtol 1e-10
+    at_supply = bench.stop_past_counts(p, traj, 0.0)
+    assert at_supply < -1.0
+    a, b = (bench.stop_past_counts(p, traj, m) for m in (2.0, -2.0))
+    assert min(a, b) < at_supply < max(a, b)
