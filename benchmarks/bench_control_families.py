@@ -56,6 +56,7 @@ import numpy as np
 
 from controllers import Backstepping
 from controllers.campaign import Campaign, spawn_seeds
+from controllers.adaptation import ADAPT_STATE
 from controllers.closed_loop import PythonPlant, run_closed_loop
 from controllers.loads import LoadSpec
 from controllers.metrics import compute_metrics
@@ -78,6 +79,8 @@ NOISE_MAX = 3.0  # largest encoder noise (counts, standard deviation)
 #: Bands per run: (|final| counts, overshoot counts).
 BANDS = {"clean": (0.5, 1.0), "noisy": (1.0, 3.0)}
 COST_GOAL_US = 20.0
+#: The adaptation's estimates put in the CSV (controllers.adaptation.ADAPT_STATE).
+ESTIMATES = ("alpha", "beta", "gamma", "lam")
 
 
 def rig_model():
@@ -187,8 +190,8 @@ def run_one(ctx, task) -> dict:
         )
         m = compute_metrics(r)
         est = getattr(ctl, "adapt_state", None)
-        if kind == "clean" and est is not None:  # the adapted scales (Backstepping.adapt_step)
-            row.update(alpha_hat=float(est[-3]), beta_hat=float(est[-2]), gamma_hat=float(est[-1]))
+        if kind == "clean" and est is not None:  # the adapted scales (controllers.adaptation)
+            row.update({f"{k}_hat": float(est[ADAPT_STATE.index(k)]) for k in ESTIMATES})
         fb, ob = BANDS[kind]
         ok_f = bool(abs(m.final_counts) <= fb)
         ok_o = bool(m.overshoot_counts <= ob)

@@ -45,10 +45,10 @@ What the discrete controller adds to the law, and why:
   tracking gains: the noise reaches the voltage through the speed estimate times ``k1 + k2``.
 * **Sampled gains** (:func:`sampled_gains`): gains too high for the sample rate (the law's
   loop gain on its own voltage above 0.5) are scaled down together.
-* **Adapted model** (:func:`adapt_step`): the plant's inertia, motor-constant and friction
-  scales by least squares on the double-integrated encoder angle over the first
-  :data:`ADAPT_WINDOW` s; the law, its prediction, the governor and the stop guard use the
-  adapted model (certainty equivalence).
+* **Adapted model** (:mod:`controllers.adaptation`): the plant's inertia, motor-constant
+  and friction scales and a constant link load by least squares on the double-integrated
+  encoder angle while the reference moves; the law, its prediction, the governor and the
+  stop guard use the adapted model and load (certainty equivalence).
 * **Saturation** to ``+-u_supply``: the time-optimal reference uses ``u_max`` (10.8 V) and
   leaves the headroom up to the supply (12 V) to the feedback.  The law is clipped, not
   re-designed: it has no integrator, so nothing winds up; ``saturated`` flags the samples
@@ -82,6 +82,16 @@ import numpy as np
 
 from dsd_fmu.dynamics import IDX, terms_nb
 
+from .adaptation import (
+    ADAPT_BOUNDS,
+    ADAPT_PRIOR,
+    ADAPT_STATE,
+    LOAD,
+    N_ADAPT,
+    adapt_step,
+    load_reference,
+    reset_state,
+)
 from .governor import DEFAULT_RECOVERY, max_feasible_rate, table_at
 
 _K_M, _R_M = IDX["motor.k_m"], IDX["motor.R_M"]  # kernel slots (compiled in)
@@ -246,7 +256,7 @@ def backstepping_law(phi, om, phi_d, om_d, dom_d, P, k1, k2, kappa, omega_eps, e
     for, outside the deadband ``|e1| <= e_rest``, with the margin ``w >= 0`` over the model's
     stiction (:func:`friction_sign`).
     """
-    M, A0, F = terms_nb(phi, om, 0.0, 0.0, P)
+    M, A0, F = terms_nb(phi, om, 0.0, P[LOAD], P)
     e1 = phi - phi_d
     s = friction_sign(om, e1, omega_eps, e_rest, w)
     f = (A0 - F * s) / M
@@ -262,7 +272,7 @@ def _accel(phi, om, u, P, eps, stick):
     the rest of the sign holds the drive up to ``stick`` times the dry friction, ``clip(A/F,
     -stick, stick)`` (a smooth Karnopp model: stuck while the drive torque is below the
     stiction; ``stick = 1 + |w|``, :func:`rest_integral`); 0: off."""
-    M, A, F = terms_nb(phi, om, u, 0.0, P)
+    M, A, F = terms_nb(phi, om, u, P[LOAD], P)
     t = math.tanh(om / eps)
     if stick > 0.0 and F > 0.0:
         c = A / F
@@ -347,131 +357,6 @@ class ReferenceTable:
         phi, om, _ = tr.at(t)
         acc = (tr.at(t + self.h)[1] - tr.at(t - self.h)[1]) / self.dt
         return float(phi), float(om), float(acc)
-
-
-_J_M, _K_E, _B_M = IDX["motor.J_M"], IDX["motor.k_E"], IDX["motor.b_M"]
-_J_1, _J_2 = IDX["link.regime1.J"], IDX["link.regime2.J"]  # then b, M_FR
-#: Layout of the estimator's state (:func:`adapt_step`): per regressor (u: voltage, e:
-#: back-EMF, f: friction, c: link coupling) its single and double integral, the normal
-#: equations (upper triangle), and the estimates.
-ADAPT_STATE = (
-    "Vu",
-    "Ve",
-    "Vf",
-    "Vc",
-    "Xu",
-    "Xe",
-    "Xf",
-    "Xc",
-    "A11",
-    "A12",
-    "A13",
-    "A22",
-    "A23",
-    "A33",
-    "b1",
-    "b2",
-    "b3",
-    "phi0",
-    "alpha",
-    "beta",
-    "gamma",
-)
-N_ADAPT = len(ADAPT_STATE)
-#: Prior weight of the estimator (rad^2: the estimate starts at the model, and is the
-#: model's until the regressors' double integrals reach a few milliradians).
-ADAPT_PRIOR = (1e-4, 1e-2)
-#: The estimator integrates this long from the first reading (s), then holds its estimate:
-#: the acceleration from rest, where the voltage and back-EMF regressors are far from
-#: collinear, fixes the scales to 0.1-0.5 %; a disturbance later in the move (a load step)
-#: would bias a growing-window fit and is left to the feedback, as without adaptation.
-ADAPT_WINDOW = 0.2
-#: Box of the estimates (projection): each factor at most 2 from the model's.
-ADAPT_BOUNDS = (0.5, 2.0)
-
-
-@numba.njit(cache=True)
-def _clip(x, lo, hi):
-    return lo if x < lo else (hi if x > hi else x)
-
-
-@numba.njit(cache=True)
-def adapt_step(S, P0, P, phi_prev, om_prev, om_now, u_prev, z, dt, eps, prior, prior_f, lo, hi):
-    """One sample of the least-squares estimate of the plant's scales; updates ``P``.
-
-    The plant is the model ``P0`` with every inertia scaled by ``s_J``, the motor constant
-    (``k_m = k_E``) by ``s_k`` and every friction (viscous and dry) by ``s_F``, so that
-    ``domega/dt = alpha w_u + beta w_e + gamma w_f + w_c``: ``w_u = K_Mb u / M``, ``w_e =
-    -K_Mb k_E omega / M``, ``w_f`` the friction and ``w_c`` the link coupling (``J_G g g'
-    omega^2``, the same for any ``s_J``) of the model, per unit of ``M``; ``alpha = s_k /
-    s_J``, ``beta = s_k^2 / s_J``, ``gamma = s_F / s_J``.  Integrated twice from the first
-    reading (the drive at rest there) the angle is linear in them: ``phi - phi_0 - X_c =
-    alpha X_u + beta X_e + gamma X_f`` (``X`` the double integrals of the regressors along
-    the estimate: the voltage of each sample held, the speed the Kalman estimate's mean over
-    the sample), measured by the encoder itself (``z``, the cell centre): no differentiated
-    speed, hence no Kalman lag in the equation error.  Least squares over every sample so
-    far with the prior ``(1, 1, 1)`` of weight ``prior``, each estimate projected onto
-    ``[lo, hi]``.  ``P`` becomes ``P0`` with ``J_M, J_1, J_2`` times ``s_J = beta /
-    alpha^2``, ``k_m, k_E`` times ``s_k = beta / alpha`` and ``b_M, b_i, M_FR_i`` times ``s_F
-    = gamma s_J``: the law, its prediction, the governor and the stop guard use it.
-    """
-    om = 0.5 * (om_prev + om_now)
-    M, Ap, F = terms_nb(phi_prev, om, 0.0, 0.0, P0)
-    _, An, _ = terms_nb(phi_prev, -om, 0.0, 0.0, P0)
-    Kb = P0[_K_M] / P0[_R_M]
-    ke = Kb * P0[_K_E]
-    wu = Kb * u_prev / M
-    we = -ke * om / M
-    wf = (0.5 * (Ap - An) + ke * om - F * math.tanh(om / eps)) / M
-    wc = 0.5 * (Ap + An) / M
-    h2 = 0.5 * dt * dt
-    S[4] += S[0] * dt + wu * h2
-    S[0] += wu * dt
-    S[5] += S[1] * dt + we * h2
-    S[1] += we * dt
-    S[6] += S[2] * dt + wf * h2
-    S[2] += wf * dt
-    S[7] += S[3] * dt + wc * h2
-    S[3] += wc * dt
-    y = z - S[17] - S[7]
-    x1, x2, x3 = S[4], S[5], S[6]
-    S[8] += x1 * x1
-    S[9] += x1 * x2
-    S[10] += x1 * x3
-    S[11] += x2 * x2
-    S[12] += x2 * x3
-    S[13] += x3 * x3
-    S[14] += x1 * y
-    S[15] += x2 * y
-    S[16] += x3 * y
-    # (A + prior I) theta = b + prior (1, 1, 1): Cramer's rule on the symmetric 3x3
-    a11, a12, a13 = S[8] + prior, S[9], S[10]
-    a22, a23, a33 = S[11] + prior, S[12], S[13] + prior_f
-    b1, b2, b3 = S[14] + prior, S[15] + prior, S[16] + prior_f
-    c11 = a22 * a33 - a23 * a23
-    c12 = a13 * a23 - a12 * a33
-    c13 = a12 * a23 - a13 * a22
-    c22 = a11 * a33 - a13 * a13
-    c23 = a12 * a13 - a11 * a23
-    c33 = a11 * a22 - a12 * a12
-    det = a11 * c11 + a12 * c12 + a13 * c13
-    al = _clip((c11 * b1 + c12 * b2 + c13 * b3) / det, lo, hi)
-    be = _clip((c12 * b1 + c22 * b2 + c23 * b3) / det, lo, hi)
-    ga = _clip((c13 * b1 + c23 * b2 + c33 * b3) / det, lo, hi)
-    S[18], S[19], S[20] = al, be, ga
-    sk = be / al
-    sj = sk / al
-    sf = ga * sj
-    P[_J_M] = P0[_J_M] * sj
-    P[_J_1] = P0[_J_1] * sj
-    P[_J_2] = P0[_J_2] * sj
-    P[_K_M] = P0[_K_M] * sk
-    P[_K_E] = P0[_K_E] * sk
-    P[_B_M] = P0[_B_M] * sf
-    P[_J_1 + 1] = P0[_J_1 + 1] * sf
-    P[_J_1 + 2] = P0[_J_1 + 2] * sf
-    P[_J_2 + 1] = P0[_J_2 + 1] * sf
-    P[_J_2 + 2] = P0[_J_2 + 2] * sf
 
 
 @numba.njit(cache=True)
@@ -820,8 +705,9 @@ class Backstepping:
         a count, :func:`default_rest_deadband`; 0: off).
     adapt : bool
         Estimate the plant's scales and use the adapted model (:func:`adapt_step`; default
-        True); ``adapt_prior`` (weights of the torque/back-EMF and the friction factors),
-        ``adapt_window`` (s) override :data:`ADAPT_PRIOR`, :data:`ADAPT_WINDOW`.
+        True); ``adapt_prior`` (weights of the torque/back-EMF and friction factors and of
+        the load per V of holding voltage) overrides
+        :data:`controllers.adaptation.ADAPT_PRIOR`.
     rest_rate, rest_max : float, optional
         Growth (1/s) and bound of the stiction margin at rest, fractions of the model's dry
         friction (:func:`rest_integral`; defaults :data:`REST_RATE`, :data:`REST_MAX`;
@@ -845,8 +731,8 @@ class Backstepping:
     ``V2`` (all at the current sample, against the governed reference); the governor's
     ``lag`` (s of the plan given up so far: the move ends that much later) and path speed
     ``r`` after the computation of ``u_next``; ``adapt_state`` (the estimator's state,
-    :data:`ADAPT_STATE`: ``alpha, beta, gamma`` last) and ``P`` (the adapted model's packed
-    parameters; ``P0`` the given model's); ``w_rest`` (the stiction margin), ``noise_var``
+    :data:`controllers.adaptation.ADAPT_STATE`: ``alpha, beta, gamma, lam`` last) and ``P``
+    (the adapted model's packed parameters and load; ``P0`` the given model's); ``w_rest`` (the stiction margin), ``noise_var``
     (the readings' mean square residual, rad^2) and ``noisy`` (the rest gains in use).
     """
 
@@ -869,7 +755,6 @@ class Backstepping:
         u_brake=None,
         adapt=True,
         adapt_prior=None,
-        adapt_window=None,
         guard_tol=None,
         guard_land=None,
         rest_rate=None,
@@ -907,16 +792,17 @@ class Backstepping:
             )
         self._noise_a = min(1.0, self.dt / self.noise_time)
         self.u_supply = float(params.experiment.u_supply)
-        self.P = params.vector()
+        self.P = np.append(params.vector(), 0.0)  # and the load (adaptation.LOAD)
         self.u_brake = float(BRAKE_FRACTION * self.u_supply if u_brake is None else u_brake)
         self._q = 2.0 * math.pi / params.encoder.counts_per_rev
         self.P0 = self.P.copy()  # the model as given: the estimator's regressors
         self.Pb = self.P  # the adapted model, updated in place
         self.adapt = bool(adapt)
-        self.adapt_samples = int(
-            round((ADAPT_WINDOW if adapt_window is None else adapt_window) / self.dt)
-        )
-        self.adapt_prior = tuple(ADAPT_PRIOR if adapt_prior is None else adapt_prior)
+        pk, pf, pl = tuple(ADAPT_PRIOR if adapt_prior is None else adapt_prior)
+        self.load_ref = load_reference(self.P0)  # N m that 1 V holds
+        # the load's prior per (N m)^2, its bound what the supply holds
+        self.adapt_prior = np.array([pk, pf, pl / (self.load_ref * self.load_ref)])
+        self.load_max = self.u_supply * self.load_ref
         self.guard_tol = float(GUARD_TOL_COUNTS * self._q if guard_tol is None else guard_tol)
         self.guard_land = float(GUARD_LAND_COUNTS * self._q if guard_land is None else guard_land)
         self.trajectory = trajectory
@@ -946,9 +832,8 @@ class Backstepping:
         self._t_last = None
         self.P[:] = self.P0
         self._G = np.full(2, math.nan)
-        self._n_adapt = 0  # the state predicted for the next sample's start
         self.adapt_state = np.zeros(N_ADAPT)
-        self.adapt_state[18:] = 1.0
+        reset_state(self.adapt_state)
 
     @property
     def governed(self) -> bool:
@@ -968,10 +853,13 @@ class Backstepping:
         phi, om = float(phi), float(om)
         self.phi_hat, self.omega_hat = phi, om
         z = (counts + 0.5) * self._q
+        h = 0.5 * self.dt
+        jx = self.ref.index(t)
+        x_now = float(jx) if jx >= 0 else (t - self.ref.t0) / h  # half-sample index of now
+        at_rest = x_now - self.lag / h >= self.ref.j_end  # the (governed) reference rests
         if first:
-            self.adapt_state[17] = z
-        elif self.adapt and self._n_adapt < self.adapt_samples:
-            self._n_adapt += 1
+            self.adapt_state[ADAPT_STATE.index("phi0")] = z
+        elif self.adapt and not at_rest:
             adapt_step(
                 self.adapt_state,
                 self.P0,
@@ -983,17 +871,13 @@ class Backstepping:
                 z,
                 dt,
                 self.omega_eps if self.omega_eps > 0.0 else 1e-9,
-                self.adapt_prior[0],
-                self.adapt_prior[1],
+                self.adapt_prior,
                 ADAPT_BOUNDS[0],
                 ADAPT_BOUNDS[1],
+                self.load_max,
             )
-        h = 0.5 * self.dt
         # encoder noise at rest: the readings against the model's prediction of this sample
         # from the last estimate (_guard_states); above rest_noise the gains drop to rest_gain
-        jx = self.ref.index(t)
-        x_now = float(jx) if jx >= 0 else (t - self.ref.t0) / h  # half-sample index of now
-        at_rest = x_now - self.lag / h >= self.ref.j_end  # the (governed) reference rests
         if not at_rest:
             self.noisy = False
         elif not self.noisy and math.sqrt(self.noise_var) > self.rest_noise:

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -56,3 +57,43 @@ def test_the_model_braking_at_the_plans_voltage_stops_at_the_plans_target(regime
     assert at_supply < -1.0
     a, b = (bench.stop_past_counts(p, traj, m) for m in (2.0, -2.0))
     assert min(a, b) < at_supply < max(a, b)
+
+
+def test_a_twin_of_a_fixed_ratio_model_is_indistinguishable_until_the_switch():
+    """docs/control.md, issue 19: on a fixed-ratio drive the plant with the motor constant
+    x0.92, the viscous friction raised by (1 - 0.92^2) k^2 / R and a link load along the move
+    of 0.08 k u_max / R at the motor accelerates exactly like the model under u_max (the same
+    trajectory to the switch, by an independent integrator), yet braking at the full supply
+    from the plan's switch state it stops past the target where the model stops short."""
+    from controllers.planner import default_move
+    from dsd_fmu.dynamics import terms_nb
+    from dsd_fmu.params import DriveParams, nominal
+    from dsd_fmu.simulate import simulate
+
+    d = nominal().to_dict()
+    del d["geometry"]["lam"]
+    del d["link"]["regime2"]
+    d["geometry"].update(K_G=25.0, K_D=1.0)
+    d["motor"].update(J_M=1.1e-3, k_m=0.053, k_E=0.053, R_M=2.71, b_M=2.6e-4)
+    d["link"]["regime1"].update(J=1e-6, b=0.0, M_FR=0.26)
+    d["encoder"].update(ppr=1024, decoding=4)
+    d["experiment"].update(phi0=0.0, u_max=10.8, u_supply=12.0, sample_rate=100.0)
+    model = DriveParams.from_dict(d)
+    traj = default_move(model, 1)
+    s, k, R, b = 0.92, model.motor.k_m, model.motor.R_M, model.motor.b_M
+    twin = model.with_values(
+        {"motor.k_m": s * k, "motor.k_E": s * k, "motor.b_M": b + (1 - s * s) * k * k / R}
+    )
+    P = twin.vector()
+    per_nm = terms_nb(0.0, 0.0, 0.0, 1.0, P)[1] - terms_nb(0.0, 0.0, 0.0, 0.0, P)[1]
+    direction, u_max = traj.meta["direction"], traj.meta["u_max"]
+    load = direction * (1 - s) * k * u_max / R / per_nm  # N m at the link
+    assert abs(load * per_nm) / (s * k / R) <= 1.0  # its holding voltage within 1 V
+    assert 0.5 <= twin.motor.b_M / b <= 2.0  # inside the bench's viscous range
+    t = np.linspace(0.0, traj.meta["t_switch"], 2001)
+    a = simulate(model, t, direction * u_max)
+    w = simulate(twin, t, direction * u_max, load)
+    assert np.max(np.abs(a.phi - w.phi)) < 1e-9  # rad: the readings cannot tell them apart
+    bench = _bench()
+    assert bench.stop_past_counts(model, traj, 0.0) < -1.0
+    assert bench.stop_past_counts(twin, traj, load) > 1.0

@@ -551,7 +551,10 @@ def test_adapted_model_and_stop_guard_equal_python(fmus, trajs, nominal, regime)
     plant = nominal.with_values({k: 1.2 * nominal.get(k) for k in keys})
     c = Backstepping(nominal, trajs[regime])
     r = run_closed_loop(c, PythonPlant(plant), trajs[regime], nominal)
-    assert c.adapt_state[18] == pytest.approx(1 / 1.2, rel=5e-3) and c.lag > 0.0
+    from controllers.adaptation import ADAPT_STATE
+
+    alpha = c.adapt_state[ADAPT_STATE.index("alpha")]
+    assert alpha == pytest.approx(1 / 1.2, rel=5e-3) and c.lag > 0.0
     assert r.saturated.any()  # the stop guard acted (its samples are flagged)
     out = drive_fmu(fmus[regime], r.encoder)
     n = len(r.u) - 1
@@ -593,22 +596,24 @@ def test_fixed_ratio_servo_with_stiction_equals_python(servo, tmp_path):
     assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
 
 
-@pytest.mark.parametrize("k", [1.03, 1.10])
+@pytest.mark.parametrize("k", [1.10, 1.20])
 def test_stiction_margin_at_rest_equals_python(servo, tmp_path, k):
-    """The plant's dry friction 3 % / 10 % above the model's: the stiction margin at rest
+    """The plant's dry friction 10 % / 20 % above the model's: the stiction margin at rest
     (rest_integral, its state w_rest and parameters rest_rate, rest_max) grows while the drive
-    is stuck short; the C controller gives Python's voltages, and rest_rate = 0 gives those
-    of Backstepping(rest_rate=0)."""
+    is stuck short (the estimator off: with it on, the whole move's least squares learns the
+    friction and the drive is not stuck); the C controller gives Python's voltages, and
+    rest_rate = 0 gives those of Backstepping(rest_rate=0)."""
     from controllers.planner import default_move
 
     tr = default_move(servo, 1)
     fmu = build_controller(servo, tmp_path / "Servo.fmu", 1, trajectory=tr)
     plant = servo.with_values({"link.regime1.M_FR": k * servo.regime1.M_FR})
-    for kw, start in (({}, {}), ({"rest_rate": 0.0}, {"rest_rate": 0.0})):
+    off = ({"adapt": False}, {"adapt": 0})
+    for kw, start in (off, ({**off[0], "rest_rate": 0.0}, {**off[1], "rest_rate": 0.0})):
         c = Backstepping(servo, tr, **kw)
         log = MarginLog(c)
         r = run_closed_loop(log, PythonPlant(plant), tr, servo, t_end=tr.t_final + 0.5)
-        assert (np.max(np.abs(log.ws)) > 0.05) == (not kw)
+        assert (np.max(np.abs(log.ws)) > 0.05) == ("rest_rate" not in kw)
         out = drive_fmu(fmu, r.encoder, start, dt=0.01)
         n = len(r.u) - 1
         assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V

@@ -8,9 +8,11 @@ plumbing (:mod:`dsd_fmu.fmu.build`).  Input: ``encoder`` (Integer counts); outpu
 and diagnostics (``phi_hat``, ``omega_hat``, ``phi_d``, ``omega_d``, ``e1``, ``z2``, ``V2``,
 ``u_unsat``, ``saturated``; the reference governor's ``lag`` and ``path_speed``, parameters
 ``governor`` and ``recovery``: :mod:`controllers.governor`; the stiction compensation at
-rest ``rest_deadband``, the adapted model ``adapt``, ``adapt_window``, ``adapt_prior``,
-``adapt_prior_friction``, ``adapt_min``, ``adapt_max`` and the stopping look-ahead
-``u_brake``, ``guard_tol``, ``guard_land``, ``guard_speed``: :mod:`controllers.backstepping`).  A sampled component: any
+rest ``rest_deadband``, the adapted model and load ``adapt``, ``adapt_prior``,
+``adapt_prior_friction``, ``adapt_prior_load``, ``adapt_load_ref``, ``adapt_min``,
+``adapt_max``: :mod:`controllers.adaptation`; the stopping look-ahead ``u_brake``,
+``guard_tol``, ``guard_land``, ``guard_speed``: :mod:`controllers.backstepping`).  A sampled
+component: any
 master step is accepted (the instants inside a step run with the input held at the step's
 start); see ``docs/fmu.md`` for the timing.
 

@@ -14,7 +14,8 @@
  *   - f(x) - k2 z2) / K(x) there (finite form: f = (A(u=0) - F tanh(omega/omega_eps)) / M,
  *   K = K_Mb / M, with M, A, F of the shared drive.h), clipped to +-u_supply.  The model is
  *   the adapted one (adaptStep: least-squares scales of inertia, motor constant and friction
- *   over the first adapt_window s), the friction sign at rest points where the error asks
+ *   and a link load while the reference moves), the friction sign at rest points where the
+ *   error asks
  *   (frictionSign), and the governor's stopping look-ahead (stopRate, stopGuard) keeps the
  *   reference and the drive able to stop at the target braking at u_brake.
  *
@@ -41,10 +42,12 @@
 /* the order of controllers.fmu.variables.INTERNAL */
 enum { X_x0, X_x1, X_x2, X_p00, X_p01, X_p02, X_p11, X_p12, X_p22, X_u_now, X_u_next,
        X_sat_now, X_sat_next, X_started, X_instants, X_lag, X_path_speed,
-       X_S0, X_n_adapt = X_S0 + 21, X_g_phi, X_g_om, X_w_rest, X_noise_var, X_noisy,
+       X_S0, X_g_phi = X_S0 + 29, X_g_om, X_w_rest, X_noise_var, X_noisy,
        X_k1_eff, X_k2_eff };
-/* the estimator's state (controllers.backstepping.ADAPT_STATE, 21 values from X_S0) */
+/* the estimator's state (controllers.adaptation.ADAPT_STATE, 29 values from X_S0): the
+ * regressors' single and double integrals, the normal equations, b, phi0, the estimates */
 #define S(k) (comp->d.X[X_S0 + (k)])
+enum { S_A = 10, S_B = 20, S_PHI0 = 24, S_EST = 25 };
 
 #define GRID_TOL 1e-6        /* samples: a time this close to a sample instant is at it */
 #define MAX_SAMPLES_PER_STEP 1e8   /* sample instants one communication step may hold */
@@ -57,7 +60,7 @@ void setStartValues(ModelInstance *comp) {
     /* the variable table's start values are already in place (instance.c) */
     for (int k = 0; k < N_INTERNAL; k++) comp->d.X[k] = 0.0;
     X(path_speed) = 1.0;                /* the reference governor idle: the plan's pace */
-    S(18) = S(19) = S(20) = 1.0;        /* the estimates start at the model */
+    S(S_EST) = S(S_EST + 1) = S(S_EST + 2) = 1.0;   /* the estimates start at the model */
     X(g_phi) = X(g_om) = NAN;
     comp->d.mode[0] = 0;
     comp->d.initialized = 0;
@@ -83,7 +86,7 @@ Status checkParameters(ModelInstance *comp) {
 void initializeModes(ModelInstance *comp) {
     for (int k = 0; k < N_INTERNAL; k++) comp->d.X[k] = 0.0;
     X(path_speed) = 1.0;
-    S(18) = S(19) = S(20) = 1.0;
+    S(S_EST) = S(S_EST + 1) = S(S_EST + 2) = 1.0;
     X(g_phi) = X(g_om) = NAN;
     R(lag) = 0.0;
     R(path_speed) = 1.0;
@@ -102,12 +105,18 @@ Status calculateValues(ModelInstance *comp) {
 }
 
 /* The controller's model of the drive (dsd_fmu.dynamics.terms_nb): the regime follows from
- * the crank angle, no external torque. */
-static void terms(const Drive *m, double phi, double omega, double u, double *M, double *A,
-                  double *F) {
+ * the crank angle; m_ext the link torque. */
+static void termsAt(const Drive *m, double phi, double omega, double u, double m_ext,
+                    double *M, double *A, double *F) {
     double g, dg, z;
     driveKinematics(m, phi, &g, &dg, &z);
-    driveTerms(m, g, dg, omega, u, 0.0, driveRegime(z), M, A, F);
+    driveTerms(m, g, dg, omega, u, m_ext, driveRegime(z), M, A, F);
+}
+
+/* ... without a link torque */
+static void terms(const Drive *m, double phi, double omega, double u, double *M, double *A,
+                  double *F) {
+    termsAt(m, phi, omega, u, 0.0, M, A, F);
 }
 
 /* The sign of the dry friction the law compensates (controllers.backstepping.friction_sign):
@@ -160,7 +169,7 @@ static double restIntegral(const Drive *m, const ModelInstance *comp, double w, 
 static double law(const Drive *m, const ModelInstance *comp, double phi, double om,
                   double phi_d, double om_d, double dom_d) {
     double M, A0, F;
-    terms(m, phi, om, 0.0, &M, &A0, &F);
+    termsAt(m, phi, om, 0.0, m->m_ext, &M, &A0, &F);
     const double eps = R(omega_eps), k1 = X(k1_eff), k2 = X(k2_eff), kappa = R(kappa);
     const double e1 = phi - phi_d;
     const double s = frictionSign(om, e1, eps, R(rest_deadband), fabs(X(w_rest)));
@@ -176,7 +185,7 @@ static double law(const Drive *m, const ModelInstance *comp, double phi, double 
 static double accel(const Drive *m, double phi, double om, double u, double eps,
                     double stick) {
     double M, A, F;
-    terms(m, phi, om, u, &M, &A, &F);
+    termsAt(m, phi, om, u, m->m_ext, &M, &A, &F);
     double t = tanh(om / eps);
     if (stick > 0.0 && F > 0.0) {
         const double c = A / F;
@@ -414,67 +423,89 @@ static double governedLaw(const Drive *m, ModelInstance *comp, double phi, doubl
     return u;
 }
 
-/* ---- the adapted model (controllers.backstepping.adapt_step) ----
- * The plant is the model with every inertia scaled by s_J, the motor constant by s_k and every
- * friction by s_F: domega/dt = alpha w_u + beta w_e + gamma w_f + w_c, alpha = s_k/s_J,
- * beta = s_k^2/s_J, gamma = s_F/s_J.  Integrated twice from the first reading the angle is
- * linear in them; least squares over the samples of the adaptation window, with a prior. */
+/* ---- the adapted model (controllers.adaptation.adapt_step) ----
+ * The plant is the model with every inertia scaled by s_J, the motor constant by s_k, every
+ * friction by s_F and a link load L: domega/dt = alpha w_u + beta w_e + gamma w_f + lam w_l
+ * + w_c, alpha = s_k/s_J, beta = s_k^2/s_J, gamma = s_F/s_J, lam = L/s_J.  Integrated twice
+ * from the first reading the angle is linear in them; least squares over the samples while
+ * the reference moves, with a prior, each estimate projected onto its box. */
 static double adaptClip(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+/* A x = b, A symmetric positive definite 4x4 (controllers.adaptation._solve4: Cholesky, the
+ * same loop order) */
+static void solve4(double A[4][4], const double b[4], double x[4]) {
+    double L[4][4] = {{0.0}}, y[4];
+    for (int i = 0; i < 4; i++)
+        for (int j = 0; j <= i; j++) {
+            double s = A[i][j];
+            for (int k = 0; k < j; k++) s -= L[i][k] * L[j][k];
+            L[i][j] = i == j ? sqrt(s) : s / L[j][j];
+        }
+    for (int i = 0; i < 4; i++) {
+        double s = b[i];
+        for (int k = 0; k < i; k++) s -= L[i][k] * y[k];
+        y[i] = s / L[i][i];
+    }
+    for (int i = 3; i >= 0; i--) {
+        double s = y[i];
+        for (int k = i + 1; k < 4; k++) s -= L[k][i] * x[k];
+        x[i] = s / L[i][i];
+    }
+}
 
 static void adaptStep(const Drive *m0, ModelInstance *comp, double phi_prev, double om_prev,
                       double om_now, double u_prev, double z, double dt, double eps) {
     const double om = 0.5 * (om_prev + om_now);
-    double M, Ap, F, Mn, An, Fn;
+    double M, Ap, F, Mn, An, Fn, M1, A1, F1, M0, A0, F0;
     terms(m0, phi_prev, om, 0.0, &M, &Ap, &F);
     terms(m0, phi_prev, -om, 0.0, &Mn, &An, &Fn);
+    termsAt(m0, phi_prev, 0.0, 0.0, 1.0, &M1, &A1, &F1);
+    terms(m0, phi_prev, 0.0, 0.0, &M0, &A0, &F0);
     const double Kb = R(k_m) / R(R_M);
     const double ke = Kb * R(k_E);
-    const double wu = Kb * u_prev / M;
-    const double we = -ke * om / M;
-    const double wf = (0.5 * (Ap - An) + ke * om - F * tanh(om / eps)) / M;
-    const double wc = 0.5 * (Ap + An) / M;
+    const double w[5] = {Kb * u_prev / M, -ke * om / M,
+                         (0.5 * (Ap - An) + ke * om - F * tanh(om / eps)) / M, (A1 - A0) / M,
+                         0.5 * (Ap + An) / M};
     const double h2 = 0.5 * dt * dt;
-    S(4) += S(0) * dt + wu * h2;
-    S(0) += wu * dt;
-    S(5) += S(1) * dt + we * h2;
-    S(1) += we * dt;
-    S(6) += S(2) * dt + wf * h2;
-    S(2) += wf * dt;
-    S(7) += S(3) * dt + wc * h2;
-    S(3) += wc * dt;
-    const double y = z - S(17) - S(7);
-    const double x1 = S(4), x2 = S(5), x3 = S(6);
-    S(8) += x1 * x1;
-    S(9) += x1 * x2;
-    S(10) += x1 * x3;
-    S(11) += x2 * x2;
-    S(12) += x2 * x3;
-    S(13) += x3 * x3;
-    S(14) += x1 * y;
-    S(15) += x2 * y;
-    S(16) += x3 * y;
-    const double prior = R(adapt_prior), prior_f = R(adapt_prior_friction);
-    const double lo = R(adapt_min), hi = R(adapt_max);
-    const double a11 = S(8) + prior, a12 = S(9), a13 = S(10);
-    const double a22 = S(11) + prior, a23 = S(12), a33 = S(13) + prior_f;
-    const double b1 = S(14) + prior, b2 = S(15) + prior, b3 = S(16) + prior_f;
-    const double c11 = a22 * a33 - a23 * a23;
-    const double c12 = a13 * a23 - a12 * a33;
-    const double c13 = a12 * a23 - a13 * a22;
-    const double c22 = a11 * a33 - a13 * a13;
-    const double c23 = a12 * a13 - a11 * a23;
-    const double c33 = a11 * a22 - a12 * a12;
-    const double det = a11 * c11 + a12 * c12 + a13 * c13;
-    S(18) = adaptClip((c11 * b1 + c12 * b2 + c13 * b3) / det, lo, hi);
-    S(19) = adaptClip((c12 * b1 + c22 * b2 + c23 * b3) / det, lo, hi);
-    S(20) = adaptClip((c13 * b1 + c23 * b2 + c33 * b3) / det, lo, hi);
+    for (int i = 0; i < 5; i++) {
+        S(5 + i) += S(i) * dt + w[i] * h2;
+        S(i) += w[i] * dt;
+    }
+    const double y = z - S(S_PHI0) - S(9);
+    int k = S_A;
+    for (int i = 0; i < 4; i++) {
+        S(S_B + i) += S(5 + i) * y;
+        for (int j = i; j < 4; j++) S(k++) += S(5 + i) * S(5 + j);
+    }
+    double A[4][4], b[4], th[4];
+    k = S_A;
+    for (int i = 0; i < 4; i++)
+        for (int j = i; j < 4; j++) {
+            A[i][j] = S(k);
+            A[j][i] = S(k);
+            k++;
+        }
+    for (int i = 0; i < 4; i++) b[i] = S(S_B + i);
+    const double ref = R(adapt_load_ref);
+    const double pw[4] = {R(adapt_prior), R(adapt_prior), R(adapt_prior_friction),
+                          R(adapt_prior_load) / (ref * ref)};
+    for (int i = 0; i < 4; i++) A[i][i] += pw[i];
+    b[0] += pw[0];
+    b[1] += pw[1];
+    b[2] += pw[2];
+    solve4(A, b, th);
+    const double lo = R(adapt_min), hi = R(adapt_max), l_max = R(u_supply) * ref;
+    S(S_EST) = adaptClip(th[0], lo, hi);
+    S(S_EST + 1) = adaptClip(th[1], lo, hi);
+    S(S_EST + 2) = adaptClip(th[2], lo, hi);
+    S(S_EST + 3) = adaptClip(th[3], -l_max, l_max);
 }
 
-/* The drive of the adapted model: the parameters scaled as adapt_step scales P. */
+/* The drive of the adapted model: the parameters scaled as adapt_step scales P, its load. */
 static void adaptedDrive(const ModelInstance *comp, Drive *d) {
     double Rs[N_VARIABLES];
     for (int i = 0; i < N_VARIABLES; i++) Rs[i] = comp->d.R[i];
-    const double al = S(18), be = S(19), ga = S(20);
+    const double al = S(S_EST), be = S(S_EST + 1), ga = S(S_EST + 2), la = S(S_EST + 3);
     const double sk = be / al;
     const double sj = sk / al;
     const double sf = ga * sj;
@@ -489,6 +520,7 @@ static void adaptedDrive(const ModelInstance *comp, Drive *d) {
     Rs[vr_b_2] = comp->d.R[vr_b_2] * sf;
     Rs[vr_M_FR_2] = comp->d.R[vr_M_FR_2] * sf;
     driveSet(d, Rs);
+    d->m_ext = la * sj;
 }
 
 /* ---- the stopping look-ahead (controllers.backstepping: _stop_distance, stop_rate,
@@ -590,22 +622,23 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     /* the estimator (Backstepping.step): the reading at the cell centre, the voltage held
      * over the last sample */
     const double z = ((double)c + 0.5) * (2.0 * PI / (double)I(counts_per_rev));
+    const long jn = 2 * j;
+    /* the (governed) reference rests from REF_REST on: the estimator only while it moves */
+    const int ref_rests = (double)jn - X(lag) / (0.5 * dt) >= (double)REF_REST;
     if (first) {
-        S(17) = z;
-    } else if (I(adapt) && X(n_adapt) < floor(R(adapt_window) / dt + 0.5)) {
-        X(n_adapt) += 1.0;
+        S(S_PHI0) = z;
+    } else if (I(adapt) && !ref_rests) {
         adaptStep(m0, comp, phi_prev, om_prev, om, X(u_now), z, dt, eps > 0.0 ? eps : 1e-9);
     }
     Drive ma;
     adaptedDrive(comp, &ma);
     const Drive *m = &ma;
-    const long jn = 2 * j;
     int sat;
     /* encoder noise at rest (Backstepping.step): the rms residual of the readings against the
      * model's prediction of this sample from the last estimate (g_phi); above rest_noise, where
      * the drive floats (its dry friction below the linear feedback of one count), the gains
      * drop to rest_gain of the tracking gains until the reference moves again */
-    if (!((double)jn - X(lag) / (0.5 * dt) >= (double)REF_REST)) {
+    if (!ref_rests) {
         X(noisy) = 0.0;
     } else if (X(noisy) == 0.0 && sqrt(X(noise_var)) > R(rest_noise)) {
         double M, A, F;

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from dsd_fmu.params import DriveParams
 from dsd_fmu.fmu.variables import (
     BIG,
@@ -61,8 +63,7 @@ INTERNAL = (
     "instants",
     "lag",
     "path_speed",
-    *(f"S{k}" for k in range(21)),  # the estimator (controllers.backstepping.ADAPT_STATE)
-    "n_adapt",
+    *(f"S{k}" for k in range(29)),  # the estimator (controllers.adaptation.ADAPT_STATE)
     "g_phi",
     "g_om",
     "w_rest",  # the stiction margin at rest (controllers.backstepping.rest_integral)
@@ -346,6 +347,7 @@ def controller_variables(
     )
     # the adapted model and the stopping look-ahead (controllers.backstepping), last
     from .. import backstepping as bs
+    from ..adaptation import ADAPT_BOUNDS, ADAPT_PRIOR, load_reference
 
     q = 2.0 * math.pi / params.encoder.counts_per_rev
     for name, type_, unit, val, lo, desc in (
@@ -355,22 +357,14 @@ def controller_variables(
             None,
             1,
             0,
-            "1: estimate the plant's inertia, motor-constant and "
-            "friction scales online (least squares) and use the adapted model, 0: the model",
-        ),
-        (
-            "adapt_window",
-            "Real",
-            "s",
-            bs.ADAPT_WINDOW,
-            0.0,
-            "the estimator integrates this long from the first reading, then holds its estimate",
+            "1: estimate the plant's inertia, motor-constant and friction scales and its link "
+            "load while the reference moves (least squares) and use them, 0: the model",
         ),
         (
             "adapt_prior",
             "Real",
             None,
-            bs.ADAPT_PRIOR[0],
+            ADAPT_PRIOR[0],
             0.0,
             "prior weight of the torque and back-EMF factors (toward the model's)",
         ),
@@ -378,12 +372,29 @@ def controller_variables(
             "adapt_prior_friction",
             "Real",
             None,
-            bs.ADAPT_PRIOR[1],
+            ADAPT_PRIOR[1],
             0.0,
             "prior weight of the friction factor",
         ),
-        ("adapt_min", "Real", None, bs.ADAPT_BOUNDS[0], 1e-12, "lower bound of each factor"),
-        ("adapt_max", "Real", None, bs.ADAPT_BOUNDS[1], 1e-12, "upper bound of each factor"),
+        (
+            "adapt_prior_load",
+            "Real",
+            None,
+            ADAPT_PRIOR[2],
+            0.0,
+            "prior weight of the link load (toward none), per volt of holding voltage squared",
+        ),
+        (
+            "adapt_load_ref",
+            "Real",
+            "N.m",
+            load_reference(np.append(params.vector(), 0.0)),
+            1e-12,
+            "the link torque 1 V holds at the drive's best ratio: the load's unit for its prior "
+            "and its bound (u_supply of them)",
+        ),
+        ("adapt_min", "Real", None, ADAPT_BOUNDS[0], 1e-12, "lower bound of each factor"),
+        ("adapt_max", "Real", None, ADAPT_BOUNDS[1], 1e-12, "upper bound of each factor"),
         (
             "u_brake",
             "Real",

@@ -39,6 +39,7 @@ typedef struct {
     double lam2p1, lam2x, c_dg;     /* 1 + lam^2, 2 lam, -lam (lam^2 - 1) */
     double J_M, K_Mb, K_Ma;
     double JG[3], bG[3], FG[3];     /* per regime (index 1, 2) */
+    double m_ext;                   /* a controller's load estimate (N m; the plant: 0) */
 } Drive;
 
 /* The drive of the parameter values R[] (indexed by value reference). */
@@ -51,6 +52,7 @@ static inline void driveSet(Drive *d, const double R[]) {
     d->lam2p1 = 1.0 + d->lam * d->lam;
     d->lam2x = 2.0 * d->lam;
     d->c_dg = -d->lam * (d->lam * d->lam - 1.0);
+    d->m_ext = 0.0;
     d->J_M = R[vr_J_M];
     d->K_Mb = R[vr_k_m] / R[vr_R_M];
     d->K_Ma = R[vr_b_M] + R[vr_k_E] * R[vr_k_m] / R[vr_R_M];

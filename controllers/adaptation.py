@@ -1,0 +1,215 @@
+"""The backstepping controller's estimator: least squares of the plant's scales and its load.
+
+The plant is the controller's model with every inertia scaled by ``s_J``, the motor constant
+(``k_m = k_E``) by ``s_k``, every friction (viscous and dry) by ``s_F``, and a constant link
+torque ``L`` (N m, the FMU's ``M_ext``) added.  On the finite form of
+:func:`dsd_fmu.dynamics.terms_nb` its acceleration is linear in four numbers::
+
+    domega/dt = alpha w_u + beta w_e + gamma w_f + lam w_l + w_c
+
+with the model's regressors per unit of its ``M``: ``w_u = K_Mb u / M`` (voltage), ``w_e =
+-K_Mb k_E omega / M`` (back-EMF), ``w_f`` the friction, ``w_l = g / (K_G M)`` (a unit link
+torque) and ``w_c`` the link coupling (known); ``alpha = s_k / s_J``, ``beta = s_k^2 / s_J``,
+``gamma = s_F / s_J`` and ``lam = L / s_J``.  Integrated twice from the first reading (the
+drive at rest there) the angle is linear in them too, ``phi - phi_0 - X_c = alpha X_u + beta
+X_e + gamma X_f + lam X_l`` (``X`` the double integrals of the regressors along the estimate),
+and the encoder measures it directly: no differentiated speed, so no Kalman lag in the
+equation error.
+
+:func:`adapt_step` solves that least-squares problem over every sample while the reference
+moves, with a prior that pulls toward the model (``alpha = beta = gamma = 1``, ``lam = 0``),
+and projects each estimate onto its box.  Why these choices, each in one line:
+
+* **while the reference moves**: the regression's friction is the model's smoothed sign,
+  which holds in motion; at rest the stiction is set-valued and the equation says nothing;
+* **the whole move, not a window**: at a constant voltage the voltage and a constant torque
+  (friction, load) act alike and only a change of voltage (the bang-bang switch) tells
+  them apart, so the estimate must see the switch;
+* **a load of its own**: a torque that stays at rest is not a friction; without it a load
+  ends as a friction or motor-constant error (tens of counts short on a fixed-ratio drive);
+* **the prior** (:data:`ADAPT_PRIOR`): weak on the torque and back-EMF factors, strong on
+  friction and load, so that before the switch an acceleration the model does not explain is
+  read as a torque error: the reading that predicts the weaker braking when it is a deficit.
+
+Examples
+--------
+>>> from dsd_fmu.params import nominal
+>>> round(load_reference(nominal().vector()), 4)   # N m at the link that 1 V holds, at best
+0.9685
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from dsd_fmu.dynamics import IDX, NPAR, terms_nb
+
+__all__ = [
+    "ADAPT_STATE",
+    "N_ADAPT",
+    "ADAPT_PRIOR",
+    "ADAPT_BOUNDS",
+    "LOAD",
+    "adapt_step",
+    "load_reference",
+    "reset_state",
+]
+
+_J_M, _K_E, _B_M = IDX["motor.J_M"], IDX["motor.k_E"], IDX["motor.b_M"]
+_K_M, _R_M, _K_G = IDX["motor.k_m"], IDX["motor.R_M"], IDX["geometry.K_G"]
+_J_1, _J_2 = IDX["link.regime1.J"], IDX["link.regime2.J"]  # then b, M_FR
+#: Slot of the load estimate (N m at the link) in the controller's packed model: one past
+#: the parameters, read by the law and its predictions as the model's ``m_ext``.
+LOAD = NPAR
+
+#: Layout of the estimator's state: per regressor (u: voltage, e: back-EMF, f: friction,
+#: l: link load, c: link coupling) its single and double integral, the normal equations
+#: (upper triangle), the start angle and the estimates.
+ADAPT_STATE = (
+    *("Vu", "Ve", "Vf", "Vl", "Vc"),
+    *("Xu", "Xe", "Xf", "Xl", "Xc"),
+    *("A11", "A12", "A13", "A14", "A22", "A23", "A24", "A33", "A34", "A44"),
+    *("b1", "b2", "b3", "b4"),
+    "phi0",
+    *("alpha", "beta", "gamma", "lam"),
+)
+N_ADAPT = len(ADAPT_STATE)
+_A, _B, _PHI0, _EST = 10, 20, 24, 25  # offsets of the normal equations, b, phi0, estimates
+#: Prior weights (rad^2) of the torque and back-EMF factors, of the friction factor and of
+#: the load per (V of holding voltage)^2 (:func:`load_reference`): the estimate is the model's
+#: until the regressors' double integrals reach a few milliradians (torque), a few tenths of
+#: a radian (friction, load).
+ADAPT_PRIOR = (1e-4, 1e-2, 1e-2)
+#: Box of the factors (projection): each at most 2 from the model's.  The load is bounded by
+#: what the supply holds (``u_supply`` times :func:`load_reference`).
+ADAPT_BOUNDS = (0.5, 2.0)
+
+
+def load_reference(P) -> float:
+    """The link torque (N m) that 1 V holds where the drive's ratio favours it most:
+    ``K_Mb / max |g / K_G|`` over the crank circle (a fixed ratio: ``K_Mb K_G K_D``).  The
+    load's prior and bound are given in volts of holding voltage through it, so that they
+    mean the same on any drive."""
+    phi = np.linspace(0.0, 2.0 * math.pi * P[_K_G], 721)
+    gmax = max(
+        abs(terms_nb(x, 0.0, 0.0, 1.0, P)[1] - terms_nb(x, 0.0, 0.0, 0.0, P)[1]) for x in phi
+    )
+    return float((P[_K_M] / P[_R_M]) / gmax)
+
+
+def reset_state(S):
+    """The estimator's state before the first reading: zero sums, estimates at the model."""
+    S[:] = 0.0
+    S[_EST : _EST + 3] = 1.0
+
+
+@numba.njit(cache=True)
+def _clip(x, lo, hi):
+    return lo if x < lo else (hi if x > hi else x)
+
+
+@numba.njit(cache=True)
+def _solve4(A, b):
+    """``A x = b`` for a symmetric positive definite 4x4 ``A`` (Cholesky, the loop order of
+    controllers/fmu/model.c: the same bits)."""
+    L = np.zeros((4, 4))
+    for i in range(4):
+        for j in range(i + 1):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = math.sqrt(s) if i == j else s / L[j, j]
+    y = np.zeros(4)
+    for i in range(4):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    x = np.zeros(4)
+    for i in range(3, -1, -1):
+        s = y[i]
+        for k in range(i + 1, 4):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+    return x
+
+
+@numba.njit(cache=True)
+def _regressors(phi, om, u, P0, eps):
+    """``(w_u, w_e, w_f, w_l, w_c)`` of the model at ``(phi, om)`` under ``u``."""
+    M, Ap, F = terms_nb(phi, om, 0.0, 0.0, P0)
+    _, An, _ = terms_nb(phi, -om, 0.0, 0.0, P0)
+    _, A1, _ = terms_nb(phi, 0.0, 0.0, 1.0, P0)
+    _, A0, _ = terms_nb(phi, 0.0, 0.0, 0.0, P0)
+    Kb = P0[_K_M] / P0[_R_M]
+    ke = Kb * P0[_K_E]
+    w = np.empty(5)
+    w[0] = Kb * u / M
+    w[1] = -ke * om / M
+    w[2] = (0.5 * (Ap - An) + ke * om - F * math.tanh(om / eps)) / M
+    w[3] = (A1 - A0) / M
+    w[4] = 0.5 * (Ap + An) / M
+    return w
+
+
+@numba.njit(cache=True)
+def adapt_step(S, P0, P, phi_prev, om_prev, om_now, u_prev, z, dt, eps, prior, lo, hi, l_max):
+    """One sample of the least-squares estimate; updates ``S`` and the adapted model ``P``.
+
+    ``(phi_prev, om_prev)`` is the last estimate, ``om_now`` this one (the regressors at the
+    mean speed over the sample), ``u_prev`` the voltage held over it, ``z`` this reading (cell
+    centre).  ``prior`` holds the weights of the torque/back-EMF, friction and load (the last
+    in rad^2 per (N m)^2).  ``P`` becomes ``P0`` with ``J_M, J_1, J_2`` times ``s_J = beta /
+    alpha^2``, ``k_m, k_E`` times ``s_k = beta / alpha``, the frictions times ``s_F = gamma
+    s_J`` and the load slot :data:`LOAD` = ``lam s_J``."""
+    w = _regressors(phi_prev, 0.5 * (om_prev + om_now), u_prev, P0, eps)
+    h2 = 0.5 * dt * dt
+    for i in range(5):
+        S[5 + i] += S[i] * dt + w[i] * h2
+        S[i] += w[i] * dt
+    y = z - S[_PHI0] - S[9]
+    k = _A
+    for i in range(4):
+        S[_B + i] += S[5 + i] * y
+        for j in range(i, 4):
+            S[k] += S[5 + i] * S[5 + j]
+            k += 1
+    A = np.empty((4, 4))
+    k = _A
+    for i in range(4):
+        for j in range(i, 4):
+            A[i, j] = S[k]
+            A[j, i] = S[k]
+            k += 1
+    b = np.empty(4)
+    for i in range(4):
+        b[i] = S[_B + i]
+    pw = (prior[0], prior[0], prior[1], prior[2])
+    for i in range(4):
+        A[i, i] += pw[i]
+    b[0] += pw[0]
+    b[1] += pw[1]
+    b[2] += pw[2]
+    th = _solve4(A, b)
+    al = _clip(th[0], lo, hi)
+    be = _clip(th[1], lo, hi)
+    ga = _clip(th[2], lo, hi)
+    la = _clip(th[3], -l_max, l_max)
+    S[_EST], S[_EST + 1], S[_EST + 2], S[_EST + 3] = al, be, ga, la
+    sk = be / al
+    sj = sk / al
+    sf = ga * sj
+    P[_J_M] = P0[_J_M] * sj
+    P[_J_1] = P0[_J_1] * sj
+    P[_J_2] = P0[_J_2] * sj
+    P[_K_M] = P0[_K_M] * sk
+    P[_K_E] = P0[_K_E] * sk
+    P[_B_M] = P0[_B_M] * sf
+    P[_J_1 + 1] = P0[_J_1 + 1] * sf
+    P[_J_1 + 2] = P0[_J_1 + 2] * sf
+    P[_J_2 + 1] = P0[_J_2 + 1] * sf
+    P[_J_2 + 2] = P0[_J_2 + 2] * sf
+    P[LOAD] = la * sj

@@ -1,0 +1,86 @@
+"""The controller's estimator (controllers.adaptation): its solver against numpy, and what the
+whole move's least squares learns on a fixed-ratio drive: a constant load, and the plant's
+scales once the voltage has changed."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controllers import Backstepping
+from controllers.adaptation import ADAPT_STATE, LOAD, _solve4, load_reference
+from controllers.closed_loop import PythonPlant, run_closed_loop
+from controllers.loads import LoadSpec
+from controllers.planner import default_move
+from dsd_fmu.dynamics import terms_nb
+from dsd_fmu.params import DriveParams, nominal
+
+
+@pytest.fixture(scope="module")
+def servo():
+    """A fixed-ratio servo like the Inteco rig's identified model, planned with 10 % headroom."""
+    d = nominal().to_dict()
+    del d["geometry"]["lam"]
+    del d["link"]["regime2"]
+    d["geometry"].update(K_G=25.0, K_D=1.0)
+    d["motor"].update(J_M=1.5e-3, k_m=0.053, k_E=0.053, R_M=2.71, b_M=2.46e-4)
+    d["link"]["regime1"].update(J=1e-6, b=0.0, M_FR=0.2877)
+    d["encoder"].update(ppr=1024, decoding=4)
+    d["experiment"].update(phi0=0.0, u_max=10.8, u_supply=12.0, sample_rate=100.0)
+    return DriveParams.from_dict(d)
+
+
+def test_solve4_equals_numpy():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a = rng.normal(size=(4, 4))
+        A = a @ a.T + 0.1 * np.eye(4)
+        b = rng.normal(size=4)
+        np.testing.assert_allclose(_solve4(A, b), np.linalg.solve(A, b), rtol=1e-10)
+
+
+def test_load_reference_of_a_fixed_ratio_is_K_Mb_K_G_K_D(servo):
+    """1 V holds K_Mb x 1 V at the motor, K_G K_D times that at the link."""
+    kmb = servo.motor.k_m / servo.motor.R_M
+    want = kmb * servo.geometry.K_G * servo.geometry.K_D
+    assert load_reference(servo.vector()) == pytest.approx(want, rel=1e-12)
+
+
+def _constant_torque(P, m_ext, direction):
+    """The constant torque (N m at the motor) opposing a move in ``direction`` at low speed:
+    the dry friction minus the link load's push along the move."""
+    _, A1, F = terms_nb(0.0, 0.0, 0.0, m_ext, P)
+    _, A0, _ = terms_nb(0.0, 0.0, 0.0, 0.0, P)
+    return F - direction * (A1 - A0)
+
+
+@pytest.mark.parametrize("volts", [0.5, -0.5])
+def test_a_constant_load_is_learned(servo, volts):
+    """A constant link load of 0.5 V holding voltage (against and along the move).  During a
+    move in one direction a load and the dry friction act alike, so what the estimate must
+    get right is their sum: within 15 % of the model's dry friction at the end of the move
+    (the load is 85 % of it).  The drive then ends at least
+    four times closer to the target 0.6 s after the move than without the estimator (against
+    the move: within half a count)."""
+    tr = default_move(servo, 1)
+    q = 2 * math.pi / servo.encoder.counts_per_rev
+    load = LoadSpec("constant", volts, "V").bind(servo, tr)
+    d = tr.meta["direction"]
+
+    def run(**kw):
+        c = Backstepping(servo, tr, **kw)
+        r = run_closed_loop(c, PythonPlant(servo), tr, servo, t_end=tr.t_final + 0.6, m_ext=load)
+        return c, (r.phi[-1] - tr.meta["phi_final"]) / q
+
+    c, e = run()
+    want = _constant_torque(servo.vector(), load.torque_nm, d)
+    got = _constant_torque(c.P[:-1], c.P[LOAD], d)
+    friction = _constant_torque(servo.vector(), 0.0, d)
+    assert abs(got - want) <= 0.15 * friction
+    assert c.adapt_state[ADAPT_STATE.index("alpha")] == pytest.approx(1.0, abs=0.01)
+    _, e_off = run(adapt=False)
+    assert abs(e) <= abs(e_off) / 4.0
+    if load.torque_nm * d < 0:  # against the move
+        assert abs(e) <= 0.5
