@@ -14,6 +14,12 @@ the extreme positions); ``g = 1/K_D`` is zero there and ``K(x) = K_Mb / J_M`` is
 In continuous time and without saturation this gives ``dV2/dt = -k1 e1^2 - kappa k2 z2^2``
 (eq. 22).
 
+The controller is four modules: the law and the model it predicts with
+(:mod:`controllers.law`), the estimator of the plant's scales and load
+(:mod:`controllers.adaptation`), the governor (:mod:`controllers.governor`, its stopping
+look-ahead :mod:`controllers.stopping`), and this one, which holds their state and steps them
+once per sample (:class:`Backstepping`; the law's names are re-exported here).
+
 What the discrete controller adds to the law, and why:
 
 * **Position from the encoder, speed from a causal Kalman filter**
@@ -86,13 +92,33 @@ from .adaptation import (
     ADAPT_BOUNDS,
     ADAPT_PRIOR,
     ADAPT_STATE,
-    LOAD,
     N_ADAPT,
     adapt_step,
     load_reference,
     reset_state,
 )
-from .governor import DEFAULT_RECOVERY, max_feasible_rate, table_at
+from .governor import DEFAULT_RECOVERY, governed_law, table_at
+from .law import (
+    MAX_LOOP_GAIN,
+    REST_MAX,
+    REST_RATE,
+    _predict,
+    backstepping_law,
+    default_omega_eps,
+    default_rest_deadband,
+    friction_sign,
+    rest_integral,
+    sampled_gains,
+)
+from .stopping import (
+    BRAKE_FRACTION,
+    GUARD_LAND_COUNTS,
+    GUARD_SPEED,
+    GUARD_TOL_COUNTS,
+    _guard_states,
+    stop_guard,
+    stop_rate,
+)
 
 _K_M, _R_M = IDX["motor.k_m"], IDX["motor.R_M"]  # kernel slots (compiled in)
 
@@ -114,26 +140,6 @@ __all__ = [
 ]
 
 
-#: Braking voltage of the governor's stopping look-ahead, a fraction of the supply.
-BRAKE_FRACTION = 0.95
-#: Step of the stopping look-ahead's RK2, a fraction of the sample.
-#: Bisections of the stop guard's voltage (24 V / 2^40: 2e-11 V).
-GUARD_BISECTIONS = 40
-#: The stop guard lands the drive on the braking curve that ends this far short (counts).
-GUARD_LAND_COUNTS = 5.0
-#: The stop guard acts where the drive would stop more than this past the target (counts).
-GUARD_TOL_COUNTS = 3.8
-#: The stop guard acts above this many friction-smoothing widths of speed (two counts per
-#: sample each): below, the speed estimate is encoder noise at rest.
-GUARD_SPEED = 4.0
-#: Largest loop gain of the sampled law on its own voltage (:func:`sampled_gains`).
-MAX_LOOP_GAIN = 0.5
-#: Growth of the stiction margin while the drive rests outside the deadband (fraction of the
-#: model's dry friction per second, :func:`rest_integral`).
-REST_RATE = 5.0
-#: Bound of the stiction margin (anti-windup): the kick at rest at most this much above the
-#: model's dry friction (a fraction of it).
-REST_MAX = 0.5
 #: Encoder noise at rest: the residual of the readings against the model's one-step
 #: prediction (rms over :data:`NOISE_TIME`) above this many counts is noise, which quantisation
 #: and the model's error at the end of the move stay below (at most 3.4 counts in the
@@ -144,160 +150,6 @@ NOISE_TIME = 0.02
 #: Gains at rest under encoder noise, a fraction of the tracking gains: the noise reaches the
 #: voltage through the speed estimate times ``k1 + k2``.
 REST_GAIN = 0.7
-
-
-def sampled_gains(k1, k2, kappa, dt, max_loop_gain=MAX_LOOP_GAIN):
-    """``(k1, k2)`` scaled by one factor ``s <= 1`` so the sampled loop stays stable.
-
-    The law is evaluated 1.5 samples ahead, at the state predicted under the voltage already
-    committed: a change ``du`` of that voltage moves the predicted speed by ``K du (3 dt/2)``
-    and the angle by ``K du (3 dt/2)^2 / 2``, so the next voltage changes by ``-m du`` with
-    ``m = (k1 + k2) (3 dt/2) + (1/kappa + k1 k2) (3 dt/2)^2 / 2``.  With ``m > 1`` the loop
-    diverges into a +-u_supply limit cycle at half the sample rate (the Inteco rig's
-    k1 = 50, k2 = 80 /s at 100 Hz: m = 2.4).  Gains with ``m <= max_loop_gain`` are returned
-    unchanged (the 1 kHz drive: m = 0.2); otherwise both are scaled until ``m =
-    max_loop_gain``.  Costs the bandwidth above ``1/(3 dt)`` or so, which the sampled loop
-    could not use anyway.
-    """
-    h = 1.5 * dt
-    a = (k1 + k2) * h
-    b = k1 * k2 * h * h / 2.0
-    c = h * h / (2.0 * kappa)
-    if a + b + c <= max_loop_gain:
-        return float(k1), float(k2)
-    if c >= max_loop_gain:
-        raise ValueError(f"kappa = {kappa} is too small for the sample time {dt} s")
-    sc = (-a + math.sqrt(a * a - 4.0 * b * (c - max_loop_gain))) / (2.0 * b)
-    return float(k1 * sc), float(k2 * sc)
-
-
-def default_rest_deadband(params) -> float:
-    """Half an encoder count (rad): at rest inside it the friction is not compensated."""
-    return math.pi / params.encoder.counts_per_rev
-
-
-def default_omega_eps(params) -> float:
-    """Speed of two encoder counts per sample (rad/s): the friction-sign smoothing width."""
-    return 2.0 * 2.0 * math.pi / params.encoder.counts_per_rev * params.experiment.sample_rate
-
-
-@numba.njit(cache=True)
-def friction_sign(om, e1, omega_eps, e_rest, w=0.0):
-    """The sign of the dry friction the law compensates.
-
-    Moving: ``tanh(omega/omega_eps)`` (``omega_eps <= 0``: the exact sign).  At rest the
-    smoothed sign is zero, and the linear feedback of a few counts of error is below the
-    stiction: the drive sticks short of the target.  With ``e_rest > 0`` the rest of the sign
-    goes to the direction the error asks for, ``-sign(e1)``, outside the deadband
-    ``|e1| <= e_rest``: ``s = t + (1 - |t|) d (1 + w)``, ``t = tanh(omega/omega_eps)``, ``d =
-    -sign(e1)`` if ``|e1| > e_rest`` else 0; ``w >= 0`` is the stiction the drive showed above
-    the model's (:func:`rest_integral`, a fraction of it; 0: the model's).  Fully moving
-    (``|t| = 1``) nothing changes.
-    """
-    if omega_eps > 0.0:
-        t = math.tanh(om / omega_eps)
-    else:
-        t = 1.0 if om > 0.0 else (-1.0 if om < 0.0 else 0.0)
-    if e_rest > 0.0:
-        if e1 > e_rest:
-            if w > 0.0 and 0.0 < om < omega_eps:
-                t = 0.0
-            t = t + (1.0 - abs(t)) * -(1.0 + w)
-        elif e1 < -e_rest:
-            if w > 0.0 and -omega_eps < om < 0.0:
-                t = 0.0
-            t = t + (1.0 - abs(t)) * (1.0 + w)
-    return t
-
-
-@numba.njit(cache=True)
-def rest_integral(w, e1, phi, om, u_now, P, omega_eps, e_rest, rate, w_max, dt, ref_rest, k_lin):
-    """The stiction margin at rest after one more reading: an integral action that acts only
-    while the drive is stuck outside the deadband at the end of the move.
-
-    ``w`` (signed, a fraction of the model's dry friction, in the direction of the push) grows
-    by ``rate dt`` per reading while (i) the reference rests (``ref_rest``: from the end of
-    the governed reference on, :func:`rest_index`), (ii) the error is outside the deadband
-    ``|e1| <= e_rest``, (iii) the drive rests (``|omega_hat| < omega_eps``), (iv) the voltage
-    held over the last sample, ``u_now``, pushed toward the target with at least the model's
-    dry friction (``-sign(e1) (A(u_now) - A(0)) >= F`` at rest) and (v) that dry friction is
-    more than the linear feedback asks for one count of error (``F > 2 e_rest k_lin M``,
-    ``k_lin = 1/kappa + k1 k2``: where it is not, the feedback breaks the drive away by
-    itself; the crank drive at its dead centre has none).  Bounded by ``w_max``
-    (anti-windup); held otherwise; reset to 0 inside the deadband, when the error changes
-    sign (the drive passed the target) and while the reference moves.  The law pushes with
-    ``1 + |w|`` times the model's dry friction at rest and the prediction holds the drive up to
-    that (:func:`friction_sign`, :func:`_accel`): ``w`` is the stiction the drive has shown
-    above the model's by not breaking away.  ``rate <= 0`` or ``e_rest <= 0``: always 0.
-    """
-    if not ref_rest or rate <= 0.0 or e_rest <= 0.0 or not (abs(e1) > e_rest):
-        return 0.0
-    d = -1.0 if e1 > 0.0 else 1.0
-    if w * d < 0.0:
-        w = 0.0
-    if abs(om) < omega_eps:
-        M, A, F = terms_nb(phi, 0.0, u_now, 0.0, P)
-        _, A0, _ = terms_nb(phi, 0.0, 0.0, 0.0, P)
-        if F > 2.0 * e_rest * k_lin * M and d * (A - A0) >= F:
-            w = w + d * rate * dt
-        if w > w_max:
-            w = w_max
-        elif w < -w_max:
-            w = -w_max
-    return w
-
-
-@numba.njit(cache=True)
-def backstepping_law(phi, om, phi_d, om_d, dom_d, P, k1, k2, kappa, omega_eps, e_rest=0.0, w=0.0):
-    """Unsaturated voltage of eq. (21) in the finite form, plus ``(e1, z2)``.
-
-    ``omega_eps <= 0`` uses the exact ``sign(omega)``; otherwise ``tanh(omega/omega_eps)``.
-    ``e_rest > 0`` (rad): at rest the friction sign is the direction the position error asks
-    for, outside the deadband ``|e1| <= e_rest``, with the margin ``w >= 0`` over the model's
-    stiction (:func:`friction_sign`).
-    """
-    M, A0, F = terms_nb(phi, om, 0.0, P[LOAD], P)
-    e1 = phi - phi_d
-    s = friction_sign(om, e1, omega_eps, e_rest, w)
-    f = (A0 - F * s) / M
-    K = (P[_K_M] / P[_R_M]) / M  # K_Mb / M(x)
-    z2 = om - om_d + k1 * e1
-    u = (-e1 / kappa + dom_d - k1 * (om - om_d) - f - k2 * z2) / K
-    return u, e1, z2
-
-
-@numba.njit(cache=True)
-def _accel(phi, om, u, P, eps, stick):
-    """Model acceleration, the friction sign smoothed; ``stick > 0``: at rest (``|tanh| < 1``)
-    the rest of the sign holds the drive up to ``stick`` times the dry friction, ``clip(A/F,
-    -stick, stick)`` (a smooth Karnopp model: stuck while the drive torque is below the
-    stiction; ``stick = 1 + |w|``, :func:`rest_integral`); 0: off."""
-    M, A, F = terms_nb(phi, om, u, P[LOAD], P)
-    t = math.tanh(om / eps)
-    if stick > 0.0 and F > 0.0:
-        c = A / F
-        t = t + (1.0 - abs(t)) * (stick if c > stick else (-stick if c < -stick else c))
-    return (A - F * t) / M
-
-
-@numba.njit(cache=True)
-def _rk2(phi, om, u, P, h, eps, stick):
-    a1 = _accel(phi, om, u, P, eps, stick)
-    pm, omm = phi + 0.5 * h * om, om + 0.5 * h * a1
-    a2 = _accel(pm, omm, u, P, eps, stick)
-    return phi + h * omm, om + h * a2
-
-
-@numba.njit(cache=True)
-def _predict(phi, om, u_a, h_a, u_b, h_b, P, eps, stick=0.0):
-    """Model state after ``h_a`` under ``u_a`` then ``h_b`` under ``u_b`` (RK2, smooth sign;
-    ``stick``: see :func:`_accel`)."""
-    eps = eps if eps > 0.0 else 1e-9
-    if h_a > 0.0:
-        phi, om = _rk2(phi, om, u_a, P, h_a, eps, stick)
-    if h_b > 0.0:
-        phi, om = _rk2(phi, om, u_b, P, h_b, eps, stick)
-    return phi, om
 
 
 @numba.njit(cache=True)
@@ -357,170 +209,6 @@ class ReferenceTable:
         phi, om, _ = tr.at(t)
         acc = (tr.at(t + self.h)[1] - tr.at(t - self.h)[1]) / self.dt
         return float(phi), float(om), float(acc)
-
-
-@numba.njit(cache=True)
-def _stop_distance(phi, om, sgn, u_b, P, eps, h):
-    """Distance (along ``sgn``, the move's direction) the model needs to stop from ``(phi,
-    om)`` braking at ``-sgn u_b``: RK2 steps of ``h`` until the speed turns, the last step cut
-    at the turn (constant deceleration within it)."""
-    phi0 = phi
-    for _ in range(100000):
-        if sgn * om <= 0.0:
-            break
-        p1, o1 = _rk2(phi, om, -sgn * u_b, P, h, eps, 0.0)
-        if sgn * o1 <= 0.0:
-            a = (om - o1) / h
-            phi = phi + 0.5 * om * om / a
-            break
-        phi, om = p1, o1
-    return sgn * (phi - phi0)
-
-
-@numba.njit(cache=True)
-def stop_rate(Rp, Ro, Ra, x, h, P, eps, u_b, tol):
-    """The largest path speed ``r <= 1`` at which the reference at the fractional half-sample
-    index ``x`` could still stop at the target braking at ``u_b`` on the law's model: the
-    governed reference ``(phi_d(s), r omega_d(s))`` never runs faster than the model stops
-    from within the distance to go.  1 where the plan itself can (every sample of the
-    nominal model with ``u_b`` above the plan's ``u_max``)."""
-    if u_b <= 0.0:
-        return 1.0
-    n = Rp.shape[0]
-    target = Rp[n - 1]
-    sgn = 1.0 if target >= Rp[0] else -1.0
-    pd_, od, _ = table_at(Rp, Ro, Ra, x, h)
-    d = sgn * (target - pd_)
-    if sgn * od <= 0.0:
-        return 1.0
-    eps = eps if eps > 0.0 else 1e-9
-    D = _stop_distance(pd_, od, sgn, u_b, P, eps, 2.0 * h)
-    if D <= d + tol:  # (within tol of the target the plan's own end: no deadlock at r = 0)
-        return 1.0
-    if d <= 0.0:
-        return 0.0
-    r = math.sqrt(d / D)  # stop distance ~ speed^2: two corrections
-    for _ in range(2):
-        Dr = _stop_distance(pd_, r * od, sgn, u_b, P, eps, 2.0 * h)
-        if Dr <= 0.0:
-            break
-        r = min(1.0, r * math.sqrt(d / Dr))
-    return r
-
-
-@numba.njit(cache=True)
-def _overrun(phi, om, u, sgn, target, u_b, P, eps, dt):
-    """How far (along ``sgn``) past ``target`` the model stops when ``u`` is held for one
-    sample from ``(phi, om)`` and it brakes at ``u_b`` from then on (<= 0: it stops short)."""
-    p2, o2 = _rk2(phi, om, u, P, dt, eps, 0.0)
-    return _stop_distance(p2, o2, sgn, u_b, P, eps, dt) - sgn * (target - p2)
-
-
-@numba.njit(cache=True)
-def stop_guard(phi, om, phi2, om2, u, Rp, P, eps, dt, lim, u_b, tol, om_min, land):
-    """The voltage for the next sample with the drive still able to stop at the target.
-
-    ``(phi, om)`` is the model state at the start of that sample, ``u`` the law's voltage.
-    If holding ``u`` for the sample leaves a state from which braking at ``u_b`` (below the
-    supply ``lim``: the rest is the feedback's margin) stops past the target, the voltage is
-    lowered (along the move's direction) to the one that lands on that braking curve
-    (bisection), at most to ``-lim``.  Returns ``(u, guarded)``."""
-    if u_b <= 0.0:
-        return u, False
-    n = Rp.shape[0]
-    target = Rp[n - 1]
-    sgn = 1.0 if target >= Rp[0] else -1.0
-    if sgn * om <= om_min or not sgn * om2 > om_min:
-        return u, False
-    eps = eps if eps > 0.0 else 1e-9
-    if _overrun(phi, om, u, sgn, target, u_b, P, eps, dt) <= tol:
-        return u, False
-    # the same state predicted one sample earlier must agree: at a bang-bang switch the
-    # Kalman speed lags the switch for a sample or two, the model prediction does not
-    if _overrun(phi2, om2, u, sgn, target, u_b, P, eps, dt) <= tol:
-        return u, False
-    lo = -sgn * lim  # the strongest braking
-    if _overrun(phi, om, lo, sgn, target, u_b, P, eps, dt) >= -land:
-        return lo, True
-    hi = u
-    for _ in range(GUARD_BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        if _overrun(phi, om, mid, sgn, target, u_b, P, eps, dt) > -land:
-            hi = mid
-        else:
-            lo = mid
-    return lo, True
-
-
-@numba.njit(cache=True)
-def _guard_states(phi, om, u_now, dt, P, eps, G):
-    """The model state at the start of the next sample from this estimate and from the last
-    one (``G``: its prediction for this sample's start, NaN at first; updated)."""
-    ps, os_ = _predict(phi, om, u_now, dt, u_now, 0.0, P, eps, 0.0)
-    p2, o2 = math.nan, math.nan
-    if G[0] == G[0]:
-        p2, o2 = _predict(G[0], G[1], u_now, dt, u_now, 0.0, P, eps, 0.0)
-    G[0], G[1] = ps, os_
-    return ps, os_, p2, o2
-
-
-@numba.njit(cache=True)
-def governed_law(
-    phi,
-    om,
-    x,
-    lag,
-    r_prev,
-    Rp,
-    Ro,
-    Ra,
-    P,
-    k1,
-    k2,
-    kappa,
-    eps,
-    dt,
-    lim,
-    recovery,
-    e_rest=0.0,
-    r_stop=1.0,
-    w=0.0,
-):
-    """Eq. (21) at ``(phi, om)`` against the governed reference (:mod:`controllers.governor`).
-
-    ``x`` is the half-sample index of the evaluation time on the planned time axis, ``lag``
-    the time the governor gave up so far (the path time is ``x h - lag``), ``r_prev`` the
-    path speed of the previous sample.  Returns ``(u, feasible, r, lag_next)``: the demand
-    at the largest feasible path speed ``r`` (at most ``r_prev + recovery dt``) and the lag
-    at the next sample.  The demand is the quadratic ``a2 r^2 + a1 r + a0`` of the module doc
-    of :mod:`controllers.governor`, whose ``a0`` is the law at ``r = 0``.
-    """
-    h = 0.5 * dt
-    pd_, od, ad = table_at(Rp, Ro, Ra, x - lag / h, h)
-    M, _, _ = terms_nb(phi, om, 0.0, 0.0, P)
-    K = (P[_K_M] / P[_R_M]) / M
-    a0, _, _ = backstepping_law(
-        phi, om, pd_, 0.0, -r_prev * od / dt, P, k1, k2, kappa, eps, e_rest, w
-    )
-    a2 = ad / K
-    a1 = od * (1.0 / dt + k1 + k2) / K
-    r_cap = min(1.0, r_prev + recovery * dt, r_stop)
-    r, ok = max_feasible_rate(a2, a1, a0, lim, r_cap)
-    u, _, _ = backstepping_law(
-        phi,
-        om,
-        pd_,
-        r * od,
-        r * r * ad + (r - r_prev) * od / dt,
-        P,
-        k1,
-        k2,
-        kappa,
-        eps,
-        e_rest,
-        w,
-    )
-    return u, ok, r, lag + (1.0 - r) * dt
 
 
 @numba.njit(cache=True)

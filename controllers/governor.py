@@ -53,7 +53,13 @@ import math
 
 import numba
 
-__all__ = ["table_at", "max_feasible_rate", "DEFAULT_RECOVERY", "FEASIBLE_TOL"]
+from dsd_fmu.dynamics import IDX, terms_nb
+
+from .law import backstepping_law
+
+_K_M, _R_M = IDX["motor.k_m"], IDX["motor.R_M"]  # kernel slots (compiled in)
+
+__all__ = ["table_at", "max_feasible_rate", "governed_law", "DEFAULT_RECOVERY", "FEASIBLE_TOL"]
 
 #: Fastest return of the path speed to 1 (1/s): at most ``recovery * dt`` per sample.  Slow
 #: enough that a slowed move does not re-enter the braking arc at full path speed, fast
@@ -157,3 +163,62 @@ def max_feasible_rate(a2, a1, a0, lim, r_cap):
             if vv < vb:
                 best, vb = rv, vv
     return best, False
+
+
+@numba.njit(cache=True)
+def governed_law(
+    phi,
+    om,
+    x,
+    lag,
+    r_prev,
+    Rp,
+    Ro,
+    Ra,
+    P,
+    k1,
+    k2,
+    kappa,
+    eps,
+    dt,
+    lim,
+    recovery,
+    e_rest=0.0,
+    r_stop=1.0,
+    w=0.0,
+):
+    """Eq. (21) at ``(phi, om)`` against the governed reference (:mod:`controllers.governor`).
+
+    ``x`` is the half-sample index of the evaluation time on the planned time axis, ``lag``
+    the time the governor gave up so far (the path time is ``x h - lag``), ``r_prev`` the
+    path speed of the previous sample.  Returns ``(u, feasible, r, lag_next)``: the demand
+    at the largest feasible path speed ``r`` (at most ``r_prev + recovery dt``) and the lag
+    at the next sample.  The demand is the quadratic ``a2 r^2 + a1 r + a0`` of the module doc
+    of :mod:`controllers.governor`, whose ``a0`` is the law at ``r = 0``.
+    """
+    h = 0.5 * dt
+    pd_, od, ad = table_at(Rp, Ro, Ra, x - lag / h, h)
+    M, _, _ = terms_nb(phi, om, 0.0, 0.0, P)
+    K = (P[_K_M] / P[_R_M]) / M
+    a0, _, _ = backstepping_law(
+        phi, om, pd_, 0.0, -r_prev * od / dt, P, k1, k2, kappa, eps, e_rest, w
+    )
+    a2 = ad / K
+    a1 = od * (1.0 / dt + k1 + k2) / K
+    r_cap = min(1.0, r_prev + recovery * dt, r_stop)
+    r, ok = max_feasible_rate(a2, a1, a0, lim, r_cap)
+    u, _, _ = backstepping_law(
+        phi,
+        om,
+        pd_,
+        r * od,
+        r * r * ad + (r - r_prev) * od / dt,
+        P,
+        k1,
+        k2,
+        kappa,
+        eps,
+        e_rest,
+        w,
+    )
+    return u, ok, r, lag + (1.0 - r) * dt

@@ -342,8 +342,8 @@ def test_no_stiction_margin_where_the_feedback_breaks_away(p, refs):
 
 def test_rest_integral_rules(servo):
     """Grows only at rest, outside the deadband, with the reference at rest and the voltage
-    pushing with at least the model's stiction; bounded; reset in the deadband and on a sign
-    change."""
+    pushing with at least the model's stiction (net of its load estimate); bounded; reset in
+    the deadband and on a sign change."""
     from controllers.backstepping import rest_integral
 
     P = servo.vector()
@@ -362,6 +362,14 @@ def test_rest_integral_rules(servo):
     assert w1(0.2, -0.4 * q) == 0.0  # in the deadband
     assert w1(0.2, 3 * q, u=-push) == pytest.approx(-0.05)  # passed the target: reset
     assert w1(0.49, -3 * q) == 0.5  # bounded
+    # the push is counted net of the adapted model's load: a load estimate pushing forward
+    # by 0.2 V makes 0.5 V break the model's stiction
+    from controllers.adaptation import load_reference
+
+    P = np.append(servo.vector(), 0.2 * load_reference(servo.vector()))
+    assert w1(0.0, -3 * q, u=0.5) == pytest.approx(0.05)
+    P = np.append(servo.vector(), 0.0)
+    assert w1(0.0, -3 * q, u=0.5) == 0.0
 
 
 def test_encoder_noise_at_rest_within_half_a_count(p, refs):

@@ -155,7 +155,7 @@ static double restIntegral(const Drive *m, const ModelInstance *comp, double w, 
     if (w * d < 0.0) w = 0.0;
     if (fabs(om) < eps) {
         double M, A, F, M0, A0, F0;
-        terms(m, phi, 0.0, u_now, &M, &A, &F);
+        termsAt(m, phi, 0.0, u_now, m->m_ext, &M, &A, &F);  /* the push net of the load */
         terms(m, phi, 0.0, 0.0, &M0, &A0, &F0);
         if (F > 2.0 * e_rest * k_lin * M && d * (A - A0) >= F) w = w + d * rate * dt;
         if (w > w_max) w = w_max;
