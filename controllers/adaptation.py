@@ -20,8 +20,8 @@ equation error.
 moves, with a prior that pulls toward the model (``alpha = beta = gamma = 1``, ``lam = 0``),
 and projects each estimate onto its box.  Why these choices, each in one line:
 
-* **while the reference moves**: the regression's friction is the model's smoothed sign,
-  which holds in motion; at rest the stiction is set-valued and the equation says nothing;
+* **while the reference moves**: the dry friction then opposes the move's direction; at rest
+  the stiction is set-valued and the equation says nothing;
 * **the whole move, not a window**: at a constant voltage the voltage and a constant torque
   (friction, load) act alike and only a change of voltage (the bang-bang switch) tells
   them apart, so the estimate must see the switch;
@@ -138,8 +138,9 @@ def _solve4(A, b):
 
 
 @numba.njit(cache=True)
-def _regressors(phi, om, u, P0, eps):
-    """``(w_u, w_e, w_f, w_l, w_c)`` of the model at ``(phi, om)`` under ``u``."""
+def _regressors(phi, om, u, P0, sgn):
+    """``(w_u, w_e, w_f, w_l, w_c)`` of the model at ``(phi, om)`` under ``u``, the dry
+    friction against the move's direction ``sgn``."""
     M, Ap, F = terms_nb(phi, om, 0.0, 0.0, P0)
     _, An, _ = terms_nb(phi, -om, 0.0, 0.0, P0)
     _, A1, _ = terms_nb(phi, 0.0, 0.0, 1.0, P0)
@@ -149,23 +150,25 @@ def _regressors(phi, om, u, P0, eps):
     w = np.empty(5)
     w[0] = Kb * u / M
     w[1] = -ke * om / M
-    w[2] = (0.5 * (Ap - An) + ke * om - F * math.tanh(om / eps)) / M
+    w[2] = (0.5 * (Ap - An) + ke * om - F * sgn) / M
     w[3] = (A1 - A0) / M
     w[4] = 0.5 * (Ap + An) / M
     return w
 
 
 @numba.njit(cache=True)
-def adapt_step(S, P0, P, phi_prev, om_prev, om_now, u_prev, z, dt, eps, prior, lo, hi, l_max):
+def adapt_step(S, P0, P, phi_prev, om_prev, om_now, u_prev, z, dt, sgn, prior, lo, hi, l_max):
     """One sample of the least-squares estimate; updates ``S`` and the adapted model ``P``.
 
     ``(phi_prev, om_prev)`` is the last estimate, ``om_now`` this one (the regressors at the
     mean speed over the sample), ``u_prev`` the voltage held over it, ``z`` this reading (cell
-    centre).  ``prior`` holds the weights of the torque/back-EMF, friction and load (the last
+    centre), ``sgn`` the move's direction (the dry friction opposes it: the sign of a speed
+    estimate near zero, at the start, would miss the friction the drive has; a smoothed sign
+    biased the constant torque by 3-5 % on a nominal drive).  ``prior`` holds the weights of the torque/back-EMF, friction and load (the last
     in rad^2 per (N m)^2).  ``P`` becomes ``P0`` with ``J_M, J_1, J_2`` times ``s_J = beta /
     alpha^2``, ``k_m, k_E`` times ``s_k = beta / alpha``, the frictions times ``s_F = gamma
     s_J`` and the load slot :data:`LOAD` = ``lam s_J``."""
-    w = _regressors(phi_prev, 0.5 * (om_prev + om_now), u_prev, P0, eps)
+    w = _regressors(phi_prev, 0.5 * (om_prev + om_now), u_prev, P0, sgn)
     h2 = 0.5 * dt * dt
     for i in range(5):
         S[5 + i] += S[i] * dt + w[i] * h2

@@ -495,6 +495,8 @@ class Backstepping:
         self.guard_land = float(GUARD_LAND_COUNTS * self._q if guard_land is None else guard_land)
         self.trajectory = trajectory
         self.ref = ReferenceTable(trajectory, self.dt, t0)
+        rp = self.ref.arrays[0]
+        self._sgn = 1.0 if rp[-1] >= rp[0] else -1.0  # the move's direction (stop_rate's)
         self.estimator = estimator if estimator is not None else make_estimator(params, self.dt)
         self.predict = bool(predict)
         self.governor = bool(governor)
@@ -558,7 +560,7 @@ class Backstepping:
                 self.u,
                 z,
                 dt,
-                self.omega_eps if self.omega_eps > 0.0 else 1e-9,
+                self._sgn,
                 self.adapt_prior,
                 ADAPT_BOUNDS[0],
                 ADAPT_BOUNDS[1],

@@ -428,7 +428,8 @@ static double governedLaw(const Drive *m, ModelInstance *comp, double phi, doubl
  * friction by s_F and a link load L: domega/dt = alpha w_u + beta w_e + gamma w_f + lam w_l
  * + w_c, alpha = s_k/s_J, beta = s_k^2/s_J, gamma = s_F/s_J, lam = L/s_J.  Integrated twice
  * from the first reading the angle is linear in them; least squares over the samples while
- * the reference moves, with a prior, each estimate projected onto its box. */
+ * the reference moves (the dry friction against the move's direction), with a prior, each
+ * estimate projected onto its box. */
 static double adaptClip(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
 
 /* A x = b, A symmetric positive definite 4x4 (controllers.adaptation._solve4: Cholesky, the
@@ -454,8 +455,9 @@ static void solve4(double A[4][4], const double b[4], double x[4]) {
 }
 
 static void adaptStep(const Drive *m0, ModelInstance *comp, double phi_prev, double om_prev,
-                      double om_now, double u_prev, double z, double dt, double eps) {
+                      double om_now, double u_prev, double z, double dt) {
     const double om = 0.5 * (om_prev + om_now);
+    const double sgn = REF_PHI[REF_N - 1] >= REF_PHI[0] ? 1.0 : -1.0;  /* the move's way */
     double M, Ap, F, Mn, An, Fn, M1, A1, F1, M0, A0, F0;
     terms(m0, phi_prev, om, 0.0, &M, &Ap, &F);
     terms(m0, phi_prev, -om, 0.0, &Mn, &An, &Fn);
@@ -464,7 +466,7 @@ static void adaptStep(const Drive *m0, ModelInstance *comp, double phi_prev, dou
     const double Kb = R(k_m) / R(R_M);
     const double ke = Kb * R(k_E);
     const double w[5] = {Kb * u_prev / M, -ke * om / M,
-                         (0.5 * (Ap - An) + ke * om - F * tanh(om / eps)) / M, (A1 - A0) / M,
+                         (0.5 * (Ap - An) + ke * om - F * sgn) / M, (A1 - A0) / M,
                          0.5 * (Ap + An) / M};
     const double h2 = 0.5 * dt * dt;
     for (int i = 0; i < 5; i++) {
@@ -628,7 +630,7 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     if (first) {
         S(S_PHI0) = z;
     } else if (I(adapt) && !ref_rests) {
-        adaptStep(m0, comp, phi_prev, om_prev, om, X(u_now), z, dt, eps > 0.0 ? eps : 1e-9);
+        adaptStep(m0, comp, phi_prev, om_prev, om, X(u_now), z, dt);
     }
     Drive ma;
     adaptedDrive(comp, &ma);
