@@ -191,6 +191,9 @@ class ReferenceTable:
         self.arrays = (phi[1:-1].copy(), om[1:-1].copy(), acc.copy())  # for the kernel
         self.n = n
         self.j_end = rest_index(*self.arrays)
+        # the half-sample index of the move's start (0 for a table from the move's start;
+        # later for one that starts before it, as the records' replays do)
+        self.j_start = max(0, int(round((float(trajectory.t[0]) - t0) / self.h)))
 
     def index(self, t):
         """Half-sample index of ``t`` if it is on the grid and inside the table, else -1."""
@@ -547,7 +550,7 @@ class Backstepping:
         jx = self.ref.index(t)
         x_now = float(jx) if jx >= 0 else (t - self.ref.t0) / h  # half-sample index of now
         at_rest = x_now - self.lag / h >= self.ref.j_end  # the (governed) reference rests
-        if first:
+        if first or x_now <= self.ref.j_start:  # the regression starts with the move (at rest)
             self.adapt_state[ADAPT_STATE.index("phi0")] = z
         elif self.adapt and not at_rest:
             adapt_step(
