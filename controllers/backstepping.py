@@ -456,44 +456,18 @@ class Backstepping:
     ):
         self.params = params
         self.dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
-        g = params.backstepping
-        self.k1, self.k2, self.kappa = gains if gains is not None else (g.k1, g.k2, g.kappa)
-        if min(self.k1, self.k2, self.kappa) <= 0:
-            raise ValueError(f"backstepping gains must be > 0, got {self.k1, self.k2, self.kappa}")
-        self.gains_given = (self.k1, self.k2, self.kappa)
-        self.k1, self.k2 = sampled_gains(self.k1, self.k2, self.kappa, self.dt)
+        self._set_gains(params, gains)
         self.omega_eps = float(default_omega_eps(params) if omega_eps is None else omega_eps)
-        self.rest_deadband = float(
-            default_rest_deadband(params) if rest_deadband is None else rest_deadband
+        self._set_rest(
+            params, rest_deadband, rest_rate, rest_max, rest_noise, rest_gain, noise_time
         )
-        self.rest_rate = float(REST_RATE if rest_rate is None else rest_rate)
-        self.rest_max = float(REST_MAX if rest_max is None else rest_max)
-        if not (self.rest_rate >= 0.0 and self.rest_max >= 0.0):
-            raise ValueError(f"rest_rate, rest_max must be >= 0, got {rest_rate!r}, {rest_max!r}")
-        self.rest_noise = float(
-            REST_NOISE_COUNTS * 2.0 * math.pi / params.encoder.counts_per_rev
-            if rest_noise is None
-            else rest_noise
-        )
-        self.rest_gain = float(REST_GAIN if rest_gain is None else rest_gain)
-        self.noise_time = float(NOISE_TIME if noise_time is None else noise_time)
-        if not (self.rest_gain > 0.0 and self.noise_time > 0.0):
-            raise ValueError(
-                f"rest_gain, noise_time must be > 0, got {rest_gain!r}, {noise_time!r}"
-            )
-        self._noise_a = min(1.0, self.dt / self.noise_time)
         self.u_supply = float(params.experiment.u_supply)
         self.P = np.append(params.vector(), 0.0)  # and the load (adaptation.LOAD)
-        self.u_brake = float(BRAKE_FRACTION * self.u_supply if u_brake is None else u_brake)
         self._q = 2.0 * math.pi / params.encoder.counts_per_rev
         self.P0 = self.P.copy()  # the model as given: the estimator's regressors
         self.Pb = self.P  # the adapted model, updated in place
-        self.adapt = bool(adapt)
-        pk, pf, pl = tuple(ADAPT_PRIOR if adapt_prior is None else adapt_prior)
-        self.load_ref = load_reference(self.P0)  # N m that 1 V holds
-        # the load's prior per (N m)^2, its bound what the supply holds
-        self.adapt_prior = np.array([pk, pf, pl / (self.load_ref * self.load_ref)])
-        self.load_max = self.u_supply * self.load_ref
+        self._set_adaptation(adapt, adapt_prior)
+        self.u_brake = float(BRAKE_FRACTION * self.u_supply if u_brake is None else u_brake)
         self.guard_tol = float(GUARD_TOL_COUNTS * self._q if guard_tol is None else guard_tol)
         self.guard_land = float(GUARD_LAND_COUNTS * self._q if guard_land is None else guard_land)
         self.trajectory = trajectory
@@ -510,6 +484,41 @@ class Backstepping:
             self.name = "backstepping_clip"
 
         self.reset()
+
+    def _set_gains(self, params, gains):
+        """``k1, k2, kappa``: the given ones (``gains_given``), ``k1, k2`` scaled down where the
+        sample rate cannot carry them (:func:`~controllers.law.sampled_gains`)."""
+        g = params.backstepping
+        self.k1, self.k2, self.kappa = gains if gains is not None else (g.k1, g.k2, g.kappa)
+        if min(self.k1, self.k2, self.kappa) <= 0:
+            raise ValueError(f"backstepping gains must be > 0, got {self.k1, self.k2, self.kappa}")
+        self.gains_given = (self.k1, self.k2, self.kappa)
+        self.k1, self.k2 = sampled_gains(self.k1, self.k2, self.kappa, self.dt)
+
+    def _set_rest(self, params, deadband, rate, w_max, noise, gain, noise_time):
+        """The options at rest: the stiction compensation's deadband, the stiction margin's
+        rate and bound, the rest gains under encoder noise."""
+        self.rest_deadband = float(default_rest_deadband(params) if deadband is None else deadband)
+        self.rest_rate = float(REST_RATE if rate is None else rate)
+        self.rest_max = float(REST_MAX if w_max is None else w_max)
+        if not (self.rest_rate >= 0.0 and self.rest_max >= 0.0):
+            raise ValueError(f"rest_rate, rest_max must be >= 0, got {rate!r}, {w_max!r}")
+        q = 2.0 * math.pi / params.encoder.counts_per_rev
+        self.rest_noise = float(REST_NOISE_COUNTS * q if noise is None else noise)
+        self.rest_gain = float(REST_GAIN if gain is None else gain)
+        self.noise_time = float(NOISE_TIME if noise_time is None else noise_time)
+        if not (self.rest_gain > 0.0 and self.noise_time > 0.0):
+            raise ValueError(f"rest_gain, noise_time must be > 0, got {gain!r}, {noise_time!r}")
+        self._noise_a = min(1.0, self.dt / self.noise_time)
+
+    def _set_adaptation(self, adapt, prior):
+        """The estimator's options: on or off, its prior weights (the load's given per V of
+        holding voltage, kept per (N m)^2) and the load's bound (what the supply holds)."""
+        self.adapt = bool(adapt)
+        pk, pf, pl = tuple(ADAPT_PRIOR if prior is None else prior)
+        self.load_ref = load_reference(self.P0)  # N m that 1 V holds
+        self.adapt_prior = np.array([pk, pf, pl / (self.load_ref * self.load_ref)])
+        self.load_max = self.u_supply * self.load_ref
 
     def reset(self):
         self.u = 0.0  # voltage on [t_k, t_k+1): computed at k-1
@@ -550,7 +559,23 @@ class Backstepping:
         jx = self.ref.index(t)
         x_now = float(jx) if jx >= 0 else (t - self.ref.t0) / h  # half-sample index of now
         at_rest = x_now - self.lag / h >= self.ref.j_end  # the (governed) reference rests
-        if first or x_now <= self.ref.j_start:  # the regression starts with the move (at rest)
+        self._estimate(first or x_now <= self.ref.j_start, at_rest, phi_prev, om_prev, om, z, dt)
+        k1, k2 = self._rest_gains(at_rest, phi, z)
+        if first:
+            self.u, self.saturated = self._first_voltage(phi, om, t)
+        else:  # computed last sample, applied now
+            self.u, self.saturated = self.u_next, self._sat_next
+        jn = self.ref.index(t)
+        if jn >= 0 and jn + 3 < self.ref.n:  # on the grid: one compiled call
+            self._step_on_grid(phi, om, jn, k1, k2)
+        else:
+            self._step_off_grid(t, phi, om, k1, k2, at_rest)
+        return self.u
+
+    def _estimate(self, before_move, at_rest, phi_prev, om_prev, om, z, dt):
+        """The estimator (:func:`controllers.adaptation.adapt_step`) on this reading: its start
+        angle until the move starts, one more sample while the reference moves."""
+        if before_move:  # the regression starts with the move, the drive at rest
             self.adapt_state[ADAPT_STATE.index("phi0")] = z
         elif self.adapt and not at_rest:
             adapt_step(
@@ -569,8 +594,12 @@ class Backstepping:
                 ADAPT_BOUNDS[1],
                 self.load_max,
             )
-        # encoder noise at rest: the readings against the model's prediction of this sample
-        # from the last estimate (_guard_states); above rest_noise the gains drop to rest_gain
+
+    def _rest_gains(self, at_rest, phi, z):
+        """``(k1, k2)`` for this sample: the tracking gains, or :data:`REST_GAIN` of them at
+        rest under encoder noise (the readings against the model's prediction of this sample
+        from the last estimate, :func:`~controllers.stopping._guard_states`, above
+        ``rest_noise`` rms)."""
         if not at_rest:
             self.noisy = False
         elif not self.noisy and math.sqrt(self.noise_var) > self.rest_noise:
@@ -584,102 +613,81 @@ class Backstepping:
             res = z - g0
             self.noise_var += (res * res - self.noise_var) * self._noise_a
         g = self.rest_gain if self.noisy else 1.0
-        k1, k2 = self.k1 * g, self.k2 * g
-        self._ke = (k1, k2)
-        if first:
-            # The loop runs before the move starts, with the drive at rest: the voltage for
-            # [t0, t0 + dt) was computed at t0 - dt from the same reading (nothing moved).
-            # It is evaluated at the middle of its sample, which depends on the voltage
-            # itself: a few fixed-point passes.
-            u = 0.0
-            for _ in range(3 if self.predict else 1):
-                pm, om_m = _predict(
-                    phi,
-                    om,
-                    0.0,
-                    0.0,
-                    u,
-                    h if self.predict else 0.0,
-                    self.P,
-                    self.omega_eps,
-                    self._stick(),
-                )
-                u, sat = self._law(pm, om_m, t + (h if self.predict else 0.0))
-            self.u, self.saturated = u, sat
-        else:  # computed last sample, applied now
-            self.u, self.saturated = self.u_next, self._sat_next
+        self._ke = (self.k1 * g, self.k2 * g)
+        return self._ke
+
+    def _first_voltage(self, phi, om, t):
+        """The voltage of the first sample, ``(u, clipped)``.  The loop runs before the move
+        starts, with the drive at rest: the voltage for ``[t0, t0 + dt)`` was computed at ``t0
+        - dt`` from the same reading (nothing moved).  It is evaluated at the middle of its
+        sample, which depends on the voltage itself: a few fixed-point passes."""
+        h = 0.5 * self.dt if self.predict else 0.0
+        u, sat = 0.0, False
+        for _ in range(3 if self.predict else 1):
+            pm, om_m = _predict(phi, om, 0.0, 0.0, u, h, self.P, self.omega_eps, self._stick())
+            u, sat = self._law(pm, om_m, t + h)
+        return u, sat
+
+    def _step_on_grid(self, phi, om, jn, k1, k2):
+        """The voltage of the next sample on the reference grid: one :func:`_step_kernel`."""
         ref = self.ref
-        jn = ref.index(t)
-        if jn >= 0 and jn + 3 < ref.n:  # on the grid: one compiled call
-            (
-                self.u_next,
-                self._sat_next,
-                self.u_unsat,
-                self.e1,
-                self.z2,
-                self.V2,
-                self.lag,
-                self.r,
-                self.w_rest,
-            ) = _step_kernel(
-                phi,
-                om,
-                self.u,
-                jn,
-                jn + 3,
-                *ref.arrays,
-                self.P,
-                k1,
-                k2,
-                self.kappa,
-                self.omega_eps,
-                self.dt,
-                self.u_supply,
-                self.predict,
-                self.governor,
-                self.lag,
-                self.r,
-                self.recovery,
-                self.rest_deadband,
-                self.u_brake,
-                self.Pb,
-                self.guard_tol,
-                self._G,
-                self.guard_land,
-                self.w_rest,
-                self.rest_rate,
-                self.rest_max,
-                self.ref.j_end,
-            )
-            return self.u
-        # off the grid or past the table: the reference through ReferenceTable.at while the
-        # governor is idle, the table at a fractional index once it is not; the same steps
-        # as _step_kernel
-        if self.governed:
-            pd_, od = self._governed_now(t)
-        else:
-            pd_, od, _ = ref.at(t)
+        (
+            self.u_next,
+            self._sat_next,
+            self.u_unsat,
+            self.e1,
+            self.z2,
+            self.V2,
+            self.lag,
+            self.r,
+            self.w_rest,
+        ) = _step_kernel(
+            phi,
+            om,
+            self.u,
+            jn,
+            jn + 3,
+            *ref.arrays,
+            self.P,
+            k1,
+            k2,
+            self.kappa,
+            self.omega_eps,
+            self.dt,
+            self.u_supply,
+            self.predict,
+            self.governor,
+            self.lag,
+            self.r,
+            self.recovery,
+            self.rest_deadband,
+            self.u_brake,
+            self.Pb,
+            self.guard_tol,
+            self._G,
+            self.guard_land,
+            self.w_rest,
+            self.rest_rate,
+            self.rest_max,
+            ref.j_end,
+        )
+
+    def _step_off_grid(self, t, phi, om, k1, k2, at_rest):
+        """The voltage of the next sample off the grid or past the table: the reference
+        through ``ReferenceTable.at`` while the governor is idle, the table at a fractional
+        index once it is not; the same steps as :func:`_step_kernel`."""
+        ref, h = self.ref, 0.5 * self.dt
+        pd_, od = self._governed_now(t) if self.governed else ref.at(t)[:2]
         e1 = phi - pd_
         z2 = om - od + k1 * e1
         self.e1, self.z2 = e1, z2
         self.V2 = 0.5 * e1 * e1 + 0.5 * self.kappa * z2 * z2
-        P, eps, lim = self.P, self.omega_eps, self.u_supply
+        P, eps = self.P, self.omega_eps
         self.w_rest = rest_integral(
-            self.w_rest,
-            e1,
-            phi,
-            om,
-            self.u,
-            self.P,
-            eps,
-            self.rest_deadband,
-            self.rest_rate,
-            self.rest_max,
-            self.dt,
-            at_rest,
-            1.0 / self.kappa + k1 * k2,
-        )
-        ps, os_, p2, o2 = _guard_states(phi, om, self.u, self.dt, P, eps, self._G)
+            self.w_rest, e1, phi, om, self.u, P, eps, self.rest_deadband, self.rest_rate,
+            self.rest_max, self.dt, at_rest, 1.0 / self.kappa + k1 * k2,
+        )  # fmt: skip
+        guard = _guard_states(phi, om, self.u, self.dt, P, eps, self._G)
         t_eval = t
         if self.predict:
             # state at the middle of the next sample: one sample under the voltage already
@@ -698,33 +706,23 @@ class Backstepping:
         if not self.governed:
             self.u_next, self._sat_next = self._law(phi, om, t_eval)
             if not self.governor:
-                return self.u
+                return
             if not self._sat_next and r_stop >= 1.0:
-                self._guard(ps, os_, p2, o2)
-                return self.u
+                self._guard(*guard)
+                return
+        self._governed_voltage(phi, om, x, k1, k2, r_stop)
+        self._guard(*guard)
+
+    def _governed_voltage(self, phi, om, x, k1, k2, r_stop):
+        """``u_next`` of the governed law at the half-sample index ``x`` (off the grid)."""
+        lim = self.u_supply
         u, ok, self.r, self.lag = governed_law(
-            phi,
-            om,
-            x,
-            self.lag,
-            self.r,
-            *ref.arrays,
-            P,
-            k1,
-            k2,
-            self.kappa,
-            eps,
-            self.dt,
-            lim,
-            self.recovery,
-            self.rest_deadband,
-            r_stop,
+            phi, om, x, self.lag, self.r, *self.ref.arrays, self.P, k1, k2, self.kappa,
+            self.omega_eps, self.dt, lim, self.recovery, self.rest_deadband, r_stop,
             abs(self.w_rest),
-        )
+        )  # fmt: skip
         self.u_unsat = u
         self.u_next, self._sat_next = (lim if u > lim else (-lim if u < -lim else u)), not ok
-        self._guard(ps, os_, p2, o2)
-        return self.u
 
     def _guard(self, ps, os_, p2, o2):
         """:func:`stop_guard` on ``u_next`` (the off-grid path)."""
