@@ -223,126 +223,72 @@ def _reference_now(Rp, Ro, Ra, jn, lag, r, dt):
     return pd_, r * od
 
 
+#: The options the step kernel reads, one float64 record in this order
+#: (``Backstepping.options``, built at construction; flags as 0 / 1).
+KERNEL_OPTIONS = (
+    *("kappa", "omega_eps", "dt", "u_supply", "recovery", "rest_deadband", "u_brake"),
+    *("guard_tol", "guard_land", "rest_rate", "rest_max", "j_end", "predict", "governor"),
+)
+_KAPPA, _EPS, _DT, _LIM, _RECOVERY, _E_REST, _U_BRAKE = range(7)
+_GUARD_TOL, _GUARD_LAND, _REST_RATE, _REST_MAX, _J_END, _PREDICT, _GOVERN = range(7, 14)
+
+
 @numba.njit(cache=True)
-def _step_kernel(
-    phi,
-    om,
-    u_now,
-    jn,
-    jl,
-    Rp,
-    Ro,
-    Ra,
-    P,
-    k1,
-    k2,
-    kappa,
-    eps,
-    dt,
-    lim,
-    predict,
-    govern,
-    lag,
-    r,
-    recovery,
-    e_rest,
-    u_brake,
-    Pb,
-    guard_tol,
-    G,
-    guard_land,
-    w,
-    rest_rate,
-    rest_max,
-    j_end,
-):
+def _governed_or_idle(phi, om, j, lag, r, Rp, Ro, Ra, P, k1, k2, opts, a, r_stop):
+    """The law at half-sample index ``j``: ``(u, clipped, r, lag)``, the ungoverned law on the
+    table while the governor is idle and the demand fits, :func:`governed_law` otherwise."""
+    lim, eps, e_rest = opts[_LIM], opts[_EPS], opts[_E_REST]
+    if lag == 0.0 and r == 1.0:
+        u, _, _ = backstepping_law(
+            phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, opts[_KAPPA], eps, e_rest, a
+        )
+        if opts[_GOVERN] == 0.0 or (-lim <= u <= lim and r_stop >= 1.0):
+            return u, u > lim or u < -lim, r, lag
+    u, ok, r, lag = governed_law(
+        phi, om, float(j), lag, r, Rp, Ro, Ra, P, k1, k2, opts[_KAPPA], eps, opts[_DT], lim,
+        opts[_RECOVERY], e_rest, r_stop, a,
+    )  # fmt: skip
+    return u, not ok, r, lag
+
+
+@numba.njit(cache=True)
+def _step_kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, Pb, k1, k2, opts, lag, r, w, G):
     """One sample of :meth:`Backstepping.step` on the grid: ``(u_next, clipped, u_unsat, e1,
-    z2, V2, lag, r, w)`` from the estimate, the voltage applied now, the reference indices of now
-    (``jn``) and of the middle of the next sample (``jl``) and the governor's state (``lag``,
-    path speed ``r``; ``lag == 0, r == 1``: idle, the ungoverned law on the table)."""
-    idle = lag == 0.0 and r == 1.0
+    z2, V2, lag, r, w)`` from the estimate, the voltage applied now, the reference indices of
+    now (``jn``) and of the middle of the next sample (``jl``), the options ``opts``
+    (:data:`KERNEL_OPTIONS`) and the state: the governor's ``lag`` and path speed ``r``
+    (``lag == 0, r == 1``: idle, the ungoverned law on the table), the stiction margin ``w``
+    and ``G`` (the stop guard's prediction, updated)."""
+    dt, eps, lim, kappa = opts[_DT], opts[_EPS], opts[_LIM], opts[_KAPPA]
     pd_, od = _reference_now(Rp, Ro, Ra, jn, lag, r, dt)
     e1 = phi - pd_
     z2 = om - od + k1 * e1
     V2 = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2
+    rests = float(jn) - lag / (0.5 * dt) >= opts[_J_END]
     w = rest_integral(
-        w,
-        e1,
-        phi,
-        om,
-        u_now,
-        P,
-        eps,
-        e_rest,
-        rest_rate,
-        rest_max,
-        dt,
-        float(jn) - lag / (0.5 * dt) >= j_end,
+        w, e1, phi, om, u_now, P, eps, opts[_E_REST], opts[_REST_RATE], opts[_REST_MAX], dt, rests,
         1.0 / kappa + k1 * k2,
-    )
+    )  # fmt: skip
     a = abs(w)
-    stick = 1.0 + a if e_rest > 0.0 else 0.0
+    stick = 1.0 + a if opts[_E_REST] > 0.0 else 0.0
     j = jn
     ps, os_, p2, o2 = _guard_states(phi, om, u_now, dt, Pb, eps, G)
-    if predict:
+    if opts[_PREDICT] != 0.0:
         phi, om = _predict(phi, om, u_now, dt, u_now, 0.5 * dt, P, eps, stick)
         j = jl
     r_stop = 1.0
-    if govern:
-        r_stop = stop_rate(
-            Rp, Ro, Ra, float(j) - lag / (0.5 * dt), 0.5 * dt, Pb, eps, u_brake, guard_tol
-        )
-    governed_now = True
-    sat = False
-    if idle:
-        u, _, _ = backstepping_law(phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, kappa, eps, e_rest, a)
-        if not govern or (-lim <= u <= lim and r_stop >= 1.0):
-            governed_now = False
-            sat = u > lim or u < -lim
-            if not govern:
-                uc = lim if u > lim else (-lim if u < -lim else u)
-                return uc, sat, u, e1, z2, V2, lag, r, w
-    if governed_now:
-        u, ok, r, lag = governed_law(
-            phi,
-            om,
-            float(j),
-            lag,
-            r,
-            Rp,
-            Ro,
-            Ra,
-            P,
-            k1,
-            k2,
-            kappa,
-            eps,
-            dt,
-            lim,
-            recovery,
-            e_rest,
-            r_stop,
-            a,
-        )
-        sat = not ok
+    if opts[_GOVERN] != 0.0:
+        x = float(j) - lag / (0.5 * dt)
+        r_stop = stop_rate(Rp, Ro, Ra, x, 0.5 * dt, Pb, eps, opts[_U_BRAKE], opts[_GUARD_TOL])
+    u, sat, r, lag = _governed_or_idle(phi, om, j, lag, r, Rp, Ro, Ra, P, k1, k2, opts, a, r_stop)
     uc = lim if u > lim else (-lim if u < -lim else u)
+    if opts[_GOVERN] == 0.0:
+        return uc, sat, u, e1, z2, V2, lag, r, w
     # the stop guard, governed or idle: the voltage lowered where the drive could not stop
     ug, g = stop_guard(
-        ps,
-        os_,
-        p2,
-        o2,
-        uc,
-        Rp,
-        Pb,
-        eps,
-        dt,
-        lim,
-        u_brake,
-        guard_tol,
-        GUARD_SPEED * eps,
-        guard_land,
-    )
+        ps, os_, p2, o2, uc, Rp, Pb, eps, dt, lim, opts[_U_BRAKE], opts[_GUARD_TOL],
+        GUARD_SPEED * eps, opts[_GUARD_LAND],
+    )  # fmt: skip
     if g:
         return ug, True, u, e1, z2, V2, lag, r, w
     return uc, sat, u, e1, z2, V2, lag, r, w
@@ -482,8 +428,13 @@ class Backstepping:
             raise ValueError(f"recovery must be > 0 1/s, got {recovery!r}")
         if not self.governor:
             self.name = "backstepping_clip"
+        self.options = np.array([float(self._option(k)) for k in KERNEL_OPTIONS])
 
         self.reset()
+
+    def _option(self, name):
+        """The value of one of :data:`KERNEL_OPTIONS`."""
+        return self.ref.j_end if name == "j_end" else getattr(self, name)
 
     def _set_gains(self, params, gains):
         """``k1, k2, kappa``: the given ones (``gains_given``), ``k1, k2`` scaled down where the
@@ -642,35 +593,9 @@ class Backstepping:
             self.r,
             self.w_rest,
         ) = _step_kernel(
-            phi,
-            om,
-            self.u,
-            jn,
-            jn + 3,
-            *ref.arrays,
-            self.P,
-            k1,
-            k2,
-            self.kappa,
-            self.omega_eps,
-            self.dt,
-            self.u_supply,
-            self.predict,
-            self.governor,
-            self.lag,
-            self.r,
-            self.recovery,
-            self.rest_deadband,
-            self.u_brake,
-            self.Pb,
-            self.guard_tol,
-            self._G,
-            self.guard_land,
-            self.w_rest,
-            self.rest_rate,
-            self.rest_max,
-            ref.j_end,
-        )
+            phi, om, self.u, jn, jn + 3, *ref.arrays, self.P, self.Pb, k1, k2, self.options,
+            self.lag, self.r, self.w_rest, self._G,
+        )  # fmt: skip
 
     def _step_off_grid(self, t, phi, om, k1, k2, at_rest):
         """The voltage of the next sample off the grid or past the table: the reference
