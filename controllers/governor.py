@@ -20,7 +20,7 @@ when the plant is weaker than the model and the error builds up, the path slows 
 the demand fits the supply, instead of clipping and catching up later.  The time it gave up
 is lost, not caught up (``lag = t - s`` only grows): the move ends later, at the target.
 ``recovery`` (1/s) bounds how fast ``r`` returns to 1 once the demand allows it, and the
-stopping look-ahead of :func:`controllers.backstepping.stop_rate` caps it where the reference
+stopping look-ahead of :func:`controllers.stopping.stop_rate` caps it where the reference
 could not stop at the target braking below the supply on the (adapted) model.
 
 **Inactive unless the demand would saturate.**  While ``lag == 0`` and ``r == 1`` the

@@ -1,8 +1,9 @@
 /* The backstepping tracking controller of the Dual Smart Drive as a co-simulation model.
  *
  * The same equations as the Python controller, each written in the arithmetic order of its
- * Python home (controllers/backstepping.py: Backstepping.step, _step_kernel, backstepping_law,
- * _predict, _rk2; sysid/kalman.py: EncoderKalman.step, predict_update, _fill_model;
+ * Python home (controllers/backstepping.py: Backstepping.step, _step_kernel; controllers/law.py:
+ * backstepping_law, _predict, _rk2; controllers/adaptation.py: adapt_step; controllers/
+ * governor.py, stopping.py; sysid/kalman.py: EncoderKalman.step, predict_update, _fill_model;
  * dsd_fmu/dynamics.py: terms_nb, through drive.h), so that fed the same readings it gives the
  * same voltages bit for bit (tests/test_controller_fmu.py: measured 0.0 V, tolerance 1e-9 V;
  * against Backstepping with its reference governor, idle or not):
@@ -119,7 +120,7 @@ static void terms(const Drive *m, double phi, double omega, double u, double *M,
     termsAt(m, phi, omega, u, 0.0, M, A, F);
 }
 
-/* The sign of the dry friction the law compensates (controllers.backstepping.friction_sign):
+/* The sign of the dry friction the law compensates (controllers.law.friction_sign):
  * tanh(omega/omega_eps) moving; at rest the rest of it, times 1 + w (the stiction margin),
  * in the direction the error asks for, outside the deadband |e1| <= e_rest; with a margin
  * (w > 0) a speed below omega_eps against that direction counts as rest. */
@@ -139,7 +140,7 @@ static double frictionSign(double om, double e1, double eps, double e_rest, doub
     return t;
 }
 
-/* The stiction margin at rest after one more reading (controllers.backstepping.rest_integral):
+/* The stiction margin at rest after one more reading (controllers.law.rest_integral):
  * grows by rest_rate dt while the reference rests (ref_rest), the error is outside the
  * deadband, the drive rests, the voltage held pushed toward the target with at least the
  * model's dry friction and that friction exceeds the linear feedback of one count; bounded by
@@ -164,7 +165,7 @@ static double restIntegral(const Drive *m, const ModelInstance *comp, double w, 
     return w;
 }
 
-/* Unsaturated eq. (21) in the finite form (controllers.backstepping.backstepping_law); a: the
+/* Unsaturated eq. (21) in the finite form (controllers.law.backstepping_law); a: the
  * stiction margin |w| at rest. */
 static double law(const Drive *m, const ModelInstance *comp, double phi, double om,
                   double phi_d, double om_d, double dom_d) {
@@ -203,7 +204,7 @@ static void rk2(const Drive *m, double *phi, double *om, double u, double h, dou
     *om = *om + h * a2;
 }
 
-/* Model state after h_a under u_a, then h_b under u_b (controllers.backstepping._predict). */
+/* Model state after h_a under u_a, then h_b under u_b (controllers.law._predict). */
 static void predict(const Drive *m, const ModelInstance *comp, double *phi, double *om,
                     double u_a, double h_a, double u_b, double h_b, double eps) {
     const double stick = R(rest_deadband) > 0.0 ? 1.0 + fabs(X(w_rest)) : 0.0;
@@ -525,7 +526,7 @@ static void adaptedDrive(const ModelInstance *comp, Drive *d) {
     d->m_ext = la * sj;
 }
 
-/* ---- the stopping look-ahead (controllers.backstepping: _stop_distance, stop_rate,
+/* ---- the stopping look-ahead (controllers.stopping: _stop_distance, stop_rate,
  * _overrun, stop_guard, _guard_states) ---- */
 #define GUARD_BISECTIONS 40  /* controllers.backstepping.GUARD_BISECTIONS */
 

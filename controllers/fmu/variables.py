@@ -66,7 +66,7 @@ INTERNAL = (
     *(f"S{k}" for k in range(29)),  # the estimator (controllers.adaptation.ADAPT_STATE)
     "g_phi",
     "g_om",
-    "w_rest",  # the stiction margin at rest (controllers.backstepping.rest_integral)
+    "w_rest",  # the stiction margin at rest (controllers.law.rest_integral)
     "noise_var",  # encoder noise at rest (Backstepping.noise_var, noisy) and the gains used
     "noisy",
     "k1_eff",
@@ -331,7 +331,7 @@ def controller_variables(
         "the governor's path speed ds/dt of the reference (1: the plan's own pace)",
         initial="calculated",
     )
-    # the stiction at rest (controllers.backstepping.friction_sign), last: as above
+    # the stiction at rest (controllers.law.friction_sign), last: as above
     add(
         "rest_deadband",
         "Real",
@@ -432,7 +432,7 @@ def controller_variables(
     ):
         kw = dict(min=lo, max=1 if type_ == "Integer" else BIG)
         add(name, type_, "parameter", "fixed", unit, desc, start=val, initial="exact", **kw)
-    # the stiction margin at rest (controllers.backstepping.rest_integral), last: as above
+    # the stiction margin at rest (controllers.law.rest_integral), last: as above
     add(
         "rest_rate",
         "Real",
