@@ -71,8 +71,26 @@ _LABELS = {
     "open_loop": "open loop (eq. 23)",
 }
 _SHORT = {"backstepping": "backstepping", "pd_ff": "PD + FF", "open_loop": "open loop"}
+#: Box-plot labels: a word a line, so five controllers fit under an axis a third wide.
+_BOX_LABELS = {
+    "backstepping": "back-\nstepping",
+    "backstepping_clip": "back-\nstepping\nclip",
+    "pd_ff": "PD + FF",
+    "pd_ff_gov": "PD + FF\ngov",
+    "open_loop": "open\nloop",
+}
 _REF = COLORS[5]  # the paper draws the desired values red and dotted
 _FEEDBACK = ("backstepping", "pd_ff")
+
+
+def _log_y(ax):
+    """A log y axis with its decades only: the minor ticks of a log axis cost about half a
+    figure's drawing (an artist each) and say nothing the gridded decades do not."""
+    from matplotlib.ticker import NullLocator
+
+    ax.set_yscale("log")
+    ax.yaxis.set_minor_locator(NullLocator())
+
 
 #: Every metric a table shows: key -> (header, unit).
 METRICS = {
@@ -322,6 +340,7 @@ def _figures(rr: RegimeRuns) -> list[str]:
     ax.axhspan(lo, floor, color="0.9", lw=0, zorder=0)
     ax.axhline(floor, color="0.35", ls="--", lw=0.9, label=f"quantisation floor {eng(floor, 3)}")
     ax.set_ylim(lo, max(top, floor) * 3)
+    _log_y(ax)
     ax.set_ylabel("V2 (log scale)")
     ax.set_title(f"Regime {rr.regime}: Lyapunov function V2 on the true state (x: saturated)")
     ax.legend(loc="upper right", ncols=2)
@@ -445,7 +464,7 @@ def _robustness_section(rob: pd.DataFrame, v: ValidationResult | None = None) ->
                 color=_COLORS.get(c),
                 label=label(c),
             )
-        ax.set_yscale("log")
+        _log_y(ax)
         ax.axhline(1.0, color="k", lw=0.9, ls="--", label="band: one count")
         ax.set_xticks(np.arange(len(cases)) + 0.4 - w / 2)
         ax.set_xticklabels(cases, rotation=20, ha="right")
@@ -534,8 +553,8 @@ def figure_monte_carlo(
                     alpha=0.9,
                 )
             ax.set_xticks(range(1, len(ctrls) + 1))
-            ax.set_xticklabels([_SHORT.get(c, c) for c in ctrls])
-            ax.set_yscale("log")
+            ax.set_xticklabels([_BOX_LABELS.get(c, c) for c in ctrls], fontsize=8)
+            _log_y(ax)
             if math.isfinite(band[col]):
                 ax.axhline(band[col], color="k", ls="--", lw=0.9)
             h, u = METRICS[col]
