@@ -59,7 +59,7 @@ def test_the_model_braking_at_the_plans_voltage_stops_at_the_plans_target(regime
     assert min(a, b) < at_supply < max(a, b)
 
 
-def test_a_twin_of_a_fixed_ratio_model_is_indistinguishable_until_the_switch():
+def test_a_twin_of_a_fixed_ratio_model_is_indistinguishable_until_the_switch(servo):
     """docs/control.md, issue 19: on a fixed-ratio drive the plant with the motor constant
     x0.92, the viscous friction raised by (1 - 0.92^2) k^2 / R and a link load along the move
     of 0.08 k u_max / R at the motor accelerates exactly like the model under u_max (the same
@@ -67,18 +67,9 @@ def test_a_twin_of_a_fixed_ratio_model_is_indistinguishable_until_the_switch():
     from the plan's switch state it stops past the target where the model stops short."""
     from controllers.planner import default_move
     from dsd_fmu.dynamics import terms_nb
-    from dsd_fmu.params import DriveParams, nominal
     from dsd_fmu.simulate import simulate
 
-    d = nominal().to_dict()
-    del d["geometry"]["lam"]
-    del d["link"]["regime2"]
-    d["geometry"].update(K_G=25.0, K_D=1.0)
-    d["motor"].update(J_M=1.1e-3, k_m=0.053, k_E=0.053, R_M=2.71, b_M=2.6e-4)
-    d["link"]["regime1"].update(J=1e-6, b=0.0, M_FR=0.26)
-    d["encoder"].update(ppr=1024, decoding=4)
-    d["experiment"].update(phi0=0.0, u_max=10.8, u_supply=12.0, sample_rate=100.0)
-    model = DriveParams.from_dict(d)
+    model = servo.with_values({"experiment.u_max": 10.8})
     traj = default_move(model, 1)
     s, k, R, b = 0.92, model.motor.k_m, model.motor.R_M, model.motor.b_M
     twin = model.with_values(

@@ -15,21 +15,12 @@ from controllers.closed_loop import PythonPlant, run_closed_loop
 from controllers.loads import LoadSpec
 from controllers.planner import default_move
 from dsd_fmu.dynamics import terms_nb
-from dsd_fmu.params import DriveParams, nominal
 
 
 @pytest.fixture(scope="module")
-def servo():
-    """A fixed-ratio servo like the Inteco rig's identified model, planned with 10 % headroom."""
-    d = nominal().to_dict()
-    del d["geometry"]["lam"]
-    del d["link"]["regime2"]
-    d["geometry"].update(K_G=25.0, K_D=1.0)
-    d["motor"].update(J_M=1.5e-3, k_m=0.053, k_E=0.053, R_M=2.71, b_M=2.46e-4)
-    d["link"]["regime1"].update(J=1e-6, b=0.0, M_FR=0.2877)
-    d["encoder"].update(ppr=1024, decoding=4)
-    d["experiment"].update(phi0=0.0, u_max=10.8, u_supply=12.0, sample_rate=100.0)
-    return DriveParams.from_dict(d)
+def servo10(servo):
+    """The fixed-ratio servo of ``conftest`` planned with 10 % headroom (10.8 of 12 V)."""
+    return servo.with_values({"experiment.u_max": 10.8})
 
 
 def test_solve4_equals_numpy():
@@ -41,7 +32,8 @@ def test_solve4_equals_numpy():
         np.testing.assert_allclose(_solve4(A, b), np.linalg.solve(A, b), rtol=1e-10)
 
 
-def test_load_reference_of_a_fixed_ratio_is_K_Mb_K_G_K_D(servo):
+def test_load_reference_of_a_fixed_ratio_is_K_Mb_K_G_K_D(servo10):
+    servo = servo10
     """1 V holds K_Mb x 1 V at the motor, K_G K_D times that at the link."""
     kmb = servo.motor.k_m / servo.motor.R_M
     want = kmb * servo.geometry.K_G * servo.geometry.K_D
@@ -57,13 +49,14 @@ def _constant_torque(P, m_ext, direction):
 
 
 @pytest.mark.parametrize("volts", [0.5, -0.5])
-def test_a_constant_load_is_learned(servo, volts):
+def test_a_constant_load_is_learned(servo10, volts):
     """A constant link load of 0.5 V holding voltage (against and along the move).  During a
     move in one direction a load and the dry friction act alike, so what the estimate must
     get right is their sum: within 15 % of the model's dry friction at the end of the move
     (the load is 85 % of it).  The drive then ends at least
     four times closer to the target 0.6 s after the move than without the estimator (against
     the move: within half a count)."""
+    servo = servo10
     tr = default_move(servo, 1)
     q = 2 * math.pi / servo.encoder.counts_per_rev
     load = LoadSpec("constant", volts, "V").bind(servo, tr)

@@ -237,23 +237,6 @@ def test_nominal_final_error_within_a_fifth_of_a_count(p, refs):
 # ---- a fixed-ratio drive at 100 Hz with dry friction (issue 12) ----
 
 
-@pytest.fixture(scope="module")
-def servo(p):
-    """A fixed-ratio servo like the Inteco rig's identified model (data/inteco): 25:1 gear,
-    100 Hz, 4096 counts per motor turn, dry friction 0.29 N m at the output (0.59 V)."""
-    from dsd_fmu.params import DriveParams
-
-    d = p.to_dict()
-    del d["geometry"]["lam"]
-    del d["link"]["regime2"]
-    d["geometry"].update(K_G=25.0, K_D=1.0)
-    d["motor"].update(J_M=1.5e-3, k_m=0.053, k_E=0.053, R_M=2.71, b_M=2.46e-4)
-    d["link"]["regime1"].update(J=1e-6, b=0.0, M_FR=0.2877)
-    d["encoder"].update(ppr=1024, decoding=4)
-    d["experiment"].update(phi0=0.0, u_max=12.0, u_supply=12.0, sample_rate=100.0)
-    return DriveParams.from_dict(d)
-
-
 def test_sampled_gains(p, servo):
     """At 1 kHz the gains are the rig's; at 100 Hz k1 = 50, k2 = 80 /s would make the sampled
     loop diverge (loop gain 2.4 on its own voltage): both are scaled to loop gain 0.5."""

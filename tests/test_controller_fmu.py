@@ -562,22 +562,6 @@ def test_adapted_model_and_stop_guard_equal_python(fmus, trajs, nominal, regime)
     assert np.array_equal(out["saturated"][:n].astype(bool), r.saturated[:n])
 
 
-@pytest.fixture(scope="module")
-def servo(nominal):
-    """A fixed-ratio servo at 100 Hz like the Inteco rig's identified model (data/inteco)."""
-    from dsd_fmu.params import DriveParams
-
-    d = nominal.to_dict()
-    del d["geometry"]["lam"]
-    del d["link"]["regime2"]
-    d["geometry"].update(K_G=25.0, K_D=1.0)
-    d["motor"].update(J_M=1.5e-3, k_m=0.053, k_E=0.053, R_M=2.71, b_M=2.46e-4)
-    d["link"]["regime1"].update(J=1e-6, b=0.0, M_FR=0.2877)
-    d["encoder"].update(ppr=1024, decoding=4)
-    d["experiment"].update(phi0=0.0, u_max=12.0, u_supply=12.0, sample_rate=100.0)
-    return DriveParams.from_dict(d)
-
-
 def test_fixed_ratio_servo_with_stiction_equals_python(servo, tmp_path):
     """100 Hz, dry friction: the sampled gains (scaled from k1 = 50, k2 = 80 /s), the stiction
     compensation at rest and the adapted model of the C controller give Python's voltages;
