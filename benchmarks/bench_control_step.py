@@ -22,7 +22,8 @@ import time
 
 import numpy as np
 
-from controllers.backstepping import Backstepping, backstepping_law, make_estimator
+from controllers.backstepping import Backstepping, make_estimator
+from controllers.law import backstepping_law
 from controllers.closed_loop import PythonPlant, run_closed_loop
 from controllers.pid import PDFeedForward
 from controllers.planner import plan

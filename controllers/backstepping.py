@@ -18,7 +18,7 @@ The controller is four modules: the law and the model it predicts with
 (:mod:`controllers.law`), the estimator of the plant's scales and load
 (:mod:`controllers.adaptation`), the governor (:mod:`controllers.governor`, its stopping
 look-ahead :mod:`controllers.stopping`), and this one, which holds their state and steps them
-once per sample (:class:`Backstepping`; the law's names are re-exported here).
+once per sample (:class:`Backstepping`).
 
 What the discrete controller adds to the law, and why:
 
@@ -99,14 +99,12 @@ from .adaptation import (
 )
 from .governor import DEFAULT_RECOVERY, governed_law, table_at
 from .law import (
-    MAX_LOOP_GAIN,
     REST_MAX,
     REST_RATE,
     _predict,
     backstepping_law,
     default_omega_eps,
     default_rest_deadband,
-    friction_sign,
     rest_integral,
     sampled_gains,
 )
@@ -124,19 +122,13 @@ _K_M, _R_M = IDX["motor.k_m"], IDX["motor.R_M"]  # kernel slots (compiled in)
 
 __all__ = [
     "Backstepping",
-    "backstepping_law",
-    "governed_law",
-    "default_omega_eps",
-    "default_rest_deadband",
-    "friction_sign",
-    "rest_integral",
-    "REST_RATE",
-    "REST_MAX",
-    "sampled_gains",
-    "MAX_LOOP_GAIN",
-    "make_estimator",
     "ReferenceTable",
+    "KERNEL_OPTIONS",
+    "make_estimator",
     "CONTROL_JERK_PSD",
+    "REST_NOISE_COUNTS",
+    "REST_GAIN",
+    "NOISE_TIME",
 ]
 
 

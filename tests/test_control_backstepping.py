@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from controllers.backstepping import Backstepping, backstepping_law, default_omega_eps
+from controllers.backstepping import Backstepping
+from controllers.law import backstepping_law, default_omega_eps
 from controllers.closed_loop import OpenLoop, PythonPlant, run_closed_loop
 from controllers.metrics import compute_metrics, v2_floor
 from controllers.planner import plan
@@ -205,7 +206,7 @@ def test_adapted_scales(p, refs, group, keys, k, want):
     """The least-squares estimate of ``alpha = s_k / s_J`` and ``beta = s_k^2 / s_J`` after
     its window (the acceleration from rest) is within 0.5 % of the plant's, and the
     controller's model is the plant's to that accuracy."""
-    from controllers.backstepping import ADAPT_STATE
+    from controllers.adaptation import ADAPT_STATE
 
     plant = p.with_values({key: p.get(key) * k for key in keys})
     c = Backstepping(p, refs[1])
@@ -240,7 +241,7 @@ def test_nominal_final_error_within_a_fifth_of_a_count(p, refs):
 def test_sampled_gains(p, servo):
     """At 1 kHz the gains are the rig's; at 100 Hz k1 = 50, k2 = 80 /s would make the sampled
     loop diverge (loop gain 2.4 on its own voltage): both are scaled to loop gain 0.5."""
-    from controllers.backstepping import MAX_LOOP_GAIN, sampled_gains
+    from controllers.law import MAX_LOOP_GAIN, sampled_gains
 
     assert sampled_gains(50.0, 80.0, 1.0, 1e-3) == (50.0, 80.0)
     k1, k2 = sampled_gains(50.0, 80.0, 1.0, 1e-2)
@@ -301,7 +302,7 @@ def test_the_stiction_margin_breaks_a_stuck_drive_away(servo):
     rest (an integral that grows while the drive is stuck, bounded) breaks it away: within
     one count 0.3 s after the move, no overshoot past one count, the margin within its
     bound."""
-    from controllers.backstepping import REST_MAX
+    from controllers.law import REST_MAX
     from controllers.planner import default_move
 
     tr = default_move(servo, 1)
@@ -327,7 +328,7 @@ def test_rest_integral_rules(servo):
     """Grows only at rest, outside the deadband, with the reference at rest and the voltage
     pushing with at least the model's stiction (net of its load estimate); bounded; reset in
     the deadband and on a sign change."""
-    from controllers.backstepping import rest_integral
+    from controllers.law import rest_integral
 
     P = servo.vector()
     q = 2 * math.pi / servo.encoder.counts_per_rev

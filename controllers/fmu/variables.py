@@ -179,7 +179,7 @@ def controller_variables(
             "k1",
             k1,
             "backstepping gain k1 (1/s; the rig's, scaled down where the sampled loop "
-            "would be unstable: controllers.backstepping.sampled_gains)",
+            "would be unstable: controllers.law.sampled_gains)",
         ),
         ("k2", k2, "backstepping gain k2 (1/s; scaled with k1)"),
         ("kappa", g.kappa, "backstepping weight kappa"),
