@@ -139,10 +139,17 @@ def _run(tree: Path, data: Path, mc, env, what) -> dict:
         wall = time.perf_counter() - t0
         r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-        stages = {
-            k: float(v)
-            for k, v in re.findall(r"<li>(\w+): ([0-9.]+) s</li>", (out / "index.html").read_text())
-        }
+        st = out / "timing.json"  # every stage, the index's own included (older trees: none)
+        stages = (
+            json.loads(st.read_text())
+            if st.is_file()
+            else {
+                k: float(v)
+                for k, v in re.findall(
+                    r"<li>(\w+): ([0-9.]+) s</li>", (out / "index.html").read_text()
+                )
+            }
+        )
         tf = out / "validation" / "timing.json"
         timing = json.loads(tf.read_text()) if tf.is_file() else {}
     print(f"  {what}: wall {wall:.1f} s, CPU {cpu:.1f} s, load average {load0:.2f} at start")

@@ -257,6 +257,7 @@ def run_pipeline(
         write_index(tmp / "index.html", model, truth, val, stage.finished(), inp, ident)
         stage.done("index")
         times = stage.total()
+        (tmp / "timing.json").write_text(json.dumps(times, indent=2))  # the index's time too
     say(f"done in {times['total']:.1f} s: {out}/index.html")
     return PipelineResult(ident, out / "identified.fmu", plans, val, times, out, inp)
 

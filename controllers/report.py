@@ -215,9 +215,23 @@ def _error_panels(axes, t, res, err, ylabel, band=None):
         )
 
 
+def _once(owner, key, build) -> str:
+    """``build()``, made once per ``owner`` and ``key``: the pipeline's index shows figures of
+    the report without drawing them again (a figure costs 0.15-0.6 s; the results are not
+    changed once reported)."""
+    memo = owner.__dict__.setdefault("_figures", {})
+    if key not in memo:
+        memo[key] = build()
+    return memo[key]
+
+
 def figure_tracking(rr: RegimeRuns, caption: str | None = None) -> str:
     """Fig. 8 of one regime as HTML: the rotor angle against the reference, then each
     controller's error in encoder counts on its own scale (grey: one count)."""
+    return _once(rr, ("tracking", caption), lambda: _figure_tracking(rr, caption))
+
+
+def _figure_tracking(rr: RegimeRuns, caption: str | None) -> str:
     res = rr.results
     any_r = next(iter(res.values()))
     t = any_r.t
@@ -529,6 +543,12 @@ def figure_monte_carlo(
     """The Monte-Carlo distribution as HTML: per regime the |final error|, the RMS rotor and
     link angle errors of every plant per controller (box and points, log scale), with the
     bands dashed."""
+    if v is None:
+        return _figure_monte_carlo(mc, v, caption)
+    return _once(v, ("monte_carlo", id(mc), caption), lambda: _figure_monte_carlo(mc, v, caption))
+
+
+def _figure_monte_carlo(mc: pd.DataFrame, v: ValidationResult | None, caption) -> str:
     regimes = sorted(mc["regime"].unique())
     fig, axes = new_figure(len(regimes), 3, size=(9.5, 3.5 * len(regimes)), squeeze=False)
     rng = np.random.default_rng(0)  # jitter of the points only

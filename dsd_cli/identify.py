@@ -53,7 +53,7 @@ def register(sub) -> None:
         "--starts", type=int, default=3, help="output-error starts against local minima (default 3)"
     )
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, renders=lambda a: a.report is not None)
 
 
 def run(args) -> int:

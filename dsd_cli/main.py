@@ -1,7 +1,9 @@
 """The ``dsd`` command: one console script, one subcommand module per package.
 
 Each module in ``COMMAND_MODULES`` has ``register(subparsers)`` that adds its subcommands and
-sets ``func`` to a callable ``func(args) -> int``.  Every command is a thin shell over the
+sets ``func`` to a callable ``func(args) -> int``; a command that writes report figures also
+sets ``renders`` (True, or a predicate of its arguments), and runs inside :func:`dsd_fmu.plotstyle.rendering` (its figures render in
+worker processes while it goes on).  Every command is a thin shell over the
 library (``dsd_fmu``, ``sysid``, ``controllers``): it parses arguments, calls one library
 function and prints or writes its result.  Any :class:`~dsd_fmu.errors.DsdError` the library
 raises is printed as one line ``dsd: error: ...`` with its exit code (2).  Nothing imports this
@@ -61,7 +63,13 @@ def main(argv=None) -> int:
     parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        renders = getattr(args, "renders", False)
+        if not (renders(args) if callable(renders) else renders):
+            return int(args.func(args) or 0)
+        from dsd_fmu.plotstyle import rendering  # a command that writes report figures
+
+        with rendering():
+            return int(args.func(args) or 0)
     except DsdError as e:
         print(f"dsd: error: {e}", file=sys.stderr)
         return getattr(e, "code", 2)

@@ -50,7 +50,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="Monte-Carlo / noise seed")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     add_arguments(p)
-    p.set_defaults(func=_pipeline)
+    p.set_defaults(func=_pipeline, renders=True)
 
 
 def _pipeline(args) -> int:

@@ -45,7 +45,7 @@ def register(sub) -> None:
     )
     q.add_argument("--quiet", action="store_true", help="no progress on stderr")
     add_arguments(q)
-    q.set_defaults(func=_sweep_identify)
+    q.set_defaults(func=_sweep_identify, renders=True)
 
 
 def _sweep_identify(args) -> int:

@@ -80,7 +80,7 @@ def register(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     add_arguments(p)
     p.add_argument("-o", "--output", metavar="DIR", required=True, help="output directory")
-    p.set_defaults(func=_validate)
+    p.set_defaults(func=_validate, renders=True)
 
 
 def _progress(quiet, total=None, prefix="validate"):

@@ -1,0 +1,96 @@
+"""Report figures rendered by worker processes (dsd_fmu.render): the same bytes as inline, a
+page never short of a figure, the index drawing no figure twice."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dsd_fmu import plotstyle, render
+
+
+def _figure(k: float = 1.0):
+    fig, ax = plotstyle.new_figure()
+    t = np.linspace(0.0, 1.0, 400)
+    ax.plot(t, np.sin(2 * np.pi * k * t), label=f"$\\omega$ = {k:g} (rad/s)")
+    ax.set_ylabel("φ − φ_d (counts)")
+    ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 4), useMathText=True)
+    ax.legend()
+    return fig
+
+
+def _page(n: int) -> str:
+    return plotstyle.page(
+        "t", [plotstyle.figure_html(_figure(k + 1), f"figure {k}") for k in range(n)]
+    )
+
+
+def test_a_page_rendered_by_workers_equals_the_inline_page():
+    inline = _page(3)
+    with plotstyle.rendering(workers=2) as r:
+        assert r is not None and r.workers == 2
+        pooled = _page(3)
+    assert "dsd-figure" not in pooled
+    assert pooled == inline
+
+
+def test_the_markers_stand_in_the_page_until_it_is_framed():
+    with plotstyle.rendering(workers=1) as r:
+        part = plotstyle.figure_html(_figure(), "caption")
+        assert part == "<!--dsd-figure 0-->"
+        assert render.resolve("a" + part + "b", lambda png, cap, alt, src: cap) == "acaptionb"
+        assert r.png(0)[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_dead_worker_leaves_its_figures_to_this_process():
+    inline = _page(2)
+    with plotstyle.rendering(workers=1) as r:
+        first = plotstyle.figure_html(_figure(1), "figure 0")
+        r.png(0)  # the worker is up and has rendered one
+        for p in list(r._pool._processes.values()):
+            p.kill()
+            p.join()
+        second = plotstyle.figure_html(_figure(2), "figure 1")
+        pooled = plotstyle.page("t", [first, second])
+    assert pooled == inline
+
+
+def test_no_workers_or_a_block_inside_a_block_render_inline(monkeypatch):
+    with plotstyle.rendering(workers=0) as r:
+        assert r is None and render.active() is None
+    with plotstyle.rendering(workers=1) as outer:
+        with plotstyle.rendering(workers=1) as inner:
+            assert inner is None and render.active() is outer
+    assert render.active() is None
+    monkeypatch.setenv("DSD_RENDER_WORKERS", "0")
+    assert render.default_workers() == 0
+    monkeypatch.setenv("DSD_RENDER_WORKERS", "two")
+    with pytest.raises(ValueError, match="DSD_RENDER_WORKERS.*'two'"):
+        render.default_workers()
+
+
+def test_the_layout_once_keeps_the_pixels_of_matplotlibs_own_savefig():
+    import io
+
+    fig = _figure()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=plotstyle.DPI, pil_kwargs={"compress_level": 3})
+    assert plotstyle.figure_png(_figure()) == buf.getvalue()
+    plotstyle.close_figure(fig)
+
+
+def test_the_index_shows_the_reports_figures_without_drawing_them_again(monkeypatch):
+    from controllers import report
+    from controllers.validation import validate
+    from dsd_fmu.params import nominal
+
+    v = validate(nominal(), monte_carlo=2, robustness=False, regimes=(1,), backend="python")
+    drawn = []
+    real = report.new_figure
+    monkeypatch.setattr(report, "new_figure", lambda *a, **k: drawn.append(1) or real(*a, **k))
+    rr = v.regimes[0]
+    a = report.figure_tracking(rr)
+    b = report.figure_monte_carlo(v.monte_carlo, v)
+    assert report.figure_tracking(rr) is a and report.figure_monte_carlo(v.monte_carlo, v) is b
+    assert len(drawn) == 2
+    assert report.figure_tracking(rr, caption="other") != a and len(drawn) == 3
