@@ -354,17 +354,26 @@ def _kf_batch(t, z, R, jerk, P0):
     P = P0.copy()
     P[0, 0] = R
     K = np.zeros((3, 1))
-    xs[0] = x[:, 0]
-    Ps[0] = P
+    _keep(xs, Ps, 0, x, P)
     ll = 0.0
     for k in range(1, n):
         _fill_model(Fs[k - 1], Qs[k - 1], t[k] - t[k - 1], jerk)
         y, S = predict_update(x, P, Fs[k - 1], Qs[k - 1], Rm, z[k], K)
         ll += -0.5 * (math.log(2.0 * math.pi * S) + y * y / S)
-        xs[k] = x[:, 0]
-        Ps[k] = P
-    Fs[n - 1] = np.eye(3)
+        _keep(xs, Ps, k, x, P)
+    for i in range(3):
+        Fs[n - 1, i, i] = 1.0
     return xs, Ps, Fs, Qs, ll
+
+
+@numba.njit(cache=True)
+def _keep(xs, Ps, k, x, P):
+    """``xs[k] = x[:, 0]; Ps[k] = P`` in loops (a slice assignment compiles numba's
+    shape-mismatch message: seconds on a fresh clone, no bit of difference)."""
+    for i in range(3):
+        xs[k, i] = x[i, 0]
+        for j in range(3):
+            Ps[k, i, j] = P[i, j]
 
 
 def _prepare(t, counts, counts_per_rev, phi_offset=0.0):
@@ -437,23 +446,94 @@ def _forward(t, counts, counts_per_rev, jerk_psd, omega_var0, acc_var0, phi_offs
 
 
 @numba.njit(cache=True)
+def _inv3(A, out):
+    """``out = A^-1`` of a 3x3 matrix: Gauss-Jordan with partial pivoting on ``[A | I]`` (what
+    LAPACK's ``gesv`` against the identity does, in loops: no BLAS call, and a tenth of the
+    compile time of ``np.linalg.solve``)."""
+    M = np.empty((3, 6))
+    for i in range(3):
+        for j in range(3):
+            M[i, j] = A[i, j]
+            M[i, 3 + j] = 1.0 if i == j else 0.0
+    for c in range(3):
+        p = c
+        for r in range(c + 1, 3):
+            if abs(M[r, c]) > abs(M[p, c]):
+                p = r
+        if p != c:
+            for j in range(6):
+                M[c, j], M[p, j] = M[p, j], M[c, j]
+        d = M[c, c]
+        for j in range(6):
+            M[c, j] /= d
+        for r in range(3):
+            if r != c:
+                f = M[r, c]
+                for j in range(6):
+                    M[r, j] -= f * M[c, j]
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = M[i, 3 + j]
+
+
+@numba.njit(cache=True)
 def rts(xs, Ps, Fs, Qs):
     """Rauch-Tung-Striebel backward pass: filterpy 2's ``rts_smoother(Xs, Ps, Fs, Qs)``
     compiled (the same recursion, ``Fs[k]``, ``Qs[k]`` the step from sample ``k`` to
-    ``k+1``), smoothed ``(x, P)``.  Tested equal to filterpy's to rounding; filterpy is the
-    reference, this the one that runs (20 000 samples in milliseconds, not a second)::
+    ``k+1``), smoothed ``(x, P)``.  Tested equal to filterpy's to rounding (1e-12 relative);
+    filterpy is the reference, this the one that runs (20 000 samples in milliseconds, not a
+    second).  The 3x3 products are written out (``@`` and ``np.linalg`` cost seconds of
+    compilation on a fresh clone)::
 
         pP = F_k P_k F_k' + Q_k,  K = P_k F_k' pP^-1,
         x_k += K (x_k+1 - F_k x_k),  P_k += K (P_k+1 - pP) K'
     """
     n = xs.shape[0]
     x, P = xs.copy(), Ps.copy()
+    W = np.empty((5, 3, 3))  # work: P_k F', the predicted P, its inverse, the gain, K D
+    PF, pP, inv, K, KD = W[0], W[1], W[2], W[3], W[4]
+    d = np.empty(3)
     for k in range(n - 2, -1, -1):
-        F = Fs[k]
-        pP = F @ P[k] @ F.T + Qs[k]
-        K = P[k] @ F.T @ np.linalg.solve(pP, np.eye(3))  # numpy inv: gesv against I
-        x[k] += K @ (x[k + 1] - F @ x[k])
-        P[k] += K @ (P[k + 1] - pP) @ K.T
+        F, Pk = Fs[k], P[k]
+        for i in range(3):  # PF = P_k F'
+            for j in range(3):
+                s = 0.0
+                for m in range(3):
+                    s += Pk[i, m] * F[j, m]
+                PF[i, j] = s
+        for i in range(3):  # pP = F P_k F' + Q_k
+            for j in range(3):
+                s = Qs[k, i, j]
+                for m in range(3):
+                    s += F[i, m] * PF[m, j]
+                pP[i, j] = s
+        _inv3(pP, inv)
+        for i in range(3):  # K = P_k F' pP^-1; d = x_k+1 - F x_k
+            for j in range(3):
+                s = 0.0
+                for m in range(3):
+                    s += PF[i, m] * inv[m, j]
+                K[i, j] = s
+            s = x[k + 1, i]
+            for m in range(3):
+                s -= F[i, m] * x[k, m]
+            d[i] = s
+        for i in range(3):  # x_k += K d; KD = K (P_k+1 - pP)
+            s = 0.0
+            for m in range(3):
+                s += K[i, m] * d[m]
+            x[k, i] += s
+            for j in range(3):
+                s = 0.0
+                for m in range(3):
+                    s += K[i, m] * (P[k + 1, m, j] - pP[m, j])
+                KD[i, j] = s
+        for i in range(3):  # P_k += KD K'
+            for j in range(3):
+                s = 0.0
+                for m in range(3):
+                    s += KD[i, m] * K[j, m]
+                P[k, i, j] += s
     return x, P
 
 

@@ -159,9 +159,12 @@ def test_filterpy_smoother_matches_own_rts_and_batch_least_squares(variable_dt):
 
 
 @pytest.mark.parametrize("variable_dt", [False, True])
-def test_compiled_rts_equals_filterpy_bit_for_bit(variable_dt):
-    """The smoother that runs (:func:`sysid.kalman.rts`, compiled) against filterpy's
-    ``rts_smoother`` on the same filtered states: the same numbers to the last bit."""
+def test_compiled_rts_equals_filterpy_to_rounding(variable_dt):
+    """The smoother that runs (:func:`sysid.kalman.rts`, compiled, its 3x3 algebra in loops)
+    against filterpy's ``rts_smoother`` (numpy's BLAS and LAPACK) on the same filtered states:
+    equal to rounding, each state to 1e-11 of its largest value, each covariance entry to 1e-8
+    of its largest (observed: 2e-12 and 1.5e-9; the predicted covariance is ill-conditioned,
+    its condition number about 1e12, so no bit-for-bit claim is made)."""
     from filterpy.kalman import rts_smoother
 
     from sysid.kalman import _forward, rts
@@ -170,7 +173,9 @@ def test_compiled_rts_equals_filterpy_bit_for_bit(variable_dt):
     _, (xs, Ps, Fs, Qs), _ = _forward(t, c, CPR, None, 1e2, 1e6)
     x_ref, P_ref, _, _ = rts_smoother(xs, Ps, Fs, Qs)
     x, P = rts(xs, Ps, Fs, Qs)
-    assert np.array_equal(x, x_ref) and np.array_equal(P, P_ref)
+    scale = np.abs(x_ref).max(axis=0)
+    assert np.all(np.abs(x - x_ref) <= 1e-11 * scale)
+    assert np.all(np.abs(P - P_ref) <= 1e-8 * np.abs(P_ref).max(axis=0))
     assert not np.array_equal(x, xs)  # the backward pass did change the filtered states
 
 
