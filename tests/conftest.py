@@ -17,6 +17,9 @@ from pathlib import Path
 # oversubscribe the cores, its idle threads spinning while they wait
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+# and report figures drawn inline, for the same reason (the cores are the test processes');
+# tests/test_render.py starts its own workers
+os.environ.setdefault("DSD_RENDER_WORKERS", "0")
 
 import pytest  # noqa: E402  (after the BLAS setting above)
 

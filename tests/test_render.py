@@ -94,3 +94,29 @@ def test_the_index_shows_the_reports_figures_without_drawing_them_again(monkeypa
     assert report.figure_tracking(rr) is a and report.figure_monte_carlo(v.monte_carlo, v) is b
     assert len(drawn) == 2
     assert report.figure_tracking(rr, caption="other") != a and len(drawn) == 3
+
+
+@pytest.mark.slow
+def test_dsd_identify_report_has_the_same_figures_with_workers_as_inline(tmp_path, monkeypatch):
+    """The command's path: ``dsd identify --report`` with two workers and inline, the same
+    PNGs in the page (its stage-time table differs) and in the held-out figure file."""
+    import re
+    from pathlib import Path
+
+    from dsd_cli.main import main
+
+    data = Path(__file__).resolve().parents[1] / "data"
+    pages = {}
+    for n in ("2", "0"):
+        monkeypatch.setenv("DSD_RENDER_WORKERS", n)
+        out = tmp_path / f"w{n}"
+        args = ["identify", "--rig", str(data / "rig.toml"), "-o", str(out / "id.toml")]
+        args += [str(data / "logs" / x) for x in ("run1_current.csv", "run2_nocurrent.csv")]
+        args += ["--validate", str(data / "logs" / "run3_validate.csv")]
+        assert main([*args, "--report", str(out / "report"), "--quiet"]) == 0
+        text = (out / "report" / "index.html").read_text()
+        assert "dsd-figure" not in text
+        pngs = re.findall(r'src="data:image/png;base64,([^"]+)"', text)
+        files = sorted((out / "report").glob("*.png"))
+        pages[n] = (pngs, [f.read_bytes() for f in files])
+    assert len(pages["2"][0]) >= 3 and pages["2"] == pages["0"]
