@@ -2,8 +2,8 @@
 the same numbers as the serial run, files travel as bytes, errors come back, nothing is left
 behind."""
 
-import atexit
 import json
+import multiprocessing.util
 import os
 import shutil
 import tempfile
@@ -67,7 +67,9 @@ def test_local_cluster_equals_serial_and_leaves_nothing(monkeypatch):
     # in it for the rest of the process (AF_UNIX paths are limited to 107 bytes, and
     # pytest-xdist's tmp_path is longer), removed at exit
     tmp = Path(tempfile.mkdtemp(prefix="dsd_t_"))
-    atexit.register(shutil.rmtree, tmp, True)
+    # removed after multiprocessing's own exit finalizer (priority -100) has removed its
+    # directory in it: an atexit hook runs first, and the finalizer then fails on a gone path
+    multiprocessing.util.Finalize(None, shutil.rmtree, args=(tmp, True), exitpriority=-200)
     monkeypatch.setattr(tempfile, "tempdir", str(tmp))
     p = nominal()
     kw = dict(regimes=(2,), backend="python", monte_carlo=3, robustness=False, seed=11)
