@@ -59,7 +59,7 @@ PLANT_VARS = ("u", "M_ext", "phi", "omega", "beta", "beta_dot", "i", "encoder")
 CONTROLLER_VARS = ("encoder", "u", "saturated", "phi_hat", "omega_hat", "V2", "lag")
 #: Validation's controllers the compiled loop runs (through the controller FMU, and the open
 #: loop as a voltage table); the others (PD + feed-forward) stay on the Python loop.
-COMPILED_CONTROLLERS = ("backstepping", "backstepping_clip", "open_loop")
+COMPILED_CONTROLLERS = ("backstepping", "backstepping_clip", "pd_ff", "pd_ff_gov", "open_loop")
 _N_COLS = 11
 
 
@@ -189,9 +189,8 @@ def controller_fmu(model, trajectory, cc: str | None = None) -> Path:
     one builds anew."""
     from dsd_fmu.fmu.build import C_DIR
 
-    from .backstepping import ReferenceTable
-    from .fmu import MODEL_C, build_controller
-    from .fmu.variables import controller_variables, reference_header
+    from .fmu import MODEL_C, build_controller, reference_source
+    from .fmu.variables import controller_variables
 
     dt = 1.0 / model.experiment.sample_rate
     h = hashlib.sha256()
@@ -200,7 +199,7 @@ def controller_fmu(model, trajectory, cc: str | None = None) -> Path:
         h.update(hashlib.sha256(b).digest())
 
     add(repr(controller_variables(model)).encode())
-    add(reference_header(ReferenceTable(trajectory, dt), dt).encode())
+    add(reference_source(trajectory, dt).encode())
     for f in [MODEL_C, *sorted(C_DIR.iterdir())]:
         if f.suffix in (".c", ".h"):
             add(f.name.encode() + f.read_bytes())
@@ -401,6 +400,8 @@ def run_compiled(
             raise UserError(f"an FMU refused the start values of {what}: {msg}")
         raise RuntimeError(f"compiled closed loop: {msg}")
     cols = out[:, :10]
+    if controller is not None and int(start.get("law", 0)) == 1:
+        cols[:, 9] = np.nan  # PD + feed-forward has no Lyapunov function (as run_closed_loop)
     res = closed_loop_result(
         name or ("open_loop" if controller is None else "backstepping"),
         "fmu",

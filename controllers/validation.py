@@ -3,7 +3,8 @@
 * **tasks**: :func:`plan_regimes` (the plans, given or planned once), :func:`robustness_cases`,
   :func:`monte_carlo_plants` and :func:`campaign_tasks` (one task per run, each with its seed);
 * **run**: :func:`validate` co-simulates each controller (backstepping, PD + feed-forward,
-  open loop) against the plant FMU through FMPy's slave API at the control rate, nominal runs
+  open loop) against the plant FMU at the control rate (the controller FMU and the plant FMU
+  stepped by the compiled master, or FMPy's slave API with the Python controllers), nominal runs
   here and the robustness and Monte-Carlo runs on a :class:`controllers.campaign.Campaign` (a
   local Dask cluster, a distributed one, or serial: every option gives the same numbers);
 * **write**: :func:`write_validation` writes ``DIR/report.html``, ``DIR/metrics.json`` and the
@@ -232,8 +233,9 @@ def _one_run(
     """
     if plants.compiled(name, regime):
         return _compiled_run(
-            plants, name, model, plant_params, traj, rng, encoder_noise, load, settle, regime
-        )
+            plants, name, model, plant_params, traj, tuning, rng, encoder_noise, load, settle,
+            regime,
+        )  # fmt: skip
     state = None if rng is None else rng.bit_generator.state
     lag = 0.0
     for _ in range(2):
@@ -263,11 +265,22 @@ def _one_run(
     return r
 
 
+def _compiled_start(name, model, regime, tuning) -> dict:
+    """The controller FMU's start values that make it controller ``name``: backstepping by
+    default, ``governor = 0`` without the governor, ``law = 1`` and the tuned gains for PD +
+    feed-forward (tuned here when ``tuning`` is None, as :class:`PDFeedForward` does)."""
+    if name.startswith("backstepping"):
+        return {} if name == "backstepping" else {"governor": 0}
+    if tuning is None:
+        tuning = tune_pd(model, regime, 1.0 / model.experiment.sample_rate)
+    return {"law": 1, "Kp": tuning.Kp, "Kd": tuning.Kd, "governor": int(name == "pd_ff_gov")}
+
+
 def _compiled_run(
-    plants, name, model, plant_params, traj, rng, encoder_noise, load, settle, regime
+    plants, name, model, plant_params, traj, tuning, rng, encoder_noise, load, settle, regime
 ):
-    """:func:`_one_run` through the compiled loop: the controller FMU of ``regime``
-    (``governor = 0`` for ``backstepping_clip``) or the open-loop voltage table, the same
+    """:func:`_one_run` through the compiled loop: the controller FMU of ``regime`` set to
+    controller ``name`` (:func:`_compiled_start`) or the open-loop voltage table, the same
     noise draws, load and repeat of a governed run that gave up time."""
     from .compiled_loop import link_load, run_compiled
 
@@ -278,9 +291,9 @@ def _compiled_run(
     else:
         kw = {
             "controller": plants.controllers[regime],
-            "controller_start": {} if name == "backstepping" else {"governor": 0},
+            "controller_start": _compiled_start(name, model, regime, tuning),
         }
-    governed = name == "backstepping"
+    governed = name in ("backstepping", "pd_ff_gov")
     state = None if rng is None else rng.bit_generator.state
     lag = 0.0
     for _ in range(2):
@@ -614,8 +627,9 @@ def validate(
     progress : callable ``progress(message)`` per run, or None.
     headroom : planned headroom, the fraction of the supply left to the feedback (default:
         ``experiment.u_max`` of ``model``; ignored for given ``trajectories``).
-    loop : ``"compiled"`` (default): with the FMU back-end, backstepping (with and without
-        its governor) and the open loop run as the controller FMU of each regime's plan
+    loop : ``"compiled"`` (default): with the FMU back-end, backstepping and PD +
+        feed-forward (each with and without its governor) and the open loop run as the
+        controller FMU of each regime's plan
         (built here) against the plant FMU, both stepped in C
         (:mod:`controllers.compiled_loop`); ``"fmpy"``: every run stepped from Python
         through FMPy (the reference: the same numbers).
@@ -712,8 +726,9 @@ def validate(
             if backend != "fmu"
             else "FMU via FMPy FMI 2 slave API"
             if loop == "fmpy"
-            else "FMU (FMI 2): backstepping and open loop with the controller FMU, both "
-            "stepped by the compiled master; PD + feed-forward via FMPy's slave API"
+            else "FMU (FMI 2): every controller as the controller FMU (backstepping, PD + "
+            "feed-forward with law = 1) or the open loop's table, with the plant FMU "
+            "stepped by the compiled master"
         ),
         regimes=runs,
         robustness=rob,

@@ -24,9 +24,9 @@ def register(sub) -> None:
         help="co-simulate the controllers against the plant FMU, write a report",
         description="Plan the paper's time-optimal moves on the controller model, co-simulate "
         "backstepping, PD + feed-forward and the open-loop bang-bang against the "
-        "plant FMU (1 kHz, encoder counts; backstepping and the open loop as the "
-        "controller FMU stepped with the plant FMU by a compiled master, PD + "
-        "feed-forward through FMPy's slave API), and write DIR/report.html, "
+        "plant FMU (1 kHz, encoder counts; each controller as the controller FMU, "
+        "the open loop as its voltage table, stepped with the plant FMU by a compiled "
+        "master), and write DIR/report.html, "
         "DIR/metrics.json, DIR/logs/*.csv and DIR/timing.json.",
     )
     p.add_argument(

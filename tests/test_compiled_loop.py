@@ -1,9 +1,9 @@
 """The compiled closed loop (:mod:`controllers.compiled_loop`: the plant FMU and the controller
 FMU stepped by the C master) against the reference, the FMPy-stepped loop of
 :func:`controllers.closed_loop.run_closed_loop` with the Python controller
-(:class:`controllers.backstepping.Backstepping`) on the same plant FMU: equal to 1e-12 rad on
-every robustness case of ``dsd validate`` (parameters +-20 %, encoder noise, load step), with
-and without the governor, and the open loop; the link load forms of the master against the
+(:class:`controllers.backstepping.Backstepping`, :class:`controllers.pid.PDFeedForward`) on the
+same plant FMU: equal to 1e-12 rad on every robustness case of ``dsd validate`` (parameters
++-20 %, encoder noise, loads), with and without the governor, and the open loop; the link load forms of the master against the
 Python loop; the errors."""
 
 from __future__ import annotations
@@ -52,7 +52,9 @@ def _close(a, b):
 
 
 @pytest.mark.parametrize("regime", [1, 2])
-@pytest.mark.parametrize("name", ["backstepping", "backstepping_clip", "open_loop"])
+@pytest.mark.parametrize(
+    "name", ["backstepping", "backstepping_clip", "pd_ff", "pd_ff_gov", "open_loop"]
+)
 def test_every_robustness_case_equals_the_fmpy_loop(images, nominal, regime, name):
     plant, ctls, trajs = images
     traj = trajs[regime]
@@ -75,7 +77,7 @@ def test_every_robustness_case_equals_the_fmpy_loop(images, nominal, regime, nam
             lags.append(a.meta["governor_lag"])
         # the run really moved the drive to the target's neighbourhood
         assert abs(b.phi[-1] - traj.meta["phi_final"]) < 0.05 or name == "open_loop"
-    if name == "backstepping" and regime == 1:
+    if name in ("backstepping", "pd_ff_gov") and regime == 1:
         assert max(lags) > 0.0  # a case where the governor gave up time (the run repeated)
 
 

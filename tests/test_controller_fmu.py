@@ -680,3 +680,79 @@ class MarginLog:
 
     def __getattr__(self, name):
         return getattr(self.controller, name)
+
+
+def _pd_loop(params, plant_params, traj, regime, governor, noise=0.0):
+    from controllers.pid import PDFeedForward, tune_pd
+
+    tuning = tune_pd(params, regime, DT)
+    c = PDFeedForward(params, traj, tuning=tuning, governor=governor)
+    lags = []
+    step = c.step
+
+    def logged(t, counts):  # the governor's lag after each reading
+        u = step(t, counts)
+        lags.append(c.lag)
+        return u
+
+    c.step = logged
+    r = run_closed_loop(
+        c,
+        PythonPlant(plant_params),
+        traj,
+        params,
+        encoder_noise=noise,
+        rng=np.random.default_rng(3),
+    )
+    start = {"law": 1, "Kp": tuning.Kp, "Kd": tuning.Kd, "governor": int(governor)}
+    return r, np.asarray(lags), start
+
+
+@pytest.mark.parametrize("regime", [1, 2])
+def test_pd_feed_forward_law_equals_python(fmus, trajs, nominal, regime):
+    """law = 1: the FMU gives PDFeedForward's voltages and estimates on its own readings
+    (nominal plant, governor idle) and on a noisy mismatched plant without the governor."""
+    r, lags, start = _pd_loop(nominal, nominal, trajs[regime], regime, governor=True)
+    out = drive_fmu(fmus[regime], r.encoder, start)
+    n = len(r.u) - 1
+    assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
+    assert np.max(np.abs(out["phi_hat"][1 : n + 1] - r.phi_hat[:n])) <= 1e-12
+    assert not lags.any() and abs(r.phi[-1] - trajs[regime].meta["phi_final"]) < 0.01
+    # PD, not backstepping: the FMU's own law gives other voltages on the same readings
+    assert np.max(np.abs(drive_fmu(fmus[regime], r.encoder)["u"][:n] - r.u[:n])) > 0.01
+    plant = nominal.with_values({"motor.J_M": 1.3 * nominal.motor.J_M})
+    r, _, start = _pd_loop(nominal, plant, trajs[regime], regime, governor=False, noise=2.0)
+    noise = np.rint(np.random.default_rng(3).normal(0.0, 2.0, len(r.encoder))).astype(np.int64)
+    out = drive_fmu(fmus[regime], r.encoder + noise, start)
+    assert r.saturated.any()
+    assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
+    assert np.array_equal(out["saturated"][:n].astype(bool), r.saturated[:n])
+
+
+@pytest.mark.parametrize("regime", [1, 2])
+def test_pd_feed_forward_governed_equals_python(fmus, trajs, nominal, regime):
+    """law = 1 with the governor engaged (motor constant -20 %: the demand exceeds the
+    supply): Python's voltages, saturation flags and lag."""
+    plant = nominal.with_values(
+        {"motor.k_m": 0.8 * nominal.motor.k_m, "motor.k_E": 0.8 * nominal.motor.k_E}
+    )
+    r, lags, start = _pd_loop(nominal, plant, trajs[regime], regime, governor=True)
+    assert lags[-1] > 0.01
+    s = open_slave(fmus[regime], start)
+    k0 = int(round(s.get_real(["t_start"])[0] / DT))
+    got = {"u": [], "lag": [], "saturated": []}
+    n = len(r.u) - 1
+    try:
+        for j in range(n + k0 - 1):
+            set_int(s, "encoder", r.encoder[max(j - k0, 0)])
+            s.fmu.doStep(currentCommunicationPoint=j * DT, communicationStepSize=DT)
+            u, lag = s.get_real(["u", "lag"])
+            got["u"].append(u)
+            got["lag"].append(lag)
+            got["saturated"].append(s.get_int(["saturated"])[0])
+    finally:
+        s.close()
+    got = {k: np.asarray(v[k0 - 1 :]) for k, v in got.items()}
+    assert np.max(np.abs(got["u"][:n] - r.u[:n])) <= TOL_V
+    assert np.array_equal(got["saturated"][:n].astype(bool), r.saturated[:n])
+    np.testing.assert_allclose(got["lag"][1:n], lags[: n - 1], rtol=0, atol=1e-15)

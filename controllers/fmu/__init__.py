@@ -1,4 +1,5 @@
-"""The backstepping controller as a second native FMU (FMI 2.0 or 3.0, co-simulation only).
+"""The backstepping controller (or PD + feed-forward) as a second native FMU (FMI 2.0 or 3.0,
+co-simulation only).
 
 ``build_controller(params, output_path, regime=1, fmi_version=2)`` plans the reference with
 :func:`controllers.planner.plan` (or takes a given :class:`~controllers.trajectory.Trajectory`),
@@ -11,9 +12,9 @@ and diagnostics (``phi_hat``, ``omega_hat``, ``phi_d``, ``omega_d``, ``e1``, ``z
 rest ``rest_deadband``, the adapted model and load ``adapt``, ``adapt_prior``,
 ``adapt_prior_friction``, ``adapt_prior_load``, ``adapt_load_ref``, ``adapt_min``,
 ``adapt_max``: :mod:`controllers.adaptation`; the stopping look-ahead ``u_brake``,
-``guard_tol``, ``guard_land``, ``guard_speed``: :mod:`controllers.backstepping`).  A sampled
-component: any
-master step is accepted (the instants inside a step run with the input held at the step's
+``guard_tol``, ``guard_land``, ``guard_speed``: :mod:`controllers.backstepping`; ``law = 1``
+with ``Kp``, ``Kd``: PD + feed-forward instead, as :class:`controllers.pid.PDFeedForward`).  A
+sampled component: any master step is accepted (the instants inside a step run with the input held at the step's
 start); see ``docs/fmu.md`` for the timing.
 
 Examples
@@ -61,6 +62,7 @@ __all__ = [
     "controller_description",
     "DEFAULT_T_START_SAMPLES",
     "SETTLE",
+    "reference_source",
 ]
 
 MODEL_C = Path(__file__).with_name("model.c")
@@ -185,6 +187,15 @@ rest); u = 0 V before t_start.</p>
 """
 
 
+def reference_source(trajectory, dt: float) -> str:
+    """``reference.h`` of ``trajectory`` at sample time ``dt``: the reference as
+    :class:`controllers.backstepping.ReferenceTable` samples it, the feed-forward as
+    :class:`controllers.pid.PDFeedForward` does (from reference time 0)."""
+    from ..closed_loop import sample_means
+
+    return reference_header(ReferenceTable(trajectory, dt), dt, sample_means(trajectory, dt))
+
+
 def build_controller(
     params: DriveParams,
     output_path,
@@ -229,7 +240,7 @@ def build_controller(
     dt = 1.0 / params.experiment.sample_rate
     vs = controller_variables(params, t_start=t_start)
     t0 = next(v for v in vs if v.name == "t_start").start
-    ref_h = reference_header(ReferenceTable(trajectory, dt), dt)
+    ref_h = reference_source(trajectory, dt)
     v = fmi_version
     ms = ModelSources(
         CONTROLLER_IDENTIFIER,

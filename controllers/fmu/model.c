@@ -609,9 +609,91 @@ static double stopGuard(const Drive *m, const ModelInstance *comp, double phi, d
     return lo;
 }
 
+/* ---- the second law, law = 1: PD + feed-forward (controllers.pid.PDFeedForward), in its
+ * arithmetic order ----
+ * u = u_ff + Kp (phi_d - phi) + Kd (omega_d - omega) on the Kalman estimate, the reference at
+ * the reading, u_ff the mean planned voltage over the sample the voltage is held; governed,
+ * the model inverted along the governed reference (the planned voltage holds only at the
+ * plan's speed) and the path speed from the quadratic demand. */
+static double pdLaw(const ModelInstance *comp, double phi, double om, long j_meas,
+                    long j_apply) {
+    const int jj = refIndex(2 * j_meas);
+    const double ff = j_apply >= 0 && j_apply < REF_NU ? REF_U[j_apply] : 0.0;
+    return ff + R(Kp) * (REF_PHI[jj] - phi) + R(Kd) * (REF_OMEGA[jj] - om);
+}
+
+static double pdGovernedLaw(const Drive *m, ModelInstance *comp, double phi, double om,
+                            long j, int *ok) {
+    const double dt = SAMPLE_PERIOD, h = 0.5 * dt, r_prev = X(path_speed), lim = R(u_supply);
+    const double x = ((double)j * dt) / h - X(lag) / h;
+    double pd, od, ad, pa, oa, aa, M, A1, F, Mm, Am, Fm;
+    govTableAt(x, h, &pd, &od, &ad);
+    const double fb = R(Kp) * (pd - phi) + R(Kd) * (r_prev * od - om);
+    govTableAt(x + 3.0, h, &pa, &oa, &aa);     /* t + 1.5 dt on the path */
+    terms(m, pa, oa, 0.0, &M, &A1, &F);
+    terms(m, pa, -oa, 0.0, &Mm, &Am, &Fm);
+    const double lin = 0.5 * (A1 - Am), quad = 0.5 * (A1 + Am);
+    const double s = tanh(oa / R(omega_eps));
+    const double Kb = m->K_Mb;
+    const double a2 = (M * aa - quad) / Kb;
+    const double a1 = (M * oa / dt - lin) / Kb;
+    const double a0 = (-M * r_prev * oa / dt + F * s) / Kb + fb;
+    const double rc = r_prev + R(recovery) * dt;
+    const double r = govMaxFeasibleRate(a2, a1, a0, lim, rc < 1.0 ? rc : 1.0, ok);
+    const double u = (a2 * r + a1) * r + a0;
+    X(path_speed) = r;
+    X(lag) = X(lag) + (1.0 - r) * dt;
+    return u;
+}
+
+/* One sample of PDFeedForward.step at reference time j * dt with reading c. */
+static void samplePD(ModelInstance *comp, long j, int32_t c) {
+    const double dt = SAMPLE_PERIOD, lim = R(u_supply);
+    const int first = X(started) == 0.0;
+    double phi, om;
+    int sat, ok;
+    kalman(comp, c, dt, &phi, &om);
+    R(phi_hat) = phi;
+    R(omega_hat) = om;
+    if (first) {
+        X(u_now) = clip(pdLaw(comp, phi, om, j, j), lim, &sat);
+        X(sat_now) = sat;
+    } else {
+        X(u_now) = X(u_next);
+        X(sat_now) = X(sat_next);
+    }
+    double pd, od;
+    govReferenceNow(comp, refIndex(2 * j), &pd, &od);
+    R(phi_d) = pd;
+    R(omega_d) = od;
+    R(e1) = phi - pd;
+    R(z2) = 0.0;                                /* no Lyapunov function: 0, as V2 */
+    R(V2) = 0.0;
+    int done = 0;
+    if (X(lag) == 0.0 && X(path_speed) == 1.0) {
+        const double uu = pdLaw(comp, phi, om, j, j + 1);
+        R(u_unsat) = uu;
+        X(u_next) = clip(uu, lim, &sat);
+        X(sat_next) = sat;
+        done = !(I(governor) && sat);
+    }
+    if (!done) {
+        const double uu = pdGovernedLaw(&driveCache(comp)->d, comp, phi, om, j, &ok);
+        R(u_unsat) = uu;
+        X(u_next) = clip(uu, lim, &sat);
+        X(sat_next) = !ok;
+    }
+    R(lag) = X(lag);
+    R(path_speed) = X(path_speed);
+}
+
 /* One sample of Backstepping.step at reference time tau = j * dt (j >= 0) with reading c:
  * returns through the outputs the voltage computed for the next sample. */
 static void sample(ModelInstance *comp, long j, int32_t c) {
+    if (I(law) == 1) {
+        samplePD(comp, j, c);
+        return;
+    }
     const Drive *m0 = &driveCache(comp)->d;
     const double dt = SAMPLE_PERIOD, h = 0.5 * dt;
     const double eps = R(omega_eps), kappa = R(kappa), lim = R(u_supply);

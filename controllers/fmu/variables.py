@@ -490,6 +490,36 @@ def controller_variables(
             max=BIG,
             initial="exact",
         )
+    # the second law (controllers.pid.PDFeedForward), last: as above
+    add(
+        "law",
+        "Integer",
+        "parameter",
+        "fixed",
+        None,
+        "0: backstepping; 1: PD + feed-forward (Kp, Kd on the Kalman estimate plus the planned "
+        "voltage; governor as above, without the stopping look-ahead), as controllers.pid",
+        start=0,
+        min=0,
+        max=1,
+        initial="exact",
+    )
+    for name, unit, desc in (
+        ("Kp", "V/rad", "PD + feed-forward: proportional gain (dsd validate sets tune_pd's)"),
+        ("Kd", "V.s/rad", "PD + feed-forward: derivative gain (dsd validate sets tune_pd's)"),
+    ):
+        add(
+            name,
+            "Real",
+            "parameter",
+            "tunable",
+            unit,
+            desc,
+            start=0.0,
+            min=0.0,
+            max=BIG,
+            initial="exact",
+        )
     return tuple(rows)
 
 
@@ -532,9 +562,11 @@ def _c_list(xs) -> str:
     return "\n".join(out)
 
 
-def reference_header(table, sample_period: float) -> str:
+def reference_header(table, sample_period: float, feed_forward) -> str:
     """``reference.h``: the arrays of a :class:`controllers.backstepping.ReferenceTable`
-    (phi_d, omega_d and the central mean acceleration on the grid ``j * sample_period / 2``)."""
+    (phi_d, omega_d and the central mean acceleration on the grid ``j * sample_period / 2``)
+    and the PD's feed-forward, the mean planned voltage per sample
+    (:func:`controllers.closed_loop.sample_means`, zero after its end)."""
     phi, om, acc = table.arrays
     n = len(phi)
     return "\n".join(
@@ -558,6 +590,11 @@ def reference_header(table, sample_period: float) -> str:
             "};",
             "static const double REF_ACC[REF_N] = {",
             _c_list(acc),
+            "};",
+            "/* mean planned voltage over sample k = 0..REF_NU-1 (PD + feed-forward) */",
+            f"#define REF_NU {len(feed_forward)}",
+            "static const double REF_U[REF_NU] = {",
+            _c_list(feed_forward),
             "};",
             "",
             "#endif",
