@@ -32,6 +32,7 @@ import math
 import numpy as np
 import pandas as pd
 
+from dsd_fmu import render
 from dsd_fmu.io import atomic_write_text
 from dsd_fmu.plotstyle import (
     COLORS,
@@ -217,12 +218,22 @@ def _error_panels(axes, t, res, err, ylabel, band=None):
 
 def _once(owner, key, build) -> str:
     """``build()``, made once per ``owner`` and ``key``: the pipeline's index shows figures of
-    the report without drawing them again (a figure costs 0.15-0.6 s; the results are not
-    changed once reported)."""
+    the report without drawing them again, and :func:`regime_figures` can start a regime's
+    figures as soon as its runs are done (a figure costs 0.15-0.6 s; the results are not
+    changed once reported).  Made in a :func:`dsd_fmu.plotstyle.rendering` block, the HTML
+    holds that block's markers: it is reused only inside the same block."""
+    token = getattr(render.active(), "token", None)
     memo = owner.__dict__.setdefault("_figures", {})
-    if key not in memo:
-        memo[key] = build()
-    return memo[key]
+    if key not in memo or memo[key][0] != token:
+        memo[key] = (token, build())
+    return memo[key][1]
+
+
+def regime_figures(rr: RegimeRuns) -> list[str]:
+    """The figures of one regime's nominal runs as HTML (Figs. 8-11, beta(t), V2): made once
+    (:func:`_once`); :func:`controllers.validate` starts them right after the nominal runs
+    when workers draw them, so they render while the campaign runs."""
+    return _once(rr, ("regime",), lambda: _figures(rr))
 
 
 def figure_tracking(rr: RegimeRuns, caption: str | None = None) -> str:
@@ -885,7 +896,7 @@ def render_html(v: ValidationResult) -> str:
                 f"{t.gain_margin_db:.3g} dB at {t.w_phase_crossover:.4g} rad/s, phase "
                 f"margin {t.phase_margin_deg:.3g} deg at {t.w_gain_crossover:.4g} rad/s.</p>"
             )
-        h.extend(_figures(rr))
+        h.extend(regime_figures(rr))
     if v.robustness is not None and len(v.robustness):
         h.append(_robustness_section(v.robustness, v))
     if v.monte_carlo is not None and len(v.monte_carlo):

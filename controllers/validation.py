@@ -24,6 +24,7 @@ import pandas as pd
 
 from dsd_fmu.errors import BuildError, ParamError, UserError
 from dsd_fmu.fmu import build_fmu
+from dsd_fmu import render
 from dsd_fmu.fmu.variables import params_from_values
 from dsd_fmu.io import atomic_dir
 from dsd_fmu.params import POSITIVE_FLOOR, DriveParams
@@ -36,7 +37,7 @@ from .loads import parse as parse_load
 from .metrics import compute_metrics
 from .pid import PDFeedForward, tune_pd
 from .planner import PlanningError, headroom_warning, plan, plan_moves
-from .report import write_report
+from .report import regime_figures, write_report
 from .results import MC_COV_CASE, MC_COV_SOURCE, RegimeRuns, ValidationResult, band_settle
 from .trajectory import Trajectory
 
@@ -685,6 +686,10 @@ def validate(
             plants = _Plants(backend, image, controllers)
             runs = nominal_runs(plants, model, plant, trajs, tunings, say)
             clock.lap("nominal")
+            if render.active() is not None:  # workers draw the nominal figures meanwhile
+                for rr in runs:
+                    regime_figures(rr)
+                clock.lap("figures")
             # robustness and Monte-Carlo runs: independent tasks on the campaign (seeds fixed
             # per task: the result does not depend on the order or the number of workers)
             tasks = campaign_tasks(

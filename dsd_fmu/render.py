@@ -77,15 +77,19 @@ class Renderer:
     Attributes
     ----------
     figures : per marker number, ``[future, pickle, caption, alt, src]``.
+    token : a name of this renderer, unique (an HTML memo made in its block is its own).
     """
 
     def __init__(self, workers: int, draw, warm=None):
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
+        import uuid
+
         self.workers = int(workers)
         self.draw = draw
         self.figures = []
+        self.token = uuid.uuid4().hex  # names this renderer's markers (a memo can check it)
         self._pool = ProcessPoolExecutor(
             self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=warm
         )

@@ -120,3 +120,26 @@ def test_dsd_identify_report_has_the_same_figures_with_workers_as_inline(tmp_pat
         files = sorted((out / "report").glob("*.png"))
         pages[n] = (pngs, [f.read_bytes() for f in files])
     assert len(pages["2"][0]) >= 3 and pages["2"] == pages["0"]
+
+
+def test_a_figure_made_in_a_block_is_not_reused_outside_it():
+    """The memo of a report figure holds the markers of the block it was made in: outside
+    that block (a result kept and written again) the figure is drawn anew."""
+    from controllers import report
+
+    class Owner:  # any object with a __dict__, as RegimeRuns and ValidationResult
+        pass
+
+    owner, built = Owner(), []
+
+    def build():
+        built.append(1)
+        return plotstyle.figure_html(_figure(), "memo")
+
+    with plotstyle.rendering(workers=1):
+        inside = report._once(owner, "k", build)
+        assert report._once(owner, "k", build) is inside and len(built) == 1
+        page = plotstyle.page("t", inside)
+    outside = report._once(owner, "k", build)
+    assert len(built) == 2 and "dsd-figure" in inside and "dsd-figure" not in outside
+    assert "dsd-figure" not in page and outside in plotstyle.page("t", outside)
