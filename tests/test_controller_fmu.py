@@ -682,10 +682,10 @@ class MarginLog:
         return getattr(self.controller, name)
 
 
-def _pd_loop(params, plant_params, traj, regime, governor, noise=0.0):
+def _pd_loop(params, plant_params, traj, regime, governor, noise=0.0, t_end=None):
     from controllers.pid import PDFeedForward, tune_pd
 
-    tuning = tune_pd(params, regime, DT)
+    tuning = tune_pd(params, regime)  # at the drive's own sample rate
     c = PDFeedForward(params, traj, tuning=tuning, governor=governor)
     lags = []
     step = c.step
@@ -703,6 +703,7 @@ def _pd_loop(params, plant_params, traj, regime, governor, noise=0.0):
         params,
         encoder_noise=noise,
         rng=np.random.default_rng(3),
+        t_end=t_end,
     )
     start = {"law": 1, "Kp": tuning.Kp, "Kd": tuning.Kd, "governor": int(governor)}
     return r, np.asarray(lags), start
@@ -756,3 +757,24 @@ def test_pd_feed_forward_governed_equals_python(fmus, trajs, nominal, regime):
     assert np.max(np.abs(got["u"][:n] - r.u[:n])) <= TOL_V
     assert np.array_equal(got["saturated"][:n].astype(bool), r.saturated[:n])
     np.testing.assert_allclose(got["lag"][1:n], lags[: n - 1], rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("governor", [True, False])
+def test_pd_feed_forward_on_a_fixed_ratio_100_hz_servo_equals_python(servo, tmp_path, governor):
+    """The other drive: law = 1 on the fixed-ratio 100 Hz servo (its own tuning at 10 ms),
+    against a heavier, weaker plant with encoder noise: Python's voltages and flags."""
+    from controllers.planner import default_move
+
+    tr = default_move(servo, 1)
+    fmu = build_controller(servo, tmp_path / "Servo.fmu", 1, trajectory=tr)
+    plant = servo.with_values(
+        {"motor.J_M": 1.2 * servo.motor.J_M, "motor.k_m": 0.9 * servo.motor.k_m,
+         "motor.k_E": 0.9 * servo.motor.k_E}
+    )  # fmt: skip
+    r, lags, start = _pd_loop(servo, plant, tr, 1, governor, noise=1.0, t_end=tr.t_final + 1.0)
+    assert r.saturated.any() and (lags[-1] > 0.0) == governor
+    noise = np.rint(np.random.default_rng(3).normal(0.0, 1.0, len(r.encoder))).astype(np.int64)
+    out = drive_fmu(fmu, r.encoder + noise, start, dt=0.01)
+    n = len(r.u) - 1
+    assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
+    assert np.array_equal(out["saturated"][:n].astype(bool), r.saturated[:n])
