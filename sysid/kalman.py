@@ -490,51 +490,45 @@ def rts(xs, Ps, Fs, Qs):
     """
     n = xs.shape[0]
     x, P = xs.copy(), Ps.copy()
-    W = np.empty((5, 3, 3))  # work: P_k F', the predicted P, its inverse, the gain, K D
-    PF, pP, inv, K, KD = W[0], W[1], W[2], W[3], W[4]
+    W = np.zeros((7, 3, 3))  # work: 0, P_k F', the predicted P, its inverse, K, D, K D
+    Z, PF, pP, inv, K, D, KD = W[0], W[1], W[2], W[3], W[4], W[5], W[6]
     d = np.empty(3)
     for k in range(n - 2, -1, -1):
-        F, Pk = Fs[k], P[k]
-        for i in range(3):  # PF = P_k F'
-            for j in range(3):
-                s = 0.0
-                for m in range(3):
-                    s += Pk[i, m] * F[j, m]
-                PF[i, j] = s
-        for i in range(3):  # pP = F P_k F' + Q_k
-            for j in range(3):
-                s = Qs[k, i, j]
-                for m in range(3):
-                    s += F[i, m] * PF[m, j]
-                pP[i, j] = s
+        F = Fs[k]
+        _gemm3(Z, P[k], F, True, PF)  # P_k F'
+        _gemm3(Qs[k], F, PF, False, pP)  # F P_k F' + Q_k
         _inv3(pP, inv)
-        for i in range(3):  # K = P_k F' pP^-1; d = x_k+1 - F x_k
-            for j in range(3):
-                s = 0.0
-                for m in range(3):
-                    s += PF[i, m] * inv[m, j]
-                K[i, j] = s
+        _gemm3(Z, PF, inv, False, K)  # K = P_k F' pP^-1
+        for i in range(3):  # d = x_k+1 - F x_k; D = P_k+1 - pP
             s = x[k + 1, i]
             for m in range(3):
                 s -= F[i, m] * x[k, m]
             d[i] = s
-        for i in range(3):  # x_k += K d; KD = K (P_k+1 - pP)
+            for j in range(3):
+                D[i, j] = P[k + 1, i, j] - pP[i, j]
+        for i in range(3):  # x_k += K d
             s = 0.0
             for m in range(3):
                 s += K[i, m] * d[m]
             x[k, i] += s
+        _gemm3(Z, K, D, False, KD)
+        _gemm3(Z, KD, K, True, inv)  # K D K' (into the inverse's place: no longer needed)
+        for i in range(3):
             for j in range(3):
-                s = 0.0
-                for m in range(3):
-                    s += K[i, m] * (P[k + 1, m, j] - pP[m, j])
-                KD[i, j] = s
-        for i in range(3):  # P_k += KD K'
-            for j in range(3):
-                s = 0.0
-                for m in range(3):
-                    s += KD[i, m] * K[j, m]
-                P[k, i, j] += s
+                P[k, i, j] += inv[i, j]
     return x, P
+
+
+@numba.njit(cache=True)
+def _gemm3(C, A, B, bt, out):
+    """``out = C + A B`` (``bt``: ``C + A B'``) for 3x3 matrices, each sum started from ``C``
+    and taken left to right (loops: no BLAS call)."""
+    for i in range(3):
+        for j in range(3):
+            s = C[i, j]
+            for m in range(3):
+                s += A[i, m] * (B[j, m] if bt else B[m, j])
+            out[i, j] = s
 
 
 def smooth_log(

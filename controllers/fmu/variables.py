@@ -103,6 +103,10 @@ def controller_variables(
             Variable(name, len(rows), type_, causality, variability, unit, description, **kw)
         )
 
+    def tunable(name, unit, description, start, lo):
+        add(name, "Real", "parameter", "tunable", unit, description, start=float(start), min=lo,
+            max=BIG, initial="exact")  # fmt: skip
+
     add("time", "Real", "independent", "continuous", "s", "simulation time")
     add(
         "encoder",
@@ -478,18 +482,7 @@ def controller_variables(
         ),
         ("noise_time", "s", bs.NOISE_TIME, 1e-12, "time constant of that rms"),
     ):
-        add(
-            name,
-            "Real",
-            "parameter",
-            "tunable",
-            unit,
-            desc,
-            start=float(val),
-            min=lo,
-            max=BIG,
-            initial="exact",
-        )
+        tunable(name, unit, desc, val, lo)
     # the second law (controllers.pid.PDFeedForward), last: as above
     add(
         "law",
@@ -508,18 +501,7 @@ def controller_variables(
         ("Kp", "V/rad", "PD + feed-forward: proportional gain (dsd validate sets tune_pd's)"),
         ("Kd", "V.s/rad", "PD + feed-forward: derivative gain (dsd validate sets tune_pd's)"),
     ):
-        add(
-            name,
-            "Real",
-            "parameter",
-            "tunable",
-            unit,
-            desc,
-            start=0.0,
-            min=0.0,
-            max=BIG,
-            initial="exact",
-        )
+        tunable(name, unit, desc, 0.0, 0.0)
     return tuple(rows)
 
 
