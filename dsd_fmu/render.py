@@ -32,12 +32,15 @@ import contextlib
 import os
 import pickle
 import re
+from concurrent.futures import TimeoutError
 from concurrent.futures.process import BrokenProcessPool
 
 __all__ = ["MAX_WORKERS", "Renderer", "rendering", "active", "resolve", "default_workers"]
 
 #: Most worker processes a command starts (each imports matplotlib: about 0.4 s of CPU).
 MAX_WORKERS = 4
+#: How often a wait for a figure checks that the pool still has a live worker (s).
+POLL = 1.0
 #: A figure's place in a page while it renders (its number in the renderer).
 _MARKER = re.compile(r"<!--dsd-figure (\d+)-->")
 _ACTIVE: Renderer | None = None
@@ -113,17 +116,29 @@ class Renderer:
         return f"<!--dsd-figure {k}-->"
 
     def png(self, k: int) -> bytes:
-        """Figure ``k``'s PNG, waiting for its worker (inline if the worker failed)."""
+        """Figure ``k``'s PNG, waiting for its worker (inline if the worker failed or the pool
+        has no live worker left to run it)."""
         fut, data = self.figures[k][:2]
-        try:
-            if fut is not None:
-                return fut.result()
-        except Exception:  # a dead or failed worker: render here, where errors surface
-            pass
+        while fut is not None:
+            try:
+                return fut.result(timeout=POLL)
+            except TimeoutError:
+                if not self.healthy():
+                    break
+            except Exception:  # a dead or failed worker: render here, where errors surface
+                break
         return _render(self.draw, data)
 
+    def healthy(self) -> bool:
+        """The pool can still run work: not marked broken, a worker alive.  (A task submitted
+        while a dead worker is being noticed can be left pending for ever: CPython's
+        ProcessPoolExecutor marks itself broken outside the lock ``submit`` takes.)"""
+        pool = self._pool
+        procs = getattr(pool, "_processes", None) or {}
+        return not getattr(pool, "_broken", False) and any(p.is_alive() for p in procs.values())
+
     def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._pool.shutdown(wait=self.healthy(), cancel_futures=True)
 
 
 def active() -> Renderer | None:

@@ -143,3 +143,26 @@ def test_a_figure_made_in_a_block_is_not_reused_outside_it():
     outside = report._once(owner, "k", build)
     assert len(built) == 2 and "dsd-figure" in inside and "dsd-figure" not in outside
     assert "dsd-figure" not in page and outside in plotstyle.page("t", outside)
+
+
+def test_a_figure_left_pending_by_a_dead_pool_is_drawn_here(monkeypatch):
+    """CPython's pool marks itself broken outside the lock its submit takes: a figure handed
+    over while a worker's death is being noticed can stay pending for ever.  The wait notices
+    that no worker is alive and draws the figure here (the race made deterministic: a future
+    nobody will complete)."""
+    import pickle
+    from concurrent.futures import Future
+
+    monkeypatch.setattr(render, "POLL", 0.05)
+    inline = plotstyle.figure_html(_figure(3), "pending")
+    with plotstyle.rendering(workers=1) as r:
+        r.png(r.submit(_figure(1)))  # the worker is up
+        for p in list(r._pool._processes.values()):
+            p.kill()
+            p.join()
+        fig = _figure(3)
+        r.figures.append([Future(), pickle.dumps(fig), "pending", None, None])
+        plotstyle.close_figure(fig)
+        assert not r.healthy()
+        page = plotstyle.page("t", f"<!--dsd-figure {len(r.figures) - 1}-->")
+    assert inline in page
