@@ -50,6 +50,7 @@ __all__ = [
     "library_path",
     "COMPILED_CONTROLLERS",
     "controller_fmu",
+    "plant_fmu",
     "link_load",
 ]
 
@@ -187,30 +188,54 @@ def controller_fmu(model, trajectory, cc: str | None = None) -> Path:
     otherwise, then kept): keyed by its variable table, its sampled reference, the C sources
     (``controllers/fmu/model.c`` and the shared plumbing) and the compiler, so any change to
     one builds anew."""
-    from dsd_fmu.fmu.build import C_DIR
-
     from .fmu import MODEL_C, build_controller, reference_source
     from .fmu.variables import controller_variables
 
     dt = 1.0 / model.experiment.sample_rate
+    parts = [repr(controller_variables(model)).encode(), reference_source(trajectory, dt).encode()]
+    return _cached_fmu(
+        "controllers",
+        parts,
+        MODEL_C,
+        cc,
+        lambda out: build_controller(model, out, trajectory=trajectory, cc=cc),
+    )
+
+
+def plant_fmu(params, cc: str | None = None) -> Path:
+    """The plant FMU (FMI 2.0, this machine's binary) of ``params``, from the cache directory
+    when the same one was built before (:func:`dsd_fmu.fmu.build_fmu` otherwise, then kept):
+    keyed by every parameter, the C sources and the compiler.  A build is most of a second
+    of ``dsd validate``'s time and of the pipeline's FMU stage."""
+    from dsd_fmu.fmu import build_fmu
+    from dsd_fmu.fmu.build import C_DIR
+
+    parts = [repr(sorted(params.to_dict().items())).encode()]
+    return _cached_fmu(
+        "plants", parts, C_DIR / "model.c", cc, lambda out: build_fmu(params, out, 2, cc=cc)
+    )
+
+
+def _cached_fmu(kind: str, parts, model_c: Path, cc, build) -> Path:
+    """``cache/kind/<hash>.fmu`` of ``parts``, the model's C file, the shared C plumbing and
+    the compiler; ``build(path)`` makes it the first time (atomically: a concurrent build
+    leaves one complete file)."""
+    from dsd_fmu.fmu.build import C_DIR
+
     h = hashlib.sha256()
-
-    def add(b: bytes) -> None:
+    for b in [*parts, model_c.name.encode() + model_c.read_bytes()]:
         h.update(hashlib.sha256(b).digest())
-
-    add(repr(controller_variables(model)).encode())
-    add(reference_source(trajectory, dt).encode())
-    for f in [MODEL_C, *sorted(C_DIR.iterdir())]:
+    for f in sorted(C_DIR.iterdir()):
         if f.suffix in (".c", ".h"):
-            add(f.name.encode() + f.read_bytes())
-    add(find_compiler(cc).encode())
-    out = _cache_dir() / "controllers" / f"{h.hexdigest()[:20]}.fmu"
+            h.update(hashlib.sha256(f.name.encode() + f.read_bytes()).digest())
+    h.update(hashlib.sha256(find_compiler(cc).encode()).digest())
+    out = _cache_dir() / kind / f"{h.hexdigest()[:20]}.fmu"
     if out.is_file():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".build-") as d:
-        built = build_controller(model, Path(d) / "Controller.fmu", trajectory=trajectory, cc=cc)
-        os.replace(built, out)  # atomic: a concurrent build leaves one complete file
+        built = build(Path(d) / "built.fmu")
+        os.replace(built, out)
     return out
 
 

@@ -5,7 +5,8 @@ closed-loop validation -> one index page.
 
 1. :func:`sysid.identify` on every ``DATA_DIR/logs/*.csv`` with ``DATA_DIR/rig.toml`` (logs
    whose name contains ``validate`` are held out and simulated whole);
-2. :func:`dsd_fmu.build_fmu` of the identified model;
+2. :func:`dsd_fmu.build_fmu` of the identified model (kept in the cache directory by content:
+   :func:`controllers.compiled_loop.plant_fmu`);
 3. :func:`controllers.plan` of each regime on the identified model, once;
 4. :func:`controllers.validate` of those plans: the controllers use the identified model, the
    FMU gets the true rig's parameters by name (``DATA_DIR/rig_true.toml``, the "real" plant);
@@ -21,16 +22,17 @@ from __future__ import annotations
 import html
 import json
 import math
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dsd_fmu.fmu import build_fmu
 from dsd_fmu.io import UserError, atomic_dir, atomic_write_text
 from dsd_fmu.params import FIELDS, DriveParams, load_params, save_params
 from sysid import Identification, identify, load_rig
 from sysid.report import write_report as write_identification_report
 
+from .compiled_loop import plant_fmu
 from .planner import PlanningError, plan_moves
 from .trajectory import Trajectory
 from .validation import MonteCarloPlants, ValidationResult, validate, write_validation
@@ -198,7 +200,7 @@ def run_pipeline(
         stage.done("identify")
 
         stage("fmu", "build the FMU of the identified model")
-        build_fmu(model, tmp / "identified.fmu", fmi_version=2)
+        shutil.copyfile(plant_fmu(model), tmp / "identified.fmu")  # built once per model
         stage.done("fmu")
 
         regimes = (1,) if model.fixed_ratio else (1, 2)

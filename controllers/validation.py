@@ -23,7 +23,6 @@ import numpy as np
 import pandas as pd
 
 from dsd_fmu.errors import BuildError, ParamError, UserError
-from dsd_fmu.fmu import build_fmu
 from dsd_fmu import render
 from dsd_fmu.fmu.variables import params_from_values
 from dsd_fmu.io import atomic_dir
@@ -31,6 +30,7 @@ from dsd_fmu.params import POSITIVE_FLOOR, DriveParams
 
 from .backstepping import Backstepping
 from .campaign import Campaign, spawn_seeds, worker_cached, worker_file
+from .compiled_loop import plant_fmu
 from .closed_loop import FmuImage, FmuPlant, OpenLoop, PythonPlant, run_closed_loop
 from .loads import DEFAULT_LOADS
 from .loads import parse as parse_load
@@ -447,9 +447,9 @@ def campaign_tasks(
 def _open_fmu(fmu, base, tmpdir, say) -> tuple[Path, FmuImage]:
     """The plant FMU (built from ``base`` when ``fmu`` is None) extracted into ``tmpdir``."""
     if fmu is None:
-        say("building the plant FMU")
+        say("the plant FMU (built once per parameter set, then from the cache)")
         try:
-            fmu = build_fmu(base, Path(tmpdir) / "plant.fmu", fmi_version=2)
+            fmu = plant_fmu(base)  # built once per parameter set, then from the cache
         except Exception as e:  # no compiler, failed build: say what and where
             raise BuildError(f"cannot build the plant FMU: {e}") from None
     try:
@@ -611,7 +611,8 @@ def validate(
     model : DriveParams of the controllers (and the planner).
     plant : DriveParams of the true rig (default: ``model``; with ``fmu`` and no ``plant``,
         the FMU's own parameter values).
-    fmu : path of a plant FMU; default: built from ``plant`` with :func:`dsd_fmu.build_fmu`.
+    fmu : path of a plant FMU; default: built from ``plant`` with :func:`dsd_fmu.build_fmu`
+        (kept in the cache directory by content: :func:`controllers.compiled_loop.plant_fmu`).
     trajectories : ``{regime: Trajectory}`` or a list of :class:`Trajectory` (each one's
         regime from its ``meta["regime"]``) to track (default: planned on ``model``, each
         regime's paper move from the nearest extreme position; a regime that cannot be

@@ -162,3 +162,24 @@ def test_controller_fmu_cached_by_content(tmp_path, monkeypatch, nominal):
         ci.close()
     plant.close()
     assert np.array_equal(runs[0].u, runs[1].u) and np.ptp(runs[0].u) > 20.0
+
+
+def test_plant_fmu_cached_by_content(tmp_path, monkeypatch, nominal):
+    """The same parameters: the cached plant FMU (no second build), the trajectory of a fresh
+    build; another parameter value: another file."""
+    from controllers.compiled_loop import plant_fmu
+
+    monkeypatch.setenv("DSD_CACHE_DIR", str(tmp_path))
+    a = plant_fmu(nominal)
+    mtime = a.stat().st_mtime_ns
+    assert plant_fmu(nominal) == a and a.stat().st_mtime_ns == mtime
+    other = nominal.with_values({"motor.J_M": 1.1 * nominal.motor.J_M})
+    assert plant_fmu(other) != a and len(list((tmp_path / "plants").iterdir())) == 2
+    t1 = default_move(nominal, 1)
+    table = OpenLoop(t1, 1e-3).table
+    runs = []
+    for f in (a, build_cached(nominal, 2)):
+        im = FmuImage(f, tmpdir=tmp_path)
+        runs.append(run_compiled(im, nominal, t1, nominal, u_table=table))
+        im.close()
+    assert np.array_equal(runs[0].phi, runs[1].phi) and np.ptp(runs[0].phi) > 1.0
