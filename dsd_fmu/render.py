@@ -85,9 +85,8 @@ class Renderer:
 
     def __init__(self, workers: int, draw, warm=None):
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
         import uuid
+        from concurrent.futures import ProcessPoolExecutor
 
         self.workers = int(workers)
         self.draw = draw
