@@ -22,8 +22,10 @@ once per sample (:class:`Backstepping`).
 
 What the discrete controller adds to the law, and why:
 
-* **Position from the encoder, speed from a causal Kalman filter**
-  (:class:`sysid.kalman.EncoderKalman`, no smoother): that is all a real rig measures.
+* **Position from the encoder, speed from a causal Kalman filter that knows the voltage**
+  (:class:`controllers.speed_filter.InputKalman`: the adapted model's prediction under the
+  held voltage plus a disturbance state the law does not see; no smoother): that is all a
+  real rig measures.
 * **One-sample computation delay**: the voltage computed from the counts read at ``t_k`` is
   applied on ``[t_{k+1}, t_{k+2})``; :meth:`Backstepping.step` returns the voltage for
   ``[t_k, t_{k+1})``, i.e. the one computed at the previous sample.  The loop is taken to run
@@ -108,6 +110,7 @@ from .law import (
     rest_integral,
     sampled_gains,
 )
+from .speed_filter import InputKalman
 from .stopping import (
     BRAKE_FRACTION,
     GUARD_LAND_COUNTS,
@@ -286,7 +289,8 @@ def _step_kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, Pb, k1, k2, opts, lag, r
     return uc, sat, u, e1, z2, V2, lag, r, w
 
 
-#: White-jerk density of the controller's Kalman filter (rad^2/s^5).  Larger than the
+#: White-jerk density of the PD law's Kalman filter (rad^2/s^5; the backstepping law's until
+#: issue 19, now :class:`~controllers.speed_filter.InputKalman`).  Larger than the
 #: logging default of :mod:`sysid.kalman`: at a bang-bang switch the acceleration jumps by
 #: about 3e4 rad/s^2 within one sample and the speed estimate must follow within a few
 #: samples.  Chosen by a sweep 1e7..1e11 on the paper's moves (closed-loop RMS error of phi
@@ -295,7 +299,8 @@ CONTROL_JERK_PSD = 1.0e9
 
 
 def make_estimator(params, dt, jerk_psd=CONTROL_JERK_PSD):
-    """The causal encoder Kalman filter of :mod:`sysid.kalman` for this drive and rate."""
+    """The causal white-jerk encoder Kalman filter of :mod:`sysid.kalman` for this drive and
+    rate (the PD law's; ``Backstepping(estimator=...)`` takes it too)."""
     from sysid.kalman import EncoderKalman
 
     return EncoderKalman(params.encoder.counts_per_rev, dt=dt, jerk_psd=jerk_psd)
@@ -316,8 +321,10 @@ class Backstepping:
     omega_eps : float, optional
         Friction-sign smoothing width in rad/s (default :func:`default_omega_eps`; 0: exact sign).
     estimator : object, optional
-        Anything with ``step(counts, dt) -> (phi_hat, omega_hat)`` (default
-        :func:`make_estimator`, the causal Kalman filter).
+        Anything with ``step(counts, dt) -> (phi_hat, omega_hat)``, or, with ``input_aware =
+        True``, ``step(counts, dt, u)`` given the voltage held over the last sample (default
+        :class:`~controllers.speed_filter.InputKalman` on the adapted model; the white-jerk
+        filter of :mod:`sysid.kalman` is :func:`make_estimator`).
     predict : bool
         Compensate the one-sample delay by a one-step model prediction (default True).
     gains : (k1, k2, kappa), optional
@@ -412,7 +419,11 @@ class Backstepping:
         self.ref = ReferenceTable(trajectory, self.dt, t0)
         rp = self.ref.arrays[0]
         self._sgn = 1.0 if rp[-1] >= rp[0] else -1.0  # the move's direction (stop_rate's)
-        self.estimator = estimator if estimator is not None else make_estimator(params, self.dt)
+        if estimator is None:  # the input-aware filter on the adapted model (shared array)
+            q = params.encoder.counts_per_rev
+            estimator = InputKalman(q, self.P, self.omega_eps, self.dt)
+        self.estimator = estimator
+        self._input_aware = bool(getattr(estimator, "input_aware", False))
         self.predict = bool(predict)
         self.governor = bool(governor)
         self.recovery = float(recovery)
@@ -494,7 +505,10 @@ class Backstepping:
             dt = self.dt  # rounding of t: keep the filter's F and Q (rebuilt on a change)
         self._t_last = t
         om_prev, phi_prev = self.omega_hat, self.phi_hat
-        phi, om = self.estimator.step(counts, dt)
+        if self._input_aware:  # the voltage held over the sample that just ended
+            phi, om = self.estimator.step(counts, dt, self.u)
+        else:
+            phi, om = self.estimator.step(counts, dt)
         phi, om = float(phi), float(om)
         self.phi_hat, self.omega_hat = phi, om
         z = (counts + 0.5) * self._q

@@ -66,6 +66,7 @@ __all__ = [
     "EncoderKalman",
     "KalmanEstimate",
     "predict_update",
+    "correct",
     "transition",
     "process_noise",
     "filter_log",
@@ -156,13 +157,34 @@ def predict_update(x, P, F, Q, R, z, K):
     (1.000002, 0.01)
     """
     xp = np.empty(3)
-    FP = np.empty((3, 3))
-    Pp = np.empty((3, 3))
-    for i in range(3):  # x = F x, F P
+    for i in range(3):  # x = F x
         s = 0.0
         for j in range(3):
             s += F[i, j] * x[j, 0]
         xp[i] = s
+    return correct(xp, x, P, F, Q, R, z, K)
+
+
+@numba.njit(cache=True)
+def correct(xp, x, P, F, Q, R, z, K):
+    """The rest of :func:`predict_update` from a prior mean ``xp`` (3,) given by the caller:
+    ``P <- F P F' + Q``, then the update with ``z`` into ``x``, ``P`` and ``K``; returns the
+    innovation and its variance.  A filter whose mean advances by a model of its own (the
+    controllers' input-aware filter, :mod:`controllers.speed_filter`) shares the covariance
+    recursion and the update through it.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x, P, K = np.zeros((3, 1)), np.eye(3), np.zeros((3, 1))
+    >>> y, S = correct(np.array([0.5, 0.0, 0.0]), x, P, transition(1e-3),
+    ...                process_noise(1e-3, 1e6), np.array([[1e-6]]), 0.5, K)
+    >>> y, round(float(x[0, 0]), 6)                # the reading equals the prior mean
+    (0.0, 0.5)
+    """
+    FP = np.empty((3, 3))
+    Pp = np.empty((3, 3))
+    for i in range(3):  # F P
         for j in range(3):
             s = 0.0
             for m in range(3):

@@ -158,7 +158,7 @@ def test_law_finite_at_extreme_position(p):
 
 def test_one_sample_delay_and_saturation(p, refs):
     tr = refs[1]
-    c = Backstepping(p, tr)
+    c = Backstepping(p, tr, governor=False)  # the clip alone (the governor fits the demand)
     n0 = int(np.floor(p.phi0 * p.counts_per_rad))
     c.step(0.0, n0)
     prev = c.u_next
@@ -251,9 +251,10 @@ def test_sampled_gains(p, servo):
 
 
 def test_fixed_ratio_drive_with_stiction_reaches_the_target(servo):
-    """Without the stiction compensation at rest the drive sticks counts from the target
-    (the linear feedback there is below the dry friction); with it, within 0.5 count one
-    second after the move, and no +-u_supply limit cycle at rest."""
+    """Without the stiction compensation at rest the drive sticks outside the 0.5-count band
+    (the linear feedback there is below the dry friction: 0.64 count short with the
+    input-aware speed filter, more than 2 with the white-jerk one); with it, within 0.5 count
+    one second after the move, and no +-u_supply limit cycle at rest."""
     from controllers.planner import default_move
 
     tr = default_move(servo, 1)
@@ -266,7 +267,7 @@ def test_fixed_ratio_drive_with_stiction_reaches_the_target(servo):
 
     e_off, _ = final(rest_deadband=0.0)
     e_on, u = final()
-    assert abs(e_off) > 2.0
+    assert abs(e_off) > 0.5
     assert abs(e_on) <= 0.5
     assert np.max(np.abs(u[-20:])) < 1.0
 

@@ -70,9 +70,12 @@ def test_idle_governor_gives_bit_identical_voltages(nominal, refs, tunings, regi
 
 
 def test_idle_governor_bit_identical_with_noise_and_a_load(nominal, refs):
-    """Encoder noise and a load step that stay within the supply: still bit-identical."""
+    """Encoder noise and a load step that stay within the supply and the stopping look-ahead:
+    still bit-identical.  (At -0.2 N m the look-ahead already acts near the stop, at +0.1 N m
+    the braking demand reaches the supply; -0.5 N m stayed idle with the white-jerk filter
+    for this noise draw only.)"""
     tr = refs[1]
-    kw = dict(encoder_noise=1.0, m_ext=lambda t: -0.5 if t > 0.5 else 0.0)
+    kw = dict(encoder_noise=1.0, m_ext=lambda t: -0.1 if t > 0.5 else 0.0)
     _, ug = voltages(
         Backstepping(nominal, tr), nominal, tr, nominal, rng=np.random.default_rng(4), **kw
     )

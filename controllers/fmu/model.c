@@ -3,13 +3,15 @@
  * The same equations as the Python controller, each written in the arithmetic order of its
  * Python home (controllers/backstepping.py: Backstepping.step, _step_kernel; controllers/law.py:
  * backstepping_law, _predict, _rk2; controllers/adaptation.py: adapt_step; controllers/
- * governor.py, stopping.py; sysid/kalman.py: EncoderKalman.step, predict_update, _fill_model;
+ * governor.py, stopping.py; controllers/speed_filter.py: InputKalman.step, input_step;
+ * sysid/kalman.py: EncoderKalman.step, predict_update, correct, _fill_model;
  * dsd_fmu/dynamics.py: terms_nb, through drive.h), so that fed the same readings it gives the
  * same voltages bit for bit (tests/test_controller_fmu.py: measured 0.0 V, tolerance 1e-9 V;
  * against Backstepping with its reference governor, idle or not):
  *
- *   reading c at t_k -> Kalman filter (state phi, omega, acc; white jerk; cell-centre
- *   measurement) -> (phi_hat, omega_hat);  e1 = phi_hat - phi_d,  z2 = omega_hat - omega_d
+ *   reading c at t_k -> Kalman filter (state phi, omega, d; the adapted model's step under
+ *   the voltage held over the last sample plus the disturbance d; cell-centre measurement;
+ *   the PD law's: phi, omega, acc, white jerk) -> (phi_hat, omega_hat);  e1 = phi_hat - phi_d,  z2 = omega_hat - omega_d
  *   + k1 e1,  V2 = e1^2/2 + kappa z2^2/2;  state predicted 1.5 samples ahead (RK2, model
  *   under the voltage already committed);  u = (-e1/kappa + domega_d - k1 (omega - omega_d)
  *   - f(x) - k2 z2) / K(x) there (finite form: f = (A(u=0) - F tanh(omega/omega_eps)) / M,
@@ -54,6 +56,8 @@ enum { S_A = 10, S_B = 20, S_PHI0 = 24, S_EST = 25 };
 #define MAX_SAMPLES_PER_STEP 1e8   /* sample instants one communication step may hold */
 #define OMEGA_VAR0 1e2       /* initial variances of the Kalman filter (EncoderKalman) */
 #define ACC_VAR0 1e6
+#define INPUT_OMEGA_VAR0 1e-2  /* ... of the input-aware one (controllers.speed_filter) */
+#define INPUT_DIST_VAR0 1e2
 
 static const double PI = 3.141592653589793;
 
@@ -220,44 +224,24 @@ static double clip(double u, double lim, int *sat) {
     return u > lim ? lim : (u < -lim ? -lim : u);
 }
 
-/* ---- the causal encoder Kalman filter (sysid.kalman.EncoderKalman.step) ----
- * The recursion of sysid.kalman.predict_update on the model of sysid.kalman._fill_model, in
- * their arithmetic order, so the bits are the same: sums left to right, F P F' + Q starting
- * from Q, the gain from the column Pp[:, 0] of the full prediction, P -= K Pp[0, :], then
- * P symmetrised by averaging (kept as its upper triangle). */
-static void kalman(ModelInstance *comp, int32_t counts, double dt, double *phi, double *om) {
+/* ---- the causal Kalman filters of the speed: the white-jerk one of the PD law
+ * (sysid.kalman.EncoderKalman.step) and the input-aware one of the backstepping law
+ * (controllers.speed_filter.InputKalman.step) ----
+ * kalmanCorrect is sysid.kalman.correct, the recursion both share, in its arithmetic order so
+ * the bits are the same: sums left to right, F P F' + Q starting from Q, the gain from the
+ * column Pp[:, 0] of the full prediction, P -= K Pp[0, :], then P symmetrised by averaging
+ * (kept as its upper triangle).  The prior mean xp comes from the caller. */
+static void kalmanCorrect(ModelInstance *comp, const double xp[3], double Q[3][3],
+                          double z, double dt, double *phi, double *om) {
     const double q = 2.0 * PI / (double)I(counts_per_rev);
     const double Rm = pow(q, 2.0) / 12.0;
-    const double z = ((double)counts + 0.5) * q;
-    if (X(started) == 0.0) {
-        X(x0) = z; X(x1) = 0.0; X(x2) = 0.0;
-        X(p00) = pow(q, 2.0) / 12.0; X(p01) = 0.0; X(p02) = 0.0;
-        X(p11) = OMEGA_VAR0; X(p12) = 0.0; X(p22) = ACC_VAR0;
-        X(started) = 1.0;
-        *phi = X(x0); *om = X(x1);
-        return;
-    }
-    /* F(dt), Q(dt) as sysid.kalman._fill_model writes them */
-    const double jerk = R(jerk_psd), d2 = dt * dt, d3 = d2 * dt;
-    const double F[3][3] = {{1.0, dt, 0.5 * d2}, {0.0, 1.0, dt}, {0.0, 0.0, 1.0}};
-    double Q[3][3];
-    Q[0][0] = jerk * d3 * d2 / 20.0;
-    Q[0][1] = Q[1][0] = jerk * d2 * d2 / 8.0;
-    Q[0][2] = Q[2][0] = jerk * d3 / 6.0;
-    Q[1][1] = jerk * d3 / 3.0;
-    Q[1][2] = Q[2][1] = jerk * d2 / 2.0;
-    Q[2][2] = jerk * dt;
+    const double F[3][3] = {{1.0, dt, 0.5 * dt * dt}, {0.0, 1.0, dt}, {0.0, 0.0, 1.0}};
     const double P[3][3] = {{X(p00), X(p01), X(p02)}, {X(p01), X(p11), X(p12)},
                             {X(p02), X(p12), X(p22)}};
-    const double x[3] = {X(x0), X(x1), X(x2)};
-    double xp[3], FP[3][3], Pp[3][3], K[3], xn[3], Pn[3][3];
-    /* sysid.kalman.predict_update, loop for loop */
-    for (int i = 0; i < 3; i++) {                   /* x = F x, F P */
-        double s = 0.0;
-        for (int j = 0; j < 3; j++) s += F[i][j] * x[j];
-        xp[i] = s;
+    double FP[3][3], Pp[3][3], K[3], xn[3], Pn[3][3];
+    for (int i = 0; i < 3; i++) {                   /* F P */
         for (int j = 0; j < 3; j++) {
-            s = 0.0;
+            double s = 0.0;
             for (int m = 0; m < 3; m++) s += F[i][m] * P[m][j];
             FP[i][j] = s;
         }
@@ -288,6 +272,60 @@ static void kalman(ModelInstance *comp, int32_t counts, double dt, double *phi, 
     X(p00) = Pn[0][0]; X(p01) = Pn[0][1]; X(p02) = Pn[0][2];
     X(p11) = Pn[1][1]; X(p12) = Pn[1][2]; X(p22) = Pn[2][2];
     *phi = xn[0]; *om = xn[1];
+}
+
+/* The first reading: the angle at its cell centre, the drive at rest, the given variances of
+ * the second and third state; returns 1 (nothing to predict) or 0 (started before). */
+static int kalmanStart(ModelInstance *comp, double z, double var1, double var2, double *phi,
+                       double *om) {
+    if (X(started) != 0.0) return 0;
+    const double q = 2.0 * PI / (double)I(counts_per_rev);
+    X(x0) = z; X(x1) = 0.0; X(x2) = 0.0;
+    X(p00) = pow(q, 2.0) / 12.0; X(p01) = 0.0; X(p02) = 0.0;
+    X(p11) = var1; X(p12) = 0.0; X(p22) = var2;
+    X(started) = 1.0;
+    *phi = X(x0); *om = X(x1);
+    return 1;
+}
+
+/* the white-jerk filter: x = F x, Q of sysid.kalman._fill_model */
+static void kalman(ModelInstance *comp, int32_t counts, double dt, double *phi, double *om) {
+    const double z = ((double)counts + 0.5) * (2.0 * PI / (double)I(counts_per_rev));
+    if (kalmanStart(comp, z, OMEGA_VAR0, ACC_VAR0, phi, om)) return;
+    const double jerk = R(jerk_psd), d2 = dt * dt, d3 = d2 * dt;
+    const double F[3][3] = {{1.0, dt, 0.5 * d2}, {0.0, 1.0, dt}, {0.0, 0.0, 1.0}};
+    double Q[3][3];
+    Q[0][0] = jerk * d3 * d2 / 20.0;
+    Q[0][1] = Q[1][0] = jerk * d2 * d2 / 8.0;
+    Q[0][2] = Q[2][0] = jerk * d3 / 6.0;
+    Q[1][1] = jerk * d3 / 3.0;
+    Q[1][2] = Q[2][1] = jerk * d2 / 2.0;
+    Q[2][2] = jerk * dt;
+    const double x[3] = {X(x0), X(x1), X(x2)};
+    double xp[3];
+    for (int i = 0; i < 3; i++) {
+        double s = 0.0;
+        for (int j = 0; j < 3; j++) s += F[i][j] * x[j];
+        xp[i] = s;
+    }
+    kalmanCorrect(comp, xp, Q, z, dt, phi, om);
+}
+
+/* the input-aware filter (controllers.speed_filter.input_step): the mean advanced by the
+ * model m (the adapted drive before this sample's estimator step) under the voltage u held
+ * over the sample, plus the disturbance x2; Q = diag(0, q_omega dt, q_dist dt) */
+static void kalmanInput(ModelInstance *comp, const Drive *m, int32_t counts, double dt,
+                        double u, double *phi, double *om) {
+    const double z = ((double)counts + 0.5) * (2.0 * PI / (double)I(counts_per_rev));
+    if (kalmanStart(comp, z, INPUT_OMEGA_VAR0, INPUT_DIST_VAR0, phi, om)) return;
+    const double eps = R(omega_eps) > 0.0 ? R(omega_eps) : 1e-9;
+    double p = X(x0), o = X(x1);
+    rk2(m, &p, &o, u, dt, eps, 0.0);
+    const double d = X(x2);
+    const double xp[3] = {p + 0.5 * d * dt * dt, o + d * dt, d};
+    double Q[3][3] = {{0.0, 0.0, 0.0}, {0.0, R(q_omega) * dt, 0.0},
+                      {0.0, 0.0, R(q_dist) * dt}};
+    kalmanCorrect(comp, xp, Q, z, dt, phi, om);
 }
 
 /* ---- the reference governor (controllers/governor.py, governed_law of
@@ -701,7 +739,11 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     const int first = X(started) == 0.0;
     const double phi_prev = R(phi_hat), om_prev = R(omega_hat);
     double phi, om;
-    kalman(comp, c, dt, &phi, &om);
+    {   /* the speed filter predicts on the model adapted up to the last sample */
+        Drive mf;
+        adaptedDrive(comp, &mf);
+        kalmanInput(comp, &mf, c, dt, X(u_now), &phi, &om);
+    }
     R(phi_hat) = phi;
     R(omega_hat) = om;
     /* the estimator (Backstepping.step): the reading at the cell centre, the voltage held

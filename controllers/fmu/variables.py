@@ -230,7 +230,7 @@ def controller_variables(
         "parameter",
         "fixed",
         None,
-        "white-jerk density of the Kalman speed estimator (rad^2/s^5)",
+        "white-jerk density of the Kalman speed estimator of the PD law (law 1; rad^2/s^5)",
         start=float(CONTROL_JERK_PSD if jerk_psd is None else jerk_psd),
         min=1e-12,
         max=BIG,
@@ -502,6 +502,25 @@ def controller_variables(
         ("Kd", "V.s/rad", "PD + feed-forward: derivative gain (dsd validate sets tune_pd's)"),
     ):
         tunable(name, unit, desc, 0.0, 0.0)
+    # the backstepping law's input-aware speed filter (controllers.speed_filter), last: as above
+    from ..speed_filter import Q_OMEGA, dist_density
+
+    for name, unit, val, desc in (
+        (
+            "q_omega",
+            None,
+            Q_OMEGA,
+            "speed random-walk density of the input-aware Kalman filter (rad^2/s^3; law 0)",
+        ),
+        (
+            "q_dist",
+            None,
+            dist_density(dt),
+            "density of its disturbance's random walk (rad^2/s^5; law 0)",
+        ),
+    ):
+        add(name, "Real", "parameter", "fixed", unit, desc, start=float(val), min=0.0, max=BIG,
+            initial="exact")  # fmt: skip
     return tuple(rows)
 
 
