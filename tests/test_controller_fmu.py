@@ -778,3 +778,28 @@ def test_pd_feed_forward_on_a_fixed_ratio_100_hz_servo_equals_python(servo, tmp_
     n = len(r.u) - 1
     assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
     assert np.array_equal(out["saturated"][:n].astype(bool), r.saturated[:n])
+
+
+def test_speed_filter_densities_are_the_fmus_parameters(fmus, trajs, nominal):
+    """The input-aware filter's ``q_omega`` and ``q_dist`` set at start in the FMU give the
+    voltages of ``Backstepping`` with an ``InputKalman`` of the same densities (1e-9 V), on a
+    mismatched plant with encoder noise; and they matter (the default densities differ by
+    more than 1 mV somewhere)."""
+    from controllers.law import default_omega_eps
+    from controllers.speed_filter import InputKalman
+
+    plant = nominal.with_values({"motor.J_M": nominal.motor.J_M * 1.2})
+    tr = trajs[1]
+    c = Backstepping(nominal, tr)
+    c.estimator = InputKalman(
+        nominal.encoder.counts_per_rev, c.P, default_omega_eps(nominal), DT, 1e3, 1e6
+    )
+    r = run_closed_loop(
+        c, PythonPlant(plant), tr, nominal, encoder_noise=1.0, rng=np.random.default_rng(3)
+    )
+    noise = np.rint(np.random.default_rng(3).normal(0.0, 1.0, len(r.encoder))).astype(np.int64)
+    n = len(r.u) - 1
+    out = drive_fmu(fmus[1], r.encoder + noise, start={"q_omega": 1e3, "q_dist": 1e6})
+    assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
+    default = drive_fmu(fmus[1], r.encoder + noise)
+    assert np.max(np.abs(default["u"][:n] - r.u[:n])) > 1e-3
