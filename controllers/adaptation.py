@@ -31,6 +31,16 @@ and projects each estimate onto its box.  Why these choices, each in one line:
   friction and load, so that before the switch an acceleration the model does not explain is
   read as a torque error: the reading that predicts the weaker braking when it is a deficit.
 
+Once the reference rests the least squares stop (the equation says nothing about a stuck
+drive) and the load alone moves on by the tuning function of adaptive backstepping
+(:func:`rest_load_step`): with the load error ``lam - lam_hat`` the acceleration misses ``w_l
+(lam - lam_hat)``, and ``V3 = V2 + (lam - lam_hat)^2 / (2 gamma_l)`` decreases as eq. 22's
+``V2`` (``dV3/dt = -k1 e1^2 - kappa k2 z2^2``) under ``dlam_hat/dt = gamma_l kappa w_l z2``.
+That is the integral action at rest: a load the move's estimate missed (a leg's weight that
+changes with the angle, a step after the move's switch) or a stiction above the model's
+leaves the drive short of the target with ``z2 = k1 e1``, and the load grows until the drive
+reaches the target's cell, where it holds.
+
 Examples
 --------
 >>> from dsd_fmu.params import nominal
@@ -54,6 +64,8 @@ __all__ = [
     "ADAPT_BOUNDS",
     "LOAD",
     "adapt_step",
+    "rest_load_step",
+    "rest_load_gain",
     "load_reference",
     "reset_state",
 ]
@@ -98,6 +110,41 @@ def load_reference(P) -> float:
         abs(terms_nb(x, 0.0, 0.0, 1.0, P)[1] - terms_nb(x, 0.0, 0.0, 0.0, P)[1]) for x in phi
     )
     return float((P[_K_M] / P[_R_M]) / gmax)
+
+
+def rest_load_gain(P, k1, k2, kappa, corner=None) -> float:
+    """``gamma_l`` of :func:`rest_load_step`: the integral's corner frequency (1/s) at the
+    drive's best ratio equals ``corner`` (default ``k1``, the rate of the first backstepping
+    stage: the load settles with the position error, not after it).  At rest the linear
+    feedback is ``(1/kappa + k1 k2) e1`` in acceleration and the load adds ``w_l lam_hat``
+    with ``dlam_hat/dt = gamma_l kappa w_l k1 e1``: the ratio of the two is the corner,
+    ``gamma_l kappa w_l^2 k1 / (1/kappa + k1 k2)``, with ``w_l`` the largest over the crank
+    circle (a fixed ratio: its one value)."""
+    corner = k1 if corner is None else corner
+    phi = np.linspace(0.0, 2.0 * math.pi * P[_K_G], 721)
+    wl = 0.0
+    for x in phi:
+        M, A0, _ = terms_nb(x, 0.0, 0.0, 0.0, P)
+        wl = max(wl, abs(terms_nb(x, 0.0, 0.0, 1.0, P)[1] - A0) / M)
+    return float(corner * (1.0 / kappa + k1 * k2) / (kappa * k1 * wl * wl))
+
+
+@numba.njit(cache=True)
+def rest_load_step(S, P0, P, phi, om, e1, k1, kappa, gain, dt, e_rest, l_max):
+    """One sample of the load's tuning function at rest: ``lam_hat += dt gain kappa w_l z2``,
+    ``z2 = omega + k1 e1`` (the reference resting), ``w_l`` the model's regressor of a unit
+    link torque at ``phi``; held while ``|e1| <= e_rest`` (the target's cell: without it the
+    quantised reading dithers the load); projected onto ``+-l_max``.  Updates ``S`` and the
+    load slot of ``P``."""
+    if not (abs(e1) > e_rest):
+        return
+    M, A0, _ = terms_nb(phi, 0.0, 0.0, 0.0, P0)
+    _, A1, _ = terms_nb(phi, 0.0, 0.0, 1.0, P0)
+    z2 = om + k1 * e1
+    la = _clip(S[_EST + 3] + dt * gain * kappa * ((A1 - A0) / M) * z2, -l_max, l_max)
+    S[_EST + 3] = la
+    al, be = S[_EST], S[_EST + 1]
+    P[LOAD] = la * ((be / al) / al)
 
 
 def reset_state(S):

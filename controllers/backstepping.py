@@ -44,9 +44,14 @@ What the discrete controller adds to the law, and why:
   exact sign (used by the continuous-time check of eq. 22).
   At rest the rest of the sign goes to the direction the error asks for, outside a deadband
   of half a count (:func:`friction_sign`), and the prediction holds the drive up to the
-  stiction (:func:`_accel`): a drive stuck a few counts off the target breaks away.  A drive
-  stuck although pushed with the model's dry friction (the plant's is larger) gets a stiction
-  margin that grows while it stays stuck after the move (:func:`rest_integral`, bounded).
+  model's stiction (:func:`_accel`): a drive stuck a few counts off the target breaks away.
+* **Integral action at rest** (:func:`controllers.adaptation.rest_load_step`): once the
+  reference rests, the estimator's load moves on by the tuning function of adaptive
+  backstepping, ``dlam/dt = gamma_l kappa w_l z2``, outside the target's cell: a load the
+  move's estimate missed (an angle-dependent weight, a step after the switch) or a stiction
+  above the model's is integrated away, and ``V2 + (lam - lam_hat)^2 / (2 gamma_l)`` decreases
+  as eq. 22's ``V2``.  ``gamma_l`` puts the integral's corner at ``k1``
+  (:func:`~controllers.adaptation.rest_load_gain`).
 * **Gains at rest under encoder noise**: where the readings scatter about the model's
   one-step prediction by more than :data:`REST_NOISE_COUNTS` (rms) once the reference rests,
   and the drive floats (no stiction to hold it), the gains drop to :data:`REST_GAIN` of the
@@ -97,17 +102,16 @@ from .adaptation import (
     N_ADAPT,
     adapt_step,
     load_reference,
+    rest_load_gain,
+    rest_load_step,
     reset_state,
 )
 from .governor import DEFAULT_RECOVERY, governed_law, table_at
 from .law import (
-    REST_MAX,
-    REST_RATE,
     _predict,
     backstepping_law,
     default_omega_eps,
     default_rest_deadband,
-    rest_integral,
     sampled_gains,
 )
 from .speed_filter import InputKalman
@@ -150,8 +154,8 @@ REST_GAIN = 0.7
 @numba.njit(cache=True)
 def rest_index(Rp, Ro, Ra):
     """The first half-sample index from which the reference rests to the table's end (its
-    speed and mean acceleration zero): the stiction margin (:func:`rest_integral`) acts only
-    there."""
+    speed and mean acceleration zero): the load's integral action
+    (:func:`~controllers.adaptation.rest_load_step`) acts only there."""
     j = Ro.shape[0]
     while j > 0 and Ro[j - 1] == 0.0 and Ra[j - 1] == 0.0:
         j -= 1
@@ -222,50 +226,44 @@ def _reference_now(Rp, Ro, Ra, jn, lag, r, dt):
 #: (``Backstepping.options``, built at construction; flags as 0 / 1).
 KERNEL_OPTIONS = (
     *("kappa", "omega_eps", "dt", "u_supply", "recovery", "rest_deadband", "u_brake"),
-    *("guard_tol", "guard_land", "rest_rate", "rest_max", "j_end", "predict", "governor"),
+    *("guard_tol", "guard_land", "j_end", "predict", "governor"),
 )
 _KAPPA, _EPS, _DT, _LIM, _RECOVERY, _E_REST, _U_BRAKE = range(7)
-_GUARD_TOL, _GUARD_LAND, _REST_RATE, _REST_MAX, _J_END, _PREDICT, _GOVERN = range(7, 14)
+_GUARD_TOL, _GUARD_LAND, _J_END, _PREDICT, _GOVERN = range(7, 12)
 
 
 @numba.njit(cache=True)
-def _governed_or_idle(phi, om, j, lag, r, Rp, Ro, Ra, P, k1, k2, opts, a, r_stop):
+def _governed_or_idle(phi, om, j, lag, r, Rp, Ro, Ra, P, k1, k2, opts, r_stop):
     """The law at half-sample index ``j``: ``(u, clipped, r, lag)``, the ungoverned law on the
     table while the governor is idle and the demand fits, :func:`governed_law` otherwise."""
     lim, eps, e_rest = opts[_LIM], opts[_EPS], opts[_E_REST]
     if lag == 0.0 and r == 1.0:
         u, _, _ = backstepping_law(
-            phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, opts[_KAPPA], eps, e_rest, a
+            phi, om, Rp[j], Ro[j], Ra[j], P, k1, k2, opts[_KAPPA], eps, e_rest
         )
         if opts[_GOVERN] == 0.0 or (-lim <= u <= lim and r_stop >= 1.0):
             return u, u > lim or u < -lim, r, lag
     u, ok, r, lag = governed_law(
         phi, om, float(j), lag, r, Rp, Ro, Ra, P, k1, k2, opts[_KAPPA], eps, opts[_DT], lim,
-        opts[_RECOVERY], e_rest, r_stop, a,
+        opts[_RECOVERY], e_rest, r_stop,
     )  # fmt: skip
     return u, not ok, r, lag
 
 
 @numba.njit(cache=True)
-def _step_kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, Pb, k1, k2, opts, lag, r, w, G):
+def _step_kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, Pb, k1, k2, opts, lag, r, G):
     """One sample of :meth:`Backstepping.step` on the grid: ``(u_next, clipped, u_unsat, e1,
-    z2, V2, lag, r, w)`` from the estimate, the voltage applied now, the reference indices of
+    z2, V2, lag, r)`` from the estimate, the voltage applied now, the reference indices of
     now (``jn``) and of the middle of the next sample (``jl``), the options ``opts``
     (:data:`KERNEL_OPTIONS`) and the state: the governor's ``lag`` and path speed ``r``
-    (``lag == 0, r == 1``: idle, the ungoverned law on the table), the stiction margin ``w``
-    and ``G`` (the stop guard's prediction, updated)."""
+    (``lag == 0, r == 1``: idle, the ungoverned law on the table) and ``G`` (the stop guard's
+    prediction, updated)."""
     dt, eps, lim, kappa = opts[_DT], opts[_EPS], opts[_LIM], opts[_KAPPA]
     pd_, od = _reference_now(Rp, Ro, Ra, jn, lag, r, dt)
     e1 = phi - pd_
     z2 = om - od + k1 * e1
     V2 = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2
-    rests = float(jn) - lag / (0.5 * dt) >= opts[_J_END]
-    w = rest_integral(
-        w, e1, phi, om, u_now, P, eps, opts[_E_REST], opts[_REST_RATE], opts[_REST_MAX], dt, rests,
-        1.0 / kappa + k1 * k2,
-    )  # fmt: skip
-    a = abs(w)
-    stick = 1.0 + a if opts[_E_REST] > 0.0 else 0.0
+    stick = 1.0 if opts[_E_REST] > 0.0 else 0.0
     j = jn
     ps, os_, p2, o2 = _guard_states(phi, om, u_now, dt, Pb, eps, G)
     if opts[_PREDICT] != 0.0:
@@ -275,18 +273,18 @@ def _step_kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, Pb, k1, k2, opts, lag, r
     if opts[_GOVERN] != 0.0:
         x = float(j) - lag / (0.5 * dt)
         r_stop = stop_rate(Rp, Ro, Ra, x, 0.5 * dt, Pb, eps, opts[_U_BRAKE], opts[_GUARD_TOL])
-    u, sat, r, lag = _governed_or_idle(phi, om, j, lag, r, Rp, Ro, Ra, P, k1, k2, opts, a, r_stop)
+    u, sat, r, lag = _governed_or_idle(phi, om, j, lag, r, Rp, Ro, Ra, P, k1, k2, opts, r_stop)
     uc = lim if u > lim else (-lim if u < -lim else u)
     if opts[_GOVERN] == 0.0:
-        return uc, sat, u, e1, z2, V2, lag, r, w
+        return uc, sat, u, e1, z2, V2, lag, r
     # the stop guard, governed or idle: the voltage lowered where the drive could not stop
     ug, g = stop_guard(
         ps, os_, p2, o2, uc, Rp, Pb, eps, dt, lim, opts[_U_BRAKE], opts[_GUARD_TOL],
         GUARD_SPEED * eps, opts[_GUARD_LAND],
     )  # fmt: skip
     if g:
-        return ug, True, u, e1, z2, V2, lag, r, w
-    return uc, sat, u, e1, z2, V2, lag, r, w
+        return ug, True, u, e1, z2, V2, lag, r
+    return uc, sat, u, e1, z2, V2, lag, r
 
 
 #: White-jerk density of the PD law's Kalman filter (rad^2/s^5; the backstepping law's until
@@ -344,10 +342,11 @@ class Backstepping:
         True); ``adapt_prior`` (weights of the torque/back-EMF and friction factors and of
         the load per V of holding voltage) overrides
         :data:`controllers.adaptation.ADAPT_PRIOR`.
-    rest_rate, rest_max : float, optional
-        Growth (1/s) and bound of the stiction margin at rest, fractions of the model's dry
-        friction (:func:`rest_integral`; defaults :data:`REST_RATE`, :data:`REST_MAX`;
-        ``rest_rate = 0``: off).
+    rest_load_gain : float, optional
+        ``gamma_l`` of the load's integral action at rest
+        (:func:`~controllers.adaptation.rest_load_step`; default
+        :func:`~controllers.adaptation.rest_load_gain`, the corner at ``k1``; 0: off; only
+        with ``adapt``).
     rest_noise, rest_gain, noise_time : float, optional
         The gains at rest under encoder noise: threshold (rad) of the readings' rms residual
         against the model's one-step prediction, the gains' factor, the rms's time constant
@@ -368,7 +367,7 @@ class Backstepping:
     ``lag`` (s of the plan given up so far: the move ends that much later) and path speed
     ``r`` after the computation of ``u_next``; ``adapt_state`` (the estimator's state,
     :data:`controllers.adaptation.ADAPT_STATE`: ``alpha, beta, gamma, lam`` last) and ``P``
-    (the adapted model's packed parameters and load; ``P0`` the given model's); ``w_rest`` (the stiction margin), ``noise_var``
+    (the adapted model's packed parameters and load; ``P0`` the given model's); ``noise_var``
     (the readings' mean square residual, rad^2) and ``noisy`` (the rest gains in use).
     """
 
@@ -393,8 +392,7 @@ class Backstepping:
         adapt_prior=None,
         guard_tol=None,
         guard_land=None,
-        rest_rate=None,
-        rest_max=None,
+        rest_load_gain=None,
         rest_noise=None,
         rest_gain=None,
         noise_time=None,
@@ -403,15 +401,13 @@ class Backstepping:
         self.dt = float(dt if dt is not None else 1.0 / params.experiment.sample_rate)
         self._set_gains(params, gains)
         self.omega_eps = float(default_omega_eps(params) if omega_eps is None else omega_eps)
-        self._set_rest(
-            params, rest_deadband, rest_rate, rest_max, rest_noise, rest_gain, noise_time
-        )
+        self._set_rest(params, rest_deadband, rest_noise, rest_gain, noise_time)
         self.u_supply = float(params.experiment.u_supply)
         self.P = np.append(params.vector(), 0.0)  # and the load (adaptation.LOAD)
         self._q = 2.0 * math.pi / params.encoder.counts_per_rev
         self.P0 = self.P.copy()  # the model as given: the estimator's regressors
         self.Pb = self.P  # the adapted model, updated in place
-        self._set_adaptation(adapt, adapt_prior)
+        self._set_adaptation(adapt, adapt_prior, rest_load_gain)
         self.u_brake = float(BRAKE_FRACTION * self.u_supply if u_brake is None else u_brake)
         self.guard_tol = float(GUARD_TOL_COUNTS * self._q if guard_tol is None else guard_tol)
         self.guard_land = float(GUARD_LAND_COUNTS * self._q if guard_land is None else guard_land)
@@ -419,6 +415,7 @@ class Backstepping:
         self.ref = ReferenceTable(trajectory, self.dt, t0)
         rp = self.ref.arrays[0]
         self._sgn = 1.0 if rp[-1] >= rp[0] else -1.0  # the move's direction (stop_rate's)
+        self._target = float(rp[-1])
         if estimator is None:  # the input-aware filter on the adapted model (shared array)
             q = params.encoder.counts_per_rev
             estimator = InputKalman(q, self.P, self.omega_eps, self.dt)
@@ -449,14 +446,10 @@ class Backstepping:
         self.gains_given = (self.k1, self.k2, self.kappa)
         self.k1, self.k2 = sampled_gains(self.k1, self.k2, self.kappa, self.dt)
 
-    def _set_rest(self, params, deadband, rate, w_max, noise, gain, noise_time):
-        """The options at rest: the stiction compensation's deadband, the stiction margin's
-        rate and bound, the rest gains under encoder noise."""
+    def _set_rest(self, params, deadband, noise, gain, noise_time):
+        """The options at rest: the stiction compensation's deadband, the rest gains under
+        encoder noise."""
         self.rest_deadband = float(default_rest_deadband(params) if deadband is None else deadband)
-        self.rest_rate = float(REST_RATE if rate is None else rate)
-        self.rest_max = float(REST_MAX if w_max is None else w_max)
-        if not (self.rest_rate >= 0.0 and self.rest_max >= 0.0):
-            raise ValueError(f"rest_rate, rest_max must be >= 0, got {rate!r}, {w_max!r}")
         q = 2.0 * math.pi / params.encoder.counts_per_rev
         self.rest_noise = float(REST_NOISE_COUNTS * q if noise is None else noise)
         self.rest_gain = float(REST_GAIN if gain is None else gain)
@@ -465,14 +458,20 @@ class Backstepping:
             raise ValueError(f"rest_gain, noise_time must be > 0, got {gain!r}, {noise_time!r}")
         self._noise_a = min(1.0, self.dt / self.noise_time)
 
-    def _set_adaptation(self, adapt, prior):
+    def _set_adaptation(self, adapt, prior, gain):
         """The estimator's options: on or off, its prior weights (the load's given per V of
-        holding voltage, kept per (N m)^2) and the load's bound (what the supply holds)."""
+        holding voltage, kept per (N m)^2), the load's bound (what the supply holds) and its
+        gain at rest."""
         self.adapt = bool(adapt)
         pk, pf, pl = tuple(ADAPT_PRIOR if prior is None else prior)
         self.load_ref = load_reference(self.P0)  # N m that 1 V holds
         self.adapt_prior = np.array([pk, pf, pl / (self.load_ref * self.load_ref)])
         self.load_max = self.u_supply * self.load_ref
+        if gain is None:
+            gain = rest_load_gain(self.P0, self.k1, self.k2, self.kappa)
+        self.rest_load_gain = float(gain)
+        if not self.rest_load_gain >= 0.0:
+            raise ValueError(f"rest_load_gain must be >= 0, got {gain!r}")
 
     def reset(self):
         self.u = 0.0  # voltage on [t_k, t_k+1): computed at k-1
@@ -482,7 +481,6 @@ class Backstepping:
         self.phi_hat = self.omega_hat = math.nan
         self.e1 = self.z2 = self.V2 = math.nan
         self.lag, self.r = 0.0, 1.0
-        self.w_rest = 0.0  # the stiction margin at rest (rest_integral)
         self.noise_var = 0.0  # mean square residual of the readings (NOISE_TIME)
         self.noisy = False  # encoder noise detected at rest: the rest gains
         self._t_last = None
@@ -526,15 +524,21 @@ class Backstepping:
         if jn >= 0 and jn + 3 < self.ref.n:  # on the grid: one compiled call
             self._step_on_grid(phi, om, jn, k1, k2)
         else:
-            self._step_off_grid(t, phi, om, k1, k2, at_rest)
+            self._step_off_grid(t, phi, om, k1, k2)
         return self.u
 
     def _estimate(self, before_move, at_rest, phi_prev, om_prev, om, z, dt):
-        """The estimator (:func:`controllers.adaptation.adapt_step`) on this reading: its start
-        angle until the move starts, one more sample while the reference moves."""
+        """The estimator on this reading: its start angle until the move starts, one more
+        sample of :func:`~controllers.adaptation.adapt_step` while the reference moves, of
+        :func:`~controllers.adaptation.rest_load_step` once it rests."""
         if before_move:  # the regression starts with the move, the drive at rest
             self.adapt_state[ADAPT_STATE.index("phi0")] = z
-        elif self.adapt and not at_rest:
+        elif self.adapt and at_rest:
+            rest_load_step(
+                self.adapt_state, self.P0, self.P, self.phi_hat, om, self.phi_hat - self._target,
+                self.k1, self.kappa, self.rest_load_gain, dt, self.rest_deadband, self.load_max,
+            )  # fmt: skip
+        elif self.adapt:
             adapt_step(
                 self.adapt_state,
                 self.P0,
@@ -597,13 +601,12 @@ class Backstepping:
             self.V2,
             self.lag,
             self.r,
-            self.w_rest,
         ) = _step_kernel(
             phi, om, self.u, jn, jn + 3, *ref.arrays, self.P, self.Pb, k1, k2, self.options,
-            self.lag, self.r, self.w_rest, self._G,
+            self.lag, self.r, self._G,
         )  # fmt: skip
 
-    def _step_off_grid(self, t, phi, om, k1, k2, at_rest):
+    def _step_off_grid(self, t, phi, om, k1, k2):
         """The voltage of the next sample off the grid or past the table: the reference
         through ``ReferenceTable.at`` while the governor is idle, the table at a fractional
         index once it is not; the same steps as :func:`_step_kernel`."""
@@ -614,10 +617,6 @@ class Backstepping:
         self.e1, self.z2 = e1, z2
         self.V2 = 0.5 * e1 * e1 + 0.5 * self.kappa * z2 * z2
         P, eps = self.P, self.omega_eps
-        self.w_rest = rest_integral(
-            self.w_rest, e1, phi, om, self.u, P, eps, self.rest_deadband, self.rest_rate,
-            self.rest_max, self.dt, at_rest, 1.0 / self.kappa + k1 * k2,
-        )  # fmt: skip
         guard = _guard_states(phi, om, self.u, self.dt, P, eps, self._G)
         t_eval = t
         if self.predict:
@@ -650,7 +649,6 @@ class Backstepping:
         u, ok, self.r, self.lag = governed_law(
             phi, om, x, self.lag, self.r, *self.ref.arrays, self.P, k1, k2, self.kappa,
             self.omega_eps, self.dt, lim, self.recovery, self.rest_deadband, r_stop,
-            abs(self.w_rest),
         )  # fmt: skip
         self.u_unsat = u
         self.u_next, self._sat_next = (lim if u > lim else (-lim if u < -lim else u)), not ok
@@ -677,9 +675,9 @@ class Backstepping:
             self.u_next, self._sat_next = ug, True
 
     def _stick(self):
-        """The prediction's stiction factor (:func:`_accel`): ``1 + |w|``, 0 without the
-        compensation at rest."""
-        return 1.0 + abs(self.w_rest) if self.rest_deadband > 0.0 else 0.0
+        """The prediction's stiction factor (:func:`_accel`): 1 (the model's stiction), 0
+        without the compensation at rest."""
+        return 1.0 if self.rest_deadband > 0.0 else 0.0
 
     def _governed_now(self, t):
         """``(phi_r, omega_r)`` of the governed reference at ``t`` (off the grid)."""
@@ -703,7 +701,6 @@ class Backstepping:
             self.kappa,
             self.omega_eps,
             self.rest_deadband,
-            abs(self.w_rest),
         )
         self.u_unsat = u
         lim = self.u_supply

@@ -185,7 +185,6 @@ def governed_law(
     recovery,
     e_rest=0.0,
     r_stop=1.0,
-    w=0.0,
 ):
     """Eq. (21) at ``(phi, om)`` against the governed reference (:mod:`controllers.governor`).
 
@@ -200,9 +199,7 @@ def governed_law(
     pd_, od, ad = table_at(Rp, Ro, Ra, x - lag / h, h)
     M, _, _ = terms_nb(phi, om, 0.0, 0.0, P)
     K = (P[_K_M] / P[_R_M]) / M
-    a0, _, _ = backstepping_law(
-        phi, om, pd_, 0.0, -r_prev * od / dt, P, k1, k2, kappa, eps, e_rest, w
-    )
+    a0, _, _ = backstepping_law(phi, om, pd_, 0.0, -r_prev * od / dt, P, k1, k2, kappa, eps, e_rest)
     a2 = ad / K
     a1 = od * (1.0 / dt + k1 + k2) / K
     r_cap = min(1.0, r_prev + recovery * dt, r_stop)
@@ -219,6 +216,5 @@ def governed_law(
         kappa,
         eps,
         e_rest,
-        w,
     )
     return u, ok, r, lag + (1.0 - r) * dt

@@ -10,7 +10,7 @@ divides by ``K_D``, infinite at the extreme positions), on the controller's pack
     u = (-e1/kappa + domega_d - k1 (omega - omega_d) - f(x) - k2 z2) / K(x)
 
 gives ``dV2/dt = -k1 e1^2 - kappa k2 z2^2`` in continuous time without saturation (eq. 22).
-What the sampled law adds (the friction sign near zero speed, the stiction margin at rest,
+What the sampled law adds (the friction sign near zero speed and at rest,
 gains the sample rate can carry) is in :mod:`controllers.backstepping`'s module doc; the
 functions are here, each the home of its equation, and the C controller
 (``controllers/fmu/model.c``) repeats them in the same order of operations.
@@ -39,21 +39,12 @@ __all__ = [
     "default_omega_eps",
     "default_rest_deadband",
     "friction_sign",
-    "rest_integral",
-    "REST_RATE",
-    "REST_MAX",
     "backstepping_law",
 ]
 
 _K_M, _R_M = IDX["motor.k_m"], IDX["motor.R_M"]  # kernel slots (compiled in)
 #: Largest loop gain of the sampled law on its own voltage (:func:`sampled_gains`).
 MAX_LOOP_GAIN = 0.5
-#: Growth of the stiction margin while the drive rests outside the deadband (fraction of the
-#: model's dry friction per second, :func:`rest_integral`).
-REST_RATE = 5.0
-#: Bound of the stiction margin (anti-windup): the kick at rest at most this much above the
-#: model's dry friction (a fraction of it).
-REST_MAX = 0.5
 
 
 def sampled_gains(k1, k2, kappa, dt, max_loop_gain=MAX_LOOP_GAIN):
@@ -99,17 +90,17 @@ def _load(P):
 
 
 @numba.njit(cache=True)
-def friction_sign(om, e1, omega_eps, e_rest, w=0.0):
+def friction_sign(om, e1, omega_eps, e_rest):
     """The sign of the dry friction the law compensates.
 
     Moving: ``tanh(omega/omega_eps)`` (``omega_eps <= 0``: the exact sign).  At rest the
     smoothed sign is zero, and the linear feedback of a few counts of error is below the
     stiction: the drive sticks short of the target.  With ``e_rest > 0`` the rest of the sign
     goes to the direction the error asks for, ``-sign(e1)``, outside the deadband
-    ``|e1| <= e_rest``: ``s = t + (1 - |t|) d (1 + w)``, ``t = tanh(omega/omega_eps)``, ``d =
-    -sign(e1)`` if ``|e1| > e_rest`` else 0; ``w >= 0`` is the stiction the drive showed above
-    the model's (:func:`rest_integral`, a fraction of it; 0: the model's).  Fully moving
-    (``|t| = 1``) nothing changes.
+    ``|e1| <= e_rest``: ``s = t + (1 - |t|) d``, ``t = tanh(omega/omega_eps)``, ``d =
+    -sign(e1)`` if ``|e1| > e_rest`` else 0.  Fully moving (``|t| = 1``) nothing changes.  A
+    stiction above the model's is left to the load's integral action at rest
+    (:func:`controllers.adaptation.rest_load_step`).
     """
     if omega_eps > 0.0:
         t = math.tanh(om / omega_eps)
@@ -117,66 +108,23 @@ def friction_sign(om, e1, omega_eps, e_rest, w=0.0):
         t = 1.0 if om > 0.0 else (-1.0 if om < 0.0 else 0.0)
     if e_rest > 0.0:
         if e1 > e_rest:
-            if w > 0.0 and 0.0 < om < omega_eps:
-                t = 0.0
-            t = t + (1.0 - abs(t)) * -(1.0 + w)
+            t = t + (1.0 - abs(t)) * -1.0
         elif e1 < -e_rest:
-            if w > 0.0 and -omega_eps < om < 0.0:
-                t = 0.0
-            t = t + (1.0 - abs(t)) * (1.0 + w)
+            t = t + (1.0 - abs(t)) * 1.0
     return t
 
 
 @numba.njit(cache=True)
-def rest_integral(w, e1, phi, om, u_now, P, omega_eps, e_rest, rate, w_max, dt, ref_rest, k_lin):
-    """The stiction margin at rest after one more reading: an integral action that acts only
-    while the drive is stuck outside the deadband at the end of the move.
-
-    ``w`` (signed, a fraction of the model's dry friction, in the direction of the push) grows
-    by ``rate dt`` per reading while (i) the reference rests (``ref_rest``: from the end of
-    the governed reference on, :func:`rest_index`), (ii) the error is outside the deadband
-    ``|e1| <= e_rest``, (iii) the drive rests (``|omega_hat| < omega_eps``), (iv) the voltage
-    held over the last sample, ``u_now``, pushed toward the target with at least the model's
-    dry friction (``-sign(e1) (A(u_now) - A(0)) >= F`` at rest) and (v) that dry friction is
-    more than the linear feedback asks for one count of error (``F > 2 e_rest k_lin M``,
-    ``k_lin = 1/kappa + k1 k2``: where it is not, the feedback breaks the drive away by
-    itself; the crank drive at its dead centre has none; the push counted net of the
-    adapted model's load estimate).  Bounded by ``w_max``
-    (anti-windup); held otherwise; reset to 0 inside the deadband, when the error changes
-    sign (the drive passed the target) and while the reference moves.  The law pushes with
-    ``1 + |w|`` times the model's dry friction at rest and the prediction holds the drive up to
-    that (:func:`friction_sign`, :func:`_accel`): ``w`` is the stiction the drive has shown
-    above the model's by not breaking away.  ``rate <= 0`` or ``e_rest <= 0``: always 0.
-    """
-    if not ref_rest or rate <= 0.0 or e_rest <= 0.0 or not (abs(e1) > e_rest):
-        return 0.0
-    d = -1.0 if e1 > 0.0 else 1.0
-    if w * d < 0.0:
-        w = 0.0
-    if abs(om) < omega_eps:
-        M, A, F = terms_nb(phi, 0.0, u_now, _load(P), P)  # the push net of the load estimate
-        _, A0, _ = terms_nb(phi, 0.0, 0.0, 0.0, P)
-        if F > 2.0 * e_rest * k_lin * M and d * (A - A0) >= F:
-            w = w + d * rate * dt
-        if w > w_max:
-            w = w_max
-        elif w < -w_max:
-            w = -w_max
-    return w
-
-
-@numba.njit(cache=True)
-def backstepping_law(phi, om, phi_d, om_d, dom_d, P, k1, k2, kappa, omega_eps, e_rest=0.0, w=0.0):
+def backstepping_law(phi, om, phi_d, om_d, dom_d, P, k1, k2, kappa, omega_eps, e_rest=0.0):
     """Unsaturated voltage of eq. (21) in the finite form, plus ``(e1, z2)``.
 
     ``omega_eps <= 0`` uses the exact ``sign(omega)``; otherwise ``tanh(omega/omega_eps)``.
     ``e_rest > 0`` (rad): at rest the friction sign is the direction the position error asks
-    for, outside the deadband ``|e1| <= e_rest``, with the margin ``w >= 0`` over the model's
-    stiction (:func:`friction_sign`).
+    for, outside the deadband ``|e1| <= e_rest`` (:func:`friction_sign`).
     """
     M, A0, F = terms_nb(phi, om, 0.0, _load(P), P)
     e1 = phi - phi_d
-    s = friction_sign(om, e1, omega_eps, e_rest, w)
+    s = friction_sign(om, e1, omega_eps, e_rest)
     f = (A0 - F * s) / M
     K = (P[_K_M] / P[_R_M]) / M  # K_Mb / M(x)
     z2 = om - om_d + k1 * e1
@@ -189,7 +137,7 @@ def _accel(phi, om, u, P, eps, stick):
     """Model acceleration, the friction sign smoothed; ``stick > 0``: at rest (``|tanh| < 1``)
     the rest of the sign holds the drive up to ``stick`` times the dry friction, ``clip(A/F,
     -stick, stick)`` (a smooth Karnopp model: stuck while the drive torque is below the
-    stiction; ``stick = 1 + |w|``, :func:`rest_integral`); 0: off."""
+    stiction; ``stick = 1``: the model's stiction, as the law compensates it at rest); 0: off."""
     M, A, F = terms_nb(phi, om, u, _load(P), P)
     t = math.tanh(om / eps)
     if stick > 0.0 and F > 0.0:

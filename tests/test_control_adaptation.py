@@ -53,7 +53,8 @@ def test_a_constant_load_is_learned(servo10, volts):
     """A constant link load of 0.5 V holding voltage (against and along the move).  During a
     move in one direction a load and the dry friction act alike, so what the estimate must
     get right is their sum: within 15 % of the model's dry friction at the end of the move
-    (the load is 85 % of it).  The drive then ends at least
+    (the load is 85 % of it; the load's integral action at rest, which moves it after the
+    move, off for that check).  The drive then ends at least
     four times closer to the target 0.6 s after the move than without the estimator (against
     the move: within half a count)."""
     servo = servo10
@@ -68,8 +69,9 @@ def test_a_constant_load_is_learned(servo10, volts):
         return c, (r.phi[-1] - tr.meta["phi_final"]) / q
 
     c, e = run()
+    c_move, _ = run(rest_load_gain=0.0)  # the estimate the move left (no integral at rest)
     want = _constant_torque(servo.vector(), load.torque_nm, d)
-    got = _constant_torque(c.P[:-1], c.P[LOAD], d)
+    got = _constant_torque(c_move.P[:-1], c_move.P[LOAD], d)
     friction = _constant_torque(servo.vector(), 0.0, d)
     assert abs(got - want) <= 0.15 * friction
     assert c.adapt_state[ADAPT_STATE.index("alpha")] == pytest.approx(1.0, abs=0.01)

@@ -138,6 +138,53 @@ def test_eq22_continuous_time(p):
     assert np.all(np.diff(V)[live[:-1]] < 0)
 
 
+@pytest.mark.slow  # solve_ivp on the vectorised plant, about 8 s
+def test_eq22_holds_for_V3_with_the_load_tuning_function(p):
+    """Continuous closed loop with an unknown constant link torque (0.3 N m) and the load's
+    tuning function running (``dlam/dt = gamma_l kappa w_l z2``, ``w_l`` the plant's
+    acceleration per unit link torque, the law on ``lam_hat``), integrated by solve_ivp:
+    ``V3 = V2 + (lam - lam_hat)^2 / (2 gamma_l)`` has the derivative of eq. 22, ``-k1 e1^2 -
+    kappa k2 z2^2``, and decreases; the argument of docs/control.md, checked on the crank
+    drive, whose ``w_l`` changes with the angle."""
+    from controllers.adaptation import LOAD, rest_load_gain
+
+    tr = plan(p, 1, u_max=6.0)
+    P = np.append(p.vector(), 0.0)
+    k1, k2, kappa = p.backstepping.k1, p.backstepping.k2, p.backstepping.kappa
+    L, gam = 0.3, rest_load_gain(P, k1, k2, kappa)
+
+    def rhs(t, x):
+        Pl = P.copy()
+        Pl[LOAD] = x[2]
+        pd_, od, dd = (float(v) for v in tr.at(t))
+        u, e1, z2 = backstepping_law(x[0], x[1], pd_, od, dd, Pl, k1, k2, kappa, 0.0)
+        wl = float(omega_dot(x[0], x[1], 0.0, p, 1.0) - omega_dot(x[0], x[1], 0.0, p, 0.0))
+        return [x[1], float(omega_dot(x[0], x[1], u, p, L)), gam * kappa * wl * z2]
+
+    t1 = 0.25
+    x0 = [p.phi0 - 0.2, 5.0, 0.0]
+    sol = solve_ivp(rhs, (0.0, t1), x0, method="DOP853", rtol=1e-11, atol=1e-12, dense_output=True)
+    assert sol.success
+    tt = np.linspace(0.0, t1, 500)[1:-1]
+    h = 1e-6
+
+    def v3(tq):
+        xs = sol.sol(tq)
+        e1 = xs[0] - tr.at(tq)[0]
+        z2 = xs[1] - tr.at(tq)[1] + k1 * e1
+        return 0.5 * e1**2 + 0.5 * kappa * z2**2 + (L - xs[2]) ** 2 / (2 * gam), e1, z2, xs
+
+    V, e1, z2, xs = v3(tt)
+    dV = (v3(tt + h)[0] - v3(tt - h)[0]) / (2 * h)
+    pred = -k1 * e1**2 - kappa * k2 * z2**2
+    assert np.all(xs[1] > 0)  # moving forward: the exact friction sign is smooth
+    live = V > 1e-6 * V[0]
+    assert live.sum() > 100
+    np.testing.assert_allclose(dV[live], pred[live], rtol=1e-3, atol=1e-9 * abs(pred).max())
+    assert np.all(np.diff(V)[live[:-1]] < 0)
+    assert abs(xs[2, -1] - L) < abs(x0[2] - L)  # the estimate moved toward the load
+
+
 def test_law_finite_at_extreme_position(p):
     """At the extreme position g = 0: K(x) = K_Mb/J_M, f = -K_Ma omega / J_M (link decoupled)."""
     P = p.vector()
@@ -272,20 +319,20 @@ def test_fixed_ratio_drive_with_stiction_reaches_the_target(servo):
     assert np.max(np.abs(u[-20:])) < 1.0
 
 
-def _servo_final(servo, tr, plant, **kw):
-    """(final error, largest error past the target) in counts 0.3 s after the move, and the
-    stiction margins of every sample."""
+def _servo_final(servo, tr, plant, m_ext=0.0, settle=0.6, **kw):
+    """(final error, largest error past the target) in counts ``settle`` s after the move,
+    and the load estimate (``lam``) of every sample."""
     q = 2 * math.pi / servo.encoder.counts_per_rev
     c = Backstepping(servo, tr, **kw)
-    log = MarginLog(c)
-    r = run_closed_loop(log, PythonPlant(plant), tr, servo, t_end=tr.t_final + 0.3)
+    log = LoadLog(c)
+    r = run_closed_loop(log, PythonPlant(plant), tr, servo, m_ext=m_ext, t_end=tr.t_final + settle)
     e = (r.phi - tr.meta["phi_final"]) / q
-    return e[-1], e.max(), np.asarray(log.ws)
+    return e[-1], e.max(), np.asarray(log.lams)
 
 
 def test_more_dry_friction_than_the_model_is_learned(servo):
     """The plant's dry friction 3 % / 10 % above the model's, 100 Hz: the whole move's least
-    squares (controllers.adaptation) learns it, and the drive ends within one count 0.3 s
+    squares (controllers.adaptation) learns it, and the drive ends within one count 0.6 s
     after the move."""
     from controllers.planner import default_move
 
@@ -296,65 +343,89 @@ def test_more_dry_friction_than_the_model_is_learned(servo):
         assert abs(e) <= 1.0
 
 
-def test_the_stiction_margin_breaks_a_stuck_drive_away(servo):
-    """The model as given (no estimator), the plant's dry friction 20 % above it: at rest
-    outside the deadband the model's stiction plus the sampled-gain-reduced linear feedback
-    (12 / 19 /s) is too little and the drive sticks counts short; the stiction margin at
-    rest (an integral that grows while the drive is stuck, bounded) breaks it away: within
-    one count 0.3 s after the move, no overshoot past one count, the margin within its
-    bound."""
-    from controllers.law import REST_MAX
+def test_integral_action_at_rest_holds_a_load_that_came_after_the_move(servo):
+    """A link load that appears as the move ends (the move's least squares never saw it),
+    holding 0.9 V against the 0.59 V stiction: it shoves the drive 2.5-3.5 counts off the
+    target, where it sticks without the load's integral action at rest (rest_load_gain = 0).
+    With it the load estimate moves only once the reference rests, toward the load, and the
+    drive ends within half a count of the target, past it by no more than the shove.  Slowly:
+    the integral's rate is proportional to the error, and 3 counts of error against a 1.5 V
+    torque gap take about 1.3 s (docs/control.md)."""
+    from controllers.adaptation import load_reference
     from controllers.planner import default_move
 
     tr = default_move(servo, 1)
-    plant = servo.with_values({"link.regime1.M_FR": 1.2 * servo.regime1.M_FR})
-    e_off, _, w_off = _servo_final(servo, tr, plant, adapt=False, rest_rate=0.0)
-    e_on, e_max, w = _servo_final(servo, tr, plant, adapt=False)
-    assert e_off < -2.0 and not w_off.any()  # stuck short without the margin
-    assert abs(e_on) <= 1.0 and e_max <= 1.0
-    assert 0.0 < np.max(np.abs(w)) <= REST_MAX
+    for sign in (1.0, -1.0):
+        L = sign * 0.9 * load_reference(np.append(servo.vector(), 0.0))
+
+        def m_ext(t, L=L):
+            return L if t >= tr.t_final else 0.0
+
+        kw = dict(m_ext=m_ext, settle=1.6)
+        e_off, max_off, lam_off = _servo_final(servo, tr, servo, rest_load_gain=0.0, **kw)
+        e_on, e_max, lam = _servo_final(servo, tr, servo, **kw)
+        k_end = int(np.ceil(tr.t_final / 0.01)) + 1
+        assert abs(e_off) > 2.0 and np.all(lam_off[k_end:] == lam_off[k_end])
+        assert abs(e_on) <= 0.5 and e_max <= max(max_off, 1.0) + 0.1, (sign, e_on, e_max)
+        assert np.all(lam[: k_end - 1] == lam_off[: k_end - 1])  # the move: the same
+        assert np.sign(lam[-1] - lam[k_end]) == np.sign(L)
 
 
-def test_no_stiction_margin_where_the_feedback_breaks_away(p, refs):
-    """The crank drive ends at its dead centre, where the model's dry friction is nil: the
-    margin never grows and the voltages are those without it, bit for bit."""
+def test_no_load_integral_where_a_load_has_no_effect(p, refs):
+    """The crank drive ends at its dead centre, where a link torque does not reach the motor
+    (``w_l`` about 0): the load hardly moves at rest (by less than 1e-5 N m) and the voltages
+    are those without the integral action to 1e-9 V."""
     for regime in (1, 2):
         tr = refs[regime]
-        a = run_closed_loop(Backstepping(p, tr), PythonPlant(p), tr, p)
-        b = run_closed_loop(Backstepping(p, tr, rest_rate=0.0), PythonPlant(p), tr, p)
-        assert np.array_equal(a.u, b.u)
+        ca, cb = Backstepping(p, tr), Backstepping(p, tr, rest_load_gain=0.0)
+        a = run_closed_loop(ca, PythonPlant(p), tr, p, t_end=tr.t_final + 0.6)
+        b = run_closed_loop(cb, PythonPlant(p), tr, p, t_end=tr.t_final + 0.6)
+        assert np.max(np.abs(a.u - b.u)) <= 1e-9
+        assert abs(ca.adapt_state[-1] - cb.adapt_state[-1]) < 1e-5
 
 
-def test_rest_integral_rules(servo):
-    """Grows only at rest, outside the deadband, with the reference at rest and the voltage
-    pushing with at least the model's stiction (net of its load estimate); bounded; reset in
-    the deadband and on a sign change."""
-    from controllers.law import rest_integral
+def test_rest_load_step_rules(servo, p):
+    """The tuning function at rest against an independent regressor (the plant's acceleration
+    per unit link torque, ``dsd_fmu.dynamics.omega_dot`` at 1 N m minus at none): one step
+    moves ``lam`` by ``dt gain kappa w_l (omega + k1 e1)``; held in the deadband; projected
+    onto the load's bound; the adapted model's load slot is ``lam s_J``.  The default gain
+    puts the integral's corner at ``k1``."""
+    from controllers.adaptation import (
+        ADAPT_STATE,
+        LOAD,
+        reset_state,
+        rest_load_gain,
+        rest_load_step,
+    )
+    from dsd_fmu.dynamics import omega_dot
 
-    P = servo.vector()
     q = 2 * math.pi / servo.encoder.counts_per_rev
-    eps, db, k_lin, dt = 0.3, 0.5 * q, 236.0, 0.01
-    push = 0.7  # V, above the model's 0.59 V stiction
-
-    def w1(w, e1, om=0.0, u=push, rest=True):
-        return rest_integral(w, e1, 0.0, om, u, P, eps, db, 5.0, 0.5, dt, rest, k_lin)
-
-    assert w1(0.0, -3 * q) == pytest.approx(0.05)  # behind: push forward
-    assert w1(0.0, 3 * q, u=-push) == pytest.approx(-0.05)
-    assert w1(0.2, -3 * q, om=1.0) == 0.2  # moving: held
-    assert w1(0.2, -3 * q, u=0.3) == 0.2  # pushed below the stiction: held
-    assert w1(0.2, -3 * q, rest=False) == 0.0  # the reference moves
-    assert w1(0.2, -0.4 * q) == 0.0  # in the deadband
-    assert w1(0.2, 3 * q, u=-push) == pytest.approx(-0.05)  # passed the target: reset
-    assert w1(0.49, -3 * q) == 0.5  # bounded
-    # the push is counted net of the adapted model's load: a load estimate pushing forward
-    # by 0.2 V makes 0.5 V break the model's stiction
-    from controllers.adaptation import load_reference
-
-    P = np.append(servo.vector(), 0.2 * load_reference(servo.vector()))
-    assert w1(0.0, -3 * q, u=0.5) == pytest.approx(0.05)
-    P = np.append(servo.vector(), 0.0)
-    assert w1(0.0, -3 * q, u=0.5) == 0.0
+    P0 = np.append(servo.vector(), 0.0)
+    S = np.zeros(len(ADAPT_STATE))
+    reset_state(S)
+    S[ADAPT_STATE.index("alpha")], S[ADAPT_STATE.index("beta")] = 1.1, 1.21  # s_J = 1
+    P = P0.copy()
+    phi, om, k1, kappa, gain, dt, db = 0.3, 0.02, 12.0, 1.0, 0.5, 0.01, 0.5 * q
+    wl = omega_dot(phi, 1.0, 0.0, servo, 1.0) - omega_dot(phi, 1.0, 0.0, servo, 0.0)
+    e1 = -3 * q
+    rest_load_step(S, P0, P, phi, om, e1, k1, kappa, gain, dt, db, 10.0)
+    lam = S[ADAPT_STATE.index("lam")]
+    assert lam == pytest.approx(dt * gain * kappa * wl * (om + k1 * e1), rel=1e-9)
+    assert P[LOAD] == pytest.approx(lam * (1.21 / 1.1) / 1.1, rel=1e-12)
+    rest_load_step(S, P0, P, phi, om, 0.4 * q, k1, kappa, gain, dt, db, 10.0)  # in the cell
+    assert S[ADAPT_STATE.index("lam")] == lam
+    rest_load_step(S, P0, P, phi, om, -1e6 * q, k1, kappa, gain, dt, db, 1e-3)
+    assert S[ADAPT_STATE.index("lam")] == pytest.approx(math.copysign(1e-3, wl * -1.0))
+    # the corner: gain kappa w_l^2 k1 / (1/kappa + k1 k2) = k1 at the drive's best ratio (a
+    # fixed ratio: everywhere)
+    k2 = 19.0
+    g = rest_load_gain(P0, k1, k2, kappa)
+    assert g * kappa * wl * wl * k1 / (1 / kappa + k1 * k2) == pytest.approx(k1, rel=1e-9)
+    Pc = np.append(p.vector(), 0.0)  # the crank: the largest w_l over the circle
+    phis = np.linspace(0.0, 2 * math.pi * p.geometry.K_G, 2001)
+    wmax = max(abs(omega_dot(x, 1.0, 0.0, p, 1.0) - omega_dot(x, 1.0, 0.0, p, 0.0)) for x in phis)
+    gc = rest_load_gain(Pc, 50.0, 80.0, 1.0)
+    assert gc * wmax**2 * 50.0 / (1 + 50.0 * 80.0) == pytest.approx(50.0, rel=2e-3)
 
 
 def test_encoder_noise_at_rest_within_half_a_count(p, refs):
@@ -402,15 +473,15 @@ def test_no_noise_no_rest_gains(p, refs):
         assert not c.noisy and np.array_equal(a.u, b.u)
 
 
-class MarginLog:
-    """A Backstepping controller, forwarded, with its stiction margin logged per step."""
+class LoadLog:
+    """A Backstepping controller, forwarded, with its load estimate logged per step."""
 
     def __init__(self, controller):
-        self.controller, self.ws = controller, []
+        self.controller, self.lams = controller, []
 
     def step(self, t, n):
         u = self.controller.step(t, n)
-        self.ws.append(self.controller.w_rest)
+        self.lams.append(float(self.controller.adapt_state[-1]))
         return u
 
     def __getattr__(self, name):

@@ -581,23 +581,26 @@ def test_fixed_ratio_servo_with_stiction_equals_python(servo, tmp_path):
 
 
 @pytest.mark.parametrize("k", [1.10, 1.20])
-def test_stiction_margin_at_rest_equals_python(servo, tmp_path, k):
-    """The plant's dry friction 10 % / 20 % above the model's: the stiction margin at rest
-    (rest_integral, its state w_rest and parameters rest_rate, rest_max) grows while the drive
-    is stuck short (the estimator off: with it on, the whole move's least squares learns the
-    friction and the drive is not stuck); the C controller gives Python's voltages, and
-    rest_rate = 0 gives those of Backstepping(rest_rate=0)."""
+def test_load_integral_at_rest_equals_python(servo, tmp_path, k):
+    """The plant's dry friction 10 % / 20 % above the model's and a leg's weight (a link
+    torque with the link angle) the move's least squares fits only on average: the load's
+    integral action at rest (rest_load_step; its state the estimate lam, its parameter
+    rest_load_gain) moves the load after the move; the C controller gives Python's voltages,
+    and rest_load_gain = 0 gives those of Backstepping(rest_load_gain=0)."""
+    from controllers.loads import parse
     from controllers.planner import default_move
 
     tr = default_move(servo, 1)
     fmu = build_controller(servo, tmp_path / "Servo.fmu", 1, trajectory=tr)
     plant = servo.with_values({"link.regime1.M_FR": k * servo.regime1.M_FR})
-    off = ({"adapt": False}, {"adapt": 0})
-    for kw, start in (off, ({**off[0], "rest_rate": 0.0}, {**off[1], "rest_rate": 0.0})):
+    m_ext = parse("leg:0.5V").bind(plant, tr)
+    for kw, start in (({}, {}), ({"rest_load_gain": 0.0}, {"rest_load_gain": 0.0})):
         c = Backstepping(servo, tr, **kw)
-        log = MarginLog(c)
-        r = run_closed_loop(log, PythonPlant(plant), tr, servo, t_end=tr.t_final + 0.5)
-        assert (np.max(np.abs(log.ws)) > 0.05) == ("rest_rate" not in kw)
+        log = LoadLog(c)
+        r = run_closed_loop(log, PythonPlant(plant), tr, servo, m_ext=m_ext, t_end=tr.t_final + 0.5)
+        k_end = int(np.ceil(tr.t_final / 0.01)) + 1
+        moved = np.ptp(np.asarray(log.lams)[k_end:]) > 1e-3
+        assert moved == ("rest_load_gain" not in kw)
         out = drive_fmu(fmu, r.encoder, start, dt=0.01)
         n = len(r.u) - 1
         assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
@@ -667,15 +670,15 @@ def test_fmu_state_holds_the_rest_state(fmus, trajs, nominal):
     assert np.max(np.abs(np.asarray(a) - r.u[j_save - 1 : j_save + 99])) <= TOL_V
 
 
-class MarginLog:
-    """A Backstepping controller, forwarded, with its stiction margin logged per step."""
+class LoadLog:
+    """A Backstepping controller, forwarded, with its load estimate logged per step."""
 
     def __init__(self, controller):
-        self.controller, self.ws = controller, []
+        self.controller, self.lams = controller, []
 
     def step(self, t, n):
         u = self.controller.step(t, n)
-        self.ws.append(self.controller.w_rest)
+        self.lams.append(float(self.controller.adapt_state[-1]))
         return u
 
     def __getattr__(self, name):

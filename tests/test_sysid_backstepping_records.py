@@ -183,25 +183,19 @@ def _errors(res, p, method):
 @pytest.mark.slow  # DIDIM's identification of the backstepping records (the benchmark's case)
 def test_didim_with_backstepping_recovers_the_truth(identified):
     """DIDIM (the loop simulated with the declared backstepping controller, its own model
-    10-30 % off) recovers the true inertia to 1 %, and the dry friction within its own 95 %
-    interval, which is at most 15 % of it wide; so does the reported estimate; the held-out
-    record simulated in closed loop fits.
-
-    The friction is held by its interval, not by a fixed 3 %: the records of the controller
-    with the input-aware speed filter separate the dry from the viscous friction less well
-    than those of the white-jerk filter did (DIDIM's standard error of M_FR 0.4 % -> 3.7 %,
-    the estimate -4.1 % with the viscous +58 %, both true values inside their intervals;
-    the output error on the same records: -0.02 %)."""
+    10-30 % off) recovers the true inertia and dry friction; so does the reported estimate;
+    the held-out record simulated in closed loop fits."""
     p, res = identified
     assert set(res.choice.scores) == {"inverse", "output_error", "didim"}
+    err = _errors(res, p, "didim")
+    assert abs(err["J"]) < 0.01 and abs(err["M_FR"]) < 0.03, err
+    rep = _errors(res, p, res.choice.method)
+    assert abs(rep["J"]) < 0.01 and abs(rep["M_FR"]) < 0.03, (res.choice.method, rep)
     t = res.to_pandas().set_index("name")
     row = t.loc["link.regime1.M_FR"]
-    for method in ("didim", res.choice.method):
-        err = _errors(res, p, method)
-        lo, hi = row[f"{method}_ci95_low"], row[f"{method}_ci95_high"]
-        assert abs(err["J"]) < 0.01, (method, err)
-        assert lo < p.regime1.M_FR < hi or abs(err["M_FR"]) < 0.005, (method, err, lo, hi)
-        assert hi - lo < 0.15 * p.regime1.M_FR, (method, lo, hi)
+    assert (
+        row["didim_ci95_low"] < p.regime1.M_FR < row["didim_ci95_high"] or abs(err["M_FR"]) < 0.005
+    )
     assert abs(t.loc["offset.M_0", "didim_estimate"]) < 0.01 * p.regime1.M_FR / 3.0
     v = res.validation[0]
     assert v.closed_loop_fit_position > 99.5 and v.closed_loop_fit_voltage > 80.0, v
@@ -222,7 +216,7 @@ def test_cli_identifies_from_backstepping_records(rig_dir, tmp_path, capsys):
     q = load_params(out)
     J = q.motor.J_M + q.regime1.J / K2
     assert J == pytest.approx(p.motor.J_M + p.regime1.J / K2, rel=0.01)
-    assert q.regime1.M_FR == pytest.approx(p.regime1.M_FR, rel=0.06)  # see the test above
+    assert q.regime1.M_FR == pytest.approx(p.regime1.M_FR, rel=0.03)
     assert q.identification["choice"]["method"] in ("output_error", "didim")
 
 

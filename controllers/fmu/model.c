@@ -45,7 +45,7 @@
 /* the order of controllers.fmu.variables.INTERNAL */
 enum { X_x0, X_x1, X_x2, X_p00, X_p01, X_p02, X_p11, X_p12, X_p22, X_u_now, X_u_next,
        X_sat_now, X_sat_next, X_started, X_instants, X_lag, X_path_speed,
-       X_S0, X_g_phi = X_S0 + 29, X_g_om, X_w_rest, X_noise_var, X_noisy,
+       X_S0, X_g_phi = X_S0 + 29, X_g_om, X_noise_var, X_noisy,
        X_k1_eff, X_k2_eff };
 /* the estimator's state (controllers.adaptation.ADAPT_STATE, 29 values from X_S0): the
  * regressors' single and double integrals, the normal equations, b, phi0, the estimates */
@@ -125,68 +125,36 @@ static void terms(const Drive *m, double phi, double omega, double u, double *M,
 }
 
 /* The sign of the dry friction the law compensates (controllers.law.friction_sign):
- * tanh(omega/omega_eps) moving; at rest the rest of it, times 1 + w (the stiction margin),
- * in the direction the error asks for, outside the deadband |e1| <= e_rest; with a margin
- * (w > 0) a speed below omega_eps against that direction counts as rest. */
-static double frictionSign(double om, double e1, double eps, double e_rest, double w) {
+ * tanh(omega/omega_eps) moving; at rest the rest of it in the direction the error asks for,
+ * outside the deadband |e1| <= e_rest. */
+static double frictionSign(double om, double e1, double eps, double e_rest) {
     double t;
     if (eps > 0.0) t = tanh(om / eps);
     else t = om > 0.0 ? 1.0 : (om < 0.0 ? -1.0 : 0.0);
     if (e_rest > 0.0) {
-        if (e1 > e_rest) {
-            if (w > 0.0 && 0.0 < om && om < eps) t = 0.0;
-            t = t + (1.0 - fabs(t)) * -(1.0 + w);
-        } else if (e1 < -e_rest) {
-            if (w > 0.0 && -eps < om && om < 0.0) t = 0.0;
-            t = t + (1.0 - fabs(t)) * (1.0 + w);
-        }
+        if (e1 > e_rest) t = t + (1.0 - fabs(t)) * -1.0;
+        else if (e1 < -e_rest) t = t + (1.0 - fabs(t)) * 1.0;
     }
     return t;
 }
 
-/* The stiction margin at rest after one more reading (controllers.law.rest_integral):
- * grows by rest_rate dt while the reference rests (ref_rest), the error is outside the
- * deadband, the drive rests, the voltage held pushed toward the target with at least the
- * model's dry friction and that friction exceeds the linear feedback of one count; bounded by
- * rest_max; reset inside the deadband, on a sign change of the error and while the reference
- * moves. */
-static double restIntegral(const Drive *m, const ModelInstance *comp, double w, double e1,
-                           double phi, double om, double u_now, int ref_rest) {
-    const double eps = R(omega_eps), e_rest = R(rest_deadband), rate = R(rest_rate);
-    const double w_max = R(rest_max), dt = SAMPLE_PERIOD;
-    const double k_lin = 1.0 / R(kappa) + X(k1_eff) * X(k2_eff);
-    if (!ref_rest || rate <= 0.0 || e_rest <= 0.0 || !(fabs(e1) > e_rest)) return 0.0;
-    const double d = e1 > 0.0 ? -1.0 : 1.0;
-    if (w * d < 0.0) w = 0.0;
-    if (fabs(om) < eps) {
-        double M, A, F, M0, A0, F0;
-        termsAt(m, phi, 0.0, u_now, m->m_ext, &M, &A, &F);  /* the push net of the load */
-        terms(m, phi, 0.0, 0.0, &M0, &A0, &F0);
-        if (F > 2.0 * e_rest * k_lin * M && d * (A - A0) >= F) w = w + d * rate * dt;
-        if (w > w_max) w = w_max;
-        else if (w < -w_max) w = -w_max;
-    }
-    return w;
-}
-
-/* Unsaturated eq. (21) in the finite form (controllers.law.backstepping_law); a: the
- * stiction margin |w| at rest. */
+/* Unsaturated eq. (21) in the finite form (controllers.law.backstepping_law). */
 static double law(const Drive *m, const ModelInstance *comp, double phi, double om,
                   double phi_d, double om_d, double dom_d) {
     double M, A0, F;
     termsAt(m, phi, om, 0.0, m->m_ext, &M, &A0, &F);
     const double eps = R(omega_eps), k1 = X(k1_eff), k2 = X(k2_eff), kappa = R(kappa);
     const double e1 = phi - phi_d;
-    const double s = frictionSign(om, e1, eps, R(rest_deadband), fabs(X(w_rest)));
+    const double s = frictionSign(om, e1, eps, R(rest_deadband));
     const double f = (A0 - F * s) / M;
     const double K = m->K_Mb / M;
     const double z2 = om - om_d + k1 * e1;
     return (-e1 / kappa + dom_d - k1 * (om - om_d) - f - k2 * z2) / K;
 }
 
-/* Model acceleration (controllers.backstepping._accel); stick > 0: at rest the rest of the
- * friction sign holds the drive up to stick times the dry friction, clip(A/F, -stick, stick)
- * (stick = 1 + |w|, the stiction margin). */
+/* Model acceleration (controllers.law._accel); stick > 0: at rest the rest of the friction
+ * sign holds the drive up to stick times the dry friction, clip(A/F, -stick, stick) (stick =
+ * 1: the model's stiction, as the law compensates it at rest). */
 static double accel(const Drive *m, double phi, double om, double u, double eps,
                     double stick) {
     double M, A, F;
@@ -211,7 +179,7 @@ static void rk2(const Drive *m, double *phi, double *om, double u, double h, dou
 /* Model state after h_a under u_a, then h_b under u_b (controllers.law._predict). */
 static void predict(const Drive *m, const ModelInstance *comp, double *phi, double *om,
                     double u_a, double h_a, double u_b, double h_b, double eps) {
-    const double stick = R(rest_deadband) > 0.0 ? 1.0 + fabs(X(w_rest)) : 0.0;
+    const double stick = R(rest_deadband) > 0.0 ? 1.0 : 0.0;
     eps = eps > 0.0 ? eps : 1e-9;
     if (h_a > 0.0) rk2(m, phi, om, u_a, h_a, eps, stick);
     if (h_b > 0.0) rk2(m, phi, om, u_b, h_b, eps, stick);
@@ -542,6 +510,21 @@ static void adaptStep(const Drive *m0, ModelInstance *comp, double phi_prev, dou
     S(S_EST + 3) = adaptClip(th[3], -l_max, l_max);
 }
 
+/* The load's tuning function at rest (controllers.adaptation.rest_load_step): lam +=
+ * dt gain kappa w_l z2, z2 = omega + k1 e1, outside the deadband; projected onto the load's
+ * bound.  The integral action at rest. */
+static void restLoad(const Drive *m0, ModelInstance *comp, double phi, double om, double e1,
+                     double dt) {
+    if (!(fabs(e1) > R(rest_deadband))) return;
+    double M, A0, F0, M1, A1, F1;
+    terms(m0, phi, 0.0, 0.0, &M, &A0, &F0);
+    termsAt(m0, phi, 0.0, 0.0, 1.0, &M1, &A1, &F1);
+    const double z2 = om + R(k1) * e1;
+    const double l_max = R(u_supply) * R(adapt_load_ref);
+    S(S_EST + 3) = adaptClip(S(S_EST + 3) + dt * R(rest_load_gain) * R(kappa) *
+                             ((A1 - A0) / M) * z2, -l_max, l_max);
+}
+
 /* The drive of the adapted model: the parameters scaled as adapt_step scales P, its load. */
 static void adaptedDrive(const ModelInstance *comp, Drive *d) {
     double Rs[N_VARIABLES];
@@ -754,7 +737,9 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     const int ref_rests = (double)jn - X(lag) / (0.5 * dt) >= (double)REF_REST;
     if (first) {
         S(S_PHI0) = z;
-    } else if (I(adapt) && !ref_rests) {
+    } else if (I(adapt) && ref_rests) {
+        restLoad(m0, comp, phi, om, phi - REF_PHI[REF_N - 1], dt);
+    } else if (I(adapt)) {
         adaptStep(m0, comp, phi_prev, om_prev, om, X(u_now), z, dt);
     }
     Drive ma;
@@ -811,9 +796,6 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     R(e1) = e1;
     R(z2) = z2;
     R(V2) = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2;
-    /* the stiction margin at rest (rest_integral), from the end of the governed reference */
-    X(w_rest) = restIntegral(m, comp, X(w_rest), e1, phi, om, X(u_now),
-                             (double)jn - X(lag) / (0.5 * dt) >= (double)REF_REST);
     /* the model state at the start of the next sample from this estimate and from the last
      * one (_guard_states) */
     const double eg = eps > 0.0 ? eps : 1e-9;

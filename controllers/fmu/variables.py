@@ -66,7 +66,6 @@ INTERNAL = (
     *(f"S{k}" for k in range(29)),  # the estimator (controllers.adaptation.ADAPT_STATE)
     "g_phi",
     "g_om",
-    "w_rest",  # the stiction margin at rest (controllers.law.rest_integral)
     "noise_var",  # encoder noise at rest (Backstepping.noise_var, noisy) and the gains used
     "noisy",
     "k1_eff",
@@ -436,32 +435,6 @@ def controller_variables(
     ):
         kw = dict(min=lo, max=1 if type_ == "Integer" else BIG)
         add(name, type_, "parameter", "fixed", unit, desc, start=val, initial="exact", **kw)
-    # the stiction margin at rest (controllers.law.rest_integral), last: as above
-    add(
-        "rest_rate",
-        "Real",
-        "parameter",
-        "tunable",
-        None,
-        "growth of the stiction margin (1/s: a fraction of the model's dry friction per second) "
-        "while the drive is stuck outside rest_deadband after the move; 0: off",
-        start=float(bs.REST_RATE),
-        min=0.0,
-        max=BIG,
-        initial="exact",
-    )
-    add(
-        "rest_max",
-        "Real",
-        "parameter",
-        "tunable",
-        None,
-        "bound of the stiction margin (a fraction of the model's dry friction): anti-windup",
-        start=float(bs.REST_MAX),
-        min=0.0,
-        max=BIG,
-        initial="exact",
-    )
     # the gains at rest under encoder noise (Backstepping.step), last: as above
     for name, unit, val, lo, desc in (
         (
@@ -503,6 +476,7 @@ def controller_variables(
     ):
         tunable(name, unit, desc, 0.0, 0.0)
     # the backstepping law's input-aware speed filter (controllers.speed_filter), last: as above
+    from ..adaptation import rest_load_gain
     from ..speed_filter import Q_OMEGA, dist_density
 
     for name, unit, val, desc in (
@@ -517,6 +491,13 @@ def controller_variables(
             None,
             dist_density(dt),
             "density of its disturbance's random walk (rad^2/s^5; law 0)",
+        ),
+        (
+            "rest_load_gain",
+            None,
+            rest_load_gain(np.append(params.vector(), 0.0), k1, k2, g.kappa),
+            "gain of the load's integral action at rest (controllers.adaptation.rest_load_step;"
+            " 0: off)",
         ),
     ):
         add(name, "Real", "parameter", "fixed", unit, desc, start=float(val), min=0.0, max=BIG,
