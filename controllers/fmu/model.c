@@ -708,49 +708,43 @@ static void samplePD(ModelInstance *comp, long j, int32_t c) {
     R(path_speed) = X(path_speed);
 }
 
-/* One sample of Backstepping.step at reference time tau = j * dt (j >= 0) with reading c:
- * returns through the outputs the voltage computed for the next sample. */
-static void sample(ModelInstance *comp, long j, int32_t c) {
-    if (I(law) == 1) {
-        samplePD(comp, j, c);
-        return;
-    }
+/* The estimate of sample j (Backstepping.step, _estimate): the speed filter on the model
+ * adapted up to the last sample, then the estimator on this reading (its start angle at the
+ * first, the least squares while the reference moves, the load's tuning function once it
+ * rests).  Returns the reading's cell centre z; whether the reference rests in *rests. */
+static double estimateSample(ModelInstance *comp, long j, int32_t c, double *phi, double *om,
+                             int *rests) {
     const Drive *m0 = &driveCache(comp)->d;
-    const double dt = SAMPLE_PERIOD, h = 0.5 * dt;
-    const double eps = R(omega_eps), kappa = R(kappa), lim = R(u_supply);
-    const int pred = I(predict) != 0;
+    const double dt = SAMPLE_PERIOD;
     const int first = X(started) == 0.0;
     const double phi_prev = R(phi_hat), om_prev = R(omega_hat);
-    double phi, om;
-    {   /* the speed filter predicts on the model adapted up to the last sample */
+    {
         Drive mf;
         adaptedDrive(comp, &mf);
-        kalmanInput(comp, &mf, c, dt, X(u_now), &phi, &om);
+        kalmanInput(comp, &mf, c, dt, X(u_now), phi, om);
     }
-    R(phi_hat) = phi;
-    R(omega_hat) = om;
-    /* the estimator (Backstepping.step): the reading at the cell centre, the voltage held
-     * over the last sample */
+    R(phi_hat) = *phi;
+    R(omega_hat) = *om;
     const double z = ((double)c + 0.5) * (2.0 * PI / (double)I(counts_per_rev));
-    const long jn = 2 * j;
-    /* the (governed) reference rests from REF_REST on: the estimator only while it moves */
-    const int ref_rests = (double)jn - X(lag) / (0.5 * dt) >= (double)REF_REST;
+    /* the (governed) reference rests from REF_REST on */
+    *rests = (double)(2 * j) - X(lag) / (0.5 * dt) >= (double)REF_REST;
     if (first) {
         S(S_PHI0) = z;
-    } else if (I(adapt) && ref_rests) {
-        restLoad(m0, comp, phi, om, phi - REF_PHI[REF_N - 1], dt);
+    } else if (I(adapt) && *rests) {
+        restLoad(m0, comp, *phi, *om, *phi - REF_PHI[REF_N - 1], dt);
     } else if (I(adapt)) {
-        adaptStep(m0, comp, phi_prev, om_prev, om, X(u_now), z, dt);
+        adaptStep(m0, comp, phi_prev, om_prev, *om, X(u_now), z, dt);
     }
-    Drive ma;
-    adaptedDrive(comp, &ma);
-    const Drive *m = &ma;
-    int sat;
-    /* encoder noise at rest (Backstepping.step): the rms residual of the readings against the
-     * model's prediction of this sample from the last estimate (g_phi); above rest_noise, where
-     * the drive floats (its dry friction below the linear feedback of one count), the gains
-     * drop to rest_gain of the tracking gains until the reference moves again */
-    if (!ref_rests) {
+    return z;
+}
+
+/* Encoder noise at rest (Backstepping._rest_gains): the rms residual of the readings against
+ * the model's prediction of this sample from the last estimate (g_phi); above rest_noise,
+ * where the drive floats (its dry friction below the linear feedback of one count), the
+ * gains drop to rest_gain of the tracking gains until the reference moves again. */
+static void restGains(ModelInstance *comp, const Drive *m, double phi, double z, int rests) {
+    const double dt = SAMPLE_PERIOD;
+    if (!rests) {
         X(noisy) = 0.0;
     } else if (X(noisy) == 0.0 && sqrt(X(noise_var)) > R(rest_noise)) {
         double M, A, F;
@@ -763,53 +757,53 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
         const double na = dt / R(noise_time) < 1.0 ? dt / R(noise_time) : 1.0;
         X(noise_var) += (res * res - X(noise_var)) * na;
     }
-    {
-        const double g = X(noisy) != 0.0 ? R(rest_gain) : 1.0;
-        X(k1_eff) = R(k1) * g;
-        X(k2_eff) = R(k2) * g;
+    const double g = X(noisy) != 0.0 ? R(rest_gain) : 1.0;
+    X(k1_eff) = R(k1) * g;
+    X(k2_eff) = R(k2) * g;
+}
+
+/* The voltage of [0, dt) (Backstepping._first_voltage): computed one sample earlier from the
+ * same reading, evaluated at the middle of its sample, which depends on itself: a fixed
+ * point. */
+static void firstVoltage(ModelInstance *comp, const Drive *m, double phi, double om, long jn) {
+    const int pred = I(predict) != 0;
+    double u = 0.0, uu = 0.0;
+    int sat = 0;
+    for (int it = 0; it < (pred ? 3 : 1); it++) {
+        double pm = phi, omm = om;
+        predict(m, comp, &pm, &omm, 0.0, 0.0, u, pred ? 0.5 * SAMPLE_PERIOD : 0.0,
+                R(omega_eps));
+        const int jj = refIndex(jn + (pred ? 1 : 0));
+        uu = law(m, comp, pm, omm, REF_PHI[jj], REF_OMEGA[jj], REF_ACC[jj]);
+        u = clip(uu, R(u_supply), &sat);
     }
-    const double k1 = X(k1_eff);
-    if (first) {
-        /* the voltage of [0, dt) was computed one sample earlier from the same reading; it
-         * is evaluated at the middle of its sample, which depends on itself: fixed point */
-        double u = 0.0, uu = 0.0;
-        for (int it = 0; it < (pred ? 3 : 1); it++) {
-            double pm = phi, omm = om;
-            predict(m, comp, &pm, &omm, 0.0, 0.0, u, pred ? h : 0.0, eps);
-            const int jj = refIndex(jn + (pred ? 1 : 0));
-            uu = law(m, comp, pm, omm, REF_PHI[jj], REF_OMEGA[jj], REF_ACC[jj]);
-            u = clip(uu, lim, &sat);
-        }
-        X(u_now) = u;
-        X(sat_now) = sat;
-    } else {
-        X(u_now) = X(u_next);
-        X(sat_now) = X(sat_next);
-    }
-    const int jc = refIndex(jn);
+    X(u_now) = u;
+    X(sat_now) = sat;
+}
+
+/* The errors of this reading against the governed reference now (the outputs phi_d,
+ * omega_d, e1, z2, V2). */
+static void errorsNow(ModelInstance *comp, double phi, double om, long jn) {
     double pd, od;
-    govReferenceNow(comp, jc, &pd, &od);
+    govReferenceNow(comp, refIndex(jn), &pd, &od);
     const double e1 = phi - pd;
-    const double z2 = om - od + k1 * e1;
+    const double z2 = om - od + X(k1_eff) * e1;
     R(phi_d) = pd;
     R(omega_d) = od;
     R(e1) = e1;
     R(z2) = z2;
-    R(V2) = 0.5 * e1 * e1 + 0.5 * kappa * z2 * z2;
-    /* the model state at the start of the next sample from this estimate and from the last
-     * one (_guard_states) */
-    const double eg = eps > 0.0 ? eps : 1e-9;
-    double ps = phi, os = om, p2 = NAN, o2 = NAN;
-    rk2(m, &ps, &os, X(u_now), dt, eg, 0.0);
-    if (X(g_phi) == X(g_phi)) {
-        p2 = X(g_phi);
-        o2 = X(g_om);
-        rk2(m, &p2, &o2, X(u_now), dt, eg, 0.0);
-    }
-    X(g_phi) = ps;
-    X(g_om) = os;
-    int jl = jc;
-    if (pred) {
+    R(V2) = 0.5 * e1 * e1 + 0.5 * R(kappa) * z2 * z2;
+}
+
+/* u_next, the saturated law for the next sample (_step_kernel after the errors): the state
+ * predicted to the middle of the next sample, the governor's stop rate, the law on the table
+ * while the governor is idle and the demand fits, the governed law otherwise, the stop guard
+ * on either; g[4] the stop guard's states (_guard_states). */
+static void nextVoltage(ModelInstance *comp, const Drive *m, double phi, double om, long jn,
+                        const double g[4]) {
+    const double dt = SAMPLE_PERIOD, eps = R(omega_eps), lim = R(u_supply);
+    int jl = refIndex(jn), sat, ok, guarded;
+    if (I(predict) != 0) {
         predict(m, comp, &phi, &om, X(u_now), dt, X(u_now), 0.5 * dt, eps);
         jl = refIndex(jn + 3);
     }
@@ -818,32 +812,22 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
         r_stop = stopRate(m, (double)jl - X(lag) / (0.5 * dt), 0.5 * dt, eps, R(u_brake),
                           R(guard_tol));
     double uu;
-    int guarded;
+    int idle_fits = 0;
     if (X(lag) == 0.0 && X(path_speed) == 1.0) {
         uu = law(m, comp, phi, om, REF_PHI[jl], REF_OMEGA[jl], REF_ACC[jl]);
-        if (!I(governor) || (uu >= -lim && uu <= lim && r_stop >= 1.0)) {
-            R(u_unsat) = uu;
-            X(u_next) = clip(uu, lim, &sat);
-            X(sat_next) = sat;
-            if (I(governor)) {
-                const double ug = stopGuard(m, comp, ps, os, p2, o2, X(u_next), &guarded);
-                if (guarded) {
-                    X(u_next) = ug;
-                    X(sat_next) = 1.0;
-                }
-            }
-            R(lag) = X(lag);
-            R(path_speed) = X(path_speed);
-            return;
-        }
+        idle_fits = !I(governor) || (uu >= -lim && uu <= lim && r_stop >= 1.0);
     }
-    int ok;
-    uu = governedLaw(m, comp, phi, om, (double)jl, r_stop, &ok);
+    if (idle_fits) {
+        X(u_next) = clip(uu, lim, &sat);
+        X(sat_next) = sat;
+    } else {
+        uu = governedLaw(m, comp, phi, om, (double)jl, r_stop, &ok);
+        X(u_next) = clip(uu, lim, &sat);
+        X(sat_next) = !ok;
+    }
     R(u_unsat) = uu;
-    X(u_next) = clip(uu, lim, &sat);
-    X(sat_next) = !ok;
-    {
-        const double ug = stopGuard(m, comp, ps, os, p2, o2, X(u_next), &guarded);
+    if (I(governor)) {
+        const double ug = stopGuard(m, comp, g[0], g[1], g[2], g[3], X(u_next), &guarded);
         if (guarded) {
             X(u_next) = ug;
             X(sat_next) = 1.0;
@@ -851,6 +835,45 @@ static void sample(ModelInstance *comp, long j, int32_t c) {
     }
     R(lag) = X(lag);
     R(path_speed) = X(path_speed);
+}
+
+/* One sample of Backstepping.step at reference time tau = j * dt (j >= 0) with reading c:
+ * returns through the outputs the voltage computed for the next sample. */
+static void sample(ModelInstance *comp, long j, int32_t c) {
+    if (I(law) == 1) {
+        samplePD(comp, j, c);
+        return;
+    }
+    const double dt = SAMPLE_PERIOD, eps = R(omega_eps);
+    const int first = X(started) == 0.0;
+    double phi, om;
+    int rests;
+    const double z = estimateSample(comp, j, c, &phi, &om, &rests);
+    Drive ma;
+    adaptedDrive(comp, &ma);
+    const Drive *m = &ma;
+    restGains(comp, m, phi, z, rests);
+    const long jn = 2 * j;
+    if (first) {
+        firstVoltage(comp, m, phi, om, jn);
+    } else {
+        X(u_now) = X(u_next);
+        X(sat_now) = X(sat_next);
+    }
+    errorsNow(comp, phi, om, jn);
+    /* the model state at the start of the next sample from this estimate and from the last
+     * one (_guard_states) */
+    const double eg = eps > 0.0 ? eps : 1e-9;
+    double g[4] = {phi, om, NAN, NAN};
+    rk2(m, &g[0], &g[1], X(u_now), dt, eg, 0.0);
+    if (X(g_phi) == X(g_phi)) {
+        g[2] = X(g_phi);
+        g[3] = X(g_om);
+        rk2(m, &g[2], &g[3], X(u_now), dt, eg, 0.0);
+    }
+    X(g_phi) = g[0];
+    X(g_om) = g[1];
+    nextVoltage(comp, m, phi, om, jn, g);
 }
 
 /* The reading for the samples of this step: the input at its start. */
