@@ -37,6 +37,11 @@ def servo(nominal):
     """A fixed-ratio servo like the Inteco rig's identified model (data/inteco): 25:1 gear,
     100 Hz, 4096 counts per motor turn, dry friction 0.29 N m at the output (0.59 V), planned
     at the full supply."""
+    return servo_like(nominal)
+
+
+def servo_like(nominal, sample_rate=100.0, ppr=1024, u_max=12.0):
+    """The servo of the fixture :func:`servo` at another rate, encoder or planning voltage."""
     from dsd_fmu.params import DriveParams
 
     d = nominal.to_dict()
@@ -45,8 +50,8 @@ def servo(nominal):
     d["geometry"].update(K_G=25.0, K_D=1.0)
     d["motor"].update(J_M=1.5e-3, k_m=0.053, k_E=0.053, R_M=2.71, b_M=2.46e-4)
     d["link"]["regime1"].update(J=1e-6, b=0.0, M_FR=0.2877)
-    d["encoder"].update(ppr=1024, decoding=4)
-    d["experiment"].update(phi0=0.0, u_max=12.0, u_supply=12.0, sample_rate=100.0)
+    d["encoder"].update(ppr=ppr, decoding=4)
+    d["experiment"].update(phi0=0.0, u_max=u_max, u_supply=12.0, sample_rate=sample_rate)
     return DriveParams.from_dict(d)
 
 

@@ -119,23 +119,33 @@ def test_eq22_continuous_time(p):
     sol = solve_ivp(rhs, (0.0, t1), x, method="DOP853", rtol=1e-11, atol=1e-12, dense_output=True)
     assert sol.success
     assert umax_seen[0] < p.experiment.u_supply  # eq. 22 holds only unsaturated
+    _assert_eq22(sol, tr, t1, k1, k2, kappa)
+
+
+def _assert_eq22(sol, tr, t1, k1, k2, kappa, extra=None):
+    """On a dense solve_ivp solution: V (``V2``, plus ``extra(xs)``) has the derivative of eq.
+    22, ``-k1 e1^2 - kappa k2 z2^2`` (central difference), and decreases, where it is above
+    the integration's rounding level; the drive moves forward throughout.  Returns the states
+    on the grid."""
     tt = np.linspace(0.0, t1, 500)[1:-1]
     h = 1e-6
 
-    def v2(tq):
+    def v(tq):
         xs = sol.sol(tq)
         e1 = xs[0] - tr.at(tq)[0]
         z2 = xs[1] - tr.at(tq)[1] + k1 * e1
-        return 0.5 * e1**2 + 0.5 * kappa * z2**2, e1, z2, xs
+        V = 0.5 * e1**2 + 0.5 * kappa * z2**2 + (0.0 if extra is None else extra(xs))
+        return V, e1, z2, xs
 
-    V, e1, z2, xs = v2(tt)
-    dV = (v2(tt + h)[0] - v2(tt - h)[0]) / (2 * h)
+    V, e1, z2, xs = v(tt)
+    dV = (v(tt + h)[0] - v(tt - h)[0]) / (2 * h)
     pred = -k1 * e1**2 - kappa * k2 * z2**2
-    assert np.all(xs[1] > 0)
-    live = V > 1e-6 * V[0]  # above the integration's rounding level
+    assert np.all(xs[1] > 0)  # moving forward: the exact friction sign is smooth
+    live = V > 1e-6 * V[0]
     assert live.sum() > 100
-    np.testing.assert_allclose(dV[live], pred[live], rtol=1e-3)
+    np.testing.assert_allclose(dV[live], pred[live], rtol=1e-3, atol=1e-9 * abs(pred).max())
     assert np.all(np.diff(V)[live[:-1]] < 0)
+    return xs
 
 
 @pytest.mark.slow  # solve_ivp on the vectorised plant, about 8 s
@@ -165,23 +175,7 @@ def test_eq22_holds_for_V3_with_the_load_tuning_function(p):
     x0 = [p.phi0 - 0.2, 5.0, 0.0]
     sol = solve_ivp(rhs, (0.0, t1), x0, method="DOP853", rtol=1e-11, atol=1e-12, dense_output=True)
     assert sol.success
-    tt = np.linspace(0.0, t1, 500)[1:-1]
-    h = 1e-6
-
-    def v3(tq):
-        xs = sol.sol(tq)
-        e1 = xs[0] - tr.at(tq)[0]
-        z2 = xs[1] - tr.at(tq)[1] + k1 * e1
-        return 0.5 * e1**2 + 0.5 * kappa * z2**2 + (L - xs[2]) ** 2 / (2 * gam), e1, z2, xs
-
-    V, e1, z2, xs = v3(tt)
-    dV = (v3(tt + h)[0] - v3(tt - h)[0]) / (2 * h)
-    pred = -k1 * e1**2 - kappa * k2 * z2**2
-    assert np.all(xs[1] > 0)  # moving forward: the exact friction sign is smooth
-    live = V > 1e-6 * V[0]
-    assert live.sum() > 100
-    np.testing.assert_allclose(dV[live], pred[live], rtol=1e-3, atol=1e-9 * abs(pred).max())
-    assert np.all(np.diff(V)[live[:-1]] < 0)
+    xs = _assert_eq22(sol, tr, t1, k1, k2, kappa, lambda xs: (L - xs[2]) ** 2 / (2 * gam))
     assert abs(xs[2, -1] - L) < abs(x0[2] - L)  # the estimate moved toward the load
 
 

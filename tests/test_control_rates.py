@@ -21,26 +21,14 @@ from controllers.closed_loop import PythonPlant, run_closed_loop
 from controllers.loads import parse
 from controllers.metrics import compute_metrics
 from controllers.planner import default_move
-from dsd_fmu.params import DriveParams
-
-
-def _servo(nominal, rate, ppr):
-    d = nominal.to_dict()
-    del d["geometry"]["lam"]
-    del d["link"]["regime2"]
-    d["geometry"].update(K_G=25.0, K_D=1.0)
-    d["motor"].update(J_M=1.5e-3, k_m=0.053, k_E=0.053, R_M=2.71, b_M=2.46e-4)
-    d["link"]["regime1"].update(J=1e-6, b=0.0, M_FR=0.2877)
-    d["encoder"].update(ppr=ppr, decoding=4)
-    d["experiment"].update(phi0=0.0, u_max=10.8, u_supply=12.0, sample_rate=rate)
-    return DriveParams.from_dict(d)
+from conftest import servo_like
 
 
 @pytest.mark.slow  # 60 closed loops, about 10 s
 @pytest.mark.parametrize("rate", [100.0, 250.0, 500.0, 1000.0])
 @pytest.mark.parametrize("ppr", [250, 1024, 2500])
 def test_any_rate_and_encoder_ends_within_a_count(nominal, rate, ppr):
-    s = _servo(nominal, rate, ppr)
+    s = servo_like(nominal, rate, ppr, u_max=10.8)
     tr = default_move(s, 1)
     heavy = s.with_values(
         {"motor.J_M": 1.3 * s.motor.J_M, "link.regime1.M_FR": 1.4 * s.regime1.M_FR}
