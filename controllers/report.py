@@ -653,10 +653,16 @@ def checks(v: ValidationResult) -> list[tuple[str, str]]:
             else:
                 txt += " &mdash; within the bands"
             if name == "backstepping" and m.V2_monotone is not None:
-                txt += (
-                    f"; V2 non-increasing on {100 * m.V2_monotone:.1f} % of the unsaturated "
-                    f"steps above the quantisation floor ({eng(m.V2_floor, 3)})"
-                )
+                if m.V2_monotone != m.V2_monotone:  # nan: no step counts
+                    txt += (
+                        f"; V2 below the quantisation floor ({eng(m.V2_floor, 3)}) or "
+                        "saturated throughout"
+                    )
+                else:
+                    txt += (
+                        f"; V2 non-increasing on {100 * m.V2_monotone:.1f} % of the "
+                        f"unsaturated steps above the quantisation floor ({eng(m.V2_floor, 3)})"
+                    )
             items.append((kind, txt))
     if v.robustness is not None and len(v.robustness):
         items += _flag_runs(v, v.robustness, "case", "Robustness")

@@ -564,11 +564,13 @@ def campaign_rows(tasks, results, names=None) -> tuple[pd.DataFrame | None, pd.D
 
 
 _NOTES = [
-    "Controllers: backstepping (eq. 21 on the finite form, Kalman speed estimate, "
-    "one-sample delay compensated by a model prediction, friction sign smoothed as "
-    "tanh(omega/omega_eps), and a reference governor), PD + feed-forward (planned voltage "
-    "plus PD on the same estimate), and the open-loop time-optimal voltage. All read the "
-    "FMU's encoder counts at 1 kHz; the voltage is clipped to the supply.",
+    "Controllers: backstepping (eq. 21 on the finite form, its speed from a Kalman filter "
+    "that predicts with the adapted model under the applied voltage, one-sample delay "
+    "compensated by a model prediction, friction sign smoothed as tanh(omega/omega_eps), the "
+    "plant's scales and load estimated over the move and the load integrated at rest by its "
+    "Lyapunov tuning function, and a reference governor), PD + feed-forward (planned voltage "
+    "plus PD on a white-jerk Kalman estimate), and the open-loop time-optimal voltage. All "
+    "read the FMU's encoder counts at 1 kHz; the voltage is clipped to the supply.",
     "Saturation: the plan uses u_max, the feedback has the headroom up to the supply. When "
     "backstepping's demand would exceed the supply, its reference governor slows the "
     "reference along the planned path (time scaling: the path speed is the largest whose "

@@ -203,3 +203,15 @@ def test_figures_are_2x_and_at_least_1000_px():
     w = int(h.split('width="')[1].split('"')[0])
     assert 2 * w >= 1000 and "data:image/png;base64," in h
     assert eng(1.5992997e-05) == "15.99e-6" and eng(0.046001) == "0.046"
+
+
+def test_v2_below_its_floor_throughout_is_said_so_not_nan():
+    """V2 never above the quantisation floor (a run that tracks within a count): the check
+    says so instead of "nan %" of the steps; otherwise it gives the fraction."""
+    v = _validation()
+    text = " ".join(t for _, t in checks(v))
+    assert "V2 non-increasing on 90.0 %" in text
+    m = v.regimes[0].metrics["backstepping"]
+    v.regimes[0].metrics["backstepping"] = m.__class__(**{**m.__dict__, "V2_monotone": math.nan})
+    text = " ".join(t for _, t in checks(v))
+    assert "nan %" not in text and "V2 below the quantisation floor (0.34) or saturated" in text
