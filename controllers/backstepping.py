@@ -131,6 +131,7 @@ __all__ = [
     "Backstepping",
     "ReferenceTable",
     "KERNEL_OPTIONS",
+    "KERNEL_STATE",
     "make_estimator",
     "CONTROL_JERK_PSD",
     "REST_NOISE_COUNTS",
@@ -250,14 +251,32 @@ def _governed_or_idle(phi, om, j, lag, r, Rp, Ro, Ra, P, k1, k2, opts, r_stop):
     return u, not ok, r, lag
 
 
+#: The step kernel's state, one float64 record in this order (``Backstepping.state``,
+#: updated in place; the C controller's ``X(lag)``, ``X(path_speed)``, ``X(g_phi)``,
+#: ``X(g_om)``): the governor's lag (s) and path speed (``0, 1``: idle, the ungoverned law
+#: on the table) and the stop guard's prediction of this sample's start (NaN at first).
+KERNEL_STATE = ("lag", "path_speed", "g_phi", "g_om")
+_LAG, _PATH_SPEED, _G_PHI = range(3)
+
+
 @numba.njit(cache=True)
-def _step_kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, Pb, k1, k2, opts, lag, r, G):
+def _step_kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, Pb, k1, k2, opts, state):
     """One sample of :meth:`Backstepping.step` on the grid: ``(u_next, clipped, u_unsat, e1,
-    z2, V2, lag, r)`` from the estimate, the voltage applied now, the reference indices of
-    now (``jn``) and of the middle of the next sample (``jl``), the options ``opts``
-    (:data:`KERNEL_OPTIONS`) and the state: the governor's ``lag`` and path speed ``r``
-    (``lag == 0, r == 1``: idle, the ungoverned law on the table) and ``G`` (the stop guard's
-    prediction, updated)."""
+    z2, V2)`` from the estimate, the voltage applied now, the reference indices of now
+    (``jn``) and of the middle of the next sample (``jl``), the options ``opts``
+    (:data:`KERNEL_OPTIONS`) and the state ``state`` (:data:`KERNEL_STATE`, updated)."""
+    u, sat, u_unsat, e1, z2, V2, lag, r = _kernel(
+        phi, om, u_now, jn, jl, Rp, Ro, Ra, P, Pb, k1, k2, opts, state[_LAG],
+        state[_PATH_SPEED], state[_G_PHI:],
+    )  # fmt: skip
+    state[_LAG], state[_PATH_SPEED] = lag, r
+    return u, sat, u_unsat, e1, z2, V2
+
+
+@numba.njit(cache=True)
+def _kernel(phi, om, u_now, jn, jl, Rp, Ro, Ra, P, Pb, k1, k2, opts, lag, r, G):
+    """:func:`_step_kernel` on the state's parts: returns the governor's ``lag`` and ``r``
+    too; ``G`` (the stop guard's prediction) updated in place."""
     dt, eps, lim, kappa = opts[_DT], opts[_EPS], opts[_LIM], opts[_KAPPA]
     pd_, od = _reference_now(Rp, Ro, Ra, jn, lag, r, dt)
     e1 = phi - pd_
@@ -365,7 +384,8 @@ class Backstepping:
     before the clip), ``phi_hat``, ``omega_hat``, ``e1``, ``z2``,
     ``V2`` (all at the current sample, against the governed reference); the governor's
     ``lag`` (s of the plan given up so far: the move ends that much later) and path speed
-    ``r`` after the computation of ``u_next``; ``adapt_state`` (the estimator's state,
+    ``r`` after the computation of ``u_next`` (both in ``state``, the step kernel's record
+    :data:`KERNEL_STATE`); ``adapt_state`` (the estimator's state,
     :data:`controllers.adaptation.ADAPT_STATE`: ``alpha, beta, gamma, lam`` last) and ``P``
     (the adapted model's packed parameters and load; ``P0`` the given model's); ``noise_var``
     (the readings' mean square residual, rad^2) and ``noisy`` (the rest gains in use).
@@ -480,14 +500,32 @@ class Backstepping:
         self.saturated = self._sat_next = False
         self.phi_hat = self.omega_hat = math.nan
         self.e1 = self.z2 = self.V2 = math.nan
-        self.lag, self.r = 0.0, 1.0
+        self.state = np.array([0.0, 1.0, math.nan, math.nan])  # KERNEL_STATE
         self.noise_var = 0.0  # mean square residual of the readings (NOISE_TIME)
         self.noisy = False  # encoder noise detected at rest: the rest gains
         self._t_last = None
         self.P[:] = self.P0
-        self._G = np.full(2, math.nan)
+        self._G = self.state[_G_PHI:]  # a view: the stop guard's part of the state
         self.adapt_state = np.zeros(N_ADAPT)
         reset_state(self.adapt_state)
+
+    @property
+    def lag(self) -> float:
+        """The time of the plan the governor has given up (s)."""
+        return float(self.state[_LAG])
+
+    @lag.setter
+    def lag(self, value):
+        self.state[_LAG] = value
+
+    @property
+    def r(self) -> float:
+        """The governor's path speed (1: the plan's pace)."""
+        return float(self.state[_PATH_SPEED])
+
+    @r.setter
+    def r(self, value):
+        self.state[_PATH_SPEED] = value
 
     @property
     def governed(self) -> bool:
@@ -599,11 +637,9 @@ class Backstepping:
             self.e1,
             self.z2,
             self.V2,
-            self.lag,
-            self.r,
         ) = _step_kernel(
             phi, om, self.u, jn, jn + 3, *ref.arrays, self.P, self.Pb, k1, k2, self.options,
-            self.lag, self.r, self._G,
+            self.state,
         )  # fmt: skip
 
     def _step_off_grid(self, t, phi, om, k1, k2):
