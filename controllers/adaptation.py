@@ -100,16 +100,24 @@ ADAPT_PRIOR = (1e-4, 1e-2, 1e-2)
 ADAPT_BOUNDS = (0.5, 2.0)
 
 
+def _unit_torque_scan(P):
+    """``(max |A(L=1) - A(0)|, max |A(L=1) - A(0)| / M)`` over the crank circle (721 angles):
+    a unit link torque at the motor, and the acceleration it gives, where the ratio favours
+    it most."""
+    t_max = a_max = 0.0
+    for x in np.linspace(0.0, 2.0 * math.pi * P[_K_G], 721):
+        M, A0, _ = terms_nb(x, 0.0, 0.0, 0.0, P)
+        t = abs(terms_nb(x, 0.0, 0.0, 1.0, P)[1] - A0)
+        t_max, a_max = max(t_max, t), max(a_max, t / M)
+    return t_max, a_max
+
+
 def load_reference(P) -> float:
     """The link torque (N m) that 1 V holds where the drive's ratio favours it most:
     ``K_Mb / max |g / K_G|`` over the crank circle (a fixed ratio: ``K_Mb K_G K_D``).  The
     load's prior and bound are given in volts of holding voltage through it, so that they
     mean the same on any drive."""
-    phi = np.linspace(0.0, 2.0 * math.pi * P[_K_G], 721)
-    gmax = max(
-        abs(terms_nb(x, 0.0, 0.0, 1.0, P)[1] - terms_nb(x, 0.0, 0.0, 0.0, P)[1]) for x in phi
-    )
-    return float((P[_K_M] / P[_R_M]) / gmax)
+    return float((P[_K_M] / P[_R_M]) / _unit_torque_scan(P)[0])
 
 
 def rest_load_gain(P, k1, k2, kappa, corner=None) -> float:
@@ -121,11 +129,7 @@ def rest_load_gain(P, k1, k2, kappa, corner=None) -> float:
     ``gamma_l kappa w_l^2 k1 / (1/kappa + k1 k2)``, with ``w_l`` the largest over the crank
     circle (a fixed ratio: its one value)."""
     corner = k1 if corner is None else corner
-    phi = np.linspace(0.0, 2.0 * math.pi * P[_K_G], 721)
-    wl = 0.0
-    for x in phi:
-        M, A0, _ = terms_nb(x, 0.0, 0.0, 0.0, P)
-        wl = max(wl, abs(terms_nb(x, 0.0, 0.0, 1.0, P)[1] - A0) / M)
+    wl = _unit_torque_scan(P)[1]
     return float(corner * (1.0 / kappa + k1 * k2) / (kappa * k1 * wl * wl))
 
 
