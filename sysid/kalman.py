@@ -67,6 +67,7 @@ __all__ = [
     "KalmanEstimate",
     "predict_update",
     "correct",
+    "correct_into",
     "transition",
     "process_noise",
     "filter_log",
@@ -157,12 +158,18 @@ def predict_update(x, P, F, Q, R, z, K):
     (1.000002, 0.01)
     """
     xp = np.empty(3)
-    for i in range(3):  # x = F x
+    _advance(F, x, xp)
+    return correct(xp, x, P, F, Q, R, z, K)
+
+
+@numba.njit(cache=True)
+def _advance(F, x, xp):
+    """``xp = F x`` (``x`` a (3, 1) column, ``xp`` (3,))."""
+    for i in range(3):
         s = 0.0
         for j in range(3):
             s += F[i, j] * x[j, 0]
         xp[i] = s
-    return correct(xp, x, P, F, Q, R, z, K)
 
 
 @numba.njit(cache=True)
@@ -182,8 +189,13 @@ def correct(xp, x, P, F, Q, R, z, K):
     >>> y, round(float(x[0, 0]), 6)                # the reading equals the prior mean
     (0.0, 0.5)
     """
-    FP = np.empty((3, 3))
-    Pp = np.empty((3, 3))
+    return correct_into(xp, x, P, F, Q, R, z, K, np.empty((3, 3)), np.empty((3, 3)))
+
+
+@numba.njit(cache=True)
+def correct_into(xp, x, P, F, Q, R, z, K, FP, Pp):
+    """:func:`correct` with its two 3x3 work arrays given (``FP``, ``Pp``: overwritten), for
+    the loops over a whole log: an allocation per sample was three quarters of their time."""
     for i in range(3):  # F P
         for j in range(3):
             s = 0.0
@@ -362,29 +374,36 @@ class KalmanEstimate:
 
 
 @numba.njit(cache=True)
-def _kf_batch(t, z, R, jerk, P0):
+def _kf_batch(t, z, R, jerk, P0, keep=True):
     """Filtered means/covariances, transitions F[k] (k -> k+1), Q[k] and log-likelihood:
-    :func:`predict_update` per sample on one (3, 1) state and (3, 3) covariance."""
+    :func:`predict_update`'s arithmetic per sample on one (3, 1) state and (3, 3) covariance.
+    ``keep=False``: the log-likelihood alone (the arrays hold one sample; the same bits)."""
     n = t.shape[0]
-    xs = np.zeros((n, 3))
-    Ps = np.zeros((n, 3, 3))
-    Fs = np.zeros((n, 3, 3))
-    Qs = np.zeros((n, 3, 3))
+    m = n if keep else 1
+    xs = np.zeros((m, 3))
+    Ps = np.zeros((m, 3, 3))
+    Fs = np.zeros((m, 3, 3))
+    Qs = np.zeros((m, 3, 3))
     Rm = np.full((1, 1), R)
     x = np.zeros((3, 1))
     x[0, 0] = z[0]
     P = P0.copy()
     P[0, 0] = R
     K = np.zeros((3, 1))
+    xp, FP, Pp = np.empty(3), np.empty((3, 3)), np.empty((3, 3))
     _keep(xs, Ps, 0, x, P)
     ll = 0.0
     for k in range(1, n):
-        _fill_model(Fs[k - 1], Qs[k - 1], t[k] - t[k - 1], jerk)
-        y, S = predict_update(x, P, Fs[k - 1], Qs[k - 1], Rm, z[k], K)
+        j = k - 1 if keep else 0
+        F, Q = Fs[j], Qs[j]
+        _fill_model(F, Q, t[k] - t[k - 1], jerk)
+        _advance(F, x, xp)
+        y, S = correct_into(xp, x, P, F, Q, Rm, z[k], K, FP, Pp)
         ll += -0.5 * (math.log(2.0 * math.pi * S) + y * y / S)
-        _keep(xs, Ps, k, x, P)
+        if keep:
+            _keep(xs, Ps, k, x, P)
     for i in range(3):
-        Fs[n - 1, i, i] = 1.0
+        Fs[m - 1, i, i] = 1.0
     return xs, Ps, Fs, Qs, ll
 
 
@@ -424,7 +443,7 @@ def tune_jerk(t, counts, counts_per_rev, grid=None, omega_var0=1e2, acc_var0=1e6
     t, z, R = _prepare(t, counts, counts_per_rev)
     grid = np.logspace(0, 11, 23) if grid is None else np.asarray(grid, float)
     P0 = _p0(omega_var0, acc_var0)
-    ll = np.array([_kf_batch(t, z, R, float(j), P0)[4] for j in grid])
+    ll = np.array([_kf_batch(t, z, R, float(j), P0, False)[4] for j in grid])
     i = int(np.argmax(ll))
     if 0 < i < len(grid) - 1:
         xg = np.log10(grid[i - 1 : i + 2])
