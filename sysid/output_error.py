@@ -448,18 +448,31 @@ class SegmentResidual:
         """Forward differences; all initial-speed columns from one simulation (a segment's
         start only moves that segment)."""
         p, q, S = self.p, self.q, self.S
-        r0 = self(x)
+        steps = [1e-4 * max(abs(x[j]), 1e-2) if j < p else ZERO_STEP for j in range(q)]
+        points = [x]
+        for j in range(q):
+            xp = x.copy()
+            xp[j] += steps[j]
+            points.append(xp)
+        if S:
+            steps.append(1e-2)
+            xp = x.copy()
+            xp[q:] += steps[-1]
+            points.append(xp)
+        # the columns are independent simulations (they release the GIL): side by side on
+        # the cores, each the same computation as alone
+        threads = min(len(points), os.cpu_count() or 1, THREADS)
+        if threads > 1:
+            with ThreadPoolExecutor(threads) as ex:
+                rs = list(ex.map(self, points))
+        else:
+            rs = [self(xp) for xp in points]
+        r0 = rs[0]
         J = np.zeros((r0.size, q + S))
         for j in range(q):
-            h = 1e-4 * max(abs(x[j]), 1e-2) if j < p else ZERO_STEP
-            xp = x.copy()
-            xp[j] += h
-            J[:, j] = (self(xp) - r0) / h
+            J[:, j] = (rs[1 + j] - r0) / steps[j]
         if S:
-            h = 1e-2
-            xp = x.copy()
-            xp[q:] += h
-            d = (self(xp) - r0) / h
+            d = (rs[-1] - r0) / steps[-1]
             for c, (a, b) in enumerate(self.rows):
                 J[a:b, q + c] = d[a:b]
         return J
@@ -530,8 +543,8 @@ def _finite_starts(res: SegmentResidual, cands, f) -> list:
     return ok
 
 
-#: Threads of the screen's starts (the machine's 2 cores).
-SCREEN_THREADS = 2
+#: Threads of the screen's starts and of the Jacobian's columns (the machine's 2 cores).
+THREADS = 2
 
 
 def _screen(res: SegmentResidual, cands, progress) -> tuple[list, list]:
@@ -553,7 +566,7 @@ def _screen(res: SegmentResidual, cands, progress) -> tuple[list, list]:
 
     # the starts are independent: side by side on the cores (the simulations release the
     # GIL), each the same computation as alone, the results in start order
-    threads = min(len(cands), os.cpu_count() or 1, SCREEN_THREADS)
+    threads = min(len(cands), os.cpu_count() or 1, THREADS)
     if threads > 1:
         with ThreadPoolExecutor(threads) as ex:
             fits = list(ex.map(fit, cands))
