@@ -47,8 +47,10 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import os
 import time
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -487,8 +489,13 @@ def smooth_logs(logset: LogSet, rig: Rig, say=_NO_SAY) -> SmoothedLogs:
     uniform grid) and the voltage acting on each sample (the logged one
     ``rig.input_delay`` samples later)."""
     states = []
-    for lg in logset.logs:
-        est, note = time_base(lg, rig.counts_per_rev, _zero(rig, lg))
+    # the logs are independent and the filter's kernels release the GIL: side by side on
+    # the cores, each the same computation as alone, taken in log order
+    with ThreadPoolExecutor(max(1, min(len(logset.logs), os.cpu_count() or 1, 2))) as ex:
+        bases = list(
+            ex.map(lambda lg: time_base(lg, rig.counts_per_rev, _zero(rig, lg)), logset.logs)
+        )
+    for lg, (est, note) in zip(logset.logs, bases):
         if note:
             logset.notes.append(note)
             say(note)

@@ -373,7 +373,7 @@ class KalmanEstimate:
         )
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # the logs are smoothed side by side
 def _kf_batch(t, z, R, jerk, P0, keep=True):
     """Filtered means/covariances, transitions F[k] (k -> k+1), Q[k] and log-likelihood:
     :func:`predict_update`'s arithmetic per sample on one (3, 1) state and (3, 3) covariance.
@@ -517,7 +517,7 @@ def _inv3(A, out):
             out[i, j] = M[i, 3 + j]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # the logs are smoothed side by side
 def rts(xs, Ps, Fs, Qs):
     """Rauch-Tung-Striebel backward pass: filterpy 2's ``rts_smoother(Xs, Ps, Fs, Qs)``
     compiled (the same recursion, ``Fs[k]``, ``Qs[k]`` the step from sample ``k`` to
