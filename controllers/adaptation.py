@@ -208,22 +208,21 @@ def _regressors(phi, om, u, P0, sgn):
 
 
 @numba.njit(cache=True)
-def adapt_step(S, P0, P, phi_prev, phi_now, u_prev, z, dt, sgn, prior, lo, hi, l_max):
+def adapt_step(S, P0, P, phi_prev, phi_now, om, u_prev, z, dt, sgn, prior, lo, hi, l_max):
     """One sample of the least-squares estimate; updates ``S`` and the adapted model ``P``.
 
-    ``phi_prev`` is the last angle estimate and ``phi_now`` this one: the regressors are
-    held over the sample at its middle, the angle ``(phi_prev + phi_now) / 2`` and the mean
-    speed ``(phi_now - phi_prev) / dt`` (the midpoint rule; at the sample's start angle and
-    the mean of the two Kalman speeds, as before, the regression missed the model's own
-    plant by up to 300 counts over the paper's move and drifted its friction 18 % there).
-    ``u_prev`` is the voltage held over the sample, ``z`` this reading (cell
+    ``phi_prev`` is the last angle estimate, ``phi_now`` this one and ``om`` the mean of the
+    two speed estimates: the regressors are held over the sample at its middle, the angle
+    ``(phi_prev + phi_now) / 2`` (the midpoint rule; at the sample's start angle, as before,
+    the regression missed the model's own crank drive by up to 300 counts over the paper's
+    move and drifted its friction 18 % there).  ``u_prev`` is the voltage held over the
+    sample, ``z`` this reading (cell
     centre), ``sgn`` the move's direction (the dry friction opposes it: the sign of a speed
     estimate near zero, at the start, would miss the friction the drive has; a smoothed sign
     biased the constant torque by 3-5 % on a nominal drive).  ``prior`` holds the weights of the torque/back-EMF, friction and load (the last
     in rad^2 per (N m)^2).  ``P`` becomes ``P0`` with ``J_M, J_1, J_2`` times ``s_J = beta /
     alpha^2``, ``k_m, k_E`` times ``s_k = beta / alpha``, the frictions times ``s_F = gamma
     s_J`` and the load slot :data:`LOAD` = ``lam s_J``."""
-    om = (phi_now - phi_prev) / dt
     w = _regressors(0.5 * (phi_prev + phi_now), om, u_prev, P0, sgn)
     h2 = 0.5 * dt * dt
     for i in range(5):

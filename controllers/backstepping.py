@@ -540,7 +540,7 @@ class Backstepping:
         if abs(dt - self.dt) <= 1e-9 * self.dt:
             dt = self.dt  # rounding of t: keep the filter's F and Q (rebuilt on a change)
         self._t_last = t
-        phi_prev = self.phi_hat
+        om_prev, phi_prev = self.omega_hat, self.phi_hat
         if self._input_aware:  # the voltage held over the sample that just ended
             phi, om = self.estimator.step(counts, dt, self.u)
         else:
@@ -552,7 +552,7 @@ class Backstepping:
         jx = self.ref.index(t)
         x_now = float(jx) if jx >= 0 else (t - self.ref.t0) / h  # half-sample index of now
         at_rest = x_now - self.lag / h >= self.ref.j_end  # the (governed) reference rests
-        self._estimate(first or x_now <= self.ref.j_start, at_rest, phi_prev, om, z, dt)
+        self._estimate(first or x_now <= self.ref.j_start, at_rest, phi_prev, om_prev, om, z, dt)
         k1, k2 = self._rest_gains(at_rest, phi, z)
         if first:
             self.u, self.saturated = self._first_voltage(phi, om, t)
@@ -565,7 +565,7 @@ class Backstepping:
             self._step_off_grid(t, phi, om, k1, k2)
         return self.u
 
-    def _estimate(self, before_move, at_rest, phi_prev, om, z, dt):
+    def _estimate(self, before_move, at_rest, phi_prev, om_prev, om, z, dt):
         """The estimator on this reading: its start angle until the move starts, one more
         sample of :func:`~controllers.adaptation.adapt_step` while the reference moves, of
         :func:`~controllers.adaptation.rest_load_step` once it rests."""
@@ -583,6 +583,7 @@ class Backstepping:
                 self.P,
                 phi_prev,
                 self.phi_hat,
+                0.5 * (om_prev + om),
                 self.u,
                 z,
                 dt,

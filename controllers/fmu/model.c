@@ -462,9 +462,9 @@ static void solve4(double A[4][4], const double b[4], double x[4]) {
 }
 
 static void adaptStep(const Drive *m0, ModelInstance *comp, double phi_prev, double phi_now,
-                      double u_prev, double z, double dt) {
+                      double om_prev, double om_now, double u_prev, double z, double dt) {
     /* the regressors held over the sample at its middle: the mean angle and speed */
-    const double om = (phi_now - phi_prev) / dt;
+    const double om = 0.5 * (om_prev + om_now);
     const double phi = 0.5 * (phi_prev + phi_now);
     const double sgn = REF_PHI[REF_N - 1] >= REF_PHI[0] ? 1.0 : -1.0;  /* the move's way */
     double M, Ap, F, Mn, An, Fn, M1, A1, F1, M0, A0, F0;
@@ -719,7 +719,7 @@ static double estimateSample(ModelInstance *comp, long j, int32_t c, double *phi
     const Drive *m0 = &driveCache(comp)->d;
     const double dt = SAMPLE_PERIOD;
     const int first = X(started) == 0.0;
-    const double phi_prev = R(phi_hat);
+    const double phi_prev = R(phi_hat), om_prev = R(omega_hat);
     {
         Drive mf;
         adaptedDrive(comp, &mf);
@@ -735,7 +735,7 @@ static double estimateSample(ModelInstance *comp, long j, int32_t c, double *phi
     } else if (I(adapt) && *rests) {
         restLoad(m0, comp, *phi, *om, *phi - REF_PHI[REF_N - 1], dt);
     } else if (I(adapt)) {
-        adaptStep(m0, comp, phi_prev, *phi, X(u_now), z, dt);
+        adaptStep(m0, comp, phi_prev, *phi, om_prev, *om, X(u_now), z, dt);
     }
     return z;
 }
