@@ -96,6 +96,7 @@ def _tree(label, tree: Path, work: Path, starts: int, repeat: int) -> dict:
             [sys.executable, "-c", _STAGES, *LOGS, RIG, str(starts)],
             check=True,
             env=env,
+            cwd=work,  # not the repository's root: "-c" puts the working folder first on sys.path
             capture_output=True,
             text=True,
         ).stdout.splitlines()[-1]
