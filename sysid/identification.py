@@ -47,10 +47,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-import os
 import time
 from collections.abc import Mapping
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,7 +62,7 @@ from .inverse import InverseResult, inverse_ls
 from .kalman import KalmanEstimate, smooth_log
 from .logs import Log, read_log
 from .model import physical_name
-from .output_error import OutputErrorFit, fit_output_error, simulate_log
+from .output_error import OutputErrorFit, fit_output_error, side_by_side, simulate_log
 from .choice import Choice, Criterion, decide, held_out_folds
 from .physical import SCALE, Plan, _row, make_plan, physical_table, scale_mode
 from .zero import shifted
@@ -489,12 +487,8 @@ def smooth_logs(logset: LogSet, rig: Rig, say=_NO_SAY) -> SmoothedLogs:
     uniform grid) and the voltage acting on each sample (the logged one
     ``rig.input_delay`` samples later)."""
     states = []
-    # the logs are independent and the filter's kernels release the GIL: side by side on
-    # the cores, each the same computation as alone, taken in log order
-    with ThreadPoolExecutor(max(1, min(len(logset.logs), os.cpu_count() or 1, 2))) as ex:
-        bases = list(
-            ex.map(lambda lg: time_base(lg, rig.counts_per_rev, _zero(rig, lg)), logset.logs)
-        )
+    # the logs are independent (the filter's kernels release the GIL), taken in log order
+    bases = side_by_side(lambda lg: time_base(lg, rig.counts_per_rev, _zero(rig, lg)), logset.logs)
     for lg, (est, note) in zip(logset.logs, bases):
         if note:
             logset.notes.append(note)

@@ -59,6 +59,7 @@ __all__ = [
     "OutputErrorFit",
     "SegmentResidual",
     "fit_output_error",
+    "side_by_side",
     "simulate_segments",
     "simulate_segments_var",
     "simulate_states_var",
@@ -68,6 +69,22 @@ __all__ = [
     "SUBSET",
     "W_UNIT",
 ]
+
+
+#: Threads of the independent fits and simulations run side by side (the machine's 2 cores).
+THREADS = 2
+
+
+def side_by_side(fn, items) -> list:
+    """``[fn(x) for x in items]``, in order, on up to :data:`THREADS` threads: for
+    computations that release the GIL (the compiled simulations and filters), each the same
+    computation as alone."""
+    items = list(items)
+    threads = min(len(items), os.cpu_count() or 1, THREADS)
+    if threads <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(threads) as ex:
+        return list(ex.map(fn, items))
 
 
 @numba.njit(cache=True, nogil=True)  # the screen's starts run in threads
@@ -459,14 +476,7 @@ class SegmentResidual:
             xp = x.copy()
             xp[q:] += steps[-1]
             points.append(xp)
-        # the columns are independent simulations (they release the GIL): side by side on
-        # the cores, each the same computation as alone
-        threads = min(len(points), os.cpu_count() or 1, THREADS)
-        if threads > 1:
-            with ThreadPoolExecutor(threads) as ex:
-                rs = list(ex.map(self, points))
-        else:
-            rs = [self(xp) for xp in points]
+        rs = side_by_side(self, points)  # the columns are independent simulations
         r0 = rs[0]
         J = np.zeros((r0.size, q + S))
         for j in range(q):
@@ -543,10 +553,6 @@ def _finite_starts(res: SegmentResidual, cands, f) -> list:
     return ok
 
 
-#: Threads of the screen's starts and of the Jacobian's columns (the machine's 2 cores).
-THREADS = 2
-
-
 def _screen(res: SegmentResidual, cands, progress) -> tuple[list, list]:
     """Fit every start on every :data:`SUBSET`-th segment; the best one and all costs."""
     p = res.q
@@ -564,14 +570,7 @@ def _screen(res: SegmentResidual, cands, progress) -> tuple[list, list]:
             max_nfev=25 * (p + 1),
         )
 
-    # the starts are independent: side by side on the cores (the simulations release the
-    # GIL), each the same computation as alone, the results in start order
-    threads = min(len(cands), os.cpu_count() or 1, THREADS)
-    if threads > 1:
-        with ThreadPoolExecutor(threads) as ex:
-            fits = list(ex.map(fit, cands))
-    else:
-        fits = [fit(xs) for xs in cands]
+    fits = side_by_side(fit, cands)  # the starts are independent: in start order
     costs = [float(r.cost) for r in fits]
     for k, r in enumerate(fits):
         if progress:
