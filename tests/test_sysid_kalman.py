@@ -196,3 +196,19 @@ def test_tuned_jerk_maximises_likelihood():
     j = tune_jerk(t, c, CPR)
     ll = lambda x: filter_log(t, c, CPR, jerk_psd=x).log_likelihood
     assert ll(j) >= ll(j * 10) and ll(j) >= ll(j / 10)
+
+
+def test_likelihood_alone_equals_the_full_filters_bit_for_bit():
+    """The jerk search runs the batch filter without keeping its states (``keep=False``,
+    the update's work arrays given once): the same log-likelihood to the last bit as the
+    filter that keeps them, on a log with jittered stamps (its ``dt`` changes every sample)."""
+    from sysid.kalman import _kf_batch, _p0, _prepare
+
+    rng = np.random.default_rng(5)
+    t = np.cumsum(1e-3 * (1.0 + 0.05 * rng.standard_normal(3000)))
+    counts = np.floor(8000 / (2 * np.pi) * 40.0 * np.sin(3.0 * t))
+    tt, z, R = _prepare(t, counts, 8000)
+    for jerk in (1.0, 1e5, 1e9):
+        full = _kf_batch(tt, z, R, jerk, _p0(1e2, 1e6))
+        alone = _kf_batch(tt, z, R, jerk, _p0(1e2, 1e6), False)
+        assert alone[4] == full[4] and np.isfinite(full[4])

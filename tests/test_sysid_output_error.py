@@ -71,3 +71,29 @@ def test_initial_speeds_as_nuisance_parameters(setup):
     )
     for n in ("a_M", "a_J1", "c_M", "c_F1"):
         assert fit.theta[n] == pytest.approx(truth[n], rel=0.03), n
+
+
+def test_jacobian_side_by_side_equals_one_column_after_the_other(setup, monkeypatch):
+    """The Jacobian's columns run on two threads (``side_by_side``): the same bits as
+    computed one after the other on one, and each column the forward difference of the
+    residual itself, with initial speeds as nuisance columns too."""
+    import sysid.output_error as oe
+
+    p, est, u, t, _ = setup
+    names = theta_names(False, False)
+    res = oe.SegmentResidual(
+        [est], [u], [t], p.vector(), names, theta_of(p), segment=0.5, fit_initial_speed=True
+    )
+    x = res.x0(theta_of(p))
+    x[res.q :] = 0.1  # off zero, so the speed block is not a special case
+    J2 = res.jacobian(x)
+    monkeypatch.setattr(oe, "THREADS", 1)
+    J1 = res.jacobian(x)
+    np.testing.assert_array_equal(J2, J1)
+    r0 = res(x)
+    for j in (0, res.p - 1):
+        h = 1e-4 * max(abs(x[j]), 1e-2)
+        xp = x.copy()
+        xp[j] += h
+        np.testing.assert_array_equal(J2[:, j], (res(xp) - r0) / h)
+    assert np.count_nonzero(J2[:, res.q :]) > 0
