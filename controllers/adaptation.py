@@ -29,7 +29,14 @@ and projects each estimate onto its box.  Why these choices, each in one line:
   ends as a friction or motor-constant error (tens of counts short on a fixed-ratio drive);
 * **the prior** (:data:`ADAPT_PRIOR`): weak on the torque and back-EMF factors, strong on
   friction and load, so that before the switch an acceleration the model does not explain is
-  read as a torque error: the reading that predicts the weaker braking when it is a deficit.
+  read as a torque error: the reading that predicts the weaker braking when it is a deficit;
+* **the start angle known to its cell**: the first reading says only which cell the resting
+  drive is in, so its offset from the cell centre is a fifth unknown with the readings' own
+  variance as its prior (:data:`OFFSET_PRIOR`).  Taken as the centre, up to half a count
+  sat in every equation while the first samples' regressors are a few milliradians: on the
+  model's own plant it read as 1-2 % of back-EMF in the first 10 ms;
+* **each sample's regressors by their mean and slope** (:func:`_integrate`): the double
+  integral exact for an acceleration linear in time.
 
 Once the reference rests the least squares stop (the equation says nothing about a stuck
 drive) and the load alone moves on by the tuning function of adaptive backstepping
@@ -63,6 +70,8 @@ __all__ = [
     "ADAPT_PRIOR",
     "ADAPT_BOUNDS",
     "LOAD",
+    "OFFSET_PRIOR",
+    "N_UNKNOWN",
     "adapt_step",
     "rest_load_step",
     "rest_load_gain",
@@ -78,18 +87,27 @@ _J_1, _J_2 = IDX["link.regime1.J"], IDX["link.regime2.J"]  # then b, M_FR
 LOAD = NPAR
 
 #: Layout of the estimator's state: per regressor (u: voltage, e: back-EMF, f: friction,
-#: l: link load, c: link coupling) its single and double integral, the normal equations
-#: (upper triangle), the start angle and the estimates.
+#: l: link load, c: link coupling) its single and double integral, the normal equations of the
+#: five unknowns (upper triangle; the fifth is the start angle's offset), their right-hand
+#: side, the start angle (its cell centre), the offset's estimate and the estimates.
 ADAPT_STATE = (
     *("Vu", "Ve", "Vf", "Vl", "Vc"),
     *("Xu", "Xe", "Xf", "Xl", "Xc"),
-    *("A11", "A12", "A13", "A14", "A22", "A23", "A24", "A33", "A34", "A44"),
-    *("b1", "b2", "b3", "b4"),
+    *("A11", "A12", "A13", "A14", "A15", "A22", "A23", "A24", "A25"),
+    *("A33", "A34", "A35", "A44", "A45", "A55"),
+    *("b1", "b2", "b3", "b4", "b5"),
     "phi0",
+    "delta",
     *("alpha", "beta", "gamma", "lam"),
 )
 N_ADAPT = len(ADAPT_STATE)
-_A, _B, _PHI0, _EST = 10, 20, 24, 25  # offsets of the normal equations, b, phi0, estimates
+N_UNKNOWN = 5  # alpha, beta, gamma, lam and the start angle's offset delta
+# offsets of the normal equations, b, phi0, delta and the estimates (model.c repeats them)
+_A, _B, _PHI0, _DELTA, _EST = 10, 25, 30, 31, 32
+#: Prior weight of the start angle's offset (its variance over the readings' in the unit-weight
+#: least squares): the drive rests somewhere in its first cell, uniformly, as every reading
+#: sits somewhere in its cell, so the offset's variance is the readings' own, ``q^2/12``.
+OFFSET_PRIOR = 1.0
 #: Prior weights (rad^2) of the torque and back-EMF factors, of the friction factor and of
 #: the load per (V of holding voltage)^2 (:func:`load_reference`): the estimate is the model's
 #: until the regressors' double integrals reach a few milliradians (torque), a few tenths of
@@ -163,26 +181,27 @@ def _clip(x, lo, hi):
 
 
 @numba.njit(cache=True)
-def _solve4(A, b):
-    """``A x = b`` for a symmetric positive definite 4x4 ``A`` (Cholesky, the loop order of
+def _solve_spd(A, b):
+    """``A x = b`` for a symmetric positive definite ``A`` (Cholesky, the loop order of
     controllers/fmu/model.c: the same bits)."""
-    L = np.zeros((4, 4))
-    for i in range(4):
+    n = b.shape[0]
+    L = np.zeros((n, n))
+    for i in range(n):
         for j in range(i + 1):
             s = A[i, j]
             for k in range(j):
                 s -= L[i, k] * L[j, k]
             L[i, j] = math.sqrt(s) if i == j else s / L[j, j]
-    y = np.zeros(4)
-    for i in range(4):
+    y = np.zeros(n)
+    for i in range(n):
         s = b[i]
         for k in range(i):
             s -= L[i, k] * y[k]
         y[i] = s / L[i, i]
-    x = np.zeros(4)
-    for i in range(3, -1, -1):
+    x = np.zeros(n)
+    for i in range(n - 1, -1, -1):
         s = y[i]
-        for k in range(i + 1, 4):
+        for k in range(i + 1, n):
             s -= L[k, i] * x[k]
         x[i] = s / L[i, i]
     return x
@@ -208,50 +227,84 @@ def _regressors(phi, om, u, P0, sgn):
 
 
 @numba.njit(cache=True)
-def adapt_step(S, P0, P, phi_prev, phi_now, om, u_prev, z, dt, sgn, prior, lo, hi, l_max):
+def adapt_step(S, P0, P, phi_prev, phi_now, om_prev, om_now, u_prev, z, dt, sgn, prior, lo, hi,
+               l_max):  # fmt: skip
     """One sample of the least-squares estimate; updates ``S`` and the adapted model ``P``.
 
-    ``phi_prev`` is the last angle estimate, ``phi_now`` this one and ``om`` the mean of the
-    two speed estimates: the regressors are held over the sample at its middle, the angle
-    ``(phi_prev + phi_now) / 2`` (the midpoint rule; at the sample's start angle, as before,
-    the regression missed the model's own crank drive by up to 300 counts over the paper's
-    move and drifted its friction 18 % there).  ``u_prev`` is the voltage held over the
-    sample, ``z`` this reading (cell
-    centre), ``sgn`` the move's direction (the dry friction opposes it: the sign of a speed
-    estimate near zero, at the start, would miss the friction the drive has; a smoothed sign
-    biased the constant torque by 3-5 % on a nominal drive).  ``prior`` holds the weights of the torque/back-EMF, friction and load (the last
-    in rad^2 per (N m)^2).  ``P`` becomes ``P0`` with ``J_M, J_1, J_2`` times ``s_J = beta /
-    alpha^2``, ``k_m, k_E`` times ``s_k = beta / alpha``, the frictions times ``s_F = gamma
-    s_J`` and the load slot :data:`LOAD` = ``lam s_J``."""
-    w = _regressors(0.5 * (phi_prev + phi_now), om, u_prev, P0, sgn)
-    h2 = 0.5 * dt * dt
-    for i in range(5):
-        S[5 + i] += S[i] * dt + w[i] * h2
-        S[i] += w[i] * dt
+    ``phi_prev, om_prev`` are the last estimate, ``phi_now, om_now`` this one, ``u_prev`` the
+    voltage held over the sample, ``z`` this reading (cell centre), ``sgn`` the move's
+    direction (the dry friction opposes it: the sign of a speed estimate near zero, at the
+    start, would miss the friction the drive has).  Each regressor enters the double integral
+    by its mean over the sample and its slope (the quadrature exact for an acceleration linear
+    in time, :func:`_integrate`); the start angle's offset within its cell is a fifth unknown
+    (prior :data:`OFFSET_PRIOR`).  ``prior`` holds the weights of the torque/back-EMF, friction
+    and load (the last in rad^2 per (N m)^2).  ``P`` becomes ``P0`` with ``J_M, J_1, J_2``
+    times ``s_J = beta / alpha^2``, ``k_m, k_E`` times ``s_k = beta / alpha``, the frictions
+    times ``s_F = gamma s_J`` and the load slot :data:`LOAD` = ``lam s_J``."""
+    _integrate(S, P0, phi_prev, phi_now, om_prev, om_now, u_prev, dt, sgn)
     y = z - S[_PHI0] - S[9]
-    k = _A
+    x = np.empty(N_UNKNOWN)
     for i in range(4):
-        S[_B + i] += S[5 + i] * y
-        for j in range(i, 4):
-            S[k] += S[5 + i] * S[5 + j]
+        x[i] = S[5 + i]
+    x[4] = 1.0  # the offset's regressor
+    k = _A
+    for i in range(N_UNKNOWN):
+        S[_B + i] += x[i] * y
+        for j in range(i, N_UNKNOWN):
+            S[k] += x[i] * x[j]
             k += 1
-    A = np.empty((4, 4))
+    A, b = _normal_equations(S, prior)
+    th = _solve_spd(A, b)
+    S[_DELTA] = th[4]
+    _set_estimates(S, P0, P, th, lo, hi, l_max)
+
+
+@numba.njit(cache=True)
+def _integrate(S, P0, phi_prev, phi_now, om_prev, om_now, u, dt, sgn):
+    """The regressors' single and double integrals over one sample under ``u``.
+
+    The mean over the sample is the regressors at its middle angle with the mean speed, the
+    angle's advance over it (exact for the back-EMF and viscous terms, linear in the speed;
+    the mean of the two speed estimates missed the model's own drive by 3e-4 of each speed
+    change, as the speed's curvature).  The double integral adds the slope's first moment,
+    ``-(w(t_k) - w(t_{k-1})) dt^2 / 12``, with ``w`` at the two estimates: without it a
+    piecewise-constant acceleration missed the angle by ``jerk dt^3 / 12`` a sample, which read
+    as a percent of back-EMF in the first 10 ms."""
+    w = _regressors(0.5 * (phi_prev + phi_now), (phi_now - phi_prev) / dt, u, P0, sgn)
+    w0 = _regressors(phi_prev, om_prev, u, P0, sgn)
+    w1 = _regressors(phi_now, om_now, u, P0, sgn)
+    h2, h12 = 0.5 * dt * dt, dt * dt / 12.0
+    for i in range(5):
+        S[5 + i] += S[i] * dt + w[i] * h2 - (w1[i] - w0[i]) * h12
+        S[i] += w[i] * dt
+
+
+@numba.njit(cache=True)
+def _normal_equations(S, prior):
+    """``(A, b)`` of the five unknowns: the sums in ``S`` plus the prior (at the model, the
+    offset at zero)."""
+    A = np.empty((N_UNKNOWN, N_UNKNOWN))
     k = _A
-    for i in range(4):
-        for j in range(i, 4):
+    for i in range(N_UNKNOWN):
+        for j in range(i, N_UNKNOWN):
             A[i, j] = S[k]
             A[j, i] = S[k]
             k += 1
-    b = np.empty(4)
-    for i in range(4):
+    b = np.empty(N_UNKNOWN)
+    for i in range(N_UNKNOWN):
         b[i] = S[_B + i]
-    pw = (prior[0], prior[0], prior[1], prior[2])
-    for i in range(4):
+    pw = (prior[0], prior[0], prior[1], prior[2], OFFSET_PRIOR)
+    for i in range(N_UNKNOWN):
         A[i, i] += pw[i]
     b[0] += pw[0]
     b[1] += pw[1]
     b[2] += pw[2]
-    th = _solve4(A, b)
+    return A, b
+
+
+@numba.njit(cache=True)
+def _set_estimates(S, P0, P, th, lo, hi, l_max):
+    """The estimates projected onto their box, and the adapted model ``P`` from them."""
     al = _clip(th[0], lo, hi)
     be = _clip(th[1], lo, hi)
     ga = _clip(th[2], lo, hi)

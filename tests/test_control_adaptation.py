@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from controllers import Backstepping
-from controllers.adaptation import ADAPT_STATE, LOAD, _solve4, load_reference
+from controllers.adaptation import ADAPT_STATE, LOAD, _solve_spd, load_reference
 from controllers.closed_loop import PythonPlant, run_closed_loop
 from controllers.loads import LoadSpec
 from controllers.planner import default_move
@@ -23,13 +23,14 @@ def servo10(servo):
     return servo.with_values({"experiment.u_max": 10.8})
 
 
-def test_solve4_equals_numpy():
+def test_solve_spd_equals_numpy():
     rng = np.random.default_rng(3)
-    for _ in range(20):
-        a = rng.normal(size=(4, 4))
-        A = a @ a.T + 0.1 * np.eye(4)
-        b = rng.normal(size=4)
-        np.testing.assert_allclose(_solve4(A, b), np.linalg.solve(A, b), rtol=1e-10)
+    for n in (4, 5):
+        for _ in range(20):
+            a = rng.normal(size=(n, n))
+            A = a @ a.T + 0.1 * np.eye(n)
+            b = rng.normal(size=n)
+            np.testing.assert_allclose(_solve_spd(A, b), np.linalg.solve(A, b), rtol=1e-10)
 
 
 def test_load_reference_of_a_fixed_ratio_is_K_Mb_K_G_K_D(servo10):
@@ -95,7 +96,42 @@ def test_on_the_models_own_crank_drive_the_estimate_stays_at_the_model(nominal, 
     c = Backstepping(nominal, tr)
     run_closed_loop(c, PythonPlant(nominal), tr, nominal)
     est = {k: c.adapt_state[ADAPT_STATE.index(k)] for k in ("alpha", "beta", "gamma", "lam")}
-    assert est["alpha"] == pytest.approx(1.0, abs=1e-3)
-    assert est["beta"] == pytest.approx(1.0, abs=1e-3)
-    assert est["gamma"] == pytest.approx(1.0, abs=0.05)
-    assert abs(est["lam"]) <= 0.05 * load_reference(nominal.vector())
+    assert est["alpha"] == pytest.approx(1.0, abs=2e-4)
+    assert est["beta"] == pytest.approx(1.0, abs=2e-4)
+    assert est["gamma"] == pytest.approx(1.0, abs=0.01)
+    assert abs(est["lam"]) <= 0.01 * load_reference(nominal.vector())
+
+
+@pytest.mark.parametrize("regime", [1, 2])
+def test_the_regression_integrates_the_models_own_motion_exactly(nominal, regime):
+    """The estimator's double integral against an independent integration of the same model:
+    the drive's motion under the controller's voltages, integrated by the plant's RK4 with 8
+    substeps, fed to :func:`adapt_step` as exact angles, speeds and readings.  With the
+    regressors' sample mean (the angle's advance as the speed) and slope the least squares are
+    the model from the first samples on (1e-5; the offset within 0.05 count: the RK4's own
+    error and the stop); with the mean of the two
+    speeds and no slope term the first 8 samples read 1.2 % of back-EMF that is not there."""
+    from controllers.adaptation import ADAPT_BOUNDS, adapt_step, reset_state
+
+    tr = default_move(nominal, regime)
+    c = Backstepping(nominal, tr, adapt=False)
+    r = run_closed_loop(c, PythonPlant(nominal), tr, nominal)
+    n_end = int(np.searchsorted(r.t, tr.t_final))
+    dt = float(r.t[1] - r.t[0])
+    S = np.zeros(len(ADAPT_STATE))
+    reset_state(S)
+    S[ADAPT_STATE.index("phi0")] = r.phi[0]
+    P = c.P0.copy()
+    ref = load_reference(nominal.vector())
+    for k in range(1, n_end):
+        adapt_step(
+            S, c.P0, P, r.phi[k - 1], r.phi[k], r.omega[k - 1], r.omega[k], r.u[k - 1], r.phi[k],
+            dt, c._sgn, c.adapt_prior, *ADAPT_BOUNDS, c.load_max,
+        )  # fmt: skip
+        if k in (8, 20, 100, n_end - 1):
+            est = {n: S[ADAPT_STATE.index(n)] for n in ("alpha", "beta", "gamma", "lam", "delta")}
+            assert est["alpha"] == pytest.approx(1.0, abs=1e-5), k
+            assert est["beta"] == pytest.approx(1.0, abs=1e-5), k
+            assert est["gamma"] == pytest.approx(1.0, abs=1e-3), k
+            assert abs(est["lam"]) <= 1e-3 * ref, k
+            assert abs(est["delta"]) <= 0.05 * c._q, k

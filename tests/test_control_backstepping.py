@@ -291,24 +291,28 @@ def test_sampled_gains(p, servo):
     assert (k1 + k2) * h + (1 + k1 * k2) * h * h / 2 == pytest.approx(MAX_LOOP_GAIN)
 
 
-def test_fixed_ratio_drive_with_stiction_reaches_the_target(servo):
-    """Without the stiction compensation at rest the drive sticks outside the 0.5-count band
-    (the linear feedback there is below the dry friction: 0.64 count short with the
-    input-aware speed filter, more than 2 with the white-jerk one); with it, within 0.5 count
-    one second after the move, and no +-u_supply limit cycle at rest."""
-    from controllers.planner import default_move
+@pytest.mark.parametrize("off", [1.5, 4.0])
+def test_fixed_ratio_drive_with_stiction_reaches_the_target(servo, off):
+    """A drive stuck ``off`` counts short of a resting target (100 Hz servo, the model's own
+    stiction): the linear feedback of a few counts is below the dry friction, so without the
+    stiction compensation at rest it never moves; with it, it breaks away and ends within 0.5
+    count, with no +-u_supply limit cycle at rest.  (The estimator is off: its integral action
+    at rest would mask the compensation.)"""
+    from controllers.trajectory import Trajectory
 
-    tr = default_move(servo, 1)
     q = 2 * math.pi / servo.encoder.counts_per_rev
+    phi_t = 100.5 * q  # a cell centre
+    t = np.linspace(0.0, 2.0, 201)
+    tr = Trajectory(t, phi_t + 0 * t, 0 * t, 0 * t, 0 * t)
 
     def final(**kw):
-        c = Backstepping(servo, tr, **kw)
-        r = run_closed_loop(c, PythonPlant(servo), tr, servo, t_end=tr.t_final + 1.0)
-        return (r.phi[-1] - tr.meta["phi_final"]) / q, r.u
+        c = Backstepping(servo, tr, adapt=False, **kw)
+        r = run_closed_loop(c, PythonPlant(servo, phi0=phi_t - off * q), tr, servo, t_end=1.0)
+        return (r.phi[-1] - phi_t) / q, r.u
 
     e_off, _ = final(rest_deadband=0.0)
     e_on, u = final()
-    assert abs(e_off) > 0.5
+    assert e_off == pytest.approx(-off, abs=0.05)
     assert abs(e_on) <= 0.5
     assert np.max(np.abs(u[-20:])) < 1.0
 

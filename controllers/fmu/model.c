@@ -45,12 +45,14 @@
 /* the order of controllers.fmu.variables.INTERNAL */
 enum { X_x0, X_x1, X_x2, X_p00, X_p01, X_p02, X_p11, X_p12, X_p22, X_u_now, X_u_next,
        X_sat_now, X_sat_next, X_started, X_instants, X_lag, X_path_speed,
-       X_S0, X_g_phi = X_S0 + 29, X_g_om, X_noise_var, X_noisy,
+       X_S0, X_g_phi = X_S0 + 36, X_g_om, X_noise_var, X_noisy,
        X_k1_eff, X_k2_eff };
-/* the estimator's state (controllers.adaptation.ADAPT_STATE, 29 values from X_S0): the
- * regressors' single and double integrals, the normal equations, b, phi0, the estimates */
+/* the estimator's state (controllers.adaptation.ADAPT_STATE, 36 values from X_S0): the
+ * regressors' single and double integrals, the normal equations of the five unknowns, b,
+ * phi0, the start angle's offset, the estimates */
 #define S(k) (comp->d.X[X_S0 + (k)])
-enum { S_A = 10, S_B = 20, S_PHI0 = 24, S_EST = 25 };
+enum { S_A = 10, S_B = 25, S_PHI0 = 30, S_DELTA = 31, S_EST = 32, N_UNKNOWN = 5 };
+#define OFFSET_PRIOR 1.0   /* controllers.adaptation.OFFSET_PRIOR */
 
 #define GRID_TOL 1e-6        /* samples: a time this close to a sample instant is at it */
 #define MAX_SAMPLES_PER_STEP 1e8   /* sample instants one communication step may hold */
@@ -439,34 +441,33 @@ static double governedLaw(const Drive *m, ModelInstance *comp, double phi, doubl
  * estimate projected onto its box. */
 static double adaptClip(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
 
-/* A x = b, A symmetric positive definite 4x4 (controllers.adaptation._solve4: Cholesky, the
- * same loop order) */
-static void solve4(double A[4][4], const double b[4], double x[4]) {
-    double L[4][4] = {{0.0}}, y[4];
-    for (int i = 0; i < 4; i++)
+/* A x = b, A symmetric positive definite N_UNKNOWN x N_UNKNOWN
+ * (controllers.adaptation._solve_spd: Cholesky, the same loop order) */
+static void solveSpd(double A[N_UNKNOWN][N_UNKNOWN], const double b[N_UNKNOWN],
+                     double x[N_UNKNOWN]) {
+    double L[N_UNKNOWN][N_UNKNOWN] = {{0.0}}, y[N_UNKNOWN];
+    for (int i = 0; i < N_UNKNOWN; i++)
         for (int j = 0; j <= i; j++) {
             double s = A[i][j];
             for (int k = 0; k < j; k++) s -= L[i][k] * L[j][k];
             L[i][j] = i == j ? sqrt(s) : s / L[j][j];
         }
-    for (int i = 0; i < 4; i++) {
+    for (int i = 0; i < N_UNKNOWN; i++) {
         double s = b[i];
         for (int k = 0; k < i; k++) s -= L[i][k] * y[k];
         y[i] = s / L[i][i];
     }
-    for (int i = 3; i >= 0; i--) {
+    for (int i = N_UNKNOWN - 1; i >= 0; i--) {
         double s = y[i];
-        for (int k = i + 1; k < 4; k++) s -= L[k][i] * x[k];
+        for (int k = i + 1; k < N_UNKNOWN; k++) s -= L[k][i] * x[k];
         x[i] = s / L[i][i];
     }
 }
 
-static void adaptStep(const Drive *m0, ModelInstance *comp, double phi_prev, double phi_now,
-                      double om_prev, double om_now, double u_prev, double z, double dt) {
-    /* the regressors held over the sample at its middle: the mean angle and speed */
-    const double om = 0.5 * (om_prev + om_now);
-    const double phi = 0.5 * (phi_prev + phi_now);
-    const double sgn = REF_PHI[REF_N - 1] >= REF_PHI[0] ? 1.0 : -1.0;  /* the move's way */
+/* The model's regressors (w_u, w_e, w_f, w_l, w_c) at (phi, om) under u, the dry friction
+ * against the move's direction sgn (controllers.adaptation._regressors) */
+static void regressors(const Drive *m0, const ModelInstance *comp, double phi, double om,
+                       double u, double sgn, double w[5]) {
     double M, Ap, F, Mn, An, Fn, M1, A1, F1, M0, A0, F0;
     terms(m0, phi, om, 0.0, &M, &Ap, &F);
     terms(m0, phi, -om, 0.0, &Mn, &An, &Fn);
@@ -474,37 +475,52 @@ static void adaptStep(const Drive *m0, ModelInstance *comp, double phi_prev, dou
     terms(m0, phi, 0.0, 0.0, &M0, &A0, &F0);
     const double Kb = R(k_m) / R(R_M);
     const double ke = Kb * R(k_E);
-    const double w[5] = {Kb * u_prev / M, -ke * om / M,
-                         (0.5 * (Ap - An) + ke * om - F * sgn) / M, (A1 - A0) / M,
-                         0.5 * (Ap + An) / M};
-    const double h2 = 0.5 * dt * dt;
+    w[0] = Kb * u / M;
+    w[1] = -ke * om / M;
+    w[2] = (0.5 * (Ap - An) + ke * om - F * sgn) / M;
+    w[3] = (A1 - A0) / M;
+    w[4] = 0.5 * (Ap + An) / M;
+}
+
+static void adaptStep(const Drive *m0, ModelInstance *comp, double phi_prev, double phi_now,
+                      double om_prev, double om_now, double u_prev, double z, double dt) {
+    /* the regressors' mean over the sample (its middle angle, the angle's advance as the
+     * speed) and their slope (the two estimates): controllers.adaptation._integrate */
+    const double sgn = REF_PHI[REF_N - 1] >= REF_PHI[0] ? 1.0 : -1.0;  /* the move's way */
+    double w[5], w0[5], w1[5];
+    regressors(m0, comp, 0.5 * (phi_prev + phi_now), (phi_now - phi_prev) / dt, u_prev, sgn, w);
+    regressors(m0, comp, phi_prev, om_prev, u_prev, sgn, w0);
+    regressors(m0, comp, phi_now, om_now, u_prev, sgn, w1);
+    const double h2 = 0.5 * dt * dt, h12 = dt * dt / 12.0;
     for (int i = 0; i < 5; i++) {
-        S(5 + i) += S(i) * dt + w[i] * h2;
+        S(5 + i) += S(i) * dt + w[i] * h2 - (w1[i] - w0[i]) * h12;
         S(i) += w[i] * dt;
     }
     const double y = z - S(S_PHI0) - S(9);
+    const double x[N_UNKNOWN] = {S(5), S(6), S(7), S(8), 1.0};  /* the last: the offset */
     int k = S_A;
-    for (int i = 0; i < 4; i++) {
-        S(S_B + i) += S(5 + i) * y;
-        for (int j = i; j < 4; j++) S(k++) += S(5 + i) * S(5 + j);
+    for (int i = 0; i < N_UNKNOWN; i++) {
+        S(S_B + i) += x[i] * y;
+        for (int j = i; j < N_UNKNOWN; j++) S(k++) += x[i] * x[j];
     }
-    double A[4][4], b[4], th[4];
+    double A[N_UNKNOWN][N_UNKNOWN], b[N_UNKNOWN], th[N_UNKNOWN];
     k = S_A;
-    for (int i = 0; i < 4; i++)
-        for (int j = i; j < 4; j++) {
+    for (int i = 0; i < N_UNKNOWN; i++)
+        for (int j = i; j < N_UNKNOWN; j++) {
             A[i][j] = S(k);
             A[j][i] = S(k);
             k++;
         }
-    for (int i = 0; i < 4; i++) b[i] = S(S_B + i);
+    for (int i = 0; i < N_UNKNOWN; i++) b[i] = S(S_B + i);
     const double ref = R(adapt_load_ref);
-    const double pw[4] = {R(adapt_prior), R(adapt_prior), R(adapt_prior_friction),
-                          R(adapt_prior_load) / (ref * ref)};
-    for (int i = 0; i < 4; i++) A[i][i] += pw[i];
+    const double pw[N_UNKNOWN] = {R(adapt_prior), R(adapt_prior), R(adapt_prior_friction),
+                                  R(adapt_prior_load) / (ref * ref), OFFSET_PRIOR};
+    for (int i = 0; i < N_UNKNOWN; i++) A[i][i] += pw[i];
     b[0] += pw[0];
     b[1] += pw[1];
     b[2] += pw[2];
-    solve4(A, b, th);
+    solveSpd(A, b, th);
+    S(S_DELTA) = th[4];
     const double lo = R(adapt_min), hi = R(adapt_max), l_max = R(u_supply) * ref;
     S(S_EST) = adaptClip(th[0], lo, hi);
     S(S_EST + 1) = adaptClip(th[1], lo, hi);

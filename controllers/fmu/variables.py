@@ -30,6 +30,8 @@ from dsd_fmu.fmu.variables import (
     parameter_rows,
 )
 
+from ..adaptation import N_ADAPT
+
 __all__ = [
     "CONTROLLER_IDENTIFIER",
     "controller_variables",
@@ -63,7 +65,7 @@ INTERNAL = (
     "instants",
     "lag",
     "path_speed",
-    *(f"S{k}" for k in range(29)),  # the estimator (controllers.adaptation.ADAPT_STATE)
+    *(f"S{k}" for k in range(N_ADAPT)),  # the estimator (controllers.adaptation.ADAPT_STATE)
     "g_phi",
     "g_om",
     "noise_var",  # encoder noise at rest (Backstepping.noise_var, noisy) and the gains used
