@@ -228,7 +228,7 @@ def _regressors(phi, om, u, P0, sgn):
 
 @numba.njit(cache=True)
 def adapt_step(S, P0, P, phi_prev, phi_now, om_prev, om_now, u_prev, z, dt, sgn, prior, lo, hi,
-               l_max):  # fmt: skip
+               l_max, d_max):  # fmt: skip
     """One sample of the least-squares estimate; updates ``S`` and the adapted model ``P``.
 
     ``phi_prev, om_prev`` are the last estimate, ``phi_now, om_now`` this one, ``u_prev`` the
@@ -237,7 +237,8 @@ def adapt_step(S, P0, P, phi_prev, phi_now, om_prev, om_now, u_prev, z, dt, sgn,
     start, would miss the friction the drive has).  Each regressor enters the double integral
     by its mean over the sample and its slope (the quadrature exact for an acceleration linear
     in time, :func:`_integrate`); the start angle's offset within its cell is a fifth unknown
-    (prior :data:`OFFSET_PRIOR`).  ``prior`` holds the weights of the torque/back-EMF, friction
+    (prior :data:`OFFSET_PRIOR`), held in its cell: ``|delta| <= d_max``, half a count
+    (:func:`_solve_offset_in_cell`).  ``prior`` holds the weights of the torque/back-EMF, friction
     and load (the last in rad^2 per (N m)^2).  ``P`` becomes ``P0`` with ``J_M, J_1, J_2``
     times ``s_J = beta / alpha^2``, ``k_m, k_E`` times ``s_k = beta / alpha``, the frictions
     times ``s_F = gamma s_J`` and the load slot :data:`LOAD` = ``lam s_J``."""
@@ -254,7 +255,7 @@ def adapt_step(S, P0, P, phi_prev, phi_now, om_prev, om_now, u_prev, z, dt, sgn,
             S[k] += x[i] * x[j]
             k += 1
     A, b = _normal_equations(S, prior)
-    th = _solve_spd(A, b)
+    th = _solve_offset_in_cell(A, b, d_max)
     S[_DELTA] = th[4]
     _set_estimates(S, P0, P, th, lo, hi, l_max)
 
@@ -300,6 +301,30 @@ def _normal_equations(S, prior):
     b[1] += pw[1]
     b[2] += pw[2]
     return A, b
+
+
+@numba.njit(cache=True)
+def _solve_offset_in_cell(A, b, d_max):
+    """The least squares with the offset (the fifth unknown) held to ``|delta| <= d_max``: the
+    unconstrained solution if it is inside, else the other four solved with ``delta`` on the
+    bound (the constraint is active).  Free, the offset took up what the four miss when the
+    plant leaves the estimator's equation: under a load step of -0.5 N m mid-move it reached
+    2600 counts and the paper's regime-1 move overshot 163 counts (0.19 held in the cell)."""
+    th = _solve_spd(A, b)
+    if abs(th[4]) <= d_max:
+        return th
+    d = d_max if th[4] > 0.0 else -d_max
+    A4 = np.empty((4, 4))
+    b4 = np.empty(4)
+    for i in range(4):
+        b4[i] = b[i] - A[i, 4] * d
+        for j in range(4):
+            A4[i, j] = A[i, j]
+    t4 = _solve_spd(A4, b4)
+    for i in range(4):
+        th[i] = t4[i]
+    th[4] = d
+    return th
 
 
 @numba.njit(cache=True)

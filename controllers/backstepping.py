@@ -487,6 +487,7 @@ class Backstepping:
         self.load_ref = load_reference(self.P0)  # N m that 1 V holds
         self.adapt_prior = np.array([pk, pf, pl / (self.load_ref * self.load_ref)])
         self.load_max = self.u_supply * self.load_ref
+        self.offset_max = 0.5 * self._q  # the start angle is in its first cell
         if gain is None:
             gain = rest_load_gain(self.P0, self.k1, self.k2, self.kappa)
         self.rest_load_gain = float(gain)
@@ -593,6 +594,7 @@ class Backstepping:
                 ADAPT_BOUNDS[0],
                 ADAPT_BOUNDS[1],
                 self.load_max,
+                self.offset_max,
             )
 
     def _rest_gains(self, at_rest, phi, z):

@@ -49,6 +49,7 @@ __all__ = [
     "PlanningError",
     "plan",
     "plan_move",
+    "on_sample_grid",
     "default_target",
     "default_move",
     "move_start",
@@ -366,6 +367,7 @@ def plan_move(
     *,
     dt_out: float = 1e-4,
     headroom: float | None = None,
+    on_grid: bool = False,
 ) -> Trajectory:
     """Time-optimal rest-to-rest move from ``phi0`` to ``phi1`` (rotor angles, rad).
 
@@ -374,10 +376,19 @@ def plan_move(
     zero-length move, or a target the drive cannot reach (dry friction stalls it).
     ``headroom`` (a fraction of the supply, :func:`u_max_of_headroom`) sets ``u_max`` instead.
 
+    ``on_grid``: the move is slowed uniformly until it lasts a whole number of
+    samples of ``params.experiment.sample_rate`` (:func:`on_sample_grid`): a sampled
+    controller holds its voltage over a sample and cannot stop between two, and a move that
+    ends inside a sample overshoots by up to ``D dt^2 / 8`` (``D`` the braking deceleration;
+    2.8 counts on the sample rig).  It costs under one sample of time and uses slightly less
+    voltage than ``u_max``.  The moves the toolkit runs in closed loop are on the grid
+    (:func:`default_move`, :func:`plan_moves`); the default is the continuous optimum.
+
     Returns a :class:`~controllers.trajectory.Trajectory` whose ``meta`` holds ``regime``,
     ``regimes``, ``u_max``, ``u_supply``, ``headroom`` (``1 - u_max / u_supply``),
     ``sequence``, ``t_switch``, ``t_final``, ``phi0``, ``phi_final``, ``phi_target``,
-    ``switch_state`` and the tolerances used.
+    ``switch_state``, the tolerances used and, on the grid, ``t_optimal`` (the continuous
+    optimum's duration) and ``slowdown`` (the time scale, >= 1).
 
     Examples
     --------
@@ -398,7 +409,47 @@ def plan_move(
     t, phi, om, dom, u = _reference_table(params, arc1, arc2, dt_out)
     _, beta, beta_dot = kin.link_state(phi, om, params)
     meta = _move_meta(params, arc1, arc2, phi0, phi1, u_max, dt_out)
-    return Trajectory(t, phi, om, dom, u, beta, beta_dot, meta)
+    tr = Trajectory(t, phi, om, dom, u, beta, beta_dot, meta)
+    return on_sample_grid(tr, params) if on_grid else tr
+
+
+def on_sample_grid(tr: Trajectory, params: DriveParams) -> Trajectory:
+    """``tr`` slowed uniformly so that it lasts a whole number of samples (the fewest not
+    shorter than it) of ``params.experiment.sample_rate``.
+
+    Time scaled by ``s >= 1``: ``phi(t / s)``, speed over ``s``, acceleration over ``s^2`` (the
+    reference's Hermite interpolation scales the same way), the voltage the model needs for
+    it (:func:`~dsd_fmu.dynamics.omega_dot` is affine in it).  Slower needs less: every
+    inertia and coupling term shrinks by ``s^2`` and the back-EMF by ``s``, so a feasible
+    plan stays feasible.
+
+    Examples
+    --------
+    >>> from dsd_fmu.params import nominal
+    >>> p = nominal()
+    >>> tr = plan(p, regime=2, on_grid=False)
+    >>> g = on_sample_grid(tr, p)
+    >>> round(g.t_final * p.experiment.sample_rate, 9), g.t_final - tr.t_final < 1e-3
+    (519.0, True)
+    """
+    dt = 1.0 / float(params.experiment.sample_rate)
+    t0, T = float(tr.t[0]), float(tr.t_final - tr.t[0])
+    n = max(1, math.ceil(T / dt - 1e-9))
+    s = n * dt / T
+    m = dict(tr.meta)
+    m.update(t_optimal=T, slowdown=s, t_final=t0 + n * dt)
+    if m.get("t_switch") is not None:
+        m["t_switch"] = t0 + (m["t_switch"] - t0) * s
+    if m.get("switch_state") is not None:
+        m["switch_state"] = [m["switch_state"][0], m["switch_state"][1] / s]
+    om, dom = tr.omega / s, tr.domega / (s * s)
+    om_dir = om.copy()  # at rest the motion's direction, as _reference_table
+    om_dir[om == 0.0] = m.get("direction", 1) * np.finfo(float).tiny
+    a0 = omega_dot(tr.phi, om_dir, 0.0 * om, params)
+    a1 = omega_dot(tr.phi, om_dir, 1.0 + 0.0 * om, params)
+    u = (dom - a0) / (a1 - a0)
+    _, beta, beta_dot = kin.link_state(tr.phi, om, params)
+    return Trajectory(t0 + (tr.t - t0) * s, tr.phi, om, dom, u, beta, beta_dot, m)
 
 
 def _check_move(params, phi0, phi1, u_max, dt_out) -> tuple[float, float, float, float]:
@@ -639,6 +690,8 @@ def default_move(params: DriveParams, regime: int = 1, **kw) -> Trajectory:
     :func:`move_start` (``experiment.phi0``, or the nearest extreme position when the rig
     rests inside a regime; ``meta["phi_rest"]`` then keeps ``phi0``).  A fixed-ratio drive
     (regime 1 only): :data:`FIXED_RATIO_MOVE` rad of the output forward from its start.
+    On the sample grid (``on_grid=True`` unless ``kw`` says otherwise, :func:`on_sample_grid`):
+    the move a sampled controller can stop at.
 
     >>> from dsd_fmu.params import DriveParams, nominal
     >>> d = nominal().to_dict(); d["geometry"] = {"K_G": 25.0, "K_D": 1.0}
@@ -647,6 +700,7 @@ def default_move(params: DriveParams, regime: int = 1, **kw) -> Trajectory:
     >>> round(tr.meta["phi_target"], 6), tr.meta["regime"]
     (25.0, 1)
     """
+    kw.setdefault("on_grid", True)
     if not params.fixed_ratio:
         start = move_start(params, regime)
         if start == params.phi0:

@@ -522,8 +522,9 @@ def _cost_of_headroom(model, regime, traj) -> None:
         return
     try:
         full = plan(
-            model, regime, phi0=m["phi0"], phi1=m["phi_target"], u_max=model.experiment.u_supply
-        )
+            model, regime, phi0=m["phi0"], phi1=m["phi_target"], u_max=model.experiment.u_supply,
+            on_grid="slowdown" in m,
+        )  # fmt: skip
     except PlanningError:
         return
     m["t_final_no_headroom"] = full.t_final

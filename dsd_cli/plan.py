@@ -33,6 +33,8 @@ _JSON_KEYS = (
     "phi_final",
     "switch_state",
     "direction",
+    "t_optimal",
+    "slowdown",
 )
 
 
@@ -119,6 +121,13 @@ def register(sub) -> None:
         help="also run the eq. (10) state-feedback law on the switching curve, "
         "sampled at experiment.sample_rate, and report when it arrives",
     )
+    p.add_argument(
+        "--on-grid",
+        action="store_true",
+        help="slow the move uniformly to end on the sample grid of experiment.sample_rate, "
+        "as the moves dsd validate and the pipeline run (a sampled controller cannot stop "
+        "between two samples); default: the continuous optimum",
+    )
     p.add_argument("--quiet", action="store_true", help="no messages on standard error")
     p.set_defaults(func=_plan)
 
@@ -153,8 +162,9 @@ def _plan(args) -> int:
                 raise UserError("--cross needs --to PHI1")
             phi0 = params.phi0 if args.phi0 is None else args.phi0
             tr = plan_move(
-                params, phi0, args.phi1, args.u_max, dt_out=args.dt_out, headroom=headroom
-            )
+                params, phi0, args.phi1, args.u_max, dt_out=args.dt_out, headroom=headroom,
+                on_grid=args.on_grid,
+            )  # fmt: skip
         else:
             tr = plan(
                 params,
@@ -164,11 +174,12 @@ def _plan(args) -> int:
                 u_max=args.u_max,
                 dt_out=args.dt_out,
                 headroom=headroom,
+                on_grid=args.on_grid,
             )
     except PlanningError as e:
         raise UserError(f"{args.params}: cannot plan this move: {e}") from None
     m = tr.meta
-    cost = _cost_of_headroom(params, m, args.dt_out)
+    cost = _cost_of_headroom(params, m, args.dt_out, args.on_grid)
     warning = headroom_warning(params, tr)
     if warning:  # on standard error, even with --quiet: the plan leaves the feedback nothing
         print(f"dsd plan: warning: {warning}", file=sys.stderr)
@@ -221,6 +232,12 @@ def _plan(args) -> int:
             f"regime {m['regime']}: sequence {m['sequence']} V, switch {m['t_switch']:.6f} s, "
             f"end {m['t_final']:.6f} s, phi {m['phi0']:.6f} -> {m['phi_final']:.6f} rad"
         )
+        if "slowdown" in m:
+            say(
+                f"on the {params.experiment.sample_rate:g} Hz sample grid: slowed by "
+                f"{1e6 * (m['t_final'] - m['t_optimal'] - tr.t[0]):.1f} us "
+                f"(x{m['slowdown']:.6f}) from the optimum"
+            )
         if cost is not None:
             say(
                 f"headroom {100 * m['headroom']:.1f} % (u_max {m['u_max']:g} V of the "
@@ -237,16 +254,18 @@ def _plan(args) -> int:
     return 0
 
 
-def _cost_of_headroom(params, m, dt_out):
-    """End time of the same move planned at ``u_max = u_supply`` (None if it cannot be)."""
+def _cost_of_headroom(params, m, dt_out, on_grid):
+    """End time of the same move planned at ``u_max = u_supply``, on the grid if the plan is
+    (None if it cannot be planned)."""
     from controllers.planner import PlanningError, plan_move
 
     if m["headroom"] == 0.0:
         return m["t_final"]
     try:
         return plan_move(
-            params, m["phi0"], m["phi_target"], params.experiment.u_supply, dt_out=dt_out
-        ).t_final
+            params, m["phi0"], m["phi_target"], params.experiment.u_supply, dt_out=dt_out,
+            on_grid=on_grid,
+        ).t_final  # fmt: skip
     except PlanningError:
         return None
 

@@ -50,7 +50,7 @@ def test_the_model_braking_at_the_plans_voltage_stops_at_the_plans_target(regime
 
     bench = _bench()
     p = nominal()
-    traj = default_move(p, regime)
+    traj = default_move(p, regime, on_grid=False)  # the shooting's own switch state
     on_plan = bench.stop_past_counts(p, traj, 0.0, u_brake=traj.meta["u_max"])
     assert abs(on_plan) < 0.05  # counts: RK4 at 0.1 ms against DOP853 at rtol 1e-10
     at_supply = bench.stop_past_counts(p, traj, 0.0)

@@ -126,7 +126,7 @@ def test_the_regression_integrates_the_models_own_motion_exactly(nominal, regime
     for k in range(1, n_end):
         adapt_step(
             S, c.P0, P, r.phi[k - 1], r.phi[k], r.omega[k - 1], r.omega[k], r.u[k - 1], r.phi[k],
-            dt, c._sgn, c.adapt_prior, *ADAPT_BOUNDS, c.load_max,
+            dt, c._sgn, c.adapt_prior, *ADAPT_BOUNDS, c.load_max, 0.5 * c._q,
         )  # fmt: skip
         if k in (8, 20, 100, n_end - 1):
             est = {n: S[ADAPT_STATE.index(n)] for n in ("alpha", "beta", "gamma", "lam", "delta")}

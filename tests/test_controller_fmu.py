@@ -21,7 +21,7 @@ from fmpy.fmi1 import FMICallException
 
 from controllers.backstepping import Backstepping
 from controllers.closed_loop import PythonPlant, run_closed_loop
-from controllers.planner import plan
+from controllers.planner import default_move
 from dsd_cli.main import main
 from controllers.fmu import build_controller
 from dsd_fmu.fmu.drive import open_slave
@@ -51,7 +51,8 @@ def set_int(s, name, value):
 
 @pytest.fixture(scope="module")
 def trajs(nominal):
-    return {r: plan(nominal, r) for r in (1, 2)}
+    """The moves the FMUs carry (build_controller plans default_move: on the sample grid)."""
+    return {r: default_move(nominal, r) for r in (1, 2)}
 
 
 def drive_fmu(fmu, encoder, start=None, phi=None, dt=None):
@@ -233,7 +234,7 @@ def test_zero_before_the_first_reading_and_reference_outputs(fmus, trajs, nomina
 
 
 def test_fmu_state_replays_the_same_voltages(fmus, nominal):
-    r = python_loop(nominal, nominal, plan(nominal, 1))
+    r = python_loop(nominal, nominal, default_move(nominal, 1))
     enc = r.encoder
     s = open_slave(fmus[1])
     vr = s.vr["encoder"]
@@ -741,7 +742,7 @@ def test_pd_feed_forward_governed_equals_python(fmus, trajs, nominal, regime):
         {"motor.k_m": 0.8 * nominal.motor.k_m, "motor.k_E": 0.8 * nominal.motor.k_E}
     )
     r, lags, start = _pd_loop(nominal, plant, trajs[regime], regime, governor=True)
-    assert lags[-1] > 0.01
+    assert lags[-1] > 1e-3  # engaged: more than a sample lost
     s = open_slave(fmus[regime], start)
     k0 = int(round(s.get_real(["t_start"])[0] / DT))
     got = {"u": [], "lag": [], "saturated": []}

@@ -320,7 +320,7 @@ def test_checker_step_stop_time_over_500_in_closed_loop(packages, nominal):
     2-3 samples per step): it runs to the end, and the controller's voltages are those of
     Python's controller fed, at each sample, the reading held since the step's start."""
     from test_controller_fmu import held_voltages
-    from controllers.planner import plan
+    from controllers.planner import default_move
     from controllers.ssp import simulate_slaves
 
     info = read_system(packages[1])
@@ -329,7 +329,9 @@ def test_checker_step_stop_time_over_500_in_closed_loop(packages, nominal):
     assert res["time"].size == 500
     # the controller's input over step i is the plant's encoder after step i - 1
     readings = np.concatenate([[0], res["plant.encoder"][:-1]])
-    want = held_voltages(nominal, plan(nominal, 1), res["time"] + H, readings, t_start=info.t_start)
+    want = held_voltages(
+        nominal, default_move(nominal, 1), res["time"] + H, readings, t_start=info.t_start
+    )
     assert np.max(np.abs(res["controller.u"] - want)) <= 1e-9
     assert np.isfinite(res["plant.phi"]).all()
     # and FMPy's runner as it is, with its defaults (1 s, steps of 10 ms: 10 samples each)

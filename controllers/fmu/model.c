@@ -443,25 +443,30 @@ static double adaptClip(double x, double lo, double hi) { return x < lo ? lo : (
 
 /* A x = b, A symmetric positive definite N_UNKNOWN x N_UNKNOWN
  * (controllers.adaptation._solve_spd: Cholesky, the same loop order) */
-static void solveSpd(double A[N_UNKNOWN][N_UNKNOWN], const double b[N_UNKNOWN],
-                     double x[N_UNKNOWN]) {
+static void solveSpdN(double A[N_UNKNOWN][N_UNKNOWN], const double b[N_UNKNOWN],
+                      double x[N_UNKNOWN], int n) {
     double L[N_UNKNOWN][N_UNKNOWN] = {{0.0}}, y[N_UNKNOWN];
-    for (int i = 0; i < N_UNKNOWN; i++)
+    for (int i = 0; i < n; i++)
         for (int j = 0; j <= i; j++) {
             double s = A[i][j];
             for (int k = 0; k < j; k++) s -= L[i][k] * L[j][k];
             L[i][j] = i == j ? sqrt(s) : s / L[j][j];
         }
-    for (int i = 0; i < N_UNKNOWN; i++) {
+    for (int i = 0; i < n; i++) {
         double s = b[i];
         for (int k = 0; k < i; k++) s -= L[i][k] * y[k];
         y[i] = s / L[i][i];
     }
-    for (int i = N_UNKNOWN - 1; i >= 0; i--) {
+    for (int i = n - 1; i >= 0; i--) {
         double s = y[i];
-        for (int k = i + 1; k < N_UNKNOWN; k++) s -= L[k][i] * x[k];
+        for (int k = i + 1; k < n; k++) s -= L[k][i] * x[k];
         x[i] = s / L[i][i];
     }
+}
+
+static void solveSpd(double A[N_UNKNOWN][N_UNKNOWN], const double b[N_UNKNOWN],
+                     double x[N_UNKNOWN]) {
+    solveSpdN(A, b, x, N_UNKNOWN);
 }
 
 /* The model's regressors (w_u, w_e, w_f, w_l, w_c) at (phi, om) under u, the dry friction
@@ -520,6 +525,19 @@ static void adaptStep(const Drive *m0, ModelInstance *comp, double phi_prev, dou
     b[1] += pw[1];
     b[2] += pw[2];
     solveSpd(A, b, th);
+    /* the offset held in its cell (controllers.adaptation._solve_offset_in_cell) */
+    const double d_max = PI / (double)I(counts_per_rev);
+    if (!(fabs(th[4]) <= d_max)) {
+        const double d = th[4] > 0.0 ? d_max : -d_max;
+        double A4[N_UNKNOWN][N_UNKNOWN] = {{0.0}}, b4[N_UNKNOWN] = {0.0}, t4[N_UNKNOWN];
+        for (int i = 0; i < 4; i++) {
+            b4[i] = b[i] - A[i][4] * d;
+            for (int j = 0; j < 4; j++) A4[i][j] = A[i][j];
+        }
+        solveSpdN(A4, b4, t4, 4);
+        for (int i = 0; i < 4; i++) th[i] = t4[i];
+        th[4] = d;
+    }
     S(S_DELTA) = th[4];
     const double lo = R(adapt_min), hi = R(adapt_max), l_max = R(u_supply) * ref;
     S(S_EST) = adaptClip(th[0], lo, hi);
