@@ -38,6 +38,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import shutil
+import sys
 import tempfile
 import threading
 import uuid
@@ -395,12 +396,15 @@ def _files_dir(token) -> Path:
     with _LOCK:
         if token not in _FILES_DIRS:
             base = None
-            try:  # on a Dask worker: its own local directory (removed with the worker)
-                from distributed import get_worker
-
-                base = get_worker().local_directory
-            except (ImportError, ValueError):
-                pass
+            # on a Dask worker: its own local directory (removed with the worker).  A process
+            # that never imported distributed is no worker: not importing it here saves the
+            # serial campaigns its 0.4 s
+            dist = sys.modules.get("distributed")
+            if dist is not None:
+                try:
+                    base = dist.get_worker().local_directory
+                except ValueError:
+                    pass
             _FILES_DIRS[token] = Path(tempfile.mkdtemp(prefix="dsd_files_", dir=base))
         return _FILES_DIRS[token]
 

@@ -279,3 +279,29 @@ def test_local_cluster_only_where_it_is_faster():
     assert Campaign("tcp://127.0.0.1:1").choose(3, 0.01)
     assert not Campaign(serial=True).choose(3, 1e3)
     assert Campaign().choose(3, None)  # no estimate: the cluster, as before
+
+
+_SERIAL_PROBE = """
+import json, sys
+from controllers.campaign import Campaign, worker_file
+with Campaign(serial=True) as c:
+    got = c.map(lambda ctx, i: worker_file("b.bin", ctx["d"]).read_bytes(), [1, 2], context={"d": b"x"})
+print(json.dumps({"got": [g.decode() for g in got], "modules": sorted(sys.modules)}))
+"""
+
+
+def test_a_serial_campaign_loads_no_dask():
+    """A campaign run in this process (what ``dsd validate`` picks for its default runs) never
+    imports Dask: ``worker_file`` asks whether it is on a worker only where ``distributed`` is
+    loaded (importing it to ask cost the serial path 0.4 s of its 7)."""
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _SERIAL_PROBE], capture_output=True, text=True, check=True
+    ).stdout
+    res = json.loads(out.strip().splitlines()[-1])
+    assert res["got"] == ["x", "x"]
+    top = {m.split(".")[0] for m in res["modules"]}
+    assert "distributed" not in top and "dask" not in top
