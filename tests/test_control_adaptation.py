@@ -87,11 +87,12 @@ def test_on_the_models_own_crank_drive_the_estimate_stays_at_the_model(nominal, 
     """Plant = model (the sample rig's crank drive, the paper's move): the regression,
     integrated sample by sample along the controller's own estimates, must describe the
     model's own plant, so the least squares end at the model (``alpha = beta = gamma = 1``, no
-    load).  Its regressors are held over each sample at the sample's middle (the mean of the
-    two angle estimates); held at the sample's start angle, as before, the torque factors
-    ended 0.2 % low and the one-way move drifted the friction/load split to ``gamma`` 0.82
-    and a load of 9 % of what 1 V holds (regime 2).  On a one-way move the dry friction and
-    a constant load act alike, so their split is the least determined: a few per cent."""
+    load).  Held at the sample's start angle the torque factors ended 0.2 % low and the
+    one-way move drifted the friction/load split to ``gamma`` 0.82 and a load of 9 % of what
+    1 V holds (regime 2); at the middle angle with the two speed estimates' mean, no slope
+    term and the start angle at its cell's centre, 0.9994 (torque factors), 1.019 (friction)
+    and 1.1 % of that load.  On a one-way move the dry friction and a constant load act
+    alike, so their split is the least determined: within 1 % here."""
     tr = default_move(nominal, regime)
     c = Backstepping(nominal, tr)
     run_closed_loop(c, PythonPlant(nominal), tr, nominal)
@@ -109,8 +110,8 @@ def test_the_regression_integrates_the_models_own_motion_exactly(nominal, regime
     substeps, fed to :func:`adapt_step` as exact angles, speeds and readings.  With the
     regressors' sample mean (the angle's advance as the speed) and slope the least squares are
     the model from the first samples on (1e-5; the offset within 0.05 count: the RK4's own
-    error and the stop); with the mean of the two
-    speeds and no slope term the first 8 samples read 1.2 % of back-EMF that is not there."""
+    error and the stop); with the mean of the two speeds and no slope term the first 8
+    samples read 1.2 % of back-EMF that is not there."""
     from controllers.adaptation import ADAPT_BOUNDS, adapt_step, reset_state
 
     tr = default_move(nominal, regime)
