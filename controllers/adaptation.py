@@ -113,9 +113,13 @@ OFFSET_PRIOR = 1.0
 #: until the regressors' double integrals reach a few milliradians (torque), a few tenths of
 #: a radian (friction, load).
 ADAPT_PRIOR = (1e-4, 1e-2, 1e-2)
-#: Box of the factors (projection): each at most 2 from the model's.  The load is bounded by
-#: what the supply holds (``u_supply`` times :func:`load_reference`).
-ADAPT_BOUNDS = (0.5, 2.0)
+#: Box of the factors (projection): each within a factor 4 of the model's.  The projection
+#: holds only if the plant's factors are inside: inertia x[0.65, 1.35] and motor constant
+#: x[0.8, 1.2] already make ``beta = s_k^2 / s_J`` 0.47-2.2 and dry friction x[0.4, 1.6]
+#: ``gamma`` 0.30-2.5, outside the factor 2 this box was: a heavy, weak plant's estimate sat
+#: on the bound, the look-ahead trusted its braking and the drive overshot 200 counts.  The
+#: load is bounded by what the supply holds (``u_supply`` times :func:`load_reference`).
+ADAPT_BOUNDS = (0.25, 4.0)
 
 
 def _unit_torque_scan(P):

@@ -136,3 +136,30 @@ def test_the_regression_integrates_the_models_own_motion_exactly(nominal, regime
             assert est["gamma"] == pytest.approx(1.0, abs=1e-3), k
             assert abs(est["lam"]) <= 1e-3 * ref, k
             assert abs(est["delta"]) <= 0.05 * c._q, k
+
+
+@pytest.mark.parametrize("regime", [1, 2])
+def test_a_heavy_weak_drive_is_estimated_outside_a_factor_two(nominal, regime):
+    """Inertia x1.35 and motor constant x0.8 (the families' corner) make ``beta = s_k^2 / s_J``
+    = 0.64 / 1.35 = 0.474, below half the model's: with the box at a factor 2 the estimate sat
+    on 0.5, the law and the stopping look-ahead expected braking the drive does not have, and
+    the move overshot 3.2 / 1.5 counts (regimes 1 / 2; with the bench's viscous and friction
+    draws on top, 40-250).  Inside the box (a factor 4) the estimate reaches the plant and the
+    drive stops within the bands (0.21 / 0 counts over)."""
+    s_j, s_k = 1.35, 0.8
+    keys_j = ("motor.J_M", "link.regime1.J", "link.regime2.J")
+    plant = nominal.with_values(
+        {
+            **{k: nominal.get(k) * s_j for k in keys_j},
+            "motor.k_m": nominal.motor.k_m * s_k,
+            "motor.k_E": nominal.motor.k_E * s_k,
+        }
+    )
+    tr = default_move(nominal, regime)
+    c = Backstepping(nominal, tr)
+    r = run_closed_loop(c, PythonPlant(plant), tr, nominal, settle=0.6)
+    beta = c.adapt_state[ADAPT_STATE.index("beta")]
+    assert beta == pytest.approx(s_k * s_k / s_j, rel=0.01)
+    q = 2 * math.pi / nominal.encoder.counts_per_rev
+    e = (r.phi - tr.meta["phi_final"]) * tr.meta["direction"] / q
+    assert abs(e[-1]) <= 0.5 and e.max() <= 1.0
