@@ -216,42 +216,52 @@ def _plan(args) -> int:
             fig.savefig(tmp, format="png", dpi=120)
         _say(args, f"wrote {args.plot}")
     if args.json:
-        out = {k: m[k] for k in _JSON_KEYS if k in m}
-        if cost is not None:
-            out["t_final_no_headroom"] = cost
-            out["headroom_cost"] = m["t_final"] - cost
-        if fb is not None:
-            out["feedback"] = fb
-        if warning:
-            out["warning"] = warning
-        print(json.dumps(out))
+        print(json.dumps(_json_summary(m, cost, fb, warning)))
     else:
         # the CSV owns standard output with -o -: the summary goes to standard error then
-        say = (lambda msg: _say(args, msg)) if to_stdout else print
-        say(
-            f"regime {m['regime']}: sequence {m['sequence']} V, switch {m['t_switch']:.6f} s, "
-            f"end {m['t_final']:.6f} s, phi {m['phi0']:.6f} -> {m['phi_final']:.6f} rad"
-        )
-        if "slowdown" in m:
-            say(
-                f"on the {params.experiment.sample_rate:g} Hz sample grid: slowed by "
-                f"{1e6 * (m['t_final'] - m['t_optimal'] - tr.t[0]):.1f} us "
-                f"(x{m['slowdown']:.6f}) from the optimum"
-            )
-        if cost is not None:
-            say(
-                f"headroom {100 * m['headroom']:.1f} % (u_max {m['u_max']:g} V of the "
-                f"{m['u_supply']:g} V supply): costs {1e3 * (m['t_final'] - cost):.3f} ms "
-                f"({100 * (m['t_final'] / cost - 1):+.2f} %) against u_max = u_supply "
-                f"(end {cost:.6f} s)"
-            )
-        if fb is not None:
-            say(
-                f"eq. (10) feedback at {fb['sample_rate']:g} Hz: arrives {fb['t_arrival']:.6f} s "
-                f"({1e3 * fb['late']:+.3f} ms), {fb['miss']:+.4g} rad from the target, "
-                f"{fb['n_switches']} switch(es)"
-            )
+        _text_summary((lambda msg: _say(args, msg)) if to_stdout else print, params, tr, cost, fb)
     return 0
+
+
+def _json_summary(m, cost, fb, warning) -> dict:
+    """The plan's description for ``--json``."""
+    out = {k: m[k] for k in _JSON_KEYS if k in m}
+    if cost is not None:
+        out["t_final_no_headroom"] = cost
+        out["headroom_cost"] = m["t_final"] - cost
+    if fb is not None:
+        out["feedback"] = fb
+    if warning:
+        out["warning"] = warning
+    return out
+
+
+def _text_summary(say, params, tr, cost, fb) -> None:
+    """The plan's description in lines, through ``say``."""
+    m = tr.meta
+    say(
+        f"regime {m['regime']}: sequence {m['sequence']} V, switch {m['t_switch']:.6f} s, "
+        f"end {m['t_final']:.6f} s, phi {m['phi0']:.6f} -> {m['phi_final']:.6f} rad"
+    )
+    if "slowdown" in m:
+        say(
+            f"on the {params.experiment.sample_rate:g} Hz sample grid: slowed by "
+            f"{1e6 * (m['t_final'] - m['t_optimal'] - tr.t[0]):.1f} us "
+            f"(x{m['slowdown']:.6f}) from the optimum"
+        )
+    if cost is not None:
+        say(
+            f"headroom {100 * m['headroom']:.1f} % (u_max {m['u_max']:g} V of the "
+            f"{m['u_supply']:g} V supply): costs {1e3 * (m['t_final'] - cost):.3f} ms "
+            f"({100 * (m['t_final'] / cost - 1):+.2f} %) against u_max = u_supply "
+            f"(end {cost:.6f} s)"
+        )
+    if fb is not None:
+        say(
+            f"eq. (10) feedback at {fb['sample_rate']:g} Hz: arrives {fb['t_arrival']:.6f} s "
+            f"({1e3 * fb['late']:+.3f} ms), {fb['miss']:+.4g} rad from the target, "
+            f"{fb['n_switches']} switch(es)"
+        )
 
 
 def _cost_of_headroom(params, m, dt_out, on_grid):
