@@ -486,35 +486,40 @@ def _forward(t, counts, counts_per_rev, jerk_psd, omega_var0, acc_var0, phi_offs
     return est, (xs, Ps, Fs, Qs), ll
 
 
+# numba's own BLAS/LAPACK wrappers (numba/_lapack.c), the ones its ``@`` and
+# ``np.linalg.solve`` call: scipy.linalg.cython_blas / cython_lapack's dgemm, dgemv, dgesv.
+# Declared by symbol name, so a function calling them stays cacheable (a ctypes pointer to
+# the cython routine is a "dynamic global": recompiled every process).
+_VP, _IP = numba.types.voidptr, numba.types.intp
+_xxgemm = numba.types.ExternalFunction(
+    "numba_xxgemm",
+    numba.types.intc(numba.types.char, numba.types.char, numba.types.char, _IP, _IP, _IP,
+                     _VP, _VP, _IP, _VP, _IP, _VP, _VP, _IP),
+)  # fmt: skip
+_xxgemv = numba.types.ExternalFunction(
+    "numba_xxgemv",
+    numba.types.intc(numba.types.char, numba.types.char, _IP, _IP, _VP, _VP, _IP, _VP, _VP, _VP),
+)
+_xgesv = numba.types.ExternalFunction(
+    "numba_xgesv", numba.types.intc(numba.types.char, _IP, _IP, _VP, _IP, _VP, _VP, _IP)
+)
+_D, _N, _T = ord("d"), ord("n"), ord("t")
+
+
 @numba.njit(cache=True)
-def _inv3(A, out):
-    """``out = A^-1`` of a 3x3 matrix: Gauss-Jordan with partial pivoting on ``[A | I]`` (what
-    LAPACK's ``gesv`` against the identity does, in loops: no BLAS call, and a tenth of the
-    compile time of ``np.linalg.solve``)."""
-    M = np.empty((3, 6))
-    for i in range(3):
-        for j in range(3):
-            M[i, j] = A[i, j]
-            M[i, 3 + j] = 1.0 if i == j else 0.0
-    for c in range(3):
-        p = c
-        for r in range(c + 1, 3):
-            if abs(M[r, c]) > abs(M[p, c]):
-                p = r
-        if p != c:
-            for j in range(6):
-                M[c, j], M[p, j] = M[p, j], M[c, j]
-        d = M[c, c]
-        for j in range(6):
-            M[c, j] /= d
-        for r in range(3):
-            if r != c:
-                f = M[r, c]
-                for j in range(6):
-                    M[r, j] -= f * M[c, j]
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = M[i, 3 + j]
+def _mm(a, b, transb, ab, out):
+    """``out = a @ b`` (``transb`` ``_T``: ``a @ b.T``, ``b.T`` Fortran-ordered) of 3x3 C
+    arrays as numba's ``@`` calls it: ``dgemm(transb, 'n', 3, 3, 3, 1, b, 3, a, 3, 0, out, 3)``,
+    the column-major ``out' = b' a'`` (``ab`` = [1, 0]: alpha, beta)."""
+    _xxgemm(_D, transb, _N, 3, 3, 3, ab.ctypes, b.ctypes, 3, a.ctypes, 3,
+            ab[1:].ctypes, out.ctypes, 3)  # fmt: skip
+
+
+@numba.njit(cache=True)
+def _mv(a, v, ab, out):
+    """``out = a @ v`` of a 3x3 C array and a vector as numba's ``@``:
+    ``dgemv('t', 3, 3, 1, a, 3, v, 1, 0, out, 1)``."""
+    _xxgemv(_D, _T, 3, 3, ab.ctypes, a.ctypes, 3, v.ctypes, ab[1:].ctypes, out.ctypes)
 
 
 @numba.njit(cache=True, nogil=True)  # the logs are smoothed side by side
@@ -523,53 +528,54 @@ def rts(xs, Ps, Fs, Qs):
     compiled (the same recursion, ``Fs[k]``, ``Qs[k]`` the step from sample ``k`` to
     ``k+1``), smoothed ``(x, P)``.  Tested equal to filterpy's to rounding (1e-12 relative);
     filterpy is the reference, this the one that runs (20 000 samples in milliseconds, not a
-    second).  The 3x3 products are written out (``@`` and ``np.linalg`` cost seconds of
-    compilation on a fresh clone)::
+    second)::
 
         pP = F_k P_k F_k' + Q_k,  K = P_k F_k' pP^-1,
         x_k += K (x_k+1 - F_k x_k),  P_k += K (P_k+1 - pP) K'
+
+    The bits of numba's ``pP = F @ P[k] @ F.T + Qs[k]``,
+    ``K = P[k] @ F.T @ np.linalg.solve(pP, np.eye(3))``, ``x[k] += K @ (x[k + 1] - F @ x[k])``,
+    ``P[k] += K @ (P[k + 1] - pP) @ K.T`` (f325b7b): the same BLAS/LAPACK calls with the same
+    arguments through numba's wrappers (:func:`_mm`: dgemm, :func:`_mv`: dgemv; the solve:
+    dgesv on a Fortran-order copy against I), the elementwise sums in loops.  Not the
+    overloads themselves: they cost seconds of numba compilation on a fresh clone.
     """
     n = xs.shape[0]
     x, P = xs.copy(), Ps.copy()
-    W = np.zeros((7, 3, 3))  # work: 0, P_k F', the predicted P, its inverse, K, D, K D
-    Z, PF, pP, inv, K, D, KD = W[0], W[1], W[2], W[3], W[4], W[5], W[6]
-    d = np.empty(3)
+    ab = np.array([1.0, 0.0])
+    # each its own allocation, aligned as numba's temporaries are (a BLAS kernel's path may
+    # depend on its operands' alignment); A, Ai: pP and its inverse in Fortran order
+    FP, pP, PF = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    K, D, KD = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    KDK, A, Ai = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    Fx, d, Kd = np.empty(3), np.empty(3), np.empty(3)
+    piv = np.empty(3, np.int32)
     for k in range(n - 2, -1, -1):
         F = Fs[k]
-        _gemm3(Z, P[k], F, True, PF)  # P_k F'
-        _gemm3(Qs[k], F, PF, False, pP)  # F P_k F' + Q_k
-        _inv3(pP, inv)
-        _gemm3(Z, PF, inv, False, K)  # K = P_k F' pP^-1
-        for i in range(3):  # d = x_k+1 - F x_k; D = P_k+1 - pP
-            s = x[k + 1, i]
-            for m in range(3):
-                s -= F[i, m] * x[k, m]
-            d[i] = s
-            for j in range(3):
-                D[i, j] = P[k + 1, i, j] - pP[i, j]
-        for i in range(3):  # x_k += K d
-            s = 0.0
-            for m in range(3):
-                s += K[i, m] * d[m]
-            x[k, i] += s
-        _gemm3(Z, K, D, False, KD)
-        _gemm3(Z, KD, K, True, inv)  # K D K' (into the inverse's place: no longer needed)
+        _mm(F, P[k], _N, ab, FP)
+        _mm(FP, F, _T, ab, pP)
         for i in range(3):
             for j in range(3):
-                P[k, i, j] += inv[i, j]
+                pP[i, j] += Qs[k, i, j]
+                A[j, i] = pP[i, j]
+                Ai[i, j] = 1.0 if i == j else 0.0
+        if _xgesv(_D, 3, 3, A.ctypes, 3, piv.ctypes, Ai.ctypes, 3) != 0:
+            raise np.linalg.LinAlgError("singular predicted covariance")
+        _mm(P[k], F, _T, ab, PF)
+        _mm(PF, Ai, _T, ab, K)  # Ai's memory is the Fortran-order inverse: b.T
+        _mv(F, x[k], ab, Fx)
+        for i in range(3):
+            d[i] = x[k + 1, i] - Fx[i]
+            for j in range(3):
+                D[i, j] = P[k + 1, i, j] - pP[i, j]
+        _mv(K, d, ab, Kd)
+        _mm(K, D, _N, ab, KD)
+        _mm(KD, K, _T, ab, KDK)
+        for i in range(3):
+            x[k, i] += Kd[i]
+            for j in range(3):
+                P[k, i, j] += KDK[i, j]
     return x, P
-
-
-@numba.njit(cache=True)
-def _gemm3(C, A, B, bt, out):
-    """``out = C + A B`` (``bt``: ``C + A B'``) for 3x3 matrices, each sum started from ``C``
-    and taken left to right (loops: no BLAS call)."""
-    for i in range(3):
-        for j in range(3):
-            s = C[i, j]
-            for m in range(3):
-                s += A[i, m] * (B[j, m] if bt else B[m, j])
-            out[i, j] = s
 
 
 def smooth_log(
