@@ -10,8 +10,15 @@ sample of length ``dt`` held at the voltage ``u``::
     P     <- F P F' + Q,   F = [[1, dt, dt^2/2], [0, 1, dt], [0, 0, 1]],
                            Q = diag(0, q_omega dt, q_dist dt)
 
-then the update with the encoder's cell centre ``(c + 1/2) q`` (``R = q^2 / 12``, the
-quantisation's variance), through :func:`sysid.kalman.correct`, the encoder filter's own.
+then the update with the encoder's cell centre ``(c + 1/2) q`` through
+:func:`sysid.kalman.correct`, the encoder filter's own.  ``R`` is what the readings scatter
+by: the quantisation's ``q^2 / 12`` at least, and the noise the readings show
+(:func:`noise_step`): the mean square of their third difference over the last
+:data:`NOISE_SAMPLES` samples, over 20 (a white noise's third difference has 20 times its
+variance; a motion with a constant acceleration has none), each square held to at most
+:data:`NOISE_CLIP`^2 times the mean so that a bang-bang switch (an acceleration step) moves it
+by a bounded amount.  Why: told ``R = q^2/12`` under a noise of counts the filter follows each
+reading, and the law pushes a resting drive by the noise (docs/control.md).
 
 Why a model inside the filter: the white-jerk filter of :mod:`sysid.kalman` knows nothing of
 the input, so at a bang-bang switch (the acceleration jumps by the full braking torque within
@@ -57,7 +64,11 @@ from .law import _predict
 
 __all__ = [
     "InputKalman",
-    "Q_OMEGA",
+    "Q_OMEGA_SAMPLE",
+    "NOISE_SAMPLES",
+    "NOISE_CLIP",
+    "speed_density",
+    "noise_step",
     "Q_DIST_SAMPLE",
     "dist_density",
     "OMEGA_VAR0",
@@ -65,10 +76,20 @@ __all__ = [
     "input_step",
 ]
 
-#: Speed random-walk density (rad^2/s^3): what the model's prediction of the speed misses over
-#: one sample that ``d`` does not carry.  Measured on the bench's plants (docs/control.md):
-#: 1e2 against the white-jerk filter's 1e9 rad^2/s^5 on the acceleration.
-Q_OMEGA = 1.0e2
+#: Variance of the speed's random walk per sample ((rad/s)^2): what the model's prediction of
+#: the speed misses over one sample that ``d`` does not carry (its density is ``Q_OMEGA_SAMPLE
+#: / dt``, :func:`speed_density`).  Per sample, as ``d``'s: the prediction misses once a sample.
+#: 1e2 rad^2/s^3 at the sample rig's 1 kHz, as measured on the bench's plants (docs/control.md);
+#: 10 at 100 Hz, where a fixed 1e2 let the angle wander 6 counts a sample in the filter's eyes
+#: and the readings' noise went to the law.  (An angle walk fixed in counts instead, ``(0.4
+#: q)^2 / dt^3``, made a coarse encoder's filter noisy: 1000 counts at 1 kHz overshot 7 counts.)
+Q_OMEGA_SAMPLE = 0.1
+#: Samples of the readings' noise estimate (:func:`noise_step`): its mean square known to about
+#: 20 % (``sqrt(2 / 50)``).
+NOISE_SAMPLES = 50
+#: Winsorisation of the noise estimate: a third difference counts for at most this many times
+#: the estimate's rms (a Gaussian's 3 sigma: 0.3 % of its samples).
+NOISE_CLIP = 3.0
 #: Variance of the disturbance's random walk per sample ((rad/s^2)^2): its density is
 #: ``Q_DIST_SAMPLE / dt`` (:func:`dist_density`).  Per sample, because what ``d`` follows is the
 #: adapted model's error, and the adaptation moves the model once per sample.  Measured on the
@@ -80,6 +101,27 @@ Q_DIST_SAMPLE = 300.0
 #: the disturbance unknown.
 OMEGA_VAR0 = 1.0e-2
 DIST_VAR0 = 1.0e2
+
+
+@numba.njit(cache=True)
+def noise_step(N, R, z, r0):
+    """The readings' noise on reading ``z`` (rad; nan: none): ``N = [z_k-3, z_k-2, z_k-1, v,
+    n]`` (the last three readings, the mean square third difference ``v``, readings seen ``n``)
+    in place, then ``R[0, 0] = max(r0, v / 20)`` (``r0``: the quantisation's ``q^2/12``).  The
+    mean is an exponential one over :data:`NOISE_SAMPLES` with each square held to
+    :data:`NOISE_CLIP`^2 ``v``; it starts at the quantisation's ``20 r0``."""
+    if z != z:
+        return
+    if N[4] >= 3.0:
+        d3 = z - 3.0 * N[2] + 3.0 * N[1] - N[0]
+        v = N[3]
+        c = NOISE_CLIP * NOISE_CLIP * v
+        N[3] = v + ((d3 * d3 if d3 * d3 < c else c) - v) / NOISE_SAMPLES
+    else:
+        N[3] = 20.0 * r0
+        N[4] += 1.0
+    N[0], N[1], N[2] = N[1], N[2], z
+    R[0, 0] = max(r0, N[3] / 20.0)
 
 
 @numba.njit(cache=True)
@@ -101,6 +143,11 @@ def dist_density(dt):
     return Q_DIST_SAMPLE / dt
 
 
+def speed_density(dt):
+    """The speed's random-walk density (rad^2/s^3) at the sample time ``dt``."""
+    return Q_OMEGA_SAMPLE / dt
+
+
 def process_noise(dt, q_omega, q_dist):
     """``Q = diag(0, q_omega dt, q_dist dt)``: random walks of the speed and the disturbance."""
     return np.diag([0.0, q_omega * dt, q_dist * dt])
@@ -112,8 +159,8 @@ class InputKalman:
     One :meth:`step` per sample with the reading and the voltage held over the sample that
     just ended gives ``(phi_hat, omega_hat)``.  State as :class:`sysid.kalman.EncoderKalman`
     keeps it, plain arrays to inspect: ``x`` (3, 1) ``[phi, omega, d]``, ``P``, ``F``, ``Q``
-    (3, 3), ``R`` (1, 1), and after a step the gain ``K``, innovation ``y`` and its variance
-    ``S``.
+    (3, 3), ``R`` (1, 1, the readings' variance as :func:`noise_step` measures it), ``noise``
+    (its state), and after a step the gain ``K``, innovation ``y`` and its variance ``S``.
 
     Parameters
     ----------
@@ -127,7 +174,7 @@ class InputKalman:
     dt : float
         Nominal sample interval (s); ``step(..., dt=...)`` overrides it.
     q_omega, q_dist : float
-        Random-walk densities of the speed and of the disturbance (:data:`Q_OMEGA`,
+        Random-walk densities of the speed and of the disturbance (:func:`speed_density`,
         :func:`dist_density` of ``dt``).
     """
 
@@ -135,10 +182,11 @@ class InputKalman:
     input_aware = True
 
     def __init__(
-        self, counts_per_rev, model, omega_eps, dt, q_omega=Q_OMEGA, q_dist=None,
+        self, counts_per_rev, model, omega_eps, dt, q_omega=None, q_dist=None,
         omega_var0=OMEGA_VAR0, dist_var0=DIST_VAR0,
     ):  # fmt: skip
         q_dist = dist_density(dt) if q_dist is None and dt > 0 else q_dist
+        q_omega = speed_density(dt) if q_omega is None and dt > 0 else q_omega
         if not (counts_per_rev > 0 and dt > 0 and q_omega >= 0 and q_dist >= 0):
             raise ValueError(
                 f"counts_per_rev, dt must be > 0 and q_omega, q_dist >= 0, got "
@@ -151,6 +199,7 @@ class InputKalman:
         self.x = np.zeros((3, 1))
         self.P = np.diag([self.q**2 / 12.0, float(omega_var0), float(dist_var0)])
         self.R = np.array([[self.q**2 / 12.0]])
+        self.noise = np.zeros(5)  # noise_step's readings and mean square third difference
         self.K = np.zeros((3, 1))
         self.y = self.S = math.nan
         self._dt = None
@@ -172,11 +221,13 @@ class InputKalman:
             if counts is None:
                 raise ValueError("the first step needs a reading")
             self.x[:, 0] = ((float(counts) + 0.5) * self.q, 0.0, 0.0)
+            noise_step(self.noise, self.R, self.x[0, 0], self.q * self.q / 12.0)
             self._started = True
             return float(self.x[0, 0]), float(self.x[1, 0])
         if dt is not None:
             self._set_dt(float(dt))
         z = math.nan if counts is None else (float(counts) + 0.5) * self.q
+        noise_step(self.noise, self.R, z, self.q * self.q / 12.0)
         self.y, self.S = input_step(
             self.x, self.P, self.F, self.Q, self.R, z, self.K, float(u), self._dt, self.model,
             self.omega_eps,

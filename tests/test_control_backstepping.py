@@ -427,13 +427,14 @@ def test_rest_load_step_rules(servo, p):
 
 
 def test_encoder_noise_at_rest_within_half_a_count(p, refs):
-    """2 counts of encoder noise, model = plant, eight seeds, both regimes: the drive floats at
+    """3 counts of encoder noise, model = plant, eight seeds, both regimes: the drive floats at
     the crank's dead centre (no dry friction there) and the noise reaches the voltage through
     the speed estimate; with the rest gains (the residual's rms above REST_NOISE_COUNTS: 0.7 of
     k1, k2 once the reference rests) the last sample is within the noisy band of one count
-    (median within a quarter) and nothing overshoots a count; with the tracking gains at rest
-    (rest_gain = 1) it is not.  (One seed of the 16 wanders 1.2 counts past the target a tenth
-    of a second after the move, floating at the dead centre: within the noisy band of 3.)"""
+    (median within 0.3: 0.27 measured) and nothing overshoots a count (0.78); with the tracking
+    gains at rest (rest_gain = 1) a run ends outside the noisy band (1.18) and one overshoots
+    a count (1.39).  (At 2 counts the filter, weighing the readings by their measured noise,
+    holds every run within the band without the rest gains: max 0.87 / 0.95 count.)"""
     out = {}
     for g in (None, 1.0):
         for regime in (1, 2):
@@ -445,7 +446,7 @@ def test_encoder_noise_at_rest_within_half_a_count(p, refs):
                     PythonPlant(p),
                     tr,
                     p,
-                    encoder_noise=2.0,
+                    encoder_noise=3.0,
                     rng=np.random.default_rng(seed),
                     t_end=tr.t_final + 0.3,
                 )
@@ -454,9 +455,9 @@ def test_encoder_noise_at_rest_within_half_a_count(p, refs):
                 out[g, regime, seed] = (abs(m.final_counts), m.overshoot_counts)
     on = np.array([v for k, v in out.items() if k[0] is None])
     off = np.array([v for k, v in out.items() if k[0] == 1.0])
-    assert np.all(on[:, 0] <= 1.0) and np.median(on[:, 0]) <= 0.25
-    assert np.all(on[:, 1] <= 3.0) and np.median(on[:, 1]) < 0.5
-    assert np.sum(off[:, 0] > 0.5) >= 2 and np.max(off[:, 1]) > 1.0
+    assert np.all(on[:, 0] <= 1.0) and np.median(on[:, 0]) <= 0.3
+    assert np.all(on[:, 1] <= 1.0) and np.median(on[:, 1]) < 0.6
+    assert np.max(off[:, 0]) > 1.0 and np.max(off[:, 1]) > 1.0
 
 
 def test_no_noise_no_rest_gains(p, refs):

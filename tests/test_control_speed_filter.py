@@ -54,9 +54,10 @@ def test_recursion_is_filterpys_on_the_models_prior(p):
         ph, om = _predict(ref.x[0, 0], ref.x[1, 0], u[k - 1], DT, 0.0, 0.0, model, eps)
         d = ref.x[2, 0]
         prior = np.array([[ph + 0.5 * d * DT * DT], [om + d * DT], [d]])
+        kf.step(int(c[k]), u=u[k - 1])
+        ref.R = kf.R.copy()  # the readings' noise as the filter measured it on this reading
         ref.predict(u=prior - ref.F @ ref.x)
         ref.update((c[k] + 0.5) * kf.q)
-        kf.step(int(c[k]), u=u[k - 1])
         np.testing.assert_allclose(kf.x, ref.x, rtol=0, atol=1e-12 * max(1.0, np.abs(ref.x).max()))
         np.testing.assert_allclose(kf.P, ref.P, rtol=1e-9, atol=1e-12 * np.abs(ref.P).max())
 
@@ -120,3 +121,24 @@ def test_missed_sample_predicts_only_and_bad_settings_are_refused(p):
 def test_disturbance_density_is_per_sample():
     """The same variance per sample at any rate."""
     assert dist_density(1e-3) * 1e-3 == pytest.approx(dist_density(1e-2) * 1e-2)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1.0, 3.0])
+def test_the_readings_noise_is_measured_through_a_bang_bang_switch(p, sigma):
+    """``R`` follows the readings' scatter: on a bang-bang move (the acceleration steps at the
+    switch) with whole counts of Gaussian noise of ``sigma`` counts added, 200 samples after
+    the switch ``sqrt(R)`` is within 20 % of the readings' own error rms about the true angle
+    (computed from the plant, not from the filter: the noise and the quantisation), and never
+    below the quantisation's ``q / sqrt(12)``."""
+    u, phi, _, c = _bang_bang(p, n=600)
+    rng = np.random.default_rng(3)
+    c = c + np.rint(rng.normal(0.0, sigma, c.shape)).astype(np.int64) if sigma else c
+    kf, _ = _filter(p)
+    r = []
+    for k in range(600):
+        kf.step(int(c[k]), u=u[k - 1] if k else 0.0)
+        r.append(math.sqrt(kf.R[0, 0]) / kf.q)
+    err = ((c + 0.5) * kf.q - phi[: len(c)]) / kf.q  # the readings' error, counts
+    rms = math.sqrt(np.mean(err[350:600] ** 2))
+    assert min(r) >= 1.0 / math.sqrt(12.0) - 1e-12
+    assert abs(r[-1] / max(rms, 1.0 / math.sqrt(12.0)) - 1.0) <= 0.2, (r[-1], rms)

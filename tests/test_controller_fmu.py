@@ -609,9 +609,11 @@ def test_load_integral_at_rest_equals_python(servo, tmp_path, k):
 
 @pytest.mark.parametrize("regime", [1, 2])
 def test_rest_gains_under_noise_equal_python(fmus, trajs, nominal, regime):
-    """2 counts of encoder noise, model = plant: the residual's rms detects the noise once the
+    """3 counts of encoder noise, model = plant: the residual's rms detects the noise once the
     reference rests and the gains drop to rest_gain (state noise_var, noisy; parameters
-    rest_noise, rest_gain, noise_time); the C controller gives Python's voltages."""
+    rest_noise, rest_gain, noise_time); the C controller gives Python's voltages, the
+    readings' noise estimate (state nz0..nn) included.  (At 2 counts the residual is 2.5-3.0
+    rms since the filter weighs the readings by their noise: under rest_noise.)"""
     tr = trajs[regime]
     c = Backstepping(nominal, tr)
     r = run_closed_loop(
@@ -619,13 +621,13 @@ def test_rest_gains_under_noise_equal_python(fmus, trajs, nominal, regime):
         PythonPlant(nominal),
         tr,
         nominal,
-        encoder_noise=2.0,
+        encoder_noise=3.0,
         rng=np.random.default_rng(5),
         t_end=tr.t_final + 0.3,
     )
     assert c.noisy
     rng = np.random.default_rng(5)
-    noise = np.rint(rng.normal(0.0, 2.0, len(r.encoder))).astype(np.int64)
+    noise = np.rint(rng.normal(0.0, 3.0, len(r.encoder))).astype(np.int64)
     out = drive_fmu(fmus[regime], r.encoder + noise)
     n = len(r.u) - 1
     assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V

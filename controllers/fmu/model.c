@@ -46,7 +46,7 @@
 enum { X_x0, X_x1, X_x2, X_p00, X_p01, X_p02, X_p11, X_p12, X_p22, X_u_now, X_u_next,
        X_sat_now, X_sat_next, X_started, X_instants, X_lag, X_path_speed,
        X_S0, X_g_phi = X_S0 + 36, X_g_om, X_noise_var, X_noisy,
-       X_k1_eff, X_k2_eff };
+       X_k1_eff, X_k2_eff, X_nz0, X_nz1, X_nz2, X_nv, X_nn };
 /* the estimator's state (controllers.adaptation.ADAPT_STATE, 36 values from X_S0): the
  * regressors' single and double integrals, the normal equations of the five unknowns, b,
  * phi0, the start angle's offset, the estimates */
@@ -60,6 +60,8 @@ enum { S_A = 10, S_B = 25, S_PHI0 = 30, S_DELTA = 31, S_EST = 32, N_UNKNOWN = 5 
 #define ACC_VAR0 1e6
 #define INPUT_OMEGA_VAR0 1e-2  /* ... of the input-aware one (controllers.speed_filter) */
 #define INPUT_DIST_VAR0 1e2
+#define NOISE_SAMPLES 50.0   /* controllers.speed_filter.NOISE_SAMPLES, NOISE_CLIP */
+#define NOISE_CLIP 3.0
 
 static const double PI = 3.141592653589793;
 
@@ -202,9 +204,7 @@ static double clip(double u, double lim, int *sat) {
  * column Pp[:, 0] of the full prediction, P -= K Pp[0, :], then P symmetrised by averaging
  * (kept as its upper triangle).  The prior mean xp comes from the caller. */
 static void kalmanCorrect(ModelInstance *comp, const double xp[3], double Q[3][3],
-                          double z, double dt, double *phi, double *om) {
-    const double q = 2.0 * PI / (double)I(counts_per_rev);
-    const double Rm = pow(q, 2.0) / 12.0;
+                          double z, double Rm, double dt, double *phi, double *om) {
     const double F[3][3] = {{1.0, dt, 0.5 * dt * dt}, {0.0, 1.0, dt}, {0.0, 0.0, 1.0}};
     const double P[3][3] = {{X(p00), X(p01), X(p02)}, {X(p01), X(p11), X(p12)},
                             {X(p02), X(p12), X(p22)}};
@@ -278,7 +278,24 @@ static void kalman(ModelInstance *comp, int32_t counts, double dt, double *phi, 
         for (int j = 0; j < 3; j++) s += F[i][j] * x[j];
         xp[i] = s;
     }
-    kalmanCorrect(comp, xp, Q, z, dt, phi, om);
+    kalmanCorrect(comp, xp, Q, z, pow(2.0 * PI / (double)I(counts_per_rev), 2.0) / 12.0, dt,
+                  phi, om);
+}
+
+/* the readings' noise (controllers.speed_filter.noise_step): the mean square of their third
+ * difference over NOISE_SAMPLES, each square held to NOISE_CLIP^2 times it; R = max(r0, v/20) */
+static double noiseStep(ModelInstance *comp, double z, double r0) {
+    if (X(nn) >= 3.0) {
+        const double d3 = z - 3.0 * X(nz2) + 3.0 * X(nz1) - X(nz0);
+        const double v = X(nv);
+        const double c = NOISE_CLIP * NOISE_CLIP * v;
+        X(nv) = v + ((d3 * d3 < c ? d3 * d3 : c) - v) / NOISE_SAMPLES;
+    } else {
+        X(nv) = 20.0 * r0;
+        X(nn) += 1.0;
+    }
+    X(nz0) = X(nz1); X(nz1) = X(nz2); X(nz2) = z;
+    return r0 > X(nv) / 20.0 ? r0 : X(nv) / 20.0;
 }
 
 /* the input-aware filter (controllers.speed_filter.input_step): the mean advanced by the
@@ -286,7 +303,9 @@ static void kalman(ModelInstance *comp, int32_t counts, double dt, double *phi, 
  * over the sample, plus the disturbance x2; Q = diag(0, q_omega dt, q_dist dt) */
 static void kalmanInput(ModelInstance *comp, const Drive *m, int32_t counts, double dt,
                         double u, double *phi, double *om) {
-    const double z = ((double)counts + 0.5) * (2.0 * PI / (double)I(counts_per_rev));
+    const double q = 2.0 * PI / (double)I(counts_per_rev);
+    const double z = ((double)counts + 0.5) * q;
+    const double Rm = noiseStep(comp, z, q * q / 12.0);
     if (kalmanStart(comp, z, INPUT_OMEGA_VAR0, INPUT_DIST_VAR0, phi, om)) return;
     const double eps = R(omega_eps) > 0.0 ? R(omega_eps) : 1e-9;
     double p = X(x0), o = X(x1);
@@ -295,7 +314,7 @@ static void kalmanInput(ModelInstance *comp, const Drive *m, int32_t counts, dou
     const double xp[3] = {p + 0.5 * d * dt * dt, o + d * dt, d};
     double Q[3][3] = {{0.0, 0.0, 0.0}, {0.0, R(q_omega) * dt, 0.0},
                       {0.0, 0.0, R(q_dist) * dt}};
-    kalmanCorrect(comp, xp, Q, z, dt, phi, om);
+    kalmanCorrect(comp, xp, Q, z, Rm, dt, phi, om);
 }
 
 /* ---- the reference governor (controllers/governor.py, governed_law of

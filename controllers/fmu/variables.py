@@ -72,6 +72,7 @@ INTERNAL = (
     "noisy",
     "k1_eff",
     "k2_eff",
+    *("nz0", "nz1", "nz2", "nv", "nn"),  # the readings' noise (InputKalman.noise)
 )
 N_INTERNAL = len(INTERNAL)
 #: Default start of the move in samples after the start of the simulation.  The sample before
@@ -479,13 +480,13 @@ def controller_variables(
         tunable(name, unit, desc, 0.0, 0.0)
     # the backstepping law's input-aware speed filter (controllers.speed_filter), last: as above
     from ..adaptation import rest_load_gain
-    from ..speed_filter import Q_OMEGA, dist_density
+    from ..speed_filter import dist_density, speed_density
 
     for name, unit, val, desc in (
         (
             "q_omega",
             None,
-            Q_OMEGA,
+            speed_density(dt),
             "speed random-walk density of the input-aware Kalman filter (rad^2/s^3; law 0)",
         ),
         (
