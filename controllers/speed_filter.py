@@ -65,6 +65,7 @@ from .law import _predict
 __all__ = [
     "InputKalman",
     "Q_OMEGA_SAMPLE",
+    "OMEGA_WALK_COUNTS",
     "NOISE_SAMPLES",
     "NOISE_CLIP",
     "speed_density",
@@ -76,14 +77,19 @@ __all__ = [
     "input_step",
 ]
 
-#: Variance of the speed's random walk per sample ((rad/s)^2): what the model's prediction of
-#: the speed misses over one sample that ``d`` does not carry (its density is ``Q_OMEGA_SAMPLE
-#: / dt``, :func:`speed_density`).  Per sample, as ``d``'s: the prediction misses once a sample.
-#: 1e2 rad^2/s^3 at the sample rig's 1 kHz, as measured on the bench's plants (docs/control.md);
-#: 10 at 100 Hz, where a fixed 1e2 let the angle wander 6 counts a sample in the filter's eyes
-#: and the readings' noise went to the law.  (An angle walk fixed in counts instead, ``(0.4
-#: q)^2 / dt^3``, made a coarse encoder's filter noisy: 1000 counts at 1 kHz overshot 7 counts.)
+#: Variance of the speed's random walk per sample ((rad/s)^2), at most: what the model's
+#: prediction of the speed misses over one sample that ``d`` does not carry (per sample, as
+#: ``d``'s: the prediction misses once a sample).  1e2 rad^2/s^3 at the sample rig's 1 kHz, as
+#: measured on the bench's plants (docs/control.md).
 Q_OMEGA_SAMPLE = 0.1
+#: ... and at most the speed that moves the angle this many counts in a sample
+#: (:func:`speed_density`): the filter learns what its model misses from the readings, which
+#: resolve a count a sample; a walk beyond that lets it follow their noise instead.  At 100 Hz
+#: on the Inteco servo the fixed 1e2 rad^2/s^3 let the angle wander 6.5 counts a sample in the
+#: filter's eyes: its angle was the noisy reading and the noise went to the law.  (On a coarse
+#: encoder at a fast rate the counts bound is the looser one: 1000 counts at 1 kHz, 2.5 rad/s
+#: a sample; held to it alone, that filter overshot 7 counts.)
+OMEGA_WALK_COUNTS = 0.4
 #: Samples of the readings' noise estimate (:func:`noise_step`): its mean square known to about
 #: 20 % (``sqrt(2 / 50)``).
 NOISE_SAMPLES = 50
@@ -143,9 +149,11 @@ def dist_density(dt):
     return Q_DIST_SAMPLE / dt
 
 
-def speed_density(dt):
-    """The speed's random-walk density (rad^2/s^3) at the sample time ``dt``."""
-    return Q_OMEGA_SAMPLE / dt
+def speed_density(dt, q):
+    """The speed's random-walk density (rad^2/s^3) at the sample time ``dt`` and the encoder's
+    count ``q`` (rad): the smaller of :data:`Q_OMEGA_SAMPLE` a sample and the walk that moves
+    the angle :data:`OMEGA_WALK_COUNTS` counts a sample."""
+    return min(Q_OMEGA_SAMPLE / dt, (OMEGA_WALK_COUNTS * q) ** 2 / dt**3)
 
 
 def process_noise(dt, q_omega, q_dist):
@@ -186,7 +194,8 @@ class InputKalman:
         omega_var0=OMEGA_VAR0, dist_var0=DIST_VAR0,
     ):  # fmt: skip
         q_dist = dist_density(dt) if q_dist is None and dt > 0 else q_dist
-        q_omega = speed_density(dt) if q_omega is None and dt > 0 else q_omega
+        if q_omega is None and dt > 0 and counts_per_rev > 0:
+            q_omega = speed_density(dt, count_step(counts_per_rev))
         if not (counts_per_rev > 0 and dt > 0 and q_omega >= 0 and q_dist >= 0):
             raise ValueError(
                 f"counts_per_rev, dt must be > 0 and q_omega, q_dist >= 0, got "

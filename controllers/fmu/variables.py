@@ -486,7 +486,7 @@ def controller_variables(
         (
             "q_omega",
             None,
-            speed_density(dt),
+            speed_density(dt, 2.0 * math.pi / params.encoder.counts_per_rev),
             "speed random-walk density of the input-aware Kalman filter (rad^2/s^3; law 0)",
         ),
         (
