@@ -160,7 +160,7 @@ def test_filterpy_smoother_matches_own_rts_and_batch_least_squares(variable_dt):
 
 @pytest.mark.parametrize("variable_dt", [False, True])
 def test_compiled_rts_equals_filterpy_to_rounding(variable_dt):
-    """The smoother that runs (:func:`sysid.kalman.rts`, compiled, its 3x3 algebra in loops)
+    """The smoother that runs (:func:`sysid.kalman.rts`, compiled, scipy's BLAS and LAPACK)
     against filterpy's ``rts_smoother`` (numpy's BLAS and LAPACK) on the same filtered states:
     equal to rounding, each state to 1e-11 of its largest value, each covariance entry to 1e-8
     of its largest (observed: 2e-12 and 1.5e-9; the predicted covariance is ill-conditioned,
@@ -177,6 +177,34 @@ def test_compiled_rts_equals_filterpy_to_rounding(variable_dt):
     assert np.all(np.abs(x - x_ref) <= 1e-11 * scale)
     assert np.all(np.abs(P - P_ref) <= 1e-8 * np.abs(P_ref).max(axis=0))
     assert not np.array_equal(x, xs)  # the backward pass did change the filtered states
+
+
+@pytest.mark.slow  # numba's @ and np.linalg.solve overloads: about 10 s of compilation
+def test_compiled_rts_is_numbas_matmul_and_solve_bit_for_bit():
+    """:func:`sysid.kalman.rts` makes the BLAS/LAPACK calls numba's ``@`` and
+    ``np.linalg.solve`` make: on the same filtered states it equals the recursion written with
+    them (the smoother before issue 22's compile-time cut, f325b7b) bit for bit, so the
+    identified estimates are that code's to the last bit (issue 22: within 1e-9)."""
+    import numba
+
+    from sysid.kalman import _forward, rts
+
+    @numba.njit
+    def rts_matmul(xs, Ps, Fs, Qs):
+        x, P = xs.copy(), Ps.copy()
+        for k in range(xs.shape[0] - 2, -1, -1):
+            F = Fs[k]
+            pP = F @ P[k] @ F.T + Qs[k]
+            K = P[k] @ F.T @ np.linalg.solve(pP, np.eye(3))
+            x[k] += K @ (x[k + 1] - F @ x[k])
+            P[k] += K @ (P[k + 1] - pP) @ K.T
+        return x, P
+
+    t, c, _ = _log(5, n=3000)
+    _, (xs, Ps, Fs, Qs), _ = _forward(t, c, CPR, None, 1e2, 1e6)
+    x_ref, P_ref = rts_matmul(xs, Ps, Fs, Qs)
+    x, P = rts(xs, Ps, Fs, Qs)
+    assert np.array_equal(x, x_ref) and np.array_equal(P, P_ref)
 
 
 def test_smoothed_speed_ten_times_better_than_differencing():
