@@ -113,21 +113,26 @@ DIST_VAR0 = 1.0e2
 def noise_step(N, R, z, r0):
     """The readings' noise on reading ``z`` (rad; nan: none): ``N = [z_k-3, z_k-2, z_k-1, v,
     n]`` (the last three readings, the mean square third difference ``v``, readings seen ``n``)
-    in place, then ``R[0, 0] = max(r0, v / 20)`` (``r0``: the quantisation's ``q^2/12``).  The
-    mean is an exponential one over :data:`NOISE_SAMPLES` with each square held to
-    :data:`NOISE_CLIP`^2 ``v``; it starts at the quantisation's ``20 r0``."""
+    in place, then ``R[0, 0] = max(r0, v / 20)`` (``r0``: the quantisation's ``q^2/12``).  The mean is
+    an exponential one over :data:`NOISE_SAMPLES` with each square held to :data:`NOISE_CLIP`^2
+    ``v``; it starts at the quantisation's ``20 r0`` and never falls below ``20 r0 /
+    NOISE_CLIP^2``, where the clip is the quantisation's (a drive resting for minutes reads
+    zeros: fallen to nothing, the clip would shut out a noise that starts then; held at ``20
+    r0`` itself, a resting drive's single cell changes would lift ``R`` off ``r0``)."""
     if z != z:
         return
     if N[4] >= 3.0:
         d3 = z - 3.0 * N[2] + 3.0 * N[1] - N[0]
         v = N[3]
         c = NOISE_CLIP * NOISE_CLIP * v
-        N[3] = v + ((d3 * d3 if d3 * d3 < c else c) - v) / NOISE_SAMPLES
+        v += ((d3 * d3 if d3 * d3 < c else c) - v) / NOISE_SAMPLES
+        lo = 20.0 * r0 / (NOISE_CLIP * NOISE_CLIP)  # the clip never below the quantisation's
+        N[3] = v if v > lo else lo
     else:
         N[3] = 20.0 * r0
         N[4] += 1.0
     N[0], N[1], N[2] = N[1], N[2], z
-    R[0, 0] = max(r0, N[3] / 20.0)
+    R[0, 0] = max(r0, N[3] / 20.0)  # r0 itself, not (20 r0) / 20, where there is no noise
 
 
 @numba.njit(cache=True)
@@ -194,8 +199,9 @@ class InputKalman:
         omega_var0=OMEGA_VAR0, dist_var0=DIST_VAR0,
     ):  # fmt: skip
         q_dist = dist_density(dt) if q_dist is None and dt > 0 else q_dist
-        if q_omega is None and dt > 0 and counts_per_rev > 0:
-            q_omega = speed_density(dt, count_step(counts_per_rev))
+        if q_omega is None:
+            ok = dt > 0 and counts_per_rev > 0
+            q_omega = speed_density(dt, count_step(counts_per_rev)) if ok else math.nan
         if not (counts_per_rev > 0 and dt > 0 and q_omega >= 0 and q_dist >= 0):
             raise ValueError(
                 f"counts_per_rev, dt must be > 0 and q_omega, q_dist >= 0, got "

@@ -142,3 +142,18 @@ def test_the_readings_noise_is_measured_through_a_bang_bang_switch(p, sigma):
     rms = math.sqrt(np.mean(err[350:600] ** 2))
     assert min(r) >= 1.0 / math.sqrt(12.0) - 1e-12
     assert abs(r[-1] / max(rms, 1.0 / math.sqrt(12.0)) - 1.0) <= 0.2, (r[-1], rms)
+
+
+def test_a_noise_that_starts_after_a_long_rest_is_measured(p):
+    """A drive resting for 10 s (readings all the same: the third difference is zero) and then
+    read under 3 counts of noise: 150 samples later ``sqrt(R)`` is within 25 % of the noise
+    and the quantisation together.  (Let fall with the zeros, the winsorisation's bound
+    shuts the noise out: R stays at the quantisation's.)"""
+    kf, _ = _filter(p)
+    rng = np.random.default_rng(4)
+    for _ in range(10_000):
+        kf.step(1000)
+    for _ in range(150):
+        kf.step(1000 + int(np.rint(rng.normal(0.0, 3.0))))
+    expect = math.sqrt(9.0 + 1.0 / 12.0)  # rounded to whole counts: a quantisation of its own
+    assert abs(math.sqrt(kf.R[0, 0]) / kf.q / expect - 1.0) <= 0.25, math.sqrt(kf.R[0, 0]) / kf.q

@@ -283,13 +283,17 @@ static void kalman(ModelInstance *comp, int32_t counts, double dt, double *phi, 
 }
 
 /* the readings' noise (controllers.speed_filter.noise_step): the mean square of their third
- * difference over NOISE_SAMPLES, each square held to NOISE_CLIP^2 times it; R = max(r0, v/20) */
+ * difference over NOISE_SAMPLES, each square held to NOISE_CLIP^2 times it, at least
+ * 20 r0 / NOISE_CLIP^2;
+ * R = max(r0, v / 20) */
 static double noiseStep(ModelInstance *comp, double z, double r0) {
     if (X(nn) >= 3.0) {
         const double d3 = z - 3.0 * X(nz2) + 3.0 * X(nz1) - X(nz0);
         const double v = X(nv);
         const double c = NOISE_CLIP * NOISE_CLIP * v;
-        X(nv) = v + ((d3 * d3 < c ? d3 * d3 : c) - v) / NOISE_SAMPLES;
+        const double w = v + ((d3 * d3 < c ? d3 * d3 : c) - v) / NOISE_SAMPLES;
+        const double lo = 20.0 * r0 / (NOISE_CLIP * NOISE_CLIP);  /* the clip's floor */
+        X(nv) = w > lo ? w : lo;
     } else {
         X(nv) = 20.0 * r0;
         X(nn) += 1.0;
