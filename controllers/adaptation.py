@@ -30,6 +30,11 @@ and projects each estimate onto its box.  Why these choices, each in one line:
 * **the prior** (:data:`ADAPT_PRIOR`): weak on the torque and back-EMF factors, strong on
   friction and load, so that before the switch an acceleration the model does not explain is
   read as a torque error: the reading that predicts the weaker braking when it is a deficit;
+* **the least favourable of two readings** (:func:`_least_favourable`): the same least
+  squares with the torque's and the load's weights swapped reads it as a load instead, the
+  weaker braking when it is an excess; of the two the estimate is the one that brakes the
+  weaker at the supply.  Before the switch the readings cannot tell the two apart, after it
+  the data outweigh both priors;
 * **the start angle known to its cell**: the first reading says only which cell the resting
   drive is in, so its offset from the cell centre is a fifth unknown with the readings' own
   variance as its prior (:data:`OFFSET_PRIOR`).  Taken as the centre, up to half a count
@@ -232,7 +237,7 @@ def _regressors(phi, om, u, P0, sgn):
 
 @numba.njit(cache=True)
 def adapt_step(S, P0, P, phi_prev, phi_now, om_prev, om_now, u_prev, z, dt, sgn, prior, lo, hi,
-               l_max, d_max):  # fmt: skip
+               l_max, d_max, u_brake):  # fmt: skip
     """One sample of the least-squares estimate; updates ``S`` and the adapted model ``P``.
 
     ``phi_prev, om_prev`` are the last estimate, ``phi_now, om_now`` this one, ``u_prev`` the
@@ -243,7 +248,8 @@ def adapt_step(S, P0, P, phi_prev, phi_now, om_prev, om_now, u_prev, z, dt, sgn,
     in time, :func:`_integrate`); the start angle's offset within its cell is a fifth unknown
     (prior :data:`OFFSET_PRIOR`), held in its cell: ``|delta| <= d_max``, half a count
     (:func:`_solve_offset_in_cell`).  ``prior`` holds the weights of the torque/back-EMF, friction
-    and load (the last in rad^2 per (N m)^2).  ``P`` becomes ``P0`` with ``J_M, J_1, J_2``
+    and load (the last in rad^2 per (N m)^2) of the two readings (:func:`_least_favourable`:
+    the one that brakes the weaker under ``u_brake``; 0: the first).  ``P`` becomes ``P0`` with ``J_M, J_1, J_2``
     times ``s_J = beta / alpha^2``, ``k_m, k_E`` times ``s_k = beta / alpha``, the frictions
     times ``s_F = gamma s_J`` and the load slot :data:`LOAD` = ``lam s_J``."""
     _integrate(S, P0, phi_prev, phi_now, om_prev, om_now, u_prev, dt, sgn)
@@ -258,10 +264,36 @@ def adapt_step(S, P0, P, phi_prev, phi_now, om_prev, om_now, u_prev, z, dt, sgn,
         for j in range(i, N_UNKNOWN):
             S[k] += x[i] * x[j]
             k += 1
-    A, b = _normal_equations(S, prior)
-    th = _solve_offset_in_cell(A, b, d_max)
+    th = _least_favourable(S, P0, phi_now, om_now, sgn, prior, d_max, u_brake)
     S[_DELTA] = th[4]
     _set_estimates(S, P0, P, th, lo, hi, l_max)
+
+
+@numba.njit(cache=True)
+def _least_favourable(S, P0, phi, om, sgn, prior, d_max, u_brake):
+    """The estimate of the two readings whose braking at ``(phi, om)`` under ``-sgn u_brake``
+    is the weaker (``u_brake`` 0: the first alone).  ``prior[:3]`` are the first reading's
+    weights (torque and back-EMF, friction, load: :data:`ADAPT_PRIOR`), ``prior[3:]`` the
+    second's (the torque's and the load's swapped, each per its unit).
+
+    Until the voltage changes an acceleration the model misses is a torque error or a
+    constant torque alike (the fixed-ratio argument, docs/control.md), and only the prior
+    chooses: read as a torque error an excess predicts a stronger braking, read as a load along
+    the move a weaker one, and the other way round for a deficit.  The weaker is the reading
+    the stopping look-ahead can still act on; once the switch is seen the data outweigh
+    either prior and the two agree."""
+    A, b = _normal_equations(S, prior[0], prior[1], prior[2])
+    th = _solve_offset_in_cell(A, b, d_max)
+    if not u_brake > 0.0:
+        return th
+    A, b = _normal_equations(S, prior[3], prior[4], prior[5])
+    th2 = _solve_offset_in_cell(A, b, d_max)
+    w = _regressors(phi, om, -sgn * u_brake, P0, sgn)
+    a1 = a2 = 0.0
+    for i in range(4):
+        a1 += w[i] * th[i]
+        a2 += w[i] * th2[i]
+    return th2 if sgn * a2 > sgn * a1 else th
 
 
 @numba.njit(cache=True)
@@ -285,9 +317,10 @@ def _integrate(S, P0, phi_prev, phi_now, om_prev, om_now, u, dt, sgn):
 
 
 @numba.njit(cache=True)
-def _normal_equations(S, prior):
+def _normal_equations(S, pk, pf, pl):
     """``(A, b)`` of the five unknowns: the sums in ``S`` plus the prior (at the model, the
-    offset at zero)."""
+    offset at zero) of weights ``pk`` (torque and back-EMF), ``pf`` (friction), ``pl``
+    (load)."""
     A = np.empty((N_UNKNOWN, N_UNKNOWN))
     k = _A
     for i in range(N_UNKNOWN):
@@ -298,7 +331,7 @@ def _normal_equations(S, prior):
     b = np.empty(N_UNKNOWN)
     for i in range(N_UNKNOWN):
         b[i] = S[_B + i]
-    pw = (prior[0], prior[0], prior[1], prior[2], OFFSET_PRIOR)
+    pw = (pk, pk, pf, pl, OFFSET_PRIOR)
     for i in range(N_UNKNOWN):
         A[i, i] += pw[i]
     b[0] += pw[0]

@@ -360,7 +360,10 @@ class Backstepping:
         Estimate the plant's scales and use the adapted model (:func:`adapt_step`; default
         True); ``adapt_prior`` (weights of the torque/back-EMF and friction factors and of
         the load per V of holding voltage) overrides
-        :data:`controllers.adaptation.ADAPT_PRIOR`.
+        :data:`controllers.adaptation.ADAPT_PRIOR`; ``adapt_brake`` (V, default ``u_supply``;
+        0: the prior's reading alone) is the braking voltage at which the estimator's two
+        readings of what the model misses are compared (the weaker braking is kept:
+        :func:`~controllers.adaptation._least_favourable`).
     rest_load_gain : float, optional
         ``gamma_l`` of the load's integral action at rest
         (:func:`~controllers.adaptation.rest_load_step`; default
@@ -410,6 +413,7 @@ class Backstepping:
         u_brake=None,
         adapt=True,
         adapt_prior=None,
+        adapt_brake=None,
         guard_tol=None,
         guard_land=None,
         rest_load_gain=None,
@@ -427,7 +431,7 @@ class Backstepping:
         self._q = 2.0 * math.pi / params.encoder.counts_per_rev
         self.P0 = self.P.copy()  # the model as given: the estimator's regressors
         self.Pb = self.P  # the adapted model, updated in place
-        self._set_adaptation(adapt, adapt_prior, rest_load_gain)
+        self._set_adaptation(adapt, adapt_prior, rest_load_gain, adapt_brake)
         self.u_brake = float(BRAKE_FRACTION * self.u_supply if u_brake is None else u_brake)
         self.guard_tol = float(GUARD_TOL_COUNTS * self._q if guard_tol is None else guard_tol)
         self.guard_land = float(GUARD_LAND_COUNTS * self._q if guard_land is None else guard_land)
@@ -478,14 +482,20 @@ class Backstepping:
             raise ValueError(f"rest_gain, noise_time must be > 0, got {gain!r}, {noise_time!r}")
         self._noise_a = min(1.0, self.dt / self.noise_time)
 
-    def _set_adaptation(self, adapt, prior, gain):
+    def _set_adaptation(self, adapt, prior, gain, brake):
         """The estimator's options: on or off, its prior weights (the load's given per V of
-        holding voltage, kept per (N m)^2), the load's bound (what the supply holds) and its
-        gain at rest."""
+        holding voltage, kept per (N m)^2), the load's bound (what the supply holds), the
+        voltage its two readings brake at and its gain at rest."""
         self.adapt = bool(adapt)
+        self.adapt_brake = float(self.u_supply if brake is None else brake)
+        if not self.adapt_brake >= 0.0:
+            raise ValueError(f"adapt_brake must be >= 0, got {brake!r}")
         pk, pf, pl = tuple(ADAPT_PRIOR if prior is None else prior)
         self.load_ref = load_reference(self.P0)  # N m that 1 V holds
-        self.adapt_prior = np.array([pk, pf, pl / (self.load_ref * self.load_ref)])
+        lr2 = self.load_ref * self.load_ref
+        # the two readings (adaptation._least_favourable): as given, and the torque's and the
+        # load's weights swapped (the load's per V of holding voltage, the torque's per unit)
+        self.adapt_prior = np.array([pk, pf, pl / lr2, pl, pf, pk / lr2])
         self.load_max = self.u_supply * self.load_ref
         self.offset_max = 0.5 * self._q  # the start angle is in its first cell
         if gain is None:
@@ -595,6 +605,7 @@ class Backstepping:
                 ADAPT_BOUNDS[1],
                 self.load_max,
                 self.offset_max,
+                self.adapt_brake,
             )
 
     def _rest_gains(self, at_rest, phi, z):

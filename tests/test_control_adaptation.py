@@ -127,7 +127,7 @@ def test_the_regression_integrates_the_models_own_motion_exactly(nominal, regime
     for k in range(1, n_end):
         adapt_step(
             S, c.P0, P, r.phi[k - 1], r.phi[k], r.omega[k - 1], r.omega[k], r.u[k - 1], r.phi[k],
-            dt, c._sgn, c.adapt_prior, *ADAPT_BOUNDS, c.load_max, 0.5 * c._q,
+            dt, c._sgn, c.adapt_prior, *ADAPT_BOUNDS, c.load_max, 0.5 * c._q, c.adapt_brake,
         )  # fmt: skip
         if k in (8, 20, 100, n_end - 1):
             est = {n: S[ADAPT_STATE.index(n)] for n in ("alpha", "beta", "gamma", "lam", "delta")}
@@ -163,3 +163,37 @@ def test_a_heavy_weak_drive_is_estimated_outside_a_factor_two(nominal, regime):
     q = 2 * math.pi / nominal.encoder.counts_per_rev
     e = (r.phi - tr.meta["phi_final"]) * tr.meta["direction"] / q
     assert abs(e[-1]) <= 0.5 and e.max() <= 1.0
+
+
+@pytest.mark.parametrize(
+    "case", ["dry friction x0.4", "load along the move 0.8 V"], ids=["friction", "load"]
+)
+def test_an_excess_before_the_switch_is_read_as_the_weaker_braking(servo10, case):
+    """On a fixed ratio at a constant voltage a torque error and a constant torque accelerate
+    alike (the fixed-ratio argument, docs/control.md): a plant with less dry friction, or a
+    load pushing along the move, accelerates faster than the model, and the prior alone reads
+    the excess as a stronger motor, i.e. a stronger braking than the plant has.  The estimator
+    keeps, of that reading and the load's, the one that brakes the weaker: the drive stops
+    within the bands (overshoot <= 1 count, final within half a count 0.6 s after the plan),
+    where the prior's reading alone (``adapt_brake = 0``) overshoots more than 1.5 counts
+    (measured 3.8 / 17 counts)."""
+    servo = servo10
+    tr = default_move(servo, 1)
+    q = 2 * math.pi / servo.encoder.counts_per_rev
+    d = tr.meta["direction"]
+    if case.startswith("dry"):
+        dry = 0.4 * servo.get("link.regime1.M_FR")
+        plant, load = servo.with_values({"link.regime1.M_FR": dry}), None
+    else:  # a holding voltage against the move: the load pushes along it
+        plant, load = servo, LoadSpec("constant", -0.8 * d, "V").bind(servo, tr)
+
+    def run(**kw):
+        c = Backstepping(servo, tr, **kw)
+        r = run_closed_loop(c, PythonPlant(plant), tr, servo, t_end=tr.t_final + 0.6, m_ext=load)
+        e = d * (r.phi - tr.meta["phi_final"]) / q
+        return max(0.0, float(e.max())), float(e[-1])
+
+    over, final = run()
+    assert over <= 1.0 and abs(final) <= 0.5, (over, final)
+    over_prior, _ = run(adapt_brake=0.0)
+    assert over_prior > 1.5, over_prior

@@ -11,7 +11,7 @@ and diagnostics (``phi_hat``, ``omega_hat``, ``phi_d``, ``omega_d``, ``e1``, ``z
 ``governor`` and ``recovery``: :mod:`controllers.governor`; the stiction compensation at
 rest ``rest_deadband``, the adapted model and load ``adapt``, ``adapt_prior``,
 ``adapt_prior_friction``, ``adapt_prior_load``, ``adapt_load_ref``, ``adapt_min``,
-``adapt_max``: :mod:`controllers.adaptation`; the stopping look-ahead ``u_brake``,
+``adapt_max``, ``adapt_brake``: :mod:`controllers.adaptation`; the stopping look-ahead ``u_brake``,
 ``guard_tol``, ``guard_land``, ``guard_speed``: :mod:`controllers.backstepping`; the speed
 filter's ``q_omega``, ``q_dist``: :mod:`controllers.speed_filter`; ``law = 1`` with ``Kp``,
 ``Kd``: PD + feed-forward instead, as :class:`controllers.pid.PDFeedForward`, on the

@@ -510,6 +510,40 @@ static void regressors(const Drive *m0, const ModelInstance *comp, double phi, d
     w[4] = 0.5 * (Ap + An) / M;
 }
 
+/* The least squares of the sums in the state plus the prior of weights pk (torque and
+ * back-EMF), pf (friction), pl (load), the offset held in its cell
+ * (controllers.adaptation._normal_equations, _solve_offset_in_cell) */
+static void adaptSolve(const ModelInstance *comp, double pk, double pf, double pl,
+                       double th[N_UNKNOWN]) {
+    double A[N_UNKNOWN][N_UNKNOWN], b[N_UNKNOWN];
+    int k = S_A;
+    for (int i = 0; i < N_UNKNOWN; i++)
+        for (int j = i; j < N_UNKNOWN; j++) {
+            A[i][j] = S(k);
+            A[j][i] = S(k);
+            k++;
+        }
+    for (int i = 0; i < N_UNKNOWN; i++) b[i] = S(S_B + i);
+    const double pw[N_UNKNOWN] = {pk, pk, pf, pl, OFFSET_PRIOR};
+    for (int i = 0; i < N_UNKNOWN; i++) A[i][i] += pw[i];
+    b[0] += pw[0];
+    b[1] += pw[1];
+    b[2] += pw[2];
+    solveSpd(A, b, th);
+    const double d_max = PI / (double)I(counts_per_rev);
+    if (!(fabs(th[4]) <= d_max)) {
+        const double d = th[4] > 0.0 ? d_max : -d_max;
+        double A4[N_UNKNOWN][N_UNKNOWN] = {{0.0}}, b4[N_UNKNOWN] = {0.0}, t4[N_UNKNOWN];
+        for (int i = 0; i < 4; i++) {
+            b4[i] = b[i] - A[i][4] * d;
+            for (int j = 0; j < 4; j++) A4[i][j] = A[i][j];
+        }
+        solveSpdN(A4, b4, t4, 4);
+        for (int i = 0; i < 4; i++) th[i] = t4[i];
+        th[4] = d;
+    }
+}
+
 static void adaptStep(const Drive *m0, ModelInstance *comp, double phi_prev, double phi_now,
                       double om_prev, double om_now, double u_prev, double z, double dt) {
     /* the regressors' mean over the sample (its middle angle, the angle's advance as the
@@ -531,35 +565,23 @@ static void adaptStep(const Drive *m0, ModelInstance *comp, double phi_prev, dou
         S(S_B + i) += x[i] * y;
         for (int j = i; j < N_UNKNOWN; j++) S(k++) += x[i] * x[j];
     }
-    double A[N_UNKNOWN][N_UNKNOWN], b[N_UNKNOWN], th[N_UNKNOWN];
-    k = S_A;
-    for (int i = 0; i < N_UNKNOWN; i++)
-        for (int j = i; j < N_UNKNOWN; j++) {
-            A[i][j] = S(k);
-            A[j][i] = S(k);
-            k++;
-        }
-    for (int i = 0; i < N_UNKNOWN; i++) b[i] = S(S_B + i);
-    const double ref = R(adapt_load_ref);
-    const double pw[N_UNKNOWN] = {R(adapt_prior), R(adapt_prior), R(adapt_prior_friction),
-                                  R(adapt_prior_load) / (ref * ref), OFFSET_PRIOR};
-    for (int i = 0; i < N_UNKNOWN; i++) A[i][i] += pw[i];
-    b[0] += pw[0];
-    b[1] += pw[1];
-    b[2] += pw[2];
-    solveSpd(A, b, th);
-    /* the offset held in its cell (controllers.adaptation._solve_offset_in_cell) */
-    const double d_max = PI / (double)I(counts_per_rev);
-    if (!(fabs(th[4]) <= d_max)) {
-        const double d = th[4] > 0.0 ? d_max : -d_max;
-        double A4[N_UNKNOWN][N_UNKNOWN] = {{0.0}}, b4[N_UNKNOWN] = {0.0}, t4[N_UNKNOWN];
+    /* the least favourable of the two readings (controllers.adaptation._least_favourable):
+     * the prior as given, and the torque's and the load's weights swapped */
+    const double ref = R(adapt_load_ref), pk = R(adapt_prior), pl = R(adapt_prior_load);
+    const double pf = R(adapt_prior_friction);
+    double th[N_UNKNOWN], th2[N_UNKNOWN];
+    adaptSolve(comp, pk, pf, pl / (ref * ref), th);
+    const double ub = R(adapt_brake);
+    if (ub > 0.0) {
+        adaptSolve(comp, pl, pf, pk / (ref * ref), th2);
+        double wb[5], a1 = 0.0, a2 = 0.0;
+        regressors(m0, comp, phi_now, om_now, -sgn * ub, sgn, wb);
         for (int i = 0; i < 4; i++) {
-            b4[i] = b[i] - A[i][4] * d;
-            for (int j = 0; j < 4; j++) A4[i][j] = A[i][j];
+            a1 += wb[i] * th[i];
+            a2 += wb[i] * th2[i];
         }
-        solveSpdN(A4, b4, t4, 4);
-        for (int i = 0; i < 4; i++) th[i] = t4[i];
-        th[4] = d;
+        if (sgn * a2 > sgn * a1)
+            for (int i = 0; i < N_UNKNOWN; i++) th[i] = th2[i];
     }
     S(S_DELTA) = th[4];
     const double lo = R(adapt_min), hi = R(adapt_max), l_max = R(u_supply) * ref;

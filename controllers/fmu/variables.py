@@ -502,6 +502,14 @@ def controller_variables(
             "gain of the load's integral action at rest (controllers.adaptation.rest_load_step;"
             " 0: off)",
         ),
+        (
+            "adapt_brake",
+            "V",
+            params.experiment.u_supply,
+            "braking voltage at which the estimator's two readings (a torque error or a load) "
+            "are compared, the weaker braking kept (controllers.adaptation._least_favourable; "
+            "0: the prior's reading alone)",
+        ),
     ):
         add(name, "Real", "parameter", "fixed", unit, desc, start=float(val), min=0.0, max=BIG,
             initial="exact")  # fmt: skip
