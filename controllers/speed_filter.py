@@ -96,12 +96,15 @@ NOISE_SAMPLES = 50
 #: Winsorisation of the noise estimate: a third difference counts for at most this many times
 #: the estimate's rms (a Gaussian's 3 sigma: 0.3 % of its samples).
 NOISE_CLIP = 3.0
-#: Variance of the disturbance's random walk per sample ((rad/s^2)^2): its density is
-#: ``Q_DIST_SAMPLE / dt`` (:func:`dist_density`).  Per sample, because what ``d`` follows is the
-#: adapted model's error, and the adaptation moves the model once per sample.  Measured on the
-#: bench's plants and the report's load step (docs/control.md): at 1e4 rad^2/s^5 on the 1 kHz
-#: rig (10 per sample) a load step mid-move overshot 32 counts, the speed estimate 1 rad/s off
-#: at the switch; from 2e5 (200 per sample) it does not.
+#: Variance of the disturbance's random walk per sample ((rad/s^2)^2), at most: its density is
+#: ``Q_DIST_SAMPLE / dt`` (:func:`dist_density`), and at most the walk that moves the angle
+#: :data:`OMEGA_WALK_COUNTS` counts a sample, as the speed's.  Per sample, because what ``d``
+#: follows is the adapted model's error, and the adaptation moves the model once per sample.
+#: Measured on the bench's plants and the report's load step (docs/control.md): at 1e4
+#: rad^2/s^5 on the 1 kHz rig (10 per sample) a load step mid-move overshot 32 counts, the
+#: speed estimate 1 rad/s off at the switch; from 2e5 (200 per sample) it does not.  At 100 Hz
+#: on the Inteco servo 300 a sample let the speed jump 1.1 counts a sample in the filter's
+#: eyes, and under a count of noise the resting drive's speed estimate scattered by 1.6.
 Q_DIST_SAMPLE = 300.0
 #: Initial variances of speed ((rad/s)^2) and disturbance ((rad/s^2)^2): the drive at rest,
 #: the disturbance unknown.
@@ -149,9 +152,17 @@ def input_step(x, P, F, Q, R, z, K, u, dt, model, eps):
     return correct(xp, x, P, F, Q, R, z, K)
 
 
-def dist_density(dt):
-    """The disturbance's random-walk density (rad^2/s^5) at the sample time ``dt``."""
-    return Q_DIST_SAMPLE / dt
+def dist_density(dt, q):
+    """The disturbance's random-walk density (rad^2/s^5) at the sample time ``dt`` and the
+    encoder's count ``q`` (rad): the smaller of :data:`Q_DIST_SAMPLE` a sample and the walk
+    that moves the angle :data:`OMEGA_WALK_COUNTS` counts a sample (``d dt^2``).
+
+    >>> dist_density(1e-3, 2 * math.pi / 8000) == Q_DIST_SAMPLE / 1e-3   # the rig: per sample
+    True
+    >>> round(dist_density(1e-2, 2 * math.pi / 4096) * 1e-2, 1)           # 100 Hz, 4096 counts
+    37.6
+    """
+    return min(Q_DIST_SAMPLE, (OMEGA_WALK_COUNTS * q / dt**2) ** 2) / dt
 
 
 def speed_density(dt, q):
@@ -188,7 +199,7 @@ class InputKalman:
         Nominal sample interval (s); ``step(..., dt=...)`` overrides it.
     q_omega, q_dist : float
         Random-walk densities of the speed and of the disturbance (:func:`speed_density`,
-        :func:`dist_density` of ``dt``).
+        :func:`dist_density` of ``dt`` and the count).
     """
 
     #: ``Backstepping.step`` passes it the voltage held over the last sample.
@@ -198,9 +209,10 @@ class InputKalman:
         self, counts_per_rev, model, omega_eps, dt, q_omega=None, q_dist=None,
         omega_var0=OMEGA_VAR0, dist_var0=DIST_VAR0,
     ):  # fmt: skip
-        q_dist = dist_density(dt) if q_dist is None and dt > 0 else q_dist
+        ok = dt > 0 and counts_per_rev > 0
+        if q_dist is None:
+            q_dist = dist_density(dt, count_step(counts_per_rev)) if ok else math.nan
         if q_omega is None:
-            ok = dt > 0 and counts_per_rev > 0
             q_omega = speed_density(dt, count_step(counts_per_rev)) if ok else math.nan
         if not (counts_per_rev > 0 and dt > 0 and q_omega >= 0 and q_dist >= 0):
             raise ValueError(

@@ -9,7 +9,7 @@ import pytest
 from filterpy.kalman import KalmanFilter
 
 from controllers.law import _predict, default_omega_eps
-from controllers.speed_filter import InputKalman, dist_density, process_noise
+from controllers.speed_filter import OMEGA_WALK_COUNTS, InputKalman, dist_density, process_noise
 from dsd_fmu.dynamics import omega_dot
 from dsd_fmu.params import nominal
 from dsd_fmu.simulate import encoder_counts, simulate
@@ -118,9 +118,17 @@ def test_missed_sample_predicts_only_and_bad_settings_are_refused(p):
         _filter(p)[0].step(None)
 
 
-def test_disturbance_density_is_per_sample():
-    """The same variance per sample at any rate."""
-    assert dist_density(1e-3) * 1e-3 == pytest.approx(dist_density(1e-2) * 1e-2)
+def test_disturbance_density_is_per_sample_within_what_the_readings_resolve():
+    """The same variance per sample at any rate where the walk moves the angle less than
+    ``OMEGA_WALK_COUNTS`` counts a sample (``sigma_d dt^2``; a coarse count), and at most
+    that walk elsewhere."""
+    coarse = 2 * math.pi / 1000
+    per_sample = (dist_density(dt, coarse) * dt for dt in (1e-3, 1e-2))
+    assert next(per_sample) == pytest.approx(next(per_sample))
+    for dt, counts in ((1e-2, 4096), (1e-2, 10_000), (5e-3, 10_000)):
+        q = 2 * math.pi / counts
+        sigma_d = math.sqrt(dist_density(dt, q) * dt)  # rad/s^2 per sample
+        assert sigma_d * dt * dt == pytest.approx(OMEGA_WALK_COUNTS * q)
 
 
 @pytest.mark.parametrize("sigma", [0.0, 1.0, 3.0])

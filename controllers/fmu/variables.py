@@ -492,7 +492,7 @@ def controller_variables(
         (
             "q_dist",
             None,
-            dist_density(dt),
+            dist_density(dt, 2.0 * math.pi / params.encoder.counts_per_rev),
             "density of its disturbance's random walk (rad^2/s^5; law 0)",
         ),
         (
