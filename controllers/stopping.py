@@ -66,7 +66,15 @@ def stop_rate(Rp, Ro, Ra, x, h, P, eps, u_b, tol):
     index ``x`` could still stop at the target braking at ``u_b`` on the law's model: the
     governed reference ``(phi_d(s), r omega_d(s))`` never runs faster than the model stops
     from within the distance to go.  1 where the plan itself can (every sample of the
-    nominal model with ``u_b`` above the plan's ``u_max``)."""
+    nominal model with ``u_b`` above the plan's ``u_max``).
+
+    Elsewhere ``r`` with ``(d + tol) / (D_r + tol) = 1`` (``d`` the distance to go, ``D_r``
+    the stop distance at path speed ``r``; ``sqrt`` of it and two corrections, the stop
+    distance going as the speed squared): ``sqrt(d / D)`` far from the target, above zero at
+    it (no dead-lock at the plan's end) and continuous in the state.  The rule before (1
+    within ``tol`` of the target, ``sqrt(d / D)`` outside) jumped at ``D = d + tol``: the
+    governed reference stuttered in its last samples and the drive overshot (1.45 counts on
+    the Inteco servo's inertia +20 % row)."""
     if u_b <= 0.0:
         return 1.0
     n = Rp.shape[0]
@@ -78,16 +86,16 @@ def stop_rate(Rp, Ro, Ra, x, h, P, eps, u_b, tol):
         return 1.0
     eps = eps if eps > 0.0 else 1e-9
     D = _stop_distance(pd_, od, sgn, u_b, P, eps, 2.0 * h)
-    if D <= d + tol:  # (within tol of the target the plan's own end: no deadlock at r = 0)
+    if D <= d:
         return 1.0
-    if d <= 0.0:
+    if d + tol <= 0.0:
         return 0.0
-    r = math.sqrt(d / D)  # stop distance ~ speed^2: two corrections
+    r = math.sqrt((d + tol) / (D + tol))  # stop distance ~ speed^2: two corrections
     for _ in range(2):
         Dr = _stop_distance(pd_, r * od, sgn, u_b, P, eps, 2.0 * h)
         if Dr <= 0.0:
             break
-        r = min(1.0, r * math.sqrt(d / Dr))
+        r = min(1.0, r * math.sqrt((d + tol) / (Dr + tol)))
     return r
 
 

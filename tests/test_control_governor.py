@@ -276,3 +276,32 @@ def test_weaker_braking_needs_the_look_ahead(robustness_metrics, nominal, refs, 
     c = Backstepping(nominal, refs[1], u_brake=0.0)
     r = run_closed_loop(c, PythonPlant(plant), refs[1], nominal)
     assert compute_metrics(r).overshoot_counts > 100.0
+
+
+def test_the_stop_rate_is_continuous_to_the_plans_end(servo):
+    """The look-ahead's cap on the path speed (:func:`controllers.stopping.stop_rate`) for a
+    model that brakes weaker than the plan (the Inteco-like servo planned at 10.8 V, its
+    motor inertia x1.25): over the last 60 half-samples of the plan, sampled every 0.05
+    half-sample, it never jumps by more than 0.02 and stays above 0.5 (no dead-lock at the
+    end).  The rule before (1 within ``guard_tol`` of the target, ``sqrt(d / D)`` outside)
+    jumped by 0.08 where the stop distance crossed the distance to go plus ``guard_tol``, and
+    the governed reference stuttered in its last samples (1.45 counts over on the Inteco
+    pipeline's inertia +20 % row)."""
+    from controllers.planner import default_move
+    from controllers.stopping import stop_rate
+
+    servo10 = servo.with_values({"experiment.u_max": 10.8})
+    tr = default_move(servo10, 1)
+    c = Backstepping(servo10, tr)
+    heavy = Backstepping(servo10.with_values({"motor.J_M": 1.25 * servo10.motor.J_M}), tr)
+    Rp, Ro, Ra = c.ref.arrays
+    xs = np.arange(c.ref.j_end - 60, c.ref.j_end + 1e-9, 0.05)
+    r = np.array(
+        [
+            stop_rate(Rp, Ro, Ra, x, 0.5 * c.dt, heavy.P, c.omega_eps, c.u_brake, c.guard_tol)
+            for x in xs
+        ]
+    )
+    assert r.min() < 0.99  # the cap acts: the model cannot stop from the plan
+    assert r.min() > 0.5 and r[-1] == 1.0
+    assert np.abs(np.diff(r)).max() <= 0.02

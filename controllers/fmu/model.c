@@ -665,13 +665,13 @@ static double stopRate(const Drive *m, double x, double h, double eps, double u_
     if (sgn * od <= 0.0) return 1.0;
     eps = eps > 0.0 ? eps : 1e-9;
     const double D = stopDistance(m, pd, od, sgn, u_b, eps, 2.0 * h);
-    if (D <= d + tol) return 1.0;
-    if (d <= 0.0) return 0.0;
-    double r = sqrt(d / D);
+    if (D <= d) return 1.0;
+    if (d + tol <= 0.0) return 0.0;
+    double r = sqrt((d + tol) / (D + tol));
     for (int k = 0; k < 2; k++) {
         const double Dr = stopDistance(m, pd, r * od, sgn, u_b, eps, 2.0 * h);
         if (Dr <= 0.0) break;
-        const double v = r * sqrt(d / Dr);
+        const double v = r * sqrt((d + tol) / (Dr + tol));
         r = v < 1.0 ? v : 1.0;
     }
     return r;
