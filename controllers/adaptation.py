@@ -247,11 +247,12 @@ def adapt_step(S, P0, P, phi_prev, phi_now, om_prev, om_now, u_prev, z, dt, sgn,
     by its mean over the sample and its slope (the quadrature exact for an acceleration linear
     in time, :func:`_integrate`); the start angle's offset within its cell is a fifth unknown
     (prior :data:`OFFSET_PRIOR`), held in its cell: ``|delta| <= d_max``, half a count
-    (:func:`_solve_offset_in_cell`).  ``prior`` holds the weights of the torque/back-EMF, friction
-    and load (the last in rad^2 per (N m)^2) of the two readings (:func:`_least_favourable`:
-    the one that brakes the weaker under ``u_brake``; 0: the first).  ``P`` becomes ``P0`` with ``J_M, J_1, J_2``
-    times ``s_J = beta / alpha^2``, ``k_m, k_E`` times ``s_k = beta / alpha``, the frictions
-    times ``s_F = gamma s_J`` and the load slot :data:`LOAD` = ``lam s_J``."""
+    (:func:`_solve_offset_in_cell`).  ``prior`` holds the weights of the torque/back-EMF,
+    friction and load (the last in rad^2 per (N m)^2) of the two readings
+    (:func:`_least_favourable`: the one that brakes the weaker under ``u_brake``; 0: the
+    first).  ``P`` becomes ``P0`` with ``J_M, J_1, J_2`` times ``s_J = beta / alpha^2``,
+    ``k_m, k_E`` times ``s_k = beta / alpha``, the frictions times ``s_F = gamma s_J`` and the
+    load slot :data:`LOAD` = ``lam s_J``."""
     _integrate(S, P0, phi_prev, phi_now, om_prev, om_now, u_prev, dt, sgn)
     y = z - S[_PHI0] - S[9]
     x = np.empty(N_UNKNOWN)
