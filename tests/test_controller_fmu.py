@@ -809,3 +809,53 @@ def test_speed_filter_densities_are_the_fmus_parameters(fmus, trajs, nominal):
     assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
     default = drive_fmu(fmus[1], r.encoder + noise)
     assert np.max(np.abs(default["u"][:n] - r.u[:n])) > 1e-3
+
+
+class ReadingLog:
+    """A controller wrapped to log, after each step, whether its estimator's second reading
+    (the load's) brakes the weaker: the one :func:`controllers.adaptation._least_favourable`
+    keeps."""
+
+    name = "reading_log"
+
+    def __init__(self, c):
+        self.c, self.second = c, []
+
+    def step(self, t, counts):
+        from controllers.adaptation import _normal_equations, _regressors, _solve_offset_in_cell
+
+        c = self.c
+        u = c.step(t, counts)
+        w = _regressors(c.phi_hat, c.omega_hat, -c._sgn * c.u_supply, c.P0, c._sgn)
+        a = []
+        for weights in (c.adapt_prior[:3], c.adapt_prior[3:]):
+            A, b = _normal_equations(c.adapt_state, *weights)
+            th = _solve_offset_in_cell(A, b, c.offset_max)
+            a.append(c._sgn * float(w[:4] @ th[:4]))
+        self.second.append(a[1] > a[0])
+        return u
+
+
+def test_least_favourable_reading_equals_python(servo, tmp_path):
+    """Dry friction x0.4 on the fixed-ratio servo: before the switch the plant accelerates
+    faster than the model and the estimator keeps the load's reading for some samples and the
+    torque's for others (controllers.adaptation._least_favourable).  The C controller gives
+    Python's voltages with the comparison (parameter adapt_brake at its default, the supply)
+    and without it (adapt_brake = 0, Backstepping(adapt_brake=0)); the two differ."""
+    from controllers.planner import default_move
+
+    tr = default_move(servo, 1)
+    fmu = build_controller(servo, tmp_path / "Servo.fmu", 1, trajectory=tr)
+    plant = servo.with_values({"link.regime1.M_FR": 0.4 * servo.regime1.M_FR})
+    us, logs = [], []
+    for kw in ({}, {"adapt_brake": 0.0}):
+        log = ReadingLog(Backstepping(servo, tr, **kw))
+        r = run_closed_loop(log, PythonPlant(plant), tr, servo, t_end=tr.t_final + 0.3)
+        out = drive_fmu(fmu, r.encoder, dict(kw), dt=0.01)
+        n = len(r.u) - 1
+        assert np.max(np.abs(out["u"][:n] - r.u[:n])) <= TOL_V
+        us.append(r.u[:n])
+        logs.append(log)
+    n_move = int(np.ceil(tr.t_final / 0.01))
+    assert 0 < sum(logs[0].second[:n_move]) < n_move  # both readings taken during the move
+    assert np.max(np.abs(us[0] - us[1])) > 0.1
