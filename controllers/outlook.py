@@ -13,6 +13,7 @@ from __future__ import annotations
 import html
 import math
 
+from .confidence import CONFIDENCE, MC_PLANTS, P_WITHIN_OK
 from .results import ValidationResult
 
 __all__ = [
@@ -25,8 +26,6 @@ __all__ = [
 
 #: The feedback controllers the answers speak for (the page's names).
 ANSWERED = {"backstepping": "backstepping", "pd_ff": "PD + feed-forward"}
-#: Probability of ending within one count below which the answer is a warning.
-P_WITHIN_OK = 0.95
 
 
 def truth_in_band(val: ValidationResult, regime: int, controller: str = "backstepping"):
@@ -63,9 +62,10 @@ def outlook_items(val: ValidationResult, truth: bool) -> list[tuple[str, str]]:
                 "ok" if ok else "bad",
                 f"Closed loop on this rig, regime {regime} ({int(x['n'])} plants drawn from the "
                 f"identified uncertainty): backstepping ends within one count with probability "
-                f"{100 * x['fraction_within_one_count']:.0f} %, |final error| median "
-                f"{x['final_counts_abs_median']:.2f}, p95 {x['final_counts_abs_p95']:.2f} "
-                f"counts, worst peak voltage {x['u_peak_max']:.2f} V of {us:g} V "
+                f"{100 * x['fraction_within_one_count']:.0f} % ({_shown(x)}), |final error| "
+                f"median {x['final_counts_abs_median']:.2f}, p95 "
+                f"{x['final_counts_abs_p95']:.2f} counts, worst peak voltage "
+                f"{x['u_peak_max']:.2f} V of {us:g} V "
                 '(<a href="#outlook">table</a>)',
             )
         )
@@ -83,6 +83,22 @@ def outlook_items(val: ValidationResult, truth: bool) -> list[tuple[str, str]]:
                     )
                 )
     return items
+
+
+def _shown(x) -> str:
+    """What the draws show of the probability: its lower bound at :data:`CONFIDENCE` and,
+    where fewer than :data:`MC_PLANTS` draws leave it below :data:`P_WITHIN_OK`, that they are
+    too few."""
+    lo = x.get("within_one_count_lower", math.nan)
+    if not math.isfinite(lo):
+        return "no lower bound"
+    text = f"at least {100 * lo:.0f} % with {100 * CONFIDENCE:.0f} % confidence"
+    if lo < P_WITHIN_OK and int(x["n"]) < MC_PLANTS:
+        text += (
+            f"; too few plants to show {100 * P_WITHIN_OK:.0f} %: "
+            f"<code>--monte-carlo {MC_PLANTS}</code>"
+        )
+    return text
 
 
 def outlook_table(val: ValidationResult) -> str:
@@ -104,6 +120,7 @@ def outlook_table(val: ValidationResult) -> str:
                 "med": x["final_counts_abs_median"],
                 "p95": x["final_counts_abs_p95"],
                 "within": Html(f"{100 * x['fraction_within_one_count']:.0f}"),
+                "lower": Html(f"{100 * x.get('within_one_count_lower', math.nan):.0f}"),
                 "band": Html(f"[{x['final_counts_p2_5']:+.2f}, {x['final_counts_p97_5']:+.2f}]"),
                 "u": x["u_peak_max"],
             }
@@ -115,6 +132,7 @@ def outlook_table(val: ValidationResult) -> str:
         ("med", "|final error| median", "counts"),
         ("p95", "|final error| p95", "counts"),
         ("within", "within one count", "%"),
+        ("lower", f"at least, {100 * CONFIDENCE:.0f} % confidence", "%"),
         ("band", "final error 95 % band", "counts"),
         ("u", "worst peak |u|", "V"),
     ]

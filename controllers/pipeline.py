@@ -33,6 +33,7 @@ from sysid import Identification, identify, load_rig
 from sysid.report import write_report as write_identification_report
 
 from .compiled_loop import plant_fmu
+from .confidence import MC_PLANTS
 from .planner import PlanningError, plan_moves
 from .trajectory import Trajectory
 from .validation import MonteCarloPlants, ValidationResult, validate, write_validation
@@ -147,7 +148,7 @@ def run_pipeline(
     data_dir,
     out,
     *,
-    monte_carlo: int = 10,
+    monte_carlo: int = MC_PLANTS,
     seed: int = 0,
     campaign=None,
     progress=None,
@@ -162,7 +163,8 @@ def run_pipeline(
         rig is simulated (None: ``./data``, else the repository's sample data).  Without a
         truth file the closed loop runs on the identified model's FMU.
     out : output directory (must not exist, or is replaced only when everything succeeded).
-    monte_carlo : Monte-Carlo plants per regime in the validation.
+    monte_carlo : Monte-Carlo plants per regime in the validation (default
+        :data:`controllers.confidence.MC_PLANTS`, 59: the fewest that can show the index's 95 %).
     campaign : where the validation's robustness and Monte-Carlo runs execute (a
         :class:`controllers.campaign.Campaign`; default: serial in this process).
     progress : callable ``progress(line)`` for stage lines and per-run progress, or None.

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from .confidence import lower_bound
+
 __all__ = [
     "RegimeRuns",
     "ValidationResult",
@@ -431,6 +433,8 @@ def _mc_summary(mc: pd.DataFrame) -> dict:
             "final_counts_abs_p95": float(np.percentile(fe, 95)),
             "final_counts_abs_max": float(fe.max()),
             "fraction_within_one_count": float(np.mean(fe < 1.0)),
+            # the probability shown at CONFIDENCE by these draws (ten show at most 74 %)
+            "within_one_count_lower": lower_bound(int(np.sum(fe < 1.0)), len(fe)),
             "rms_phi_median": float(np.median(g["rms_phi"])),
             "rms_phi_p95": float(np.percentile(g["rms_phi"], 95)),
             "rms_beta_deg_median": float(np.median(g["rms_beta_deg"])),

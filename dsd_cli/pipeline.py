@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import sys
 
+from controllers.confidence import MC_PLANTS
+
 from ._common import add_arguments, check_positive, from_args
 
 __all__ = ["register"]
@@ -42,10 +44,10 @@ def register(sub) -> None:
         "--monte-carlo",
         metavar="N",
         type=int,
-        default=10,
+        default=MC_PLANTS,
         help="plants drawn from the identified estimate and its covariance, run in every "
-        "regime (default 10; 50 keep a real rig's pipeline under a minute on 2 cores; "
-        "0: none)",
+        f"regime (default {MC_PLANTS}: the fewest that, all ending within one count, show a "
+        "probability of 95 %% at 95 %% confidence; 0: none)",
     )
     p.add_argument("--seed", type=int, default=0, help="Monte-Carlo / noise seed")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")

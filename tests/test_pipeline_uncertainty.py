@@ -9,6 +9,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from controllers.confidence import lower_bound
+
 from conftest import PIPELINE_DRAWS
 from dsd_fmu.params import load_params
 
@@ -68,6 +70,10 @@ def test_index_answers_at_a_glance(pipeline_out, met):
         assert f"median {b['final_counts_abs_median']:.2f}" in answer
         assert f"p95 {b['final_counts_abs_p95']:.2f}" in answer
         assert f"worst peak voltage {b['u_peak_max']:.2f} V" in answer
+        # what the draws show: the one-sided bound of the plants that ended within a count
+        k = round(b["fraction_within_one_count"] * b["n"])
+        assert b["within_one_count_lower"] == pytest.approx(lower_bound(k, b["n"]), abs=1e-12)
+        assert f"at least {100 * b['within_one_count_lower']:.0f} % with 95 % confidence" in answer
         assert f"Truth, regime {r}: the true rig's final error" in answer
     assert "least certain values" in answer and "Stress test" in answer
     for anchor in ("outlook", "uncertain"):
