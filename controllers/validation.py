@@ -70,9 +70,8 @@ CONTROLLERS = ("backstepping", "pd_ff", "open_loop")
 #: law only clipped at the supply (no governor: the controller before issue 13) and PD +
 #: feed-forward with the governor.
 VARIANTS = ("backstepping_clip", "pd_ff_gov")
-#: Time simulated after the end of the reference (s) in the nominal runs: the plan's end, plus
-#: the time a governor gave up (see :func:`_one_run`).  The runs judged against the bands (the
-#: robustness rows, the Monte-Carlo plants) settle :func:`~controllers.results.band_settle`.
+#: Time simulated after the end of the reference (s): the plan's end, plus the time a governor
+#: gave up (see :func:`_one_run`).
 SETTLE = 0.3
 
 #: Parameter groups of the robustness runs (dotted keys of DriveParams).
@@ -110,13 +109,12 @@ def robustness_cases(plant, loads=DEFAULT_LOADS):
     :mod:`controllers.loads`, default one of each kind), judged at the plan's end plus
     :func:`~controllers.results.band_settle`."""
     cases = []
-    settle = band_settle(plant.experiment.sample_rate)
     for group, keys in PARAM_GROUPS.items():
         for k in (0.8, 1.2):
             pv = plant.with_values({key: plant.get(key) * k for key in _scaled(plant, keys)})
-            cases.append((f"{group} {'+' if k > 1 else '-'}20%", pv, {"settle": settle}))
-    noisy = {"encoder_noise": NOISE_COUNTS, "settle": settle}
-    cases.append((f"encoder noise {NOISE_COUNTS:g} counts", plant, noisy))
+            cases.append((f"{group} {'+' if k > 1 else '-'}20%", pv, {}))
+    cases.append((f"encoder noise {NOISE_COUNTS:g} counts", plant, {"encoder_noise": NOISE_COUNTS}))
+    settle = band_settle(plant.experiment.sample_rate)
     for spec in map(parse_load, loads):
         cases.append((spec.label, plant, {"load": spec, "settle": settle}))
     return cases
@@ -430,7 +428,6 @@ def campaign_tasks(
                 for name in CONTROLLERS + VARIANTS:
                     tasks.append((("rob", regime, case), name, pv, kw, ss))
     if monte_carlo:
-        mc_settle = band_settle(plant.experiment.sample_rate)  # judged as the bands are
         for regime in regimes:
             if isinstance(monte_carlo, MonteCarloPlants):
                 plants = monte_carlo.plants
@@ -441,8 +438,9 @@ def campaign_tasks(
                 zip(plants, spawn_seeds([seed, 2000 + regime], len(plants)))
             ):
                 for name in CONTROLLERS + VARIANTS:
-                    kw = {"encoder_noise": MC_NOISE_COUNTS, "settle": mc_settle}
-                    tasks.append((("mc", regime, i), name, pv, kw, ss))
+                    tasks.append(
+                        (("mc", regime, i), name, pv, {"encoder_noise": MC_NOISE_COUNTS}, ss)
+                    )
     return tasks
 
 

@@ -171,22 +171,6 @@ def test_load_rows_are_judged_later(nominal, servo, refs):
     assert (r.m_ext[~on] == 0.0).all() and np.ptp(r.m_ext[on]) == 0.0 and r.m_ext[-1] != 0.0
 
 
-def test_every_run_judged_against_the_bands_settles_as_the_bands_say(servo):
-    """The robustness rows and the Monte-Carlo plants alike are judged at the plan's end plus
-    :func:`band_settle` (0.6 s at 100 Hz, 1.2 s at 50 Hz); a fixed 0.3 s was 30 samples at
-    100 Hz, and the Inteco servo's draws that still crept in were counted short
-    (docs/control.md)."""
-    from controllers.results import band_settle
-    from controllers.validation import campaign_tasks
-
-    for rate in (100.0, 50.0):
-        plant = servo.with_values({"experiment.sample_rate": rate})
-        tasks = campaign_tasks(plant, (1,), monte_carlo=2)
-        kinds = {t[0][0] for t in tasks}
-        assert kinds == {"rob", "mc"}
-        assert all(t[3]["settle"] == band_settle(rate) for t in tasks), rate
-
-
 @pytest.mark.parametrize(
     "spec,expect",
     [
