@@ -105,7 +105,8 @@ def params_from_fmu(image: FmuImage, template):
 
 def robustness_cases(plant, loads=DEFAULT_LOADS):
     """``[(case name, plant params, kwargs of _one_run)]`` of the robustness section: the
-    parameter groups off by +-20 %, encoder noise, and one row per load of ``loads`` (specs of
+    parameter groups off by +-20 %, encoder noise (these judged :data:`SETTLE` after the plan,
+    as the Monte-Carlo plants), and one row per load of ``loads`` (specs of
     :mod:`controllers.loads`, default one of each kind), judged at the plan's end plus
     :func:`~controllers.results.band_settle`."""
     cases = []
