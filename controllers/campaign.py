@@ -295,7 +295,11 @@ class Campaign:
             workers = max(1, sum(client.nthreads().values()))
             batch = max(1, -(-len(items) // (8 * workers)))
         chunks = [list(range(i, min(i + batch, len(items)))) for i in range(0, len(items), batch)]
-        ctx = client.scatter(context, broadcast=True, hash=False)
+        # the context as one future under a key of its own: a dict scattered as it is puts each
+        # value under its dict key ("models", "data"...), which two campaigns on one scheduler
+        # share, and one's cancel at its end took the other's runs' input away ("lost
+        # dependencies", seen in CI)
+        (ctx,) = client.scatter([context], broadcast=True, hash=False)
         futs = client.map(
             _apply_batch,
             [[items[i] for i in c] for c in chunks],

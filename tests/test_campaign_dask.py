@@ -155,6 +155,24 @@ def test_campaigns_sharing_a_cluster_release_only_their_own(scheduler):
     assert not any(os.path.exists(p) for _, p in pa)
 
 
+@pytest.mark.slow  # a cluster of worker processes: seconds to start on 2 cores
+def test_a_context_is_held_under_a_key_of_its_own(scheduler):
+    """The shared data reaches the workers under a key no other campaign can hold: scattered
+    as a dict, each value sat under its dict key ("data" here), and two campaigns on one
+    scheduler shared it: the one that finished cancelled it under the other's runs (CI's
+    "lost dependencies" in the test above)."""
+    with Campaign(scheduler) as a:
+        keys = a.map(_held_keys, [1, 2], context={"data": b"A"}, batch=1)
+    assert all(keys) and not any("data" in k for k in keys), keys
+
+
+def _held_keys(ctx, i):
+    from distributed import get_worker
+
+    assert ctx == {"data": b"A"}
+    return sorted(str(k) for k in get_worker().data)
+
+
 def _read_back(ctx, i):
     p = worker_file("blob.bin", ctx["data"])
     return p.read_bytes(), str(p)
