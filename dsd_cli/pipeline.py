@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from controllers.confidence import MC_PLANTS
+from controllers.confidence import CONFIDENCE, MC_PLANTS, P_WITHIN_OK
 
 from ._common import add_arguments, check_positive, from_args
 
@@ -47,7 +47,8 @@ def register(sub) -> None:
         default=MC_PLANTS,
         help="plants drawn from the identified estimate and its covariance, run in every "
         f"regime (default {MC_PLANTS}: the fewest that, all ending within one count, show a "
-        "probability of 95 %% at 95 %% confidence; 0: none)",
+        f"probability of {100 * P_WITHIN_OK:.0f} %% at {100 * CONFIDENCE:.0f} %% confidence; "
+        "0: none)",
     )
     p.add_argument("--seed", type=int, default=0, help="Monte-Carlo / noise seed")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
